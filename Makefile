@@ -1,0 +1,41 @@
+# The two commands users run: `make demo` and `make test`. Both create .venv when needed.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+DEMO_DIR ?= demo-run
+
+.PHONY: demo test test-slow test-all bench venv clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+# Quick suite (slow tests deselected by pyproject's addopts).
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+# Only the slow end-to-end tests.
+test-slow: $(STAMP)
+	$(PY) -m pytest -q -m slow; rc=$$?; if [ $$rc -eq 5 ]; then exit 0; else exit $$rc; fi
+
+test-all: $(STAMP)
+	$(PY) -m pytest -q -m ''
+
+demo: $(STAMP)
+	$(VENV)/bin/arthrosplat demo $(DEMO_DIR)
+
+bench: $(STAMP)
+	mkdir -p bench-out
+	@for script in benchmarks/*.py; do \
+		name=$$(basename $$script .py); \
+		case $$name in _*|gsplat_parity|paper_table) continue;; esac; \
+		echo "== $$script"; \
+		$(PY) $$script --json bench-out/$$name.json || exit 1; \
+	done
+
+clean:
+	rm -rf $(VENV) $(DEMO_DIR) bench-out

@@ -1,0 +1,5 @@
+import sys
+
+from arthrosplat.cli import main
+
+sys.exit(main())

@@ -1,0 +1,97 @@
+"""The ``arthrosplat`` command line.
+
+Each stage contributes its sub-commands from a ``cli`` module with a ``register(subparsers)``
+function; that module imports only ``argparse`` at the top (heavy imports happen inside the
+command) so that ``arthrosplat --help`` stays instant. A command is a function
+``run(args) -> int | None``, stored with ``parser.set_defaults(func=run)``.
+
+Errors: wrong usage or an ``ArthrosplatError`` prints one line on stderr and exits 2; any
+other exception is reported as an internal error (exit 1). ``--debug`` shows the traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import logging
+import sys
+from typing import Sequence
+
+from arthrosplat import __version__
+from arthrosplat.errors import ArthrosplatError
+
+# Order is the order of ``arthrosplat --help``. A module that does not exist yet is skipped.
+_COMMAND_MODULES = (
+    "arthrosplat.pipeline",
+    "arthrosplat.phantom.cli",
+    "arthrosplat.ingest.cli",
+    "arthrosplat.slam.cli",
+    "arthrosplat.depth.cli",
+    "arthrosplat.splat.cli",
+    "arthrosplat.ar.cli",
+    "arthrosplat.viewer.cli",
+    "arthrosplat.evaluate.cli",
+)
+
+
+class OneLineErrorParser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors are a single line on stderr, exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = OneLineErrorParser(
+        prog="arthrosplat",
+        description=(
+            "Monocular arthroscopy video -> dense 3D Gaussian model of the knee, with AR measurement "
+            "and annotation. Run `arthrosplat COMMAND --help` for each command's options."
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"arthrosplat {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show full tracebacks and debug logging")
+    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors; no progress bars")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineErrorParser)
+    for module_name in _COMMAND_MODULES:
+        if importlib.util.find_spec(module_name) is None:
+            continue
+        importlib.import_module(module_name).register(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    level = logging.DEBUG if args.debug else (logging.WARNING if args.quiet else logging.INFO)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    if args.quiet:
+        import os
+
+        os.environ["TQDM_DISABLE"] = "1"
+    try:
+        result = args.func(args)
+    except ArthrosplatError as exc:
+        if args.debug:
+            raise
+        print(f"arthrosplat {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"arthrosplat {args.command}: interrupted; finished artefacts are kept, rerun to resume",
+              file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - the last line of defence for users
+        if args.debug:
+            raise
+        print(f"arthrosplat {args.command}: internal error: {type(exc).__name__}: {exc} "
+              f"(rerun with --debug for the traceback)", file=sys.stderr)
+        return 1
+    return int(result or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
