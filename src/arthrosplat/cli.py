@@ -15,6 +15,7 @@ import argparse
 import importlib
 import importlib.util
 import logging
+import os
 import sys
 from typing import Sequence
 
@@ -32,6 +33,7 @@ _COMMAND_MODULES = (
     "arthrosplat.ar.cli",
     "arthrosplat.viewer.cli",
     "arthrosplat.evaluate.cli",
+    "arthrosplat.evaluate.command",
 )
 
 
@@ -62,6 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if _global_flag(argv, "-q", "--quiet"):
+        # Before any stage module (and tqdm with it) is imported: tqdm reads this once.
+        os.environ["TQDM_DISABLE"] = "1"
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
@@ -69,10 +75,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     level = logging.DEBUG if args.debug else (logging.WARNING if args.quiet else logging.INFO)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
-    if args.quiet:
-        import os
-
-        os.environ["TQDM_DISABLE"] = "1"
     try:
         result = args.func(args)
     except ArthrosplatError as exc:
@@ -91,6 +93,16 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"(rerun with --debug for the traceback)", file=sys.stderr)
         return 1
     return int(result or 0)
+
+
+def _global_flag(argv: list[str], *names: str) -> bool:
+    """Whether a global flag stands before the sub-command name."""
+    for token in argv:
+        if token in names:
+            return True
+        if not token.startswith("-"):
+            return False
+    return False
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -3,4 +3,30 @@ arthroscope sees it, with full ground truth (poses, depth, normals, labels, expo
 
 Writes ``OUT/video.mp4``, ``OUT/frames/``, ``OUT/camera.json`` and ``OUT/gt/``. See
 ``docs/formats.md``.
+
+Public API (imported lazily, so ``arthrosplat --help`` stays instant):
+
+- :class:`PhantomConfig` — what to render (frames, size, fps, motion, seed, motion blur, optics);
+- :func:`generate` ``(out, conf) -> dict`` — render a sequence and its ground truth into ``out``;
+- :func:`load_gt_mesh` ``(gt_dir) -> (trimesh.Trimesh, face_labels [F], names)``.
+
+Modules: ``anatomy`` (implicit knee, marching cubes, part labels), ``noise`` (seeded gradient
+noise), ``shading`` (procedural tissue textures, scope light), ``motion`` (portal-constrained
+scope trajectories), ``render`` (embree ray casting, image formation), ``landmarks`` (named surface points for
+measurement ground truth), ``generator`` (files).
+Design and measured figures: ``docs/phantom.md``.
 """
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = ["PhantomConfig", "generate", "load_gt_mesh"]
+
+
+def __getattr__(name: str) -> Any:
+    if name in __all__:
+        from arthrosplat.phantom import generator
+
+        return getattr(generator, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,266 @@
+"""The ingest stage: ``main(conf, paths)`` and the readers later stages use.
+
+``main`` decodes the selected frames once, streaming: each is resized and undistorted to the
+working camera and written as ``RUN/frames/%06d.png`` (named by input frame index) while a sample
+of native frames is kept for the field-stop detection. The frame folder is built beside the run
+and swapped in whole, so a rerun never leaves frames of an older selection behind.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Sequence
+
+import numpy as np
+
+from arthrosplat.camera import Camera
+from arthrosplat.errors import ArthrosplatError
+from arthrosplat.io import atomic_dir, read_image, read_json, write_image, write_json
+from arthrosplat.run import RunPaths, invalidate_from, stage_finished, write_stage_record
+
+if TYPE_CHECKING:
+    from arthrosplat.ingest.rectify import Rectifier
+    from arthrosplat.ingest.source import FrameSource
+
+log = logging.getLogger(__name__)
+
+STAGE = "ingest"
+# Native frames kept for the field-stop detection, spread evenly over the selection.
+MASK_SAMPLE_FRAMES = 48
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    """What ``arthrosplat ingest`` does.
+
+    Attributes:
+        input: video file (mp4/mov/avi/mkv…) or folder of png/jpg images sorted by name.
+        camera: ``camera.json`` with the intrinsics at the input's native resolution.
+        frames: ``"START:STOP[:STEP]"`` over input frame indices, Python slice semantics
+            (STOP exclusive, either end may be empty, negative counts from the end); ``None``: all.
+        long_side: working resolution's long side in pixels (0 keeps the native size).
+        undistort: remove the lens distortion of ``camera.json`` (same K, no distortion).
+        mask: override field-of-view mask, a PNG at the native resolution (grey > 127 = inside);
+            ``None`` detects the field stop.
+        fps: frame rate for timestamps; ``None`` takes the video's, or 25 for an image folder.
+        force: rerun even when a finished ingest with this configuration exists.
+    """
+
+    input: str
+    camera: str
+    frames: str | None = None
+    long_side: int = 384
+    undistort: bool = True
+    mask: str | None = None
+    fps: float | None = None
+    force: bool = False
+
+
+def main(conf: IngestConfig, paths: RunPaths) -> dict[str, Any]:
+    """Run ingest into the run folder ``paths``; return a summary (also stored in the stage record).
+
+    Writes ``frames/%06d.png`` (RGB uint8, working resolution, undistorted), ``frames.json``,
+    ``camera.json`` (working-resolution camera), ``mask.png`` (255 inside the field of view) and
+    the stage record. Skips all work when a finished ingest with the same configuration (and the
+    same input files) exists, unless ``conf.force``.
+
+    Raises:
+        ArthrosplatError: missing/unreadable input or camera file, camera size not matching the
+            input, a malformed, empty or out-of-bounds frame range, images of differing sizes,
+            an override mask of the wrong size, zero decodable frames.
+    """
+    from arthrosplat.ingest.rectify import Rectifier
+    from arthrosplat.ingest.source import DEFAULT_FOLDER_FPS, FrameRange, open_source
+
+    started = time.time()
+    if paths.root.exists() and not paths.root.is_dir():
+        raise ArthrosplatError(f"run folder {paths.root} exists and is not a folder")
+    selection = FrameRange.parse(conf.frames)
+    if conf.fps is not None and not conf.fps > 0:
+        raise ArthrosplatError(f"--fps must be positive, got {conf.fps}")
+    source = open_source(conf.input)
+    native = Camera.load(conf.camera)
+    if (native.width, native.height) != (source.width, source.height):
+        raise ArthrosplatError(
+            f"camera file {conf.camera} is for {native.width}x{native.height} but the input {conf.input} is "
+            f"{source.width}x{source.height}; camera.json must describe the input's native resolution"
+        )
+    indices = selection.resolve(source.count)
+    override = _load_override_mask(conf.mask, native) if conf.mask else None
+    rectifier = Rectifier.build(native, conf.long_side, conf.undistort)
+
+    record_config = _record_config(conf, native, source)
+    if not conf.force and stage_finished(paths, STAGE, record_config):
+        record = read_json(paths.stage_record(STAGE), "ingest stage record")
+        log.info("ingest already finished in %s (use --force to redo it)", paths.root)
+        return {**record.get("summary", {}), "skipped": True}
+    invalidate_from(paths, STAGE)
+
+    if not conf.undistort and native.has_distortion:
+        log.warning("--no-undistort: %s keeps its distortion coefficients; later stages assume a pinhole",
+                    paths.camera)
+    log.info("ingest: %d of %d input frames, %dx%d -> %dx%d%s", len(indices), source.count,
+             native.width, native.height, rectifier.working.width, rectifier.working.height,
+             ", undistorted" if rectifier.map_x is not None else "")
+    written, samples = _write_frames(source, indices, rectifier, paths, keep_samples=override is None)
+    if override is not None:
+        native_mask, mask_info = override, {"source": "override", "path": str(Path(conf.mask).resolve())}
+    else:
+        native_mask, mask_info = _detect_native_mask(samples, native)
+    working_mask = rectifier.apply_mask(native_mask)
+    mask_info["fraction_inside"] = round(float(working_mask.mean()), 6)
+
+    fps = conf.fps or source.fps or DEFAULT_FOLDER_FPS
+    source_doc = source.describe()
+    if source.kind == "images":
+        source_doc["files"] = [source.files[i].name for i in written]  # the image behind each index
+    write_json(paths.frames_index, {
+        "indices": written.tolist(),
+        "timestamps": (written / fps).tolist(),
+        "fps": fps,
+        "count": int(len(written)),
+        "selection": conf.frames or ":",
+        "source": source_doc,
+        "native_camera": native.to_dict(),
+        "working": {
+            "width": rectifier.working.width, "height": rectifier.working.height,
+            "scale_x": rectifier.working.width / native.width, "scale_y": rectifier.working.height / native.height,
+            "undistorted": rectifier.map_x is not None,
+        },
+        "mask": mask_info,
+        "units": {
+            "timestamps": "seconds, input frame index / fps",
+            "intrinsics": "pixels, pixel centres at +0.5",
+            "indices": "input frame index (decode order of the video, or position in the name-sorted folder)",
+        },
+    })
+    rectifier.working.save(paths.camera)
+    write_image(paths.mask, working_mask.astype(np.uint8) * 255)
+
+    summary = {
+        "frames": int(len(written)), "first": int(written[0]), "last": int(written[-1]),
+        "width": rectifier.working.width, "height": rectifier.working.height, "fps": fps,
+        "undistorted": rectifier.map_x is not None, "mask": mask_info["source"],
+        "mask_fraction": mask_info["fraction_inside"], "run": str(paths.root),
+    }
+    write_stage_record(paths, STAGE, record_config, started, summary=summary)
+    return {**summary, "skipped": False}
+
+
+def _write_frames(
+    source: FrameSource, indices: np.ndarray, rectifier: Rectifier, paths: RunPaths, keep_samples: bool,
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Decode, rectify and write the selected frames; the frame folder is swapped in whole.
+
+    Returns the written input indices ``[N]`` int64 and, when ``keep_samples``, the brightness
+    (``[H, W]`` uint8, native) of up to ``MASK_SAMPLE_FRAMES`` frames spread over the selection.
+    """
+    from tqdm import tqdm
+
+    from arthrosplat.ingest.mask import channel_max
+
+    spread = np.linspace(0, len(indices) - 1, min(MASK_SAMPLE_FRAMES, len(indices))).round().astype(int)
+    sample_indices = {int(indices[p]) for p in spread} if keep_samples else set()
+    samples: list[np.ndarray] = []
+    written: list[int] = []
+    with atomic_dir(paths.frames_dir) as frames_tmp:
+        for index, image in tqdm(source.read(indices), total=len(indices), desc="ingest", unit="frame"):
+            if index in sample_indices:
+                samples.append(channel_max(image))  # all the detector needs, a third of the memory
+            write_image(frames_tmp / f"{index:06d}.png", rectifier.apply(image))
+            written.append(index)
+    return np.asarray(written, dtype=np.int64), samples
+
+
+def _detect_native_mask(samples: list[np.ndarray], native: Camera) -> tuple[np.ndarray, dict[str, Any]]:
+    """Field-stop mask ``[H, W]`` bool at native resolution from brightness samples, and its description."""
+    from arthrosplat.ingest.mask import detect_field_stop
+
+    circle = detect_field_stop(np.stack(samples))
+    if circle is None:
+        log.warning("no field stop found: the mask covers the whole image (give --mask to override)")
+        return np.ones((native.height, native.width), dtype=bool), {"source": "none", "frames_used": len(samples)}
+    info = {"source": "detected", "circle_native_px": circle.to_dict(), "frames_used": len(samples)}
+    return circle.mask(native.width, native.height), info
+
+
+def read_frames_index(paths: RunPaths) -> dict[str, Any]:
+    """``RUN/frames.json`` as a dict (keys ``indices``, ``timestamps``, ``fps``, ``native_camera``…)."""
+    if not paths.frames_index.is_file():
+        raise ArthrosplatError(f"{paths.root} has no frames.json; run `arthrosplat ingest` first")
+    return read_json(paths.frames_index, "frames index")
+
+
+def load_frames(paths: RunPaths, indices: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Load the ingested frames.
+
+    Args:
+        paths: the run folder.
+        indices: input frame indices to load (each must have been ingested); ``None`` loads all.
+
+    Returns:
+        ``indices [N]`` int64 (input frame indices: ascending for all, else in the order asked) and
+        ``images [N, H, W, 3]`` uint8 RGB at the working resolution, undistorted.
+    """
+    available = np.asarray(read_frames_index(paths)["indices"], dtype=np.int64)
+    if indices is None:
+        wanted = available
+    else:
+        wanted = np.asarray(indices, dtype=np.int64).reshape(-1)
+        missing = np.setdiff1d(wanted, available)
+        if missing.size:
+            raise ArthrosplatError(f"frame(s) {missing[:5].tolist()} were not ingested into {paths.root}")
+    if wanted.size == 0:
+        return wanted, np.zeros((0, 0, 0, 3), dtype=np.uint8)
+    first = read_image(paths.frame_png(int(wanted[0])))
+    images = np.empty((len(wanted), *first.shape), dtype=np.uint8)
+    images[0] = first
+    for row, index in enumerate(wanted[1:], start=1):
+        image = read_image(paths.frame_png(int(index)))
+        if image.shape != first.shape:
+            raise ArthrosplatError(f"{paths.frame_png(int(index))} differs in size; rerun ingest with --force")
+        images[row] = image
+    return wanted, images
+
+
+def load_mask(paths: RunPaths) -> np.ndarray:
+    """The field-of-view mask at working resolution: ``[H, W]`` bool, True inside the field stop."""
+    if not paths.mask.is_file():
+        raise ArthrosplatError(f"{paths.root} has no mask.png; run `arthrosplat ingest` first")
+    return read_image(paths.mask, grayscale=True) > 127
+
+
+def _load_override_mask(path: str, native: Camera) -> np.ndarray:
+    mask = read_image(Path(path), grayscale=True)
+    if mask.shape != (native.height, native.width):
+        raise ArthrosplatError(
+            f"mask {path} is {mask.shape[1]}x{mask.shape[0]} but the input is {native.width}x{native.height}; "
+            f"an override mask must have the input's native size"
+        )
+    inside = mask > 127
+    if not inside.any():
+        raise ArthrosplatError(f"mask {path} is black everywhere (255 marks the field of view)")
+    return inside
+
+
+def _record_config(conf: IngestConfig, native: Camera, source: FrameSource) -> dict[str, Any]:
+    """The configuration a finished ingest is recognised by: options, camera, and input identity."""
+    config = asdict(conf)
+    del config["force"]
+    config["input"] = str(Path(conf.input).resolve())
+    config["camera"] = str(Path(conf.camera).resolve())
+    config["native_camera"] = native.to_dict()
+    files = source.files or [source.path]
+    config["input_identity"] = {
+        "count": source.count,
+        "bytes": sum(p.stat().st_size for p in files),
+        "mtime_ns": max(p.stat().st_mtime_ns for p in files),
+    }
+    if conf.mask:
+        mask_path = Path(conf.mask)
+        config["mask"] = str(mask_path.resolve())
+        config["mask_identity"] = {"bytes": mask_path.stat().st_size, "mtime_ns": mask_path.stat().st_mtime_ns}
+    return config

@@ -1,0 +1,57 @@
+"""``arthrosplat phantom OUT``: render a synthetic knee-arthroscopy sequence with ground truth."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "phantom",
+        help="render a synthetic knee arthroscopy sequence with full ground truth",
+        description=(
+            "Render a synthetic knee-arthroscopy sequence (video, frames, camera.json) and its "
+            "ground truth (gt/: labelled mesh in mm, camera trajectory, depth, normals, part labels, "
+            "field-stop mask, exposure). Layout: docs/formats.md, 'Phantom output'."
+        ),
+    )
+    parser.add_argument("out", metavar="OUT", help="output folder (created; a previous phantom there is replaced)")
+    parser.add_argument("--motion", choices=("common", "pivot", "inout", "roll"), default="common",
+                        help="scope motion through the portal: common (clinical mix), pivot (about the "
+                             "portal), inout (along the shaft), roll (about the shaft) (default: %(default)s)")
+    parser.add_argument("--frames", type=int, default=200, help="number of frames (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the motion and the sensor noise (default: %(default)s)")
+    parser.add_argument("--width", type=int, default=384, help="image width in pixels, even (default: %(default)s)")
+    parser.add_argument("--height", type=int, default=320, help="image height in pixels, even (default: %(default)s)")
+    parser.add_argument("--fps", type=float, default=25.0, help="frame rate (default: %(default)s)")
+    parser.add_argument("--motion-blur", action="store_true",
+                        help="blur each frame over half a frame interval of scope motion (5x slower)")
+    parser.add_argument("--distortion", metavar="K1,K2,P1,P2[,K3]", default=None,
+                        help="render through OpenCV lens distortion, e.g. --distortion=-0.12,0.02,0,0 (with '=' "
+                             "when the first is negative); camera.json then carries it and the ground-truth maps "
+                             "follow the distorted pixels (default: none)")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from arthrosplat.errors import ArthrosplatError
+    from arthrosplat.phantom import PhantomConfig, generate
+
+    distortion: tuple[float, ...] = ()
+    if args.distortion:
+        try:
+            distortion = tuple(float(c) for c in args.distortion.split(","))
+        except ValueError:
+            raise ArthrosplatError(f"--distortion wants comma-separated numbers, got {args.distortion!r}") from None
+    conf = PhantomConfig(frames=args.frames, width=args.width, height=args.height, fps=args.fps,
+                         motion=args.motion, seed=args.seed, motion_blur=args.motion_blur, distortion=distortion)
+    summary = generate(args.out, conf)
+    motion = summary["motion"]
+    print(f"phantom: {summary['frames']} frames {args.width}x{args.height} @ {args.fps:g} fps, motion "
+          f"{args.motion}, seed {args.seed}, in {summary['seconds']:.1f} s -> {summary['out']}")
+    print(f"  scope path {motion['path_length_mm']:.1f} mm, view turned {motion['view_rotation_deg']:.0f} deg, "
+          f"median depth {motion['median_depth_mm']:.1f} mm, clearance >= {motion['min_clearance_mm']:.1f} mm")
+    for name, rel in summary["files"].items():
+        print(f"  {name:12s} {summary['out']}/{rel}")
+    return 0

@@ -1,0 +1,308 @@
+"""``generate``: render a phantom sequence with its full ground truth into a folder.
+
+Layout of ``OUT`` (see ``docs/formats.md``, section "Phantom output"): ``video.mp4``,
+``frames/%06d.png``, ``camera.json``, ``phantom.json`` and ``gt/`` with ``mesh.ply``,
+``labels.json``, ``trajectory.tum``, ``depth/``, ``normals/``, ``labels/``, ``fov_mask.png``,
+``exposure.json`` and ``landmarks.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from arthrosplat.errors import ArthrosplatError
+from arthrosplat.phantom.render import Optics
+
+log = logging.getLogger(__name__)
+
+MOTION_BLUR_SAMPLES = 5
+
+
+@dataclass(frozen=True)
+class PhantomConfig:
+    """What to render.
+
+    Attributes:
+        frames: number of frames (≥ 2).
+        width, height: image size in pixels (even, ≥ 32: H.264 needs even sizes).
+        fps: frame rate; frame ``i`` is taken at ``i / fps`` seconds.
+        motion: scope motion, ``common`` (clinical mix), ``pivot`` (about the portal), ``inout``
+            (along the shaft) or ``roll`` (about the shaft; the 30° oblique sweeps the view).
+        seed: seeds the motion draw and the sensor noise; the anatomy and its textures are the
+            same for every seed (one physical knee).
+        motion_blur: average ``MOTION_BLUR_SAMPLES`` renders over the exposure (``shutter`` of
+            the frame interval, centred on the frame time, which the GT pose describes).
+        shutter: exposure time as a fraction of the frame interval (motion blur only).
+        view_angle_deg: the arthroscope's oblique viewing angle.
+        margin_mm: minimum distance from the scope tip to any tissue.
+        voxel_mm: marching-cubes grid spacing of the knee mesh.
+        distortion: OpenCV lens distortion ``k1 k2 p1 p2 [k3]`` of the rendered frames (empty:
+            ideal pinhole, the default). With it, ``camera.json`` carries the coefficients and
+            every ground-truth map is in the distorted frames' pixel grid.
+        optics: field stop, light, vignetting, exposure and noise parameters.
+    """
+
+    frames: int = 200
+    width: int = 384
+    height: int = 320
+    fps: float = 25.0
+    motion: str = "common"
+    seed: int = 0
+    motion_blur: bool = False
+    shutter: float = 0.5
+    view_angle_deg: float = 30.0
+    margin_mm: float = 3.0
+    voxel_mm: float = 0.4
+    distortion: tuple[float, ...] = ()
+    optics: Optics = field(default_factory=Optics)
+
+    def validate(self) -> None:
+        """Raise ``ArthrosplatError`` naming the first unusable setting."""
+        from arthrosplat.phantom.motion import MOTIONS
+
+        if self.motion not in MOTIONS:
+            raise ArthrosplatError(f"unknown motion {self.motion!r}; choose one of {', '.join(MOTIONS)}")
+        if self.frames < 2:
+            raise ArthrosplatError(f"frames must be at least 2, got {self.frames}")
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if value < 32 or value % 2:
+                raise ArthrosplatError(f"{name} must be an even number of pixels ≥ 32, got {value}")
+        if not (math.isfinite(self.fps) and self.fps > 0):
+            raise ArthrosplatError(f"fps must be positive, got {self.fps}")
+        if not 0.0 < self.shutter <= 1.0:
+            raise ArthrosplatError(f"shutter must be in (0, 1], got {self.shutter}")
+        if not 0.1 <= self.voxel_mm <= 2.0:
+            raise ArthrosplatError(f"voxel_mm must be within 0.1–2 mm, got {self.voxel_mm}")
+        if len(self.distortion) not in (0, 4, 5):
+            raise ArthrosplatError(f"distortion takes 4 or 5 OpenCV coefficients (k1 k2 p1 p2 [k3]), "
+                                   f"got {len(self.distortion)}")
+        if any(abs(c) > 1.0 for c in self.distortion):
+            raise ArthrosplatError(f"distortion coefficients beyond ±1 are not a mild lens: {self.distortion}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _prepare_out(out: Path) -> None:
+    """Create ``out``; clear a previous phantom there, refuse to mix into a foreign folder."""
+    if out.exists() and not out.is_dir():
+        raise ArthrosplatError(f"output {out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not (out / "phantom.json").is_file():
+            raise ArthrosplatError(f"output folder {out} is not empty and holds no phantom; choose another")
+        for name in ("frames", "gt"):
+            shutil.rmtree(out / name, ignore_errors=True)
+        for name in ("video.mp4", "camera.json", "phantom.json"):
+            (out / name).unlink(missing_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
+    """Render the phantom sequence ``conf`` into ``out`` with its ground truth.
+
+    Returns a summary (also written to ``out/phantom.json``): the configuration, the written
+    paths, camera, motion statistics (path length in mm, rotation in degrees, clearance) and
+    timing. Same ``conf`` → byte-identical frames, PNGs and ``.npy`` files.
+    """
+    from tqdm import tqdm
+
+    from arthrosplat.geometry import write_tum
+    from arthrosplat.io import save_npy, write_image, write_json
+    from arthrosplat.phantom.anatomy import PART_NAMES, build_knee_mesh
+    from arthrosplat.phantom.landmarks import knee_landmarks
+    from arthrosplat.phantom.motion import plan_trajectory, sample_params, scope_poses
+    from arthrosplat.phantom.render import Renderer, scope_camera
+    from arthrosplat.video import write_video
+
+    conf.validate()
+    started = time.time()
+    out = Path(out)
+    _prepare_out(out)
+    gt = out / "gt"
+    knee = build_knee_mesh(conf.voxel_mm)
+    camera = scope_camera(conf.width, conf.height, conf.optics, conf.distortion)
+    renderer = Renderer(knee, camera, conf.optics)
+    trajectory = plan_trajectory(conf.motion, conf.frames, conf.fps, conf.seed,
+                                 view_angle_deg=conf.view_angle_deg, margin_mm=conf.margin_mm)
+    poses = trajectory.T_world_cam
+
+    camera.save(out / "camera.json")
+    write_image(gt / "fov_mask.png", renderer.mask.astype(np.uint8) * 255)
+    write_json(gt / "labels.json", {"0": "none", **{str(k): v for k, v in PART_NAMES.items()}})
+    write_mesh_ply(gt / "mesh.ply", knee.vertices, knee.faces, knee.face_labels, knee.vertex_normals)
+    write_tum(gt / "trajectory.tum", trajectory.times, poses)
+    write_json(gt / "landmarks.json", knee_landmarks(knee, renderer.intersector))
+
+    exposure_rows: list[dict[str, float]] = []
+    depth_stats: list[float] = []
+
+    def sub_exposure_poses(index: int) -> np.ndarray:
+        offsets = (np.arange(MOTION_BLUR_SAMPLES) / (MOTION_BLUR_SAMPLES - 1) - 0.5) * conf.shutter / conf.fps
+        params = sample_params(conf.motion, conf.seed, trajectory.attempt, trajectory.times[index] + offsets,
+                               trajectory.amplitude_scale)
+        return scope_poses(params, conf.view_angle_deg)[0]
+
+    def frames() -> Iterator[np.ndarray]:
+        gain = None
+        for index in tqdm(range(conf.frames), desc=f"phantom {conf.motion}", unit="frame"):
+            T = poses[index]
+            hits = renderer.trace(T)
+            if conf.motion_blur:
+                sub_poses = sub_exposure_poses(index)
+                radiance = sum(renderer.radiance(renderer.trace(sub), sub) for sub in sub_poses) / len(sub_poses)
+            else:
+                radiance = renderer.radiance(hits, T)
+            brightness = renderer.brightness(radiance)
+            wanted = conf.optics.exposure_target / max(brightness, 1e-9)
+            if gain is None:
+                gain = wanted
+            else:
+                gain = math.exp(math.log(gain) + conf.optics.exposure_rate * (math.log(wanted) - math.log(gain)))
+            rng = np.random.default_rng([conf.seed, index, 7])
+            image = renderer.expose(radiance, gain, rng)
+            exposure_rows.append({"index": index, "gain": gain, "brightness": brightness})
+
+            name = f"{index:06d}"
+            write_image(out / "frames" / f"{name}.png", image)
+            depth = renderer.to_image_plane(hits.depth.astype(np.float32))
+            normals_cam = (hits.normals @ T[:3, :3]).astype(np.float32)      # R^T n
+            save_npy(gt / "depth" / f"{name}.npy", depth)
+            save_npy(gt / "normals" / f"{name}.npy", renderer.to_image_plane(normals_cam))
+            write_image(gt / "labels" / f"{name}.png", renderer.to_image_plane(hits.parts.astype(np.uint8)))
+            depth_stats.append(float(np.median(hits.depth[hits.depth > 0])))
+            yield image
+
+    count = write_video(out / "video.mp4", frames(), conf.fps)
+    optics = dataclasses.asdict(conf.optics)
+    write_json(gt / "exposure.json", {
+        "description": "per-frame auto-exposure gain g and metered brightness b; pixel = "
+                       "255 * clip(g * vignetting * radiance + noise) ** (1 / gamma)",
+        "optics": optics,
+        "field_stop": {"cx": camera.cx, "cy": camera.cy,
+                       "radius": conf.optics.field_stop_fraction * min(conf.width, conf.height)},
+        "frames": exposure_rows,
+    })
+    tips = trajectory.tips
+    axes = poses[:, :3, 2]
+    turn = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", axes[1:], axes[:-1]), -1.0, 1.0)))
+    summary: dict[str, Any] = {
+        "out": str(out),
+        "config": conf.to_dict(),
+        "frames": count,
+        "camera": camera.to_dict(),
+        "fov_deg": conf.optics.fov_deg,
+        "mesh": {"vertices": len(knee.vertices), "faces": len(knee.faces), "unit": "mm"},
+        "motion": {
+            "path_length_mm": float(np.linalg.norm(np.diff(tips, axis=0), axis=1).sum()),
+            "extent_mm": float(np.linalg.norm(tips.max(axis=0) - tips.min(axis=0))),
+            "view_rotation_deg": float(turn.sum()),
+            "min_clearance_mm": float(trajectory.clearance_mm.min()),
+            "median_depth_mm": float(np.median(depth_stats)),
+            "draw": trajectory.attempt,
+            "amplitude_scale": trajectory.amplitude_scale,
+        },
+        "files": {
+            "video": "video.mp4", "frames": "frames/%06d.png", "camera": "camera.json",
+            "mesh": "gt/mesh.ply", "labels_json": "gt/labels.json", "trajectory": "gt/trajectory.tum",
+            "depth": "gt/depth/%06d.npy", "normals": "gt/normals/%06d.npy", "labels": "gt/labels/%06d.png",
+            "fov_mask": "gt/fov_mask.png", "exposure": "gt/exposure.json", "landmarks": "gt/landmarks.json",
+        },
+        "seconds": round(time.time() - started, 2),
+    }
+    write_json(out / "phantom.json", summary)
+    return summary
+
+
+_PLY_VERTEX = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")])
+_PLY_FACE = np.dtype([("count", "u1"), ("vertex_indices", "<i4", (3,)), ("label", "u1")])
+
+
+def _ply_header(vertex_count: int, face_count: int) -> bytes:
+    return (
+        "ply\nformat binary_little_endian 1.0\n"
+        "comment arthrosplat phantom knee cavity, world frame, millimetres\n"
+        "comment face label = part id, names in labels.json; normals point into the cavity\n"
+        f"element vertex {vertex_count}\n"
+        "property double x\nproperty double y\nproperty double z\n"
+        "property float nx\nproperty float ny\nproperty float nz\n"
+        f"element face {face_count}\n"
+        "property list uchar int vertex_indices\nproperty uchar label\nend_header\n"
+    ).encode("ascii")
+
+
+def write_mesh_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, face_labels: np.ndarray,
+                   vertex_normals: np.ndarray) -> None:
+    """Binary little-endian PLY, atomically: vertices ``x y z`` (float64, mm) with ``nx ny nz``
+    (float32, into the cavity); faces ``vertex_indices`` (uchar count, int32) and ``label``
+    (uchar part id). Written with numpy (plyfile encodes list properties row by row: 6 s here)."""
+    from arthrosplat.io import write_bytes_atomic
+
+    vertex = np.empty(len(vertices), dtype=_PLY_VERTEX)
+    vertex["x"], vertex["y"], vertex["z"] = np.asarray(vertices, dtype=np.float64).T
+    vertex["nx"], vertex["ny"], vertex["nz"] = np.asarray(vertex_normals, dtype=np.float32).T
+    face = np.empty(len(faces), dtype=_PLY_FACE)
+    face["count"] = 3
+    face["vertex_indices"] = faces
+    face["label"] = face_labels
+    write_bytes_atomic(path, _ply_header(len(vertex), len(face)) + vertex.tobytes() + face.tobytes())
+
+
+def _read_mesh_ply(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(vertices [V, 3], faces [F, 3], labels [F])`` of a PLY with a per-face ``label``.
+
+    Our own layout is read straight into numpy; any other PLY (re-saved by another tool) goes
+    through plyfile.
+    """
+    from plyfile import PlyData
+
+    data = path.read_bytes()
+    end = data.find(b"end_header\n")
+    if end > 0:
+        header = data[:end + len(b"end_header\n")]
+        counts = [int(line.split()[2]) for line in header.decode("ascii", "replace").splitlines()
+                  if line.startswith("element ")]
+        if len(counts) == 2 and header == _ply_header(*counts):
+            body = memoryview(data)[len(header):]
+            vertex = np.frombuffer(body, dtype=_PLY_VERTEX, count=counts[0])
+            face = np.frombuffer(body[vertex.nbytes:], dtype=_PLY_FACE, count=counts[1])
+            vertices = np.stack([vertex["x"], vertex["y"], vertex["z"]], axis=1)
+            return vertices, face["vertex_indices"].astype(np.int64), face["label"].astype(np.int64)
+    ply = PlyData.read(str(path))
+    vertex = ply["vertex"]
+    face = ply["face"]
+    vertices = np.stack([vertex["x"], vertex["y"], vertex["z"]], axis=1).astype(np.float64)
+    return vertices, np.stack(face["vertex_indices"]).astype(np.int64), np.asarray(face["label"], dtype=np.int64)
+
+
+def load_gt_mesh(gt_dir: str | Path):
+    """Read a phantom's ``gt/mesh.ply`` and ``gt/labels.json``.
+
+    Returns ``(mesh, face_labels, names)``: a ``trimesh.Trimesh`` in world millimetres (faces
+    wound with normals into the cavity), ``face_labels [F]`` int64 part ids and ``names`` part id →
+    name (0 = "none").
+    """
+    import trimesh
+
+    from arthrosplat.io import read_json
+
+    gt_dir = Path(gt_dir)
+    path = gt_dir / "mesh.ply"
+    if not path.is_file():
+        raise ArthrosplatError(f"ground-truth mesh not found: {path}")
+    try:
+        vertices, faces, labels = _read_mesh_ply(path)
+    except (KeyError, ValueError, OSError, IndexError) as exc:
+        raise ArthrosplatError(f"ground-truth mesh {path} is unreadable: {exc}") from None
+    names = {int(k): str(v) for k, v in read_json(gt_dir / "labels.json", "phantom labels").items()}
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    return mesh, labels, names

@@ -1,0 +1,205 @@
+"""Arthroscope motion through a portal: pivoting, rolling, in/out and their clinical mix.
+
+The scope is a rigid shaft through a fixed **portal** (the skin/capsule incision, anterolateral
+here). Its pose is given by four smooth functions of time: the shaft's deviation from its
+nominal direction (``yaw``, ``pitch`` about the portal), the ``roll`` about the shaft and the
+insertion ``depth`` (portal → tip). The lens looks ``view_angle_deg`` off the shaft axis (a 30°
+arthroscope), so rolling sweeps the view over a cone as it does in surgery, rather than only
+spinning the image. Each function is a sum of three sinusoids with seeded frequencies
+(0.06–0.3 Hz) and phases, hence smooth at any frame rate.
+
+A draw is accepted only when, at every frame, the tip keeps ``margin_mm`` from all tissue, the
+shaft from 3 mm inside the portal to the tip keeps 1 mm, and the median viewing distance over
+the field of view lies within 5–40 mm; otherwise the next draw from the same seed sequence is tried with amplitudes shrunk
+by 10 %. The result is therefore deterministic for a seed.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from arthrosplat.errors import ArthrosplatError
+from arthrosplat.geometry import make_pose
+from arthrosplat.phantom.anatomy import free_space_distance
+
+log = logging.getLogger(__name__)
+
+MOTIONS = ("common", "pivot", "inout", "roll")
+
+#: Peak amplitudes per motion: yaw (deg), pitch (deg), roll (deg), depth (mm).
+AMPLITUDES: dict[str, tuple[float, float, float, float]] = {
+    "pivot": (25.0, 15.0, 4.0, 0.8),
+    "roll": (4.0, 3.0, 80.0, 1.0),
+    "inout": (5.0, 4.0, 5.0, 7.0),
+    "common": (18.0, 11.0, 50.0, 5.0),
+}
+
+PORTAL_XZ = (15.0, 4.0)                         # anterolateral, just above the joint line
+
+
+def _portal() -> np.ndarray:
+    """The portal: where the capsule's ellipsoid meets the line ``x, z = PORTAL_XZ`` anteriorly."""
+    from arthrosplat.phantom.anatomy import CAPSULE_CENTRE, CAPSULE_RADII
+
+    x, z = PORTAL_XZ
+    c, r = CAPSULE_CENTRE, CAPSULE_RADII
+    y = c[1] + r[1] * np.sqrt(1.0 - ((x - c[0]) / r[0]) ** 2 - ((z - c[2]) / r[2]) ** 2)
+    return np.array([x, y, z])
+
+
+PORTAL = _portal()
+NOMINAL_TARGET = np.array([0.0, -6.0, 20.0])  # above the notch: the 30° oblique then sees it
+NOMINAL_DEPTH_MM = 13.0
+VIEW_DOWN = np.array([0.0, 0.0, -1.0])        # roll 0: the 30° oblique looks down at the plateau
+
+
+@dataclass(frozen=True)
+class ScopeTrajectory:
+    """Sampled scope motion.
+
+    ``times [N]`` s; ``T_world_cam [N, 4, 4]``; ``tips [N, 3]`` mm (= camera centres);
+    ``params [N, 4]`` yaw, pitch, roll (rad) and depth (mm); ``clearance_mm [N]`` distance of the
+    tip to tissue (implicit-surface estimate).
+    """
+
+    times: np.ndarray
+    T_world_cam: np.ndarray
+    params: np.ndarray
+    clearance_mm: np.ndarray
+    amplitude_scale: float
+    attempt: int
+
+    @property
+    def tips(self) -> np.ndarray:
+        return self.T_world_cam[:, :3, 3]
+
+
+def _basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors perpendicular to ``axis``: the first is ``VIEW_DOWN`` made perpendicular."""
+    e1 = VIEW_DOWN - axis * (VIEW_DOWN @ axis)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(axis, e1)
+
+
+def scope_poses(params: np.ndarray, view_angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Camera poses of the scope for ``params [N, 4]`` (yaw, pitch, roll rad; depth mm).
+
+    Returns ``T_world_cam [N, 4, 4]`` (OpenCV camera axes) and the unit shaft axes ``[N, 3]``.
+    """
+    nominal = NOMINAL_TARGET - PORTAL
+    nominal /= np.linalg.norm(nominal)
+    down, side = _basis(nominal)
+    alpha = np.radians(view_angle_deg)
+    poses = np.zeros((len(params), 4, 4))
+    axes = np.zeros((len(params), 3))
+    for i, (yaw, pitch, roll, depth) in enumerate(params):
+        axis = nominal + np.tan(yaw) * side + np.tan(pitch) * down
+        axis /= np.linalg.norm(axis)
+        e1, e2 = _basis(axis)
+        towards = np.cos(roll) * e1 + np.sin(roll) * e2
+        z = np.cos(alpha) * axis + np.sin(alpha) * towards
+        x = np.cross(towards, axis)
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        poses[i] = make_pose(np.stack([x, y, z], axis=1), PORTAL + depth * axis)
+        axes[i] = axis
+    return poses, axes
+
+
+def _smooth_signals(rng: np.random.Generator, times: np.ndarray, amplitudes: np.ndarray) -> np.ndarray:
+    """``[N, len(amplitudes)]`` sums of three sinusoids, each signal peaking near its amplitude."""
+    out = np.zeros((len(times), len(amplitudes)))
+    for k, amplitude in enumerate(amplitudes):
+        freqs = rng.uniform(0.06, 0.30, size=3)
+        phases = rng.uniform(0.0, 2 * np.pi, size=3)
+        weights = rng.uniform(0.5, 1.0, size=3)
+        weights /= weights.sum()
+        out[:, k] = amplitude * (weights[None, :] * np.sin(2 * np.pi * freqs[None, :] * times[:, None]
+                                                          + phases[None, :])).sum(axis=1)
+    return out
+
+
+def _view_rays(fov_deg: float) -> np.ndarray:
+    """13 camera-frame unit rays: the optical axis and rings at 45 % and 90 % of the half field."""
+    half = np.radians(fov_deg) / 2.0
+    rays = [np.array([0.0, 0.0, 1.0])]
+    for fraction in (0.45, 0.9):
+        for phi in np.arange(6) * np.pi / 3 + fraction:
+            theta = fraction * half
+            rays.append(np.array([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)]))
+    return np.array(rays)
+
+
+def viewing_distances(T_world_cam: np.ndarray, rays_cam: np.ndarray, far_mm: float = 90.0,
+                      step_mm: float = 0.5) -> np.ndarray:
+    """Distance ``[N, R]`` (mm) along camera-frame ``rays_cam [R, 3]`` to the first tissue
+    (marching the implicit surface; ``far_mm`` where none is met)."""
+    steps = np.arange(step_mm, far_mm, step_mm)
+    origins = T_world_cam[:, None, :3, 3]
+    dirs = np.einsum("nij,rj->nri", T_world_cam[:, :3, :3], rays_cam)
+    samples = origins[:, :, None, :] + steps[None, None, :, None] * dirs[:, :, None, :]
+    inside = free_space_distance(samples.reshape(-1, 3)).reshape(dirs.shape[:2] + (len(steps),)) <= 0
+    return np.where(inside.any(axis=2), steps[inside.argmax(axis=2)], far_mm)
+
+
+def check_trajectory(T_world_cam: np.ndarray, shaft_axes: np.ndarray, depths: np.ndarray,
+                     margin_mm: float, fov_deg: float = 80.0) -> tuple[np.ndarray, str | None]:
+    """Clearances ``[N]`` of the tips and the first violated rule (``None`` when all hold).
+
+    Rules: tip ≥ ``margin_mm`` from tissue; shaft (from 3 mm inside the portal) ≥ 1 mm; the
+    median viewing distance over the field of view 5–40 mm at every frame.
+    """
+    tips = T_world_cam[:, :3, 3]
+    clearance = free_space_distance(tips)
+    if clearance.min() < margin_mm:
+        return clearance, f"tip within {clearance.min():.2f} mm of tissue"
+    fractions = np.linspace(0.0, 1.0, 12)
+    shaft = PORTAL[None, None, :] + (3.0 + fractions[None, :, None] * (depths[:, None, None] - 3.0)) \
+        * shaft_axes[:, None, :]
+    shaft_clearance = free_space_distance(shaft.reshape(-1, 3))
+    if shaft_clearance.min() < 1.0:
+        return clearance, f"shaft within {shaft_clearance.min():.2f} mm of tissue"
+    typical = np.median(viewing_distances(T_world_cam, _view_rays(fov_deg)), axis=1)
+    if typical.min() < 5.0 or typical.max() > 40.0:
+        return clearance, f"median viewing distance {typical.min():.1f}–{typical.max():.1f} mm"
+    return clearance, None
+
+
+def plan_trajectory(motion: str, frames: int, fps: float, seed: int, *, view_angle_deg: float = 30.0,
+                    margin_mm: float = 3.0, fov_deg: float = 80.0, times: np.ndarray | None = None,
+                    max_attempts: int = 40) -> ScopeTrajectory:
+    """Draw a safe, smooth scope motion of type ``motion`` for ``frames`` frames at ``fps``.
+
+    ``times`` (s) overrides the sample times (motion blur samples the same draw inside each
+    exposure via :func:`sample_params`). Raises ``ArthrosplatError`` for an unknown motion or when
+    no safe draw is found.
+    """
+    if motion not in AMPLITUDES:
+        raise ArthrosplatError(f"unknown motion {motion!r}; choose one of {', '.join(MOTIONS)}")
+    if times is None:
+        times = np.arange(frames) / fps
+    for attempt in range(max_attempts):
+        scale = 0.9 ** attempt
+        params = sample_params(motion, seed, attempt, times, scale)
+        poses, shaft_axes = scope_poses(params, view_angle_deg)
+        clearance, problem = check_trajectory(poses, shaft_axes, params[:, 3], margin_mm, fov_deg)
+        if problem is None:
+            log.info("scope motion %s: draw %d accepted (amplitudes × %.2f)", motion, attempt, scale)
+            return ScopeTrajectory(times, poses, params, clearance, scale, attempt)
+        log.debug("scope motion %s draw %d rejected: %s", motion, attempt, problem)
+    raise ArthrosplatError(f"no safe {motion} scope motion found for seed {seed}")
+
+
+def sample_params(motion: str, seed: int, attempt: int, times: np.ndarray, scale: float) -> np.ndarray:
+    """The motion parameters ``[N, 4]`` (yaw, pitch, roll rad; depth mm) of one draw at ``times``."""
+    rng = np.random.default_rng([seed, attempt, MOTIONS.index(motion)])
+    yaw_deg, pitch_deg, roll_deg, depth_mm = np.array(AMPLITUDES[motion]) * scale
+    signals = _smooth_signals(rng, np.asarray(times, dtype=np.float64),
+                              np.array([yaw_deg, pitch_deg, roll_deg, depth_mm]))
+    params = np.empty_like(signals)
+    params[:, :3] = np.radians(signals[:, :3])
+    params[:, 3] = NOMINAL_DEPTH_MM + signals[:, 3]
+    return params
