@@ -4,13 +4,47 @@ Reads the ingest artefacts; writes ``RUN/sparse/`` (COLMAP model of the keyframe
 ``RUN/trajectory.tum`` (every registered frame, camera→world), ``RUN/keyframes.json``,
 ``RUN/tracks.npz`` and ``RUN/slam.json``. See ``docs/architecture.md``.
 
-Public API:
+Modules: ``tracking`` (illumination normalisation, the ``PointTracker`` interface, pyramidal
+LK), ``multiview`` (two-view initialisation, triangulation, PnP), ``bundle`` (sparse bundle
+adjustment), ``system`` (the SLAM loop, ``SlamConfig``, ``run_slam``), ``sparse_map`` (the
+keyframe map and its COLMAP model), ``stage`` (``main`` writing the run folder), ``cli``.
+See ``docs/slam.md``.
+
+Public API, imported lazily so that ``arthrosplat --help`` does not load NumPy or OpenCV:
 
 - :class:`SparseMap`, :func:`save_sparse_map`, :func:`load_sparse_map` — the keyframe map and
-  its COLMAP binary model (``sparse_map``).
+  its COLMAP binary model.
 - :func:`load_trajectory` — every registered frame's camera→world pose from ``trajectory.tum``.
+- :class:`SlamConfig`, :func:`main` (the stage), :func:`run_slam` (the in-memory core),
+  :class:`PointTracker`, :class:`LKTracker`.
 """
 
-from arthrosplat.slam.sparse_map import SparseMap, load_sparse_map, load_trajectory, save_sparse_map
+from __future__ import annotations
 
-__all__ = ["SparseMap", "load_sparse_map", "load_trajectory", "save_sparse_map"]
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "SparseMap": "sparse_map",
+    "save_sparse_map": "sparse_map",
+    "load_sparse_map": "sparse_map",
+    "load_trajectory": "sparse_map",
+    "SlamConfig": "config",
+    "SlamResult": "system",
+    "run_slam": "system",
+    "main": "stage",
+    "PointTracker": "tracking",
+    "LKTracker": "tracking",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+
+
+def __dir__() -> list[str]:
+    return sorted(list(globals()) + __all__)

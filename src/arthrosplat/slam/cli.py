@@ -1,0 +1,82 @@
+"""``arthrosplat slam``: ingest (if needed) then SLAM into a run folder. Only argparse at the top."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_slam_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the SLAM settings (defaults from :class:`arthrosplat.slam.SlamConfig`, see ``docs/slam.md``)."""
+    from arthrosplat.slam.config import SlamConfig
+
+    d = SlamConfig()
+    group = parser.add_argument_group("slam options")
+    group.add_argument("--max-points", type=int, default=d.max_points, metavar="N",
+                       help="points tracked per frame; new ones are sampled at keyframes (default: %(default)s)")
+    group.add_argument("--illumination", choices=("local", "clahe", "none"), default=d.illumination,
+                       help="photometric normalisation before tracking: local mean/std, CLAHE or none "
+                            "(default: %(default)s)")
+    group.add_argument("--keyframe-similarity", type=float, default=d.keyframe_similarity, metavar="SHARE",
+                       help="new keyframe when less than this share of the last keyframe's points is still "
+                            "tracked (default: %(default)s)")
+    group.add_argument("--keyframe-motion-px", type=float, default=d.keyframe_motion_px, metavar="PX",
+                       help="new keyframe when the shared points moved more than this on average since the "
+                            "last keyframe (default: %(default)s)")
+    group.add_argument("--ba-window", type=int, default=d.ba_window, metavar="N",
+                       help="keyframes optimised by the sliding-window bundle adjustment; older ones are "
+                            "held fixed (default: %(default)s)")
+    group.add_argument("--pnp-threshold-px", type=float, default=d.pnp_threshold_px, metavar="PX",
+                       help="PnP-RANSAC inlier threshold in pixels (default: %(default)s)")
+    group.add_argument("--seed", type=int, default=d.seed, help="seed of every random choice (default: %(default)s)")
+
+
+def slam_config_from_args(args: argparse.Namespace):
+    """Build an :class:`arthrosplat.slam.SlamConfig` from :func:`add_slam_arguments` options."""
+    from arthrosplat.slam.system import SlamConfig
+
+    return SlamConfig(
+        max_points=args.max_points, illumination=args.illumination,
+        keyframe_similarity=args.keyframe_similarity, keyframe_motion_px=args.keyframe_motion_px,
+        ba_window=args.ba_window, pnp_threshold_px=args.pnp_threshold_px, seed=args.seed,
+    )
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from arthrosplat.ingest.cli import add_ingest_arguments
+
+    parser = subparsers.add_parser(
+        "slam",
+        help="monocular SLAM: tracked points, PnP poses, keyframes, bundle adjustment -> sparse map + trajectory",
+        description=(
+            "Run ingest on INPUT if the run folder does not have it finished, then sparse monocular SLAM: "
+            "writes RUN/sparse/ (COLMAP model of the keyframes), RUN/trajectory.tum (every registered frame, "
+            "camera->world), RUN/keyframes.json, RUN/tracks.npz and RUN/slam.json. A finished slam with the "
+            "same options is kept; --force redoes both stages."
+        ),
+    )
+    add_ingest_arguments(parser)
+    add_slam_arguments(parser)
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from arthrosplat.ingest import ingest_config_from_args
+    from arthrosplat.ingest import main as ingest_main
+    from arthrosplat.run import RunPaths
+    from arthrosplat.slam.stage import main
+
+    paths = RunPaths(Path(args.out))
+    conf = slam_config_from_args(args)
+    conf.validate()  # before a possibly long ingest
+    ingest_main(ingest_config_from_args(args), paths)
+    summary = main(conf, paths, force=args.force)
+    state = "already finished" if summary["skipped"] else "wrote"
+    error = summary.get("mean_reprojection_error_px")
+    print(
+        f"slam {state}: {summary['frames_registered']}/{summary['frames_total']} frames registered, "
+        f"{summary['frames_lost']} lost, {summary['keyframes']} keyframes, {summary['points']} points, "
+        f"mean reprojection error {error:.3f} px -> {args.out}" if error is not None else
+        f"slam {state}: {summary['frames_registered']}/{summary['frames_total']} frames registered -> {args.out}"
+    )
+    return 0

@@ -1,0 +1,114 @@
+"""The ``slam`` stage entry: ingest artefacts in the run folder → sparse map, trajectory, tracks."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict
+from typing import Any
+
+import numpy as np
+
+from arthrosplat.camera import Camera
+from arthrosplat.errors import ArthrosplatError
+from arthrosplat.geometry import write_tum
+from arthrosplat.io import read_json, save_npz, write_json
+from arthrosplat.run import RunPaths, invalidate_from, require_stage, stage_finished, write_stage_record
+from arthrosplat.slam.sparse_map import save_sparse_map
+from arthrosplat.slam.system import SlamConfig, NoMapError, run_slam
+
+log = logging.getLogger(__name__)
+
+STAGE = "slam"
+
+
+def main(conf: SlamConfig, paths: RunPaths, force: bool = False) -> dict[str, Any]:
+    """Run SLAM on the ingested frames of ``paths``; return the summary written to ``slam.json``.
+
+    Writes ``sparse/`` (COLMAP binary model of the keyframes), ``trajectory.tum`` (every
+    registered frame, camera→world, timestamp = input index / fps), ``keyframes.json``,
+    ``tracks.npz``, ``slam.json`` and the stage record. A finished slam stage with the same
+    configuration is kept (``force`` reruns it).
+
+    Raises:
+        ArthrosplatError: an unusable setting, no finished ingest, or no frame pair from which a map could be
+            initialised (the summary then names the lost frames and why).
+    """
+    from arthrosplat.ingest import load_frames, load_mask, read_frames_index
+
+    started = time.time()
+    conf.validate()
+    require_stage(paths, "ingest")
+    config = asdict(conf)
+    if not force and stage_finished(paths, STAGE, config) and paths.slam_summary.is_file():
+        log.info("slam already finished in %s (use --force to redo it)", paths.root)
+        return {**read_json(paths.slam_summary, "slam summary"), "skipped": True}
+    invalidate_from(paths, STAGE)
+
+    camera = Camera.load(paths.camera)
+    if camera.has_distortion:
+        raise ArthrosplatError(f"{paths.camera} has distortion; rerun ingest without --no-undistort")
+    fps = float(read_frames_index(paths)["fps"])
+    t_load = time.perf_counter()
+    indices, images = load_frames(paths)
+    mask = load_mask(paths)
+    load_seconds = time.perf_counter() - t_load
+    if len(indices) < 2:
+        raise ArthrosplatError(f"slam needs at least 2 frames, {paths.root} has {len(indices)}")
+    if images.shape[1:3] != (camera.height, camera.width) or mask.shape != images.shape[1:3]:
+        raise ArthrosplatError(f"frames, mask and {paths.camera} disagree in size; rerun ingest with --force")
+
+    t_run = time.perf_counter()
+    try:
+        result = run_slam(indices, images, mask, camera, conf)
+    except NoMapError as exc:
+        reasons: dict[str, int] = {}
+        for reason in exc.lost.values():
+            reasons[reason] = reasons.get(reason, 0) + 1
+        raise ArthrosplatError(
+            f"slam could not initialise a map from the {len(indices)} frames of {paths.root} "
+            f"(lost: {reasons or 'none'}); the camera needs to translate, not only rotate, and the "
+            f"frames need texture"
+        ) from None
+    slam_seconds = time.perf_counter() - t_run
+
+    registered = np.array(sorted(result.registered), dtype=np.int64)
+    T = np.stack([result.registered[int(f)] for f in registered])
+    smap = result.sparse_map
+    save_sparse_map(paths, smap, camera)
+    write_tum(paths.trajectory, registered / fps, T)
+    write_json(paths.keyframes, {
+        "keyframes": smap.keyframe_indices.tolist(),
+        "reasons": result.keyframe_reasons,
+        "criteria": {
+            "similarity": conf.keyframe_similarity, "motion_px": conf.keyframe_motion_px,
+            "min_gap": conf.keyframe_min_gap,
+        },
+    })
+    save_npz(paths.tracks, **result.tracks)
+    lost_by_reason: dict[str, list[int]] = {}
+    for frame, reason in result.lost.items():
+        lost_by_reason.setdefault(reason, []).append(frame)
+    summary = {
+        **result.stats,
+        "unit": smap.unit,
+        "registered_fraction": round(len(registered) / len(indices), 6),
+        "lost": [{"index": f, "reason": r} for f, r in result.lost.items()],
+        "lost_by_reason": {r: len(v) for r, v in lost_by_reason.items()},
+        "frames_per_second": round(len(indices) / slam_seconds, 3),
+        "tracking_pose_frames_per_second": round(
+            len(indices) / max(result.stats["timings_s"]["tracking"] + result.stats["timings_s"]["pose"]
+                               + result.stats["timings_s"]["quality"], 1e-9), 3),
+        "tracking_pose_frames_per_cpu_second": round(
+            len(indices) / max(result.stats["tracking_pose_cpu_s"], 1e-9), 3),
+        "seconds": {"load": round(load_seconds, 3), "slam": round(slam_seconds, 3)},
+    }
+    if result.lost:
+        log.warning("slam: %d of %d frames not registered (%s)", len(result.lost), len(indices),
+                    ", ".join(f"{r}: {len(v)}" for r, v in lost_by_reason.items()))
+    write_json(paths.slam_summary, summary)
+    write_stage_record(paths, STAGE, config, started, summary={
+        k: summary[k] for k in ("frames_total", "frames_registered", "frames_lost", "keyframes", "points",
+                                "mean_reprojection_error_px")
+    })
+    return {**summary, "skipped": False}

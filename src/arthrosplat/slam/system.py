@@ -1,0 +1,687 @@
+"""The SLAM loop: track → localise → keyframe → triangulate → local BA, then global BA.
+
+The functional core of the stage (:func:`run_slam`) works on arrays in memory and knows
+nothing of run folders. It processes frames in input order:
+
+1. *Quality*: a frame too dark or far blurrier than its recent predecessors is skipped and
+   reported lost; tracking resumes from the last good frame.
+2. *Tracking*: points move by the :class:`~arthrosplat.slam.tracking.PointTracker` from the
+   previous good frame, guided by a constant-velocity prediction.
+3. *Initialisation*: until a map exists, the tracks since a reference frame are tested for a
+   two-view initialisation with enough parallax.
+4. *Localisation*: PnP-RANSAC on tracked map points. On failure, relocalisation tracks the
+   recent keyframes' map points into the frame directly; after ``reinit_after`` consecutive
+   failures a new map (segment) is started.
+5. *Keyframes* by point-set similarity (share of the last keyframe's tracks still tracked) and
+   mean pixel motion of those shared tracks; at a keyframe new points are sampled, tracks seen
+   in two keyframes triangulated, and a sliding window of keyframes bundle-adjusted.
+6. *Finish*: global BA over all keyframes of the largest segment, point filtering, and every
+   tracked frame re-localised against the final map.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from arthrosplat.camera import Camera
+from arthrosplat.geometry import invert_pose
+from arthrosplat.slam.bundle import bundle_adjust
+from arthrosplat.slam.config import SlamConfig
+from arthrosplat.slam.multiview import estimate_pose, initialise_two_view, project, triangulate_tracks
+from arthrosplat.slam.sparse_map import SparseMap
+from arthrosplat.slam.tracking import (
+    LKTracker,
+    PointTracker,
+    inside_mask,
+    normalise_illumination,
+    sample_points,
+    to_gray,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SlamResult:
+    """What :func:`run_slam` found.
+
+    Attributes:
+        registered: frame index → ``T_world_cam [4, 4]`` for every frame with a pose.
+        lost: frame index → reason (``dark``, ``blurred``, ``tracking``, ``initialising``,
+            ``other-segment``) for every input frame without one.
+        sparse_map: the keyframes, points and observations of the kept segment.
+        keyframe_reasons: per keyframe, the criterion that made it (``init``, ``similarity``,
+            ``motion``, ``few-points``, ``relocalised``).
+        tracks: ``frame [T]``, ``track [T]``, ``uv [T, 2]`` float32, ``point [T]`` (row of the map
+            point or −1) for every tracked position in the kept segment.
+        stats: counts and timings (seconds) for ``slam.json``.
+    """
+
+    registered: dict[int, np.ndarray]
+    lost: dict[int, str]
+    sparse_map: SparseMap
+    keyframe_reasons: list[str]
+    tracks: dict[str, np.ndarray]
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+class _Grow:
+    """An append-only numpy array (amortised doubling)."""
+
+    def __init__(self, shape: tuple[int, ...], dtype: Any, fill: Any = 0) -> None:
+        self.data = np.full((64,) + shape, fill, dtype=dtype)
+        self.fill = fill
+        self.n = 0
+
+    def extend(self, values: np.ndarray) -> np.ndarray:
+        values = np.asarray(values)
+        need = self.n + len(values)
+        if need > len(self.data):
+            bigger = np.full((max(need, 2 * len(self.data)),) + self.data.shape[1:], self.fill, dtype=self.data.dtype)
+            bigger[: self.n] = self.data[: self.n]
+            self.data = bigger
+        rows = np.arange(self.n, need)
+        self.data[rows] = values
+        self.n = need
+        return rows
+
+    @property
+    def view(self) -> np.ndarray:
+        return self.data[: self.n]
+
+
+class _Segment:
+    """One connected map: keyframes, points, observations, tracks and frame poses."""
+
+    def __init__(self, conf: SlamConfig, camera: Camera, timings: dict[str, float]) -> None:
+        self.conf = conf
+        self.K = camera.K
+        self.timings = timings
+        self.initialised = False
+        self.kf_frames: list[int] = []
+        self.kf_T: list[np.ndarray] = []          # T_cam_world
+        self.kf_reasons: list[str] = []
+        self.kf_tracks: list[tuple[np.ndarray, np.ndarray]] = []  # (track ids, uv) at each keyframe
+        self.kf_images: deque = deque(maxlen=max(conf.relocalise_keyframes, 1))  # (kf row, prepared)
+        self.points = _Grow((3,), np.float64)
+        self.colors = _Grow((3,), np.uint8)
+        self.point_alive = _Grow((), bool, False)
+        self.obs_pt = _Grow((), np.int64)
+        self.obs_kf = _Grow((), np.int64)
+        self.obs_uv = _Grow((2,), np.float64)
+        self.obs_valid = _Grow((), bool, False)
+        self.track_point = _Grow((), np.int64, -1)
+        self.pending: dict[int, list[tuple[int, np.ndarray]]] = {}  # track → keyframe views, no point yet
+        self.frame_tracks: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.poses: dict[int, np.ndarray] = {}   # T_cam_world of registered frames
+        self.init_failed: list[int] = []  # frames tracked from a reference that was given up
+
+    # -- tracks -------------------------------------------------------------------------------
+    def new_tracks(self, count: int) -> np.ndarray:
+        return self.track_point.extend(np.full(count, -1, dtype=np.int64))
+
+    def points_of(self, ids: np.ndarray) -> np.ndarray:
+        """Row of the live map point of each track, −1 when it has none."""
+        pts = self.track_point.view[ids]
+        live = pts >= 0
+        live[live] = self.point_alive.view[pts[live]]
+        return np.where(live, pts, -1)
+
+    # -- map building ---------------------------------------------------------------------------
+    def add_keyframe(self, frame: int, T: np.ndarray, ids: np.ndarray, uv: np.ndarray, rgb: np.ndarray,
+                     prepared: Any, reason: str) -> int:
+        k = len(self.kf_frames)
+        self.kf_frames.append(frame)
+        self.kf_T.append(T.copy())
+        self.kf_reasons.append(reason)
+        self.kf_tracks.append((ids.copy(), uv.copy()))
+        self.kf_images.append((k, prepared))
+        pts = self.points_of(ids)
+        has = pts >= 0
+        self._add_obs(pts[has], np.full(int(has.sum()), k), uv[has])
+        for tid, p in zip(ids[~has], uv[~has]):
+            self.pending.setdefault(int(tid), []).append((k, p))
+        self._triangulate_pending(ids[~has], rgb)
+        return k
+
+    def _add_obs(self, pts: np.ndarray, kfs: np.ndarray, uv: np.ndarray) -> None:
+        self.obs_pt.extend(pts)
+        self.obs_kf.extend(kfs)
+        self.obs_uv.extend(uv)
+        self.obs_valid.extend(np.ones(len(pts), dtype=bool))
+
+    def _triangulate_pending(self, candidate_ids: np.ndarray, rgb: np.ndarray) -> int:
+        conf = self.conf
+        cands = [int(t) for t in candidate_ids if len(self.pending.get(int(t), ())) >= 2]
+        if not cands:
+            return 0
+        obs_point, obs_view, obs_uv = [], [], []
+        for j, tid in enumerate(cands):
+            for k, p in self.pending[tid]:
+                obs_point.append(j)
+                obs_view.append(k)
+                obs_uv.append(p)
+        obs_point = np.array(obs_point)
+        obs_view = np.array(obs_view)
+        obs_uv = np.array(obs_uv)
+        T = np.stack(self.kf_T)
+        tri = triangulate_tracks(self.K, T, obs_point, obs_view, obs_uv, len(cands))
+        good = tri.good(conf.min_parallax_deg, conf.max_reprojection_px)
+        if not good.any():
+            return 0
+        good_idx = np.flatnonzero(good)
+        rows = self.points.extend(tri.points[good_idx])
+        self.point_alive.extend(np.ones(len(rows), dtype=bool))
+        # Colour from the newest view (the current keyframe's image).
+        last_uv = np.zeros((len(cands), 2))
+        last_uv[obs_point] = obs_uv  # later observations overwrite earlier ones
+        h, w = rgb.shape[:2]
+        c = np.clip(last_uv[good_idx, 0].astype(int), 0, w - 1)
+        r = np.clip(last_uv[good_idx, 1].astype(int), 0, h - 1)
+        self.colors.extend(rgb[r, c])
+        new_row = np.full(len(cands), -1)
+        new_row[good_idx] = rows
+        sel = good[obs_point]
+        self._add_obs(new_row[obs_point[sel]], obs_view[sel], obs_uv[sel])
+        for j in good_idx:
+            tid = cands[j]
+            self.track_point.data[tid] = new_row[j]
+            del self.pending[tid]
+        return len(good_idx)
+
+    def bundle(self, window: int | None, iterations: int, timing: str = "bundle_adjustment") -> None:
+        """BA over the last ``window`` keyframes (all when ``None``); others observing its points fixed."""
+        t0 = time.perf_counter()
+        n_kf = len(self.kf_frames)
+        free_from = 0 if window is None else max(0, n_kf - window)
+        valid = self.obs_valid.view.copy()
+        obs_kf = self.obs_kf.view
+        obs_pt = self.obs_pt.view
+        valid &= self.point_alive.view[obs_pt]
+        in_window = valid & (obs_kf >= free_from)
+        pts = np.unique(obs_pt[in_window])
+        if len(pts) == 0:
+            return
+        sel = valid & np.isin(obs_pt, pts)
+        obs_rows = np.flatnonzero(sel)
+        kfs = np.unique(obs_kf[obs_rows])
+        kf_slot = np.full(n_kf, -1)
+        kf_slot[kfs] = np.arange(len(kfs))
+        pt_slot = np.full(self.points.n, -1)
+        pt_slot[pts] = np.arange(len(pts))
+        fixed = kfs < free_from
+        if not fixed.any():
+            fixed[0] = True  # the first keyframe anchors the world
+        T = np.stack([self.kf_T[k] for k in kfs])
+        result = bundle_adjust(
+            self.K, T, self.points.view[pts], kf_slot[obs_kf[obs_rows]], pt_slot[obs_pt[obs_rows]],
+            self.obs_uv.view[obs_rows], fixed, huber_px=self.conf.huber_px, max_iterations=iterations,
+            # A local BA is redone at the next keyframe anyway: stop once gains are small.
+            tolerance=1e-7 if window is None else 1e-4,
+        )
+        log.debug("BA over %d keyframes (%d fixed), %d points, %d observations: %.3f -> %.3f px RMS in %d iterations",
+                  len(kfs), int(fixed.sum()), len(pts), len(obs_rows), result.initial_rms_px, result.final_rms_px,
+                  result.iterations)
+        for slot, k in enumerate(kfs):
+            if not fixed[slot]:
+                self.kf_T[k] = result.T_cam_world[slot]
+                if self.kf_frames[k] in self.poses:
+                    self.poses[self.kf_frames[k]] = result.T_cam_world[slot]
+        self.points.data[pts] = result.points
+        bad = result.errors_px > self.conf.max_reprojection_px
+        self.obs_valid.data[obs_rows[bad]] = False
+        self._cull_points(pts)
+        self.timings[timing] += time.perf_counter() - t0
+
+    def _cull_points(self, pts: np.ndarray) -> None:
+        """Drop points with fewer than two valid observations from distinct keyframes."""
+        valid = self.obs_valid.view
+        obs_pt = self.obs_pt.view
+        counts = np.bincount(obs_pt[valid], minlength=self.points.n)
+        dead = pts[counts[pts] < 2]
+        if len(dead):
+            self.point_alive.data[dead] = False
+            self.obs_valid.data[np.flatnonzero(np.isin(obs_pt, dead))] = False
+
+    def map_correspondences(self, ids: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Tracks with live points: ``(positions in ids, points [n, 3], uv [n, 2])``."""
+        pts = self.points_of(ids)
+        sel = np.flatnonzero(pts >= 0)
+        return sel, self.points.view[pts[sel]], uv[sel]
+
+    def sparse_map(self) -> tuple[SparseMap, np.ndarray]:
+        """The map with live points renumbered; also the new row of every old point (−1 if dropped)."""
+        alive = self.point_alive.view.copy()
+        valid = self.obs_valid.view & alive[self.obs_pt.view]
+        # A point must keep ≥ 2 valid views after the final filter.
+        counts = np.bincount(self.obs_pt.view[valid], minlength=self.points.n)
+        alive &= counts >= 2
+        valid &= alive[self.obs_pt.view]
+        new_row = np.full(self.points.n, -1, dtype=np.int64)
+        new_row[alive] = np.arange(int(alive.sum()))
+        smap = SparseMap(
+            keyframe_indices=np.array(self.kf_frames, dtype=np.int64),
+            T_world_cam=invert_pose(np.stack(self.kf_T)),
+            points=self.points.view[alive].copy(),
+            colors=self.colors.view[alive].copy(),
+            obs_point=new_row[self.obs_pt.view[valid]],
+            obs_keyframe=self.obs_kf.view[valid].astype(np.int64),
+            obs_uv=self.obs_uv.view[valid].copy(),
+        )
+        return smap, new_row
+
+
+def _frame_quality(gray: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
+    """Mean grey level and variance of the Laplacian inside the field of view."""
+    inside = gray[mask]
+    lap = cv2.Laplacian(gray, cv2.CV_32F)[mask]
+    return float(inside.mean()) if inside.size else 0.0, float(lap.var()) if lap.size else 0.0
+
+
+def run_slam(
+    indices: np.ndarray, images: np.ndarray, mask: np.ndarray, camera: Camera, conf: SlamConfig,
+    tracker: PointTracker | None = None, progress: bool = True,
+) -> SlamResult:
+    """Run monocular SLAM on a frame sequence.
+
+    Args:
+        indices: ``[N]`` int64 input frame indices, increasing.
+        images: ``[N, H, W, 3]`` uint8 RGB frames at the camera's resolution (undistorted).
+        mask: ``[H, W]`` bool field of view.
+        camera: working-resolution pinhole camera.
+        conf: settings.
+        tracker: point tracker (default :class:`LKTracker` from ``conf``).
+    """
+    if tracker is None:
+        tracker = LKTracker(window=conf.lk_window, levels=conf.lk_levels, fb_threshold_px=conf.fb_threshold_px)
+    K = camera.K
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * conf.border_px + 1, 2 * conf.border_px + 1))
+    track_mask = cv2.erode(mask.astype(np.uint8), kernel).astype(bool)
+    timings = {"quality": 0.0, "tracking": 0.0, "pose": 0.0, "mapping": 0.0, "bundle_adjustment": 0.0,
+               "relocalisation": 0.0, "global_ba": 0.0, "final_localisation": 0.0}
+    cpu_front_end = 0.0  # process CPU seconds of quality check, tracking and PnP (all threads)
+    lost: dict[int, str] = {}
+    segments: list[_Segment] = []
+    seg = _Segment(conf, camera, timings)
+    segments.append(seg)
+
+    prev: Any = None              # prepared previous good frame
+    prev_ids = np.zeros(0, dtype=np.int64)
+    prev_uv = np.zeros((0, 2))
+    prev_frame = -1
+    ref_frame = -1                # initialisation reference of the current segment
+    ref_ids = np.zeros(0, dtype=np.int64)
+    ref_uv = np.zeros((0, 2))
+    # Tracks are followed from their anchor, the last keyframe (or the initialisation reference),
+    # with the previous frame's position as the starting guess: tracking error then does not
+    # accumulate frame by frame between keyframes.
+    anchor: Any = None
+    anchor_ids = np.zeros(0, dtype=np.int64)
+    anchor_uv = np.zeros((0, 2))
+    sharpness: deque = deque(maxlen=30)
+    consecutive_lost = 0
+    last_kf_frame = -1
+    stat = {"relocalisations": 0, "reinitialisations": 0, "keyframe_reasons": {}}
+
+    def start_reference(frame: int, gray_n: np.ndarray, prepared: Any) -> None:
+        nonlocal prev, prev_ids, prev_uv, prev_frame, ref_frame, ref_ids, ref_uv, anchor, anchor_ids, anchor_uv
+        uv = sample_points(gray_n, track_mask, np.zeros((0, 2)), conf.max_points, conf.min_point_distance_px)
+        ids = seg.new_tracks(len(uv))
+        prev, prev_ids, prev_uv, prev_frame = prepared, ids, uv, frame
+        ref_frame, ref_ids, ref_uv = frame, ids, uv
+        anchor, anchor_ids, anchor_uv = prepared, ids, uv
+        seg.frame_tracks[frame] = (ids, uv)
+
+    # Pass ``disable`` only to switch the bar off, so that TQDM_DISABLE (the CLI's -q) still applies.
+    bar_options = {} if progress else {"disable": True}
+    for i in tqdm(range(len(indices)), desc="slam", unit="frame", **bar_options):
+        frame = int(indices[i])
+        rgb = images[i]
+        t0 = time.perf_counter()
+        c0 = time.process_time()
+        gray = to_gray(rgb)
+        brightness, sharp = _frame_quality(gray, mask)
+        timings["quality"] += time.perf_counter() - t0
+        cpu_front_end += time.process_time() - c0
+        if brightness < conf.dark_threshold:
+            lost[frame] = "dark"
+            continue
+        if len(sharpness) >= 5 and sharp < conf.blur_ratio * float(np.median(sharpness)):
+            lost[frame] = "blurred"
+            continue
+        sharpness.append(sharp)
+
+        t0 = time.perf_counter()
+        c0 = time.process_time()
+        gray_n = normalise_illumination(gray, mask, conf.illumination)
+        prepared = tracker.prepare(gray_n)
+        if prev is None:
+            start_reference(frame, gray_n, prepared)
+            timings["tracking"] += time.perf_counter() - t0
+            cpu_front_end += time.process_time() - c0
+            continue
+
+        # Constant-velocity prediction from the last two registered consecutive frames.
+        T_pred = None
+        if prev_frame in seg.poses:
+            T_pred = seg.poses[prev_frame]
+            before = seg.poses.get(prev_frame - 1)
+            if before is not None and frame == prev_frame + 1:
+                T_pred = seg.poses[prev_frame] @ invert_pose(before) @ seg.poses[prev_frame]
+        guess = None
+        if T_pred is not None and len(prev_ids):
+            sel, pts, _ = seg.map_correspondences(prev_ids, prev_uv)
+            if len(sel) >= 8:
+                proj, z = project(K, T_pred, pts)
+                flow = np.median(proj - prev_uv[sel], axis=0)
+                guess = prev_uv + flow
+                okz = (z > 0) & np.all(np.isfinite(proj), axis=1)
+                guess[sel[okz]] = proj[okz]
+        if guess is None:
+            guess = prev_uv
+        pos = np.minimum(np.searchsorted(anchor_ids, prev_ids), max(len(anchor_ids) - 1, 0))
+        if len(prev_ids) and np.array_equal(anchor_ids[pos], prev_ids):
+            uv, ok = tracker.track(anchor, prepared, anchor_uv[pos], guess)
+        else:  # tracks born after the anchor (not expected): follow them frame to frame
+            uv, ok = tracker.track(prev, prepared, prev_uv, guess)
+        ok &= inside_mask(track_mask, uv)
+        ids, uv = prev_ids[ok], uv[ok]
+        timings["tracking"] += time.perf_counter() - t0
+        cpu_front_end += time.process_time() - c0
+
+        if not seg.initialised:
+            t0 = time.perf_counter()
+            ref_pos = {int(t): j for j, t in enumerate(ref_ids)}
+            ref_sel = np.array([ref_pos[int(t)] for t in ids], dtype=np.int64)
+            seg.frame_tracks[frame] = (ids, uv)
+            prev, prev_ids, prev_uv, prev_frame = prepared, ids, uv, frame
+            # Before the map exists keyframes are far apart (waiting for parallax), so tracks
+            # are followed frame to frame: the view may rotate too much for the reference's patches.
+            anchor, anchor_ids, anchor_uv = prepared, ids, uv
+            if len(ids) < max(conf.min_pnp_inliers * 2, 0.3 * len(ref_ids)):
+                # Too few tracks survived since the reference: restart it here.
+                seg.init_failed.extend(f for f in seg.frame_tracks if f != frame)
+                seg.frame_tracks.clear()
+                start_reference(frame, gray_n, prepared)
+                timings["mapping"] += time.perf_counter() - t0
+                continue
+            disp = np.median(np.linalg.norm(uv - ref_uv[ref_sel], axis=1)) if len(ids) else 0.0
+            init = None
+            if disp > 8.0:
+                init = initialise_two_view(K, ref_uv[ref_sel], uv, threshold_px=1.0,
+                                           min_parallax_deg=conf.min_parallax_deg,
+                                           min_median_parallax_deg=conf.init_min_median_parallax_deg,
+                                           min_points=max(conf.min_pnp_inliers * 2, 50), seed=conf.seed)
+            if init is not None:
+                _initialise_map(seg, init, ids, ref_ids, ref_uv, ref_sel, uv, ref_frame, frame, images, indices,
+                                prepared)
+                last_kf_frame = frame
+                stat["keyframe_reasons"]["init"] = stat["keyframe_reasons"].get("init", 0) + 2
+                # Sample fresh tracks at the new keyframe so the map keeps growing.
+                _resample(seg, conf, gray_n, track_mask, frame)
+                prev_ids, prev_uv = seg.frame_tracks[frame]
+                anchor, anchor_ids, anchor_uv = prepared, prev_ids, prev_uv
+                _localise_pending(seg, conf)
+            timings["mapping"] += time.perf_counter() - t0
+            continue
+
+        # Localisation.
+        t0 = time.perf_counter()
+        c0 = time.process_time()
+        sel, pts, obs = seg.map_correspondences(ids, uv)
+        est = estimate_pose(K, pts, obs, guess=T_pred, threshold_px=conf.pnp_threshold_px,
+                            min_inliers=conf.min_pnp_inliers, seed=conf.seed)
+        timings["pose"] += time.perf_counter() - t0
+        cpu_front_end += time.process_time() - c0
+        relocalised = False
+        if est is not None:
+            outliers = sel[~est.inliers]
+            keep = np.ones(len(ids), dtype=bool)
+            keep[outliers] = False
+            ids, uv = ids[keep], uv[keep]
+        else:
+            t0 = time.perf_counter()
+            reloc = _relocalise(seg, conf, tracker, prepared, T_pred, track_mask)
+            timings["relocalisation"] += time.perf_counter() - t0
+            if reloc is not None:
+                est, ids, uv = reloc
+                relocalised = True
+                stat["relocalisations"] += 1
+        if est is None:
+            consecutive_lost += 1
+            lost[frame] = "tracking"
+            if consecutive_lost >= conf.reinit_after:
+                log.warning("tracking lost for %d frames at frame %d: starting a new map", consecutive_lost, frame)
+                seg = _Segment(conf, camera, timings)
+                segments.append(seg)
+                stat["reinitialisations"] += 1
+                consecutive_lost = 0
+                start_reference(frame, gray_n, prepared)
+                del lost[frame]
+            continue
+        consecutive_lost = 0
+        seg.poses[frame] = est.T_cam_world
+        seg.frame_tracks[frame] = (ids, uv)
+
+        # Keyframe decision.
+        t0 = time.perf_counter()
+        kf_ids, kf_uv = seg.kf_tracks[-1]
+        shared_ids, kf_pos, cur_pos = np.intersect1d(kf_ids, ids, assume_unique=True, return_indices=True)
+        similarity = len(shared_ids) / max(len(kf_ids), 1)
+        motion = float(np.mean(np.linalg.norm(uv[cur_pos] - kf_uv[kf_pos], axis=1))) if len(shared_ids) else np.inf
+        n_map = len(sel) if not relocalised else len(ids)
+        reason = None
+        if relocalised:
+            reason = "relocalised"
+        elif frame - last_kf_frame >= conf.keyframe_min_gap:
+            if n_map < 2 * conf.min_pnp_inliers:
+                reason = "few-points"
+            elif similarity < conf.keyframe_similarity:
+                reason = "similarity"
+            elif motion > conf.keyframe_motion_px:
+                reason = "motion"
+        if reason is not None:
+            ids, uv = _resample(seg, conf, gray_n, track_mask, frame, ids, uv)
+            seg.add_keyframe(frame, est.T_cam_world, ids, uv, rgb, prepared, reason)
+            seg.bundle(conf.ba_window, conf.ba_iterations)
+            anchor, anchor_ids, anchor_uv = prepared, ids, uv
+            last_kf_frame = frame
+            stat["keyframe_reasons"][reason] = stat["keyframe_reasons"].get(reason, 0) + 1
+            pts_of = seg.points_of(ids)
+            # Tracks whose point was culled keep going as candidates from this keyframe on.
+            for tid, p, u in zip(ids, pts_of, uv):
+                if p < 0 and seg.track_point.data[tid] >= 0:
+                    seg.track_point.data[tid] = -1
+                    seg.pending[int(tid)] = [(len(seg.kf_frames) - 1, u)]
+        timings["mapping"] += time.perf_counter() - t0
+        prev, prev_ids, prev_uv, prev_frame = prepared, ids, uv, frame
+
+    # Keep the segment that registered the most frames.
+    best = max(segments, key=lambda s: len(s.poses) if s.initialised else -1)
+    for s in segments:
+        frames = set(s.frame_tracks) | set(s.poses) | set(s.init_failed)
+        for f in frames:
+            if s is not best and f not in lost:
+                lost[f] = "other-segment"
+    for f in best.init_failed:
+        if f not in best.poses:
+            lost.setdefault(f, "initialising")
+    if not best.initialised:
+        for f in indices:
+            lost.setdefault(int(f), "initialising")
+        raise NoMapError(len(indices), lost)
+
+    best.bundle(None, conf.global_ba_iterations, timing="global_ba")
+    best.bundle(None, conf.global_ba_iterations // 2, timing="global_ba")  # again after the outlier filter
+
+    t0 = time.perf_counter()
+    smap, new_row = best.sparse_map()
+    registered = _final_localisation(best, conf, smap, new_row)
+    timings["final_localisation"] += time.perf_counter() - t0
+    for f in indices:
+        f = int(f)
+        if f not in registered and f not in lost:
+            lost[f] = "tracking"
+    for f in registered:
+        lost.pop(f, None)
+
+    frames, tracks, uvs, points = [], [], [], []
+    for f, (ids, uv) in sorted(best.frame_tracks.items()):
+        frames.append(np.full(len(ids), f, dtype=np.int64))
+        tracks.append(ids)
+        uvs.append(uv.astype(np.float32))
+        p = best.track_point.view[ids]
+        points.append(np.where(p >= 0, new_row[np.maximum(p, 0)], -1))
+    track_arrays = {
+        "frame": np.concatenate(frames) if frames else np.zeros(0, np.int64),
+        "track": np.concatenate(tracks).astype(np.int64) if tracks else np.zeros(0, np.int64),
+        "uv": np.concatenate(uvs) if uvs else np.zeros((0, 2), np.float32),
+        "point": np.concatenate(points).astype(np.int64) if points else np.zeros(0, np.int64),
+    }
+    errors = smap.reprojection_errors(K)
+    stats = {
+        "frames_total": int(len(indices)),
+        "frames_registered": len(registered),
+        "frames_lost": len(lost),
+        "keyframes": int(len(smap.keyframe_indices)),
+        "points": int(len(smap.points)),
+        "observations": int(len(smap.obs_point)),
+        "mean_reprojection_error_px": float(errors.mean()) if len(errors) else None,
+        "median_reprojection_error_px": float(np.median(errors)) if len(errors) else None,
+        "segments": len([s for s in segments if s.initialised]),
+        "relocalisations": stat["relocalisations"],
+        "reinitialisations": stat["reinitialisations"],
+        "keyframe_reasons": stat["keyframe_reasons"],
+        "timings_s": {k: round(v, 3) for k, v in timings.items()},
+        "tracking_pose_cpu_s": round(cpu_front_end, 3),
+    }
+    return SlamResult(
+        registered={f: invert_pose(T) for f, T in sorted(registered.items())},
+        lost=dict(sorted(lost.items())),
+        sparse_map=smap,
+        keyframe_reasons=list(best.kf_reasons),
+        tracks=track_arrays,
+        stats=stats,
+    )
+
+
+class NoMapError(Exception):
+    """No map could be initialised from any frame pair (the stage turns it into an ``ArthrosplatError``)."""
+
+    def __init__(self, total: int, lost: dict[int, str]) -> None:
+        super().__init__(f"no map could be initialised from {total} frames")
+        self.lost = lost
+
+
+def _initialise_map(seg: _Segment, init, ids, ref_ids, ref_uv, ref_sel, uv, ref_frame, frame, images, indices,
+                    prepared) -> None:
+    """Turn a two-view initialisation into the first two keyframes and their points."""
+    good = init.good
+    T0 = np.eye(4)
+    T1 = init.T_cam1_cam0
+    rgb_ref = images[int(np.searchsorted(indices, ref_frame))]
+    rgb_cur = images[int(np.searchsorted(indices, frame))]
+    # Points for the good tracks, then the keyframes observe them.
+    rows = seg.points.extend(init.points[good])
+    seg.point_alive.extend(np.ones(len(rows), dtype=bool))
+    h, w = rgb_cur.shape[:2]
+    c = np.clip(uv[good, 0].astype(int), 0, w - 1)
+    r = np.clip(uv[good, 1].astype(int), 0, h - 1)
+    seg.colors.extend(rgb_cur[r, c])
+    seg.track_point.data[ids[good]] = rows
+    seg.initialised = True
+    seg.poses[ref_frame] = T0
+    seg.poses[frame] = T1
+    seg.add_keyframe(ref_frame, T0, ref_ids[ref_sel], ref_uv[ref_sel], rgb_ref, None, "init")
+    seg.add_keyframe(frame, T1, ids, uv, rgb_cur, prepared, "init")
+    seg.bundle(None, seg.conf.ba_iterations)
+
+
+def _resample(seg: _Segment, conf: SlamConfig, gray_n: np.ndarray, track_mask: np.ndarray, frame: int,
+              ids: np.ndarray | None = None, uv: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Top the frame's tracks up to ``max_points`` with new corners in empty regions."""
+    if ids is None:
+        ids, uv = seg.frame_tracks[frame]
+    missing = conf.max_points - len(ids)
+    if missing > conf.max_points // 10:
+        new_uv = sample_points(gray_n, track_mask, uv, missing, conf.min_point_distance_px)
+        new_ids = seg.new_tracks(len(new_uv))
+        ids = np.concatenate([ids, new_ids])
+        uv = np.concatenate([uv, new_uv])
+        if seg.kf_frames and seg.kf_frames[-1] == frame:
+            # The keyframe already exists (initialisation): new tracks start their history here.
+            k = len(seg.kf_frames) - 1
+            seg.kf_tracks[k] = (ids.copy(), uv.copy())
+            for tid, p in zip(new_ids, new_uv):
+                seg.pending[int(tid)] = [(k, p)]
+    seg.frame_tracks[frame] = (ids, uv)
+    return ids, uv
+
+
+def _localise_pending(seg: _Segment, conf: SlamConfig) -> None:
+    """Give a pose to the frames tracked between the initialisation's two keyframes."""
+    guess = None
+    for f in sorted(seg.frame_tracks):
+        if f in seg.poses:
+            guess = seg.poses[f]
+            continue
+        ids, uv = seg.frame_tracks[f]
+        _, pts, obs = seg.map_correspondences(ids, uv)
+        est = estimate_pose(seg.K, pts, obs, guess=guess, threshold_px=conf.pnp_threshold_px,
+                            min_inliers=conf.min_pnp_inliers, seed=conf.seed)
+        if est is not None:
+            seg.poses[f] = est.T_cam_world
+            guess = est.T_cam_world
+
+
+def _relocalise(seg: _Segment, conf: SlamConfig, tracker: PointTracker, prepared: Any, T_pred: np.ndarray | None,
+                track_mask: np.ndarray):
+    """Track recent keyframes' map points straight into the frame and solve PnP; newest first."""
+    for k, kf_prepared in reversed(seg.kf_images):
+        if kf_prepared is None:
+            continue
+        kf_ids, kf_uv = seg.kf_tracks[k]
+        sel, pts, obs = seg.map_correspondences(kf_ids, kf_uv)
+        if len(sel) < conf.min_pnp_inliers:
+            continue
+        guess_T = T_pred if T_pred is not None else seg.kf_T[k]
+        proj, z = project(seg.K, guess_T, pts)
+        guess = np.where(((z > 0) & np.all(np.isfinite(proj), axis=1))[:, None], proj, obs)
+        uv, ok = tracker.track(kf_prepared, prepared, obs, guess)
+        ok &= inside_mask(track_mask, uv)
+        if ok.sum() < conf.min_pnp_inliers:
+            continue
+        est = estimate_pose(seg.K, pts[ok], uv[ok], guess=None, threshold_px=conf.pnp_threshold_px,
+                            min_inliers=conf.min_pnp_inliers, seed=conf.seed)
+        if est is None:
+            continue
+        ids = kf_ids[sel][ok][est.inliers]
+        return est, ids, uv[ok][est.inliers]
+    return None
+
+
+def _final_localisation(seg: _Segment, conf: SlamConfig, smap: SparseMap, new_row: np.ndarray) -> dict[int, np.ndarray]:
+    """Every tracked frame's pose against the final map (keyframes keep their BA pose)."""
+    registered: dict[int, np.ndarray] = {}
+    kf_pose = {int(f): invert_pose(T) for f, T in zip(smap.keyframe_indices, smap.T_world_cam)}
+    points = smap.points
+    for f, (ids, uv) in sorted(seg.frame_tracks.items()):
+        if f in kf_pose:
+            registered[f] = kf_pose[f]
+            continue
+        p = seg.track_point.view[ids]
+        rows = np.where(p >= 0, new_row[np.maximum(p, 0)], -1)
+        sel = rows >= 0
+        est = estimate_pose(seg.K, points[rows[sel]], uv[sel], guess=seg.poses.get(f),
+                            threshold_px=conf.pnp_threshold_px, min_inliers=conf.min_pnp_inliers, seed=conf.seed)
+        if est is not None:
+            registered[f] = est.T_cam_world
+    return registered
