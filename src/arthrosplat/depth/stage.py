@@ -1,0 +1,260 @@
+"""The depth stage: keyframes → estimator → scale recovery → normals → ``RUN/depth/``."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from arthrosplat.camera import Camera
+from arthrosplat.depth.anything import DEFAULT_MODEL
+from arthrosplat.depth.estimator import DepthEstimator, DepthPrediction, KeyframeViews, sample_bilinear
+from arthrosplat.depth.normals import d2nt_normals, smooth_inverse_depth
+from arthrosplat.depth.scale import ScaleFit, apply_scale, fit_scale, normalise_disparity
+from arthrosplat.depth.stereo import StereoConfig, StereoEstimator
+from arthrosplat.errors import ArthrosplatError
+from arthrosplat.geometry import invert_pose
+from arthrosplat.io import atomic_dir, read_json, save_npy, write_json
+from arthrosplat.run import RunPaths, invalidate_from, require_stage, stage_finished, write_stage_record
+
+log = logging.getLogger(__name__)
+
+ESTIMATORS = ("auto", "depth-anything", "stereo")
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    """Settings of the depth stage.
+
+    Attributes:
+        estimator: ``"auto"`` (Depth Anything when its weights load, else stereo with a logged note),
+            ``"depth-anything"`` or ``"stereo"``.
+        model: Depth Anything weights — a ``save_pretrained`` folder or a hub id in the HF cache.
+        device: torch device for Depth Anything (``"auto"``: CUDA when available).
+        batch_size: images per Depth Anything forward pass.
+        allow_download: let ``transformers`` download a hub id that is not cached.
+        scale_model: ``"affine-disparity"`` (``1/D = A d + B``, default: exact for an affine-invariant
+            disparity network, best measured) or ``"reciprocal"`` (the paper's ``D = A/d + B``).
+        scale_loss: ``"trimmed"`` (default, best measured), ``"huber"`` or the paper's ``"l2"``
+            (see :mod:`arthrosplat.depth.scale`).
+        normalise_disparity: min–max normalise disparity to 0..1 in the field of view before the fit,
+            as the paper does; off by default like the authors' fork (measured worse with the
+            reciprocal model, no effect on the affine one). See ``docs/depth.md``.
+        min_points: SLAM points a keyframe needs for its own fit; fewer → the nearest good keyframe's
+            ``A, B`` are used and the keyframe is flagged.
+        min_confidence: depth with lower confidence is written as 0 (invalid).
+        normals_refine: D2NT's smallest-Laplacian refinement.
+        normals_sharpness: soft-min sharpness of D2NT's discontinuity-aware gradients.
+        normals_smoothing: Gaussian sigma (pixels) on inverse depth before the normals; ``None``: 3 for
+            depth estimators (stereo depth is noisy per pixel), 0 for disparity networks (smooth).
+        stereo: plane-sweep settings.
+    """
+
+    estimator: str = "auto"
+    model: str = DEFAULT_MODEL
+    device: str = "auto"
+    batch_size: int = 4
+    allow_download: bool = False
+    scale_model: str = "affine-disparity"
+    scale_loss: str = "trimmed"
+    normalise_disparity: bool = False
+    min_points: int = 20
+    min_confidence: float = 0.5
+    normals_refine: bool = False
+    normals_sharpness: float = 20.0
+    normals_smoothing: float | None = None
+    stereo: StereoConfig = field(default_factory=StereoConfig)
+
+
+def make_estimator(conf: DepthConfig) -> DepthEstimator:
+    """The estimator ``conf`` asks for; ``auto`` falls back to stereo (logged) when weights are missing."""
+    if conf.estimator not in ESTIMATORS:
+        raise ArthrosplatError(f"unknown depth estimator {conf.estimator!r}; choose one of {', '.join(ESTIMATORS)}")
+    if conf.estimator == "stereo":
+        return StereoEstimator(conf.stereo)
+    from arthrosplat.depth.anything import DepthAnythingEstimator
+
+    try:
+        return DepthAnythingEstimator(conf.model, device=conf.device, batch_size=conf.batch_size,
+                                      allow_download=conf.allow_download)
+    except ArthrosplatError as exc:
+        if conf.estimator == "depth-anything":
+            raise
+        log.info("depth: Depth Anything is not available (%s); using the weight-free stereo estimator", exc)
+        return StereoEstimator(conf.stereo)
+
+
+def load_keyframe_views(paths: RunPaths) -> tuple[KeyframeViews, str]:
+    """Gather the keyframes, their poses and the SLAM points each sees from a run folder.
+
+    Returns the views and the SLAM unit (``"arbitrary"`` or ``"mm"``).
+    """
+    from arthrosplat.ingest import load_frames, load_mask
+    from arthrosplat.slam import load_sparse_map
+
+    camera = Camera.load(paths.camera)
+    mask = load_mask(paths)
+    smap = load_sparse_map(paths)
+    if len(smap.keyframe_indices) == 0:
+        raise ArthrosplatError(f"the SLAM map in {paths.sparse_dir} has no keyframes; rerun `arthrosplat slam`")
+    _, keyframe_images = load_frames(paths, smap.keyframe_indices)
+    T_cam_world = invert_pose(smap.T_world_cam)
+    sparse_uv, sparse_depth = [], []
+    for k in range(len(smap.keyframe_indices)):
+        rows = np.nonzero(smap.obs_keyframe == k)[0]
+        X = smap.points[smap.obs_point[rows]] @ T_cam_world[k, :3, :3].T + T_cam_world[k, :3, 3]
+        uv = smap.obs_uv[rows]
+        keep = (X[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) & (uv[:, 1] < camera.height)
+        sparse_uv.append(uv[keep].astype(np.float64))
+        sparse_depth.append(X[keep, 2].astype(np.float64))
+    views = KeyframeViews(
+        frame_indices=np.asarray(smap.keyframe_indices, dtype=np.int64), images=keyframe_images, camera=camera,
+        mask=mask.astype(bool), T_world_cam=np.asarray(smap.T_world_cam, dtype=np.float64),
+        sparse_uv=sparse_uv, sparse_depth=sparse_depth,
+    )
+    return views, smap.unit
+
+
+@dataclass
+class KeyframeDepth:
+    """The stage's result for one keyframe: ``depth [H, W]`` float32 (SLAM units, 0 = invalid),
+    ``confidence [H, W]`` float32, ``normals [H, W, 3]`` float32, the scale fit and what was applied."""
+
+    frame: int
+    depth: np.ndarray
+    confidence: np.ndarray
+    normals: np.ndarray
+    fit: ScaleFit
+    applied: tuple[float, float]
+    scale_from: int
+
+
+def fit_disparity(prediction: DepthPrediction, output: str, uv: np.ndarray, z: np.ndarray, mask: np.ndarray,
+                  conf: DepthConfig) -> tuple[np.ndarray, ScaleFit]:
+    """Prepare one keyframe's disparity (``[H, W]`` float64) and fit its scale to SLAM depths ``z [n]`` at ``uv [n, 2]``.
+
+    A depth estimator's output is turned into disparity ``1 / depth`` (where confident) so that the
+    same fit reports how far its scale is from the SLAM scale (``A ≈ 1, B ≈ 0``).
+    """
+    values = np.asarray(prediction.values, dtype=np.float64)
+    if output == "depth":
+        usable = (values > 0) & np.isfinite(values) & (prediction.confidence >= conf.min_confidence) & mask
+        disparity = np.where(usable, 1.0 / np.where(usable, values, 1.0), np.nan)
+    else:
+        disparity = np.where(mask & np.isfinite(values), values, np.nan)
+        if conf.normalise_disparity:
+            disparity = normalise_disparity(disparity, mask & np.isfinite(disparity)).astype(np.float64)
+    d_points = sample_bilinear(disparity, uv) if len(uv) else np.zeros(0)
+    fit = fit_scale(d_points, z, model=conf.scale_model, loss=conf.scale_loss, min_points=conf.min_points)
+    return disparity, fit
+
+
+def compute_depth(views: KeyframeViews, estimator: DepthEstimator, conf: DepthConfig) -> list[KeyframeDepth]:
+    """Run ``estimator`` on every keyframe, recover scales, mask, and compute D2NT normals."""
+    predictions = estimator.estimate(views)
+    if len(predictions) != len(views):
+        raise ArthrosplatError(f"estimator {estimator.name} returned {len(predictions)} maps for {len(views)} keyframes")
+    prepared = [fit_disparity(p, estimator.output, uv, z, views.mask, conf)
+                for p, uv, z in zip(predictions, views.sparse_uv, views.sparse_depth)]
+    fits = [fit for _, fit in prepared]
+    own = [fit.points >= conf.min_points and np.isfinite(fit.A) and np.isfinite(fit.B) for fit in fits]
+    if estimator.output == "disparity" and not any(own):
+        raise ArthrosplatError(
+            f"no keyframe sees {conf.min_points} or more SLAM points, so the depth scale cannot be recovered; "
+            "lower --min-points or use --estimator stereo")
+    smoothing = conf.normals_smoothing
+    if smoothing is None:
+        smoothing = 3.0 if estimator.output == "depth" else 0.0
+    results = []
+    for k, ((disparity, fit), prediction) in enumerate(zip(prepared, predictions)):
+        frame = int(views.frame_indices[k])
+        if estimator.output == "depth":
+            # already in SLAM units: the fit is reported, not applied
+            depth = np.where(np.isfinite(prediction.values), prediction.values, 0.0).astype(np.float32)
+            applied, source = (1.0, 0.0), k
+        else:
+            source = k if own[k] else min((j for j in range(len(fits)) if own[j]), key=lambda j: abs(j - k))
+            applied = (fits[source].A, fits[source].B)
+            if source != k:
+                # this keyframe's own disparity under the nearest well-fitted keyframe's scale
+                log.warning("depth: keyframe %d sees %d SLAM points (< %d); using keyframe %d's scale",
+                            frame, fit.points, conf.min_points, int(views.frame_indices[source]))
+            depth = apply_scale(disparity, *applied, model=conf.scale_model)
+        confidence = np.where(views.mask, prediction.confidence, 0.0).astype(np.float32)
+        depth = np.where(views.mask & (confidence >= conf.min_confidence) & (depth > 0), depth, 0.0).astype(np.float32)
+        normals = d2nt_normals(smooth_inverse_depth(depth, smoothing), views.camera,
+                               sharpness=conf.normals_sharpness, refine=conf.normals_refine)
+        results.append(KeyframeDepth(frame, depth, confidence, normals, fit, applied, int(views.frame_indices[source])))
+    return results
+
+
+def main(conf: DepthConfig, paths: RunPaths, *, force: bool = False) -> dict[str, Any]:
+    """Run the depth stage on a run folder; returns the summary written to ``RUN/depth/summary.json``.
+
+    A finished stage with the same configuration is kept unless ``force``.
+    """
+    config = asdict(conf)
+    if not force and stage_finished(paths, "depth", config):
+        log.info("depth: already finished with this configuration (use --force to redo)")
+        return read_json(paths.depth_dir / "summary.json", "depth summary")
+    require_stage(paths, "ingest")
+    require_stage(paths, "slam")
+    started = time.time()
+    invalidate_from(paths, "depth")
+    views, unit = load_keyframe_views(paths)
+    estimator = make_estimator(conf)
+    log.info("depth: %d keyframes with the %s estimator", len(views), estimator.name)
+    results = compute_depth(views, estimator, conf)
+    summary = {
+        "estimator": estimator.name,
+        "estimator_requested": conf.estimator,
+        "model": conf.model if estimator.name == "depth-anything" else None,
+        "output": estimator.output,
+        "unit": unit,
+        "scale_model": conf.scale_model,
+        "scale_loss": conf.scale_loss,
+        "normalise_disparity": conf.normalise_disparity if estimator.output == "disparity" else None,
+        "scale_applied": estimator.output == "disparity",
+        "keyframes": [
+            {
+                "frame": r.frame, **r.fit.to_dict(),
+                "applied_A": r.applied[0], "applied_B": r.applied[1], "scale_from": r.scale_from,
+                "valid_share": float((r.depth > 0).sum() / max(views.mask.sum(), 1)),
+                "mean_confidence": float(r.confidence[views.mask].mean()) if views.mask.any() else 0.0,
+            }
+            for r in results
+        ],
+    }
+    summary["flagged"] = [entry["frame"] for entry in summary["keyframes"] if entry["flags"]]
+    with atomic_dir(paths.depth_dir) as tmp:
+        for r in results:
+            save_npy(tmp / "depth" / f"{r.frame:06d}.npy", r.depth)
+            save_npy(tmp / "confidence" / f"{r.frame:06d}.npy", r.confidence)
+            save_npy(tmp / "normals" / f"{r.frame:06d}.npy", r.normals)
+        write_json(tmp / "summary.json", summary)
+    write_stage_record(paths, "depth", config, started, estimator=estimator.name, keyframes=len(results),
+                       flagged=len(summary["flagged"]))
+    log.info("depth: wrote %d keyframes to %s (%d flagged)", len(results), paths.depth_dir, len(summary["flagged"]))
+    return summary
+
+
+def load_depth(paths: RunPaths) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Read the depth stage's artefacts back (for the splat stage and the evaluation).
+
+    Returns ``frames [K]`` int64 keyframe input indices, ``depth [K, H, W]`` float32 (SLAM units,
+    0 = invalid), ``confidence [K, H, W]`` float32 0..1, ``normals [K, H, W, 3]`` float32 camera frame.
+    """
+    from arthrosplat.io import load_npy
+
+    require_stage(paths, "depth")
+    summary = read_json(paths.depth_dir / "summary.json", "depth summary")
+    frames = np.array([entry["frame"] for entry in summary["keyframes"]], dtype=np.int64)
+    arrays = {
+        name: np.stack([load_npy(paths.depth_dir / name / f"{f:06d}.npy", f"{name} of keyframe {f}") for f in frames])
+        for name in ("depth", "confidence", "normals")
+    } if len(frames) else {"depth": np.zeros((0, 0, 0), np.float32), "confidence": np.zeros((0, 0, 0), np.float32),
+                           "normals": np.zeros((0, 0, 0, 3), np.float32)}
+    return frames, arrays["depth"], arrays["confidence"], arrays["normals"]

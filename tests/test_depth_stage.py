@@ -1,0 +1,121 @@
+"""The depth stage end to end on a tiny synthetic run folder (frames, camera, mask, SLAM map)."""
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from arthrosplat.io import load_npy, write_image, write_json
+from arthrosplat.run import RunPaths, write_stage_record
+
+from test_depth_stereo import CAMERA, plane_sequence
+
+SLAM_SCALE = 0.25  # SLAM units per mm: the map is deliberately not in millimetres
+
+
+def build_run(root, count=6):
+    """A run folder as ingest + slam would leave it, from a textured slanted plane seen by 6 keyframes."""
+    paths = RunPaths(root)
+    poses, images, depths = plane_sequence((0.3, -0.2, -1.0), count=count)
+    frame_indices = np.arange(count) * 4 + 10
+    for index, image in zip(frame_indices, images):
+        write_image(paths.frame_png(int(index)), image)
+    CAMERA.save(paths.camera)
+    yy, xx = np.mgrid[:CAMERA.height, :CAMERA.width]
+    mask = (xx + 0.5 - CAMERA.cx) ** 2 + (yy + 0.5 - CAMERA.cy) ** 2 < (0.55 * CAMERA.width) ** 2
+    write_image(paths.mask, (mask * 255).astype(np.uint8))
+    write_json(paths.frames_index, {"indices": frame_indices.tolist(), "fps": 25.0,
+                                    "timestamps": (frame_indices / 25.0).tolist()})
+    write_stage_record(paths, "ingest", {}, time.time())
+
+    from arthrosplat.slam import SparseMap, save_sparse_map
+
+    rng = np.random.default_rng(3)
+    T_slam = poses.copy()
+    T_slam[:, :3, 3] *= SLAM_SCALE
+    points, obs_point, obs_keyframe, obs_uv = [], [], [], []
+    K = CAMERA.K
+    for k in range(count):
+        uv = rng.uniform([20, 20], [CAMERA.width - 20, CAMERA.height - 20], (40, 2))
+        z = depths[k][uv[:, 1].astype(int), uv[:, 0].astype(int)]
+        uv = np.floor(uv) + 0.5  # pixel centres, where the GT depth was sampled
+        X_cam = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], axis=1)
+        X_world = (X_cam @ poses[k, :3, :3].T + poses[k, :3, 3]) * SLAM_SCALE
+        start = len(points)
+        points += list(X_world)
+        obs_point += list(range(start, start + len(uv)))
+        obs_keyframe += [k] * len(uv)
+        obs_uv += list(uv)
+    smap = SparseMap(frame_indices, T_slam, np.array(points), np.full((len(points), 3), 128, np.uint8),
+                     np.array(obs_point), np.array(obs_keyframe), np.array(obs_uv))
+    save_sparse_map(paths, smap, CAMERA)
+    write_json(paths.slam_summary, {"unit": "arbitrary"})
+    write_stage_record(paths, "slam", {}, time.time())
+    return paths, frame_indices, depths * SLAM_SCALE, mask
+
+
+def test_stereo_stage_writes_every_artefact_in_slam_units(tmp_path):
+    from arthrosplat.depth.stage import DepthConfig, StereoConfig, load_depth, main
+
+    paths, frames, truth, mask = build_run(tmp_path / "run")
+    conf = DepthConfig(estimator="stereo", stereo=StereoConfig(planes=48, sources=3))
+    summary = main(conf, paths)
+    assert summary["estimator"] == "stereo" and summary["unit"] == "arbitrary"
+    assert [entry["frame"] for entry in summary["keyframes"]] == frames.tolist()
+    on_disk = json.loads((paths.depth_dir / "summary.json").read_text())
+    assert on_disk["keyframes"][0]["frame"] == frames[0]
+    record = json.loads(paths.stage_record("depth").read_text())
+    assert record["stage"] == "depth" and record["config"]["estimator"] == "stereo"
+    for k, frame in enumerate(frames):
+        depth = load_npy(paths.depth_dir / "depth" / f"{frame:06d}.npy")
+        confidence = load_npy(paths.depth_dir / "confidence" / f"{frame:06d}.npy")
+        normals = load_npy(paths.depth_dir / "normals" / f"{frame:06d}.npy")
+        assert depth.dtype == confidence.dtype == normals.dtype == np.float32
+        assert normals.shape == (*depth.shape, 3)
+        assert np.all(depth[~mask] == 0) and np.all(confidence[~mask] == 0)
+        valid = depth > 0
+        assert valid.sum() > 0.6 * mask.sum()
+        rel = np.abs(depth[valid] - truth[k][valid]) / truth[k][valid]
+        assert np.mean(rel) < 0.01  # SLAM units, not mm
+        assert np.all(np.sum(normals[valid] * CAMERA.pixel_rays()[valid], axis=-1) < 0)  # facing the camera
+        entry = summary["keyframes"][k]
+        # stereo depth is already in SLAM scale: reported fit ~ identity, not applied
+        assert entry["A"] == pytest.approx(1.0, rel=0.03) and abs(entry["B"]) < 0.05 * truth[k].max()
+        assert entry["applied_A"] == 1.0 and entry["applied_B"] == 0.0
+    frames_back, depth_back, confidence_back, normals_back = load_depth(paths)
+    np.testing.assert_array_equal(frames_back, frames)
+    assert depth_back.shape == (len(frames), CAMERA.height, CAMERA.width)
+    # same configuration: kept, not recomputed
+    stamp = paths.stage_record("depth").stat().st_mtime_ns
+    main(conf, paths)
+    assert paths.stage_record("depth").stat().st_mtime_ns == stamp
+
+
+def test_depth_anything_stage_recovers_scale_on_tiny_model(tmp_path):
+    from test_depth_anything import save_tiny_depth_anything
+
+    from arthrosplat.depth.stage import DepthConfig, main
+
+    paths, frames, _, mask = build_run(tmp_path / "run", count=3)
+    save_tiny_depth_anything(tmp_path / "model")
+    summary = main(DepthConfig(estimator="depth-anything", model=str(tmp_path / "model"), device="cpu"), paths)
+    assert summary["estimator"] == "depth-anything" and summary["scale_applied"]
+    for entry in summary["keyframes"]:
+        # a random network gives some non-positive disparities, which the fit skips
+        assert 10 <= entry["points"] <= 40 and np.isfinite(entry["A"]) and np.isfinite(entry["B"])
+        depth = load_npy(paths.depth_dir / "depth" / f"{entry['frame']:06d}.npy")
+        assert np.all(depth[~mask] == 0)
+
+
+def test_cli_runs_stereo_and_explains_missing_weights(tmp_path, capsys):
+    from arthrosplat.cli import main as cli
+
+    paths, frames, _, _ = build_run(tmp_path / "run", count=4)
+    assert cli(["depth", str(paths.root), "--estimator", "stereo", "--planes", "32", "--sources", "2"]) == 0
+    assert (paths.depth_dir / "depth" / f"{frames[0]:06d}.npy").is_file()
+    capsys.readouterr()
+    assert cli(["depth", str(paths.root), "--estimator", "depth-anything", "--model", str(tmp_path / "none")]) == 2
+    error = capsys.readouterr().err
+    assert "save_pretrained" in error and len(error.strip().splitlines()) == 1
+    assert cli(["depth", str(tmp_path / "nowhere")]) == 2
