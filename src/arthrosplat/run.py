@@ -100,7 +100,13 @@ class RunPaths:
 
     # ar / evaluate
     @property
+    def ar_dir(self) -> Path:
+        """AR state as JSON: ``calibration.json``, ``measurements.json``, ``landmarks.json``, ``labels.json``."""
+        return self.root / "ar"
+
+    @property
     def annotations_dir(self) -> Path:
+        """Per label ``NAME/%06d.png`` masks (working resolution, 255 inside) and ``NAME/overlay.mp4``."""
         return self.root / "annotations"
 
     @property

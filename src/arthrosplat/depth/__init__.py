@@ -25,8 +25,7 @@ Public API, imported lazily so that ``arthrosplat --help`` does not load NumPy o
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from arthrosplat._lazy import lazy_exports
 
 _EXPORTS = {
     "DepthConfig": "stage",
@@ -43,12 +42,4 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-
-
-def __dir__() -> list[str]:
-    return sorted(list(globals()) + __all__)
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -19,14 +19,10 @@ Design and measured figures: ``docs/phantom.md``.
 
 from __future__ import annotations
 
-from typing import Any
+from arthrosplat._lazy import lazy_exports
 
-__all__ = ["PhantomConfig", "generate", "load_gt_mesh"]
+_EXPORTS = {"PhantomConfig": "generator", "generate": "generator", "load_gt_mesh": "generator"}
 
+__all__ = sorted(_EXPORTS)
 
-def __getattr__(name: str) -> Any:
-    if name in __all__:
-        from arthrosplat.phantom import generator
-
-        return getattr(generator, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

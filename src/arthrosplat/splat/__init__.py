@@ -5,17 +5,10 @@ Reads the ingest, SLAM and depth artefacts; writes ``RUN/splat.ply`` (standard 3
 ``docs/architecture.md``.
 """
 
-from typing import Any
+from arthrosplat._lazy import lazy_exports
 
-__all__ = ["rasterization"]
+_EXPORTS = {"rasterization": "rasterizer"}
 
+__all__ = sorted(_EXPORTS)
 
-def __getattr__(name: str) -> Any:
-    # Lazy: importing torch here would slow every `arthrosplat` call, `--help` included.
-    if name == "rasterization":
-        from arthrosplat.splat.rasterization import rasterization
-
-        # Importing the submodule bound its name to the module; bind the function instead.
-        globals()["rasterization"] = rasterization
-        return rasterization
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -1,0 +1,368 @@
+"""The paper's Table 2 (and its time, measurement and annotation results) on four phantom trials.
+
+Four trials shaped like the paper's A–D are rendered with ``arthrosplat.phantom``, reconstructed
+with ``arthrosplat reconstruct`` and evaluated with ``arthrosplat evaluate``; the COLMAP baseline
+(pycolmap: SIFT, sequential matching, incremental mapping, SIMPLE_RADIAL camera as the paper
+used) runs on the same frames and its sparse cloud goes through the same alignment and surface
+distances. COLMAP's dense MVS (PatchMatch stereo) is CUDA-only in COLMAP and pycolmap's wheel has
+no CUDA here, so the baseline is sparse only; like the paper we give no PSNR for it, and no SSIM
+either (a sparse cloud renders no image to compare).
+
+Trials (the phantom cannot aim at a given structure, so C differs from B by its seed and length):
+
+    A  common motion       200 frames     B  pivoting           200 frames
+    C  pivoting (2nd draw) 300 frames     D  forward/backward   200 frames
+
+Writes into ``--out DIR``: ``results.md`` (the paper-layout Markdown tables), ``results.json``,
+``measurement.png`` (Fig. 3 layout over the trials), and per trial the phantom, the run (with its
+``eval/``) and the COLMAP workspace. Usage::
+
+    python benchmarks/paper_table.py --out bench-out/paper [--trials A B] [--frames-scale 0.5]
+        [--skip-colmap] [--pairs 500] [--json OUT.json] [-- RECONSTRUCT OPTIONS...]
+
+Everything after ``--`` is passed to ``arthrosplat reconstruct`` (e.g. ``-- --iterations 3000``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import logging
+import math
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+log = logging.getLogger("benchmarks.paper_table")
+
+
+@dataclass(frozen=True)
+class Trial:
+    name: str
+    motion: str
+    frames: int
+    seed: int
+    description: str
+
+
+TRIALS = (
+    Trial("A", "common", 200, 0, "common motion"),
+    Trial("B", "pivot", 200, 1, "pivoting"),
+    Trial("C", "pivot", 300, 2, "pivoting, second draw"),
+    Trial("D", "inout", 200, 3, "forward/backward"),
+)
+
+#: The paper's own figures (Table 2, Table 4 and Sec. 5), shown beside ours.
+PAPER = {
+    "reconstruction": {"COLMAP": (2.33, 38.54, None, 0.20), "Flowmap": (4.25, 22.29, 29.13, 0.66),
+                       "Dust3R": (1.675, 7.4175, 28.95, 0.73), "Ours (paper)": (2.21, 9.7375, 32.86, 0.89)},
+    "seconds": {"Ours (paper, RTX TITAN)": 424.25, "COLMAP (paper)": 872.865},
+    "measurement_mm": (1.59, 1.81),
+    "annotation_miou": {"ours": 0.721, "Cutie": 0.569},
+}
+
+METHODS = ("COLMAP", "Ours")
+
+
+# --- tables (pure functions on the results dict, tested on fixed inputs) -----------------------
+
+def _cell(value: Any, digits: int = 2) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    return f"{value:.{digits}f}"
+
+
+def _mean(values: Sequence[Any]) -> float | None:
+    present = [float(v) for v in values if v is not None and math.isfinite(float(v))]
+    return float(np.mean(present)) if present else None
+
+
+def reconstruction_table(results: dict[str, dict[str, dict[str, Any]]]) -> str:
+    """Table 2's layout: per trial and method RMSE (mm), Hausdorff (mm), PSNR, SSIM; then the average.
+
+    ``results[trial][method]`` holds ``rmse_mm``, ``hausdorff_mm``, ``psnr_test``, ``ssim_test``
+    (missing or ``None`` → ``-``); methods appear in :data:`METHODS` order, then any others.
+    The best value per trial (lowest error, highest PSNR/SSIM) is bold.
+    """
+    keys = (("rmse_mm", min), ("hausdorff_mm", min), ("psnr_test", max), ("ssim_test", max))
+    lines = ["| Trials | Methods | RMSE (mm) | Hausdorff Distance (mm) | PSNR | SSIM |", "|---|---|---|---|---|---|"]
+    blocks = [(trial, results[trial]) for trial in results]
+    averages: dict[str, dict[str, Any]] = {}
+    for method in _methods(results):
+        averages[method] = {key: _mean([results[t][method].get(key) for t in results if method in results[t]])
+                            for key, _ in keys}
+    for trial, by_method in blocks + [("Average", averages)]:
+        methods = [m for m in _methods(results) if m in by_method]
+        best = {}
+        for key, pick in keys:
+            values = [by_method[m].get(key) for m in methods if by_method[m].get(key) is not None]
+            best[key] = pick(values) if len(values) > 1 else None
+        for row, method in enumerate(methods):
+            cells = []
+            for key, _ in keys:
+                value = by_method[method].get(key)
+                digits = 3 if key == "ssim_test" else 2
+                text = _cell(value, digits)
+                cells.append(f"**{text}**" if best[key] is not None and value == best[key] else text)
+            label = trial if row == 0 else ""
+            name = f"**{method}**" if method == "Ours" else method
+            lines.append(f"| {label} | {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _methods(results: dict[str, dict[str, Any]]) -> list[str]:
+    seen = [m for m in METHODS if any(m in r for r in results.values())]
+    return seen + sorted({m for r in results.values() for m in r} - set(seen))
+
+
+def time_table(results: dict[str, dict[str, dict[str, Any]]]) -> str:
+    """The computation-time table: average total seconds per sequence for each method."""
+    lines = ["| Methods | Total Time in Average (s) | Trials |", "|---|---|---|"]
+    for method in _methods(results):
+        seconds = [results[t][method].get("seconds") for t in results if method in results[t]]
+        lines.append(f"| {method} | {_cell(_mean(seconds), 1)} | {sum(s is not None for s in seconds)} |")
+    return "\n".join(lines)
+
+
+def measurement_table(results: dict[str, dict[str, dict[str, Any]]], method: str = "Ours") -> str:
+    """Measurement error per trial: pairs, mean ± std, median, 95th percentile (mm), and the mean of trials."""
+    lines = ["| Trial | Pairs | Error mean ± std (mm) | Median (mm) | 95th pct (mm) |", "|---|---|---|---|---|"]
+    rows = [(t, results[t][method]) for t in results if method in results[t]]
+    for trial, m in rows + [("Average", {k: _mean([r.get(k) for _, r in rows]) for k in (
+            "measure_err_mm_mean", "measure_err_mm_std", "measure_err_mm_median", "measure_err_mm_p95")})]:
+        pairs = m.get("measure_pairs")
+        lines.append(f"| {trial} | {pairs if pairs is not None else '-'} | {_cell(m.get('measure_err_mm_mean'))} ± "
+                     f"{_cell(m.get('measure_err_mm_std'))} | {_cell(m.get('measure_err_mm_median'))} | "
+                     f"{_cell(m.get('measure_err_mm_p95'))} |")
+    return "\n".join(lines)
+
+
+def annotation_table(results: dict[str, dict[str, dict[str, Any]]], method: str = "Ours") -> str:
+    """Annotation mIoU per trial: ours (AR tool) and the optical-flow propagation baseline."""
+    lines = ["| Trial | Frames | Ours mIoU | Optical-flow baseline mIoU |", "|---|---|---|---|"]
+    rows = [(t, results[t][method]) for t in results if method in results[t]]
+    for trial, m in rows + [("Average", {k: _mean([r.get(k) for _, r in rows]) for k in (
+            "annotation_miou", "baseline_miou")})]:
+        frames = m.get("annotation_frames", m.get("baseline_frames"))
+        lines.append(f"| {trial} | {frames if frames is not None else '-'} | {_cell(m.get('annotation_miou'), 3)} | "
+                     f"{_cell(m.get('baseline_miou'), 3)} |")
+    return "\n".join(lines)
+
+
+def paper_reference_table() -> str:
+    """The paper's averages, for comparison."""
+    lines = ["| Method (paper, real phantom) | RMSE (mm) | Hausdorff (mm) | PSNR | SSIM |", "|---|---|---|---|---|"]
+    for method, (rmse, haus, psnr, ssim) in PAPER["reconstruction"].items():
+        lines.append(f"| {method} | {_cell(rmse)} | {_cell(haus)} | {_cell(psnr)} | {_cell(ssim)} |")
+    return "\n".join(lines)
+
+
+def results_markdown(results: dict[str, dict[str, dict[str, Any]]], machine: dict[str, Any],
+                     notes: Sequence[str] = ()) -> str:
+    """The whole ``results.md``: reconstruction, time, measurement and annotation tables, notes, machine."""
+    trials = ", ".join(f"{t.name}: {t.description} ({t.motion}, {t.frames} frames, seed {t.seed})"
+                       for t in TRIALS if t.name in results)
+    m, s = PAPER["measurement_mm"]
+    parts = [
+        "# The paper's tables on the synthetic phantom", "",
+        f"Trials — {trials}.", "",
+        "## 3D reconstruction (Table 2 layout)", "", reconstruction_table(results), "",
+        "PSNR / SSIM are on held-out frames inside the FOV; COLMAP is sparse (no PSNR/SSIM, see the notes).", "",
+        "The paper's averages on its real phantom:", "", paper_reference_table(), "",
+        "## Computation time (Table 4 layout)", "", time_table(results), "",
+        f"Paper: ours {PAPER['seconds']['Ours (paper, RTX TITAN)']} s on an RTX TITAN, COLMAP "
+        f"{PAPER['seconds']['COLMAP (paper)']} s.", "",
+        "## Measurement accuracy (random pixel pairs)", "", measurement_table(results), "",
+        f"Paper: {m} ± {s} mm. Distributions: `measurement.png`.", "",
+        "## Annotation accuracy (one seed mask of the ACL)", "", annotation_table(results), "",
+        f"Paper (cadaver sequence H): ours {PAPER['annotation_miou']['ours']}, Cutie {PAPER['annotation_miou']['Cutie']}.",
+        "",
+    ]
+    if notes:
+        parts += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
+    parts += ["## Machine", "", "```", json.dumps(machine, indent=2), "```", ""]
+    return "\n".join(parts)
+
+
+def machine_info() -> dict[str, Any]:
+    import torch
+
+    return {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
+            "torch": torch.__version__, "cuda": torch.cuda.is_available(),
+            "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+            "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+
+
+# --- running the trials ----------------------------------------------------------------------
+
+def run_colmap(frames_dir: Path, work: Path, mask_png: Path | None) -> dict[str, Any]:
+    """Sparse COLMAP on ``frames_dir`` (``%06d.png``): cloud, registered poses and seconds.
+
+    Returns ``points [N, 3]``, ``indices [F]``, ``T_world_cam [F, 4, 4]`` (COLMAP's arbitrary
+    frame), ``seconds``, ``registered`` and ``images`` counts, and why dense MVS did not run.
+    """
+    import pycolmap
+
+    from arthrosplat.geometry import invert_pose
+
+    work.mkdir(parents=True, exist_ok=True)
+    database = work / "database.db"
+    database.unlink(missing_ok=True)
+    started = time.time()
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "SIMPLE_RADIAL"
+    if mask_png is not None:
+        reader.camera_mask_path = str(mask_png)      # COLMAP extracts no features where the mask is black
+    pycolmap.extract_features(database, frames_dir, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                              device=pycolmap.Device.cpu)
+    pycolmap.match_sequential(database, device=pycolmap.Device.cpu)
+    models = pycolmap.incremental_mapping(database, frames_dir, work / "sparse")
+    seconds = time.time() - started
+    images = len(list(Path(frames_dir).glob("*.png")))
+    if not models:
+        return {"seconds": seconds, "registered": 0, "images": images, "points": None}
+    model = max(models.values(), key=lambda m: m.num_reg_images())
+    points = np.array([p.xyz for p in model.points3D.values()], dtype=np.float64)
+    indices, poses = [], []
+    for image in model.images.values():
+        if not image.has_pose:
+            continue
+        T_cam_world = np.eye(4)
+        T_cam_world[:3, :] = image.cam_from_world().matrix()
+        indices.append(int(Path(image.name).stem))
+        poses.append(invert_pose(T_cam_world))
+    order = np.argsort(indices)
+    return {"seconds": seconds, "registered": len(indices), "images": images, "points": points,
+            "indices": np.asarray(indices, dtype=np.int64)[order], "T_world_cam": np.asarray(poses)[order],
+            "dense": "not run: COLMAP's PatchMatch stereo needs CUDA "
+                     f"(pycolmap.has_cuda = {bool(getattr(pycolmap, 'has_cuda', False))})"}
+
+
+def run_trial(trial: Trial, out: Path, *, frames_scale: float, width: int, height: int, pairs: int,
+              colmap: bool, reconstruct_args: Sequence[str]) -> tuple[dict[str, dict[str, Any]], list[str]]:
+    """Phantom → reconstruct → evaluate, and COLMAP → evaluate, for one trial."""
+    from arthrosplat.cli import main as cli
+    from arthrosplat.evaluate.pipeline import EvaluateConfig, evaluate_cloud, load_ground_truth
+    from arthrosplat.evaluate.pipeline import main as evaluate
+    from arthrosplat.io import read_json
+    from arthrosplat.phantom import PhantomConfig, generate
+    from arthrosplat.run import RunPaths
+
+    notes: list[str] = []
+    frames = max(10, int(round(trial.frames * frames_scale)))
+    # fewer frames over the same motion (same duration), so a scaled-down trial still moves as much
+    conf = PhantomConfig(frames=frames, width=width, height=height, fps=25.0 * frames / trial.frames,
+                         motion=trial.motion, seed=trial.seed)
+    phantom = out / trial.name / "phantom"
+    if not (phantom / "phantom.json").is_file() or read_json(phantom / "phantom.json").get("config") != conf.to_dict():
+        generate(phantom, conf)
+    gt_dir = phantom / "gt"
+    result: dict[str, dict[str, Any]] = {}
+
+    run = out / trial.name / "run"
+    started = time.time()
+    errors = io.StringIO()
+    with contextlib.redirect_stderr(errors):
+        code = cli(["-q", "reconstruct", str(phantom / "video.mp4"), "--out", str(run), "--long-side", "0",
+                    *reconstruct_args])
+    if code != 0:
+        last = (errors.getvalue().strip().splitlines() or [""])[-1]
+        notes.append(f"{trial.name}: reconstruct failed (exit {code}): {last}")
+    else:
+        seconds = time.time() - started
+        summary = read_json(run / "summary.json")
+        metrics = evaluate(EvaluateConfig(gt_dir=str(gt_dir), pairs=pairs), RunPaths(run))
+        result["Ours"] = {**metrics, "seconds": summary.get("seconds", {}).get("total", seconds)}
+
+    if colmap:
+        work = out / trial.name / "colmap"
+        sparse = run_colmap(phantom / "frames", work, gt_dir / "fov_mask.png")
+        entry: dict[str, Any] = {"seconds": sparse["seconds"], "registered": sparse["registered"],
+                                 "images": sparse["images"]}
+        if sparse["points"] is None or len(sparse["points"]) < 3 or sparse["registered"] < 3:
+            notes.append(f"{trial.name}: COLMAP registered {sparse['registered']} of {sparse['images']} images; "
+                         "no geometry")
+        else:
+            gt = load_ground_truth(gt_dir, conf.fps)
+            _, metrics, cloud_notes = evaluate_cloud(sparse["points"], (sparse["indices"], sparse["T_world_cam"]), gt,
+                                                     EvaluateConfig(gt_dir=str(gt_dir)), work / "eval")
+            entry.update(metrics)
+            notes += [f"{trial.name} COLMAP: {n}" for n in cloud_notes]
+            notes.append(f"{trial.name}: COLMAP registered {sparse['registered']} of {sparse['images']} images, "
+                         f"{len(sparse['points'])} points; dense MVS {sparse['dense']}")
+        result["COLMAP"] = entry
+    return result, notes
+
+
+def measurement_figure(out: Path, trials: Sequence[str]) -> None:
+    """``measurement.png``: the Fig. 3 layout with one violin / box per trial (from each run's pairs)."""
+    from arthrosplat.evaluate.measurement import MeasurementResult, plot_measurements
+
+    results = {}
+    for trial in trials:
+        path = out / trial / "run" / "eval" / "measurement_pairs.json"
+        if not path.is_file():
+            continue
+        data = json.loads(path.read_text())
+        gt = np.array([np.nan if v is None else v for v in data["gt_mm"]], dtype=float)
+        measured = np.array([np.nan if v is None else v for v in data["measured_mm"]], dtype=float)
+        valid = np.isfinite(gt) & np.isfinite(measured)
+        results[trial] = MeasurementResult(gt[valid], measured[valid], np.zeros(0), len(gt))
+    if results:
+        plot_measurements(out / "measurement.png", results)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    extra: list[str] = []
+    if "--" in argv:
+        extra = argv[argv.index("--") + 1:]
+        argv = argv[:argv.index("--")]
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", required=True, type=Path, help="output folder (phantoms, runs, tables)")
+    parser.add_argument("--trials", nargs="+", default=[t.name for t in TRIALS], choices=[t.name for t in TRIALS],
+                        help="which trials (default all four)")
+    parser.add_argument("--frames-scale", type=float, default=1.0,
+                        help="multiply every trial's frame count (and the fps: the motion stays the same)")
+    parser.add_argument("--width", type=int, default=384, help="phantom width (default 384)")
+    parser.add_argument("--height", type=int, default=320, help="phantom height (default 320)")
+    parser.add_argument("--pairs", type=int, default=500, help="measurement pairs per trial (default 500)")
+    parser.add_argument("--skip-colmap", action="store_true", help="do not run the COLMAP baseline")
+    parser.add_argument("--json", type=Path, help="also write the results as JSON here")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    args.out.mkdir(parents=True, exist_ok=True)
+    results: dict[str, dict[str, dict[str, Any]]] = {}
+    notes: list[str] = []
+    for trial in TRIALS:
+        if trial.name not in args.trials:
+            continue
+        log.info("trial %s: %s", trial.name, trial.description)
+        results[trial.name], trial_notes = run_trial(
+            trial, args.out, frames_scale=args.frames_scale, width=args.width, height=args.height, pairs=args.pairs,
+            colmap=not args.skip_colmap, reconstruct_args=extra)
+        notes += trial_notes
+    machine = machine_info()
+    measurement_figure(args.out, list(results))
+    text = results_markdown(results, machine, notes)
+    (args.out / "results.md").write_text(text)
+    payload = {"results": results, "notes": notes, "machine": machine, "reconstruct_args": extra,
+               "frames_scale": args.frames_scale}
+    (args.out / "results.json").write_text(json.dumps(payload, indent=2, default=float))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(payload, indent=2, default=float))
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,228 @@
+"""Annotation: a prompt on one frame → a mask → the model's Gaussians → a mask on every frame.
+
+- Prompt → mask: the user's own mask, or a box / clicked points segmented by SAM through
+  ``transformers`` from local weights, or without weights by OpenCV's GrabCut seeded by the
+  prompt (box: outside is background; points: a disc around each is foreground).
+- Mask → Gaussians: each Gaussian's blending weight inside the mask and over the whole frame
+  (``blending_weights``: hidden Gaussians have none); a Gaussian joins the label when most of its
+  visible weight falls inside the mask. Only the visible surface under the mask is labelled —
+  not, as with picking by projected centre, whatever lies behind it.
+- Label → frames: render the label's indicator as a colour channel; the share of each pixel's
+  weight that belongs to the label, thresholded at ½, is the mask in that view.
+- Landmarks: a 3D point projected into every frame, visible where the rendered surface at its
+  pixel is not in front of it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from arthrosplat.ar.model import GaussianModel, blending_weights, render, render_coverage
+from arthrosplat.ar.picking import crop_intrinsics
+from arthrosplat.errors import ArthrosplatError
+from arthrosplat.geometry import invert_pose, project_points
+
+#: Highlight colours given to labels in turn (RGB 0..255).
+PALETTE = ((255, 64, 64), (64, 200, 255), (255, 200, 0), (120, 255, 120), (255, 96, 255), (255, 160, 64))
+
+
+def box_mask(shape: tuple[int, int], box: Sequence[float]) -> np.ndarray:
+    """``[H, W]`` bool: pixels whose centre lies in ``box`` ``(x0, y0, x1, y1)`` (pixel coordinates)."""
+    H, W = shape
+    x0, y0, x1, y1 = box
+    u = np.arange(W) + 0.5
+    v = np.arange(H) + 0.5
+    return ((v >= min(y0, y1)) & (v <= max(y0, y1)))[:, None] & ((u >= min(x0, x1)) & (u <= max(x0, x1)))[None, :]
+
+
+def grabcut_mask(image: np.ndarray, *, box: Sequence[float] | None = None, points: np.ndarray | None = None,
+                 point_radius: float = 6.0, iterations: int = 5, valid: np.ndarray | None = None) -> np.ndarray:
+    """Segment the structure a prompt designates with GrabCut (no weights needed).
+
+    Args:
+        image: ``[H, W, 3]`` uint8 RGB.
+        box: ``(x0, y0, x1, y1)``: the object lies inside, everything outside is background.
+        points: ``[P, 2]`` clicked pixels on the object; a disc of ``point_radius`` px around each
+            is certain foreground, the rest "probably background" (or, with a box, "probably foreground").
+        valid: ``[H, W]`` bool field of view; outside is certain background.
+
+    Returns:
+        ``[H, W]`` bool mask.
+    """
+    import cv2
+
+    if box is None and (points is None or len(points) == 0):
+        raise ArthrosplatError("a prompt needs a box or at least one point")
+    H, W = image.shape[:2]
+    labels = np.full((H, W), cv2.GC_PR_BGD, dtype=np.uint8)
+    if box is not None:
+        labels[:] = cv2.GC_BGD
+        labels[box_mask((H, W), box)] = cv2.GC_PR_FGD
+    if points is not None and len(points):
+        u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+        for pu, pv in np.asarray(points, dtype=np.float64).reshape(-1, 2):
+            labels[(u - pu) ** 2 + (v - pv) ** 2 <= point_radius**2] = cv2.GC_FGD
+    if valid is not None:
+        labels[~np.asarray(valid, dtype=bool)] = cv2.GC_BGD
+    if not np.isin(labels, (cv2.GC_FGD, cv2.GC_PR_FGD)).any():
+        raise ArthrosplatError("the prompt covers no pixel of the frame")
+    bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
+    bgr = cv2.cvtColor(np.ascontiguousarray(image, dtype=np.uint8), cv2.COLOR_RGB2BGR)
+    cv2.setRNGSeed(0)
+    cv2.grabCut(bgr, labels, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
+    return np.isin(labels, (cv2.GC_FGD, cv2.GC_PR_FGD))
+
+
+def sam_mask(image: np.ndarray, weights: str | Path, *, box: Sequence[float] | None = None,
+             points: np.ndarray | None = None, device: str = "cpu") -> np.ndarray:
+    """Segment with SAM (``transformers.SamModel``) loaded from a local folder.
+
+    ``weights`` is a folder written by ``save_pretrained`` (model and processor), e.g. a
+    downloaded ``facebook/sam-vit-base``; nothing is fetched. Pixel prompts use our continuous
+    coordinates (SAM's are the same up to the sub-pixel offset, below its resolution).
+
+    Returns:
+        ``[H, W]`` bool mask (SAM's single-mask output, the best for an unambiguous prompt).
+    """
+    import torch
+    from transformers import SamModel, SamProcessor
+
+    folder = Path(weights)
+    if not (folder / "config.json").is_file():
+        raise ArthrosplatError(f"no SAM model in {folder} (expected a save_pretrained folder with config.json)")
+    if box is None and (points is None or len(points) == 0):
+        raise ArthrosplatError("a prompt needs a box or at least one point")
+    processor = SamProcessor.from_pretrained(str(folder), local_files_only=True)
+    model = SamModel.from_pretrained(str(folder), local_files_only=True).to(device).eval()
+    prompt = {}
+    if box is not None:
+        prompt["input_boxes"] = [[[float(c) for c in box]]]
+    if points is not None and len(points):
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2).tolist()
+        prompt["input_points"] = [[pts]]
+        prompt["input_labels"] = [[[1] * len(pts)]]
+    inputs = processor(images=np.ascontiguousarray(image, dtype=np.uint8), return_tensors="pt", **prompt)
+    with torch.no_grad():
+        outputs = model(**{k: v.to(device) if hasattr(v, "to") else v for k, v in inputs.items()
+                           if k not in ("original_sizes", "reshaped_input_sizes")}, multimask_output=False)
+    masks = processor.image_processor.post_process_masks(
+        outputs.pred_masks.cpu(), inputs["original_sizes"], inputs["reshaped_input_sizes"])
+    return np.asarray(masks[0][0, 0], dtype=bool)
+
+
+def gaussians_under_mask(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,
+                         mask: np.ndarray, *, min_share: float = 0.5, min_weight: float = 0.05
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """The Gaussians of the visible surface under ``mask`` in one view.
+
+    Args:
+        T_world_cam: ``[4, 4]``; ``K``: ``[3, 3]``; ``mask``: ``[height, width]`` bool.
+        min_share: least fraction of a Gaussian's visible weight that must fall inside the mask.
+        min_weight: least weight inside the mask (in pixels' worth: Σ over masked pixels of wᵢ).
+
+    Returns:
+        ``ids [M]`` int64 of the selected Gaussians and ``share [N]`` float64 (inside / total weight).
+    """
+    mask = np.asarray(mask, dtype=bool)
+    if mask.shape != (height, width):
+        raise ArthrosplatError(f"mask is {mask.shape[1]}x{mask.shape[0]}, the view is {width}x{height}")
+    maps = np.stack([mask.astype(np.float32), np.ones_like(mask, dtype=np.float32)])[None]
+    weights, _, _ = blending_weights(model, T_world_cam, K, width, height, maps)
+    inside, total = weights[0, :, 0], weights[0, :, 1]
+    share = np.where(total > 0, inside / np.maximum(total, 1e-12), 0.0)
+    ids = np.nonzero((share >= min_share) & (inside >= min_weight))[0].astype(np.int64)
+    return ids, share
+
+
+def label_masks(model: GaussianModel, ids: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray, width: int,
+                height: int, *, threshold: float = 0.5, valid: np.ndarray | None = None) -> np.ndarray:
+    """The label's mask in every view: ``[F, H, W]`` bool from poses ``T_world_cam [F, 4, 4]``.
+
+    A pixel is inside when at least ``threshold`` of its rendered weight belongs to the label's
+    Gaussians ``ids``; ``valid [H, W]`` (the field of view) cuts the masks.
+    """
+    member = np.zeros(len(model), dtype=np.float32)
+    member[np.asarray(ids, dtype=np.int64)] = 1.0
+    masks = render_coverage(model, member, T_world_cam, K, width, height) >= threshold
+    if valid is not None:
+        masks &= np.asarray(valid, dtype=bool)[None]
+    return masks
+
+
+def project_landmarks(model: GaussianModel, points: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray,
+                      width: int, height: int, *, tolerance: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """Where landmarks ``points [L, 3]`` appear in views ``T_world_cam [F, 4, 4]``, and whether they are seen.
+
+    A landmark is visible in a view when it projects inside the image, in front of the camera,
+    and the rendered expected depth at its pixel is not nearer than its own depth by more than
+    ``tolerance`` (relative).
+
+    Returns:
+        ``uv [F, L, 2]`` pixel positions (nan behind the camera) and ``visible [F, L]`` bool.
+    """
+    import torch
+
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    T = np.asarray(T_world_cam, dtype=np.float64).reshape(-1, 4, 4)
+    F, L = len(T), len(points)
+    uv = np.full((F, L, 2), np.nan)
+    visible = np.zeros((F, L), dtype=bool)
+    if L == 0 or F == 0:
+        return uv, visible
+    z = np.zeros((F, L))
+    for f in range(F):
+        uv[f], z[f] = project_points(K, invert_pose(T[f]), points)
+    inside = np.isfinite(uv).all(axis=2) & (uv[..., 0] >= 0) & (uv[..., 0] < width) & (uv[..., 1] >= 0) \
+        & (uv[..., 1] < height) & (z > 0)
+    frames, marks = np.nonzero(inside)
+    ones = torch.ones(len(model), 1, dtype=torch.float32, device=model.device)
+    for start in range(0, len(frames), 64):
+        f, m = frames[start:start + 64], marks[start:start + 64]
+        Ks = crop_intrinsics(K, uv[f, m], 0)
+        with torch.no_grad():
+            out, alpha = render(model, T[f], Ks, 1, 1, mode="RGB+ED", features=ones)
+        depth = out[:, 0, 0, 1].cpu().numpy().astype(np.float64)
+        seen = (alpha[:, 0, 0].cpu().numpy() < 0.5) | (depth >= z[f, m] * (1.0 - tolerance))
+        visible[f, m] = seen
+    return uv, visible
+
+
+def overlay(image: np.ndarray, masks: Sequence[tuple[np.ndarray, Sequence[int]]] = (),
+            markers: Sequence[tuple[float, float, Sequence[int], str]] = (),
+            lines: Sequence[tuple[tuple[float, float], tuple[float, float], Sequence[int], str]] = (),
+            alpha: float = 0.45) -> np.ndarray:
+    """Draw the AR overlay on an RGB frame ``[H, W, 3]`` uint8 (returns a copy).
+
+    ``masks``: (mask [H, W] bool, colour) blended with ``alpha`` and outlined; ``markers``:
+    (u, v, colour, text); ``lines``: ((u1, v1), (u2, v2), colour, text) — pixel coordinates.
+    """
+    import cv2
+
+    out = np.ascontiguousarray(image, dtype=np.uint8).copy()
+    for mask, colour in masks:
+        mask = np.asarray(mask, dtype=bool)
+        if not mask.any():
+            continue
+        tint = np.asarray(colour, dtype=np.float32)
+        out[mask] = np.round((1 - alpha) * out[mask] + alpha * tint).astype(np.uint8)
+        contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(out, contours, -1, tuple(int(c) for c in colour), 1, cv2.LINE_AA)
+    scale = max(1, round(max(out.shape[:2]) / 400))
+    for (a, b, colour, text) in lines:
+        pa = (int(round(a[0] - 0.5)), int(round(a[1] - 0.5)))
+        pb = (int(round(b[0] - 0.5)), int(round(b[1] - 0.5)))
+        cv2.line(out, pa, pb, tuple(int(c) for c in colour), scale, cv2.LINE_AA)
+        if text:
+            mid = ((pa[0] + pb[0]) // 2 + 4, (pa[1] + pb[1]) // 2 - 4)
+            cv2.putText(out, text, mid, cv2.FONT_HERSHEY_SIMPLEX, 0.4 * scale, tuple(int(c) for c in colour), scale,
+                        cv2.LINE_AA)
+    for (u, v, colour, text) in markers:
+        centre = (int(round(u - 0.5)), int(round(v - 0.5)))
+        cv2.drawMarker(out, centre, tuple(int(c) for c in colour), cv2.MARKER_CROSS, 8 * scale, scale, cv2.LINE_AA)
+        if text:
+            cv2.putText(out, text, (centre[0] + 5, centre[1] - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4 * scale,
+                        tuple(int(c) for c in colour), scale, cv2.LINE_AA)
+    return out

@@ -1,0 +1,125 @@
+"""Distances between picked points, their uncertainties, and the run's scale.
+
+A picked point is uncertain along its viewing ray only (σ from the spread of its Gaussians,
+``arthrosplat.ar.picking``), so a distance's 1σ follows by first-order propagation: moving p₁
+by δ along its ray r₁ changes the Euclidean distance by −(u·r₁)δ, u the unit vector p₁→p₂, and
+the geodesic by −(t₁·r₁)δ, t₁ the path's tangent at p₁ (likewise at p₂); the two ends add in
+quadrature.
+
+Scale: a monocular model has no unit. ``calibration.json`` (``arthrosplat calibrate``: two
+points of a known length) wins, as the user's explicit statement; otherwise the similarity the
+evaluation fitted against the ground truth (``RUN/eval/alignment.json``, or the ``alignment``
+entry of ``RUN/eval/metrics.json``); otherwise distances are in arbitrary run units.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from arthrosplat.errors import ArthrosplatError
+from arthrosplat.io import read_json
+from arthrosplat.run import RunPaths
+
+
+@dataclass(frozen=True)
+class Scale:
+    """Millimetres per run unit (``None``: unknown) and where it came from."""
+
+    mm_per_unit: float | None = None
+    source: str = "none"
+
+    @property
+    def unit(self) -> str:
+        return "mm" if self.mm_per_unit is not None else "arbitrary"
+
+    def apply(self, length_units: float) -> float:
+        """A length in run units → the reported unit (mm, or run units when unscaled)."""
+        return float(length_units) * (self.mm_per_unit if self.mm_per_unit is not None else 1.0)
+
+
+def calibration_path(paths: RunPaths):
+    return paths.ar_dir / "calibration.json"
+
+
+def load_scale(paths: RunPaths) -> Scale:
+    """The run's scale: calibration, then the evaluation's alignment, else none (see the module doc)."""
+    calibration = calibration_path(paths)
+    if calibration.is_file():
+        data = read_json(calibration, "calibration")
+        value = _positive(data.get("mm_per_unit"), calibration)
+        return Scale(value, "calibration")
+    for candidate, key in ((paths.eval_dir / "alignment.json", None), (paths.eval_dir / "metrics.json", "alignment")):
+        if not candidate.is_file():
+            continue
+        data = read_json(candidate, "evaluation alignment")
+        if key is not None:
+            data = data.get(key) if isinstance(data, dict) else None
+        if isinstance(data, dict) and "scale" in data:
+            return Scale(_positive(data["scale"], candidate), "evaluate")
+    return Scale()
+
+
+def _positive(value: Any, source) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ArthrosplatError(f"{source}: scale {value!r} is not a number") from None
+    if not (number > 0 and math.isfinite(number)):
+        raise ArthrosplatError(f"{source}: scale must be positive and finite, got {number}")
+    return number
+
+
+def euclidean_with_sigma(p1: np.ndarray, p2: np.ndarray, r1: np.ndarray, r2: np.ndarray,
+                         s1: np.ndarray, s2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distances ``|p2 − p1|`` ``[P]`` and their 1σ ``[P]``.
+
+    Args:
+        p1, p2: ``[P, 3]`` points; r1, r2: ``[P, 3]`` unit rays they were picked along;
+        s1, s2: ``[P]`` their 1σ along those rays (same unit as the points).
+    """
+    chord = np.asarray(p2, float) - np.asarray(p1, float)
+    d = np.linalg.norm(chord, axis=-1)
+    u = chord / np.maximum(d, 1e-300)[..., None]
+    sigma = np.sqrt((np.einsum("...i,...i", u, r1) * s1) ** 2 + (np.einsum("...i,...i", u, r2) * s2) ** 2)
+    return d, sigma
+
+
+def geodesic_sigma(start_tangent: np.ndarray, end_tangent: np.ndarray, r1: np.ndarray, r2: np.ndarray,
+                   s1: float, s2: float) -> float:
+    """1σ of a geodesic length from its end tangents ``[3]`` and the picks' rays and σ."""
+    return float(math.hypot(float(start_tangent @ r1) * s1, float(end_tangent @ r2) * s2))
+
+
+def parse_uv(text: str, option: str) -> tuple[float, float]:
+    """``"U,V"`` → ``(u, v)`` floats, or an ``ArthrosplatError`` naming ``option``."""
+    parts = text.split(",")
+    try:
+        u, v = (float(p) for p in parts)
+    except ValueError:
+        raise ArthrosplatError(f"{option} expects U,V (two numbers, input pixel coordinates), got {text!r}") from None
+    if not (math.isfinite(u) and math.isfinite(v)):
+        raise ArthrosplatError(f"{option}: {text!r} is not finite")
+    return u, v
+
+
+def parse_pairs(data: Any, source: str) -> list[tuple[int, float, float, float, float]]:
+    """A JSON list of ``[frame, u1, v1, u2, v2]`` rows, validated."""
+    if not isinstance(data, list):
+        raise ArthrosplatError(f"{source}: expected a JSON list of [frame, u1, v1, u2, v2]")
+    rows = []
+    for number, row in enumerate(data):
+        if not (isinstance(row, (list, tuple)) and len(row) == 5):
+            raise ArthrosplatError(f"{source}: entry {number} is not [frame, u1, v1, u2, v2]: {row!r}")
+        try:
+            frame = int(row[0])
+            values = [float(v) for v in row[1:]]
+        except (TypeError, ValueError):
+            raise ArthrosplatError(f"{source}: entry {number} has non-numeric values: {row!r}") from None
+        if frame != row[0] or not all(math.isfinite(v) for v in values):
+            raise ArthrosplatError(f"{source}: entry {number} needs an integer frame and finite pixels: {row!r}")
+        rows.append((frame, *values))
+    return rows

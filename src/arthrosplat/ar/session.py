@@ -1,0 +1,409 @@
+"""The AR tools on one run folder: ``ArRun`` loads the model, poses and cameras once and answers
+measurement, calibration, annotation and landmark requests in the input's pixel coordinates,
+persisting what they produce as JSON in ``RUN/ar/`` (``calibration.json``, ``measurements.json``,
+``landmarks.json``, ``labels.json``) and masks in ``RUN/annotations/NAME/``.
+
+The CLI, the viewer and the evaluation (``measure_points``, ``annotate_mask`` have the
+signatures of ``arthrosplat.evaluate``'s ``MeasureFn`` and ``AnnotateFn``) all go through it.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from functools import cached_property
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from arthrosplat.ar.annotate import PALETTE, gaussians_under_mask, label_masks, overlay, project_landmarks
+from arthrosplat.ar.geodesic import surface_geodesic
+from arthrosplat.ar.measure import Scale, calibration_path, euclidean_with_sigma, geodesic_sigma, load_scale
+from arthrosplat.ar.model import GaussianModel, render_depth
+from arthrosplat.ar.picking import PickSettings, SurfacePicks, pick_pixels
+from arthrosplat.ar.pixels import InputMapping
+from arthrosplat.camera import Camera
+from arthrosplat.errors import ArthrosplatError
+from arthrosplat.io import read_json, write_image, write_json
+from arthrosplat.run import RunPaths
+
+log = logging.getLogger(__name__)
+
+_NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-.")
+
+
+def check_name(name: str) -> str:
+    """A label or landmark name usable as a folder name (letters, digits, ``_-.``), else an error."""
+    if not name or not set(name) <= _NAME_CHARS or name.startswith("."):
+        raise ArthrosplatError(f"name {name!r}: use letters, digits, '_', '-' or '.' (not leading)")
+    return name
+
+
+def jsonable(obj: Any) -> Any:
+    """``obj`` with numpy values converted and non-finite floats as ``None`` (strict JSON)."""
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
+def _load_list(path: Path, what: str) -> list[dict[str, Any]]:
+    if not path.is_file():
+        return []
+    data = read_json(path, what)
+    if not isinstance(data, list):
+        raise ArthrosplatError(f"{path} should hold a JSON list of {what}")
+    return data
+
+
+class ArRun:
+    """AR tools bound to a finished run (``splat.ply``, trajectory, ingest artefacts).
+
+    Args:
+        paths: the run folder.
+        device: torch device for rendering (``"cpu"``; a CUDA device uses gsplat when installed).
+        settings: how surface points are picked.
+    """
+
+    def __init__(self, paths: RunPaths, *, device: str = "cpu", settings: PickSettings = PickSettings()) -> None:
+        self.paths = paths
+        self.device = device
+        self.settings = settings
+
+    # --- loaded once -------------------------------------------------------------------
+    @cached_property
+    def model(self) -> GaussianModel:
+        if not self.paths.splat_ply.is_file():
+            raise ArthrosplatError(f"{self.paths.root} has no splat.ply; run `arthrosplat splat` (or reconstruct) first")
+        return GaussianModel.from_ply(self.paths.splat_ply, device=self.device)
+
+    @cached_property
+    def camera(self) -> Camera:
+        """The working camera (``RUN/camera.json``)."""
+        return Camera.load(self.paths.camera)
+
+    @cached_property
+    def mapping(self) -> InputMapping:
+        return InputMapping.load(self.paths)
+
+    @cached_property
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(indices [F] int64, T_world_cam [F, 4, 4])`` of every registered frame."""
+        from arthrosplat.slam import load_trajectory
+
+        return load_trajectory(self.paths)
+
+    @cached_property
+    def fov_mask(self) -> np.ndarray:
+        """Field of view at working resolution ``[H, W]`` bool (all True when the run has none)."""
+        if not self.paths.mask.is_file():
+            return np.ones((self.camera.height, self.camera.width), dtype=bool)
+        from arthrosplat.ingest import load_mask
+
+        return load_mask(self.paths)
+
+    @property
+    def scale(self) -> Scale:
+        return load_scale(self.paths)
+
+    def pose(self, frame: int) -> np.ndarray:
+        """``T_world_cam [4, 4]`` of registered input frame ``frame``."""
+        indices, poses = self.trajectory
+        rows = np.nonzero(indices == int(frame))[0]
+        if len(rows) == 0:
+            raise ArthrosplatError(
+                f"frame {frame} is not registered in {self.paths.trajectory} "
+                f"(registered: {indices.min()}..{indices.max()}, {len(indices)} frames)")
+        return poses[rows[0]]
+
+    def frame_image(self, frame: int) -> np.ndarray:
+        """The working-resolution RGB frame ``[H, W, 3]`` uint8."""
+        from arthrosplat.io import read_image
+
+        return read_image(self.paths.frame_png(int(frame)))
+
+    # --- measurement ---------------------------------------------------------------------
+    def pick(self, frame: int, uv_input: np.ndarray) -> SurfacePicks:
+        """Visible surface points at input pixels ``uv_input [P, 2]`` of input frame ``frame``."""
+        uv = self.mapping.to_working(uv_input)
+        return pick_pixels(self.model, self.pose(frame), self.camera.K, uv, self.settings)
+
+    def measure_points(self, frame: int, uv1: np.ndarray, uv2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``arthrosplat.evaluate``'s ``MeasureFn``: points ``(p1 [P, 3], p2 [P, 3])``, run frame, nan if none."""
+        uv1 = np.asarray(uv1, dtype=np.float64).reshape(-1, 2)
+        picks = self.pick(frame, np.concatenate([uv1, np.asarray(uv2, dtype=np.float64).reshape(-1, 2)]))
+        return picks.points[: len(uv1)], picks.points[len(uv1):]
+
+    def measure(self, frame: int, uv1: np.ndarray, uv2: np.ndarray, *, geodesic: bool = True) -> list[dict[str, Any]]:
+        """Measure pairs on one frame: input pixels ``uv1, uv2 [P, 2]`` → one JSON-ready dict per pair.
+
+        Keys: ``euclidean``, ``geodesic`` and their ``*_sigma`` (in ``unit``), ``unit`` ("mm" or
+        "arbitrary"), ``scale_source``, ``p1``, ``p2`` (world frame, run units) with ``p1_sigma``,
+        ``p2_sigma`` (run units, along the viewing ray), ``frame``, ``from``, ``to``; ``error``
+        instead of distances when a pixel shows no surface.
+        """
+        uv1 = np.asarray(uv1, dtype=np.float64).reshape(-1, 2)
+        uv2 = np.asarray(uv2, dtype=np.float64).reshape(-1, 2)
+        picks = self.pick(frame, np.concatenate([uv1, uv2]))
+        P = len(uv1)
+        scale = self.scale
+        p1, p2 = picks.points[:P], picks.points[P:]
+        r1, r2 = picks.directions[:P], picks.directions[P:]
+        s1, s2 = np.nan_to_num(picks.sigma[:P]), np.nan_to_num(picks.sigma[P:])
+        euclid, euclid_sigma = euclidean_with_sigma(p1, p2, r1, r2, s1, s2)
+        depth = None
+        results = []
+        for i in range(P):
+            record: dict[str, Any] = {
+                "frame": int(frame), "from": uv1[i].tolist(), "to": uv2[i].tolist(),
+                "unit": scale.unit, "scale_source": scale.source, "mm_per_unit": scale.mm_per_unit,
+            }
+            missing = [name for name, ok in (("from", picks.valid[i]), ("to", picks.valid[P + i])) if not ok]
+            if missing:
+                record.update(euclidean=None, geodesic=None, p1=None, p2=None,
+                              error=f"no surface at the {' and '.join(missing)} pixel")
+                results.append(record)
+                continue
+            record.update(euclidean=scale.apply(euclid[i]), euclidean_sigma=scale.apply(euclid_sigma[i]))
+            if geodesic:
+                if depth is None:
+                    depth, _ = render_depth(self.model, self.pose(frame), self.camera.K, self.camera.width,
+                                            self.camera.height, self.settings.min_alpha)
+                    depth[~self.fov_mask] = np.nan
+                path = surface_geodesic(depth, self.camera.K, self.pose(frame), p1[i], p2[i])
+                if path is None:
+                    record.update(geodesic=None, geodesic_note="the points are not joined by visible surface")
+                else:
+                    record.update(geodesic=scale.apply(path.length),
+                                  geodesic_sigma=scale.apply(geodesic_sigma(path.start_tangent, path.end_tangent,
+                                                                            r1[i], r2[i], s1[i], s2[i])),
+                                  geodesic_path=path.points.tolist())
+            else:
+                record["geodesic"] = None
+            record.update(p1=p1[i].tolist(), p2=p2[i].tolist(), p1_sigma=float(s1[i]), p2_sigma=float(s2[i]),
+                          point_unit="run")
+            results.append(record)
+        return results
+
+    def measure_rows(self, rows: Sequence[tuple[int, float, float, float, float]], *,
+                     geodesic: bool = True) -> list[dict[str, Any]]:
+        """Measure ``[frame, u1, v1, u2, v2]`` rows (any order of frames); results in row order."""
+        rows = list(rows)
+        out: list[dict[str, Any] | None] = [None] * len(rows)
+        frames = sorted({int(r[0]) for r in rows})
+        for frame in frames:
+            where = [i for i, r in enumerate(rows) if int(r[0]) == frame]
+            uv = np.array([rows[i][1:] for i in where], dtype=np.float64)
+            for i, record in zip(where, self.measure(frame, uv[:, :2], uv[:, 2:], geodesic=geodesic)):
+                out[i] = record
+        return [r for r in out if r is not None]
+
+    def save_measurements(self, records: Sequence[dict[str, Any]]) -> None:
+        """Append measurement records to ``RUN/ar/measurements.json`` (path vertices left out)."""
+        path = self.paths.ar_dir / "measurements.json"
+        existing = _load_list(path, "measurements")
+        stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        existing.extend({**{k: v for k, v in r.items() if k != "geodesic_path"}, "created": stamp} for r in records)
+        write_json(path, jsonable(existing))
+
+    def measurements(self) -> list[dict[str, Any]]:
+        return _load_list(self.paths.ar_dir / "measurements.json", "measurements")
+
+    # --- calibration -------------------------------------------------------------------
+    def calibrate(self, frame: int, uv1: Sequence[float], uv2: Sequence[float], length_mm: float) -> dict[str, Any]:
+        """Set the scale from two input pixels whose surface points are ``length_mm`` apart; saved."""
+        if not (length_mm > 0 and np.isfinite(length_mm)):
+            raise ArthrosplatError(f"--length-mm must be a positive length, got {length_mm}")
+        picks = self.pick(frame, np.array([uv1, uv2], dtype=np.float64))
+        if not picks.valid.all():
+            raise ArthrosplatError("calibration: a picked pixel shows no surface; pick points on the model")
+        d, sigma = euclidean_with_sigma(picks.points[:1], picks.points[1:], picks.directions[:1], picks.directions[1:],
+                                        np.nan_to_num(picks.sigma[:1]), np.nan_to_num(picks.sigma[1:]))
+        if not d[0] > 0:
+            raise ArthrosplatError("calibration: the two points coincide on the model; pick two distinct points")
+        record = {
+            "mm_per_unit": float(length_mm / d[0]), "length_mm": float(length_mm),
+            "distance_units": float(d[0]), "distance_sigma_units": float(sigma[0]),
+            "relative_sigma": float(sigma[0] / d[0]), "frame": int(frame),
+            "from": list(map(float, uv1)), "to": list(map(float, uv2)),
+            "p1": picks.points[0].tolist(), "p2": picks.points[1].tolist(),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
+        write_json(calibration_path(self.paths), jsonable(record))
+        return record
+
+    def calibrate_points(self, p1: np.ndarray, p2: np.ndarray, length_mm: float, **context: Any) -> dict[str, Any]:
+        """Set the scale from two world points (the viewer's picks) ``length_mm`` apart; saved."""
+        d = float(np.linalg.norm(np.asarray(p2, float) - np.asarray(p1, float)))
+        if not (length_mm > 0 and d > 0):
+            raise ArthrosplatError("calibration needs a positive length and two distinct points")
+        record = {"mm_per_unit": float(length_mm / d), "length_mm": float(length_mm), "distance_units": d,
+                  "p1": np.asarray(p1, float).tolist(), "p2": np.asarray(p2, float).tolist(), **context,
+                  "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        write_json(calibration_path(self.paths), jsonable(record))
+        return record
+
+    # --- labels --------------------------------------------------------------------------
+    def labels(self) -> list[dict[str, Any]]:
+        return _load_list(self.paths.ar_dir / "labels.json", "labels")
+
+    def label(self, name: str) -> dict[str, Any]:
+        for record in self.labels():
+            if record.get("name") == name:
+                return record
+        raise ArthrosplatError(f"no label {name!r} in {self.paths.ar_dir / 'labels.json'}")
+
+    def working_mask(self, mask: np.ndarray) -> np.ndarray:
+        """A user mask at the input's or the working resolution → working resolution ``[h, w]`` bool."""
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape == (self.mapping.native.height, self.mapping.native.width):
+            return self.mapping.mask_to_working(mask)
+        if mask.shape == (self.camera.height, self.camera.width):
+            return mask
+        raise ArthrosplatError(
+            f"mask is {mask.shape[1]}x{mask.shape[0]}; expected the input's size "
+            f"{self.mapping.native.width}x{self.mapping.native.height} or the working size "
+            f"{self.camera.width}x{self.camera.height}")
+
+    def gaussians_for_mask(self, frame: int, mask_working: np.ndarray) -> np.ndarray:
+        """Ids ``[M]`` of the visible Gaussians under a working-resolution mask of input frame ``frame``."""
+        mask = np.asarray(mask_working, dtype=bool) & self.fov_mask
+        if not mask.any():
+            raise ArthrosplatError(f"the annotation mask on frame {frame} is empty inside the field of view")
+        ids, _ = gaussians_under_mask(self.model, self.pose(frame), self.camera.K, self.camera.width,
+                                      self.camera.height, mask)
+        if len(ids) == 0:
+            raise ArthrosplatError(f"no visible Gaussian lies under the mask on frame {frame}")
+        return ids
+
+    def add_label(self, name: str, frame: int, ids: np.ndarray, *, prompt: dict[str, Any] | None = None,
+                  color: Sequence[int] | None = None, mask_pixels: int | None = None) -> dict[str, Any]:
+        """Store (or replace) label ``name`` = Gaussians ``ids`` in ``labels.json``."""
+        check_name(name)
+        labels = [r for r in self.labels() if r.get("name") != name]
+        if color is None:
+            used = {tuple(r.get("color", ())) for r in labels}
+            color = next((c for c in PALETTE if c not in used), PALETTE[len(labels) % len(PALETTE)])
+        record = {"name": name, "color": [int(c) for c in color], "frame": int(frame), "prompt": prompt or {},
+                  "mask_pixels": mask_pixels, "n_gaussians_model": len(self.model),
+                  "gaussians": np.asarray(ids, dtype=np.int64).tolist(),
+                  "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        labels.append(record)
+        write_json(self.paths.ar_dir / "labels.json", jsonable(labels))
+        return record
+
+    def label_ids(self, record: dict[str, Any]) -> np.ndarray:
+        ids = np.asarray(record.get("gaussians", []), dtype=np.int64)
+        if record.get("n_gaussians_model") not in (None, len(self.model)) or (len(ids) and ids.max() >= len(self.model)):
+            raise ArthrosplatError(
+                f"label {record.get('name')!r} was made on a model with {record.get('n_gaussians_model')} Gaussians; "
+                f"splat.ply now has {len(self.model)}: annotate it again")
+        return ids
+
+    def render_label(self, ids: np.ndarray, frames: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Masks of a label (Gaussian ``ids``) in registered frames: ``(frames [F], masks [F, h, w] bool)``."""
+        indices, poses = self.trajectory
+        if frames is not None:
+            keep = np.isin(indices, np.asarray(frames, dtype=np.int64))
+            indices, poses = indices[keep], poses[keep]
+        masks = label_masks(self.model, ids, poses, self.camera.K, self.camera.width, self.camera.height,
+                            valid=self.fov_mask)
+        return indices, masks
+
+    def export_label(self, name: str, *, video: bool = True) -> dict[str, Any]:
+        """Write ``RUN/annotations/NAME/%06d.png`` for every registered frame and ``overlay.mp4``."""
+        from tqdm import tqdm
+
+        record = self.label(name)
+        indices, masks = self.render_label(self.label_ids(record))
+        folder = self.paths.inside(self.paths.annotations_dir.relative_to(self.paths.root) / check_name(name))
+        for index, mask in tqdm(zip(indices, masks), total=len(indices), desc=f"masks {name}", unit="frame"):
+            write_image(folder / f"{int(index):06d}.png", mask.astype(np.uint8) * 255)
+        summary = {"name": name, "frames": int(len(indices)), "folder": str(folder),
+                   "mean_coverage": float(masks.mean()) if len(masks) else 0.0}
+        log.info("label %s: %d masks in %s", name, len(indices), folder)
+        if video and len(indices):
+            summary["overlay"] = str(self.write_overlay_video(folder / "overlay.mp4", {name: (indices, masks)}))
+        return summary
+
+    def write_overlay_video(self, path: Path, label_masks_by_name: dict[str, tuple[np.ndarray, np.ndarray]]) -> Path:
+        """The input frames with the labels' masks and the landmarks drawn, as an MP4 at the run's fps."""
+        from arthrosplat.ingest import read_frames_index
+        from arthrosplat.video import write_video
+
+        indices, poses = self.trajectory
+        fps = float(read_frames_index(self.paths).get("fps", 25.0))
+        colors = {r["name"]: r["color"] for r in self.labels()}
+        marks = self.landmarks()
+        if marks:
+            points = np.array([m["point"] for m in marks], dtype=np.float64)
+            uv, visible = project_landmarks(self.model, points, poses, self.camera.K, self.camera.width,
+                                            self.camera.height)
+        lookup = {name: dict(zip(map(int, fr), ms)) for name, (fr, ms) in label_masks_by_name.items()}
+
+        def frames():
+            for row, index in enumerate(indices):
+                image = self.frame_image(int(index))
+                layers = [(lookup[n][int(index)], colors.get(n, PALETTE[0])) for n in lookup if int(index) in lookup[n]]
+                markers = [(uv[row, j, 0], uv[row, j, 1], m.get("color", (255, 255, 0)), m["name"])
+                           for j, m in enumerate(marks) if visible[row, j]] if marks else []
+                out = overlay(image, layers, markers)
+                H, W = out.shape[:2]
+                yield np.pad(out, ((0, H % 2), (0, W % 2), (0, 0)))
+
+        write_video(path, frames(), fps)
+        return path
+
+    def annotate_mask(self, seed_frame: int, seed_mask: np.ndarray) -> dict[int, np.ndarray]:
+        """``arthrosplat.evaluate``'s ``AnnotateFn``: seed mask (input resolution) → masks of every
+        registered frame at the input resolution (nothing is saved)."""
+        ids = self.gaussians_for_mask(seed_frame, self.working_mask(seed_mask))
+        indices, masks = self.render_label(ids)
+        return {int(i): self.mapping.mask_to_input(m) for i, m in zip(indices, masks)}
+
+    # --- landmarks -----------------------------------------------------------------------
+    def landmarks(self) -> list[dict[str, Any]]:
+        return _load_list(self.paths.ar_dir / "landmarks.json", "landmarks")
+
+    def add_landmark(self, name: str, point: np.ndarray, *, sigma: float | None = None,
+                     **context: Any) -> dict[str, Any]:
+        """Store (or replace) landmark ``name`` at world point ``point [3]`` in ``landmarks.json``."""
+        check_name(name)
+        marks = [m for m in self.landmarks() if m.get("name") != name]
+        record = {"name": name, "point": np.asarray(point, float).reshape(3).tolist(), "sigma": sigma,
+                  "color": list(PALETTE[(len(marks) + 2) % len(PALETTE)]), **context,
+                  "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        marks.append(record)
+        write_json(self.paths.ar_dir / "landmarks.json", jsonable(marks))
+        return record
+
+    def landmark_at(self, name: str, frame: int, uv: Sequence[float]) -> dict[str, Any]:
+        """Pick the surface at input pixel ``uv`` of ``frame`` and store it as landmark ``name``."""
+        picks = self.pick(frame, np.asarray(uv, dtype=np.float64).reshape(1, 2))
+        if not picks.valid[0]:
+            raise ArthrosplatError(f"no surface at pixel {tuple(uv)} of frame {frame}")
+        return self.add_landmark(name, picks.points[0], sigma=float(np.nan_to_num(picks.sigma[0])), frame=int(frame),
+                                 uv=list(map(float, uv)))
+
+    def landmark_tracks(self) -> dict[str, Any]:
+        """Every landmark projected into every registered frame: input pixel positions and visibility."""
+        marks = self.landmarks()
+        indices, poses = self.trajectory
+        if not marks:
+            return {"frames": indices.tolist(), "landmarks": {}}
+        points = np.array([m["point"] for m in marks], dtype=np.float64)
+        uv, visible = project_landmarks(self.model, points, poses, self.camera.K, self.camera.width, self.camera.height)
+        tracks = {}
+        for j, m in enumerate(marks):
+            input_uv = self.mapping.to_input(uv[:, j])
+            tracks[m["name"]] = {"uv": np.where(visible[:, j, None], input_uv, np.nan).tolist(),
+                                 "visible": visible[:, j].tolist()}
+        return {"frames": indices.tolist(), "landmarks": tracks}

@@ -1,0 +1,176 @@
+"""Annotation anchoring: one seed mask of a structure, a mask on every frame, mIoU against the GT.
+
+The seed is the GT mask of the structure (default the anterior cruciate ligament, ``acl``) in the
+first frame where it is visible. Our side is the AR annotation tool (the seed mask lifted onto the
+Gaussians and rendered into every frame), given to :func:`evaluate_masks` as its masks; the
+baseline here is a weight-free video-mask propagation: the previous frame's mask warped along
+dense optical flow (OpenCV DIS or Farnebäck), standing in for the paper's Cutie.
+
+IoU is taken on the frames where the GT structure covers at least ``min_pixels`` pixels; a frame
+where a method predicts nothing there scores 0.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from arthrosplat.errors import ArthrosplatError
+
+AnnotateFn = Callable[[int, np.ndarray], dict[int, np.ndarray]]
+"""``annotate(seed_frame, seed_mask [H, W] bool) -> {frame: mask [H, W] bool}``: the annotation tool seeded
+on input frame ``seed_frame`` with a mask in GT resolution, returning its masks for the frames it covers."""
+
+#: Names accepted for a structure besides its own ``labels.json`` name.
+STRUCTURE_ALIASES: dict[str, tuple[str, ...]] = {
+    "acl": ("anterior_cruciate_ligament", "anterior cruciate ligament"),
+    "pcl": ("posterior_cruciate_ligament", "posterior cruciate ligament"),
+}
+
+
+def structure_label(names: dict[int, str], structure: str) -> int:
+    """The label id of ``structure`` in ``names`` (``labels.json``: id → name), by name or alias."""
+    wanted = structure.strip().lower()
+    for label, name in names.items():
+        name = name.lower()
+        if name == wanted or wanted in STRUCTURE_ALIASES.get(name, ()) or name in STRUCTURE_ALIASES.get(wanted, ()):
+            return int(label)
+    raise ArthrosplatError(f"structure {structure!r} is not in labels.json; known: {', '.join(names.values())}")
+
+
+def iou(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Intersection over union of two ``[H, W]`` bool masks; ``nan`` when both are empty."""
+    pred = np.asarray(pred, dtype=bool)
+    gt = np.asarray(gt, dtype=bool)
+    union = np.count_nonzero(pred | gt)
+    return float("nan") if union == 0 else float(np.count_nonzero(pred & gt) / union)
+
+
+def first_visible(gt_masks: dict[int, np.ndarray], min_pixels: int) -> int | None:
+    """The smallest frame index whose GT mask has ≥ ``min_pixels`` pixels, or ``None``."""
+    for frame in sorted(gt_masks):
+        if np.count_nonzero(gt_masks[frame]) >= min_pixels:
+            return frame
+    return None
+
+
+def evaluate_masks(predicted: dict[int, np.ndarray], gt_masks: dict[int, np.ndarray],
+                   min_pixels: int) -> dict[int, float]:
+    """IoU per frame where the GT structure has ≥ ``min_pixels`` pixels; a missing prediction counts as empty."""
+    scores = {}
+    for frame, gt in sorted(gt_masks.items()):
+        if np.count_nonzero(gt) < min_pixels:
+            continue
+        pred = predicted.get(frame)
+        if pred is None:
+            pred = np.zeros_like(gt, dtype=bool)
+        elif pred.shape != gt.shape:
+            pred = resize_mask(pred, gt.shape)
+        scores[frame] = iou(pred, gt)
+    return scores
+
+
+def resize_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Nearest-neighbour resize of a bool mask to ``shape`` ``(H, W)``."""
+    import cv2
+
+    return cv2.resize(np.asarray(mask, dtype=np.uint8), (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST) > 0
+
+
+def dense_flow(target_gray: np.ndarray, source_gray: np.ndarray, method: str = "dis") -> np.ndarray:
+    """Flow ``[H, W, 2]`` (pixels, x then y) from each pixel of ``target_gray`` to where it is in ``source_gray``.
+
+    ``method``: ``"dis"`` (OpenCV DIS, medium preset) or ``"farneback"``. Both images ``[H, W]`` uint8.
+    """
+    import cv2
+
+    if method == "dis":
+        return cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(target_gray, source_gray, None)
+    if method == "farneback":
+        return cv2.calcOpticalFlowFarneback(target_gray, source_gray, None, 0.5, 4, 21, 5, 5, 1.1, 0)
+    raise ValueError(f"unknown optical-flow method {method!r} (dis or farneback)")
+
+
+def warp_mask(mask: np.ndarray, flow: np.ndarray, reverse_flow: np.ndarray | None = None,
+              consistency_px: float = 1.0) -> np.ndarray:
+    """Backward-warp a bool mask ``[H, W]`` with ``flow [H, W, 2]`` (target pixel → source pixel).
+
+    With ``reverse_flow`` (source → target) a target pixel whose round trip misses by more than
+    ``consistency_px + 5 %`` of the flow is dropped: it was hidden in the source (uncovered
+    background behind a moving structure), where the smooth flow field would otherwise drag the
+    mask along and let it grow frame after frame.
+    """
+    import cv2
+
+    H, W = mask.shape
+    xs, ys = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    map_x, map_y = xs + flow[..., 0], ys + flow[..., 1]
+    warped = cv2.remap(mask.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=0.0) >= 0.5
+    if reverse_flow is not None:
+        back = cv2.remap(reverse_flow, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        miss = np.linalg.norm(flow + back, axis=-1)
+        warped &= miss <= consistency_px + 0.05 * np.linalg.norm(flow, axis=-1)
+    return warped
+
+
+def propagate_by_flow(images: list[np.ndarray], seed_row: int, seed_mask: np.ndarray,
+                      fov_mask: np.ndarray | None = None, method: str = "dis",
+                      consistency_check: bool = True) -> list[np.ndarray]:
+    """The baseline: carry ``seed_mask`` from ``images[seed_row]`` to every other image along optical flow.
+
+    Each image's mask is the neighbouring (towards the seed) image's mask warped by the dense flow
+    between the two, so errors accumulate as in any propagation method without re-detection;
+    ``consistency_check`` drops pixels failing the forward–backward flow check (see :func:`warp_mask`).
+
+    Args:
+        images: the sequence in order, ``[H, W, 3]`` uint8 RGB each.
+        seed_row: position of the seed image in ``images``.
+        seed_mask: ``[H, W]`` bool.
+        fov_mask: ``[H, W]`` bool; masks are cut to it.
+
+    Returns:
+        One ``[H, W]`` bool mask per image (the seed's is ``seed_mask`` itself).
+    """
+    import cv2
+
+    gray = [cv2.cvtColor(np.asarray(image, dtype=np.uint8), cv2.COLOR_RGB2GRAY) for image in images]
+    masks: list[np.ndarray | None] = [None] * len(images)
+    masks[seed_row] = np.asarray(seed_mask, dtype=bool)
+    for step in (1, -1):
+        row = seed_row + step
+        while 0 <= row < len(images):
+            flow = dense_flow(gray[row], gray[row - step], method)
+            reverse = dense_flow(gray[row - step], gray[row], method) if consistency_check else None
+            mask = warp_mask(masks[row - step], flow, reverse)
+            masks[row] = mask if fov_mask is None else mask & fov_mask
+            row += step
+    return [m for m in masks if m is not None]
+
+
+def summarise(scores: dict[int, float], prefix: str) -> dict[str, float]:
+    """``{prefix}_miou``, ``{prefix}_iou_median``, ``{prefix}_frames`` from per-frame IoUs."""
+    values = np.array([v for v in scores.values() if np.isfinite(v)])
+    if len(values) == 0:
+        return {f"{prefix}_frames": 0}
+    return {f"{prefix}_miou": float(values.mean()), f"{prefix}_iou_median": float(np.median(values)),
+            f"{prefix}_frames": int(len(values))}
+
+
+def plot_iou_histogram(path: str | Path, scores_by_method: dict[str, Iterable[float]]) -> None:
+    """Histogram of per-frame IoU for each method, overlaid (the paper's Fig. 4b)."""
+    from arthrosplat.evaluate.plots import new_figure, save_figure
+
+    fig, ax = new_figure()
+    bins = np.linspace(0, 1, 21)
+    for method, scores in scores_by_method.items():
+        values = np.array([v for v in scores if np.isfinite(v)])
+        if len(values):
+            ax.hist(values, bins=bins, alpha=0.55, label=f"{method} (mIoU {values.mean():.3f})")
+    ax.set_xlabel("IoU per frame")
+    ax.set_ylabel("frames")
+    ax.set_title("annotation accuracy")
+    ax.legend()
+    save_figure(fig, path)

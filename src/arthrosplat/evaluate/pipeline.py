@@ -1,0 +1,537 @@
+"""The evaluation stage: gather a run's artefacts and the ground truth, run every metric, write ``RUN/eval/``.
+
+``main(conf, paths)`` is what ``arthrosplat evaluate`` calls. Each part reads only what it needs
+and is skipped with a note when that is missing, so a partial run (no splat yet, no GT labels)
+still gets the parts it can. Our side of measurement and annotation goes through
+``arthrosplat.ar.session.ArRun`` (``measure_points``, ``annotate_mask``); other tools can be
+evaluated by calling :func:`evaluate_measurement` / :func:`evaluate_annotation` with their own
+callables.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from arthrosplat.camera import Camera
+from arthrosplat.errors import ArthrosplatError
+from arthrosplat.evaluate.align import Similarity
+from arthrosplat.evaluate.annotation import AnnotateFn
+from arthrosplat.evaluate.measurement import MeasureFn
+from arthrosplat.io import read_image, read_json, write_json
+from arthrosplat.run import RunPaths, write_stage_record
+
+log = logging.getLogger(__name__)
+
+STAGE = "evaluate"
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """What to evaluate and how.
+
+    Attributes:
+        gt_dir: the ground-truth folder (``OUT/gt`` of the phantom).
+        pairs: random pixel pairs of the measurement protocol.
+        structure: structure name (``labels.json``) for the annotation protocol.
+        seed: seeds surface sampling, pixel pairs and subsampling.
+        skip: parts not to compute (``geometry``, ``images``, ``trajectory``, ``measurement``,
+            ``annotation``, ``baseline``).
+        icp: refine the alignment by ICP (else the trajectory Sim(3) alone).
+        icp_scale: let ICP change the trajectory's scale too (symmetric, needs GT depth).
+        anchor_weight: weight of the camera-centre pairs in the ICP relative to the cloud's pairs.
+        trim_fraction: share of closest pairs ICP keeps each iteration.
+        gt_samples: points sampled on the GT mesh for ICP.
+        icp_points: reconstructed points used by ICP (subsampled).
+        max_points: reconstructed points whose surface distance is computed (subsampled).
+        seen_samples: GT-surface samples in view (from GT depth) for completeness / symmetric Hausdorff.
+        completeness_mm: distance under which a seen GT sample counts as reconstructed.
+        min_structure_pixels: a frame shows the structure when its GT mask has this many pixels.
+        flow: optical flow of the annotation baseline (``dis`` or ``farneback``).
+        side_by_side: how many held-out frames get a GT | render | error image.
+    """
+
+    gt_dir: str
+    pairs: int = 500
+    structure: str = "acl"
+    seed: int = 0
+    skip: tuple[str, ...] = ()
+    icp: bool = True
+    icp_scale: bool = False
+    anchor_weight: float = 1.0
+    trim_fraction: float = 0.9
+    gt_samples: int = 300_000
+    icp_points: int = 20_000
+    max_points: int = 200_000
+    seen_samples: int = 100_000
+    completeness_mm: float = 2.0
+    min_structure_pixels: int = 50
+    flow: str = "dis"
+    side_by_side: int = 4
+
+    def validate(self) -> None:
+        from arthrosplat.evaluate.command import PARTS
+
+        unknown = [part for part in self.skip if part not in PARTS]
+        if unknown:
+            raise ArthrosplatError(f"unknown part(s) to skip: {', '.join(unknown)}; parts are {', '.join(PARTS)}")
+        if self.pairs < 1:
+            raise ArthrosplatError(f"--pairs must be at least 1, got {self.pairs}")
+        if not 0.1 <= self.trim_fraction <= 1.0:
+            raise ArthrosplatError(f"--trim must be within 0.1..1, got {self.trim_fraction}")
+        if self.flow not in ("dis", "farneback"):
+            raise ArthrosplatError(f"unknown optical flow {self.flow!r}; use dis or farneback")
+
+
+# --- the ground truth ----------------------------------------------------------------------------
+
+@dataclass
+class GroundTruth:
+    """What a GT folder offers; ``None`` for what it lacks. Poses and depth in mm, GT world frame."""
+
+    root: Path
+    mesh: Any
+    names: dict[int, str]
+    camera: Camera | None
+    poses: dict[int, np.ndarray]
+    fov_mask: np.ndarray | None
+    frames_dir: Path | None
+
+    def depth(self, frame: int) -> np.ndarray | None:
+        path = self.root / "depth" / f"{frame:06d}.npy"
+        if not path.is_file():
+            return None
+        from arthrosplat.io import load_npy
+
+        return load_npy(path, "GT depth")
+
+    def labels(self, frame: int) -> np.ndarray | None:
+        path = self.root / "labels" / f"{frame:06d}.png"
+        return read_image(path, unchanged=True) if path.is_file() else None
+
+
+def load_ground_truth(gt_dir: str | Path, fps: float) -> GroundTruth:
+    """Read ``gt_dir`` (mesh required); GT trajectory frame indices are ``round(timestamp · fps)``."""
+    import trimesh
+
+    from arthrosplat.geometry import read_tum
+
+    root = Path(gt_dir)
+    if not (root / "mesh.ply").is_file():
+        raise ArthrosplatError(f"ground-truth mesh not found: {root / 'mesh.ply'} (pass the phantom's OUT/gt as --gt)")
+    if (root / "labels.json").is_file():
+        from arthrosplat.phantom import load_gt_mesh
+
+        mesh, _, names = load_gt_mesh(root)
+    else:
+        mesh = trimesh.load(root / "mesh.ply", force="mesh", process=False)
+        names = {}
+    camera = None
+    for candidate in (root / "camera.json", root.parent / "camera.json"):
+        if candidate.is_file():
+            camera = Camera.load(candidate)
+            break
+    poses: dict[int, np.ndarray] = {}
+    if (root / "trajectory.tum").is_file():
+        stamps, T = read_tum(root / "trajectory.tum")
+        poses = {int(i): pose for i, pose in zip(np.rint(stamps * fps).astype(np.int64), T)}
+    fov = read_image(root / "fov_mask.png", grayscale=True) > 127 if (root / "fov_mask.png").is_file() else None
+    frames_dir = root.parent / "frames" if (root.parent / "frames").is_dir() else None
+    return GroundTruth(root, mesh, names, camera, poses, fov, frames_dir)
+
+
+# --- the parts -----------------------------------------------------------------------------------
+
+def reconstruction_cloud(paths: RunPaths) -> np.ndarray | None:
+    """The run's dense cloud ``[N, 3]`` (run units): ``points.ply``, else the opaque Gaussians of ``splat.ply``."""
+    from plyfile import PlyData
+
+    if paths.points_ply.is_file():
+        vertex = PlyData.read(str(paths.points_ply))["vertex"].data
+        return np.stack([vertex["x"], vertex["y"], vertex["z"]], axis=1).astype(np.float64)
+    if paths.splat_ply.is_file():
+        from arthrosplat.splat.ply import dense_points, read_gaussian_ply
+
+        return dense_points(read_gaussian_ply(paths.splat_ply))[0].astype(np.float64)
+    return None
+
+
+def seen_gt_samples(gt: GroundTruth, frames: list[int], conf: EvaluateConfig) -> np.ndarray | None:
+    """``[S, 3]`` samples of the GT surface in view of ``frames`` (GT depth + GT poses), or ``None``."""
+    from arthrosplat.evaluate.geometry import seen_surface_samples
+
+    if gt.camera is None or not frames:
+        return None
+    usable = [(f, d) for f in frames if (d := gt.depth(f)) is not None]
+    if not usable:
+        return None
+    return seen_surface_samples([d for _, d in usable], gt.camera.K, np.stack([gt.poses[f] for f, _ in usable]),
+                                conf.seen_samples, conf.seed)
+
+
+def align_run(cloud: np.ndarray | None, run_traj: tuple[np.ndarray, np.ndarray] | None, gt: GroundTruth,
+              conf: EvaluateConfig, rng: np.random.Generator,
+              seen: np.ndarray | None = None) -> tuple[Similarity, dict[str, Any]]:
+    """The Sim(3) run → GT.
+
+    With a trajectory pair: the trajectories' similarity, then a rigid ICP of the cloud onto the GT
+    surface at the trajectory's scale — the camera motion fixes the scale independently of the
+    surface noise, which biases any ICP scale low (see ``icp_with_scale``); with ``conf.icp_scale``
+    the ICP also estimates it, with the reverse pairs from the ``seen`` GT samples. The camera
+    centres of both trajectories stay in the ICP as anchor pairs (weight ``conf.anchor_weight``).
+    ``icp_camera_shift_mm`` says how far the ICP moved the cameras from the trajectory alignment.
+    Without a trajectory: the global search, then ICP with scale.
+    """
+    from scipy.spatial import cKDTree
+
+    from arthrosplat.evaluate.align import global_initialisation, icp_with_scale, sim3_from_trajectories
+    from arthrosplat.evaluate.geometry import sample_surface_with_normals
+
+    info: dict[str, Any] = {}
+    init = None
+    if run_traj is not None and gt.poses:
+        gt_idx = np.array(sorted(gt.poses))
+        try:
+            init, matched = sim3_from_trajectories(run_traj[0], run_traj[1], gt_idx,
+                                                   np.stack([gt.poses[i] for i in gt_idx]))
+        except ArthrosplatError as exc:
+            if cloud is None or not conf.icp:
+                raise
+            info["trajectory_alignment_failed"] = str(exc)
+        else:
+            info.update(initialisation="trajectory", alignment_frames=matched, scale_trajectory=init.scale,
+                        trajectory_sim3=init.to_dict())
+    if cloud is None or len(cloud) < 3 or not conf.icp:
+        if init is None:
+            raise ArthrosplatError("cannot align: the run has no point cloud (points.ply / splat.ply) and there is "
+                                   "no trajectory pair (RUN/trajectory.tum and GT_DIR/trajectory.tum)")
+        info["method"] = "trajectory"
+        return init, info
+    samples, normals = sample_surface_with_normals(gt.mesh, conf.gt_samples, seed=conf.seed)
+    tree = cKDTree(samples)
+    source = cloud[rng.choice(len(cloud), min(conf.icp_points, len(cloud)), replace=False)]
+    common = dict(target_normals=normals, trim_fraction=conf.trim_fraction, max_iterations=100)
+    if init is None:
+        init, starts = global_initialisation(source, samples, target_normals=normals, seed=conf.seed)
+        result = icp_with_scale(source, tree, init, **common)
+        info.update(initialisation="global-pca-search", global_starts=len(starts), method="global-search+icp-sim3")
+    else:
+        common_idx, run_rows, _ = np.intersect1d(run_traj[0], gt_idx, return_indices=True)
+        anchors = (run_traj[1][run_rows, :3, 3], np.stack([gt.poses[int(i)] for i in common_idx])[:, :3, 3])
+        if conf.icp_scale and seen is not None:
+            result = icp_with_scale(source, tree, init, seen=seen, anchors=anchors, anchor_weight=conf.anchor_weight,
+                                    **common)
+            info["method"] = "trajectory-sim3+icp-sim3-symmetric+camera-anchors"
+        else:
+            if conf.icp_scale:
+                info["icp_scale_unavailable"] = "no GT depth of the registered frames: ICP kept the trajectory's scale"
+            result = icp_with_scale(source, tree, init, estimate_scale=False, anchors=anchors,
+                                    anchor_weight=conf.anchor_weight, **common)
+            info["method"] = "trajectory-sim3+icp-rigid+camera-anchors"
+        shift = np.linalg.norm(result.transform.apply(anchors[0]) - init.apply(anchors[0]), axis=1)
+        info["icp_camera_shift_mm"] = float(np.sqrt(np.mean(shift ** 2)))
+    info.update(icp_iterations=result.iterations, icp_converged=result.converged, icp_inlier_rmse_mm=result.inlier_rmse,
+                icp_trim_fraction=conf.trim_fraction, icp_points=len(source))
+    return result.transform, info
+
+
+def evaluate_geometry(cloud_gt: np.ndarray, gt: GroundTruth, seen: np.ndarray | None, conf: EvaluateConfig,
+                      eval_dir: Path, notes: list[str]) -> dict[str, float]:
+    """Surface distances of the aligned cloud ``[N, 3]`` (mm); error PLY and histogram into ``eval_dir``."""
+    from arthrosplat.evaluate.geometry import plot_error_histogram, surface_errors, write_error_ply
+
+    if seen is None:
+        notes.append("geometry: no GT depth of the registered frames, so no completeness / symmetric Hausdorff")
+    errors = surface_errors(cloud_gt, gt.mesh, seen)
+    stats = errors.summary(conf.completeness_mm)
+    saturate = max(float(np.percentile(errors.to_gt, 95)), 1e-6)
+    write_error_ply(eval_dir / "error_cloud.ply", cloud_gt, errors.to_gt, saturate)
+    plot_error_histogram(eval_dir / "error_histogram.png", errors.to_gt)
+    return stats
+
+
+def evaluate_cloud(cloud: np.ndarray, run_traj: tuple[np.ndarray, np.ndarray] | None, gt: GroundTruth,
+                   conf: EvaluateConfig, eval_dir: Path) -> tuple[Similarity, dict[str, Any], list[str]]:
+    """Alignment and geometry of any reconstruction: a cloud ``[N, 3]`` and its camera path (run units).
+
+    For baselines (COLMAP's sparse points and its registered images' poses) evaluated exactly like
+    our model. Returns the similarity, the flat metrics and the notes.
+    """
+    notes: list[str] = []
+    rng = np.random.default_rng(conf.seed)
+    eval_dir.mkdir(parents=True, exist_ok=True)
+    frames = [int(f) for f in run_traj[0] if int(f) in gt.poses] if run_traj is not None else []
+    seen = seen_gt_samples(gt, frames, conf)
+    alignment, info = align_run(cloud, run_traj, gt, conf, rng, seen)
+    write_json(eval_dir / "alignment.json", {**alignment.to_dict(), **info})
+    subset = cloud[rng.choice(len(cloud), min(conf.max_points, len(cloud)), replace=False)]
+    metrics = {"scale": alignment.scale, **evaluate_geometry(alignment.apply(subset), gt, seen, conf, eval_dir, notes)}
+    return alignment, metrics, notes
+
+
+def training_split(paths: RunPaths) -> tuple[list[int], list[int]] | None:
+    """``(train frames, held-out frames)`` from ``RUN/splat/train.json``, or ``None`` without it."""
+    path = paths.splat_dir / "train.json"
+    if not path.is_file():
+        return None
+    metrics = read_json(path, "training summary").get("metrics", {})
+    train = [int(f["frame"]) for f in metrics.get("train", {}).get("frames", [])]
+    test = [int(f["frame"]) for key in ("heldout_keyframes", "heldout_frames")
+            for f in metrics.get(key, {}).get("frames", [])]
+    return train, test
+
+
+def evaluate_images(ar_run: Any, split: tuple[list[int], list[int]], conf: EvaluateConfig,
+                    eval_dir: Path) -> dict[str, float]:
+    """Masked PSNR / SSIM of renders at the run's poses against the ingested frames; side-by-side PNGs."""
+    import torch
+
+    from arthrosplat.ar.model import render
+    from arthrosplat.evaluate.images import masked_psnr, masked_ssim, write_side_by_side
+
+    camera = ar_run.camera
+    mask = ar_run.fov_mask
+    out: dict[str, float] = {}
+    for name, frames in (("train", split[0]), ("test", split[1])):
+        psnrs, ssims = [], []
+        for number, frame in enumerate(frames):
+            with torch.no_grad():
+                rgb, _ = render(ar_run.model, ar_run.pose(frame), camera.K, camera.width, camera.height, mode="RGB")
+            pred = (rgb[0].clamp(0, 1).cpu().numpy() * 255.0).round().astype(np.uint8)
+            image = ar_run.frame_image(frame)
+            psnrs.append(masked_psnr(pred, image, mask))
+            ssims.append(masked_ssim(pred, image, mask))
+            if name == "test" and number < conf.side_by_side:
+                write_side_by_side(eval_dir / "renders" / f"{frame:06d}.png", image, pred, mask)
+        if frames:
+            out[f"psnr_{name}"] = float(np.mean(psnrs))
+            out[f"ssim_{name}"] = float(np.mean(ssims))
+            out[f"frames_{name}"] = len(frames)
+    return out
+
+
+def evaluate_measurement(measure: MeasureFn, gt: GroundTruth, frames: np.ndarray, alignment: Similarity,
+                         conf: EvaluateConfig, eval_dir: Path) -> dict[str, float]:
+    """The pixel-pair protocol with ``measure`` as our side (pixels in GT resolution = input resolution)."""
+    from arthrosplat.evaluate.measurement import (compare_pairs, gt_pair_points, measured_pair_points,
+                                                  plot_measurements, sample_pixel_pairs)
+
+    if gt.camera is None:
+        raise ArthrosplatError(f"{gt.root}: no camera.json beside the GT; the pixel pairs cannot be ray cast")
+    fov = gt.fov_mask if gt.fov_mask is not None else np.ones((gt.camera.height, gt.camera.width), bool)
+    pairs = sample_pixel_pairs(frames, fov, conf.pairs, seed=conf.seed)
+    g1, g2 = gt_pair_points(gt.mesh, gt.camera.K, gt.poses, pairs)
+    p1, p2 = measured_pair_points(measure, pairs)
+    result = compare_pairs(g1, g2, p1, p2, alignment)
+    plot_measurements(eval_dir / "measurement.png", {"ours": result})
+    def finite_or_none(values: np.ndarray) -> list[float | None]:
+        return [float(v) if np.isfinite(v) else None for v in values]
+
+    write_json(eval_dir / "measurement_pairs.json", {
+        "unit": "mm", "frame": pairs.frame, "uv1": pairs.uv1, "uv2": pairs.uv2,
+        "gt_mm": finite_or_none(np.linalg.norm(g1 - g2, axis=1)),
+        "measured_mm": finite_or_none(alignment.scale * np.linalg.norm(p1 - p2, axis=1)),
+    })
+    return result.summary()
+
+
+def gt_structure_masks(gt: GroundTruth, frames: list[int], label: int) -> dict[int, np.ndarray]:
+    """GT masks ``[H, W]`` bool of part ``label`` for those ``frames`` that have a GT label image."""
+    masks = {}
+    for frame in frames:
+        labels = gt.labels(frame)
+        if labels is not None:
+            masks[frame] = labels == label
+    return masks
+
+
+def evaluate_annotation(annotate: AnnotateFn | None, gt: GroundTruth, registered: list[int], ingested: list[int],
+                        conf: EvaluateConfig, eval_dir: Path, notes: list[str],
+                        run_images: Callable[[int], np.ndarray] | None = None) -> dict[str, float]:
+    """mIoU of ``annotate`` (ours) and of the flow baseline on the registered frames showing the structure.
+
+    Both are seeded with the GT mask of the first registered frame where the structure is visible;
+    that seed frame itself is not scored. The baseline runs over every ingested frame in order
+    (the video it would see), on the phantom's frames when they are beside ``gt_dir`` (input
+    resolution), else on ``run_images(frame)``.
+    """
+    from arthrosplat.evaluate.annotation import (evaluate_masks, first_visible, plot_iou_histogram,
+                                                 propagate_by_flow, structure_label, summarise)
+
+    label = structure_label(gt.names, conf.structure)
+    gt_masks = gt_structure_masks(gt, registered, label)
+    seed = first_visible(gt_masks, conf.min_structure_pixels)
+    if seed is None:
+        notes.append(f"annotation: {conf.structure} covers ≥ {conf.min_structure_pixels} px in no registered frame")
+        return {}
+    scored = {f: m for f, m in gt_masks.items() if f != seed}
+    out: dict[str, float] = {"annotation_seed_frame": int(seed)}
+    scores: dict[str, dict[int, float]] = {}
+    if annotate is not None:
+        scores["ours"] = evaluate_masks(annotate(seed, gt_masks[seed]), scored, conf.min_structure_pixels)
+        out.update(summarise(scores["ours"], "annotation"))
+    if "baseline" not in conf.skip:
+        order = sorted(ingested)
+        images = []
+        for frame in order:
+            if gt.frames_dir is not None and (gt.frames_dir / f"{frame:06d}.png").is_file():
+                images.append(read_image(gt.frames_dir / f"{frame:06d}.png"))
+            elif run_images is not None:
+                images.append(run_images(frame))
+            else:
+                notes.append("baseline: no frames to propagate through")
+                images = []
+                break
+        if images and seed in order:
+            shape = gt_masks[seed].shape
+            images = [im if im.shape[:2] == shape else _resize_image(im, shape) for im in images]
+            fov = gt.fov_mask if gt.fov_mask is not None and gt.fov_mask.shape == shape else None
+            masks = propagate_by_flow(images, order.index(seed), gt_masks[seed], fov, method=conf.flow)
+            predicted = {f: m for f, m in zip(order, masks)}
+            scores["baseline"] = evaluate_masks(predicted, scored, conf.min_structure_pixels)
+            out.update(summarise(scores["baseline"], "baseline"))
+        elif images:
+            notes.append(f"baseline: the seed frame {seed} was not ingested")
+    if scores:
+        plot_iou_histogram(eval_dir / "annotation_iou.png",
+                           {("ours" if k == "ours" else f"optical flow ({conf.flow})"): v.values()
+                            for k, v in scores.items()})
+        write_json(eval_dir / "annotation_iou.json", {k: {str(f): s for f, s in v.items()} for k, v in scores.items()})
+    return out
+
+
+def _resize_image(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    return cv2.resize(image, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+
+
+# --- the stage -----------------------------------------------------------------------------------
+
+def main(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
+    """Evaluate ``paths`` against ``conf.gt_dir``; writes ``RUN/eval/`` and returns the flat metrics."""
+    from arthrosplat.evaluate.report import write_metrics, write_reports
+    from arthrosplat.ingest import read_frames_index
+
+    conf.validate()
+    started = time.time()
+    if not paths.root.is_dir():
+        raise ArthrosplatError(f"run folder not found: {paths.root}")
+    index = read_frames_index(paths)
+    fps = float(index["fps"])
+    ingested = [int(i) for i in index["indices"]]
+    gt = load_ground_truth(conf.gt_dir, fps)
+    wants_annotation = "annotation" not in conf.skip or "baseline" not in conf.skip
+    if wants_annotation and gt.names:
+        from arthrosplat.evaluate.annotation import structure_label
+
+        structure_label(gt.names, conf.structure)      # an unknown name fails now, not after the other parts
+    eval_dir = paths.eval_dir
+    eval_dir.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(conf.seed)
+    notes: list[str] = []
+    metrics: dict[str, Any] = {}
+    timings: dict[str, float] = {}
+
+    run_traj = None
+    if paths.trajectory.is_file():
+        from arthrosplat.slam import load_trajectory
+
+        run_traj = load_trajectory(paths)
+    else:
+        notes.append("the run has no trajectory.tum: no trajectory, measurement or annotation parts")
+    registered = [int(i) for i in run_traj[0]] if run_traj is not None else []
+    gt_frames = [f for f in registered if f in gt.poses]
+
+    t0 = time.time()
+    cloud = reconstruction_cloud(paths)
+    seen = seen_gt_samples(gt, gt_frames, conf)
+    alignment, align_info = align_run(cloud, run_traj, gt, conf, rng, seen)
+    write_json(eval_dir / "alignment.json", {**alignment.to_dict(), **align_info,
+                                             "maps": "run world frame -> GT world frame (mm)"})
+    metrics["scale"] = alignment.scale
+    metrics.update({k: align_info[k] for k in ("scale_trajectory", "icp_iterations", "icp_inlier_rmse_mm",
+                                               "icp_camera_shift_mm", "alignment_frames") if k in align_info})
+    timings["alignment"] = time.time() - t0
+
+    def part(name: str, ready: bool, why: str) -> bool:
+        if name in conf.skip:
+            notes.append(f"{name}: skipped (--skip-{name})")
+            return False
+        if not ready:
+            notes.append(f"{name}: skipped, {why}")
+        return ready
+
+    if part("geometry", cloud is not None, "the run has no points.ply or splat.ply"):
+        t0 = time.time()
+        subset = cloud[rng.choice(len(cloud), min(conf.max_points, len(cloud)), replace=False)]
+        metrics.update(evaluate_geometry(alignment.apply(subset), gt, seen, conf, eval_dir, notes))
+        timings["geometry"] = time.time() - t0
+
+    ar_run, ar_why = _ar_session(paths)
+    split = training_split(paths)
+    if part("images", ar_run is not None and split is not None and run_traj is not None,
+            ar_why or "the run has no splat/train.json (train / held-out split)"):
+        t0 = time.time()
+        metrics.update(evaluate_images(ar_run, split, conf, eval_dir))
+        timings["images"] = time.time() - t0
+
+    if part("trajectory", run_traj is not None and gt.poses != {}, "no trajectory pair (run and GT)"):
+        from arthrosplat.evaluate.trajectory import evaluate_trajectory_files
+
+        result = evaluate_trajectory_files(paths.trajectory, gt.root / "trajectory.tum")
+        metrics.update(ate_mm=result["ate_rmse"], rpe_mm=result["rpe_trans_rmse"],
+                       rpe_deg=result["rpe_rot_rmse_deg"], trajectory_frames=result["frames_matched"])
+
+    if part("measurement", ar_run is not None and gt.camera is not None and bool(gt_frames),
+            ar_why or "no GT camera.json or no registered frame with a GT pose"):
+        t0 = time.time()
+        metrics.update(evaluate_measurement(ar_run.measure_points, gt, np.array(gt_frames), alignment, conf, eval_dir))
+        timings["measurement"] = time.time() - t0
+
+    if wants_annotation and gt.names and bool(registered) and (gt.root / "labels").is_dir():
+        t0 = time.time()
+        annotate = None
+        if "annotation" in conf.skip:
+            notes.append("annotation: skipped (--skip-annotation)")
+        elif ar_run is None:
+            notes.append(f"annotation: skipped, {ar_why}")
+        else:
+            annotate = ar_run.annotate_mask
+        metrics.update(evaluate_annotation(annotate, gt, registered, ingested, conf, eval_dir, notes,
+                                           run_images=lambda f: read_image(paths.frame_png(f))))
+        timings["annotation"] = time.time() - t0
+    elif wants_annotation:
+        notes.append("annotation: skipped, no GT labels/ + labels.json or no registered frame")
+
+    metrics.update({f"seconds_{k}": round(v, 3) for k, v in timings.items()})
+    write_metrics(eval_dir / "metrics.json", metrics)
+    images = [(caption, name) for caption, name in (
+        ("distance to the GT surface", "error_histogram.png"),
+        ("measurement: distributions, violin and box plot of errors", "measurement.png"),
+        ("annotation IoU per frame", "annotation_iou.png"),
+    ) if (eval_dir / name).is_file()]
+    images += [(f"held-out frame {p.stem}: GT | render | error ×4", f"renders/{p.name}")
+               for p in sorted((eval_dir / "renders").glob("*.png"))]
+    write_reports(eval_dir, metrics, notes, images, f"Evaluation of {paths.root.name} against {gt.root}")
+    write_json(eval_dir / "evaluation.json", {"config": asdict(conf), "notes": notes, "alignment": align_info})
+    write_stage_record(paths, STAGE, asdict(conf), started, notes=notes)
+    for note in notes:
+        log.info("evaluate: %s", note)
+    return metrics
+
+
+def _ar_session(paths: RunPaths) -> tuple[Any, str]:
+    """An ``ArRun`` on the run when the AR tools and a trained model are there, else ``(None, why)``."""
+    if not paths.splat_ply.is_file():
+        return None, "the run has no splat.ply"
+    try:
+        from arthrosplat.ar.session import ArRun
+    except ImportError as exc:
+        return None, f"the AR tools are not available ({exc})"
+    return ArRun(paths), ""

@@ -1,0 +1,142 @@
+"""``arthrosplat splat RUN``: train the 3D Gaussians of a run alone, and the training options
+that ``reconstruct`` shares (:func:`add_train_arguments`, :func:`train_config_from_args`).
+
+Only argparse is imported here; the trainer loads in :func:`run`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+
+def add_train_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the training options (``--iterations``, ``--init``, ``--flat/--no-flat`` …) to ``parser``."""
+    group = parser.add_argument_group("training (splat stage)")
+    group.add_argument("--iterations", type=int, default=None, metavar="N",
+                       help="optimisation steps, one keyframe each (default 1000)")
+    group.add_argument("--init", choices=("depth", "sparse"), default=None,
+                       help="initial Gaussians: depth = back-projected pseudo-depth maps (default, converges "
+                            "faster), sparse = the SLAM map points (the paper)")
+    group.add_argument("--init-points", type=int, default=None, metavar="N",
+                       help="at most this many Gaussians from the depth initialisation (default 20000)")
+    group.add_argument("--max-gaussians", type=int, default=None, metavar="N",
+                       help="densification stops growing at this many Gaussians (default 40000)")
+    group.add_argument("--sh-degree", type=int, default=None, choices=(0, 1, 2, 3),
+                       help="highest spherical-harmonic degree of the colours (default 1)")
+    group.add_argument("--flat", dest="flat", action="store_true", default=None,
+                       help="flat Gaussians (surfels; normal = rotation z axis), the default")
+    group.add_argument("--no-flat", dest="flat", action="store_false",
+                       help="full 3D Gaussians instead of surfels")
+    group.add_argument("--losses", default=None, metavar="TERMS",
+                       help="comma-separated loss terms to keep besides the photometric one, from depth, "
+                            "consistency, normal, smoothness, opacity; 'none' for photometric only "
+                            "(default: all, weights in docs/training.md)")
+    group.add_argument("--checkpoint-every", type=int, default=None, metavar="N",
+                       help="steps between training checkpoints in RUN/splat/checkpoints (default 200)")
+    group.add_argument("--train-seed", type=int, default=None, metavar="S", help="training seed (default 0)")
+    group.add_argument("--device", dest="train_device", choices=("auto", "cpu", "cuda"), default=None,
+                       help="where to train: auto = CUDA (with gsplat) when present, else CPU (default)")
+    group.add_argument("--photometric", action="store_true", default=None,
+                       help="model the scope's light (fall-off, cosine, angular profile), vignetting and per-frame "
+                            "exposure; splat.ply then holds evenly lit albedo and RUN/photometric.json the camera's "
+                            "look (docs/photometric.md; off by default until it measures better everywhere)")
+
+
+LOSS_TERMS = ("depth", "consistency", "normal", "smoothness", "opacity")
+
+
+def losses_without(keep: set[str]) -> dict[str, float]:
+    """The ``LossWeights`` overrides that switch off every term not in ``keep``."""
+    off: dict[str, float] = {}
+    if "depth" not in keep:
+        off.update(depth_start=0.0, depth_end=0.0)
+    if "consistency" not in keep:
+        off.update(consistency_start=0.0, consistency_ramp=0.0)
+    if "normal" not in keep:
+        off.update(normal_start=0.0, normal_end=0.0)
+    if "smoothness" not in keep:
+        off.update(smoothness=0.0)
+    if "opacity" not in keep:
+        off.update(opacity=0.0)
+    return off
+
+
+def train_config_from_args(args: argparse.Namespace) -> Any:
+    """A :class:`arthrosplat.splat.train.TrainConfig` from :func:`add_train_arguments`'s options."""
+    from dataclasses import replace
+
+    from arthrosplat.errors import ArthrosplatError
+    from arthrosplat.splat.train import TrainConfig
+
+    conf = TrainConfig()
+    changes: dict[str, Any] = {}
+    for option, name in (("iterations", "iterations"), ("init", "init"), ("init_points", "init_points"),
+                         ("sh_degree", "sh_degree"), ("flat", "flat"), ("checkpoint_every", "checkpoint_every"),
+                         ("train_seed", "seed"), ("train_device", "device"),
+                         ("photometric", "photometric")):
+        value = getattr(args, option, None)
+        if value is not None:
+            changes[name] = value
+    for option in ("iterations", "init_points", "max_gaussians"):
+        value = getattr(args, option, None)
+        if value is not None and value < 1:
+            raise ArthrosplatError(f"--{option.replace('_', '-')} must be at least 1, got {value}")
+    if args.checkpoint_every is not None and args.checkpoint_every < 0:
+        raise ArthrosplatError(f"--checkpoint-every must be ≥ 0, got {args.checkpoint_every}")
+    if args.losses is not None:
+        keep = set() if args.losses.strip() == "none" else {t.strip() for t in args.losses.split(",") if t.strip()}
+        unknown = keep - set(LOSS_TERMS)
+        if unknown:
+            raise ArthrosplatError(f"--losses: unknown term(s) {', '.join(sorted(unknown))}; "
+                                   f"choose from {', '.join(LOSS_TERMS)} or 'none'")
+        changes["losses"] = replace(conf.losses, **losses_without(keep))
+    seed = changes.get("seed", conf.seed)
+    densify = replace(conf.densify, seed=seed)
+    if args.max_gaussians is not None:
+        densify = replace(densify, max_gaussians=args.max_gaussians)
+    changes["densify"] = densify
+    conf = replace(conf, **changes)
+    conf.validate()
+    return conf
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "splat",
+        help="train the 3D Gaussian model of a run (after `depth`); export splat.ply and points.ply",
+        description=(
+            "Train 3D Gaussians on the run's keyframes with the paper's losses (photometric L1 + D-SSIM, "
+            "pseudo-depth L1, depth-normal consistency, normal prior and smoothness, opacity regulariser), "
+            "holding out every 8th keyframe and some non-keyframes for evaluation. Writes RUN/splat.ply "
+            "(standard 3DGS PLY), RUN/points.ply (opaque Gaussian centres), RUN/splat/renders/ (held-out "
+            "frames: input | render) and RUN/splat/train.json. An interrupted training continues from its "
+            "last checkpoint; a finished one with the same options is kept unless --force."
+        ),
+    )
+    parser.add_argument("run", metavar="RUN", help="run folder with finished ingest, slam and depth stages")
+    add_train_arguments(parser)
+    parser.add_argument("--force", action="store_true",
+                        help="train from scratch even if the stage finished or has checkpoints")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from arthrosplat.errors import ArthrosplatError
+    from arthrosplat.run import RunPaths
+    from arthrosplat.splat.train import main
+
+    root = Path(args.run)
+    if not root.is_dir():
+        raise ArthrosplatError(f"run folder {root} does not exist")
+    summary = main(train_config_from_args(args), RunPaths(root), force=args.force)
+    print(f"splat: {summary['gaussians']} Gaussians after {summary['iterations']} iterations; train PSNR "
+          f"{summary['train_psnr']:.2f} SSIM {summary['train_ssim']:.3f}; held-out PSNR "
+          f"{_fmt(summary['heldout_psnr'], 2)} SSIM {_fmt(summary['heldout_ssim'], 3)} -> {root / 'splat.ply'}")
+    return 0
+
+
+def _fmt(value: float | None, digits: int) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f}"

@@ -1,0 +1,510 @@
+"""``rasterization``: gsplat's differentiable 3D Gaussian rasterizer API, with a fast CPU backend.
+
+Two backends behind one call:
+
+- ``"cpu"``: projection and colours in PyTorch (autograd), per-pixel compositing and its
+  backward in hand-written, cached numba kernels (``_cpu_kernels``): 16×16 tiles, depth-sorted
+  lists, front-to-back with early stop; see ``docs/rasterizer.md`` for the design and timings.
+- ``"gsplat"``: ``gsplat.rasterization`` on CUDA (optional extra ``gpu``), normals rendered as
+  extra colour channels.
+
+``"auto"`` takes gsplat when the tensors are on CUDA and gsplat imports, else the CPU backend.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any
+
+import numpy as np
+import torch
+
+from arthrosplat.errors import ArthrosplatError
+from arthrosplat.splat import _projection as proj
+
+RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED", "RGB+N", "RGB+D+N", "RGB+ED+N")
+BACKENDS = ("auto", "cpu", "gsplat")
+
+
+def rasterization(
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    colors: torch.Tensor,
+    viewmats: torch.Tensor,
+    Ks: torch.Tensor,
+    width: int,
+    height: int,
+    *,
+    near_plane: float = 0.01,
+    far_plane: float = 1e10,
+    eps2d: float = 0.3,
+    sh_degree: int | None = None,
+    backgrounds: torch.Tensor | None = None,
+    render_mode: str = "RGB",
+    tile_size: int = 16,
+    backend: str = "auto",
+) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
+    """Render N 3D Gaussians into C pinhole cameras, differentiably (gsplat's meanings).
+
+    Inputs (float32 or float64 tensors on one device; gradients flow to the first five, to
+    ``backgrounds``, and to ``viewmats``/``Ks`` when they require grad — the CPU backend then
+    projects with PyTorch autograd instead of its fused kernel). The CPU backend composites
+    in float32 (projection arithmetic in float64) and returns the inputs' dtype.
+
+    - ``means`` ``[N, 3]``: centres in the world frame.
+    - ``quats`` ``[N, 4]``: rotations, wxyz, need not be normalised.
+    - ``scales`` ``[N, 3]``: standard deviations along the Gaussian's axes (after exp).
+    - ``opacities`` ``[N]``: in 0..1 (after sigmoid).
+    - ``colors``: with ``sh_degree=None`` plain features ``[N, D]`` or per camera
+      ``[C, N, D]`` (any D ≥ 1); with ``sh_degree=d`` (0..3) SH coefficients ``[N, K, 3]`` or
+      ``[C, N, K, 3]``, ``K ≥ (d+1)²``, evaluated for the direction camera centre → mean, then
+      +0.5 and clamped at 0 (as gsplat).
+    - ``viewmats`` ``[C, 4, 4]``: world→camera (``T_cam_world``, OpenCV axes).
+    - ``Ks`` ``[C, 3, 3]``: pinhole intrinsics, pixel centres at +0.5 (``Camera.K``).
+    - ``width``, ``height``: image size in pixels.
+    - ``backgrounds`` ``[C, D]``: colour behind the Gaussians, per camera, for the colour
+      channels only (depth and normal channels have a zero background).
+    - ``render_mode``: which channels, in this order: colours (``RGB``: the D colour
+      channels), depth (``D``: Σ wᵢ zᵢ, or ``ED``: Σ wᵢ zᵢ / Σ wᵢ, camera z), normals (``N``:
+      Σ wᵢ nᵢ, each nᵢ the Gaussian's rotation z axis in the camera frame flipped to face the
+      camera; alpha-blended, not renormalised). One of ``RENDER_MODES``.
+    - ``near_plane``, ``far_plane``: Gaussians whose centre z lies outside are culled.
+    - ``eps2d``: added to the diagonal of every 2D covariance (px², gsplat "classic").
+    - ``tile_size``: tile edge in pixels for binning (CPU backend; gsplat uses it too).
+    - ``backend``: ``"cpu"``, ``"gsplat"`` or ``"auto"``.
+
+    Returns ``(render_colors [C, H, W, X], render_alphas [C, H, W, 1], meta)`` where X is the
+    channel count of ``render_mode`` (D, 1, D+1, D+3 or D+4) and alpha is 1 − final
+    transmittance. ``meta`` (non-packed layout, like gsplat's ``packed=False``):
+
+    - ``means2d`` ``[C, N, 2]``: projected centres in pixels; call ``.retain_grad()`` on it
+      before ``backward`` to read the screen-space gradient a densification strategy uses.
+    - ``radii`` ``[C, N, 2]`` int32: half-extent of each screen box in px (x, y); 0 = culled.
+    - ``depths`` ``[C, N]``: camera z of the centres. ``conics`` ``[C, N, 3]``: inverse 2D
+      covariance ``(a, b, c)`` (px⁻²). ``opacities`` ``[C, N]``.
+    - ``gaussian_ids``, ``camera_ids``: ``None`` (non-packed: row n of every ``[C, N, ...]``
+      tensor is Gaussian n). ``width``, ``height``, ``n_cameras``, ``tile_size``,
+      ``render_mode``, ``backend`` (the one used); the CPU backend adds ``n_intersections``
+      (tile-list length summed over cameras).
+
+    Per pixel (centre at +0.5), the Gaussians whose screen box (±radius, 3.33σ tightened by
+    opacity as gsplat) holds the pixel centre are composited in depth order:
+    αᵢ = min(0.999, oᵢ·exp(−½ dᵀ Σ⁻¹ d)), skipped when below 1/255, stopping before the one
+    that would bring the transmittance to ≤ 1e-4.
+    """
+    has_rgb, depth_kind, has_normals = _parse_render_mode(render_mode)
+    n_cams, n = _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width,
+                              height, sh_degree, backgrounds, tile_size, has_rgb)
+    chosen = _choose_backend(backend, means)
+    viewmats = viewmats.to(means.dtype)
+    Ks = Ks.to(means.dtype)
+
+    if chosen == "gsplat":
+        from arthrosplat.splat._gsplat_backend import rasterize_with_gsplat
+
+        return rasterize_with_gsplat(
+            means, quats, scales, opacities, colors, viewmats, Ks, width, height,
+            near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, sh_degree=sh_degree,
+            backgrounds=backgrounds, has_rgb=has_rgb, depth_kind=depth_kind,
+            has_normals=has_normals, tile_size=tile_size, render_mode=render_mode,
+        )
+
+    return _rasterize_cpu(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
+                          near_plane, far_plane, eps2d, sh_degree, backgrounds, render_mode,
+                          tile_size, has_rgb, depth_kind, has_normals)
+
+
+def _torch_single_threaded(fn):
+    """Run fn with one PyTorch intra-op thread. Our few PyTorch ops are small, and PyTorch's
+    OpenMP pool (a libgomp separate from numba's) keeps its threads spinning after each
+    parallel op: on 2 cores they starved the numba kernels' threads and doubled the CPU time
+    of a step (docs/rasterizer.md)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        n_threads = torch.get_num_threads()
+        if n_threads == 1:
+            return fn(*args, **kwargs)
+        torch.set_num_threads(1)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            torch.set_num_threads(n_threads)
+
+    return wrapper
+
+
+@_torch_single_threaded
+def _rasterize_cpu(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
+                   near_plane, far_plane, eps2d, sh_degree, backgrounds, render_mode, tile_size,
+                   has_rgb, depth_kind, has_normals):
+    n_cams, n = viewmats.shape[0], means.shape[0]
+    # The fused numba projection has no gradient for cameras; PyTorch's autograd one has.
+    fused = not (viewmats.requires_grad or Ks.requires_grad)
+    if fused:
+        means2d, conics, depths, normals, radii = _ProjectCPU.apply(
+            means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, far_plane, eps2d)
+    else:
+        projected = proj.project_gaussians(means, quats, scales, opacities, viewmats, Ks, width,
+                                           height, near_plane, far_plane, eps2d)
+        means2d, conics, depths, radii = (projected.means2d, projected.conics, projected.depths,
+                                          projected.radii)
+    features = []
+    n_color = 0
+    if has_rgb:
+        if fused and sh_degree is not None:
+            rgb = _SHColorsCPU.apply(sh_degree, means, colors, viewmats)
+        else:
+            rgb = gaussian_colors(means, colors, viewmats, sh_degree)
+        n_color = rgb.shape[-1]
+        features.append(rgb)
+    if depth_kind is not None:
+        features.append(depths[..., None])
+    if has_normals:
+        if not fused:
+            normals = proj.camera_normals(projected.rotmats, viewmats, projected.means_cam)
+        features.append(normals)
+    features = torch.cat(features, dim=-1)
+    n_feat = features.shape[-1]
+    full_backgrounds = None
+    if backgrounds is not None:
+        full_backgrounds = torch.zeros(n_cams, n_feat, dtype=features.dtype, device=features.device)
+        full_backgrounds = torch.cat(
+            (backgrounds.to(features.dtype), full_backgrounds[:, n_color:]), dim=-1)
+    opacities_cam = opacities[None, :].expand(n_cams, n)
+
+    render, alphas, n_isect = _RasterizeToPixelsCPU.apply(
+        means2d, conics, opacities_cam, features, full_backgrounds, radii, depths.detach(),
+        width, height, tile_size)
+    if depth_kind == "ED":
+        render = _expected_depth(render, alphas, n_color)
+
+    meta = {
+        "means2d": means2d,
+        "radii": radii,
+        "depths": depths,
+        "conics": conics,
+        "opacities": opacities_cam,
+        "gaussian_ids": None,
+        "camera_ids": None,
+        "width": width,
+        "height": height,
+        "n_cameras": n_cams,
+        "tile_size": tile_size,
+        "render_mode": render_mode,
+        "backend": "cpu",
+        "n_intersections": n_isect,
+    }
+    return render, alphas, meta
+
+
+def gaussian_colors(means: torch.Tensor, colors: torch.Tensor, viewmats: torch.Tensor,
+                    sh_degree: int | None) -> torch.Tensor:
+    """Per-camera colours ``[C, N, D]`` from plain colours or SH coefficients (see
+    ``rasterization`` for the accepted shapes)."""
+    n_cams = viewmats.shape[0]
+    if sh_degree is None:
+        if colors.dim() == 2:
+            return colors[None].expand(n_cams, -1, -1)
+        return colors
+    n_basis = proj.sh_basis_count(sh_degree)
+    coeffs = colors[..., :n_basis, :]
+    dirs = means[None, :, :] - proj.camera_centres(viewmats)[:, None, :]
+    rgb = proj.evaluate_sh(sh_degree, coeffs if coeffs.dim() == 4 else coeffs[None], dirs)
+    return rgb.expand(n_cams, -1, -1)
+
+
+def _expected_depth(render: torch.Tensor, alphas: torch.Tensor, depth_channel: int) -> torch.Tensor:
+    depth = render[..., depth_channel:depth_channel + 1] / alphas.clamp_min(1e-10)
+    return torch.cat((render[..., :depth_channel], depth, render[..., depth_channel + 1:]), dim=-1)
+
+
+def _parse_render_mode(render_mode: str) -> tuple[bool, str | None, bool]:
+    if render_mode not in RENDER_MODES:
+        raise ArthrosplatError(
+            f"render_mode {render_mode!r} is not supported; choose one of {', '.join(RENDER_MODES)}")
+    parts = render_mode.split("+")
+    depth_kind = "ED" if "ED" in parts else ("D" if "D" in parts else None)
+    return "RGB" in parts, depth_kind, "N" in parts
+
+
+def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
+                  sh_degree, backgrounds, tile_size, has_rgb) -> tuple[int, int]:
+    def fail(message: str) -> None:
+        raise ArthrosplatError(f"rasterization: {message}")
+
+    if means.dim() != 2 or means.shape[-1] != 3:
+        fail(f"means must be [N, 3], got {list(means.shape)}")
+    n = means.shape[0]
+    if not means.dtype.is_floating_point:
+        fail(f"means must be a float tensor, got {means.dtype}")
+    if tuple(quats.shape) != (n, 4):
+        fail(f"quats must be [N, 4] = [{n}, 4], got {list(quats.shape)}")
+    if tuple(scales.shape) != (n, 3):
+        fail(f"scales must be [N, 3] = [{n}, 3], got {list(scales.shape)}")
+    if tuple(opacities.shape) != (n,):
+        fail(f"opacities must be [N] = [{n}], got {list(opacities.shape)}")
+    if viewmats.dim() != 3 or viewmats.shape[1:] != (4, 4):
+        fail(f"viewmats must be [C, 4, 4], got {list(viewmats.shape)}")
+    n_cams = viewmats.shape[0]
+    if tuple(Ks.shape) != (n_cams, 3, 3):
+        fail(f"Ks must be [C, 3, 3] = [{n_cams}, 3, 3], got {list(Ks.shape)}")
+    if int(width) <= 0 or int(height) <= 0:
+        fail(f"width and height must be positive, got {width}×{height}")
+    if int(tile_size) <= 0:
+        fail(f"tile_size must be positive, got {tile_size}")
+    if sh_degree is None:
+        if not ((colors.dim() == 2 and colors.shape[0] == n)
+                or (colors.dim() == 3 and colors.shape[:2] == (n_cams, n))):
+            fail(f"colors must be [N, D] or [C, N, D] (N={n}, C={n_cams}) without sh_degree, "
+                 f"got {list(colors.shape)}")
+    else:
+        if not 0 <= sh_degree <= 3:
+            fail(f"sh_degree must be 0..3, got {sh_degree}")
+        need = proj.sh_basis_count(sh_degree)
+        ok_shape = colors.shape[-1] == 3 and colors.shape[-2] >= need and (
+            (colors.dim() == 3 and colors.shape[0] == n)
+            or (colors.dim() == 4 and colors.shape[:2] == (n_cams, n)))
+        if not ok_shape:
+            fail(f"SH colors must be [N, K, 3] or [C, N, K, 3] with K ≥ {need} for degree "
+                 f"{sh_degree} (N={n}, C={n_cams}), got {list(colors.shape)}")
+    if backgrounds is not None:
+        if not has_rgb:
+            fail("backgrounds apply to colour channels; this render_mode has none")
+        n_color = 3 if sh_degree is not None else colors.shape[-1]
+        if tuple(backgrounds.shape) != (n_cams, n_color):
+            fail(f"backgrounds must be [C, D] = [{n_cams}, {n_color}], got {list(backgrounds.shape)}")
+    return n_cams, n
+
+
+def _choose_backend(backend: str, means: torch.Tensor) -> str:
+    if backend not in BACKENDS:
+        raise ArthrosplatError(f"backend {backend!r} is not one of {', '.join(BACKENDS)}")
+    if backend == "cpu":
+        return "cpu"
+    gsplat_ok = means.is_cuda and _gsplat_importable()
+    if backend == "gsplat" and not gsplat_ok:
+        raise ArthrosplatError(
+            "backend 'gsplat' needs CUDA tensors and the gsplat package "
+            "(pip install 'arthrosplat[gpu]'); use backend='cpu'")
+    return "gsplat" if gsplat_ok else "cpu"
+
+
+def _gsplat_importable() -> bool:
+    try:
+        import gsplat  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _to_numpy_f32(tensor: torch.Tensor, shape: tuple[int, ...]) -> np.ndarray:
+    return tensor.detach().to(device="cpu", dtype=torch.float32).reshape(shape).contiguous().numpy()
+
+
+def prepare_tiles(means2d: torch.Tensor, radii: torch.Tensor, depths: torch.Tensor, width: int,
+                  height: int, tile_size: int) -> tuple:
+    """Depth sort and tile binning of C×N projected Gaussians (CPU backend).
+
+    means2d ``[C, N, 2]``, radii ``[C, N, 2]`` int32, depths ``[C, N]``. Returns
+    ``(boxes [C·N, 4] int32, tile_offsets [C·T + 1] int64, tile_entries [n_isect] int32,
+    tiles_x, tiles_y)`` (see ``_cpu_kernels.bin_gaussians``).
+    """
+    from arthrosplat.splat import _cpu_kernels as kernels
+
+    n_cams, n = means2d.shape[:2]
+    tiles_x = math.ceil(width / tile_size)
+    tiles_y = math.ceil(height / tile_size)
+    radii_cpu = radii.detach().cpu()
+    visible = (radii_cpu > 0).all(dim=-1)
+    depth_cpu = depths.detach().cpu()
+    depth_key = torch.where(visible, depth_cpu, torch.full_like(depth_cpu, math.inf))
+    order = torch.argsort(depth_key, dim=1, stable=True).to(torch.int32)
+    order += (torch.arange(n_cams, dtype=torch.int32) * n)[:, None]
+    n_visible = visible.sum(dim=1).to(torch.int64).numpy()
+    boxes, tile_offsets, tile_entries = kernels.bin_gaussians(
+        _to_numpy_f32(means2d, (n_cams * n, 2)),
+        radii_cpu.reshape(n_cams * n, 2).to(torch.int32).contiguous().numpy(),
+        order.numpy(), n_visible, width, height, tile_size, tiles_x, tiles_y)
+    return boxes, tile_offsets, tile_entries, tiles_x, tiles_y
+
+
+def kernel_arrays(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor,
+                  features: torch.Tensor, backgrounds: torch.Tensor | None) -> tuple:
+    """float32 numpy views of the per-Gaussian inputs of the compositing kernels:
+    ``(means2d [M, 2], conics [M, 3], opacities [M], max_powers [M], features [M, D],
+    backgrounds [C, D])``; max_powers = log(255·opacity) + 1e-4, the power beyond which
+    α < 1/255 surely (the margin dwarfs float32 rounding)."""
+    n_cams, n = means2d.shape[:2]
+    m = n_cams * n
+    n_feat = features.shape[-1]
+    if backgrounds is None:
+        bg = np.zeros((n_cams, n_feat), dtype=np.float32)
+    else:
+        bg = _to_numpy_f32(backgrounds, (n_cams, n_feat))
+    opac = _to_numpy_f32(opacities, (m,))
+    with np.errstate(divide="ignore"):
+        max_powers = (np.log(np.maximum(opac, 0) * np.float32(255.0)) + np.float32(1e-4)).astype(np.float32)
+    return (_to_numpy_f32(means2d, (m, 2)), _to_numpy_f32(conics, (m, 3)), opac, max_powers,
+            _to_numpy_f32(features, (m, n_feat)), bg)
+
+
+def composite(prepared: tuple, arrays: tuple, width: int, height: int, tile_size: int) -> tuple:
+    """Forward compositing: ``(render [C, H, W, D], transmittance [C, H, W],
+    n_walked [C, H, W] int32)`` numpy float32."""
+    from arthrosplat.splat import _cpu_kernels as kernels
+
+    boxes, tile_offsets, tile_entries, tiles_x, tiles_y = prepared
+    means2d, conics, opacities, max_powers, features, backgrounds = arrays
+    n_cams, n_feat = backgrounds.shape
+    out = np.empty((n_cams, height, width, n_feat), dtype=np.float32)
+    trans = np.empty((n_cams, height, width), dtype=np.float32)
+    n_walked = np.empty((n_cams, height, width), dtype=np.int32)
+    kernels.rasterize_forward(tile_offsets, tile_entries, boxes, means2d, conics, opacities,
+                              max_powers, features, backgrounds, width, height, tile_size, tiles_x, tiles_y,
+                              out, trans, n_walked)
+    return out, trans, n_walked
+
+
+def composite_backward(prepared: tuple, arrays: tuple, forward: tuple, grad_render: torch.Tensor,
+                       grad_alphas: torch.Tensor, width: int, height: int, tile_size: int) -> tuple:
+    """Gradients of the compositing, per flattened Gaussian (M = C·N): ``(means2d [M, 2],
+    conics [M, 3], opacities [M], features [M, D])`` numpy float32."""
+    from arthrosplat.splat import _cpu_kernels as kernels
+
+    boxes, tile_offsets, tile_entries, tiles_x, tiles_y = prepared
+    means2d, conics, opacities, max_powers, features, backgrounds = arrays
+    _, trans, n_walked = forward
+    n_cams, n_feat = backgrounds.shape
+    entry_grads = np.zeros((tile_entries.shape[0], 6 + n_feat), dtype=np.float32)
+    kernels.rasterize_backward(
+        tile_offsets, tile_entries, boxes, means2d, conics, opacities, max_powers, features,
+        backgrounds, width, height, tile_size, tiles_x, tiles_y, trans, n_walked,
+        _to_numpy_f32(grad_render, (n_cams, height, width, n_feat)),
+        _to_numpy_f32(grad_alphas, (n_cams, height, width)), entry_grads)
+    grads = kernels.sum_entry_grads(tile_entries, entry_grads, means2d.shape[0])
+    return grads[:, 0:2], grads[:, 2:5], grads[:, 5], grads[:, 6:]
+
+
+class _RasterizeToPixelsCPU(torch.autograd.Function):
+    """Compositing of projected Gaussians with the numba kernels; gradients to means2d,
+    conics, opacities, features and backgrounds."""
+
+    @staticmethod
+    def forward(ctx, means2d, conics, opacities, features, backgrounds, radii, depths,
+                width, height, tile_size):
+        prepared = prepare_tiles(means2d, radii, depths, width, height, tile_size)
+        arrays = kernel_arrays(means2d, conics, opacities, features, backgrounds)
+        forward = composite(prepared, arrays, width, height, tile_size)
+        ctx.state = (prepared, arrays, forward, width, height, tile_size)
+        ctx.has_backgrounds = backgrounds is not None
+        ctx.dtypes = (means2d.dtype, conics.dtype, opacities.dtype, features.dtype)
+        device = means2d.device
+        render = torch.from_numpy(forward[0]).to(device=device, dtype=features.dtype)
+        alphas = (1.0 - torch.from_numpy(forward[1])).unsqueeze(-1).to(device=device, dtype=features.dtype)
+        return render, alphas, int(prepared[2].shape[0])
+
+    @staticmethod
+    @_torch_single_threaded
+    def backward(ctx, grad_render, grad_alphas, _grad_count):
+        prepared, arrays, forward, width, height, tile_size = ctx.state
+        n_cams = arrays[5].shape[0]
+        grads = composite_backward(prepared, arrays, forward, grad_render, grad_alphas, width,
+                                   height, tile_size)
+        device = grad_render.device
+        out = []
+        for grad, dtype in zip(grads, ctx.dtypes):
+            grad = torch.from_numpy(np.ascontiguousarray(grad))
+            out.append(grad.reshape((n_cams, -1) + grad.shape[1:]).to(device=device, dtype=dtype))
+        grad_bg = None
+        if ctx.has_backgrounds:
+            weight = torch.from_numpy(forward[1]).to(device=device, dtype=ctx.dtypes[3])[..., None]
+            grad_bg = (weight * grad_render.to(ctx.dtypes[3])).sum(dim=(1, 2))
+        return (*out, grad_bg, None, None, None, None, None)
+
+
+class _ProjectCPU(torch.autograd.Function):
+    """Fused numba projection (see ``_cpu_projection``): gradients to means, quats, scales."""
+
+    @staticmethod
+    def forward(ctx, means, quats, scales, opacities, viewmats, Ks, width, height, near_plane,
+                far_plane, eps2d):
+        from arthrosplat.splat import _cpu_projection as kernels
+
+        n = means.shape[0]
+        n_cams = viewmats.shape[0]
+        inputs = (_to_numpy_f32(means, (n, 3)), _to_numpy_f32(quats, (n, 4)),
+                  _to_numpy_f32(scales, (n, 3)))
+        cams = (viewmats.detach().cpu().double().contiguous().numpy(),
+                Ks.detach().cpu().double().contiguous().numpy())
+        means2d = np.empty((n_cams, n, 2), dtype=np.float32)
+        conics = np.empty((n_cams, n, 3), dtype=np.float32)
+        depths = np.empty((n_cams, n), dtype=np.float32)
+        normals = np.empty((n_cams, n, 3), dtype=np.float32)
+        radii = np.empty((n_cams, n, 2), dtype=np.int32)
+        kernels.project_forward(*inputs, _to_numpy_f32(opacities, (n,)), *cams, width, height,
+                                near_plane, far_plane, eps2d, means2d, conics, depths, normals,
+                                radii)
+        ctx.state = (inputs, cams, width, height, eps2d, radii)
+        ctx.dtypes = (means.dtype, quats.dtype, scales.dtype)
+        device = means.device
+        radii_t = torch.from_numpy(radii).to(device)
+        ctx.mark_non_differentiable(radii_t)
+        return tuple(torch.from_numpy(a).to(device=device, dtype=means.dtype)
+                     for a in (means2d, conics, depths, normals)) + (radii_t,)
+
+    @staticmethod
+    @_torch_single_threaded
+    def backward(ctx, v_means2d, v_conics, v_depths, v_normals, _v_radii):
+        from arthrosplat.splat import _cpu_projection as kernels
+
+        inputs, cams, width, height, eps2d, radii = ctx.state
+        n = inputs[0].shape[0]
+        out = (np.empty((n, 3), dtype=np.float32), np.empty((n, 4), dtype=np.float32),
+               np.empty((n, 3), dtype=np.float32))
+        n_cams = cams[0].shape[0]
+        kernels.project_backward(
+            *inputs, *cams, width, height, eps2d, radii,
+            _to_numpy_f32(v_means2d, (n_cams, n, 2)), _to_numpy_f32(v_conics, (n_cams, n, 3)),
+            _to_numpy_f32(v_depths, (n_cams, n)), _to_numpy_f32(v_normals, (n_cams, n, 3)), *out)
+        device = v_means2d.device
+        grads = [torch.from_numpy(a).to(device=device, dtype=dt) for a, dt in zip(out, ctx.dtypes)]
+        return (*grads, None, None, None, None, None, None, None, None)
+
+
+class _SHColorsCPU(torch.autograd.Function):
+    """Fused numba SH evaluation: colours ``[C, N, 3]``; gradients to means and coefficients."""
+
+    @staticmethod
+    def forward(ctx, degree, means, coeffs, viewmats):
+        from arthrosplat.splat import _cpu_projection as kernels
+
+        n = means.shape[0]
+        coeffs_np = _to_numpy_f32(coeffs, (-1, n) + tuple(coeffs.shape[-2:]))
+        means_np = _to_numpy_f32(means, (n, 3))
+        centres = proj.camera_centres(viewmats.detach().cpu().double()).contiguous().numpy()
+        colors = np.empty((centres.shape[0], n, 3), dtype=np.float32)
+        kernels.sh_forward(degree, means_np, coeffs_np, centres, colors)
+        ctx.state = (degree, means_np, coeffs_np, centres, tuple(coeffs.shape))
+        ctx.dtypes = (means.dtype, coeffs.dtype)
+        return torch.from_numpy(colors).to(device=means.device, dtype=means.dtype)
+
+    @staticmethod
+    @_torch_single_threaded
+    def backward(ctx, v_colors):
+        from arthrosplat.splat import _cpu_projection as kernels
+
+        degree, means_np, coeffs_np, centres, coeffs_shape = ctx.state
+        v_coeffs = np.zeros(coeffs_np.shape, dtype=np.float32)
+        v_means = np.empty(means_np.shape, dtype=np.float32)
+        kernels.sh_backward(degree, means_np, coeffs_np, centres,
+                            _to_numpy_f32(v_colors, (centres.shape[0],) + means_np.shape),
+                            v_coeffs, v_means)
+        device = v_colors.device
+        return (None, torch.from_numpy(v_means).to(device=device, dtype=ctx.dtypes[0]),
+                torch.from_numpy(v_coeffs).reshape(coeffs_shape).to(device=device, dtype=ctx.dtypes[1]),
+                None)
+

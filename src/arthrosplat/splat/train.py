@@ -1,0 +1,706 @@
+"""The splat stage: train 3D Gaussians on the keyframes with the paper's losses, evaluate, export.
+
+Reads ``RUN/frames/``, ``RUN/mask.png``, ``RUN/camera.json`` (ingest), ``RUN/sparse/`` and
+``RUN/trajectory.tum`` (slam), ``RUN/depth/`` (depth). Writes ``RUN/splat.ply`` (3DGS PLY),
+``RUN/points.ply`` (centres of the opaque Gaussians), ``RUN/splat/checkpoints/``,
+``RUN/splat/renders/%06d.png`` (held-out frames: input | render), ``RUN/splat/train.json``
+(metrics, loss curve) and the stage record. See ``docs/training.md``.
+
+Determinism: all randomness comes from generators seeded by ``(seed, step)`` — the training
+camera of step ``s`` is ``permutation(seed, s // n)[s % n]``, split noise is seeded by the
+step — so continuing from a checkpoint gives the same model as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import math
+import pickle
+import shutil
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from arthrosplat.camera import Camera
+from arthrosplat.errors import ArthrosplatError
+from arthrosplat.geometry import invert_pose
+from arthrosplat.io import load_npy, read_json, write_bytes_atomic, write_image, write_json
+from arthrosplat.run import RunPaths, invalidate_from, require_stage, stage_finished, write_stage_record
+from arthrosplat.splat.gaussians import (
+    activated,
+    estimate_point_normals,
+    make_parameters,
+    neighbour_scales,
+    points_from_depth,
+    quats_from_normals,
+)
+from arthrosplat.splat.losses import (
+    LossWeights,
+    depth_l1,
+    depth_to_normals,
+    normal_cosine_loss,
+    normal_smoothness,
+    normalize_normals,
+    opacity_regulariser,
+    photometric_loss,
+)
+from arthrosplat.splat.photometric import PhotometricConfig, PhotometricModel
+from arthrosplat.splat.ssim import ssim
+from arthrosplat.splat.strategy import DensifyStrategy
+
+log = logging.getLogger(__name__)
+STAGE = "splat"
+PARAM_NAMES = ("means", "quats", "scales", "opacities", "sh0", "shN")
+
+
+@dataclass
+class TrainConfig:
+    """Options of the splat stage (defaults measured on the phantom, ``docs/training.md``).
+
+    Attributes:
+        iterations: optimisation steps (one keyframe per step).
+        init: ``"depth"`` (back-projected pseudo-depth maps) or ``"sparse"`` (SLAM points, the paper).
+        init_points: at most this many Gaussians are created by the depth initialisation.
+        init_opacity: opacity of every initial Gaussian.
+        min_confidence: depth pixels below this confidence are not used for initialisation.
+        sh_degree: highest SH degree; one more band is switched on every ``sh_every`` steps.
+        sh_every: steps between SH band activations.
+        flat: Gaussian surfels (z scale fixed near 0, normal = rotation z axis).
+        coarse_until, medium_until: training progress (0..1) until which images are used at
+            1/4 and at 1/2 resolution (coarse-to-fine); full resolution afterwards.
+        lr_means, lr_means_final: position learning rate at the start and the end (exponential
+            decay), times the scene scale. lr_sh0, lr_shN, lr_opacities, lr_scales, lr_quats: Adam
+            learning rates of the other parameters (constant).
+        losses: loss weights and schedules. densify: adaptive density control.
+        densify_until: training progress (0..1) after which densification (and opacity reset)
+            stops, whatever ``densify.refine_stop_iter`` says, so the last steps refine a fixed set.
+        hold_every: every ``hold_every``-th keyframe (the 8th, 16th, …) is held out for evaluation.
+        eval_frames: at most this many non-keyframes (evenly spread) are evaluated too.
+        checkpoint_every: steps between checkpoints (0: only at the end).
+        seed: seeds every random choice.
+        device: ``"cpu"``, ``"cuda"`` or ``"auto"`` (CUDA when available).
+        backend: rasterizer backend, ``"auto"`` (gsplat on CUDA, else the CPU kernels), ``"cpu"``, ``"gsplat"``.
+        photometric: model the scope's light, vignetting and exposure (``splat/photometric.py``,
+            ``docs/photometric.md``); off: colours are the SH colours, as before.
+        photometric_config: that model's options.
+    """
+
+    iterations: int = 1000
+    init: str = "depth"
+    init_points: int = 20_000
+    init_opacity: float = 0.5
+    min_confidence: float = 0.3
+    sh_degree: int = 1
+    sh_every: int = 250
+    flat: bool = True
+    coarse_until: float = 0.2
+    medium_until: float = 0.5
+    lr_means: float = 1.6e-4
+    lr_means_final: float = 1.6e-6
+    lr_sh0: float = 0.0025
+    lr_shN: float = 0.0025 / 20
+    lr_opacities: float = 0.05
+    lr_scales: float = 0.005
+    lr_quats: float = 0.001
+    losses: LossWeights = field(default_factory=LossWeights)
+    densify: DensifyStrategy = field(default_factory=lambda: DensifyStrategy(max_gaussians=40_000))
+    densify_until: float = 0.7
+    hold_every: int = 8
+    eval_frames: int = 16
+    checkpoint_every: int = 200
+    seed: int = 0
+    device: str = "auto"
+    backend: str = "auto"
+    photometric: bool = False
+    photometric_config: PhotometricConfig = field(default_factory=PhotometricConfig)
+
+    def validate(self) -> None:
+        """Raise ``ArthrosplatError`` for values that cannot work."""
+        if self.iterations < 1:
+            raise ArthrosplatError(f"iterations must be ≥ 1, got {self.iterations}")
+        if self.init not in ("depth", "sparse"):
+            raise ArthrosplatError(f"init must be 'depth' or 'sparse', got {self.init!r}")
+        if not 0 <= self.sh_degree <= 3:
+            raise ArthrosplatError(f"sh_degree must be 0..3, got {self.sh_degree}")
+        if not 0.0 < self.init_opacity < 1.0:
+            raise ArthrosplatError(f"init_opacity must be in (0, 1), got {self.init_opacity}")
+        if self.hold_every < 2:
+            raise ArthrosplatError(f"hold_every must be ≥ 2, got {self.hold_every}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ArthrosplatError(f"device must be auto, cpu or cuda, got {self.device!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
+        data = dict(data)
+        losses = LossWeights(**data.pop("losses", {}))
+        densify = DensifyStrategy(**data.pop("densify", {}))
+        photometric_config = PhotometricConfig(**data.pop("photometric_config", {}))
+        return cls(**data, losses=losses, densify=densify, photometric_config=photometric_config)
+
+
+def device_for(conf: TrainConfig) -> torch.device:
+    """The torch device training runs on."""
+    if conf.device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if conf.device == "cuda" and not torch.cuda.is_available():
+        raise ArthrosplatError("device 'cuda' asked for but torch sees no CUDA device")
+    return torch.device(conf.device)
+
+
+# --- the training views ---------------------------------------------------------------------
+@dataclass
+class View:
+    """One posed frame at one resolution (tensors on the training device).
+
+    image ``[H, W, 3]`` float 0..1; mask ``[H, W]`` float (1 inside the FOV); depth ``[H, W]``
+    (0 = invalid), confidence ``[H, W]``, normals ``[H, W, 3]`` (camera frame) or ``None`` for
+    frames without pseudo depth; viewmat ``[4, 4]`` world→camera; K ``[3, 3]``.
+    """
+
+    frame: int
+    image: torch.Tensor
+    mask: torch.Tensor
+    viewmat: torch.Tensor
+    K: torch.Tensor
+    depth: torch.Tensor | None = None
+    confidence: torch.Tensor | None = None
+    normals: torch.Tensor | None = None
+
+    @property
+    def width(self) -> int:
+        return int(self.image.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.image.shape[0])
+
+
+def resize_view(view: View, factor: int) -> View:
+    """The view at ``1/factor`` resolution (area averaging; depth averaged over valid pixels only)."""
+    if factor == 1:
+        return view
+    import torch.nn.functional as F
+
+    H, W = view.height, view.width
+    h, w = max(1, round(H / factor)), max(1, round(W / factor))
+
+    def area(x: torch.Tensor) -> torch.Tensor:
+        chw = x.permute(2, 0, 1)[None] if x.dim() == 3 else x[None, None]
+        out = F.interpolate(chw, size=(h, w), mode="area")[0]
+        return out.permute(1, 2, 0) if x.dim() == 3 else out[0]
+
+    K = view.K.clone()
+    K[0] *= w / W
+    K[1] *= h / H
+    out = View(view.frame, area(view.image), (area(view.mask) > 0.999).to(view.mask.dtype), view.viewmat, K)
+    if view.depth is not None:
+        valid = (view.depth > 0).to(view.depth.dtype)
+        valid_share = area(valid)
+        out.depth = torch.where(valid_share > 0.5, area(view.depth * valid) / valid_share.clamp_min(1e-12),
+                                torch.zeros_like(valid_share))
+        out.confidence = area(view.confidence * valid) / valid_share.clamp_min(1e-12)
+        out.normals = normalize_normals(area(view.normals))
+    return out
+
+
+@dataclass
+class Scene:
+    """Everything training and evaluation read from the run folder."""
+
+    camera: Camera
+    train: list[View]
+    held_keyframes: list[View]
+    held_frames: list[View]
+    sparse_points: np.ndarray
+    sparse_colors: np.ndarray
+    scene_scale: float
+    n_frames: int
+    n_keyframes: int
+
+
+def split_keyframes(keyframes: np.ndarray, hold_every: int) -> tuple[np.ndarray, np.ndarray]:
+    """Positions of the training and held-out keyframes: the ``hold_every``-th, 2·``hold_every``-th … are held out."""
+    positions = np.arange(len(keyframes))
+    held = (positions % hold_every) == hold_every - 1
+    return positions[~held], positions[held]
+
+
+def load_scene(paths: RunPaths, conf: TrainConfig, device: torch.device) -> Scene:
+    """Read frames, mask, camera, keyframe poses, trajectory and pseudo depth into ``Scene``."""
+    from arthrosplat.ingest import load_frames, load_mask
+    from arthrosplat.slam import load_sparse_map, load_trajectory
+
+    camera = Camera.load(paths.camera)
+    mask = load_mask(paths)
+    smap = load_sparse_map(paths)
+    traj_indices, traj_T = load_trajectory(paths)
+    indices, images = load_frames(paths)
+    if len(smap.keyframe_indices) < 2:
+        raise ArthrosplatError(f"{paths.sparse_dir} has {len(smap.keyframe_indices)} keyframe(s); training needs ≥ 2")
+    row_of_frame = {int(f): r for r, f in enumerate(indices)}
+    missing = [int(k) for k in smap.keyframe_indices if int(k) not in row_of_frame]
+    if missing:
+        raise ArthrosplatError(f"keyframes {missing[:5]} have no ingested frame in {paths.frames_dir}; "
+                               f"rerun with --force")
+    K = torch.tensor(camera.K, dtype=torch.float32, device=device)
+    mask_t = torch.tensor(mask, dtype=torch.float32, device=device)
+
+    def make_view(frame: int, T_world_cam: np.ndarray, with_depth: bool) -> View:
+        image = torch.tensor(images[row_of_frame[frame]], device=device).float() / 255.0
+        viewmat = torch.tensor(invert_pose(T_world_cam), dtype=torch.float32, device=device)
+        view = View(frame, image, mask_t, viewmat, K)
+        if with_depth:
+            name = f"{frame:06d}.npy"
+            depth = load_npy(paths.depth_dir / "depth" / name, "pseudo depth")
+            confidence = load_npy(paths.depth_dir / "confidence" / name, "depth confidence")
+            normals = load_npy(paths.depth_dir / "normals" / name, "pseudo normals")
+            shape = (camera.height, camera.width)
+            if depth.shape != shape or confidence.shape != shape or normals.shape != shape + (3,):
+                raise ArthrosplatError(f"pseudo depth of frame {frame} in {paths.depth_dir} does not match the "
+                                       f"{camera.width}x{camera.height} frames; rerun depth with --force")
+            if not (np.isfinite(depth).all() and np.isfinite(normals).all()):
+                raise ArthrosplatError(f"pseudo depth of frame {frame} in {paths.depth_dir} has NaN/inf; "
+                                       f"rerun depth with --force")
+            view.depth = torch.tensor(depth, dtype=torch.float32, device=device)
+            view.confidence = torch.tensor(confidence, dtype=torch.float32, device=device).clamp(0, 1)
+            view.normals = torch.tensor(normals, dtype=torch.float32, device=device)
+        return view
+
+    train_pos, held_pos = split_keyframes(smap.keyframe_indices, conf.hold_every)
+    train = [make_view(int(smap.keyframe_indices[p]), smap.T_world_cam[p], True) for p in train_pos]
+    held_keyframes = [make_view(int(smap.keyframe_indices[p]), smap.T_world_cam[p], False) for p in held_pos]
+    keyframe_set = {int(k) for k in smap.keyframe_indices}
+    others = [r for r, f in enumerate(traj_indices) if int(f) not in keyframe_set and int(f) in row_of_frame]
+    if conf.eval_frames > 0 and others:
+        chosen = np.unique(np.linspace(0, len(others) - 1, min(conf.eval_frames, len(others))).round().astype(int))
+        held_frames = [make_view(int(traj_indices[others[c]]), traj_T[others[c]], False) for c in chosen]
+    else:
+        held_frames = []
+    # Scene scale: the median z-depth of the map points in the keyframes that see them.
+    T_cam_world = invert_pose(smap.T_world_cam)
+    cam_points = np.einsum("oij,oj->oi", T_cam_world[smap.obs_keyframe, :3, :3], smap.points[smap.obs_point]) \
+        + T_cam_world[smap.obs_keyframe, :3, 3]
+    z = cam_points[:, 2][cam_points[:, 2] > 0]
+    if z.size == 0:
+        z = np.concatenate([v.depth[v.depth > 0].cpu().numpy() for v in train]) if train else np.ones(1)
+    scene_scale = float(np.median(z)) if z.size else 1.0
+    return Scene(camera, train, held_keyframes, held_frames, smap.points, smap.colors, scene_scale,
+                 n_frames=len(indices), n_keyframes=len(smap.keyframe_indices))
+
+
+# --- initialisation ---------------------------------------------------------------------------
+def initial_parameters(scene: Scene, conf: TrainConfig) -> torch.nn.ParameterDict:
+    """Initial Gaussians from pseudo depth (``conf.init == "depth"``) or SLAM points (``"sparse"``)."""
+    flat_log = flat_log_scale(scene, conf)
+    if conf.init == "depth":
+        K = scene.train[0].K.cpu().numpy().astype(np.float64)
+        points, colors, normals = points_from_depth(
+            [v.depth.cpu().numpy() for v in scene.train], [v.confidence.cpu().numpy() for v in scene.train],
+            [v.normals.cpu().numpy() for v in scene.train],
+            [np.round(v.image.cpu().numpy() * 255).astype(np.uint8) for v in scene.train],
+            scene.train[0].mask.cpu().numpy() > 0.5, K,
+            np.stack([invert_pose(v.viewmat.cpu().numpy().astype(np.float64)) for v in scene.train]),
+            target_points=conf.init_points, min_confidence=conf.min_confidence, seed=conf.seed,
+        )
+        if len(points) == 0:
+            raise ArthrosplatError("no confident pseudo-depth pixel to initialise from; use --init sparse")
+    else:
+        points = scene.sparse_points
+        if len(points) == 0:
+            raise ArthrosplatError("the sparse map has no points to initialise from")
+        colors = scene.sparse_colors.astype(np.float64) / 255.0
+        centres = np.stack([invert_pose(v.viewmat.cpu().numpy().astype(np.float64))[:3, 3] for v in scene.train])
+        normals = estimate_point_normals(points, centres)
+    # 3DGS's rule for both: the mean distance to the 3 nearest neighbours, so the discs overlap
+    # whatever the subset kept.
+    scales = neighbour_scales(points)
+    rng = np.random.default_rng(conf.seed)
+    quats = quats_from_normals(normals)
+    if not conf.flat and conf.init == "sparse":
+        quats = rng.normal(size=quats.shape)  # isotropic blobs: orientation carries no information yet
+    params = make_parameters(points, colors, scales, quats, sh_degree=conf.sh_degree, opacity=conf.init_opacity,
+                             flat_log_scale=flat_log)
+    return params
+
+
+def flat_log_scale(scene: Scene, conf: TrainConfig) -> float | None:
+    """The constant log z scale of flat Gaussians (10⁻⁴ of the scene scale), or ``None``."""
+    return math.log(scene.scene_scale * 1e-4) if conf.flat else None
+
+
+def make_optimizers(params: torch.nn.ParameterDict, conf: TrainConfig, scene_scale: float) -> dict[str, torch.optim.Adam]:
+    """One Adam per parameter (the strategy swaps tensors in and out of them)."""
+    rates = {"means": conf.lr_means * scene_scale, "quats": conf.lr_quats, "scales": conf.lr_scales,
+             "opacities": conf.lr_opacities, "sh0": conf.lr_sh0, "shN": conf.lr_shN}
+    return {name: torch.optim.Adam([params[name]], lr=rates[name], eps=1e-15) for name in PARAM_NAMES}
+
+
+def means_learning_rate(conf: TrainConfig, scene_scale: float, step: int) -> float:
+    """Exponential decay from ``lr_means`` to ``lr_means_final`` over the iterations, times the scene scale."""
+    t = min(max(step / max(conf.iterations, 1), 0.0), 1.0)
+    return scene_scale * math.exp((1 - t) * math.log(conf.lr_means) + t * math.log(conf.lr_means_final))
+
+
+def resolution_factor(conf: TrainConfig, step: int) -> int:
+    """Coarse-to-fine: 4 until ``coarse_until``, 2 until ``medium_until``, then 1."""
+    progress = step / max(conf.iterations, 1)
+    if progress < conf.coarse_until:
+        return 4
+    if progress < conf.medium_until:
+        return 2
+    return 1
+
+
+def camera_for_step(seed: int, step: int, n_views: int) -> int:
+    """Index of the training view of ``step``: a seeded permutation per epoch, so it depends only on the step."""
+    epoch, position = divmod(step, n_views)
+    return int(np.random.default_rng([seed, epoch]).permutation(n_views)[position])
+
+
+# --- rendering and losses ----------------------------------------------------------------------
+def render_view(params: torch.nn.ParameterDict, view: View, *, sh_degree: int, flat_log: float | None,
+                render_mode: str, backend: str, photometric: PhotometricModel | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
+    """Render one view: ``(channels [H, W, X], alpha [H, W], meta)`` (black background).
+
+    With ``photometric`` the SH colour is the albedo, lit by the scope's light and exposed as
+    frame ``view.frame`` per Gaussian before rasterization; without, the SH colour is rendered."""
+    from arthrosplat.splat.rasterizer import rasterization
+
+    means, quats, scales, opacities, sh = activated(params, flat_log)
+    features, degree = sh, sh_degree
+    if photometric is not None:
+        features = photometric.colors_from_sh(means, quats, scales, sh, sh_degree, view.viewmat[None], view.K[None],
+                                              view.width, view.height, [view.frame])
+        degree = None
+    colors, alphas, meta = rasterization(
+        means, quats, scales, opacities, features, view.viewmat[None], view.K[None], view.width, view.height,
+        sh_degree=degree, render_mode=render_mode, backend=backend,
+        backgrounds=torch.zeros(1, 3, device=means.device, dtype=means.dtype),
+    )
+    meta["activated_opacities"] = opacities
+    return colors[0], alphas[0, ..., 0], meta
+
+
+def training_loss(conf: TrainConfig, weights: dict[str, float], view: View, channels: torch.Tensor,
+                  alpha: torch.Tensor, meta: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+    """The total loss of one rendered training view and its terms (for logging)."""
+    rgb = channels[..., :3]
+    terms: dict[str, torch.Tensor] = {"photometric": photometric_loss(rgb, view.image, view.mask, conf.losses.ssim_lambda)}
+    geometric_weight = view.mask * view.confidence
+    if weights["depth"] > 0 or weights["consistency"] > 0:
+        depth = channels[..., 3]
+        if weights["depth"] > 0:
+            terms["depth"] = depth_l1(depth, view.depth, geometric_weight)
+        if weights["consistency"] > 0:
+            rendered = normalize_normals(channels[..., 4:7])
+            from_depth = depth_to_normals(depth, view.K)
+            terms["consistency"] = normal_cosine_loss(rendered, from_depth, view.mask * alpha.detach())
+    if weights["normal"] > 0 or weights["smoothness"] > 0:
+        rendered = normalize_normals(channels[..., 4:7])
+        if weights["normal"] > 0:
+            terms["normal"] = normal_cosine_loss(rendered, view.normals, geometric_weight)
+        if weights["smoothness"] > 0:
+            terms["smoothness"] = normal_smoothness(rendered, view.mask)
+    if weights["opacity"] > 0:
+        visible = (meta["radii"][0] > 0).any(dim=-1) if meta["radii"].dim() == 3 else meta["radii"][0] > 0
+        terms["opacity"] = opacity_regulariser(meta["activated_opacities"][visible])
+    total = terms["photometric"]
+    for name, value in terms.items():
+        if name != "photometric":
+            total = total + weights[name] * value
+    return total, {name: float(value.detach()) for name, value in terms.items()}
+
+
+def render_mode_for(weights: dict[str, float]) -> str:
+    """The cheapest render mode that gives every channel the active losses need."""
+    if weights["consistency"] > 0 or weights["normal"] > 0 or weights["smoothness"] > 0:
+        return "RGB+ED+N"
+    if weights["depth"] > 0:
+        return "RGB+ED"
+    return "RGB"
+
+
+# --- checkpoints ---------------------------------------------------------------------------------
+def save_checkpoint(path: Path, step: int, params: torch.nn.ParameterDict, optimizers: dict[str, torch.optim.Adam],
+                    strategy_state: dict[str, Any]) -> None:
+    """Write a checkpoint atomically: a flat dict of tensors (loadable with ``weights_only=True``)."""
+    data: dict[str, torch.Tensor] = {"step": torch.tensor(step, dtype=torch.int64)}
+    for name in PARAM_NAMES:
+        param = params[name]
+        data[f"param/{name}"] = param.detach().cpu().clone()
+        moments = optimizers[name].state.get(param, {})
+        for key in ("exp_avg", "exp_avg_sq", "step"):
+            if key in moments:
+                data[f"adam/{name}/{key}"] = torch.as_tensor(moments[key]).detach().cpu().clone()
+    for key in ("grad2d", "count"):
+        if strategy_state.get(key) is not None:
+            data[f"strategy/{key}"] = strategy_state[key].detach().cpu().clone()
+    data["strategy/scene_scale"] = torch.tensor(strategy_state["scene_scale"], dtype=torch.float64)
+    buffer = io.BytesIO()
+    torch.save(data, buffer)
+    write_bytes_atomic(path, buffer.getvalue())
+
+
+def load_checkpoint(path: Path, conf: TrainConfig, device: torch.device
+                    ) -> tuple[int, torch.nn.ParameterDict, dict[str, torch.optim.Adam], dict[str, Any]]:
+    """Restore ``(step, params, optimizers, strategy_state)`` from :func:`save_checkpoint`'s file."""
+    try:
+        data = torch.load(path, map_location=device, weights_only=True)
+        params = torch.nn.ParameterDict({name: torch.nn.Parameter(data[f"param/{name}"].contiguous())
+                                         for name in PARAM_NAMES})
+        scene_scale = float(data["strategy/scene_scale"])
+        step = int(data["step"])
+    except (KeyError, RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError) as exc:
+        raise ArthrosplatError(f"checkpoint {path} is unreadable ({type(exc).__name__}: {exc}); "
+                               f"rerun the splat stage with --force") from None
+    optimizers = make_optimizers(params, conf, scene_scale)
+    for name in PARAM_NAMES:
+        if f"adam/{name}/exp_avg" in data:
+            optimizers[name].state[params[name]] = {
+                "step": data[f"adam/{name}/step"].cpu(), "exp_avg": data[f"adam/{name}/exp_avg"],
+                "exp_avg_sq": data[f"adam/{name}/exp_avg_sq"],
+            }
+    state = {"grad2d": data.get("strategy/grad2d"), "count": data.get("strategy/count"), "scene_scale": scene_scale}
+    return step, params, optimizers, state
+
+
+def checkpoint_dir(paths: RunPaths) -> Path:
+    return paths.splat_dir / "checkpoints"
+
+
+# --- evaluation ------------------------------------------------------------------------------------
+@torch.no_grad()
+def evaluate_views(params: torch.nn.ParameterDict, views: list[View], conf: TrainConfig, flat_log: float | None,
+                   render_dir: Path | None = None, photometric: PhotometricModel | None = None) -> dict[str, Any]:
+    """PSNR and SSIM inside the FOV mask for each view; optional side-by-side PNGs ``input | render``.
+
+    PSNR uses the mean squared error over FOV pixels and channels (images in 0..1). SSIM is the
+    mean of the SSIM map over FOV pixels, both images set to black outside the FOV first.
+    """
+    per_frame = []
+    for view in views:
+        channels, _, _ = render_view(params, view, sh_degree=conf.sh_degree, flat_log=flat_log,
+                                     render_mode="RGB", backend=conf.backend, photometric=photometric)
+        render = channels[..., :3].clamp(0, 1) * view.mask[..., None]
+        target = view.image * view.mask[..., None]
+        inside = view.mask > 0.5
+        mse = ((render - target) ** 2)[inside].mean().clamp_min(1e-12)
+        psnr = float(-10.0 * torch.log10(mse))
+        value = float(ssim(render.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None], view.mask[None, None]))
+        per_frame.append({"frame": view.frame, "psnr": psnr, "ssim": value})
+        if render_dir is not None:
+            side = torch.cat([view.image, render], dim=1)
+            write_image(render_dir / f"{view.frame:06d}.png", (side.cpu().numpy() * 255).round().astype(np.uint8))
+    return {
+        "frames": per_frame,
+        "psnr": float(np.mean([f["psnr"] for f in per_frame])) if per_frame else None,
+        "ssim": float(np.mean([f["ssim"] for f in per_frame])) if per_frame else None,
+    }
+
+
+# --- export ------------------------------------------------------------------------------------------
+def export_model(paths: RunPaths, params: torch.nn.ParameterDict, flat_log: float | None) -> dict[str, Any]:
+    """Write ``splat.ply`` and ``points.ply``; returns their counts."""
+    from arthrosplat.splat.ply import dense_points, write_gaussian_ply, write_point_ply
+
+    model = {name: params[name].detach().cpu().numpy().copy() for name in PARAM_NAMES}
+    if flat_log is not None:
+        model["scales"][:, 2] = flat_log
+    write_gaussian_ply(paths.splat_ply, **model)
+    points, colors, normals = dense_points(model)
+    write_point_ply(paths.points_ply, points, colors, normals)
+    return {"gaussians": int(len(model["means"])), "points": int(len(points))}
+
+
+# --- the stage -----------------------------------------------------------------------------------------
+def train(scene: Scene, conf: TrainConfig, device: torch.device, *, checkpoints: Path | None = None,
+          resume: bool = True, stop_after: int | None = None, photometric: PhotometricModel | None = None
+          ) -> tuple[torch.nn.ParameterDict, dict[str, Any]]:
+    """Optimise the Gaussians on ``scene.train``.
+
+    Args:
+        checkpoints: folder for ``step_%06d.pt`` checkpoints (``None``: none are written or read).
+        resume: continue from the newest checkpoint in ``checkpoints`` if there is one.
+        stop_after: stop (after checkpointing) once this step count is reached — simulates an
+            interrupted run in tests.
+        photometric: the scope's photometric model, optimised in place with the Gaussians
+            (``None``: plain SH colours); its parameters are checkpointed as ``photometric.json``.
+
+    Returns:
+        The parameters and a history ``{"steps": [...], "densify": [...], "resumed_from": int}``.
+    """
+    from tqdm import tqdm
+
+    if not scene.train:
+        raise ArthrosplatError("no training keyframes (all held out?); lower --hold-every or add frames")
+    flat_log = flat_log_scale(scene, conf)
+    strategy = replace(conf.densify, refine_stop_iter=min(conf.densify.refine_stop_iter,
+                                                          int(conf.densify_until * conf.iterations)))
+    start = 0
+    latest = None
+    if checkpoints is not None and resume:
+        found = sorted(checkpoints.glob("step_*.pt")) if checkpoints.is_dir() else []
+        latest = found[-1] if found else None
+    if latest is not None:
+        start, params, optimizers, state = load_checkpoint(latest, conf, device)
+        log.info("splat: resuming from %s (step %d)", latest, start)
+    else:
+        torch.manual_seed(conf.seed)
+        params = initial_parameters(scene, conf).to(device)
+        optimizers = make_optimizers(params, conf, scene.scene_scale)
+        state = strategy.initialize_state(scene.scene_scale)
+    strategy.check_sanity(params, optimizers)
+    photometric_optimizer = photometric.optimizer() if photometric is not None else None
+    if photometric is not None and latest is not None and (checkpoints / "photometric.json").is_file():
+        photometric.load_state_dict(PhotometricModel.load(checkpoints / "photometric.json").state_dict())
+    levels: dict[int, list[View]] = {}
+    history: dict[str, Any] = {"steps": [], "densify": [], "resumed_from": start, "initial_gaussians": len(params["means"])}
+    end = conf.iterations if stop_after is None else min(conf.iterations, stop_after)
+    progress = tqdm(range(start, end), desc="splat", unit="it", initial=start, total=conf.iterations)
+    for step in progress:
+        factor = resolution_factor(conf, step)
+        if factor not in levels:
+            levels[factor] = [resize_view(v, factor) for v in scene.train]
+        view = levels[factor][camera_for_step(conf.seed, step, len(scene.train))]
+        weights = conf.losses.at(step / conf.iterations)
+        optimizers["means"].param_groups[0]["lr"] = means_learning_rate(conf, state["scene_scale"], step)
+        sh_degree = min(conf.sh_degree, step // max(conf.sh_every, 1))
+        channels, alpha, meta = render_view(params, view, sh_degree=sh_degree, flat_log=flat_log,
+                                            render_mode=render_mode_for(weights), backend=conf.backend,
+                                            photometric=photometric)
+        loss, terms = training_loss(conf, weights, view, channels, alpha, meta)
+        if photometric is not None:
+            loss = loss + photometric.regulariser()
+        strategy.step_pre_backward(params, optimizers, state, step, meta)
+        loss.backward()
+        for optimizer in [*optimizers.values(), *([photometric_optimizer] if photometric is not None else [])]:
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+        report = strategy.step_post_backward(params, optimizers, state, step, meta)
+        if any(report.values()):
+            history["densify"].append({"step": step, **report, "gaussians": len(params["means"])})
+        if step % 25 == 0 or step == end - 1:
+            history["steps"].append({"step": step, "loss": float(loss.detach()), **terms,
+                                     "gaussians": len(params["means"]), "resolution": factor})
+            progress.set_postfix(loss=f"{float(loss.detach()):.4f}", n=len(params["means"]))
+        done = step + 1
+        if checkpoints is not None and ((conf.checkpoint_every and done % conf.checkpoint_every == 0) or done == end):
+            _write_checkpoint(checkpoints, done, params, optimizers, state)
+            if photometric is not None:
+                photometric.save(checkpoints / "photometric.json")
+    progress.close()
+    return params, history
+
+
+def _write_checkpoint(folder: Path, step: int, params, optimizers, state) -> None:
+    path = folder / f"step_{step:06d}.pt"
+    save_checkpoint(path, step, params, optimizers, state)
+    for older in folder.glob("step_*.pt"):
+        if older != path:
+            older.unlink(missing_ok=True)
+
+
+def main(conf: TrainConfig, paths: RunPaths, *, force: bool = False) -> dict[str, Any]:
+    """Run the splat stage; returns the summary stored in ``RUN/splat/train.json`` and the stage record.
+
+    A finished stage with the same configuration is kept unless ``force``. Without ``force`` an
+    interrupted training continues from its newest checkpoint when the checkpoints were made with
+    this configuration; ``force`` starts from scratch.
+    """
+    conf.validate()
+    config = conf.to_dict()
+    if not force and stage_finished(paths, STAGE, config) and paths.splat_ply.is_file() \
+            and (paths.splat_dir / "train.json").is_file():
+        from arthrosplat.splat.ply import read_gaussian_ply
+
+        read_gaussian_ply(paths.splat_ply)  # a torn or foreign splat.ply is an error, not a result
+        log.info("splat: already finished with this configuration (use --force to redo)")
+        return read_json(paths.splat_dir / "train.json", "training summary")
+    for stage in ("ingest", "slam", "depth"):
+        require_stage(paths, stage)
+    started = time.time()
+    invalidate_from(paths, STAGE)
+    device = device_for(conf)
+    ckpt_dir = checkpoint_dir(paths)
+    ckpt_config = ckpt_dir / "config.json"
+    same_config = ckpt_config.is_file() and _safe_read(ckpt_config) == _jsonable(config)
+    if force or not same_config:
+        shutil.rmtree(ckpt_dir, ignore_errors=True)
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+        write_json(ckpt_config, config)
+    scene = load_scene(paths, conf, device)
+    log.info("splat: %d training keyframes, %d held-out keyframes, %d held-out frames, scene scale %.4g",
+             len(scene.train), len(scene.held_keyframes), len(scene.held_frames), scene.scene_scale)
+    train_started = time.time()
+    from arthrosplat.splat.photometric import model_for_scene
+
+    photometric = model_for_scene(scene, conf.photometric_config) if conf.photometric else None
+    params, history = train(scene, conf, device, checkpoints=ckpt_dir, resume=True, photometric=photometric)
+    train_seconds = time.time() - train_started
+    flat_log = flat_log_scale(scene, conf)
+    render_dir = paths.splat_dir / "renders"
+    shutil.rmtree(render_dir, ignore_errors=True)
+    eval_started = time.time()
+    metrics = {
+        "train": evaluate_views(params, scene.train, conf, flat_log, photometric=photometric),
+        "heldout_keyframes": evaluate_views(params, scene.held_keyframes, conf, flat_log, render_dir, photometric),
+        "heldout_frames": evaluate_views(params, scene.held_frames, conf, flat_log, render_dir, photometric),
+    }
+    held = metrics["heldout_keyframes"]["frames"] + metrics["heldout_frames"]["frames"]
+    metrics["heldout"] = {
+        "psnr": float(np.mean([f["psnr"] for f in held])) if held else None,
+        "ssim": float(np.mean([f["ssim"] for f in held])) if held else None,
+        "count": len(held),
+    }
+    counts = export_model(paths, params, flat_log)
+    # splat.ply holds the albedo (evenly lit); the scope's light and exposure go beside it.
+    if photometric is not None:
+        photometric.save(paths.photometric)
+    else:
+        paths.photometric.unlink(missing_ok=True)
+    summary = {
+        "frames": scene.n_frames,
+        "keyframes": scene.n_keyframes,
+        "train_keyframes": len(scene.train),
+        "gaussians": counts["gaussians"],
+        "points": counts["points"],
+        "scene_scale": scene.scene_scale,
+        "iterations": conf.iterations,
+        "device": str(device),
+        "train_seconds": round(train_seconds, 2),
+        "eval_seconds": round(time.time() - eval_started, 2),
+        "train_psnr": metrics["train"]["psnr"],
+        "train_ssim": metrics["train"]["ssim"],
+        "heldout_psnr": metrics["heldout"]["psnr"],
+        "heldout_ssim": metrics["heldout"]["ssim"],
+        "metrics": metrics,
+        "history": history,
+    }
+    write_json(paths.splat_dir / "train.json", summary)
+    write_stage_record(paths, STAGE, config, started, gaussians=counts["gaussians"],
+                       heldout_psnr=summary["heldout_psnr"], heldout_ssim=summary["heldout_ssim"])
+    log.info("splat: %d Gaussians, held-out PSNR %.2f SSIM %.3f", counts["gaussians"],
+             summary["heldout_psnr"] or float("nan"), summary["heldout_ssim"] or float("nan"))
+    return summary
+
+
+def _safe_read(path: Path) -> Any:
+    try:
+        return read_json(path)
+    except ArthrosplatError:
+        return None
+
+
+def _jsonable(config: dict[str, Any]) -> Any:
+    import json
+
+    return json.loads(json.dumps(config))

@@ -1,0 +1,163 @@
+"""The trainer on a synthetic scene rendered from known Gaussians: it learns, it resumes exactly,
+its schedules and its initialisation do what they say."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from arthrosplat.camera import Camera
+from arthrosplat.errors import ArthrosplatError
+from arthrosplat.geometry import invert_pose, look_at
+from arthrosplat.splat.gaussians import points_from_depth
+from arthrosplat.splat.rasterizer import rasterization
+from arthrosplat.splat.strategy import DensifyStrategy
+from arthrosplat.splat.train import (
+    Scene,
+    TrainConfig,
+    View,
+    camera_for_step,
+    evaluate_views,
+    flat_log_scale,
+    initial_parameters,
+    load_checkpoint,
+    means_learning_rate,
+    resize_view,
+    resolution_factor,
+    split_keyframes,
+    train,
+)
+
+W, H = 40, 32
+
+
+def synthetic_scene(n_views: int = 8, seed: int = 0) -> Scene:
+    """A textured wavy sheet of opaque surfels 3 units in front of cameras on a small circle."""
+    rng = np.random.default_rng(seed)
+    grid = np.stack(np.meshgrid(np.linspace(-1.5, 1.5, 50), np.linspace(-1.2, 1.2, 40)), -1).reshape(-1, 2)
+    means = np.c_[grid, 3 + 0.2 * np.sin(2 * grid[:, 0])]
+    colors = 0.5 + 0.4 * np.sin(np.c_[3 * grid[:, 0], 5 * grid[:, 1], 2 * (grid[:, 0] + grid[:, 1])])
+    n = len(means)
+    t = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32)
+    scales = np.full((n, 3), 0.055)
+    scales[:, 2] = 1e-4
+    gt = (t(means), t(np.tile([1.0, 0, 0, 0], (n, 1))), t(scales), t(np.full(n, 0.95)), t(colors))
+    camera = Camera(W, H, 45.0, 45.0, W / 2, H / 2)
+    K = t(camera.K)
+    yy, xx = np.mgrid[:H, :W]
+    mask = t(((xx + 0.5 - W / 2) ** 2 + (yy + 0.5 - H / 2) ** 2) < (0.47 * W) ** 2)
+    views = []
+    for i in range(n_views):
+        angle = 2 * math.pi * i / n_views
+        T = look_at([0.4 * math.cos(angle), 0.3 * math.sin(angle), 0.0], [0, 0, 3], [0, -1, 0])
+        viewmat = t(invert_pose(T))
+        out, alpha, _ = rasterization(*gt, viewmat[None], K[None], W, H, render_mode="RGB+ED+N",
+                                      backgrounds=torch.zeros(1, 3))
+        normals = out[0, ..., 4:7] / out[0, ..., 4:7].norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        depth = out[0, ..., 3] * (1 + 0.01 * t(rng.normal(size=(H, W))))
+        views.append(View(i, out[0, ..., :3].clamp(0, 1) * mask[..., None], mask, viewmat, K, depth,
+                          (alpha[0, ..., 0] > 0.5).float(), normals))
+    train_pos, held_pos = split_keyframes(np.arange(n_views), 4)
+    held = [replace(views[p], depth=None, confidence=None, normals=None) for p in held_pos]
+    return Scene(camera, [views[p] for p in train_pos], held, [], means[::20].copy(),
+                 np.round(colors[::20] * 255).astype(np.uint8), 3.0, n_views, n_views)
+
+
+@pytest.fixture(scope="module")
+def scene() -> Scene:
+    return synthetic_scene()
+
+
+def small_config(**changes) -> TrainConfig:
+    base = TrainConfig(iterations=100, init_points=500, checkpoint_every=0, eval_frames=0, sh_every=30,
+                       densify=DensifyStrategy(refine_start_iter=10, refine_every=10, reset_every=50,
+                                               max_gaussians=2000))
+    return replace(base, **changes)
+
+
+def test_training_beats_the_untrained_model_on_held_out_views(scene):
+    conf = small_config()
+    flat = flat_log_scale(scene, conf)
+    before = evaluate_views(initial_parameters(scene, conf), scene.held_keyframes, conf, flat)
+    params, history = train(scene, conf, torch.device("cpu"))
+    after = evaluate_views(params, scene.held_keyframes, conf, flat)
+    assert after["psnr"] > before["psnr"] + 5.0
+    assert after["psnr"] > 24.0 and after["ssim"] > 0.7
+    assert history["steps"][-1]["loss"] < history["steps"][0]["loss"]
+    assert {d["step"] for d in history["densify"]} <= set(range(20, 71, 10))  # densify_until 0.7
+
+
+def test_sparse_initialisation_trains_too(scene):
+    conf = small_config(init="sparse", iterations=30)
+    params, _ = train(scene, conf, torch.device("cpu"))
+    assert len(params["means"]) >= len(scene.sparse_points) // 2
+    assert torch.isfinite(params["means"]).all()
+
+
+def test_resume_from_a_checkpoint_gives_the_identical_model(scene, tmp_path):
+    # Densification at steps 20 and 30 runs on both sides of the interruption at 25.
+    conf = small_config(iterations=40, checkpoint_every=5, densify_until=1.0)
+    uninterrupted, full_history = train(scene, conf, torch.device("cpu"))
+    assert {d["step"] for d in full_history["densify"]} >= {20, 30}
+    folder = tmp_path / "checkpoints"
+    train(scene, conf, torch.device("cpu"), checkpoints=folder, stop_after=25)
+    assert sorted(p.name for p in folder.glob("*.pt")) == ["step_000025.pt"]
+    step, params, _, _ = load_checkpoint(folder / "step_000025.pt", conf, torch.device("cpu"))
+    assert step == 25
+    resumed, history = train(scene, conf, torch.device("cpu"), checkpoints=folder)
+    assert history["resumed_from"] == 25
+    for name in uninterrupted.keys():
+        assert torch.equal(uninterrupted[name], resumed[name]), name
+
+
+def test_corrupt_checkpoint_is_a_clear_error(scene, tmp_path):
+    (tmp_path / "step_000010.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ArthrosplatError, match="--force"):
+        train(scene, small_config(), torch.device("cpu"), checkpoints=tmp_path)
+
+
+def test_schedules():
+    conf = TrainConfig(iterations=1000)
+    assert [resolution_factor(conf, s) for s in (0, 199, 200, 499, 500, 999)] == [4, 4, 2, 2, 1, 1]
+    assert means_learning_rate(conf, 2.0, 0) == pytest.approx(2.0 * 1.6e-4)
+    assert means_learning_rate(conf, 2.0, 1000) == pytest.approx(2.0 * 1.6e-6)
+    assert means_learning_rate(conf, 1.0, 500) == pytest.approx(1.6e-5)
+    order = [camera_for_step(7, s, 5) for s in range(15)]
+    for epoch in range(3):
+        assert sorted(order[5 * epoch:5 * epoch + 5]) == list(range(5))
+    assert order == [camera_for_step(7, s, 5) for s in range(15)]
+    assert order != [camera_for_step(8, s, 5) for s in range(15)]
+    train_pos, held = split_keyframes(np.arange(20), 8)
+    assert held.tolist() == [7, 15] and len(train_pos) == 18
+
+
+def test_resize_view_scales_intrinsics_and_keeps_depth_valid(scene):
+    view = scene.train[0]
+    half = resize_view(view, 2)
+    assert half.image.shape == (H // 2, W // 2, 3)
+    np.testing.assert_allclose(half.K[:2].numpy(), view.K[:2].numpy() / 2)
+    inside = half.depth > 0
+    assert float(half.depth[inside].min()) >= float(view.depth[view.depth > 0].min()) - 1e-5
+    np.testing.assert_allclose(half.normals.norm(dim=-1).numpy(), 1.0, atol=1e-5)
+
+
+def test_points_from_depth_lie_on_the_surface_and_meet_the_budget():
+    camera = Camera(64, 48, 50.0, 50.0, 32.0, 24.0)
+    depth = np.full((48, 64), 2.0, dtype=np.float32)
+    normals = np.zeros((48, 64, 3), dtype=np.float32)
+    normals[..., 2] = -1.0
+    image = np.full((48, 64, 3), 200, dtype=np.uint8)
+    T = np.eye(4)
+    T2 = np.eye(4)
+    T2[0, 3] = 0.1
+    points, colors, world_normals = points_from_depth(
+        [depth, depth], [np.ones_like(depth)] * 2, [normals] * 2, [image] * 2, np.ones((48, 64), bool),
+        camera.K, np.stack([T, T2]), target_points=500)
+    assert 250 < len(points) <= 500
+    np.testing.assert_allclose(points[:, 2], 2.0, rtol=1e-6)
+    np.testing.assert_allclose(colors, 200 / 255.0)
+    np.testing.assert_allclose(world_normals, np.tile([0, 0, -1.0], (len(points), 1)), atol=1e-9)

@@ -1,0 +1,255 @@
+"""The viewer in a real browser: Debian's Chromium, headless, screenshots the viser page.
+
+Chromium is installed with apt-get when missing and the tests run as root (CI); otherwise the
+browser tests are skipped with the reason. The tool logic is driven through the app's own
+handlers with the ray a click at a known pixel would send.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from test_ar import CAMERA, ligament_scene, make_run, scene_poses
+
+CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--window-size=800,600")
+
+
+def find_or_install_chromium() -> str:
+    found = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
+    if found:
+        return found
+    if not hasattr(os, "geteuid") or os.geteuid() != 0 or shutil.which("apt-get") is None:
+        pytest.skip("chromium is not installed and cannot be installed here (needs root and apt-get)")
+    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+    try:
+        subprocess.run(["apt-get", "update", "-qq"], env=env, check=True, capture_output=True, timeout=600)
+        subprocess.run(["apt-get", "install", "-y", "-q", "chromium"], env=env, check=True, capture_output=True,
+                       timeout=900)
+    except (subprocess.SubprocessError, OSError) as exc:
+        pytest.skip(f"chromium is missing and `apt-get install chromium` failed: {exc}")
+    found = shutil.which("chromium")
+    if not found:
+        pytest.skip("apt-get installed chromium but no chromium executable is on PATH")
+    return found
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def screenshot(chromium: str, url: str, out: Path, budget_ms: int = 15000) -> np.ndarray:
+    from arthrosplat.io import read_image
+
+    with tempfile.TemporaryDirectory() as profile:
+        result = subprocess.run([chromium, *CHROMIUM_FLAGS, f"--virtual-time-budget={budget_ms}",
+                                 f"--user-data-dir={profile}", f"--screenshot={out}", url],
+                                capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0 and out.is_file(), result.stderr[-2000:]
+    return read_image(out).astype(np.float64)
+
+
+def red_fraction(image: np.ndarray) -> float:
+    """Share of pixels of the 3D canvas showing the red patch's splats (away from the GUI panel on
+    the right, viser's notification at the top left and the red axis of its gizmo at the bottom left)."""
+    canvas = image[160:520, 60:450]
+    red = (canvas[..., 0] > 150) & (canvas[..., 0] - canvas[..., 2] > 80) & (canvas[..., 0] - canvas[..., 1] > 80)
+    return float(red.mean())
+
+
+@pytest.fixture(scope="module")
+def viewer(tmp_path_factory):
+    from arthrosplat.viewer.app import ViewerApp
+
+    model, member = ligament_scene()
+    paths = make_run(tmp_path_factory.mktemp("viewer_run"), model, scene_poses())
+    app = ViewerApp(paths, host="127.0.0.1", port=free_port())
+    # The frame shown on its frustum is a picture of the same splats: hide it so that what the
+    # screenshot shows of the patch can only come from the splats.
+    app.current_frustum.visible = False
+    yield app
+    app.stop()
+
+
+def test_viewer_binds_localhost_and_prints_url(viewer):
+    assert viewer.url.startswith("http://127.0.0.1:")
+    assert viewer.server.get_host() == "127.0.0.1"
+
+
+def test_page_loads_and_splats_are_drawn(viewer, tmp_path):
+    chromium = find_or_install_chromium()
+    # The page streams the scene over a websocket in real time; on a loaded machine it may not be
+    # complete within the first virtual-time budget, so allow two longer tries.
+    for budget_ms in (15000, 30000, 60000):
+        image = screenshot(chromium, viewer.url, tmp_path / "shot.png", budget_ms)
+        if red_fraction(image) > 0.01:
+            break
+    assert image.shape[:2] == (600, 800)
+    assert image[:, :450].std() > 20, "the canvas is blank"
+    assert red_fraction(image) > 0.01, "the red patch's splats are not drawn"
+
+
+@pytest.mark.slow
+def test_screenshot_without_splats_shows_no_patch(viewer, tmp_path):
+    """Control for the test above: with the splat node hidden the red disappears."""
+    chromium = find_or_install_chromium()
+    viewer.splats.visible = False
+    try:
+        image = screenshot(chromium, viewer.url, tmp_path / "shot.png")
+    finally:
+        viewer.splats.visible = True
+    assert red_fraction(image) < 0.001
+
+
+def click_ray(T_world_cam: np.ndarray, u: float, v: float) -> tuple[np.ndarray, np.ndarray]:
+    K = CAMERA.K
+    direction = T_world_cam[:3, :3] @ np.array([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], 1.0])
+    return T_world_cam[:3, 3].copy(), direction / np.linalg.norm(direction)
+
+
+def test_two_clicks_measure_end_to_end(viewer):
+    """Two click rays → picked surface points → distances shown, drawn and saved."""
+    from arthrosplat.ar.session import ArRun
+    from arthrosplat.viewer.app import View
+
+    viewer.tool.value = "measure"
+    T = viewer.poses[0]
+    view = View(T, CAMERA.K, CAMERA.width, CAMERA.height)
+    assert viewer.handle_click(*click_ray(T, 10.5, 70.5), view) is None
+    record = viewer.handle_click(*click_ray(T, 85.5, 70.5), view)
+    # Same two pixels through the CLI's path (frame 0, input pixels = 2 × working).
+    expected = ArRun(viewer.paths).measure(0, [(21.0, 141.0)], [(171.0, 141.0)])[0]
+    np.testing.assert_allclose(record["p1"], expected["p1"], atol=1e-3)
+    np.testing.assert_allclose(record["p2"], expected["p2"], atol=1e-3)
+    assert record["euclidean"] == pytest.approx(expected["euclidean"], rel=1e-3)
+    assert record["geodesic"] == pytest.approx(expected["geodesic"], rel=2e-2)
+    assert "measured" in viewer.status.content
+    saved = json.loads((viewer.paths.ar_dir / "measurements.json").read_text())
+    assert saved[-1]["source"] == "viewer"
+    # Set the scale from it, then a landmark, then a box annotation on the current frame.
+    viewer.set_scale(20.0)
+    assert ArRun(viewer.paths).scale.mm_per_unit == pytest.approx(20.0 / record["euclidean"])
+    viewer.tool.value = "landmark"
+    viewer.name_input.value = "tip"
+    mark = viewer.handle_click(*click_ray(T, 48.5, 60.5), view)
+    assert ArRun(viewer.paths).landmarks()[-1]["name"] == "tip" and np.isfinite(mark["point"]).all()
+
+
+def test_box_annotation_labels_the_patch(viewer):
+    from arthrosplat.viewer.app import View
+
+    model, member = ligament_scene()
+    T = viewer.poses[0]
+    view = View(T, CAMERA.K, CAMERA.width, CAMERA.height)
+    record = viewer.annotate_view(view, box=(28, 12, 80, 52), name="acl")
+    ids = np.asarray(record["gaussians"])
+    assert member[ids].mean() > 0.85 and member[ids].sum() > 0.8 * member.sum()
+    image = viewer.compose_frame(0, "side by side")
+    assert image.shape == (CAMERA.height, 2 * CAMERA.width, 3)
+    with pytest.raises(Exception, match="name"):
+        viewer.annotate_view(view, box=(28, 12, 80, 52), name="../escape")
+
+
+def test_view_command_prints_the_url_and_serves_the_page(viewer):
+    """`arthrosplat view RUN --port P` in a subprocess: the printed URL is on 127.0.0.1 and answers."""
+    import sys
+    import time
+    import urllib.request
+
+    port = free_port()
+    process = subprocess.Popen([sys.executable, "-m", "arthrosplat", "view", str(viewer.paths.root), "--port", str(port)],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        url = None
+        deadline = time.time() + 120
+        while time.time() < deadline and url is None:
+            line = process.stdout.readline()
+            if not line and process.poll() is not None:
+                break
+            if line.startswith("arthrosplat viewer: "):
+                url = line.split()[2]
+        assert url == f"http://127.0.0.1:{port}/", url
+        with urllib.request.urlopen(url, timeout=30) as response:
+            assert response.status == 200 and b"<html" in response.read(2000).lower()
+    finally:
+        process.terminate()
+        process.wait(timeout=30)
+
+
+@pytest.mark.slow
+def test_real_click_in_the_browser_places_a_landmark(viewer):
+    """A mouse click sent to the headless Chromium (DevTools protocol) reaches the app as a ray,
+    is intersected with the model and stored as a landmark on the visible surface."""
+    import time
+    import urllib.request
+
+    from websockets.sync.client import connect
+
+    from arthrosplat.ar.session import ArRun
+
+    chromium = find_or_install_chromium()
+    viewer.tool.value = "landmark"
+    viewer.name_input.value = "clicked"
+    debug_port = free_port()
+    with tempfile.TemporaryDirectory() as profile:
+        browser = subprocess.Popen([chromium, *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
+                                    f"--remote-debugging-port={debug_port}", viewer.url],
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            page = None
+            deadline = time.time() + 90
+            while page is None and time.time() < deadline:
+                try:
+                    with urllib.request.urlopen(f"http://127.0.0.1:{debug_port}/json/list", timeout=5) as response:
+                        targets = json.load(response)
+                    page = next((t["webSocketDebuggerUrl"] for t in targets if t.get("type") == "page"), None)
+                except OSError:
+                    time.sleep(0.5)
+            assert page, "Chromium's DevTools endpoint did not come up"
+            while not viewer.server.get_clients() and time.time() < deadline:
+                time.sleep(0.5)
+            assert viewer.server.get_clients(), "the page never connected to the viewer"
+            with connect(page, max_size=None) as ws:
+                counter = iter(range(1, 10_000))
+
+                def call(method: str, **params):
+                    number = next(counter)
+                    ws.send(json.dumps({"id": number, "method": method, "params": params}))
+                    while True:
+                        message = json.loads(ws.recv(timeout=60))
+                        if message.get("id") == number:
+                            return message.get("result", {})
+
+                size = call("Runtime.evaluate", expression="[innerWidth, innerHeight]", returnByValue=True)
+                width, height = size["result"]["value"]
+                # The centre of the canvas, left of the GUI panel, shows the model (the initial camera looks at it).
+                x, y = 0.5 * width, 0.5 * height
+                placed = None
+                while placed is None and time.time() < deadline:
+                    time.sleep(2.0)  # let the scene stream in before (re)trying
+                    for kind in ("mouseMoved", "mousePressed", "mouseReleased"):
+                        call("Input.dispatchMouseEvent", type=kind, x=x, y=y, clickCount=1,
+                             button="none" if kind == "mouseMoved" else "left")
+                    for _ in range(10):
+                        placed = next((m for m in ArRun(viewer.paths).landmarks() if m["name"] == "clicked"), None)
+                        if placed:
+                            break
+                        time.sleep(0.5)
+        finally:
+            browser.terminate()
+            browser.wait(timeout=30)
+    assert placed is not None, f"the click never reached the tool; status: {viewer.status.content}"
+    depth = placed["point"][2]
+    assert min(abs(depth - 4.5), abs(depth - 6.0)) < 0.01, "the landmark is not on the visible surface"
