@@ -183,14 +183,12 @@ def orient_gt_normals(normals: np.ndarray, camera: Camera) -> np.ndarray:
 
 
 def run_motion(motion: str, args: argparse.Namespace, workdir: Path) -> dict:
-    from arthrosplat.phantom import PhantomConfig, generate
+    from arthrosplat.phantom import PhantomConfig, generate_or_reuse
 
     phantom_dir = workdir / f"phantom-{motion}"
     t0 = time.perf_counter()
     pconf = PhantomConfig(frames=args.frames, width=args.width, height=args.height, motion=motion, seed=args.seed)
-    record = phantom_dir / "phantom.json"
-    if not (record.is_file() and json.loads(record.read_text()).get("config") == json.loads(json.dumps(pconf.to_dict()))):
-        generate(phantom_dir, pconf)
+    generate_or_reuse(phantom_dir, pconf)
     phantom_seconds = time.perf_counter() - t0
     fps = float(getattr(pconf, "fps", 25.0))
     stamps, T_gt = read_tum(phantom_dir / "gt" / "trajectory.tum")

@@ -253,7 +253,7 @@ def run_trial(trial: Trial, out: Path, *, frames_scale: float, width: int, heigh
     from arthrosplat.evaluate.pipeline import EvaluateConfig, evaluate_cloud, load_ground_truth
     from arthrosplat.evaluate.pipeline import main as evaluate
     from arthrosplat.io import read_json
-    from arthrosplat.phantom import PhantomConfig, generate
+    from arthrosplat.phantom import PhantomConfig, generate_or_reuse
     from arthrosplat.run import RunPaths
 
     notes: list[str] = []
@@ -262,8 +262,7 @@ def run_trial(trial: Trial, out: Path, *, frames_scale: float, width: int, heigh
     conf = PhantomConfig(frames=frames, width=width, height=height, fps=25.0 * frames / trial.frames,
                          motion=trial.motion, seed=trial.seed)
     phantom = out / trial.name / "phantom"
-    if not (phantom / "phantom.json").is_file() or read_json(phantom / "phantom.json").get("config") != conf.to_dict():
-        generate(phantom, conf)
+    generate_or_reuse(phantom, conf)
     gt_dir = phantom / "gt"
     result: dict[str, dict[str, Any]] = {}
 

@@ -51,14 +51,10 @@ def machine() -> dict:
 
 def phantom(work: Path, motion: str, frames: int, width: int, height: int) -> Path:
     """Render (or reuse) the phantom of one motion; returns its folder."""
-    from arthrosplat.phantom import PhantomConfig, generate
+    from arthrosplat.phantom import PhantomConfig, generate_or_reuse
 
     out = work / f"phantom-{motion}-{frames}-{width}x{height}"
-    conf = PhantomConfig(frames=frames, width=width, height=height, motion=motion)
-    record = out / "phantom.json"
-    if record.is_file() and json.loads(record.read_text()).get("config") == json.loads(json.dumps(conf.to_dict())):
-        return out
-    generate(out, conf)
+    generate_or_reuse(out, PhantomConfig(frames=frames, width=width, height=height, motion=motion))
     return out
 
 

@@ -41,11 +41,10 @@ MOTIONS = ("common", "pivot", "inout", "roll")
 
 
 def _phantom(work: Path, motion: str, frames: int, seed: int) -> Path:
-    from arthrosplat.phantom.generator import PhantomConfig, generate
+    from arthrosplat.phantom import PhantomConfig, generate_or_reuse
 
     out = work / f"phantom-{motion}-{frames}-s{seed}"
-    if not (out / "phantom.json").is_file():
-        generate(out, PhantomConfig(frames=frames, motion=motion, seed=seed))
+    generate_or_reuse(out, PhantomConfig(frames=frames, motion=motion, seed=seed))
     return out
 
 

@@ -351,3 +351,16 @@ def test_refuses_to_write_into_a_foreign_folder(tmp_path):
     (tmp_path / "notes.txt").write_text("mine")
     with pytest.raises(ArthrosplatError, match="not empty"):
         generate(tmp_path, PhantomConfig(frames=2, width=64, height=48))
+
+
+def test_generate_or_reuse_renders_once_per_configuration(tmp_path):
+    from arthrosplat.phantom import PhantomConfig, generate_or_reuse
+
+    conf = PhantomConfig(frames=3, width=64, height=48, seed=1)
+    _, reused = generate_or_reuse(tmp_path / "ph", conf)
+    assert not reused
+    stamp = (tmp_path / "ph" / "phantom.json").stat().st_mtime_ns
+    _, reused = generate_or_reuse(tmp_path / "ph", conf)
+    assert reused and (tmp_path / "ph" / "phantom.json").stat().st_mtime_ns == stamp
+    _, reused = generate_or_reuse(tmp_path / "ph", PhantomConfig(frames=3, width=64, height=48, seed=2))
+    assert not reused

@@ -162,8 +162,7 @@ def run_demo(args: argparse.Namespace) -> int:
     from arthrosplat.depth.stage import DepthConfig
     from arthrosplat.errors import ArthrosplatError
     from arthrosplat.ingest.stage import IngestConfig
-    from arthrosplat.io import read_json
-    from arthrosplat.phantom import PhantomConfig, generate
+    from arthrosplat.phantom import PhantomConfig, generate, generate_or_reuse
     from arthrosplat.run import RunPaths
     from arthrosplat.slam.config import SlamConfig
     from arthrosplat.splat.train import TrainConfig
@@ -173,13 +172,10 @@ def run_demo(args: argparse.Namespace) -> int:
     out = Path(args.dir)
     phantom_dir = out / "phantom"
     conf = PhantomConfig(frames=args.frames, seed=args.seed, motion=args.motion)
-    record = phantom_dir / "phantom.json"
-    reuse = (not args.force and record.is_file() and (phantom_dir / "video.mp4").is_file()
-             and read_json(record, "phantom summary").get("config") == json.loads(json.dumps(conf.to_dict())))
-    if reuse:
-        print(f"demo: reusing the phantom in {phantom_dir}")
-    else:
+    if args.force:
         generate(phantom_dir, conf)
+    elif generate_or_reuse(phantom_dir, conf)[1]:
+        print(f"demo: reusing the phantom in {phantom_dir}")
     ingest_conf = IngestConfig(input=str(phantom_dir / "video.mp4"), camera=str(phantom_dir / "camera.json"))
     summary = reconstruct(ingest_conf, SlamConfig(), DepthConfig(), TrainConfig(), RunPaths(out / "run"),
                           force=args.force)

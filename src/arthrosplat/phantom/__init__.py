@@ -21,7 +21,12 @@ from __future__ import annotations
 
 from arthrosplat._lazy import lazy_exports
 
-_EXPORTS = {"PhantomConfig": "generator", "generate": "generator", "load_gt_mesh": "generator"}
+_EXPORTS = {
+    "PhantomConfig": "generator",
+    "generate": "generator",
+    "generate_or_reuse": "generator",
+    "load_gt_mesh": "generator",
+}
 
 __all__ = sorted(_EXPORTS)
 

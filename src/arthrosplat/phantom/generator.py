@@ -284,6 +284,27 @@ def _read_mesh_ply(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return vertices, np.stack(face["vertex_indices"]).astype(np.int64), np.asarray(face["label"], dtype=np.int64)
 
 
+def generate_or_reuse(out: str | Path, conf: PhantomConfig) -> tuple[dict[str, Any], bool]:
+    """``generate`` unless ``out`` already holds the phantom of exactly ``conf``.
+
+    ``phantom.json`` is written last, so its presence with an equal configuration means the
+    phantom is complete. Returns ``(summary, reused)``.
+    """
+    import json
+
+    from arthrosplat.io import read_json
+
+    record = Path(out) / "phantom.json"
+    if record.is_file():
+        try:
+            summary = read_json(record, "phantom summary")
+        except ArthrosplatError:
+            summary = None
+        if isinstance(summary, dict) and summary.get("config") == json.loads(json.dumps(conf.to_dict())):
+            return summary, True
+    return generate(out, conf), False
+
+
 def load_gt_mesh(gt_dir: str | Path):
     """Read a phantom's ``gt/mesh.ply`` and ``gt/labels.json``.
 
