@@ -279,6 +279,32 @@ def test_render_as_seen_applies_fall_off_and_gain():
     assert np.abs(even - expected).max() > 0.01       # the light is visible in the render
 
 
+def test_scope_colors_render_like_render_as_seen(tmp_path):
+    """The AR / evaluation render of a photometric run (``ar.model.scope_colors`` as features)
+    equals ``render_as_seen`` from the PLY and photometric.json, and differs from the albedo."""
+    from arthrosplat.ar.model import GaussianModel, render, scope_colors
+    from arthrosplat.geometry import invert_pose
+    from arthrosplat.splat.gaussians import rgb_to_sh0
+    from arthrosplat.splat.ply import read_gaussian_ply, write_gaussian_ply
+
+    means, quats, scales = plane_scene(40, half=30.0)
+    colors = np.random.default_rng(3).uniform(0.2, 0.6, (len(means), 3))
+    raw = {"means": means, "quats": quats, "scales": np.log(scales), "opacities": np.full(len(means), 5.0),
+           "sh0": rgb_to_sh0(colors)[:, None, :], "shN": np.zeros((len(means), 0, 3))}
+    write_gaussian_ply(tmp_path / "splat.ply", **raw)
+    photometric = model_with([0, 8], [0.3, 0.1], [0.2, 0, 0], 0.3, [0.0, math.log(2.0)], gamma=2.0)
+    viewmat = look_at(np.array([1.0, -2.0, 12.0]), np.zeros(3))
+    expected = render_as_seen(read_gaussian_ply(tmp_path / "splat.ply"), photometric, viewmat, intrinsics(),
+                              WIDTH, HEIGHT, 8, backend="cpu")
+    model = GaussianModel.from_ply(tmp_path / "splat.ply")
+    T_world_cam = invert_pose(viewmat)
+    features = scope_colors(model, photometric, T_world_cam, intrinsics(), WIDTH, HEIGHT, 8)
+    seen, _ = render(model, T_world_cam, intrinsics(), WIDTH, HEIGHT, mode="RGB", features=features)
+    albedo, _ = render(model, T_world_cam, intrinsics(), WIDTH, HEIGHT, mode="RGB")
+    np.testing.assert_allclose(seen[0].clamp(0, 1).numpy(), expected, atol=1e-5)
+    assert np.abs(albedo[0].clamp(0, 1).numpy() - expected).max() > 0.05
+
+
 # --- the trainer's hook ----------------------------------------------------------------------------
 def trainer_scene():
     """A textured plane of surfels lit by the scope's light, seen from four distances with known gains

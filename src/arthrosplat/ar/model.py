@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -134,6 +135,26 @@ def render(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, width: 
         sh_degree=sh_degree, render_mode=mode, backgrounds=backgrounds,
     )
     return out, alpha[..., 0]
+
+
+def scope_colors(model: GaussianModel, photometric: Any, T_world_cam: np.ndarray, K: np.ndarray,
+                 width: int, height: int, frame: int) -> torch.Tensor:
+    """Per-Gaussian colours ``[1, N, 3]`` as the scope saw input frame ``frame``.
+
+    ``splat.ply`` of a run trained with ``--photometric`` holds evenly lit albedo; the scope's
+    light, vignetting and exposure (``RUN/photometric.json``, a
+    :class:`~arthrosplat.splat.photometric.PhotometricModel`) turn it back into what the camera
+    recorded. Pass the result to :func:`render` as ``features``.
+    """
+    from arthrosplat.geometry import invert_pose
+
+    viewmats = _tensor(invert_pose(np.asarray(T_world_cam, dtype=np.float64).reshape(1, 4, 4)), model)
+    Ks = _tensor(np.asarray(K, dtype=np.float64).reshape(1, 3, 3), model)
+    with torch.no_grad():
+        colors = photometric.to(model.device).colors_from_sh(
+            model.means, model.quats, model.scales, model.sh, model.sh_degree, viewmats, Ks,
+            int(width), int(height), [int(frame)])
+    return colors.to(model.means.dtype)
 
 
 def render_depth(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,
