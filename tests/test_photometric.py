@@ -390,14 +390,15 @@ def test_trainer_with_the_model_beats_plain_on_a_held_out_exposure(lit_scene, on
     """The held-out frame's exposure differs from the training frames'; the model interpolates it.
     (The gains themselves are not checked here: on a nearly planar sheet the exposure trades
     against the fall-off, see docs/photometric.md; the model-level fit above checks recovery.)"""
-    from arthrosplat.splat.photometric import PhotometricModel, model_for_scene
-    from arthrosplat.splat.train import evaluate_views, flat_log_scale, train
+    from arthrosplat.splat.photometric import model_for_scene
+    from arthrosplat.splat.train import evaluate_views, flat_log_scale, load_checkpoint, train
 
     conf = trainer_config(photometric=True, iterations=150)
     model = model_for_scene(lit_scene, conf.photometric_config)
     params, _ = train(lit_scene, conf, torch.device("cpu"), photometric=model, checkpoints=tmp_path)
-    saved = PhotometricModel.load(tmp_path / "photometric.json")
-    torch.testing.assert_close(saved.gains(), model.gains().detach(), rtol=1e-12, atol=1e-12)
+    saved = model_for_scene(lit_scene, conf.photometric_config)
+    load_checkpoint(next(tmp_path.glob("step_*.pt")), conf, torch.device("cpu"), photometric=saved)
+    torch.testing.assert_close(saved.gains(), model.gains().detach(), rtol=0, atol=0)
     flat = flat_log_scale(lit_scene, conf)
     held = evaluate_views(params, lit_scene.held_keyframes, conf, flat, photometric=model)
     plain_params, _ = train(lit_scene, replace(conf, photometric=False), torch.device("cpu"))

@@ -114,6 +114,29 @@ def test_resume_from_a_checkpoint_gives_the_identical_model(scene, tmp_path):
         assert torch.equal(uninterrupted[name], resumed[name]), name
 
 
+def test_resume_with_the_photometric_model_gives_the_identical_model(scene, tmp_path):
+    from arthrosplat.splat.photometric import model_for_scene
+
+    conf = replace(small_config(iterations=30, checkpoint_every=5, densify_until=1.0), photometric=True)
+    full_model = model_for_scene(scene, conf.photometric_config)
+    uninterrupted, _ = train(scene, conf, torch.device("cpu"), photometric=full_model)
+    folder = tmp_path / "checkpoints"
+    train(scene, conf, torch.device("cpu"), checkpoints=folder, stop_after=15,
+          photometric=model_for_scene(scene, conf.photometric_config))
+    resumed_model = model_for_scene(scene, conf.photometric_config)
+    resumed, history = train(scene, conf, torch.device("cpu"), checkpoints=folder, photometric=resumed_model)
+    assert history["resumed_from"] == 15
+    for name in uninterrupted.keys():
+        assert torch.equal(uninterrupted[name], resumed[name]), name
+    for (name, a), b in zip(full_model.state_dict().items(), resumed_model.state_dict().values()):
+        assert torch.equal(a, b), name
+    with pytest.raises(ArthrosplatError, match="no photometric model"):
+        train(scene, replace(conf, iterations=40), torch.device("cpu"), checkpoints=tmp_path / "plain",
+              stop_after=5)
+        train(scene, replace(conf, iterations=40), torch.device("cpu"), checkpoints=tmp_path / "plain",
+              photometric=model_for_scene(scene, conf.photometric_config))
+
+
 def test_corrupt_checkpoint_is_a_clear_error(scene, tmp_path):
     (tmp_path / "step_000010.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ArthrosplatError, match="--force"):

@@ -431,16 +431,24 @@ def render_mode_for(weights: dict[str, float]) -> str:
 
 # --- checkpoints ---------------------------------------------------------------------------------
 def save_checkpoint(path: Path, step: int, params: torch.nn.ParameterDict, optimizers: dict[str, torch.optim.Adam],
-                    strategy_state: dict[str, Any]) -> None:
-    """Write a checkpoint atomically: a flat dict of tensors (loadable with ``weights_only=True``)."""
+                    strategy_state: dict[str, Any], photometric: PhotometricModel | None = None,
+                    photometric_optimizer: torch.optim.Adam | None = None) -> None:
+    """Write a checkpoint atomically: a flat dict of tensors (loadable with ``weights_only=True``).
+
+    The photometric model (state and Adam moments) goes into the same file, so a resumed run
+    continues from one consistent step.
+    """
     data: dict[str, torch.Tensor] = {"step": torch.tensor(step, dtype=torch.int64)}
     for name in PARAM_NAMES:
         param = params[name]
         data[f"param/{name}"] = param.detach().cpu().clone()
-        moments = optimizers[name].state.get(param, {})
-        for key in ("exp_avg", "exp_avg_sq", "step"):
-            if key in moments:
-                data[f"adam/{name}/{key}"] = torch.as_tensor(moments[key]).detach().cpu().clone()
+        data.update(_adam_moments(optimizers[name], param, f"adam/{name}"))
+    if photometric is not None:
+        for name, tensor in photometric.state_dict().items():
+            data[f"photometric/state/{name}"] = tensor.detach().cpu().clone()
+        if photometric_optimizer is not None:
+            for name, param in photometric.named_parameters():
+                data.update(_adam_moments(photometric_optimizer, param, f"photometric/adam/{name}"))
     for key in ("grad2d", "count"):
         if strategy_state.get(key) is not None:
             data[f"strategy/{key}"] = strategy_state[key].detach().cpu().clone()
@@ -450,9 +458,13 @@ def save_checkpoint(path: Path, step: int, params: torch.nn.ParameterDict, optim
     write_bytes_atomic(path, buffer.getvalue())
 
 
-def load_checkpoint(path: Path, conf: TrainConfig, device: torch.device
+def load_checkpoint(path: Path, conf: TrainConfig, device: torch.device,
+                    photometric: PhotometricModel | None = None, photometric_optimizer: torch.optim.Adam | None = None
                     ) -> tuple[int, torch.nn.ParameterDict, dict[str, torch.optim.Adam], dict[str, Any]]:
-    """Restore ``(step, params, optimizers, strategy_state)`` from :func:`save_checkpoint`'s file."""
+    """Restore ``(step, params, optimizers, strategy_state)`` from :func:`save_checkpoint`'s file.
+
+    A ``photometric`` model and its optimizer, when given, are restored in place.
+    """
     try:
         data = torch.load(path, map_location=device, weights_only=True)
         params = torch.nn.ParameterDict({name: torch.nn.Parameter(data[f"param/{name}"].contiguous())
@@ -464,13 +476,32 @@ def load_checkpoint(path: Path, conf: TrainConfig, device: torch.device
                                f"rerun the splat stage with --force") from None
     optimizers = make_optimizers(params, conf, scene_scale)
     for name in PARAM_NAMES:
-        if f"adam/{name}/exp_avg" in data:
-            optimizers[name].state[params[name]] = {
-                "step": data[f"adam/{name}/step"].cpu(), "exp_avg": data[f"adam/{name}/exp_avg"],
-                "exp_avg_sq": data[f"adam/{name}/exp_avg_sq"],
-            }
+        _restore_adam_moments(optimizers[name], params[name], data, f"adam/{name}")
+    if photometric is not None:
+        prefix = "photometric/state/"
+        saved = {key[len(prefix):]: value for key, value in data.items() if key.startswith(prefix)}
+        if not saved:
+            raise ArthrosplatError(f"checkpoint {path} holds no photometric model but training asks for one; "
+                                   f"rerun the splat stage with --force")
+        photometric.load_state_dict(saved)
+        if photometric_optimizer is not None:
+            for name, param in photometric.named_parameters():
+                _restore_adam_moments(photometric_optimizer, param, data, f"photometric/adam/{name}")
     state = {"grad2d": data.get("strategy/grad2d"), "count": data.get("strategy/count"), "scene_scale": scene_scale}
     return step, params, optimizers, state
+
+
+def _adam_moments(optimizer: torch.optim.Adam, param: torch.Tensor, prefix: str) -> dict[str, torch.Tensor]:
+    moments = optimizer.state.get(param, {})
+    return {f"{prefix}/{key}": torch.as_tensor(moments[key]).detach().cpu().clone()
+            for key in ("exp_avg", "exp_avg_sq", "step") if key in moments}
+
+
+def _restore_adam_moments(optimizer: torch.optim.Adam, param: torch.Tensor, data: dict[str, torch.Tensor],
+                          prefix: str) -> None:
+    if f"{prefix}/exp_avg" in data:
+        optimizer.state[param] = {"step": data[f"{prefix}/step"].cpu(), "exp_avg": data[f"{prefix}/exp_avg"],
+                                  "exp_avg_sq": data[f"{prefix}/exp_avg_sq"]}
 
 
 def checkpoint_dir(paths: RunPaths) -> Path:
@@ -533,7 +564,7 @@ def train(scene: Scene, conf: TrainConfig, device: torch.device, *, checkpoints:
         stop_after: stop (after checkpointing) once this step count is reached — simulates an
             interrupted run in tests.
         photometric: the scope's photometric model, optimised in place with the Gaussians
-            (``None``: plain SH colours); its parameters are checkpointed as ``photometric.json``.
+            (``None``: plain SH colours); its state and Adam moments go into the same checkpoint file.
 
     Returns:
         The parameters and a history ``{"steps": [...], "densify": [...], "resumed_from": int}``.
@@ -550,8 +581,9 @@ def train(scene: Scene, conf: TrainConfig, device: torch.device, *, checkpoints:
     if checkpoints is not None and resume:
         found = sorted(checkpoints.glob("step_*.pt")) if checkpoints.is_dir() else []
         latest = found[-1] if found else None
+    photometric_optimizer = photometric.optimizer() if photometric is not None else None
     if latest is not None:
-        start, params, optimizers, state = load_checkpoint(latest, conf, device)
+        start, params, optimizers, state = load_checkpoint(latest, conf, device, photometric, photometric_optimizer)
         log.info("splat: resuming from %s (step %d)", latest, start)
     else:
         torch.manual_seed(conf.seed)
@@ -559,9 +591,6 @@ def train(scene: Scene, conf: TrainConfig, device: torch.device, *, checkpoints:
         optimizers = make_optimizers(params, conf, scene.scene_scale)
         state = strategy.initialize_state(scene.scene_scale)
     strategy.check_sanity(params, optimizers)
-    photometric_optimizer = photometric.optimizer() if photometric is not None else None
-    if photometric is not None and latest is not None and (checkpoints / "photometric.json").is_file():
-        photometric.load_state_dict(PhotometricModel.load(checkpoints / "photometric.json").state_dict())
     levels: dict[int, list[View]] = {}
     history: dict[str, Any] = {"steps": [], "densify": [], "resumed_from": start, "initial_gaussians": len(params["means"])}
     end = conf.iterations if stop_after is None else min(conf.iterations, stop_after)
@@ -594,16 +623,15 @@ def train(scene: Scene, conf: TrainConfig, device: torch.device, *, checkpoints:
             progress.set_postfix(loss=f"{float(loss.detach()):.4f}", n=len(params["means"]))
         done = step + 1
         if checkpoints is not None and ((conf.checkpoint_every and done % conf.checkpoint_every == 0) or done == end):
-            _write_checkpoint(checkpoints, done, params, optimizers, state)
-            if photometric is not None:
-                photometric.save(checkpoints / "photometric.json")
+            _write_checkpoint(checkpoints, done, params, optimizers, state, photometric, photometric_optimizer)
     progress.close()
     return params, history
 
 
-def _write_checkpoint(folder: Path, step: int, params, optimizers, state) -> None:
+def _write_checkpoint(folder: Path, step: int, params, optimizers, state, photometric=None,
+                      photometric_optimizer=None) -> None:
     path = folder / f"step_{step:06d}.pt"
-    save_checkpoint(path, step, params, optimizers, state)
+    save_checkpoint(path, step, params, optimizers, state, photometric, photometric_optimizer)
     for older in folder.glob("step_*.pt"):
         if older != path:
             older.unlink(missing_ok=True)
