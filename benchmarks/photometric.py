@@ -1,7 +1,7 @@
 """The scope's photometric model in training: with and without, on the phantom's motion types.
 
     .venv/bin/python benchmarks/photometric.py --json OUT.json [--motions common,pivot,inout,roll]
-        [--frames 60] [--width 192] [--height 160] [--iterations 300] [--work DIR]
+        [--frames 60] [--width 192] [--height 160] [--iterations 300] [--work DIR] [--tracking]
 
 For each motion: render the phantom (reused from ``--work`` when it exists with the same settings),
 run ingest → slam → depth (stereo estimator; reused when finished), then train the splat stage
@@ -12,6 +12,13 @@ frames), geometry RMSE of the opaque Gaussians' centres against the GT mesh (``a
 evaluate``'s alignment: trajectory Sim(3) + ICP), and for the model the fitted exposure against
 the phantom's true auto-exposure gain (``gt/exposure.json``), both divided by their value at the
 first training frame (the gauge): Pearson correlation of log gains and median / max relative error.
+
+``--depth-cue`` replaces the stereo pseudo depth by the SIMULATED monocular network of
+``benchmarks/depth.py`` (poor depth, wrong in dark cavities) before the same comparison: does
+the light's fall-off, a depth cue, rescue geometry (LightNeuS's claim)?
+``--tracking`` instead runs SLAM on each phantom with each illumination normalisation before
+point tracking (none, the per-frame scope model ``scope``, the default ``local``) and records
+registered frames and ATE against the GT trajectory.
 
 Goal (issue 9): held-out PSNR +2 dB, RMSE not worse. Timings depend on how loaded the (shared)
 machine is; the load average is recorded.
@@ -30,15 +37,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def phantom(work: Path, motion: str, frames: int, width: int, height: int) -> Path:
-    """Render (or reuse) the phantom of one motion; returns its folder."""
-    from arthrosplat.phantom import PhantomConfig, generate_or_reuse
-
-    out = work / f"phantom-{motion}-{frames}-{width}x{height}"
-    generate_or_reuse(out, PhantomConfig(frames=frames, width=width, height=height, motion=motion))
-    return out
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from _common import geometry_of, phantom  # noqa: E402
 
 
 def prepare(source: Path, run: Path) -> None:
@@ -55,21 +55,6 @@ def prepare(source: Path, run: Path) -> None:
     ingest_main(IngestConfig(input=str(source / "video.mp4"), camera=str(source / "camera.json"), long_side=0), paths)
     slam_main(SlamConfig(), paths)
     depth_main(DepthConfig(estimator="stereo"), paths)
-
-
-def geometry_rmse(params, flat_log, run: Path, gt, work: Path) -> dict:
-    """Surface errors (mm) of the opaque Gaussians' centres after the evaluate stage's alignment."""
-    from arthrosplat.evaluate.pipeline import EvaluateConfig, evaluate_cloud
-    from arthrosplat.run import RunPaths
-    from arthrosplat.slam import load_trajectory
-    from arthrosplat.splat.ply import dense_points
-
-    model = {name: params[name].detach().cpu().numpy().copy() for name in params.keys()}
-    if flat_log is not None:
-        model["scales"][:, 2] = flat_log
-    cloud = dense_points(model)[0].astype(np.float64)
-    _, metrics, _ = evaluate_cloud(cloud, load_trajectory(RunPaths(run)), gt, EvaluateConfig(gt_dir=str(gt.root)), work)
-    return {k: metrics[k] for k in ("rmse_mm", "median_mm", "scale") if k in metrics}
 
 
 def exposure_agreement(model, source: Path) -> dict:
@@ -91,6 +76,60 @@ def exposure_agreement(model, source: Path) -> dict:
             "fitted_gain_range": [float(g_fit.min()), float(g_fit.max())],
             "profile": model.to_json()["profile"], "vignetting": model.to_json()["vignetting"],
             "ambient": model.to_json()["ambient"]}
+
+
+TRACKING_NORMALISATIONS = ("none", "scope", "local")
+
+
+def tracking_comparison(source: Path, work: Path) -> dict:
+    """SLAM on the phantom's frames with each illumination normalisation before point tracking:
+    registered frames, ATE / RPE against the GT trajectory (evo), seconds."""
+    from arthrosplat.evaluate.trajectory import evaluate_trajectory_files
+    from arthrosplat.ingest.stage import IngestConfig
+    from arthrosplat.ingest.stage import main as ingest_main
+    from arthrosplat.run import RunPaths
+    from arthrosplat.slam.config import SlamConfig
+    from arthrosplat.slam.stage import main as slam_main
+
+    out = {}
+    for method in TRACKING_NORMALISATIONS:
+        paths = RunPaths(work / f"track-{source.name}-{method}")
+        ingest_main(IngestConfig(input=str(source / "video.mp4"), camera=str(source / "camera.json"), long_side=0), paths)
+        started = time.time()
+        summary = slam_main(SlamConfig(illumination=method), paths, force=True)
+        metrics = evaluate_trajectory_files(paths.trajectory, source / "gt" / "trajectory.tum")
+        out[method] = {"frames_registered": summary["frames_registered"], "frames_total": summary["frames_total"],
+                       "ate_mm": metrics["ate_rmse"], "rpe_mm": metrics["rpe_trans_rmse"],
+                       "rpe_deg": metrics["rpe_rot_rmse_deg"], "seconds": round(time.time() - started, 1)}
+        print(f"{source.name} tracking {method}: ATE {metrics['ate_rmse']:.3f} mm, "
+              f"{summary['frames_registered']}/{summary['frames_total']} frames", file=sys.stderr)
+    return out
+
+
+def depth_cue(source: Path, run: Path, iterations: int, work: Path) -> dict:
+    """Brightness as a depth cue: the prepared ``run``'s ingest and SLAM with its pseudo depth
+    replaced by the SIMULATED monocular network of ``benchmarks/depth.py`` (smooth warp, noise,
+    wrong depth in dark cavities) through the depth stage's scale recovery; then :func:`compare`
+    (plain vs photometric training, same iterations, geometry RMSE of both)."""
+    import shutil
+
+    from depth import SimulatedMonocularNetwork
+
+    from arthrosplat.depth.stage import DepthConfig
+    from arthrosplat.depth.stage import main as depth_main
+    from arthrosplat.io import load_npy
+    from arthrosplat.run import RunPaths
+
+    cue = work / f"cue-{run.name}"
+    if cue.exists():
+        shutil.rmtree(cue)
+    shutil.copytree(run, cue, ignore=shutil.ignore_patterns("depth", "splat", "splat.ply", "points.ply", "eval",
+                                                           "photometric.json", "depth.json", "splat.json"))
+    keyframes = json.loads((cue / "keyframes.json").read_text())["keyframes"]
+    frames = [int(k["frame"] if isinstance(k, dict) else k) for k in keyframes]
+    gt_depth = {f: load_npy(source / "gt" / "depth" / f"{f:06d}.npy", "GT depth") for f in frames}
+    depth_main(DepthConfig(), RunPaths(cue), force=True, estimator=SimulatedMonocularNetwork(gt_depth))
+    return compare(source, cue, iterations, work)
 
 
 def compare(source: Path, run: Path, iterations: int, work: Path) -> dict:
@@ -124,7 +163,7 @@ def compare(source: Path, run: Path, iterations: int, work: Path) -> dict:
               file=sys.stderr)
         if model is not None:
             result["exposure"] = exposure_agreement(model, source)
-        result["geometry"] = geometry_rmse(params, flat, run, gt, work / f"eval-{run.name}-{name}")
+        result["geometry"] = geometry_of(params, flat, run, gt, work / f"eval-{run.name}-{name}")
         out[name] = result
         print(f"{run.name} {name}: RMSE {result['geometry'].get('rmse_mm', float('nan')):.3f} mm", file=sys.stderr)
     out["delta_heldout_psnr_db"] = out["photometric"]["heldout_psnr"] - out["plain"]["heldout_psnr"]
@@ -141,6 +180,11 @@ def main() -> int:
     parser.add_argument("--height", type=int, default=160, help="phantom height (default 160)")
     parser.add_argument("--iterations", type=int, default=300, help="training iterations of both variants (default 300)")
     parser.add_argument("--work", default="bench-out/photometric", help="folder for phantoms and runs")
+    parser.add_argument("--depth-cue", action="store_true",
+                        help="only the brightness-as-depth-cue study: plain vs photometric training on pseudo "
+                             "depth from the SIMULATED monocular network")
+    parser.add_argument("--tracking", action="store_true",
+                        help="only compare the illumination normalisations before point tracking (SLAM ATE)")
     parser.add_argument("--threads", type=int, default=1,
                         help="PyTorch threads (default 1: on the shared 2 cores, more only spin against numba)")
     args = parser.parse_args()
@@ -150,17 +194,30 @@ def main() -> int:
 
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
+    if args.tracking:
+        tracking = {"frames": args.frames, "resolution": [args.width, args.height],
+                    "normalisations": list(TRACKING_NORMALISATIONS), "load_average_start": os.getloadavg(),
+                    "motions": {}}
+        for motion in [m.strip() for m in args.motions.split(",") if m.strip()]:
+            tracking["motions"][motion] = tracking_comparison(
+                phantom(work, motion, args.frames, args.width, args.height), work)
+        tracking["load_average_end"] = os.getloadavg()
+        _write(args.json, tracking)
+        return 0
     results = {"machine": {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
                            "note": "2 cores shared with other engineers: timings are noisy"},
                "frames": args.frames, "resolution": [args.width, args.height], "iterations": args.iterations,
                "load_average_start": os.getloadavg(), "motions": {},
-               "tracking_normalisation": "not measured (no time in this session)"}
+               "pseudo_depth": ("SIMULATED monocular network (benchmarks/depth.py), benchmark only" if args.depth_cue
+                                else "stereo (the depth stage's weight-free estimator)"),
+               "tracking_normalisation": "benchmarks/photometric.py --tracking (its own result file)"}
     for motion in [m.strip() for m in args.motions.split(",") if m.strip()]:
         started = time.time()
         source = phantom(work, motion, args.frames, args.width, args.height)
         run = work / f"run-{motion}-{args.frames}-{args.width}x{args.height}"
         prepare(source, run)
-        results["motions"][motion] = {**compare(source, run, args.iterations, work),
+        study = depth_cue if args.depth_cue else compare
+        results["motions"][motion] = {**study(source, run, args.iterations, work),
                                       "wall_s": round(time.time() - started, 1)}
         if args.json != "-":
             _write(args.json, results)      # partial results survive an interrupted run

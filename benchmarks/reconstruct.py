@@ -7,7 +7,8 @@ For each motion: render the phantom (reused from ``--work`` when it exists with 
 settings), run ``reconstruct`` from scratch in a child process, and record seconds per stage
 (wall and CPU), Gaussians, train and held-out PSNR/SSIM and the child's peak resident memory.
 ``--ablation`` then retrains the splat stage on the first motion's run with loss subsets
-(photometric only, + depth, + normals, + opacity = all) and with both initialisations.
+(photometric only, + depth, + normals, + opacity = all), with both initialisations and with
+plane depth; held-out PSNR/SSIM and geometry (RMSE of the opaque centres, mm) of each.
 Goals (issue 6): end to end ≤ 600 s (target 300 s) on 2 cores at 200 frames, 384×320;
 held-out PSNR ≥ 30, SSIM ≥ 0.88; peak memory ≤ 4 GB. Wall times depend on how loaded the
 machine is; the CPU seconds and the load average are recorded beside them.
@@ -26,8 +27,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from _common import geometry_of, phantom  # noqa: E402
 ABLATION = {
-    "photometric": "none",
+    "photometric loss only": "none",
     "+depth": "depth",
     "+normals": "depth,consistency,normal,smoothness",
     "+opacity (all)": "depth,consistency,normal,smoothness,opacity",
@@ -47,15 +50,6 @@ def machine() -> dict:
 
     return {"cpu": cpu, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
             "python": platform.python_version(), "cuda": torch.cuda.is_available()}
-
-
-def phantom(work: Path, motion: str, frames: int, width: int, height: int) -> Path:
-    """Render (or reuse) the phantom of one motion; returns its folder."""
-    from arthrosplat.phantom import PhantomConfig, generate_or_reuse
-
-    out = work / f"phantom-{motion}-{frames}-{width}x{height}"
-    generate_or_reuse(out, PhantomConfig(frames=frames, width=width, height=height, motion=motion))
-    return out
 
 
 def run_one(args: argparse.Namespace) -> None:
@@ -78,10 +72,14 @@ def run_one(args: argparse.Namespace) -> None:
     print("RESULT " + json.dumps(summary))
 
 
-def ablation(run: Path, iterations: int | None) -> dict:
-    """Retrain the splat stage of ``run`` with loss subsets and both initialisations (no export)."""
+def ablation(run: Path, source: Path, iterations: int | None) -> dict:
+    """Retrain the splat stage of ``run`` with loss subsets, both initialisations and both depth
+    renders (no export); images and geometry (``source``: its phantom) of each. Plain colours:
+    ``train`` gets no light model, so the variants compare the losses alone
+    (``benchmarks/photometric.py`` measures the light model)."""
     import torch
 
+    from arthrosplat.evaluate.pipeline import load_ground_truth
     from arthrosplat.run import RunPaths
     from arthrosplat.splat.cli import losses_without
     from arthrosplat.splat.train import TrainConfig, evaluate_views, flat_log_scale, load_scene, train
@@ -94,6 +92,8 @@ def ablation(run: Path, iterations: int | None) -> dict:
     variants = {name: replace(base, losses=replace(base.losses, **losses_without(
         set() if terms == "none" else set(terms.split(","))))) for name, terms in ABLATION.items()}
     variants["init sparse (all losses)"] = replace(base, init="sparse")
+    variants["plane depth (all losses)"] = replace(base, depth_render="plane")
+    gt = load_ground_truth(source / "gt", json.loads((source / "phantom.json").read_text())["config"]["fps"])
     results = {}
     for name, conf in variants.items():
         wall, cpu = time.time(), time.process_time()
@@ -107,6 +107,7 @@ def ablation(run: Path, iterations: int | None) -> dict:
             "gaussians": len(params["means"]), "initial_gaussians": history["initial_gaussians"],
             "train_wall_s": round(time.time() - wall, 1), "train_cpu_s": round(time.process_time() - cpu, 1),
             "loss_curve": [(s["step"], round(s["photometric"], 5)) for s in history["steps"][::4]],
+            "geometry": geometry_of(params, flat, run, gt, run.parent / f"ablation-eval-{len(results)}"),
         }
         print(f"ablation {name}: held-out PSNR {held_metrics['psnr']:.2f} SSIM {held_metrics['ssim']:.3f}",
               file=sys.stderr)
@@ -133,11 +134,11 @@ def main() -> int:
     work.mkdir(parents=True, exist_ok=True)
     results = {"machine": machine(), "frames": args.frames, "resolution": [args.width, args.height],
                "load_average_start": os.getloadavg(), "motions": {}}
-    first_run = None
+    first_run = first_source = None
     for motion in [m.strip() for m in args.motions.split(",") if m.strip()]:
         source = phantom(work, motion, args.frames, args.width, args.height)
         run = work / f"run-{motion}-{args.frames}-{args.width}x{args.height}"
-        first_run = first_run or run
+        first_run, first_source = first_run or run, first_source or source
         command = [sys.executable, __file__, "--json", "-", "--one", str(source), "--run", str(run)]
         if args.iterations is not None:
             command += ["--iterations", str(args.iterations)]
@@ -156,7 +157,7 @@ def main() -> int:
               f"PSNR {summary['heldout_psnr']:.2f} SSIM {summary['heldout_ssim']:.3f}, peak "
               f"{summary['peak_rss_mb']:.0f} MB", file=sys.stderr)
     if args.ablation and first_run is not None and (first_run / "stages" / "depth.json").is_file():
-        results["ablation"] = {"run": str(first_run), "variants": ablation(first_run, args.iterations)}
+        results["ablation"] = {"run": str(first_run), "variants": ablation(first_run, first_source, args.iterations)}
     results["load_average_end"] = os.getloadavg()
     text = json.dumps(results, indent=2)
     if args.json == "-":
@@ -169,4 +170,5 @@ def main() -> int:
 
 if __name__ == "__main__":
     sys.path.insert(0, str(ROOT / "src"))
+    os.environ.setdefault("TQDM_DISABLE", "1")
     sys.exit(main())

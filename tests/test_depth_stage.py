@@ -119,3 +119,30 @@ def test_cli_runs_stereo_and_explains_missing_weights(tmp_path, capsys):
     error = capsys.readouterr().err
     assert "save_pretrained" in error and len(error.strip().splitlines()) == 1
     assert cli(["depth", str(tmp_path / "nowhere")]) == 2
+
+
+def test_a_users_estimator_replaces_the_configured_one(tmp_path):
+    """``main(..., estimator=...)``: a disparity estimator of one's own (here GT inverse depth
+    times an unknown scale) goes through the stage's scale recovery into SLAM units, and its
+    name is recorded."""
+    from arthrosplat.depth.estimator import DepthPrediction
+    from arthrosplat.depth.stage import DepthConfig, main
+
+    paths, frames, truth, mask = build_run(tmp_path / "run", count=3)
+
+    class ScaledInverseDepth:
+        name = "scaled-inverse-depth"
+        output = "disparity"
+
+        def estimate(self, views):
+            return [DepthPrediction(values=np.where(mask, 7.0 / np.maximum(truth[k], 1e-6), 0.0).astype(np.float32),
+                                    confidence=mask.astype(np.float32)) for k in range(len(views))]
+
+    summary = main(DepthConfig(estimator="stereo"), paths, estimator=ScaledInverseDepth())
+    assert summary["estimator"] == "scaled-inverse-depth" and summary["scale_applied"]
+    assert json.loads(paths.stage_record("depth").read_text())["config"]["estimator"] == "scaled-inverse-depth"
+    for k, frame in enumerate(frames):
+        depth = load_npy(paths.depth_dir / "depth" / f"{frame:06d}.npy")
+        valid = depth > 0
+        assert valid.sum() > 0.6 * mask.sum()
+        assert np.median(np.abs(depth[valid] / truth[k][valid] - 1.0)) < 0.01

@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from arthrosplat.errors import ArthrosplatError
+from arthrosplat.geometry import invert_pose
 from arthrosplat.splat.photometric import (
     PhotometricConfig,
     PhotometricModel,
     field_stop_from_mask,
-    render_as_seen,
 )
 
 WIDTH, HEIGHT, FOCAL = 64, 48, 40.0
@@ -251,58 +251,70 @@ def test_field_stop_from_mask():
     assert field_stop_from_mask(np.ones((10, 20))) == (10.0, 5.0, pytest.approx(0.5 * math.hypot(20, 10)))
 
 
+def gaussian_model(means, quats, scales, rgb):
+    from arthrosplat.ar.model import GaussianModel
+
+    return GaussianModel.from_arrays(means, quats, scales, np.full(len(means), 1 / (1 + math.exp(-5.0))), rgb)
+
+
 def test_render_as_seen_applies_fall_off_and_gain():
     """Ambient ≈ 1 and a flat profile and vignetting leave the fall-off and the gain: the scope's
     render equals the evenly lit render of colours albedo · (d_ref / d)^(2/γ) · gain^(1/γ),
     computed here by hand."""
-    from arthrosplat.splat.gaussians import rgb_to_sh0
+    from arthrosplat.ar.model import render_as_seen
 
     means, quats, scales = plane_scene(40, half=30.0)
     rng = np.random.default_rng(2)
     colors = rng.uniform(0.2, 0.6, (len(means), 3))
-
-    def as_model(rgb):
-        return {"means": means, "quats": quats, "scales": np.log(scales), "opacities": np.full(len(means), 5.0),
-                "sh0": rgb_to_sh0(rgb)[:, None, :], "shN": np.zeros((len(means), 0, 3))}
-
     eye = np.array([1.0, -2.0, 12.0])
-    viewmat = look_at(eye, np.zeros(3))
+    T_world_cam = invert_pose(look_at(eye, np.zeros(3)))
     photometric = model_with([0, 8], [0, 0], [0, 0, 0], 1 - 1e-12, [0.0, math.log(2.0)], gamma=2.0)
     lit = colors * (12.0 / np.linalg.norm(means - eye, axis=1))[:, None]          # ((d_ref/d)²)^(1/2)
-    expected = render_as_seen(as_model(lit), None, viewmat, intrinsics(), WIDTH, HEIGHT, backend="cpu")
-    first = render_as_seen(as_model(colors), photometric, viewmat, intrinsics(), WIDTH, HEIGHT, 0, backend="cpu")
-    second = render_as_seen(as_model(colors), photometric, viewmat, intrinsics(), WIDTH, HEIGHT, 8, backend="cpu")
-    even = render_as_seen(as_model(colors), None, viewmat, intrinsics(), WIDTH, HEIGHT, backend="cpu")
-    assert expected.mean() > 0.2
+    albedo = gaussian_model(means, quats, scales, colors)
+    expected = render_as_seen(gaussian_model(means, quats, scales, lit), None, T_world_cam, intrinsics(), WIDTH, HEIGHT)
+    first = render_as_seen(albedo, photometric, T_world_cam, intrinsics(), WIDTH, HEIGHT, 0)
+    default = render_as_seen(albedo, photometric, T_world_cam, intrinsics(), WIDTH, HEIGHT)
+    second = render_as_seen(albedo, photometric, T_world_cam, intrinsics(), WIDTH, HEIGHT, 8)
+    halfway = render_as_seen(albedo, photometric, T_world_cam, intrinsics(), WIDTH, HEIGHT, 4)
+    even = render_as_seen(albedo, None, T_world_cam, intrinsics(), WIDTH, HEIGHT)
+    assert expected.mean() > 0.2 and expected.dtype == np.float32 and expected.shape == (HEIGHT, WIDTH, 3)
     np.testing.assert_allclose(first, expected, atol=1e-5)
+    np.testing.assert_allclose(default, first)                 # no frame: the first learned frame's exposure
     np.testing.assert_allclose(second, np.clip(expected * math.sqrt(2.0), 0, 1), atol=1e-5)
+    # Frame 4 is not learned: its log gain is interpolated halfway, gain √2, shown as 2^(1/4).
+    np.testing.assert_allclose(halfway, np.clip(expected * 2.0 ** 0.25, 0, 1), atol=1e-5)
     assert np.abs(even - expected).max() > 0.01       # the light is visible in the render
 
 
-def test_scope_colors_render_like_render_as_seen(tmp_path):
-    """The AR / evaluation render of a photometric run (``ar.model.scope_colors`` as features)
-    equals ``render_as_seen`` from the PLY and photometric.json, and differs from the albedo."""
-    from arthrosplat.ar.model import GaussianModel, render, scope_colors
-    from arthrosplat.geometry import invert_pose
-    from arthrosplat.splat.gaussians import rgb_to_sh0
-    from arthrosplat.splat.ply import read_gaussian_ply, write_gaussian_ply
+def test_ar_run_renders_a_photometric_run_as_seen_or_evenly_lit(tmp_path):
+    """``ArRun.render_frame`` (evaluation, viewer) reads RUN/photometric.json: "as seen by the scope"
+    is the scope's look of that frame, "evenly lit" the albedo; a run without the model gives
+    the same image for both."""
+    from test_ar import CAMERA, ligament_scene, make_run, scene_poses
 
-    means, quats, scales = plane_scene(40, half=30.0)
-    colors = np.random.default_rng(3).uniform(0.2, 0.6, (len(means), 3))
-    raw = {"means": means, "quats": quats, "scales": np.log(scales), "opacities": np.full(len(means), 5.0),
-           "sh0": rgb_to_sh0(colors)[:, None, :], "shN": np.zeros((len(means), 0, 3))}
-    write_gaussian_ply(tmp_path / "splat.ply", **raw)
-    photometric = model_with([0, 8], [0.3, 0.1], [0.2, 0, 0], 0.3, [0.0, math.log(2.0)], gamma=2.0)
-    viewmat = look_at(np.array([1.0, -2.0, 12.0]), np.zeros(3))
-    expected = render_as_seen(read_gaussian_ply(tmp_path / "splat.ply"), photometric, viewmat, intrinsics(),
-                              WIDTH, HEIGHT, 8, backend="cpu")
-    model = GaussianModel.from_ply(tmp_path / "splat.ply")
-    T_world_cam = invert_pose(viewmat)
-    features = scope_colors(model, photometric, T_world_cam, intrinsics(), WIDTH, HEIGHT, 8)
-    seen, _ = render(model, T_world_cam, intrinsics(), WIDTH, HEIGHT, mode="RGB", features=features)
-    albedo, _ = render(model, T_world_cam, intrinsics(), WIDTH, HEIGHT, mode="RGB")
-    np.testing.assert_allclose(seen[0].clamp(0, 1).numpy(), expected, atol=1e-5)
-    assert np.abs(albedo[0].clamp(0, 1).numpy() - expected).max() > 0.05
+    from arthrosplat.ar.model import render_as_seen
+    from arthrosplat.ar.session import ArRun
+    from arthrosplat.errors import ArthrosplatError
+
+    model, _ = ligament_scene()
+    paths = make_run(tmp_path, model, scene_poses())
+    run = ArRun(paths)
+    frame = int(run.trajectory[0][1])
+    plain_seen, plain_even = run.render_frame(frame), run.render_frame(frame, "evenly lit")
+    np.testing.assert_array_equal(plain_seen, plain_even)
+    scope = PhotometricModel([frame], 20.0, (CAMERA.width / 2, CAMERA.height / 2, 0.5 * CAMERA.height),
+                             (CAMERA.width, CAMERA.height), PhotometricConfig())
+    with torch.no_grad():
+        scope.vignetting.copy_(torch.tensor([-0.8, 0.0, 0.0], dtype=torch.float64))
+    scope.save(paths.photometric)
+    run = ArRun(paths)
+    seen, even = run.render_frame(frame), run.render_frame(frame, "evenly lit")
+    np.testing.assert_array_equal(even, plain_even)
+    expected = render_as_seen(run.model, scope, run.pose(frame), CAMERA.K, CAMERA.width, CAMERA.height, frame)
+    np.testing.assert_array_equal(seen, np.round(expected * 255).astype(np.uint8))
+    assert np.abs(seen.astype(int) - even.astype(int)).max() > 10
+    with pytest.raises(ArthrosplatError, match="lighting"):
+        run.render_frame(frame, "daylight")
 
 
 # --- the trainer's hook ----------------------------------------------------------------------------
@@ -406,7 +418,7 @@ def test_trainer_with_the_model_beats_plain_on_a_held_out_exposure(lit_scene, on
     assert held["psnr"] > plain["psnr"] + 2.0
 
 
-def test_photometric_cli_flag_switches_the_model_on_and_is_off_by_default():
+def test_photometric_model_is_on_by_default_and_the_cli_switches_it():
     import argparse
 
     from arthrosplat.splat.cli import add_train_arguments, train_config_from_args
@@ -414,4 +426,5 @@ def test_photometric_cli_flag_switches_the_model_on_and_is_off_by_default():
     parser = argparse.ArgumentParser()
     add_train_arguments(parser)
     assert train_config_from_args(parser.parse_args(["--photometric"])).photometric is True
-    assert train_config_from_args(parser.parse_args([])).photometric is False
+    assert train_config_from_args(parser.parse_args([])).photometric is True
+    assert train_config_from_args(parser.parse_args(["--no-photometric"])).photometric is False

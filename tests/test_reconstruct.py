@@ -59,11 +59,16 @@ def test_reconstruct_writes_every_artefact_and_beats_the_untrained_model(finishe
     assert paths.points_ply.is_file()
     renders = sorted((paths.splat_dir / "renders").glob("*.png"))
     assert len(renders) == on_disk["heldout_frames"] > 0
-    # The untrained (initial) model on the same held-out frames.
+    # The untrained model on the same held-out frames, rendered as the trainer renders step 0
+    # (the initial Gaussians through the initial light model, which is on by default).
+    from arthrosplat.splat.photometric import model_for_scene
+
     conf = _configs(root / "phantom")[3]
+    assert conf.photometric and paths.photometric.is_file()
     scene = load_scene(paths, conf, torch.device("cpu"))
     held = scene.held_keyframes + scene.held_frames
-    untrained = evaluate_views(initial_parameters(scene, conf), held, conf, flat_log_scale(scene, conf))
+    untrained = evaluate_views(initial_parameters(scene, conf), held, conf, flat_log_scale(scene, conf),
+                               photometric=model_for_scene(scene, conf.photometric_config))
     assert on_disk["heldout_psnr"] > untrained["psnr"] + 3.0
     assert on_disk["heldout_ssim"] > untrained["ssim"]
 

@@ -86,11 +86,33 @@ def test_local_normalisation_removes_a_light_falloff():
     assert norm_diff < 0.25 * raw_diff
 
 
+def test_scope_normalisation_removes_exposure_and_radial_fall_off():
+    """A frame under gain g and vignetting exp(b ρ² + c ρ⁴) inside a circular stop normalises to
+    the same image as the evenly lit frame; the fit recovers the radial model itself."""
+    from arthrosplat.slam.tracking import scope_brightness
+
+    base = 60.0 + 0.5 * _texture(7)
+    yy, xx = np.mgrid[0:H, 0:W] + 0.5
+    cx, cy, radius = W / 2, H / 2, 0.45 * min(H, W)
+    mask = (xx - cx) ** 2 + (yy - cy) ** 2 < radius**2
+    radius = np.sqrt(mask.sum() / np.pi)   # the stop the fit infers from the mask's area
+    rho2 = ((xx - cx) ** 2 + (yy - cy) ** 2) / radius**2
+    look = 0.8 * np.exp(-0.9 * rho2 + 0.2 * rho2**2)
+    lit = np.clip(base * look, 0, 255)
+    fitted = scope_brightness(lit.astype(np.uint8), mask) / scope_brightness(base.astype(np.uint8), mask)
+    assert np.abs(fitted / look - 1)[mask].max() < 0.05
+    plain = normalise_illumination(base.astype(np.uint8), mask, "scope").astype(np.float32)
+    relit = normalise_illumination(lit.astype(np.uint8), mask, "scope").astype(np.float32)
+    raw_diff = np.abs(base - lit)[mask].mean()
+    assert raw_diff > 30
+    assert np.abs(plain - relit)[mask].mean() < 0.1 * raw_diff
+
+
 def test_normalisation_greys_out_the_border():
     gray = _texture(5).astype(np.uint8)
     mask = np.zeros((H, W), dtype=bool)
     mask[20:-20, 20:-20] = True
-    for method in ("local", "clahe", "none"):
+    for method in ("local", "scope", "clahe", "none"):
         out = normalise_illumination(gray, mask, method)
         assert out.dtype == np.uint8 and out.shape == gray.shape
         assert np.all(out[~mask] == 128)

@@ -143,6 +143,24 @@ def test_corrupt_checkpoint_is_a_clear_error(scene, tmp_path):
         train(scene, small_config(), torch.device("cpu"), checkpoints=tmp_path)
 
 
+def test_plane_depth_training_option(scene):
+    """``depth_render="plane"`` renders ``PD`` for the depth losses and trains; it needs surfels."""
+    from arthrosplat.errors import ArthrosplatError
+    from arthrosplat.splat.train import render_mode_for
+
+    weights = small_config().losses.at(0.5)
+    assert render_mode_for(weights) == "RGB+ED+N"
+    assert render_mode_for(weights, "plane") == "RGB+PD+N"
+    assert render_mode_for({**weights, "consistency": 0, "normal": 0, "smoothness": 0}, "plane") == "RGB+PD"
+    conf = small_config(depth_render="plane", iterations=30)
+    params, history = train(scene, conf, torch.device("cpu"))
+    assert torch.isfinite(params["means"]).all() and history["steps"][-1]["depth"] < history["steps"][0]["depth"]
+    with pytest.raises(ArthrosplatError, match="depth_render"):
+        small_config(depth_render="median").validate()
+    with pytest.raises(ArthrosplatError, match="flat"):
+        small_config(depth_render="plane", flat=False).validate()
+
+
 def test_schedules():
     conf = TrainConfig(iterations=1000)
     assert [resolution_factor(conf, s) for s in (0, 199, 200, 499, 500, 999)] == [4, 4, 2, 2, 1, 1]

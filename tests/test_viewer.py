@@ -162,6 +162,19 @@ def test_box_annotation_labels_the_patch(viewer):
         viewer.annotate_view(view, box=(28, 12, 80, 52), name="../escape")
 
 
+def test_rendered_view_lighting_switch(viewer):
+    """The side-by-side render follows the lighting dropdown; a run without a photometric model
+    has it disabled and both lightings give its SH colours."""
+    from arthrosplat.ar.session import LIGHTINGS
+
+    assert viewer.session.photometric is None and viewer.lighting.disabled
+    assert tuple(viewer.lighting.options) == LIGHTINGS
+    seen = viewer.compose_frame(0, "side by side", LIGHTINGS[0])
+    even = viewer.compose_frame(0, "side by side", LIGHTINGS[1])
+    np.testing.assert_array_equal(seen, even)
+    np.testing.assert_array_equal(seen[:, viewer.session.camera.width:], viewer.session.render_frame(0))
+
+
 def test_view_command_prints_the_url_and_serves_the_page(viewer):
     """`arthrosplat view RUN --port P` in a subprocess: the printed URL is on 127.0.0.1 and answers."""
     import sys

@@ -138,23 +138,39 @@ def render(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, width: 
 
 
 def scope_colors(model: GaussianModel, photometric: Any, T_world_cam: np.ndarray, K: np.ndarray,
-                 width: int, height: int, frame: int) -> torch.Tensor:
+                 width: int, height: int, frame: int | None = None) -> torch.Tensor:
     """Per-Gaussian colours ``[1, N, 3]`` as the scope saw input frame ``frame``.
 
     ``splat.ply`` of a run trained with ``--photometric`` holds evenly lit albedo; the scope's
     light, vignetting and exposure (``RUN/photometric.json``, a
     :class:`~arthrosplat.splat.photometric.PhotometricModel`) turn it back into what the camera
-    recorded. Pass the result to :func:`render` as ``features``.
+    recorded. ``frame``: any input frame (learned gains, interpolated between them); ``None``:
+    the first learned frame's exposure. Pass the result to :func:`render` as ``features``.
     """
     from arthrosplat.geometry import invert_pose
 
     viewmats = _tensor(invert_pose(np.asarray(T_world_cam, dtype=np.float64).reshape(1, 4, 4)), model)
     Ks = _tensor(np.asarray(K, dtype=np.float64).reshape(1, 3, 3), model)
+    lookup = photometric.frames[0] if frame is None else int(frame)
     with torch.no_grad():
         colors = photometric.to(model.device).colors_from_sh(
             model.means, model.quats, model.scales, model.sh, model.sh_degree, viewmats, Ks,
-            int(width), int(height), [int(frame)])
+            int(width), int(height), [lookup])
     return colors.to(model.means.dtype)
+
+
+def render_as_seen(model: GaussianModel, photometric: Any, T_world_cam: np.ndarray, K: np.ndarray,
+                   width: int, height: int, frame: int | None = None) -> np.ndarray:
+    """One RGB render ``[H, W, 3]`` float32 in 0..1 (black background) as the scope saw ``frame``.
+
+    ``photometric``: the run's scope model (``PhotometricModel.load(RUN/photometric.json)``), or
+    ``None`` for the model's own colours — the evenly lit albedo of a photometric run, the
+    plain SH colours otherwise. The evaluation, the AR overlay and the viewer all render so.
+    """
+    features = None if photometric is None else scope_colors(model, photometric, T_world_cam, K, width, height, frame)
+    with torch.no_grad():
+        out, _ = render(model, T_world_cam, K, width, height, mode="RGB", features=features)
+    return out[0].clamp(0, 1).cpu().numpy()
 
 
 def render_depth(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,

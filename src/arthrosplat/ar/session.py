@@ -30,6 +30,9 @@ from arthrosplat.run import RunPaths
 
 log = logging.getLogger(__name__)
 
+LIGHTINGS = ("as seen by the scope", "evenly lit")
+"""How a render is lit: the scope's look of the frame, or the model's albedo (``ArRun.render_frame``)."""
+
 _NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-.")
 
 
@@ -110,6 +113,16 @@ class ArRun:
 
         return load_mask(self.paths)
 
+    @cached_property
+    def photometric(self) -> Any:
+        """The scope's light, vignetting and exposure (``RUN/photometric.json``) of a run trained
+        with ``--photometric`` (a ``PhotometricModel``), else ``None``."""
+        if not self.paths.photometric.is_file():
+            return None
+        from arthrosplat.splat.photometric import PhotometricModel
+
+        return PhotometricModel.load(self.paths.photometric)
+
     @property
     def scale(self) -> Scale:
         return load_scale(self.paths)
@@ -129,6 +142,22 @@ class ArRun:
         from arthrosplat.io import read_image
 
         return read_image(self.paths.frame_png(int(frame)))
+
+    def render_frame(self, frame: int, lighting: str = LIGHTINGS[0]) -> np.ndarray:
+        """The model rendered at registered frame ``frame``'s pose ``[H, W, 3]`` uint8 (working size).
+
+        ``lighting``: ``"as seen by the scope"`` (the frame's light, vignetting and exposure when
+        the run has a photometric model) or ``"evenly lit"`` (the albedo the PLY holds); the
+        same image for a run trained without the model.
+        """
+        from arthrosplat.ar.model import render_as_seen
+
+        if lighting not in LIGHTINGS:
+            raise ArthrosplatError(f"lighting must be one of {', '.join(map(repr, LIGHTINGS))}, got {lighting!r}")
+        photometric = self.photometric if lighting == LIGHTINGS[0] else None
+        rgb = render_as_seen(self.model, photometric, self.pose(frame), self.camera.K, self.camera.width,
+                             self.camera.height, frame)
+        return np.round(rgb * 255.0).astype(np.uint8)
 
     # --- measurement ---------------------------------------------------------------------
     def pick(self, frame: int, uv_input: np.ndarray) -> SurfacePicks:

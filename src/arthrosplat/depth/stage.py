@@ -191,12 +191,17 @@ def compute_depth(views: KeyframeViews, estimator: DepthEstimator, conf: DepthCo
     return results
 
 
-def main(conf: DepthConfig, paths: RunPaths, *, force: bool = False) -> dict[str, Any]:
+def main(conf: DepthConfig, paths: RunPaths, *, force: bool = False,
+         estimator: DepthEstimator | None = None) -> dict[str, Any]:
     """Run the depth stage on a run folder; returns the summary written to ``RUN/depth/summary.json``.
 
-    A finished stage with the same configuration is kept unless ``force``.
+    A finished stage with the same configuration is kept unless ``force``. ``estimator``: any
+    :class:`DepthEstimator` instead of the one ``conf.estimator`` names (its ``name`` goes into
+    the stage record and the summary), e.g. a model of one's own.
     """
     config = asdict(conf)
+    if estimator is not None:
+        config["estimator"] = estimator.name
     if not force and stage_finished(paths, "depth", config):
         log.info("depth: already finished with this configuration (use --force to redo)")
         return read_json(paths.depth_dir / "summary.json", "depth summary")
@@ -205,7 +210,7 @@ def main(conf: DepthConfig, paths: RunPaths, *, force: bool = False) -> dict[str
     started = time.time()
     invalidate_from(paths, "depth")
     views, unit = load_keyframe_views(paths)
-    estimator = make_estimator(conf)
+    estimator = estimator if estimator is not None else make_estimator(conf)
     log.info("depth: %d keyframes with the %s estimator", len(views), estimator.name)
     results = compute_depth(views, estimator, conf)
     summary = {

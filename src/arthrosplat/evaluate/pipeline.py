@@ -289,27 +289,15 @@ def training_split(paths: RunPaths) -> tuple[list[int], list[int]] | None:
 def evaluate_images(ar_run: Any, split: tuple[list[int], list[int]], conf: EvaluateConfig,
                     eval_dir: Path) -> dict[str, float]:
     """Masked PSNR / SSIM of renders at the run's poses against the ingested frames; side-by-side PNGs."""
-    import torch
-
-    from arthrosplat.ar.model import render, scope_colors
     from arthrosplat.evaluate.images import masked_psnr, masked_ssim, write_side_by_side
-    from arthrosplat.splat.photometric import PhotometricModel
 
-    camera = ar_run.camera
     mask = ar_run.fov_mask
-    # A model trained with the scope's light holds albedo: compare what the scope would have seen.
-    photometric = PhotometricModel.load(ar_run.paths.photometric) if ar_run.paths.photometric.is_file() else None
     out: dict[str, float] = {}
     for name, frames in (("train", split[0]), ("test", split[1])):
         psnrs, ssims = [], []
         for number, frame in enumerate(frames):
-            pose = ar_run.pose(frame)
-            features = (None if photometric is None else
-                        scope_colors(ar_run.model, photometric, pose, camera.K, camera.width, camera.height, frame))
-            with torch.no_grad():
-                rgb, _ = render(ar_run.model, pose, camera.K, camera.width, camera.height, mode="RGB",
-                                features=features)
-            pred = (rgb[0].clamp(0, 1).cpu().numpy() * 255.0).round().astype(np.uint8)
+            # A model trained with the scope's light holds albedo: compare what the scope would have seen.
+            pred = ar_run.render_frame(frame, "as seen by the scope")
             image = ar_run.frame_image(frame)
             psnrs.append(masked_psnr(pred, image, mask))
             ssims.append(masked_ssim(pred, image, mask))

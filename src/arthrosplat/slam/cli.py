@@ -14,8 +14,9 @@ def add_slam_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("slam options")
     group.add_argument("--max-points", type=int, default=d.max_points, metavar="N",
                        help="points tracked per frame; new ones are sampled at keyframes (default: %(default)s)")
-    group.add_argument("--illumination", choices=("local", "clahe", "none"), default=d.illumination,
-                       help="photometric normalisation before tracking: local mean/std, CLAHE or none "
+    group.add_argument("--illumination", choices=("local", "scope", "clahe", "none"), default=d.illumination,
+                       help="photometric normalisation before tracking: local mean/std, a per-frame model of the "
+                            "scope's exposure and radial fall-off, CLAHE or none "
                             "(default: %(default)s)")
     group.add_argument("--keyframe-similarity", type=float, default=d.keyframe_similarity, metavar="SHARE",
                        help="new keyframe when less than this share of the last keyframe's points is still "

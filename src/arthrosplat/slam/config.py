@@ -12,7 +12,8 @@ class SlamConfig:
     Attributes:
         max_points: tracks kept per frame; new corners are sampled at keyframes up to this number.
         min_point_distance_px: least distance between two tracks (and of a new corner to a track).
-        illumination: photometric normalisation before tracking, ``local`` / ``clahe`` / ``none``.
+        illumination: photometric normalisation before tracking, ``local`` / ``scope`` / ``clahe``
+            / ``none`` (``tracking.normalise_illumination``; ``local`` measured best, docs/slam.md).
         lk_window, lk_levels: Lucas–Kanade window size (px) and pyramid levels.
         fb_threshold_px: forward–backward tracking error above which a track ends.
         border_px: tracks end this close to the field-of-view edge.
@@ -70,8 +71,8 @@ class SlamConfig:
 
         checks = [
             (self.max_points >= 50, f"max_points must be at least 50, got {self.max_points}"),
-            (self.illumination in ("local", "clahe", "none"),
-             f"illumination must be local, clahe or none, got {self.illumination!r}"),
+            (self.illumination in ("local", "scope", "clahe", "none"),
+             f"illumination must be local, scope, clahe or none, got {self.illumination!r}"),
             (0.0 <= self.keyframe_similarity <= 1.0,
              f"keyframe_similarity must be within 0..1, got {self.keyframe_similarity}"),
             (self.keyframe_motion_px > 0, f"keyframe_motion_px must be positive, got {self.keyframe_motion_px}"),

@@ -24,18 +24,53 @@ def to_gray(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
 
 
+def scope_brightness(gray: np.ndarray, mask: np.ndarray | None, stride: int = 4) -> np.ndarray:
+    """A per-frame model of the scope's look: ``exp(a + b ρ² + c ρ⁴)`` ``[H, W]`` float32.
+
+    ρ is the distance to the field stop's centre over its radius (the circle with the mask's
+    centroid and area). The fit (least squares on the log grey level of every ``stride``-th
+    pixel inside the field of view, dark pixels left out) takes the frame's exposure (``a``)
+    and the radial decline of vignetting and light fall-off together (``b``, ``c``); texture
+    stays. The light model of training (``arthrosplat.splat.photometric``) has the same
+    vignetting and gain terms, but it exists only after SLAM.
+    """
+    h, w = gray.shape
+    inside = np.ones((h, w), bool) if mask is None else np.asarray(mask, bool)
+    rows, cols = np.nonzero(inside)
+    if len(rows) < 16:
+        return np.full((h, w), max(float(np.mean(gray)), 1.0), np.float32)
+    cx, cy = cols.mean() + 0.5, rows.mean() + 0.5
+    radius = max(float(np.sqrt(len(rows) / np.pi)), 1.0)
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    rho2 = ((u + 0.5 - cx) ** 2 + (v + 0.5 - cy) ** 2) / radius**2
+    sample = np.zeros((h, w), bool)
+    sample[::stride, ::stride] = True
+    sample &= inside & (gray > 4)
+    if sample.sum() < 16:
+        return np.full((h, w), max(float(np.mean(gray[inside])), 1.0), np.float32)
+    r2 = rho2[sample].astype(np.float64)
+    design = np.stack([np.ones_like(r2), r2, r2 * r2], axis=1)
+    coeffs, *_ = np.linalg.lstsq(design, np.log(gray[sample].astype(np.float64)), rcond=None)
+    r2 = np.minimum(rho2, 1.5)       # outside the stop the polynomial is not evidence
+    return np.exp(coeffs[0] + coeffs[1] * r2 + coeffs[2] * r2 * r2).astype(np.float32)
+
+
 def normalise_illumination(gray: np.ndarray, mask: np.ndarray | None, method: str = "local", sigma: float = 8.0) -> np.ndarray:
     """Remove slowly varying illumination from a grey image ``[H, W]`` uint8 → uint8.
 
     Args:
         method: ``"local"`` (local mean / standard deviation in a Gaussian window of ``sigma``
-            pixels, ±3 standard deviations mapped to 0..255), ``"clahe"`` (OpenCV's contrast-limited
-            adaptive histogram equalisation) or ``"none"``.
+            pixels, ±3 standard deviations mapped to 0..255), ``"scope"`` (the frame divided by a
+            per-frame model of the scope's look, :func:`scope_brightness`), ``"clahe"`` (OpenCV's
+            contrast-limited adaptive histogram equalisation) or ``"none"``.
         mask: ``[H, W]`` bool field of view; outside it the result is mid-grey so the scope's
             black border never attracts tracks.
     """
     if method == "none":
         out = gray.copy()
+    elif method == "scope":
+        g = gray.astype(np.float32)
+        out = np.clip(g / scope_brightness(g, mask) * 128.0, 0, 255).astype(np.uint8)
     elif method == "clahe":
         out = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(gray)
     elif method == "local":

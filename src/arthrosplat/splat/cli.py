@@ -37,10 +37,12 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--train-seed", type=int, default=None, metavar="S", help="training seed (default 0)")
     group.add_argument("--device", dest="train_device", choices=("auto", "cpu", "cuda"), default=None,
                        help="where to train: auto = CUDA (with gsplat) when present, else CPU (default)")
-    group.add_argument("--photometric", action="store_true", default=None,
+    group.add_argument("--photometric", dest="photometric", action="store_true", default=None,
                        help="model the scope's light (fall-off, cosine, angular profile), vignetting and per-frame "
                             "exposure; splat.ply then holds evenly lit albedo and RUN/photometric.json the camera's "
-                            "look (docs/photometric.md; off by default until it measures better everywhere)")
+                            "look (the default; docs/photometric.md)")
+    group.add_argument("--no-photometric", dest="photometric", action="store_false",
+                       help="plain 3DGS colours: no light, vignetting or exposure model")
 
 
 LOSS_TERMS = ("depth", "consistency", "normal", "smoothness", "opacity")

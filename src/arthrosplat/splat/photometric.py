@@ -32,7 +32,7 @@ the first learned frame has ``g = 1`` exactly (its log gain is subtracted from a
 axis at ``d_ref`` under the first frame's exposure: the evenly lit tissue the PLY stores.
 
 The result of ``to_json`` is ``RUN/photometric.json`` (``docs/photometric.md``);
-:func:`render_as_seen` renders a ``splat.ply`` as the scope saw a frame from it.
+``arthrosplat.ar.model.render_as_seen`` renders a ``splat.ply`` as the scope saw a frame from it.
 """
 
 from __future__ import annotations
@@ -341,51 +341,3 @@ def model_for_scene(scene: Any, config: PhotometricConfig | None = None) -> Phot
                              field_stop_from_mask(first.mask.detach().cpu().numpy()), (first.width, first.height),
                              config)
     return model.to(first.image.device)
-
-
-def render_as_seen(model: dict[str, np.ndarray], photometric: PhotometricModel | None, viewmat: np.ndarray,
-                   K: np.ndarray, width: int, height: int, frame: int | None = None, *,
-                   flat_log_scale: float | None = None, backend: str = "auto",
-                   device: str | torch.device = "cpu") -> np.ndarray:
-    """Render a Gaussian model as the scope saw frame ``frame`` (or evenly lit).
-
-    Args:
-        model: raw 3DGS parameters as :func:`arthrosplat.splat.ply.read_gaussian_ply` returns
-            them (``means``, ``quats``, ``scales`` (log), ``opacities`` (logit), ``sh0``, ``shN``).
-        photometric: the scope's model (``PhotometricModel.load(RUN/photometric.json)``), or
-            ``None`` for the evenly lit albedo.
-        viewmat: ``[4, 4]`` world→camera (``T_cam_world``); K: ``[3, 3]`` of a ``width × height``
-            image.
-        frame: input frame index whose exposure to use (any frame: learned or interpolated);
-            ``None`` with a model: gain 1 (the first learned frame's exposure).
-        flat_log_scale: overrides the log z scale (the trainer's flat surfels store it already).
-        backend: rasterizer backend.
-
-    Returns:
-        ``[H, W, 3]`` float32 RGB in 0..1 (display space, black background).
-    """
-    from arthrosplat.splat.rasterizer import rasterization
-
-    t = {name: torch.as_tensor(np.asarray(model[name]), dtype=torch.float32, device=device)
-         for name in ("means", "quats", "scales", "opacities", "sh0", "shN")}
-    log_scales = t["scales"].clone()
-    if flat_log_scale is not None:
-        log_scales[:, 2] = flat_log_scale
-    scales = torch.exp(log_scales)
-    sh = torch.cat([t["sh0"].reshape(len(t["means"]), 1, 3), t["shN"].reshape(len(t["means"]), -1, 3)], dim=1)
-    degree = int(round(math.sqrt(sh.shape[1]))) - 1
-    viewmats = torch.as_tensor(np.asarray(viewmat), dtype=torch.float32, device=device).reshape(1, 4, 4)
-    Ks = torch.as_tensor(np.asarray(K), dtype=torch.float32, device=device).reshape(1, 3, 3)
-    with torch.no_grad():
-        if photometric is None:
-            colors, sh_degree = sh, degree
-        else:
-            photometric = photometric.to(device)
-            lookup = photometric.frames[0] if frame is None else frame
-            colors = photometric.colors_from_sh(t["means"], t["quats"], scales, sh, degree, viewmats, Ks,
-                                                width, height, [lookup]).to(torch.float32)
-            sh_degree = None
-        render, _, _ = rasterization(t["means"], t["quats"], scales, torch.sigmoid(t["opacities"]), colors,
-                                     viewmats, Ks, width, height, sh_degree=sh_degree, backend=backend,
-                                     backgrounds=torch.zeros(1, 3, device=device))
-    return render[0].clamp(0, 1).cpu().numpy()

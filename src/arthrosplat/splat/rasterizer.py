@@ -23,7 +23,7 @@ import torch
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.splat import _projection as proj
 
-RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED", "RGB+N", "RGB+D+N", "RGB+ED+N")
+RENDER_MODES = ("RGB", "D", "ED", "PD", "RGB+D", "RGB+ED", "RGB+PD", "RGB+N", "RGB+D+N", "RGB+ED+N", "RGB+PD+N")
 BACKENDS = ("auto", "cpu", "gsplat")
 
 
@@ -68,7 +68,8 @@ def rasterization(
     - ``backgrounds`` ``[C, D]``: colour behind the Gaussians, per camera, for the colour
       channels only (depth and normal channels have a zero background).
     - ``render_mode``: which channels, in this order: colours (``RGB``: the D colour
-      channels), depth (``D``: Σ wᵢ zᵢ, or ``ED``: Σ wᵢ zᵢ / Σ wᵢ, camera z), normals (``N``:
+      channels), depth (``D``: Σ wᵢ zᵢ, or ``ED``: Σ wᵢ zᵢ / Σ wᵢ, camera z, or ``PD``: plane
+      depth, see below), normals (``N``:
       Σ wᵢ nᵢ, each nᵢ the Gaussian's rotation z axis in the camera frame flipped to face the
       camera; alpha-blended, not renormalised). One of ``RENDER_MODES``.
     - ``near_plane``, ``far_plane``: Gaussians whose centre z lies outside are culled.
@@ -94,10 +95,25 @@ def rasterization(
     opacity as gsplat) holds the pixel centre are composited in depth order:
     αᵢ = min(0.999, oᵢ·exp(−½ dᵀ Σ⁻¹ d)), skipped when below 1/255, stopping before the one
     that would bring the transmittance to ≤ 1e-4.
+
+    ``PD`` (not in gsplat; for surfels): the camera z where the pixel's ray meets the blended
+    plane of its Gaussians, ``z = Σ wᵢ dᵢ / (Σ wᵢ nᵢ · r)``, with nᵢ the camera-facing normal,
+    dᵢ = nᵢ · centreᵢ and r = K⁻¹ (u, v, 1). Expected depth blends centre depths, and the
+    nearer of overlapping tilted surfels dominate the blend: on a surface seen at an angle
+    ``ED`` lies in front of the surfels themselves (by ~10 % at 60°, docs/rasterizer.md);
+    plane depth is exact on any plane they share. Pixels whose blended normal is within ~6° of
+    edge-on (``Σ wᵢ nᵢ · r > −0.1 α``) fall back to ``ED``. Meaningful for flat Gaussians only,
+    whose rotation z axis is their thin axis.
     """
     has_rgb, depth_kind, has_normals = _parse_render_mode(render_mode)
     n_cams, n = _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width,
                               height, sh_degree, backgrounds, tile_size, has_rgb)
+    if depth_kind == "PD":
+        return _rasterize_plane_depth(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
+                                      near_plane=near_plane, far_plane=far_plane, eps2d=eps2d,
+                                      sh_degree=sh_degree, backgrounds=backgrounds, tile_size=tile_size,
+                                      backend=backend, has_rgb=has_rgb, has_normals=has_normals,
+                                      render_mode=render_mode)
     chosen = _choose_backend(backend, means)
     viewmats = viewmats.to(means.dtype)
     Ks = Ks.to(means.dtype)
@@ -201,6 +217,48 @@ def _rasterize_cpu(means, quats, scales, opacities, colors, viewmats, Ks, width,
     return render, alphas, meta
 
 
+PLANE_DEPTH_MIN_FACING = 0.1
+"""``PD`` falls back to ``ED`` where ``−Σ wᵢ nᵢ · r`` is below this times the pixel's alpha."""
+
+
+def _rasterize_plane_depth(means, quats, scales, opacities, colors, viewmats, Ks, width, height, *,
+                           near_plane, far_plane, eps2d, sh_degree, backgrounds, tile_size, backend,
+                           has_rgb, has_normals, render_mode):
+    """The ``PD`` render modes: one ``+ED+N`` pass with each Gaussian's plane offset as an extra
+    colour channel, then the ray–plane depth per pixel (both backends share this)."""
+    viewmats = viewmats.to(means.dtype)
+    Ks = Ks.to(means.dtype)
+    means_cam = torch.matmul(means[None], viewmats[:, :3, :3].transpose(1, 2)) + viewmats[:, None, :3, 3]
+    normals = proj.camera_normals(proj.quats_to_rotmats(quats), viewmats, means_cam)
+    offsets = (normals * means_cam).sum(-1, keepdim=True)                       # [C, N, 1], ≤ 0
+    features = [gaussian_colors(means, colors, viewmats, sh_degree)] if has_rgb else []
+    features = torch.cat(features + [offsets.to(means.dtype)], dim=-1)
+    n_color = features.shape[-1] - 1
+    if backgrounds is not None:
+        backgrounds = torch.cat((backgrounds.to(means.dtype), torch.zeros_like(backgrounds[:, :1])), dim=-1)
+    render, alphas, meta = rasterization(
+        means, quats, scales, opacities, features, viewmats, Ks, width, height, near_plane=near_plane,
+        far_plane=far_plane, eps2d=eps2d, sh_degree=None, backgrounds=backgrounds, render_mode="RGB+ED+N",
+        tile_size=tile_size, backend=backend)
+    offset, centre_depth = render[..., n_color], render[..., n_color + 1]
+    blended_normals = render[..., n_color + 2:n_color + 5]
+    x = (torch.arange(width, dtype=render.dtype, device=render.device) + 0.5)[None, None, :]
+    y = (torch.arange(height, dtype=render.dtype, device=render.device) + 0.5)[None, :, None]
+    K = Ks.to(render.dtype)
+    rx = (x - K[:, 0, 2, None, None]) / K[:, 0, 0, None, None]
+    ry = (y - K[:, 1, 2, None, None]) / K[:, 1, 1, None, None]
+    facing = blended_normals[..., 0] * rx + blended_normals[..., 1] * ry + blended_normals[..., 2]
+    valid = facing < -PLANE_DEPTH_MIN_FACING * alphas[..., 0]
+    plane_depth = offset / torch.where(valid, facing, -torch.ones_like(facing))
+    depth = torch.where(valid & (plane_depth > 0), plane_depth, centre_depth)
+    parts = [render[..., :n_color]] if has_rgb else []
+    parts.append(depth[..., None])
+    if has_normals:
+        parts.append(blended_normals)
+    meta = dict(meta, render_mode=render_mode)
+    return torch.cat(parts, dim=-1), alphas, meta
+
+
 def gaussian_colors(means: torch.Tensor, colors: torch.Tensor, viewmats: torch.Tensor,
                     sh_degree: int | None) -> torch.Tensor:
     """Per-camera colours ``[C, N, D]`` from plain colours or SH coefficients (see
@@ -227,7 +285,7 @@ def _parse_render_mode(render_mode: str) -> tuple[bool, str | None, bool]:
         raise ArthrosplatError(
             f"render_mode {render_mode!r} is not supported; choose one of {', '.join(RENDER_MODES)}")
     parts = render_mode.split("+")
-    depth_kind = "ED" if "ED" in parts else ("D" if "D" in parts else None)
+    depth_kind = next((kind for kind in ("ED", "PD", "D") if kind in parts), None)
     return "RGB" in parts, depth_kind, "N" in parts
 
 

@@ -86,8 +86,13 @@ class TrainConfig:
         device: ``"cpu"``, ``"cuda"`` or ``"auto"`` (CUDA when available).
         backend: rasterizer backend, ``"auto"`` (gsplat on CUDA, else the CPU kernels), ``"cpu"``, ``"gsplat"``.
         photometric: model the scope's light, vignetting and exposure (``splat/photometric.py``,
-            ``docs/photometric.md``); off: colours are the SH colours, as before.
+            ``docs/photometric.md``; the default, measured better); off: colours are the SH colours
+            (plain 3DGS).
         photometric_config: that model's options.
+        depth_render: depth the geometric losses compare: ``"expected"`` (Σ wᵢ zᵢ / Σ wᵢ, the
+            default, as the authors) or ``"plane"`` (ray–surfel plane depth, flat Gaussians only;
+            unbiased on tilted surfaces, see ``arthrosplat.splat.rasterization``; measured in
+            ``docs/training.md``).
     """
 
     iterations: int = 1000
@@ -116,8 +121,9 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     backend: str = "auto"
-    photometric: bool = False
+    photometric: bool = True
     photometric_config: PhotometricConfig = field(default_factory=PhotometricConfig)
+    depth_render: str = "expected"
 
     def validate(self) -> None:
         """Raise ``ArthrosplatError`` for values that cannot work."""
@@ -131,6 +137,10 @@ class TrainConfig:
             raise ArthrosplatError(f"init_opacity must be in (0, 1), got {self.init_opacity}")
         if self.hold_every < 2:
             raise ArthrosplatError(f"hold_every must be ≥ 2, got {self.hold_every}")
+        if self.depth_render not in ("expected", "plane"):
+            raise ArthrosplatError(f"depth_render must be 'expected' or 'plane', got {self.depth_render!r}")
+        if self.depth_render == "plane" and not self.flat:
+            raise ArthrosplatError("depth_render 'plane' needs flat Gaussians (their z axis is the plane normal)")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ArthrosplatError(f"device must be auto, cpu or cuda, got {self.device!r}")
 
@@ -420,12 +430,16 @@ def training_loss(conf: TrainConfig, weights: dict[str, float], view: View, chan
     return total, {name: float(value.detach()) for name, value in terms.items()}
 
 
-def render_mode_for(weights: dict[str, float]) -> str:
-    """The cheapest render mode that gives every channel the active losses need."""
+def render_mode_for(weights: dict[str, float], depth_render: str = "expected") -> str:
+    """The cheapest render mode that gives every channel the active losses need.
+
+    ``depth_render``: ``"expected"`` → ``ED``, ``"plane"`` → ``PD`` (``TrainConfig.depth_render``).
+    """
+    depth = "PD" if depth_render == "plane" else "ED"
     if weights["consistency"] > 0 or weights["normal"] > 0 or weights["smoothness"] > 0:
-        return "RGB+ED+N"
+        return f"RGB+{depth}+N"
     if weights["depth"] > 0:
-        return "RGB+ED"
+        return f"RGB+{depth}"
     return "RGB"
 
 
@@ -604,7 +618,7 @@ def train(scene: Scene, conf: TrainConfig, device: torch.device, *, checkpoints:
         optimizers["means"].param_groups[0]["lr"] = means_learning_rate(conf, state["scene_scale"], step)
         sh_degree = min(conf.sh_degree, step // max(conf.sh_every, 1))
         channels, alpha, meta = render_view(params, view, sh_degree=sh_degree, flat_log=flat_log,
-                                            render_mode=render_mode_for(weights), backend=conf.backend,
+                                            render_mode=render_mode_for(weights, conf.depth_render), backend=conf.backend,
                                             photometric=photometric)
         loss, terms = training_loss(conf, weights, view, channels, alpha, meta)
         if photometric is not None:

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from arthrosplat.ar.picking import pick_rays
-from arthrosplat.ar.session import ArRun
+from arthrosplat.ar.session import LIGHTINGS, ArRun
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose, make_pose, project_points, quat_wxyz_to_rotmat, rotmat_to_quat_wxyz
 from arthrosplat.run import RunPaths
@@ -174,6 +174,10 @@ class ViewerApp:
         gui = self.server.gui
         self.frame_slider = gui.add_slider("frame", min=0, max=max(0, len(self.indices) - 1), step=1, initial_value=0)
         self.display = gui.add_dropdown("display", DISPLAYS, initial_value=DISPLAYS[0])
+        # A run trained with the scope's light model renders either as the scope saw the frame
+        # or as the evenly lit tissue splat.ply holds; without the model both are the SH colours.
+        self.lighting = gui.add_dropdown("rendered view lighting", LIGHTINGS, initial_value=LIGHTINGS[0],
+                                         disabled=self.session.photometric is None)
         self.frame_image = gui.add_image(np.zeros((8, 8, 3), np.uint8), label="input frame")
         self.tool = gui.add_dropdown("click tool", TOOLS, initial_value=TOOLS[0])
         self.name_input = gui.add_text("name", initial_value="structure")
@@ -187,6 +191,10 @@ class ViewerApp:
             self.show_frame(int(self.indices[int(self.frame_slider.value)]))
 
         @self.display.on_update
+        def _(_event) -> None:
+            self.show_frame(self.current_frame)
+
+        @self.lighting.on_update
         def _(_event) -> None:
             self.show_frame(self.current_frame)
 
@@ -237,10 +245,13 @@ class ViewerApp:
         return f"scale: {scale.mm_per_unit:.4g} mm per unit (from {scale.source})"
 
     # --- frame view ----------------------------------------------------------------------
-    def compose_frame(self, frame: int, display: str = DISPLAYS[0]) -> np.ndarray:
-        """The input frame ``[h, w, 3]`` (or two side by side) with labels, landmarks and measurements."""
+    def compose_frame(self, frame: int, display: str = DISPLAYS[0], lighting: str = LIGHTINGS[0]) -> np.ndarray:
+        """The input frame ``[h, w, 3]`` (or two side by side) with labels, landmarks and measurements.
+
+        ``display``: one of ``DISPLAYS``; the rendered view (side by side, blend) is lit as
+        ``lighting`` says (``arthrosplat.ar.session.LIGHTINGS``).
+        """
         from arthrosplat.ar.annotate import overlay, project_landmarks
-        from arthrosplat.ar.model import render
 
         session = self.session
         camera = session.camera
@@ -268,11 +279,7 @@ class ViewerApp:
         shown = overlay(image, layers, markers, lines)
         if display == DISPLAYS[0]:
             return shown
-        import torch
-
-        with torch.no_grad():
-            out, _ = render(session.model, T, camera.K, camera.width, camera.height, mode="RGB")
-        rendered = np.round(np.clip(out[0].numpy(), 0, 1) * 255).astype(np.uint8)
+        rendered = session.render_frame(frame, lighting)
         if display == DISPLAYS[1]:
             return np.concatenate([shown, rendered], axis=1)
         return np.round(0.5 * shown.astype(np.float32) + 0.5 * rendered).astype(np.uint8)
@@ -281,7 +288,7 @@ class ViewerApp:
         """Put frame ``frame`` (with its overlay) in the panel and on its frustum in the scene."""
         with self.lock:
             self.current_frame = int(frame)
-            image = self.compose_frame(self.current_frame, str(self.display.value))
+            image = self.compose_frame(self.current_frame, str(self.display.value), str(self.lighting.value))
             self.frame_image.image = image
             T = self.session.pose(frame)
             self.current_frustum = self.server.scene.add_camera_frustum(
