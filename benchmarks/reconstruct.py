@@ -33,7 +33,7 @@ ABLATION = {
     "photometric loss only": "none",
     "+depth": "depth",
     "+normals": "depth,consistency,normal,smoothness",
-    "+opacity (all)": "depth,consistency,normal,smoothness,opacity",
+    "+opacity (all)": "depth,consistency,normal,smoothness,opacity",   # at the paper's weight 0.01
 }
 
 
@@ -91,6 +91,9 @@ def ablation(run: Path, source: Path, iterations: int | None) -> dict:
     held = scene.held_keyframes + scene.held_frames
     variants = {name: replace(base, losses=replace(base.losses, **losses_without(
         set() if terms == "none" else set(terms.split(","))))) for name, terms in ABLATION.items()}
+    # The opacity term is off by default (measured, docs/training.md): its row uses the paper's weight.
+    opacity = variants["+opacity (all)"]
+    variants["+opacity (all)"] = replace(opacity, losses=replace(opacity.losses, opacity=0.01))
     variants["init sparse (all losses)"] = replace(base, init="sparse")
     variants["plane depth (all losses)"] = replace(base, depth_render="plane")
     gt = load_ground_truth(source / "gt", json.loads((source / "phantom.json").read_text())["config"]["fps"])

@@ -151,13 +151,13 @@ def test_opacity_regulariser_formula():
     assert opacity_regulariser(torch.tensor([0.5])).item() == pytest.approx(1.0)
 
 
-def test_loss_weight_schedules_are_the_authors_but_a_stronger_depth_term():
+def test_loss_weight_schedules_are_the_authors_but_a_stronger_depth_term_and_no_opacity_term():
     weights = LossWeights()
     for p in (0.0, 0.25, 0.5, 1.0):
         at = weights.at(p)
         assert at["depth"] == pytest.approx(0.2 - 0.1 * p)
         assert at["normal"] == pytest.approx(0.04 - 0.03 * p)
         assert at["consistency"] == pytest.approx(0.01 + 0.1 * min(2 * p, 1))
-        assert at["smoothness"] == 0.005 and at["opacity"] == 0.01
+        assert at["smoothness"] == 0.005 and at["opacity"] == 0.0    # measured off (docs/training.md)
     off = LossWeights(consistency_start=0.0, consistency_ramp=0.0)
     assert off.at(0.7)["consistency"] == 0.0

@@ -428,3 +428,21 @@ def test_photometric_model_is_on_by_default_and_the_cli_switches_it():
     assert train_config_from_args(parser.parse_args(["--photometric"])).photometric is True
     assert train_config_from_args(parser.parse_args([])).photometric is True
     assert train_config_from_args(parser.parse_args(["--no-photometric"])).photometric is False
+
+
+def test_loss_options_of_the_cli():
+    """``--losses`` switches terms off, ``--opacity-weight`` sets the regulariser (off by default)."""
+    import argparse
+
+    from arthrosplat.errors import ArthrosplatError
+    from arthrosplat.splat.cli import add_train_arguments, train_config_from_args
+
+    parser = argparse.ArgumentParser()
+    add_train_arguments(parser)
+    default = train_config_from_args(parser.parse_args([])).losses
+    assert default.opacity == 0.0 and default.depth_start == 0.2
+    assert train_config_from_args(parser.parse_args(["--opacity-weight", "0.01"])).losses.opacity == 0.01
+    only_depth = train_config_from_args(parser.parse_args(["--losses", "depth", "--opacity-weight", "0.02"])).losses
+    assert only_depth.depth_start == 0.2 and only_depth.normal_start == 0.0 and only_depth.opacity == 0.02
+    with pytest.raises(ArthrosplatError, match="opacity-weight"):
+        train_config_from_args(parser.parse_args(["--opacity-weight", "-1"]))

@@ -31,7 +31,10 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--losses", default=None, metavar="TERMS",
                        help="comma-separated loss terms to keep besides the photometric one, from depth, "
                             "consistency, normal, smoothness, opacity; 'none' for photometric only "
-                            "(default: all, weights in docs/training.md)")
+                            "(default: all, weights in docs/training.md; the opacity term's default weight is 0)")
+    group.add_argument("--opacity-weight", type=float, default=None, metavar="W",
+                       help="weight of the opacity regulariser exp(-(o-0.5)^2/0.05) (default 0: measured worse; "
+                            "the paper's is 0.01)")
     group.add_argument("--checkpoint-every", type=int, default=None, metavar="N",
                        help="steps between training checkpoints in RUN/splat/checkpoints (default 200)")
     group.add_argument("--train-seed", type=int, default=None, metavar="S", help="training seed (default 0)")
@@ -93,6 +96,10 @@ def train_config_from_args(args: argparse.Namespace) -> Any:
             raise ArthrosplatError(f"--losses: unknown term(s) {', '.join(sorted(unknown))}; "
                                    f"choose from {', '.join(LOSS_TERMS)} or 'none'")
         changes["losses"] = replace(conf.losses, **losses_without(keep))
+    if getattr(args, "opacity_weight", None) is not None:
+        if not args.opacity_weight >= 0:
+            raise ArthrosplatError(f"--opacity-weight must be ≥ 0, got {args.opacity_weight}")
+        changes["losses"] = replace(changes.get("losses", conf.losses), opacity=args.opacity_weight)
     seed = changes.get("seed", conf.seed)
     densify = replace(conf.densify, seed=seed)
     if args.max_gaussians is not None:

@@ -14,7 +14,7 @@ depth                                  |D̂ − D| / median(D)          0.2 − 
 depth–normal consistency               1 − N̂·N(D̂)                   0.01 + 0.1·min(2p, 1)
 normal prior                           1 − N̂·N_pseudo               0.04 − 0.03·p
 normal smoothness ("curvature")        |∇N̂|₁                        0.005
-opacity                                exp(−(o − 0.5)² / 0.05)      0.01
+opacity                                exp(−(o − 0.5)² / 0.05)      0 (paper: 0.01)
 =====================================  ==========================  =====================
 
 The depth term is divided by the frame's median pseudo depth because SLAM units are arbitrary:
@@ -123,10 +123,12 @@ def opacity_regulariser(opacities: torch.Tensor) -> torch.Tensor:
 class LossWeights:
     """Weights of the loss terms and their linear schedules over training progress ``p ∈ [0, 1]``.
 
-    A weight of 0 switches a term off (and skips its computation). Defaults: the authors' code,
-    except the depth term, 5× stronger at the start and 10× at the end (0.2 → 0.1 instead of
-    0.04 → 0.01): on the phantom it brought the measurement error from 1.79 to 1.39 mm at the
-    same geometry RMSE (``docs/training.md``).
+    A weight of 0 switches a term off (and skips its computation). Defaults: the authors' code
+    with two measured changes (``docs/training.md``): the depth term is 5× stronger at the start
+    and 10× at the end (0.2 → 0.1 instead of 0.04 → 0.01; measurement error 1.79 → 1.39 mm on
+    the phantom at the same RMSE), and the opacity regulariser is off (0 instead of 0.01; it
+    pushed semi-transparent discs into floaters: without it RMSE 1.34 → 1.13 mm and measurement
+    1.50 → 1.25 mm on the demo, 1.69 → 1.40 and 2.74 → 2.48 mm on ``pivot``).
     """
 
     ssim_lambda: float = 0.2
@@ -137,7 +139,7 @@ class LossWeights:
     normal_start: float = 0.04
     normal_end: float = 0.01
     smoothness: float = 0.005
-    opacity: float = 0.01
+    opacity: float = 0.0
 
     def at(self, progress: float) -> dict[str, float]:
         """Weights ``{"depth", "consistency", "normal", "smoothness", "opacity"}`` at ``progress``."""
