@@ -119,14 +119,15 @@ def depth_cue(source: Path, run: Path, iterations: int, work: Path) -> dict:
     from arthrosplat.depth.stage import main as depth_main
     from arthrosplat.io import load_npy
     from arthrosplat.run import RunPaths
+    from arthrosplat.slam import load_sparse_map
 
     cue = work / f"cue-{run.name}"
     if cue.exists():
         shutil.rmtree(cue)
     shutil.copytree(run, cue, ignore=shutil.ignore_patterns("depth", "splat", "splat.ply", "points.ply", "eval",
                                                            "photometric.json", "depth.json", "splat.json"))
-    keyframes = json.loads((cue / "keyframes.json").read_text())["keyframes"]
-    frames = [int(k["frame"] if isinstance(k, dict) else k) for k in keyframes]
+    # The keyframes the depth stage will ask the estimator for: those of the sparse map.
+    frames = [int(f) for f in load_sparse_map(RunPaths(cue)).keyframe_indices]
     gt_depth = {f: load_npy(source / "gt" / "depth" / f"{f:06d}.npy", "GT depth") for f in frames}
     depth_main(DepthConfig(), RunPaths(cue), force=True, estimator=SimulatedMonocularNetwork(gt_depth))
     return compare(source, cue, iterations, work)
