@@ -63,13 +63,17 @@ class ViewerApp:
 
     Args:
         paths: the run folder.
-        host, port: where viser listens (127.0.0.1 unless asked otherwise).
+        host, port: where viser listens (127.0.0.1 unless asked otherwise); port 0 picks a free one.
+            A port in use, a port outside 0..65535 or a host not of this machine raise ArthrosplatError.
         device: torch device for renders.
     """
 
     def __init__(self, paths: RunPaths, host: str = "127.0.0.1", port: int = 8080, device: str = "cpu") -> None:
         import viser
 
+        from arthrosplat.viewer.cli import check_listen_address
+
+        check_listen_address(host, port)
         self.paths = paths
         self.session = ArRun(paths, device=device)
         self.lock = threading.RLock()
@@ -77,6 +81,12 @@ class ViewerApp:
         self.last_measurement: dict[str, Any] | None = None
         self.indices, self.poses = self.session.trajectory
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        if port and self.server.get_port() != port:
+            # Taken between the check and the server's bind: viser moved to the next port on its own.
+            taken = self.server.get_port()
+            self.server.stop()
+            raise ArthrosplatError(f"port {port} on {host} was taken while the viewer started (viser fell back to "
+                                   f"{taken}); choose another with --port, or --port 0 for a free one")
         self._add_scene()
         self._add_gui()
         self.show_frame(int(self.indices[0]))

@@ -1,0 +1,89 @@
+"""Issue 17 case 6: the viewer's start-up failures exit 2 at once with one line, never hang.
+
+A port outside 0..65535, a host that is not an address of this machine (binding only: nothing is
+sent anywhere) and a port in use are refused before the model loads; ``--port 0`` picks a free
+port and the URL names it.
+"""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+
+import pytest
+
+from arthrosplat.cli import main
+
+# Outside every network this machine could be on (a TEST-NET-like private address nobody uses
+# locally); only a bind is tried, which fails with EADDRNOTAVAIL without any traffic.
+FOREIGN_HOST = "10.255.255.1"
+
+
+def _not_local(address: str) -> bool:
+    with socket.socket() as sock:
+        try:
+            sock.bind((address, 0))
+        except OSError:
+            return True
+    return False
+
+
+def _view(tmp_path, capsys, *flags: str) -> tuple[int, str, float]:
+    started = time.monotonic()
+    rc = main(["view", str(tmp_path), *flags])
+    return rc, capsys.readouterr().err, time.monotonic() - started
+
+
+def test_port_out_of_range_exits_2_at_once(tmp_path, capsys):
+    rc, err, seconds = _view(tmp_path, capsys, "--port", "99999")
+    assert rc == 2 and seconds < 1.0
+    assert err.count("\n") == 1 and "--port 99999" in err and "0 for a free one" in err
+
+
+@pytest.mark.skipif(not _not_local(FOREIGN_HOST), reason=f"{FOREIGN_HOST} is an address of this machine")
+def test_host_not_on_this_machine_exits_2_at_once(tmp_path, capsys):
+    rc, err, seconds = _view(tmp_path, capsys, "--host", FOREIGN_HOST, "--port", "0")
+    assert rc == 2 and seconds < 1.0
+    assert err.count("\n") == 1 and f"--host {FOREIGN_HOST} is not an address of this machine" in err
+
+
+def test_unresolvable_host_exits_2(tmp_path, capsys):
+    rc, err, _ = _view(tmp_path, capsys, "--host", "no such host.invalid")
+    assert rc == 2 and err.count("\n") == 1 and "--host 'no such host.invalid'" in err
+
+
+def test_busy_port_is_an_error_not_a_silent_move(tmp_path, capsys):
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        rc, err, seconds = _view(tmp_path, capsys, "--port", str(port))
+    assert rc == 2 and seconds < 1.0
+    assert err.count("\n") == 1 and f"port {port} on 127.0.0.1 is in use" in err
+
+
+def test_cli_refuses_without_hanging_in_a_fresh_process(tmp_path):
+    """The whole command, interpreter start included: one line on stderr, exit 2, no thread traceback."""
+    result = subprocess.run([sys.executable, "-m", "arthrosplat", "view", str(tmp_path), "--port", "99999"],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
+
+
+def test_port_zero_picks_a_free_port_and_serves_it(tmp_path):
+    from test_ar import ligament_scene, make_run, scene_poses
+
+    from arthrosplat.viewer.app import ViewerApp
+
+    model, _ = ligament_scene()
+    app = ViewerApp(make_run(tmp_path / "run", model, scene_poses()), host="127.0.0.1", port=0)
+    try:
+        port = app.server.get_port()
+        assert 0 < port <= 65535 and app.url == f"http://127.0.0.1:{port}/"
+        with urllib.request.urlopen(app.url, timeout=30) as response:
+            assert response.status == 200
+    finally:
+        app.stop()
