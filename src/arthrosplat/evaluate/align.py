@@ -364,3 +364,70 @@ def global_initialisation(source: np.ndarray, target: np.ndarray, *, target_norm
             best = (relative, result.transform)
     assert best is not None
     return best[1], records
+
+
+# --- is the alignment believable? ----------------------------------------------------------------
+
+#: The alignment's scale may differ from the scale the depths imply by this factor either way
+#: before it is flagged degenerate (a wrong GT or a collapsed ICP gives 3x and more).
+DEGENERATE_SCALE_FACTOR = 1.5
+#: A residual (cameras after the alignment, or the ICP's inlier RMSE) above this share of the GT's
+#: median viewing depth is flagged large. The phantom's SLAM leaves 0.02-0.15 mm at 26 mm (< 1 %).
+LARGE_RESIDUAL_SHARE = 0.05
+
+
+def depth_implied_scale(cloud: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray, size: tuple[int, int],
+                        gt_median_depth: np.ndarray) -> float | None:
+    """The scale run → GT that the viewing depths alone imply, independent of any alignment.
+
+    For each frame: the GT's median depth in view (mm) over the median z of the run's cloud in
+    the camera's frustum (run units); the median of these ratios over the frames. Points hidden
+    behind the visible surface are counted too, which biases the figure by a few per cent, far
+    less than :data:`DEGENERATE_SCALE_FACTOR`.
+
+    Args:
+        cloud: ``[N, 3]`` reconstructed points, run world frame.
+        T_world_cam: ``[F, 4, 4]`` the run's poses of the frames.
+        K: ``[3, 3]`` the run's (working) intrinsics; ``size``: its ``(width, height)``.
+        gt_median_depth: ``[F]`` the GT's median z-depth (mm) inside the field of view of each frame.
+
+    Returns:
+        The scale, or ``None`` when no frame sees enough of the cloud (50 points).
+    """
+    from arthrosplat.geometry import invert_pose, project_points
+
+    ratios = []
+    for T, gt_depth in zip(T_world_cam, gt_median_depth):
+        uv, z = project_points(K, invert_pose(T), cloud)
+        seen = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < size[0]) & (uv[:, 1] >= 0) & (uv[:, 1] < size[1])
+        if seen.sum() >= 50 and gt_depth > 0:
+            ratios.append(float(gt_depth) / float(np.median(z[seen])))
+    return float(np.median(ratios)) if ratios else None
+
+
+def alignment_flags(scale: float, *, expected_scale: float | None = None, scale_trajectory: float | None = None,
+                    camera_residual_mm: float | None = None, icp_rmse_mm: float | None = None,
+                    gt_median_depth_mm: float | None = None) -> list[str]:
+    """Warnings on an alignment that is degenerate or leaves a large residual; empty when it looks sound.
+
+    Args:
+        scale: the final alignment's scale.
+        expected_scale: :func:`depth_implied_scale`.
+        scale_trajectory: the trajectories' similarity's scale (before ICP).
+        camera_residual_mm: RMS distance of the aligned run cameras to the GT's (mm).
+        icp_rmse_mm: the ICP's inlier RMSE (mm).
+        gt_median_depth_mm: the GT's median viewing depth, the yardstick of the residuals.
+    """
+    flags = []
+    for name, reference in (("the viewing depths imply", expected_scale), ("the trajectories gave", scale_trajectory)):
+        if reference is not None and reference > 0 and not (
+                1 / DEGENERATE_SCALE_FACTOR <= scale / reference <= DEGENERATE_SCALE_FACTOR):
+            flags.append(f"degenerate alignment: scale {scale:.4g} but {name} {reference:.4g} "
+                         f"({scale / reference:.2f}x); the GT may be another sequence's, or the alignment collapsed")
+    if gt_median_depth_mm:
+        limit = LARGE_RESIDUAL_SHARE * gt_median_depth_mm
+        for name, value in (("camera residual", camera_residual_mm), ("surface residual (ICP inlier RMSE)", icp_rmse_mm)):
+            if value is not None and value > limit:
+                flags.append(f"large {name}: {value:.3g} mm, over {100 * LARGE_RESIDUAL_SHARE:g}% of the "
+                             f"{gt_median_depth_mm:.3g} mm median viewing depth")
+    return flags

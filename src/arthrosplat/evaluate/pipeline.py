@@ -101,6 +101,8 @@ class GroundTruth:
     poses: dict[int, np.ndarray]
     fov_mask: np.ndarray | None
     frames_dir: Path | None
+    camera_path: Path | None = None
+    stamps: np.ndarray | None = None
 
     def depth(self, frame: int) -> np.ndarray | None:
         path = self.root / "depth" / f"{frame:06d}.npy"
@@ -122,27 +124,145 @@ def load_ground_truth(gt_dir: str | Path, fps: float) -> GroundTruth:
     from arthrosplat.geometry import read_tum
 
     root = Path(gt_dir)
-    if not (root / "mesh.ply").is_file():
-        raise ArthrosplatError(f"ground-truth mesh not found: {root / 'mesh.ply'} (pass the phantom's OUT/gt as --gt)")
-    if (root / "labels.json").is_file():
-        from arthrosplat.phantom import load_gt_mesh
+    mesh_path = root / "mesh.ply"
+    if not mesh_path.is_file():
+        raise ArthrosplatError(f"ground-truth mesh not found: {mesh_path} (pass the phantom's OUT/gt as --gt)")
+    try:
+        if (root / "labels.json").is_file():
+            from arthrosplat.phantom import load_gt_mesh
 
-        mesh, _, names = load_gt_mesh(root)
-    else:
-        mesh = trimesh.load(root / "mesh.ply", force="mesh", process=False)
-        names = {}
-    camera = None
+            mesh, _, names = load_gt_mesh(root)
+        else:
+            mesh = trimesh.load(mesh_path, force="mesh", process=False)
+            names = {}
+    except ArthrosplatError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any parser failure on a user's file is a bad input
+        raise ArthrosplatError(f"ground-truth mesh {mesh_path} is unreadable ({type(exc).__name__}: {exc}); "
+                               f"give a triangle mesh PLY (docs/formats.md)") from None
+    faces = getattr(mesh, "faces", None)
+    if faces is None or len(faces) == 0 or not np.all(np.isfinite(mesh.vertices)):
+        raise ArthrosplatError(f"ground-truth mesh {mesh_path} has no triangles or non-finite vertices; "
+                               f"give a triangle mesh PLY (docs/formats.md)")
+    camera, camera_path = None, None
     for candidate in (root / "camera.json", root.parent / "camera.json"):
         if candidate.is_file():
-            camera = Camera.load(candidate)
+            camera, camera_path = Camera.load(candidate), candidate
             break
     poses: dict[int, np.ndarray] = {}
+    stamps = None
     if (root / "trajectory.tum").is_file():
         stamps, T = read_tum(root / "trajectory.tum")
         poses = {int(i): pose for i, pose in zip(np.rint(stamps * fps).astype(np.int64), T)}
     fov = read_image(root / "fov_mask.png", grayscale=True) > 127 if (root / "fov_mask.png").is_file() else None
     frames_dir = root.parent / "frames" if (root.parent / "frames").is_dir() else None
-    return GroundTruth(root, mesh, names, camera, poses, fov, frames_dir)
+    return GroundTruth(root, mesh, names, camera, poses, fov, frames_dir, camera_path, stamps)
+
+
+#: Lowest PSNR (dB, inside the run's mask) between a run's ingested frame and the GT sequence's
+#: frame of the same index, brought to the working camera like ingest does. Measured on 192x160
+#: phantoms ingested from their (lossy) video at 128 px: the right sequence 37-41 dB (with and
+#: without lens distortion); the same anatomy on another seed or motion 12-16 dB
+#: (docs/evaluation.md, "Is it the run's ground truth?").
+SAME_SEQUENCE_MIN_PSNR_DB = 25.0
+#: Frames compared by the photometric identity check (spread over the ingested frames).
+IDENTITY_FRAMES = 3
+#: Largest distance of ``timestamp · fps`` from an integer for a GT pose to sit on a frame time.
+FRAME_TIME_TOLERANCE = 0.01
+
+
+def check_ground_truth(gt: GroundTruth, index: dict[str, Any], paths: RunPaths) -> list[str]:
+    """Refuse a GT that does not describe the run's input sequence; return notes on what was not checkable.
+
+    Checked: the image size (GT ``camera.json``, ``fov_mask.png``, depth and label maps against the
+    run's native camera), the GT timestamps (each on a frame time ``index / fps`` of the run), the
+    frame count (the GT's frames and a gap-free GT trajectory must have one entry per input frame;
+    no GT index beyond the input) and, with the phantom's ``frames/`` beside the GT, the pictures
+    themselves: a few ingested frames against the GT frames of the same index, rectified like ingest.
+
+    Raises:
+        ArthrosplatError: naming the GT file, what differs, and what to pass instead.
+    """
+    fix = "pass the ground truth of the sequence this run was made from"
+    native = Camera.from_dict(index["native_camera"], source=f"{paths.frames_index} (native_camera)")
+    count = int(index["source"]["frame_count"])
+    fps = float(index["fps"])
+    notes: list[str] = []
+
+    def same_size(what: Path, width: int, height: int) -> None:
+        if (width, height) != (native.width, native.height):
+            raise ArthrosplatError(f"{what} is for {width}x{height} images but the run's input is "
+                                   f"{native.width}x{native.height}; {fix}")
+
+    if gt.camera is not None:
+        same_size(gt.camera_path, gt.camera.width, gt.camera.height)
+    if gt.fov_mask is not None:
+        same_size(gt.root / "fov_mask.png", gt.fov_mask.shape[1], gt.fov_mask.shape[0])
+    for folder, pattern in (("depth", "*.npy"), ("labels", "*.png")):
+        first = next(iter(sorted((gt.root / folder).glob(pattern))), None)
+        if first is not None:
+            shape = (gt.depth(int(first.stem)) if folder == "depth" else gt.labels(int(first.stem))).shape
+            same_size(first, shape[1], shape[0])
+
+    tum = gt.root / "trajectory.tum"
+    if gt.stamps is not None:
+        ticks = gt.stamps * fps
+        off = np.abs(ticks - np.rint(ticks))
+        if off.max() > FRAME_TIME_TOLERANCE:
+            worst = int(np.argmax(off))
+            raise ArthrosplatError(
+                f"{tum}: timestamp {gt.stamps[worst]:.6g} s is not a frame time of the run (index / {fps:g} fps "
+                f"gives {ticks[worst]:.3f}); the GT is another sequence or another frame rate: {fix}, or ingest "
+                f"with the GT's --fps")
+        frames = np.rint(ticks).astype(np.int64)
+        if len(np.unique(frames)) != len(frames):
+            raise ArthrosplatError(f"{tum}: several poses fall on one frame at {fps:g} fps; {fix}")
+        if frames.min() < 0 or frames.max() >= count:
+            raise ArthrosplatError(f"{tum} has poses for frames {frames.min()}..{frames.max()} but the run's input "
+                                   f"has {count} frames (0..{count - 1}); {fix}")
+        gap_free = frames.max() - frames.min() + 1 == len(frames)
+        if gap_free and len(frames) != count:
+            raise ArthrosplatError(f"{tum} has one pose per frame for {len(frames)} frames but the run's input has "
+                                   f"{count}; {fix}")
+    if gt.frames_dir is None:
+        notes.append("ground truth: no frames/ beside it, so the pictures were not compared with the run's")
+        return notes
+    gt_frames = sorted(p for p in gt.frames_dir.iterdir() if p.suffix.lower() == ".png")
+    if len(gt_frames) != count:
+        raise ArthrosplatError(f"{gt.frames_dir} has {len(gt_frames)} frames but the run's input has {count}; {fix}")
+    notes.extend(_check_same_pictures(gt, index, native, paths, fix))
+    return notes
+
+
+def _check_same_pictures(gt: GroundTruth, index: dict[str, Any], native: Camera, paths: RunPaths,
+                         fix: str) -> list[str]:
+    """PSNR of a few ingested frames against the GT sequence's frames of the same index (see above)."""
+    from arthrosplat.evaluate.images import masked_psnr
+    from arthrosplat.ingest.rectify import Rectifier
+
+    working = index["working"]
+    size = (int(working["width"]), int(working["height"]))
+    long_side = 0 if size == (native.width, native.height) else max(size)
+    rectifier = Rectifier.build(native, long_side, bool(working["undistorted"]))
+    mask = read_image(paths.mask, grayscale=True) > 127 if paths.mask.is_file() else np.ones(size[::-1], bool)
+    ingested = [int(i) for i in index["indices"]]
+    picks = sorted({ingested[p] for p in np.linspace(0, len(ingested) - 1, min(IDENTITY_FRAMES, len(ingested)))
+                    .round().astype(int)})
+    scores = []
+    for frame in picks:
+        gt_path = gt.frames_dir / f"{frame:06d}.png"
+        if not gt_path.is_file() or not paths.frame_png(frame).is_file():
+            continue
+        expected = rectifier.apply(read_image(gt_path))
+        scores.append(masked_psnr(read_image(paths.frame_png(frame)), expected, mask))
+        if scores[-1] < SAME_SEQUENCE_MIN_PSNR_DB:
+            raise ArthrosplatError(
+                f"{gt_path} does not show the run's frame {frame} (PSNR {scores[-1]:.1f} dB inside the mask, the same "
+                f"sequence gives > {SAME_SEQUENCE_MIN_PSNR_DB:g}): the ground truth is another sequence's; {fix}")
+    if not scores:
+        return ["ground truth: no GT frame with the index of an ingested frame, so the pictures were not compared"]
+    return [f"ground truth: frames {', '.join(map(str, picks))} match the GT's pictures "
+            f"(PSNR ≥ {min(scores):.1f} dB)"]
 
 
 # --- the parts -----------------------------------------------------------------------------------
@@ -238,6 +358,48 @@ def align_run(cloud: np.ndarray | None, run_traj: tuple[np.ndarray, np.ndarray] 
     info.update(icp_iterations=result.iterations, icp_converged=result.converged, icp_inlier_rmse_mm=result.inlier_rmse,
                 icp_trim_fraction=conf.trim_fraction, icp_points=len(source))
     return result.transform, info
+
+
+def check_alignment(alignment: Similarity, info: dict[str, Any], cloud: np.ndarray | None,
+                    run_traj: tuple[np.ndarray, np.ndarray] | None, gt: GroundTruth, frames: list[int],
+                    paths: RunPaths, seed: int, max_frames: int = 10, max_points: int = 20_000) -> dict[str, Any]:
+    """Figures that say whether the alignment can be believed, and its flags (``align.alignment_flags``).
+
+    ``scale_expected_depth``: the scale the viewing depths imply (GT depth of up to ``max_frames``
+    registered frames against the run's cloud seen from its poses); ``alignment_camera_residual_mm``:
+    RMS distance of the aligned run cameras to the GT cameras; ``gt_median_depth_mm``: the yardstick.
+    """
+    from arthrosplat.evaluate.align import alignment_flags, depth_implied_scale
+
+    out: dict[str, Any] = {}
+    pose_of = {int(i): T for i, T in zip(*run_traj)} if run_traj is not None else {}
+    frames = [f for f in frames if f in pose_of]
+    if frames:
+        run_centres = np.stack([pose_of[f][:3, 3] for f in frames])
+        gt_centres = np.stack([gt.poses[f][:3, 3] for f in frames])
+        out["alignment_camera_residual_mm"] = float(np.sqrt(np.mean(
+            np.sum((alignment.apply(run_centres) - gt_centres) ** 2, axis=1))))
+    picks = [frames[i] for i in np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).round().astype(int)]
+    medians = {}
+    for frame in picks:
+        depth = gt.depth(frame)
+        if depth is not None and np.any(depth > 0):
+            medians[frame] = float(np.median(depth[depth > 0]))
+    if medians:
+        out["gt_median_depth_mm"] = float(np.median(list(medians.values())))
+        if cloud is not None and len(cloud) and paths.camera.is_file():
+            camera = Camera.load(paths.camera)
+            rng = np.random.default_rng(seed)
+            subset = cloud[rng.choice(len(cloud), min(max_points, len(cloud)), replace=False)]
+            expected = depth_implied_scale(subset, np.stack([pose_of[f] for f in medians]), camera.K,
+                                           (camera.width, camera.height), np.array(list(medians.values())))
+            if expected is not None:
+                out["scale_expected_depth"] = expected
+    out["flags"] = alignment_flags(
+        alignment.scale, expected_scale=out.get("scale_expected_depth"), scale_trajectory=info.get("scale_trajectory"),
+        camera_residual_mm=out.get("alignment_camera_residual_mm"), icp_rmse_mm=info.get("icp_inlier_rmse_mm"),
+        gt_median_depth_mm=out.get("gt_median_depth_mm"))
+    return out
 
 
 def evaluate_geometry(cloud_gt: np.ndarray, gt: GroundTruth, seen: np.ndarray | None, conf: EvaluateConfig,
@@ -421,6 +583,7 @@ def main(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
     fps = float(index["fps"])
     ingested = [int(i) for i in index["indices"]]
     gt = load_ground_truth(conf.gt_dir, fps)
+    gt_notes = check_ground_truth(gt, index, paths)
     wants_annotation = "annotation" not in conf.skip or "baseline" not in conf.skip
     if wants_annotation and gt.names:
         from arthrosplat.evaluate.annotation import structure_label
@@ -429,7 +592,7 @@ def main(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
     eval_dir = paths.eval_dir
     eval_dir.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(conf.seed)
-    notes: list[str] = []
+    notes: list[str] = list(gt_notes)
     metrics: dict[str, Any] = {}
     timings: dict[str, float] = {}
 
@@ -447,11 +610,17 @@ def main(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
     cloud = reconstruction_cloud(paths)
     seen = seen_gt_samples(gt, gt_frames, conf)
     alignment, align_info = align_run(cloud, run_traj, gt, conf, rng, seen)
-    write_json(eval_dir / "alignment.json", {**alignment.to_dict(), **align_info,
+    checks = check_alignment(alignment, align_info, cloud, run_traj, gt, gt_frames, paths, conf.seed)
+    write_json(eval_dir / "alignment.json", {**alignment.to_dict(), **align_info, "checks": checks,
                                              "maps": "run world frame -> GT world frame (mm)"})
     metrics["scale"] = alignment.scale
     metrics.update({k: align_info[k] for k in ("scale_trajectory", "icp_iterations", "icp_inlier_rmse_mm",
                                                "icp_camera_shift_mm", "alignment_frames") if k in align_info})
+    metrics.update({k: checks[k] for k in ("scale_expected_depth", "alignment_camera_residual_mm") if k in checks})
+    metrics["alignment_flags"] = len(checks["flags"])
+    for flag in checks["flags"]:
+        log.warning("evaluate: %s", flag)
+        notes.append(f"WARNING alignment: {flag}")
     timings["alignment"] = time.time() - t0
 
     def part(name: str, ready: bool, why: str) -> bool:

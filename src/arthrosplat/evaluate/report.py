@@ -16,7 +16,8 @@ from arthrosplat.io import write_bytes_atomic, write_json
 #: Report sections: (title, metric keys shown in it, when present).
 SECTIONS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("Alignment (Sim(3), reconstruction → GT mm)", (
-        "scale", "scale_trajectory", "icp_iterations", "icp_camera_shift_mm", "icp_inlier_rmse_mm", "alignment_frames")),
+        "scale", "scale_trajectory", "scale_expected_depth", "icp_iterations", "icp_camera_shift_mm", "icp_inlier_rmse_mm",
+        "alignment_camera_residual_mm", "alignment_frames", "alignment_flags")),
     ("Geometry (reconstruction → GT surface)", (
         "rmse_mm", "mean_mm", "median_mm", "p90_mm", "hausdorff_mm", "hausdorff_sym_mm", "completeness_mean_mm",
         "completeness_pct_2mm", "recon_points")),
