@@ -5,8 +5,10 @@ function; that module imports only ``argparse`` at the top (heavy imports happen
 command) so that ``arthrosplat --help`` stays instant. A command is a function
 ``run(args) -> int | None``, stored with ``parser.set_defaults(func=run)``.
 
-Errors: wrong usage or an ``ArthrosplatError`` prints one line on stderr and exits 2; any
-other exception is reported as an internal error (exit 1). ``--debug`` shows the traceback.
+Errors: wrong usage, an ``ArthrosplatError`` or an operating-system error (a read-only or full
+disk, a missing permission) prints one line on stderr and exits 2 — an OS error names its path,
+or the run folder when the system did not say which file; any other exception is reported as an
+internal error (exit 1). ``--debug`` shows the traceback.
 """
 
 from __future__ import annotations
@@ -89,10 +91,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 - the last line of defence for users
         if args.debug:
             raise
+        if isinstance(exc, OSError) and exc.errno is not None:
+            # The environment, not a bug: a read-only or full disk, a missing permission.
+            print(f"arthrosplat {args.command}: error: {_os_error_line(exc, args)}", file=sys.stderr)
+            return 2
         print(f"arthrosplat {args.command}: internal error: {type(exc).__name__}: {exc} "
               f"(rerun with --debug for the traceback)", file=sys.stderr)
         return 1
     return int(result or 0)
+
+
+def _os_error_line(exc: OSError, args: argparse.Namespace) -> str:
+    """``PATH: reason`` for an OS error; without a file name (a failed ``write``), the command's folder."""
+    reason = exc.strerror or os.strerror(exc.errno)
+    if exc.filename is not None:
+        target = f" -> {exc.filename2}" if exc.filename2 is not None else ""
+        return f"{exc.filename}{target}: {reason}"
+    folder = getattr(args, "out", None) or getattr(args, "run", None)
+    return f"{folder}: {reason}" if folder else reason
 
 
 def _global_flag(argv: list[str], *names: str) -> bool:
