@@ -86,7 +86,7 @@ def test_camera_json_validation(tmp_path):
             Camera.from_dict(bad)
     with pytest.raises(ArthrosplatError, match="positive"):
         Camera.from_dict({**good, "fx": -1})
-    with pytest.raises(ArthrosplatError, match="non-numeric"):
+    with pytest.raises(ArthrosplatError, match="key cx = .abc. is not a number"):
         Camera.from_dict({**good, "cx": "abc"})
     with pytest.raises(ArthrosplatError, match="distortion"):
         Camera.from_dict({**good, "distortion": [0.1, 0.2, 0.3]})

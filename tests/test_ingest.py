@@ -516,7 +516,7 @@ def test_bad_inputs_name_their_problem(tmp_path: Path, folder_input) -> None:
     fails(IngestConfig(str(folder), str(tmp_path / "nope.json")), "camera file not found: .*nope.json")
     fails(IngestConfig(str(folder), _camera_json(tmp_path, {"width": W, "height": H, "fx": 1})),
           "missing key\\(s\\) fy, cx, cy")
-    fails(IngestConfig(str(folder), _camera_json(tmp_path, {**good, "fx": "wide"})), "non-numeric")
+    fails(IngestConfig(str(folder), _camera_json(tmp_path, {**good, "fx": "wide"})), "key fx = 'wide' is not a number")
     fails(IngestConfig(str(folder), _camera_json(tmp_path, "{not json")), "not valid JSON")
     fails(IngestConfig(str(folder), _camera_json(tmp_path, {**good, "width": 320, "height": 240})),
           f"is for 320x240 but the input .* is {W}x{H}")
@@ -568,5 +568,5 @@ def test_video_without_decodable_frames_is_refused(tmp_path: Path) -> None:
 def test_non_positive_camera_values_are_refused(tmp_path: Path, folder_input) -> None:
     folder, _, _ = folder_input
     bad = {"width": W, "height": H, "fx": -100, "fy": 100, "cx": 80, "cy": 60}
-    with pytest.raises(ArthrosplatError, match="fx and fy must be positive"):
+    with pytest.raises(ArthrosplatError, match="key fx = -100 must be a positive focal length"):
         main(IngestConfig(str(folder), _camera_json(tmp_path, bad)), RunPaths(tmp_path / "run"))

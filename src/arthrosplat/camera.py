@@ -1,4 +1,11 @@
-"""Pinhole camera intrinsics and ``camera.json``.
+"""Camera intrinsics (pinhole, OpenCV or OpenCV-fisheye distortion) and the calibration files users have.
+
+:meth:`Camera.load` is the one entry point: our ``camera.json`` (distortion as a list or as named
+coefficients, ``distortion_model`` honoured), OpenCV ``cv::FileStorage`` calibrations (YAML / XML
+with ``camera_matrix``, ``distortion_coefficients``, ``image_width``, ``image_height``) and COLMAP
+``cameras.txt`` / ``cameras.bin`` (or a model folder holding one). Every reader ends in the same
+strict validation (:meth:`Camera.from_dict`), whose refusals name the file, the key and the fix.
+Formats: ``docs/formats.md``.
 
 Conventions (see ``docs/conventions.md``): OpenCV axes (x right, y down, z forward); a pixel
 with column ``c`` and row ``r`` covers ``[c, c+1) × [r, r+1)`` and its centre is at
@@ -10,7 +17,9 @@ hand them :meth:`Camera.K_opencv` and add 0.5 to the pixel positions they return
 
 from __future__ import annotations
 
+import json
 import math
+import struct
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -22,12 +31,44 @@ from arthrosplat.io import read_json, write_json
 
 _REQUIRED_KEYS = ("width", "height", "fx", "fy", "cx", "cy")
 
+#: The lens models: none, OpenCV's (Brown–Conrady: k1 k2 p1 p2 [k3 [k4 k5 k6]]) and OpenCV's
+#: fisheye (equidistant, k1..k4 on the angle: ``cv2.fisheye``).
+DISTORTION_MODELS = ("pinhole", "opencv", "fisheye")
+#: Names other tools give the same models (ROS ``camera_info``, Kalibr).
+_MODEL_ALIASES = {"plumb_bob": "opencv", "radtan": "opencv", "rational_polynomial": "opencv", "none": "pinhole",
+                  "equidistant": "fisheye", "opencv_fisheye": "fisheye", "kannala_brandt": "fisheye"}
+#: Coefficient names in OpenCV's order, per model; a named-coefficient dict may leave trailing ones out (0).
+_COEFFICIENTS = {"opencv": ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"), "fisheye": ("k1", "k2", "k3", "k4")}
+_LENGTHS = {"opencv": (4, 5, 8), "fisheye": (4,)}
+#: How far the principal point may sit outside the image, as a share of its size (cropped sensors
+#: put it off-centre, never this far).
+_PRINCIPAL_POINT_MARGIN = 0.25
+#: Least share of the undistorted field of view whose rays land inside the input: below it the
+#: coefficients map the picture to (almost) nothing.
+_MIN_COVERED_FRACTION = 0.25
+
+#: COLMAP camera models that map onto ours: name → (our model, parameter layout).
+_COLMAP_MODELS = {
+    "SIMPLE_PINHOLE": ("pinhole", ("f", "cx", "cy")),
+    "PINHOLE": ("pinhole", ("fx", "fy", "cx", "cy")),
+    "SIMPLE_RADIAL": ("opencv", ("f", "cx", "cy", "k1")),
+    "RADIAL": ("opencv", ("f", "cx", "cy", "k1", "k2")),
+    "OPENCV": ("opencv", ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2")),
+    "FULL_OPENCV": ("opencv", ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")),
+    "OPENCV_FISHEYE": ("fisheye", ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4")),
+}
+_OPENCV_SUFFIXES = (".yaml", ".yml", ".xml")
+
 
 @dataclass(frozen=True)
 class Camera:
-    """Intrinsics of one pinhole camera (optionally with OpenCV distortion) at one resolution.
+    """Intrinsics of one camera at one resolution, with an optional lens model.
 
-    ``distortion``: OpenCV ``(k1, k2, p1, p2, k3)``; empty for an ideal pinhole.
+    ``distortion``: the coefficients of ``distortion_model`` in OpenCV's order — ``"opencv"``:
+    ``(k1, k2, p1, p2[, k3[, k4, k5, k6]])``, empty for an ideal pinhole; ``"fisheye"``:
+    ``(k1, k2, k3, k4)`` of ``cv2.fisheye``, the equidistant projection
+    ``θ_d = θ (1 + k1 θ² + k2 θ⁴ + k3 θ⁶ + k4 θ⁸)`` (not a pinhole even with zeros).
+    Coefficients act on normalised image coordinates, so they hold at every resolution.
     """
 
     width: int
@@ -37,6 +78,7 @@ class Camera:
     cx: float
     cy: float
     distortion: tuple[float, ...] = field(default=())
+    distortion_model: str = "opencv"
 
     @property
     def K(self) -> np.ndarray:
@@ -53,7 +95,12 @@ class Camera:
 
     @property
     def has_distortion(self) -> bool:
-        return any(abs(c) > 0.0 for c in self.distortion)
+        """Whether the lens differs from an ideal pinhole (a fisheye does even with zero coefficients)."""
+        return self.is_fisheye or any(abs(c) > 0.0 for c in self.distortion)
+
+    @property
+    def is_fisheye(self) -> bool:
+        return self.distortion_model == "fisheye"
 
     def resized(self, width: int, height: int) -> "Camera":
         """The same camera seen at another resolution (intrinsics scaled per axis)."""
@@ -65,7 +112,7 @@ class Camera:
         )
 
     def without_distortion(self) -> "Camera":
-        return replace(self, distortion=())
+        return replace(self, distortion=(), distortion_model="opencv")
 
     def fov_degrees(self) -> tuple[float, float]:
         """Horizontal and vertical field of view of the full image, in degrees."""
@@ -81,6 +128,24 @@ class Camera:
         uu, vv = np.meshgrid(u, v)
         return np.stack([(uu - self.cx) / self.fx, (vv - self.cy) / self.fy, np.ones_like(uu)], axis=-1)
 
+    def project_rays(self, rays: np.ndarray) -> np.ndarray:
+        """Camera-frame rays ``[N, 3]`` (z > 0) → pixel positions ``[N, 2]`` float64 through the lens model.
+
+        Pixel centres at +0.5 (``docs/conventions.md``); ``cv2.projectPoints`` or
+        ``cv2.fisheye.projectPoints`` do the distortion.
+        """
+        import cv2
+
+        rays = np.ascontiguousarray(np.asarray(rays, dtype=np.float64).reshape(-1, 1, 3))
+        if len(rays) == 0:
+            return np.zeros((0, 2))
+        zero = np.zeros(3)
+        if self.is_fisheye:
+            projected, _ = cv2.fisheye.projectPoints(rays, zero, zero, self.K, np.asarray(self.distortion))
+        else:
+            projected, _ = cv2.projectPoints(rays, zero, zero, self.K, np.asarray(self.distortion, dtype=np.float64))
+        return projected.reshape(-1, 2).astype(np.float64)
+
     def to_dict(self) -> dict[str, Any]:
         data: dict[str, Any] = {
             "width": self.width, "height": self.height,
@@ -88,38 +153,323 @@ class Camera:
         }
         if self.distortion:
             data["distortion"] = list(self.distortion)
+            if self.distortion_model != "opencv":
+                data["distortion_model"] = self.distortion_model
         return data
 
     @classmethod
-    def from_dict(cls, data: Any, source: str = "camera.json") -> "Camera":
-        """Validate and build; every problem is an ``ArthrosplatError`` naming ``source``."""
+    def from_dict(cls, data: Any, source: str = "camera.json", keys: dict[str, str] | None = None) -> "Camera":
+        """Validate and build; every problem is an ``ArthrosplatError`` naming ``source``, the key and the fix.
+
+        ``data``: ``width``, ``height`` (whole pixels), ``fx``, ``fy``, ``cx``, ``cy`` (pixels, centres
+        at +0.5); optional ``distortion`` (a list in OpenCV's order or a dict of named coefficients)
+        and ``distortion_model`` (``pinhole``, ``opencv`` — the default —, ``fisheye``). Numbers may
+        be JSON numbers or numeric strings, never booleans. Refused besides: a principal point far
+        outside the image, distortion that maps the image to (almost) nothing or folds it.
+        ``keys`` renames keys in the messages to the names of the file they came from.
+        """
+        keys = keys or {}
+
+        def name(key: str) -> str:
+            return keys.get(key, key)
+
         if not isinstance(data, dict):
-            raise ArthrosplatError(f"{source}: expected a JSON object with keys {', '.join(_REQUIRED_KEYS)}")
-        missing = [key for key in _REQUIRED_KEYS if key not in data]
+            raise ArthrosplatError(f"{source}: expected a JSON object with keys {', '.join(_REQUIRED_KEYS)} "
+                                   f"(docs/formats.md)")
+        missing = [name(key) for key in _REQUIRED_KEYS if key not in data]
         if missing:
-            raise ArthrosplatError(f"{source}: missing key(s) {', '.join(missing)}")
-        try:
-            width, height = int(data["width"]), int(data["height"])
-            fx, fy, cx, cy = (float(data[k]) for k in ("fx", "fy", "cx", "cy"))
-            distortion = tuple(float(c) for c in data.get("distortion") or ())
-        except (TypeError, ValueError) as exc:
-            raise ArthrosplatError(f"{source}: non-numeric intrinsics ({exc})") from None
-        if width <= 0 or height <= 0:
-            raise ArthrosplatError(f"{source}: width and height must be positive, got {width}x{height}")
-        if not (fx > 0 and fy > 0 and math.isfinite(fx) and math.isfinite(fy)):
-            raise ArthrosplatError(f"{source}: fx and fy must be positive, got fx={fx}, fy={fy}")
-        if not (math.isfinite(cx) and math.isfinite(cy)):
-            raise ArthrosplatError(f"{source}: cx and cy must be finite")
-        if len(distortion) not in (0, 4, 5, 8):
+            raise ArthrosplatError(f"{source}: missing key(s) {', '.join(missing)} (docs/formats.md)")
+        width, height = (_whole_number(data[k], f"{source}: key {name(k)}") for k in ("width", "height"))
+        fx, fy, cx, cy = (_number(data[k], f"{source}: key {name(k)}") for k in ("fx", "fy", "cx", "cy"))
+        for key, value in (("fx", fx), ("fy", fy)):
+            if not value > 0:
+                raise ArthrosplatError(f"{source}: key {name(key)} = {value:g} must be a positive focal length in "
+                                       f"pixels (about width / (2 tan(fov / 2)))")
+        for key, value, size in (("cx", cx, width), ("cy", cy, height)):
+            low, high = -_PRINCIPAL_POINT_MARGIN * size, (1 + _PRINCIPAL_POINT_MARGIN) * size
+            if not low <= value <= high:
+                raise ArthrosplatError(
+                    f"{source}: key {name(key)} = {value:g} puts the principal point far outside the "
+                    f"{width}x{height} image (allowed {low:g}..{high:g}); it is in pixels from the image's "
+                    f"{'left' if key == 'cx' else 'top'} edge, near {size / 2:g} for most scopes")
+        model, distortion = _distortion(data, source, name)
+        camera = cls(width, height, fx, fy, cx, cy, distortion, model)
+        if camera.has_distortion:
+            camera._check_lens(f"{source}: key {name('distortion')} {list(distortion)} ({model} model)")
+        return camera
+
+    def _check_lens(self, what: str) -> None:
+        """Refuse coefficients that fold the image or send (almost) all of it outside the input.
+
+        Both are judged inside the disc of diameter ``min(width, height)`` about the principal point
+        (where a scope's field stop lies): calibrated polynomials are often meaningless, even
+        folding, in the corners, which a scope image never uses.
+        """
+        radius = 0.5 * min(self.width, self.height)
+        for angle in np.linspace(0.0, 2 * np.pi, 16, endpoint=False):
+            direction = np.array([math.cos(angle), math.sin(angle)])
+            steps = np.linspace(0.0, radius, 129)[:, None] * direction   # undistorted pixel offsets
+            rays = np.concatenate([steps / [self.fx, self.fy], np.ones((len(steps), 1))], axis=1)
+            along = (self.project_rays(rays) - [self.cx, self.cy]) @ direction
+            if not np.all(np.isfinite(along)) or np.any(np.diff(along) <= 0):
+                raise ArthrosplatError(
+                    f"{what} folds the image (the distorted radius stops growing inside the field of view): "
+                    f"check the coefficients' order and sign (OpenCV: k1 k2 p1 p2 k3; fisheye: k1 k2 k3 k4) and "
+                    f"that they are for normalised coordinates, not pixels")
+        rays = self.without_distortion().pixel_rays()[:: max(1, self.height // 48), :: max(1, self.width // 48)]
+        rays = rays.reshape(-1, 3)
+        in_disc = np.hypot(rays[:, 0] * self.fx, rays[:, 1] * self.fy) <= radius
+        uv = self.project_rays(rays[in_disc])
+        inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] <= self.width) & (uv[:, 1] >= 0) & (
+            uv[:, 1] <= self.height)
+        if inside.mean() < _MIN_COVERED_FRACTION:
             raise ArthrosplatError(
-                f"{source}: distortion must have 4, 5 or 8 OpenCV coefficients (k1, k2, p1, p2[, k3...]), "
-                f"got {len(distortion)}"
-            )
-        return cls(width, height, fx, fy, cx, cy, distortion)
+                f"{what} maps the image to nothing: only {100 * inside.mean():.0f}% of the undistorted field of "
+                f"view sees the input (undistortion would black out the rest); check the coefficients (OpenCV "
+                f"order k1 k2 p1 p2 k3, for normalised coordinates), or pass --no-undistort for frames that are "
+                f"already undistorted")
 
     @classmethod
     def load(cls, path: str | Path) -> "Camera":
-        return cls.from_dict(read_json(path, "camera file"), source=str(path))
+        """Read any supported calibration file (see the module docstring; ``docs/formats.md``).
+
+        ``.json``: our ``camera.json``; ``.yaml`` / ``.yml`` / ``.xml``: OpenCV ``FileStorage``;
+        ``cameras.txt`` / ``cameras.bin`` (or a COLMAP model folder holding one): COLMAP.
+        """
+        path = Path(path)
+        if path.is_dir():
+            found = [path / name for name in ("cameras.bin", "cameras.txt") if (path / name).is_file()]
+            if not found:
+                raise ArthrosplatError(f"camera folder {path} holds no COLMAP cameras.bin or cameras.txt; "
+                                       f"pass the calibration file itself (docs/formats.md)")
+            path = found[0]
+        if not path.is_file():
+            raise ArthrosplatError(f"camera file not found: {path} (pass --camera with camera.json, an OpenCV "
+                                   f"calibration .yaml/.xml or COLMAP cameras.txt/.bin)")
+        suffix = path.suffix.lower()
+        if suffix == ".json":
+            return cls.from_dict(read_json(path, "camera file"), source=str(path))
+        if suffix in _OPENCV_SUFFIXES:
+            return _read_opencv_storage(path)
+        if suffix == ".txt":
+            return _read_colmap_text(path)
+        if suffix == ".bin":
+            return _read_colmap_binary(path)
+        raise ArthrosplatError(f"camera file {path}: unknown format {suffix or '(no suffix)'}; use camera.json, an "
+                               f"OpenCV calibration (.yaml, .yml, .xml) or COLMAP cameras.txt / cameras.bin")
 
     def save(self, path: str | Path) -> None:
         write_json(path, self.to_dict())
+
+
+def load_camera(path: str | Path) -> Camera:
+    """:meth:`Camera.load`: any supported calibration file → :class:`Camera` (native resolution)."""
+    return Camera.load(path)
+
+
+# --- validation helpers ---------------------------------------------------------------------------
+
+def _number(value: Any, what: str) -> float:
+    """A finite float from a JSON number or numeric string; booleans are refused (``True`` is not 1.0)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, str, np.integer, np.floating)):
+        shown = json.dumps(value) if isinstance(value, (bool, list, dict, type(None))) else repr(value)
+        raise ArthrosplatError(f"{what} = {shown} is not a number; write a plain number, e.g. 512.0")
+    try:
+        number = float(value)
+    except ValueError:
+        raise ArthrosplatError(f"{what} = {value!r} is not a number; write a plain number, e.g. 512.0") from None
+    if not math.isfinite(number):
+        raise ArthrosplatError(f"{what} = {value!r} is not finite; write a plain number, e.g. 512.0")
+    return number
+
+
+def _whole_number(value: Any, what: str) -> int:
+    number = _number(value, what)
+    if not number.is_integer() or number <= 0:
+        raise ArthrosplatError(f"{what} = {value!r} must be a whole, positive number of pixels "
+                               f"(the input's frame size, e.g. 1920)")
+    return int(number)
+
+
+def _distortion(data: dict[str, Any], source: str, name) -> tuple[str, tuple[float, ...]]:
+    """``(model, coefficients)`` from ``distortion`` and ``distortion_model``."""
+    raw_model = data.get("distortion_model", None)
+    if raw_model is None:
+        model = "opencv"
+    elif not isinstance(raw_model, str):
+        raise ArthrosplatError(f"{source}: key {name('distortion_model')} must be one of "
+                               f"{', '.join(DISTORTION_MODELS)}, got {raw_model!r}")
+    else:
+        model = _MODEL_ALIASES.get(raw_model.strip().lower(), raw_model.strip().lower())
+        if model not in DISTORTION_MODELS:
+            raise ArthrosplatError(f"{source}: key {name('distortion_model')} = {raw_model!r} is not a lens model "
+                                   f"arthrosplat knows; use one of {', '.join(DISTORTION_MODELS)}")
+    raw = data.get("distortion")
+    key = name("distortion")
+    if raw is None or (isinstance(raw, (list, tuple, dict)) and len(raw) == 0):
+        # A fisheye lens without coefficients is still the equidistant projection, not a pinhole;
+        # a pinhole is held as the OpenCV model without coefficients (one way to say "no lens").
+        return ("fisheye", (0.0,) * 4) if model == "fisheye" else ("opencv", ())
+    if model == "pinhole":
+        values = raw.values() if isinstance(raw, dict) else raw
+        if any(_number(v, f"{source}: key {key}") != 0.0 for v in values):
+            raise ArthrosplatError(f"{source}: key {name('distortion_model')} is pinhole but {key} has non-zero "
+                                   f"coefficients; drop one of them, or set the model to opencv or fisheye")
+        return "opencv", ()
+    names = _COEFFICIENTS[model]
+    if isinstance(raw, dict):
+        unknown = [k for k in raw if k not in names]
+        if unknown:
+            raise ArthrosplatError(f"{source}: key {key} has unknown coefficient(s) {', '.join(map(str, unknown))} "
+                                   f"for the {model} model; use {', '.join(names)}")
+        last = max(names.index(k) for k in raw)
+        length = min(n for n in _LENGTHS[model] if n > last)
+        coefficients = tuple(_number(raw.get(k, 0.0), f"{source}: key {key}.{k}") for k in names[:length])
+    elif isinstance(raw, (list, tuple)):
+        coefficients = tuple(_number(v, f"{source}: key {key}[{i}]") for i, v in enumerate(raw))
+        if len(coefficients) not in _LENGTHS[model]:
+            expected = " or ".join(map(str, _LENGTHS[model]))
+            raise ArthrosplatError(f"{source}: key {key} must have {expected} coefficients for the {model} model "
+                                   f"({', '.join(names)}), got {len(coefficients)}")
+    else:
+        raise ArthrosplatError(f"{source}: key {key} must be a list of coefficients or an object of named ones "
+                               f"({', '.join(names)}), got {json.dumps(raw)}")
+    return model, coefficients
+
+
+# --- other tools' calibration files ---------------------------------------------------------------
+
+def _read_opencv_storage(path: Path) -> Camera:
+    """An OpenCV ``FileStorage`` calibration (what ``cv2.calibrateCamera`` users save) → :class:`Camera`.
+
+    ``camera_matrix`` (3x3), ``distortion_coefficients`` (optional), ``image_width``,
+    ``image_height``; the model from ``distortion_model`` (a string) or the OpenCV sample's
+    ``fisheye_model`` (non-zero: fisheye). OpenCV puts pixel centres at integers: ``cx, cy`` get +0.5.
+    """
+    import cv2
+
+    try:
+        data = _opencv_storage_fields(path)
+    except (cv2.error, SystemError) as exc:   # the parser's cv2.error arrives wrapped in a SystemError
+        cause = exc.__cause__ or exc.__context__ or exc
+        reason = str(cause).strip().splitlines()[-1] if str(cause).strip() else type(cause).__name__
+        raise ArthrosplatError(f"camera file {path} is not a readable OpenCV FileStorage YAML/XML ({reason}); "
+                               f"write it with cv2.FileStorage (YAML files start with %YAML:1.0)") from None
+    keys = {"width": "image_width", "height": "image_height", "fx": "camera_matrix[0][0]",
+            "fy": "camera_matrix[1][1]", "cx": "camera_matrix[0][2]", "cy": "camera_matrix[1][2]",
+            "distortion": "distortion_coefficients"}
+    return Camera.from_dict(data, source=str(path), keys=keys)
+
+
+def _opencv_storage_fields(path: Path) -> dict[str, Any]:
+    """The calibration's values under our ``camera.json`` keys (cx, cy already +0.5)."""
+    import cv2
+
+    storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    try:
+        if not storage.isOpened():
+            raise ArthrosplatError(f"camera file {path} cannot be opened as an OpenCV FileStorage YAML/XML")
+        node = storage.getNode("camera_matrix")
+        K = node.mat() if node.isMap() or node.isSeq() else None
+        if K is None or K.shape != (3, 3):
+            raise ArthrosplatError(f"{path}: key camera_matrix is missing or not a 3x3 matrix "
+                                   f"(an OpenCV calibration: camera_matrix, distortion_coefficients, "
+                                   f"image_width, image_height)")
+        if abs(K[0, 1]) > 1e-9 * abs(K[0, 0]) or not np.allclose(K[2], [0.0, 0.0, 1.0]):
+            raise ArthrosplatError(f"{path}: key camera_matrix must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] "
+                                   f"(no skew), got {K.tolist()}")
+        data: dict[str, Any] = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2] + 0.5, "cy": K[1, 2] + 0.5}
+        for key, ours in (("image_width", "width"), ("image_height", "height")):
+            size = storage.getNode(key)
+            if not size.empty():
+                data[ours] = size.real() if size.isReal() or size.isInt() else size.string()
+        node = storage.getNode("distortion_coefficients")
+        if not node.empty():
+            coefficients = node.mat()
+            data["distortion"] = [] if coefficients is None else coefficients.ravel().tolist()
+        model = storage.getNode("distortion_model")
+        if not model.empty():
+            data["distortion_model"] = model.string()
+        elif not storage.getNode("fisheye_model").empty() and storage.getNode("fisheye_model").real() != 0:
+            data["distortion_model"] = "fisheye"
+        return data
+    finally:
+        storage.release()
+
+
+def _colmap_camera(path: Path, where: str, model_name: str, width: Any, height: Any, params: list[float]) -> Camera:
+    """One COLMAP camera → :class:`Camera`. COLMAP's pixel centres are at +0.5 like ours: no shift."""
+    if model_name not in _COLMAP_MODELS:
+        raise ArthrosplatError(f"{path}: {where} uses the COLMAP model {model_name}, which arthrosplat does not "
+                               f"read; calibrate with one of {', '.join(_COLMAP_MODELS)}")
+    model, layout = _COLMAP_MODELS[model_name]
+    if len(params) != len(layout):
+        raise ArthrosplatError(f"{path}: {where}: {model_name} has {len(layout)} parameters "
+                               f"({' '.join(layout)}), got {len(params)}")
+    values = dict(zip(layout, params))
+    focal_x, focal_y = (values["f"], values["f"]) if "f" in values else (values["fx"], values["fy"])
+    coefficients = [values.get(k, 0.0) for k in _COEFFICIENTS.get(model, ())]
+    if model == "opencv":
+        coefficients = coefficients[: 8 if "k4" in values else (5 if "k3" in values else 4)]
+    data = {"width": width, "height": height, "fx": focal_x, "fy": focal_y, "cx": values["cx"], "cy": values["cy"],
+            "distortion_model": model, "distortion": coefficients}
+    keys = {k: f"{where} {k}" for k in ("width", "height", "fx", "fy", "cx", "cy")}
+    keys["distortion"] = f"{where} distortion parameters"
+    return Camera.from_dict(data, source=str(path), keys=keys)
+
+
+def _only_camera(path: Path, cameras: list[Camera]) -> Camera:
+    if not cameras:
+        raise ArthrosplatError(f"{path} holds no camera")
+    if len(cameras) > 1 and any(c != cameras[0] for c in cameras[1:]):
+        raise ArthrosplatError(f"{path} holds {len(cameras)} different cameras; keep only the one that took this "
+                               f"input (one line in cameras.txt)")
+    return cameras[0]
+
+
+def _read_colmap_text(path: Path) -> Camera:
+    """COLMAP ``cameras.txt``: ``CAMERA_ID MODEL WIDTH HEIGHT PARAMS...`` per line, ``#`` comments."""
+    cameras = []
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except UnicodeDecodeError:
+        raise ArthrosplatError(f"camera file {path} is not a COLMAP cameras.txt (not text)") from None
+    for number, line in enumerate(lines, start=1):
+        fields = line.split()
+        if not fields or fields[0].startswith("#"):
+            continue
+        if len(fields) < 4:
+            raise ArthrosplatError(f"{path}:{number}: a COLMAP camera line is CAMERA_ID MODEL WIDTH HEIGHT PARAMS...")
+        where = f"line {number}"
+        params = [_number(v, f"{path}: {where} parameter {i + 1}") for i, v in enumerate(fields[4:])]
+        cameras.append(_colmap_camera(path, where, fields[1].upper(), fields[2], fields[3], params))
+    return _only_camera(path, cameras)
+
+
+def _read_colmap_binary(path: Path) -> Camera:
+    """COLMAP ``cameras.bin``: uint64 count, then per camera int32 id, int32 model, uint64 width, height,
+    float64 params (as many as the model has; pycolmap's model table says how many)."""
+    import pycolmap
+
+    data = path.read_bytes()
+    cameras, offset = [], 8
+    try:
+        (count,) = struct.unpack_from("<Q", data, 0)
+        for number in range(count):
+            camera_id, model_id, width, height = struct.unpack_from("<iiQQ", data, offset)
+            offset += 24
+            try:
+                model = pycolmap.CameraModelId(model_id)
+            except ValueError:
+                raise ArthrosplatError(f"{path}: camera {number + 1} has an unknown COLMAP model id {model_id}; "
+                                       f"is it a cameras.bin?") from None
+            size = len(pycolmap.Camera.create_from_model_id(camera_id, model, 1.0, 1, 1).params)
+            params = list(struct.unpack_from(f"<{size}d", data, offset))
+            offset += 8 * size
+            cameras.append(_colmap_camera(path, f"camera {camera_id}", model.name, width, height, params))
+    except struct.error:
+        raise ArthrosplatError(f"camera file {path} is truncated or not a COLMAP cameras.bin") from None
+    if offset != len(data):
+        raise ArthrosplatError(f"camera file {path} has {len(data) - offset} bytes after its cameras; "
+                               f"is it a COLMAP cameras.bin?")
+    return _only_camera(path, cameras)

@@ -20,9 +20,11 @@ def add_ingest_arguments(parser: argparse.ArgumentParser) -> None:
         help="video file (mp4, mov, avi, mkv) or folder of png/jpg images sorted by name",
     )
     parser.add_argument(
-        "--camera", metavar="CAMERA_JSON",
-        help="camera.json with the intrinsics at the input's native resolution (docs/formats.md); "
-             "default: camera.json beside the video, or inside or beside the image folder",
+        "--camera", metavar="CAMERA_FILE",
+        help="the intrinsics at the input's native resolution: camera.json, an OpenCV calibration "
+             "(.yaml/.yml/.xml: camera_matrix, distortion_coefficients, image_width, image_height) or COLMAP "
+             "cameras.txt/cameras.bin (docs/formats.md); default: camera.json beside the video, or inside or "
+             "beside the image folder",
     )
     parser.add_argument("--out", metavar="RUN", required=True, help="run folder to write (created if needed)")
     parser.add_argument(
@@ -38,7 +40,7 @@ def add_ingest_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--no-undistort", dest="undistort", action="store_false",
-        help="keep the lens distortion of camera.json instead of removing it (for frames that are "
+        help="keep the lens distortion of the camera file instead of removing it (for frames that are "
              "already undistorted)",
     )
     parser.add_argument(
@@ -47,10 +49,21 @@ def add_ingest_arguments(parser: argparse.ArgumentParser) -> None:
              "arthroscope's field stop",
     )
     parser.add_argument(
-        "--fps", type=float, metavar="HZ",
+        "--fps", type=_fps, metavar="HZ",
         help="frame rate for timestamps (index / fps); default: the video's own, 25 for an image folder",
     )
     parser.add_argument("--force", action="store_true", help="redo ingest even if the run folder has it finished")
+
+
+def _fps(text: str) -> float:
+    """``--fps``: finite and positive, or a one-line usage error."""
+    from arthrosplat.errors import ArthrosplatError
+    from arthrosplat.ingest.source import check_fps
+
+    try:
+        return check_fps(text, what="value")
+    except ArthrosplatError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def ingest_config_from_args(args: argparse.Namespace) -> Any:
@@ -84,7 +97,7 @@ def default_camera_path(input_path: str) -> Path:
             return candidate
     raise ArthrosplatError(
         f"no --camera given and no camera.json found at {' or '.join(str(c) for c in candidates)}; "
-        f"pass --camera CAMERA_JSON (format: docs/formats.md)"
+        f"pass --camera CAMERA_FILE (formats: docs/formats.md)"
     )
 
 

@@ -1,5 +1,8 @@
 """Resizing to the working resolution and undistortion to an ideal pinhole with the same K.
 
+Both lens models of :class:`Camera`: OpenCV's (``cv2.initUndistortRectifyMap``) and the fisheye
+model (``cv2.fisheye.initUndistortRectifyMap``), which wide-angle scopes need.
+
 A native frame is first resized to the working size (``cv2.INTER_AREA`` when shrinking, so fine
 texture does not alias), then, when the camera has distortion, remapped to the pinhole camera
 that has the *same* (scaled) K and no distortion. Distortion coefficients act on normalised
@@ -59,10 +62,15 @@ class Rectifier:
         if not (undistort and resized.has_distortion):
             return cls(native, resized, resized, None, None)
         working = resized.without_distortion()
-        map_x, map_y = cv2.initUndistortRectifyMap(
-            resized.K_opencv, np.asarray(resized.distortion, dtype=np.float64), None,
-            working.K_opencv, (width, height), cv2.CV_32FC1,
-        )
+        coefficients = np.asarray(resized.distortion, dtype=np.float64)
+        if resized.is_fisheye:
+            map_x, map_y = cv2.fisheye.initUndistortRectifyMap(
+                resized.K_opencv, coefficients, np.eye(3), working.K_opencv, (width, height), cv2.CV_32FC1,
+            )
+        else:
+            map_x, map_y = cv2.initUndistortRectifyMap(
+                resized.K_opencv, coefficients, None, working.K_opencv, (width, height), cv2.CV_32FC1,
+            )
         return cls(native, resized, working, map_x, map_y)
 
     def apply(self, image: np.ndarray) -> np.ndarray:

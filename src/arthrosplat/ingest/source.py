@@ -8,6 +8,7 @@ so ``f2.png`` comes before ``f10.png``; zero-padded names sort the same either w
 from __future__ import annotations
 
 import logging
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -163,6 +164,21 @@ class FrameSource:
             )
 
 
+def check_fps(value: float | str, what: str = "--fps") -> float:
+    """A frame rate in Hz: finite and positive (timestamps are ``index / fps``; JSON has no ``Infinity``).
+
+    Raises:
+        ArthrosplatError: naming ``what`` and the fix.
+    """
+    try:
+        fps = float(value)
+    except (TypeError, ValueError):
+        raise ArthrosplatError(f"{what} {value!r} is not a number; give the frame rate in Hz, e.g. 25") from None
+    if not (math.isfinite(fps) and fps > 0):
+        raise ArthrosplatError(f"{what} {value!r} must be a finite, positive frame rate in Hz, e.g. 25 or 29.97")
+    return fps
+
+
 def natural_key(name: str) -> list:
     """Sort key comparing digit runs as numbers (``f2`` < ``f10``), the rest case-insensitively."""
     return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", name)]
@@ -211,6 +227,9 @@ def _open_video(path: Path) -> FrameSource:
             width, height = stream.codec_context.width, stream.codec_context.height
             rate = stream.average_rate or stream.guessed_rate
             fps = float(rate) if rate else None
+            if fps is not None and not (math.isfinite(fps) and fps > 0):
+                log.warning("%s claims %s fps: ignored (give --fps)", path, fps)
+                fps = None
             count = int(stream.frames or 0)
             if count <= 0:
                 # Some containers (MKV, raw AVI) store no frame count: count packets, no decoding.
