@@ -291,3 +291,16 @@ def test_ingest_takes_any_format_with_camera(tmp_path):
     assert index["native_camera"]["distortion_model"] == "fisheye" and index["working"]["undistorted"]
     working = Camera.load(tmp_path / "R" / "camera.json")
     assert not working.has_distortion and (working.fx, working.cx) == (70.0, 80.0)
+
+
+def test_ar_pixel_mapping_follows_the_fisheye_lens():
+    """The AR tools map input pixels of a fisheye run through the same lens as ingest's undistortion."""
+    from arthrosplat.ar.pixels import InputMapping
+
+    pinhole = FISHEYE.without_distortion()
+    mapping = InputMapping(FISHEYE, pinhole, True)
+    u0, v0 = np.meshgrid(np.arange(40.0, 290.0, 50.0), np.arange(36.0, 230.0, 50.0))
+    grid = np.stack([u0.ravel(), v0.ravel()], axis=1)
+    ud, vd = _fisheye_pixel(FISHEYE, (grid[:, 0] - pinhole.cx) / pinhole.fx, (grid[:, 1] - pinhole.cy) / pinhole.fy)
+    np.testing.assert_allclose(mapping.to_input(grid), np.stack([ud, vd], axis=1), atol=1e-6)
+    np.testing.assert_allclose(mapping.to_working(np.stack([ud, vd], axis=1)), grid, atol=1e-6)

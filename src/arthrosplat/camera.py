@@ -146,6 +146,27 @@ class Camera:
             projected, _ = cv2.projectPoints(rays, zero, zero, self.K, np.asarray(self.distortion, dtype=np.float64))
         return projected.reshape(-1, 2).astype(np.float64)
 
+    def undistort_pixels(self, uv: np.ndarray, new_K: np.ndarray) -> np.ndarray:
+        """Pixel positions ``[N, 2]`` of this (distorted) camera → positions ``[N, 2]`` in the pinhole ``new_K``.
+
+        The inverse of :meth:`project_rays`, iterated to 1e-12 (OpenCV's default 5 iterations leave
+        ~0.01 px near the corners of a strong lens). Pixel centres at +0.5 on both sides.
+        """
+        import cv2
+
+        uv = np.ascontiguousarray(np.asarray(uv, dtype=np.float64).reshape(-1, 1, 2))
+        if len(uv) == 0:
+            return np.zeros((0, 2))
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+        coefficients = np.asarray(self.distortion, dtype=np.float64)
+        if self.is_fisheye:
+            out = cv2.fisheye.undistortPoints(uv, self.K, coefficients, R=np.eye(3), P=np.asarray(new_K, np.float64),
+                                              criteria=criteria)
+        else:
+            # positional: (src, K, D, dst, R, P, criteria)
+            out = cv2.undistortPoints(uv, self.K, coefficients, None, None, np.asarray(new_K, np.float64), criteria)
+        return out.reshape(-1, 2).astype(np.float64)
+
     def to_dict(self) -> dict[str, Any]:
         data: dict[str, Any] = {
             "width": self.width, "height": self.height,

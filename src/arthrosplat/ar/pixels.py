@@ -62,28 +62,16 @@ class InputMapping:
         scaled = uv * [self.working.width / self.native.width, self.working.height / self.native.height]
         if not self._needs_undistortion() or len(scaled) == 0:
             return scaled
-        import cv2
-
-        resized = self._resized
-        # OpenCV's default 5 iterations leave ~0.01 px near the corners of a strongly distorted lens.
-        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-        out = cv2.undistortPoints(scaled[:, None, :], resized.K, np.asarray(resized.distortion), None, None,
-                                  self.working.K, criteria)
-        return out[:, 0, :].astype(np.float64)
+        return self._resized.undistort_pixels(scaled, self.working.K)
 
     def to_input(self, uv: np.ndarray) -> np.ndarray:
         """Working pixel positions ``uv [P, 2]`` → input positions ``[P, 2]`` (re-distorted, scaled up)."""
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         if self._needs_undistortion() and len(uv):
-            import cv2
-
-            resized = self._resized
             K = self.working.K
             rays = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1],
                              np.ones(len(uv))], axis=1)
-            projected, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), resized.K,
-                                             np.asarray(resized.distortion))
-            uv = projected[:, 0, :].astype(np.float64)
+            uv = self._resized.project_rays(rays)
         return uv * [self.native.width / self.working.width, self.native.height / self.working.height]
 
     def mask_to_working(self, mask: np.ndarray) -> np.ndarray:
