@@ -199,7 +199,7 @@ def check_ground_truth(gt: GroundTruth, index: dict[str, Any], paths: RunPaths) 
     if gt.fov_mask is not None:
         same_size(gt.root / "fov_mask.png", gt.fov_mask.shape[1], gt.fov_mask.shape[0])
     for folder, pattern in (("depth", "*.npy"), ("labels", "*.png")):
-        first = next(iter(sorted((gt.root / folder).glob(pattern))), None)
+        first = next(iter(sorted(p for p in (gt.root / folder).glob(pattern) if p.stem.isdigit())), None)
         if first is not None:
             shape = (gt.depth(int(first.stem)) if folder == "depth" else gt.labels(int(first.stem))).shape
             same_size(first, shape[1], shape[0])
@@ -227,7 +227,12 @@ def check_ground_truth(gt: GroundTruth, index: dict[str, Any], paths: RunPaths) 
     if gt.frames_dir is None:
         notes.append("ground truth: no frames/ beside it, so the pictures were not compared with the run's")
         return notes
-    gt_frames = sorted(p for p in gt.frames_dir.iterdir() if p.suffix.lower() == ".png")
+    from arthrosplat.ingest.source import IMAGE_SUFFIXES
+
+    gt_frames = [p for p in gt.frames_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES]
+    if not gt_frames:
+        notes.append(f"ground truth: {gt.frames_dir} holds no images, so the pictures were not compared")
+        return notes
     if len(gt_frames) != count:
         raise ArthrosplatError(f"{gt.frames_dir} has {len(gt_frames)} frames but the run's input has {count}; {fix}")
     notes.extend(_check_same_pictures(gt, index, native, paths, fix))
