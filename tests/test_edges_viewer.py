@@ -68,7 +68,7 @@ def test_busy_port_is_an_error_not_a_silent_move(tmp_path, capsys):
 def test_cli_refuses_without_hanging_in_a_fresh_process(tmp_path):
     """The whole command, interpreter start included: one line on stderr, exit 2, no thread traceback."""
     result = subprocess.run([sys.executable, "-m", "arthrosplat", "view", str(tmp_path), "--port", "99999"],
-                            capture_output=True, text=True, timeout=60)
+                            check=False, capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
     assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
 

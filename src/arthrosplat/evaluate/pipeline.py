@@ -266,8 +266,8 @@ def _check_same_pictures(gt: GroundTruth, index: dict[str, Any], native: Camera,
                 f"sequence gives > {SAME_SEQUENCE_MIN_PSNR_DB:g}): the ground truth is another sequence's; {fix}")
     if not scores:
         return ["ground truth: no GT frame with the index of an ingested frame, so the pictures were not compared"]
-    return [f"ground truth: frames {', '.join(map(str, picks))} match the GT's pictures "
-            f"(PSNR ≥ {min(scores):.1f} dB)"]
+    frames = ", ".join(map(str, picks))
+    return [f"ground truth: frames {frames} match the GT's pictures (PSNR ≥ {min(scores):.1f} dB)"]
 
 
 # --- the parts -----------------------------------------------------------------------------------
