@@ -184,6 +184,9 @@ def check_ground_truth(gt: GroundTruth, index: dict[str, Any], paths: RunPaths) 
         ArthrosplatError: naming the GT file, what differs, and what to pass instead.
     """
     fix = "pass the ground truth of the sequence this run was made from"
+    if "native_camera" not in index or "frame_count" not in index.get("source", {}):
+        raise ArthrosplatError(f"{paths.frames_index} lacks native_camera or source.frame_count, which the ground-truth "
+                               f"check needs; rerun `arthrosplat ingest --force`")
     native = Camera.from_dict(index["native_camera"], source=f"{paths.frames_index} (native_camera)")
     count = int(index["source"]["frame_count"])
     fps = float(index["fps"])
