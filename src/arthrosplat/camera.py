@@ -441,7 +441,8 @@ def _colmap_camera(path: Path, where: str, model_name: str, width: Any, height: 
 
 def _only_camera(path: Path, cameras: list[Camera]) -> Camera:
     if not cameras:
-        raise ArthrosplatError(f"{path} holds no camera")
+        raise ArthrosplatError(f"{path} holds no camera; export the model with COLMAP (one camera: CAMERA_ID MODEL "
+                               f"WIDTH HEIGHT PARAMS...) or pass another calibration file")
     if len(cameras) > 1 and any(c != cameras[0] for c in cameras[1:]):
         raise ArthrosplatError(f"{path} holds {len(cameras)} different cameras; keep only the one that took this "
                                f"input (one line in cameras.txt)")
