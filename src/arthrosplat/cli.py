@@ -34,6 +34,7 @@ _COMMAND_MODULES = (
     "arthrosplat.viewer.cli",
     "arthrosplat.evaluate.cli",
     "arthrosplat.evaluate.command",
+    "arthrosplat.batch.cli",
 )
 
 

@@ -38,12 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              help="keep finished stages and continue training from the last checkpoint "
                                   "(the default; cannot be combined with --force)")
     add_slam_arguments(reconstruct)
-    depth = reconstruct.add_argument_group("depth options")
-    depth.add_argument("--estimator", choices=("auto", "depth-anything", "stereo"), default="auto",
-                       help="pseudo-depth estimator: auto = Depth Anything when its weights load, else weight-free "
-                            "plane-sweep stereo (default)")
-    depth.add_argument("--depth-model", default=None, metavar="PATH_OR_ID",
-                       help="Depth Anything weights: a save_pretrained folder or a cached hub id")
+    add_depth_arguments(reconstruct)
     add_train_arguments(reconstruct)
     reconstruct.set_defaults(func=run_reconstruct)
 
@@ -63,6 +58,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                       help="phantom scope motion (default common)")
     demo.add_argument("--force", action="store_true", help="re-render the phantom and recompute every stage")
     demo.set_defaults(func=run_demo)
+
+
+def add_depth_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the depth stage's ``--estimator`` and ``--depth-model`` (read by ``_depth_config``)."""
+    depth = parser.add_argument_group("depth options")
+    depth.add_argument("--estimator", choices=("auto", "depth-anything", "stereo"), default="auto",
+                       help="pseudo-depth estimator: auto = Depth Anything when its weights load, else weight-free "
+                            "plane-sweep stereo (default)")
+    depth.add_argument("--depth-model", default=None, metavar="PATH_OR_ID",
+                       help="Depth Anything weights: a save_pretrained folder or a cached hub id")
 
 
 def reconstruct(ingest_conf: Any, slam_conf: Any, depth_conf: Any, train_conf: Any, paths: Any, *,

@@ -1,0 +1,390 @@
+"""``arthrosplat batch``: sequences from folders and manifests, forwarded options, resume, summary,
+and end to end on local Ray (three tiny phantoms + one broken video; second call; kill + rerun)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from arthrosplat.batch.manifest import Sequence, load_sequences
+from arthrosplat.cli import build_parser
+from arthrosplat.cli import main as cli_main
+from arthrosplat.errors import ArthrosplatError
+from arthrosplat.io import write_json
+from arthrosplat.pipeline import STAGE_ORDER
+
+SRC = Path(__file__).resolve().parents[1] / "src"
+#: The smallest reconstruct that still initialises SLAM on the phantom (32 frames, 160x128).
+TINY = ["--estimator", "stereo", "--iterations", "20", "--init-points", "500", "--max-gaussians", "1000",
+        "--checkpoint-every", "10", "--long-side", "0"]
+CAMERA = {"model": "pinhole", "width": 160, "height": 128, "fx": 120.0, "fy": 120.0, "cx": 80.0, "cy": 64.0}
+
+
+def _touch(path: Path, data: bytes = b"") -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data)
+    return path
+
+
+# --- sequences -----------------------------------------------------------------------------------
+def test_folder_discovery_videos_image_folders_cameras_and_gt(tmp_path):
+    inputs = tmp_path / "in"
+    _touch(inputs / "a.mp4")
+    write_json(inputs / "camera.json", CAMERA)
+    _touch(inputs / "b" / "video.mp4")  # a phantom folder: the video wins over frames/
+    _touch(inputs / "b" / "frames" / "000000.png")
+    write_json(inputs / "b" / "camera.json", CAMERA)
+    _touch(inputs / "c" / "000000.png")
+    _touch(inputs / "c" / "000001.png")  # image folder, camera.json beside it (INPUTS/camera.json)
+    _touch(inputs / "d" / "notes.txt")  # neither: skipped
+    _touch(inputs / ".cache" / "x.mp4")  # hidden: skipped
+    gt_root = tmp_path / "gt"
+    (gt_root / "b" / "gt").mkdir(parents=True)
+    (gt_root / "c").mkdir(parents=True)
+
+    seqs = load_sequences(inputs, gt_root)
+
+    assert [s.name for s in seqs] == ["a", "b", "c"]
+    assert seqs[0] == Sequence("a", str((inputs / "a.mp4").resolve()), str((inputs / "camera.json").resolve()),
+                               str((gt_root / "a").resolve()))
+    assert seqs[1].input == str((inputs / "b" / "video.mp4").resolve())
+    assert seqs[1].camera == str((inputs / "b" / "camera.json").resolve())
+    assert seqs[1].gt == str((gt_root / "b" / "gt").resolve())
+    assert seqs[2].input == str((inputs / "c").resolve())
+    assert seqs[2].camera == str((inputs / "camera.json").resolve())
+    assert seqs[2].gt == str((gt_root / "c").resolve())
+    assert all(s.gt is None for s in load_sequences(inputs))
+
+
+def test_csv_and_json_manifests_resolve_relative_paths(tmp_path):
+    (tmp_path / "m").mkdir()
+    (tmp_path / "m" / "list.csv").write_text(
+        "name, input, camera, gt\nknee1, videos/one.mp4, cams/one.json, gt1\nknee2, /data/two.mp4, , \n")
+    seqs = load_sequences(tmp_path / "m" / "list.csv")
+    base = (tmp_path / "m").resolve()
+    assert seqs == [Sequence("knee1", str(base / "videos/one.mp4"), str(base / "cams/one.json"), str(base / "gt1")),
+                    Sequence("knee2", "/data/two.mp4", None, None)]
+    write_json(tmp_path / "m" / "list.json", {"sequences": [
+        {"name": "knee1", "input": "videos/one.mp4", "camera": "cams/one.json", "gt": "gt1"},
+        {"name": "knee2", "input": "/data/two.mp4"}]})
+    assert load_sequences(tmp_path / "m" / "list.json") == seqs
+    # a manifest's own gt wins over --gt-root
+    with_root = load_sequences(tmp_path / "m" / "list.csv", tmp_path / "root")
+    assert with_root[0].gt == str(base / "gt1") and with_root[1].gt == str((tmp_path / "root" / "knee2").resolve())
+
+
+@pytest.mark.parametrize("text, message", [
+    ("name,input\nk,a.mp4\n", "lacks the column(s) camera"),
+    ("name,input,camera\nk,a.mp4,\nk,b.mp4,\n", "appears twice"),
+    ("name,input,camera\n../up,a.mp4,\n", "not usable as a run folder name"),
+    ("name,input,camera\nbatch.json,a.mp4,\n", "not usable as a run folder name"),
+    ("name,input,camera\nk,,\n", "needs a name and an input"),
+    ("name,input,camera\n", "no sequences"),
+])
+def test_bad_manifests_are_one_line_errors(tmp_path, capsys, text, message):
+    (tmp_path / "list.csv").write_text(text)
+    with pytest.raises(ArthrosplatError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        load_sequences(tmp_path / "list.csv")
+    assert cli_main(["batch", str(tmp_path / "list.csv"), "--out", str(tmp_path / "root")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("arthrosplat batch: error:") and message in err[0]
+    assert not (tmp_path / "root").exists()
+
+
+def test_missing_inputs_and_contradicting_flags(tmp_path, capsys):
+    assert cli_main(["batch", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    (tmp_path / "x.txt").write_text("")
+    assert cli_main(["batch", str(tmp_path / "x.txt"), "--out", str(tmp_path / "r")]) == 2
+    assert "neither a folder nor a .csv or .json manifest" in capsys.readouterr().err
+    assert cli_main(["batch", str(tmp_path), "--out", str(tmp_path / "r"), "--resume", "--force"]) == 2
+    assert "contradict" in capsys.readouterr().err
+
+
+# --- forwarded options ---------------------------------------------------------------------------
+def test_reconstruct_options_reproduce_every_stage_configuration():
+    from arthrosplat.batch.cli import reconstruct_options
+    from arthrosplat.ingest.cli import ingest_config_from_args
+    from arthrosplat.pipeline import _depth_config
+    from arthrosplat.slam.cli import slam_config_from_args
+    from arthrosplat.splat.cli import train_config_from_args
+
+    given = ["--frames=-20:", "--no-undistort", "--fps", "12.5", "--long-side", "96", "--max-points", "300",
+             "--illumination", "clahe", "--seed", "4", "--estimator", "stereo", "--iterations", "7", "--no-flat",
+             "--losses", "depth,normal", "--opacity-weight", "0.01", "--train-seed", "3", "--no-photometric",
+             "--sh-degree", "0", "--device", "cpu"]
+    parser = build_parser()
+    batch = parser.parse_args(["batch", "INPUTS", "--out", "ROOT", "--cpus-per-task", "2", *given])
+    forwarded = reconstruct_options(batch)
+    assert not any(flag in forwarded for flag in ("--out", "--camera", "--cpus-per-task", "--resume", "--force"))
+    direct = parser.parse_args(["reconstruct", "v.mp4", "--camera", "c.json", "--out", "R", *given])
+    via_batch = parser.parse_args(["reconstruct", "v.mp4", "--camera", "c.json", "--out", "R", *forwarded])
+    for make in (ingest_config_from_args, slam_config_from_args, _depth_config, train_config_from_args):
+        assert make(via_batch) == make(direct)
+    # defaults forward nothing, and a default-only reconstruct equals the plain one
+    plain = parser.parse_args(["batch", "INPUTS", "--out", "ROOT"])
+    assert reconstruct_options(plain) == []
+
+
+def test_help_does_not_import_ray_or_torch():
+    code = ("import sys; from arthrosplat.cli import build_parser; build_parser(); "
+            "print(sorted(m for m in ('ray', 'torch') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "PYTHONPATH": str(SRC)})
+    assert out.stdout.strip() == "[]"
+
+
+# --- resume and summary on hand-made run folders -----------------------------------------------------
+def _finished_run(root: Path, seq: Sequence, argv: list[str], psnr: float, gaussians: int) -> None:
+    from arthrosplat.batch.core import sequence_record_path
+    from arthrosplat.run import RunPaths
+
+    paths = RunPaths(root / seq.name)
+    for stage in STAGE_ORDER:
+        write_json(paths.stage_record(stage), {"stage": stage, "config": {}, "seconds": 1.0})
+    seconds = {"ingest": 1.5, "slam": 2.0, "depth": 3.25, "splat": 10.0}
+    write_json(paths.summary, {"frames": 32, "keyframes": 6, "gaussians": gaussians, "heldout_psnr": psnr,
+                               "heldout_ssim": 0.5, "seconds": {**seconds, "total": 16.75}})
+    if seq.gt:
+        write_json(paths.eval_dir / "metrics.json", {"rmse_mm": 0.75, "ate_mm": 0.125})
+    write_json(sequence_record_path(root, seq.name), {**seq.to_dict(), "argv": argv, "state": "finished",
+                                                       "error": None, "seconds_evaluate": 4.0})
+
+
+def test_finished_means_same_options_and_every_artefact(tmp_path):
+    from arthrosplat.batch.core import BatchOptions, is_finished, reconstruct_argv
+    from arthrosplat.run import RunPaths
+
+    seq = Sequence("k", "/v.mp4", "/c.json", "/gt")
+    options = BatchOptions(reconstruct_options=["--iterations=20"])
+    argv = reconstruct_argv(seq, tmp_path, options)
+    assert argv == ["reconstruct", "/v.mp4", "--out", str(tmp_path / "k"), "--camera", "/c.json", "--iterations=20"]
+    assert not is_finished(seq, tmp_path, argv)
+    _finished_run(tmp_path, seq, argv, 20.0, 100)
+    assert is_finished(seq, tmp_path, argv)
+    assert not is_finished(seq, tmp_path, reconstruct_argv(seq, tmp_path, BatchOptions()))  # other options
+    assert not is_finished(Sequence("k", "/v.mp4", "/c.json", None), tmp_path, argv)  # other ground truth
+    (RunPaths(tmp_path / "k").eval_dir / "metrics.json").unlink()
+    assert not is_finished(seq, tmp_path, argv)
+
+
+def test_summary_rows_csv_and_html(tmp_path):
+    from arthrosplat.batch.core import sequence_record_path
+    from arthrosplat.batch.summary import BASE_COLUMNS, write_summary
+    from arthrosplat.io import write_image
+
+    import numpy as np
+
+    good = Sequence("good", "/g.mp4", None, "/gt")
+    plain = Sequence("plain", "/p.mp4", None, None)
+    bad = Sequence("bad", "/b.mp4", None, None)
+    _finished_run(tmp_path, good, [], 21.5, 1234)
+    _finished_run(tmp_path, plain, [], 19.0, 99)
+    render = np.zeros((40, 100, 3), np.uint8)
+    render[:, 50:] = 200
+    write_image(tmp_path / "good" / "splat" / "renders" / "000003.png", render)
+    error = "arthrosplat reconstruct: error: video /b.mp4 is unreadable"
+    write_json(sequence_record_path(tmp_path, "bad"), {**bad.to_dict(), "state": "failed", "error": error,
+                                                        "failed_command": "reconstruct"})
+    summary = write_summary([good, plain, bad], tmp_path, {}, skipped=["plain"])
+
+    assert summary["counts"] == {"total": 3, "finished": 2, "failed": 1, "skipped": 1}
+    on_disk = json.loads((tmp_path / "batch.json").read_text())
+    assert on_disk == json.loads(json.dumps(summary))
+    rows = {row["name"]: row for row in on_disk["sequences"]}
+    assert rows["good"]["status"] == "finished" and rows["good"]["gaussians"] == 1234
+    assert rows["good"]["seconds_depth"] == 3.25 and rows["good"]["seconds_total"] == 16.75 + 4.0
+    assert rows["good"]["rmse_mm"] == 0.75 and rows["good"]["heldout_psnr"] == 21.5
+    assert "rmse_mm" not in rows["plain"] and rows["plain"]["skipped"] is True
+    assert rows["bad"]["status"] == "failed" and rows["bad"]["error"] == error and rows["bad"]["frames"] is None
+    with open(tmp_path / "batch.csv", newline="") as handle:
+        table = list(csv.DictReader(handle))
+    assert [r["name"] for r in table] == ["good", "plain", "bad"]
+    assert list(table[0])[:len(BASE_COLUMNS)] == list(BASE_COLUMNS) and list(table[0])[-2:] == ["ate_mm", "rmse_mm"]
+    assert table[0]["gaussians"] == "1234" and table[1]["rmse_mm"] == "" and table[2]["error"] == error
+    page = (tmp_path / "batch.html").read_text()
+    assert page.count("<img src=\"data:image/png;base64,") == 1 and '<a href="good/">good</a>' in page
+    assert "video /b.mp4 is unreadable" in page and "2 of 3 finished" in page
+
+
+def test_thumbnail_is_a_downscaled_render(tmp_path):
+    import base64
+
+    import cv2
+    import numpy as np
+
+    from arthrosplat.batch.summary import thumbnail
+    from arthrosplat.io import write_image
+
+    assert thumbnail(tmp_path) is None
+    image = np.zeros((120, 480, 3), np.uint8)
+    image[:, :240] = (255, 0, 0)
+    write_image(tmp_path / "splat" / "renders" / "000007.png", image)
+    write_image(tmp_path / "splat" / "renders" / "000002.png", image[:, ::-1].copy())  # the first one is used
+    uri = thumbnail(tmp_path, width=240)
+    small = cv2.imdecode(np.frombuffer(base64.b64decode(uri.split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
+    assert small.shape == (60, 240, 3)
+    assert small[30, 200].tolist() == [0, 0, 255]  # BGR: red on the right, as in 000002.png
+    assert small[30, 20].tolist() == [0, 0, 0]
+
+
+# --- end to end on local Ray -----------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def ray_local():
+    ray = pytest.importorskip("ray")
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(SRC), os.environ.get("PYTHONPATH", "")])  # for the workers
+    ray.init(address="local", num_cpus=2, object_store_memory=100 * 1024 ** 2, include_dashboard=False,
+             log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def phantom(tmp_path_factory):
+    from arthrosplat.phantom import PhantomConfig, generate
+
+    out = tmp_path_factory.mktemp("batch-phantom") / "phantom"
+    generate(out, PhantomConfig(frames=32, width=160, height=128))
+    return out
+
+
+def _sequence_folder(phantom: Path, folder: Path, with_gt: bool = False) -> Path:
+    """A copy of the phantom as one sequence folder (video.mp4 + camera.json [+ gt/])."""
+    folder.mkdir(parents=True)
+    shutil.copy(phantom / "video.mp4", folder / "video.mp4")
+    shutil.copy(phantom / "camera.json", folder / "camera.json")
+    if with_gt:
+        shutil.copytree(phantom / "gt", folder / "gt")
+    return folder
+
+
+@pytest.fixture(scope="module")
+def batch_run(ray_local, phantom, tmp_path_factory):
+    """Three copies of one phantom (the first evaluated) + a broken video, run once."""
+    work = tmp_path_factory.mktemp("batch")
+    inputs = work / "inputs"
+    for name in ("knee_a", "knee_b", "knee_c"):
+        _sequence_folder(phantom, inputs / name)
+    _touch(inputs / "broken" / "video.mp4", b"this is not a video" * 50)
+    shutil.copy(phantom / "camera.json", inputs / "broken" / "camera.json")
+    manifest = work / "list.csv"
+    manifest.write_text("name,input,camera,gt\n" + "".join(
+        f"{name},inputs/{name}/video.mp4,inputs/{name}/camera.json,{gt}\n"
+        for name, gt in (("knee_a", str(phantom / "gt")), ("knee_b", ""), ("knee_c", ""), ("broken", ""))))
+    root = work / "root"
+    code = cli_main(["-q", "batch", str(manifest), "--out", str(root), *TINY])
+    return manifest, root, code
+
+
+@pytest.mark.slow
+def test_batch_three_finished_one_failed(batch_run):
+    from arthrosplat.run import RunPaths
+
+    _, root, code = batch_run
+    assert code == 2
+    summary = json.loads((root / "batch.json").read_text())
+    assert summary["counts"] == {"total": 4, "finished": 3, "failed": 1, "skipped": 0}
+    rows = {row["name"]: row for row in summary["sequences"]}
+    assert rows["broken"]["status"] == "failed" and rows["broken"]["failed_command"] == "reconstruct"
+    assert rows["broken"]["error"].startswith("arthrosplat reconstruct: error:")
+    for name in ("knee_a", "knee_b", "knee_c"):
+        row, paths = rows[name], RunPaths(root / name)
+        assert row["status"] == "finished" and row["error"] is None
+        run_summary = json.loads(paths.summary.read_text())
+        assert (row["frames"], row["gaussians"], row["heldout_psnr"]) == (
+            32, run_summary["gaussians"], run_summary["heldout_psnr"])
+        assert row["seconds_splat"] == run_summary["seconds"]["splat"] > 0
+        assert paths.splat_ply.is_file()
+    metrics = json.loads((root / "knee_a" / "eval" / "metrics.json").read_text())
+    assert rows["knee_a"]["rmse_mm"] == metrics["rmse_mm"] and rows["knee_a"]["seconds_evaluate"] > 0
+    assert "rmse_mm" not in rows["knee_b"] and not (root / "knee_b" / "eval").exists()
+    # one tiny phantom, same options, one torch thread each: the three models are the same bytes
+    assert (root / "knee_a" / "splat.ply").read_bytes() == (root / "knee_c" / "splat.ply").read_bytes()
+    with open(root / "batch.csv", newline="") as handle:
+        assert [r["status"] for r in csv.DictReader(handle)] == ["finished"] * 3 + ["failed"]
+    assert (root / "batch.html").read_text().count("<img src=\"data:image/png;base64,") == 3
+
+
+@pytest.mark.slow
+def test_second_call_does_no_work(batch_run, capsys):
+    from arthrosplat.run import RunPaths
+
+    manifest, root, _ = batch_run
+    watched = [p for name in ("knee_a", "knee_b", "knee_c") for p in
+               [RunPaths(root / name).stage_record(s) for s in STAGE_ORDER]
+               + [RunPaths(root / name).summary, root / name / "splat.ply", root / ".batch" / f"{name}.json"]]
+    watched.append(root / "knee_a" / "eval" / "metrics.json")
+    before = {p: p.stat().st_mtime_ns for p in watched}
+    capsys.readouterr()
+    assert cli_main(["-q", "batch", str(manifest), "--out", str(root), *TINY]) == 2
+    assert capsys.readouterr().out.strip() == (
+        f"batch: 3 of 4 finished (3 already), 1 failed -> {root / 'batch.json'}")
+    assert {p: p.stat().st_mtime_ns for p in watched} == before
+    summary = json.loads((root / "batch.json").read_text())
+    assert summary["counts"] == {"total": 4, "finished": 3, "failed": 1, "skipped": 3}
+    assert [row["skipped"] for row in summary["sequences"]] == [True, True, True, False]
+    # other options are other work: then the finished sequence is not skipped
+    from arthrosplat.batch.cli import reconstruct_options
+    from arthrosplat.batch.core import BatchOptions, is_finished, reconstruct_argv
+
+    seq = load_sequences(manifest)[1]
+    same = reconstruct_options(build_parser().parse_args(["batch", "I", "--out", "R", *TINY]))
+    assert is_finished(seq, root, reconstruct_argv(seq, root, BatchOptions(reconstruct_options=same)))
+    assert not is_finished(seq, root, reconstruct_argv(seq, root, BatchOptions(reconstruct_options=same[2:])))
+
+
+@pytest.mark.slow
+def test_killed_batch_reruns_to_the_same_artefacts(batch_run, phantom, tmp_path):
+    """SIGKILL the driver's process group mid-training; the rerun resumes and ends bit-identical."""
+    _, first_root, _ = batch_run
+    inputs = tmp_path / "inputs"
+    _sequence_folder(phantom, inputs / "knee_b")
+    root = tmp_path / "root"
+    checkpoint = root / "knee_b" / "splat" / "checkpoints" / "step_000010.pt"
+    env = {**os.environ, "PYTHONPATH": str(SRC), "RAY_DEFAULT_OBJECT_STORE_MEMORY_PROPORTION": "0.01"}
+    driver = subprocess.Popen([sys.executable, "-m", "arthrosplat", "-q", "batch", str(inputs), "--out", str(root),
+                               *TINY], env=env, start_new_session=True,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while not checkpoint.is_file() and driver.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    assert checkpoint.is_file() and driver.poll() is None, "the batch ended or stalled before its first checkpoint"
+    os.killpg(driver.pid, signal.SIGKILL)
+    driver.wait()
+    assert not (root / "batch.json").exists()
+    assert json.loads((root / ".batch" / "knee_b.json").read_text())["state"] == "running"
+    time.sleep(2.0)  # let Ray's orphans notice and go before the rerun takes the folder
+
+    assert cli_main(["-q", "batch", str(inputs), "--out", str(root), *TINY]) == 0
+    train = json.loads((root / "knee_b" / "splat" / "train.json").read_text())
+    assert train["history"]["resumed_from"] >= 10
+    assert (root / "knee_b" / "splat.ply").read_bytes() == (first_root / "knee_b" / "splat.ply").read_bytes()
+    assert json.loads((root / "batch.json").read_text())["counts"]["finished"] == 1
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=False, reason="needs the run-folder lock (RUN/.lock, 'RUN is in use by PID N') "
+                                        "from the integrity work")
+def test_a_locked_run_folder_is_not_written(ray_local, phantom, tmp_path):
+    """Another worker holding RUN/.lock: this batch's task must fail on it and write nothing there."""
+    import fcntl
+
+    inputs = tmp_path / "inputs"
+    _sequence_folder(phantom, inputs / "knee")
+    run = tmp_path / "root" / "knee"
+    run.mkdir(parents=True)
+    with open(run / ".lock", "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        code = cli_main(["-q", "batch", str(inputs), "--out", str(tmp_path / "root"), *TINY])
+    summary = json.loads((tmp_path / "root" / "batch.json").read_text())
+    assert code == 2 and "in use" in summary["sequences"][0]["error"]
+    assert sorted(p.name for p in run.iterdir()) == [".lock"]
