@@ -202,9 +202,8 @@ def run_batch(sequences: list[Sequence], root: Path, options: BatchOptions) -> d
             raise ArthrosplatError(f"could not start or join the Ray cluster {address!r}: {exc}") from None
         started_ray = True
     try:
-        task = ray.remote(run_sequence).options(
-            num_cpus=options.cpus_per_task, num_gpus=options.gpus_per_task, max_retries=MAX_RETRIES,
-            max_calls=1, name="arthrosplat-batch-sequence")
+        task = ray.remote(num_cpus=options.cpus_per_task, num_gpus=options.gpus_per_task, max_retries=MAX_RETRIES,
+                          max_calls=1)(run_sequence)
         threads = max(1, int(options.cpus_per_task))
         call_started = time.time()
         pending = {task.remote(seq.to_dict(), str(root), argvs[seq.name], options.force, threads): seq
