@@ -342,6 +342,14 @@ def test_second_call_does_no_work(batch_run, capsys):
     assert not is_finished(seq, root, reconstruct_argv(seq, root, BatchOptions(reconstruct_options=same[2:])))
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+        return not Path(f"/proc/{pid}/stat").read_text().split(") ", 1)[1].startswith("Z")  # a zombie is gone
+    except (ProcessLookupError, FileNotFoundError):
+        return False
+
+
 @pytest.mark.slow
 def test_killed_batch_reruns_to_the_same_artefacts(batch_run, phantom, tmp_path):
     """SIGKILL the driver's process group mid-training; the rerun resumes and ends bit-identical."""
@@ -358,11 +366,18 @@ def test_killed_batch_reruns_to_the_same_artefacts(batch_run, phantom, tmp_path)
     while not checkpoint.is_file() and driver.poll() is None and time.time() < deadline:
         time.sleep(0.2)
     assert checkpoint.is_file() and driver.poll() is None, "the batch ended or stalled before its first checkpoint"
+    # The whole batch dies at once, as in a crash: the driver's group (driver, raylet, GCS) and the
+    # worker, which Ray puts in a group of its own (left alone it would follow its raylet in ~3 s).
+    worker = json.loads((root / ".batch" / "knee_b.json").read_text())["pid"]
     os.killpg(driver.pid, signal.SIGKILL)
+    os.killpg(os.getpgid(worker), signal.SIGKILL)
     driver.wait()
-    assert not (root / "batch.json").exists()
+    deadline = time.time() + 30
+    while _alive(worker) and time.time() < deadline:
+        time.sleep(0.1)
+    assert not _alive(worker)
+    assert not (root / "batch.json").exists() and not (root / "knee_b" / "splat.ply").exists()
     assert json.loads((root / ".batch" / "knee_b.json").read_text())["state"] == "running"
-    time.sleep(2.0)  # let Ray's orphans notice and go before the rerun takes the folder
 
     assert cli_main(["-q", "batch", str(inputs), "--out", str(root), *TINY]) == 0
     train = json.loads((root / "knee_b" / "splat" / "train.json").read_text())

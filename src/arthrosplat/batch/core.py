@@ -178,11 +178,15 @@ def run_batch(sequences: list[Sequence], root: Path, options: BatchOptions) -> d
     """
     import os
 
-    import ray
     from tqdm import tqdm
 
     from arthrosplat.batch.summary import write_summary
     from arthrosplat.errors import ArthrosplatError
+
+    try:
+        import ray
+    except ImportError:
+        raise ArthrosplatError("arthrosplat batch needs Ray: pip install 'arthrosplat[batch]' (ray>=2.40)") from None
 
     root = Path(root).resolve()
     root.mkdir(parents=True, exist_ok=True)
