@@ -241,11 +241,17 @@ def test_thumbnail_is_a_downscaled_render(tmp_path):
 @pytest.fixture(scope="module")
 def ray_local():
     ray = pytest.importorskip("ray")
-    os.environ["PYTHONPATH"] = os.pathsep.join([str(SRC), os.environ.get("PYTHONPATH", "")])  # for the workers
+    saved = os.environ.get("PYTHONPATH")
+    # Ray's workers inherit the environment: they must import this checkout's arthrosplat.
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(SRC), saved or ""])
     ray.init(address="local", num_cpus=2, object_store_memory=100 * 1024 ** 2, include_dashboard=False,
              log_to_driver=False)
     yield ray
     ray.shutdown()
+    if saved is None:
+        os.environ.pop("PYTHONPATH", None)
+    else:
+        os.environ["PYTHONPATH"] = saved
 
 
 @pytest.fixture(scope="module")
@@ -384,6 +390,38 @@ def test_killed_batch_reruns_to_the_same_artefacts(batch_run, phantom, tmp_path)
     assert train["history"]["resumed_from"] >= 10
     assert (root / "knee_b" / "splat.ply").read_bytes() == (first_root / "knee_b" / "splat.ply").read_bytes()
     assert json.loads((root / "batch.json").read_text())["counts"]["finished"] == 1
+
+
+@pytest.mark.slow
+def test_a_dead_worker_is_retried_and_resumes(batch_run, phantom, tmp_path):
+    """SIGKILL the worker mid-training: Ray retries the task, which resumes from the checkpoint."""
+    import threading
+
+    _, first_root, _ = batch_run
+    inputs = tmp_path / "inputs"
+    _sequence_folder(phantom, inputs / "knee_b")
+    root = tmp_path / "root"
+    checkpoint = root / "knee_b" / "splat" / "checkpoints" / "step_000010.pt"
+    killed: list[int] = []
+
+    def kill_the_worker_once() -> None:
+        deadline = time.time() + 240
+        while not checkpoint.is_file() and time.time() < deadline:
+            time.sleep(0.1)
+        if checkpoint.is_file():
+            pid = json.loads((root / ".batch" / "knee_b.json").read_text())["pid"]
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    watcher = threading.Thread(target=kill_the_worker_once, daemon=True)
+    watcher.start()
+    assert cli_main(["-q", "batch", str(inputs), "--out", str(root), *TINY]) == 0
+    watcher.join()
+    record = json.loads((root / ".batch" / "knee_b.json").read_text())
+    assert killed and record["pid"] != killed[0] and record["state"] == "finished"
+    train = json.loads((root / "knee_b" / "splat" / "train.json").read_text())
+    assert train["history"]["resumed_from"] >= 10
+    assert (root / "knee_b" / "splat.ply").read_bytes() == (first_root / "knee_b" / "splat.ply").read_bytes()
 
 
 @pytest.mark.slow

@@ -235,9 +235,13 @@ def _result(ref: Any, seq: Sequence, root: Path, argv: list[str]) -> dict[str, A
     try:
         return ray.get(ref)
     except ray.exceptions.RayError as exc:
-        first = (str(exc).strip().splitlines() or [""])[0]
+        if isinstance(exc, ray.exceptions.RayTaskError):  # the task itself raised: not retried
+            error = f"the batch task failed: {type(exc.cause).__name__}: {exc.cause}"
+        else:
+            first = (str(exc).strip().splitlines() or [""])[0]
+            error = f"the worker was lost {MAX_RETRIES + 1} times ({type(exc).__name__}: {first})"
         record = {**seq.to_dict(), "argv": argv, "state": "failed", "failed_command": "reconstruct",
-                  "error": f"the worker was lost {MAX_RETRIES + 1} times ({type(exc).__name__}: {first})"}
+                  "error": error}
         write_json(sequence_record_path(root, seq.name), record)
         return record
 
