@@ -20,7 +20,7 @@ from arthrosplat.cli import build_parser
 from arthrosplat.cli import main as cli_main
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.io import write_json
-from arthrosplat.pipeline import STAGE_ORDER
+from arthrosplat.run import STAGES
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 #: The smallest reconstruct that still initialises SLAM on the phantom (32 frames, 160x128).
@@ -149,7 +149,7 @@ def _finished_run(root: Path, seq: Sequence, argv: list[str], psnr: float, gauss
     from arthrosplat.run import RunPaths
 
     paths = RunPaths(root / seq.name)
-    for stage in STAGE_ORDER:
+    for stage in STAGES:
         write_json(paths.stage_record(stage), {"stage": stage, "config": {}, "seconds": 1.0})
     seconds = {"ingest": 1.5, "slam": 2.0, "depth": 3.25, "splat": 10.0}
     write_json(paths.summary, {"frames": 32, "keyframes": 6, "gaussians": gaussians, "heldout_psnr": psnr,
@@ -326,7 +326,7 @@ def test_second_call_does_no_work(batch_run, capsys):
 
     manifest, root, _ = batch_run
     watched = [p for name in ("knee_a", "knee_b", "knee_c") for p in
-               [RunPaths(root / name).stage_record(s) for s in STAGE_ORDER]
+               [RunPaths(root / name).stage_record(s) for s in STAGES]
                + [RunPaths(root / name).summary, root / name / "splat.ply", root / ".batch" / f"{name}.json"]]
     watched.append(root / "knee_a" / "eval" / "metrics.json")
     before = {p: p.stat().st_mtime_ns for p in watched}
@@ -428,16 +428,23 @@ def test_a_dead_worker_is_retried_and_resumes(batch_run, phantom, tmp_path):
 @pytest.mark.xfail(strict=False, reason="needs the run-folder lock (RUN/.lock, 'RUN is in use by PID N') "
                                         "from the integrity work")
 def test_a_locked_run_folder_is_not_written(ray_local, phantom, tmp_path):
-    """Another worker holding RUN/.lock: this batch's task must fail on it and write nothing there."""
+    """Another writer holds RUN/.lock: the batch's task fails on it and changes nothing in RUN."""
     import fcntl
+
+    from arthrosplat.run import RunPaths
 
     inputs = tmp_path / "inputs"
     _sequence_folder(phantom, inputs / "knee")
-    run = tmp_path / "root" / "knee"
-    run.mkdir(parents=True)
-    with open(run / ".lock", "w") as handle:
+    paths = RunPaths(tmp_path / "root" / "knee")
+    assert cli_main(["-q", "ingest", str(inputs / "knee" / "video.mp4"), "--out", str(paths.root),
+                     "--long-side", "0"]) == 0  # a real run folder, as a first writer left it
+    before = sorted((p.relative_to(paths.root), p.stat().st_mtime_ns) for p in paths.root.rglob("*"))
+    with open(paths.root / ".lock", "w") as handle:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        handle.write(f"{os.getpid()}\n")
+        handle.flush()
         code = cli_main(["-q", "batch", str(inputs), "--out", str(tmp_path / "root"), *TINY])
     summary = json.loads((tmp_path / "root" / "batch.json").read_text())
-    assert code == 2 and "in use" in summary["sequences"][0]["error"]
-    assert sorted(p.name for p in run.iterdir()) == [".lock"]
+    assert code == 2 and f"in use by PID {os.getpid()}" in summary["sequences"][0]["error"]
+    after = sorted((p.relative_to(paths.root), p.stat().st_mtime_ns) for p in paths.root.rglob("*"))
+    assert [item for item in after if item[0].name != ".lock"] == [item for item in before if item[0].name != ".lock"]

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from arthrosplat.batch.manifest import Sequence
-from arthrosplat.pipeline import STAGE_ORDER
+from arthrosplat.run import STAGES
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +89,7 @@ def is_finished(seq: Sequence, root: Path, argv: list[str]) -> bool:
     if record.get("state") != "finished" or record.get("argv") != argv or record.get("gt") != seq.gt:
         return False
     paths = RunPaths(root / seq.name)
-    needed = [paths.stage_record(stage) for stage in STAGE_ORDER] + [paths.summary]
+    needed = [paths.stage_record(stage) for stage in STAGES] + [paths.summary]
     if seq.gt:
         needed.append(paths.eval_dir / "metrics.json")
     return all(path.is_file() for path in needed)
@@ -100,7 +100,7 @@ def current_stage(run: Path) -> str:
     from arthrosplat.run import RunPaths
 
     paths = RunPaths(run)
-    for stage in STAGE_ORDER:
+    for stage in STAGES:
         if not paths.stage_record(stage).is_file():
             return stage
     return "evaluate"

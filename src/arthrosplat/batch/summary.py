@@ -15,13 +15,13 @@ from pathlib import Path
 from typing import Any
 
 from arthrosplat.batch.manifest import Sequence
-from arthrosplat.pipeline import STAGE_ORDER
+from arthrosplat.run import STAGES
 
 #: Columns every row has, in CSV order; the evaluate metrics (``eval/metrics.json`` keys) follow.
 BASE_COLUMNS = (
     "name", "status", "skipped", "error", "failed_command", "input", "camera", "gt", "run",
     "frames", "keyframes", "gaussians",
-    *(f"seconds_{stage}" for stage in STAGE_ORDER), "seconds_evaluate", "seconds_total",
+    *(f"seconds_{stage}" for stage in STAGES), "seconds_evaluate", "seconds_total",
     "heldout_psnr", "heldout_ssim",
 )
 #: Width in pixels of the thumbnails in ``batch.html``.
@@ -57,7 +57,7 @@ def sequence_row(seq: Sequence, root: Path, record: dict[str, Any] | None, skipp
     seconds = summary.get("seconds", {})
     for key in ("frames", "keyframes", "gaussians", "heldout_psnr", "heldout_ssim"):
         row[key] = summary.get(key)
-    for stage in STAGE_ORDER:
+    for stage in STAGES:
         row[f"seconds_{stage}"] = seconds.get(stage)
     if seconds:
         row["seconds_total"] = round(float(seconds.get("total", 0.0)) + float(row["seconds_evaluate"] or 0.0), 2)
