@@ -237,6 +237,26 @@ def test_thumbnail_is_a_downscaled_render(tmp_path):
     assert small[30, 20].tolist() == [0, 0, 0]
 
 
+def test_task_records_the_one_line_error_and_forces_only_its_first_attempt(tmp_path):
+    """``run_sequence`` in this process (as a Ray worker runs it) on an unreadable video."""
+    from arthrosplat.batch.core import BatchOptions, reconstruct_argv, run_sequence
+
+    video = _touch(tmp_path / "in" / "bad.mp4", b"not a video" * 20)
+    write_json(tmp_path / "in" / "camera.json", CAMERA)
+    seq = load_sequences(tmp_path / "in")[0]
+    root = tmp_path / "root"
+    argv = reconstruct_argv(seq, root, BatchOptions(reconstruct_options=["--long-side=0"]))
+    first = run_sequence(seq.to_dict(), str(root), argv, True, 1, "call-1")
+    retry = run_sequence(seq.to_dict(), str(root), argv, True, 1, "call-1")  # Ray's retry: same call
+    again = run_sequence(seq.to_dict(), str(root), argv, True, 1, "call-2")  # a new batch call
+    assert [r["attempt"] for r in (first, retry, again)] == [1, 2, 1]
+    assert first["state"] == "failed" and first["failed_command"] == "reconstruct" and first["exit_code"] == 2
+    assert first["error"].startswith("arthrosplat reconstruct: error:") and str(video) in first["error"]
+    assert json.loads((root / ".batch" / "bad.json").read_text()) == json.loads(json.dumps(again))
+    commands = [line for line in (root / ".batch" / "bad.log").read_text().splitlines() if line.startswith("$ ")]
+    assert [line.endswith(" --force") for line in commands] == [True, False, True]
+
+
 # --- end to end on local Ray -----------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def ray_local():
@@ -418,7 +438,7 @@ def test_a_dead_worker_is_retried_and_resumes(batch_run, phantom, tmp_path):
     assert cli_main(["-q", "batch", str(inputs), "--out", str(root), *TINY]) == 0
     watcher.join()
     record = json.loads((root / ".batch" / "knee_b.json").read_text())
-    assert killed and record["pid"] != killed[0] and record["state"] == "finished"
+    assert killed and record["pid"] != killed[0] and record["state"] == "finished" and record["attempt"] == 2
     train = json.loads((root / "knee_b" / "splat" / "train.json").read_text())
     assert train["history"]["resumed_from"] >= 10
     assert (root / "knee_b" / "splat.ply").read_bytes() == (first_root / "knee_b" / "splat.ply").read_bytes()

@@ -106,30 +106,40 @@ def current_stage(run: Path) -> str:
     return "evaluate"
 
 
-def run_sequence(seq: dict[str, Any], root: str, argv: list[str], force: bool, threads: int) -> dict[str, Any]:
+def run_sequence(seq: dict[str, Any], root: str, argv: list[str], force: bool, threads: int,
+                 call: str) -> dict[str, Any]:
     """The Ray task: reconstruct (then evaluate) one sequence; never raises for a bad sequence.
 
+    ``call`` identifies the batch call: a record already carrying it means this is Ray's retry
+    after a dead worker, which resumes (``--force`` applies to the first attempt only).
     Returns the sequence record (also written to ``ROOT/.batch/NAME.json``): ``state``
     (``finished`` or ``failed``), ``error`` (the command's one-line message or ``None``),
-    ``failed_command``, ``seconds_evaluate``, ``attempt_started``, ``host``, ``pid``.
+    ``failed_command``, ``seconds_evaluate``, ``attempt`` (1, 2… within the call),
+    ``attempt_started``, ``host``, ``pid``.
     """
     import os
     import socket
 
     import torch
 
-    from arthrosplat.io import write_json
+    from arthrosplat.errors import ArthrosplatError
+    from arthrosplat.io import read_json, write_json
 
     torch.set_num_threads(max(1, threads))
     root_path = Path(root)
-    record = {"name": seq["name"], "input": seq["input"], "camera": seq["camera"], "gt": seq["gt"],
-              "argv": argv, "state": "running", "error": None, "failed_command": None,
-              "host": socket.gethostname(), "pid": os.getpid(), "attempt_started": time.time(),
-              "seconds_evaluate": None}
     record_path = sequence_record_path(root_path, seq["name"])
+    try:
+        previous = read_json(record_path, "batch sequence record") if record_path.is_file() else {}
+    except ArthrosplatError:
+        previous = {}
+    attempt = int(previous.get("attempt", 0)) + 1 if previous.get("call") == call else 1
+    record = {"name": seq["name"], "input": seq["input"], "camera": seq["camera"], "gt": seq["gt"],
+              "argv": argv, "state": "running", "error": None, "failed_command": None, "call": call,
+              "attempt": attempt, "host": socket.gethostname(), "pid": os.getpid(),
+              "attempt_started": time.time(), "seconds_evaluate": None}
     write_json(record_path, record)
     log_path = batch_dir(root_path) / f"{seq['name']}.log"
-    code, error = _command(argv + (["--force"] if force else []), log_path)
+    code, error = _command(argv + (["--force"] if force and attempt == 1 else []), log_path)
     if code == 0 and seq["gt"]:
         started = time.time()
         code, error = _command(["evaluate", str(root_path / seq["name"]), "--gt", seq["gt"]], log_path)
@@ -177,6 +187,7 @@ def run_batch(sequences: list[Sequence], root: Path, options: BatchOptions) -> d
     ``failed``, ``skipped``) and ``sequences`` (one row each, see ``batch.summary``).
     """
     import os
+    import socket
 
     from tqdm import tqdm
 
@@ -210,7 +221,8 @@ def run_batch(sequences: list[Sequence], root: Path, options: BatchOptions) -> d
                           max_calls=1)(run_sequence)
         threads = max(1, int(options.cpus_per_task))
         call_started = time.time()
-        pending = {task.remote(seq.to_dict(), str(root), argvs[seq.name], options.force, threads): seq
+        call = f"{socket.gethostname()}:{os.getpid()}:{call_started}"
+        pending = {task.remote(seq.to_dict(), str(root), argvs[seq.name], options.force, threads, call): seq
                    for seq in todo}
         with tqdm(total=len(sequences), initial=len(skipped), unit="seq", desc="batch") as bar:
             while pending:
