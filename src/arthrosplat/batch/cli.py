@@ -79,15 +79,26 @@ def reconstruct_options(args: argparse.Namespace) -> list[str]:
         if action.dest in _NOT_FORWARDED or not action.option_strings:
             continue
         value = getattr(args, action.dest)
+        if _is_default(value, action.default):
+            continue
         if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction, argparse._StoreConstAction)):
-            if value == action.const and value != action.default:
+            if value == action.const:
                 options.append(action.option_strings[0])
         elif isinstance(action, argparse._StoreAction) and action.nargs is None:
-            if value is not None and value != action.default:
+            if value is not None:
                 options.append(f"{action.option_strings[0]}={value}")
         else:
             raise TypeError(f"cannot forward {action.option_strings[0]} ({type(action).__name__}) to reconstruct")
     return options
+
+
+def _is_default(value: object, default: object) -> bool:
+    """``value`` is the option's default: equal, or an equal-valued default marker object (each
+    parser gets its own instances of a marker class such as the splat options' default holders)."""
+    if value == default:
+        return True
+    return (type(value) is type(default) and hasattr(value, "__dict__")
+            and vars(value) == vars(default))
 
 
 def run(args: argparse.Namespace) -> int:
