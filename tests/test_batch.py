@@ -178,11 +178,11 @@ def test_finished_means_same_options_and_every_artefact(tmp_path):
 
 
 def test_summary_rows_csv_and_html(tmp_path):
+    import numpy as np
+
     from arthrosplat.batch.core import sequence_record_path
     from arthrosplat.batch.summary import BASE_COLUMNS, write_summary
     from arthrosplat.io import write_image
-
-    import numpy as np
 
     good = Sequence("good", "/g.mp4", None, "/gt")
     plain = Sequence("plain", "/p.mp4", None, None)

@@ -45,12 +45,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     for action in parser._actions:  # the ingest options speak of one INPUT and one RUN; here they mean more
         if action.dest == "input":
             action.metavar = "INPUTS"
-            action.help = "folder of videos or image folders (camera.json beside or inside each), or a CSV/JSON manifest"
+            action.help = ("folder of videos or image folders (camera.json beside or inside each), "
+                           "or a CSV/JSON manifest")
         elif action.dest == "out":
             action.metavar = "ROOT"
             action.help = "batch folder: ROOT/NAME/ per sequence, ROOT/batch.{json,csv,html} (created if needed)"
         elif action.dest == "camera":
-            action.help = "camera.json for the sequences that have none of their own (beside or inside them, or in the manifest)"
+            action.help = ("camera.json for the sequences that have none of their own (beside or inside "
+                           "them, or in the manifest)")
         elif action.dest == "force":
             action.help = "recompute every stage of every sequence, finished or not (discards training checkpoints)"
     cluster = parser.add_argument_group("batch options")

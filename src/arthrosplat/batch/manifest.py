@@ -67,7 +67,8 @@ def load_sequences(inputs: str | Path, gt_root: str | Path | None = None) -> lis
     else:
         raise ArthrosplatError(f"INPUTS {inputs} does not exist")
     if not sequences:
-        raise ArthrosplatError(f"no sequences in {inputs} (expected videos, image folders or a manifest; docs/batch.md)")
+        raise ArthrosplatError(
+            f"no sequences in {inputs} (expected videos, image folders or a manifest; docs/batch.md)")
     if gt_root is not None:
         gt_root = Path(gt_root).resolve()
         sequences = [seq if seq.gt else Sequence(seq.name, seq.input, seq.camera, str(_gt_of(gt_root, seq.name)))
