@@ -5,29 +5,49 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 
-@dataclass
+@dataclass(frozen=True)
 class SlamConfig:
     """Every setting of the SLAM stage (recorded in the stage record; a change reruns the stage).
+
+    Frozen: derive a variant with ``dataclasses.replace(conf, field=value)``. Construction
+    validates (:meth:`validate`), so an unusable setting fails before any work starts.
 
     Attributes:
         max_points: tracks kept per frame; new corners are sampled at keyframes up to this number.
         min_point_distance_px: least distance between two tracks (and of a new corner to a track).
+        resample_min_missing_share: new corners are sampled at a keyframe only when more than this
+            share of ``max_points`` is missing.
         illumination: photometric normalisation before tracking, ``local`` / ``scope`` / ``clahe``
             / ``none`` (``tracking.normalise_illumination``; ``local`` measured best, docs/slam.md).
         lk_window, lk_levels: Lucas–Kanade window size (px) and pyramid levels.
         fb_threshold_px: forward–backward tracking error above which a track ends.
         border_px: tracks end this close to the field-of-view edge.
+        prediction_min_points: fewest tracked map points for the constant-velocity pose
+            prediction to guide the tracker (else tracks start from their previous position).
         pnp_threshold_px: PnP-RANSAC inlier threshold.
         min_pnp_inliers: fewest inliers for a pose; below it the frame counts as lost.
         keyframe_similarity: a keyframe is made when less than this share of the last keyframe's
             tracks is still tracked (the paper's point-set similarity).
         keyframe_motion_px: ... or when the shared tracks moved more than this on average since
             the last keyframe (the authors' fork's criterion).
+        keyframe_min_map_points: ... or when fewer tracks than this have a map point.
         keyframe_min_gap: frames at least between two keyframes.
+        init_min_tracks: the initialisation reference is restarted when fewer of its tracks than
+            this survive ...
+        init_min_track_share: ... or less than this share of them.
+        init_min_displacement_px: median track displacement from the reference before a
+            two-view initialisation is tried.
+        init_threshold_px: RANSAC inlier threshold of the two-view initialisation (essential matrix).
+        init_min_points: fewest triangulated points a two-view initialisation must give.
         init_min_median_parallax_deg: median parallax the two-view initialisation needs.
         min_parallax_deg: least parallax for triangulating a point.
         ba_window: keyframes optimised by the local bundle adjustment (older ones fixed).
         ba_iterations, global_ba_iterations: trust-region iterations of local and global BA.
+        global_ba_refine_iterations: iterations of the second global BA, after the first one's
+            outlier filter.
+        ba_tolerance: a local BA stops once a step lowers the robust cost by less than this share
+            (it is redone at the next keyframe anyway).
+        global_ba_tolerance: the same for a BA over all keyframes (initialisation, final).
         huber_px: Huber threshold of bundle adjustment, pixels.
         max_reprojection_px: observations beyond this error after BA are dropped; points left
             with fewer than two are removed.
@@ -35,6 +55,8 @@ class SlamConfig:
             are skipped as ``dark``.
         blur_ratio: frames whose Laplacian variance is below this share of the recent median are
             skipped as ``blurred``.
+        blur_history: good frames whose Laplacian variance makes that recent median.
+        blur_min_history: frames needed in that history before the blur test applies.
         relocalise_keyframes: recent keyframes tried, newest first, when tracking fails.
         reinit_after: consecutive lost frames after which a new map is started.
         seed: seed of the RANSAC samplers.
@@ -42,45 +64,74 @@ class SlamConfig:
 
     max_points: int = 800
     min_point_distance_px: float = 8.0
+    resample_min_missing_share: float = 0.1
     illumination: str = "local"
     lk_window: int = 21
     lk_levels: int = 3
     fb_threshold_px: float = 0.5
     border_px: int = 6
+    prediction_min_points: int = 8
     pnp_threshold_px: float = 2.0
     min_pnp_inliers: int = 30
     keyframe_similarity: float = 0.7
     keyframe_motion_px: float = 15.0
+    keyframe_min_map_points: int = 60
     keyframe_min_gap: int = 1
+    init_min_tracks: int = 60
+    init_min_track_share: float = 0.3
+    init_min_displacement_px: float = 8.0
+    init_threshold_px: float = 1.0
+    init_min_points: int = 60
     init_min_median_parallax_deg: float = 2.0
     min_parallax_deg: float = 1.0
     ba_window: int = 10
     ba_iterations: int = 15
     global_ba_iterations: int = 50
+    global_ba_refine_iterations: int = 25
+    ba_tolerance: float = 1e-4
+    global_ba_tolerance: float = 1e-7
     huber_px: float = 2.0
     max_reprojection_px: float = 3.0
     dark_threshold: float = 12.0
     blur_ratio: float = 0.15
+    blur_history: int = 30
+    blur_min_history: int = 5
     relocalise_keyframes: int = 3
     reinit_after: int = 10
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        self.validate()
 
     def validate(self) -> None:
         """Raise ``ArthrosplatError`` naming the first unusable setting."""
         from arthrosplat.errors import ArthrosplatError
 
+        positive = ("min_point_distance_px", "fb_threshold_px", "pnp_threshold_px", "keyframe_motion_px",
+                    "init_threshold_px", "huber_px", "max_reprojection_px", "ba_tolerance",
+                    "global_ba_tolerance")
+        at_least = {"max_points": 50, "lk_window": 5, "lk_levels": 0, "border_px": 0,
+                    "prediction_min_points": 3, "min_pnp_inliers": 6, "keyframe_min_map_points": 0,
+                    "keyframe_min_gap": 1, "init_min_tracks": 8, "init_min_points": 8, "ba_window": 2,
+                    "ba_iterations": 1, "global_ba_iterations": 0, "global_ba_refine_iterations": 0,
+                    "blur_history": 1, "blur_min_history": 1, "relocalise_keyframes": 0, "reinit_after": 1}
+        shares = ("resample_min_missing_share", "keyframe_similarity", "init_min_track_share", "blur_ratio")
+        non_negative = ("init_min_displacement_px", "init_min_median_parallax_deg", "min_parallax_deg",
+                        "dark_threshold")
         checks = [
-            (self.max_points >= 50, f"max_points must be at least 50, got {self.max_points}"),
             (self.illumination in ("local", "scope", "clahe", "none"),
              f"illumination must be local, scope, clahe or none, got {self.illumination!r}"),
-            (0.0 <= self.keyframe_similarity <= 1.0,
-             f"keyframe_similarity must be within 0..1, got {self.keyframe_similarity}"),
-            (self.keyframe_motion_px > 0, f"keyframe_motion_px must be positive, got {self.keyframe_motion_px}"),
-            (self.ba_window >= 2, f"ba_window must be at least 2 keyframes, got {self.ba_window}"),
-            (self.pnp_threshold_px > 0, f"pnp_threshold_px must be positive, got {self.pnp_threshold_px}"),
-            (self.min_pnp_inliers >= 6, f"min_pnp_inliers must be at least 6, got {self.min_pnp_inliers}"),
-            (self.lk_window >= 5 and self.lk_levels >= 0, "lk_window must be ≥ 5 px and lk_levels ≥ 0"),
+            (self.blur_min_history <= self.blur_history,
+             f"blur_min_history ({self.blur_min_history}) must not exceed blur_history ({self.blur_history})"),
         ]
+        checks += [(getattr(self, name) > 0, f"{name} must be positive, got {getattr(self, name)}")
+                   for name in positive]
+        checks += [(getattr(self, name) >= low, f"{name} must be at least {low}, got {getattr(self, name)}")
+                   for name, low in at_least.items()]
+        checks += [(0.0 <= getattr(self, name) <= 1.0, f"{name} must be within 0..1, got {getattr(self, name)}")
+                   for name in shares]
+        checks += [(getattr(self, name) >= 0, f"{name} must not be negative, got {getattr(self, name)}")
+                   for name in non_negative]
         for ok, message in checks:
             if not ok:
                 raise ArthrosplatError(f"slam: {message}")

@@ -25,7 +25,7 @@ import logging
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
@@ -197,8 +197,12 @@ class _Segment:
             del self.pending[tid]
         return len(good_idx)
 
-    def bundle(self, window: int | None, iterations: int, timing: str = "bundle_adjustment") -> None:
-        """BA over the last ``window`` keyframes (all when ``None``); others observing its points fixed."""
+    def bundle(self, window: int | None, iterations: int, *, tolerance: float,
+               timing: str = "bundle_adjustment") -> None:
+        """BA over the last ``window`` keyframes (all when ``None``); others observing its points fixed.
+
+        ``tolerance``: stop once an accepted step lowers the robust cost by less than this share.
+        """
         t0 = time.perf_counter()
         n_kf = len(self.kf_frames)
         free_from = 0 if window is None else max(0, n_kf - window)
@@ -224,8 +228,7 @@ class _Segment:
         result = bundle_adjust(
             self.K, T, self.points.view[pts], kf_slot[obs_kf[obs_rows]], pt_slot[obs_pt[obs_rows]],
             self.obs_uv.view[obs_rows], fixed, huber_px=self.conf.huber_px, max_iterations=iterations,
-            # A local BA is redone at the next keyframe anyway: stop once gains are small.
-            tolerance=1e-7 if window is None else 1e-4,
+            tolerance=tolerance,
         )
         log.debug("BA over %d keyframes (%d fixed), %d points, %d observations: %.3f -> %.3f px RMS in %d iterations",
                   len(kfs), int(fixed.sum()), len(pts), len(obs_rows), result.initial_rms_px, result.final_rms_px,
@@ -286,6 +289,77 @@ def _frame_quality(gray: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
     return float(inside.mean()) if inside.size else 0.0, float(lap.var()) if lap.size else 0.0
 
 
+@dataclass
+class _Inputs:
+    """What every phase reads and none changes: the sequence, the camera, the tracker, the settings."""
+
+    indices: np.ndarray   # [N] int64 input frame indices
+    images: np.ndarray    # [N, H, W, 3] uint8 RGB
+    mask: np.ndarray      # [H, W] bool field of view
+    track_mask: np.ndarray  # [H, W] bool field of view less its border: tracks end outside it
+    camera: Camera
+    conf: SlamConfig
+    tracker: PointTracker
+
+
+@dataclass
+class _TrackingState:
+    """What the SLAM loop carries from one frame to the next.
+
+    Tracks are followed from their *anchor*, the last keyframe (or the initialisation
+    reference), with the previous frame's position as the starting guess: tracking error then
+    does not accumulate frame by frame between keyframes.
+    """
+
+    seg: _Segment                     # the segment (map) being built
+    segments: list[_Segment]
+    timings: dict[str, float]         # wall seconds per phase
+    lost: dict[int, str] = field(default_factory=dict)
+    prev: Any = None                  # prepared previous good frame
+    prev_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    prev_uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    prev_frame: int = -1
+    ref_frame: int = -1               # initialisation reference of the current segment
+    ref_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    ref_uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    anchor: Any = None
+    anchor_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    anchor_uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    sharpness: deque = field(default_factory=deque)  # Laplacian variance of recent good frames
+    consecutive_lost: int = 0
+    last_kf_frame: int = -1
+    relocalisations: int = 0
+    reinitialisations: int = 0
+    keyframe_reasons: dict[str, int] = field(default_factory=dict)
+    cpu_front_end: float = 0.0        # process CPU seconds of quality check, tracking and PnP (all threads)
+
+    def set_previous(self, prepared: Any, ids: np.ndarray, uv: np.ndarray, frame: int) -> None:
+        self.prev, self.prev_ids, self.prev_uv, self.prev_frame = prepared, ids, uv, frame
+
+    def set_anchor(self, prepared: Any, ids: np.ndarray, uv: np.ndarray) -> None:
+        self.anchor, self.anchor_ids, self.anchor_uv = prepared, ids, uv
+
+    def count_keyframes(self, reason: str, count: int = 1) -> None:
+        self.keyframe_reasons[reason] = self.keyframe_reasons.get(reason, 0) + count
+
+    def add_time(self, phase: str, wall_start: float, cpu_start: float | None = None) -> None:
+        """Add the wall time since ``wall_start`` to ``phase``, and the CPU time since ``cpu_start``
+        (front-end phases only) to :attr:`cpu_front_end`."""
+        self.timings[phase] += time.perf_counter() - wall_start
+        if cpu_start is not None:
+            self.cpu_front_end += time.process_time() - cpu_start
+
+
+class _Located(NamedTuple):
+    """A frame localised against the map: its pose, its surviving tracks and how it was found."""
+
+    est: Any               # multiview.PoseEstimate
+    ids: np.ndarray        # [n] track ids (PnP outliers removed)
+    uv: np.ndarray         # [n, 2] their pixels
+    n_map: int             # tracks with a map point used for the pose
+    relocalised: bool
+
+
 def run_slam(
     indices: np.ndarray, images: np.ndarray, mask: np.ndarray, camera: Camera, conf: SlamConfig,
     tracker: PointTracker | None = None, progress: bool = True,
@@ -299,214 +373,240 @@ def run_slam(
         camera: working-resolution pinhole camera.
         conf: settings.
         tracker: point tracker (default :class:`LKTracker` from ``conf``).
+        progress: show a progress bar.
+
+    Raises:
+        NoMapError: no frame pair gave a two-view initialisation.
     """
     if tracker is None:
         tracker = LKTracker(window=conf.lk_window, levels=conf.lk_levels, fb_threshold_px=conf.fb_threshold_px)
-    K = camera.K
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * conf.border_px + 1, 2 * conf.border_px + 1))
     track_mask = cv2.erode(mask.astype(np.uint8), kernel).astype(bool)
+    ctx = _Inputs(indices, images, mask, track_mask, camera, conf, tracker)
     timings = {"quality": 0.0, "tracking": 0.0, "pose": 0.0, "mapping": 0.0, "bundle_adjustment": 0.0,
                "relocalisation": 0.0, "global_ba": 0.0, "final_localisation": 0.0}
-    cpu_front_end = 0.0  # process CPU seconds of quality check, tracking and PnP (all threads)
-    lost: dict[int, str] = {}
-    segments: list[_Segment] = []
     seg = _Segment(conf, camera, timings)
-    segments.append(seg)
-
-    prev: Any = None              # prepared previous good frame
-    prev_ids = np.zeros(0, dtype=np.int64)
-    prev_uv = np.zeros((0, 2))
-    prev_frame = -1
-    ref_frame = -1                # initialisation reference of the current segment
-    ref_ids = np.zeros(0, dtype=np.int64)
-    ref_uv = np.zeros((0, 2))
-    # Tracks are followed from their anchor, the last keyframe (or the initialisation reference),
-    # with the previous frame's position as the starting guess: tracking error then does not
-    # accumulate frame by frame between keyframes.
-    anchor: Any = None
-    anchor_ids = np.zeros(0, dtype=np.int64)
-    anchor_uv = np.zeros((0, 2))
-    sharpness: deque = deque(maxlen=30)
-    consecutive_lost = 0
-    last_kf_frame = -1
-    stat = {"relocalisations": 0, "reinitialisations": 0, "keyframe_reasons": {}}
-
-    def start_reference(frame: int, gray_n: np.ndarray, prepared: Any) -> None:
-        nonlocal prev, prev_ids, prev_uv, prev_frame, ref_frame, ref_ids, ref_uv, anchor, anchor_ids, anchor_uv
-        uv = sample_points(gray_n, track_mask, np.zeros((0, 2)), conf.max_points, conf.min_point_distance_px)
-        ids = seg.new_tracks(len(uv))
-        prev, prev_ids, prev_uv, prev_frame = prepared, ids, uv, frame
-        ref_frame, ref_ids, ref_uv = frame, ids, uv
-        anchor, anchor_ids, anchor_uv = prepared, ids, uv
-        seg.frame_tracks[frame] = (ids, uv)
+    st = _TrackingState(seg=seg, segments=[seg], timings=timings, sharpness=deque(maxlen=conf.blur_history))
 
     # Pass ``disable`` only to switch the bar off, so that TQDM_DISABLE (the CLI's -q) still applies.
     bar_options = {} if progress else {"disable": True}
     for i in tqdm(range(len(indices)), desc="slam", unit="frame", **bar_options):
         frame = int(indices[i])
-        rgb = images[i]
-        t0 = time.perf_counter()
-        c0 = time.process_time()
-        gray = to_gray(rgb)
-        brightness, sharp = _frame_quality(gray, mask)
-        timings["quality"] += time.perf_counter() - t0
-        cpu_front_end += time.process_time() - c0
-        if brightness < conf.dark_threshold:
-            lost[frame] = "dark"
+        gray = _check_quality(ctx, st, frame, images[i])
+        if gray is None:
             continue
-        if len(sharpness) >= 5 and sharp < conf.blur_ratio * float(np.median(sharpness)):
-            lost[frame] = "blurred"
-            continue
-        sharpness.append(sharp)
-
         t0 = time.perf_counter()
         c0 = time.process_time()
         gray_n = normalise_illumination(gray, mask, conf.illumination)
         prepared = tracker.prepare(gray_n)
-        if prev is None:
-            start_reference(frame, gray_n, prepared)
-            timings["tracking"] += time.perf_counter() - t0
-            cpu_front_end += time.process_time() - c0
+        if st.prev is None:
+            _start_reference(ctx, st, frame, gray_n, prepared)
+            st.add_time("tracking", t0, c0)
             continue
-
-        # Constant-velocity prediction from the last two registered consecutive frames.
-        T_pred = None
-        if prev_frame in seg.poses:
-            T_pred = seg.poses[prev_frame]
-            before = seg.poses.get(prev_frame - 1)
-            if before is not None and frame == prev_frame + 1:
-                T_pred = seg.poses[prev_frame] @ invert_pose(before) @ seg.poses[prev_frame]
-        guess = None
-        if T_pred is not None and len(prev_ids):
-            sel, pts, _ = seg.map_correspondences(prev_ids, prev_uv)
-            if len(sel) >= 8:
-                proj, z = project(K, T_pred, pts)
-                flow = np.median(proj - prev_uv[sel], axis=0)
-                guess = prev_uv + flow
-                okz = (z > 0) & np.all(np.isfinite(proj), axis=1)
-                guess[sel[okz]] = proj[okz]
-        if guess is None:
-            guess = prev_uv
-        pos = np.minimum(np.searchsorted(anchor_ids, prev_ids), max(len(anchor_ids) - 1, 0))
-        if len(prev_ids) and np.array_equal(anchor_ids[pos], prev_ids):
-            uv, ok = tracker.track(anchor, prepared, anchor_uv[pos], guess)
-        else:  # tracks born after the anchor (not expected): follow them frame to frame
-            uv, ok = tracker.track(prev, prepared, prev_uv, guess)
-        ok &= inside_mask(track_mask, uv)
-        ids, uv = prev_ids[ok], uv[ok]
-        timings["tracking"] += time.perf_counter() - t0
-        cpu_front_end += time.process_time() - c0
-
-        if not seg.initialised:
-            t0 = time.perf_counter()
-            ref_pos = {int(t): j for j, t in enumerate(ref_ids)}
-            ref_sel = np.array([ref_pos[int(t)] for t in ids], dtype=np.int64)
-            seg.frame_tracks[frame] = (ids, uv)
-            prev, prev_ids, prev_uv, prev_frame = prepared, ids, uv, frame
-            # Before the map exists keyframes are far apart (waiting for parallax), so tracks
-            # are followed frame to frame: the view may rotate too much for the reference's patches.
-            anchor, anchor_ids, anchor_uv = prepared, ids, uv
-            if len(ids) < max(conf.min_pnp_inliers * 2, 0.3 * len(ref_ids)):
-                # Too few tracks survived since the reference: restart it here.
-                seg.init_failed.extend(f for f in seg.frame_tracks if f != frame)
-                seg.frame_tracks.clear()
-                start_reference(frame, gray_n, prepared)
-                timings["mapping"] += time.perf_counter() - t0
-                continue
-            disp = np.median(np.linalg.norm(uv - ref_uv[ref_sel], axis=1)) if len(ids) else 0.0
-            init = None
-            if disp > 8.0:
-                init = initialise_two_view(K, ref_uv[ref_sel], uv, threshold_px=1.0,
-                                           min_parallax_deg=conf.min_parallax_deg,
-                                           min_median_parallax_deg=conf.init_min_median_parallax_deg,
-                                           min_points=max(conf.min_pnp_inliers * 2, 50), seed=conf.seed)
-            if init is not None:
-                _initialise_map(seg, init, ids, ref_ids, ref_uv, ref_sel, uv, ref_frame, frame, images, indices,
-                                prepared)
-                last_kf_frame = frame
-                stat["keyframe_reasons"]["init"] = stat["keyframe_reasons"].get("init", 0) + 2
-                # Sample fresh tracks at the new keyframe so the map keeps growing.
-                _resample(seg, conf, gray_n, track_mask, frame)
-                prev_ids, prev_uv = seg.frame_tracks[frame]
-                anchor, anchor_ids, anchor_uv = prepared, prev_ids, prev_uv
-                _localise_pending(seg, conf)
-            timings["mapping"] += time.perf_counter() - t0
+        ids, uv, T_pred = _track(ctx, st, frame, prepared)
+        st.add_time("tracking", t0, c0)
+        if not st.seg.initialised:
+            _initialise(ctx, st, frame, ids, uv, gray_n, prepared)
             continue
+        located = _localise(ctx, st, frame, ids, uv, T_pred, gray_n, prepared)
+        if located is not None:
+            _keyframe_decision(ctx, st, frame, located, images[i], gray_n, prepared)
+    return _finish(ctx, st)
 
-        # Localisation.
+
+def _check_quality(ctx: _Inputs, st: _TrackingState, frame: int, rgb: np.ndarray) -> np.ndarray | None:
+    """The frame's grey image ``[H, W]``, or ``None`` (and the frame lost) when it is too dark or blurred."""
+    conf = ctx.conf
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    gray = to_gray(rgb)
+    brightness, sharp = _frame_quality(gray, ctx.mask)
+    st.add_time("quality", t0, c0)
+    if brightness < conf.dark_threshold:
+        st.lost[frame] = "dark"
+        return None
+    if len(st.sharpness) >= conf.blur_min_history and sharp < conf.blur_ratio * float(np.median(st.sharpness)):
+        st.lost[frame] = "blurred"
+        return None
+    st.sharpness.append(sharp)
+    return gray
+
+
+def _start_reference(ctx: _Inputs, st: _TrackingState, frame: int, gray_n: np.ndarray, prepared: Any) -> None:
+    """Make ``frame`` the initialisation reference of the current segment, with fresh tracks."""
+    conf = ctx.conf
+    uv = sample_points(gray_n, ctx.track_mask, np.zeros((0, 2)), conf.max_points, conf.min_point_distance_px)
+    ids = st.seg.new_tracks(len(uv))
+    st.set_previous(prepared, ids, uv, frame)
+    st.ref_frame, st.ref_ids, st.ref_uv = frame, ids, uv
+    st.set_anchor(prepared, ids, uv)
+    st.seg.frame_tracks[frame] = (ids, uv)
+
+
+def _track(ctx: _Inputs, st: _TrackingState, frame: int,
+           prepared: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Follow the previous frame's tracks into ``frame``.
+
+    Returns the surviving track ids ``[n]``, their pixels ``[n, 2]`` and the constant-velocity
+    prediction of the frame's ``T_cam_world [4, 4]`` (``None`` without two registered frames).
+    """
+    seg, conf = st.seg, ctx.conf
+    prev_ids, prev_uv = st.prev_ids, st.prev_uv
+    # Constant-velocity prediction from the last two registered consecutive frames.
+    T_pred = None
+    if st.prev_frame in seg.poses:
+        T_pred = seg.poses[st.prev_frame]
+        before = seg.poses.get(st.prev_frame - 1)
+        if before is not None and frame == st.prev_frame + 1:
+            T_pred = seg.poses[st.prev_frame] @ invert_pose(before) @ seg.poses[st.prev_frame]
+    guess = None
+    if T_pred is not None and len(prev_ids):
+        sel, pts, _ = seg.map_correspondences(prev_ids, prev_uv)
+        if len(sel) >= conf.prediction_min_points:
+            proj, z = project(ctx.camera.K, T_pred, pts)
+            flow = np.median(proj - prev_uv[sel], axis=0)
+            guess = prev_uv + flow
+            okz = (z > 0) & np.all(np.isfinite(proj), axis=1)
+            guess[sel[okz]] = proj[okz]
+    if guess is None:
+        guess = prev_uv
+    anchor_ids = st.anchor_ids
+    pos = np.minimum(np.searchsorted(anchor_ids, prev_ids), max(len(anchor_ids) - 1, 0))
+    if len(prev_ids) and np.array_equal(anchor_ids[pos], prev_ids):
+        uv, ok = ctx.tracker.track(st.anchor, prepared, st.anchor_uv[pos], guess)
+    else:  # tracks born after the anchor (not expected): follow them frame to frame
+        uv, ok = ctx.tracker.track(st.prev, prepared, prev_uv, guess)
+    ok &= inside_mask(ctx.track_mask, uv)
+    return prev_ids[ok], uv[ok], T_pred
+
+
+def _initialise(ctx: _Inputs, st: _TrackingState, frame: int, ids: np.ndarray, uv: np.ndarray,
+                gray_n: np.ndarray, prepared: Any) -> None:
+    """Try a two-view initialisation between the reference and ``frame``; restart the reference
+    when too few of its tracks survive."""
+    conf, seg = ctx.conf, st.seg
+    t0 = time.perf_counter()
+    ref_pos = {int(t): j for j, t in enumerate(st.ref_ids)}
+    ref_sel = np.array([ref_pos[int(t)] for t in ids], dtype=np.int64)
+    seg.frame_tracks[frame] = (ids, uv)
+    st.set_previous(prepared, ids, uv, frame)
+    # Before the map exists keyframes are far apart (waiting for parallax), so tracks
+    # are followed frame to frame: the view may rotate too much for the reference's patches.
+    st.set_anchor(prepared, ids, uv)
+    if len(ids) < max(conf.init_min_tracks, conf.init_min_track_share * len(st.ref_ids)):
+        # Too few tracks survived since the reference: restart it here.
+        seg.init_failed.extend(f for f in seg.frame_tracks if f != frame)
+        seg.frame_tracks.clear()
+        _start_reference(ctx, st, frame, gray_n, prepared)
+        st.add_time("mapping", t0)
+        return
+    disp = np.median(np.linalg.norm(uv - st.ref_uv[ref_sel], axis=1)) if len(ids) else 0.0
+    init = None
+    if disp > conf.init_min_displacement_px:
+        init = initialise_two_view(ctx.camera.K, st.ref_uv[ref_sel], uv, threshold_px=conf.init_threshold_px,
+                                   min_parallax_deg=conf.min_parallax_deg,
+                                   min_median_parallax_deg=conf.init_min_median_parallax_deg,
+                                   min_points=conf.init_min_points, seed=conf.seed)
+    if init is not None:
+        _initialise_map(seg, init, ids, st.ref_ids, st.ref_uv, ref_sel, uv, st.ref_frame, frame, ctx.images,
+                        ctx.indices, prepared)
+        st.last_kf_frame = frame
+        st.count_keyframes("init", 2)
+        # Sample fresh tracks at the new keyframe so the map keeps growing.
+        _resample(seg, conf, gray_n, ctx.track_mask, frame)
+        st.prev_ids, st.prev_uv = seg.frame_tracks[frame]
+        st.set_anchor(prepared, st.prev_ids, st.prev_uv)
+        _localise_pending(seg, conf)
+    st.add_time("mapping", t0)
+
+
+def _localise(ctx: _Inputs, st: _TrackingState, frame: int, ids: np.ndarray, uv: np.ndarray,
+              T_pred: np.ndarray | None, gray_n: np.ndarray, prepared: Any) -> _Located | None:
+    """PnP-RANSAC on the tracked map points, relocalisation when it fails; ``None`` when the frame
+    is lost (after ``reinit_after`` lost frames in a row a new segment starts at it)."""
+    conf, seg = ctx.conf, st.seg
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    sel, pts, obs = seg.map_correspondences(ids, uv)
+    est = estimate_pose(ctx.camera.K, pts, obs, guess=T_pred, threshold_px=conf.pnp_threshold_px,
+                        min_inliers=conf.min_pnp_inliers, seed=conf.seed)
+    st.add_time("pose", t0, c0)
+    relocalised = False
+    if est is not None:
+        outliers = sel[~est.inliers]
+        keep = np.ones(len(ids), dtype=bool)
+        keep[outliers] = False
+        ids, uv = ids[keep], uv[keep]
+    else:
         t0 = time.perf_counter()
-        c0 = time.process_time()
-        sel, pts, obs = seg.map_correspondences(ids, uv)
-        est = estimate_pose(K, pts, obs, guess=T_pred, threshold_px=conf.pnp_threshold_px,
-                            min_inliers=conf.min_pnp_inliers, seed=conf.seed)
-        timings["pose"] += time.perf_counter() - t0
-        cpu_front_end += time.process_time() - c0
-        relocalised = False
-        if est is not None:
-            outliers = sel[~est.inliers]
-            keep = np.ones(len(ids), dtype=bool)
-            keep[outliers] = False
-            ids, uv = ids[keep], uv[keep]
-        else:
-            t0 = time.perf_counter()
-            reloc = _relocalise(seg, conf, tracker, prepared, T_pred, track_mask)
-            timings["relocalisation"] += time.perf_counter() - t0
-            if reloc is not None:
-                est, ids, uv = reloc
-                relocalised = True
-                stat["relocalisations"] += 1
-        if est is None:
-            consecutive_lost += 1
-            lost[frame] = "tracking"
-            if consecutive_lost >= conf.reinit_after:
-                log.warning("tracking lost for %d frames at frame %d: starting a new map", consecutive_lost, frame)
-                seg = _Segment(conf, camera, timings)
-                segments.append(seg)
-                stat["reinitialisations"] += 1
-                consecutive_lost = 0
-                start_reference(frame, gray_n, prepared)
-                del lost[frame]
-            continue
-        consecutive_lost = 0
-        seg.poses[frame] = est.T_cam_world
-        seg.frame_tracks[frame] = (ids, uv)
+        reloc = _relocalise(seg, conf, ctx.tracker, prepared, T_pred, ctx.track_mask)
+        st.add_time("relocalisation", t0)
+        if reloc is not None:
+            est, ids, uv = reloc
+            relocalised = True
+            st.relocalisations += 1
+    if est is None:
+        st.consecutive_lost += 1
+        st.lost[frame] = "tracking"
+        if st.consecutive_lost >= conf.reinit_after:
+            log.warning("tracking lost for %d frames at frame %d: starting a new map", st.consecutive_lost, frame)
+            st.seg = _Segment(conf, ctx.camera, st.timings)
+            st.segments.append(st.seg)
+            st.reinitialisations += 1
+            st.consecutive_lost = 0
+            _start_reference(ctx, st, frame, gray_n, prepared)
+            del st.lost[frame]
+        return None
+    st.consecutive_lost = 0
+    seg.poses[frame] = est.T_cam_world
+    seg.frame_tracks[frame] = (ids, uv)
+    return _Located(est, ids, uv, len(ids) if relocalised else len(sel), relocalised)
 
-        # Keyframe decision.
-        t0 = time.perf_counter()
-        kf_ids, kf_uv = seg.kf_tracks[-1]
-        shared_ids, kf_pos, cur_pos = np.intersect1d(kf_ids, ids, assume_unique=True, return_indices=True)
-        similarity = len(shared_ids) / max(len(kf_ids), 1)
-        motion = float(np.mean(np.linalg.norm(uv[cur_pos] - kf_uv[kf_pos], axis=1))) if len(shared_ids) else np.inf
-        n_map = len(sel) if not relocalised else len(ids)
-        reason = None
-        if relocalised:
-            reason = "relocalised"
-        elif frame - last_kf_frame >= conf.keyframe_min_gap:
-            if n_map < 2 * conf.min_pnp_inliers:
-                reason = "few-points"
-            elif similarity < conf.keyframe_similarity:
-                reason = "similarity"
-            elif motion > conf.keyframe_motion_px:
-                reason = "motion"
-        if reason is not None:
-            ids, uv = _resample(seg, conf, gray_n, track_mask, frame, ids, uv)
-            seg.add_keyframe(frame, est.T_cam_world, ids, uv, rgb, prepared, reason)
-            seg.bundle(conf.ba_window, conf.ba_iterations)
-            anchor, anchor_ids, anchor_uv = prepared, ids, uv
-            last_kf_frame = frame
-            stat["keyframe_reasons"][reason] = stat["keyframe_reasons"].get(reason, 0) + 1
-            pts_of = seg.points_of(ids)
-            # Tracks whose point was culled keep going as candidates from this keyframe on.
-            for tid, p, u in zip(ids, pts_of, uv):
-                if p < 0 and seg.track_point.data[tid] >= 0:
-                    seg.track_point.data[tid] = -1
-                    seg.pending[int(tid)] = [(len(seg.kf_frames) - 1, u)]
-        timings["mapping"] += time.perf_counter() - t0
-        prev, prev_ids, prev_uv, prev_frame = prepared, ids, uv, frame
 
-    # Keep the segment that registered the most frames.
-    best = max(segments, key=lambda s: len(s.poses) if s.initialised else -1)
-    for s in segments:
+def _keyframe_decision(ctx: _Inputs, st: _TrackingState, frame: int, located: _Located, rgb: np.ndarray,
+                       gray_n: np.ndarray, prepared: Any) -> None:
+    """Make ``frame`` a keyframe when the criteria say so (new tracks, triangulation, local BA);
+    it becomes the previous frame either way."""
+    conf, seg = ctx.conf, st.seg
+    ids, uv = located.ids, located.uv
+    t0 = time.perf_counter()
+    kf_ids, kf_uv = seg.kf_tracks[-1]
+    shared_ids, kf_pos, cur_pos = np.intersect1d(kf_ids, ids, assume_unique=True, return_indices=True)
+    similarity = len(shared_ids) / max(len(kf_ids), 1)
+    motion = float(np.mean(np.linalg.norm(uv[cur_pos] - kf_uv[kf_pos], axis=1))) if len(shared_ids) else np.inf
+    reason = None
+    if located.relocalised:
+        reason = "relocalised"
+    elif frame - st.last_kf_frame >= conf.keyframe_min_gap:
+        if located.n_map < conf.keyframe_min_map_points:
+            reason = "few-points"
+        elif similarity < conf.keyframe_similarity:
+            reason = "similarity"
+        elif motion > conf.keyframe_motion_px:
+            reason = "motion"
+    if reason is not None:
+        ids, uv = _resample(seg, conf, gray_n, ctx.track_mask, frame, ids, uv)
+        seg.add_keyframe(frame, located.est.T_cam_world, ids, uv, rgb, prepared, reason)
+        seg.bundle(conf.ba_window, conf.ba_iterations, tolerance=conf.ba_tolerance)
+        st.set_anchor(prepared, ids, uv)
+        st.last_kf_frame = frame
+        st.count_keyframes(reason)
+        pts_of = seg.points_of(ids)
+        # Tracks whose point was culled keep going as candidates from this keyframe on.
+        for tid, p, u in zip(ids, pts_of, uv):
+            if p < 0 and seg.track_point.data[tid] >= 0:
+                seg.track_point.data[tid] = -1
+                seg.pending[int(tid)] = [(len(seg.kf_frames) - 1, u)]
+    st.add_time("mapping", t0)
+    st.set_previous(prepared, ids, uv, frame)
+
+
+def _finish(ctx: _Inputs, st: _TrackingState) -> SlamResult:
+    """Keep the segment that registered the most frames, bundle-adjust it globally and localise
+    every tracked frame against the final map."""
+    conf, indices, lost = ctx.conf, ctx.indices, st.lost
+    best = max(st.segments, key=lambda s: len(s.poses) if s.initialised else -1)
+    for s in st.segments:
         frames = set(s.frame_tracks) | set(s.poses) | set(s.init_failed)
         for f in frames:
             if s is not best and f not in lost:
@@ -519,13 +619,14 @@ def run_slam(
             lost.setdefault(int(f), "initialising")
         raise NoMapError(len(indices), lost)
 
-    best.bundle(None, conf.global_ba_iterations, timing="global_ba")
-    best.bundle(None, conf.global_ba_iterations // 2, timing="global_ba")  # again after the outlier filter
+    best.bundle(None, conf.global_ba_iterations, timing="global_ba", tolerance=conf.global_ba_tolerance)
+    # Again after the outlier filter of the first pass.
+    best.bundle(None, conf.global_ba_refine_iterations, timing="global_ba", tolerance=conf.global_ba_tolerance)
 
     t0 = time.perf_counter()
     smap, new_row = best.sparse_map()
     registered = _final_localisation(best, conf, smap, new_row)
-    timings["final_localisation"] += time.perf_counter() - t0
+    st.add_time("final_localisation", t0)
     for f in indices:
         f = int(f)
         if f not in registered and f not in lost:
@@ -533,20 +634,7 @@ def run_slam(
     for f in registered:
         lost.pop(f, None)
 
-    frames, tracks, uvs, points = [], [], [], []
-    for f, (ids, uv) in sorted(best.frame_tracks.items()):
-        frames.append(np.full(len(ids), f, dtype=np.int64))
-        tracks.append(ids)
-        uvs.append(uv.astype(np.float32))
-        p = best.track_point.view[ids]
-        points.append(np.where(p >= 0, new_row[np.maximum(p, 0)], -1))
-    track_arrays = {
-        "frame": np.concatenate(frames) if frames else np.zeros(0, np.int64),
-        "track": np.concatenate(tracks).astype(np.int64) if tracks else np.zeros(0, np.int64),
-        "uv": np.concatenate(uvs) if uvs else np.zeros((0, 2), np.float32),
-        "point": np.concatenate(points).astype(np.int64) if points else np.zeros(0, np.int64),
-    }
-    errors = smap.reprojection_errors(K)
+    errors = smap.reprojection_errors(ctx.camera.K)
     stats = {
         "frames_total": int(len(indices)),
         "frames_registered": len(registered),
@@ -556,21 +644,39 @@ def run_slam(
         "observations": int(len(smap.obs_point)),
         "mean_reprojection_error_px": float(errors.mean()) if len(errors) else None,
         "median_reprojection_error_px": float(np.median(errors)) if len(errors) else None,
-        "segments": len([s for s in segments if s.initialised]),
-        "relocalisations": stat["relocalisations"],
-        "reinitialisations": stat["reinitialisations"],
-        "keyframe_reasons": stat["keyframe_reasons"],
-        "timings_s": {k: round(v, 3) for k, v in timings.items()},
-        "tracking_pose_cpu_s": round(cpu_front_end, 3),
+        "segments": len([s for s in st.segments if s.initialised]),
+        "relocalisations": st.relocalisations,
+        "reinitialisations": st.reinitialisations,
+        "keyframe_reasons": st.keyframe_reasons,
+        "timings_s": {k: round(v, 3) for k, v in st.timings.items()},
+        "tracking_pose_cpu_s": round(st.cpu_front_end, 3),
     }
     return SlamResult(
         registered={f: invert_pose(T) for f, T in sorted(registered.items())},
         lost=dict(sorted(lost.items())),
         sparse_map=smap,
         keyframe_reasons=list(best.kf_reasons),
-        tracks=track_arrays,
+        tracks=_track_arrays(best, new_row),
         stats=stats,
     )
+
+
+def _track_arrays(seg: _Segment, new_row: np.ndarray) -> dict[str, np.ndarray]:
+    """``frame``, ``track``, ``uv`` and ``point`` (row in the final map, −1 without) of every tracked
+    position of ``seg`` (see :class:`SlamResult`)."""
+    frames, tracks, uvs, points = [], [], [], []
+    for f, (ids, uv) in sorted(seg.frame_tracks.items()):
+        frames.append(np.full(len(ids), f, dtype=np.int64))
+        tracks.append(ids)
+        uvs.append(uv.astype(np.float32))
+        p = seg.track_point.view[ids]
+        points.append(np.where(p >= 0, new_row[np.maximum(p, 0)], -1))
+    return {
+        "frame": np.concatenate(frames) if frames else np.zeros(0, np.int64),
+        "track": np.concatenate(tracks).astype(np.int64) if tracks else np.zeros(0, np.int64),
+        "uv": np.concatenate(uvs) if uvs else np.zeros((0, 2), np.float32),
+        "point": np.concatenate(points).astype(np.int64) if points else np.zeros(0, np.int64),
+    }
 
 
 class NoMapError(Exception):
@@ -602,7 +708,7 @@ def _initialise_map(seg: _Segment, init, ids, ref_ids, ref_uv, ref_sel, uv, ref_
     seg.poses[frame] = T1
     seg.add_keyframe(ref_frame, T0, ref_ids[ref_sel], ref_uv[ref_sel], rgb_ref, None, "init")
     seg.add_keyframe(frame, T1, ids, uv, rgb_cur, prepared, "init")
-    seg.bundle(None, seg.conf.ba_iterations)
+    seg.bundle(None, seg.conf.ba_iterations, tolerance=seg.conf.global_ba_tolerance)
 
 
 def _resample(seg: _Segment, conf: SlamConfig, gray_n: np.ndarray, track_mask: np.ndarray, frame: int,
@@ -611,7 +717,7 @@ def _resample(seg: _Segment, conf: SlamConfig, gray_n: np.ndarray, track_mask: n
     if ids is None:
         ids, uv = seg.frame_tracks[frame]
     missing = conf.max_points - len(ids)
-    if missing > conf.max_points // 10:
+    if missing > conf.resample_min_missing_share * conf.max_points:
         new_uv = sample_points(gray_n, track_mask, uv, missing, conf.min_point_distance_px)
         new_ids = seg.new_tracks(len(new_uv))
         ids = np.concatenate([ids, new_ids])
