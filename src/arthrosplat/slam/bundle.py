@@ -23,10 +23,11 @@ a stiff prior residual, so the scale cannot drift.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 
 _SCALE_PRIOR_WEIGHT = 1000.0
 
@@ -108,14 +109,7 @@ def bundle_adjust_scipy(
     t0 = T_cam_world[:, :3, 3].copy()
 
     # Scale gauge: with a single fixed keyframe, pin the first free keyframe's distance to it.
-    prior = None
-    if fixed.sum() < 2 and n_free > 0:
-        anchor = int(np.flatnonzero(fixed)[0])
-        other = int(free[0])
-        centre = lambda R, t: -R.T @ t  # noqa: E731 - camera centre in world coordinates
-        d0 = float(np.linalg.norm(centre(R0[other], t0[other]) - centre(R0[anchor], t0[anchor])))
-        if d0 > 1e-12:
-            prior = (anchor, other, d0)
+    prior = _scale_prior(T_cam_world, fixed)
 
     n_obs = len(obs_kf)
     obs_slot = slot[obs_kf]
@@ -177,13 +171,9 @@ def bundle_adjust_scipy(
         x_scale="jac", tr_solver="lsmr", max_nfev=max_iterations, xtol=1e-10, ftol=1e-8, gtol=1e-10,
     )
     R, t, P = unpack(result.x)
-    T = np.tile(np.eye(4), (n_kf, 1, 1))
-    T[:, :3, :3] = R
-    T[:, :3, 3] = t
+    T = _compose(R, t)
     errors = reprojection_errors(K, T, P, obs_kf, obs_pt, obs_uv)
-    finite = errors[np.isfinite(errors)]
-    final_rms = float(np.sqrt(np.mean(finite ** 2))) if len(finite) else 0.0
-    return BundleResult(T, P, errors, initial_rms, final_rms, int(result.nfev))
+    return BundleResult(T, P, errors, initial_rms, _rms(errors), int(result.nfev))
 
 
 def _scale_prior(T_cam_world: np.ndarray, fixed: np.ndarray) -> tuple[int, int, float] | None:
@@ -252,6 +242,136 @@ def _block_csr_layout(obs_slot: np.ndarray, obs_pt: np.ndarray, n_free: int, n_p
     return indices, indptr, perm
 
 
+class _Problem:
+    """The fixed structure of one bundle adjustment: observations, free keyframes, group sums,
+    the sparse layout of the keyframe–point coupling and the scale prior."""
+
+    def __init__(self, K: np.ndarray, T_cam_world: np.ndarray, n_pt: int, obs_kf: np.ndarray,
+                 obs_pt: np.ndarray, obs_uv: np.ndarray, fixed: np.ndarray, huber_px: float) -> None:
+        self.K, self.obs_kf, self.obs_pt, self.obs_uv, self.huber_px = K, obs_kf, obs_pt, obs_uv, huber_px
+        self.n_pt = n_pt
+        self.free = np.flatnonzero(~fixed)
+        self.n_free = len(self.free)
+        self.slot = np.full(len(T_cam_world), -1, dtype=np.int64)
+        self.slot[self.free] = np.arange(self.n_free)
+        obs_slot = self.slot[obs_kf]
+        self.on_free = obs_slot >= 0
+        self.free_slot = obs_slot[self.on_free]
+        self.free_pt = obs_pt[self.on_free]
+        self.prior = _scale_prior(T_cam_world, fixed)
+        self.sum_by_point = _GroupSum(obs_pt, n_pt)
+        self.sum_free_by_point = _GroupSum(self.free_pt, n_pt)
+        self.sum_by_slot = _GroupSum(self.free_slot, self.n_free)
+        if self.n_free:
+            self.layout = _block_csr_layout(self.free_slot, self.free_pt, self.n_free, n_pt)
+
+    def coupling(self, blocks: np.ndarray) -> csr_matrix:
+        """``[6F, 3M]`` sparse matrix of per-observation ``[Of, 6, 3]`` blocks."""
+        indices, indptr, perm = self.layout
+        return csr_matrix((blocks.reshape(-1)[perm], indices, indptr), shape=(6 * self.n_free, 3 * self.n_pt))
+
+    def prior_residual(self, R: np.ndarray, t: np.ndarray) -> float:
+        a, b, d0 = self.prior
+        ca, cb = -R[a].T @ t[a], -R[b].T @ t[b]
+        return _SCALE_PRIOR_WEIGHT * (np.linalg.norm(cb - ca) / d0 - 1.0)
+
+    def errors(self, R: np.ndarray, t: np.ndarray, P: np.ndarray) -> np.ndarray:
+        return reprojection_errors(self.K, _compose(R, t), P, self.obs_kf, self.obs_pt, self.obs_uv)
+
+    def cost(self, R: np.ndarray, t: np.ndarray, P: np.ndarray) -> float:
+        c = _robust_cost(self.errors(R, t, P), self.huber_px)
+        return c + (self.prior_residual(R, t) ** 2 if self.prior else 0.0)
+
+    def linearise(self, R: np.ndarray, t: np.ndarray, P: np.ndarray) -> dict[str, Any]:
+        """Huber-weighted normal equations at ``(R, t, P)``: point blocks ``V [M, 3, 3]``, point
+        gradient ``gp [M, 3]`` and, with free keyframes, ``U [6F, 6F]``, ``g [6F]``, the coupling
+        blocks ``Wb [Of, 6, 3]`` and their sparse matrix ``W``."""
+        K, obs_kf, obs_pt, on_free = self.K, self.obs_kf, self.obs_pt, self.on_free
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        a = np.einsum("oij,oj->oi", R[obs_kf], P[obs_pt])
+        X = a + t[obs_kf]
+        z = X[:, 2]
+        valid = z > 1e-9
+        zs = np.where(valid, z, 1.0)
+        e = np.stack([fx * X[:, 0] / zs + cx, fy * X[:, 1] / zs + cy], axis=1) - self.obs_uv
+        en = np.linalg.norm(e, axis=1)
+        w = np.where(en <= self.huber_px, 1.0, self.huber_px / np.maximum(en, 1e-12)) * valid
+        e = e * valid[:, None]
+        Jproj = np.zeros((len(obs_kf), 2, 3))
+        Jproj[:, 0, 0] = fx / zs
+        Jproj[:, 0, 2] = -fx * X[:, 0] / zs ** 2
+        Jproj[:, 1, 1] = fy / zs
+        Jproj[:, 1, 2] = -fy * X[:, 1] / zs ** 2
+        Jp = Jproj @ R[obs_kf]                                             # [O, 2, 3]
+        wJp = w[:, None, None] * Jp
+        lin: dict[str, Any] = {"V": self.sum_by_point(np.einsum("oki,okj->oij", wJp, Jp)),
+                               "gp": self.sum_by_point(np.einsum("oki,ok->oi", wJp, e))}
+        if not self.n_free:
+            return lin
+        n_free = self.n_free
+        Jc = np.concatenate([-(Jproj[on_free] @ _skew(a[on_free])), Jproj[on_free]], axis=2)  # [Of, 2, 6]
+        wJc = w[on_free, None, None] * Jc
+        U = self.sum_by_slot(np.einsum("oki,okj->oij", wJc, Jc))
+        gc = self.sum_by_slot(np.einsum("oki,ok->oi", wJc, e[on_free]))
+        Wb = np.einsum("oki,okj->oij", wJc, Jp[on_free])                # [Of, 6, 3]
+        U_full = np.zeros((6 * n_free, 6 * n_free))
+        for s_ in range(n_free):
+            U_full[6 * s_:6 * s_ + 6, 6 * s_:6 * s_ + 6] = U[s_]
+        g_full = gc.reshape(-1)
+        if self.prior:
+            Js, r_s = self._prior_jacobian(R, t)
+            U_full += np.outer(Js, Js)
+            g_full = g_full + Js * r_s
+        lin.update(U=U_full, g=g_full, Wb=Wb, W=self.coupling(Wb))
+        return lin
+
+    def _prior_jacobian(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, float]:
+        """Row ``[6F]`` of the scale prior's Jacobian over the free keyframes, and its residual."""
+        pa, pb, d0 = self.prior
+        ca, cb = -R[pa].T @ t[pa], -R[pb].T @ t[pb]
+        diff = cb - ca
+        dist = max(np.linalg.norm(diff), 1e-12)
+        r_s = _SCALE_PRIOR_WEIGHT * (dist / d0 - 1.0)
+        dr_dc = _SCALE_PRIOR_WEIGHT * diff / (dist * d0)
+        Js = np.zeros(6 * self.n_free)
+        for k, sign in ((pa, -1.0), (pb, 1.0)):
+            s = self.slot[k]
+            if s >= 0:
+                # c = -R^T t with R ← exp(ω) R: dc/dω = -R^T [t]×, dc/dt = -R^T.
+                dc_dw = -R[k].T @ _skew(t[k][None])[0]
+                dc_dt = -R[k].T
+                Js[6 * s:6 * s + 3] = sign * dr_dc @ dc_dw
+                Js[6 * s + 3:6 * s + 6] = sign * dr_dc @ dc_dt
+        return Js, r_s
+
+    def solve(self, lin: dict[str, Any], lam: float) -> tuple[np.ndarray, np.ndarray]:
+        """Damped step ``(keyframes [6F], points [M, 3])``; raises ``LinAlgError`` when singular."""
+        V, gp = lin["V"], lin["gp"]
+        Vd = V + (lam * np.einsum("pii->pi", V) + 1e-9)[:, :, None] * np.eye(3)[None]
+        Vinv = np.linalg.inv(Vd)
+        Vinv_gp = np.einsum("pij,pj->pi", Vinv, gp)
+        if not self.n_free:
+            return np.zeros(0), -Vinv_gp
+        U_full, Wb, free_pt, free_slot = lin["U"], lin["Wb"], self.free_pt, self.free_slot
+        # Schur complement on the keyframes: S = U - W V^-1 W^T, block by block.
+        Y = np.einsum("oij,ojk->oik", Wb, Vinv[free_pt])               # W V^-1 per observation
+        S = U_full + np.diag(lam * np.diag(U_full) + 1e-9) - (self.coupling(Y) @ lin["W"].T).toarray()
+        rhs = -lin["g"] + self.sum_by_slot(np.einsum("oij,oj->oi", Wb, Vinv_gp[free_pt])).reshape(-1)
+        dc = np.linalg.solve(S, rhs)
+        Wt_dc = self.sum_free_by_point(np.einsum("oij,oi->oj", Wb, dc.reshape(self.n_free, 6)[free_slot]))
+        return dc, -Vinv_gp - np.einsum("pij,pj->pi", Vinv, Wt_dc)
+
+    def apply(self, R: np.ndarray, t: np.ndarray, P: np.ndarray, dc: np.ndarray,
+              dp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        R_new, t_new = R.copy(), t.copy()
+        if self.n_free:
+            free = self.free
+            step = dc.reshape(self.n_free, 6)
+            R_new[free] = rodrigues(step[:, :3]) @ R[free]
+            t_new[free] = t[free] + step[:, 3:]
+        return R_new, t_new, P + dp
+
+
 def bundle_adjust(
     K: np.ndarray,
     T_cam_world: np.ndarray,
@@ -278,127 +398,31 @@ def bundle_adjust(
         max_iterations: cap on Levenberg–Marquardt iterations (each one linearisation).
         tolerance: stop when an accepted step lowers the robust cost by less than this share.
     """
-    from scipy.sparse import csr_matrix
-
     fixed = np.asarray(fixed, dtype=bool)
     if not fixed.any():
         raise ValueError("bundle_adjust needs at least one fixed keyframe (the gauge)")
-    n_kf, n_pt, n_obs = len(T_cam_world), len(points), len(obs_kf)
-    free = np.flatnonzero(~fixed)
-    n_free = len(free)
-    slot = np.full(n_kf, -1, dtype=np.int64)
-    slot[free] = np.arange(n_free)
-    obs_slot = slot[obs_kf]
-    on_free = obs_slot >= 0
-    free_slot = obs_slot[on_free]
-    free_pt = obs_pt[on_free]
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    prior = _scale_prior(T_cam_world, fixed)
+    problem = _Problem(K, T_cam_world, len(points), obs_kf, obs_pt, obs_uv, fixed, huber_px)
     R = T_cam_world[:, :3, :3].copy()
     t = T_cam_world[:, :3, 3].copy()
     P = np.asarray(points, dtype=np.float64).copy()
 
-    # The problem's structure is fixed: group sums and the sparse layout are computed once.
-    sum_by_point = _GroupSum(obs_pt, n_pt)
-    sum_free_by_point = _GroupSum(free_pt, n_pt)
-    sum_by_slot = _GroupSum(free_slot, n_free)
-    if n_free:
-        indices, indptr, perm = _block_csr_layout(free_slot, free_pt, n_free, n_pt)
-
-    def coupling(blocks: np.ndarray) -> "csr_matrix":
-        return csr_matrix((blocks.reshape(-1)[perm], indices, indptr), shape=(6 * n_free, 3 * n_pt))
-
-    def prior_residual(R_: np.ndarray, t_: np.ndarray) -> float:
-        a, b, d0 = prior
-        ca, cb = -R_[a].T @ t_[a], -R_[b].T @ t_[b]
-        return _SCALE_PRIOR_WEIGHT * (np.linalg.norm(cb - ca) / d0 - 1.0)
-
-    def cost_of(R_: np.ndarray, t_: np.ndarray, P_: np.ndarray) -> float:
-        err = reprojection_errors(K, _compose(R_, t_), P_, obs_kf, obs_pt, obs_uv)
-        c = _robust_cost(err, huber_px)
-        return c + (prior_residual(R_, t_) ** 2 if prior else 0.0)
-
-    cost = cost_of(R, t, P)
-    initial_errors = reprojection_errors(K, _compose(R, t), P, obs_kf, obs_pt, obs_uv)
+    cost = problem.cost(R, t, P)
+    initial_errors = problem.errors(R, t, P)
     lam = 1e-4
     iterations = 0
     for _ in range(max_iterations):
         iterations += 1
-        a = np.einsum("oij,oj->oi", R[obs_kf], P[obs_pt])
-        X = a + t[obs_kf]
-        z = X[:, 2]
-        valid = z > 1e-9
-        zs = np.where(valid, z, 1.0)
-        e = np.stack([fx * X[:, 0] / zs + cx, fy * X[:, 1] / zs + cy], axis=1) - obs_uv
-        en = np.linalg.norm(e, axis=1)
-        w = np.where(en <= huber_px, 1.0, huber_px / np.maximum(en, 1e-12)) * valid
-        e = e * valid[:, None]
-        Jproj = np.zeros((n_obs, 2, 3))
-        Jproj[:, 0, 0] = fx / zs
-        Jproj[:, 0, 2] = -fx * X[:, 0] / zs ** 2
-        Jproj[:, 1, 1] = fy / zs
-        Jproj[:, 1, 2] = -fy * X[:, 1] / zs ** 2
-        Jp = Jproj @ R[obs_kf]                                             # [O, 2, 3]
-        wJp = w[:, None, None] * Jp
-        V = sum_by_point(np.einsum("oki,okj->oij", wJp, Jp))
-        gp = sum_by_point(np.einsum("oki,ok->oi", wJp, e))
-        if n_free:
-            Jc = np.concatenate([-(Jproj[on_free] @ _skew(a[on_free])), Jproj[on_free]], axis=2)  # [Of, 2, 6]
-            wJc = w[on_free, None, None] * Jc
-            U = sum_by_slot(np.einsum("oki,okj->oij", wJc, Jc))
-            gc = sum_by_slot(np.einsum("oki,ok->oi", wJc, e[on_free]))
-            Wb = np.einsum("oki,okj->oij", wJc, Jp[on_free])                # [Of, 6, 3]
-            U_full = np.zeros((6 * n_free, 6 * n_free))
-            for s_ in range(n_free):
-                U_full[6 * s_:6 * s_ + 6, 6 * s_:6 * s_ + 6] = U[s_]
-            g_full = gc.reshape(-1)
-            Wmat = coupling(Wb)
-        if prior:
-            pa, pb, d0 = prior
-            ca, cb = -R[pa].T @ t[pa], -R[pb].T @ t[pb]
-            diff = cb - ca
-            dist = max(np.linalg.norm(diff), 1e-12)
-            r_s = _SCALE_PRIOR_WEIGHT * (dist / d0 - 1.0)
-            dr_dc = _SCALE_PRIOR_WEIGHT * diff / (dist * d0)
-            Js = np.zeros(6 * n_free)
-            for k, sign in ((pa, -1.0), (pb, 1.0)):
-                if slot[k] >= 0:
-                    # c = -R^T t with R ← exp(ω) R: dc/dω = -R^T [t]×, dc/dt = -R^T.
-                    dc_dw = -R[k].T @ _skew(t[k][None])[0]
-                    dc_dt = -R[k].T
-                    Js[6 * slot[k]:6 * slot[k] + 3] = sign * dr_dc @ dc_dw
-                    Js[6 * slot[k] + 3:6 * slot[k] + 6] = sign * dr_dc @ dc_dt
-            U_full += np.outer(Js, Js)
-            g_full = g_full + Js * r_s
-
+        lin = problem.linearise(R, t, P)
         improved = False
         rel = 0.0
         while lam < 1e8:
-            Vd = V + (lam * np.einsum("pii->pi", V) + 1e-9)[:, :, None] * np.eye(3)[None]
-            Vinv = np.linalg.inv(Vd)
-            Vinv_gp = np.einsum("pij,pj->pi", Vinv, gp)
-            if n_free:
-                # Schur complement on the keyframes: S = U - W V^-1 W^T, block by block.
-                Y = np.einsum("oij,ojk->oik", Wb, Vinv[free_pt])               # W V^-1 per observation
-                S = U_full + np.diag(lam * np.diag(U_full) + 1e-9) - (coupling(Y) @ Wmat.T).toarray()
-                rhs = -g_full + sum_by_slot(np.einsum("oij,oj->oi", Wb, Vinv_gp[free_pt])).reshape(-1)
-                try:
-                    dc = np.linalg.solve(S, rhs)
-                except np.linalg.LinAlgError:
-                    lam *= 10
-                    continue
-                Wt_dc = sum_free_by_point(np.einsum("oij,oi->oj", Wb, dc.reshape(n_free, 6)[free_slot]))
-                dp = -Vinv_gp - np.einsum("pij,pj->pi", Vinv, Wt_dc)
-            else:
-                dc = np.zeros(0)
-                dp = -Vinv_gp
-            R_new, t_new = R.copy(), t.copy()
-            if n_free:
-                step = dc.reshape(n_free, 6)
-                R_new[free] = rodrigues(step[:, :3]) @ R[free]
-                t_new[free] = t[free] + step[:, 3:]
-            P_new = P + dp
-            new_cost = cost_of(R_new, t_new, P_new)
+            try:
+                dc, dp = problem.solve(lin, lam)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            R_new, t_new, P_new = problem.apply(R, t, P, dc, dp)
+            new_cost = problem.cost(R_new, t_new, P_new)
             if new_cost < cost:
                 improved = True
                 rel = (cost - new_cost) / max(cost, 1e-12)
