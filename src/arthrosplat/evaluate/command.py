@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 
-PARTS = ("geometry", "images", "trajectory", "measurement", "annotation", "baseline")
+from arthrosplat.evaluate.parts import PARTS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -23,6 +23,7 @@ from arthrosplat.errors import ArthrosplatError
 from arthrosplat.evaluate.align import Similarity
 from arthrosplat.evaluate.annotation import AnnotateFn
 from arthrosplat.evaluate.measurement import MeasureFn
+from arthrosplat.evaluate.parts import PARTS
 from arthrosplat.io import read_image, read_json, write_json
 from arthrosplat.run import RunPaths, write_stage_record
 
@@ -75,8 +76,6 @@ class EvaluateConfig:
     side_by_side: int = 4
 
     def validate(self) -> None:
-        from arthrosplat.evaluate.command import PARTS
-
         unknown = [part for part in self.skip if part not in PARTS]
         if unknown:
             raise ArthrosplatError(f"unknown part(s) to skip: {', '.join(unknown)}; parts are {', '.join(PARTS)}")

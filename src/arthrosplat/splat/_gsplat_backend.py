@@ -32,9 +32,7 @@ def rasterize_with_gsplat(
             sh_degree=sh_degree, backgrounds=backgrounds, render_mode=render_mode, **common)
         return render, alphas, _our_meta(meta, width, height, viewmats.shape[0], tile_size, render_mode)
 
-    from arthrosplat.splat.rasterizer import gaussian_colors
-
-    rgb = gaussian_colors(means, colors, viewmats, sh_degree)  # [C, N, D]
+    rgb = proj.gaussian_colors(means, colors, viewmats, sh_degree)  # [C, N, D]
     n_color = rgb.shape[-1]
     rot_w2c = viewmats[:, :3, :3]
     means_cam = torch.matmul(means[None], rot_w2c.transpose(1, 2)) + viewmats[:, None, :3, 3]

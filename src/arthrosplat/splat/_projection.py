@@ -200,3 +200,19 @@ def camera_normals(rotmats: torch.Tensor, viewmats: torch.Tensor, means_cam: tor
     normals_cam = torch.matmul(rotmats[None, :, :, 2], viewmats[:, :3, :3].transpose(1, 2))
     facing = torch.where((normals_cam * means_cam.detach()).sum(-1, keepdim=True) > 0, -1.0, 1.0)
     return normals_cam * facing.to(normals_cam.dtype)
+
+
+def gaussian_colors(means: torch.Tensor, colors: torch.Tensor, viewmats: torch.Tensor,
+                    sh_degree: int | None) -> torch.Tensor:
+    """Per-camera colours ``[C, N, D]`` from plain colours or SH coefficients (see
+    ``rasterizer.rasterization`` for the accepted shapes)."""
+    n_cams = viewmats.shape[0]
+    if sh_degree is None:
+        if colors.dim() == 2:
+            return colors[None].expand(n_cams, -1, -1)
+        return colors
+    n_basis = sh_basis_count(sh_degree)
+    coeffs = colors[..., :n_basis, :]
+    dirs = means[None, :, :] - camera_centres(viewmats)[:, None, :]
+    rgb = evaluate_sh(sh_degree, coeffs if coeffs.dim() == 4 else coeffs[None], dirs)
+    return rgb.expand(n_cams, -1, -1)

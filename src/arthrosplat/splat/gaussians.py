@@ -27,6 +27,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from arthrosplat.geometry import rotmat_to_quat_wxyz
+from arthrosplat.splat._projection import quats_to_rotmats
 
 SH_C0 = 0.28209479177387814
 
@@ -212,17 +213,6 @@ def activated(params: torch.nn.ParameterDict, flat_log_scale: float | None = Non
     return params["means"], params["quats"], torch.exp(log_scales), torch.sigmoid(params["opacities"]), sh
 
 
-def quaternion_rotations(quats: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices ``[N, 3, 3]`` of quaternions ``quats [N, 4]`` (wxyz, any norm)."""
-    q = quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(q.shape[:-1] + (3, 3))
-
-
 def gaussian_normals(quats: torch.Tensor) -> torch.Tensor:
     """World-frame z axis ``[N, 3]`` of each rotation ``quats [N, 4]`` (wxyz, any norm)."""
-    return quaternion_rotations(quats)[..., :, 2]
+    return quats_to_rotmats(quats)[..., :, 2]

@@ -22,6 +22,7 @@ import torch
 
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.splat import _projection as proj
+from arthrosplat.splat._projection import gaussian_colors
 
 RENDER_MODES = ("RGB", "D", "ED", "PD", "RGB+D", "RGB+ED", "RGB+PD", "RGB+N", "RGB+D+N", "RGB+ED+N", "RGB+PD+N")
 BACKENDS = ("auto", "cpu", "gsplat")
@@ -257,22 +258,6 @@ def _rasterize_plane_depth(means, quats, scales, opacities, colors, viewmats, Ks
         parts.append(blended_normals)
     meta = dict(meta, render_mode=render_mode)
     return torch.cat(parts, dim=-1), alphas, meta
-
-
-def gaussian_colors(means: torch.Tensor, colors: torch.Tensor, viewmats: torch.Tensor,
-                    sh_degree: int | None) -> torch.Tensor:
-    """Per-camera colours ``[C, N, D]`` from plain colours or SH coefficients (see
-    ``rasterization`` for the accepted shapes)."""
-    n_cams = viewmats.shape[0]
-    if sh_degree is None:
-        if colors.dim() == 2:
-            return colors[None].expand(n_cams, -1, -1)
-        return colors
-    n_basis = proj.sh_basis_count(sh_degree)
-    coeffs = colors[..., :n_basis, :]
-    dirs = means[None, :, :] - proj.camera_centres(viewmats)[:, None, :]
-    rgb = proj.evaluate_sh(sh_degree, coeffs if coeffs.dim() == 4 else coeffs[None], dirs)
-    return rgb.expand(n_cams, -1, -1)
 
 
 def _expected_depth(render: torch.Tensor, alphas: torch.Tensor, depth_channel: int) -> torch.Tensor:

@@ -192,10 +192,10 @@ def _append_copies(params: Params, optimizers: Optimizers, chosen: torch.Tensor)
 
 def _split(params: Params, optimizers: Optimizers, chosen: torch.Tensor, generator: torch.Generator) -> None:
     """Replace each chosen Gaussian by two drawn from it, each with its scales divided by 1.6."""
-    from arthrosplat.splat.gaussians import quaternion_rotations
+    from arthrosplat.splat._projection import quats_to_rotmats
 
     scales = torch.exp(params["scales"].detach()[chosen])
-    rotations = quaternion_rotations(params["quats"].detach()[chosen])
+    rotations = quats_to_rotmats(params["quats"].detach()[chosen])
     noise = torch.randn((2,) + scales.shape, generator=generator, dtype=scales.dtype).to(scales.device)
     offsets = torch.einsum("nij,snj->sni", rotations, noise * scales[None])
     new_means = (params["means"].detach()[chosen][None] + offsets).reshape(-1, 3)
