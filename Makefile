@@ -5,11 +5,12 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 DEMO_DIR ?= demo-run
 
-.PHONY: demo test test-slow test-all bench venv clean
+.PHONY: demo test test-slow test-all lint bench venv clean
 
-$(STAMP): pyproject.toml
+# Exact versions from constraints.txt; every extra, so that demo, tests and lint all have what they need.
+$(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[all]'
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -24,6 +25,12 @@ test-slow: $(STAMP)
 
 test-all: $(STAMP)
 	$(PY) -m pytest -q -m ''
+
+# ruff (lint + format check) and mypy, configured in pyproject.toml.
+lint: $(STAMP)
+	$(VENV)/bin/ruff check src tests benchmarks
+	$(VENV)/bin/ruff format --check src
+	$(VENV)/bin/mypy src
 
 demo: $(STAMP)
 	$(VENV)/bin/arthrosplat demo $(DEMO_DIR)

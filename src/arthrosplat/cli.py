@@ -21,6 +21,7 @@ from typing import Sequence
 
 from arthrosplat import __version__
 from arthrosplat.errors import ArthrosplatError
+from arthrosplat.extras import missing_extra
 
 # Order is the order of ``arthrosplat --help``. A module that does not exist yet is skipped.
 _COMMAND_MODULES = (
@@ -89,6 +90,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 - the last line of defence for users
         if args.debug:
             raise
+        # An optional dependency imported outside an `optional_imports` block: still name the extra.
+        extra = missing_extra(exc) if isinstance(exc, ModuleNotFoundError) else None
+        if extra is not None:
+            print(f"arthrosplat {args.command}: error: {extra}", file=sys.stderr)
+            return 2
         print(f"arthrosplat {args.command}: internal error: {type(exc).__name__}: {exc} "
               f"(rerun with --debug for the traceback)", file=sys.stderr)
         return 1

@@ -15,6 +15,7 @@ import numpy as np
 
 from arthrosplat.depth.estimator import DepthPrediction, KeyframeViews
 from arthrosplat.errors import ArthrosplatError
+from arthrosplat.extras import optional_imports
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +61,9 @@ class DepthAnythingEstimator:
     def __init__(self, model: str = DEFAULT_MODEL, *, device: str = "auto", batch_size: int = 4,
                  allow_download: bool = False) -> None:
         import torch
-        from transformers import AutoImageProcessor, AutoModelForDepthEstimation
+
+        with optional_imports("the Depth Anything estimator"):
+            from transformers import AutoImageProcessor, AutoModelForDepthEstimation
 
         self.model_id = str(model)
         self.device = resolve_device(device)

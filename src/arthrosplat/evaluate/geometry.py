@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from arthrosplat.extras import optional_imports
+
 
 def sample_surface(mesh, count: int, seed: int = 0) -> np.ndarray:
     """``count`` points ``[count, 3]`` drawn uniformly by area on a trimesh ``mesh`` (seeded)."""
@@ -133,7 +135,8 @@ def seen_surface_samples(depths: list[np.ndarray], K: np.ndarray, T_world_cam: n
 
 def error_colors(errors_mm: np.ndarray, max_mm: float) -> np.ndarray:
     """Turbo colours ``[N, 3]`` uint8 for errors, saturating at ``max_mm``."""
-    from matplotlib import colormaps
+    with optional_imports("error colouring"):
+        from matplotlib import colormaps
 
     t = np.clip(np.asarray(errors_mm, dtype=np.float64) / max(max_mm, 1e-12), 0.0, 1.0)
     return (colormaps["turbo"](t)[:, :3] * 255.0 + 0.5).astype(np.uint8)

@@ -5,11 +5,14 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from arthrosplat.extras import optional_imports
+
 
 def new_figure(ncols: int = 1, width: float = 6.4, height: float = 4.0) -> tuple[Any, Any]:
     """A figure with ``ncols`` axes on the Agg canvas (no display needed); returns ``(fig, axes)``."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    with optional_imports("plotting"):
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
 
     fig = Figure(figsize=(width * ncols, height), dpi=100)
     FigureCanvasAgg(fig)

@@ -17,11 +17,13 @@ from typing import Any
 import numpy as np
 
 from arthrosplat.errors import ArthrosplatError
+from arthrosplat.extras import optional_imports
 from arthrosplat.geometry import read_tum
 
 
 def _evo_trajectory(stamps: np.ndarray, T: np.ndarray):
-    from evo.core.trajectory import PoseTrajectory3D
+    with optional_imports("trajectory evaluation"):
+        from evo.core.trajectory import PoseTrajectory3D
 
     return PoseTrajectory3D(poses_se3=list(T), timestamps=np.asarray(stamps, dtype=np.float64))
 
@@ -43,8 +45,9 @@ def evaluate_trajectory(
         ``rpe_rot_rmse_deg``, ``scale`` (Sim(3) scale applied to the estimate), frame counts
         (``frames_matched``, ``frames_estimated``, ``frames_gt``, ``gt_frames_missing``) and ``unit``.
     """
-    from evo.core import metrics, sync
-    from evo.core.units import Unit
+    with optional_imports("trajectory evaluation"):
+        from evo.core import metrics, sync
+        from evo.core.units import Unit
 
     est = _evo_trajectory(est_stamps, est_T_world_cam)
     gt = _evo_trajectory(gt_stamps, gt_T_world_cam)

@@ -84,17 +84,9 @@ def bundle_adjust_scipy(
 ) -> BundleResult:
     """Jointly refine free keyframe poses and all given points with SciPy (the reference solver).
 
-    Same arguments and result as :func:`bundle_adjust`.
-
-    Args:
-        K: ``[3, 3]`` intrinsics.
-        T_cam_world: ``[K, 4, 4]`` world→camera of the keyframes taking part.
-        points: ``[M, 3]`` world points taking part (every one observed at least once).
-        obs_kf, obs_pt: ``[O]`` int64 keyframe and point row of each observation.
-        obs_uv: ``[O, 2]`` observed pixels.
-        fixed: ``[K]`` bool, keyframes held constant (at least one).
-        huber_px: Huber threshold in pixels (residuals beyond it count linearly).
-        max_iterations: cap on trust-region iterations (each one Jacobian evaluation).
+    Same arguments (shapes, frames) and result as :func:`bundle_adjust`, except that the Huber
+    threshold ``huber_px`` applies to each pixel coordinate's residual and ``max_iterations``
+    caps SciPy's function evaluations.
     """
     n_kf = len(T_cam_world)
     n_pt = len(points)

@@ -34,7 +34,7 @@ def add_slam_arguments(parser: argparse.ArgumentParser) -> None:
 
 def slam_config_from_args(args: argparse.Namespace):
     """Build an :class:`arthrosplat.slam.SlamConfig` from :func:`add_slam_arguments` options."""
-    from arthrosplat.slam.system import SlamConfig
+    from arthrosplat.slam.config import SlamConfig
 
     return SlamConfig(
         max_points=args.max_points, illumination=args.illumination,
@@ -68,8 +68,7 @@ def run(args: argparse.Namespace) -> int:
     from arthrosplat.slam.stage import main
 
     paths = RunPaths(Path(args.out))
-    conf = slam_config_from_args(args)
-    conf.validate()  # before a possibly long ingest
+    conf = slam_config_from_args(args)  # validated here, before a possibly long ingest
     ingest_main(ingest_config_from_args(args), paths)
     summary = main(conf, paths, force=args.force)
     state = "already finished" if summary["skipped"] else "wrote"

@@ -11,6 +11,7 @@ from typing import Any
 
 import torch
 
+from arthrosplat.extras import optional_imports
 from arthrosplat.splat import _projection as proj
 
 
@@ -22,7 +23,8 @@ def rasterize_with_gsplat(
     tile_size: int, render_mode: str,
 ) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
     """Same inputs and outputs as ``arthrosplat.splat.rasterization`` (see there)."""
-    import gsplat
+    with optional_imports("backend='gsplat'"):
+        import gsplat
 
     common = dict(near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, packed=False,
                   tile_size=tile_size, rasterize_mode="classic")
