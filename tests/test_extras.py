@@ -46,8 +46,9 @@ def test_other_missing_modules_stay_import_errors(monkeypatch: pytest.MonkeyPatc
             import numpy_but_misspelt  # noqa: F401
 
 
-def test_cli_names_the_extra_for_an_unwrapped_import(monkeypatch: pytest.MonkeyPatch,
-                                                     capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_names_the_extra_for_an_unwrapped_import(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     import arthrosplat.phantom.cli as phantom_cli
     from arthrosplat.cli import main
 
@@ -84,7 +85,13 @@ def test_core_imports_without_any_extra(tmp_path: Path) -> None:
         build_parser()
         print(len(names))
     """)
-    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=240,
-                            env={"PYTHONPATH": str(SRC), "PATH": "/usr/bin:/bin"}, cwd=tmp_path)
+    result = subprocess.run(
+        [sys.executable, "-c", script],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env={"PYTHONPATH": str(SRC), "PATH": "/usr/bin:/bin"},
+        cwd=tmp_path,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     assert int(result.stdout.split()[-1]) > 50

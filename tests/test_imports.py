@@ -52,8 +52,11 @@ def import_graph(root: Path, package: str, lazy: bool = False) -> dict[str, set[
         is_package = path.name == "__init__.py"
         deps: set[str] = set()
         tree = ast.parse(path.read_text(encoding="utf-8"))
-        nodes = ([n for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom))] if lazy
-                 else _top_level_imports(tree))
+        nodes = (
+            [n for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom))]
+            if lazy
+            else _top_level_imports(tree)
+        )
         for node in nodes:
             if isinstance(node, ast.Import):
                 targets = [alias.name for alias in node.names]

@@ -35,8 +35,8 @@ def missing_extra(exc: ModuleNotFoundError, purpose: str | None = None) -> Arthr
     distribution, extra = EXTRAS[root]
     what = f"{purpose} needs" if purpose else "this command needs"
     return ArthrosplatError(
-        f"{what} the optional package {distribution}, which is not installed: "
-        f"pip install 'arthrosplat[{extra}]'")
+        f"{what} the optional package {distribution}, which is not installed: pip install 'arthrosplat[{extra}]'"
+    )
 
 
 @contextmanager

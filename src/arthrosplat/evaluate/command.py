@@ -17,7 +17,8 @@ from arthrosplat.evaluate.parts import PARTS
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "evaluate",
-        help="accuracy of a run against a ground-truth folder: geometry, rendering, trajectory, measurement, annotation",
+        help="accuracy of a run against a ground-truth folder: geometry, rendering, trajectory, measurement, "
+             "annotation",
         description=(
             "Evaluate the run folder RUN against the ground truth GT_DIR (as `arthrosplat phantom` writes it: "
             "GT_DIR/mesh.ply required; trajectory.tum, depth/, labels/, labels.json, fov_mask.png and the "

@@ -59,8 +59,14 @@ class BundleResult:
     iterations: int
 
 
-def reprojection_errors(K: np.ndarray, T_cam_world: np.ndarray, points: np.ndarray, obs_kf: np.ndarray,
-                        obs_pt: np.ndarray, obs_uv: np.ndarray) -> np.ndarray:
+def reprojection_errors(
+    K: np.ndarray,
+    T_cam_world: np.ndarray,
+    points: np.ndarray,
+    obs_kf: np.ndarray,
+    obs_pt: np.ndarray,
+    obs_uv: np.ndarray,
+) -> np.ndarray:
     """Pixel distance ``[O]`` of each observation from its point's projection (inf behind the camera)."""
     X = np.einsum("oij,oj->oi", T_cam_world[obs_kf, :3, :3], points[obs_pt]) + T_cam_world[obs_kf, :3, 3]
     z = X[:, 2]
@@ -114,15 +120,15 @@ def bundle_adjust_scipy(
             cam = x[: 6 * n_free].reshape(n_free, 6)
             R[free] = rodrigues(cam[:, :3]) @ R0[free]
             t[free] = cam[:, 3:]
-        return R, t, x[6 * n_free:].reshape(n_pt, 3)
+        return R, t, x[6 * n_free :].reshape(n_pt, 3)
 
     def residuals(x: np.ndarray) -> np.ndarray:
         R, t, P = unpack(x)
         X = np.einsum("oij,oj->oi", R[obs_kf], P[obs_pt]) + t[obs_kf]
         z = np.where(X[:, 2] > 1e-9, X[:, 2], 1e-9)
         r = np.empty(2 * n_obs + (1 if prior else 0))
-        r[0:2 * n_obs:2] = fx * X[:, 0] / z + cx - obs_uv[:, 0]
-        r[1:2 * n_obs:2] = fy * X[:, 1] / z + cy - obs_uv[:, 1]
+        r[0 : 2 * n_obs : 2] = fx * X[:, 0] / z + cx - obs_uv[:, 0]
+        r[1 : 2 * n_obs : 2] = fy * X[:, 1] / z + cy - obs_uv[:, 1]
         if prior:
             a, b, d0 = prior
             ca = -R[a].T @ t[a]
@@ -159,8 +165,18 @@ def bundle_adjust_scipy(
     r0 = residuals(x0)
     initial_rms = float(np.sqrt(np.mean(r0[: 2 * n_obs] ** 2) * 2)) if n_obs else 0.0
     result = least_squares(
-        residuals, x0, jac_sparsity=sparsity, method="trf", loss="huber", f_scale=huber_px,
-        x_scale="jac", tr_solver="lsmr", max_nfev=max_iterations, xtol=1e-10, ftol=1e-8, gtol=1e-10,
+        residuals,
+        x0,
+        jac_sparsity=sparsity,
+        method="trf",
+        loss="huber",
+        f_scale=huber_px,
+        x_scale="jac",
+        tr_solver="lsmr",
+        max_nfev=max_iterations,
+        xtol=1e-10,
+        ftol=1e-8,
+        gtol=1e-10,
     )
     R, t, P = unpack(result.x)
     T = _compose(R, t)
@@ -223,7 +239,7 @@ def _block_csr_layout(obs_slot: np.ndarray, obs_pt: np.ndarray, n_free: int, n_p
     perm_parts, index_parts = [], []
     bounds = np.r_[0, np.cumsum(counts)]
     for s in range(n_free):
-        obs = by_slot.order[bounds[s]:bounds[s + 1]]
+        obs = by_slot.order[bounds[s] : bounds[s + 1]]
         perm_parts.append(block_index[obs].transpose(1, 0, 2).reshape(-1))
         cols = (3 * obs_pt[obs])[:, None] + np.arange(3)[None]
         index_parts.append(np.tile(cols.reshape(-1), 6))
@@ -238,8 +254,17 @@ class _Problem:
     """The fixed structure of one bundle adjustment: observations, free keyframes, group sums,
     the sparse layout of the keyframe–point coupling and the scale prior."""
 
-    def __init__(self, K: np.ndarray, T_cam_world: np.ndarray, n_pt: int, obs_kf: np.ndarray,
-                 obs_pt: np.ndarray, obs_uv: np.ndarray, fixed: np.ndarray, huber_px: float) -> None:
+    def __init__(
+        self,
+        K: np.ndarray,
+        T_cam_world: np.ndarray,
+        n_pt: int,
+        obs_kf: np.ndarray,
+        obs_pt: np.ndarray,
+        obs_uv: np.ndarray,
+        fixed: np.ndarray,
+        huber_px: float,
+    ) -> None:
         self.K, self.obs_kf, self.obs_pt, self.obs_uv, self.huber_px = K, obs_kf, obs_pt, obs_uv, huber_px
         self.n_pt = n_pt
         self.free = np.flatnonzero(~fixed)
@@ -263,9 +288,10 @@ class _Problem:
         return csr_matrix((blocks.reshape(-1)[perm], indices, indptr), shape=(6 * self.n_free, 3 * self.n_pt))
 
     def prior_residual(self, R: np.ndarray, t: np.ndarray) -> float:
+        assert self.prior is not None
         a, b, d0 = self.prior
         ca, cb = -R[a].T @ t[a], -R[b].T @ t[b]
-        return _SCALE_PRIOR_WEIGHT * (np.linalg.norm(cb - ca) / d0 - 1.0)
+        return float(_SCALE_PRIOR_WEIGHT * (np.linalg.norm(cb - ca) / d0 - 1.0))
 
     def errors(self, R: np.ndarray, t: np.ndarray, P: np.ndarray) -> np.ndarray:
         return reprojection_errors(self.K, _compose(R, t), P, self.obs_kf, self.obs_pt, self.obs_uv)
@@ -291,13 +317,15 @@ class _Problem:
         e = e * valid[:, None]
         Jproj = np.zeros((len(obs_kf), 2, 3))
         Jproj[:, 0, 0] = fx / zs
-        Jproj[:, 0, 2] = -fx * X[:, 0] / zs ** 2
+        Jproj[:, 0, 2] = -fx * X[:, 0] / zs**2
         Jproj[:, 1, 1] = fy / zs
-        Jproj[:, 1, 2] = -fy * X[:, 1] / zs ** 2
-        Jp = Jproj @ R[obs_kf]                                             # [O, 2, 3]
+        Jproj[:, 1, 2] = -fy * X[:, 1] / zs**2
+        Jp = Jproj @ R[obs_kf]  # [O, 2, 3]
         wJp = w[:, None, None] * Jp
-        lin: dict[str, Any] = {"V": self.sum_by_point(np.einsum("oki,okj->oij", wJp, Jp)),
-                               "gp": self.sum_by_point(np.einsum("oki,ok->oi", wJp, e))}
+        lin: dict[str, Any] = {
+            "V": self.sum_by_point(np.einsum("oki,okj->oij", wJp, Jp)),
+            "gp": self.sum_by_point(np.einsum("oki,ok->oi", wJp, e)),
+        }
         if not self.n_free:
             return lin
         n_free = self.n_free
@@ -305,10 +333,10 @@ class _Problem:
         wJc = w[on_free, None, None] * Jc
         U = self.sum_by_slot(np.einsum("oki,okj->oij", wJc, Jc))
         gc = self.sum_by_slot(np.einsum("oki,ok->oi", wJc, e[on_free]))
-        Wb = np.einsum("oki,okj->oij", wJc, Jp[on_free])                # [Of, 6, 3]
+        Wb = np.einsum("oki,okj->oij", wJc, Jp[on_free])  # [Of, 6, 3]
         U_full = np.zeros((6 * n_free, 6 * n_free))
         for s_ in range(n_free):
-            U_full[6 * s_:6 * s_ + 6, 6 * s_:6 * s_ + 6] = U[s_]
+            U_full[6 * s_ : 6 * s_ + 6, 6 * s_ : 6 * s_ + 6] = U[s_]
         g_full = gc.reshape(-1)
         if self.prior:
             Js, r_s = self._prior_jacobian(R, t)
@@ -319,10 +347,11 @@ class _Problem:
 
     def _prior_jacobian(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, float]:
         """Row ``[6F]`` of the scale prior's Jacobian over the free keyframes, and its residual."""
+        assert self.prior is not None
         pa, pb, d0 = self.prior
         ca, cb = -R[pa].T @ t[pa], -R[pb].T @ t[pb]
         diff = cb - ca
-        dist = max(np.linalg.norm(diff), 1e-12)
+        dist = max(float(np.linalg.norm(diff)), 1e-12)
         r_s = _SCALE_PRIOR_WEIGHT * (dist / d0 - 1.0)
         dr_dc = _SCALE_PRIOR_WEIGHT * diff / (dist * d0)
         Js = np.zeros(6 * self.n_free)
@@ -332,8 +361,8 @@ class _Problem:
                 # c = -R^T t with R ← exp(ω) R: dc/dω = -R^T [t]×, dc/dt = -R^T.
                 dc_dw = -R[k].T @ _skew(t[k][None])[0]
                 dc_dt = -R[k].T
-                Js[6 * s:6 * s + 3] = sign * dr_dc @ dc_dw
-                Js[6 * s + 3:6 * s + 6] = sign * dr_dc @ dc_dt
+                Js[6 * s : 6 * s + 3] = sign * dr_dc @ dc_dw
+                Js[6 * s + 3 : 6 * s + 6] = sign * dr_dc @ dc_dt
         return Js, r_s
 
     def solve(self, lin: dict[str, Any], lam: float) -> tuple[np.ndarray, np.ndarray]:
@@ -346,15 +375,16 @@ class _Problem:
             return np.zeros(0), -Vinv_gp
         U_full, Wb, free_pt, free_slot = lin["U"], lin["Wb"], self.free_pt, self.free_slot
         # Schur complement on the keyframes: S = U - W V^-1 W^T, block by block.
-        Y = np.einsum("oij,ojk->oik", Wb, Vinv[free_pt])               # W V^-1 per observation
+        Y = np.einsum("oij,ojk->oik", Wb, Vinv[free_pt])  # W V^-1 per observation
         S = U_full + np.diag(lam * np.diag(U_full) + 1e-9) - (self.coupling(Y) @ lin["W"].T).toarray()
         rhs = -lin["g"] + self.sum_by_slot(np.einsum("oij,oj->oi", Wb, Vinv_gp[free_pt])).reshape(-1)
         dc = np.linalg.solve(S, rhs)
         Wt_dc = self.sum_free_by_point(np.einsum("oij,oi->oj", Wb, dc.reshape(self.n_free, 6)[free_slot]))
         return dc, -Vinv_gp - np.einsum("pij,pj->pi", Vinv, Wt_dc)
 
-    def apply(self, R: np.ndarray, t: np.ndarray, P: np.ndarray, dc: np.ndarray,
-              dp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def apply(
+        self, R: np.ndarray, t: np.ndarray, P: np.ndarray, dc: np.ndarray, dp: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         R_new, t_new = R.copy(), t.copy()
         if self.n_free:
             free = self.free
@@ -439,4 +469,4 @@ def _compose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 def _rms(errors: np.ndarray) -> float:
     finite = errors[np.isfinite(errors)]
-    return float(np.sqrt(np.mean(finite ** 2))) if len(finite) else 0.0
+    return float(np.sqrt(np.mean(finite**2))) if len(finite) else 0.0

@@ -107,31 +107,69 @@ class SlamConfig:
         """Raise ``ArthrosplatError`` naming the first unusable setting."""
         from arthrosplat.errors import ArthrosplatError
 
-        positive = ("min_point_distance_px", "fb_threshold_px", "pnp_threshold_px", "keyframe_motion_px",
-                    "init_threshold_px", "huber_px", "max_reprojection_px", "ba_tolerance",
-                    "global_ba_tolerance")
-        at_least = {"max_points": 50, "lk_window": 5, "lk_levels": 0, "border_px": 0,
-                    "prediction_min_points": 3, "min_pnp_inliers": 6, "keyframe_min_map_points": 0,
-                    "keyframe_min_gap": 1, "init_min_tracks": 8, "init_min_points": 8, "ba_window": 2,
-                    "ba_iterations": 1, "global_ba_iterations": 0, "global_ba_refine_iterations": 0,
-                    "blur_history": 1, "blur_min_history": 1, "relocalise_keyframes": 0, "reinit_after": 1}
+        positive = (
+            "min_point_distance_px",
+            "fb_threshold_px",
+            "pnp_threshold_px",
+            "keyframe_motion_px",
+            "init_threshold_px",
+            "huber_px",
+            "max_reprojection_px",
+            "ba_tolerance",
+            "global_ba_tolerance",
+        )
+        at_least = {
+            "max_points": 50,
+            "lk_window": 5,
+            "lk_levels": 0,
+            "border_px": 0,
+            "prediction_min_points": 3,
+            "min_pnp_inliers": 6,
+            "keyframe_min_map_points": 0,
+            "keyframe_min_gap": 1,
+            "init_min_tracks": 8,
+            "init_min_points": 8,
+            "ba_window": 2,
+            "ba_iterations": 1,
+            "global_ba_iterations": 0,
+            "global_ba_refine_iterations": 0,
+            "blur_history": 1,
+            "blur_min_history": 1,
+            "relocalise_keyframes": 0,
+            "reinit_after": 1,
+        }
         shares = ("resample_min_missing_share", "keyframe_similarity", "init_min_track_share", "blur_ratio")
-        non_negative = ("init_min_displacement_px", "init_min_median_parallax_deg", "min_parallax_deg",
-                        "dark_threshold")
+        non_negative = (
+            "init_min_displacement_px",
+            "init_min_median_parallax_deg",
+            "min_parallax_deg",
+            "dark_threshold",
+        )
         checks = [
-            (self.illumination in ("local", "scope", "clahe", "none"),
-             f"illumination must be local, scope, clahe or none, got {self.illumination!r}"),
-            (self.blur_min_history <= self.blur_history,
-             f"blur_min_history ({self.blur_min_history}) must not exceed blur_history ({self.blur_history})"),
+            (
+                self.illumination in ("local", "scope", "clahe", "none"),
+                f"illumination must be local, scope, clahe or none, got {self.illumination!r}",
+            ),
+            (
+                self.blur_min_history <= self.blur_history,
+                f"blur_min_history ({self.blur_min_history}) must not exceed blur_history ({self.blur_history})",
+            ),
         ]
-        checks += [(getattr(self, name) > 0, f"{name} must be positive, got {getattr(self, name)}")
-                   for name in positive]
-        checks += [(getattr(self, name) >= low, f"{name} must be at least {low}, got {getattr(self, name)}")
-                   for name, low in at_least.items()]
-        checks += [(0.0 <= getattr(self, name) <= 1.0, f"{name} must be within 0..1, got {getattr(self, name)}")
-                   for name in shares]
-        checks += [(getattr(self, name) >= 0, f"{name} must not be negative, got {getattr(self, name)}")
-                   for name in non_negative]
+        checks += [
+            (getattr(self, name) > 0, f"{name} must be positive, got {getattr(self, name)}") for name in positive
+        ]
+        checks += [
+            (getattr(self, name) >= low, f"{name} must be at least {low}, got {getattr(self, name)}")
+            for name, low in at_least.items()
+        ]
+        checks += [
+            (0.0 <= getattr(self, name) <= 1.0, f"{name} must be within 0..1, got {getattr(self, name)}")
+            for name in shares
+        ]
+        checks += [
+            (getattr(self, name) >= 0, f"{name} must not be negative, got {getattr(self, name)}")
+            for name in non_negative
+        ]
         for ok, message in checks:
             if not ok:
                 raise ArthrosplatError(f"slam: {message}")

@@ -107,7 +107,7 @@ class _Segment:
         self.timings = timings
         self.initialised = False
         self.kf_frames: list[int] = []
-        self.kf_T: list[np.ndarray] = []          # T_cam_world
+        self.kf_T: list[np.ndarray] = []  # T_cam_world
         self.kf_reasons: list[str] = []
         self.kf_tracks: list[tuple[np.ndarray, np.ndarray]] = []  # (track ids, uv) at each keyframe
         self.kf_images: deque = deque(maxlen=max(conf.relocalise_keyframes, 1))  # (kf row, prepared)
@@ -121,7 +121,7 @@ class _Segment:
         self.track_point = _Grow((), np.int64, -1)
         self.pending: dict[int, list[tuple[int, np.ndarray]]] = {}  # track → keyframe views, no point yet
         self.frame_tracks: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self.poses: dict[int, np.ndarray] = {}   # T_cam_world of registered frames
+        self.poses: dict[int, np.ndarray] = {}  # T_cam_world of registered frames
         self.init_failed: list[int] = []  # frames tracked from a reference that was given up
 
     # -- tracks -------------------------------------------------------------------------------
@@ -136,8 +136,9 @@ class _Segment:
         return np.where(live, pts, -1)
 
     # -- map building ---------------------------------------------------------------------------
-    def add_keyframe(self, frame: int, T: np.ndarray, ids: np.ndarray, uv: np.ndarray, rgb: np.ndarray,
-                     prepared: Any, reason: str) -> int:
+    def add_keyframe(
+        self, frame: int, T: np.ndarray, ids: np.ndarray, uv: np.ndarray, rgb: np.ndarray, prepared: Any, reason: str
+    ) -> int:
         k = len(self.kf_frames)
         self.kf_frames.append(frame)
         self.kf_T.append(T.copy())
@@ -163,15 +164,17 @@ class _Segment:
         cands = [int(t) for t in candidate_ids if len(self.pending.get(int(t), ())) >= 2]
         if not cands:
             return 0
-        obs_point, obs_view, obs_uv = [], [], []
+        point_list: list[int] = []
+        view_list: list[int] = []
+        uv_list: list[np.ndarray] = []
         for j, tid in enumerate(cands):
             for k, p in self.pending[tid]:
-                obs_point.append(j)
-                obs_view.append(k)
-                obs_uv.append(p)
-        obs_point = np.array(obs_point)
-        obs_view = np.array(obs_view)
-        obs_uv = np.array(obs_uv)
+                point_list.append(j)
+                view_list.append(k)
+                uv_list.append(p)
+        obs_point = np.array(point_list)
+        obs_view = np.array(view_list)
+        obs_uv = np.array(uv_list)
         T = np.stack(self.kf_T)
         tri = triangulate_tracks(self.K, T, obs_point, obs_view, obs_uv, len(cands))
         good = tri.good(conf.min_parallax_deg, conf.max_reprojection_px)
@@ -191,14 +194,15 @@ class _Segment:
         new_row[good_idx] = rows
         sel = good[obs_point]
         self._add_obs(new_row[obs_point[sel]], obs_view[sel], obs_uv[sel])
-        for j in good_idx:
-            tid = cands[j]
-            self.track_point.data[tid] = new_row[j]
-            del self.pending[tid]
+        for g in good_idx:
+            track = cands[g]
+            self.track_point.data[track] = new_row[g]
+            del self.pending[track]
         return len(good_idx)
 
-    def bundle(self, window: int | None, iterations: int, *, tolerance: float,
-               timing: str = "bundle_adjustment") -> None:
+    def bundle(
+        self, window: int | None, iterations: int, *, tolerance: float, timing: str = "bundle_adjustment"
+    ) -> None:
         """BA over the last ``window`` keyframes (all when ``None``); others observing its points fixed.
 
         ``tolerance``: stop once an accepted step lowers the robust cost by less than this share.
@@ -226,13 +230,27 @@ class _Segment:
             fixed[0] = True  # the first keyframe anchors the world
         T = np.stack([self.kf_T[k] for k in kfs])
         result = bundle_adjust(
-            self.K, T, self.points.view[pts], kf_slot[obs_kf[obs_rows]], pt_slot[obs_pt[obs_rows]],
-            self.obs_uv.view[obs_rows], fixed, huber_px=self.conf.huber_px, max_iterations=iterations,
+            self.K,
+            T,
+            self.points.view[pts],
+            kf_slot[obs_kf[obs_rows]],
+            pt_slot[obs_pt[obs_rows]],
+            self.obs_uv.view[obs_rows],
+            fixed,
+            huber_px=self.conf.huber_px,
+            max_iterations=iterations,
             tolerance=tolerance,
         )
-        log.debug("BA over %d keyframes (%d fixed), %d points, %d observations: %.3f -> %.3f px RMS in %d iterations",
-                  len(kfs), int(fixed.sum()), len(pts), len(obs_rows), result.initial_rms_px, result.final_rms_px,
-                  result.iterations)
+        log.debug(
+            "BA over %d keyframes (%d fixed), %d points, %d observations: %.3f -> %.3f px RMS in %d iterations",
+            len(kfs),
+            int(fixed.sum()),
+            len(pts),
+            len(obs_rows),
+            result.initial_rms_px,
+            result.final_rms_px,
+            result.iterations,
+        )
         for slot, k in enumerate(kfs):
             if not fixed[slot]:
                 self.kf_T[k] = result.T_cam_world[slot]
@@ -293,9 +311,9 @@ def _frame_quality(gray: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
 class _Inputs:
     """What every phase reads and none changes: the sequence, the camera, the tracker, the settings."""
 
-    indices: np.ndarray   # [N] int64 input frame indices
-    images: np.ndarray    # [N, H, W, 3] uint8 RGB
-    mask: np.ndarray      # [H, W] bool field of view
+    indices: np.ndarray  # [N] int64 input frame indices
+    images: np.ndarray  # [N, H, W, 3] uint8 RGB
+    mask: np.ndarray  # [H, W] bool field of view
     track_mask: np.ndarray  # [H, W] bool field of view less its border: tracks end outside it
     camera: Camera
     conf: SlamConfig
@@ -311,15 +329,15 @@ class _TrackingState:
     does not accumulate frame by frame between keyframes.
     """
 
-    seg: _Segment                     # the segment (map) being built
+    seg: _Segment  # the segment (map) being built
     segments: list[_Segment]
-    timings: dict[str, float]         # wall seconds per phase
+    timings: dict[str, float]  # wall seconds per phase
     lost: dict[int, str] = field(default_factory=dict)
-    prev: Any = None                  # prepared previous good frame
+    prev: Any = None  # prepared previous good frame
     prev_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     prev_uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     prev_frame: int = -1
-    ref_frame: int = -1               # initialisation reference of the current segment
+    ref_frame: int = -1  # initialisation reference of the current segment
     ref_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     ref_uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     anchor: Any = None
@@ -331,7 +349,7 @@ class _TrackingState:
     relocalisations: int = 0
     reinitialisations: int = 0
     keyframe_reasons: dict[str, int] = field(default_factory=dict)
-    cpu_front_end: float = 0.0        # process CPU seconds of quality check, tracking and PnP (all threads)
+    cpu_front_end: float = 0.0  # process CPU seconds of quality check, tracking and PnP (all threads)
 
     def set_previous(self, prepared: Any, ids: np.ndarray, uv: np.ndarray, frame: int) -> None:
         self.prev, self.prev_ids, self.prev_uv, self.prev_frame = prepared, ids, uv, frame
@@ -353,16 +371,21 @@ class _TrackingState:
 class _Located(NamedTuple):
     """A frame localised against the map: its pose, its surviving tracks and how it was found."""
 
-    est: Any               # multiview.PoseEstimate
-    ids: np.ndarray        # [n] track ids (PnP outliers removed)
-    uv: np.ndarray         # [n, 2] their pixels
-    n_map: int             # tracks with a map point used for the pose
+    est: Any  # multiview.PoseEstimate
+    ids: np.ndarray  # [n] track ids (PnP outliers removed)
+    uv: np.ndarray  # [n, 2] their pixels
+    n_map: int  # tracks with a map point used for the pose
     relocalised: bool
 
 
 def run_slam(
-    indices: np.ndarray, images: np.ndarray, mask: np.ndarray, camera: Camera, conf: SlamConfig,
-    tracker: PointTracker | None = None, progress: bool = True,
+    indices: np.ndarray,
+    images: np.ndarray,
+    mask: np.ndarray,
+    camera: Camera,
+    conf: SlamConfig,
+    tracker: PointTracker | None = None,
+    progress: bool = True,
 ) -> SlamResult:
     """Run monocular SLAM on a frame sequence.
 
@@ -383,8 +406,16 @@ def run_slam(
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * conf.border_px + 1, 2 * conf.border_px + 1))
     track_mask = cv2.erode(mask.astype(np.uint8), kernel).astype(bool)
     ctx = _Inputs(indices, images, mask, track_mask, camera, conf, tracker)
-    timings = {"quality": 0.0, "tracking": 0.0, "pose": 0.0, "mapping": 0.0, "bundle_adjustment": 0.0,
-               "relocalisation": 0.0, "global_ba": 0.0, "final_localisation": 0.0}
+    timings = {
+        "quality": 0.0,
+        "tracking": 0.0,
+        "pose": 0.0,
+        "mapping": 0.0,
+        "bundle_adjustment": 0.0,
+        "relocalisation": 0.0,
+        "global_ba": 0.0,
+        "final_localisation": 0.0,
+    }
     seg = _Segment(conf, camera, timings)
     st = _TrackingState(seg=seg, segments=[seg], timings=timings, sharpness=deque(maxlen=conf.blur_history))
 
@@ -443,8 +474,9 @@ def _start_reference(ctx: _Inputs, st: _TrackingState, frame: int, gray_n: np.nd
     st.seg.frame_tracks[frame] = (ids, uv)
 
 
-def _track(ctx: _Inputs, st: _TrackingState, frame: int,
-           prepared: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+def _track(
+    ctx: _Inputs, st: _TrackingState, frame: int, prepared: Any
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Follow the previous frame's tracks into ``frame``.
 
     Returns the surviving track ids ``[n]``, their pixels ``[n, 2]`` and the constant-velocity
@@ -480,8 +512,9 @@ def _track(ctx: _Inputs, st: _TrackingState, frame: int,
     return prev_ids[ok], uv[ok], T_pred
 
 
-def _initialise(ctx: _Inputs, st: _TrackingState, frame: int, ids: np.ndarray, uv: np.ndarray,
-                gray_n: np.ndarray, prepared: Any) -> None:
+def _initialise(
+    ctx: _Inputs, st: _TrackingState, frame: int, ids: np.ndarray, uv: np.ndarray, gray_n: np.ndarray, prepared: Any
+) -> None:
     """Try a two-view initialisation between the reference and ``frame``; restart the reference
     when too few of its tracks survive."""
     conf, seg = ctx.conf, st.seg
@@ -503,13 +536,20 @@ def _initialise(ctx: _Inputs, st: _TrackingState, frame: int, ids: np.ndarray, u
     disp = np.median(np.linalg.norm(uv - st.ref_uv[ref_sel], axis=1)) if len(ids) else 0.0
     init = None
     if disp > conf.init_min_displacement_px:
-        init = initialise_two_view(ctx.camera.K, st.ref_uv[ref_sel], uv, threshold_px=conf.init_threshold_px,
-                                   min_parallax_deg=conf.min_parallax_deg,
-                                   min_median_parallax_deg=conf.init_min_median_parallax_deg,
-                                   min_points=conf.init_min_points, seed=conf.seed)
+        init = initialise_two_view(
+            ctx.camera.K,
+            st.ref_uv[ref_sel],
+            uv,
+            threshold_px=conf.init_threshold_px,
+            min_parallax_deg=conf.min_parallax_deg,
+            min_median_parallax_deg=conf.init_min_median_parallax_deg,
+            min_points=conf.init_min_points,
+            seed=conf.seed,
+        )
     if init is not None:
-        _initialise_map(seg, init, ids, st.ref_ids, st.ref_uv, ref_sel, uv, st.ref_frame, frame, ctx.images,
-                        ctx.indices, prepared)
+        _initialise_map(
+            seg, init, ids, st.ref_ids, st.ref_uv, ref_sel, uv, st.ref_frame, frame, ctx.images, ctx.indices, prepared
+        )
         st.last_kf_frame = frame
         st.count_keyframes("init", 2)
         # Sample fresh tracks at the new keyframe so the map keeps growing.
@@ -520,16 +560,31 @@ def _initialise(ctx: _Inputs, st: _TrackingState, frame: int, ids: np.ndarray, u
     st.add_time("mapping", t0)
 
 
-def _localise(ctx: _Inputs, st: _TrackingState, frame: int, ids: np.ndarray, uv: np.ndarray,
-              T_pred: np.ndarray | None, gray_n: np.ndarray, prepared: Any) -> _Located | None:
+def _localise(
+    ctx: _Inputs,
+    st: _TrackingState,
+    frame: int,
+    ids: np.ndarray,
+    uv: np.ndarray,
+    T_pred: np.ndarray | None,
+    gray_n: np.ndarray,
+    prepared: Any,
+) -> _Located | None:
     """PnP-RANSAC on the tracked map points, relocalisation when it fails; ``None`` when the frame
     is lost (after ``reinit_after`` lost frames in a row a new segment starts at it)."""
     conf, seg = ctx.conf, st.seg
     t0 = time.perf_counter()
     c0 = time.process_time()
     sel, pts, obs = seg.map_correspondences(ids, uv)
-    est = estimate_pose(ctx.camera.K, pts, obs, guess=T_pred, threshold_px=conf.pnp_threshold_px,
-                        min_inliers=conf.min_pnp_inliers, seed=conf.seed)
+    est = estimate_pose(
+        ctx.camera.K,
+        pts,
+        obs,
+        guess=T_pred,
+        threshold_px=conf.pnp_threshold_px,
+        min_inliers=conf.min_pnp_inliers,
+        seed=conf.seed,
+    )
     st.add_time("pose", t0, c0)
     relocalised = False
     if est is not None:
@@ -563,8 +618,9 @@ def _localise(ctx: _Inputs, st: _TrackingState, frame: int, ids: np.ndarray, uv:
     return _Located(est, ids, uv, len(ids) if relocalised else len(sel), relocalised)
 
 
-def _keyframe_decision(ctx: _Inputs, st: _TrackingState, frame: int, located: _Located, rgb: np.ndarray,
-                       gray_n: np.ndarray, prepared: Any) -> None:
+def _keyframe_decision(
+    ctx: _Inputs, st: _TrackingState, frame: int, located: _Located, rgb: np.ndarray, gray_n: np.ndarray, prepared: Any
+) -> None:
     """Make ``frame`` a keyframe when the criteria say so (new tracks, triangulation, local BA);
     it becomes the previous frame either way."""
     conf, seg = ctx.conf, st.seg
@@ -687,8 +743,9 @@ class NoMapError(Exception):
         self.lost = lost
 
 
-def _initialise_map(seg: _Segment, init, ids, ref_ids, ref_uv, ref_sel, uv, ref_frame, frame, images, indices,
-                    prepared) -> None:
+def _initialise_map(
+    seg: _Segment, init, ids, ref_ids, ref_uv, ref_sel, uv, ref_frame, frame, images, indices, prepared
+) -> None:
     """Turn a two-view initialisation into the first two keyframes and their points."""
     good = init.good
     T0 = np.eye(4)
@@ -711,10 +768,17 @@ def _initialise_map(seg: _Segment, init, ids, ref_ids, ref_uv, ref_sel, uv, ref_
     seg.bundle(None, seg.conf.ba_iterations, tolerance=seg.conf.global_ba_tolerance)
 
 
-def _resample(seg: _Segment, conf: SlamConfig, gray_n: np.ndarray, track_mask: np.ndarray, frame: int,
-              ids: np.ndarray | None = None, uv: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def _resample(
+    seg: _Segment,
+    conf: SlamConfig,
+    gray_n: np.ndarray,
+    track_mask: np.ndarray,
+    frame: int,
+    ids: np.ndarray | None = None,
+    uv: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Top the frame's tracks up to ``max_points`` with new corners in empty regions."""
-    if ids is None:
+    if ids is None or uv is None:
         ids, uv = seg.frame_tracks[frame]
     missing = conf.max_points - len(ids)
     if missing > conf.resample_min_missing_share * conf.max_points:
@@ -741,15 +805,28 @@ def _localise_pending(seg: _Segment, conf: SlamConfig) -> None:
             continue
         ids, uv = seg.frame_tracks[f]
         _, pts, obs = seg.map_correspondences(ids, uv)
-        est = estimate_pose(seg.K, pts, obs, guess=guess, threshold_px=conf.pnp_threshold_px,
-                            min_inliers=conf.min_pnp_inliers, seed=conf.seed)
+        est = estimate_pose(
+            seg.K,
+            pts,
+            obs,
+            guess=guess,
+            threshold_px=conf.pnp_threshold_px,
+            min_inliers=conf.min_pnp_inliers,
+            seed=conf.seed,
+        )
         if est is not None:
             seg.poses[f] = est.T_cam_world
             guess = est.T_cam_world
 
 
-def _relocalise(seg: _Segment, conf: SlamConfig, tracker: PointTracker, prepared: Any, T_pred: np.ndarray | None,
-                track_mask: np.ndarray):
+def _relocalise(
+    seg: _Segment,
+    conf: SlamConfig,
+    tracker: PointTracker,
+    prepared: Any,
+    T_pred: np.ndarray | None,
+    track_mask: np.ndarray,
+):
     """Track recent keyframes' map points straight into the frame and solve PnP; newest first."""
     for k, kf_prepared in reversed(seg.kf_images):
         if kf_prepared is None:
@@ -765,8 +842,15 @@ def _relocalise(seg: _Segment, conf: SlamConfig, tracker: PointTracker, prepared
         ok &= inside_mask(track_mask, uv)
         if ok.sum() < conf.min_pnp_inliers:
             continue
-        est = estimate_pose(seg.K, pts[ok], uv[ok], guess=None, threshold_px=conf.pnp_threshold_px,
-                            min_inliers=conf.min_pnp_inliers, seed=conf.seed)
+        est = estimate_pose(
+            seg.K,
+            pts[ok],
+            uv[ok],
+            guess=None,
+            threshold_px=conf.pnp_threshold_px,
+            min_inliers=conf.min_pnp_inliers,
+            seed=conf.seed,
+        )
         if est is None:
             continue
         ids = kf_ids[sel][ok][est.inliers]
@@ -786,8 +870,15 @@ def _final_localisation(seg: _Segment, conf: SlamConfig, smap: SparseMap, new_ro
         p = seg.track_point.view[ids]
         rows = np.where(p >= 0, new_row[np.maximum(p, 0)], -1)
         sel = rows >= 0
-        est = estimate_pose(seg.K, points[rows[sel]], uv[sel], guess=seg.poses.get(f),
-                            threshold_px=conf.pnp_threshold_px, min_inliers=conf.min_pnp_inliers, seed=conf.seed)
+        est = estimate_pose(
+            seg.K,
+            points[rows[sel]],
+            uv[sel],
+            guess=seg.poses.get(f),
+            threshold_px=conf.pnp_threshold_px,
+            min_inliers=conf.min_pnp_inliers,
+            seed=conf.seed,
+        )
         if est is not None:
             registered[f] = est.T_cam_world
     return registered

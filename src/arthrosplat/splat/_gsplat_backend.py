@@ -16,22 +16,55 @@ from arthrosplat.splat import _projection as proj
 
 
 def rasterize_with_gsplat(
-    means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
-    colors: torch.Tensor, viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int, *,
-    near_plane: float, far_plane: float, eps2d: float, sh_degree: int | None,
-    backgrounds: torch.Tensor | None, has_rgb: bool, depth_kind: str | None, has_normals: bool,
-    tile_size: int, render_mode: str,
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    colors: torch.Tensor,
+    viewmats: torch.Tensor,
+    Ks: torch.Tensor,
+    width: int,
+    height: int,
+    *,
+    near_plane: float,
+    far_plane: float,
+    eps2d: float,
+    sh_degree: int | None,
+    backgrounds: torch.Tensor | None,
+    has_rgb: bool,
+    depth_kind: str | None,
+    has_normals: bool,
+    tile_size: int,
+    render_mode: str,
 ) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
     """Same inputs and outputs as ``arthrosplat.splat.rasterization`` (see there)."""
     with optional_imports("backend='gsplat'"):
         import gsplat
 
-    common = dict(near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, packed=False,
-                  tile_size=tile_size, rasterize_mode="classic")
+    common = dict(
+        near_plane=near_plane,
+        far_plane=far_plane,
+        eps2d=eps2d,
+        packed=False,
+        tile_size=tile_size,
+        rasterize_mode="classic",
+    )
     if not has_normals:
         render, alphas, meta = gsplat.rasterization(
-            means, quats, scales, opacities, colors, viewmats, Ks, width, height,
-            sh_degree=sh_degree, backgrounds=backgrounds, render_mode=render_mode, **common)
+            means,
+            quats,
+            scales,
+            opacities,
+            colors,
+            viewmats,
+            Ks,
+            width,
+            height,
+            sh_degree=sh_degree,
+            backgrounds=backgrounds,
+            render_mode=render_mode,
+            **common,
+        )
         return render, alphas, _our_meta(meta, width, height, viewmats.shape[0], tile_size, render_mode)
 
     rgb = proj.gaussian_colors(means, colors, viewmats, sh_degree)  # [C, N, D]
@@ -44,22 +77,35 @@ def rasterize_with_gsplat(
         backgrounds = torch.cat((backgrounds, torch.zeros_like(backgrounds[:, :1]).expand(-1, 3)), dim=-1)
     gsplat_mode = "RGB" if depth_kind is None else f"RGB+{depth_kind}"
     render, alphas, meta = gsplat.rasterization(
-        means, quats, scales, opacities, features, viewmats, Ks, width, height,
-        sh_degree=None, backgrounds=backgrounds, render_mode=gsplat_mode, **common)
+        means,
+        quats,
+        scales,
+        opacities,
+        features,
+        viewmats,
+        Ks,
+        width,
+        height,
+        sh_degree=None,
+        backgrounds=backgrounds,
+        render_mode=gsplat_mode,
+        **common,
+    )
     # gsplat order: colour, normals, [depth]; ours: colour, [depth], normals.
     parts = [render[..., :n_color]]
     if depth_kind is not None:
-        parts.append(render[..., n_color + 3:])
-    parts.append(render[..., n_color:n_color + 3])
-    return (torch.cat(parts, dim=-1), alphas,
-            _our_meta(meta, width, height, viewmats.shape[0], tile_size, render_mode))
+        parts.append(render[..., n_color + 3 :])
+    parts.append(render[..., n_color : n_color + 3])
+    return (torch.cat(parts, dim=-1), alphas, _our_meta(meta, width, height, viewmats.shape[0], tile_size, render_mode))
 
 
-def _our_meta(meta: dict[str, Any], width: int, height: int, n_cams: int, tile_size: int,
-              render_mode: str) -> dict[str, Any]:
+def _our_meta(
+    meta: dict[str, Any], width: int, height: int, n_cams: int, tile_size: int, render_mode: str
+) -> dict[str, Any]:
     out = dict(meta)
-    out.update(width=width, height=height, n_cameras=n_cams, tile_size=tile_size,
-               render_mode=render_mode, backend="gsplat")
+    out.update(
+        width=width, height=height, n_cameras=n_cams, tile_size=tile_size, render_mode=render_mode, backend="gsplat"
+    )
     out.setdefault("gaussian_ids", None)
     out.setdefault("camera_ids", None)
     return out

@@ -154,7 +154,7 @@ def points_from_depth(
     result = (merge(points), merge(colors), merged_normals)
     if len(counts) > target_points:
         keep = np.sort(np.random.default_rng(seed).choice(len(counts), size=target_points, replace=False))
-        result = tuple(values[keep] for values in result)
+        result = (result[0][keep], result[1][keep], result[2][keep])
     return result
 
 
