@@ -83,8 +83,23 @@ def test_debug_shows_the_traceback(tmp_path: Path) -> None:
 
 # In this process: the same entry point, for every command and case.
 
-def test_ingest_is_registered() -> None:
-    assert "ingest" in registered_commands()
+def test_every_command_module_exists_and_registers_its_commands() -> None:
+    """``build_parser`` skips a module it cannot find: a misspelt entry would drop commands silently."""
+    import importlib
+    import importlib.util
+
+    from arthrosplat.cli import _COMMAND_MODULES
+
+    union: set[str] = set()
+    for module_name in _COMMAND_MODULES:
+        assert importlib.util.find_spec(module_name) is not None, module_name
+        subparsers = argparse.ArgumentParser().add_subparsers()
+        importlib.import_module(module_name).register(subparsers)
+        assert subparsers.choices, f"{module_name} registers no command"
+        assert not union & set(subparsers.choices), f"{module_name} registers a command twice"
+        union |= set(subparsers.choices)
+    assert sorted(union) == registered_commands()
+    assert {"ingest", "slam", "depth", "splat", "evaluate", "view", "reconstruct"} <= union
 
 
 @pytest.mark.parametrize("command", registered_commands())

@@ -43,7 +43,7 @@ def test_stereo_depth_on_a_tiny_phantom_matches_ground_truth(tmp_path):
         biases.append(np.median(rel))
     # The tiny clip (192×160, small baselines, a noisy map) gives ~12 % mean error per pixel; a wrong
     # pose, baseline or unit would show as a bias, which must stay within a few per cent.
-    assert np.median(errors) < 0.2
-    assert np.max(np.abs(biases)) < 0.05
-    assert np.median(shares) > 0.4
+    assert np.median(errors) < 0.2  # measured 0.121
+    assert np.max(np.abs(biases)) < 0.04  # measured 0.023
+    assert np.median(shares) > 0.4  # measured 0.68
     assert normals.shape == (*depth.shape, 3)

@@ -9,7 +9,8 @@ import pytest
 from arthrosplat.io import load_npy, write_image, write_json
 from arthrosplat.run import RunPaths, write_stage_record
 
-from test_depth_stereo import CAMERA, plane_sequence
+from conftest import STEREO_CAMERA as CAMERA
+from conftest import plane_sequence
 
 SLAM_SCALE = 0.25  # SLAM units per mm: the map is deliberately not in millimetres
 

@@ -152,7 +152,9 @@ def test_bad_inputs_are_one_line_errors(tiny, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_evaluate_after_a_real_reconstruct(tmp_path):
-    """The real pipeline on a tiny phantom, then every metric (values checked for sanity only)."""
+    """The real pipeline on a tiny phantom, then every metric; the accuracy bounds fail on a 2x
+    regression of what this clip reaches (measured: RMSE 4.87 mm, median 2.17 mm, ATE 0.64 mm,
+    held-out PSNR 18.1 dB)."""
     from arthrosplat.cli import main
 
     # 5 fps: the scope moves enough between frames for the SLAM to initialise on 30 frames
@@ -164,4 +166,5 @@ def test_evaluate_after_a_real_reconstruct(tmp_path):
     metrics = json.loads((run / "eval" / "metrics.json").read_text())
     missing = [key for key in EVERY_KEY if key not in metrics]
     assert not missing, f"missing metrics: {missing}"
-    assert 0 < metrics["rmse_mm"] < 20 and metrics["scale"] > 0
+    assert 0 < metrics["rmse_mm"] < 7.5 and 0 < metrics["median_mm"] < 3.5 and metrics["scale"] > 0
+    assert metrics["ate_mm"] < 1.0 and metrics["psnr_test"] > 15.5

@@ -9,52 +9,9 @@ import torch
 
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.splat import rasterization
+
+from conftest import HEIGHT, PARAMS, WIDTH, make_scene, rel_err
 from reference_rasterizer import box_margin, render_reference
-
-WIDTH, HEIGHT = 45, 37  # partial tiles on the right and bottom edges
-
-
-def look_at_viewmat(eye, target, dtype=torch.float64) -> torch.Tensor:
-    """world→camera [4, 4], OpenCV axes (y down), looking from eye to target."""
-    eye = torch.tensor(eye, dtype=dtype)
-    fwd = torch.tensor(target, dtype=dtype) - eye
-    fwd = fwd / fwd.norm()
-    right = torch.linalg.cross(fwd, torch.tensor([0.0, -1.0, 0.0], dtype=dtype))
-    right = right / right.norm()
-    down = torch.linalg.cross(fwd, right)
-    R = torch.stack([right, down, fwd])
-    view = torch.eye(4, dtype=dtype)
-    view[:3, :3] = R
-    view[:3, 3] = -R @ eye
-    return view
-
-
-def make_scene(n=60, n_cams=2, seed=0, dtype=torch.float64, sh_degree=None, color_dim=3,
-               per_camera_colors=False, opacity_range=(0.05, 0.9), spread=1.0,
-               scale_range=(0.04, 0.25)):
-    """Gaussians in a 2×2×1 box (times spread) around the origin, cameras about 4 units away."""
-    gen = torch.Generator().manual_seed(seed)
-    box = torch.tensor([2.0, 2.0, 1.0], dtype=dtype) * spread
-    means = (torch.rand(n, 3, generator=gen, dtype=dtype) - 0.5) * box
-    quats = torch.randn(n, 4, generator=gen, dtype=dtype) * 2.0  # unnormalised on purpose
-    scales = torch.exp(torch.empty(n, 3, dtype=dtype).uniform_(math.log(scale_range[0]), math.log(scale_range[1]), generator=gen))
-    lo, hi = opacity_range
-    opacities = lo + (hi - lo) * torch.rand(n, generator=gen, dtype=dtype)
-    if sh_degree is None:
-        shape = (n_cams, n, color_dim) if per_camera_colors else (n, color_dim)
-        colors = torch.rand(*shape, generator=gen, dtype=dtype)
-    else:
-        k = (sh_degree + 1) ** 2
-        colors = 0.3 * torch.randn(n, k, 3, generator=gen, dtype=dtype)
-    eyes = [(0.3, -0.2, -4.0), (-1.0, 0.5, -3.6), (1.2, 1.0, -3.8)]
-    viewmats = torch.stack([look_at_viewmat(eyes[i], (0.0, 0.0, 0.0), dtype) for i in range(n_cams)])
-    K = torch.tensor([[50.0, 0, WIDTH / 2], [0, 52.0, HEIGHT / 2], [0, 0, 1]], dtype=dtype)
-    Ks = K.expand(n_cams, 3, 3).clone()
-    return dict(means=means, quats=quats, scales=scales, opacities=opacities, colors=colors,
-                viewmats=viewmats, Ks=Ks)
-
-
-PARAMS = ("means", "quats", "scales", "opacities", "colors")
 
 
 def run_both(scene, ref_dtype=torch.float64, **kwargs):
@@ -90,11 +47,6 @@ def run_both(scene, ref_dtype=torch.float64, **kwargs):
             out["grad_backgrounds"] = bg.grad
         results.append(out)
     return results
-
-
-def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
-    a, b = a.double(), b.double()
-    return float((a - b).norm() / b.norm().clamp_min(1e-12))
 
 
 def assert_match(ours, ref, tol=1e-3):
@@ -313,6 +265,43 @@ def test_package_export_is_the_function_whichever_import_came_first():
     scene = make_scene(n=5, n_cams=1)
     render, _, _ = splat.rasterization(**scene, width=WIDTH, height=HEIGHT, backend="cpu")
     assert render.shape == (1, HEIGHT, WIDTH, 3)
+
+
+@pytest.mark.parametrize("render_mode", ["RGB+ED", "RGB+ED+N"])
+def test_gsplat_glue_calls_gsplats_real_signature(monkeypatch, render_mode):
+    """Every call the glue makes binds to ``gsplat.rasterization`` as the installed gsplat defines it
+    (the CPU wheel imports without CUDA), so a renamed or removed argument fails here."""
+    import inspect
+    import sys
+    import types
+    import typing
+
+    gsplat = pytest.importorskip("gsplat", reason="gsplat (the gpu extra) is not installed")
+    from arthrosplat.splat._gsplat_backend import rasterize_with_gsplat
+
+    signature = inspect.signature(gsplat.rasterization)
+    bound = []
+
+    def recording_rasterization(*args, **kwargs):
+        bound.append(signature.bind(*args, **kwargs))  # TypeError on an unknown or missing argument
+        n_cams, n_channels = args[5].shape[0], args[4].shape[-1]
+        if bound[-1].arguments.get("render_mode", "RGB").endswith("ED"):
+            n_channels += 1
+        height, width = args[8], args[7]
+        return torch.zeros(n_cams, height, width, n_channels), torch.zeros(n_cams, height, width, 1), {}
+
+    monkeypatch.setitem(sys.modules, "gsplat", types.SimpleNamespace(rasterization=recording_rasterization))
+    scene = make_scene(seed=3, sh_degree=1)
+    has_normals = render_mode.endswith("+N")
+    rasterize_with_gsplat(**scene, width=WIDTH, height=HEIGHT, near_plane=0.01, far_plane=1e10, eps2d=0.3,
+                          sh_degree=1, backgrounds=None, has_rgb=True, depth_kind="ED", has_normals=has_normals,
+                          tile_size=16, render_mode=render_mode)
+    assert len(bound) == 1
+    args = bound[0].arguments
+    assert args["packed"] is False and args["rasterize_mode"] == "classic"
+    # gsplat has no "+N" mode: the normals ride as colour channels.
+    assert args["render_mode"] in typing.get_args(signature.parameters["render_mode"].annotation)
+    assert args["sh_degree"] == (None if has_normals else 1)
 
 
 def test_gsplat_glue_orders_channels_like_the_cpu_backend(monkeypatch):

@@ -10,7 +10,8 @@ if not torch.cuda.is_available():
     pytest.skip("the gsplat backend needs CUDA", allow_module_level=True)
 
 from arthrosplat.splat import rasterization  # noqa: E402
-from test_rasterization import HEIGHT, PARAMS, WIDTH, make_scene, rel_err  # noqa: E402
+
+from conftest import HEIGHT, PARAMS, WIDTH, make_scene, rel_err  # noqa: E402
 
 
 @pytest.mark.parametrize("render_mode", ["RGB", "RGB+ED", "RGB+ED+N"])

@@ -69,8 +69,9 @@ def test_reconstruct_writes_every_artefact_and_beats_the_untrained_model(finishe
     held = scene.held_keyframes + scene.held_frames
     untrained = evaluate_views(initial_parameters(scene, conf), held, conf, flat_log_scale(scene, conf),
                                photometric=model_for_scene(scene, conf.photometric_config))
+    # Measured: 22.6 dB against 17.6 dB untrained, SSIM 0.79 against 0.57; half either gain fails.
     assert on_disk["heldout_psnr"] > untrained["psnr"] + 3.0
-    assert on_disk["heldout_ssim"] > untrained["ssim"]
+    assert on_disk["heldout_ssim"] > untrained["ssim"] + 0.12
 
 
 @pytest.mark.slow

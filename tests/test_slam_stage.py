@@ -15,9 +15,11 @@ from arthrosplat.run import RunPaths
 pytestmark = pytest.mark.slow
 
 FRAMES = 64
-# The goal is ATE ≤ 0.3 mm at 384x320 over ≥ 150 frames. This clip has half the resolution (a
-# pixel covers twice the tissue) and under half the frames; the goal itself is kept as the bound.
-ATE_BOUND_MM = 0.3
+# Measured on this clip: ATE 0.027 mm (every frame) and 0.022 mm (five black frames lost), mean
+# reprojection error 0.31 px. The bounds fail on a 2x regression of either (the project's goal,
+# ATE <= 0.3 mm at 384x320 over >= 150 frames, is far looser).
+ATE_BOUND_MM = 0.045
+REPROJECTION_BOUND_PX = 0.5
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +48,7 @@ def test_slam_cli_on_phantom(phantom, tmp_path, capsys):
     np.testing.assert_array_equal(indices, np.arange(FRAMES))  # every frame registered
     summary = json.loads(paths.slam_summary.read_text())
     assert summary["frames_registered"] == FRAMES and summary["lost"] == []
-    assert summary["mean_reprojection_error_px"] < 1.0
+    assert summary["mean_reprojection_error_px"] < REPROJECTION_BOUND_PX
     smap = load_sparse_map(paths)
     keyframes = json.loads(paths.keyframes.read_text())
     assert smap.keyframe_indices.tolist() == keyframes["keyframes"]

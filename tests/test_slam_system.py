@@ -142,3 +142,22 @@ def test_stage_refuses_bad_settings_and_missing_ingest(tmp_path):
         main(SlamConfig(keyframe_similarity=1.5), RunPaths(tmp_path))
     with pytest.raises(ArthrosplatError, match="no finished ingest"):
         main(SlamConfig(), RunPaths(tmp_path))
+
+
+def test_slam_config_is_frozen_and_validates_every_threshold():
+    import dataclasses
+
+    from arthrosplat.errors import ArthrosplatError
+
+    conf = SlamConfig()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        conf.max_points = 100  # type: ignore[misc]
+    assert dataclasses.replace(conf, init_min_tracks=80).init_min_tracks == 80
+    cases = [({"init_min_track_share": 1.5}, "init_min_track_share"),
+             ({"init_min_displacement_px": -1.0}, "init_min_displacement_px"),
+             ({"ba_tolerance": 0.0}, "ba_tolerance"), ({"keyframe_min_gap": 0}, "keyframe_min_gap"),
+             ({"blur_min_history": 40, "blur_history": 30}, "blur_min_history"),
+             ({"illumination": "flash"}, "illumination")]
+    for settings, name in cases:
+        with pytest.raises(ArthrosplatError, match=name):
+            SlamConfig(**settings)

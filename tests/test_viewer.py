@@ -1,14 +1,13 @@
 """The viewer in a real browser: Debian's Chromium, headless, screenshots the viser page.
 
-Chromium is installed with apt-get when missing and the tests run as root (CI); otherwise the
-browser tests are skipped with the reason. The tool logic is driven through the app's own
+The browser tests skip when Chromium is missing (`.ci/run` installs it); the whole file skips
+without viser (the ``viewer`` extra). The tool logic is driven through the app's own
 handlers with the ray a click at a known pixel would send.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import socket
 import subprocess
@@ -18,29 +17,29 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from test_ar import CAMERA, ligament_scene, make_run, scene_poses
+pytest.importorskip("viser", reason="the viewer needs the optional package viser: pip install 'arthrosplat[viewer]'")
 
-CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                  "--window-size=800,600")
+from conftest import AR_CAMERA as CAMERA
+from conftest import ligament_scene, make_run, scene_poses
+
+CHROMIUM_FLAGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--window-size=800,600",
+)
 
 
-def find_or_install_chromium() -> str:
+def find_chromium() -> str:
+    """Debian's Chromium (`.ci/run` installs it); the browser tests skip without it."""
     found = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
-    if found:
-        return found
-    if not hasattr(os, "geteuid") or os.geteuid() != 0 or shutil.which("apt-get") is None:
-        pytest.skip("chromium is not installed and cannot be installed here (needs root and apt-get)")
-    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    try:
-        subprocess.run(["apt-get", "update", "-qq"], env=env, check=True, capture_output=True, timeout=600)
-        subprocess.run(["apt-get", "install", "-y", "-q", "chromium"], env=env, check=True, capture_output=True,
-                       timeout=900)
-    except (subprocess.SubprocessError, OSError) as exc:
-        pytest.skip(f"chromium is missing and `apt-get install chromium` failed: {exc}")
-    found = shutil.which("chromium")
     if not found:
-        pytest.skip("apt-get installed chromium but no chromium executable is on PATH")
+        pytest.skip("chromium is not installed (`apt-get install chromium`; .ci/run does it)")
     return found
 
 
@@ -54,9 +53,19 @@ def screenshot(chromium: str, url: str, out: Path, budget_ms: int = 15000) -> np
     from arthrosplat.io import read_image
 
     with tempfile.TemporaryDirectory() as profile:
-        result = subprocess.run([chromium, *CHROMIUM_FLAGS, f"--virtual-time-budget={budget_ms}",
-                                 f"--user-data-dir={profile}", f"--screenshot={out}", url],
-                                capture_output=True, text=True, timeout=300)
+        result = subprocess.run(
+            [
+                chromium,
+                *CHROMIUM_FLAGS,
+                f"--virtual-time-budget={budget_ms}",
+                f"--user-data-dir={profile}",
+                f"--screenshot={out}",
+                url,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
     assert result.returncode == 0 and out.is_file(), result.stderr[-2000:]
     return read_image(out).astype(np.float64)
 
@@ -89,7 +98,7 @@ def test_viewer_binds_localhost_and_prints_url(viewer):
 
 
 def test_page_loads_and_splats_are_drawn(viewer, tmp_path):
-    chromium = find_or_install_chromium()
+    chromium = find_chromium()
     # The page streams the scene over a websocket in real time; on a loaded machine it may not be
     # complete within the first virtual-time budget, so allow two longer tries.
     for budget_ms in (15000, 30000, 60000):
@@ -104,7 +113,7 @@ def test_page_loads_and_splats_are_drawn(viewer, tmp_path):
 @pytest.mark.slow
 def test_screenshot_without_splats_shows_no_patch(viewer, tmp_path):
     """Control for the test above: with the splat node hidden the red disappears."""
-    chromium = find_or_install_chromium()
+    chromium = find_chromium()
     viewer.splats.visible = False
     try:
         image = screenshot(chromium, viewer.url, tmp_path / "shot.png")
@@ -172,7 +181,7 @@ def test_rendered_view_lighting_switch(viewer):
     seen = viewer.compose_frame(0, "side by side", LIGHTINGS[0])
     even = viewer.compose_frame(0, "side by side", LIGHTINGS[1])
     np.testing.assert_array_equal(seen, even)
-    np.testing.assert_array_equal(seen[:, viewer.session.camera.width:], viewer.session.render_frame(0))
+    np.testing.assert_array_equal(seen[:, viewer.session.camera.width :], viewer.session.render_frame(0))
 
 
 def test_view_command_prints_the_url_and_serves_the_page(viewer):
@@ -182,8 +191,12 @@ def test_view_command_prints_the_url_and_serves_the_page(viewer):
     import urllib.request
 
     port = free_port()
-    process = subprocess.Popen([sys.executable, "-m", "arthrosplat", "view", str(viewer.paths.root), "--port", str(port)],
-                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "arthrosplat", "view", str(viewer.paths.root), "--port", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         url = None
         deadline = time.time() + 120
@@ -212,14 +225,22 @@ def test_real_click_in_the_browser_places_a_landmark(viewer):
 
     from arthrosplat.ar.session import ArRun
 
-    chromium = find_or_install_chromium()
+    chromium = find_chromium()
     viewer.tool.value = "landmark"
     viewer.name_input.value = "clicked"
     debug_port = free_port()
     with tempfile.TemporaryDirectory() as profile:
-        browser = subprocess.Popen([chromium, *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
-                                    f"--remote-debugging-port={debug_port}", viewer.url],
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        browser = subprocess.Popen(
+            [
+                chromium,
+                *CHROMIUM_FLAGS,
+                f"--user-data-dir={profile}",
+                f"--remote-debugging-port={debug_port}",
+                viewer.url,
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         try:
             page = None
             deadline = time.time() + 90
@@ -253,8 +274,14 @@ def test_real_click_in_the_browser_places_a_landmark(viewer):
                 while placed is None and time.time() < deadline:
                     time.sleep(2.0)  # let the scene stream in before (re)trying
                     for kind in ("mouseMoved", "mousePressed", "mouseReleased"):
-                        call("Input.dispatchMouseEvent", type=kind, x=x, y=y, clickCount=1,
-                             button="none" if kind == "mouseMoved" else "left")
+                        call(
+                            "Input.dispatchMouseEvent",
+                            type=kind,
+                            x=x,
+                            y=y,
+                            clickCount=1,
+                            button="none" if kind == "mouseMoved" else "left",
+                        )
                     for _ in range(10):
                         placed = next((m for m in ArRun(viewer.paths).landmarks() if m["name"] == "clicked"), None)
                         if placed:
