@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -90,7 +91,7 @@ def test_core_imports_without_any_extra(tmp_path: Path) -> None:
         capture_output=True,
         text=True,
         timeout=240,
-        env={"PYTHONPATH": str(SRC), "PATH": "/usr/bin:/bin"},
+        env={**os.environ, "PYTHONPATH": str(SRC)},
         cwd=tmp_path,
     )
     assert result.returncode == 0, result.stderr[-2000:]
