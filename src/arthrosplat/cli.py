@@ -23,6 +23,7 @@ from typing import Sequence
 
 from arthrosplat import __version__
 from arthrosplat.errors import ArthrosplatError
+from arthrosplat.extras import missing_extra
 
 # Order is the order of ``arthrosplat --help``. A module that does not exist yet is skipped.
 _COMMAND_MODULES = (
@@ -92,6 +93,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 - the last line of defence for users
         if args.debug:
             raise
+        # An optional dependency imported outside an `optional_imports` block: still name the extra.
+        extra = missing_extra(exc) if isinstance(exc, ModuleNotFoundError) else None
+        if extra is not None:
+            print(f"arthrosplat {args.command}: error: {extra}", file=sys.stderr)
+            return 2
         if isinstance(exc, OSError) and exc.errno is not None:
             # The environment, not a bug: a read-only or full disk, a missing permission.
             print(f"arthrosplat {args.command}: error: {_os_error_line(exc, args)}", file=sys.stderr)
