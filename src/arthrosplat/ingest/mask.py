@@ -1,7 +1,7 @@
-"""Detection of the arthroscope's field stop: the bright disc of the image, black outside.
+"""Detection of the endoscope's field of view: the lit part of the image, black (or dark) outside.
 
-The disc is fixed in the image while the scene moves and the exposure changes, so it is found
-on a per-pixel statistic over many frames rather than on one frame:
+The field stop is fixed in the image while the scene moves and the exposure changes, so it is
+found on a per-pixel statistic over many frames rather than on one frame:
 
 1. brightness = the largest of R, G, B (tissue is red: luminance would darken it);
 2. dark frames are set aside (mean brightness under a quarter of one of the brightest frames'):
@@ -10,18 +10,21 @@ on a per-pixel statistic over many frames rather than on one frame:
 3. per-pixel high percentile (90th) over the lit frames: noise averages out, and a few blown-out
    frames cannot lift the black outside the stop (a per-pixel maximum would); should they still
    hide it, the median is tried next, then all frames;
-4. a low threshold between the black level and the lit level (vignetting darkens the rim),
-   largest connected component, holes filled: the rough disc;
-5. a robust circle fit (RANSAC, then a soft-L1 least-squares fit) to the component's outline,
-   leaving out the stretches where the image border cuts the disc; orientation notches and dark
-   tissue touching the rim are outliers;
-6. refinement to sub-pixel accuracy: along rays from the centre, the crossing of the midpoint
-   between the levels just inside (extrapolated to the rim, for the vignetting) and just outside,
-   then the same robust fit again;
-7. checks: a black band must surround the circle where it is inside the image, and the circle
-   must not cover the whole image; otherwise there is no field stop (the mask is the whole image).
+4. a median filter then a Gaussian (JPEG blocks, sensor noise, thin overlay strokes), a low
+   threshold between the black level and the lit level (vignetting and soft rims darken the
+   edge), largest connected component, holes filled, a morphological opening (cuts text or logos
+   that touch it), and its convex hull: the rough field of view. A hull covering the whole image,
+   or a surround that is not dark, means there is no field stop (the mask is the whole image);
+5. a circle, when one fits: RANSAC, then a soft-L1 least-squares fit to the component's outline,
+   leaving out the stretches where the image border cuts the disc (orientation notches and dark
+   tissue touching the rim are outliers), refined to sub-pixel accuracy along rays from the
+   centre (the crossing of the midpoint between the levels just inside, extrapolated to the rim
+   for the vignetting, and just outside), and moved inward by half the rim's rise for soft rims;
+6. otherwise the convex polygon itself (rectangular crops, octagonal stops of video processors).
 
 Everything is at the native resolution; ingest then warps the mask exactly as it warps frames.
+``field_of_view_changes`` fits each stretch of the sequence on its own and reports where the field
+of view differs from the whole sequence's (the scope turned or zoomed).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -46,10 +50,27 @@ _MIN_CONTRAST = 10.0
 # The rough disc is everything brighter than black + this fraction of (lit - black): low, because
 # vignetting darkens the rim; the rim is then located locally.
 _LEVEL_FRACTION = 0.15
-# A fitted circle is accepted when this fraction of the band just outside it (in the image) is dark.
+# A fit is accepted when this fraction of the band just outside a circle, or of everything outside
+# a polygon, is dark.
 _MIN_DARK_SURROUND = 0.9
 # Up to this many values from the top, the percentile is taken by a running top list.
 _MAX_RUNNING_TOP = 32
+# A lit region whose convex hull covers more than this fraction of the image is no field stop.
+_MAX_COVERAGE = 0.985
+# A circle is the field of view when this share of the outline lies on it and it matches the hull.
+_MIN_ON_CIRCLE = 0.6
+_MIN_CIRCLE_IOU = 0.9
+# An ellipse has two more degrees of freedom: it must hold more of the outline; rounds of dropping
+# points well inside it (dim tissue at the rim).
+_MIN_ON_ELLIPSE = 0.6
+_ELLIPSE_ROUNDS = 4
+# A convex hull that simplifies to at most this many sides is a polygonal stop (rectangle, octagon).
+_MAX_POLYGON_SIDES = 10
+# The per-stretch check: number of stretches, the fewest frames in one, and the IoU below which a
+# stretch's own field of view counts as moved.
+SEGMENTS = 6
+MIN_SEGMENT_FRAMES = 4
+MIN_SEGMENT_IOU = 0.97
 _RANSAC_ITERATIONS = 300
 _SEED = 0
 
@@ -109,26 +130,159 @@ def brightness_statistic(frames: np.ndarray, percentile: float = PERCENTILE) -> 
     return top[-1].astype(np.float32)
 
 
-def detect_field_stop(frames: np.ndarray) -> FieldStop | None:
-    """Find the field-stop circle of a sequence; ``None`` when the frames show no field stop.
+@dataclass(frozen=True)
+class FieldEllipse:
+    """An elliptic field stop (a round stop seen through non-square pixels, e.g. PAL 720x576).
+
+    Centre ``cx, cy`` in continuous pixel coordinates (pixel centres at +0.5), semi-axes ``a, b``
+    in pixels, ``a`` along the direction ``angle_deg`` (degrees from +x towards +y).
+    """
+
+    cx: float
+    cy: float
+    a: float
+    b: float
+    angle_deg: float
+
+    def normalised_radius(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """1 on the ellipse, < 1 inside, for points ``x, y`` (any equal shapes)."""
+        c, s = math.cos(math.radians(self.angle_deg)), math.sin(math.radians(self.angle_deg))
+        dx, dy = x - self.cx, y - self.cy
+        return np.hypot((c * dx + s * dy) / self.a, (-s * dx + c * dy) / self.b)
+
+    def mask(self, width: int, height: int) -> np.ndarray:
+        """``[height, width]`` bool: pixels whose centre lies strictly inside the ellipse."""
+        u = np.arange(width) + 0.5
+        v = np.arange(height) + 0.5
+        return self.normalised_radius(u[None, :], v[:, None]) < 1.0
+
+    def to_dict(self) -> dict[str, float]:
+        return {"cx": self.cx, "cy": self.cy, "a": self.a, "b": self.b, "angle_deg": self.angle_deg}
+
+
+@dataclass(frozen=True)
+class FieldOfView:
+    """The field of view of a sequence at native resolution.
+
+    ``kind`` is ``"circle"`` (``circle`` set), ``"ellipse"`` (``ellipse`` set), ``"polygon"``
+    (``polygon`` set: convex, vertices
+    ``[K, 2]`` x, y in continuous pixel coordinates, on the centres of the outermost inside
+    pixels) or ``"none"`` (no field stop: every pixel is inside).
+    """
+
+    kind: str
+    width: int
+    height: int
+    circle: FieldStop | None = None
+    ellipse: FieldEllipse | None = None
+    polygon: tuple[tuple[float, float], ...] | None = None
+
+    def mask(self) -> np.ndarray:
+        """``[height, width]`` bool, True inside the field of view."""
+        if self.kind == "circle" and self.circle is not None:
+            return self.circle.mask(self.width, self.height)
+        if self.kind == "ellipse" and self.ellipse is not None:
+            return self.ellipse.mask(self.width, self.height)
+        if self.kind == "polygon" and self.polygon is not None:
+            import cv2
+
+            canvas = np.zeros((self.height, self.width), dtype=np.uint8)
+            vertices = np.round(np.asarray(self.polygon) - 0.5).astype(np.int32)
+            cv2.fillPoly(canvas, [vertices], 1)
+            return canvas.astype(bool)
+        return np.ones((self.height, self.width), dtype=bool)
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"kind": self.kind}
+        if self.circle is not None:
+            out["circle_native_px"] = self.circle.to_dict()
+        if self.ellipse is not None:
+            out["ellipse_native_px"] = self.ellipse.to_dict()
+        if self.polygon is not None:
+            out["polygon_native_px"] = [[round(x, 2), round(y, 2)] for x, y in self.polygon]
+        return out
+
+
+def detect_field_of_view(frames: np.ndarray) -> FieldOfView:
+    """The field of view of a sequence: a circle, a convex polygon, or the whole image.
 
     Args:
-        frames: ``[N, H, W, 3]`` uint8 RGB (or ``[N, H, W]``), native resolution; a few dozen
-            frames spread over the sequence are plenty.
-
-    Returns:
-        The circle (it may extend beyond the image where the border cuts the disc), or ``None``
-        when there is no black surround or no usable rim.
+        frames: ``[N, H, W, 3]`` uint8 RGB (or ``[N, H, W]`` brightness), native resolution; a few
+            dozen frames spread over the sequence are plenty, one frame works. Dark frames may
+            be mixed in; the field stop may be off-centre or cut by the image border, its rim soft
+            or its surround dark grey, noisy, with text or logos on it.
     """
-    brightness = channel_max(frames)
+    brightness = channel_max(np.asarray(frames))
+    height, width = brightness.shape[1:3]
     lit = brightness[_lit_frames(brightness)]
     # The high percentile of the lit frames first; should blown-out frames among few lit ones hide
     # the black surround, their median; should the lit/dark split have failed, every frame.
     for subset, percentile in ((lit, PERCENTILE), (lit, 50.0), (brightness, PERCENTILE)):
-        circle = _fit_field_stop(brightness_statistic(subset, percentile))
-        if circle is not None:
-            return circle
-    return None
+        found = _fit_field_of_view(brightness_statistic(subset, percentile))
+        if found is not None:
+            return found
+    return FieldOfView("none", width, height)
+
+
+def detect_field_stop(frames: np.ndarray) -> FieldStop | None:
+    """The field-stop circle of a sequence; ``None`` when the field of view is not a circle.
+
+    Args:
+        frames: as for ``detect_field_of_view``.
+
+    Returns:
+        The circle (it may extend beyond the image where the border cuts the disc), or ``None``.
+    """
+    return detect_field_of_view(frames).circle
+
+
+def detect_fov_mask(frames: np.ndarray) -> np.ndarray:
+    """Field-of-view mask of a sequence: ``[H, W]`` bool, True inside; all True without a field stop.
+
+    Args:
+        frames: as for ``detect_field_of_view``.
+    """
+    return detect_field_of_view(frames).mask()
+
+
+def field_of_view_changes(
+    brightness: np.ndarray, indices: np.ndarray, reference: FieldOfView, segments: int = SEGMENTS,
+) -> list[dict[str, Any]]:
+    """Fit each stretch of the sequence on its own and compare it with the whole sequence's fit.
+
+    The scope may be turned in its coupler or zoomed during a recording; then one mask is wrong for
+    part of it. A stretch whose own field of view has IoU under ``MIN_SEGMENT_IOU`` with
+    ``reference`` (or a different kind) is marked ``"moved": true``.
+
+    Args:
+        brightness: ``[N, H, W]`` uint8 (or ``[N, H, W, 3]``), native resolution, in time order.
+        indices: ``[N]`` input frame index of each.
+        reference: the field of view fitted on all of them.
+        segments: number of consecutive stretches (each gets at least ``MIN_SEGMENT_FRAMES`` frames).
+
+    Returns:
+        Per stretch ``{"first": index, "last": index, "frames": n, "kind": ..., "iou": ..., "moved": bool}``.
+    """
+    brightness = channel_max(np.asarray(brightness))
+    count = min(segments, len(brightness) // MIN_SEGMENT_FRAMES)
+    if count < 2:
+        return []
+    reference_mask = reference.mask()
+    out = []
+    for part in np.array_split(np.arange(len(brightness)), count):
+        own = detect_field_of_view(brightness[part])
+        overlap = _iou(own.mask(), reference_mask)
+        out.append({
+            "first": int(indices[part[0]]), "last": int(indices[part[-1]]), "frames": int(len(part)),
+            "kind": own.kind, "iou": round(overlap, 4),
+            "moved": bool(overlap < MIN_SEGMENT_IOU or own.kind != reference.kind),
+        })
+    return out
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else 1.0
 
 
 def _lit_frames(brightness: np.ndarray) -> np.ndarray:
@@ -143,29 +297,140 @@ def _lit_frames(brightness: np.ndarray) -> np.ndarray:
     return keep if keep.any() else np.ones(len(brightness), dtype=bool)
 
 
-def _fit_field_stop(stat: np.ndarray) -> FieldStop | None:
-    """The field-stop circle on a statistic image ``[H, W]`` float32, or ``None``."""
+def _fit_field_of_view(stat: np.ndarray) -> FieldOfView | None:
+    """The field of view on a statistic image ``[H, W]`` float32; ``None`` when no field stop shows."""
     import cv2
     from scipy import ndimage
 
     height, width = stat.shape
-    sigma = max(1.0, min(height, width) / 400.0)
-    smooth = cv2.GaussianBlur(stat, (0, 0), sigma)
+    short = min(height, width)
+    # The median takes out JPEG blocks, impulse noise and strokes of burned-in text; the Gaussian
+    # then smooths what is left for the sub-pixel rim search.
+    median_size = max(3, (short // 150) | 1)
+    sigma = max(1.0, short / 400.0)
+    filtered = cv2.medianBlur(np.clip(stat, 0, 255).astype(np.uint8), median_size).astype(np.float32)
+    smooth = cv2.GaussianBlur(filtered, (0, 0), sigma)
     black, lit = (float(v) for v in np.percentile(smooth, [100 * _MIN_OUTSIDE_FRACTION, 95.0]))
     if lit - black < _MIN_CONTRAST or black > _BLACK_RATIO * lit:
         log.debug("no field stop on this statistic: darkest %.1f, lit %.1f (no black surround)", black, lit)
         return None
     level = black + _LEVEL_FRACTION * (lit - black)
-    bright = smooth > level
-    _, labels, stats, _ = cv2.connectedComponentsWithStats(bright.astype(np.uint8), connectivity=8)
-    largest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    disc = ndimage.binary_fill_holes(labels == largest)
-    points = _outline_points(disc)
+    region = _largest_component(smooth > level)
+    if region is None:
+        return None
+    # An opening cuts overlays (text, logos, a bright instrument shaft on the border) that touch
+    # the field of view; the hull then fills notches and dark tissue at the rim.
+    radius = max(2, short // 100)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    opened = _largest_component(cv2.morphologyEx(region.astype(np.uint8), cv2.MORPH_OPEN, kernel) > 0)
+    if opened is None:
+        return None
+    region = ndimage.binary_fill_holes(opened)
+    contours, _ = cv2.findContours(region.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    hull = cv2.convexHull(np.concatenate(contours)).reshape(-1, 2)
+    hull_mask = np.zeros((height, width), dtype=np.uint8)
+    cv2.fillPoly(hull_mask, [hull.astype(np.int32)], 1)
+    hull_mask = hull_mask.astype(bool)
+    if hull_mask.mean() > _MAX_COVERAGE:
+        log.debug("no field stop on this statistic: the lit region's hull covers %.1f%% of the image",
+                  100 * hull_mask.mean())
+        return None
+    outside = ~hull_mask
+    dark_outside = float((smooth[outside] < level).mean())
+    if dark_outside < _MIN_DARK_SURROUND:
+        log.debug("no field stop on this statistic: only %.0f%% outside the lit region is dark", 100 * dark_outside)
+        return None
+    circle = _fit_circle(smooth, region, hull_mask, level, sigma)
+    if circle is not None:
+        return FieldOfView("circle", width, height, circle=circle)
+    # Straight-edged stops before ellipses: an ellipse has the freedom to pass near an octagon's edges.
+    polygon = _few_sided(hull, width, height)
+    if polygon is not None:
+        return FieldOfView("polygon", width, height, polygon=polygon)
+    ellipse = _fit_ellipse(region, hull_mask, sigma)
+    if ellipse is not None:
+        return FieldOfView("ellipse", width, height, ellipse=ellipse)
+    vertices = cv2.approxPolyDP(hull.reshape(-1, 1, 2).astype(np.int32), 0.5, True).reshape(-1, 2)
+    return FieldOfView("polygon", width, height, polygon=tuple((float(x) + 0.5, float(y) + 0.5) for x, y in vertices))
+
+
+def _few_sided(hull: np.ndarray, width: int, height: int) -> tuple[tuple[float, float], ...] | None:
+    """The hull ``[K, 2]`` (pixel indices) as a polygon of at most ``_MAX_POLYGON_SIDES`` sides, or ``None``.
+
+    A rectangular crop or an octagonal stop keeps a handful of vertices when simplified to within
+    0.5 % of the image diagonal; a circle or ellipse needs twenty or more.
+    """
+    import cv2
+
+    epsilon = 0.005 * math.hypot(width, height)
+    simplified = cv2.approxPolyDP(hull.reshape(-1, 1, 2).astype(np.int32), epsilon, True).reshape(-1, 2)
+    if len(simplified) > _MAX_POLYGON_SIDES:
+        return None
+    # The hull itself is the mask: the simplification only counted the sides.
+    exact = cv2.approxPolyDP(hull.reshape(-1, 1, 2).astype(np.int32), 0.5, True).reshape(-1, 2)
+    return tuple((float(x) + 0.5, float(y) + 0.5) for x, y in exact)
+
+
+def _fit_ellipse(region: np.ndarray, hull_mask: np.ndarray, sigma: float) -> FieldEllipse | None:
+    """An ellipse through the lit region's outline when one fits it, else ``None``.
+
+    Dim tissue at the rim pulls the outline inward, never outward (the opening has cut what
+    sticks out), so points well inside the current fit are dropped and the fit repeated.
+    """
+    import cv2
+
+    height, width = region.shape
+    points = _outline_points(region)
+    if len(points) < 20:
+        return None
+    keep = np.ones(len(points), dtype=bool)
+    ellipse = None
+    for _ in range(_ELLIPSE_ROUNDS):
+        if keep.sum() < 20:
+            return None
+        (cx, cy), (d1, d2), angle = cv2.fitEllipseDirect(points[keep].astype(np.float32))
+        if not (np.isfinite([cx, cy, d1, d2, angle]).all() and min(d1, d2) > 0):
+            return None
+        ellipse = FieldEllipse(float(cx), float(cy), float(d1) / 2, float(d2) / 2, float(angle))
+        distance = (ellipse.normalised_radius(points[:, 0], points[:, 1]) - 1.0) * 0.5 * (ellipse.a + ellipse.b)
+        tolerance = max(2.0 * sigma, 0.005 * (ellipse.a + ellipse.b))
+        keep = distance > -tolerance
+    assert ellipse is not None
+    if max(ellipse.a, ellipse.b) > 1.5 * min(ellipse.a, ellipse.b):
+        return None  # no round stop seen through any real pixel aspect ratio
+    on_ellipse = np.abs(distance) < tolerance
+    mask = ellipse.mask(width, height)
+    if on_ellipse.mean() < _MIN_ON_ELLIPSE or _iou(mask, hull_mask) < _MIN_CIRCLE_IOU or mask.all():
+        return None
+    return ellipse
+
+
+def _largest_component(binary: np.ndarray) -> np.ndarray | None:
+    import cv2
+
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(binary.astype(np.uint8), connectivity=8)
+    if count < 2:
+        return None
+    return labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+
+
+def _fit_circle(
+    smooth: np.ndarray, region: np.ndarray, hull_mask: np.ndarray, level: float, sigma: float,
+) -> FieldStop | None:
+    """The field-stop circle when the lit region is a (possibly clipped) disc, else ``None``."""
+    height, width = smooth.shape
+    points = _outline_points(region)
     if len(points) < 12:
-        log.debug("no field stop on this statistic: no rim visible (%d outline points)", len(points))
         return None
     circle = _robust_circle(points, inlier_px=max(1.5, 2 * sigma))
     if circle is None:
+        return None
+    # A polygon (an octagonal stop, a rectangular crop) also has a best circle: it is the field
+    # of view only if most of the outline lies on it and it matches the hull (both judged on the
+    # thresholded region, before the rim refinement moves the circle to the edge's midpoint).
+    on_circle = np.abs(np.hypot(points[:, 0] - circle.cx, points[:, 1] - circle.cy) - circle.radius)
+    tolerance = max(2.0 * sigma, 0.01 * circle.radius)
+    if (on_circle < tolerance).mean() < _MIN_ON_CIRCLE or _iou(circle.mask(width, height), hull_mask) < _MIN_CIRCLE_IOU:
         return None
     for _ in range(2):
         rim = _rim_crossings(smooth, circle, sigma=sigma)
@@ -177,30 +442,9 @@ def _fit_field_stop(stat: np.ndarray) -> FieldStop | None:
         circle = refined
     if _covers_image(circle, width, height):
         return None
-    dark_surround = _dark_surround_fraction(smooth, circle, level, sigma)
-    if dark_surround < _MIN_DARK_SURROUND:
-        log.debug("no field stop on this statistic: only %.0f%% of the band outside the circle is dark",
-                  100 * dark_surround)
+    if _dark_surround_fraction(smooth, circle, level, sigma) < _MIN_DARK_SURROUND:
         return None
     return circle
-
-
-def detect_fov_mask(frames: np.ndarray) -> np.ndarray:
-    """Field-of-view mask of a sequence: ``[H, W]`` bool, True inside the field stop.
-
-    Args:
-        frames: ``[N, H, W, 3]`` uint8 RGB (or ``[N, H, W]``), native resolution. Dark or black
-            frames may be mixed in; the disc may be cut by the image border.
-
-    Returns:
-        The disc rasterised at pixel centres; all True when the frames show no field stop.
-    """
-    frames = np.asarray(frames)
-    height, width = frames.shape[1:3]
-    circle = detect_field_stop(frames)
-    if circle is None:
-        return np.ones((height, width), dtype=bool)
-    return circle.mask(width, height)
 
 
 def _ring_samples(

@@ -152,11 +152,11 @@ def main(conf: IngestConfig, paths: RunPaths) -> dict[str, Any]:
 
 def _write_frames(
     source: FrameSource, indices: np.ndarray, rectifier: Rectifier, paths: RunPaths, keep_samples: bool,
-) -> tuple[np.ndarray, list[np.ndarray]]:
+) -> tuple[np.ndarray, list[tuple[int, np.ndarray]]]:
     """Decode, rectify and write the selected frames; the frame folder is swapped in whole.
 
-    Returns the written input indices ``[N]`` int64 and, when ``keep_samples``, the brightness
-    (``[H, W]`` uint8, native) of up to ``MASK_SAMPLE_FRAMES`` frames spread over the selection.
+    Returns the written input indices ``[N]`` int64 and, when ``keep_samples``, ``(input index,
+    brightness)`` (``[H, W]`` uint8, native) of up to ``MASK_SAMPLE_FRAMES`` frames spread over the selection.
     """
     from tqdm import tqdm
 
@@ -164,27 +164,38 @@ def _write_frames(
 
     spread = np.linspace(0, len(indices) - 1, min(MASK_SAMPLE_FRAMES, len(indices))).round().astype(int)
     sample_indices = {int(indices[p]) for p in spread} if keep_samples else set()
-    samples: list[np.ndarray] = []
+    samples: list[tuple[int, np.ndarray]] = []
     written: list[int] = []
     with atomic_dir(paths.frames_dir) as frames_tmp:
         for index, image in tqdm(source.read(indices), total=len(indices), desc="ingest", unit="frame"):
             if index in sample_indices:
-                samples.append(channel_max(image))  # all the detector needs, a third of the memory
+                samples.append((index, channel_max(image)))  # all the detector needs, a third of the memory
             write_image(frames_tmp / f"{index:06d}.png", rectifier.apply(image))
             written.append(index)
     return np.asarray(written, dtype=np.int64), samples
 
 
-def _detect_native_mask(samples: list[np.ndarray], native: Camera) -> tuple[np.ndarray, dict[str, Any]]:
-    """Field-stop mask ``[H, W]`` bool at native resolution from brightness samples, and its description."""
-    from arthrosplat.ingest.mask import detect_field_stop
+def _detect_native_mask(samples: list[tuple[int, np.ndarray]], native: Camera) -> tuple[np.ndarray, dict[str, Any]]:
+    """Field-of-view mask ``[H, W]`` bool at native resolution from ``(input index, brightness)``
+    samples in time order, and its description (with the per-stretch check of ``field_of_view_changes``)."""
+    from arthrosplat.ingest.mask import detect_field_of_view, field_of_view_changes
 
-    circle = detect_field_stop(np.stack(samples))
-    if circle is None:
+    indices = np.array([index for index, _ in samples], dtype=np.int64)
+    brightness = np.stack([image for _, image in samples])
+    fov = detect_field_of_view(brightness)
+    info: dict[str, Any] = {"source": "detected" if fov.kind != "none" else "none", **fov.to_dict(),
+                            "frames_used": len(samples)}
+    if fov.kind == "none":
         log.warning("no field stop found: the mask covers the whole image (give --mask to override)")
-        return np.ones((native.height, native.width), dtype=bool), {"source": "none", "frames_used": len(samples)}
-    info = {"source": "detected", "circle_native_px": circle.to_dict(), "frames_used": len(samples)}
-    return circle.mask(native.width, native.height), info
+    segments = field_of_view_changes(brightness, indices, fov)
+    moved = [segment for segment in segments if segment["moved"]]
+    info["segments"] = segments
+    info["moved"] = bool(moved)
+    if moved:
+        log.warning("the field of view differs in frames %s from the whole sequence's (scope turned or zoomed?); "
+                    "the mask fits the whole sequence: check it or give --mask",
+                    ", ".join(f"{m['first']}-{m['last']} (IoU {m['iou']:.3f})" for m in moved))
+    return fov.mask(), info
 
 
 def read_frames_index(paths: RunPaths) -> dict[str, Any]:
