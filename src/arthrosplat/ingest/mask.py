@@ -315,34 +315,27 @@ def _fit_field_of_view(stat: np.ndarray) -> FieldOfView | None:
         log.debug("no field stop on this statistic: darkest %.1f, lit %.1f (no black surround)", black, lit)
         return None
     level = black + _LEVEL_FRACTION * (lit - black)
-    region = _largest_component(smooth > level)
+    region, hull, hull_mask = _lit_region(smooth > level, short)
     if region is None:
         return None
-    # An opening cuts overlays (text, logos, a bright instrument shaft on the border) that touch
-    # the field of view; the hull then fills notches and dark tissue at the rim.
-    radius = max(2, short // 100)
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
-    opened = _largest_component(cv2.morphologyEx(region.astype(np.uint8), cv2.MORPH_OPEN, kernel) > 0)
-    if opened is None:
-        return None
-    region = ndimage.binary_fill_holes(opened)
-    contours, _ = cv2.findContours(region.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    hull = cv2.convexHull(np.concatenate(contours)).reshape(-1, 2)
-    hull_mask = np.zeros((height, width), dtype=np.uint8)
-    cv2.fillPoly(hull_mask, [hull.astype(np.int32)], 1)
-    hull_mask = hull_mask.astype(bool)
     if hull_mask.mean() > _MAX_COVERAGE:
         log.debug("no field stop on this statistic: the lit region's hull covers %.1f%% of the image",
                   100 * hull_mask.mean())
         return None
-    outside = ~hull_mask
-    dark_outside = float((smooth[outside] < level).mean())
+    dark_outside = float((smooth[~hull_mask] < level).mean())
     if dark_outside < _MIN_DARK_SURROUND:
         log.debug("no field stop on this statistic: only %.0f%% outside the lit region is dark", 100 * dark_outside)
         return None
     circle = _fit_circle(smooth, region, hull_mask, level, sigma)
     if circle is not None:
         return FieldOfView("circle", width, height, circle=circle)
+    # Other shapes are read off a region thresholded at the edge's midpoint: the low threshold
+    # lies beyond it, by about the blur.
+    midpoint = _edge_midpoint(smooth, hull_mask, sigma)
+    if midpoint > level:
+        refined, refined_hull, refined_mask = _lit_region((smooth > midpoint) & _dilate(hull_mask, 2), short)
+        if refined is not None:
+            region, hull, hull_mask = refined, refined_hull, refined_mask
     # Straight-edged stops before ellipses: an ellipse has the freedom to pass near an octagon's edges.
     polygon = _few_sided(hull, width, height)
     if polygon is not None:
@@ -352,6 +345,59 @@ def _fit_field_of_view(stat: np.ndarray) -> FieldOfView | None:
         return FieldOfView("ellipse", width, height, ellipse=ellipse)
     vertices = cv2.approxPolyDP(hull.reshape(-1, 1, 2).astype(np.int32), 0.5, True).reshape(-1, 2)
     return FieldOfView("polygon", width, height, polygon=tuple((float(x) + 0.5, float(y) + 0.5) for x, y in vertices))
+
+
+def _lit_region(bright: np.ndarray, short: int) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+    """The field of view's region in ``bright`` ``[H, W]`` bool, its convex hull ``[K, 2]`` (pixel
+    indices) and the hull's mask; ``(None, ...)`` when nothing is lit.
+
+    Largest component, then a morphological opening (it cuts overlays — text, logos, a bright
+    instrument shaft on the border — that touch the field of view), holes filled; the hull then
+    fills notches and dark tissue at the rim.
+    """
+    import cv2
+    from scipy import ndimage
+
+    empty = np.zeros(bright.shape, dtype=bool)
+    region = _largest_component(bright)
+    if region is None:
+        return None, np.empty((0, 2)), empty
+    radius = max(2, short // 100)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    opened = _largest_component(cv2.morphologyEx(region.astype(np.uint8), cv2.MORPH_OPEN, kernel) > 0)
+    if opened is None:
+        return None, np.empty((0, 2)), empty
+    region = ndimage.binary_fill_holes(opened)
+    contours, _ = cv2.findContours(region.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    hull = cv2.convexHull(np.concatenate(contours)).reshape(-1, 2)
+    hull_mask = np.zeros(bright.shape, dtype=np.uint8)
+    cv2.fillPoly(hull_mask, [hull.astype(np.int32)], 1)
+    return region, hull, hull_mask.astype(bool)
+
+
+def _dilate(mask: np.ndarray, pixels: int) -> np.ndarray:
+    import cv2
+
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * pixels + 1, 2 * pixels + 1))
+    return cv2.dilate(mask.astype(np.uint8), kernel) > 0
+
+
+def _edge_midpoint(smooth: np.ndarray, hull_mask: np.ndarray, sigma: float) -> float:
+    """Midpoint between the level in a band just inside the hull's edge and just outside it.
+
+    The bands start beyond the blur; distances are to the hull's edge inside the image (OpenCV's
+    distance transform does not count the image border as an edge). Medians: dark tissue at the rim and overlays on the surround are a minority.
+    """
+    import cv2
+
+    near, far = 1.0 + 3.0 * sigma, 4.0 + 6.0 * sigma
+    inside = cv2.distanceTransform(hull_mask.astype(np.uint8), cv2.DIST_L2, 5)
+    outside = cv2.distanceTransform((~hull_mask).astype(np.uint8), cv2.DIST_L2, 5)
+    inner = smooth[(inside >= near) & (inside <= far)]
+    outer = smooth[(outside >= near) & (outside <= far)]
+    if inner.size == 0 or outer.size == 0:
+        return -math.inf
+    return 0.5 * (float(np.median(inner)) + float(np.median(outer)))
 
 
 def _few_sided(hull: np.ndarray, width: int, height: int) -> tuple[tuple[float, float], ...] | None:
@@ -432,17 +478,22 @@ def _fit_circle(
     tolerance = max(2.0 * sigma, 0.01 * circle.radius)
     if (on_circle < tolerance).mean() < _MIN_ON_CIRCLE or _iou(circle.mask(width, height), hull_mask) < _MIN_CIRCLE_IOU:
         return None
-    for _ in range(2):
-        rim = _rim_crossings(smooth, circle, sigma=sigma)
+    # The low threshold sits about one rim-sigma beyond the rim's midpoint, a soft rim's tail some
+    # three times as far: the levels either side of the rim, and the surround, are read beyond it.
+    rough_radius = circle.radius
+    rim_tail = 0.0
+    for _ in range(3):
+        rim = _rim_crossings(smooth, circle, sigma=sigma, spread=rim_tail)
         if len(rim) < 12:
             break
         refined = _robust_circle(rim, inlier_px=1.0)
         if refined is None:
             break
         circle = refined
+        rim_tail = min(3.0 * max(0.0, rough_radius - circle.radius - 2.0 * sigma), 0.05 * circle.radius)
     if _covers_image(circle, width, height):
         return None
-    if _dark_surround_fraction(smooth, circle, level, sigma) < _MIN_DARK_SURROUND:
+    if _dark_surround_fraction(smooth, circle, level, sigma, rim_tail) < _MIN_DARK_SURROUND:
         return None
     return circle
 
@@ -467,9 +518,12 @@ def _ring_samples(
     return theta, profiles, inside_image
 
 
-def _dark_surround_fraction(image: np.ndarray, circle: FieldStop, level: float, sigma: float) -> float:
-    """Fraction of the in-image band just outside the circle (beyond the blur ``sigma``) darker than ``level``."""
-    near = 1.0 + 2.0 * sigma
+def _dark_surround_fraction(
+    image: np.ndarray, circle: FieldStop, level: float, sigma: float, rim_tail: float = 0.0,
+) -> float:
+    """Fraction of the in-image band just outside the circle (beyond the blur ``sigma`` and the
+    rim's tail, px) darker than ``level``."""
+    near = 1.0 + 2.0 * sigma + rim_tail
     band = circle.radius + near + np.array([0.0, 1.0, 2.5])
     _, profiles, inside_image = _ring_samples(image, circle, band)
     if inside_image.sum() < 8:
@@ -532,7 +586,7 @@ def _robust_circle(points: np.ndarray, inlier_px: float) -> FieldStop | None:
     return FieldStop(cx, cy, abs(r))
 
 
-def _rim_crossings(image: np.ndarray, circle: FieldStop, sigma: float) -> np.ndarray:
+def _rim_crossings(image: np.ndarray, circle: FieldStop, sigma: float, spread: float = 0.0) -> np.ndarray:
     """Sub-pixel rim points ``[M, 2]`` (continuous coordinates) along rays from the circle's centre.
 
     ``image`` is blurred by ``sigma`` px. Each ray is sampled across the rim, within a few pixels
@@ -540,8 +594,9 @@ def _rim_crossings(image: np.ndarray, circle: FieldStop, sigma: float) -> np.nda
     the midpoint between the level just inside and just outside it; those levels are read next to
     a first estimate of the crossing, because vignetting makes the inside brighter further in.
     Rays that leave the image or have low contrast (dark tissue at the rim) give no point.
+    ``spread`` (px) moves those levels' bands further out on both sides, beyond a soft rim.
     """
-    near = 1.0 + 2.0 * sigma  # beyond the blur of the edge
+    near = 1.0 + 2.0 * sigma + spread  # beyond the blur of the edge (and the soft rim)
     far = near + 3.0
     window = far + 3.0  # room for the levels' bands around a crossing up to 3 px from the rough rim
     step = 0.25
