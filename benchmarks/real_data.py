@@ -11,6 +11,8 @@ and commit are listed by ``--list`` and in ``docs/real.md``); ``OUT`` receives:
 - ``reference_mask.png`` — the hand-made field-of-view mask (255 inside), native resolution:
   a shape chosen by eye on enlarged, gamma-brightened frames (``HAND_MASKS``), rasterised at
   pixel centres;
+- C3VD only: ``native_frames/`` and ``reference_mask_native.png``, the fisheye frames and their
+  mask before undistortion (undistorted at the same K, the picture fills the whole frame);
 - ``reference.tum`` — reference poses camera→world (TUM, mm), when the sequence has any;
   timestamps are frame position / ``fps``;
 - ``sequence.json`` — origin (repository, commit, path), licence, fps, units and notes.
@@ -104,12 +106,12 @@ def _numeric_key(path: Path) -> list:
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name)]
 
 
-def _write_frames(out: Path, frames: list[np.ndarray]) -> None:
+def _write_frames(out: Path, frames: list[np.ndarray], folder: str = "frames") -> None:
     from arthrosplat.io import write_image
 
-    (out / "frames").mkdir(parents=True, exist_ok=True)
+    (out / folder).mkdir(parents=True, exist_ok=True)
     for i, frame in enumerate(frames):
-        write_image(out / "frames" / f"{i:06d}.png", frame)
+        write_image(out / folder / f"{i:06d}.png", frame)
 
 
 def _decode(video: Path) -> list[np.ndarray]:
@@ -139,8 +141,10 @@ def _convert_c3vd(source: Path, out: Path) -> dict:
     width, height = 1350, 1080
     # Undistort to a pinhole with the same K (frames and mask alike); rays outside the native image are no picture.
     map_x, map_y = cv2.fisheye.initUndistortRectifyMap(K, D, np.eye(3), K, (width, height), cv2.CV_32FC1)
-    frames = [cv2.remap(read_image(f), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT) for f in files]
-    _write_frames(out, frames)
+    native = [read_image(f) for f in files]
+    # Undistorted at the same K the picture fills the frame: the field stop is measured on the native frames.
+    _write_frames(out, native, "native_frames")
+    _write_frames(out, [cv2.remap(f, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT) for f in native])
     native_mask = HAND_MASKS["c3vd-cecum-t1a"]().astype(np.float32)
     warped = cv2.remap(native_mask, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     write_image(out / "reference_mask.png", ((warped > 0.5) * 255).astype(np.uint8))
@@ -148,7 +152,7 @@ def _convert_c3vd(source: Path, out: Path) -> dict:
     Camera(width=width, height=height, fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5).save(out / "camera.json")
     write_tum(out / "reference.tum", np.arange(len(files)) / 1.0, T_world_cam)
     return {"frames": len(files), "original_frame_numbers": numbers, "undistorted": "fisheye (k1-k4) -> pinhole, same K",
-            "native_frames_for_the_field_stop": str(source), "reference_poses": "pose.txt, camera->world, mm"}
+            "reference_poses": "pose.txt, camera->world, mm"}
 
 
 def _llff_intrinsics(poses_bounds: Path) -> tuple[int, int, float]:
