@@ -39,3 +39,31 @@ def test_detector_matches_the_hand_made_mask(name: str, frames, kind: str) -> No
     assert fov.kind == kind
     assert fov.mask().shape == truth.shape
     assert iou(fov.mask(), truth) >= 0.97
+
+
+def test_real_tissue_behind_an_off_centre_clipped_soft_stop() -> None:
+    """The in-vivo case of issue 13 rebuilt on real pixels: SurgT's tissue seen through an
+    off-centre field stop clipped flat by the top and bottom borders, with a soft rim (Gaussian
+    edge, 4 px), a dark noisy surround, a burned-in caption and JPEG compression; the circle is
+    the exact truth."""
+    import cv2
+    from scipy.special import erf
+
+    frames = _surgt_left()
+    height, width = frames.shape[1:3]
+    cx, cy, r = 700.3, 498.6, 560.0
+    u = np.arange(width)[None, :] + 0.5
+    v = np.arange(height)[:, None] + 0.5
+    coverage = 0.5 * (1 + erf((r - np.hypot(u - cx, v - cy)) / (np.sqrt(2) * 4.0)))
+    rng = np.random.default_rng(0)
+    out = []
+    for frame in frames:
+        image = frame * coverage[..., None] + 6.0 + rng.normal(0, 2.0, frame.shape)
+        image = np.clip(image, 0, 255).astype(np.uint8)
+        cv2.putText(image, "OR 3  2026-12-15", (20, 60), cv2.FONT_HERSHEY_SIMPLEX, 1.5, (255, 255, 255), 3)
+        ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 50])
+        out.append(cv2.imdecode(data, cv2.IMREAD_COLOR))
+    fov = detect_field_of_view(np.stack(out))
+    assert fov.kind == "circle"
+    assert abs(fov.circle.radius - r) < 1.5 and np.hypot(fov.circle.cx - cx, fov.circle.cy - cy) < 1.5
+    assert iou(fov.mask(), np.hypot(u - cx, v - cy) < r) >= 0.99
