@@ -140,6 +140,8 @@ def _score(stamps: np.ndarray, T: np.ndarray, gt_stamps: np.ndarray, gt_T: np.nd
     from arthrosplat.errors import ArthrosplatError
     from arthrosplat.evaluate.trajectory import evaluate_trajectory
 
+    if len(stamps) < 3:
+        return {"frames_registered": int(len(stamps)), "error": "fewer than 3 registered frames: no ATE"}
     try:
         m = evaluate_trajectory(stamps, T, gt_stamps, gt_T)
     except ArthrosplatError as exc:
@@ -158,7 +160,12 @@ def _colmap_trajectory(colmap, paths, gt: Path, work: Path) -> tuple[np.ndarray,
     from arthrosplat.geometry import invert_pose
     from arthrosplat.ingest import read_frames_index
 
-    colmap(paths, gt, work)
+    from arthrosplat.errors import ArthrosplatError
+
+    try:
+        colmap(paths, gt, work)
+    except ArthrosplatError:
+        pass  # its own scoring needs 3 matched poses; whatever it mapped is read back and scored below
     fps = float(read_frames_index(paths)["fps"])
     models = [pycolmap.Reconstruction(str(p)) for p in sorted((work / "sparse").glob("*")) if p.is_dir()]
     if not models:
@@ -190,25 +197,31 @@ def run_sequence(name: str, sequence: Path, work: Path, args: argparse.Namespace
         entry["reconstruct"] = result
         return entry
     s = result["summary"]
+    slam = json.loads((run / "slam.json").read_text())
+    mask = json.loads((run / "frames.json").read_text())["mask"]
     entry["reconstruct"] = {"iterations": args.iterations, "long_side": args.long_side, "wall_s": result["wall_s"],
-                            "frames_registered": _find(s, "frames_registered"), "frames_total": _find(s, "frames_total"),
-                            "heldout_psnr": _find(s, "heldout_psnr"), "heldout_ssim": _find(s, "heldout_ssim"),
-                            "train_psnr": _find(s, "train_psnr"), **rescore_inside_reference(run, sequence)}
+                            "frames_registered": slam["frames_registered"], "frames_total": slam["frames_total"],
+                            "lost_by_reason": slam.get("lost_by_reason"), "keyframes": s.get("keyframes"),
+                            "run_mask": {k: mask.get(k) for k in ("source", "kind", "moved")},
+                            "run_mask_iou_vs_reference": _run_mask_iou(run, sequence),
+                            "heldout_frames": s.get("heldout_frames"), "heldout_psnr": s.get("heldout_psnr"),
+                            "heldout_ssim": s.get("heldout_ssim"), "train_psnr": s.get("train_psnr"),
+                            "train_ssim": s.get("train_ssim"), **rescore_inside_reference(run, sequence)}
     if (sequence / "reference.tum").is_file():
         entry["ate"] = ate(run, sequence, work / "colmap" / name, colmap=not args.no_colmap)
     return entry
 
 
-def _find(tree, key: str):
-    """The first value of ``key`` anywhere in a nested dict (summary.json nests per stage)."""
-    if isinstance(tree, dict):
-        if key in tree:
-            return tree[key]
-        for value in tree.values():
-            found = _find(value, key)
-            if found is not None:
-                return found
-    return None
+def _run_mask_iou(run: Path, sequence: Path) -> float:
+    """The run's mask (working resolution) against the hand-made one brought to that size."""
+    import cv2
+
+    from arthrosplat.io import read_image
+
+    mask = read_image(run / "mask.png", grayscale=True) > 127
+    reference = read_image(sequence / "reference_mask.png", grayscale=True).astype(np.float32) / 255
+    reference = cv2.resize(reference, (mask.shape[1], mask.shape[0]), interpolation=cv2.INTER_AREA) > 0.5
+    return round(_iou(mask, reference), 4)
 
 
 def main() -> int:
