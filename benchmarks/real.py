@@ -35,7 +35,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-import real_data  # noqa: E402
+import real_data
 
 MIN_FRAMES_FOR_SLAM = 5
 # Sequences whose camera does not move (EndoNeRF) or whose frames are not in time order.
@@ -79,7 +79,7 @@ def reconstruct(sequence: Path, run: Path, fps: float, iterations: int, long_sid
                str(sequence / "camera.json"), "--out", str(run), "--fps", str(fps), "--iterations", str(iterations),
                "--long-side", str(long_side)]
     start = time.perf_counter()
-    done = subprocess.run(command, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
+    done = subprocess.run(command, capture_output=True, text=True, check=False, env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
     wall = time.perf_counter() - start
     if done.returncode != 0:
         return {"ok": False, "error": (done.stderr.strip().splitlines() or ["?"])[-1], "wall_s": round(wall, 1)}
@@ -108,8 +108,9 @@ def rescore_inside_reference(run: Path, sequence: Path) -> dict:
         inside = mask & (target.max(axis=2) > 0)  # the run's own mask blacked out what it left out
         mse = float(((render - target) ** 2)[inside].mean())
         psnrs.append(10 * np.log10(1.0 / max(mse, 1e-12)))
-        t = lambda a: torch.from_numpy(a * inside[..., None]).permute(2, 0, 1)[None]  # noqa: E731
-        ssims.append(float(ssim(t(render), t(target), torch.from_numpy(inside.astype(np.float32))[None, None])))
+        weight = torch.from_numpy(inside.astype(np.float32))
+        render_t, target_t = (torch.from_numpy(a).permute(2, 0, 1)[None] * weight for a in (render, target))
+        ssims.append(float(ssim(render_t, target_t, weight[None, None])))
     return {"heldout_psnr_inside_reference": round(float(np.mean(psnrs)), 2),
             "heldout_ssim_inside_reference": round(float(np.mean(ssims)), 4), "renders": len(renders)}
 
@@ -122,17 +123,19 @@ def ate(run: Path, sequence: Path, work: Path, colmap: bool) -> dict:
     ours_stamps, ours_T = read_tum(RunPaths(run).trajectory)
     out = {"ours": _score(ours_stamps, ours_T, gt_stamps, gt_T)}
     if colmap:
-        from slam import _colmap  # benchmarks/slam.py: the same pycolmap set-up as the phantom benchmark
+        from slam import (
+            _colmap,  # benchmarks/slam.py: the same pycolmap set-up as the phantom benchmark
+        )
 
         paths = RunPaths(run)
         colmap_stamps, colmap_T = _colmap_trajectory(_colmap, paths, sequence / "reference.tum", work)
         out["pycolmap"] = _score(colmap_stamps, colmap_T, gt_stamps, gt_T)
         common = np.intersect1d(np.round(ours_stamps, 6), np.round(colmap_stamps, 6))
         if len(common) >= 3:
-            pick = lambda s, T: T[np.isin(np.round(s, 6), common)]  # noqa: E731
-            out["common_frames"] = int(len(common))
-            out["ours_on_common"] = _score(common, pick(ours_stamps, ours_T), gt_stamps, gt_T)
-            out["pycolmap_on_common"] = _score(common, pick(colmap_stamps, colmap_T), gt_stamps, gt_T)
+            out["common_frames"] = len(common)
+            out["ours_on_common"] = _score(common, ours_T[np.isin(np.round(ours_stamps, 6), common)], gt_stamps, gt_T)
+            out["pycolmap_on_common"] = _score(
+                common, colmap_T[np.isin(np.round(colmap_stamps, 6), common)], gt_stamps, gt_T)
     return out
 
 
@@ -141,12 +144,12 @@ def _score(stamps: np.ndarray, T: np.ndarray, gt_stamps: np.ndarray, gt_T: np.nd
     from arthrosplat.evaluate.trajectory import evaluate_trajectory
 
     if len(stamps) < 3:
-        return {"frames_registered": int(len(stamps)), "error": "fewer than 3 registered frames: no ATE"}
+        return {"frames_registered": len(stamps), "error": "fewer than 3 registered frames: no ATE"}
     try:
         m = evaluate_trajectory(stamps, T, gt_stamps, gt_T)
     except ArthrosplatError as exc:
-        return {"frames_registered": int(len(stamps)), "error": str(exc)}
-    return {"frames_registered": int(len(stamps)), "ate_rmse_mm": round(m["ate_rmse"], 4),
+        return {"frames_registered": len(stamps), "error": str(exc)}
+    return {"frames_registered": len(stamps), "ate_rmse_mm": round(m["ate_rmse"], 4),
             "path_length_mm": round(m["gt_path_length"], 3),
             "ate_percent_of_path": round(100 * m["ate_rmse"] / m["gt_path_length"], 3) if m["gt_path_length"] else None}
 
@@ -157,10 +160,9 @@ def _colmap_trajectory(colmap, paths, gt: Path, work: Path) -> tuple[np.ndarray,
 
     import pycolmap
 
+    from arthrosplat.errors import ArthrosplatError
     from arthrosplat.geometry import invert_pose
     from arthrosplat.ingest import read_frames_index
-
-    from arthrosplat.errors import ArthrosplatError
 
     try:
         colmap(paths, gt, work)

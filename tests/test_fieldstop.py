@@ -17,7 +17,6 @@ import pytest
 
 from arthrosplat.ingest import IngestConfig, load_mask, read_frames_index
 from arthrosplat.ingest.mask import (
-    FieldStop,
     detect_field_of_view,
     detect_field_stop,
     detect_fov_mask,

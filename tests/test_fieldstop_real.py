@@ -61,7 +61,7 @@ def test_real_tissue_behind_an_off_centre_clipped_soft_stop() -> None:
         image = frame * coverage[..., None] + 6.0 + rng.normal(0, 2.0, frame.shape)
         image = np.clip(image, 0, 255).astype(np.uint8)
         cv2.putText(image, "OR 3  2026-12-15", (20, 60), cv2.FONT_HERSHEY_SIMPLEX, 1.5, (255, 255, 255), 3)
-        ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 50])
+        _, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 50])
         out.append(cv2.imdecode(data, cv2.IMREAD_COLOR))
     fov = detect_field_of_view(np.stack(out))
     assert fov.kind == "circle"

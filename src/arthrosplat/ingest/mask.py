@@ -273,7 +273,7 @@ def field_of_view_changes(
         own = detect_field_of_view(brightness[part])
         overlap = _iou(own.mask(), reference_mask)
         out.append({
-            "first": int(indices[part[0]]), "last": int(indices[part[-1]]), "frames": int(len(part)),
+            "first": int(indices[part[0]]), "last": int(indices[part[-1]]), "frames": len(part),
             "kind": own.kind, "iou": round(overlap, 4),
             "moved": bool(overlap < MIN_SEGMENT_IOU or own.kind != reference.kind),
         })
@@ -300,7 +300,6 @@ def _lit_frames(brightness: np.ndarray) -> np.ndarray:
 def _fit_field_of_view(stat: np.ndarray) -> FieldOfView | None:
     """The field of view on a statistic image ``[H, W]`` float32; ``None`` when no field stop shows."""
     import cv2
-    from scipy import ndimage
 
     height, width = stat.shape
     short = min(height, width)
