@@ -89,6 +89,10 @@ class FieldStop:
         v = np.arange(height) + 0.5 - self.cy
         return (u[None, :] ** 2 + v[:, None] ** 2) < self.radius**2
 
+    def radius_along(self, theta: np.ndarray) -> np.ndarray:
+        """Distance from the centre to the rim along directions ``theta`` ``[K]`` (radians)."""
+        return np.full(np.shape(theta), self.radius)
+
     def to_dict(self) -> dict[str, float]:
         return {"cx": self.cx, "cy": self.cy, "radius": self.radius}
 
@@ -149,6 +153,16 @@ class FieldEllipse:
         c, s = math.cos(math.radians(self.angle_deg)), math.sin(math.radians(self.angle_deg))
         dx, dy = x - self.cx, y - self.cy
         return np.hypot((c * dx + s * dy) / self.a, (-s * dx + c * dy) / self.b)
+
+    @property
+    def radius(self) -> float:
+        """Mean semi-axis (sets how many rays sample the rim)."""
+        return 0.5 * (self.a + self.b)
+
+    def radius_along(self, theta: np.ndarray) -> np.ndarray:
+        """Distance from the centre to the rim along directions ``theta`` ``[K]`` (radians)."""
+        phi = np.asarray(theta) - math.radians(self.angle_deg)
+        return 1.0 / np.hypot(np.cos(phi) / self.a, np.sin(phi) / self.b)
 
     def mask(self, width: int, height: int) -> np.ndarray:
         """``[height, width]`` bool: pixels whose centre lies strictly inside the ellipse."""
@@ -339,7 +353,7 @@ def _fit_field_of_view(stat: np.ndarray) -> FieldOfView | None:
     polygon = _few_sided(hull, width, height)
     if polygon is not None:
         return FieldOfView("polygon", width, height, polygon=polygon)
-    ellipse = _fit_ellipse(region, hull_mask, sigma)
+    ellipse = _fit_ellipse(region, hull_mask, smooth, sigma)
     if ellipse is not None:
         return FieldOfView("ellipse", width, height, ellipse=ellipse)
     vertices = cv2.approxPolyDP(hull.reshape(-1, 1, 2).astype(np.int32), 0.5, True).reshape(-1, 2)
@@ -416,20 +430,42 @@ def _few_sided(hull: np.ndarray, width: int, height: int) -> tuple[tuple[float, 
     return tuple((float(x) + 0.5, float(y) + 0.5) for x, y in exact)
 
 
-def _fit_ellipse(region: np.ndarray, hull_mask: np.ndarray, sigma: float) -> FieldEllipse | None:
+def _fit_ellipse(region: np.ndarray, hull_mask: np.ndarray, smooth: np.ndarray, sigma: float) -> FieldEllipse | None:
     """An ellipse through the lit region's outline when one fits it, else ``None``.
 
     Dim tissue at the rim pulls the outline inward, never outward (the opening has cut what
-    sticks out), so points well inside the current fit are dropped and the fit repeated.
+    sticks out), so points well inside the current fit are dropped and the fit repeated. An
+    accepted ellipse is then refined like the circle: rim crossings along rays from its centre
+    in the statistic ``smooth`` (low-contrast rays, i.e. dim tissue, dropped), fitted again.
     """
-    import cv2
-
     height, width = region.shape
     points = _outline_points(region)
     if len(points) < 20:
         return None
+    fitted = _trimmed_ellipse(points, sigma)
+    if fitted is None:
+        return None
+    ellipse, on_ellipse = fitted
+    if max(ellipse.a, ellipse.b) > 1.5 * min(ellipse.a, ellipse.b):
+        return None  # no round stop seen through any real pixel aspect ratio
+    mask = ellipse.mask(width, height)
+    if on_ellipse.mean() < _MIN_ON_ELLIPSE or _iou(mask, hull_mask) < _MIN_CIRCLE_IOU or mask.all():
+        return None
+    for _ in range(2):
+        rim = _rim_crossings(smooth, ellipse, sigma=sigma)
+        refined = _trimmed_ellipse(rim, sigma) if len(rim) >= 20 else None
+        if refined is None:
+            break
+        ellipse = refined[0]
+    return ellipse
+
+
+def _trimmed_ellipse(points: np.ndarray, sigma: float) -> tuple[FieldEllipse, np.ndarray] | None:
+    """``cv2.fitEllipseDirect`` on ``points`` ``[M, 2]``, dropping points well inside the fit and
+    refitting; the ellipse and which points lie on it ``[M]`` bool, or ``None``."""
+    import cv2
+
     keep = np.ones(len(points), dtype=bool)
-    ellipse = None
     for _ in range(_ELLIPSE_ROUNDS):
         if keep.sum() < 20:
             return None
@@ -437,17 +473,10 @@ def _fit_ellipse(region: np.ndarray, hull_mask: np.ndarray, sigma: float) -> Fie
         if not (np.isfinite([cx, cy, d1, d2, angle]).all() and min(d1, d2) > 0):
             return None
         ellipse = FieldEllipse(float(cx), float(cy), float(d1) / 2, float(d2) / 2, float(angle))
-        distance = (ellipse.normalised_radius(points[:, 0], points[:, 1]) - 1.0) * 0.5 * (ellipse.a + ellipse.b)
-        tolerance = max(2.0 * sigma, 0.005 * (ellipse.a + ellipse.b))
+        distance = (ellipse.normalised_radius(points[:, 0], points[:, 1]) - 1.0) * ellipse.radius
+        tolerance = max(2.0 * sigma, 0.01 * ellipse.radius)
         keep = distance > -tolerance
-    assert ellipse is not None
-    if max(ellipse.a, ellipse.b) > 1.5 * min(ellipse.a, ellipse.b):
-        return None  # no round stop seen through any real pixel aspect ratio
-    on_ellipse = np.abs(distance) < tolerance
-    mask = ellipse.mask(width, height)
-    if on_ellipse.mean() < _MIN_ON_ELLIPSE or _iou(mask, hull_mask) < _MIN_CIRCLE_IOU or mask.all():
-        return None
-    return ellipse
+    return ellipse, np.abs(distance) < tolerance
 
 
 def _largest_component(binary: np.ndarray) -> np.ndarray | None:
@@ -498,23 +527,26 @@ def _fit_circle(
 
 
 def _ring_samples(
-    image: np.ndarray, circle: FieldStop, radii: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Bilinear samples of ``image`` on rays from the centre.
+    image: np.ndarray, rim: FieldStop | FieldEllipse, offsets: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Bilinear samples of ``image`` on rays from the centre, at ``offsets`` (px) from the rim.
 
-    Returns ray angles ``[K]``, samples ``[K, len(radii)]`` and whether each ray stays in the image ``[K]``.
+    Returns ray angles ``[K]``, the rim's distance along each ``[K]``, samples ``[K, len(offsets)]``
+    and whether each ray stays in the image ``[K]``.
     """
     from scipy import ndimage
 
     height, width = image.shape
-    count = int(np.clip(2 * math.pi * circle.radius / 1.5, 90, 2880))
+    count = int(np.clip(2 * math.pi * rim.radius / 1.5, 90, 2880))
     theta = np.arange(count) * (2 * math.pi / count)
-    xs = circle.cx + np.cos(theta)[:, None] * radii[None, :]
-    ys = circle.cy + np.sin(theta)[:, None] * radii[None, :]
+    base = rim.radius_along(theta)
+    radii = base[:, None] + offsets[None, :]
+    xs = rim.cx + np.cos(theta)[:, None] * radii
+    ys = rim.cy + np.sin(theta)[:, None] * radii
     inside_image = ((xs >= 0.5) & (xs <= width - 0.5) & (ys >= 0.5) & (ys <= height - 0.5)).all(axis=1)
     # map_coordinates addresses pixel centres by integer index: undo the +0.5 convention.
     profiles = ndimage.map_coordinates(image, [ys - 0.5, xs - 0.5], order=1, mode="nearest")
-    return theta, profiles, inside_image
+    return theta, base, profiles, inside_image
 
 
 def _dark_surround_fraction(
@@ -523,8 +555,8 @@ def _dark_surround_fraction(
     """Fraction of the in-image band just outside the circle (beyond the blur ``sigma`` and the
     rim's tail, px) darker than ``level``."""
     near = 1.0 + 2.0 * sigma + rim_tail
-    band = circle.radius + near + np.array([0.0, 1.0, 2.5])
-    _, profiles, inside_image = _ring_samples(image, circle, band)
+    band = near + np.array([0.0, 1.0, 2.5])
+    _, _, profiles, inside_image = _ring_samples(image, circle, band)
     if inside_image.sum() < 8:
         return 0.0
     return float((profiles[inside_image] < level).mean())
@@ -585,8 +617,11 @@ def _robust_circle(points: np.ndarray, inlier_px: float) -> FieldStop | None:
     return FieldStop(cx, cy, abs(r))
 
 
-def _rim_crossings(image: np.ndarray, circle: FieldStop, sigma: float, spread: float = 0.0) -> np.ndarray:
-    """Sub-pixel rim points ``[M, 2]`` (continuous coordinates) along rays from the circle's centre.
+def _rim_crossings(
+    image: np.ndarray, circle: FieldStop | FieldEllipse, sigma: float, spread: float = 0.0,
+) -> np.ndarray:
+    """Sub-pixel rim points ``[M, 2]`` (continuous coordinates) along rays from the centre of ``circle``
+    (a circle or an ellipse).
 
     ``image`` is blurred by ``sigma`` px. Each ray is sampled across the rim, within a few pixels
     of ``circle`` (the rough fit is that close). The rim is where the profile falls through
@@ -600,7 +635,7 @@ def _rim_crossings(image: np.ndarray, circle: FieldStop, sigma: float, spread: f
     window = far + 3.0  # room for the levels' bands around a crossing up to 3 px from the rough rim
     step = 0.25
     offsets = np.arange(-window, window + step / 2, step)
-    theta, profiles, inside_image = _ring_samples(image, circle, circle.radius + offsets)
+    theta, base, profiles, inside_image = _ring_samples(image, circle, offsets)
     if not inside_image.any():
         return np.empty((0, 2))
     inner = np.median(profiles[:, offsets <= -window + 1.5], axis=1)
@@ -617,7 +652,7 @@ def _rim_crossings(image: np.ndarray, circle: FieldStop, sigma: float, spread: f
     if not usable.any():
         return np.empty((0, 2))
     usable &= contrast > 0.5 * np.median(contrast[usable])
-    r = circle.radius + crossing[usable]
+    r = base[usable] + crossing[usable]
     return np.stack([circle.cx + np.cos(theta[usable]) * r, circle.cy + np.sin(theta[usable]) * r], axis=1)
 
 
