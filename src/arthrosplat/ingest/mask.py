@@ -19,8 +19,10 @@ found on a per-pixel statistic over many frames rather than on one frame:
    leaving out the stretches where the image border cuts the disc (orientation notches and dark
    tissue touching the rim are outliers), refined to sub-pixel accuracy along rays from the
    centre (the crossing of the midpoint between the levels just inside, extrapolated to the rim
-   for the vignetting, and just outside), and moved inward by half the rim's rise for soft rims;
-6. otherwise the convex polygon itself (rectangular crops, octagonal stops of video processors).
+   for the vignetting, and just outside; for a soft rim those levels are read beyond its tail);
+6. otherwise, on the region re-thresholded at the edge's midpoint: a convex polygon of a few
+   sides (rectangular crops, octagonal stops of video processors), else an ellipse (a round stop
+   seen through non-square pixels), refined along rays like the circle, else the hull itself.
 
 Everything is at the native resolution; ingest then warps the mask exactly as it warps frames.
 ``field_of_view_changes`` fits each stretch of the sequence on its own and reports where the field
@@ -356,8 +358,7 @@ def _fit_field_of_view(stat: np.ndarray) -> FieldOfView | None:
     ellipse = _fit_ellipse(region, hull_mask, smooth, sigma)
     if ellipse is not None:
         return FieldOfView("ellipse", width, height, ellipse=ellipse)
-    vertices = cv2.approxPolyDP(hull.reshape(-1, 1, 2).astype(np.int32), 0.5, True).reshape(-1, 2)
-    return FieldOfView("polygon", width, height, polygon=tuple((float(x) + 0.5, float(y) + 0.5) for x, y in vertices))
+    return FieldOfView("polygon", width, height, polygon=_hull_polygon(hull))
 
 
 def _lit_region(bright: np.ndarray, short: int) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
@@ -425,7 +426,13 @@ def _few_sided(hull: np.ndarray, width: int, height: int) -> tuple[tuple[float, 
     simplified = cv2.approxPolyDP(hull.reshape(-1, 1, 2).astype(np.int32), epsilon, True).reshape(-1, 2)
     if len(simplified) > _MAX_POLYGON_SIDES:
         return None
-    # The hull itself is the mask: the simplification only counted the sides.
+    return _hull_polygon(hull)  # the hull itself is the mask: the simplification only counted the sides
+
+
+def _hull_polygon(hull: np.ndarray) -> tuple[tuple[float, float], ...]:
+    """Hull vertices ``[K, 2]`` (pixel indices) as continuous coordinates, collinear ones merged."""
+    import cv2
+
     exact = cv2.approxPolyDP(hull.reshape(-1, 1, 2).astype(np.int32), 0.5, True).reshape(-1, 2)
     return tuple((float(x) + 0.5, float(y) + 0.5) for x, y in exact)
 
