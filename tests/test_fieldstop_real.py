@@ -67,3 +67,32 @@ def test_real_tissue_behind_an_off_centre_clipped_soft_stop() -> None:
     assert fov.kind == "circle"
     assert abs(fov.circle.radius - r) < 1.5 and np.hypot(fov.circle.cx - cx, fov.circle.cy - cy) < 1.5
     assert iou(fov.mask(), np.hypot(u - cx, v - cy) < r) >= 0.99
+
+
+def test_committed_clips_convert_to_the_input_layout(tmp_path: Path) -> None:
+    """benchmarks/real_data.py on the committed clips: frames, camera (OpenCV centres + 0.5) and mask."""
+    import json
+    import sys
+
+    sys.path.insert(0, str(DATA.parents[1]))
+    import real_data
+
+    from arthrosplat.camera import Camera
+
+    surgt = real_data.convert("surgt-left", DATA / "surgt-left", tmp_path / "surgt")
+    assert surgt["frames"] == 10 and len(list((tmp_path / "surgt" / "frames").glob("*.png"))) == 10
+    camera = Camera.load(tmp_path / "surgt" / "camera.json")
+    # calibration.yaml, M1 and D1 (read by eye from the file): fx 1035.30811, cx 596.955017, k3 1.82959007e-03.
+    assert (camera.width, camera.height) == (1280, 1024)
+    assert camera.fx == pytest.approx(1035.30811) and camera.cx == pytest.approx(596.955017 + 0.5)
+    assert camera.cy == pytest.approx(520.410034 + 0.5) and camera.distortion[4] == pytest.approx(1.82959007e-03)
+    first = read_image(tmp_path / "surgt" / "frames" / "000000.png")
+    assert first.shape == (1024, 1280, 3)
+    liver = real_data.convert("open-cas-liver", DATA / "open-cas-liver", tmp_path / "liver")
+    camera = Camera.load(tmp_path / "liver" / "camera.json")
+    assert camera.fx == pytest.approx(439.1244812012) and camera.cy == pytest.approx(308.6358642578 + 0.5)
+    assert len(camera.distortion) == 5 and camera.distortion[0] == pytest.approx(-0.7391278148)
+    np.testing.assert_array_equal(read_image(tmp_path / "liver" / "reference_mask.png", grayscale=True),
+                                  read_image(DATA / "open-cas-liver" / "reference_mask.png", grayscale=True))
+    record = json.loads((tmp_path / "liver" / "sequence.json").read_text())
+    assert record["commit"] == "240b1fa" and "BSD-3" in record["licence"] and liver["frames"] == 1
