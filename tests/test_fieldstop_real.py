@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,9 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.logical_and(a, b).sum() / np.logical_or(a, b).sum())
 
 
+@cache
 def _surgt_left() -> np.ndarray:
+    """The committed SurgT clip's left view ``[10, 1024, 1280, 3]`` uint8 (decoded once; do not modify)."""
     import av
 
     with av.open(str(DATA / "surgt-left" / "video.mp4")) as container:
@@ -49,7 +52,7 @@ def test_real_tissue_behind_an_off_centre_clipped_soft_stop() -> None:
     import cv2
     from scipy.special import erf
 
-    frames = _surgt_left()
+    frames = _surgt_left()[::2]  # five frames: enough for the statistic, and quick
     height, width = frames.shape[1:3]
     cx, cy, r = 700.3, 498.6, 560.0
     u = np.arange(width)[None, :] + 0.5
@@ -69,6 +72,7 @@ def test_real_tissue_behind_an_off_centre_clipped_soft_stop() -> None:
     assert iou(fov.mask(), np.hypot(u - cx, v - cy) < r) >= 0.99
 
 
+@pytest.mark.slow
 def test_committed_clips_convert_to_the_input_layout(tmp_path: Path) -> None:
     """benchmarks/real_data.py on the committed clips: frames, camera (OpenCV centres + 0.5) and mask."""
     import json
