@@ -219,6 +219,11 @@ def test_a_zoom_half_way_is_reported() -> None:
         True, True, False, False]
     steady = field_of_view_changes(before, indices[:12], detect_field_of_view(before), segments=3)
     assert len(steady) == 3 and not any(s["moved"] for s in steady) and min(s["iou"] for s in steady) > 0.99
+    # A dark stretch (scope against tissue, light off) shows no field stop: reported, not "moved".
+    dark = before.copy()
+    dark[4:8] //= 40
+    segments = field_of_view_changes(dark, indices[:12], detect_field_of_view(dark), segments=3)
+    assert [s["kind"] for s in segments] == ["circle", "none", "circle"] and not any(s["moved"] for s in segments)
 
 
 def _camera(path: Path, width: int, height: int) -> Path:

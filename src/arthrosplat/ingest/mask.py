@@ -268,7 +268,8 @@ def field_of_view_changes(
 
     The scope may be turned in its coupler or zoomed during a recording; then one mask is wrong for
     part of it. A stretch whose own field of view has IoU under ``MIN_SEGMENT_IOU`` with
-    ``reference`` (or a different kind) is marked ``"moved": true``.
+    ``reference`` (or a different kind) is marked ``"moved": true``; one that shows no field stop
+    (dark frames) is not.
 
     Args:
         brightness: ``[N, H, W]`` uint8 (or ``[N, H, W, 3]``), native resolution, in time order.
@@ -288,10 +289,12 @@ def field_of_view_changes(
     for part in np.array_split(np.arange(len(brightness)), count):
         own = detect_field_of_view(brightness[part])
         overlap = _iou(own.mask(), reference_mask)
+        # A stretch that shows no field stop at all (dark, scope against tissue) has not moved it.
+        unseen = own.kind == "none" and reference.kind != "none"
         out.append({
             "first": int(indices[part[0]]), "last": int(indices[part[-1]]), "frames": len(part),
             "kind": own.kind, "iou": round(overlap, 4),
-            "moved": bool(overlap < MIN_SEGMENT_IOU or own.kind != reference.kind),
+            "moved": bool(not unseen and (overlap < MIN_SEGMENT_IOU or own.kind != reference.kind)),
         })
     return out
 
