@@ -35,8 +35,15 @@ _REQUIRED_KEYS = ("width", "height", "fx", "fy", "cx", "cy")
 #: fisheye (equidistant, k1..k4 on the angle: ``cv2.fisheye``).
 DISTORTION_MODELS = ("pinhole", "opencv", "fisheye")
 #: Names other tools give the same models (ROS ``camera_info``, Kalibr).
-_MODEL_ALIASES = {"plumb_bob": "opencv", "radtan": "opencv", "rational_polynomial": "opencv", "none": "pinhole",
-                  "equidistant": "fisheye", "opencv_fisheye": "fisheye", "kannala_brandt": "fisheye"}
+_MODEL_ALIASES = {
+    "plumb_bob": "opencv",
+    "radtan": "opencv",
+    "rational_polynomial": "opencv",
+    "none": "pinhole",
+    "equidistant": "fisheye",
+    "opencv_fisheye": "fisheye",
+    "kannala_brandt": "fisheye",
+}
 #: Coefficient names in OpenCV's order, per model; a named-coefficient dict may leave trailing ones out (0).
 _COEFFICIENTS = {"opencv": ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"), "fisheye": ("k1", "k2", "k3", "k4")}
 _LENGTHS = {"opencv": (4, 5, 8), "fisheye": (4,)}
@@ -102,16 +109,21 @@ class Camera:
     def is_fisheye(self) -> bool:
         return self.distortion_model == "fisheye"
 
-    def resized(self, width: int, height: int) -> "Camera":
+    def resized(self, width: int, height: int) -> Camera:
         """The same camera seen at another resolution (intrinsics scaled per axis)."""
         sx = width / self.width
         sy = height / self.height
         return replace(
-            self, width=int(width), height=int(height),
-            fx=self.fx * sx, fy=self.fy * sy, cx=self.cx * sx, cy=self.cy * sy,
+            self,
+            width=int(width),
+            height=int(height),
+            fx=self.fx * sx,
+            fy=self.fy * sy,
+            cx=self.cx * sx,
+            cy=self.cy * sy,
         )
 
-    def without_distortion(self) -> "Camera":
+    def without_distortion(self) -> Camera:
         return replace(self, distortion=(), distortion_model="opencv")
 
     def fov_degrees(self) -> tuple[float, float]:
@@ -160,8 +172,9 @@ class Camera:
         criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
         coefficients = np.asarray(self.distortion, dtype=np.float64)
         if self.is_fisheye:
-            out = cv2.fisheye.undistortPoints(uv, self.K, coefficients, R=np.eye(3), P=np.asarray(new_K, np.float64),
-                                              criteria=criteria)
+            out = cv2.fisheye.undistortPoints(
+                uv, self.K, coefficients, R=np.eye(3), P=np.asarray(new_K, np.float64), criteria=criteria
+            )
         else:
             # positional: (src, K, D, dst, R, P, criteria)
             out = cv2.undistortPoints(uv, self.K, coefficients, None, None, np.asarray(new_K, np.float64), criteria)
@@ -169,8 +182,12 @@ class Camera:
 
     def to_dict(self) -> dict[str, Any]:
         data: dict[str, Any] = {
-            "width": self.width, "height": self.height,
-            "fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy,
+            "width": self.width,
+            "height": self.height,
+            "fx": self.fx,
+            "fy": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
         }
         if self.distortion:
             data["distortion"] = list(self.distortion)
@@ -179,7 +196,7 @@ class Camera:
         return data
 
     @classmethod
-    def from_dict(cls, data: Any, source: str = "camera.json", keys: dict[str, str] | None = None) -> "Camera":
+    def from_dict(cls, data: Any, source: str = "camera.json", keys: dict[str, str] | None = None) -> Camera:
         """Validate and build; every problem is an ``ArthrosplatError`` naming ``source``, the key and the fix.
 
         ``data``: ``width``, ``height`` (whole pixels), ``fx``, ``fy``, ``cx``, ``cy`` (pixels, centres
@@ -195,8 +212,9 @@ class Camera:
             return keys.get(key, key)
 
         if not isinstance(data, dict):
-            raise ArthrosplatError(f"{source}: expected a JSON object with keys {', '.join(_REQUIRED_KEYS)} "
-                                   f"(docs/formats.md)")
+            raise ArthrosplatError(
+                f"{source}: expected a JSON object with keys {', '.join(_REQUIRED_KEYS)} (docs/formats.md)"
+            )
         missing = [name(key) for key in _REQUIRED_KEYS if key not in data]
         if missing:
             raise ArthrosplatError(f"{source}: missing key(s) {', '.join(missing)} (docs/formats.md)")
@@ -204,15 +222,18 @@ class Camera:
         fx, fy, cx, cy = (_number(data[k], f"{source}: key {name(k)}") for k in ("fx", "fy", "cx", "cy"))
         for key, value in (("fx", fx), ("fy", fy)):
             if not value > 0:
-                raise ArthrosplatError(f"{source}: key {name(key)} = {value:g} must be a positive focal length in "
-                                       f"pixels (about width / (2 tan(fov / 2)))")
+                raise ArthrosplatError(
+                    f"{source}: key {name(key)} = {value:g} must be a positive focal length in "
+                    f"pixels (about width / (2 tan(fov / 2)))"
+                )
         for key, value, size in (("cx", cx, width), ("cy", cy, height)):
             low, high = -_PRINCIPAL_POINT_MARGIN * size, (1 + _PRINCIPAL_POINT_MARGIN) * size
             if not low <= value <= high:
                 raise ArthrosplatError(
                     f"{source}: key {name(key)} = {value:g} puts the principal point far outside the "
                     f"{width}x{height} image (allowed {low:g}..{high:g}); it is in pixels from the image's "
-                    f"{'left' if key == 'cx' else 'top'} edge, near {size / 2:g} for most scopes")
+                    f"{'left' if key == 'cx' else 'top'} edge, near {size / 2:g} for most scopes"
+                )
         model, distortion = _distortion(data, source, name)
         camera = cls(width, height, fx, fy, cx, cy, distortion, model)
         if camera.has_distortion:
@@ -229,29 +250,36 @@ class Camera:
         radius = 0.5 * min(self.width, self.height)
         for angle in np.linspace(0.0, 2 * np.pi, 16, endpoint=False):
             direction = np.array([math.cos(angle), math.sin(angle)])
-            steps = np.linspace(0.0, radius, 129)[:, None] * direction   # undistorted pixel offsets
+            steps = np.linspace(0.0, radius, 129)[:, None] * direction  # undistorted pixel offsets
             rays = np.concatenate([steps / [self.fx, self.fy], np.ones((len(steps), 1))], axis=1)
             along = (self.project_rays(rays) - [self.cx, self.cy]) @ direction
             if not np.all(np.isfinite(along)) or np.any(np.diff(along) <= 0):
                 raise ArthrosplatError(
                     f"{what} folds the image (the distorted radius stops growing inside the field of view): "
                     f"check the coefficients' order and sign (OpenCV: k1 k2 p1 p2 k3; fisheye: k1 k2 k3 k4) and "
-                    f"that they are for normalised coordinates, not pixels")
+                    f"that they are for normalised coordinates, not pixels"
+                )
         rays = self.without_distortion().pixel_rays()[:: max(1, self.height // 48), :: max(1, self.width // 48)]
         rays = rays.reshape(-1, 3)
         in_disc = np.hypot(rays[:, 0] * self.fx, rays[:, 1] * self.fy) <= radius
         uv = self.project_rays(rays[in_disc])
-        inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] <= self.width) & (uv[:, 1] >= 0) & (
-            uv[:, 1] <= self.height)
+        inside = (
+            np.isfinite(uv).all(axis=1)
+            & (uv[:, 0] >= 0)
+            & (uv[:, 0] <= self.width)
+            & (uv[:, 1] >= 0)
+            & (uv[:, 1] <= self.height)
+        )
         if inside.mean() < _MIN_COVERED_FRACTION:
             raise ArthrosplatError(
                 f"{what} maps the image to nothing: only {100 * inside.mean():.0f}% of the undistorted field of "
                 f"view sees the input (undistortion would black out the rest); check the coefficients (OpenCV "
                 f"order k1 k2 p1 p2 k3, for normalised coordinates), or pass --no-undistort for frames that are "
-                f"already undistorted")
+                f"already undistorted"
+            )
 
     @classmethod
-    def load(cls, path: str | Path) -> "Camera":
+    def load(cls, path: str | Path) -> Camera:
         """Read any supported calibration file (see the module docstring; ``docs/formats.md``).
 
         ``.json``: our ``camera.json``; ``.yaml`` / ``.yml`` / ``.xml``: OpenCV ``FileStorage``;
@@ -261,12 +289,16 @@ class Camera:
         if path.is_dir():
             found = [path / name for name in ("cameras.bin", "cameras.txt") if (path / name).is_file()]
             if not found:
-                raise ArthrosplatError(f"camera folder {path} holds no COLMAP cameras.bin or cameras.txt; "
-                                       f"pass the calibration file itself (docs/formats.md)")
+                raise ArthrosplatError(
+                    f"camera folder {path} holds no COLMAP cameras.bin or cameras.txt; "
+                    f"pass the calibration file itself (docs/formats.md)"
+                )
             path = found[0]
         if not path.is_file():
-            raise ArthrosplatError(f"camera file not found: {path} (pass --camera with camera.json, an OpenCV "
-                                   f"calibration .yaml/.xml or COLMAP cameras.txt/.bin)")
+            raise ArthrosplatError(
+                f"camera file not found: {path} (pass --camera with camera.json, an OpenCV "
+                f"calibration .yaml/.xml or COLMAP cameras.txt/.bin)"
+            )
         suffix = path.suffix.lower()
         if suffix == ".json":
             return cls.from_dict(read_json(path, "camera file"), source=str(path))
@@ -276,8 +308,10 @@ class Camera:
             return _read_colmap_text(path)
         if suffix == ".bin":
             return _read_colmap_binary(path)
-        raise ArthrosplatError(f"camera file {path}: unknown format {suffix or '(no suffix)'}; use camera.json, an "
-                               f"OpenCV calibration (.yaml, .yml, .xml) or COLMAP cameras.txt / cameras.bin")
+        raise ArthrosplatError(
+            f"camera file {path}: unknown format {suffix or '(no suffix)'}; use camera.json, an "
+            f"OpenCV calibration (.yaml, .yml, .xml) or COLMAP cameras.txt / cameras.bin"
+        )
 
     def save(self, path: str | Path) -> None:
         write_json(path, self.to_dict())
@@ -289,6 +323,7 @@ def load_camera(path: str | Path) -> Camera:
 
 
 # --- validation helpers ---------------------------------------------------------------------------
+
 
 def _number(value: Any, what: str) -> float:
     """A finite float from a JSON number or numeric string; booleans are refused (``True`` is not 1.0)."""
@@ -307,8 +342,9 @@ def _number(value: Any, what: str) -> float:
 def _whole_number(value: Any, what: str) -> int:
     number = _number(value, what)
     if not number.is_integer() or number <= 0:
-        raise ArthrosplatError(f"{what} = {value!r} must be a whole, positive number of pixels "
-                               f"(the input's frame size, e.g. 1920)")
+        raise ArthrosplatError(
+            f"{what} = {value!r} must be a whole, positive number of pixels (the input's frame size, e.g. 1920)"
+        )
     return int(number)
 
 
@@ -318,13 +354,16 @@ def _distortion(data: dict[str, Any], source: str, name) -> tuple[str, tuple[flo
     if raw_model is None:
         model = "opencv"
     elif not isinstance(raw_model, str):
-        raise ArthrosplatError(f"{source}: key {name('distortion_model')} must be one of "
-                               f"{', '.join(DISTORTION_MODELS)}, got {raw_model!r}")
+        raise ArthrosplatError(
+            f"{source}: key {name('distortion_model')} must be one of {', '.join(DISTORTION_MODELS)}, got {raw_model!r}"
+        )
     else:
         model = _MODEL_ALIASES.get(raw_model.strip().lower(), raw_model.strip().lower())
         if model not in DISTORTION_MODELS:
-            raise ArthrosplatError(f"{source}: key {name('distortion_model')} = {raw_model!r} is not a lens model "
-                                   f"arthrosplat knows; use one of {', '.join(DISTORTION_MODELS)}")
+            raise ArthrosplatError(
+                f"{source}: key {name('distortion_model')} = {raw_model!r} is not a lens model "
+                f"arthrosplat knows; use one of {', '.join(DISTORTION_MODELS)}"
+            )
     raw = data.get("distortion")
     key = name("distortion")
     if raw is None or (isinstance(raw, (list, tuple, dict)) and len(raw) == 0):
@@ -334,15 +373,19 @@ def _distortion(data: dict[str, Any], source: str, name) -> tuple[str, tuple[flo
     if model == "pinhole":
         values = raw.values() if isinstance(raw, dict) else raw
         if any(_number(v, f"{source}: key {key}") != 0.0 for v in values):
-            raise ArthrosplatError(f"{source}: key {name('distortion_model')} is pinhole but {key} has non-zero "
-                                   f"coefficients; drop one of them, or set the model to opencv or fisheye")
+            raise ArthrosplatError(
+                f"{source}: key {name('distortion_model')} is pinhole but {key} has non-zero "
+                f"coefficients; drop one of them, or set the model to opencv or fisheye"
+            )
         return "opencv", ()
     names = _COEFFICIENTS[model]
     if isinstance(raw, dict):
         unknown = [k for k in raw if k not in names]
         if unknown:
-            raise ArthrosplatError(f"{source}: key {key} has unknown coefficient(s) {', '.join(map(str, unknown))} "
-                                   f"for the {model} model; use {', '.join(names)}")
+            raise ArthrosplatError(
+                f"{source}: key {key} has unknown coefficient(s) {', '.join(map(str, unknown))} "
+                f"for the {model} model; use {', '.join(names)}"
+            )
         last = max(names.index(k) for k in raw)
         length = min(n for n in _LENGTHS[model] if n > last)
         coefficients = tuple(_number(raw.get(k, 0.0), f"{source}: key {key}.{k}") for k in names[:length])
@@ -350,15 +393,20 @@ def _distortion(data: dict[str, Any], source: str, name) -> tuple[str, tuple[flo
         coefficients = tuple(_number(v, f"{source}: key {key}[{i}]") for i, v in enumerate(raw))
         if len(coefficients) not in _LENGTHS[model]:
             expected = " or ".join(map(str, _LENGTHS[model]))
-            raise ArthrosplatError(f"{source}: key {key} must have {expected} coefficients for the {model} model "
-                                   f"({', '.join(names)}), got {len(coefficients)}")
+            raise ArthrosplatError(
+                f"{source}: key {key} must have {expected} coefficients for the {model} model "
+                f"({', '.join(names)}), got {len(coefficients)}"
+            )
     else:
-        raise ArthrosplatError(f"{source}: key {key} must be a list of coefficients or an object of named ones "
-                               f"({', '.join(names)}), got {json.dumps(raw)}")
+        raise ArthrosplatError(
+            f"{source}: key {key} must be a list of coefficients or an object of named ones "
+            f"({', '.join(names)}), got {json.dumps(raw)}"
+        )
     return model, coefficients
 
 
 # --- other tools' calibration files ---------------------------------------------------------------
+
 
 def _read_opencv_storage(path: Path) -> Camera:
     """An OpenCV ``FileStorage`` calibration (what ``cv2.calibrateCamera`` users save) → :class:`Camera`.
@@ -371,14 +419,22 @@ def _read_opencv_storage(path: Path) -> Camera:
 
     try:
         data = _opencv_storage_fields(path)
-    except (cv2.error, SystemError) as exc:   # the parser's cv2.error arrives wrapped in a SystemError
+    except (cv2.error, SystemError) as exc:  # the parser's cv2.error arrives wrapped in a SystemError
         cause = exc.__cause__ or exc.__context__ or exc
         reason = str(cause).strip().splitlines()[-1] if str(cause).strip() else type(cause).__name__
-        raise ArthrosplatError(f"camera file {path} is not a readable OpenCV FileStorage YAML/XML ({reason}); "
-                               f"write it with cv2.FileStorage (YAML files start with %YAML:1.0)") from None
-    keys = {"width": "image_width", "height": "image_height", "fx": "camera_matrix[0][0]",
-            "fy": "camera_matrix[1][1]", "cx": "camera_matrix[0][2]", "cy": "camera_matrix[1][2]",
-            "distortion": "distortion_coefficients"}
+        raise ArthrosplatError(
+            f"camera file {path} is not a readable OpenCV FileStorage YAML/XML ({reason}); "
+            f"write it with cv2.FileStorage (YAML files start with %YAML:1.0)"
+        ) from None
+    keys = {
+        "width": "image_width",
+        "height": "image_height",
+        "fx": "camera_matrix[0][0]",
+        "fy": "camera_matrix[1][1]",
+        "cx": "camera_matrix[0][2]",
+        "cy": "camera_matrix[1][2]",
+        "distortion": "distortion_coefficients",
+    }
     return Camera.from_dict(data, source=str(path), keys=keys)
 
 
@@ -393,12 +449,15 @@ def _opencv_storage_fields(path: Path) -> dict[str, Any]:
         node = storage.getNode("camera_matrix")
         K = node.mat() if node.isMap() or node.isSeq() else None
         if K is None or K.shape != (3, 3):
-            raise ArthrosplatError(f"{path}: key camera_matrix is missing or not a 3x3 matrix "
-                                   f"(an OpenCV calibration: camera_matrix, distortion_coefficients, "
-                                   f"image_width, image_height)")
+            raise ArthrosplatError(
+                f"{path}: key camera_matrix is missing or not a 3x3 matrix "
+                f"(an OpenCV calibration: camera_matrix, distortion_coefficients, "
+                f"image_width, image_height)"
+            )
         if abs(K[0, 1]) > 1e-9 * abs(K[0, 0]) or not np.allclose(K[2], [0.0, 0.0, 1.0]):
-            raise ArthrosplatError(f"{path}: key camera_matrix must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] "
-                                   f"(no skew), got {K.tolist()}")
+            raise ArthrosplatError(
+                f"{path}: key camera_matrix must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), got {K.tolist()}"
+            )
         data: dict[str, Any] = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2] + 0.5, "cy": K[1, 2] + 0.5}
         for key, ours in (("image_width", "width"), ("image_height", "height")):
             size = storage.getNode(key)
@@ -421,19 +480,30 @@ def _opencv_storage_fields(path: Path) -> dict[str, Any]:
 def _colmap_camera(path: Path, where: str, model_name: str, width: Any, height: Any, params: list[float]) -> Camera:
     """One COLMAP camera → :class:`Camera`. COLMAP's pixel centres are at +0.5 like ours: no shift."""
     if model_name not in _COLMAP_MODELS:
-        raise ArthrosplatError(f"{path}: {where} uses the COLMAP model {model_name}, which arthrosplat does not "
-                               f"read; calibrate with one of {', '.join(_COLMAP_MODELS)}")
+        raise ArthrosplatError(
+            f"{path}: {where} uses the COLMAP model {model_name}, which arthrosplat does not "
+            f"read; calibrate with one of {', '.join(_COLMAP_MODELS)}"
+        )
     model, layout = _COLMAP_MODELS[model_name]
     if len(params) != len(layout):
-        raise ArthrosplatError(f"{path}: {where}: {model_name} has {len(layout)} parameters "
-                               f"({' '.join(layout)}), got {len(params)}")
+        raise ArthrosplatError(
+            f"{path}: {where}: {model_name} has {len(layout)} parameters ({' '.join(layout)}), got {len(params)}"
+        )
     values = dict(zip(layout, params))
     focal_x, focal_y = (values["f"], values["f"]) if "f" in values else (values["fx"], values["fy"])
     coefficients = [values.get(k, 0.0) for k in _COEFFICIENTS.get(model, ())]
     if model == "opencv":
         coefficients = coefficients[: 8 if "k4" in values else (5 if "k3" in values else 4)]
-    data = {"width": width, "height": height, "fx": focal_x, "fy": focal_y, "cx": values["cx"], "cy": values["cy"],
-            "distortion_model": model, "distortion": coefficients}
+    data = {
+        "width": width,
+        "height": height,
+        "fx": focal_x,
+        "fy": focal_y,
+        "cx": values["cx"],
+        "cy": values["cy"],
+        "distortion_model": model,
+        "distortion": coefficients,
+    }
     keys = {k: f"{where} {k}" for k in ("width", "height", "fx", "fy", "cx", "cy")}
     keys["distortion"] = f"{where} distortion parameters"
     return Camera.from_dict(data, source=str(path), keys=keys)
@@ -441,11 +511,15 @@ def _colmap_camera(path: Path, where: str, model_name: str, width: Any, height: 
 
 def _only_camera(path: Path, cameras: list[Camera]) -> Camera:
     if not cameras:
-        raise ArthrosplatError(f"{path} holds no camera; export the model with COLMAP (one camera: CAMERA_ID MODEL "
-                               f"WIDTH HEIGHT PARAMS...) or pass another calibration file")
+        raise ArthrosplatError(
+            f"{path} holds no camera; export the model with COLMAP (one camera: CAMERA_ID MODEL "
+            f"WIDTH HEIGHT PARAMS...) or pass another calibration file"
+        )
     if len(cameras) > 1 and any(c != cameras[0] for c in cameras[1:]):
-        raise ArthrosplatError(f"{path} holds {len(cameras)} different cameras; keep only the one that took this "
-                               f"input (one line in cameras.txt)")
+        raise ArthrosplatError(
+            f"{path} holds {len(cameras)} different cameras; keep only the one that took this "
+            f"input (one line in cameras.txt)"
+        )
     return cameras[0]
 
 
@@ -483,8 +557,9 @@ def _read_colmap_binary(path: Path) -> Camera:
             try:
                 model = pycolmap.CameraModelId(model_id)
             except ValueError:
-                raise ArthrosplatError(f"{path}: camera {number + 1} has an unknown COLMAP model id {model_id}; "
-                                       f"is it a cameras.bin?") from None
+                raise ArthrosplatError(
+                    f"{path}: camera {number + 1} has an unknown COLMAP model id {model_id}; is it a cameras.bin?"
+                ) from None
             size = len(pycolmap.Camera.create_from_model_id(camera_id, model, 1.0, 1, 1).params)
             params = list(struct.unpack_from(f"<{size}d", data, offset))
             offset += 8 * size
@@ -492,6 +567,7 @@ def _read_colmap_binary(path: Path) -> Camera:
     except struct.error:
         raise ArthrosplatError(f"camera file {path} is truncated or not a COLMAP cameras.bin") from None
     if offset != len(data):
-        raise ArthrosplatError(f"camera file {path} has {len(data) - offset} bytes after its cameras; "
-                               f"is it a COLMAP cameras.bin?")
+        raise ArthrosplatError(
+            f"camera file {path} has {len(data) - offset} bytes after its cameras; is it a COLMAP cameras.bin?"
+        )
     return _only_camera(path, cameras)

@@ -21,8 +21,11 @@ def _add_reconstruct_options(parser: argparse.ArgumentParser) -> None:
     from arthrosplat.splat.cli import add_train_arguments
 
     add_ingest_arguments(parser)
-    parser.add_argument("--resume", action="store_true",
-                        help="keep finished stages and sequences (the default; cannot be combined with --force)")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep finished stages and sequences (the default; cannot be combined with --force)",
+    )
     add_slam_arguments(parser)
     add_depth_arguments(parser)
     add_train_arguments(parser)
@@ -45,26 +48,44 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     for action in parser._actions:  # the ingest options speak of one INPUT and one RUN; here they mean more
         if action.dest == "input":
             action.metavar = "INPUTS"
-            action.help = ("folder of videos or image folders (camera.json beside or inside each), "
-                           "or a CSV/JSON manifest")
+            action.help = (
+                "folder of videos or image folders (camera.json beside or inside each), or a CSV/JSON manifest"
+            )
         elif action.dest == "out":
             action.metavar = "ROOT"
             action.help = "batch folder: ROOT/NAME/ per sequence, ROOT/batch.{json,csv,html} (created if needed)"
         elif action.dest == "camera":
-            action.help = ("camera.json for the sequences that have none of their own (beside or inside "
-                           "them, or in the manifest)")
+            action.help = (
+                "camera.json for the sequences that have none of their own (beside or inside them, or in the manifest)"
+            )
         elif action.dest == "force":
             action.help = "recompute every stage of every sequence, finished or not (discards training checkpoints)"
     cluster = parser.add_argument_group("batch options")
-    cluster.add_argument("--address", metavar="ADDR",
-                         help="join this Ray cluster (e.g. HEAD_IP:6379 or 'auto', after `ray start --head`); "
-                              "default: start a local one")
-    cluster.add_argument("--cpus-per-task", type=float, default=1.0, metavar="N",
-                         help="CPUs Ray reserves per sequence; also its torch threads (default: %(default)s)")
-    cluster.add_argument("--gpus-per-task", type=float, default=0.0, metavar="G",
-                         help="GPUs Ray reserves per sequence (fractions share one; default: %(default)s)")
-    cluster.add_argument("--gt-root", metavar="DIR",
-                         help="ground truth: DIR/NAME/gt or DIR/NAME per sequence; `evaluate` runs after reconstruct")
+    cluster.add_argument(
+        "--address",
+        metavar="ADDR",
+        help="join this Ray cluster (e.g. HEAD_IP:6379 or 'auto', after `ray start --head`); "
+        "default: start a local one",
+    )
+    cluster.add_argument(
+        "--cpus-per-task",
+        type=float,
+        default=1.0,
+        metavar="N",
+        help="CPUs Ray reserves per sequence; also its torch threads (default: %(default)s)",
+    )
+    cluster.add_argument(
+        "--gpus-per-task",
+        type=float,
+        default=0.0,
+        metavar="G",
+        help="GPUs Ray reserves per sequence (fractions share one; default: %(default)s)",
+    )
+    cluster.add_argument(
+        "--gt-root",
+        metavar="DIR",
+        help="ground truth: DIR/NAME/gt or DIR/NAME per sequence; `evaluate` runs after reconstruct",
+    )
     parser.set_defaults(func=run)
 
 
@@ -99,8 +120,7 @@ def _is_default(value: object, default: object) -> bool:
     parser gets its own instances of a marker class such as the splat options' default holders)."""
     if value == default:
         return True
-    return (type(value) is type(default) and hasattr(value, "__dict__")
-            and vars(value) == vars(default))
+    return type(value) is type(default) and hasattr(value, "__dict__") and vars(value) == vars(default)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -116,11 +136,17 @@ def run(args: argparse.Namespace) -> int:
         raise ArthrosplatError("--cpus-per-task must be positive and --gpus-per-task not negative")
     sequences = load_sequences(args.input, args.gt_root)
     options = BatchOptions(
-        reconstruct_options=reconstruct_options(args), camera=args.camera, force=args.force, address=args.address,
-        cpus_per_task=args.cpus_per_task, gpus_per_task=args.gpus_per_task,
+        reconstruct_options=reconstruct_options(args),
+        camera=args.camera,
+        force=args.force,
+        address=args.address,
+        cpus_per_task=args.cpus_per_task,
+        gpus_per_task=args.gpus_per_task,
     )
     result = run_batch(sequences, Path(args.out), options)
     counts = result["counts"]
-    print(f"batch: {counts['finished']} of {counts['total']} finished ({counts['skipped']} already), "
-          f"{counts['failed']} failed -> {Path(args.out) / 'batch.json'}")
+    print(
+        f"batch: {counts['finished']} of {counts['total']} finished ({counts['skipped']} already), "
+        f"{counts['failed']} failed -> {Path(args.out) / 'batch.json'}"
+    )
     return 2 if counts["failed"] else 0

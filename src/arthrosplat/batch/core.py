@@ -106,8 +106,9 @@ def current_stage(run: Path) -> str:
     return "evaluate"
 
 
-def run_sequence(seq: dict[str, Any], root: str, argv: list[str], force: bool, threads: int,
-                 call: str) -> dict[str, Any]:
+def run_sequence(
+    seq: dict[str, Any], root: str, argv: list[str], force: bool, threads: int, call: str
+) -> dict[str, Any]:
     """The Ray task: reconstruct (then evaluate) one sequence; never raises for a bad sequence.
 
     ``call`` identifies the batch call: a record already carrying it means this is Ray's retry
@@ -133,10 +134,22 @@ def run_sequence(seq: dict[str, Any], root: str, argv: list[str], force: bool, t
     except ArthrosplatError:
         previous = {}
     attempt = int(previous.get("attempt", 0)) + 1 if previous.get("call") == call else 1
-    record = {"name": seq["name"], "input": seq["input"], "camera": seq["camera"], "gt": seq["gt"],
-              "argv": argv, "state": "running", "error": None, "failed_command": None, "call": call,
-              "attempt": attempt, "host": socket.gethostname(), "pid": os.getpid(),
-              "attempt_started": time.time(), "seconds_evaluate": None}
+    record = {
+        "name": seq["name"],
+        "input": seq["input"],
+        "camera": seq["camera"],
+        "gt": seq["gt"],
+        "argv": argv,
+        "state": "running",
+        "error": None,
+        "failed_command": None,
+        "call": call,
+        "attempt": attempt,
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "attempt_started": time.time(),
+        "seconds_evaluate": None,
+    }
     write_json(record_path, record)
     log_path = batch_dir(root_path) / f"{seq['name']}.log"
     code, error = _command(argv + (["--force"] if force and attempt == 1 else []), log_path)
@@ -211,19 +224,25 @@ def run_batch(sequences: list[Sequence], root: Path, options: BatchOptions) -> d
         # asked for explicitly (--address, or Ray's own RAY_ADDRESS).
         address = options.address or os.environ.get("RAY_ADDRESS") or "local"
         try:
-            ray.init(address=address, include_dashboard=False, log_to_driver=False,
-                     **(options.ray_init if address == "local" else {}))
+            ray.init(
+                address=address,
+                include_dashboard=False,
+                log_to_driver=False,
+                **(options.ray_init if address == "local" else {}),
+            )
         except (ConnectionError, ValueError, RuntimeError) as exc:
             raise ArthrosplatError(f"could not start or join the Ray cluster {address!r}: {exc}") from None
         started_ray = True
     try:
-        task = ray.remote(num_cpus=options.cpus_per_task, num_gpus=options.gpus_per_task, max_retries=MAX_RETRIES,
-                          max_calls=1)(run_sequence)
+        task = ray.remote(
+            num_cpus=options.cpus_per_task, num_gpus=options.gpus_per_task, max_retries=MAX_RETRIES, max_calls=1
+        )(run_sequence)
         threads = max(1, int(options.cpus_per_task))
         call_started = time.time()
         call = f"{socket.gethostname()}:{os.getpid()}:{call_started}"
-        pending = {task.remote(seq.to_dict(), str(root), argvs[seq.name], options.force, threads, call): seq
-                   for seq in todo}
+        pending = {
+            task.remote(seq.to_dict(), str(root), argvs[seq.name], options.force, threads, call): seq for seq in todo
+        }
         with tqdm(total=len(sequences), initial=len(skipped), unit="seq", desc="batch") as bar:
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=1, timeout=POLL_SECONDS)
@@ -252,8 +271,7 @@ def _result(ref: Any, seq: Sequence, root: Path, argv: list[str]) -> dict[str, A
         else:
             first = (str(exc).strip().splitlines() or [""])[0]
             error = f"the worker was lost {MAX_RETRIES + 1} times ({type(exc).__name__}: {first})"
-        record = {**seq.to_dict(), "argv": argv, "state": "failed", "failed_command": "reconstruct",
-                  "error": error}
+        record = {**seq.to_dict(), "argv": argv, "state": "failed", "failed_command": "reconstruct", "error": error}
         write_json(sequence_record_path(root, seq.name), record)
         return record
 

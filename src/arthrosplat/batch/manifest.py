@@ -68,11 +68,14 @@ def load_sequences(inputs: str | Path, gt_root: str | Path | None = None) -> lis
         raise ArthrosplatError(f"INPUTS {inputs} does not exist")
     if not sequences:
         raise ArthrosplatError(
-            f"no sequences in {inputs} (expected videos, image folders or a manifest; docs/batch.md)")
+            f"no sequences in {inputs} (expected videos, image folders or a manifest; docs/batch.md)"
+        )
     if gt_root is not None:
         gt_root = Path(gt_root).resolve()
-        sequences = [seq if seq.gt else Sequence(seq.name, seq.input, seq.camera, str(_gt_of(gt_root, seq.name)))
-                     for seq in sequences]
+        sequences = [
+            seq if seq.gt else Sequence(seq.name, seq.input, seq.camera, str(_gt_of(gt_root, seq.name)))
+            for seq in sequences
+        ]
     _check_names([seq.name for seq in sequences], inputs)
     return sequences
 
@@ -97,7 +100,8 @@ def _discover(folder: Path, video_suffixes: tuple[str, ...]) -> list[Sequence]:
             if len(videos) > 1:
                 raise ArthrosplatError(
                     f"{entry} holds {len(videos)} videos ({', '.join(p.name for p in videos)}); keep one per "
-                    f"sequence folder or list them in a manifest")
+                    f"sequence folder or list them in a manifest"
+                )
             if videos:
                 sequences.append(Sequence(entry.name, str(videos[0].resolve()), _existing(entry / "camera.json")))
             elif any(p.suffix.lower() in IMAGE_SUFFIXES for p in files):
@@ -118,10 +122,14 @@ def _csv_rows(path: Path) -> list[dict[str, Any]]:
         header = [(name or "").strip() for name in (reader.fieldnames or [])]
         missing = [column for column in MANIFEST_COLUMNS if column not in header]
         if missing:
-            raise ArthrosplatError(f"manifest {path} lacks the column(s) {', '.join(missing)} "
-                                   f"(header: name,input,camera[,gt])")
-        return [{(k or "").strip(): (v or "").strip() for k, v in row.items()} for row in reader
-                if any((v or "").strip() for v in row.values() if isinstance(v, str))]
+            raise ArthrosplatError(
+                f"manifest {path} lacks the column(s) {', '.join(missing)} (header: name,input,camera[,gt])"
+            )
+        return [
+            {(k or "").strip(): (v or "").strip() for k, v in row.items()}
+            for row in reader
+            if any((v or "").strip() for v in row.values() if isinstance(v, str))
+        ]
 
 
 def _json_rows(path: Path) -> list[dict[str, Any]]:
@@ -131,8 +139,9 @@ def _json_rows(path: Path) -> list[dict[str, Any]]:
     if isinstance(data, dict) and "sequences" in data:
         data = data["sequences"]
     if not isinstance(data, list) or not all(isinstance(row, dict) for row in data):
-        raise ArthrosplatError(f"manifest {path} must be a list of objects with name, input, camera[, gt] "
-                               f"(or {{\"sequences\": [...]}})")
+        raise ArthrosplatError(
+            f'manifest {path} must be a list of objects with name, input, camera[, gt] (or {{"sequences": [...]}})'
+        )
     for number, row in enumerate(data, start=1):
         missing = [key for key in ("name", "input") if not row.get(key)]
         if missing:
@@ -148,11 +157,14 @@ def _from_rows(rows: list[dict[str, Any]], manifest: Path) -> list[Sequence]:
         if not name or not source:
             raise ArthrosplatError(f"manifest {manifest}: row {number} needs a name and an input")
         camera, gt = row.get("camera") or None, row.get("gt") or None
-        sequences.append(Sequence(
-            name, str(base / source),
-            None if camera is None else str(base / str(camera)),
-            None if gt is None else str(base / str(gt)),
-        ))
+        sequences.append(
+            Sequence(
+                name,
+                str(base / source),
+                None if camera is None else str(base / str(camera)),
+                None if gt is None else str(base / str(gt)),
+            )
+        )
     return sequences
 
 
@@ -162,7 +174,8 @@ def _check_names(names: list[str], inputs: Path) -> None:
         if not _NAME.match(name) or name in RESERVED_NAMES:
             raise ArthrosplatError(
                 f"sequence name {name!r} from {inputs} is not usable as a run folder name (letters, digits, "
-                f". _ - and not batch.json/csv/html)")
+                f". _ - and not batch.json/csv/html)"
+            )
         if name in seen:
             raise ArthrosplatError(f"sequence name {name!r} appears twice in {inputs}; names must be unique")
         seen.add(name)

@@ -19,10 +19,23 @@ from arthrosplat.run import STAGES
 
 #: Columns every row has, in CSV order; the evaluate metrics (``eval/metrics.json`` keys) follow.
 BASE_COLUMNS = (
-    "name", "status", "skipped", "error", "failed_command", "input", "camera", "gt", "run",
-    "frames", "keyframes", "gaussians",
-    *(f"seconds_{stage}" for stage in STAGES), "seconds_evaluate", "seconds_total",
-    "heldout_psnr", "heldout_ssim",
+    "name",
+    "status",
+    "skipped",
+    "error",
+    "failed_command",
+    "input",
+    "camera",
+    "gt",
+    "run",
+    "frames",
+    "keyframes",
+    "gaussians",
+    *(f"seconds_{stage}" for stage in STAGES),
+    "seconds_evaluate",
+    "seconds_total",
+    "heldout_psnr",
+    "heldout_ssim",
 )
 #: Width in pixels of the thumbnails in ``batch.html``.
 THUMBNAIL_WIDTH = 240
@@ -48,11 +61,18 @@ def sequence_row(seq: Sequence, root: Path, record: dict[str, Any] | None, skipp
     paths = RunPaths(root / seq.name)
     finished = record.get("state") == "finished"
     row: dict[str, Any] = {column: None for column in BASE_COLUMNS}
-    row.update(name=seq.name, status="finished" if finished else "failed", skipped=skipped,
-               error=None if finished else (record.get("error") or "not run"),
-               failed_command=None if finished else record.get("failed_command"),
-               input=seq.input, camera=seq.camera, gt=seq.gt, run=seq.name,
-               seconds_evaluate=record.get("seconds_evaluate"))
+    row.update(
+        name=seq.name,
+        status="finished" if finished else "failed",
+        skipped=skipped,
+        error=None if finished else (record.get("error") or "not run"),
+        failed_command=None if finished else record.get("failed_command"),
+        input=seq.input,
+        camera=seq.camera,
+        gt=seq.gt,
+        run=seq.name,
+        seconds_evaluate=record.get("seconds_evaluate"),
+    )
     summary = _read_optional(paths.summary) if finished else {}
     seconds = summary.get("seconds", {})
     for key in ("frames", "keyframes", "gaussians", "heldout_psnr", "heldout_ssim"):
@@ -66,8 +86,9 @@ def sequence_row(seq: Sequence, root: Path, record: dict[str, Any] | None, skipp
     return row
 
 
-def write_summary(sequences: list[Sequence], root: Path, records: dict[str, dict[str, Any]],
-                  skipped: list[str]) -> dict[str, Any]:
+def write_summary(
+    sequences: list[Sequence], root: Path, records: dict[str, dict[str, Any]], skipped: list[str]
+) -> dict[str, Any]:
     """Write ``batch.json``, ``batch.csv`` and ``batch.html`` in ``root``; return what ``batch.json`` holds.
 
     ``records``: the records of the sequences run by this call, by name (others are read from
@@ -136,7 +157,7 @@ def _html(rows: list[dict[str, Any]], root: Path, counts: dict[str, int]) -> str
         cells = [image] + [link if c == "name" else html.escape(_cell(row.get(c))) for c in columns]
         body.append(f'<tr class="{row["status"]}">' + "".join(f"<td>{cell}</td>" for cell in cells) + "</tr>")
     return (
-        "<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>arthrosplat batch</title><style>"
+        '<!doctype html>\n<html><head><meta charset="utf-8"><title>arthrosplat batch</title><style>'
         "body{font-family:sans-serif}table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:2px 6px;"
         "font-size:12px}tr.failed{background:#fdd}</style></head><body>\n"
         f"<h1>arthrosplat batch</h1><p>{counts['finished']} of {counts['total']} finished "

@@ -21,7 +21,9 @@ import numpy as np
 from arthrosplat.camera import Camera
 
 
-def _one_sided(depth: np.ndarray, valid: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _one_sided(
+    depth: np.ndarray, valid: np.ndarray, axis: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Forward and backward differences along ``axis`` and whether each exists (both ends valid)."""
     forward = np.zeros_like(depth)
     backward = np.zeros_like(depth)

@@ -51,9 +51,15 @@ class ScaleFit:
 
     def to_dict(self) -> dict:
         return {
-            "A": self.A, "B": self.B, "model": self.model, "loss": self.loss, "points": self.points,
-            "median_rel_residual": self.median_rel_residual, "rms_rel_residual": self.rms_rel_residual,
-            "inlier_share": self.inlier_share, "flags": list(self.flags),
+            "A": self.A,
+            "B": self.B,
+            "model": self.model,
+            "loss": self.loss,
+            "points": self.points,
+            "median_rel_residual": self.median_rel_residual,
+            "rms_rel_residual": self.rms_rel_residual,
+            "inlier_share": self.inlier_share,
+            "flags": list(self.flags),
         }
 
 
@@ -172,8 +178,9 @@ def fit_scale(
         sq = np.sort(rel**2)
         return float(np.mean(sq[: max(3, int(round(len(sq) * (1.0 - trim))))]))
 
-    result = minimize(objective, np.zeros(2), method="Nelder-Mead",
-                      options={"xatol": xatol, "fatol": fatol, "maxiter": 2000})
+    result = minimize(
+        objective, np.zeros(2), method="Nelder-Mead", options={"xatol": xatol, "fatol": fatol, "maxiter": 2000}
+    )
     A, B = params(result.x)
     pred = predict(result.x)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -186,7 +193,11 @@ def fit_scale(
         flags.append("bad_fit")
     finite = rel[np.isfinite(rel)]
     return ScaleFit(
-        A=float(A), B=float(B), model=model, loss=loss, points=int(d.size),
+        A=float(A),
+        B=float(B),
+        model=model,
+        loss=loss,
+        points=int(d.size),
         median_rel_residual=median_rel,
         rms_rel_residual=float(np.sqrt(np.mean(finite**2))) if finite.size else float("inf"),
         inlier_share=float(np.mean(rel < 0.1)),

@@ -52,14 +52,14 @@ class Similarity:
         T[..., :3, 3] = self.apply(T[..., :3, 3].reshape(-1, 3)).reshape(T[..., :3, 3].shape)
         return T
 
-    def compose(self, first: "Similarity") -> "Similarity":
+    def compose(self, first: Similarity) -> Similarity:
         """``self ∘ first``: apply ``first``, then ``self``."""
         R = np.asarray(self.rotation) @ np.asarray(first.rotation)
         return Similarity(
             self.scale * first.scale, R, self.scale * np.asarray(self.rotation) @ first.translation + self.translation
         )
 
-    def inverse(self) -> "Similarity":
+    def inverse(self) -> Similarity:
         Rt = np.asarray(self.rotation).T
         return Similarity(1.0 / self.scale, Rt, -(Rt @ self.translation) / self.scale)
 
@@ -72,12 +72,13 @@ class Similarity:
         }
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "Similarity":
+    def from_dict(cls, data: dict[str, Any]) -> Similarity:
         return cls(float(data["scale"]), np.asarray(data["rotation"], float), np.asarray(data["translation"], float))
 
 
-def umeyama(source: np.ndarray, target: np.ndarray, with_scale: bool = True,
-            weights: np.ndarray | None = None) -> Similarity:
+def umeyama(
+    source: np.ndarray, target: np.ndarray, with_scale: bool = True, weights: np.ndarray | None = None
+) -> Similarity:
     """Least-squares similarity with ``target ≈ s R source + t`` (Umeyama 1991).
 
     Vectorised (evo's version sums outer products in a Python loop, too slow inside ICP).
@@ -110,8 +111,9 @@ def umeyama(source: np.ndarray, target: np.ndarray, with_scale: bool = True,
     return Similarity(s, R, mu_t - s * R @ mu_s)
 
 
-def sim3_from_trajectories(indices_run: np.ndarray, T_run: np.ndarray, indices_gt: np.ndarray,
-                           T_gt: np.ndarray, min_spread_ratio: float = 0.05) -> tuple[Similarity, int]:
+def sim3_from_trajectories(
+    indices_run: np.ndarray, T_run: np.ndarray, indices_gt: np.ndarray, T_gt: np.ndarray, min_spread_ratio: float = 0.05
+) -> tuple[Similarity, int]:
     """Sim(3) mapping the run's camera poses onto the GT ones, matched by frame index.
 
     Umeyama on the camera centres when they span a plane or a volume. When they lie (nearly) on a
@@ -128,8 +130,7 @@ def sim3_from_trajectories(indices_run: np.ndarray, T_run: np.ndarray, indices_g
     Returns:
         The similarity and the number of frames matched.
     """
-    common, run_rows, gt_rows = np.intersect1d(np.asarray(indices_run), np.asarray(indices_gt),
-                                               return_indices=True)
+    common, run_rows, gt_rows = np.intersect1d(np.asarray(indices_run), np.asarray(indices_gt), return_indices=True)
     if len(common) < 3:
         raise ArthrosplatError(f"only {len(common)} frames are both in the run's and the GT trajectory; need ≥ 3")
     source, target = T_run[run_rows, :3, 3], T_gt[gt_rows, :3, 3]
@@ -159,11 +160,20 @@ class IcpResult:
     inlier_fraction: float
 
 
-def icp_with_scale(source: np.ndarray, target: np.ndarray | cKDTree, init: Similarity | None = None, *,
-                   target_normals: np.ndarray | None = None, seen: np.ndarray | None = None,
-                   anchors: tuple[np.ndarray, np.ndarray] | None = None, anchor_weight: float = 1.0,
-                   estimate_scale: bool = True, max_iterations: int = 60,
-                   trim_fraction: float = 0.9, tolerance: float = 1e-6) -> IcpResult:
+def icp_with_scale(
+    source: np.ndarray,
+    target: np.ndarray | cKDTree,
+    init: Similarity | None = None,
+    *,
+    target_normals: np.ndarray | None = None,
+    seen: np.ndarray | None = None,
+    anchors: tuple[np.ndarray, np.ndarray] | None = None,
+    anchor_weight: float = 1.0,
+    estimate_scale: bool = True,
+    max_iterations: int = 60,
+    trim_fraction: float = 0.9,
+    tolerance: float = 1e-6,
+) -> IcpResult:
     """Trimmed ICP of ``source`` onto ``target`` estimating a similarity (or, without scale, a rigid motion).
 
     Each iteration pairs every source point with its nearest target point and keeps the closest
@@ -258,7 +268,7 @@ def icp_with_scale(source: np.ndarray, target: np.ndarray | cKDTree, init: Simil
             break
     distances, _ = tree.query(current.apply(source), workers=-1)
     kept = np.sort(distances)[:keep]
-    return IcpResult(current, iteration, converged, float(np.sqrt(np.mean(kept ** 2))), keep / len(source))
+    return IcpResult(current, iteration, converged, float(np.sqrt(np.mean(kept**2))), keep / len(source))
 
 
 def _closest(distances: np.ndarray, keep: int) -> np.ndarray:
@@ -266,8 +276,14 @@ def _closest(distances: np.ndarray, keep: int) -> np.ndarray:
     return np.argpartition(distances, keep - 1)[:keep] if keep < len(distances) else np.arange(len(distances))
 
 
-def _point_to_plane_step(points: np.ndarray, matches: np.ndarray, normals: np.ndarray, weights: np.ndarray,
-                         with_scale: bool = True, damping: float = 1e-6) -> Similarity:
+def _point_to_plane_step(
+    points: np.ndarray,
+    matches: np.ndarray,
+    normals: np.ndarray,
+    weights: np.ndarray,
+    with_scale: bool = True,
+    damping: float = 1e-6,
+) -> Similarity:
     """One linearised similarity step minimising ``Σ w ((δ(p) − q) · n)²``.
 
     ``δ(p) = e^σ R(ω) (p − c) + c + τ`` about the weighted centroid ``c`` (so that scale and
@@ -279,8 +295,8 @@ def _point_to_plane_step(points: np.ndarray, matches: np.ndarray, normals: np.nd
     w = weights / weights.sum()
     centre = w @ points
     local = points - centre
-    radius = float(np.sqrt(w @ np.sum(local ** 2, axis=1))) or 1.0
-    local_unit = local / radius                      # unit-free columns keep the system well scaled
+    radius = float(np.sqrt(w @ np.sum(local**2, axis=1))) or 1.0
+    local_unit = local / radius  # unit-free columns keep the system well scaled
     columns = [np.cross(local_unit, normals), normals]
     if with_scale:
         columns.append(np.einsum("ij,ij->i", local_unit, normals)[:, None])
@@ -313,13 +329,20 @@ def _principal_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]
     axes = Vt.T
     if np.linalg.det(axes) < 0:
         axes[:, 2] *= -1
-    return centre, axes, float(np.sqrt(np.mean(np.sum(centred ** 2, axis=1))))
+    return centre, axes, float(np.sqrt(np.mean(np.sum(centred**2, axis=1))))
 
 
-def global_initialisation(source: np.ndarray, target: np.ndarray, *, target_normals: np.ndarray | None = None,
-                          scale_factors: tuple[float, ...] = (0.5, 1.0, 2.0), max_points: int = 1500,
-                          iterations: int = 20, trim_fraction: float = 0.8,
-                          seed: int = 0) -> tuple[Similarity, list[dict[str, float]]]:
+def global_initialisation(
+    source: np.ndarray,
+    target: np.ndarray,
+    *,
+    target_normals: np.ndarray | None = None,
+    scale_factors: tuple[float, ...] = (0.5, 1.0, 2.0),
+    max_points: int = 1500,
+    iterations: int = 20,
+    trim_fraction: float = 0.8,
+    seed: int = 0,
+) -> tuple[Similarity, list[dict[str, float]]]:
     """A similarity from nothing but the two clouds: PCA frames × 24 axis rotations × scales, each ICP-refined.
 
     The starts put the source's centroid on the target's and map its principal axes onto the
@@ -355,8 +378,9 @@ def global_initialisation(source: np.ndarray, target: np.ndarray, *, target_norm
         R = A_t @ P @ A_s.T
         s = factor * r_t / max(r_s, 1e-12)
         start = Similarity(s, R, c_t - s * R @ c_s)
-        result = icp_with_scale(sub, tree, start, target_normals=target_normals, max_iterations=iterations,
-                                trim_fraction=trim_fraction)
+        result = icp_with_scale(
+            sub, tree, start, target_normals=target_normals, max_iterations=iterations, trim_fraction=trim_fraction
+        )
         radius = result.transform.scale * r_s
         relative = result.inlier_rmse / max(radius, 1e-12)
         records.append({"start": number, "scale": result.transform.scale, "relative_residual": relative})
@@ -376,8 +400,9 @@ DEGENERATE_SCALE_FACTOR = 1.5
 LARGE_RESIDUAL_SHARE = 0.05
 
 
-def depth_implied_scale(cloud: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray, size: tuple[int, int],
-                        gt_median_depth: np.ndarray) -> float | None:
+def depth_implied_scale(
+    cloud: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray, size: tuple[int, int], gt_median_depth: np.ndarray
+) -> float | None:
     """The scale run → GT that the viewing depths alone imply, independent of any alignment.
 
     For each frame: the GT's median depth in view (mm) over the median z of the run's cloud in
@@ -405,9 +430,15 @@ def depth_implied_scale(cloud: np.ndarray, T_world_cam: np.ndarray, K: np.ndarra
     return float(np.median(ratios)) if ratios else None
 
 
-def alignment_flags(scale: float, *, expected_scale: float | None = None, scale_trajectory: float | None = None,
-                    camera_residual_mm: float | None = None, icp_rmse_mm: float | None = None,
-                    gt_median_depth_mm: float | None = None) -> list[str]:
+def alignment_flags(
+    scale: float,
+    *,
+    expected_scale: float | None = None,
+    scale_trajectory: float | None = None,
+    camera_residual_mm: float | None = None,
+    icp_rmse_mm: float | None = None,
+    gt_median_depth_mm: float | None = None,
+) -> list[str]:
     """Warnings on an alignment that is degenerate or leaves a large residual; empty when it looks sound.
 
     Args:
@@ -420,14 +451,24 @@ def alignment_flags(scale: float, *, expected_scale: float | None = None, scale_
     """
     flags = []
     for name, reference in (("the viewing depths imply", expected_scale), ("the trajectories gave", scale_trajectory)):
-        if reference is not None and reference > 0 and not (
-                1 / DEGENERATE_SCALE_FACTOR <= scale / reference <= DEGENERATE_SCALE_FACTOR):
-            flags.append(f"degenerate alignment: scale {scale:.4g} but {name} {reference:.4g} "
-                         f"({scale / reference:.2f}x); the GT may be another sequence's, or the alignment collapsed")
+        if (
+            reference is not None
+            and reference > 0
+            and not (1 / DEGENERATE_SCALE_FACTOR <= scale / reference <= DEGENERATE_SCALE_FACTOR)
+        ):
+            flags.append(
+                f"degenerate alignment: scale {scale:.4g} but {name} {reference:.4g} "
+                f"({scale / reference:.2f}x); the GT may be another sequence's, or the alignment collapsed"
+            )
     if gt_median_depth_mm:
         limit = LARGE_RESIDUAL_SHARE * gt_median_depth_mm
-        for name, value in (("camera residual", camera_residual_mm), ("surface residual (ICP inlier RMSE)", icp_rmse_mm)):
+        for name, value in (
+            ("camera residual", camera_residual_mm),
+            ("surface residual (ICP inlier RMSE)", icp_rmse_mm),
+        ):
             if value is not None and value > limit:
-                flags.append(f"large {name}: {value:.3g} mm, over {100 * LARGE_RESIDUAL_SHARE:g}% of the "
-                             f"{gt_median_depth_mm:.3g} mm median viewing depth")
+                flags.append(
+                    f"large {name}: {value:.3g} mm, over {100 * LARGE_RESIDUAL_SHARE:g}% of the "
+                    f"{gt_median_depth_mm:.3g} mm median viewing depth"
+                )
     return flags

@@ -18,15 +18,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     parser.add_argument("run", metavar="RUN", help="run folder with a finished slam stage (its trajectory.tum)")
-    parser.add_argument("--gt", required=True, metavar="TUM",
-                        help="ground-truth trajectory, TUM format, camera->world (the phantom's gt/trajectory.tum)")
+    parser.add_argument(
+        "--gt",
+        required=True,
+        metavar="TUM",
+        help="ground-truth trajectory, TUM format, camera->world (the phantom's gt/trajectory.tum)",
+    )
     parser.add_argument("--json", metavar="OUT", help="where to write the result (default: RUN/eval/trajectory.json)")
-    parser.add_argument("--unit", default="mm",
-                        help="length unit of the ground truth, reported with every length (default: %(default)s, "
-                             "the phantom's)")
-    parser.add_argument("--max-time-diff", type=float, default=1e-3, metavar="S",
-                        help="largest timestamp difference in seconds for two poses to be associated "
-                             "(default: %(default)s)")
+    parser.add_argument(
+        "--unit",
+        default="mm",
+        help="length unit of the ground truth, reported with every length (default: %(default)s, the phantom's)",
+    )
+    parser.add_argument(
+        "--max-time-diff",
+        type=float,
+        default=1e-3,
+        metavar="S",
+        help="largest timestamp difference in seconds for two poses to be associated (default: %(default)s)",
+    )
     parser.set_defaults(func=run_trajectory)
 
 

@@ -18,7 +18,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "evaluate",
         help="accuracy of a run against a ground-truth folder: geometry, rendering, trajectory, measurement, "
-             "annotation",
+        "annotation",
         description=(
             "Evaluate the run folder RUN against the ground truth GT_DIR (as `arthrosplat phantom` writes it: "
             "GT_DIR/mesh.ply required; trajectory.tum, depth/, labels/, labels.json, fov_mask.png and the "
@@ -32,20 +32,42 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("run", metavar="RUN", help="run folder of a finished reconstruction")
     parser.add_argument("--gt", required=True, metavar="GT_DIR", help="ground-truth folder (the phantom's OUT/gt)")
-    parser.add_argument("--pairs", type=int, default=500, metavar="N",
-                        help="random pixel pairs for the measurement protocol (default 500, as the paper)")
-    parser.add_argument("--structure", default="acl", metavar="NAME",
-                        help="structure annotated from one seed mask, a name from GT_DIR/labels.json (default acl)")
+    parser.add_argument(
+        "--pairs",
+        type=int,
+        default=500,
+        metavar="N",
+        help="random pixel pairs for the measurement protocol (default 500, as the paper)",
+    )
+    parser.add_argument(
+        "--structure",
+        default="acl",
+        metavar="NAME",
+        help="structure annotated from one seed mask, a name from GT_DIR/labels.json (default acl)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
-    parser.add_argument("--flow", choices=("dis", "farneback"), default="dis",
-                        help="optical flow of the annotation baseline (default dis)")
-    parser.add_argument("--trim", type=float, default=0.9, metavar="F",
-                        help="share of closest correspondences ICP keeps each iteration (default 0.9)")
-    parser.add_argument("--no-icp", action="store_true",
-                        help="align with the trajectories' Sim(3) only (needs a GT trajectory)")
-    parser.add_argument("--icp-scale", action="store_true",
-                        help="let ICP also change the trajectory's scale (symmetric ICP with the seen GT surface; "
-                             "biased for incomplete or noisy clouds, see docs/evaluation.md); default: rigid ICP")
+    parser.add_argument(
+        "--flow",
+        choices=("dis", "farneback"),
+        default="dis",
+        help="optical flow of the annotation baseline (default dis)",
+    )
+    parser.add_argument(
+        "--trim",
+        type=float,
+        default=0.9,
+        metavar="F",
+        help="share of closest correspondences ICP keeps each iteration (default 0.9)",
+    )
+    parser.add_argument(
+        "--no-icp", action="store_true", help="align with the trajectories' Sim(3) only (needs a GT trajectory)"
+    )
+    parser.add_argument(
+        "--icp-scale",
+        action="store_true",
+        help="let ICP also change the trajectory's scale (symmetric ICP with the seen GT surface; "
+        "biased for incomplete or noisy clouds, see docs/evaluation.md); default: rigid ICP",
+    )
     for part in PARTS:
         parser.add_argument(f"--skip-{part}", action="store_true", help=f"do not compute the {part} part")
     parser.set_defaults(func=run)
@@ -58,8 +80,14 @@ def run(args: argparse.Namespace) -> int:
     from arthrosplat.run import RunPaths
 
     conf = EvaluateConfig(
-        gt_dir=args.gt, pairs=args.pairs, structure=args.structure, seed=args.seed, flow=args.flow,
-        trim_fraction=args.trim, icp=not args.no_icp, icp_scale=args.icp_scale,
+        gt_dir=args.gt,
+        pairs=args.pairs,
+        structure=args.structure,
+        seed=args.seed,
+        flow=args.flow,
+        trim_fraction=args.trim,
+        icp=not args.no_icp,
+        icp_scale=args.icp_scale,
         skip=tuple(part for part in PARTS if getattr(args, f"skip_{part.replace('-', '_')}")),
     )
     metrics = main(conf, RunPaths(args.run))

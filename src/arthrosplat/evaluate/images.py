@@ -44,13 +44,22 @@ def masked_psnr(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None
     """
     mask = _check(pred, gt, mask)
     diff = _as_float(pred)[mask] - _as_float(gt)[mask]
-    mse = float(np.mean(diff ** 2))
-    return float("inf") if mse == 0 else float(10.0 * np.log10(data_range ** 2 / mse))
+    mse = float(np.mean(diff**2))
+    return float("inf") if mse == 0 else float(10.0 * np.log10(data_range**2 / mse))
 
 
-def ssim_map(pred: np.ndarray, gt: np.ndarray, data_range: float = 255.0, *, gaussian_weights: bool = True,
-             sigma: float = 1.5, win_size: int = 7, use_sample_covariance: bool = False,
-             k1: float = 0.01, k2: float = 0.03) -> tuple[np.ndarray, int]:
+def ssim_map(
+    pred: np.ndarray,
+    gt: np.ndarray,
+    data_range: float = 255.0,
+    *,
+    gaussian_weights: bool = True,
+    sigma: float = 1.5,
+    win_size: int = 7,
+    use_sample_covariance: bool = False,
+    k1: float = 0.01,
+    k2: float = 0.03,
+) -> tuple[np.ndarray, int]:
     """Per-pixel SSIM ``[H, W, C]`` computed exactly as ``skimage.metrics.structural_similarity(full=True)``.
 
     ``gaussian_weights`` uses the σ = 1.5, 11 × 11 Gaussian window of Wang et al. (with
@@ -69,9 +78,11 @@ def ssim_map(pred: np.ndarray, gt: np.ndarray, data_range: float = 255.0, *, gau
         def window(image: np.ndarray) -> np.ndarray:
             return ndimage.gaussian_filter(image, sigma=(sigma, sigma, 0), truncate=truncate, mode="reflect")
     else:
+
         def window(image: np.ndarray) -> np.ndarray:
             return ndimage.uniform_filter(image, size=(win_size, win_size, 1), mode="reflect")
-    count = win_size ** 2
+
+    count = win_size**2
     norm = count / (count - 1) if use_sample_covariance else 1.0
     ux, uy = window(x), window(y)
     vx = norm * (window(x * x) - ux * ux)
@@ -79,12 +90,13 @@ def ssim_map(pred: np.ndarray, gt: np.ndarray, data_range: float = 255.0, *, gau
     vxy = norm * (window(x * y) - ux * uy)
     c1 = (k1 * data_range) ** 2
     c2 = (k2 * data_range) ** 2
-    S = ((2 * ux * uy + c1) * (2 * vxy + c2)) / ((ux ** 2 + uy ** 2 + c1) * (vx + vy + c2))
+    S = ((2 * ux * uy + c1) * (2 * vxy + c2)) / ((ux**2 + uy**2 + c1) * (vx + vy + c2))
     return S, (win_size - 1) // 2
 
 
-def masked_ssim(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None, data_range: float = 255.0,
-                **options) -> float:
+def masked_ssim(
+    pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None, data_range: float = 255.0, **options
+) -> float:
     """Mean SSIM over the pixels inside ``mask`` (and away from the image border), averaged over channels.
 
     Pixels outside the mask are set to 0 in both images first, so that whatever a render shows

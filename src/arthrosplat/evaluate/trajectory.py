@@ -29,8 +29,13 @@ def _evo_trajectory(stamps: np.ndarray, T: np.ndarray):
 
 
 def evaluate_trajectory(
-    est_stamps: np.ndarray, est_T_world_cam: np.ndarray, gt_stamps: np.ndarray, gt_T_world_cam: np.ndarray,
-    *, max_time_diff: float = 1e-3, unit: str = "mm",
+    est_stamps: np.ndarray,
+    est_T_world_cam: np.ndarray,
+    gt_stamps: np.ndarray,
+    gt_T_world_cam: np.ndarray,
+    *,
+    max_time_diff: float = 1e-3,
+    unit: str = "mm",
 ) -> dict[str, Any]:
     """Compare an estimated trajectory with the ground truth.
 

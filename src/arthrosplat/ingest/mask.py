@@ -262,7 +262,10 @@ def detect_fov_mask(frames: np.ndarray) -> np.ndarray:
 
 
 def field_of_view_changes(
-    brightness: np.ndarray, indices: np.ndarray, reference: FieldOfView, segments: int = SEGMENTS,
+    brightness: np.ndarray,
+    indices: np.ndarray,
+    reference: FieldOfView,
+    segments: int = SEGMENTS,
 ) -> list[dict[str, Any]]:
     """Fit each stretch of the sequence on its own and compare it with the whole sequence's fit.
 
@@ -291,11 +294,16 @@ def field_of_view_changes(
         overlap = _iou(own.mask(), reference_mask)
         # A stretch that shows no field stop at all (dark, scope against tissue) has not moved it.
         unseen = own.kind == "none" and reference.kind != "none"
-        out.append({
-            "first": int(indices[part[0]]), "last": int(indices[part[-1]]), "frames": len(part),
-            "kind": own.kind, "iou": round(overlap, 4),
-            "moved": bool(not unseen and (overlap < MIN_SEGMENT_IOU or own.kind != reference.kind)),
-        })
+        out.append(
+            {
+                "first": int(indices[part[0]]),
+                "last": int(indices[part[-1]]),
+                "frames": len(part),
+                "kind": own.kind,
+                "iou": round(overlap, 4),
+                "moved": bool(not unseen and (overlap < MIN_SEGMENT_IOU or own.kind != reference.kind)),
+            }
+        )
     return out
 
 
@@ -337,8 +345,9 @@ def _fit_field_of_view(stat: np.ndarray) -> FieldOfView | None:
     if region is None:
         return None
     if hull_mask.mean() > _MAX_COVERAGE:
-        log.debug("no field stop on this statistic: the lit region's hull covers %.1f%% of the image",
-                  100 * hull_mask.mean())
+        log.debug(
+            "no field stop on this statistic: the lit region's hull covers %.1f%% of the image", 100 * hull_mask.mean()
+        )
         return None
     dark_outside = float((smooth[~hull_mask] < level).mean())
     if dark_outside < _MIN_DARK_SURROUND:
@@ -499,7 +508,11 @@ def _largest_component(binary: np.ndarray) -> np.ndarray | None:
 
 
 def _fit_circle(
-    smooth: np.ndarray, region: np.ndarray, hull_mask: np.ndarray, level: float, sigma: float,
+    smooth: np.ndarray,
+    region: np.ndarray,
+    hull_mask: np.ndarray,
+    level: float,
+    sigma: float,
 ) -> FieldStop | None:
     """The field-stop circle when the lit region is a (possibly clipped) disc, else ``None``."""
     height, width = smooth.shape
@@ -560,7 +573,11 @@ def _ring_samples(
 
 
 def _dark_surround_fraction(
-    image: np.ndarray, circle: FieldStop, level: float, sigma: float, rim_tail: float = 0.0,
+    image: np.ndarray,
+    circle: FieldStop,
+    level: float,
+    sigma: float,
+    rim_tail: float = 0.0,
 ) -> float:
     """Fraction of the in-image band just outside the circle (beyond the blur ``sigma`` and the
     rim's tail, px) darker than ``level``."""
@@ -619,7 +636,10 @@ def _robust_circle(points: np.ndarray, inlier_px: float) -> FieldStop | None:
     (D, E, F), *_ = np.linalg.lstsq(A, -(x * x + y * y), rcond=None)
     start = np.array([-D / 2, -E / 2, math.sqrt(max(D * D / 4 + E * E / 4 - F, 1e-12))])
     fit = least_squares(
-        lambda p: np.hypot(x - p[0], y - p[1]) - p[2], start, loss="soft_l1", f_scale=inlier_px / 3,
+        lambda p: np.hypot(x - p[0], y - p[1]) - p[2],
+        start,
+        loss="soft_l1",
+        f_scale=inlier_px / 3,
     )
     cx, cy, r = (float(v) for v in fit.x)
     if not (np.isfinite([cx, cy, r]).all() and r > 0):
@@ -628,7 +648,10 @@ def _robust_circle(points: np.ndarray, inlier_px: float) -> FieldStop | None:
 
 
 def _rim_crossings(
-    image: np.ndarray, circle: FieldStop | FieldEllipse, sigma: float, spread: float = 0.0,
+    image: np.ndarray,
+    circle: FieldStop | FieldEllipse,
+    sigma: float,
+    spread: float = 0.0,
 ) -> np.ndarray:
     """Sub-pixel rim points ``[M, 2]`` (continuous coordinates) along rays from the centre of ``circle``
     (a circle or an ellipse).

@@ -54,7 +54,7 @@ class Rectifier:
     map_y: np.ndarray | None
 
     @classmethod
-    def build(cls, native: Camera, long_side: int, undistort: bool) -> "Rectifier":
+    def build(cls, native: Camera, long_side: int, undistort: bool) -> Rectifier:
         import cv2
 
         width, height = working_size(native.width, native.height, long_side)
@@ -65,11 +65,21 @@ class Rectifier:
         coefficients = np.asarray(resized.distortion, dtype=np.float64)
         if resized.is_fisheye:
             map_x, map_y = cv2.fisheye.initUndistortRectifyMap(
-                resized.K_opencv, coefficients, np.eye(3), working.K_opencv, (width, height), cv2.CV_32FC1,
+                resized.K_opencv,
+                coefficients,
+                np.eye(3),
+                working.K_opencv,
+                (width, height),
+                cv2.CV_32FC1,
             )
         else:
             map_x, map_y = cv2.initUndistortRectifyMap(
-                resized.K_opencv, coefficients, None, working.K_opencv, (width, height), cv2.CV_32FC1,
+                resized.K_opencv,
+                coefficients,
+                None,
+                working.K_opencv,
+                (width, height),
+                cv2.CV_32FC1,
             )
         return cls(native, resized, working, map_x, map_y)
 
@@ -82,8 +92,7 @@ class Rectifier:
 
         if image.shape[:2] != (self.native.height, self.native.width):
             raise ArthrosplatError(
-                f"image is {image.shape[1]}x{image.shape[0]} but the camera is "
-                f"{self.native.width}x{self.native.height}"
+                f"image is {image.shape[1]}x{image.shape[0]} but the camera is {self.native.width}x{self.native.height}"
             )
         size = (self.resized.width, self.resized.height)
         if size != (self.native.width, self.native.height):
@@ -92,7 +101,12 @@ class Rectifier:
         if self.map_x is None:
             return image
         return cv2.remap(
-            image, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0,
+            image,
+            self.map_x,
+            self.map_y,
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
         )
 
     def apply_mask(self, mask: np.ndarray) -> np.ndarray:

@@ -41,7 +41,7 @@ def knee_landmarks(knee: KneeMesh, intersector: Any = None) -> dict[str, Any]:
     width = float(np.linalg.norm(walls["notch_medial_wall"] - walls["notch_lateral_wall"]))
     return {
         "description": "world mm; notch width at the notch entrance, along x from the notch centre "
-                       f"{NOTCH_CENTRE.tolist()} to the inner walls of the medial and lateral condyles",
+        f"{NOTCH_CENTRE.tolist()} to the inner walls of the medial and lateral condyles",
         "points": {name: point.tolist() for name, point in walls.items()},
         "distances_mm": {"notch_width": {"from": "notch_medial_wall", "to": "notch_lateral_wall", "mm": width}},
     }

@@ -58,7 +58,11 @@ class Triangulation:
 
 
 def triangulate_tracks(
-    K: np.ndarray, T_cam_world: np.ndarray, obs_point: np.ndarray, obs_view: np.ndarray, obs_uv: np.ndarray,
+    K: np.ndarray,
+    T_cam_world: np.ndarray,
+    obs_point: np.ndarray,
+    obs_view: np.ndarray,
+    obs_uv: np.ndarray,
     n_points: int,
 ) -> Triangulation:
     """Triangulate ``n_points`` points from any number of views each (midpoint of the rays).
@@ -137,8 +141,14 @@ class TwoViewInit:
 
 
 def initialise_two_view(
-    K: np.ndarray, uv0: np.ndarray, uv1: np.ndarray, *, threshold_px: float = 1.0,
-    min_parallax_deg: float = 1.0, min_median_parallax_deg: float = 2.0, min_points: int = 50,
+    K: np.ndarray,
+    uv0: np.ndarray,
+    uv1: np.ndarray,
+    *,
+    threshold_px: float = 1.0,
+    min_parallax_deg: float = 1.0,
+    min_median_parallax_deg: float = 2.0,
+    min_points: int = 50,
     seed: int = 0,
 ) -> TwoViewInit | None:
     """Relative pose and structure from two views of the same tracks, or ``None`` when too weak.
@@ -162,7 +172,12 @@ def initialise_two_view(
     rng = np.random.default_rng(seed)
     subset = rng.choice(len(x0), size=min(len(x0), 1000), replace=False)
     E, _ = cv2.findEssentialMat(
-        x0[subset], x1[subset], np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=threshold_px / focal,
+        x0[subset],
+        x1[subset],
+        np.eye(3),
+        method=cv2.RANSAC,
+        prob=0.999,
+        threshold=threshold_px / focal,
         maxIters=2000,
     )
     if E is None or E.shape != (3, 3):
@@ -178,7 +193,12 @@ def initialise_two_view(
     obs_point = np.concatenate([np.arange(len(idx)), np.arange(len(idx))])
     obs_view = np.concatenate([np.zeros(len(idx), dtype=np.int64), np.ones(len(idx), dtype=np.int64)])
     tri = triangulate_tracks(
-        K, np.stack([np.eye(4), T10]), obs_point, obs_view, np.concatenate([uv0[idx], uv1[idx]]), len(idx),
+        K,
+        np.stack([np.eye(4), T10]),
+        obs_point,
+        obs_view,
+        np.concatenate([uv0[idx], uv1[idx]]),
+        len(idx),
     )
     good_sub = tri.good(min_parallax_deg, 4.0 * threshold_px)
     # Cheap rejections first: most calls come while the baseline is still too short.
@@ -191,13 +211,24 @@ def initialise_two_view(
     remap[sub] = np.arange(len(sub))
     keep_obs = good_sub[obs_point]
     ba = bundle_adjust(
-        K, np.stack([np.eye(4), T10]), tri.points[sub], obs_view[keep_obs], remap[obs_point[keep_obs]],
-        np.concatenate([uv0[idx], uv1[idx]])[keep_obs], np.array([True, False]), huber_px=threshold_px,
+        K,
+        np.stack([np.eye(4), T10]),
+        tri.points[sub],
+        obs_view[keep_obs],
+        remap[obs_point[keep_obs]],
+        np.concatenate([uv0[idx], uv1[idx]])[keep_obs],
+        np.array([True, False]),
+        huber_px=threshold_px,
     )
     T10 = ba.T_cam_world[1]
     T10[:3, 3] /= max(np.linalg.norm(T10[:3, 3]), 1e-12)
     tri = triangulate_tracks(
-        K, np.stack([np.eye(4), T10]), obs_point, obs_view, np.concatenate([uv0[idx], uv1[idx]]), len(idx),
+        K,
+        np.stack([np.eye(4), T10]),
+        obs_point,
+        obs_view,
+        np.concatenate([uv0[idx], uv1[idx]]),
+        len(idx),
     )
     good_sub = tri.good(min_parallax_deg, 4.0 * threshold_px)
     good = np.zeros(n, dtype=bool)
@@ -233,8 +264,15 @@ class PoseEstimate:
 
 
 def estimate_pose(
-    K: np.ndarray, points: np.ndarray, uv: np.ndarray, *, guess: np.ndarray | None = None,
-    threshold_px: float = 2.0, min_inliers: int = 20, iterations: int = 100, seed: int = 0,
+    K: np.ndarray,
+    points: np.ndarray,
+    uv: np.ndarray,
+    *,
+    guess: np.ndarray | None = None,
+    threshold_px: float = 2.0,
+    min_inliers: int = 20,
+    iterations: int = 100,
+    seed: int = 0,
 ) -> PoseEstimate | None:
     """Camera pose from 2D–3D correspondences: PnP-RANSAC, then Levenberg–Marquardt on the inliers.
 
@@ -255,13 +293,28 @@ def estimate_pose(
         rvec0, _ = cv2.Rodrigues(guess[:3, :3])
         tvec0 = guess[:3, 3].reshape(3, 1).copy()
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            obj, img, K, None, rvec0.copy(), tvec0, useExtrinsicGuess=True, iterationsCount=iterations,
-            reprojectionError=threshold_px, confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE,
+            obj,
+            img,
+            K,
+            None,
+            rvec0.copy(),
+            tvec0,
+            useExtrinsicGuess=True,
+            iterationsCount=iterations,
+            reprojectionError=threshold_px,
+            confidence=0.999,
+            flags=cv2.SOLVEPNP_ITERATIVE,
         )
     else:
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            obj, img, K, None, iterationsCount=iterations, reprojectionError=threshold_px,
-            confidence=0.999, flags=cv2.SOLVEPNP_SQPNP,
+            obj,
+            img,
+            K,
+            None,
+            iterationsCount=iterations,
+            reprojectionError=threshold_px,
+            confidence=0.999,
+            flags=cv2.SOLVEPNP_SQPNP,
         )
     if not ok or inl is None or len(inl) < min_inliers:
         return None

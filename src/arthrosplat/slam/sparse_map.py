@@ -100,8 +100,11 @@ def save_sparse_map(paths_or_dir: RunPaths | str | os.PathLike[str], smap: Spars
     recon = pycolmap.Reconstruction()
     recon.add_camera_with_trivial_rig(
         pycolmap.Camera(
-            model="PINHOLE", width=camera.width, height=camera.height,
-            params=[camera.fx, camera.fy, camera.cx, camera.cy], camera_id=_CAMERA_ID,
+            model="PINHOLE",
+            width=camera.width,
+            height=camera.height,
+            params=[camera.fx, camera.fy, camera.cx, camera.cy],
+            camera_id=_CAMERA_ID,
         )
     )
     # Stable order: per keyframe, observations in their array order become points2D 0, 1, ...
@@ -111,19 +114,23 @@ def save_sparse_map(paths_or_dir: RunPaths | str | os.PathLike[str], smap: Spars
     point2d_idx = np.empty(len(order), dtype=np.int64)
     T_cam_world = invert_pose(smap.T_world_cam)
     for k, frame_index in enumerate(smap.keyframe_indices):
-        rows = order[starts[k]:starts[k + 1]]
+        rows = order[starts[k] : starts[k + 1]]
         point2d_idx[rows] = np.arange(len(rows))
         image = pycolmap.Image(
-            name=f"{int(frame_index):06d}.png", keypoints=np.ascontiguousarray(smap.obs_uv[rows], dtype=np.float64),
-            camera_id=_CAMERA_ID, image_id=k + 1,
+            name=f"{int(frame_index):06d}.png",
+            keypoints=np.ascontiguousarray(smap.obs_uv[rows], dtype=np.float64),
+            camera_id=_CAMERA_ID,
+            image_id=k + 1,
         )
         recon.add_image_with_trivial_frame(image, pycolmap.Rigid3d(T_cam_world[k, :3, :]))
     # Points get ids 1..M in row order, so load_sparse_map restores the rows by sorting ids.
     by_point = np.argsort(smap.obs_point, kind="stable")
     point_starts = np.searchsorted(smap.obs_point[by_point], np.arange(len(smap.points) + 1))
     for m in range(len(smap.points)):
-        rows = by_point[point_starts[m]:point_starts[m + 1]]
-        track = pycolmap.Track([pycolmap.TrackElement(int(smap.obs_keyframe[o]) + 1, int(point2d_idx[o])) for o in rows])
+        rows = by_point[point_starts[m] : point_starts[m + 1]]
+        track = pycolmap.Track(
+            [pycolmap.TrackElement(int(smap.obs_keyframe[o]) + 1, int(point2d_idx[o])) for o in rows]
+        )
         point = pycolmap.Point3D()
         point.xyz = smap.points[m].astype(np.float64)
         point.color = smap.colors[m].astype(np.uint8)

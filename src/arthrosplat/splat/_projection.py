@@ -23,10 +23,16 @@ _MAX_SCALE = 1e12
 
 _SH_C0 = 0.28209479177387814
 _SH_C1 = 0.4886025119029199
-_SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
-          0.5462742152960396)
-_SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
-          -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
+_SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
+_SH_C3 = (
+    -0.5900435899266435,
+    2.890611442640554,
+    -0.4570457994644658,
+    0.3731763325901154,
+    -0.4570457994644658,
+    1.445305721320277,
+    -0.5900435899266435,
+)
 
 
 @dataclass
@@ -55,17 +61,31 @@ def quats_to_rotmats(quats: torch.Tensor) -> torch.Tensor:
     q = quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     w, x, y, z = q.unbind(-1)
     rows = (
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        1 - 2 * (y * y + z * z),
+        2 * (x * y - w * z),
+        2 * (x * z + w * y),
+        2 * (x * y + w * z),
+        1 - 2 * (x * x + z * z),
+        2 * (y * z - w * x),
+        2 * (x * z - w * y),
+        2 * (y * z + w * x),
+        1 - 2 * (x * x + y * y),
     )
     return torch.stack(rows, dim=-1).reshape(quats.shape[:-1] + (3, 3))
 
 
 def project_gaussians(
-    means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
-    viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int,
-    near_plane: float, far_plane: float, eps2d: float,
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    viewmats: torch.Tensor,
+    Ks: torch.Tensor,
+    width: int,
+    height: int,
+    near_plane: float,
+    far_plane: float,
+    eps2d: float,
 ) -> Projected:
     """Project N Gaussians into C pinhole cameras as gsplat's classic mode does.
 
@@ -118,9 +138,7 @@ def project_gaussians(
     det = cov_xx * cov_yy - cov_xy * cov_xy
     valid = in_depth & (det > 0) & torch.isfinite(det)
     det_safe = torch.where(valid, det, torch.ones_like(det))
-    conics = torch.stack(
-        (cov_yy / det_safe, -cov_xy / det_safe, cov_xx / det_safe), dim=-1
-    ).to(means.dtype)
+    conics = torch.stack((cov_yy / det_safe, -cov_xy / det_safe, cov_xx / det_safe), dim=-1).to(means.dtype)
     conics = torch.where(valid[..., None], conics, torch.zeros_like(conics))
 
     means2d = torch.stack((fx * u + cx, fy * v + cy), dim=-1)
@@ -137,15 +155,16 @@ def project_gaussians(
         radius_y = torch.ceil(extent * cov_yy_safe.sqrt()).clamp(max=_MAX_RADIUS)
         m2d = means2d.detach().double()
         on_screen = (
-            (m2d[..., 0] + radius_x > 0) & (m2d[..., 0] - radius_x < width)
-            & (m2d[..., 1] + radius_y > 0) & (m2d[..., 1] - radius_y < height)
+            (m2d[..., 0] + radius_x > 0)
+            & (m2d[..., 0] - radius_x < width)
+            & (m2d[..., 1] + radius_y > 0)
+            & (m2d[..., 1] - radius_y < height)
         )
         visible &= on_screen & (radius_x > 0) & (radius_y > 0)
         radii = torch.stack((radius_x, radius_y), dim=-1)
         radii = torch.where(visible[..., None], radii, torch.zeros_like(radii)).to(torch.int32)
 
-    return Projected(means_cam=means_cam, means2d=means2d, conics=conics, depths=z,
-                     radii=radii, rotmats=rotmats)
+    return Projected(means_cam=means_cam, means2d=means2d, conics=conics, depths=z, radii=radii, rotmats=rotmats)
 
 
 def camera_centres(viewmats: torch.Tensor) -> torch.Tensor:
@@ -202,8 +221,9 @@ def camera_normals(rotmats: torch.Tensor, viewmats: torch.Tensor, means_cam: tor
     return normals_cam * facing.to(normals_cam.dtype)
 
 
-def gaussian_colors(means: torch.Tensor, colors: torch.Tensor, viewmats: torch.Tensor,
-                    sh_degree: int | None) -> torch.Tensor:
+def gaussian_colors(
+    means: torch.Tensor, colors: torch.Tensor, viewmats: torch.Tensor, sh_degree: int | None
+) -> torch.Tensor:
     """Per-camera colours ``[C, N, D]`` from plain colours or SH coefficients (see
     ``rasterizer.rasterization`` for the accepted shapes)."""
     n_cams = viewmats.shape[0]

@@ -124,7 +124,7 @@ def points_from_depth(
     all_points, all_colors, all_normals, all_footprints = [], [], [], []
     for depth, use, normals, image, T in zip(depths, usable, normals_cam, images, T_world_cam):
         grid = np.zeros_like(use)
-        grid[stride // 2::stride, stride // 2::stride] = True
+        grid[stride // 2 :: stride, stride // 2 :: stride] = True
         rows, cols = np.nonzero(use & grid)
         z = depth[rows, cols].astype(np.float64)
         x = (cols + 0.5 - K[0, 2]) / K[0, 0] * z
@@ -188,18 +188,21 @@ def make_parameters(
         log_scales[:, 2] = flat_log_scale
     rest = (sh_degree + 1) ** 2 - 1
     as_param = lambda array: torch.nn.Parameter(torch.as_tensor(np.asarray(array), dtype=torch.float32).contiguous())
-    return torch.nn.ParameterDict({
-        "means": as_param(means),
-        "quats": as_param(quats),
-        "scales": as_param(log_scales),
-        "opacities": as_param(np.full(n, math.log(opacity / (1.0 - opacity)))),
-        "sh0": as_param(rgb_to_sh0(colors)[:, None, :]),
-        "shN": as_param(np.zeros((n, rest, 3))),
-    })
+    return torch.nn.ParameterDict(
+        {
+            "means": as_param(means),
+            "quats": as_param(quats),
+            "scales": as_param(log_scales),
+            "opacities": as_param(np.full(n, math.log(opacity / (1.0 - opacity)))),
+            "sh0": as_param(rgb_to_sh0(colors)[:, None, :]),
+            "shN": as_param(np.zeros((n, rest, 3))),
+        }
+    )
 
 
-def activated(params: torch.nn.ParameterDict, flat_log_scale: float | None = None
-              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def activated(
+    params: torch.nn.ParameterDict, flat_log_scale: float | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Rasterizer inputs from raw parameters.
 
     Returns ``means [N, 3]``, ``quats [N, 4]`` (unnormalised; the rasterizer normalises),

@@ -35,8 +35,15 @@ def _rot_z_axis(quats: np.ndarray) -> np.ndarray:
     return np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], axis=1)
 
 
-def write_gaussian_ply(path: str | os.PathLike[str], means: np.ndarray, quats: np.ndarray, scales: np.ndarray,
-                       opacities: np.ndarray, sh0: np.ndarray, shN: np.ndarray) -> None:
+def write_gaussian_ply(
+    path: str | os.PathLike[str],
+    means: np.ndarray,
+    quats: np.ndarray,
+    scales: np.ndarray,
+    opacities: np.ndarray,
+    sh0: np.ndarray,
+    shN: np.ndarray,
+) -> None:
     """Write a standard 3DGS PLY atomically.
 
     Args:
@@ -58,13 +65,21 @@ def write_gaussian_ply(path: str | os.PathLike[str], means: np.ndarray, quats: n
     shN = np.asarray(shN, dtype=np.float32).reshape(n, -1, 3)
     f_rest = shN.transpose(0, 2, 1).reshape(n, -1)  # channel-major, as 3DGS
     normals = _rot_z_axis(quats.astype(np.float64)).astype(np.float32)
-    columns = ([("x", means[:, 0]), ("y", means[:, 1]), ("z", means[:, 2]),
-                ("nx", normals[:, 0]), ("ny", normals[:, 1]), ("nz", normals[:, 2])]
-               + [(f"f_dc_{i}", sh0[:, i]) for i in range(3)]
-               + [(f"f_rest_{i}", f_rest[:, i]) for i in range(f_rest.shape[1])]
-               + [("opacity", opacities)]
-               + [(f"scale_{i}", scales[:, i]) for i in range(3)]
-               + [(f"rot_{i}", quats[:, i]) for i in range(4)])
+    columns = (
+        [
+            ("x", means[:, 0]),
+            ("y", means[:, 1]),
+            ("z", means[:, 2]),
+            ("nx", normals[:, 0]),
+            ("ny", normals[:, 1]),
+            ("nz", normals[:, 2]),
+        ]
+        + [(f"f_dc_{i}", sh0[:, i]) for i in range(3)]
+        + [(f"f_rest_{i}", f_rest[:, i]) for i in range(f_rest.shape[1])]
+        + [("opacity", opacities)]
+        + [(f"scale_{i}", scales[:, i]) for i in range(3)]
+        + [(f"rot_{i}", quats[:, i]) for i in range(4)]
+    )
     vertex = np.empty(n, dtype=[(name, "f4") for name, _ in columns])
     for name, values in columns:
         vertex[name] = values
@@ -87,8 +102,22 @@ def read_gaussian_ply(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     except Exception as exc:  # plyfile raises several types on torn files
         raise ArthrosplatError(f"{path} is not a readable PLY ({exc}); rerun `arthrosplat splat --force`") from None
     names = set(vertex.dtype.names or ())
-    needed = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
-              "rot_0", "rot_1", "rot_2", "rot_3"]
+    needed = [
+        "x",
+        "y",
+        "z",
+        "f_dc_0",
+        "f_dc_1",
+        "f_dc_2",
+        "opacity",
+        "scale_0",
+        "scale_1",
+        "scale_2",
+        "rot_0",
+        "rot_1",
+        "rot_2",
+        "rot_3",
+    ]
     missing = [name for name in needed if name not in names]
     if missing:
         raise ArthrosplatError(f"{path} is not a 3DGS PLY: missing properties {', '.join(missing)}")
@@ -108,8 +137,9 @@ def read_gaussian_ply(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     }
 
 
-def write_point_ply(path: str | os.PathLike[str], points: np.ndarray, colors: np.ndarray,
-                    normals: np.ndarray | None = None) -> None:
+def write_point_ply(
+    path: str | os.PathLike[str], points: np.ndarray, colors: np.ndarray, normals: np.ndarray | None = None
+) -> None:
     """Write a coloured point cloud PLY atomically.
 
     ``points [M, 3]`` float (stored float32), ``colors [M, 3]`` uint8 RGB, ``normals [M, 3]`` optional.

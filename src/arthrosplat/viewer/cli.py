@@ -7,17 +7,23 @@ import argparse
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     view = subparsers.add_parser(
-        "view", help="open a finished run in the browser viewer (viser) with the AR tools",
+        "view",
+        help="open a finished run in the browser viewer (viser) with the AR tools",
         description=(
             "Serve a viser web app showing the Gaussian model, the camera path and keyframe frustums, and a frame "
             "slider with the input frame and its AR overlay (labels, landmarks, measurements), side by side with or "
             "blended into the rendered view. Click two points to measure, drag a box or click to annotate, place "
-            "landmarks, set the scale from a known length. Binds 127.0.0.1 unless --host says otherwise; prints the URL."),
+            "landmarks, set the scale from a known length. Binds 127.0.0.1 unless --host says otherwise; prints the URL."
+        ),
     )
     view.add_argument("run", metavar="RUN", help="run folder with a trained model (splat.ply) and trajectory")
     view.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
-    view.add_argument("--port", type=int, default=8080,
-                      help="port (default 8080); a port in use is an error, 0 picks a free one (printed)")
+    view.add_argument(
+        "--port",
+        type=int,
+        default=8080,
+        help="port (default 8080); a port in use is an error, 0 picks a free one (printed)",
+    )
     view.add_argument("--device", default="cpu", help="torch device for renders (default cpu)")
     view.set_defaults(func=run)
 
@@ -42,10 +48,13 @@ def check_listen_address(host: str, port: int) -> int:
         raise ArthrosplatError(f"--port {port} is not a TCP port; use 1..65535, or 0 for a free one")
     try:
         family, kind, proto, _, address = socket.getaddrinfo(
-            host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)[0]
+            host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE
+        )[0]
     except socket.gaierror as exc:
-        raise ArthrosplatError(f"--host {host!r} is not a usable address ({exc.strerror}); "
-                               f"use 127.0.0.1 (this machine only) or an address of this machine") from None
+        raise ArthrosplatError(
+            f"--host {host!r} is not a usable address ({exc.strerror}); "
+            f"use 127.0.0.1 (this machine only) or an address of this machine"
+        ) from None
     with socket.socket(family, kind, proto) as sock:
         # As asyncio's server does: a port whose old connections linger in TIME_WAIT is free.
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -53,14 +62,20 @@ def check_listen_address(host: str, port: int) -> int:
             sock.bind(address)
         except OSError as exc:
             if exc.errno == errno.EADDRINUSE:
-                raise ArthrosplatError(f"port {port} on {host} is in use (another viewer?); choose another "
-                                       f"with --port, or --port 0 for a free one") from None
+                raise ArthrosplatError(
+                    f"port {port} on {host} is in use (another viewer?); choose another "
+                    f"with --port, or --port 0 for a free one"
+                ) from None
             if exc.errno == errno.EADDRNOTAVAIL:
-                raise ArthrosplatError(f"--host {host} is not an address of this machine; use 127.0.0.1 "
-                                       f"(this machine only) or one of its interfaces' addresses") from None
-            raise ArthrosplatError(f"cannot listen on {host}:{port}: {exc.strerror}"
-                                   f"{' (ports below 1024 need root)' if exc.errno == errno.EACCES else ''}; "
-                                   f"choose another --port or --host") from None
+                raise ArthrosplatError(
+                    f"--host {host} is not an address of this machine; use 127.0.0.1 "
+                    f"(this machine only) or one of its interfaces' addresses"
+                ) from None
+            raise ArthrosplatError(
+                f"cannot listen on {host}:{port}: {exc.strerror}"
+                f"{' (ports below 1024 need root)' if exc.errno == errno.EACCES else ''}; "
+                f"choose another --port or --host"
+            ) from None
         return int(sock.getsockname()[1])
 
 
