@@ -467,7 +467,7 @@ def test_rerun_is_skipped_unless_something_changed(tmp_path: Path, folder_input)
     later.write_text("{}")
     assert main(conf, paths)["skipped"] is True
     assert later.exists()
-    assert main(dataclasses.replace(conf, force=True), paths)["skipped"] is False
+    assert main(conf, paths, force=True)["skipped"] is False
     assert not later.exists()  # later stages depend on the frames: their records go
     result = main(dataclasses.replace(conf, frames="2:4"), paths)
     assert result["skipped"] is False

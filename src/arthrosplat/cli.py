@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import logging
 import os
 import sys
@@ -22,7 +21,7 @@ from typing import Sequence
 from arthrosplat import __version__
 from arthrosplat.errors import ArthrosplatError
 
-# Order is the order of ``arthrosplat --help``. A module that does not exist yet is skipped.
+# Order is the order of ``arthrosplat --help``.
 _COMMAND_MODULES = (
     "arthrosplat.pipeline",
     "arthrosplat.phantom.cli",
@@ -57,8 +56,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors; no progress bars")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineErrorParser)
     for module_name in _COMMAND_MODULES:
-        if importlib.util.find_spec(module_name) is None:
-            continue
         importlib.import_module(module_name).register(subparsers)
     return parser
 

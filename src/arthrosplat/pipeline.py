@@ -1,17 +1,16 @@
 """Whole-pipeline commands: ``reconstruct`` (ingest → slam → depth → splat) and ``demo``.
 
-``reconstruct`` runs each stage's ``main`` in turn; a stage finished with the same configuration
-is kept (resume), an interrupted training continues from its last checkpoint, ``--force``
-recomputes everything. It ends with ``RUN/summary.json``: frames, keyframes, Gaussians, seconds
-per stage, train and held-out PSNR/SSIM.
+``reconstruct`` runs each stage's ``main`` in turn under the run folder's lock; a stage finished
+with the same configuration from the same upstream results is kept (resume), an interrupted
+training continues from its last checkpoint, ``--force`` recomputes everything. It ends with
+``RUN/summary.json``: frames, keyframes, Gaussians, seconds per stage, train and held-out
+PSNR/SSIM, and the lineage (stage digests) it summarises.
 """
 
 from __future__ import annotations
 
 import argparse
 from typing import Any
-
-STAGE_ORDER = ("ingest", "slam", "depth", "splat")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -31,19 +30,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     add_ingest_arguments(reconstruct)
-    for action in reconstruct._actions:  # reuse ingest's --force, but it means every stage here
+    for action in reconstruct._actions:  # ingest's --force means every stage here
         if "--force" in action.option_strings:
             action.help = "recompute every stage even if RUN has it finished (discards training checkpoints)"
-    reconstruct.add_argument("--resume", action="store_true",
-                             help="keep finished stages and continue training from the last checkpoint "
-                                  "(the default; cannot be combined with --force)")
     add_slam_arguments(reconstruct)
+    from arthrosplat.depth.config import ESTIMATORS, DepthConfig
+
+    d = DepthConfig()
     depth = reconstruct.add_argument_group("depth options")
-    depth.add_argument("--estimator", choices=("auto", "depth-anything", "stereo"), default="auto",
+    depth.add_argument("--estimator", choices=ESTIMATORS, default=d.estimator,
                        help="pseudo-depth estimator: auto = Depth Anything when its weights load, else weight-free "
-                            "plane-sweep stereo (default)")
-    depth.add_argument("--depth-model", default=None, metavar="PATH_OR_ID",
-                       help="Depth Anything weights: a save_pretrained folder or a cached hub id")
+                            "plane-sweep stereo (default: %(default)s)")
+    depth.add_argument("--depth-model", default=d.model, metavar="PATH_OR_ID",
+                       help="Depth Anything weights: a save_pretrained folder or a cached hub id "
+                            "(default: %(default)s)")
     add_train_arguments(reconstruct)
     reconstruct.set_defaults(func=run_reconstruct)
 
@@ -66,91 +66,93 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def reconstruct(ingest_conf: Any, slam_conf: Any, depth_conf: Any, train_conf: Any, paths: Any, *,
-                force: bool = False) -> dict[str, Any]:
+                force: bool = False, force_out: bool = False) -> dict[str, Any]:
     """Run ingest → slam → depth → splat on ``paths`` and write ``RUN/summary.json``.
 
     Args:
         ingest_conf, slam_conf, depth_conf, train_conf: the stages' configurations
             (``IngestConfig``, ``SlamConfig``, ``DepthConfig``, ``TrainConfig``).
-        paths: the run folder (``RunPaths``).
+        paths: the run folder (``RunPaths``); held with :func:`arthrosplat.run.run_lock` throughout.
         force: recompute every stage.
+        force_out: accept a ``paths`` that is a foreign non-empty folder or holds the input.
 
     Returns:
         The summary (as written): ``frames``, ``keyframes``, ``gaussians``, ``seconds`` (per stage
         as recorded when it ran, and ``total``), ``seconds_this_call``, ``train_psnr``,
-        ``train_ssim``, ``heldout_psnr``, ``heldout_ssim``, ``outputs``.
+        ``train_ssim``, ``heldout_psnr``, ``heldout_ssim``, ``outputs``, ``lineage``.
     """
-    import dataclasses
     import logging
     import time
+    from pathlib import Path
 
     from arthrosplat.depth.stage import main as depth_main
     from arthrosplat.ingest.stage import main as ingest_main
-    from arthrosplat.io import read_json, write_json
+    from arthrosplat.io import write_json
+    from arthrosplat.run import STAGES, check_config, lineage, prepare_out, require_stage, run_lock
     from arthrosplat.slam.stage import main as slam_main
     from arthrosplat.splat.train import main as splat_main
 
     log = logging.getLogger(__name__)
-    ingest_conf = dataclasses.replace(ingest_conf, force=force)
-    steps = (
-        ("ingest", lambda: ingest_main(ingest_conf, paths)),
-        ("slam", lambda: slam_main(slam_conf, paths, force=force)),
-        ("depth", lambda: depth_main(depth_conf, paths, force=force)),
-        ("splat", lambda: splat_main(train_conf, paths, force=force)),
-    )
+    for conf in (ingest_conf, slam_conf, depth_conf, train_conf):
+        check_config(conf)  # every stage's options before the first one changes anything
+    mains = {
+        "ingest": lambda: ingest_main(ingest_conf, paths, force=force, force_out=force_out),
+        "slam": lambda: slam_main(slam_conf, paths, force=force),
+        "depth": lambda: depth_main(depth_conf, paths, force=force),
+        "splat": lambda: splat_main(train_conf, paths, force=force),
+    }
+    inputs = [Path(p) for p in (ingest_conf.input, ingest_conf.camera, ingest_conf.mask) if p]
+    prepare_out(paths, inputs, force_out=force_out)
     this_call: dict[str, float] = {}
     results: dict[str, Any] = {}
-    for number, (stage, run_stage) in enumerate(steps, start=1):
-        log.info("reconstruct [%d/%d] %s", number, len(steps), stage)
-        started = time.time()
-        results[stage] = run_stage()
-        this_call[stage] = round(time.time() - started, 2)
-    recorded = {stage: float(read_json(paths.stage_record(stage), f"{stage} stage record").get("seconds", 0.0))
-                for stage in STAGE_ORDER}
-    splat = results["splat"]
-    summary = {
-        "frames": splat["frames"],
-        "keyframes": splat["keyframes"],
-        "train_keyframes": splat["train_keyframes"],
-        "gaussians": splat["gaussians"],
-        "seconds": {**recorded, "total": round(sum(recorded.values()), 2)},
-        "seconds_this_call": {**this_call, "total": round(sum(this_call.values()), 2)},
-        "train_psnr": splat["train_psnr"],
-        "train_ssim": splat["train_ssim"],
-        "heldout_psnr": splat["heldout_psnr"],
-        "heldout_ssim": splat["heldout_ssim"],
-        "heldout_frames": splat["metrics"]["heldout"]["count"],
-        "depth_estimator": results["depth"].get("estimator"),
-        "outputs": {"splat": str(paths.splat_ply), "points": str(paths.points_ply),
-                    "renders": str(paths.splat_dir / "renders")},
-    }
-    write_json(paths.summary, summary)
+    with run_lock(paths):
+        for number, stage in enumerate(STAGES, start=1):
+            log.info("reconstruct [%d/%d] %s", number, len(STAGES), stage)
+            started = time.time()
+            results[stage] = mains[stage]()
+            this_call[stage] = round(time.time() - started, 2)
+        recorded = {stage: float(require_stage(paths, stage).get("seconds", 0.0)) for stage in STAGES}
+        splat = results["splat"]
+        summary = {
+            "frames": splat["frames"],
+            "keyframes": splat["keyframes"],
+            "train_keyframes": splat["train_keyframes"],
+            "gaussians": splat["gaussians"],
+            "seconds": {**recorded, "total": round(sum(recorded.values()), 2)},
+            "seconds_this_call": {**this_call, "total": round(sum(this_call.values()), 2)},
+            "train_psnr": splat["train_psnr"],
+            "train_ssim": splat["train_ssim"],
+            "heldout_psnr": splat["heldout_psnr"],
+            "heldout_ssim": splat["heldout_ssim"],
+            "heldout_frames": splat["metrics"]["heldout"]["count"],
+            "depth_estimator": results["depth"].get("estimator"),
+            "outputs": {"splat": str(paths.splat_ply), "points": str(paths.points_ply),
+                        "renders": str(paths.renders_dir)},
+            "lineage": lineage(paths),
+        }
+        write_json(paths.summary, summary)
     return summary
 
 
 def _depth_config(args: argparse.Namespace) -> Any:
-    from arthrosplat.depth.anything import DEFAULT_MODEL
     from arthrosplat.depth.stage import DepthConfig
 
-    device = getattr(args, "train_device", None) or "auto"
-    return DepthConfig(estimator=args.estimator, model=args.depth_model or DEFAULT_MODEL, device=device)
+    # the depth network runs where training does
+    return DepthConfig(estimator=args.estimator, model=args.depth_model, device=args.train_device or DepthConfig.device)
 
 
 def run_reconstruct(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from arthrosplat.errors import ArthrosplatError
     from arthrosplat.ingest.cli import ingest_config_from_args
     from arthrosplat.run import RunPaths
     from arthrosplat.slam.cli import slam_config_from_args
     from arthrosplat.splat.cli import train_config_from_args
 
-    if args.resume and args.force:
-        raise ArthrosplatError("--resume and --force contradict each other; give one")
     paths = RunPaths(Path(args.out))
     summary = reconstruct(ingest_config_from_args(args), slam_config_from_args(args), _depth_config(args),
-                          train_config_from_args(args), paths, force=args.force)
+                          train_config_from_args(args), paths, force=args.force, force_out=args.force_out)
     print(json.dumps(summary, indent=2))
     return 0
 

@@ -1,23 +1,40 @@
-"""The run folder: where every stage reads and writes its artefacts.
+"""The run folder: where every stage reads and writes its artefacts, and the one stage protocol.
 
 One run folder holds one reconstruction. Each stage writes its outputs atomically, then a
-*stage record* ``RUN/stages/<stage>.json`` holding the configuration that made them. A stage
-is finished exactly when its record exists and its configuration matches the one asked for,
-so an interrupted run resumes from the first unfinished stage and a stage can be rerun alone.
+*stage record* ``RUN/stages/<stage>.json`` holding the configuration that made them, the
+digests of the upstream records it read (its *lineage*) and the size and checksum of every
+file it wrote. A stage is finished exactly when its record exists, its configuration matches
+the one asked for, its upstream records are the ones it was made from and its files are still
+the ones it wrote; so an interrupted run resumes from the first unfinished stage, a stage can be
+rerun alone, and a changed or damaged upstream artefact reruns everything after it.
+
+Every stage runs through :func:`run_stage` under the folder's exclusive :func:`run_lock`.
 The layout is documented in ``docs/architecture.md``; paths here are the only place it is spelled.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import errno
+import fcntl
+import hashlib
+import json
+import logging
+import os
+import shutil
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Iterator, Protocol, Sequence
 
 from arthrosplat.errors import ArthrosplatError
-from arthrosplat.io import read_json, write_json
+from arthrosplat.io import MANIFEST_NAME, is_temp_name, jsonable, read_json, register_written, write_json, written_by_project
+
+log = logging.getLogger(__name__)
 
 STAGES = ("ingest", "slam", "depth", "splat")
+DEPTH_KINDS = ("depth", "confidence", "normals")
 
 
 @dataclass(frozen=True)
@@ -79,6 +96,18 @@ class RunPaths:
         """Per keyframe: ``depth/%06d.npy`` (z-depth, SLAM units), ``confidence/``, ``normals/``."""
         return self.root / "depth"
 
+    @property
+    def depth_summary(self) -> Path:
+        """``depth/summary.json``: estimator, scale fits and flags per keyframe."""
+        return self.depth_dir / "summary.json"
+
+    def depth_array(self, kind: str, frame: int, root: Path | None = None) -> Path:
+        """``depth/<kind>/%06d.npy`` of keyframe ``frame``; ``kind`` is ``depth``, ``confidence`` or
+        ``normals``. ``root`` replaces ``depth_dir`` (the stage's temporary folder while it writes)."""
+        if kind not in DEPTH_KINDS:
+            raise ValueError(f"unknown depth array {kind!r}")
+        return (self.depth_dir if root is None else root) / kind / f"{frame:06d}.npy"
+
     # splat
     @property
     def splat_dir(self) -> Path:
@@ -97,6 +126,19 @@ class RunPaths:
     @property
     def photometric(self) -> Path:
         return self.root / "photometric.json"
+
+    @property
+    def checkpoints_dir(self) -> Path:
+        """Training checkpoints ``step_%06d.pt`` and their ``config.json`` (options + lineage)."""
+        return self.splat_dir / "checkpoints"
+
+    @property
+    def train_summary(self) -> Path:
+        return self.splat_dir / "train.json"
+
+    @property
+    def renders_dir(self) -> Path:
+        return self.splat_dir / "renders"
 
     # ar / evaluate
     @property
@@ -123,6 +165,16 @@ class RunPaths:
     def stage_record(self, stage: str) -> Path:
         return self.root / "stages" / f"{stage}.json"
 
+    @property
+    def lock_file(self) -> Path:
+        """``.lock``: held with ``flock`` by the one process writing the folder."""
+        return self.root / ".lock"
+
+    @property
+    def manifest(self) -> Path:
+        """``.written``: every file the project wrote here (relative paths); it marks a run folder."""
+        return self.root / MANIFEST_NAME
+
     def inside(self, relative: str | Path) -> Path:
         """Resolve a path from a browser or a config against the run folder, refusing escapes."""
         root = self.root.resolve()
@@ -132,27 +184,178 @@ class RunPaths:
         return candidate
 
 
-def stage_finished(paths: RunPaths, stage: str, config: dict[str, Any]) -> bool:
-    """True when ``stage`` has a record made with exactly ``config`` (JSON-equal)."""
-    record_path = paths.stage_record(stage)
-    if not record_path.is_file():
-        return False
+# --- checksums ------------------------------------------------------------------------------------
+# Files up to this size are hashed whole; a larger input (a long video) is identified by its size,
+# mtime and its first and last MiB, which changes with any re-encode or edit in practice.
+FULL_HASH_BYTES = 64 << 20
+_EDGE_BYTES = 1 << 20
+# (path, size, mtime_ns) -> digest, so that one process verifies a file it already hashed for free.
+_digest_cache: dict[tuple[str, int, int], str] = {}
+
+
+def file_digest(path: Path) -> str:
+    """BLAKE2b-128 hex digest of a file's content (cached per process by path, size and mtime)."""
+    stat = path.stat()
+    key = (str(path), stat.st_size, stat.st_mtime_ns)
+    cached = _digest_cache.get(key)
+    if cached is not None:
+        return cached
+    digest = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as handle:
+        if stat.st_size <= FULL_HASH_BYTES:
+            for chunk in iter(lambda: handle.read(1 << 20), b""):
+                digest.update(chunk)
+        else:
+            digest.update(f"partial:{stat.st_size}:{stat.st_mtime_ns}:".encode())
+            digest.update(handle.read(_EDGE_BYTES))
+            handle.seek(-_EDGE_BYTES, os.SEEK_END)
+            digest.update(handle.read(_EDGE_BYTES))
+    _digest_cache[key] = digest.hexdigest()
+    return _digest_cache[key]
+
+
+def input_identity(files: Sequence[Path]) -> dict[str, Any]:
+    """Identity of input files (a video, the images of a folder, a camera.json): their count, total
+    size, newest mtime and one content digest over all of them (see :func:`file_digest`)."""
+    digest = hashlib.blake2b(digest_size=16)
+    for path in files:
+        digest.update(f"{Path(path).name}\0{file_digest(Path(path))}\0".encode())
+    return {
+        "count": len(files),
+        "bytes": sum(Path(p).stat().st_size for p in files),
+        "mtime_ns": max((Path(p).stat().st_mtime_ns for p in files), default=0),
+        "blake2b": digest.hexdigest(),
+    }
+
+
+def _text_digest(obj: Any) -> str:
+    return hashlib.blake2b(json.dumps(obj, sort_keys=True).encode(), digest_size=16).hexdigest()
+
+
+def outputs_manifest(paths: RunPaths, outputs: Sequence[Path]) -> dict[str, dict[str, Any]]:
+    """``{relative path: {"bytes", "blake2b"}}`` of the files ``outputs`` (files or folders, walked)."""
+    manifest: dict[str, dict[str, Any]] = {}
+    for output in outputs:
+        output = Path(output)
+        files = sorted(p for p in output.rglob("*") if p.is_file()) if output.is_dir() else [output]
+        for path in files:
+            if any(is_temp_name(part) for part in path.relative_to(paths.root).parts) or not written_by_project(path):
+                continue
+            manifest[path.relative_to(paths.root).as_posix()] = {
+                "bytes": path.stat().st_size, "blake2b": file_digest(path)}
+    return manifest
+
+
+def _outputs_problem(paths: RunPaths, outputs: dict[str, dict[str, Any]]) -> str | None:
+    """Why the recorded ``outputs`` no longer are on disk as written, or ``None`` when they are."""
+    for relative, expected in outputs.items():
+        path = paths.root / relative
+        if not path.is_file():
+            return f"{relative} is missing"
+        if path.stat().st_size != expected.get("bytes"):
+            return f"{relative} changed size"
+        if file_digest(path) != expected.get("blake2b"):
+            return f"{relative} changed content"
+    return None
+
+
+# --- stage records and lineage --------------------------------------------------------------------
+def upstream_of(stage: str) -> tuple[str, ...]:
+    """The stages whose artefacts ``stage`` reads: every earlier pipeline stage (all of them for
+    a stage outside the pipeline such as ``evaluate``)."""
+    return STAGES[:STAGES.index(stage)] if stage in STAGES else STAGES
+
+
+def _read_record(paths: RunPaths, stage: str) -> dict[str, Any] | None:
+    path = paths.stage_record(stage)
+    if not path.is_file():
+        return None
     try:
-        record = read_json(record_path, f"{stage} stage record")
+        record = read_json(path, f"{stage} stage record")
     except ArthrosplatError:
-        return False
-    return record.get("config") == _jsonable(config)
+        return None
+    return record if isinstance(record, dict) else None
 
 
-def write_stage_record(paths: RunPaths, stage: str, config: dict[str, Any], started: float, **extra: Any) -> None:
+def stage_problem(paths: RunPaths, stage: str, config: dict[str, Any] | None = None) -> str | None:
+    """Why ``stage`` does not count as finished in ``paths``, or ``None`` when it does.
+
+    Finished means: a readable record, made with ``config`` (JSON-equal; ``None`` accepts any),
+    whose upstream digests are those of the upstream stages now (each finished in turn), whose
+    own digest is intact and whose every output file has its recorded size and checksum.
+    """
+    record = _read_record(paths, stage)
+    if record is None:
+        return f"{paths.root} has no finished {stage} stage"
+    if config is not None and record.get("config") != jsonable(config):
+        return f"the {stage} stage in {paths.root} was made with other options"
+    if "digest" not in record or record["digest"] != _record_digest(record):
+        return f"the {stage} stage record in {paths.root} is not one this version wrote or it was edited"
+    for upstream, digest in record.get("inputs", {}).items():
+        if stage_problem(paths, upstream) is not None or _read_record(paths, upstream)["digest"] != digest:
+            return f"the {stage} stage in {paths.root} was made from another {upstream} result"
+    if set(record.get("inputs", {})) != set(upstream_of(stage)) and stage in STAGES:
+        return f"the {stage} stage record in {paths.root} lacks its lineage"
+    problem = _outputs_problem(paths, record.get("outputs", {}))
+    if problem is not None:
+        return f"the {stage} stage in {paths.root} is damaged: {problem}"
+    return None
+
+
+def stage_finished(paths: RunPaths, stage: str, config: dict[str, Any]) -> bool:
+    """True when ``stage`` is finished with exactly ``config`` (see :func:`stage_problem`)."""
+    return stage_problem(paths, stage, config) is None
+
+
+def _record_digest(record: dict[str, Any]) -> str:
+    return _text_digest({key: record.get(key) for key in ("stage", "config", "inputs", "outputs")})
+
+
+def stage_digest(paths: RunPaths, stage: str) -> str:
+    """The digest of the finished ``stage`` (verified), for the lineage of what is made from it."""
+    require_stage(paths, stage)
+    return _read_record(paths, stage)["digest"]  # type: ignore[index]
+
+
+def lineage(paths: RunPaths, stages: Sequence[str] = STAGES) -> dict[str, str]:
+    """``{stage: digest}`` of the finished ``stages``: what a derived artefact records it was made from."""
+    return {stage: stage_digest(paths, stage) for stage in stages}
+
+
+def finished_lineage(paths: RunPaths) -> dict[str, str]:
+    """:func:`lineage` of the pipeline stages that are finished (for artefacts of a partial run)."""
+    return {stage: _read_record(paths, stage)["digest"]  # type: ignore[index]
+            for stage in STAGES if stage_problem(paths, stage) is None}
+
+
+def lineage_problem(paths: RunPaths, recorded: Any, what: str) -> str | None:
+    """Why an artefact with lineage ``recorded`` (from :func:`lineage`) is stale, or ``None``."""
+    if not isinstance(recorded, dict) or not recorded:
+        return f"{what} records no lineage (made by an older version)"
+    for stage, digest in recorded.items():
+        record = _read_record(paths, stage)
+        if record is None or stage_problem(paths, stage) is not None:
+            return f"{what} was made from a {stage} stage that is no longer finished"
+        if record.get("digest") != digest:
+            return f"{what} was made from another {stage} result (it was rerun since)"
+    return None
+
+
+def write_stage_record(paths: RunPaths, stage: str, config: dict[str, Any], started: float, *,
+                       outputs: Sequence[Path] = (), **extra: Any) -> None:
     """Mark ``stage`` finished with ``config``; call it after every artefact is in place.
 
-    ``started`` is the ``time.time()`` at which the stage began; ``extra`` goes into the record.
+    ``started`` is the ``time.time()`` at which the stage began; ``outputs`` are the files and
+    folders the stage wrote (sizes and checksums go into the record); ``extra`` goes into it as is.
     """
-    write_json(
-        paths.stage_record(stage),
-        {"stage": stage, "config": _jsonable(config), "seconds": round(time.time() - started, 3), **extra},
-    )
+    record: dict[str, Any] = {
+        "stage": stage, "config": jsonable(config),
+        "inputs": {upstream: _read_record(paths, upstream)["digest"]  # type: ignore[index]
+                   for upstream in upstream_of(stage) if _read_record(paths, upstream) is not None},
+        "outputs": outputs_manifest(paths, outputs),
+    }
+    record["digest"] = _record_digest(record)
+    write_json(paths.stage_record(stage), {**record, "seconds": round(time.time() - started, 3), **jsonable(extra)})
 
 
 def invalidate_from(paths: RunPaths, stage: str) -> None:
@@ -164,19 +367,174 @@ def invalidate_from(paths: RunPaths, stage: str) -> None:
 
 
 def require_stage(paths: RunPaths, stage: str) -> dict[str, Any]:
-    """Return the record of a finished ``stage`` or explain which command produces it."""
-    record_path = paths.stage_record(stage)
-    if not record_path.is_file():
+    """Return the record of a finished ``stage`` or explain what is wrong and which command fixes it."""
+    problem = stage_problem(paths, stage)
+    if problem is not None:
+        raise ArthrosplatError(f"{problem}; run `arthrosplat {stage}` (or `arthrosplat reconstruct`) first")
+    return _read_record(paths, stage)  # type: ignore[return-value]
+
+
+# --- the run folder: safe --out, lock, temp files -------------------------------------------------
+def is_run_folder(root: Path) -> bool:
+    """A folder this project made: it has the manifest, or (older versions) stage records."""
+    return (root / MANIFEST_NAME).is_file() or (root / "stages").is_dir()
+
+
+def prepare_out(paths: RunPaths, inputs: Sequence[Path], *, force_out: bool = False) -> None:
+    """Make ``paths.root`` a run folder for ``inputs``, refusing a folder the user's data lives in.
+
+    Refused unless ``force_out``: a non-empty folder that is not a run folder, and a folder that
+    holds an input or lies inside an input folder. Even with ``force_out`` no file the project did
+    not write is ever replaced or deleted (see ``arthrosplat.io``).
+    """
+    root = paths.root
+    if root.exists() and not root.is_dir():
+        raise ArthrosplatError(f"run folder {root} exists and is not a folder")
+    resolved = root.resolve()
+    for item in inputs:
+        item = Path(item).resolve()
+        holds = resolved == item or resolved in item.parents
+        inside = item.is_dir() and item in resolved.parents
+        if (holds or inside) and not force_out:
+            raise ArthrosplatError(
+                f"--out {root} holds the input {item} (or lies inside its folder); choose another run folder "
+                f"(or --force-out to write beside the input; no input file is ever replaced)")
+    if root.is_dir() and not is_run_folder(root) and any(root.iterdir()) and not force_out:
         raise ArthrosplatError(
-            f"{paths.root} has no finished {stage} stage; run `arthrosplat {stage}` "
-            f"(or `arthrosplat reconstruct`) first"
-        )
-    return read_json(record_path, f"{stage} stage record")
+            f"--out {root} is a non-empty folder that is not an arthrosplat run folder; choose an empty or "
+            f"new folder (or --force-out to add a run to it; its files are kept)")
+    root.mkdir(parents=True, exist_ok=True)
+    if not paths.manifest.is_file():
+        legacy = (root / "stages").is_dir()
+        # An older run folder: everything in it was written by the project.
+        existing = [p for p in root.rglob("*") if p.is_file()] if legacy else []
+        register_written(root, existing, create=True)
 
 
-def _jsonable(config: dict[str, Any]) -> Any:
-    import json
+def require_run_folder(paths: RunPaths) -> None:
+    """Refuse a ``RUN`` argument that does not exist or is not a run folder."""
+    if not paths.root.is_dir():
+        raise ArthrosplatError(f"run folder {paths.root} does not exist")
+    if not is_run_folder(paths.root):
+        raise ArthrosplatError(f"{paths.root} is not an arthrosplat run folder (no {MANIFEST_NAME} or stages/)")
 
-    from arthrosplat.io import _json_default
 
-    return json.loads(json.dumps(config, default=_json_default))
+# Roots whose lock this process holds, with their nesting depth (``reconstruct`` holds it around the stages).
+_held_locks: dict[Path, tuple[int, int]] = {}
+
+
+@contextmanager
+def run_lock(paths: RunPaths) -> Iterator[None]:
+    """Hold the run folder's exclusive writer lock (``flock`` on ``RUN/.lock``) for the block.
+
+    A second writer gets ``ArthrosplatError("RUN is in use by PID N")`` at once. Re-entrant within
+    one process. Readers (``measure``, ``view``) do not take it. On taking it, temp files that a
+    killed writer left behind are removed (no other writer can own them).
+    """
+    key = paths.root.resolve()
+    if key in _held_locks:
+        fd, depth = _held_locks[key]
+        _held_locks[key] = (fd, depth + 1)
+        try:
+            yield
+        finally:
+            fd, depth = _held_locks[key]
+            _held_locks[key] = (fd, depth - 1)
+        return
+    require_run_folder(paths)
+    fd = os.open(paths.lock_file, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        if exc.errno in (errno.EAGAIN, errno.EACCES):
+            raise ArthrosplatError(f"{paths.root} is in use by PID {holder}") from None
+        raise
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    _held_locks[key] = (fd, 1)
+    try:
+        clean_temp(paths)
+        yield
+    finally:
+        del _held_locks[key]
+        os.ftruncate(fd, 0)
+        os.close(fd)  # closing releases the flock
+
+
+def clean_temp(paths: RunPaths) -> list[Path]:
+    """Remove the temp files and folders (``.NAME.*.tmp``, ``.NAME.old``) an interrupted writer left.
+
+    Call only under :func:`run_lock`. ``ar/`` and ``annotations/`` are left alone: readers write there
+    without the lock. Returns what was removed.
+    """
+    removed: list[Path] = []
+    for folder, dirs, files in os.walk(paths.root):
+        here = Path(folder)
+        if here == paths.root:
+            dirs[:] = [d for d in dirs if d not in (paths.ar_dir.name, paths.annotations_dir.name)]
+        for name in [d for d in dirs if is_temp_name(d)]:
+            shutil.rmtree(here / name, ignore_errors=True)
+            removed.append(here / name)
+            dirs.remove(name)
+        for name in files:
+            if is_temp_name(name):
+                (here / name).unlink(missing_ok=True)
+                removed.append(here / name)
+    if removed:
+        log.info("removed %d temp file(s) left by an interrupted run in %s", len(removed), paths.root)
+    return removed
+
+
+# --- the one stage protocol -----------------------------------------------------------------------
+class StageConfig(Protocol):
+    """What every stage's configuration is: a frozen dataclass that validates itself."""
+
+    def validate(self) -> None:
+        """Raise ``ArthrosplatError`` for options (and devices) that cannot work; touches no file."""
+
+
+def check_config(conf: StageConfig) -> None:
+    """``conf.validate()`` plus the checks every stage shares (seeds in range)."""
+    conf.validate()
+    for field in dataclasses.fields(conf):  # type: ignore[arg-type]
+        if "seed" in field.name:
+            value = getattr(conf, field.name)
+            if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value < 2**32:
+                raise ArthrosplatError(f"{field.name} must be an integer in 0..2^32-1, got {value!r}")
+
+
+def run_stage(stage: str, conf: StageConfig, paths: RunPaths, *, force: bool,
+              execute: Callable[[Any], tuple[dict[str, Any], Sequence[Path]]],
+              record_config: dict[str, Any] | None = None,
+              prepare: Callable[[], Any] | None = None) -> dict[str, Any]:
+    """Run one stage by the protocol every stage follows; returns its summary with ``skipped``.
+
+    1. ``check_config(conf)``: options and devices, before anything on disk changes;
+    2. under :func:`run_lock`: every upstream stage must be finished (verified);
+    3. unless ``force``, a stage finished with ``record_config`` (default ``asdict(conf)``) is
+       kept: its recorded summary comes back with ``skipped=True``;
+    4. ``prepare()`` (e.g. load a model's weights) may still refuse; only then are this stage's
+       and every later stage's records removed;
+    5. ``execute(prepared) -> (summary, outputs)`` writes the artefacts; the record (config,
+       lineage, output checksums, summary) is written last, and ``{**summary, "skipped": False}``
+       returned.
+    """
+    check_config(conf)
+    config = dataclasses.asdict(conf) if record_config is None else record_config  # type: ignore[call-overload]
+    with run_lock(paths):
+        for upstream in upstream_of(stage):
+            require_stage(paths, upstream)
+        if not force:
+            problem = stage_problem(paths, stage, config)
+            if problem is None:
+                log.info("%s already finished in %s (use --force to redo it)", stage, paths.root)
+                return {**_read_record(paths, stage).get("summary", {}), "skipped": True}  # type: ignore[union-attr]
+            log.info("%s: running (%s)", stage, problem)
+        prepared = prepare() if prepare is not None else None
+        started = time.time()
+        invalidate_from(paths, stage)
+        summary, outputs = execute(prepared)
+        write_stage_record(paths, stage, config, started, outputs=outputs, summary=summary)
+        return {**summary, "skipped": False}

@@ -123,6 +123,11 @@ def _without_paths(obj):
 
 
 def run_calibrate(args: argparse.Namespace) -> int:
+    with _writer_lock(args):
+        return _run_calibrate(args)
+
+
+def _run_calibrate(args: argparse.Namespace) -> int:
     from arthrosplat.ar.measure import parse_uv
 
     session = _session(args)
@@ -133,6 +138,11 @@ def run_calibrate(args: argparse.Namespace) -> int:
 
 
 def run_annotate(args: argparse.Namespace) -> int:
+    with _writer_lock(args):
+        return _run_annotate(args)
+
+
+def _run_annotate(args: argparse.Namespace) -> int:
     import os
 
     import numpy as np
@@ -191,6 +201,11 @@ def _numbers(text: str, option: str) -> list[float]:
 
 
 def run_landmark(args: argparse.Namespace) -> int:
+    with _writer_lock(args):
+        return _run_landmark(args)
+
+
+def _run_landmark(args: argparse.Namespace) -> int:
     from arthrosplat.ar.measure import parse_uv
 
     session = _session(args)
@@ -198,3 +213,12 @@ def run_landmark(args: argparse.Namespace) -> int:
     tracks = session.landmark_tracks()
     _print({"landmark": record, "frames": tracks["frames"], "track": tracks["landmarks"][args.name]})
     return 0
+
+
+def _writer_lock(args: argparse.Namespace):
+    """The run folder's writer lock, for the commands that change ``RUN/ar`` (``measure`` does not take it)."""
+    from pathlib import Path
+
+    from arthrosplat.run import RunPaths, run_lock
+
+    return run_lock(RunPaths(Path(args.run)))

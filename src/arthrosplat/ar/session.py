@@ -26,7 +26,7 @@ from arthrosplat.ar.pixels import InputMapping
 from arthrosplat.camera import Camera
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.io import read_json, write_image, write_json
-from arthrosplat.run import RunPaths
+from arthrosplat.run import RunPaths, lineage, lineage_problem
 
 log = logging.getLogger(__name__)
 
@@ -125,7 +125,22 @@ class ArRun:
 
     @property
     def scale(self) -> Scale:
+        """The run's scale (see ``load_scale``), refused when the calibration or alignment it comes
+        from was made against another SLAM result than the run's current one."""
+        for path in (calibration_path(self.paths), self.paths.eval_dir / "alignment.json"):
+            if path.is_file():  # the first one present is the one load_scale uses
+                data = read_json(path, "scale source")
+                problem = lineage_problem(self.paths, data.get("lineage") if isinstance(data, dict) else None,
+                                          str(path))
+                if problem is not None:
+                    raise ArthrosplatError(f"{problem}; its scale does not hold for this run: calibrate again "
+                                           f"(`arthrosplat calibrate`) or rerun `arthrosplat evaluate`")
+                break
         return load_scale(self.paths)
+
+    def lineage(self, *stages: str) -> dict[str, str]:
+        """``{stage: digest}`` an artefact made now from ``stages`` records (``arthrosplat.run.lineage``)."""
+        return lineage(self.paths, stages)
 
     def pose(self, frame: int) -> np.ndarray:
         """``T_world_cam [4, 4]`` of registered input frame ``frame``."""
@@ -240,7 +255,9 @@ class ArRun:
         path = self.paths.ar_dir / "measurements.json"
         existing = _load_list(path, "measurements")
         stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-        existing.extend({**{k: v for k, v in r.items() if k != "geodesic_path"}, "created": stamp} for r in records)
+        made_from = self.lineage("slam", "splat")
+        existing.extend({**{k: v for k, v in r.items() if k != "geodesic_path"}, "created": stamp,
+                         "lineage": made_from} for r in records)
         write_json(path, jsonable(existing))
 
     def measurements(self) -> list[dict[str, Any]]:
@@ -264,7 +281,7 @@ class ArRun:
             "relative_sigma": float(sigma[0] / d[0]), "frame": int(frame),
             "from": list(map(float, uv1)), "to": list(map(float, uv2)),
             "p1": picks.points[0].tolist(), "p2": picks.points[1].tolist(),
-            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "lineage": self.lineage("slam"),
         }
         write_json(calibration_path(self.paths), jsonable(record))
         return record
@@ -276,7 +293,7 @@ class ArRun:
             raise ArthrosplatError("calibration needs a positive length and two distinct points")
         record = {"mm_per_unit": float(length_mm / d), "length_mm": float(length_mm), "distance_units": d,
                   "p1": np.asarray(p1, float).tolist(), "p2": np.asarray(p2, float).tolist(), **context,
-                  "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+                  "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "lineage": self.lineage("slam")}
         write_json(calibration_path(self.paths), jsonable(record))
         return record
 
@@ -324,13 +341,18 @@ class ArRun:
         record = {"name": name, "color": [int(c) for c in color], "frame": int(frame), "prompt": prompt or {},
                   "mask_pixels": mask_pixels, "n_gaussians_model": len(self.model),
                   "gaussians": np.asarray(ids, dtype=np.int64).tolist(),
-                  "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+                  "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "lineage": self.lineage("splat")}
         labels.append(record)
         write_json(self.paths.ar_dir / "labels.json", jsonable(labels))
         return record
 
     def label_ids(self, record: dict[str, Any]) -> np.ndarray:
+        """The Gaussian ids ``[M]`` of a label, refused when the model was retrained since it was made."""
         ids = np.asarray(record.get("gaussians", []), dtype=np.int64)
+        if "lineage" in record:
+            problem = lineage_problem(self.paths, record["lineage"], f"label {record.get('name')!r}")
+            if problem is not None:
+                raise ArthrosplatError(f"{problem}: its Gaussian ids do not name the same surface; annotate it again")
         if record.get("n_gaussians_model") not in (None, len(self.model)) or (len(ids) and ids.max() >= len(self.model)):
             raise ArthrosplatError(
                 f"label {record.get('name')!r} was made on a model with {record.get('n_gaussians_model')} Gaussians; "
@@ -357,7 +379,8 @@ class ArRun:
         for index, mask in tqdm(zip(indices, masks), total=len(indices), desc=f"masks {name}", unit="frame"):
             write_image(folder / f"{int(index):06d}.png", mask.astype(np.uint8) * 255)
         summary = {"name": name, "frames": int(len(indices)), "folder": str(folder),
-                   "mean_coverage": float(masks.mean()) if len(masks) else 0.0}
+                   "mean_coverage": float(masks.mean()) if len(masks) else 0.0, "lineage": record.get("lineage")}
+        write_json(folder / "label.json", jsonable(summary))
         log.info("label %s: %d masks in %s", name, len(indices), folder)
         if video and len(indices):
             summary["overlay"] = str(self.write_overlay_video(folder / "overlay.mp4", {name: (indices, masks)}))
@@ -409,7 +432,7 @@ class ArRun:
         marks = [m for m in self.landmarks() if m.get("name") != name]
         record = {"name": name, "point": np.asarray(point, float).reshape(3).tolist(), "sigma": sigma,
                   "color": list(PALETTE[(len(marks) + 2) % len(PALETTE)]), **context,
-                  "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+                  "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "lineage": self.lineage("slam")}
         marks.append(record)
         write_json(self.paths.ar_dir / "landmarks.json", jsonable(marks))
         return record

@@ -13,12 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
+from arthrosplat.depth.config import DEFAULT_MODEL
 from arthrosplat.depth.estimator import DepthPrediction, KeyframeViews
 from arthrosplat.errors import ArthrosplatError
 
 log = logging.getLogger(__name__)
 
-DEFAULT_MODEL = "depth-anything/Depth-Anything-V2-Small-hf"
 
 
 def weights_help(model: str) -> str:

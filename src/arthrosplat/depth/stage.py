@@ -3,71 +3,24 @@
 from __future__ import annotations
 
 import logging
-import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from arthrosplat.camera import Camera
-from arthrosplat.depth.anything import DEFAULT_MODEL
+from arthrosplat.depth.config import ESTIMATORS, DepthConfig, StereoConfig
 from arthrosplat.depth.estimator import DepthEstimator, DepthPrediction, KeyframeViews, sample_bilinear
 from arthrosplat.depth.normals import d2nt_normals, smooth_inverse_depth
 from arthrosplat.depth.scale import ScaleFit, apply_scale, fit_scale, normalise_disparity
-from arthrosplat.depth.stereo import StereoConfig, StereoEstimator
+from arthrosplat.depth.stereo import StereoEstimator
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose
 from arthrosplat.io import atomic_dir, read_json, save_npy, write_json
-from arthrosplat.run import RunPaths, invalidate_from, require_stage, stage_finished, write_stage_record
+from arthrosplat.run import DEPTH_KINDS, RunPaths, require_stage, run_stage
 
 log = logging.getLogger(__name__)
-
-ESTIMATORS = ("auto", "depth-anything", "stereo")
-
-
-@dataclass(frozen=True)
-class DepthConfig:
-    """Settings of the depth stage.
-
-    Attributes:
-        estimator: ``"auto"`` (Depth Anything when its weights load, else stereo with a logged note),
-            ``"depth-anything"`` or ``"stereo"``.
-        model: Depth Anything weights — a ``save_pretrained`` folder or a hub id in the HF cache.
-        device: torch device for Depth Anything (``"auto"``: CUDA when available).
-        batch_size: images per Depth Anything forward pass.
-        allow_download: let ``transformers`` download a hub id that is not cached.
-        scale_model: ``"affine-disparity"`` (``1/D = A d + B``, default: exact for an affine-invariant
-            disparity network, best measured) or ``"reciprocal"`` (the paper's ``D = A/d + B``).
-        scale_loss: ``"trimmed"`` (default, best measured), ``"huber"`` or the paper's ``"l2"``
-            (see :mod:`arthrosplat.depth.scale`).
-        normalise_disparity: min–max normalise disparity to 0..1 in the field of view before the fit,
-            as the paper does; off by default like the authors' fork (measured worse with the
-            reciprocal model, no effect on the affine one). See ``docs/depth.md``.
-        min_points: SLAM points a keyframe needs for its own fit; fewer → the nearest good keyframe's
-            ``A, B`` are used and the keyframe is flagged.
-        min_confidence: depth with lower confidence is written as 0 (invalid).
-        normals_refine: D2NT's smallest-Laplacian refinement.
-        normals_sharpness: soft-min sharpness of D2NT's discontinuity-aware gradients.
-        normals_smoothing: Gaussian sigma (pixels) on inverse depth before the normals; ``None``: 3 for
-            depth estimators (stereo depth is noisy per pixel), 0 for disparity networks (smooth).
-        stereo: plane-sweep settings.
-    """
-
-    estimator: str = "auto"
-    model: str = DEFAULT_MODEL
-    device: str = "auto"
-    batch_size: int = 4
-    allow_download: bool = False
-    scale_model: str = "affine-disparity"
-    scale_loss: str = "trimmed"
-    normalise_disparity: bool = False
-    min_points: int = 20
-    min_confidence: float = 0.5
-    normals_refine: bool = False
-    normals_sharpness: float = 20.0
-    normals_smoothing: float | None = None
-    stereo: StereoConfig = field(default_factory=StereoConfig)
-
 
 def make_estimator(conf: DepthConfig) -> DepthEstimator:
     """The estimator ``conf`` asks for; ``auto`` falls back to stereo (logged) when weights are missing."""
@@ -197,20 +150,20 @@ def main(conf: DepthConfig, paths: RunPaths, *, force: bool = False,
 
     A finished stage with the same configuration is kept unless ``force``. ``estimator``: any
     :class:`DepthEstimator` instead of the one ``conf.estimator`` names (its ``name`` goes into
-    the stage record and the summary), e.g. a model of one's own.
+    the stage record and the summary), e.g. a model of one's own. The estimator is built (its
+    weights loaded) before any record is removed, so missing weights leave the run as it was.
     """
     config = asdict(conf)
     if estimator is not None:
         config["estimator"] = estimator.name
-    if not force and stage_finished(paths, "depth", config):
-        log.info("depth: already finished with this configuration (use --force to redo)")
-        return read_json(paths.depth_dir / "summary.json", "depth summary")
-    require_stage(paths, "ingest")
-    require_stage(paths, "slam")
-    started = time.time()
-    invalidate_from(paths, "depth")
+    return run_stage("depth", conf, paths, force=force, record_config=config,
+                     prepare=lambda: estimator if estimator is not None else make_estimator(conf),
+                     execute=lambda chosen: _depth(conf, paths, chosen))
+
+
+def _depth(conf: DepthConfig, paths: RunPaths, estimator: DepthEstimator) -> tuple[dict[str, Any], list[Path]]:
+    """Estimate, scale and write every keyframe's depth; returns the summary and the folder written."""
     views, unit = load_keyframe_views(paths)
-    estimator = estimator if estimator is not None else make_estimator(conf)
     log.info("depth: %d keyframes with the %s estimator", len(views), estimator.name)
     results = compute_depth(views, estimator, conf)
     summary = {
@@ -236,14 +189,12 @@ def main(conf: DepthConfig, paths: RunPaths, *, force: bool = False,
     summary["flagged"] = [entry["frame"] for entry in summary["keyframes"] if entry["flags"]]
     with atomic_dir(paths.depth_dir) as tmp:
         for r in results:
-            save_npy(tmp / "depth" / f"{r.frame:06d}.npy", r.depth)
-            save_npy(tmp / "confidence" / f"{r.frame:06d}.npy", r.confidence)
-            save_npy(tmp / "normals" / f"{r.frame:06d}.npy", r.normals)
-        write_json(tmp / "summary.json", summary)
-    write_stage_record(paths, "depth", config, started, estimator=estimator.name, keyframes=len(results),
-                       flagged=len(summary["flagged"]))
+            save_npy(paths.depth_array("depth", r.frame, tmp), r.depth)
+            save_npy(paths.depth_array("confidence", r.frame, tmp), r.confidence)
+            save_npy(paths.depth_array("normals", r.frame, tmp), r.normals)
+        write_json(tmp / paths.depth_summary.name, summary)
     log.info("depth: wrote %d keyframes to %s (%d flagged)", len(results), paths.depth_dir, len(summary["flagged"]))
-    return summary
+    return summary, [paths.depth_dir]
 
 
 def load_depth(paths: RunPaths) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -255,11 +206,11 @@ def load_depth(paths: RunPaths) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
     from arthrosplat.io import load_npy
 
     require_stage(paths, "depth")
-    summary = read_json(paths.depth_dir / "summary.json", "depth summary")
+    summary = read_json(paths.depth_summary, "depth summary")
     frames = np.array([entry["frame"] for entry in summary["keyframes"]], dtype=np.int64)
     arrays = {
-        name: np.stack([load_npy(paths.depth_dir / name / f"{f:06d}.npy", f"{name} of keyframe {f}") for f in frames])
-        for name in ("depth", "confidence", "normals")
+        name: np.stack([load_npy(paths.depth_array(name, int(f)), f"{name} of keyframe {f}") for f in frames])
+        for name in DEPTH_KINDS
     } if len(frames) else {"depth": np.zeros((0, 0, 0), np.float32), "confidence": np.zeros((0, 0, 0), np.float32),
                            "normals": np.zeros((0, 0, 0, 3), np.float32)}
     return frames, arrays["depth"], arrays["confidence"], arrays["normals"]

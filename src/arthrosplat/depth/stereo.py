@@ -22,36 +22,12 @@ import numpy as np
 from numba import njit
 
 from arthrosplat.camera import Camera
+from arthrosplat.depth.config import StereoConfig
 from arthrosplat.depth.estimator import DepthPrediction, KeyframeViews
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class StereoConfig:
-    """Plane-sweep settings.
-
-    ``planes``: depth hypotheses; ``window``: NCC box size (pixels, odd); ``sources``: neighbour
-    keyframes per reference; ``best_k``: sources averaged per pixel (the best-matching ones);
-    ``min_baseline_ratio``: smallest baseline / median depth for a source; ``range_margin``: the
-    inverse-depth range of the SLAM points is widened by this share at each end;
-    ``median``: median filter size (0, 3 or 5) applied to each depth map before the multi-view check;
-    ``consistency_tolerance``: relative depth difference accepted by the multi-view check;
-    ``min_ncc``, ``good_ncc``: NCC mapped linearly to a 0..1 matching confidence between these.
-    """
-
-    planes: int = 64
-    window: int = 9
-    sources: int = 4
-    best_k: int = 2
-    min_baseline_ratio: float = 0.02
-    range_margin: float = 0.3
-    median: int = 5
-    consistency_tolerance: float = 0.05
-    min_ncc: float = 0.3
-    good_ncc: float = 0.8
 
 
 @dataclass

@@ -24,7 +24,7 @@ from arthrosplat.evaluate.align import Similarity
 from arthrosplat.evaluate.annotation import AnnotateFn
 from arthrosplat.evaluate.measurement import MeasureFn
 from arthrosplat.io import read_image, read_json, write_json
-from arthrosplat.run import RunPaths, write_stage_record
+from arthrosplat.run import RunPaths, finished_lineage, run_lock, write_stage_record
 
 log = logging.getLogger(__name__)
 
@@ -409,7 +409,18 @@ def _resize_image(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 # --- the stage -----------------------------------------------------------------------------------
 
 def main(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
-    """Evaluate ``paths`` against ``conf.gt_dir``; writes ``RUN/eval/`` and returns the flat metrics."""
+    """Evaluate ``paths`` against ``conf.gt_dir``; writes ``RUN/eval/`` and returns the flat metrics.
+
+    Holds the run folder's lock; ``eval/alignment.json`` and ``eval/evaluation.json`` record the
+    lineage (stage digests) of what was evaluated, so a scale from a rerun SLAM is not trusted.
+    """
+    if not paths.root.is_dir():
+        raise ArthrosplatError(f"run folder not found: {paths.root}")
+    with run_lock(paths):
+        return _evaluate(conf, paths)
+
+
+def _evaluate(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
     from arthrosplat.evaluate.report import write_metrics, write_reports
     from arthrosplat.ingest import read_frames_index
 
@@ -447,8 +458,9 @@ def main(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
     cloud = reconstruction_cloud(paths)
     seen = seen_gt_samples(gt, gt_frames, conf)
     alignment, align_info = align_run(cloud, run_traj, gt, conf, rng, seen)
+    made_from = finished_lineage(paths)
     write_json(eval_dir / "alignment.json", {**alignment.to_dict(), **align_info,
-                                             "maps": "run world frame -> GT world frame (mm)"})
+                                             "maps": "run world frame -> GT world frame (mm)", "lineage": made_from})
     metrics["scale"] = alignment.scale
     metrics.update({k: align_info[k] for k in ("scale_trajectory", "icp_iterations", "icp_inlier_rmse_mm",
                                                "icp_camera_shift_mm", "alignment_frames") if k in align_info})
@@ -514,7 +526,8 @@ def main(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
     images += [(f"held-out frame {p.stem}: GT | render | error ×4", f"renders/{p.name}")
                for p in sorted((eval_dir / "renders").glob("*.png"))]
     write_reports(eval_dir, metrics, notes, images, f"Evaluation of {paths.root.name} against {gt.root}")
-    write_json(eval_dir / "evaluation.json", {"config": asdict(conf), "notes": notes, "alignment": align_info})
+    write_json(eval_dir / "evaluation.json", {"config": asdict(conf), "notes": notes, "alignment": align_info,
+                                              "lineage": made_from})
     write_stage_record(paths, STAGE, asdict(conf), started, notes=notes)
     for note in notes:
         log.info("evaluate: %s", note)

@@ -13,8 +13,11 @@ from typing import Any
 
 
 def add_ingest_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add ``INPUT``, ``--camera``, ``--out``, ``--frames``, ``--long-side``, ``--no-undistort``,
-    ``--mask``, ``--fps`` and ``--force`` to ``parser``."""
+    """Add ``INPUT``, ``--camera``, ``--out``, ``--force-out``, ``--frames``, ``--long-side``,
+    ``--no-undistort``, ``--mask``, ``--fps`` and ``--force`` to ``parser`` (defaults from ``IngestConfig``)."""
+    from arthrosplat.ingest.stage import IngestConfig
+
+    d = IngestConfig(input="", camera="")
     parser.add_argument(
         "input", metavar="INPUT",
         help="video file (mp4, mov, avi, mkv) or folder of png/jpg images sorted by name",
@@ -24,7 +27,12 @@ def add_ingest_arguments(parser: argparse.ArgumentParser) -> None:
         help="camera.json with the intrinsics at the input's native resolution (docs/formats.md); "
              "default: camera.json beside the video, or inside or beside the image folder",
     )
-    parser.add_argument("--out", metavar="RUN", required=True, help="run folder to write (created if needed)")
+    parser.add_argument("--out", metavar="RUN", required=True,
+                        help="run folder to write (created if needed); an existing folder must be empty or a run "
+                             "folder, and must not hold the input")
+    parser.add_argument("--force-out", action="store_true",
+                        help="write into --out even if it is a non-empty folder of other files or holds the input; "
+                             "files arthrosplat did not write are never replaced or deleted")
     parser.add_argument(
         "--frames", metavar="START:STOP[:STEP]",
         help="input frames to use, Python slice semantics over input frame indices, STOP exclusive, "
@@ -32,7 +40,7 @@ def add_ingest_arguments(parser: argparse.ArgumentParser) -> None:
              "--frames=-100:); default: all",
     )
     parser.add_argument(
-        "--long-side", type=int, default=384, metavar="PX",
+        "--long-side", type=int, default=d.long_side, metavar="PX",
         help="long side of the working resolution in pixels, intrinsics scaled to match; 0 keeps the "
              "native size (default: %(default)s)",
     )
@@ -65,7 +73,6 @@ def ingest_config_from_args(args: argparse.Namespace) -> Any:
         undistort=args.undistort,
         mask=args.mask,
         fps=args.fps,
-        force=args.force,
     )
 
 
@@ -107,7 +114,8 @@ def run(args: argparse.Namespace) -> int:
     from arthrosplat.ingest.stage import main
     from arthrosplat.run import RunPaths
 
-    summary = main(ingest_config_from_args(args), RunPaths(Path(args.out)))
+    summary = main(ingest_config_from_args(args), RunPaths(Path(args.out)), force=args.force,
+                   force_out=args.force_out)
     state = "already finished" if summary["skipped"] else "wrote"
     print(
         f"ingest {state}: {summary['frames']} frames ({summary['first']}..{summary['last']}) at "

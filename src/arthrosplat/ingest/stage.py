@@ -9,7 +9,6 @@ and swapped in whole, so a rerun never leaves frames of an older selection behin
 from __future__ import annotations
 
 import logging
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
@@ -19,7 +18,7 @@ import numpy as np
 from arthrosplat.camera import Camera
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.io import atomic_dir, read_image, read_json, write_image, write_json
-from arthrosplat.run import RunPaths, invalidate_from, stage_finished, write_stage_record
+from arthrosplat.run import RunPaths, input_identity, prepare_out, run_stage
 
 if TYPE_CHECKING:
     from arthrosplat.ingest.rectify import Rectifier
@@ -46,7 +45,6 @@ class IngestConfig:
         mask: override field-of-view mask, a PNG at the native resolution (grey > 127 = inside);
             ``None`` detects the field stop.
         fps: frame rate for timestamps; ``None`` takes the video's, or 25 for an image folder.
-        force: rerun even when a finished ingest with this configuration exists.
     """
 
     input: str
@@ -56,31 +54,32 @@ class IngestConfig:
     undistort: bool = True
     mask: str | None = None
     fps: float | None = None
-    force: bool = False
+
+    def validate(self) -> None:
+        """Raise ``ArthrosplatError`` for options that cannot work (the files are checked on opening)."""
+        if self.fps is not None and not self.fps > 0:
+            raise ArthrosplatError(f"--fps must be positive, got {self.fps}")
 
 
-def main(conf: IngestConfig, paths: RunPaths) -> dict[str, Any]:
+def main(conf: IngestConfig, paths: RunPaths, *, force: bool = False, force_out: bool = False) -> dict[str, Any]:
     """Run ingest into the run folder ``paths``; return a summary (also stored in the stage record).
 
     Writes ``frames/%06d.png`` (RGB uint8, working resolution, undistorted), ``frames.json``,
     ``camera.json`` (working-resolution camera), ``mask.png`` (255 inside the field of view) and
     the stage record. Skips all work when a finished ingest with the same configuration (and the
-    same input files) exists, unless ``conf.force``.
+    same input files) exists, unless ``force``. ``force_out`` lets ``paths`` be a non-empty folder
+    that is not a run folder, or one holding the input (see :func:`arthrosplat.run.prepare_out`).
 
     Raises:
         ArthrosplatError: missing/unreadable input or camera file, camera size not matching the
             input, a malformed, empty or out-of-bounds frame range, images of differing sizes,
-            an override mask of the wrong size, zero decodable frames.
+            an override mask of the wrong size, zero decodable frames, an unsafe ``--out``.
     """
     from arthrosplat.ingest.rectify import Rectifier
-    from arthrosplat.ingest.source import DEFAULT_FOLDER_FPS, FrameRange, open_source
+    from arthrosplat.ingest.source import FrameRange, open_source
 
-    started = time.time()
-    if paths.root.exists() and not paths.root.is_dir():
-        raise ArthrosplatError(f"run folder {paths.root} exists and is not a folder")
+    conf.validate()
     selection = FrameRange.parse(conf.frames)
-    if conf.fps is not None and not conf.fps > 0:
-        raise ArthrosplatError(f"--fps must be positive, got {conf.fps}")
     source = open_source(conf.input)
     native = Camera.load(conf.camera)
     if (native.width, native.height) != (source.width, source.height):
@@ -91,13 +90,17 @@ def main(conf: IngestConfig, paths: RunPaths) -> dict[str, Any]:
     indices = selection.resolve(source.count)
     override = _load_override_mask(conf.mask, native) if conf.mask else None
     rectifier = Rectifier.build(native, conf.long_side, conf.undistort)
-
     record_config = _record_config(conf, native, source)
-    if not conf.force and stage_finished(paths, STAGE, record_config):
-        record = read_json(paths.stage_record(STAGE), "ingest stage record")
-        log.info("ingest already finished in %s (use --force to redo it)", paths.root)
-        return {**record.get("summary", {}), "skipped": True}
-    invalidate_from(paths, STAGE)
+    inputs = [*(source.files or [source.path]), Path(conf.camera), *([Path(conf.mask)] if conf.mask else [])]
+    prepare_out(paths, inputs, force_out=force_out)
+    return run_stage(STAGE, conf, paths, force=force, record_config=record_config,
+                     execute=lambda _: _ingest(conf, paths, source, indices, native, rectifier, override))
+
+
+def _ingest(conf: IngestConfig, paths: RunPaths, source: FrameSource, indices: np.ndarray, native: Camera,
+            rectifier: Rectifier, override: np.ndarray | None) -> tuple[dict[str, Any], list[Path]]:
+    """Write the ingest artefacts; returns the summary and the paths written."""
+    from arthrosplat.ingest.source import DEFAULT_FOLDER_FPS
 
     if not conf.undistort and native.has_distortion:
         log.warning("--no-undistort: %s keeps its distortion coefficients; later stages assume a pinhole",
@@ -107,7 +110,7 @@ def main(conf: IngestConfig, paths: RunPaths) -> dict[str, Any]:
              ", undistorted" if rectifier.map_x is not None else "")
     written, samples = _write_frames(source, indices, rectifier, paths, keep_samples=override is None)
     if override is not None:
-        native_mask, mask_info = override, {"source": "override", "path": str(Path(conf.mask).resolve())}
+        native_mask, mask_info = override, {"source": "override", "path": str(Path(conf.mask or "").resolve())}
     else:
         native_mask, mask_info = _detect_native_mask(samples, native)
     working_mask = rectifier.apply_mask(native_mask)
@@ -146,8 +149,7 @@ def main(conf: IngestConfig, paths: RunPaths) -> dict[str, Any]:
         "undistorted": rectifier.map_x is not None, "mask": mask_info["source"],
         "mask_fraction": mask_info["fraction_inside"], "run": str(paths.root),
     }
-    write_stage_record(paths, STAGE, record_config, started, summary=summary)
-    return {**summary, "skipped": False}
+    return summary, [paths.frames_dir, paths.frames_index, paths.camera, paths.mask]
 
 
 def _write_frames(
@@ -249,18 +251,12 @@ def _load_override_mask(path: str, native: Camera) -> np.ndarray:
 def _record_config(conf: IngestConfig, native: Camera, source: FrameSource) -> dict[str, Any]:
     """The configuration a finished ingest is recognised by: options, camera, and input identity."""
     config = asdict(conf)
-    del config["force"]
     config["input"] = str(Path(conf.input).resolve())
     config["camera"] = str(Path(conf.camera).resolve())
     config["native_camera"] = native.to_dict()
-    files = source.files or [source.path]
-    config["input_identity"] = {
-        "count": source.count,
-        "bytes": sum(p.stat().st_size for p in files),
-        "mtime_ns": max(p.stat().st_mtime_ns for p in files),
-    }
+    config["input_identity"] = {**input_identity(source.files or [source.path]), "frames": source.count}
+    config["camera_identity"] = input_identity([Path(conf.camera)])
     if conf.mask:
-        mask_path = Path(conf.mask)
-        config["mask"] = str(mask_path.resolve())
-        config["mask_identity"] = {"bytes": mask_path.stat().st_size, "mtime_ns": mask_path.stat().st_mtime_ns}
+        config["mask"] = str(Path(conf.mask).resolve())
+        config["mask_identity"] = input_identity([Path(conf.mask)])
     return config

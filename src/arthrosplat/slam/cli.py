@@ -64,14 +64,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from arthrosplat.ingest import ingest_config_from_args
     from arthrosplat.ingest import main as ingest_main
-    from arthrosplat.run import RunPaths
+    from arthrosplat.run import RunPaths, check_config, prepare_out, run_lock
     from arthrosplat.slam.stage import main
 
     paths = RunPaths(Path(args.out))
     conf = slam_config_from_args(args)
-    conf.validate()  # before a possibly long ingest
-    ingest_main(ingest_config_from_args(args), paths)
-    summary = main(conf, paths, force=args.force)
+    check_config(conf)  # before a possibly long ingest
+    ingest_conf = ingest_config_from_args(args)
+    prepare_out(paths, [Path(p) for p in (ingest_conf.input, ingest_conf.camera, ingest_conf.mask) if p],
+                force_out=args.force_out)
+    with run_lock(paths):
+        ingest_main(ingest_conf, paths, force=args.force, force_out=args.force_out)
+        summary = main(conf, paths, force=args.force)
     state = "already finished" if summary["skipped"] else "wrote"
     error = summary.get("mean_reprojection_error_px")
     print(

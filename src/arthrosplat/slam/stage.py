@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -12,8 +12,8 @@ import numpy as np
 from arthrosplat.camera import Camera
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import write_tum
-from arthrosplat.io import read_json, save_npz, write_json
-from arthrosplat.run import RunPaths, invalidate_from, require_stage, stage_finished, write_stage_record
+from arthrosplat.io import save_npz, write_json
+from arthrosplat.run import RunPaths, run_stage
 from arthrosplat.slam.sparse_map import save_sparse_map
 from arthrosplat.slam.system import SlamConfig, NoMapError, run_slam
 
@@ -22,7 +22,7 @@ log = logging.getLogger(__name__)
 STAGE = "slam"
 
 
-def main(conf: SlamConfig, paths: RunPaths, force: bool = False) -> dict[str, Any]:
+def main(conf: SlamConfig, paths: RunPaths, *, force: bool = False) -> dict[str, Any]:
     """Run SLAM on the ingested frames of ``paths``; return the summary written to ``slam.json``.
 
     Writes ``sparse/`` (COLMAP binary model of the keyframes), ``trajectory.tum`` (every
@@ -34,16 +34,12 @@ def main(conf: SlamConfig, paths: RunPaths, force: bool = False) -> dict[str, An
         ArthrosplatError: an unusable setting, no finished ingest, or no frame pair from which a map could be
             initialised (the summary then names the lost frames and why).
     """
-    from arthrosplat.ingest import load_frames, load_mask, read_frames_index
+    return run_stage(STAGE, conf, paths, force=force, execute=lambda _: _slam(conf, paths))
 
-    started = time.time()
-    conf.validate()
-    require_stage(paths, "ingest")
-    config = asdict(conf)
-    if not force and stage_finished(paths, STAGE, config) and paths.slam_summary.is_file():
-        log.info("slam already finished in %s (use --force to redo it)", paths.root)
-        return {**read_json(paths.slam_summary, "slam summary"), "skipped": True}
-    invalidate_from(paths, STAGE)
+
+def _slam(conf: SlamConfig, paths: RunPaths) -> tuple[dict[str, Any], list[Path]]:
+    """Run SLAM and write its artefacts; returns ``slam.json``'s summary and the paths written."""
+    from arthrosplat.ingest import load_frames, load_mask, read_frames_index
 
     camera = Camera.load(paths.camera)
     if camera.has_distortion:
@@ -107,8 +103,4 @@ def main(conf: SlamConfig, paths: RunPaths, force: bool = False) -> dict[str, An
         log.warning("slam: %d of %d frames not registered (%s)", len(result.lost), len(indices),
                     ", ".join(f"{r}: {len(v)}" for r, v in lost_by_reason.items()))
     write_json(paths.slam_summary, summary)
-    write_stage_record(paths, STAGE, config, started, summary={
-        k: summary[k] for k in ("frames_total", "frames_registered", "frames_lost", "keyframes", "points",
-                                "mean_reprojection_error_px")
-    })
-    return {**summary, "skipped": False}
+    return summary, [paths.sparse_dir, paths.trajectory, paths.keyframes, paths.tracks, paths.slam_summary]

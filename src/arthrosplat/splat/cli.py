@@ -83,12 +83,6 @@ def train_config_from_args(args: argparse.Namespace) -> Any:
         value = getattr(args, option, None)
         if value is not None:
             changes[name] = value
-    for option in ("iterations", "init_points", "max_gaussians"):
-        value = getattr(args, option, None)
-        if value is not None and value < 1:
-            raise ArthrosplatError(f"--{option.replace('_', '-')} must be at least 1, got {value}")
-    if args.checkpoint_every is not None and args.checkpoint_every < 0:
-        raise ArthrosplatError(f"--checkpoint-every must be ≥ 0, got {args.checkpoint_every}")
     if args.losses is not None:
         keep = set() if args.losses.strip() == "none" else {t.strip() for t in args.losses.split(",") if t.strip()}
         unknown = keep - set(LOSS_TERMS)
@@ -97,15 +91,10 @@ def train_config_from_args(args: argparse.Namespace) -> Any:
                                    f"choose from {', '.join(LOSS_TERMS)} or 'none'")
         changes["losses"] = replace(conf.losses, **losses_without(keep))
     if getattr(args, "opacity_weight", None) is not None:
-        if not args.opacity_weight >= 0:
-            raise ArthrosplatError(f"--opacity-weight must be ≥ 0, got {args.opacity_weight}")
         changes["losses"] = replace(changes.get("losses", conf.losses), opacity=args.opacity_weight)
-    seed = changes.get("seed", conf.seed)
-    densify = replace(conf.densify, seed=seed)
     if args.max_gaussians is not None:
-        densify = replace(densify, max_gaussians=args.max_gaussians)
-    changes["densify"] = densify
-    conf = replace(conf, **changes)
+        changes["densify"] = replace(conf.densify, max_gaussians=args.max_gaussians)
+    conf = replace(conf, **changes)  # the strategy's seed follows ``seed`` (TrainConfig.__post_init__)
     conf.validate()
     return conf
 

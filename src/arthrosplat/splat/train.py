@@ -17,7 +17,6 @@ import io
 import logging
 import math
 import pickle
-import shutil
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -29,8 +28,8 @@ import torch
 from arthrosplat.camera import Camera
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose
-from arthrosplat.io import load_npy, read_json, write_bytes_atomic, write_image, write_json
-from arthrosplat.run import RunPaths, invalidate_from, require_stage, stage_finished, write_stage_record
+from arthrosplat.io import jsonable, load_npy, read_json, remove_written, write_bytes_atomic, write_image, write_json
+from arthrosplat.run import RunPaths, lineage, run_stage, upstream_of
 from arthrosplat.splat.gaussians import (
     activated,
     estimate_point_normals,
@@ -58,7 +57,7 @@ STAGE = "splat"
 PARAM_NAMES = ("means", "quats", "scales", "opacities", "sh0", "shN")
 
 
-@dataclass
+@dataclass(frozen=True)
 class TrainConfig:
     """Options of the splat stage (defaults measured on the phantom, ``docs/training.md``).
 
@@ -82,7 +81,7 @@ class TrainConfig:
         hold_every: every ``hold_every``-th keyframe (the 8th, 16th, …) is held out for evaluation.
         eval_frames: at most this many non-keyframes (evenly spread) are evaluated too.
         checkpoint_every: steps between checkpoints (0: only at the end).
-        seed: seeds every random choice.
+        seed: seeds every random choice (``densify.seed`` always follows it).
         device: ``"cpu"``, ``"cuda"`` or ``"auto"`` (CUDA when available).
         backend: rasterizer backend, ``"auto"`` (gsplat on CUDA, else the CPU kernels), ``"cpu"``, ``"gsplat"``.
         photometric: model the scope's light, vignetting and exposure (``splat/photometric.py``,
@@ -125,8 +124,13 @@ class TrainConfig:
     photometric_config: PhotometricConfig = field(default_factory=PhotometricConfig)
     depth_render: str = "expected"
 
+    def __post_init__(self) -> None:
+        # One seed for the run: the strategy's split noise follows the training seed, also in the record.
+        if self.densify.seed != self.seed:
+            object.__setattr__(self, "densify", replace(self.densify, seed=self.seed))
+
     def validate(self) -> None:
-        """Raise ``ArthrosplatError`` for values that cannot work."""
+        """Raise ``ArthrosplatError`` for values (or a device) that cannot work."""
         if self.iterations < 1:
             raise ArthrosplatError(f"iterations must be ≥ 1, got {self.iterations}")
         if self.init not in ("depth", "sparse"):
@@ -143,6 +147,13 @@ class TrainConfig:
             raise ArthrosplatError("depth_render 'plane' needs flat Gaussians (their z axis is the plane normal)")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ArthrosplatError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.init_points < 1 or self.densify.max_gaussians < 1:
+            raise ArthrosplatError("init_points and max_gaussians must be at least 1")
+        if self.checkpoint_every < 0:
+            raise ArthrosplatError(f"checkpoint_every must be ≥ 0, got {self.checkpoint_every}")
+        if self.losses.opacity < 0:
+            raise ArthrosplatError(f"the opacity weight must be ≥ 0, got {self.losses.opacity}")
+        device_for(self)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -268,10 +279,9 @@ def load_scene(paths: RunPaths, conf: TrainConfig, device: torch.device) -> Scen
         viewmat = torch.tensor(invert_pose(T_world_cam), dtype=torch.float32, device=device)
         view = View(frame, image, mask_t, viewmat, K)
         if with_depth:
-            name = f"{frame:06d}.npy"
-            depth = load_npy(paths.depth_dir / "depth" / name, "pseudo depth")
-            confidence = load_npy(paths.depth_dir / "confidence" / name, "depth confidence")
-            normals = load_npy(paths.depth_dir / "normals" / name, "pseudo normals")
+            depth = load_npy(paths.depth_array("depth", frame), "pseudo depth")
+            confidence = load_npy(paths.depth_array("confidence", frame), "depth confidence")
+            normals = load_npy(paths.depth_array("normals", frame), "pseudo normals")
             shape = (camera.height, camera.width)
             if depth.shape != shape or confidence.shape != shape or normals.shape != shape + (3,):
                 raise ArthrosplatError(f"pseudo depth of frame {frame} in {paths.depth_dir} does not match the "
@@ -518,10 +528,6 @@ def _restore_adam_moments(optimizer: torch.optim.Adam, param: torch.Tensor, data
                                   "exp_avg_sq": data[f"{prefix}/exp_avg_sq"]}
 
 
-def checkpoint_dir(paths: RunPaths) -> Path:
-    return paths.splat_dir / "checkpoints"
-
-
 # --- evaluation ------------------------------------------------------------------------------------
 @torch.no_grad()
 def evaluate_views(params: torch.nn.ParameterDict, views: list[View], conf: TrainConfig, flat_log: float | None,
@@ -648,37 +654,31 @@ def _write_checkpoint(folder: Path, step: int, params, optimizers, state, photom
     save_checkpoint(path, step, params, optimizers, state, photometric, photometric_optimizer)
     for older in folder.glob("step_*.pt"):
         if older != path:
-            older.unlink(missing_ok=True)
+            remove_written(older)
 
 
 def main(conf: TrainConfig, paths: RunPaths, *, force: bool = False) -> dict[str, Any]:
     """Run the splat stage; returns the summary stored in ``RUN/splat/train.json`` and the stage record.
 
-    A finished stage with the same configuration is kept unless ``force``. Without ``force`` an
-    interrupted training continues from its newest checkpoint when the checkpoints were made with
-    this configuration; ``force`` starts from scratch.
+    A finished stage with the same configuration (and the same upstream results) is kept unless
+    ``force``. Without ``force`` an interrupted training continues from its newest checkpoint when
+    the checkpoints were made with this configuration from the same ingest, slam and depth results
+    (``checkpoints/config.json`` records both); otherwise, and with ``force``, it starts from scratch.
     """
-    conf.validate()
-    config = conf.to_dict()
-    if not force and stage_finished(paths, STAGE, config) and paths.splat_ply.is_file() \
-            and (paths.splat_dir / "train.json").is_file():
-        from arthrosplat.splat.ply import read_gaussian_ply
+    return run_stage(STAGE, conf, paths, force=force, execute=lambda _: _train_stage(conf, paths, force))
 
-        read_gaussian_ply(paths.splat_ply)  # a torn or foreign splat.ply is an error, not a result
-        log.info("splat: already finished with this configuration (use --force to redo)")
-        return read_json(paths.splat_dir / "train.json", "training summary")
-    for stage in ("ingest", "slam", "depth"):
-        require_stage(paths, stage)
-    started = time.time()
-    invalidate_from(paths, STAGE)
+
+def _train_stage(conf: TrainConfig, paths: RunPaths, force: bool) -> tuple[dict[str, Any], list[Path]]:
+    """Train (or continue), evaluate and export; returns the summary and the paths written."""
     device = device_for(conf)
-    ckpt_dir = checkpoint_dir(paths)
+    ckpt_dir = paths.checkpoints_dir
     ckpt_config = ckpt_dir / "config.json"
-    same_config = ckpt_config.is_file() and _safe_read(ckpt_config) == _jsonable(config)
-    if force or not same_config:
-        shutil.rmtree(ckpt_dir, ignore_errors=True)
-        ckpt_dir.mkdir(parents=True, exist_ok=True)
-        write_json(ckpt_config, config)
+    expected = jsonable({"config": conf.to_dict(), "lineage": lineage(paths, upstream_of(STAGE))})
+    if force or not ckpt_config.is_file() or _safe_read(ckpt_config) != expected:
+        if ckpt_dir.exists():
+            log.info("splat: discarding checkpoints made with other options or from other upstream results")
+        remove_written(ckpt_dir)
+        write_json(ckpt_config, expected)
     scene = load_scene(paths, conf, device)
     log.info("splat: %d training keyframes, %d held-out keyframes, %d held-out frames, scene scale %.4g",
              len(scene.train), len(scene.held_keyframes), len(scene.held_frames), scene.scene_scale)
@@ -689,8 +689,8 @@ def main(conf: TrainConfig, paths: RunPaths, *, force: bool = False) -> dict[str
     params, history = train(scene, conf, device, checkpoints=ckpt_dir, resume=True, photometric=photometric)
     train_seconds = time.time() - train_started
     flat_log = flat_log_scale(scene, conf)
-    render_dir = paths.splat_dir / "renders"
-    shutil.rmtree(render_dir, ignore_errors=True)
+    render_dir = paths.renders_dir
+    remove_written(render_dir)
     eval_started = time.time()
     metrics = {
         "train": evaluate_views(params, scene.train, conf, flat_log, photometric=photometric),
@@ -708,7 +708,7 @@ def main(conf: TrainConfig, paths: RunPaths, *, force: bool = False) -> dict[str
     if photometric is not None:
         photometric.save(paths.photometric)
     else:
-        paths.photometric.unlink(missing_ok=True)
+        remove_written(paths.photometric)
     summary = {
         "frames": scene.n_frames,
         "keyframes": scene.n_keyframes,
@@ -727,12 +727,12 @@ def main(conf: TrainConfig, paths: RunPaths, *, force: bool = False) -> dict[str
         "metrics": metrics,
         "history": history,
     }
-    write_json(paths.splat_dir / "train.json", summary)
-    write_stage_record(paths, STAGE, config, started, gaussians=counts["gaussians"],
-                       heldout_psnr=summary["heldout_psnr"], heldout_ssim=summary["heldout_ssim"])
+    write_json(paths.train_summary, summary)
     log.info("splat: %d Gaussians, held-out PSNR %.2f SSIM %.3f", counts["gaussians"],
              summary["heldout_psnr"] or float("nan"), summary["heldout_ssim"] or float("nan"))
-    return summary
+    outputs = [paths.splat_ply, paths.points_ply, paths.train_summary, *([render_dir] if render_dir.exists() else []),
+               *([paths.photometric] if photometric is not None else [])]
+    return summary, outputs
 
 
 def _safe_read(path: Path) -> Any:
@@ -740,9 +740,3 @@ def _safe_read(path: Path) -> Any:
         return read_json(path)
     except ArthrosplatError:
         return None
-
-
-def _jsonable(config: dict[str, Any]) -> Any:
-    import json
-
-    return json.loads(json.dumps(config))

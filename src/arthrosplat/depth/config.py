@@ -1,0 +1,101 @@
+"""The depth stage's settings (light: the command line builds its defaults from them)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from arthrosplat.errors import ArthrosplatError
+
+DEFAULT_MODEL = "depth-anything/Depth-Anything-V2-Small-hf"
+ESTIMATORS = ("auto", "depth-anything", "stereo")
+SCALE_MODELS = ("affine-disparity", "reciprocal")
+SCALE_LOSSES = ("trimmed", "huber", "l2")
+
+
+@dataclass(frozen=True)
+class StereoConfig:
+    """Plane-sweep settings.
+
+    ``planes``: depth hypotheses; ``window``: NCC box size (pixels, odd); ``sources``: neighbour
+    keyframes per reference; ``best_k``: sources averaged per pixel (the best-matching ones);
+    ``min_baseline_ratio``: smallest baseline / median depth for a source; ``range_margin``: the
+    inverse-depth range of the SLAM points is widened by this share at each end;
+    ``median``: median filter size (0, 3 or 5) applied to each depth map before the multi-view check;
+    ``consistency_tolerance``: relative depth difference accepted by the multi-view check;
+    ``min_ncc``, ``good_ncc``: NCC mapped linearly to a 0..1 matching confidence between these.
+    """
+
+    planes: int = 64
+    window: int = 9
+    sources: int = 4
+    best_k: int = 2
+    min_baseline_ratio: float = 0.02
+    range_margin: float = 0.3
+    median: int = 5
+    consistency_tolerance: float = 0.05
+    min_ncc: float = 0.3
+    good_ncc: float = 0.8
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    """Settings of the depth stage.
+
+    Attributes:
+        estimator: ``"auto"`` (Depth Anything when its weights load, else stereo with a logged note),
+            ``"depth-anything"`` or ``"stereo"``.
+        model: Depth Anything weights — a ``save_pretrained`` folder or a hub id in the HF cache.
+        device: torch device for Depth Anything (``"auto"``: CUDA when available).
+        batch_size: images per Depth Anything forward pass.
+        allow_download: let ``transformers`` download a hub id that is not cached.
+        scale_model: ``"affine-disparity"`` (``1/D = A d + B``, default: exact for an affine-invariant
+            disparity network, best measured) or ``"reciprocal"`` (the paper's ``D = A/d + B``).
+        scale_loss: ``"trimmed"`` (default, best measured), ``"huber"`` or the paper's ``"l2"``
+            (see :mod:`arthrosplat.depth.scale`).
+        normalise_disparity: min–max normalise disparity to 0..1 in the field of view before the fit,
+            as the paper does; off by default like the authors' fork (measured worse with the
+            reciprocal model, no effect on the affine one). See ``docs/depth.md``.
+        min_points: SLAM points a keyframe needs for its own fit; fewer → the nearest good keyframe's
+            ``A, B`` are used and the keyframe is flagged.
+        min_confidence: depth with lower confidence is written as 0 (invalid).
+        normals_refine: D2NT's smallest-Laplacian refinement.
+        normals_sharpness: soft-min sharpness of D2NT's discontinuity-aware gradients.
+        normals_smoothing: Gaussian sigma (pixels) on inverse depth before the normals; ``None``: 3 for
+            depth estimators (stereo depth is noisy per pixel), 0 for disparity networks (smooth).
+        stereo: plane-sweep settings.
+    """
+
+    estimator: str = "auto"
+    model: str = DEFAULT_MODEL
+    device: str = "auto"
+    batch_size: int = 4
+    allow_download: bool = False
+    scale_model: str = "affine-disparity"
+    scale_loss: str = "trimmed"
+    normalise_disparity: bool = False
+    min_points: int = 20
+    min_confidence: float = 0.5
+    normals_refine: bool = False
+    normals_sharpness: float = 20.0
+    normals_smoothing: float | None = None
+    stereo: StereoConfig = field(default_factory=StereoConfig)
+
+    def validate(self) -> None:
+        """Raise ``ArthrosplatError`` for options or a device that cannot work (before any file changes)."""
+        choices = {"estimator": ESTIMATORS, "scale_model": SCALE_MODELS, "scale_loss": SCALE_LOSSES}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ArthrosplatError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        for name, value, low in (("batch_size", self.batch_size, 1), ("planes", self.stereo.planes, 3),
+                                 ("sources", self.stereo.sources, 1), ("min_points", self.min_points, 3)):
+            if value < low:
+                raise ArthrosplatError(f"{name} must be at least {low}, got {value}")
+        if not 0.0 <= self.min_confidence <= 1.0:
+            raise ArthrosplatError(f"min_confidence must be within 0..1, got {self.min_confidence}")
+        if self.normals_smoothing is not None and not self.normals_smoothing >= 0:
+            raise ArthrosplatError(f"normals_smoothing must be ≥ 0, got {self.normals_smoothing}")
+        if self.estimator != "stereo" and self.device.startswith("cuda"):
+            import torch
+
+            if not torch.cuda.is_available():
+                raise ArthrosplatError(f"device {self.device!r} asked for but torch sees no CUDA device")
