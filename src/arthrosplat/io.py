@@ -153,18 +153,16 @@ def atomic_dir(path: str | os.PathLike[str]) -> Iterator[Path]:
     os.chmod(tmp, 0o777 & ~_umask())
     try:
         yield tmp
+        foreign = [p for p in path.rglob("*") if p.is_file() and not written_by_project(p)] if path.exists() else []
+        for item in foreign:
+            if (tmp / item.relative_to(path)).exists():
+                raise ArthrosplatError(f"{item} was not written by arthrosplat; refusing to replace it (move it away)")
         root = _run_root(path)
         if root is not None:
-            written = [path / p.relative_to(tmp) for p in tmp.rglob("*") if p.is_file()]
-            register_written(root, written)
-        foreign = [p for p in path.rglob("*") if p.is_file() and not written_by_project(p)] if path.exists() else []
+            register_written(root, [path / p.relative_to(tmp) for p in tmp.rglob("*") if p.is_file()])
         if foreign:
             # The user's files never pass through a temp folder (a kill would leave them to the clean-up):
             # the project's old files go, the new ones move in one by one beside the user's.
-            for item in foreign:
-                if (tmp / item.relative_to(path)).exists():
-                    raise ArthrosplatError(f"{item} was not written by arthrosplat; refusing to replace it "
-                                           f"(move it away)")
             remove_written(path)
             for item in sorted(p for p in tmp.rglob("*") if p.is_file()):
                 target = path / item.relative_to(tmp)
