@@ -91,22 +91,24 @@ def test_rerun_keeps_finished_stages_and_missing_export_comes_from_the_checkpoin
 
 
 @pytest.mark.slow
-def test_corrupt_artefacts_are_clear_errors_and_force_recomputes(finished_run):
+def test_corrupt_artefacts_are_detected_and_recomputed(finished_run):
     from arthrosplat.pipeline import reconstruct
+    from arthrosplat.run import stage_problem
 
     root, paths, _ = finished_run
     data = paths.splat_ply.read_bytes()
     paths.splat_ply.write_bytes(data[: len(data) // 3])
-    with pytest.raises(ArthrosplatError, match="splat.ply"):
-        reconstruct(*_configs(root / "phantom"), paths)
+    assert "splat.ply changed size" in stage_problem(paths, "splat")
+    reconstruct(*_configs(root / "phantom"), paths)
+    assert paths.splat_ply.read_bytes() == data  # exported again from the final checkpoint
     depth_file = sorted((paths.depth_dir / "depth").glob("*.npy"))[0]
     depth_file.write_bytes(b"garbage")
-    paths.stage_record("splat").unlink()
-    with pytest.raises(ArthrosplatError, match=depth_file.name):
-        reconstruct(*_configs(root / "phantom"), paths)
-    summary = reconstruct(*_configs(root / "phantom"), paths, force=True)
+    assert depth_file.name in stage_problem(paths, "depth")
+    summary = reconstruct(*_configs(root / "phantom"), paths)
     assert np.load(depth_file).dtype == np.float32
-    assert summary["heldout_psnr"] is not None and paths.splat_ply.stat().st_size > len(data) // 3
+    assert summary["heldout_psnr"] is not None and paths.splat_ply.stat().st_size == len(data)
+    summary = reconstruct(*_configs(root / "phantom"), paths, force=True)
+    assert all(stage_problem(paths, stage) is None for stage in ("ingest", "slam", "depth", "splat"))
 
 
 def test_splat_command_errors_are_one_line(tmp_path, capsys):
@@ -116,4 +118,4 @@ def test_splat_command_errors_are_one_line(tmp_path, capsys):
     assert "unknown term" in capsys.readouterr().err
     os.makedirs(tmp_path / "empty", exist_ok=True)
     assert cli_main(["splat", str(tmp_path / "empty")]) == 2
-    assert "no finished ingest" in capsys.readouterr().err
+    assert "not an arthrosplat run folder" in capsys.readouterr().err

@@ -388,11 +388,12 @@ def _honest(paths: RunPaths) -> None:
 
 
 def _artefacts(paths: RunPaths) -> dict[str, dict]:
-    """Checksums of every recorded output except the training log (it holds wall times)."""
+    """Checksums of every recorded output except the two summaries that hold wall times."""
     files = {}
     for stage in PIPELINE:
         files.update(read_json(paths.stage_record(stage))["outputs"])
-    files.pop("splat/train.json")
+    for timed in ("slam.json", "splat/train.json"):
+        files.pop(timed)
     return files
 
 
@@ -438,4 +439,5 @@ def test_sigkill_at_random_points_then_rerun_gives_identical_artefacts(tiny_phan
         assert not [p for p in paths.root.rglob("*") if is_temp_name(p.name)]
         assert _artefacts(paths) == expected, f"episode {episode}"
         assert paths.splat_ply.read_bytes() == expected_ply
+    print(f"{len(killed_in)} kills in {episode} episodes:", {s: killed_in.count(s) for s in sorted(set(killed_in))})
     assert set(PIPELINE) <= set(killed_in), killed_in

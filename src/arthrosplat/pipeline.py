@@ -135,10 +135,12 @@ def reconstruct(ingest_conf: Any, slam_conf: Any, depth_conf: Any, train_conf: A
 
 
 def _depth_config(args: argparse.Namespace) -> Any:
-    from arthrosplat.depth.stage import DepthConfig
+    from arthrosplat.depth.config import DepthConfig
+    from arthrosplat.splat.cli import given
 
     # the depth network runs where training does
-    return DepthConfig(estimator=args.estimator, model=args.depth_model, device=args.train_device or DepthConfig.device)
+    return DepthConfig(estimator=args.estimator, model=args.depth_model,
+                       device=given(args.train_device) or DepthConfig.device)
 
 
 def run_reconstruct(args: argparse.Namespace) -> int:

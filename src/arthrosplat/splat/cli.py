@@ -10,40 +10,66 @@ import argparse
 from typing import Any
 
 
+class TrainDefault:
+    """An option left at :class:`~arthrosplat.splat.train.TrainConfig`'s default ``field`` (dotted).
+
+    Shown by ``--help`` as that default, which is looked up only then: ``splat/train.py`` imports
+    torch, which building the parser for ``arthrosplat --help`` must not.
+    """
+
+    def __init__(self, field: str) -> None:
+        self.field = field
+
+    def __str__(self) -> str:
+        from arthrosplat.splat.train import TrainConfig
+
+        value: Any = TrainConfig()
+        for part in self.field.split("."):
+            value = getattr(value, part)
+        return str(value)
+
+
+def given(value: Any) -> Any:
+    """An option's value as the user gave it, or ``None`` when it was left at its default."""
+    return None if isinstance(value, TrainDefault) else value
+
+
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the training options (``--iterations``, ``--init``, ``--flat/--no-flat`` …) to ``parser``."""
+    D = TrainDefault
     group = parser.add_argument_group("training (splat stage)")
-    group.add_argument("--iterations", type=int, default=None, metavar="N",
-                       help="optimisation steps, one keyframe each (default 1000)")
-    group.add_argument("--init", choices=("depth", "sparse"), default=None,
-                       help="initial Gaussians: depth = back-projected pseudo-depth maps (default, converges "
-                            "faster), sparse = the SLAM map points (the paper)")
-    group.add_argument("--init-points", type=int, default=None, metavar="N",
-                       help="at most this many Gaussians from the depth initialisation (default 20000)")
-    group.add_argument("--max-gaussians", type=int, default=None, metavar="N",
-                       help="densification stops growing at this many Gaussians (default 40000)")
-    group.add_argument("--sh-degree", type=int, default=None, choices=(0, 1, 2, 3),
-                       help="highest spherical-harmonic degree of the colours (default 1)")
-    group.add_argument("--flat", dest="flat", action="store_true", default=None,
-                       help="flat Gaussians (surfels; normal = rotation z axis), the default")
+    group.add_argument("--iterations", type=int, default=D("iterations"), metavar="N",
+                       help="optimisation steps, one keyframe each (default: %(default)s)")
+    group.add_argument("--init", choices=("depth", "sparse"), default=D("init"),
+                       help="initial Gaussians: depth = back-projected pseudo-depth maps (converges faster), "
+                            "sparse = the SLAM map points (the paper) (default: %(default)s)")
+    group.add_argument("--init-points", type=int, default=D("init_points"), metavar="N",
+                       help="at most this many Gaussians from the depth initialisation (default: %(default)s)")
+    group.add_argument("--max-gaussians", type=int, default=D("densify.max_gaussians"), metavar="N",
+                       help="densification stops growing at this many Gaussians (default: %(default)s)")
+    group.add_argument("--sh-degree", type=int, default=D("sh_degree"), choices=(0, 1, 2, 3),
+                       help="highest spherical-harmonic degree of the colours (default: %(default)s)")
+    group.add_argument("--flat", dest="flat", action="store_true", default=D("flat"),
+                       help="flat Gaussians (surfels; normal = rotation z axis) (default: %(default)s)")
     group.add_argument("--no-flat", dest="flat", action="store_false",
                        help="full 3D Gaussians instead of surfels")
     group.add_argument("--losses", default=None, metavar="TERMS",
                        help="comma-separated loss terms to keep besides the photometric one, from depth, "
                             "consistency, normal, smoothness, opacity; 'none' for photometric only "
                             "(default: all, weights in docs/training.md; the opacity term's default weight is 0)")
-    group.add_argument("--opacity-weight", type=float, default=None, metavar="W",
-                       help="weight of the opacity regulariser exp(-(o-0.5)^2/0.05) (default 0: measured worse; "
-                            "the paper's is 0.01)")
-    group.add_argument("--checkpoint-every", type=int, default=None, metavar="N",
-                       help="steps between training checkpoints in RUN/splat/checkpoints (default 200)")
-    group.add_argument("--train-seed", type=int, default=None, metavar="S", help="training seed (default 0)")
-    group.add_argument("--device", dest="train_device", choices=("auto", "cpu", "cuda"), default=None,
-                       help="where to train: auto = CUDA (with gsplat) when present, else CPU (default)")
-    group.add_argument("--photometric", dest="photometric", action="store_true", default=None,
+    group.add_argument("--opacity-weight", type=float, default=D("losses.opacity"), metavar="W",
+                       help="weight of the opacity regulariser exp(-(o-0.5)^2/0.05) (default: %(default)s, measured "
+                            "better than the paper's 0.01)")
+    group.add_argument("--checkpoint-every", type=int, default=D("checkpoint_every"), metavar="N",
+                       help="steps between training checkpoints in RUN/splat/checkpoints (default: %(default)s)")
+    group.add_argument("--train-seed", type=int, default=D("seed"), metavar="S",
+                       help="training seed (default: %(default)s)")
+    group.add_argument("--device", dest="train_device", choices=("auto", "cpu", "cuda"), default=D("device"),
+                       help="where to train: auto = CUDA (with gsplat) when present, else CPU (default: %(default)s)")
+    group.add_argument("--photometric", dest="photometric", action="store_true", default=D("photometric"),
                        help="model the scope's light (fall-off, cosine, angular profile), vignetting and per-frame "
                             "exposure; splat.ply then holds evenly lit albedo and RUN/photometric.json the camera's "
-                            "look (the default; docs/photometric.md)")
+                            "look (docs/photometric.md) (default: %(default)s)")
     group.add_argument("--no-photometric", dest="photometric", action="store_false",
                        help="plain 3DGS colours: no light, vignetting or exposure model")
 
@@ -80,7 +106,7 @@ def train_config_from_args(args: argparse.Namespace) -> Any:
                          ("sh_degree", "sh_degree"), ("flat", "flat"), ("checkpoint_every", "checkpoint_every"),
                          ("train_seed", "seed"), ("train_device", "device"),
                          ("photometric", "photometric")):
-        value = getattr(args, option, None)
+        value = given(getattr(args, option, None))
         if value is not None:
             changes[name] = value
     if args.losses is not None:
@@ -90,9 +116,9 @@ def train_config_from_args(args: argparse.Namespace) -> Any:
             raise ArthrosplatError(f"--losses: unknown term(s) {', '.join(sorted(unknown))}; "
                                    f"choose from {', '.join(LOSS_TERMS)} or 'none'")
         changes["losses"] = replace(conf.losses, **losses_without(keep))
-    if getattr(args, "opacity_weight", None) is not None:
+    if given(getattr(args, "opacity_weight", None)) is not None:
         changes["losses"] = replace(changes.get("losses", conf.losses), opacity=args.opacity_weight)
-    if args.max_gaussians is not None:
+    if given(args.max_gaussians) is not None:
         changes["densify"] = replace(conf.densify, max_gaussians=args.max_gaussians)
     conf = replace(conf, **changes)  # the strategy's seed follows ``seed`` (TrainConfig.__post_init__)
     conf.validate()
