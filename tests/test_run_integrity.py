@@ -75,7 +75,8 @@ def test_an_upstream_rerun_invalidates_downstream_and_derived_artefacts(tmp_path
     # an ingest with other content invalidates slam through its recorded input digest
     _fake_stage(paths, "ingest", "a.json", "uno")
     assert "from another ingest result" in stage_problem(paths, "slam")
-    assert "no lineage" in lineage_problem(paths, None, "labels")
+    assert "no lineage" in lineage_problem(paths, None, "labels")  # a run with records: made by an older version
+    assert lineage_problem(RunPaths(tmp_path / "by-hand"), None, "labels") is None
 
 
 def test_an_edited_record_is_not_trusted(tmp_path):

@@ -329,9 +329,15 @@ def finished_lineage(paths: RunPaths) -> dict[str, str]:
 
 
 def lineage_problem(paths: RunPaths, recorded: Any, what: str) -> str | None:
-    """Why an artefact with lineage ``recorded`` (from :func:`lineage`) is stale, or ``None``."""
+    """Why an artefact with lineage ``recorded`` (from :func:`lineage`) is stale, or ``None``.
+
+    An artefact without lineage is stale in a folder with stage records (an older version made
+    it); in a folder without any (assembled by hand, as tests do) nothing can be checked.
+    """
     if not isinstance(recorded, dict) or not recorded:
-        return f"{what} records no lineage (made by an older version)"
+        if any(paths.stage_record(stage).is_file() for stage in STAGES):
+            return f"{what} records no lineage (made by an older version)"
+        return None
     for stage, digest in recorded.items():
         record = _read_record(paths, stage)
         if record is None or stage_problem(paths, stage) is not None:
@@ -404,11 +410,16 @@ def prepare_out(paths: RunPaths, inputs: Sequence[Path], *, force_out: bool = Fa
             f"--out {root} is a non-empty folder that is not an arthrosplat run folder; choose an empty or "
             f"new folder (or --force-out to add a run to it; its files are kept)")
     root.mkdir(parents=True, exist_ok=True)
+    _adopt(paths)
+
+
+def _adopt(paths: RunPaths) -> None:
+    """Give a run folder its manifest; one of an older version (``stages/``, no manifest) has all
+    its files listed, as the project wrote them."""
     if not paths.manifest.is_file():
-        legacy = (root / "stages").is_dir()
-        # An older run folder: everything in it was written by the project.
-        existing = [p for p in root.rglob("*") if p.is_file()] if legacy else []
-        register_written(root, existing, create=True)
+        legacy = (paths.root / "stages").is_dir()
+        existing = [p for p in paths.root.rglob("*") if p.is_file()] if legacy else []
+        register_written(paths.root, existing, create=True)
 
 
 def require_run_folder(paths: RunPaths) -> None:
@@ -455,6 +466,7 @@ def run_lock(paths: RunPaths) -> Iterator[None]:
     os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
     _held_locks[key] = (fd, 1)
     try:
+        _adopt(paths)
         clean_temp(paths)
         yield
     finally:

@@ -26,7 +26,7 @@ from arthrosplat.ar.pixels import InputMapping
 from arthrosplat.camera import Camera
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.io import read_json, write_image, write_json
-from arthrosplat.run import RunPaths, lineage, lineage_problem
+from arthrosplat.run import RunPaths, finished_lineage, lineage_problem
 
 log = logging.getLogger(__name__)
 
@@ -139,8 +139,9 @@ class ArRun:
         return load_scale(self.paths)
 
     def lineage(self, *stages: str) -> dict[str, str]:
-        """``{stage: digest}`` an artefact made now from ``stages`` records (``arthrosplat.run.lineage``)."""
-        return lineage(self.paths, stages)
+        """``{stage: digest}`` of those of ``stages`` that are finished: what an artefact made now
+        records it was made from (``arthrosplat.run``; a folder without records gives ``{}``)."""
+        return {stage: digest for stage, digest in finished_lineage(self.paths).items() if stage in stages}
 
     def pose(self, frame: int) -> np.ndarray:
         """``T_world_cam [4, 4]`` of registered input frame ``frame``."""
@@ -349,10 +350,9 @@ class ArRun:
     def label_ids(self, record: dict[str, Any]) -> np.ndarray:
         """The Gaussian ids ``[M]`` of a label, refused when the model was retrained since it was made."""
         ids = np.asarray(record.get("gaussians", []), dtype=np.int64)
-        if "lineage" in record:
-            problem = lineage_problem(self.paths, record["lineage"], f"label {record.get('name')!r}")
-            if problem is not None:
-                raise ArthrosplatError(f"{problem}: its Gaussian ids do not name the same surface; annotate it again")
+        problem = lineage_problem(self.paths, record.get("lineage"), f"label {record.get('name')!r}")
+        if problem is not None:
+            raise ArthrosplatError(f"{problem}: its Gaussian ids do not name the same surface; annotate it again")
         if record.get("n_gaussians_model") not in (None, len(self.model)) or (len(ids) and ids.max() >= len(self.model)):
             raise ArthrosplatError(
                 f"label {record.get('name')!r} was made on a model with {record.get('n_gaussians_model')} Gaussians; "
