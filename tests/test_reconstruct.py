@@ -118,4 +118,4 @@ def test_splat_command_errors_are_one_line(tmp_path, capsys):
     assert "unknown term" in capsys.readouterr().err
     os.makedirs(tmp_path / "empty", exist_ok=True)
     assert cli_main(["splat", str(tmp_path / "empty")]) == 2
-    assert "not an arthrosplat run folder" in capsys.readouterr().err
+    assert "no finished ingest" in capsys.readouterr().err

@@ -6,7 +6,6 @@ Fast unit tests on hand-made records first; then end-to-end cases on a tiny phan
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import stat
@@ -254,10 +253,10 @@ def test_scale_and_labels_made_against_another_result_are_refused(finished, tiny
     assert _cli("slam", tiny_phantom_32 / "video.mp4", "--out", paths.root, "--long-side", "0",
                 "--max-points", "400") == 0
     with pytest.raises(ArthrosplatError, match="calibration.json was made from another slam result"):
-        ArRun(paths).scale
+        _ = ArRun(paths).scale
     (paths.ar_dir / "calibration.json").unlink()
     with pytest.raises(ArthrosplatError, match="alignment.json was made from another slam result"):
-        ArRun(paths).scale
+        _ = ArRun(paths).scale
 
 
 @pytest.mark.slow
@@ -442,3 +441,45 @@ def test_sigkill_at_random_points_then_rerun_gives_identical_artefacts(tiny_phan
         assert paths.splat_ply.read_bytes() == expected_ply
     print(f"{len(killed_in)} kills in {episode} episodes:", {s: killed_in.count(s) for s in sorted(set(killed_in))})
     assert set(PIPELINE) <= set(killed_in), killed_in
+
+
+# --- the one stage protocol (issue 18) ----------------------------------------------------------------
+def test_stage_configs_are_frozen_validate_themselves_and_share_the_seed_check():
+    import dataclasses
+
+    from arthrosplat.depth.config import DepthConfig
+    from arthrosplat.ingest.stage import IngestConfig
+    from arthrosplat.run import check_config
+    from arthrosplat.splat.train import TrainConfig
+
+    for conf in (IngestConfig(input="v.mp4", camera="c.json"), DepthConfig(), TrainConfig()):
+        assert dataclasses.fields(conf) and type(conf).__dataclass_params__.frozen, type(conf).__name__
+        check_config(conf)
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            conf.device = "x"  # type: ignore[misc]
+    with pytest.raises(ArthrosplatError, match="seed must be an integer"):
+        check_config(TrainConfig(seed=-1))
+    with pytest.raises(ArthrosplatError, match="scale_loss must be one of"):
+        check_config(DepthConfig(scale_loss="l1"))
+    assert TrainConfig(seed=5).densify.seed == 5  # in the library, not only through the CLI
+
+
+def test_command_line_defaults_are_the_dataclass_defaults():
+    from arthrosplat.cli import build_parser
+    from arthrosplat.depth.config import DepthConfig
+    from arthrosplat.ingest.cli import ingest_config_from_args
+    from arthrosplat.ingest.stage import IngestConfig
+    from arthrosplat.pipeline import _depth_config
+    from arthrosplat.slam.cli import slam_config_from_args
+    from arthrosplat.slam.config import SlamConfig
+    from arthrosplat.splat.cli import train_config_from_args
+    from arthrosplat.splat.train import TrainConfig
+
+    args = build_parser().parse_args(["reconstruct", "v.mp4", "--camera", "c.json", "--out", "R"])
+    assert ingest_config_from_args(args) == IngestConfig(input="v.mp4", camera="c.json")
+    assert slam_config_from_args(args) == SlamConfig()
+    assert _depth_config(args) == DepthConfig()
+    assert train_config_from_args(args) == TrainConfig()
+    depth_args = build_parser().parse_args(["depth", "R"])
+    assert {k: getattr(depth_args, k) for k in ("estimator", "model", "device", "batch_size", "min_points")} == \
+        {k: getattr(DepthConfig(), k) for k in ("estimator", "model", "device", "batch_size", "min_points")}

@@ -292,7 +292,10 @@ def stage_problem(paths: RunPaths, stage: str, config: dict[str, Any] | None = N
     if "digest" not in record or record["digest"] != _record_digest(record):
         return f"the {stage} stage record in {paths.root} is not one this version wrote or it was edited"
     for upstream, digest in record.get("inputs", {}).items():
-        if stage_problem(paths, upstream) is not None or _read_record(paths, upstream)["digest"] != digest:
+        problem = stage_problem(paths, upstream)
+        if problem is not None:
+            return f"the {stage} stage in {paths.root} needs its {upstream} stage again ({problem})"
+        if (_read_record(paths, upstream) or {}).get("digest") != digest:
             return f"the {stage} stage in {paths.root} was made from another {upstream} result"
     if set(record.get("inputs", {})) != set(upstream_of(stage)) and stage in STAGES:
         return f"the {stage} stage record in {paths.root} lacks its lineage"
@@ -410,24 +413,20 @@ def prepare_out(paths: RunPaths, inputs: Sequence[Path], *, force_out: bool = Fa
             f"--out {root} is a non-empty folder that is not an arthrosplat run folder; choose an empty or "
             f"new folder (or --force-out to add a run to it; its files are kept)")
     root.mkdir(parents=True, exist_ok=True)
-    _adopt(paths)
+    _adopt(paths, new=True)
 
 
-def _adopt(paths: RunPaths) -> None:
-    """Give a run folder its manifest; one of an older version (``stages/``, no manifest) has all
-    its files listed, as the project wrote them."""
-    if not paths.manifest.is_file():
-        legacy = (paths.root / "stages").is_dir()
-        existing = [p for p in paths.root.rglob("*") if p.is_file()] if legacy else []
-        register_written(paths.root, existing, create=True)
-
-
-def require_run_folder(paths: RunPaths) -> None:
-    """Refuse a ``RUN`` argument that does not exist or is not a run folder."""
-    if not paths.root.is_dir():
-        raise ArthrosplatError(f"run folder {paths.root} does not exist")
-    if not is_run_folder(paths.root):
-        raise ArthrosplatError(f"{paths.root} is not an arthrosplat run folder (no {MANIFEST_NAME} or stages/)")
+def _adopt(paths: RunPaths, *, new: bool) -> None:
+    """Give a run folder its manifest. One of an older version (``stages/``, no manifest) has all
+    its files listed, as the project wrote them; in a ``new`` run folder (``prepare_out``) the files
+    already there stay the user's (never replaced or deleted). A folder that is neither (one put
+    together by hand for ``measure``/``calibrate``) gets none: nothing in it is tracked, as before."""
+    if paths.manifest.is_file():
+        return
+    if (paths.root / "stages").is_dir():
+        register_written(paths.root, [p for p in paths.root.rglob("*") if p.is_file()], create=True)
+    elif new:
+        register_written(paths.root, [], create=True)
 
 
 # Roots whose lock this process holds, with their nesting depth (``reconstruct`` holds it around the stages).
@@ -452,7 +451,8 @@ def run_lock(paths: RunPaths) -> Iterator[None]:
             fd, depth = _held_locks[key]
             _held_locks[key] = (fd, depth - 1)
         return
-    require_run_folder(paths)
+    if not paths.root.is_dir():
+        raise ArthrosplatError(f"run folder {paths.root} does not exist")
     fd = os.open(paths.lock_file, os.O_RDWR | os.O_CREAT, 0o666)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -466,7 +466,7 @@ def run_lock(paths: RunPaths) -> Iterator[None]:
     os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
     _held_locks[key] = (fd, 1)
     try:
-        _adopt(paths)
+        _adopt(paths, new=False)
         clean_temp(paths)
         yield
     finally:

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from arthrosplat.camera import Camera
-from arthrosplat.depth.config import ESTIMATORS, DepthConfig, StereoConfig
+from arthrosplat.depth.config import ESTIMATORS, DepthConfig, StereoConfig  # noqa: F401 - DepthConfig, StereoConfig re-exported
 from arthrosplat.depth.estimator import DepthEstimator, DepthPrediction, KeyframeViews, sample_bilinear
 from arthrosplat.depth.normals import d2nt_normals, smooth_inverse_depth
 from arthrosplat.depth.scale import ScaleFit, apply_scale, fit_scale, normalise_disparity
