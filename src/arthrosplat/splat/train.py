@@ -132,7 +132,7 @@ class TrainConfig:
     def validate(self) -> None:
         """Raise ``ArthrosplatError`` for values (or a device) that cannot work."""
         if self.iterations < 1:
-            raise ArthrosplatError(f"iterations must be ≥ 1, got {self.iterations}")
+            raise ArthrosplatError(f"iterations (--iterations) must be ≥ 1, got {self.iterations}")
         if self.init not in ("depth", "sparse"):
             raise ArthrosplatError(f"init must be 'depth' or 'sparse', got {self.init!r}")
         if not 0 <= self.sh_degree <= 3:
@@ -147,12 +147,14 @@ class TrainConfig:
             raise ArthrosplatError("depth_render 'plane' needs flat Gaussians (their z axis is the plane normal)")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ArthrosplatError(f"device must be auto, cpu or cuda, got {self.device!r}")
-        if self.init_points < 1 or self.densify.max_gaussians < 1:
-            raise ArthrosplatError("init_points and max_gaussians must be at least 1")
+        for name, value in (("init_points (--init-points)", self.init_points),
+                            ("densify.max_gaussians (--max-gaussians)", self.densify.max_gaussians)):
+            if value < 1:
+                raise ArthrosplatError(f"{name} must be at least 1, got {value}")
         if self.checkpoint_every < 0:
-            raise ArthrosplatError(f"checkpoint_every must be ≥ 0, got {self.checkpoint_every}")
-        if self.losses.opacity < 0:
-            raise ArthrosplatError(f"the opacity weight must be ≥ 0, got {self.losses.opacity}")
+            raise ArthrosplatError(f"checkpoint_every (--checkpoint-every) must be ≥ 0, got {self.checkpoint_every}")
+        if not self.losses.opacity >= 0:
+            raise ArthrosplatError(f"losses.opacity (--opacity-weight) must be ≥ 0, got {self.losses.opacity}")
         device_for(self)
 
     def to_dict(self) -> dict[str, Any]:
