@@ -68,7 +68,7 @@ def test_an_upstream_rerun_invalidates_downstream_and_derived_artefacts(tmp_path
     # slam rerun with other options → other outputs → another digest
     _fake_stage(paths, "slam", "b.json", "three", config={"max_points": 400})
     assert "another slam result" in lineage_problem(paths, made_from, "calibration")
-    # an identical rerun keeps the digest: downstream stays valid
+    # an identical rerun keeps the digest, wall times aside: downstream stays valid
     _fake_stage(paths, "ingest", "a.json", "one")
     assert stage_problem(paths, "slam") is None
     # an ingest with other content invalidates slam through its recorded input digest
@@ -76,6 +76,21 @@ def test_an_upstream_rerun_invalidates_downstream_and_derived_artefacts(tmp_path
     assert "from another ingest result" in stage_problem(paths, "slam")
     assert "no lineage" in lineage_problem(paths, None, "labels")  # a run with records: made by an older version
     assert lineage_problem(RunPaths(tmp_path / "by-hand"), None, "labels") is None
+
+
+def test_wall_times_do_not_change_a_stage_digest_but_are_verified(tmp_path):
+    paths = _run_folder(tmp_path)
+    _fake_stage(paths, "ingest", "a.json", "one")
+
+    def slam(seconds: float) -> str:
+        write_json(paths.slam_summary, {"seconds": seconds})
+        write_json(paths.trajectory, {"map": "same"})
+        write_stage_record(paths, "slam", {}, 0.0, outputs=[paths.slam_summary, paths.trajectory])
+        return read_json(paths.stage_record("slam"))["digest"]
+
+    assert slam(1.25) == slam(3.5)
+    paths.slam_summary.write_text("garbage")
+    assert "slam.json changed size" in stage_problem(paths, "slam")
 
 
 def test_an_edited_record_is_not_trusted(tmp_path):
@@ -387,14 +402,10 @@ def _honest(paths: RunPaths) -> None:
             assert stage_problem(paths, stage) is None, stage
 
 
-def _artefacts(paths: RunPaths) -> dict[str, dict]:
-    """Checksums of every recorded output except the two summaries that hold wall times."""
-    files = {}
-    for stage in PIPELINE:
-        files.update(read_json(paths.stage_record(stage))["outputs"])
-    for timed in ("slam.json", "splat/train.json"):
-        files.pop(timed)
-    return files
+def _artefacts(paths: RunPaths) -> dict[str, str]:
+    """Each stage's digest: its options, lineage and the checksum of every output but the
+    summaries that hold wall times (``RunPaths.timed_outputs``)."""
+    return {stage: read_json(paths.stage_record(stage))["digest"] for stage in PIPELINE}
 
 
 @pytest.mark.slow

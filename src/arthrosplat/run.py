@@ -165,6 +165,11 @@ class RunPaths:
     def stage_record(self, stage: str) -> Path:
         return self.root / "stages" / f"{stage}.json"
 
+    def timed_outputs(self, stage: str) -> tuple[Path, ...]:
+        """Outputs of ``stage`` that hold wall-clock times: verified like the others, but left out
+        of the stage's digest, so an identical rerun keeps everything made from it valid."""
+        return {"slam": (self.slam_summary,), "splat": (self.train_summary,)}.get(stage, ())
+
     @property
     def lock_file(self) -> Path:
         """``.lock``: held with ``flock`` by the one process writing the folder."""
@@ -311,7 +316,10 @@ def stage_finished(paths: RunPaths, stage: str, config: dict[str, Any]) -> bool:
 
 
 def _record_digest(record: dict[str, Any]) -> str:
-    return _text_digest({key: record.get(key) for key in ("stage", "config", "inputs", "outputs")})
+    timed = set(record.get("timed", []))
+    outputs = {name: entry for name, entry in (record.get("outputs") or {}).items() if name not in timed}
+    return _text_digest({"stage": record.get("stage"), "config": record.get("config"),
+                         "inputs": record.get("inputs"), "outputs": outputs, "timed": sorted(timed)})
 
 
 def stage_digest(paths: RunPaths, stage: str) -> str:
@@ -362,6 +370,7 @@ def write_stage_record(paths: RunPaths, stage: str, config: dict[str, Any], star
         "inputs": {upstream: _read_record(paths, upstream)["digest"]  # type: ignore[index]
                    for upstream in upstream_of(stage) if _read_record(paths, upstream) is not None},
         "outputs": outputs_manifest(paths, outputs),
+        "timed": sorted(p.relative_to(paths.root).as_posix() for p in paths.timed_outputs(stage)),
     }
     record["digest"] = _record_digest(record)
     write_json(paths.stage_record(stage), {**record, "seconds": round(time.time() - started, 3), **jsonable(extra)})
