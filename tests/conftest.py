@@ -11,6 +11,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 import torch
 
 import arthrosplat  # noqa: F401  - sets OMP_WAIT_POLICY before torch or numba start their OpenMP runtime
@@ -242,3 +243,13 @@ def make_run(
     for index, image in zip(indices, out.numpy()):
         write_image(paths.frame_png(int(index)), np.round(np.clip(image, 0, 1) * 255).astype(np.uint8))
     return paths
+
+
+@pytest.fixture(scope="session")
+def tiny_phantom_32(tmp_path_factory):
+    """A 32-frame 160x128 phantom: the smallest on which SLAM initialises (seconds to render)."""
+    from arthrosplat.phantom import PhantomConfig, generate
+
+    out = tmp_path_factory.mktemp("phantom32")
+    generate(out, PhantomConfig(frames=32, width=160, height=128))
+    return out

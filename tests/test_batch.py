@@ -145,7 +145,7 @@ def test_help_does_not_import_ray_or_torch():
 
 # --- resume and summary on hand-made run folders -----------------------------------------------------
 def _finished_run(root: Path, seq: Sequence, argv: list[str], psnr: float, gaussians: int) -> None:
-    from arthrosplat.batch.core import sequence_record_path
+    from arthrosplat.batch.manifest import sequence_record_path
     from arthrosplat.run import RunPaths
 
     paths = RunPaths(root / seq.name)
@@ -180,7 +180,7 @@ def test_finished_means_same_options_and_every_artefact(tmp_path):
 def test_summary_rows_csv_and_html(tmp_path):
     import numpy as np
 
-    from arthrosplat.batch.core import sequence_record_path
+    from arthrosplat.batch.manifest import sequence_record_path
     from arthrosplat.batch.summary import BASE_COLUMNS, write_summary
     from arthrosplat.io import write_image
 
@@ -445,8 +445,6 @@ def test_a_dead_worker_is_retried_and_resumes(batch_run, phantom, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="needs the run-folder lock (RUN/.lock, 'RUN is in use by PID N') "
-                                        "from the integrity work")
 def test_a_locked_run_folder_is_not_written(ray_local, phantom, tmp_path):
     """Another writer holds RUN/.lock: the batch's task fails on it and changes nothing in RUN."""
     import fcntl

@@ -26,7 +26,9 @@ def images(tmp_path: Path) -> tuple[Path, Path]:
 def _ingest(images, out, capsys) -> tuple[int, str]:
     capsys.readouterr()
     code = main(["-q", "ingest", str(images[0]), "--camera", str(images[1]), "--out", str(out)])
-    return code, capsys.readouterr().err
+    # tqdm was imported before `-q` could silence it in this process: drop its carriage-return lines.
+    lines = [line for line in capsys.readouterr().err.split("\n") if line and "\r" not in line]
+    return code, "".join(line + "\n" for line in lines)
 
 
 def test_read_only_out_is_exit_2_naming_the_folder(images, tmp_path, capsys, monkeypatch):

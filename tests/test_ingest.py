@@ -467,7 +467,7 @@ def test_rerun_is_skipped_unless_something_changed(tmp_path: Path, folder_input)
     later.write_text("{}")
     assert main(conf, paths)["skipped"] is True
     assert later.exists()
-    assert main(dataclasses.replace(conf, force=True), paths)["skipped"] is False
+    assert main(conf, paths, force=True)["skipped"] is False
     assert not later.exists()  # later stages depend on the frames: their records go
     result = main(dataclasses.replace(conf, frames="2:4"), paths)
     assert result["skipped"] is False
@@ -524,7 +524,7 @@ def test_bad_inputs_name_their_problem(tmp_path: Path, folder_input) -> None:
     fails(IngestConfig(str(folder), str(camera), frames="4:4"), "selects no frames")
     fails(IngestConfig(str(folder), str(camera), frames="1..5"), "malformed")
     fails(IngestConfig(str(folder), str(camera), long_side=-5), "--long-side must be positive")
-    fails(IngestConfig(str(folder), str(camera), fps=0), "--fps must be positive")
+    fails(IngestConfig(str(folder), str(camera), fps=0), "--fps 0 must be a finite, positive frame rate")
     write_image(tmp_path / "small_mask.png", np.full((10, 10), 255, dtype=np.uint8))
     fails(IngestConfig(str(folder), str(camera), mask=str(tmp_path / "small_mask.png")),
           "mask .*small_mask.png is 10x10 but the input is 160x120")

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from arthrosplat.batch.manifest import Sequence
+from arthrosplat.batch.manifest import Sequence, batch_dir, sequence_record_path
 from arthrosplat.run import STAGES
 
 log = logging.getLogger(__name__)
@@ -53,15 +53,6 @@ class BatchOptions:
     cpus_per_task: float = 1.0
     gpus_per_task: float = 0.0
     ray_init: dict[str, Any] = field(default_factory=dict)
-
-
-def batch_dir(root: Path) -> Path:
-    """``ROOT/.batch/``: per-sequence records and logs of the batch."""
-    return root / ".batch"
-
-
-def sequence_record_path(root: Path, name: str) -> Path:
-    return batch_dir(root) / f"{name}.json"
 
 
 def reconstruct_argv(seq: Sequence, root: Path, options: BatchOptions) -> list[str]:

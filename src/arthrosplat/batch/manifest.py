@@ -179,3 +179,13 @@ def _check_names(names: list[str], inputs: Path) -> None:
         if name in seen:
             raise ArthrosplatError(f"sequence name {name!r} appears twice in {inputs}; names must be unique")
         seen.add(name)
+
+
+def batch_dir(root: Path) -> Path:
+    """``ROOT/.batch/``: per-sequence records and logs of the batch."""
+    return root / ".batch"
+
+
+def sequence_record_path(root: Path, name: str) -> Path:
+    """``ROOT/.batch/NAME.json``: one sequence's options, state, error and timings."""
+    return batch_dir(root) / f"{name}.json"

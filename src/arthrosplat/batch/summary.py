@@ -14,7 +14,7 @@ import io
 from pathlib import Path
 from typing import Any
 
-from arthrosplat.batch.manifest import Sequence
+from arthrosplat.batch.manifest import Sequence, sequence_record_path
 from arthrosplat.run import STAGES
 
 #: Columns every row has, in CSV order; the evaluate metrics (``eval/metrics.json`` keys) follow.
@@ -47,7 +47,6 @@ def sequence_row(seq: Sequence, root: Path, record: dict[str, Any] | None, skipp
     ``record``: the sequence record (``ROOT/.batch/NAME.json``); ``None`` reads it from disk.
     Seconds are per stage as recorded when the stage ran (``RUN/summary.json``).
     """
-    from arthrosplat.batch.core import sequence_record_path
     from arthrosplat.errors import ArthrosplatError
     from arthrosplat.io import read_json
     from arthrosplat.run import RunPaths

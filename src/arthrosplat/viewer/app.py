@@ -71,7 +71,7 @@ class ViewerApp:
     def __init__(self, paths: RunPaths, host: str = "127.0.0.1", port: int = 8080, device: str = "cpu") -> None:
         import viser
 
-        from arthrosplat.viewer.cli import check_listen_address
+        from arthrosplat.viewer.address import check_listen_address
 
         check_listen_address(host, port)
         self.paths = paths
