@@ -1,10 +1,11 @@
 """Distances between picked points, their uncertainties, and the run's scale.
 
-A picked point is uncertain along its viewing ray only (σ from the spread of its Gaussians,
-``arthrosplat.ar.picking``), so a distance's 1σ follows by first-order propagation: moving p₁
-by δ along its ray r₁ changes the Euclidean distance by −(u·r₁)δ, u the unit vector p₁→p₂, and
-the geodesic by −(t₁·r₁)δ, t₁ the path's tangent at p₁ (likewise at p₂); the two ends add in
-quadrature.
+A picked point is uncertain along its viewing ray (σ_along) and, less, across it (σ_lateral: the
+pose), both from the calibrated model of ``arthrosplat.ar.uncertainty``; a distance's 1σ follows
+by first-order propagation: moving p₁ by δ along its ray r₁ changes the Euclidean distance by
+−(u·r₁)δ, u the unit vector p₁→p₂, and the geodesic by −(t₁·r₁)δ, t₁ the path's tangent at p₁
+(likewise at p₂); a lateral move changes it by the component of u across the ray; the terms add
+in quadrature.
 
 Scale: a monocular model has no unit. ``calibration.json`` (``arthrosplat calibrate``: two
 points of a known length) wins, as the user's explicit statement; otherwise the similarity the
@@ -74,24 +75,30 @@ def _positive(value: Any, source) -> float:
 
 
 def euclidean_with_sigma(p1: np.ndarray, p2: np.ndarray, r1: np.ndarray, r2: np.ndarray,
-                         s1: np.ndarray, s2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                         s1: np.ndarray, s2: np.ndarray, l1: np.ndarray | float = 0.0,
+                         l2: np.ndarray | float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Distances ``|p2 − p1|`` ``[P]`` and their 1σ ``[P]``.
 
     Args:
         p1, p2: ``[P, 3]`` points; r1, r2: ``[P, 3]`` unit rays they were picked along;
-        s1, s2: ``[P]`` their 1σ along those rays (same unit as the points).
+        s1, s2: ``[P]`` their 1σ along those rays; l1, l2: ``[P]`` their 1σ across them (same unit
+        as the points).
     """
     chord = np.asarray(p2, float) - np.asarray(p1, float)
     d = np.linalg.norm(chord, axis=-1)
     u = chord / np.maximum(d, 1e-300)[..., None]
-    sigma = np.sqrt((np.einsum("...i,...i", u, r1) * s1) ** 2 + (np.einsum("...i,...i", u, r2) * s2) ** 2)
-    return d, sigma
+    return d, _propagate(np.einsum("...i,...i", u, r1), np.einsum("...i,...i", u, r2), s1, s2, l1, l2)
 
 
 def geodesic_sigma(start_tangent: np.ndarray, end_tangent: np.ndarray, r1: np.ndarray, r2: np.ndarray,
-                   s1: float, s2: float) -> float:
-    """1σ of a geodesic length from its end tangents ``[3]`` and the picks' rays and σ."""
-    return float(math.hypot(float(start_tangent @ r1) * s1, float(end_tangent @ r2) * s2))
+                   s1: float, s2: float, l1: float = 0.0, l2: float = 0.0) -> float:
+    """1σ of a geodesic length from its end tangents ``[3]`` and the picks' rays and σ (along, across)."""
+    return float(_propagate(float(start_tangent @ r1), float(end_tangent @ r2), s1, s2, l1, l2))
+
+
+def _propagate(c1, c2, s1, s2, l1, l2):
+    c1, c2 = np.asarray(c1, float), np.asarray(c2, float)
+    return np.sqrt((c1 * s1) ** 2 + (c2 * s2) ** 2 + (1.0 - c1**2) * np.square(l1) + (1.0 - c2**2) * np.square(l2))
 
 
 def parse_uv(text: str, option: str) -> tuple[float, float]:

@@ -11,7 +11,13 @@ for the Gaussians of the centre pixel — at a silhouette, expected depth would 
 occluder and the background into a point on neither. The refined point is the mean of the ``k``
 visible Gaussians of that layer nearest to it, weighted by their blending weights (the paper's
 "opacity-weighted nearest Gaussian neighbours", with the occlusion taken into account); its
-uncertainty σ is their weighted standard deviation along the ray.
+spread σ is their weighted standard deviation along the ray.
+
+Besides the point, a pick reports what ``arthrosplat.ar.uncertainty`` needs to judge it: the
+depth spread of *all* the Gaussians blended into the centre pixel (a floater in front of the
+surface, or two layers, widen it), how obliquely the surface is seen, and the expected depth and
+alpha of a wider context crop (``context_px``) around the pixel, where depth edges, holes and a
+reliable pixel to snap to are looked for.
 """
 
 from __future__ import annotations
@@ -35,7 +41,8 @@ class PickSettings:
     ``max_flatness``: Gaussians flatter than this (shortest/middle scale) are intersected as
     planes, others by their centre; ``min_cosine``: planes seen more edge-on are treated as centres;
     ``layer_tolerance``: neighbours must meet the ray within this fraction of the distance of the
-    surface layer that owns the pixel.
+    surface layer that owns the pixel; ``context_px``: half-size of the rendered crop (≥
+    ``window_px``) whose depth and alpha are kept for the reliability checks.
     """
 
     window_px: int = 3
@@ -45,6 +52,7 @@ class PickSettings:
     max_flatness: float = 0.5
     min_cosine: float = 0.3
     layer_tolerance: float = 0.02
+    context_px: int = 5
     batch: int = 32
 
 
@@ -55,7 +63,13 @@ class SurfacePicks:
     ``points [P, 3]`` (nan where ``valid`` is False), ``sigma [P]`` 1σ along the ray,
     ``origins [P, 3]``, ``directions [P, 3]`` unit rays, ``distance [P]`` along the ray,
     ``rendered_distance [P]`` the unrefined expected-depth estimate along the ray,
-    ``alpha [P]`` opacity at the ray, ``neighbours [P]`` Gaussians used, ``gaussians`` their ids.
+    ``alpha [P]`` opacity at the ray, ``neighbours [P]`` Gaussians used, ``gaussians`` their ids;
+    ``spread [P]`` the blending-weighted standard deviation, relative to ``distance``, of where
+    every Gaussian of the centre pixel meets the ray; ``cosine [P]`` |normal · ray| of the picked
+    layer (its blending-weighted mean normal; nan when its Gaussians are not flat);
+    ``crop_depth``, ``crop_alpha`` ``[P, S, S]`` the expected z-depth (run units) and alpha of the
+    ``S = 2·context_px + 1`` crop centred on the ray (the ray through its centre pixel);
+    ``focal [P]`` the crop camera's focal length (px).
     """
 
     points: np.ndarray
@@ -67,6 +81,11 @@ class SurfacePicks:
     alpha: np.ndarray
     neighbours: np.ndarray
     gaussians: list[np.ndarray]
+    spread: np.ndarray
+    cosine: np.ndarray
+    crop_depth: np.ndarray
+    crop_alpha: np.ndarray
+    focal: np.ndarray
 
     @property
     def valid(self) -> np.ndarray:
@@ -91,7 +110,7 @@ def pick_pixels(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, uv
     """
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
     poses = np.repeat(np.asarray(T_world_cam, dtype=np.float64)[None], len(uv), axis=0)
-    return _pick(model, poses, crop_intrinsics(K, uv, settings.window_px), settings)
+    return _pick(model, poses, crop_intrinsics(K, uv, settings.context_px), settings)
 
 
 def pick_rays(model: GaussianModel, origins: np.ndarray, directions: np.ndarray, focal_px: float,
@@ -113,23 +132,26 @@ def pick_rays(model: GaussianModel, origins: np.ndarray, directions: np.ndarray,
         if abs(float(np.dot(helper / np.linalg.norm(helper), d))) > 0.95:
             helper = np.array([0.0, 1.0, 0.0]) if abs(d[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
         poses.append(look_at(o, o + d, helper))
-    half = settings.window_px
+    half = settings.context_px
     K = np.array([[focal_px, 0.0, half + 0.5], [0.0, focal_px, half + 0.5], [0.0, 0.0, 1.0]])
     return _pick(model, np.stack(poses) if poses else np.zeros((0, 4, 4)), np.repeat(K[None], len(poses), 0), settings)
 
 
 def _pick(model: GaussianModel, poses: np.ndarray, Ks: np.ndarray, settings: PickSettings) -> SurfacePicks:
     P = len(poses)
-    half = settings.window_px
+    half = max(settings.context_px, settings.window_px)
     size = 2 * half + 1
+    window = slice(half - settings.window_px, half + settings.window_px + 1)
     centres, normals, flatness = None, None, None
-    result = {name: np.full(P, np.nan) for name in ("sigma", "distance", "rendered", "alpha")}
+    result = {name: np.full(P, np.nan) for name in ("sigma", "distance", "rendered", "alpha", "spread", "cosine")}
     points = np.full((P, 3), np.nan)
     neighbours = np.zeros(P, dtype=np.int64)
     gaussians: list[np.ndarray] = [np.zeros(0, dtype=np.int64)] * P
-    # Two weight maps per crop: the whole window (mean weight) and the centre pixel alone.
+    crop_depth = np.full((P, size, size), np.nan)
+    crop_alpha = np.zeros((P, size, size))
+    # Two weight maps per crop: the candidate window (mean weight) and the centre pixel alone.
     maps = np.zeros((1, 2, size, size))
-    maps[0, 0] = 1.0 / size**2
+    maps[0, 0, window, window] = 1.0 / (2 * settings.window_px + 1) ** 2
     maps[0, 1, half, half] = 1.0
     # Ray through the crop's centre pixel, in world coordinates.
     d_cam = np.stack([(half + 0.5 - Ks[:, 0, 2]) / Ks[:, 0, 0], (half + 0.5 - Ks[:, 1, 2]) / Ks[:, 1, 1],
@@ -143,6 +165,8 @@ def _pick(model: GaussianModel, poses: np.ndarray, Ks: np.ndarray, settings: Pic
         n = rows.stop - rows.start
         weights, depth, alpha = blending_weights(model, poses[rows], Ks[rows], size, size,
                                                  np.broadcast_to(maps, (n, 2, size, size)), with_depth=True)
+        crop_alpha[rows] = alpha
+        crop_depth[rows] = np.where(alpha >= settings.min_alpha, depth, np.nan)
         for local in range(n):
             p = start + local
             a = float(alpha[local, half, half])
@@ -155,6 +179,7 @@ def _pick(model: GaussianModel, poses: np.ndarray, Ks: np.ndarray, settings: Pic
             visible = np.nonzero(weights[local, :, 0] >= settings.min_weight)[0]
             if len(at_centre) == 0:
                 result["distance"][p] = t0
+                result["spread"][p] = 0.0
                 points[p] = origins[p] + t0 * directions[p]
                 continue
             if centres is None:
@@ -164,7 +189,8 @@ def _pick(model: GaussianModel, poses: np.ndarray, Ks: np.ndarray, settings: Pic
             # The surface layer that owns the pixel: the weighted median of where its own
             # Gaussians meet the ray. Expected depth would average across a silhouette instead.
             t_centre = _ray_distances(*ray, centres[at_centre], normals[at_centre], flatness[at_centre], settings)
-            t_layer = _weighted_median(t_centre, weights[local, at_centre, 1])
+            w_centre = weights[local, at_centre, 1]
+            t_layer = _weighted_median(t_centre, w_centre)
             pool = np.union1d(visible, at_centre)
             t_pool = _ray_distances(*ray, centres[pool], normals[pool], flatness[pool], settings)
             on_layer = np.abs(t_pool - t_layer) <= settings.layer_tolerance * t_layer
@@ -176,11 +202,22 @@ def _pick(model: GaussianModel, poses: np.ndarray, Ks: np.ndarray, settings: Pic
             t_mean = float(np.sum(w * t) / np.sum(w))
             result["distance"][p] = t_mean
             result["sigma"][p] = float(np.sqrt(np.sum(w * (t - t_mean) ** 2) / np.sum(w)))
+            # Spread of everything blended into the pixel, not just the chosen layer: a translucent
+            # floater in front of the surface or a second layer behind it widens it.
+            t_all_mean = float(np.sum(w_centre * t_centre) / np.sum(w_centre))
+            result["spread"][p] = float(np.sqrt(np.sum(w_centre * (t_centre - t_all_mean) ** 2) / np.sum(w_centre))
+                                        / max(t_mean, 1e-12))
+            flat = flatness[nearest] <= settings.max_flatness
+            if flat.any():
+                n_flat = normals[nearest[flat]] * np.sign(normals[nearest[flat]] @ directions[p])[:, None]
+                mean_normal = np.sum(w[flat, None] * n_flat, axis=0)
+                result["cosine"][p] = float(abs(mean_normal @ directions[p]) / max(np.linalg.norm(mean_normal), 1e-12))
             points[p] = origins[p] + t_mean * directions[p]
             neighbours[p] = len(nearest)
             gaussians[p] = nearest
     return SurfacePicks(points, result["sigma"], origins, directions, result["distance"], result["rendered"],
-                        result["alpha"], neighbours, gaussians)
+                        result["alpha"], neighbours, gaussians, result["spread"], result["cosine"], crop_depth,
+                        crop_alpha, Ks[:, 0, 0].copy() if P else np.zeros(0))
 
 
 def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:

@@ -22,6 +22,8 @@ from arthrosplat.ar.geodesic import surface_geodesic
 from arthrosplat.ar.measure import Scale, calibration_path, euclidean_with_sigma, geodesic_sigma, load_scale
 from arthrosplat.ar.model import GaussianModel, render_depth
 from arthrosplat.ar.picking import PickSettings, SurfacePicks, pick_pixels
+from arthrosplat.ar.uncertainty import (REASONS, CheckedPicks, ReliabilitySettings, local_reason, pick_features,
+                                        reliable_pixels, snap_offsets, view_disagreement)
 from arthrosplat.ar.pixels import InputMapping
 from arthrosplat.camera import Camera
 from arthrosplat.errors import ArthrosplatError
@@ -74,12 +76,17 @@ class ArRun:
         paths: the run folder.
         device: torch device for rendering (``"cpu"``; a CUDA device uses gsplat when installed).
         settings: how surface points are picked.
+        reliability: how picks are judged, snapped and given a calibrated σ (``ar.uncertainty``).
     """
 
-    def __init__(self, paths: RunPaths, *, device: str = "cpu", settings: PickSettings = PickSettings()) -> None:
+    def __init__(self, paths: RunPaths, *, device: str = "cpu", settings: PickSettings = PickSettings(),
+                 reliability: ReliabilitySettings = ReliabilitySettings()) -> None:
         self.paths = paths
         self.device = device
         self.settings = settings
+        self.reliability = reliability
+        self._view_depths: dict[int, np.ndarray] = {}
+        self._speculars: dict[int, np.ndarray] = {}
 
     # --- loaded once -------------------------------------------------------------------
     @cached_property
@@ -165,29 +172,127 @@ class ArRun:
         uv = self.mapping.to_working(uv_input)
         return pick_pixels(self.model, self.pose(frame), self.camera.K, uv, self.settings)
 
+    def view_depth(self, frame: int) -> np.ndarray:
+        """Rendered expected z-depth ``[H, W]`` of registered frame ``frame`` (nan outside the field of
+        view or without surface), kept for the multi-view checks of later picks."""
+        if frame not in self._view_depths:
+            if len(self._view_depths) >= 64:
+                self._view_depths.pop(next(iter(self._view_depths)))
+            depth, _ = render_depth(self.model, self.pose(frame), self.camera.K, self.camera.width,
+                                    self.camera.height, self.settings.min_alpha)
+            depth[~self.fov_mask] = np.nan
+            self._view_depths[frame] = depth
+        return self._view_depths[frame]
+
+    def specular(self, frame: int) -> np.ndarray:
+        """Specular highlights ``[H, W]`` bool of input frame ``frame`` (working resolution)."""
+        if frame not in self._speculars:
+            from arthrosplat.ingest.specular import specular_mask
+
+            if len(self._speculars) >= 64:
+                self._speculars.pop(next(iter(self._speculars)))
+            self._speculars[frame] = specular_mask(self.frame_image(frame), self.fov_mask)
+        return self._speculars[frame]
+
+    def nearby_frames(self, frame: int) -> list[int]:
+        """The registered frames the multi-view check compares with (``ReliabilitySettings.view_offsets``)."""
+        indices, _ = self.trajectory
+        row = int(np.nonzero(indices == int(frame))[0][0])
+        rows = {row + o for o in self.reliability.view_offsets if 0 <= row + o < len(indices)} - {row}
+        return [int(indices[r]) for r in sorted(rows)]
+
+    def pick_checked(self, frame: int, uv_input: np.ndarray) -> CheckedPicks:
+        """Judged picks at input pixels ``uv_input [P, 2]`` of ``frame``: each answered (perhaps snapped
+        to a reliable pixel within ``snap_px``) with its calibrated σ, or refused with a reason code."""
+        rel = self.reliability
+        uv = self.mapping.to_working(np.asarray(uv_input, dtype=np.float64).reshape(-1, 2))
+        pose = self.pose(frame)
+        picks = pick_pixels(self.model, pose, self.camera.K, uv, self.settings)
+        # What the tool would answer without the checks (the evaluation's "before").
+        raw = picks.points.copy()
+        outside = self._crop_outside(frame, uv)
+        centre = self.settings.context_px
+        codes = local_reason(picks.crop_depth, picks.crop_alpha, self.settings.min_alpha, rel,
+                             outside[:, centre, centre])
+        snapped = np.full((len(uv), 2), np.nan)
+        snap_code: list[str | None] = [None] * len(uv)
+        refused = [p for p, c in enumerate(codes) if c is not None]
+        if refused:
+            reliable = reliable_pixels(picks.crop_depth[refused], picks.crop_alpha[refused], rel, outside[refused])
+            offsets = snap_offsets(reliable, rel.snap_px)
+            movable = [p for p, o in zip(refused, offsets) if np.isfinite(o).all()]
+            if movable:
+                snapped[movable] = offsets[np.isfinite(offsets).all(axis=1)]
+                again = pick_pixels(self.model, pose, self.camera.K, uv[movable] + snapped[movable], self.settings)
+                again_codes = local_reason(again.crop_depth, again.crop_alpha, self.settings.min_alpha, rel,
+                                           self._crop_outside(frame, uv[movable] + snapped[movable])[:, centre, centre])
+                for j, p in enumerate(movable):
+                    if again_codes[j] is None:
+                        snap_code[p], codes[p] = codes[p], None
+                        _replace(picks, p, again, j)
+                    else:
+                        snapped[p] = np.nan
+        points = picks.points.copy()
+        views = np.full(len(uv), np.nan)
+        free_space = np.full(len(uv), np.nan)
+        others = self.nearby_frames(frame)
+        if others and picks.valid.any():
+            depths = np.stack([self.view_depth(f) for f in others])
+            poses = np.stack([self.pose(f) for f in others])
+            views, free_space = view_disagreement(picks.points, poses, self.camera.K, depths, rel.max_views_px_margin)
+        for p in range(len(uv)):
+            if codes[p] is None and free_space[p] > rel.max_free_space:
+                codes[p] = "views"
+        span = _centre_span(picks.crop_depth, rel.edge_px)
+        features = pick_features(picks.spread, views, span, picks.cosine, picks.focal)
+        along, lateral = rel.sigma_model.relative_sigmas(features)
+        refused_rows = np.array([c is not None for c in codes], dtype=bool)
+        points[refused_rows] = np.nan
+        return CheckedPicks(points, raw, picks.directions, picks.distance, along * picks.distance,
+                            lateral * picks.distance, features, codes, snapped,
+                            uv + np.nan_to_num(snapped), snap_code)
+
+    def _crop_outside(self, frame: int, uv: np.ndarray) -> np.ndarray:
+        """``[P, S, S]`` bool: the crop pixels that are specular or outside the field of view."""
+        half = self.settings.context_px
+        bad = self.specular(frame) | ~self.fov_mask
+        H, W = bad.shape
+        cols = np.floor(uv[:, 0]).astype(np.int64)[:, None] + np.arange(-half, half + 1)[None]
+        rows = np.floor(uv[:, 1]).astype(np.int64)[:, None] + np.arange(-half, half + 1)[None]
+        inside = ((rows >= 0) & (rows < H))[:, :, None] & ((cols >= 0) & (cols < W))[:, None, :]
+        out = bad[np.clip(rows, 0, H - 1)[:, :, None], np.clip(cols, 0, W - 1)[:, None, :]]
+        return out | ~inside
+
     def measure_points(self, frame: int, uv1: np.ndarray, uv2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``arthrosplat.evaluate``'s ``MeasureFn``: points ``(p1 [P, 3], p2 [P, 3])``, run frame, nan if none."""
+        """``arthrosplat.evaluate``'s ``MeasureFn``: points ``(p1 [P, 3], p2 [P, 3])``, run frame, nan where
+        the pick was refused (``pick_checked``: the protocol goes through the same refusals)."""
         uv1 = np.asarray(uv1, dtype=np.float64).reshape(-1, 2)
-        picks = self.pick(frame, np.concatenate([uv1, np.asarray(uv2, dtype=np.float64).reshape(-1, 2)]))
+        picks = self.pick_checked(frame, np.concatenate([uv1, np.asarray(uv2, dtype=np.float64).reshape(-1, 2)]))
         return picks.points[: len(uv1)], picks.points[len(uv1):]
 
     def measure(self, frame: int, uv1: np.ndarray, uv2: np.ndarray, *, geodesic: bool = True) -> list[dict[str, Any]]:
         """Measure pairs on one frame: input pixels ``uv1, uv2 [P, 2]`` → one JSON-ready dict per pair.
 
-        Keys: ``euclidean``, ``geodesic`` and their ``*_sigma`` (in ``unit``), ``unit`` ("mm" or
+        Keys: ``euclidean``, ``geodesic`` and their ``*_sigma`` (calibrated 1σ, in ``unit``),
+        ``sigma_mm`` (the Euclidean 1σ in mm; ``None`` without a scale), ``unit`` ("mm" or
         "arbitrary"), ``scale_source``, ``p1``, ``p2`` (world frame, run units) with ``p1_sigma``,
-        ``p2_sigma`` (run units, along the viewing ray), ``frame``, ``from``, ``to``; ``error``
-        instead of distances when a pixel shows no surface.
+        ``p2_sigma`` (1σ along the viewing ray, run units) and ``p1_sigma_mm``, ``p2_sigma_mm``,
+        ``frame``, ``from``, ``to``; ``snapped`` ({"from"|"to": {"to": [u, v], "px": d, "reason": ...}})
+        when a pick was moved to a reliable pixel; ``error`` and ``reason`` (and ``refusal``: the
+        codes per end) instead of distances when a pick is refused.
         """
         uv1 = np.asarray(uv1, dtype=np.float64).reshape(-1, 2)
         uv2 = np.asarray(uv2, dtype=np.float64).reshape(-1, 2)
-        picks = self.pick(frame, np.concatenate([uv1, uv2]))
+        picks = self.pick_checked(frame, np.concatenate([uv1, uv2]))
         P = len(uv1)
         scale = self.scale
         p1, p2 = picks.points[:P], picks.points[P:]
         r1, r2 = picks.directions[:P], picks.directions[P:]
-        s1, s2 = np.nan_to_num(picks.sigma[:P]), np.nan_to_num(picks.sigma[P:])
-        euclid, euclid_sigma = euclidean_with_sigma(p1, p2, r1, r2, s1, s2)
+        s1, s2 = np.nan_to_num(picks.sigma_along[:P]), np.nan_to_num(picks.sigma_along[P:])
+        l1, l2 = np.nan_to_num(picks.sigma_lateral[:P]), np.nan_to_num(picks.sigma_lateral[P:])
+        euclid, euclid_sigma = euclidean_with_sigma(p1, p2, r1, r2, s1, s2, l1, l2)
+        snapped_input = self.mapping.to_input(picks.uv)
+        mm = scale.mm_per_unit
         depth = None
         results = []
         for i in range(P):
@@ -195,13 +300,21 @@ class ArRun:
                 "frame": int(frame), "from": uv1[i].tolist(), "to": uv2[i].tolist(),
                 "unit": scale.unit, "scale_source": scale.source, "mm_per_unit": scale.mm_per_unit,
             }
-            missing = [name for name, ok in (("from", picks.valid[i]), ("to", picks.valid[P + i])) if not ok]
-            if missing:
-                record.update(euclidean=None, geodesic=None, p1=None, p2=None,
-                              error=f"no surface at the {' and '.join(missing)} pixel")
+            ends = (("from", i), ("to", P + i))
+            snaps = {name: {"to": snapped_input[j].tolist(), "px": float(np.hypot(*picks.snapped[j])),
+                            "reason": REASONS[picks.snap_code[j]]}
+                     for name, j in ends if np.isfinite(picks.snapped[j]).all()}
+            if snaps:
+                record["snapped"] = snaps
+            refused = {name: picks.code[j] for name, j in ends if picks.code[j] is not None}
+            if refused:
+                record.update(euclidean=None, geodesic=None, sigma_mm=None, p1=None, p2=None, refusal=refused,
+                              error=f"refused: no reliable surface at the {' and '.join(refused)} pixel",
+                              reason="; ".join(f"{name}: {REASONS[code]}" for name, code in refused.items()))
                 results.append(record)
                 continue
-            record.update(euclidean=scale.apply(euclid[i]), euclidean_sigma=scale.apply(euclid_sigma[i]))
+            record.update(euclidean=scale.apply(euclid[i]), euclidean_sigma=scale.apply(euclid_sigma[i]),
+                          sigma_mm=None if mm is None else float(euclid_sigma[i] * mm))
             if geodesic:
                 if depth is None:
                     depth, _ = render_depth(self.model, self.pose(frame), self.camera.K, self.camera.width,
@@ -213,12 +326,13 @@ class ArRun:
                 else:
                     record.update(geodesic=scale.apply(path.length),
                                   geodesic_sigma=scale.apply(geodesic_sigma(path.start_tangent, path.end_tangent,
-                                                                            r1[i], r2[i], s1[i], s2[i])),
+                                                                            r1[i], r2[i], s1[i], s2[i], l1[i], l2[i])),
                                   geodesic_path=path.points.tolist())
             else:
                 record["geodesic"] = None
             record.update(p1=p1[i].tolist(), p2=p2[i].tolist(), p1_sigma=float(s1[i]), p2_sigma=float(s2[i]),
-                          point_unit="run")
+                          p1_sigma_mm=None if mm is None else float(s1[i] * mm),
+                          p2_sigma_mm=None if mm is None else float(s2[i] * mm), point_unit="run")
             results.append(record)
         return results
 
@@ -436,3 +550,18 @@ class ArRun:
             tracks[m["name"]] = {"uv": np.where(visible[:, j, None], input_uv, np.nan).tolist(),
                                  "visible": visible[:, j].tolist()}
         return {"frames": indices.tolist(), "landmarks": tracks}
+
+
+def _replace(picks: SurfacePicks, row: int, other: SurfacePicks, other_row: int) -> None:
+    """Put ``other``'s pick ``other_row`` into ``picks`` at ``row`` (a snap), array by array."""
+    for name in ("points", "sigma", "origins", "directions", "distance", "rendered_distance", "alpha", "neighbours",
+                 "spread", "cosine", "crop_depth", "crop_alpha", "focal"):
+        getattr(picks, name)[row] = getattr(other, name)[other_row]
+    picks.gaussians[row] = other.gaussians[other_row]
+
+
+def _centre_span(crop_depth: np.ndarray, radius: int) -> np.ndarray:
+    from arthrosplat.ar.uncertainty import window_range
+
+    c = crop_depth.shape[1] // 2
+    return window_range(crop_depth, radius)[:, c, c]

@@ -1,0 +1,171 @@
+"""Reliability checks, snapping and the calibrated σ of picks (``arthrosplat.ar.uncertainty``), on
+analytic arrays and on the synthetic ligament run (a patch at z = 4.5 in front of a floor at z = 6)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from arthrosplat.ar.uncertainty import (ReliabilitySettings, SigmaModel, coverage, fit_sigma_model,
+                                        negative_log_likelihood, pair_design, pick_features, reliable_pixels,
+                                        snap_offsets, view_disagreement, window_range)
+from test_ar import CAMERA, ligament_scene, make_run, scene_poses
+
+
+def test_window_range_against_hand_computation():
+    depth = np.full((1, 5, 5), 2.0)
+    depth[0, :, 3:] = 3.0
+    span = window_range(depth, 1)
+    # Centre (2, 2): its 3×3 window holds 2s and 3s: (3 − 2) / median 2.
+    assert span[0, 2, 2] == pytest.approx(0.5)
+    assert span[0, 2, 1] == 0.0
+    assert np.isinf(span[0, 0, 0])  # the window leaves the crop
+    depth[0, 1, 1] = np.nan
+    assert np.isinf(window_range(depth, 1)[0, 2, 2])  # a hole in the window
+
+
+def test_snap_to_the_nearest_reliable_pixel():
+    reliable = np.zeros((3, 7, 7), dtype=bool)
+    reliable[0, 3, 5] = True           # 2 px right
+    reliable[0, 0, 3] = True           # 3 px up: farther
+    reliable[1, 3, 3] = True           # the centre itself
+    offsets = snap_offsets(reliable, 3.0)
+    assert offsets[0].tolist() == [2.0, 0.0]
+    assert offsets[1].tolist() == [0.0, 0.0]
+    assert np.isnan(offsets[2]).all()
+    assert np.isnan(snap_offsets(reliable[:1] & False, 3.0)).all()
+
+
+def test_view_disagreement_against_hand_computation():
+    K = np.array([[100.0, 0, 50], [0, 100.0, 40], [0, 0, 1]])
+    pose = np.eye(4)
+    depths = np.full((2, 80, 100), 10.0)
+    depths[1] = 8.0
+    point = np.array([[0.0, 0.0, 9.0]])
+    disagreement, free_space = view_disagreement(point, np.stack([pose, pose]), K, depths)
+    # View 0: (9 − 10) / 10 = −0.1 (in front: free-space violation 0.1); view 1: +0.125 (occluded).
+    assert disagreement[0] == pytest.approx(np.median([0.1, 0.125]))
+    assert free_space[0] == pytest.approx(np.median([0.1, 0.0]))
+    far = view_disagreement(np.array([[100.0, 0.0, 1.0]]), pose[None], K, depths[:1])
+    assert np.isnan(far[0][0]) and np.isnan(far[1][0])  # outside the image: no evidence
+
+
+def test_sigma_fit_closed_form_with_one_column():
+    rng = np.random.default_rng(1)
+    a = rng.uniform(0.5, 2.0, 400)
+    e = rng.normal(0.0, 1.0, 400) * np.sqrt(3.0 * a)
+    model = fit_sigma_model(a[:, None], e)
+    # One column: σ² = c·a, and the likelihood's maximum is c = mean(e² / a).
+    assert model.lateral == pytest.approx(np.mean(e**2 / a), rel=1e-4)
+
+
+def test_sigma_fit_recovers_coefficients_and_calibrates():
+    rng = np.random.default_rng(2)
+    n = 20000
+    design = np.stack([np.ones(n), rng.uniform(0, 4, n) ** 2, rng.uniform(0, 1, n)], axis=1)
+    truth = np.array([0.04, 0.3, 0.5])
+    sigma = np.sqrt(design @ truth)
+    errors = rng.normal(size=n) * sigma
+    model = fit_sigma_model(design, errors)
+    fitted = np.array([*model.along, model.lateral])
+    assert np.allclose(fitted, truth, rtol=0.1)
+    assert negative_log_likelihood(fitted, design, errors) <= negative_log_likelihood(truth, design, errors)
+    cover = coverage(errors, np.sqrt(design @ fitted), np.array([1.0, 2.0]))
+    assert cover[0] == pytest.approx(0.683, abs=0.01) and cover[1] == pytest.approx(0.954, abs=0.01)
+
+
+def test_coverage_against_numpy():
+    e = np.array([0.1, -0.5, 1.0, 2.5, -3.0])
+    s = np.array([1.0, 1.0, 1.0, 1.0, 1.0])
+    assert coverage(e, s, np.array([0.5, 1.0, 3.0])).tolist() == [0.4, 0.6, 1.0]
+
+
+def test_pair_design_matches_propagation():
+    from arthrosplat.ar.measure import euclidean_with_sigma
+
+    rng = np.random.default_rng(3)
+    p1, p2 = rng.normal(size=(5, 3)) + [0, 0, 5], rng.normal(size=(5, 3)) + [0, 0, 7]
+    r1, r2 = p1 / np.linalg.norm(p1, axis=1, keepdims=True), p2 / np.linalg.norm(p2, axis=1, keepdims=True)
+    t1, t2 = np.linalg.norm(p1, axis=1), np.linalg.norm(p2, axis=1)
+    f1, f2 = (pick_features(rng.uniform(0, 0.05, 5), rng.uniform(0, 0.1, 5), rng.uniform(0, 0.2, 5),
+                            rng.uniform(0.3, 1, 5), np.full(5, 100.0)) for _ in range(2))
+    model = SigmaModel((1e-4, 0.5, 0.2, 0.3, 2.0), 2e-5)
+    a1, l1 = model.relative_sigmas(f1)
+    a2, l2 = model.relative_sigmas(f2)
+    _, sigma = euclidean_with_sigma(p1, p2, r1, r2, a1 * t1, a2 * t2, l1 * t1, l2 * t2)
+    u = (p2 - p1) / np.linalg.norm(p2 - p1, axis=1, keepdims=True)
+    design = pair_design(u, u, r1, r2, t1, t2, f1, f2)
+    assert np.allclose(np.sqrt(design @ np.array([*model.along, model.lateral])), sigma, rtol=1e-12)
+
+
+def test_reliable_pixels_refuse_translucent_and_excluded():
+    settings = ReliabilitySettings()
+    depth = np.full((1, 11, 11), 5.0)
+    alpha = np.ones((1, 11, 11))
+    alpha[0, 5, 6] = 0.7
+    exclude = np.zeros((1, 11, 11), dtype=bool)
+    exclude[0, 5, 4] = True
+    ok = reliable_pixels(depth, alpha, settings, exclude)
+    assert ok[0, 5, 5] and not ok[0, 5, 6] and not ok[0, 5, 4] and not ok[0, 0, 0]
+
+
+# ---------------------------------------------------------------------------------------------
+# On the synthetic run
+
+
+@pytest.fixture(scope="module")
+def ligament(tmp_path_factory):
+    from arthrosplat.ar.model import render_depth
+    from arthrosplat.ar.session import ArRun
+
+    model, _ = ligament_scene()
+    poses = scene_poses()
+    paths = make_run(tmp_path_factory.mktemp("unc") / "run", model, poses)
+    depth, alpha = render_depth(model, poses[0], CAMERA.K, CAMERA.width, CAMERA.height)
+    return ArRun(paths), depth, alpha
+
+
+def _input(col: float, row: float) -> list[float]:
+    """Working pixel (col, row) index → input pixel centre (the run's input is twice the working size)."""
+    return [2.0 * (col + 0.5), 2.0 * (row + 0.5)]
+
+
+def test_pick_on_a_flat_patch_is_answered_with_a_small_sigma(ligament):
+    session, depth, _ = ligament
+    picks = session.pick_checked(0, np.array([_input(48, 40)]))
+    assert picks.code == [None] and np.isnan(picks.snapped).all()
+    z_true = 4.5 if depth[40, 48] < 5 else 6.0
+    assert picks.points[0, 2] == pytest.approx(z_true, rel=2e-3)
+    f = picks.features[0]
+    assert f[1] < 1e-2 and f[3] < 1e-2  # spread and edge
+    # Small σ: within 10 % of the model's floor for a perfect flat pick (constant term, no other feature).
+    floor = np.sqrt(session.reliability.sigma_model.along[0]) * picks.distance[0]
+    assert picks.sigma_along[0] <= 1.1 * floor + 1e-9
+
+
+def test_pick_straddling_a_depth_edge_is_refused_or_snapped(ligament):
+    session, depth, _ = ligament
+    row = depth[40]
+    col = int(np.nonzero(np.abs(np.diff(row)) > 0.5)[0][0]) + 1  # the first pixel past the jump
+    picks = session.pick_checked(0, np.array([_input(col, 40)]))
+    if picks.code[0] is None:
+        assert np.isfinite(picks.snapped[0]).all() and np.hypot(*picks.snapped[0]) <= 3.0
+        assert picks.snap_code[0] == "edge"
+        # Snapped onto one surface, not between them.
+        assert min(abs(picks.points[0, 2] - 4.5), abs(picks.points[0, 2] - 6.0)) < 0.02
+    else:
+        assert picks.code[0] == "edge"
+    record = session.measure(0, np.array([_input(col, 40)]), np.array([_input(48, 40)]), geodesic=False)[0]
+    assert ("snapped" in record) != ("error" in record)
+    if "error" in record:
+        assert record["euclidean"] is None and "depth discontinuity" in record["reason"]
+
+
+def test_pick_on_a_hole_is_refused(ligament):
+    session, _, alpha = ligament
+    picks = session.pick_checked(0, np.array([_input(0, 0)]))
+    assert alpha[:4, :4].max() < 0.5
+    assert picks.code == ["hole"] and np.isnan(picks.points).all()
+    record = session.measure(0, np.array([_input(0, 0)]), np.array([_input(48, 40)]), geodesic=False)[0]
+    assert set(record) >= {"error", "reason"} and record["euclidean"] is None
+    assert record["refusal"] == {"from": "hole"}
