@@ -11,7 +11,7 @@ resolution of the GT images, which is the input's own resolution.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -107,14 +107,34 @@ def measured_pair_points(measure: MeasureFn, pairs: PixelPairs) -> tuple[np.ndar
     return p1, p2
 
 
+DEPTH_BANDS_MM = (0.0, 15.0, 20.0, 30.0, 40.0, 60.0, np.inf)
+"""Edges of the depth bands (GT z-depth of a pair's farther point, mm) the tail is reported by."""
+
+
+def pair_far_depth(gt_poses: dict[int, np.ndarray], pairs: PixelPairs, g1: np.ndarray, g2: np.ndarray) -> np.ndarray:
+    """GT z-depth ``[P]`` (mm) of the farther point of each pair in its frame's GT camera (nan on a miss)."""
+    depth = np.full(len(pairs), np.nan)
+    for frame in np.unique(pairs.frame):
+        rows = np.nonzero(pairs.frame == frame)[0]
+        T = np.linalg.inv(gt_poses[int(frame)])
+        z1 = g1[rows] @ T[2, :3] + T[2, 3]
+        z2 = g2[rows] @ T[2, :3] + T[2, 3]
+        depth[rows] = np.maximum(z1, z2)
+    return depth
+
+
 @dataclass(frozen=True)
 class MeasurementResult:
-    """Per valid pair (mm): ``gt`` and ``measured`` distances, and the 3D error of each picked point."""
+    """Per answered pair (mm): ``gt`` and ``measured`` distances, the 3D error of each picked point,
+    and the GT ``far_depth`` of the pair's farther point (empty when unknown). ``requested``: pairs
+    asked; ``refused``: pairs with a GT surface at both pixels that our tool declined to measure."""
 
     gt: np.ndarray
     measured: np.ndarray
     point_error: np.ndarray
     requested: int
+    refused: int = 0
+    far_depth: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def error(self) -> np.ndarray:
@@ -122,36 +142,68 @@ class MeasurementResult:
         return np.abs(self.measured - self.gt)
 
     def summary(self) -> dict[str, float]:
+        """The protocol's figures: error statistics of the answered pairs, their tail (p95, share
+        over 2 and 3 mm, by depth band) and the share of refusals among the measurable pairs."""
         e = self.error
+        measurable = len(e) + self.refused
+        share = {"measure_refused_share": float(self.refused / measurable) if measurable else float("nan"),
+                 "measure_pairs_refused": int(self.refused)}
         if len(e) == 0:
-            return {"measure_pairs": 0, "measure_pairs_requested": self.requested}
-        return {
+            return {"measure_pairs": 0, "measure_pairs_requested": self.requested, **share}
+        out = {
             "measure_err_mm_mean": float(np.mean(e)),
             "measure_err_mm_std": float(np.std(e)),
             "measure_err_mm_median": float(np.median(e)),
             "measure_err_mm_p95": float(np.percentile(e, 95)),
+            "measure_share_over_2mm": float(np.mean(e > 2.0)),
+            "measure_share_over_3mm": float(np.mean(e > 3.0)),
             "measure_signed_err_mm_mean": float(np.mean(self.measured - self.gt)),
             "measure_rel_err_pct_median": float(100.0 * np.median(e / np.maximum(self.gt, 1e-9))),
             "measure_point_err_mm_median": float(np.median(self.point_error)),
             "measure_gt_mm_mean": float(np.mean(self.gt)),
             "measure_pairs": int(len(e)),
             "measure_pairs_requested": int(self.requested),
+            **share,
         }
+        if len(self.far_depth) == len(e):
+            out.update(self.by_depth())
+        return out
+
+    def by_depth(self) -> dict[str, float]:
+        """Error of the answered pairs per band of ``DEPTH_BANDS_MM`` (the farther point's GT depth),
+        as flat metrics ``measure_{pairs,err_mm_mean,err_mm_median,signed_err_mm_mean,share_over_3mm}_depth_LO_HI``."""
+        e, signed = self.error, self.measured - self.gt
+        out: dict[str, float] = {}
+        for low, high in zip(DEPTH_BANDS_MM[:-1], DEPTH_BANDS_MM[1:]):
+            inside = (self.far_depth >= low) & (self.far_depth < high)
+            if not inside.any():
+                continue
+            band = f"depth_{low:.0f}_{high:.0f}" if np.isfinite(high) else f"depth_{low:.0f}_up"
+            out[f"measure_pairs_{band}"] = int(inside.sum())
+            out[f"measure_err_mm_mean_{band}"] = float(np.mean(e[inside]))
+            out[f"measure_err_mm_median_{band}"] = float(np.median(e[inside]))
+            out[f"measure_signed_err_mm_mean_{band}"] = float(np.mean(signed[inside]))
+            out[f"measure_share_over_3mm_{band}"] = float(np.mean(e[inside] > 3.0))
+        return out
 
 
 def compare_pairs(g1: np.ndarray, g2: np.ndarray, p1: np.ndarray, p2: np.ndarray,
-                  alignment: Similarity) -> MeasurementResult:
+                  alignment: Similarity, far_depth: np.ndarray | None = None) -> MeasurementResult:
     """Errors of our pairs ``p1, p2 [P, 3]`` (run frame) against the GT pairs ``g1, g2 [P, 3]`` (mm).
 
-    Pairs where either side found no surface (``nan``) are left out; ``requested`` keeps the count.
+    Pairs where either side found no surface (``nan``) are left out; ``requested`` keeps the count,
+    and ``refused`` counts the pairs with a GT surface at both pixels that our side left out.
+    ``far_depth [P]``: the GT depth of each pair's farther point (``pair_far_depth``), for the bands.
     """
     q1, q2 = alignment.apply(p1), alignment.apply(p2)
-    valid = np.all(np.isfinite(np.concatenate([g1, g2, q1, q2], axis=1)), axis=1)
+    gt_ok = np.all(np.isfinite(np.concatenate([g1, g2], axis=1)), axis=1)
+    valid = gt_ok & np.all(np.isfinite(np.concatenate([q1, q2], axis=1)), axis=1)
     gt = np.linalg.norm(g1[valid] - g2[valid], axis=1)
     measured = np.linalg.norm(q1[valid] - q2[valid], axis=1)
     point_error = np.concatenate([np.linalg.norm(q1[valid] - g1[valid], axis=1),
                                   np.linalg.norm(q2[valid] - g2[valid], axis=1)])
-    return MeasurementResult(gt, measured, point_error, int(len(g1)))
+    depth = np.zeros(0) if far_depth is None else np.asarray(far_depth, dtype=np.float64)[valid]
+    return MeasurementResult(gt, measured, point_error, int(len(g1)), int(np.sum(gt_ok & ~valid)), depth)
 
 
 def plot_measurements(path: str | Path, results: dict[str, MeasurementResult]) -> None:

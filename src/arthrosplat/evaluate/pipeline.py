@@ -314,7 +314,7 @@ def evaluate_measurement(measure: MeasureFn, gt: GroundTruth, frames: np.ndarray
                          conf: EvaluateConfig, eval_dir: Path) -> dict[str, float]:
     """The pixel-pair protocol with ``measure`` as our side (pixels in GT resolution = input resolution)."""
     from arthrosplat.evaluate.measurement import (compare_pairs, gt_pair_points, measured_pair_points,
-                                                  plot_measurements, sample_pixel_pairs)
+                                                  pair_far_depth, plot_measurements, sample_pixel_pairs)
 
     if gt.camera is None:
         raise ArthrosplatError(f"{gt.root}: no camera.json beside the GT; the pixel pairs cannot be ray cast")
@@ -322,7 +322,7 @@ def evaluate_measurement(measure: MeasureFn, gt: GroundTruth, frames: np.ndarray
     pairs = sample_pixel_pairs(frames, fov, conf.pairs, seed=conf.seed)
     g1, g2 = gt_pair_points(gt.mesh, gt.camera.K, gt.poses, pairs)
     p1, p2 = measured_pair_points(measure, pairs)
-    result = compare_pairs(g1, g2, p1, p2, alignment)
+    result = compare_pairs(g1, g2, p1, p2, alignment, pair_far_depth(gt.poses, pairs, g1, g2))
     plot_measurements(eval_dir / "measurement.png", {"ours": result})
     def finite_or_none(values: np.ndarray) -> list[float | None]:
         return [float(v) if np.isfinite(v) else None for v in values]

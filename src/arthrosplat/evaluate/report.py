@@ -25,8 +25,8 @@ SECTIONS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("Trajectory (evo, after Sim(3))", ("ate_mm", "rpe_mm", "rpe_deg", "trajectory_frames")),
     ("Measurement (random pixel pairs)", (
         "measure_err_mm_mean", "measure_err_mm_std", "measure_err_mm_median", "measure_err_mm_p95",
-        "measure_signed_err_mm_mean", "measure_rel_err_pct_median", "measure_point_err_mm_median",
-        "measure_gt_mm_mean", "measure_pairs", "measure_pairs_requested")),
+        "measure_share_over_2mm", "measure_share_over_3mm", "measure_refused_share", "measure_signed_err_mm_mean", "measure_rel_err_pct_median", "measure_point_err_mm_median",
+        "measure_gt_mm_mean", "measure_pairs", "measure_pairs_requested", "measure_pairs_refused")),
     ("Annotation (one seed mask, every registered frame)", (
         "annotation_miou", "annotation_iou_median", "annotation_frames", "baseline_miou", "baseline_iou_median",
         "baseline_frames", "annotation_seed_frame")),
