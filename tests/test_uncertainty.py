@@ -88,8 +88,8 @@ def test_pair_design_matches_propagation():
     r1, r2 = p1 / np.linalg.norm(p1, axis=1, keepdims=True), p2 / np.linalg.norm(p2, axis=1, keepdims=True)
     t1, t2 = np.linalg.norm(p1, axis=1), np.linalg.norm(p2, axis=1)
     f1, f2 = (pick_features(rng.uniform(0, 0.05, 5), rng.uniform(0, 0.1, 5), rng.uniform(0, 0.2, 5),
-                            rng.uniform(0.3, 1, 5), np.full(5, 100.0)) for _ in range(2))
-    model = SigmaModel((1e-4, 0.5, 0.2, 0.3, 2.0), 2e-5)
+                            rng.uniform(0.3, 1, 5), np.full(5, 100.0), rng.uniform(0.5, 2, 5)) for _ in range(2))
+    model = SigmaModel((1e-4, 0.5, 0.2, 0.3, 2.0, 1e-3), 2e-5)
     a1, l1 = model.relative_sigmas(f1)
     a2, l2 = model.relative_sigmas(f2)
     _, sigma = euclidean_with_sigma(p1, p2, r1, r2, a1 * t1, a2 * t2, l1 * t1, l2 * t2)
@@ -138,8 +138,14 @@ def test_pick_on_a_flat_patch_is_answered_with_a_small_sigma(ligament):
     assert picks.points[0, 2] == pytest.approx(z_true, rel=2e-3)
     f = picks.features[0]
     assert f[1] < 1e-2 and f[3] < 1e-2  # spread and edge
-    # Small σ: within 10 % of the model's floor for a perfect flat pick (constant term, no other feature).
-    floor = np.sqrt(session.reliability.sigma_model.along[0]) * picks.distance[0]
+    # Small σ: within 10 % of what the model gives a perfect flat pick at that depth (the constant and
+    # depth terms only; spread, views, edge and angle add nothing).
+    c = session.reliability.sigma_model.along
+    far = picks.features[0, 5]
+    floor = np.sqrt(c[0] + c[5] * far**2) * picks.distance[0]
+    # The point's depth over the frame's median rendered depth (camera 0 looks along ~+z from z = 0).
+    z_cam = (np.linalg.inv(scene_poses()[0]) @ np.append(picks.points[0], 1.0))[2]
+    assert far == pytest.approx(z_cam / np.nanmedian(depth), rel=1e-3)
     assert picks.sigma_along[0] <= 1.1 * floor + 1e-9
 
 

@@ -241,16 +241,19 @@ class ArRun:
             poses = np.stack([self.pose(f) for f in others])
             views, free_space = view_disagreement(picks.points, poses, self.camera.K, depths, rel.max_views_px_margin)
         for p in range(len(uv)):
-            if codes[p] is None and free_space[p] > rel.max_free_space:
+            if codes[p] is None and views[p] > rel.max_views:
                 codes[p] = "views"
         span = _centre_span(picks.crop_depth, rel.edge_px)
-        features = pick_features(picks.spread, views, span, picks.cosine, picks.focal)
+        # Depth relative to the frame's typical depth (the expected-depth map's median, along the ray).
+        typical = float(np.nanmedian(self.view_depth(frame))) if np.isfinite(self.view_depth(frame)).any() else np.nan
+        far = picks.distance * (picks.crop_depth[:, centre, centre] / np.maximum(picks.rendered_distance, 1e-12)) / typical
+        features = pick_features(picks.spread, views, span, picks.cosine, picks.focal, far)
         along, lateral = rel.sigma_model.relative_sigmas(features)
         refused_rows = np.array([c is not None for c in codes], dtype=bool)
         points[refused_rows] = np.nan
         return CheckedPicks(points, raw, picks.directions, picks.distance, along * picks.distance,
                             lateral * picks.distance, features, codes, snapped,
-                            uv + np.nan_to_num(snapped), snap_code)
+                            uv + np.nan_to_num(snapped), snap_code, picks.alpha, free_space)
 
     def _crop_outside(self, frame: int, uv: np.ndarray) -> np.ndarray:
         """``[P, S, S]`` bool: the crop pixels that are specular or outside the field of view."""

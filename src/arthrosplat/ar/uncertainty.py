@@ -9,9 +9,9 @@ A pick (``arthrosplat.ar.picking``) is judged on what the model itself shows aro
   that may be centimetres apart), or part of the window is a hole;
 - **specular**: the frame shows a specular highlight there (``arthrosplat.ingest.specular``): the
   mirrored light, not the tissue, is what the model fitted;
-- **multi-view disagreement**: the point, reprojected into nearby registered frames, lies in front
-  of the surface those frames render by more than ``max_free_space`` (relative): the other views
-  see through it, so it is a floater of this view (free-space violation).
+- **multi-view disagreement**: the point, reprojected into nearby registered frames, is off the
+  surface those frames render there by more than ``max_views`` (median relative depth difference):
+  a floater of this view (the others see through it) or a surface the views do not agree on.
 
 The first four are local to the frame; for them the pick is *snapped* to the nearest pixel within
 ``snap_px`` whose own window passes (the snap is reported), and refused when there is none. A
@@ -20,13 +20,15 @@ refusal carries its reason; a wrong number is worse than none.
 The 1σ of an answered point is a small model whose features are dimensionless (relative to the
 distance t along the ray, so the calibration does not depend on the run's unit)::
 
-    σ_along² = t² · Σ_k c_k f_k²,   f = (1, spread, views, edge, angle)
+    σ_along² = t² · Σ_k c_k f_k²,   f = (1, spread, views, edge, angle, far)
     σ_lateral² = t² · c_lat
 
 ``spread``: the blending-weighted standard deviation of the centre pixel's Gaussian depths along the
 ray (relative); ``views``: the median relative depth disagreement with the nearby frames;
 ``edge``: the relative depth range in the edge window; ``angle``: tan(θ) / f, θ between the
-surface normal and the ray, f the focal length in pixels (the depth change across one pixel). A
+surface normal and the ray, f the focal length in pixels (the depth change across one pixel);
+``far``: t over the median rendered depth of the frame (the pseudo depth that trained the model
+is relatively worse far away, so the relative error grows with depth). A
 distance's σ follows by first-order propagation (``arthrosplat.ar.measure``). The coefficients are
 fitted by maximum likelihood of the measured distance errors on phantoms
 (``benchmarks/measure_calibration.py``), so that the σ is calibrated: ~68 % of the errors within
@@ -40,7 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-FEATURES = ("constant", "spread", "views", "edge", "angle")
+FEATURES = ("constant", "spread", "views", "edge", "angle", "far")
 """Names of the along-ray features, in the order of ``SigmaModel.along``."""
 
 REASONS = {
@@ -48,7 +50,7 @@ REASONS = {
     "translucent": "only a translucent layer at the pixel (a floater or a surface fringe)",
     "edge": "the pixel is on a depth discontinuity",
     "specular": "the pixel is on a specular highlight",
-    "views": "nearby views see through the point (a floater of this view)",
+    "views": "nearby views disagree with the point's depth (a floater of this view, or an unsure surface)",
 }
 """Refusal codes and the reason each states."""
 
@@ -72,7 +74,7 @@ class SigmaModel:
 # Fitted by `benchmarks/measure_calibration.py` (maximum likelihood on the distance errors of the
 # random-pairs protocol, answered pairs only) on the fitting phantoms listed in
 # benchmarks/results/measure_calibration.json; coverage is reported there on the other phantoms.
-DEFAULT_SIGMA_MODEL = SigmaModel(along=(1.0e-3, 1.0, 1.0, 1.0, 1.0), lateral=1.0e-4, source="uncalibrated")
+DEFAULT_SIGMA_MODEL = SigmaModel(along=(1.0e-3, 1.0, 1.0, 1.0, 1.0, 1.0e-3), lateral=1.0e-4, source="uncalibrated")
 
 
 @dataclass(frozen=True)
@@ -83,9 +85,9 @@ class ReliabilitySettings:
 
     reliable_alpha: float = 0.9
     edge_px: int = 2
-    max_edge: float = 0.1
+    max_edge: float = 0.2
     snap_px: int = 3
-    max_free_space: float = 0.1
+    max_views: float = 0.1
     view_offsets: tuple[int, ...] = (-6, -3, 3, 6)
     max_views_px_margin: float = 1.0
     sigma_model: SigmaModel = field(default=DEFAULT_SIGMA_MODEL)
@@ -211,13 +213,13 @@ def view_disagreement(points: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray
 
 
 def pick_features(spread: np.ndarray, views: np.ndarray, edge: np.ndarray, cosine: np.ndarray,
-                  focal: np.ndarray) -> np.ndarray:
-    """The ``FEATURES`` matrix ``[P, 5]`` (dimensionless; nan inputs count as 0)."""
+                  focal: np.ndarray, far: np.ndarray) -> np.ndarray:
+    """The ``FEATURES`` matrix ``[P, 6]`` (dimensionless; nan inputs count as 0)."""
     cosine = np.clip(np.nan_to_num(np.asarray(cosine, dtype=np.float64), nan=1.0), 1e-3, 1.0)
     tangent = np.minimum(np.sqrt(1.0 - cosine**2) / cosine, 10.0)
     edge = np.minimum(np.nan_to_num(np.asarray(edge, dtype=np.float64), posinf=1.0), 1.0)
     columns = [np.ones(len(cosine)), np.nan_to_num(spread), np.minimum(np.nan_to_num(views), 1.0), edge,
-               tangent / np.asarray(focal, dtype=np.float64)]
+               tangent / np.asarray(focal, dtype=np.float64), np.minimum(np.nan_to_num(far), 10.0)]
     return np.stack(columns, axis=1)
 
 
@@ -286,7 +288,8 @@ class CheckedPicks:
     ``sigma_along``, ``sigma_lateral`` ``[P]`` calibrated 1σ (run units); ``features [P, F]``;
     ``code`` refusal codes (``REASONS``; ``None`` when answered); ``snapped [P, 2]`` the snap
     offset in working pixels (nan when not snapped); ``uv [P, 2]`` working pixel of the answer;
-    ``snap_code`` why a snapped pick was moved (the code its own pixel got).
+    ``snap_code`` why a snapped pick was moved (the code its own pixel got); ``alpha [P]`` and
+    ``free_space [P]`` (``view_disagreement``) of the answer's pixel, for the checks' statistics.
     """
 
     points: np.ndarray
@@ -300,6 +303,8 @@ class CheckedPicks:
     snapped: np.ndarray
     uv: np.ndarray
     snap_code: list
+    alpha: np.ndarray
+    free_space: np.ndarray
 
     @property
     def answered(self) -> np.ndarray:
