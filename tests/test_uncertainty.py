@@ -20,8 +20,11 @@ def test_window_range_against_hand_computation():
     assert span[0, 2, 2] == pytest.approx(0.5)
     assert span[0, 2, 1] == 0.0
     assert np.isinf(span[0, 0, 0])  # the window leaves the crop
-    depth[0, 1, 1] = np.nan
-    assert np.isinf(window_range(depth, 1)[0, 2, 2])  # a hole in the window
+    depth[0, 1, 1] = np.nan  # a hole in the window is left out
+    depth[0, 1, 3] = 4.0
+    assert window_range(depth, 1)[0, 2, 2] == pytest.approx((4.0 - 2.0) / np.nanmedian(depth[0, 1:4, 1:4]))
+    depth[0] = np.nan
+    assert np.isinf(window_range(depth, 1)[0, 2, 2])  # no surface at all
 
 
 def test_snap_to_the_nearest_reliable_pixel():

@@ -17,7 +17,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "Pick the visible surface of the Gaussian model at two pixels of an input frame and print the "
             "Euclidean and geodesic (along the surface) distances with their 1-sigma uncertainties as JSON. "
             "Pixels are in the input's own coordinates (pixel centres at +0.5). Distances are in mm when the run "
-            "has a scale (arthrosplat calibrate, or the evaluation's alignment), else in arbitrary units."),
+            "has a scale (arthrosplat calibrate, or the evaluation's alignment), else in arbitrary units. "
+            "A pick on a hole, a translucent floater, a depth edge, a specular highlight or a point the nearby "
+            "views disagree on is moved to the nearest reliable pixel within 3 px (reported as \"snapped\") or "
+            "refused: the JSON then holds \"error\" and \"reason\" instead of distances. A refusal is a valid "
+            "answer: the exit code stays 0."),
     )
     _run_argument(measure)
     measure.add_argument("--frame", type=int, help="input frame index (a registered frame)")

@@ -6,7 +6,8 @@ A pick (``arthrosplat.ar.picking``) is judged on what the model itself shows aro
 - **translucent**: the alpha is below ``reliable_alpha`` (a floater, or the fringe of a surface);
 - **depth discontinuity**: the rendered depth in the ``(2·edge_px + 1)²`` window around the pixel
   spans more than ``max_edge`` of its median (a silhouette: the pixel decides between surfaces
-  that may be centimetres apart), or part of the window is a hole;
+  that may be centimetres apart). Holes in the window do not count: against empty space there is
+  no second surface to confuse the pixel with, and its own opacity is checked above;
 - **specular**: the frame shows a specular highlight there (``arthrosplat.ingest.specular``): the
   mirrored light, not the tissue, is what the model fitted;
 - **multi-view disagreement**: the point, reprojected into nearby registered frames, is off the
@@ -37,6 +38,7 @@ fitted by maximum likelihood of the measured distance errors on phantoms
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -94,13 +96,13 @@ class ReliabilitySettings:
 
 
 def window_range(crop_depth: np.ndarray, radius: int) -> np.ndarray:
-    """Relative depth range ``(max − min) / median`` of every pixel's ``(2r+1)²`` window.
+    """Relative depth range ``(max − min) / median`` of the surface in every pixel's ``(2r+1)²`` window.
 
     Args:
-        crop_depth: ``[P, S, S]`` depth (nan where no surface).
+        crop_depth: ``[P, S, S]`` depth (nan where no surface: left out of the window).
 
     Returns:
-        ``[P, S, S]``: inf where the window holds a hole or leaves the crop.
+        ``[P, S, S]``: inf where the window leaves the crop or holds no surface.
     """
     d = np.asarray(crop_depth, dtype=np.float64)
     P, S, _ = d.shape
@@ -109,8 +111,9 @@ def window_range(crop_depth: np.ndarray, radius: int) -> np.ndarray:
     if S < k:
         return out
     windows = sliding_window_view(d, (k, k), axis=(1, 2)).reshape(P, S - k + 1, S - k + 1, k * k)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        span = (windows.max(axis=-1) - windows.min(axis=-1)) / np.median(windows, axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-nan windows: inf below
+        span = (np.nanmax(windows, axis=-1) - np.nanmin(windows, axis=-1)) / np.nanmedian(windows, axis=-1)
     out[:, radius:S - radius, radius:S - radius] = np.where(np.isfinite(span), span, np.inf)
     return out
 

@@ -302,12 +302,29 @@ class ViewerApp:
 
     # --- tools ---------------------------------------------------------------------------
     def pick(self, origin: np.ndarray, direction: np.ndarray, view: View | None) -> tuple[np.ndarray, float]:
-        """The visible surface point ``[3]`` (and its σ) hit by a click ray."""
+        """The visible surface point ``[3]`` (and its calibrated σ along the ray) hit by a click ray.
+
+        The click is judged by the local checks of ``arthrosplat measure`` (hole, translucent layer,
+        depth edge) and refused with the reason; a click ray has no frame image or neighbouring
+        views, so there is no specular or multi-view check and no snap here: the user clicks again.
+        """
+        from arthrosplat.ar.uncertainty import REASONS, local_reason, pick_features, window_range
+
         focal = view.focal() if view is not None else float(self.session.camera.fx)
-        picks = pick_rays(self.session.model, origin[None], direction[None], focal, self.session.settings)
-        if not picks.valid[0]:
-            raise ArthrosplatError("the click hit no surface of the model")
-        return picks.points[0], float(np.nan_to_num(picks.sigma[0]))
+        settings = self.session.settings
+        picks = pick_rays(self.session.model, origin[None], direction[None], focal, settings)
+        code = local_reason(picks.crop_depth, picks.crop_alpha, settings.min_alpha, self.session.reliability)[0]
+        if code is not None:
+            raise ArthrosplatError(f"refused: {REASONS[code]}; click a nearby point")
+        # Depth relative to the current frame's typical depth, as for a pick in a frame.
+        typical = float(np.nanmedian(self.session.view_depth(self.current_frame)))
+        centre = settings.context_px
+        c = picks.crop_depth[0, centre, centre] / max(float(picks.rendered_distance[0]), 1e-12)
+        span = window_range(picks.crop_depth, self.session.reliability.edge_px)[:, centre, centre]
+        features = pick_features(picks.spread, np.array([np.nan]), span, picks.cosine, picks.focal,
+                                 picks.distance * c / typical)
+        along, _ = self.session.reliability.sigma_model.relative_sigmas(features)
+        return picks.points[0], float(along[0] * picks.distance[0])
 
     def handle_click(self, origin: np.ndarray, direction: np.ndarray, view: View | None = None,
                      screen_pos: tuple[float, float] | None = None) -> dict[str, Any] | None:
