@@ -178,3 +178,25 @@ def test_pick_on_a_hole_is_refused(ligament):
     record = session.measure(0, np.array([_input(0, 0)]), np.array([_input(48, 40)]), geodesic=False)[0]
     assert set(record) >= {"error", "reason"} and record["euclidean"] is None
     assert record["refusal"] == {"from": "hole"}
+
+
+def test_a_floater_of_one_view_gives_way_to_the_surface_the_views_agree_on(tmp_path):
+    """A translucent sheet (alpha ≈ 0.6) in front of the floor owns camera 0's pixel by the weighted
+    median; the nearby view renders a blend of sheet and floor there (expected depth ≈ 4.7, the sheet
+    at 4), so the pick is not answered on the sheet: moved to a layer the view agrees on, or refused."""
+    from arthrosplat.ar.session import ArRun
+    from test_ar import combine, plane_gaussians
+
+    poses = scene_poses()
+    floor = plane_gaussians(6.0, 3.0, 0.1, (0.6, 0.6, 0.6))
+    centre = poses[0][:3, 3] + (4.0 / poses[0][2, 2]) * poses[0][:3, 2]  # camera 0's axis at z = 4
+    sheet = plane_gaussians(4.0, 0.5, 0.04, (0.9, 0.9, 0.2), opacity=0.15, centre=tuple(centre[:2]))
+    paths = make_run(tmp_path / "run", combine(floor, sheet), poses)
+    session = ArRun(paths)
+    raw = session.pick(0, np.array([_input(48, 40)]))
+    assert raw.points[0, 2] == pytest.approx(4.0, abs=0.05)  # without the check: on the sheet
+    picks = session.pick_checked(0, np.array([_input(48, 40)]))
+    if picks.code[0] is None:
+        assert picks.relayered[0] and picks.points[0, 2] == pytest.approx(6.0, rel=0.01)
+    else:
+        assert picks.code[0] == "views"

@@ -69,7 +69,9 @@ class SurfacePicks:
     layer (its blending-weighted mean normal; nan when its Gaussians are not flat);
     ``crop_depth``, ``crop_alpha`` ``[P, S, S]`` the expected z-depth (run units) and alpha of the
     ``S = 2·context_px + 1`` crop centred on the ray (the ray through its centre pixel);
-    ``focal [P]`` the crop camera's focal length (px).
+    ``focal [P]`` the crop camera's focal length (px); ``layers`` per pick ``[L, 2]``: the surface
+    layers of the centre pixel (its Gaussians grouped where they meet the ray within
+    ``layer_tolerance``), each ``(distance along the ray, summed blending weight)``, nearest first.
     """
 
     points: np.ndarray
@@ -86,6 +88,7 @@ class SurfacePicks:
     crop_depth: np.ndarray
     crop_alpha: np.ndarray
     focal: np.ndarray
+    layers: list[np.ndarray]
 
     @property
     def valid(self) -> np.ndarray:
@@ -147,6 +150,7 @@ def _pick(model: GaussianModel, poses: np.ndarray, Ks: np.ndarray, settings: Pic
     points = np.full((P, 3), np.nan)
     neighbours = np.zeros(P, dtype=np.int64)
     gaussians: list[np.ndarray] = [np.zeros(0, dtype=np.int64)] * P
+    layers: list[np.ndarray] = [np.zeros((0, 2))] * P
     crop_depth = np.full((P, size, size), np.nan)
     crop_alpha = np.zeros((P, size, size))
     # Two weight maps per crop: the candidate window (mean weight) and the centre pixel alone.
@@ -191,6 +195,7 @@ def _pick(model: GaussianModel, poses: np.ndarray, Ks: np.ndarray, settings: Pic
             t_centre = _ray_distances(*ray, centres[at_centre], normals[at_centre], flatness[at_centre], settings)
             w_centre = weights[local, at_centre, 1]
             t_layer = _weighted_median(t_centre, w_centre)
+            layers[p] = _layers(t_centre, w_centre, settings.layer_tolerance)
             pool = np.union1d(visible, at_centre)
             t_pool = _ray_distances(*ray, centres[pool], normals[pool], flatness[pool], settings)
             on_layer = np.abs(t_pool - t_layer) <= settings.layer_tolerance * t_layer
@@ -217,7 +222,16 @@ def _pick(model: GaussianModel, poses: np.ndarray, Ks: np.ndarray, settings: Pic
             gaussians[p] = nearest
     return SurfacePicks(points, result["sigma"], origins, directions, result["distance"], result["rendered"],
                         result["alpha"], neighbours, gaussians, result["spread"], result["cosine"], crop_depth,
-                        crop_alpha, Ks[:, 0, 0].copy() if P else np.zeros(0))
+                        crop_alpha, Ks[:, 0, 0].copy() if P else np.zeros(0), layers)
+
+
+def _layers(t: np.ndarray, w: np.ndarray, tolerance: float) -> np.ndarray:
+    """Distances ``t [M]`` grouped where consecutive ones are more than ``tolerance`` (relative) apart →
+    ``[L, 2]`` rows of (weighted mean distance, summed weight), nearest first."""
+    order = np.argsort(t)
+    t, w = t[order], w[order]
+    groups = np.split(np.arange(len(t)), np.nonzero(np.diff(t) > tolerance * t[1:])[0] + 1)
+    return np.array([[np.sum(w[g] * t[g]) / max(np.sum(w[g]), 1e-300), np.sum(w[g])] for g in groups])
 
 
 def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:

@@ -232,17 +232,29 @@ class ArRun:
                         _replace(picks, p, again, j)
                     else:
                         snapped[p] = np.nan
-        points = picks.points.copy()
         views = np.full(len(uv), np.nan)
         free_space = np.full(len(uv), np.nan)
         others = self.nearby_frames(frame)
+        depths, poses = np.zeros((0, 1, 1)), np.zeros((0, 4, 4))
         if others and picks.valid.any():
             depths = np.stack([self.view_depth(f) for f in others])
             poses = np.stack([self.pose(f) for f in others])
             views, free_space = view_disagreement(picks.points, poses, self.camera.K, depths, rel.max_views_px_margin)
+        relayered = np.zeros(len(uv), dtype=bool)
         for p in range(len(uv)):
             if codes[p] is None and views[p] > rel.max_views:
-                codes[p] = "views"
+                # A floater (or a second layer) owns the pixel in this view only: take the other
+                # layer of the pixel that the nearby views do agree on, if there is one.
+                alternative = self._agreeing_layer(picks, p, others, depths, poses)
+                if alternative is None:
+                    codes[p] = "views"
+                    continue
+                t, views[p] = alternative
+                picks.points[p] = picks.origins[p] + t * picks.directions[p]
+                picks.distance[p] = t
+                relayered[p] = True
+                snap_code[p] = "views"
+        points = picks.points.copy()
         span = _centre_span(picks.crop_depth, rel.edge_px)
         # Depth relative to the frame's typical depth (the expected-depth map's median, along the ray).
         typical = float(np.nanmedian(self.view_depth(frame))) if np.isfinite(self.view_depth(frame)).any() else np.nan
@@ -253,7 +265,25 @@ class ArRun:
         points[refused_rows] = np.nan
         return CheckedPicks(points, raw, picks.directions, picks.distance, along * picks.distance,
                             lateral * picks.distance, features, codes, snapped,
-                            uv + np.nan_to_num(snapped), snap_code, picks.alpha, free_space)
+                            uv + np.nan_to_num(snapped), snap_code, picks.alpha, free_space, relayered)
+
+    def _agreeing_layer(self, picks: SurfacePicks, p: int, frames: list[int], depths: np.ndarray,
+                        poses: np.ndarray) -> tuple[float, float] | None:
+        """``(distance, disagreement)`` of the layer of pick ``p`` other than its own that the nearby
+        views agree on best (within ``max_views``; layers of ≥ 0.05 weight), else ``None``."""
+        rel = self.reliability
+        own = picks.distance[p]
+        layers = [t for t, w in picks.layers[p]
+                  if w >= 0.05 and abs(t - own) > self.settings.layer_tolerance * own]
+        if not layers or not frames:
+            return None
+        t = np.array(layers)
+        candidates = picks.origins[p] + t[:, None] * picks.directions[p]
+        disagreement, _ = view_disagreement(candidates, poses, self.camera.K, depths, rel.max_views_px_margin)
+        if not np.isfinite(disagreement).any():
+            return None
+        best = int(np.nanargmin(disagreement))
+        return (float(t[best]), float(disagreement[best])) if disagreement[best] <= rel.max_views else None
 
     def _crop_outside(self, frame: int, uv: np.ndarray) -> np.ndarray:
         """``[P, S, S]`` bool: the crop pixels that are specular or outside the field of view."""
@@ -307,6 +337,11 @@ class ArRun:
             snaps = {name: {"to": snapped_input[j].tolist(), "px": float(np.hypot(*picks.snapped[j])),
                             "reason": REASONS[picks.snap_code[j]]}
                      for name, j in ends if np.isfinite(picks.snapped[j]).all()}
+            snaps.update({name: {"to": snapped_input[j].tolist(), "px": 0.0, "layer": True,
+                                 "depth_change": float(picks.distance[j] - np.linalg.norm(picks.raw_points[j]
+                                                                                          - self.pose(frame)[:3, 3])),
+                                 "reason": REASONS["views"] + "; moved along the ray to the layer they agree on"}
+                          for name, j in ends if picks.relayered[j]})
             if snaps:
                 record["snapped"] = snaps
             refused = {name: picks.code[j] for name, j in ends if picks.code[j] is not None}
@@ -561,6 +596,7 @@ def _replace(picks: SurfacePicks, row: int, other: SurfacePicks, other_row: int)
                  "spread", "cosine", "crop_depth", "crop_alpha", "focal"):
         getattr(picks, name)[row] = getattr(other, name)[other_row]
     picks.gaussians[row] = other.gaussians[other_row]
+    picks.layers[row] = other.layers[other_row]
 
 
 def _centre_span(crop_depth: np.ndarray, radius: int) -> np.ndarray:

@@ -292,7 +292,9 @@ class CheckedPicks:
     ``code`` refusal codes (``REASONS``; ``None`` when answered); ``snapped [P, 2]`` the snap
     offset in working pixels (nan when not snapped); ``uv [P, 2]`` working pixel of the answer;
     ``snap_code`` why a snapped pick was moved (the code its own pixel got); ``alpha [P]`` and
-    ``free_space [P]`` (``view_disagreement``) of the answer's pixel, for the checks' statistics.
+    ``free_space [P]`` (``view_disagreement``) of the answer's pixel, for the checks' statistics;
+    ``relayered [P]`` where the answer was moved along its ray to the pixel's other surface layer
+    that the nearby views agree on (its own layer was a floater of this view).
     """
 
     points: np.ndarray
@@ -308,6 +310,7 @@ class CheckedPicks:
     snap_code: list
     alpha: np.ndarray
     free_space: np.ndarray
+    relayered: np.ndarray
 
     @property
     def answered(self) -> np.ndarray:
