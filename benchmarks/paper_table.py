@@ -133,15 +133,20 @@ def time_table(results: dict[str, dict[str, dict[str, Any]]]) -> str:
 
 
 def measurement_table(results: dict[str, dict[str, dict[str, Any]]], method: str = "Ours") -> str:
-    """Measurement error per trial: pairs, mean ± std, median, 95th percentile (mm), and the mean of trials."""
-    lines = ["| Trial | Pairs | Error mean ± std (mm) | Median (mm) | 95th pct (mm) |", "|---|---|---|---|---|"]
+    """Measurement error per trial: answered pairs, mean ± std, median, 95th percentile (mm), share of the
+    answered pairs over 3 mm and share of refused pairs (%), and the mean of trials."""
+    lines = ["| Trial | Pairs | Error mean ± std (mm) | Median (mm) | 95th pct (mm) | > 3 mm (%) | Refused (%) |",
+             "|---|---|---|---|---|---|---|"]
     rows = [(t, results[t][method]) for t in results if method in results[t]]
     for trial, m in rows + [("Average", {k: _mean([r.get(k) for _, r in rows]) for k in (
-            "measure_err_mm_mean", "measure_err_mm_std", "measure_err_mm_median", "measure_err_mm_p95")})]:
+            "measure_err_mm_mean", "measure_err_mm_std", "measure_err_mm_median", "measure_err_mm_p95",
+            "measure_share_over_3mm", "measure_refused_share")})]:
         pairs = m.get("measure_pairs")
+        over, refused = m.get("measure_share_over_3mm"), m.get("measure_refused_share")
         lines.append(f"| {trial} | {pairs if pairs is not None else '-'} | {_cell(m.get('measure_err_mm_mean'))} ± "
                      f"{_cell(m.get('measure_err_mm_std'))} | {_cell(m.get('measure_err_mm_median'))} | "
-                     f"{_cell(m.get('measure_err_mm_p95'))} |")
+                     f"{_cell(m.get('measure_err_mm_p95'))} | {_cell(None if over is None else 100 * over, 1)} | "
+                     f"{_cell(None if refused is None else 100 * refused, 1)} |")
     return "\n".join(lines)
 
 
