@@ -45,7 +45,7 @@ def expected_coverage(k: np.ndarray) -> np.ndarray:
 def trial_pairs(folder: Path, pairs: int, seed: int) -> dict[str, Any]:
     """The protocol on one trial: per pair the GT points, raw and judged picks, σ design and codes."""
     from arthrosplat.ar.session import ArRun
-    from arthrosplat.ar.uncertainty import pair_design
+    from arthrosplat.ar.uncertainty import FEATURES, pair_design
     from arthrosplat.evaluate.align import Similarity
     from arthrosplat.evaluate.measurement import gt_pair_points, pair_far_depth, sample_pixel_pairs
     from arthrosplat.evaluate.pipeline import load_ground_truth
@@ -64,7 +64,8 @@ def trial_pairs(folder: Path, pairs: int, seed: int) -> dict[str, Any]:
     g1, g2 = gt_pair_points(gt.mesh, gt.camera.K, gt.poses, sample)
     P = len(sample)
     out = {name: np.full((P, 3), np.nan) for name in ("raw1", "raw2", "p1", "p2", "r1", "r2")}
-    out.update(t1=np.full(P, np.nan), t2=np.full(P, np.nan), f1=np.zeros((P, 5)), f2=np.zeros((P, 5)))
+    width = len(FEATURES)
+    out.update(t1=np.full(P, np.nan), t2=np.full(P, np.nan), f1=np.zeros((P, width)), f2=np.zeros((P, width)))
     codes: list[list[str | None]] = [[None, None] for _ in range(P)]
     snapped = np.zeros((P, 2), dtype=bool)
     from tqdm import tqdm
