@@ -85,7 +85,8 @@ def trial_pairs(folder: Path, pairs: int, seed: int) -> dict[str, Any]:
                 codes[r][end - 1] = picks.code[sl][i]
     chord = out["p2"] - out["p1"]
     u = chord / np.maximum(np.linalg.norm(chord, axis=1, keepdims=True), 1e-300)
-    design = pair_design(u, u, out["r1"], out["r2"], out["t1"], out["t2"], out["f1"], out["f2"])
+    length = np.linalg.norm(chord, axis=1) * alignment.scale
+    design = pair_design(u, u, out["r1"], out["r2"], out["t1"], out["t2"], out["f1"], out["f2"], length)
     q1, q2 = alignment.apply(out["p1"]), alignment.apply(out["p2"])
     signed = np.linalg.norm(q2 - q1, axis=1) - np.linalg.norm(g2 - g1, axis=1)
     return {"g1": g1, "g2": g2, "alignment": alignment, "design": design, "signed": signed, "codes": codes,
@@ -145,10 +146,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     fit_design = np.concatenate([answered_rows(n)[0] for n in args.fit])
     fit_errors = np.concatenate([answered_rows(n)[1] for n in args.fit])
     model = fit_sigma_model(fit_design, fit_errors, source=f"fitted on {', '.join(args.fit)}")
-    c = np.array([*model.along, model.lateral])
+    c = model.coefficients
     result: dict[str, Any] = {
         "fit_trials": args.fit, "test_trials": [n for n in names if n not in args.fit], "pairs": args.pairs,
-        "seed": args.seed, "coefficients": {"along": list(model.along), "lateral": model.lateral},
+        "seed": args.seed, "coefficients": {"along": list(model.along), "lateral": model.lateral, "scale": model.scale},
         "multiples": MULTIPLES.tolist(), "expected_coverage": expected_coverage(MULTIPLES).tolist(), "trials": {},
     }
     curves: dict[str, np.ndarray] = {}

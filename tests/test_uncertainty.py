@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from arthrosplat.ar.uncertainty import (ReliabilitySettings, SigmaModel, coverage, fit_sigma_model,
+from arthrosplat.ar.uncertainty import (ReliabilitySettings, SigmaModel, coverage, fit_variance_coefficients,
                                         negative_log_likelihood, pair_design, pick_features, reliable_pixels,
                                         snap_offsets, view_disagreement, window_range)
 from test_ar import CAMERA, ligament_scene, make_run, scene_poses
@@ -57,9 +57,9 @@ def test_sigma_fit_closed_form_with_one_column():
     rng = np.random.default_rng(1)
     a = rng.uniform(0.5, 2.0, 400)
     e = rng.normal(0.0, 1.0, 400) * np.sqrt(3.0 * a)
-    model = fit_sigma_model(a[:, None], e)
+    c = fit_variance_coefficients(a[:, None], e)
     # One column: σ² = c·a, and the likelihood's maximum is c = mean(e² / a).
-    assert model.lateral == pytest.approx(np.mean(e**2 / a), rel=1e-4)
+    assert c[0] == pytest.approx(np.mean(e**2 / a), rel=1e-4)
 
 
 def test_sigma_fit_recovers_coefficients_and_calibrates():
@@ -69,8 +69,7 @@ def test_sigma_fit_recovers_coefficients_and_calibrates():
     truth = np.array([0.04, 0.3, 0.5])
     sigma = np.sqrt(design @ truth)
     errors = rng.normal(size=n) * sigma
-    model = fit_sigma_model(design, errors)
-    fitted = np.array([*model.along, model.lateral])
+    fitted = fit_variance_coefficients(design, errors)
     assert np.allclose(fitted, truth, rtol=0.1)
     assert negative_log_likelihood(fitted, design, errors) <= negative_log_likelihood(truth, design, errors)
     cover = coverage(errors, np.sqrt(design @ fitted), np.array([1.0, 2.0]))
@@ -92,13 +91,15 @@ def test_pair_design_matches_propagation():
     t1, t2 = np.linalg.norm(p1, axis=1), np.linalg.norm(p2, axis=1)
     f1, f2 = (pick_features(rng.uniform(0, 0.05, 5), rng.uniform(0, 0.1, 5), rng.uniform(0, 0.2, 5),
                             rng.uniform(0.3, 1, 5), np.full(5, 100.0), rng.uniform(0.5, 2, 5)) for _ in range(2))
-    model = SigmaModel((1e-4, 0.5, 0.2, 0.3, 2.0, 1e-3), 2e-5)
+    model = SigmaModel((1e-4, 0.5, 0.2, 0.3, 2.0, 1e-3), 2e-5, 1e-4)
     a1, l1 = model.relative_sigmas(f1)
     a2, l2 = model.relative_sigmas(f2)
-    _, sigma = euclidean_with_sigma(p1, p2, r1, r2, a1 * t1, a2 * t2, l1 * t1, l2 * t2)
+    d, sigma = euclidean_with_sigma(p1, p2, r1, r2, a1 * t1, a2 * t2, l1 * t1, l2 * t2)
     u = (p2 - p1) / np.linalg.norm(p2 - p1, axis=1, keepdims=True)
-    design = pair_design(u, u, r1, r2, t1, t2, f1, f2)
-    assert np.allclose(np.sqrt(design @ np.array([*model.along, model.lateral])), sigma, rtol=1e-12)
+    design = pair_design(u, u, r1, r2, t1, t2, f1, f2, d)
+    assert np.allclose(np.sqrt(design @ model.coefficients), model.length_sigma(sigma, d), rtol=1e-12)
+    # The scale term alone: σ = √c_scale · d.
+    assert model.length_sigma(np.zeros(5), d) == pytest.approx(1e-2 * d)
 
 
 def test_reliable_pixels_refuse_translucent_and_excluded():

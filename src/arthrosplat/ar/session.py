@@ -324,6 +324,8 @@ class ArRun:
         s1, s2 = np.nan_to_num(picks.sigma_along[:P]), np.nan_to_num(picks.sigma_along[P:])
         l1, l2 = np.nan_to_num(picks.sigma_lateral[:P]), np.nan_to_num(picks.sigma_lateral[P:])
         euclid, euclid_sigma = euclidean_with_sigma(p1, p2, r1, r2, s1, s2, l1, l2)
+        model = self.reliability.sigma_model
+        euclid_sigma = model.length_sigma(euclid_sigma, euclid)
         snapped_input = self.mapping.to_input(picks.uv)
         mm = scale.mm_per_unit
         depth = None
@@ -362,9 +364,10 @@ class ArRun:
                 if path is None:
                     record.update(geodesic=None, geodesic_note="the points are not joined by visible surface")
                 else:
+                    points_sigma = geodesic_sigma(path.start_tangent, path.end_tangent, r1[i], r2[i], s1[i], s2[i],
+                                                  l1[i], l2[i])
                     record.update(geodesic=scale.apply(path.length),
-                                  geodesic_sigma=scale.apply(geodesic_sigma(path.start_tangent, path.end_tangent,
-                                                                            r1[i], r2[i], s1[i], s2[i], l1[i], l2[i])),
+                                  geodesic_sigma=scale.apply(float(model.length_sigma(points_sigma, path.length))),
                                   geodesic_path=path.points.tolist())
             else:
                 record["geodesic"] = None

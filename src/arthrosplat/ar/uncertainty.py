@@ -24,6 +24,10 @@ distance t along the ray, so the calibration does not depend on the run's unit):
     σ_along² = t² · Σ_k c_k f_k²,   f = (1, spread, views, edge, angle, far)
     σ_lateral² = t² · c_lat
 
+and a length L between two picks adds c_scale·L² (the run's scale is itself uncertain: a
+calibration or alignment error stretches every length of the run by the same factor, which no
+per-point feature sees).
+
 ``spread``: the blending-weighted standard deviation of the centre pixel's Gaussian depths along the
 ray (relative); ``views``: the median relative depth disagreement with the nearby frames;
 ``edge``: the relative depth range in the edge window; ``angle``: tan(θ) / f, θ between the
@@ -60,11 +64,22 @@ REASONS = {
 @dataclass(frozen=True)
 class SigmaModel:
     """Calibrated 1σ of a picked point (see the module doc): ``along`` the coefficients c_k of
-    ``FEATURES`` (squared relative σ per squared feature), ``lateral`` c_lat."""
+    ``FEATURES`` (squared relative σ per squared feature), ``lateral`` c_lat, ``scale`` c_scale
+    (squared relative σ of every length)."""
 
     along: tuple[float, ...]
     lateral: float
+    scale: float = 0.0
     source: str = ""
+
+    def length_sigma(self, sigma_points: np.ndarray, length: np.ndarray) -> np.ndarray:
+        """A length's 1σ ``[P]`` from the points' part (propagated, ``[P]``) and the scale term."""
+        return np.sqrt(np.square(sigma_points) + max(self.scale, 0.0) * np.square(length))
+
+    @property
+    def coefficients(self) -> np.ndarray:
+        """``(c_1..c_F, c_lat, c_scale)`` in :func:`pair_design`'s column order."""
+        return np.array([*self.along, self.lateral, self.scale], dtype=np.float64)
 
     def relative_sigmas(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``features [P, F]`` → relative σ along the ray and across it, each ``[P]`` (σ / t)."""
@@ -227,8 +242,9 @@ def pick_features(spread: np.ndarray, views: np.ndarray, edge: np.ndarray, cosin
 
 
 def pair_design(u1: np.ndarray, u2: np.ndarray, r1: np.ndarray, r2: np.ndarray, t1: np.ndarray, t2: np.ndarray,
-                f1: np.ndarray, f2: np.ndarray) -> np.ndarray:
-    """Design matrix ``[P, F + 1]`` with σ_d² = design @ (c_1..c_F, c_lat) for a length between two picks.
+                f1: np.ndarray, f2: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """Design matrix ``[P, F + 2]`` with σ_L² = design @ ``SigmaModel.coefficients`` for lengths
+    ``length [P]`` between two picks.
 
     Args:
         u1, u2: ``[P, 3]`` unit directions in which moving p₁ / p₂ changes the length (the chord,
@@ -240,7 +256,7 @@ def pair_design(u1: np.ndarray, u2: np.ndarray, r1: np.ndarray, r2: np.ndarray, 
     f1, f2 = np.nan_to_num(f1), np.nan_to_num(f2)
     along = (c1 * t1**2)[:, None] * f1**2 + (c2 * t2**2)[:, None] * f2**2
     lateral = (1.0 - c1) * t1**2 + (1.0 - c2) * t2**2
-    return np.concatenate([along, lateral[:, None]], axis=1)
+    return np.concatenate([along, lateral[:, None], np.square(length)[:, None]], axis=1)
 
 
 def negative_log_likelihood(coefficients: np.ndarray, design: np.ndarray, errors: np.ndarray) -> float:
@@ -249,9 +265,9 @@ def negative_log_likelihood(coefficients: np.ndarray, design: np.ndarray, errors
     return float(0.5 * np.sum(np.log(variance) + errors**2 / variance))
 
 
-def fit_sigma_model(design: np.ndarray, errors: np.ndarray, source: str = "") -> SigmaModel:
-    """Maximum-likelihood coefficients (all ≥ 0) of the variance model ``design @ c`` for ``errors [P]``
-    (zero-mean Gaussian), ``design [P, F + 1]`` from :func:`pair_design`."""
+def fit_variance_coefficients(design: np.ndarray, errors: np.ndarray) -> np.ndarray:
+    """Maximum-likelihood coefficients ``[K]`` (all ≥ 0) of the variance model ``design [P, K] @ c``
+    for zero-mean Gaussian ``errors [P]``."""
     from scipy.optimize import minimize
 
     design = np.asarray(design, dtype=np.float64)
@@ -269,8 +285,14 @@ def fit_sigma_model(design: np.ndarray, errors: np.ndarray, source: str = "") ->
 
     best = minimize(objective, np.zeros(design.shape[1]), jac=True, method="L-BFGS-B",
                     bounds=[(-40.0, 40.0)] * design.shape[1], options={"maxiter": 2000})
-    c = np.exp(best.x) * scale
-    return SigmaModel(tuple(float(v) for v in c[:-1]), float(c[-1]), source)
+    return np.exp(best.x) * scale
+
+
+def fit_sigma_model(design: np.ndarray, errors: np.ndarray, source: str = "") -> SigmaModel:
+    """The ``SigmaModel`` of largest likelihood for length ``errors [P]`` with ``design [P, F + 2]``
+    from :func:`pair_design`."""
+    c = fit_variance_coefficients(design, errors)
+    return SigmaModel(tuple(float(v) for v in c[:-2]), float(c[-2]), float(c[-1]), source)
 
 
 def coverage(errors: np.ndarray, sigma: np.ndarray, multiples: np.ndarray) -> np.ndarray:

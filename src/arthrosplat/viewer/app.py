@@ -365,6 +365,8 @@ class ViewerApp:
         p1, p2, s1, s2, r1, r2 = first[:3], second[:3], first[3], second[3], first[4:], second[4:]
         scale = self.session.scale
         d, ds = euclidean_with_sigma(p1[None], p2[None], r1[None], r2[None], np.array([s1]), np.array([s2]))
+        model = self.session.reliability.sigma_model
+        ds = model.length_sigma(ds, d)
         record: dict[str, Any] = {"euclidean": scale.apply(d[0]), "euclidean_sigma": scale.apply(ds[0]),
                                   "geodesic": None, "unit": scale.unit, "scale_source": scale.source,
                                   "mm_per_unit": scale.mm_per_unit, "p1": p1.tolist(), "p2": p2.tolist(),
@@ -374,7 +376,8 @@ class ViewerApp:
         path = surface_geodesic(depth, view.K, view.T_world_cam, p1, p2)
         if path is not None:
             record.update(geodesic=scale.apply(path.length),
-                          geodesic_sigma=scale.apply(geodesic_sigma(path.start_tangent, path.end_tangent, r1, r2, s1, s2)),
+                          geodesic_sigma=scale.apply(float(model.length_sigma(
+                              geodesic_sigma(path.start_tangent, path.end_tangent, r1, r2, s1, s2), path.length))),
                           geodesic_path=path.points.tolist())
         self.last_measurement = record
         self.session.save_measurements([record])
