@@ -107,13 +107,19 @@ def summarise(data: dict[str, Any]) -> dict[str, Any]:
     answered = gt_ok & np.isfinite(data["p1"]).all(axis=1) & np.isfinite(data["p2"]).all(axis=1)
     big = raw_ok & (raw_error > 3.0)
     reasons: dict[str, int] = {}
-    for ok, pair in zip(gt_ok, data["codes"]):
+    # The raw error of the pairs each check refused: does refusing them take the tail?
+    refused_errors: dict[str, list[float]] = {}
+    for ok, pair, raw, good in zip(gt_ok, data["codes"], raw_error, raw_ok):
         if ok:
             for code in {c for c in pair if c is not None}:
                 reasons[code] = reasons.get(code, 0) + 1
+                if good:
+                    refused_errors.setdefault(code, []).append(float(raw))
     return {
         "before": before.summary(), "after": after.summary(),
         "refusals_by_reason": reasons,
+        "refused_raw_error_mm_mean_by_reason": {k: float(np.mean(v)) for k, v in refused_errors.items()},
+        "refused_raw_share_over_3mm_by_reason": {k: float(np.mean(np.array(v) > 3.0)) for k, v in refused_errors.items()},
         "snapped_pairs": int(np.sum(gt_ok & answered & data["snapped"].any(axis=1))),
         "tail_pairs_before": int(big.sum()),
         "tail_pairs_refused": int(np.sum(big & ~answered)),
