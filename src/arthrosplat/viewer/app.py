@@ -435,7 +435,7 @@ class ViewerApp:
 def _distance_text(record: dict[str, Any]) -> str:
     unit = "mm" if record.get("unit") == "mm" else "units"
     if record.get("euclidean") is None:
-        return "no surface"
+        return f"refused ({record['reason']})" if record.get("reason") else "no surface"
     sigma = float(record.get("euclidean_sigma") or 0.0)
     sigma = sigma if sigma > 1e-6 * abs(record["euclidean"]) else 0.0  # round-off, not uncertainty
     text = f"{record['euclidean']:.3g} ± {sigma:.1g} {unit}"
