@@ -14,8 +14,8 @@ k·σ against the Gaussian 2Φ(k) − 1) is reported on the other trials — nev
 scene. The reliability plot shows expected against observed coverage at several multiples.
 Usage::
 
-    python benchmarks/measure_calibration.py --trials DIR... --fit NAME... --json OUT.json [--plot OUT.png]
-        [--pairs 500] [--seed 0]
+    python benchmarks/measure_calibration.py --trials DIR... (--fit NAME... | --model EARLIER.json)
+        --json OUT.json [--plot OUT.png] [--pairs 500] [--seed 0]
 
 (a trial's name is its folder's name).
 """
@@ -47,7 +47,11 @@ def trial_pairs(folder: Path, pairs: int, seed: int) -> dict[str, Any]:
     from arthrosplat.ar.session import ArRun
     from arthrosplat.ar.uncertainty import FEATURES, pair_design
     from arthrosplat.evaluate.align import Similarity
-    from arthrosplat.evaluate.measurement import gt_pair_points, pair_far_depth, sample_pixel_pairs
+    from arthrosplat.evaluate.measurement import (
+        gt_pair_points,
+        pair_far_depth,
+        sample_pixel_pairs,
+    )
     from arthrosplat.evaluate.pipeline import load_ground_truth
     from arthrosplat.io import read_json
     from arthrosplat.run import RunPaths
@@ -127,11 +131,14 @@ def summarise(data: dict[str, Any]) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from arthrosplat.ar.uncertainty import coverage, fit_sigma_model
+    from arthrosplat.ar.uncertainty import SigmaModel, coverage, fit_sigma_model
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--trials", nargs="+", type=Path, required=True, help="trial folders (phantom/ and run/)")
-    parser.add_argument("--fit", nargs="+", required=True, help="names of the trials the σ model is fitted on")
+    fit = parser.add_mutually_exclusive_group(required=True)
+    fit.add_argument("--fit", nargs="+", help="names of the trials the σ model is fitted on")
+    fit.add_argument("--model", type=Path,
+                     help="take the coefficients of an earlier result JSON instead of fitting: every trial is a test")
     parser.add_argument("--pairs", type=int, default=500, help="random pixel pairs per trial (default 500)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the pairs (default 0)")
     parser.add_argument("--json", type=Path, required=True, help="write the results here")
@@ -139,9 +146,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     names = [t.name for t in args.trials]
-    unknown = set(args.fit) - set(names)
-    if unknown or set(args.fit) == set(names):
-        parser.error(f"--fit must name some, not all, of the trials {names} (unknown: {sorted(unknown)})")
+    if args.fit is not None:
+        unknown = set(args.fit) - set(names)
+        if unknown or set(args.fit) == set(names):
+            parser.error(f"--fit must name some, not all, of the trials {names} (unknown: {sorted(unknown)})")
     data = {t.name: trial_pairs(t, args.pairs, args.seed) for t in args.trials}
 
     def answered_rows(name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -149,18 +157,26 @@ def main(argv: Sequence[str] | None = None) -> int:
         ok = np.isfinite(d["signed"]) & np.isfinite(d["design"]).all(axis=1)
         return d["design"][ok], d["signed"][ok]
 
-    fit_design = np.concatenate([answered_rows(n)[0] for n in args.fit])
-    fit_errors = np.concatenate([answered_rows(n)[1] for n in args.fit])
-    model = fit_sigma_model(fit_design, fit_errors, source=f"fitted on {', '.join(args.fit)}")
+    if args.fit is not None:
+        fit_design = np.concatenate([answered_rows(n)[0] for n in args.fit])
+        fit_errors = np.concatenate([answered_rows(n)[1] for n in args.fit])
+        model = fit_sigma_model(fit_design, fit_errors, source=f"fitted on {', '.join(args.fit)}")
+    else:
+        earlier = json.loads(args.model.read_text())["coefficients"]
+        model = SigmaModel(tuple(earlier["along"]), earlier["lateral"], earlier["scale"], source=str(args.model))
+    fitted = args.fit or []
     c = model.coefficients
     result: dict[str, Any] = {
-        "fit_trials": args.fit, "test_trials": [n for n in names if n not in args.fit], "pairs": args.pairs,
+        "fit_trials": fitted, "test_trials": [n for n in names if n not in fitted], "pairs": args.pairs,
+        "model_source": model.source,
         "seed": args.seed, "coefficients": {"along": list(model.along), "lateral": model.lateral, "scale": model.scale},
         "multiples": MULTIPLES.tolist(), "expected_coverage": expected_coverage(MULTIPLES).tolist(), "trials": {},
     }
     curves: dict[str, np.ndarray] = {}
     for group in ("fit", "test"):
-        members = [n for n in names if (n in args.fit) == (group == "fit")]
+        members = [n for n in names if (n in fitted) == (group == "fit")]
+        if not members:
+            continue
         design = np.concatenate([answered_rows(n)[0] for n in members])
         errors = np.concatenate([answered_rows(n)[1] for n in members])
         sigma = np.sqrt(design @ c)

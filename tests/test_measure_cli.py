@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import pytest
-
 from test_ar import ligament_scene, make_run, run_cli, scene_poses
 
 

@@ -88,10 +88,12 @@ class SigmaModel:
         return along, np.full(len(f), np.sqrt(max(self.lateral, 0.0)))
 
 
-# Fitted by `benchmarks/measure_calibration.py` (maximum likelihood on the distance errors of the
-# random-pairs protocol, answered pairs only) on the fitting phantoms listed in
-# benchmarks/results/measure_calibration.json; coverage is reported there on the other phantoms.
-DEFAULT_SIGMA_MODEL = SigmaModel(along=(1.0e-3, 1.0, 1.0, 1.0, 1.0, 1.0e-3), lateral=1.0e-4, source="uncalibrated")
+# Fitted by `benchmarks/measure_calibration.py` (maximum likelihood of the answered distance errors of
+# the random-pairs protocol, 500 pairs each) on the phantoms common seed 0, pivot seed 1 and inout seed 2
+# (80 frames, 192x160, `arthrosplat reconstruct --iterations 400 --long-side 192`); coverage on
+# the other seeds and motions is in benchmarks/results/measure_calibration.json and docs/ar.md.
+DEFAULT_SIGMA_MODEL = SigmaModel(along=(4.592e-08, 2.885, 1.727e-06, 7.704, 34.78, 0.05298), lateral=0.005902,
+                                 scale=0.04114, source="benchmarks/measure_calibration.py: common0, pivot1, inout2")
 
 
 @dataclass(frozen=True)
