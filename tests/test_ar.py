@@ -278,7 +278,13 @@ def test_calibration_rescales_exactly(ligament_run, tmp_path):
     factor = record["mm_per_unit"]
     assert after_b["euclidean"] == pytest.approx(before_b["euclidean"] * factor, rel=1e-12)
     assert after_b["geodesic"] == pytest.approx(before_b["geodesic"] * factor, rel=1e-12)
-    assert after_b["euclidean_sigma"] == pytest.approx(before_b["euclidean_sigma"] * factor, rel=1e-9, abs=1e-12)
+    # σ: the points' part scales exactly; the length's scale term becomes the calibration's own
+    # relative σ (its two picks) instead of the σ model's fitted c_scale.
+    c_scale = session.reliability.sigma_model.scale
+    length = before_b["euclidean"]
+    points_part = before_b["euclidean_sigma"] ** 2 - c_scale * length**2
+    expected = factor * np.sqrt(points_part + record["relative_sigma"] ** 2 * length**2)
+    assert after_b["euclidean_sigma"] == pytest.approx(expected, rel=1e-9, abs=1e-12)
     assert after_a["p1"] == before_a["p1"]  # points stay in run units
     # Reloads from disk in a new session.
     assert ArRun(paths).scale.mm_per_unit == pytest.approx(factor)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from test_ar import ligament_scene, make_run, run_cli, scene_poses
 
@@ -40,5 +41,11 @@ def test_answer_has_sigma_keys_and_sigma_mm_once_scaled(run):
     scaled = json.loads(out)
     factor = 10.0 / record["euclidean"]
     assert scaled["euclidean"] == pytest.approx(10.0)
-    assert scaled["sigma_mm"] == pytest.approx(record["euclidean_sigma"] * factor, rel=1e-6)
+    # After a calibration the scale term is the calibration's own relative σ (its two picks), not the
+    # fitted c_scale; the two picks are the measured ones, so σ² = σ_points² + (rel · L)² = 2 σ_points².
+    calibration = json.loads((run.ar_dir / "calibration.json").read_text())
+    points_sigma = calibration["distance_sigma_units"] * factor
+    assert calibration["relative_sigma"] == pytest.approx(calibration["distance_sigma_units"]
+                                                          / calibration["distance_units"])
+    assert scaled["sigma_mm"] == pytest.approx(np.sqrt(2.0) * points_sigma, rel=1e-6)
     assert scaled["p1_sigma_mm"] == pytest.approx(record["p1_sigma"] * factor, rel=1e-6)

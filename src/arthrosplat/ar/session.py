@@ -296,6 +296,15 @@ class ArRun:
         out = bad[np.clip(rows, 0, H - 1)[:, :, None], np.clip(cols, 0, W - 1)[:, None, :]]
         return out | ~inside
 
+    def scale_variance(self, scale: Scale) -> float | None:
+        """Squared relative 1σ of the run's scale: the calibration's own (``relative_sigma`` of
+        ``calibration.json``, its two picks' σ) when the user calibrated, else ``None`` (the σ model's
+        c_scale, fitted against the evaluation's alignment)."""
+        if scale.source != "calibration":
+            return None
+        relative = read_json(calibration_path(self.paths), "calibration").get("relative_sigma")
+        return float(relative) ** 2 if isinstance(relative, (int, float)) and np.isfinite(relative) else None
+
     def measure_points(self, frame: int, uv1: np.ndarray, uv2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``arthrosplat.evaluate``'s ``MeasureFn``: points ``(p1 [P, 3], p2 [P, 3])``, run frame, nan where
         the pick was refused (``pick_checked``: the protocol goes through the same refusals)."""
@@ -325,7 +334,8 @@ class ArRun:
         l1, l2 = np.nan_to_num(picks.sigma_lateral[:P]), np.nan_to_num(picks.sigma_lateral[P:])
         euclid, euclid_sigma = euclidean_with_sigma(p1, p2, r1, r2, s1, s2, l1, l2)
         model = self.reliability.sigma_model
-        euclid_sigma = model.length_sigma(euclid_sigma, euclid)
+        scale_variance = self.scale_variance(scale)
+        euclid_sigma = model.length_sigma(euclid_sigma, euclid, scale_variance)
         snapped_input = self.mapping.to_input(picks.uv)
         mm = scale.mm_per_unit
         depth = None
@@ -367,7 +377,8 @@ class ArRun:
                     points_sigma = geodesic_sigma(path.start_tangent, path.end_tangent, r1[i], r2[i], s1[i], s2[i],
                                                   l1[i], l2[i])
                     record.update(geodesic=scale.apply(path.length),
-                                  geodesic_sigma=scale.apply(float(model.length_sigma(points_sigma, path.length))),
+                                  geodesic_sigma=scale.apply(float(model.length_sigma(points_sigma, path.length,
+                                                                                     scale_variance))),
                                   geodesic_path=path.points.tolist())
             else:
                 record["geodesic"] = None
@@ -406,11 +417,15 @@ class ArRun:
         """Set the scale from two input pixels whose surface points are ``length_mm`` apart; saved."""
         if not (length_mm > 0 and np.isfinite(length_mm)):
             raise ArthrosplatError(f"--length-mm must be a positive length, got {length_mm}")
-        picks = self.pick(frame, np.array([uv1, uv2], dtype=np.float64))
-        if not picks.valid.all():
-            raise ArthrosplatError("calibration: a picked pixel shows no surface; pick points on the model")
+        # The same checks as a measurement: a scale taken across a depth edge would skew every length.
+        picks = self.pick_checked(frame, np.array([uv1, uv2], dtype=np.float64))
+        refused = [f"{name}: {REASONS[code]}" for name, code in zip(("--from", "--to"), picks.code) if code]
+        if refused:
+            raise ArthrosplatError(f"calibration refused ({'; '.join(refused)}); pick points on a reliable surface")
+        # The points' own σ only: the scale term of the σ model is what this calibration replaces.
         d, sigma = euclidean_with_sigma(picks.points[:1], picks.points[1:], picks.directions[:1], picks.directions[1:],
-                                        np.nan_to_num(picks.sigma[:1]), np.nan_to_num(picks.sigma[1:]))
+                                        picks.sigma_along[:1], picks.sigma_along[1:], picks.sigma_lateral[:1],
+                                        picks.sigma_lateral[1:])
         if not d[0] > 0:
             raise ArthrosplatError("calibration: the two points coincide on the model; pick two distinct points")
         record = {

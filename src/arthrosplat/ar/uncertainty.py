@@ -72,9 +72,13 @@ class SigmaModel:
     scale: float = 0.0
     source: str = ""
 
-    def length_sigma(self, sigma_points: np.ndarray, length: np.ndarray) -> np.ndarray:
-        """A length's 1σ ``[P]`` from the points' part (propagated, ``[P]``) and the scale term."""
-        return np.sqrt(np.square(sigma_points) + max(self.scale, 0.0) * np.square(length))
+    def length_sigma(self, sigma_points: np.ndarray, length: np.ndarray,
+                     scale_variance: float | None = None) -> np.ndarray:
+        """A length's 1σ ``[P]`` from the points' part (propagated, ``[P]``) and the scale term
+        (``scale_variance``: the squared relative σ of the run's scale when it is known, e.g. from a
+        calibration; default the fitted c_scale)."""
+        c = self.scale if scale_variance is None else scale_variance
+        return np.sqrt(np.square(sigma_points) + max(c, 0.0) * np.square(length))
 
     @property
     def coefficients(self) -> np.ndarray:
