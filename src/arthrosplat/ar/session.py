@@ -23,7 +23,7 @@ from arthrosplat.ar.measure import Scale, calibration_path, euclidean_with_sigma
 from arthrosplat.ar.model import GaussianModel, render_depth
 from arthrosplat.ar.picking import PickSettings, SurfacePicks, pick_pixels
 from arthrosplat.ar.uncertainty import (REASONS, CheckedPicks, ReliabilitySettings, local_reason, pick_features,
-                                        reliable_pixels, snap_offsets, view_disagreement)
+                                        reliable_pixels, snap_offsets, view_disagreement, window_range)
 from arthrosplat.ar.pixels import InputMapping
 from arthrosplat.camera import Camera
 from arthrosplat.errors import ArthrosplatError
@@ -255,7 +255,7 @@ class ArRun:
                 relayered[p] = True
                 snap_code[p] = "views"
         points = picks.points.copy()
-        span = _centre_span(picks.crop_depth, rel.edge_px)
+        span = window_range(picks.crop_depth, rel.edge_px)[:, centre, centre]
         # Depth relative to the frame's typical depth (the expected-depth map's median, along the ray).
         typical = float(np.nanmedian(self.view_depth(frame))) if np.isfinite(self.view_depth(frame)).any() else np.nan
         far = picks.distance * (picks.crop_depth[:, centre, centre] / np.maximum(picks.rendered_distance, 1e-12)) / typical
@@ -615,10 +615,3 @@ def _replace(picks: SurfacePicks, row: int, other: SurfacePicks, other_row: int)
         getattr(picks, name)[row] = getattr(other, name)[other_row]
     picks.gaussians[row] = other.gaussians[other_row]
     picks.layers[row] = other.layers[other_row]
-
-
-def _centre_span(crop_depth: np.ndarray, radius: int) -> np.ndarray:
-    from arthrosplat.ar.uncertainty import window_range
-
-    c = crop_depth.shape[1] // 2
-    return window_range(crop_depth, radius)[:, c, c]
