@@ -72,6 +72,7 @@ def trial_pairs(folder: Path, pairs: int, seed: int) -> dict[str, Any]:
     out.update(t1=np.full(P, np.nan), t2=np.full(P, np.nan), f1=np.zeros((P, width)), f2=np.zeros((P, width)))
     codes: list[list[str | None]] = [[None, None] for _ in range(P)]
     snapped = np.zeros((P, 2), dtype=bool)
+    relayered = np.zeros((P, 2), dtype=bool)
     from tqdm import tqdm
 
     for frame in tqdm(np.unique(sample.frame), desc=folder.name, leave=False):
@@ -85,6 +86,7 @@ def trial_pairs(folder: Path, pairs: int, seed: int) -> dict[str, Any]:
             out[f"t{end}"][rows] = picks.distance[sl] * alignment.scale
             out[f"f{end}"][rows] = picks.features[sl]
             snapped[rows, end - 1] = np.isfinite(picks.snapped[sl]).all(axis=1)
+            relayered[rows, end - 1] = picks.relayered[sl]
             for i, r in enumerate(rows):
                 codes[r][end - 1] = picks.code[sl][i]
     chord = out["p2"] - out["p1"]
@@ -94,7 +96,7 @@ def trial_pairs(folder: Path, pairs: int, seed: int) -> dict[str, Any]:
     q1, q2 = alignment.apply(out["p1"]), alignment.apply(out["p2"])
     signed = np.linalg.norm(q2 - q1, axis=1) - np.linalg.norm(g2 - g1, axis=1)
     return {"g1": g1, "g2": g2, "alignment": alignment, "design": design, "signed": signed, "codes": codes,
-            "snapped": snapped, "far_depth": pair_far_depth(gt.poses, sample, g1, g2), **out}
+            "snapped": snapped, "relayered": relayered, "far_depth": pair_far_depth(gt.poses, sample, g1, g2), **out}
 
 
 def summarise(data: dict[str, Any]) -> dict[str, Any]:
@@ -125,6 +127,7 @@ def summarise(data: dict[str, Any]) -> dict[str, Any]:
         "refused_raw_error_mm_mean_by_reason": {k: float(np.mean(v)) for k, v in refused_errors.items()},
         "refused_raw_share_over_3mm_by_reason": {k: float(np.mean(np.array(v) > 3.0)) for k, v in refused_errors.items()},
         "snapped_pairs": int(np.sum(gt_ok & answered & data["snapped"].any(axis=1))),
+        "relayered_pairs": int(np.sum(gt_ok & answered & data["relayered"].any(axis=1))),
         "tail_pairs_before": int(big.sum()),
         "tail_pairs_refused": int(np.sum(big & ~answered)),
     }
