@@ -312,12 +312,29 @@ class ViewerApp:
 
     # --- tools ---------------------------------------------------------------------------
     def pick(self, origin: np.ndarray, direction: np.ndarray, view: View | None) -> tuple[np.ndarray, float]:
-        """The visible surface point ``[3]`` (and its σ) hit by a click ray."""
+        """The visible surface point ``[3]`` (and its calibrated σ along the ray) hit by a click ray.
+
+        The click is judged by the local checks of ``arthrosplat measure`` (hole, translucent layer,
+        depth edge) and refused with the reason; a click ray has no frame image or neighbouring
+        views, so there is no specular or multi-view check and no snap here: the user clicks again.
+        """
+        from arthrosplat.ar.uncertainty import REASONS, local_reason, pick_features, window_range
+
         focal = view.focal() if view is not None else float(self.session.camera.fx)
-        picks = pick_rays(self.session.model, origin[None], direction[None], focal, self.session.settings)
-        if not picks.valid[0]:
-            raise ArthrosplatError("the click hit no surface of the model")
-        return picks.points[0], float(np.nan_to_num(picks.sigma[0]))
+        settings = self.session.settings
+        picks = pick_rays(self.session.model, origin[None], direction[None], focal, settings)
+        code = local_reason(picks.crop_depth, picks.crop_alpha, settings.min_alpha, self.session.reliability)[0]
+        if code is not None:
+            raise ArthrosplatError(f"refused: {REASONS[code]}; click a nearby point")
+        # Depth relative to the current frame's typical depth, as for a pick in a frame.
+        typical = float(np.nanmedian(self.session.view_depth(self.current_frame)))
+        centre = settings.context_px
+        c = picks.crop_depth[0, centre, centre] / max(float(picks.rendered_distance[0]), 1e-12)
+        span = window_range(picks.crop_depth, self.session.reliability.edge_px)[:, centre, centre]
+        features = pick_features(picks.spread, np.array([np.nan]), span, picks.cosine, picks.focal,
+                                 picks.distance * c / typical)
+        along, _ = self.session.reliability.sigma_model.relative_sigmas(features)
+        return picks.points[0], float(along[0] * picks.distance[0])
 
     def handle_click(self, origin: np.ndarray, direction: np.ndarray, view: View | None = None,
                      screen_pos: tuple[float, float] | None = None) -> dict[str, Any] | None:
@@ -358,6 +375,8 @@ class ViewerApp:
         p1, p2, s1, s2, r1, r2 = first[:3], second[:3], first[3], second[3], first[4:], second[4:]
         scale = self.session.scale
         d, ds = euclidean_with_sigma(p1[None], p2[None], r1[None], r2[None], np.array([s1]), np.array([s2]))
+        model = self.session.reliability.sigma_model
+        ds = model.length_sigma(ds, d)
         record: dict[str, Any] = {"euclidean": scale.apply(d[0]), "euclidean_sigma": scale.apply(ds[0]),
                                   "geodesic": None, "unit": scale.unit, "scale_source": scale.source,
                                   "mm_per_unit": scale.mm_per_unit, "p1": p1.tolist(), "p2": p2.tolist(),
@@ -367,7 +386,8 @@ class ViewerApp:
         path = surface_geodesic(depth, view.K, view.T_world_cam, p1, p2)
         if path is not None:
             record.update(geodesic=scale.apply(path.length),
-                          geodesic_sigma=scale.apply(geodesic_sigma(path.start_tangent, path.end_tangent, r1, r2, s1, s2)),
+                          geodesic_sigma=scale.apply(float(model.length_sigma(
+                              geodesic_sigma(path.start_tangent, path.end_tangent, r1, r2, s1, s2), path.length))),
                           geodesic_path=path.points.tolist())
         self.last_measurement = record
         self.session.save_measurements([record])
@@ -425,7 +445,7 @@ class ViewerApp:
 def _distance_text(record: dict[str, Any]) -> str:
     unit = "mm" if record.get("unit") == "mm" else "units"
     if record.get("euclidean") is None:
-        return "no surface"
+        return f"refused ({record['reason']})" if record.get("reason") else "no surface"
     sigma = float(record.get("euclidean_sigma") or 0.0)
     sigma = sigma if sigma > 1e-6 * abs(record["euclidean"]) else 0.0  # round-off, not uncertainty
     text = f"{record['euclidean']:.3g} ± {sigma:.1g} {unit}"
