@@ -152,6 +152,89 @@ def label_masks(model: GaussianModel, ids: np.ndarray, T_world_cam: np.ndarray, 
     return masks
 
 
+def click_region(image: np.ndarray, uv: np.ndarray, allowed: np.ndarray, tolerance: int = 12) -> np.ndarray:
+    """The part of ``allowed [H, W]`` bool a click designates: pixels colour-connected to it.
+
+    A flood fill from each clicked pixel ``uv [P, 2]`` (pixel coordinates) over ``image [H, W, 3]``
+    uint8, stepping to 4-neighbours within ``tolerance`` grey levels per channel of the pixel it
+    came from, never leaving ``allowed``. A click outside ``allowed`` designates nothing.
+
+    Returns:
+        ``[H, W]`` bool.
+    """
+    import cv2
+
+    allowed = np.asarray(allowed, dtype=bool)
+    H, W = allowed.shape
+    region = np.zeros((H, W), dtype=bool)
+    bgr = cv2.cvtColor(np.ascontiguousarray(image, dtype=np.uint8), cv2.COLOR_RGB2BGR)
+    for pu, pv in np.asarray(uv, dtype=np.float64).reshape(-1, 2):
+        c, r = int(np.floor(pu)), int(np.floor(pv))
+        if not (0 <= c < W and 0 <= r < H) or not allowed[r, c]:
+            continue
+        fill = np.pad(~allowed, 1, constant_values=True).astype(np.uint8)
+        cv2.floodFill(bgr.copy(), fill, (c, r), (0, 0, 0), (tolerance,) * 3, (tolerance,) * 3,
+                      4 | cv2.FLOODFILL_MASK_ONLY | (2 << 8))
+        region |= fill[1:-1, 1:-1] == 2
+    return region
+
+
+def refine_edges(image: np.ndarray, coverage: np.ndarray, band_px: int = 2, iterations: int = 2,
+                 valid: np.ndarray | None = None) -> np.ndarray:
+    """Snap a projected label to the frame's edges: GrabCut in a band around its boundary.
+
+    ``coverage [H, W]`` (the label's share of each pixel's rendered weight, 0..1): pixels more than
+    ``band_px`` inside the ½ contour are certain foreground, more than ``band_px`` outside certain
+    background; the band between is "probably" either as the render says, and GrabCut's colour
+    models of this very frame decide it. Where the frame offers no contrast the render stands.
+
+    Returns:
+        ``[H, W]`` bool mask (the plain ½ threshold when either side is empty).
+    """
+    import cv2
+
+    inside = np.asarray(coverage) >= 0.5
+    if valid is not None:
+        inside &= np.asarray(valid, dtype=bool)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * band_px + 1, 2 * band_px + 1))
+    sure_fg = cv2.erode(inside.astype(np.uint8), kernel) > 0
+    sure_bg = cv2.dilate(inside.astype(np.uint8), kernel) == 0
+    if valid is not None:
+        sure_bg |= ~np.asarray(valid, dtype=bool)
+    if not sure_fg.any() or not sure_bg.any():
+        return inside
+    labels = np.where(inside, cv2.GC_PR_FGD, cv2.GC_PR_BGD).astype(np.uint8)
+    labels[sure_fg] = cv2.GC_FGD
+    labels[sure_bg] = cv2.GC_BGD
+    bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
+    cv2.setRNGSeed(0)
+    cv2.grabCut(cv2.cvtColor(np.ascontiguousarray(image, dtype=np.uint8), cv2.COLOR_RGB2BGR), labels, None, bgd, fgd,
+                iterations, cv2.GC_INIT_WITH_MASK)
+    return np.isin(labels, (cv2.GC_FGD, cv2.GC_PR_FGD))
+
+
+def label_silhouettes(model: GaussianModel, ids: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray, width: int,
+                      height: int, *, valid: np.ndarray | None = None) -> np.ndarray:
+    """``[F, H, W]`` bool: where the label's Gaussians alone would cover a pixel (alpha ≥ ½), in front
+    of whatever hides them. Against :func:`label_masks` it tells the occluded part of the label."""
+    ids = np.asarray(ids, dtype=np.int64)
+    alone = GaussianModel(model.means[ids], model.quats[ids], model.scales[ids], model.opacities[ids],
+                          model.sh[ids], model.sh_degree)
+    import torch
+
+    T = np.asarray(T_world_cam, dtype=np.float64).reshape(-1, 4, 4)
+    out = np.zeros((len(T), height, width), dtype=bool)
+    if len(ids):
+        ones = torch.ones(len(ids), 1, dtype=torch.float32, device=model.device)
+        with torch.no_grad():
+            for start in range(0, len(T), 8):
+                _, alpha = render(alone, T[start:start + 8], K, width, height, mode="RGB", features=ones)
+                out[start:start + 8] = alpha.cpu().numpy() >= 0.5
+    if valid is not None:
+        out &= np.asarray(valid, dtype=bool)[None]
+    return out
+
+
 def project_landmarks(model: GaussianModel, points: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray,
                       width: int, height: int, *, tolerance: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
     """Where landmarks ``points [L, 3]`` appear in views ``T_world_cam [F, 4, 4]``, and whether they are seen.

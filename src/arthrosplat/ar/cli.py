@@ -46,9 +46,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "annotate", help="label a structure on one frame and carry it to every registered frame",
         description=(
             "Turn a prompt on one frame into a mask (your mask PNG; or a box / points segmented by SAM from local "
-            "weights, or by GrabCut without them), select the visible Gaussians under it as label NAME "
+            "weights, or by GrabCut without them), segment the whole structure over the model's Gaussians from it "
+            "(a min-cut over their neighbour graph: the far side the prompt cannot see comes too) as label NAME "
             "(RUN/ar/labels.json), and write its mask in every registered frame to RUN/annotations/NAME/%%06d.png "
-            "(working resolution, 255 inside) plus an overlay video."),
+            "(working resolution, 255 inside; where something is in front of it, not), visibility.json and an "
+            "overlay video. On an existing label a mask, box or points prompt on any frame, --add or --remove "
+            "refines it: every prompt is kept and the label re-solved."),
     )
     _run_argument(annotate)
     annotate.add_argument("--frame", type=int, required=True, help="input frame index of the prompt")
@@ -56,6 +59,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     prompt.add_argument("--mask", metavar="M.png", help="mask PNG (input or working size, > 127 inside)")
     prompt.add_argument("--box", metavar="X0,Y0,X1,Y1", help="box around the structure, input pixels")
     prompt.add_argument("--points", metavar="U,V[,U,V...]", help="pixels on the structure, input pixels")
+    prompt.add_argument("--add", metavar="U,V[,U,V...]",
+                        help="refine label NAME: the surface at these pixels of --frame belongs to it")
+    prompt.add_argument("--remove", metavar="U,V[,U,V...]",
+                        help="refine label NAME: the surface at these pixels of --frame does not belong to it")
+    annotate.add_argument("--replace", action="store_true",
+                          help="start label NAME afresh from this prompt (default: refine it when it exists)")
+    annotate.add_argument("--refine-edges", action="store_true",
+                          help="snap each frame's mask to the frame's edges (GrabCut in a 2 px band)")
     annotate.add_argument("--name", required=True, help="label name (letters, digits, _ - .)")
     annotate.add_argument("--sam", metavar="DIR",
                           help="local SAM weights (a transformers save_pretrained folder); default $ARTHROSPLAT_SAM, "
@@ -138,46 +149,62 @@ def run_annotate(args: argparse.Namespace) -> int:
     import numpy as np
 
     from arthrosplat.ar.annotate import grabcut_mask, sam_mask
+    from arthrosplat.ar.session import EDIT_WEIGHT, ArRun, check_name
     from arthrosplat.errors import ArthrosplatError
     from arthrosplat.io import read_image
+    from arthrosplat.run import RunPaths
 
-    session = _session(args)
-    from arthrosplat.ar.session import check_name
-
+    session = ArRun(RunPaths(args.run), device=args.device, refine_edges=args.refine_edges)
     check_name(args.name)
     session.pose(args.frame)
-    image = session.frame_image(args.frame)
-    sam = args.sam or os.environ.get("ARTHROSPLAT_SAM")
-    prompt: dict = {}
-    if args.mask:
-        mask = session.working_mask(read_image(args.mask, grayscale=True) > 127)
-        prompt = {"mask": str(args.mask), "method": "mask"}
+    exists = not args.replace and any(r.get("name") == args.name for r in session.labels())
+    if args.add or args.remove:
+        if not exists:
+            raise ArthrosplatError(f"--add/--remove refine a label; there is no label {args.name!r} yet")
+        text, option = (args.add, "--add") if args.add else (args.remove, "--remove")
+        values = _numbers(text, option)
+        if len(values) < 2 or len(values) % 2:
+            raise ArthrosplatError(f"{option} expects U,V[,U,V...], got {text!r}")
+        record = session.click_edit(args.name, args.frame, np.array(values).reshape(-1, 2), add=bool(args.add))
+        method = "add" if args.add else "remove"
     else:
-        box = points = None
-        if args.box:
-            values = _numbers(args.box, "--box")
-            if len(values) != 4:
-                raise ArthrosplatError(f"--box expects X0,Y0,X1,Y1, got {args.box!r}")
-            corners = session.mapping.to_working(np.array(values).reshape(2, 2))
-            box = corners.ravel().tolist()
-            prompt["box"] = values
+        image = session.frame_image(args.frame)
+        sam = args.sam or os.environ.get("ARTHROSPLAT_SAM")
+        prompt: dict = {}
+        if args.mask:
+            mask = session.working_mask(read_image(args.mask, grayscale=True) > 127)
+            prompt = {"mask": str(args.mask), "method": "mask"}
         else:
-            values = _numbers(args.points, "--points")
-            if len(values) < 2 or len(values) % 2:
-                raise ArthrosplatError(f"--points expects U,V[,U,V...], got {args.points!r}")
-            points = session.mapping.to_working(np.array(values).reshape(-1, 2))
-            prompt["points"] = values
-        if sam:
-            mask = sam_mask(image, sam, box=box, points=points, device=args.device)
-            prompt["method"] = "sam"
-        else:
-            mask = grabcut_mask(image, box=box, points=points, valid=session.fov_mask)
-            prompt["method"] = "grabcut"
-    ids = session.gaussians_for_mask(args.frame, mask)
-    record = session.add_label(args.name, args.frame, ids, prompt=prompt, mask_pixels=int(np.count_nonzero(mask)))
+            box = points = None
+            if args.box:
+                values = _numbers(args.box, "--box")
+                if len(values) != 4:
+                    raise ArthrosplatError(f"--box expects X0,Y0,X1,Y1, got {args.box!r}")
+                corners = session.mapping.to_working(np.array(values).reshape(2, 2))
+                box = corners.ravel().tolist()
+                prompt["box"] = values
+            else:
+                values = _numbers(args.points, "--points")
+                if len(values) < 2 or len(values) % 2:
+                    raise ArthrosplatError(f"--points expects U,V[,U,V...], got {args.points!r}")
+                points = session.mapping.to_working(np.array(values).reshape(-1, 2))
+                prompt["points"] = values
+            if sam:
+                mask = sam_mask(image, sam, box=box, points=points, device=args.device)
+                prompt["method"] = "sam"
+            else:
+                mask = grabcut_mask(image, box=box, points=points, valid=session.fov_mask)
+                prompt["method"] = "grabcut"
+        kind = ("mask" if args.mask else "box" if args.box else "points") if exists else "seed"
+        view = session.view_constraint(args.frame, session.mask_trimap(mask, args.frame), kind,
+                                       EDIT_WEIGHT if exists else 1.0)
+        record = session.segment_label(args.name, args.frame, view=view, replace=args.replace, prompt=prompt,
+                                       mask_pixels=int(np.count_nonzero(mask)))
+        method = prompt["method"]
     summary = session.export_label(args.name, video=not args.no_video)
-    _print({"name": args.name, "frame": args.frame, "method": prompt["method"], "gaussians": len(ids),
-            "mask_pixels": record["mask_pixels"], "color": record["color"], **summary})
+    _print({"name": args.name, "frame": args.frame, "method": method, "gaussians": len(record["gaussians"]),
+            "mask_pixels": record["mask_pixels"], "color": record["color"], "prompts": len(record["views"]),
+            "hard_fg": len(record["hard_fg"]), "hard_bg": len(record["hard_bg"]), **summary})
     return 0
 
 

@@ -17,18 +17,26 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from arthrosplat.ar.annotate import PALETTE, gaussians_under_mask, label_masks, overlay, project_landmarks
+from arthrosplat.ar.annotate import (PALETTE, gaussians_under_mask, label_silhouettes, overlay, project_landmarks,
+                                     refine_edges)
 from arthrosplat.ar.geodesic import surface_geodesic
 from arthrosplat.ar.measure import Scale, calibration_path, euclidean_with_sigma, geodesic_sigma, load_scale
-from arthrosplat.ar.model import GaussianModel, render_depth
+from arthrosplat.ar.model import GaussianModel, render_coverage, render_depth
 from arthrosplat.ar.picking import PickSettings, SurfacePicks, pick_pixels
 from arthrosplat.ar.pixels import InputMapping
+from arthrosplat.ar.segment3d import SegmentSettings
 from arthrosplat.camera import Camera
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.io import read_json, write_image, write_json
 from arthrosplat.run import RunPaths
 
 log = logging.getLogger(__name__)
+
+VISIBILITY_VIEWS = 24
+"""Most views the 3D segmentation's keyframe visibility is taken over."""
+
+EDIT_WEIGHT = 4.0
+"""Weight of an edit's view constraint against the seed prompt's 1: the later word wins where they differ."""
 
 LIGHTINGS = ("as seen by the scope", "evenly lit")
 """How a render is lit: the scope's look of the frame, or the model's albedo (``ArRun.render_frame``)."""
@@ -76,10 +84,13 @@ class ArRun:
         settings: how surface points are picked.
     """
 
-    def __init__(self, paths: RunPaths, *, device: str = "cpu", settings: PickSettings = PickSettings()) -> None:
+    def __init__(self, paths: RunPaths, *, device: str = "cpu", settings: PickSettings = PickSettings(),
+                 segment_settings: SegmentSettings = SegmentSettings(), refine_edges: bool = False) -> None:
         self.paths = paths
         self.device = device
         self.settings = settings
+        self.segment_settings = segment_settings
+        self.refine_edges = refine_edges
 
     # --- loaded once -------------------------------------------------------------------
     @cached_property
@@ -303,19 +314,159 @@ class ArRun:
             f"{self.camera.width}x{self.camera.height}")
 
     def gaussians_for_mask(self, frame: int, mask_working: np.ndarray) -> np.ndarray:
-        """Ids ``[M]`` of the visible Gaussians under a working-resolution mask of input frame ``frame``."""
-        mask = np.asarray(mask_working, dtype=bool) & self.fov_mask
-        if not mask.any():
-            raise ArthrosplatError(f"the annotation mask on frame {frame} is empty inside the field of view")
+        """Ids ``[M]`` of the visible Gaussians under a working-resolution mask of input frame ``frame``
+        (the seed view's own selection, without 3D propagation)."""
+        mask = self._prompt_mask(frame, mask_working)
         ids, _ = gaussians_under_mask(self.model, self.pose(frame), self.camera.K, self.camera.width,
                                       self.camera.height, mask)
         if len(ids) == 0:
             raise ArthrosplatError(f"no visible Gaussian lies under the mask on frame {frame}")
         return ids
 
+    def _prompt_mask(self, frame: int, mask_working: np.ndarray) -> np.ndarray:
+        mask = np.asarray(mask_working, dtype=bool) & self.fov_mask
+        if not mask.any():
+            raise ArthrosplatError(f"the annotation mask on frame {frame} is empty inside the field of view")
+        return mask
+
+    # --- 3D segmentation -------------------------------------------------------------------
+    @cached_property
+    def gaussian_graph(self):
+        """The Gaussians' neighbour graph (``ar.segment3d.neighbour_graph``)."""
+        from arthrosplat.ar.segment3d import neighbour_graph
+
+        return neighbour_graph(self.model, self.segment_settings)
+
+    @cached_property
+    def gaussian_visibility(self) -> np.ndarray:
+        """``[N]`` each Gaussian's blending weight summed over the keyframes (every registered frame,
+        at most ``VISIBILITY_VIEWS`` of them evenly spaced, when the run has no sparse map)."""
+        from arthrosplat.ar.segment3d import visibility
+
+        poses = None
+        if (self.paths.sparse_dir / "images.bin").is_file():
+            from arthrosplat.slam import load_sparse_map
+
+            poses = load_sparse_map(self.paths).T_world_cam
+        if poses is None or len(poses) == 0:
+            poses = self.trajectory[1]
+        if len(poses) > VISIBILITY_VIEWS:
+            poses = poses[np.round(np.linspace(0, len(poses) - 1, VISIBILITY_VIEWS)).astype(int)]
+        return visibility(self.model, poses, self.camera.K, self.camera.width, self.camera.height, self.fov_mask)
+
+    def view_constraint(self, frame: int, trimap: np.ndarray, kind: str, weight: float = 1.0,
+                        T_world_cam: np.ndarray | None = None, K: np.ndarray | None = None) -> dict[str, Any]:
+        """A prompt on one view: ``trimap [h, w]`` uint8 (255 the structure, 0 not it, 128 no word).
+
+        The view is registered frame ``frame`` at working resolution, or any camera
+        (``T_world_cam``, ``K`` of the trimap's size: the viewer's browser view).
+        """
+        T = self.pose(frame) if T_world_cam is None else np.asarray(T_world_cam, np.float64)
+        K = self.camera.K if K is None else np.asarray(K, np.float64)
+        return {"frame": int(frame), "kind": kind, "weight": float(weight), "T_world_cam": T, "K": K,
+                "trimap": np.asarray(trimap, np.uint8)}
+
+    def mask_trimap(self, mask_working: np.ndarray, frame: int) -> np.ndarray:
+        """A whole-frame prompt: the mask is the structure, the rest of the field of view is not."""
+        mask = self._prompt_mask(frame, mask_working)
+        return np.where(mask, 255, np.where(self.fov_mask, 0, 128)).astype(np.uint8)
+
+    def solve_label(self, views: Sequence[dict[str, Any]], hard_fg: np.ndarray = (), hard_bg: np.ndarray = ()
+                    ) -> np.ndarray:
+        """The 3D label ``[N]`` bool from view constraints and hard seeds (Gaussian ids)."""
+        from arthrosplat.ar.segment3d import Evidence, segment, view_evidence
+
+        evidence = Evidence.empty(len(self.model))
+        for view in views:
+            trimap = view["trimap"]
+            h, w = trimap.shape
+            fg, bg = view_evidence(self.model, view["T_world_cam"][None], view["K"], w, h, (trimap == 255)[None],
+                                   (trimap == 0)[None], np.array([view["weight"]]))
+            evidence.fg += fg
+            evidence.bg += bg
+        evidence.hard_fg[np.asarray(hard_fg, dtype=np.int64)] = True
+        evidence.hard_bg[np.asarray(hard_bg, dtype=np.int64)] = True
+        evidence.hard_fg &= ~evidence.hard_bg          # the later word (a removal) wins
+        return segment(self.model, evidence, self.gaussian_visibility, graph=self.gaussian_graph,
+                       settings=self.segment_settings)
+
+    def label_views(self, record: dict[str, Any]) -> list[dict[str, Any]]:
+        """The stored view constraints of a label, trimaps loaded."""
+        from arthrosplat.io import read_image
+
+        views = []
+        for view in record.get("views", []):
+            trimap = read_image(self.paths.inside(view["trimap"]), grayscale=True)
+            views.append({**view, "T_world_cam": np.asarray(view["T_world_cam"], np.float64),
+                          "K": np.asarray(view["K"], np.float64), "trimap": trimap})
+        return views
+
+    def segment_label(self, name: str, frame: int, *, view: dict[str, Any] | None = None,
+                      add_ids: np.ndarray = (), remove_ids: np.ndarray = (), replace: bool = False,
+                      prompt: dict[str, Any] | None = None, mask_pixels: int | None = None) -> dict[str, Any]:
+        """Create or refine label ``name``: its stored prompts plus ``view`` (a :meth:`view_constraint`)
+        and hard seeds ``add_ids`` / ``remove_ids``, segmented in 3D and saved in ``labels.json``.
+
+        Trimaps go to ``RUN/ar/prompts/NAME/``; the label keeps every prompt, so each edit
+        re-solves the whole label (``replace`` starts afresh).
+        """
+        check_name(name)
+        existing = None if replace else next((r for r in self.labels() if r.get("name") == name), None)
+        if existing is not None:
+            self.label_ids(existing)
+        views = self.label_views(existing) if existing is not None else []
+        stored = list(existing.get("views", [])) if existing is not None else []
+        hard_fg = set(existing.get("hard_fg", [])) if existing is not None else set()
+        hard_bg = set(existing.get("hard_bg", [])) if existing is not None else set()
+        hard_fg = (hard_fg - set(map(int, remove_ids))) | set(map(int, add_ids))
+        hard_bg = (hard_bg - set(map(int, add_ids))) | set(map(int, remove_ids))
+        if view is not None:
+            folder = self.paths.ar_dir / "prompts" / name
+            number = len(stored) if existing is not None else 0
+            relative = (folder / f"{number:03d}_{view['kind']}_{int(view['frame']):06d}.png").relative_to(self.paths.root)
+            write_image(self.paths.inside(relative), view["trimap"])
+            views.append(view)
+            stored.append({k: v for k, v in view.items() if k != "trimap"} | {"trimap": str(relative)})
+        if not views and not hard_fg:
+            raise ArthrosplatError(f"label {name!r} has no prompt yet: give --mask, --box or --points first")
+        label = self.solve_label(views, np.array(sorted(hard_fg), np.int64), np.array(sorted(hard_bg), np.int64))
+        ids = np.nonzero(label)[0]
+        if len(ids) == 0:
+            raise ArthrosplatError(f"label {name!r} came out empty: the prompts select nothing")
+        edits = list(existing.get("edits", [])) if existing is not None else []
+        if existing is not None and prompt:
+            edits.append({"frame": int(frame), **prompt})
+        record = self.add_label(name, existing["frame"] if existing is not None else frame, ids,
+                                prompt=existing["prompt"] if existing is not None else prompt,
+                                color=existing.get("color") if existing is not None else None,
+                                mask_pixels=existing.get("mask_pixels") if existing is not None else mask_pixels,
+                                views=stored, hard_fg=sorted(hard_fg), hard_bg=sorted(hard_bg), edits=edits,
+                                method="segment3d")
+        return record
+
+    def click_edit(self, name: str, frame: int, uv_input: np.ndarray, *, add: bool) -> dict[str, Any]:
+        """``--add`` / ``--remove`` clicks on ``frame``: the Gaussians under them become hard seeds, and the
+        frame region the click designates (the click's colour-connected part of the label's mask for a
+        removal, of the rest of the view for an addition) a view constraint weighted ``EDIT_WEIGHT``."""
+        from arthrosplat.ar.annotate import click_region
+        from arthrosplat.ar.segment3d import click_gaussians
+
+        record = self.label(name)
+        uv = self.mapping.to_working(np.asarray(uv_input, np.float64).reshape(-1, 2))
+        T = self.pose(frame)
+        ids = click_gaussians(self.model, T, self.camera.K, self.camera.width, self.camera.height, uv)
+        current = self.render_label(self.label_ids(record), [frame])[1][0]
+        region = click_region(self.frame_image(frame), uv, current if not add else ~current & self.fov_mask)
+        trimap = np.where(region, 255 if add else 0, 128).astype(np.uint8)
+        view = self.view_constraint(frame, trimap, "add" if add else "remove", EDIT_WEIGHT)
+        prompt = {"add" if add else "remove": np.asarray(uv_input, float).reshape(-1, 2).tolist()}
+        return self.segment_label(name, frame, view=view, add_ids=ids if add else (), remove_ids=() if add else ids,
+                                  prompt=prompt)
+
     def add_label(self, name: str, frame: int, ids: np.ndarray, *, prompt: dict[str, Any] | None = None,
-                  color: Sequence[int] | None = None, mask_pixels: int | None = None) -> dict[str, Any]:
-        """Store (or replace) label ``name`` = Gaussians ``ids`` in ``labels.json``."""
+                  color: Sequence[int] | None = None, mask_pixels: int | None = None, **extra: Any) -> dict[str, Any]:
+        """Store (or replace) label ``name`` = Gaussians ``ids`` in ``labels.json`` (``extra``: the
+        3D segmentation's stored prompts)."""
         check_name(name)
         labels = [r for r in self.labels() if r.get("name") != name]
         if color is None:
@@ -323,7 +474,7 @@ class ArRun:
             color = next((c for c in PALETTE if c not in used), PALETTE[len(labels) % len(PALETTE)])
         record = {"name": name, "color": [int(c) for c in color], "frame": int(frame), "prompt": prompt or {},
                   "mask_pixels": mask_pixels, "n_gaussians_model": len(self.model),
-                  "gaussians": np.asarray(ids, dtype=np.int64).tolist(),
+                  "gaussians": np.asarray(ids, dtype=np.int64).tolist(), **extra,
                   "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         labels.append(record)
         write_json(self.paths.ar_dir / "labels.json", jsonable(labels))
@@ -337,27 +488,56 @@ class ArRun:
                 f"splat.ply now has {len(self.model)}: annotate it again")
         return ids
 
-    def render_label(self, ids: np.ndarray, frames: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Masks of a label (Gaussian ``ids``) in registered frames: ``(frames [F], masks [F, h, w] bool)``."""
+    def render_label(self, ids: np.ndarray, frames: np.ndarray | None = None, *,
+                     refine: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Masks of a label (Gaussian ``ids``) in registered frames: ``(frames [F], masks [F, h, w] bool)``.
+
+        A pixel is the label's where most of its rendered weight is (so a structure or instrument
+        of the model in front hides it); ``refine`` (default ``self.refine_edges``) snaps each mask
+        to its frame's edges (``annotate.refine_edges``).
+        """
         indices, poses = self.trajectory
         if frames is not None:
             keep = np.isin(indices, np.asarray(frames, dtype=np.int64))
             indices, poses = indices[keep], poses[keep]
-        masks = label_masks(self.model, ids, poses, self.camera.K, self.camera.width, self.camera.height,
-                            valid=self.fov_mask)
-        return indices, masks
+        member = np.zeros(len(self.model), dtype=np.float32)
+        member[np.asarray(ids, dtype=np.int64)] = 1.0
+        coverage = render_coverage(self.model, member, poses, self.camera.K, self.camera.width, self.camera.height)
+        if self.refine_edges if refine is None else refine:
+            masks = np.stack([refine_edges(self.frame_image(int(i)), c, valid=self.fov_mask)
+                              for i, c in zip(indices, coverage)]) if len(indices) else coverage > 0.5
+        else:
+            masks = coverage >= 0.5
+        return indices, masks & self.fov_mask[None]
 
     def export_label(self, name: str, *, video: bool = True) -> dict[str, Any]:
-        """Write ``RUN/annotations/NAME/%06d.png`` for every registered frame and ``overlay.mp4``."""
+        """Write ``RUN/annotations/NAME/%06d.png`` for every registered frame, ``visibility.json`` and ``overlay.mp4``.
+
+        ``visibility.json``: per frame the label's visible pixels and the pixels where it lies behind
+        something else (its own silhouette minus its mask), and ``state``: ``visible``,
+        ``occluded`` (in view but wholly hidden) or ``out of view``.
+        """
         from tqdm import tqdm
 
         record = self.label(name)
-        indices, masks = self.render_label(self.label_ids(record))
+        ids = self.label_ids(record)
+        indices, masks = self.render_label(ids)
+        _, poses = self.trajectory
+        silhouettes = label_silhouettes(self.model, ids, poses, self.camera.K, self.camera.width,
+                                        self.camera.height, valid=self.fov_mask)
         folder = self.paths.inside(self.paths.annotations_dir.relative_to(self.paths.root) / check_name(name))
-        for index, mask in tqdm(zip(indices, masks), total=len(indices), desc=f"masks {name}", unit="frame"):
+        rows = []
+        for index, mask, silhouette in tqdm(zip(indices, masks, silhouettes), total=len(indices), desc=f"masks {name}",
+                                            unit="frame"):
             write_image(folder / f"{int(index):06d}.png", mask.astype(np.uint8) * 255)
+            visible, hidden = int(mask.sum()), int((silhouette & ~mask).sum())
+            state = "visible" if visible else ("occluded" if hidden else "out of view")
+            rows.append({"frame": int(index), "visible_px": visible, "occluded_px": hidden, "state": state})
+        write_json(folder / "visibility.json", rows)
         summary = {"name": name, "frames": int(len(indices)), "folder": str(folder),
-                   "mean_coverage": float(masks.mean()) if len(masks) else 0.0}
+                   "mean_coverage": float(masks.mean()) if len(masks) else 0.0,
+                   "frames_visible": sum(r["state"] == "visible" for r in rows),
+                   "frames_occluded": sum(r["state"] == "occluded" for r in rows)}
         log.info("label %s: %d masks in %s", name, len(indices), folder)
         if video and len(indices):
             summary["overlay"] = str(self.write_overlay_video(folder / "overlay.mp4", {name: (indices, masks)}))
@@ -394,7 +574,9 @@ class ArRun:
     def annotate_mask(self, seed_frame: int, seed_mask: np.ndarray) -> dict[int, np.ndarray]:
         """``arthrosplat.evaluate``'s ``AnnotateFn``: seed mask (input resolution) → masks of every
         registered frame at the input resolution (nothing is saved)."""
-        ids = self.gaussians_for_mask(seed_frame, self.working_mask(seed_mask))
+        mask = self.working_mask(seed_mask)
+        view = self.view_constraint(seed_frame, self.mask_trimap(mask, seed_frame), "seed")
+        ids = np.nonzero(self.solve_label([view]))[0]
         indices, masks = self.render_label(ids)
         return {int(i): self.mapping.mask_to_input(m) for i, m in zip(indices, masks)}
 
