@@ -1,4 +1,4 @@
-"""The paper's Table 2 (and its time, measurement and annotation results) on four phantom trials.
+"""The paper's Table 2 (and its time, measurement and annotation results) on six phantom trials.
 
 Four trials shaped like the paper's A–D are rendered with ``arthrosplat.phantom``, reconstructed
 with ``arthrosplat reconstruct`` and evaluated with ``arthrosplat evaluate``; the COLMAP baseline
@@ -8,10 +8,16 @@ distances. COLMAP's dense MVS (PatchMatch stereo) is CUDA-only in COLMAP and pyc
 no CUDA here, so the baseline is sparse only; like the paper we give no PSNR for it, and no SSIM
 either (a sparse cloud renders no image to compare).
 
-Trials (the phantom cannot aim at a given structure, so C differs from B by its seed and length):
+Trials (the random motions do not aim at a given structure, so C differs from B by its seed and
+length; E and F are scripted at the ACL for the annotation: it grows from small as the scope
+approaches, or is seen from either side, leaves and returns as the scope orbits it):
 
     A  common motion       200 frames     B  pivoting           200 frames
     C  pivoting (2nd draw) 300 frames     D  forward/backward   200 frames
+    E  approach (ACL)      200 frames     F  orbit (ACL)        200 frames
+
+In every trial the annotation is seeded with the GT mask of the first registered frame where the
+ACL covers ``min_structure_pixels`` (small and partly seen in E and F) and scored on all others.
 
 Writes into ``--out DIR``: ``results.md`` (the paper-layout Markdown tables), ``results.json``,
 ``measurement.png`` (Fig. 3 layout over the trials), and per trial the phantom, the run (with its
@@ -58,6 +64,8 @@ TRIALS = (
     Trial("B", "pivot", 200, 1, "pivoting"),
     Trial("C", "pivot", 300, 2, "pivoting, second draw"),
     Trial("D", "inout", 200, 3, "forward/backward"),
+    Trial("E", "approach", 200, 4, "approach to the ACL (annotation)"),
+    Trial("F", "orbit", 200, 5, "orbit around the ACL, away and back (annotation)"),
 )
 
 #: The paper's own figures (Table 2, Table 4 and Sec. 5), shown beside ours.
@@ -146,14 +154,16 @@ def measurement_table(results: dict[str, dict[str, dict[str, Any]]], method: str
 
 
 def annotation_table(results: dict[str, dict[str, dict[str, Any]]], method: str = "Ours") -> str:
-    """Annotation mIoU per trial: ours (AR tool) and the optical-flow propagation baseline."""
-    lines = ["| Trial | Frames | Ours mIoU | Optical-flow baseline mIoU |", "|---|---|---|---|"]
+    """Annotation per trial: mIoU and boundary F (2 px) of ours (AR tool) and of the optical-flow baseline."""
+    keys = ("annotation_miou", "annotation_boundary_f", "baseline_miou", "baseline_boundary_f")
+    lines = ["| Trial | Frames | Seed frame | Ours mIoU | Ours boundary F | Optical-flow baseline mIoU | "
+             "Baseline boundary F |", "|---|---|---|---|---|---|---|"]
     rows = [(t, results[t][method]) for t in results if method in results[t]]
-    for trial, m in rows + [("Average", {k: _mean([r.get(k) for _, r in rows]) for k in (
-            "annotation_miou", "baseline_miou")})]:
+    for trial, m in rows + [("Average", {k: _mean([r.get(k) for _, r in rows]) for k in keys})]:
         frames = m.get("annotation_frames", m.get("baseline_frames"))
-        lines.append(f"| {trial} | {frames if frames is not None else '-'} | {_cell(m.get('annotation_miou'), 3)} | "
-                     f"{_cell(m.get('baseline_miou'), 3)} |")
+        seed = m.get("annotation_seed_frame")
+        lines.append(f"| {trial} | {frames if frames is not None else '-'} | {seed if seed is not None else '-'} | "
+                     + " | ".join(_cell(m.get(k), 3) for k in keys) + " |")
     return "\n".join(lines)
 
 
@@ -183,6 +193,7 @@ def results_markdown(results: dict[str, dict[str, dict[str, Any]]], machine: dic
         "## Measurement accuracy (random pixel pairs)", "", measurement_table(results), "",
         f"Paper: {m} ± {s} mm. Distributions: `measurement.png`.", "",
         "## Annotation accuracy (one seed mask of the ACL)", "", annotation_table(results), "",
+        "Boundary F: DAVIS' contour F-score with a 2 px tolerance; the seed frame is not scored.", "",
         f"Paper (cadaver sequence H): ours {PAPER['annotation_miou']['ours']}, Cutie {PAPER['annotation_miou']['Cutie']}.",
         "",
     ]
@@ -328,7 +339,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, type=Path, help="output folder (phantoms, runs, tables)")
     parser.add_argument("--trials", nargs="+", default=[t.name for t in TRIALS], choices=[t.name for t in TRIALS],
-                        help="which trials (default all four)")
+                        help="which trials (default all six)")
     parser.add_argument("--frames-scale", type=float, default=1.0,
                         help="multiply every trial's frame count (and the fps: the motion stays the same)")
     parser.add_argument("--width", type=int, default=384, help="phantom width (default 384)")

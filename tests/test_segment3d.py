@@ -160,3 +160,52 @@ def test_label_from_one_side_covers_the_far_side(scene):
     assert truth.sum() > 200
     assert iou(ours, truth) > 0.95
     assert iou(old, truth) < 0.6
+
+
+def scene_run(root, model):
+    from test_ar import make_run
+
+    poses = np.concatenate([front_pose()[None], back_pose()[None], views()])
+    return make_run(root, model, poses, camera=CAMERA, native=CAMERA)
+
+
+@pytest.fixture(scope="module")
+def run_folder(tmp_path_factory):
+    model, part = ligament_scene()
+    return scene_run(tmp_path_factory.mktemp("seg3d") / "run", model), model, part
+
+
+def test_one_remove_click_takes_out_a_wrongly_included_neighbour(run_folder, tmp_path):
+    """A sloppy seed that spills onto the cartilage block next to the ligament: one --remove click on
+    the block, on another frame, takes all of it out (also its parts that click's frame does not show)
+    and leaves the ligament whole."""
+    import shutil
+
+    from arthrosplat.ar.session import ArRun
+    from arthrosplat.geometry import invert_pose, project_points
+    from arthrosplat.run import RunPaths
+
+    base, model, part = run_folder
+    shutil.copytree(base.root, tmp_path / "run")
+    session = ArRun(RunPaths(tmp_path / "run"))
+    indices, _ = session.trajectory
+    seed = truth_masks(model, part, [0, 2], front_pose()[None])[0]
+    view = session.view_constraint(int(indices[0]), session.mask_trimap(seed, int(indices[0])), "seed")
+    record = session.segment_label("acl", int(indices[0]), view=view)
+    label = np.zeros(len(model), bool)
+    label[record["gaussians"]] = True
+    assert label[part == 2].mean() > 0.9, "the sloppy seed should have taken the block in"
+    # The block's centre as seen from behind (frame 1).
+    uv, _ = project_points(CAMERA.K, invert_pose(back_pose()), np.array([[1.75, 0.0, 5.0]]))
+    record = session.click_edit("acl", int(indices[1]), uv, add=False)
+    label = np.zeros(len(model), bool)
+    label[record["gaussians"]] = True
+    assert label[part == 2].mean() < 0.05, f"{label[part == 2].mean():.2f} of the block is still labelled"
+    assert label[part == 0].mean() > 0.95
+    assert len(record["hard_bg"]) > 0 and len(record["views"]) == 2
+    # The label reloads with both prompts, and solving again gives the same result.
+    again = ArRun(RunPaths(tmp_path / "run"))
+    views = again.label_views(again.label("acl"))
+    assert [v["kind"] for v in views] == ["seed", "remove"]
+    resolved = again.solve_label(views, record["hard_fg"], record["hard_bg"])
+    assert np.array_equal(np.nonzero(resolved)[0], record["gaussians"])

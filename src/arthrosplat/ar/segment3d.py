@@ -222,6 +222,29 @@ def _click_weights(evidence: Evidence, fg_w: np.ndarray, bg_w: np.ndarray) -> tu
     return fg, bg
 
 
+def _overruled(evidence: Evidence, chroma: np.ndarray, bins: int) -> np.ndarray:
+    """The prompts' foreground weight ``[N]`` with what a removal click overrules taken out.
+
+    A mask that spilled onto a neighbour gives the neighbour's seen side foreground evidence that
+    a click on its other side cannot outweigh. The click says "this colour is not it": prompt
+    evidence on Gaussians whose colour is likelier under the removed Gaussians' colour model than
+    under the rest of the prompt's foreground is dropped (left to the cut), unless that would drop
+    most of the foreground (the removed part has the structure's own colour and says nothing).
+    """
+    if not evidence.hard_bg.any():
+        return evidence.fg
+    positive = (evidence.fg > evidence.bg) & ~evidence.hard_bg
+    if not positive.any():
+        return evidence.fg
+    removed = _histogram(chroma, evidence.hard_bg.astype(np.float64), bins)
+    kept = _histogram(chroma, np.where(positive, evidence.fg, 0.0), bins)
+    idx = np.clip((chroma * bins).astype(int), 0, bins - 1)
+    overruled = (removed[idx[:, 0], idx[:, 1]] > kept[idx[:, 0], idx[:, 1]]) & ~evidence.hard_fg
+    if (overruled & positive).sum() > 0.5 * positive.sum():
+        return evidence.fg
+    return np.where(overruled, 0.0, evidence.fg)
+
+
 def _cut(graph: Graph, unary: np.ndarray, evidence: Evidence, smoothness: float) -> np.ndarray:
     import maxflow
 
@@ -266,15 +289,16 @@ def segment(model: GaussianModel, evidence: Evidence, visible: np.ndarray, *, gr
     n = len(model)
     if graph is None:
         graph = neighbour_graph(model, settings)
-    seen = evidence.fg + evidence.bg
-    data = np.where(seen > 0, (evidence.fg - evidence.bg) / np.maximum(seen, 1e-12), 0.0)
+    chroma = chromaticity(model.rgb())
+    fg_soft = _overruled(evidence, chroma, settings.bins)
+    seen = fg_soft + evidence.bg
+    data = np.where(seen > 0, (fg_soft - evidence.bg) / np.maximum(seen, 1e-12), 0.0)
     data *= np.minimum(1.0, seen / settings.evidence_px) * settings.evidence
-    positive = ((evidence.fg > evidence.bg) & (evidence.fg >= 0.05)) | evidence.hard_fg
+    positive = ((fg_soft > evidence.bg) & (fg_soft >= 0.05)) | evidence.hard_fg
     if not positive.any():
         raise ArthrosplatError("the prompts select no visible Gaussian")
     negative = ((evidence.bg > evidence.fg) & (evidence.bg >= 0.05)) | evidence.hard_bg
     trust = np.minimum(1.0, np.asarray(visible, np.float64) / settings.visible_px)
-    chroma = chromaticity(model.rgb())
     # A click is the user's word: its Gaussians weigh as much in the colour model as all the
     # mask evidence together (so a removed neighbour's colour stops pulling its rest in).
     fg_w = np.where(positive, np.maximum(evidence.fg, 1.0), 0.0)

@@ -6,8 +6,9 @@ Gaussians and rendered into every frame), given to :func:`evaluate_masks` as its
 baseline here is a weight-free video-mask propagation: the previous frame's mask warped along
 dense optical flow (OpenCV DIS or Farnebäck), standing in for the paper's Cutie.
 
-IoU is taken on the frames where the GT structure covers at least ``min_pixels`` pixels; a frame
-where a method predicts nothing there scores 0.
+IoU and the boundary F-score (2 px, as DAVIS scores contours) are taken on the frames where the
+GT structure covers at least ``min_pixels`` pixels; a frame where a method predicts nothing there
+scores 0.
 """
 
 from __future__ import annotations
@@ -48,6 +49,35 @@ def iou(pred: np.ndarray, gt: np.ndarray) -> float:
     return float("nan") if union == 0 else float(np.count_nonzero(pred & gt) / union)
 
 
+def boundary(mask: np.ndarray) -> np.ndarray:
+    """``[H, W]`` bool: the mask's pixels with a 4-neighbour outside it (the image border is outside)."""
+    mask = np.asarray(mask, dtype=bool)
+    padded = np.pad(mask, 1, constant_values=False)
+    interior = padded[:-2, 1:-1] & padded[2:, 1:-1] & padded[1:-1, :-2] & padded[1:-1, 2:]
+    return mask & ~interior
+
+
+def boundary_f(pred: np.ndarray, gt: np.ndarray, tolerance_px: float = 2.0) -> float:
+    """Boundary F-score (DAVIS' F): harmonic mean of boundary precision and recall within ``tolerance_px``.
+
+    Precision: share of the predicted mask's boundary pixels within ``tolerance_px`` (Euclidean,
+    pixel centres) of a GT boundary pixel; recall the other way round. ``nan`` when both masks are
+    empty, 0 when only one is.
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    bp, bg = boundary(pred), boundary(gt)
+    if not bp.any() and not bg.any():
+        return float("nan")
+    if not bp.any() or not bg.any():
+        return 0.0
+    to_gt = distance_transform_edt(~bg)
+    to_pred = distance_transform_edt(~bp)
+    precision = float(np.mean(to_gt[bp] <= tolerance_px))
+    recall = float(np.mean(to_pred[bg] <= tolerance_px))
+    return 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
+
+
 def first_visible(gt_masks: dict[int, np.ndarray], min_pixels: int) -> int | None:
     """The smallest frame index whose GT mask has ≥ ``min_pixels`` pixels, or ``None``."""
     for frame in sorted(gt_masks):
@@ -57,8 +87,10 @@ def first_visible(gt_masks: dict[int, np.ndarray], min_pixels: int) -> int | Non
 
 
 def evaluate_masks(predicted: dict[int, np.ndarray], gt_masks: dict[int, np.ndarray],
-                   min_pixels: int) -> dict[int, float]:
-    """IoU per frame where the GT structure has ≥ ``min_pixels`` pixels; a missing prediction counts as empty."""
+                   min_pixels: int, metric: Callable[[np.ndarray, np.ndarray], float] | None = None) -> dict[int, float]:
+    """IoU (or ``metric(pred, gt)``, e.g. :func:`boundary_f`) per frame where the GT structure has
+    ≥ ``min_pixels`` pixels; a missing prediction counts as empty."""
+    metric = iou if metric is None else metric
     scores = {}
     for frame, gt in sorted(gt_masks.items()):
         if np.count_nonzero(gt) < min_pixels:
@@ -68,7 +100,7 @@ def evaluate_masks(predicted: dict[int, np.ndarray], gt_masks: dict[int, np.ndar
             pred = np.zeros_like(gt, dtype=bool)
         elif pred.shape != gt.shape:
             pred = resize_mask(pred, gt.shape)
-        scores[frame] = iou(pred, gt)
+        scores[frame] = metric(pred, gt)
     return scores
 
 
@@ -150,13 +182,20 @@ def propagate_by_flow(images: list[np.ndarray], seed_row: int, seed_mask: np.nda
     return [m for m in masks if m is not None]
 
 
-def summarise(scores: dict[int, float], prefix: str) -> dict[str, float]:
-    """``{prefix}_miou``, ``{prefix}_iou_median``, ``{prefix}_frames`` from per-frame IoUs."""
+def summarise(scores: dict[int, float], prefix: str, boundary_scores: dict[int, float] | None = None
+              ) -> dict[str, float]:
+    """``{prefix}_miou``, ``{prefix}_iou_median``, ``{prefix}_frames`` from per-frame IoUs, and
+    ``{prefix}_boundary_f`` (mean boundary F, 2 px) when ``boundary_scores`` are given."""
     values = np.array([v for v in scores.values() if np.isfinite(v)])
     if len(values) == 0:
         return {f"{prefix}_frames": 0}
-    return {f"{prefix}_miou": float(values.mean()), f"{prefix}_iou_median": float(np.median(values)),
-            f"{prefix}_frames": int(len(values))}
+    out = {f"{prefix}_miou": float(values.mean()), f"{prefix}_iou_median": float(np.median(values)),
+           f"{prefix}_frames": int(len(values))}
+    if boundary_scores is not None:
+        f = np.array([v for v in boundary_scores.values() if np.isfinite(v)])
+        if len(f):
+            out[f"{prefix}_boundary_f"] = float(f.mean())
+    return out
 
 
 def plot_iou_histogram(path: str | Path, scores_by_method: dict[str, Iterable[float]]) -> None:

@@ -348,14 +348,15 @@ def gt_structure_masks(gt: GroundTruth, frames: list[int], label: int) -> dict[i
 def evaluate_annotation(annotate: AnnotateFn | None, gt: GroundTruth, registered: list[int], ingested: list[int],
                         conf: EvaluateConfig, eval_dir: Path, notes: list[str],
                         run_images: Callable[[int], np.ndarray] | None = None) -> dict[str, float]:
-    """mIoU of ``annotate`` (ours) and of the flow baseline on the registered frames showing the structure.
+    """mIoU and boundary F (2 px) of ``annotate`` (ours) and of the flow baseline on the registered frames
+    showing the structure.
 
     Both are seeded with the GT mask of the first registered frame where the structure is visible;
     that seed frame itself is not scored. The baseline runs over every ingested frame in order
     (the video it would see), on the phantom's frames when they are beside ``gt_dir`` (input
     resolution), else on ``run_images(frame)``.
     """
-    from arthrosplat.evaluate.annotation import (evaluate_masks, first_visible, plot_iou_histogram,
+    from arthrosplat.evaluate.annotation import (boundary_f, evaluate_masks, first_visible, plot_iou_histogram,
                                                  propagate_by_flow, structure_label, summarise)
 
     label = structure_label(gt.names, conf.structure)
@@ -368,8 +369,10 @@ def evaluate_annotation(annotate: AnnotateFn | None, gt: GroundTruth, registered
     out: dict[str, float] = {"annotation_seed_frame": int(seed)}
     scores: dict[str, dict[int, float]] = {}
     if annotate is not None:
-        scores["ours"] = evaluate_masks(annotate(seed, gt_masks[seed]), scored, conf.min_structure_pixels)
-        out.update(summarise(scores["ours"], "annotation"))
+        predicted = annotate(seed, gt_masks[seed])
+        scores["ours"] = evaluate_masks(predicted, scored, conf.min_structure_pixels)
+        out.update(summarise(scores["ours"], "annotation",
+                             evaluate_masks(predicted, scored, conf.min_structure_pixels, boundary_f)))
     if "baseline" not in conf.skip:
         order = sorted(ingested)
         images = []
@@ -389,7 +392,8 @@ def evaluate_annotation(annotate: AnnotateFn | None, gt: GroundTruth, registered
             masks = propagate_by_flow(images, order.index(seed), gt_masks[seed], fov, method=conf.flow)
             predicted = {f: m for f, m in zip(order, masks)}
             scores["baseline"] = evaluate_masks(predicted, scored, conf.min_structure_pixels)
-            out.update(summarise(scores["baseline"], "baseline"))
+            out.update(summarise(scores["baseline"], "baseline",
+                                 evaluate_masks(predicted, scored, conf.min_structure_pixels, boundary_f)))
         elif images:
             notes.append(f"baseline: the seed frame {seed} was not ingested")
     if scores:

@@ -16,9 +16,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     parser.add_argument("out", metavar="OUT", help="output folder (created; a previous phantom there is replaced)")
-    parser.add_argument("--motion", choices=("common", "pivot", "inout", "roll"), default="common",
+    parser.add_argument("--motion", choices=("common", "pivot", "inout", "roll", "approach", "orbit"), default="common",
                         help="scope motion through the portal: common (clinical mix), pivot (about the "
-                             "portal), inout (along the shaft), roll (about the shaft) (default: %(default)s)")
+                             "portal), inout (along the shaft), roll (about the shaft); scripted at the ACL: approach "
+                             "(advancing on it), orbit (around it, looking away and back) (default: %(default)s)")
     parser.add_argument("--frames", type=int, default=200, help="number of frames (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the motion and the sensor noise (default: %(default)s)")

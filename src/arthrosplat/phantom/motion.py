@@ -27,7 +27,11 @@ from arthrosplat.phantom.anatomy import free_space_distance
 
 log = logging.getLogger(__name__)
 
-MOTIONS = ("common", "pivot", "inout", "roll")
+MOTIONS = ("common", "pivot", "inout", "roll", "approach", "orbit")
+
+#: Scripted motions: the scope aims at a structure (the ACL's midpoint) instead of drawing sinusoids.
+SCRIPTED = ("approach", "orbit")
+SCRIPT_SECONDS = 8.0                             # one pass of a scripted motion (200 frames at 25 fps)
 
 #: Peak amplitudes per motion: yaw (deg), pitch (deg), roll (deg), depth (mm).
 AMPLITUDES: dict[str, tuple[float, float, float, float]] = {
@@ -35,6 +39,9 @@ AMPLITUDES: dict[str, tuple[float, float, float, float]] = {
     "roll": (4.0, 3.0, 80.0, 1.0),
     "inout": (5.0, 4.0, 5.0, 7.0),
     "common": (18.0, 11.0, 50.0, 5.0),
+    # scripted: orbit angle about the line of sight (deg), look-away (deg), wobble (deg), depth travel (mm)
+    "approach": (0.0, 0.0, 1.0, 14.0),
+    "orbit": (70.0, 60.0, 1.0, 4.0),
 }
 
 PORTAL_XZ = (15.0, 4.0)                         # anterolateral, just above the joint line
@@ -193,9 +200,71 @@ def plan_trajectory(motion: str, frames: int, fps: float, seed: int, *, view_ang
     raise ArthrosplatError(f"no safe {motion} scope motion found for seed {seed}")
 
 
+def _aim(target: np.ndarray, depth: float, spin: float, view_angle_deg: float) -> tuple[float, float, float]:
+    """Yaw, pitch, roll (rad) that put ``target`` on the optical axis of a scope inserted ``depth`` mm.
+
+    The shaft must lie ``view_angle_deg`` off the line of sight; of that cone of shafts the one
+    nearest the nominal direction, turned by ``spin`` (rad) about the line of sight, is taken (so
+    ``spin`` moves the tip around the target). Fixed-point iteration: the tip moves with the shaft.
+    """
+    nominal = NOMINAL_TARGET - PORTAL
+    nominal /= np.linalg.norm(nominal)
+    down, side = _basis(nominal)
+    alpha = np.radians(view_angle_deg)
+    axis = nominal.copy()
+    for _ in range(12):
+        sight = target - (PORTAL + depth * axis)
+        sight /= np.linalg.norm(sight)
+        ortho = nominal - sight * (nominal @ sight)
+        ortho /= np.linalg.norm(ortho)
+        other = np.cross(sight, ortho)
+        towards_shaft = np.cos(spin) * ortho + np.sin(spin) * other
+        axis = np.cos(alpha) * sight + np.sin(alpha) * towards_shaft
+    yaw = np.arctan2(axis @ side, axis @ nominal)
+    pitch = np.arctan2(axis @ down, axis @ nominal)
+    axis_n = nominal + np.tan(yaw) * side + np.tan(pitch) * down
+    axis_n /= np.linalg.norm(axis_n)
+    e1, e2 = _basis(axis_n)
+    sight = target - (PORTAL + depth * axis_n)
+    roll = np.arctan2(sight @ e2, sight @ e1)
+    return float(yaw), float(pitch), float(roll)
+
+
+def _scripted_params(motion: str, rng: np.random.Generator, times: np.ndarray, scale: float,
+                     view_angle_deg: float = 30.0) -> np.ndarray:
+    """``approach``: the scope advances on the ACL (it grows from small to filling much of the view);
+    ``orbit``: the tip swings around the line of sight to the ACL (seeing it from either side),
+    looking away from it halfway and coming back. One pass lasts ``SCRIPT_SECONDS``."""
+    from arthrosplat.phantom.anatomy import ACL
+
+    spin_deg, away_deg, wobble_deg, travel_mm = np.array(AMPLITUDES[motion]) * scale
+    s = np.clip(np.asarray(times, dtype=np.float64) / SCRIPT_SECONDS, 0.0, 1.0)
+    centre = 0.5 * (ACL[0] + ACL[1])
+    wobble = np.radians(_smooth_signals(rng, times, np.full(3, wobble_deg)))
+    if motion == "approach":
+        ease = s * s * (3 - 2 * s)
+        depth = NOMINAL_DEPTH_MM - 5.0 + travel_mm * ease
+        spin = np.zeros_like(s)
+        offset = np.zeros((len(s), 3))
+    else:
+        spin = np.radians(spin_deg) * np.sin(2 * np.pi * s)
+        depth = NOMINAL_DEPTH_MM + 2.0 + travel_mm * np.sin(4 * np.pi * s)
+        # Halfway through the view swings up the notch to the femoral roof and back: the ACL leaves.
+        bump = np.exp(-(((s - 0.5) / 0.08) ** 2))
+        offset = np.outer(np.tan(np.radians(away_deg)) * bump * 25.0, np.array([0.0, -0.3, 1.0]) / np.hypot(0.3, 1.0))
+    params = np.empty((len(s), 4))
+    for i in range(len(s)):
+        params[i, :3] = _aim(centre + offset[i], depth[i], spin[i], view_angle_deg)
+    params[:, :3] += wobble
+    params[:, 3] = depth
+    return params
+
+
 def sample_params(motion: str, seed: int, attempt: int, times: np.ndarray, scale: float) -> np.ndarray:
     """The motion parameters ``[N, 4]`` (yaw, pitch, roll rad; depth mm) of one draw at ``times``."""
     rng = np.random.default_rng([seed, attempt, MOTIONS.index(motion)])
+    if motion in SCRIPTED:
+        return _scripted_params(motion, rng, np.asarray(times, dtype=np.float64), scale)
     yaw_deg, pitch_deg, roll_deg, depth_mm = np.array(AMPLITUDES[motion]) * scale
     signals = _smooth_signals(rng, np.asarray(times, dtype=np.float64),
                               np.array([yaw_deg, pitch_deg, roll_deg, depth_mm]))

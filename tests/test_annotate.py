@@ -1,0 +1,185 @@
+"""Annotation around the 3D label: boundary F against a hand count, edge refinement, click regions,
+occlusion in the exported masks, the scripted phantom motions and the CLI's edit flags."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+
+def test_boundary_f_against_a_hand_count():
+    from arthrosplat.evaluate.annotation import boundary, boundary_f
+
+    gt = np.zeros((30, 30), bool)
+    gt[5:15, 5:15] = True
+    pred = np.zeros_like(gt)
+    pred[5:15, 8:18] = True                     # the same square 3 px to the right
+    assert boundary(gt).sum() == 36
+    # Hand count: of the prediction's 36 boundary pixels, its top and bottom rows have 9 of 10
+    # within 2 px of the GT's boundary (cols 8..16), its left column 4 of 8 inner pixels (rows
+    # 6, 7, 12, 13: the GT's top or bottom row is ≤ 2 away, its left column 3), its right column
+    # none (3 px from the GT's right column). 22 / 36 both ways by symmetry.
+    assert boundary_f(pred, gt) == pytest.approx(22 / 36)
+    assert boundary_f(gt, gt) == 1.0
+    assert boundary_f(pred, gt, tolerance_px=3.0) == 1.0
+    assert boundary_f(np.zeros_like(gt), gt) == 0.0
+    assert np.isnan(boundary_f(np.zeros_like(gt), np.zeros_like(gt)))
+
+
+def test_summarise_reports_boundary_f():
+    from arthrosplat.evaluate.annotation import boundary_f, evaluate_masks, summarise
+
+    gt = np.zeros((30, 30), bool)
+    gt[5:15, 5:15] = True
+    shifted = np.roll(gt, 3, axis=1)
+    masks = {0: gt, 1: gt}
+    pred = {0: gt, 1: shifted}
+    out = summarise(evaluate_masks(pred, masks, 1), "x", evaluate_masks(pred, masks, 1, boundary_f))
+    assert out["x_boundary_f"] == pytest.approx((1 + 22 / 36) / 2)
+
+
+def _disc_image(shift: float = 0.0):
+    """A bright disc (radius 12 px) on a dark textured background, 64×64, and its true mask."""
+    rng = np.random.default_rng(0)
+    u, v = np.meshgrid(np.arange(64) + 0.5, np.arange(64) + 0.5)
+    inside = (u - 32 - shift) ** 2 + (v - 32) ** 2 <= 12**2
+    image = np.where(inside[..., None], [200, 120, 110], [60, 70, 90]).astype(np.float64)
+    image += rng.normal(0, 6, image.shape)
+    return np.clip(image, 0, 255).astype(np.uint8), inside
+
+
+def test_refine_edges_snaps_a_ragged_projection_to_the_frame():
+    from arthrosplat.ar.annotate import refine_edges
+    from arthrosplat.evaluate.annotation import boundary_f, iou
+
+    image, truth = _disc_image()
+    rng = np.random.default_rng(1)
+    # The projected label: the disc 1.5 px too wide with a ragged rim (straddling Gaussians).
+    u, v = np.meshgrid(np.arange(64) + 0.5, np.arange(64) + 0.5)
+    radius = 13.5 + rng.uniform(-1.5, 1.5, size=(64, 64))
+    coverage = ((u - 32) ** 2 + (v - 32) ** 2 <= radius**2).astype(np.float32)
+    before = coverage >= 0.5
+    after = refine_edges(image, coverage)
+    assert boundary_f(before, truth, 1.0) < 0.6
+    assert boundary_f(after, truth, 1.0) > 0.95 and iou(after, truth) > 0.95
+
+
+def test_click_region_stays_inside_the_allowed_mask_and_the_colour():
+    from arthrosplat.ar.annotate import click_region
+
+    image, truth = _disc_image()
+    allowed = np.ones_like(truth)
+    allowed[:, 40:] = False
+    region = click_region(image, np.array([[30.0, 30.0]]), allowed, tolerance=25)
+    assert region.sum() > 0.9 * (truth & allowed).sum()
+    assert not (region & ~allowed).any() and not (region & ~truth).any()
+    assert not click_region(image, np.array([[50.0, 30.0]]), allowed).any()   # outside allowed
+
+
+def test_scripted_motions_aim_at_the_acl():
+    from arthrosplat.geometry import invert_pose
+    from arthrosplat.phantom.anatomy import ACL
+    from arthrosplat.phantom.motion import plan_trajectory
+
+    centre = 0.5 * (ACL[0] + ACL[1])
+    approach = plan_trajectory("approach", 40, 5.0, 0)
+    distance = np.linalg.norm(approach.tips - centre, axis=1)
+    assert distance[-1] < 0.75 * distance[0]                  # the scope closes in
+    assert np.all(np.diff(distance) < 0.3)                     # steadily
+    cam = np.einsum("nij,j->ni", invert_pose(approach.T_world_cam)[:, :3, :3], centre) \
+        + invert_pose(approach.T_world_cam)[:, :3, 3]
+    off_axis = np.degrees(np.arccos(cam[:, 2] / np.linalg.norm(cam, axis=1)))
+    assert off_axis.max() < 10.0                               # the ACL stays near the centre
+    orbit = plan_trajectory("orbit", 40, 5.0, 0)
+    sight = centre - orbit.tips
+    sight /= np.linalg.norm(sight, axis=1, keepdims=True)
+    spread = np.degrees(np.arccos(np.clip(sight @ sight.T, -1, 1))).max()
+    assert spread > 25.0                                       # seen from clearly different sides
+    cam = np.einsum("nij,nj->ni", invert_pose(orbit.T_world_cam)[:, :3, :3], np.broadcast_to(centre, (40, 3))) \
+        + invert_pose(orbit.T_world_cam)[:, :3, 3]
+    off_axis = np.degrees(np.arccos(cam[:, 2] / np.linalg.norm(cam, axis=1)))
+    assert off_axis[[0, -1]].max() < 10.0 and off_axis[20] > 40.0   # looks away halfway, comes back
+
+
+def test_occluder_in_front_hides_the_label(tmp_path):
+    """A plate in front of half the ligament: the exported masks never cover the plate, and
+    visibility.json counts the hidden pixels."""
+    from test_segment3d import CAMERA, cylinder, front_pose, ligament_scene, scene_run, surfels, views
+
+    from arthrosplat.ar.annotate import label_masks
+    from arthrosplat.ar.model import GaussianModel
+    from arthrosplat.ar.session import ArRun
+    from arthrosplat.io import read_image
+
+    model, part = ligament_scene()
+    xs, ys = np.meshgrid(np.arange(-1.6, 0.0, 0.05), np.arange(-1.0, 0.6, 0.05))
+    plate = surfels(np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, 3.6)], 1),
+                    np.tile([0.0, 0.0, -1.0], (xs.size, 1)), (0.2, 0.8, 0.3), 0.05)
+    arrays = {k: np.concatenate([getattr(model, k).numpy(), plate[k]]) for k in ("means", "quats", "scales")}
+    occluded = GaussianModel.from_arrays(arrays["means"], arrays["quats"], arrays["scales"],
+                                         np.concatenate([model.opacities.numpy(), plate["opacities"]]),
+                                         np.concatenate([model.rgb(), plate["rgb"]]))
+    part = np.concatenate([part, np.full(len(plate["means"]), 9)])
+    paths = scene_run(tmp_path / "run", occluded)
+    session = ArRun(paths)
+    indices, poses = session.trajectory
+    # Seed on the view from behind (frame 1), where the plate does not hide the ligament.
+    seed = label_masks(occluded, np.nonzero(part == 0)[0], poses[1:2], CAMERA.K, CAMERA.width, CAMERA.height)[0]
+    view = session.view_constraint(int(indices[1]), session.mask_trimap(seed, int(indices[1])), "seed")
+    record = session.segment_label("acl", int(indices[1]), view=view)
+    assert not np.isin(record["gaussians"], np.nonzero(part == 9)[0]).any()
+    summary = session.export_label("acl", video=False)
+    plate_px = label_masks(occluded, np.nonzero(part == 9)[0], poses[:1], CAMERA.K, CAMERA.width, CAMERA.height)[0]
+    front = read_image(paths.annotations_dir / "acl" / f"{int(indices[0]):06d}.png", grayscale=True) > 127
+    assert plate_px.sum() > 300 and front.sum() > 100
+    assert (front & plate_px).sum() == 0, "the label bled onto the occluder"
+    rows = json.loads((paths.annotations_dir / "acl" / "visibility.json").read_text())
+    assert rows[0]["frame"] == int(indices[0]) and rows[0]["occluded_px"] > 100 and rows[0]["state"] == "visible"
+    assert summary["frames"] == len(indices)
+
+
+@pytest.mark.slow
+def test_cli_annotate_add_remove_end_to_end(tmp_path):
+    from test_ar import run_cli
+    from test_segment3d import CAMERA, back_pose, ligament_scene, scene_run, truth_masks
+
+    from arthrosplat.geometry import invert_pose, project_points
+    from arthrosplat.io import write_image
+
+    model, part = ligament_scene()
+    paths = scene_run(tmp_path / "run", model)
+    from test_segment3d import front_pose
+
+    seed = truth_masks(model, part, [0, 2], front_pose()[None])[0]     # spills onto the block
+    write_image(tmp_path / "seed.png", seed.astype(np.uint8) * 255)
+    run = str(paths.root)
+    code, _, err = run_cli("annotate", run, "--frame", "2", "--remove", "10,10", "--name", "acl")
+    assert code == 2 and "no label" in err
+    code, out, err = run_cli("-q", "annotate", run, "--frame", "0", "--mask", str(tmp_path / "seed.png"),
+                             "--name", "acl", "--no-video")
+    assert code == 0, err
+    first = json.loads(out)
+    assert first["prompts"] == 1 and first["method"] == "mask"
+    uv, _ = project_points(CAMERA.K, invert_pose(back_pose()), np.array([[1.75, 0.0, 5.0]]))
+    code, out, err = run_cli("-q", "annotate", run, "--frame", "2", "--remove", f"{uv[0, 0]},{uv[0, 1]}",
+                             "--name", "acl", "--no-video")
+    assert code == 0, err
+    second = json.loads(out)
+    assert second["method"] == "remove" and second["prompts"] == 2 and second["hard_bg"] > 0
+    labels = json.loads((paths.ar_dir / "labels.json").read_text())
+    ids = np.array(labels[0]["gaussians"])
+    assert np.isin(np.nonzero(part == 2)[0], ids).mean() < 0.05
+    assert np.isin(np.nonzero(part == 0)[0], ids).mean() > 0.95
+    # An --add click back on the block puts it back; --replace starts afresh from one prompt.
+    code, out, err = run_cli("-q", "annotate", run, "--frame", "2", "--add", f"{uv[0, 0]},{uv[0, 1]}",
+                             "--name", "acl", "--no-video")
+    assert code == 0, err
+    labels = json.loads((paths.ar_dir / "labels.json").read_text())
+    assert np.isin(np.nonzero(part == 2)[0], labels[0]["gaussians"]).mean() > 0.5
+    code, out, err = run_cli("-q", "annotate", run, "--frame", "0", "--mask", str(tmp_path / "seed.png"),
+                             "--name", "acl", "--replace", "--refine-edges", "--no-video")
+    assert code == 0, err
+    assert json.loads(out)["prompts"] == 1
+    assert len(list((paths.annotations_dir / "acl").glob("0*.png"))) == 8          # every registered frame
