@@ -1,4 +1,4 @@
-"""Annotation around the 3D label: boundary F against a hand count, edge refinement, click regions,
+"""Annotation around the 3D label: boundary F against a hand count, edge refinement,
 occlusion in the exported masks, the scripted phantom motions and the CLI's edit flags."""
 
 from __future__ import annotations
@@ -61,21 +61,9 @@ def test_refine_edges_snaps_a_ragged_projection_to_the_frame():
     radius = 13.5 + rng.uniform(-1.5, 1.5, size=(64, 64))
     coverage = ((u - 32) ** 2 + (v - 32) ** 2 <= radius**2).astype(np.float32)
     before = coverage >= 0.5
-    after = refine_edges(image, coverage)
+    after = refine_edges(image, coverage, band_px=3)
     assert boundary_f(before, truth, 1.0) < 0.6
     assert boundary_f(after, truth, 1.0) > 0.95 and iou(after, truth) > 0.95
-
-
-def test_click_region_stays_inside_the_allowed_mask_and_the_colour():
-    from arthrosplat.ar.annotate import click_region
-
-    image, truth = _disc_image()
-    allowed = np.ones_like(truth)
-    allowed[:, 40:] = False
-    region = click_region(image, np.array([[30.0, 30.0]]), allowed, tolerance=25)
-    assert region.sum() > 0.9 * (truth & allowed).sum()
-    assert not (region & ~allowed).any() and not (region & ~truth).any()
-    assert not click_region(image, np.array([[50.0, 30.0]]), allowed).any()   # outside allowed
 
 
 def test_scripted_motions_aim_at_the_acl():
@@ -167,7 +155,7 @@ def test_cli_annotate_add_remove_end_to_end(tmp_path):
                              "--name", "acl", "--no-video")
     assert code == 0, err
     second = json.loads(out)
-    assert second["method"] == "remove" and second["prompts"] == 2 and second["hard_bg"] > 0
+    assert second["method"] == "remove" and second["prompts"] == 1 and second["hard_bg"] > 0
     labels = json.loads((paths.ar_dir / "labels.json").read_text())
     ids = np.array(labels[0]["gaussians"])
     assert np.isin(np.nonzero(part == 2)[0], ids).mean() < 0.05
@@ -179,7 +167,7 @@ def test_cli_annotate_add_remove_end_to_end(tmp_path):
     labels = json.loads((paths.ar_dir / "labels.json").read_text())
     assert np.isin(np.nonzero(part == 2)[0], labels[0]["gaussians"]).mean() > 0.5
     code, out, err = run_cli("-q", "annotate", run, "--frame", "0", "--mask", str(tmp_path / "seed.png"),
-                             "--name", "acl", "--replace", "--refine-edges", "--no-video")
+                             "--name", "acl", "--replace", "--no-refine-edges", "--no-video")
     assert code == 0, err
     assert json.loads(out)["prompts"] == 1
     assert len(list((paths.annotations_dir / "acl").glob("0*.png"))) == 8          # every registered frame

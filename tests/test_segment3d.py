@@ -129,8 +129,8 @@ def scene():
     from arthrosplat.ar.segment3d import visibility
 
     model, part = ligament_scene()
-    visible = visibility(model, views(), CAMERA.K, CAMERA.width, CAMERA.height)
-    return model, part, visible
+    seen, eye = visibility(model, views(), CAMERA.K, CAMERA.width, CAMERA.height)
+    return model, part, seen, eye
 
 
 def test_label_from_one_side_covers_the_far_side(scene):
@@ -138,13 +138,15 @@ def test_label_from_one_side_covers_the_far_side(scene):
     from arthrosplat.ar.segment3d import segment
     from arthrosplat.evaluate.annotation import iou
 
-    model, part, visible = scene
+    from arthrosplat.ar.segment3d import neighbour_graph
+
+    model, part, visible, eye = scene
     evidence, seed = seed_evidence(model, part)
     ligament = part == 0
     means = model.means.numpy()
     far = ligament & (means[:, 2] > 5.25) & (np.abs(means[:, 0]) < 1.15)   # the side the seed view cannot see
     assert evidence.fg[far].max() < 0.05 < evidence.fg[ligament].max(), "the far side must be unseen in the seed"
-    label = segment(model, evidence, visible)
+    label = segment(model, evidence, visible, graph=neighbour_graph(model, eye=eye))
     assert label[far].mean() > 0.95, f"far side labelled {label[far].mean():.2f}"
     assert label[ligament].mean() > 0.95
     assert label[part == 1].mean() < 0.01 and label[part == 2].mean() < 0.02
@@ -153,10 +155,14 @@ def test_label_from_one_side_covers_the_far_side(scene):
     # seed-view-only selection (the old rule) leaves most of it out.
     from arthrosplat.ar.annotate import gaussians_under_mask
 
-    truth = truth_masks(model, part, [0], back_pose()[None])[0]
+    # (The knob of the ligament's colour behind its end comes in: no prompt says otherwise; see
+    # the --remove test. It is left out of the comparison.)
+    truth = truth_masks(model, part, [0, 4], back_pose()[None])[0]
     ours = label_masks(model, np.nonzero(label)[0], back_pose()[None], CAMERA.K, CAMERA.width, CAMERA.height)[0]
     old_ids, _ = gaussians_under_mask(model, front_pose(), CAMERA.K, CAMERA.width, CAMERA.height, seed)
     old = label_masks(model, old_ids, back_pose()[None], CAMERA.K, CAMERA.width, CAMERA.height)[0]
+    knob = truth_masks(model, part, [4], back_pose()[None])[0]
+    ours, old, truth = ours & ~knob, old & ~knob, truth & ~knob
     assert truth.sum() > 200
     assert iou(ours, truth) > 0.95
     assert iou(old, truth) < 0.6
@@ -202,10 +208,36 @@ def test_one_remove_click_takes_out_a_wrongly_included_neighbour(run_folder, tmp
     label[record["gaussians"]] = True
     assert label[part == 2].mean() < 0.05, f"{label[part == 2].mean():.2f} of the block is still labelled"
     assert label[part == 0].mean() > 0.95
-    assert len(record["hard_bg"]) > 0 and len(record["views"]) == 2
-    # The label reloads with both prompts, and solving again gives the same result.
+    assert len(record["hard_bg"]) > 0 and len(record["views"]) == 1 and "remove" in record["edits"][0]
+    # The label reloads with its prompt and seeds, and solving again gives the same result.
     again = ArRun(RunPaths(tmp_path / "run"))
     views = again.label_views(again.label("acl"))
-    assert [v["kind"] for v in views] == ["seed", "remove"]
+    assert [v["kind"] for v in views] == ["seed"]
     resolved = again.solve_label(views, record["hard_fg"], record["hard_bg"])
     assert np.array_equal(np.nonzero(resolved)[0], record["gaussians"])
+
+
+def test_one_remove_click_takes_out_a_hidden_neighbour_of_the_same_colour(run_folder, tmp_path):
+    """The knob behind the ligament's end has its colour and no prompt evidence: the 3D label takes
+    it in. One --remove click on it (from behind) takes all of it out, up to the crease where it
+    meets the ligament, which stays whole."""
+    import shutil
+
+    from arthrosplat.ar.session import ArRun
+    from arthrosplat.geometry import invert_pose, project_points
+    from arthrosplat.run import RunPaths
+
+    base, model, part = run_folder
+    shutil.copytree(base.root, tmp_path / "run")
+    session = ArRun(RunPaths(tmp_path / "run"))
+    indices, _ = session.trajectory
+    seed = truth_masks(model, part, [0], front_pose()[None])[0]
+    view = session.view_constraint(int(indices[0]), session.mask_trimap(seed, int(indices[0])), "seed")
+    label = np.zeros(len(model), bool)
+    label[session.segment_label("acl", int(indices[0]), view=view)["gaussians"]] = True
+    assert label[part == 4].mean() > 0.5, "the same-coloured knob should have come in"
+    uv, _ = project_points(CAMERA.K, invert_pose(back_pose()), np.array([[-1.55, -0.1, 6.1]]))
+    label[:] = False
+    label[session.click_edit("acl", int(indices[1]), uv, add=False)["gaussians"]] = True
+    assert label[part == 4].mean() < 0.1, f"{label[part == 4].mean():.2f} of the knob is still labelled"
+    assert label[part == 0].mean() > 0.95

@@ -152,34 +152,7 @@ def label_masks(model: GaussianModel, ids: np.ndarray, T_world_cam: np.ndarray, 
     return masks
 
 
-def click_region(image: np.ndarray, uv: np.ndarray, allowed: np.ndarray, tolerance: int = 12) -> np.ndarray:
-    """The part of ``allowed [H, W]`` bool a click designates: pixels colour-connected to it.
-
-    A flood fill from each clicked pixel ``uv [P, 2]`` (pixel coordinates) over ``image [H, W, 3]``
-    uint8, stepping to 4-neighbours within ``tolerance`` grey levels per channel of the pixel it
-    came from, never leaving ``allowed``. A click outside ``allowed`` designates nothing.
-
-    Returns:
-        ``[H, W]`` bool.
-    """
-    import cv2
-
-    allowed = np.asarray(allowed, dtype=bool)
-    H, W = allowed.shape
-    region = np.zeros((H, W), dtype=bool)
-    bgr = cv2.cvtColor(np.ascontiguousarray(image, dtype=np.uint8), cv2.COLOR_RGB2BGR)
-    for pu, pv in np.asarray(uv, dtype=np.float64).reshape(-1, 2):
-        c, r = int(np.floor(pu)), int(np.floor(pv))
-        if not (0 <= c < W and 0 <= r < H) or not allowed[r, c]:
-            continue
-        fill = np.pad(~allowed, 1, constant_values=True).astype(np.uint8)
-        cv2.floodFill(bgr.copy(), fill, (c, r), (0, 0, 0), (tolerance,) * 3, (tolerance,) * 3,
-                      4 | cv2.FLOODFILL_MASK_ONLY | (2 << 8))
-        region |= fill[1:-1, 1:-1] == 2
-    return region
-
-
-def refine_edges(image: np.ndarray, coverage: np.ndarray, band_px: int = 2, iterations: int = 2,
+def refine_edges(image: np.ndarray, coverage: np.ndarray, band_px: int = 1, iterations: int = 1,
                  valid: np.ndarray | None = None) -> np.ndarray:
     """Snap a projected label to the frame's edges: GrabCut in a band around its boundary.
 

@@ -65,8 +65,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="refine label NAME: the surface at these pixels of --frame does not belong to it")
     annotate.add_argument("--replace", action="store_true",
                           help="start label NAME afresh from this prompt (default: refine it when it exists)")
-    annotate.add_argument("--refine-edges", action="store_true",
-                          help="snap each frame's mask to the frame's edges (GrabCut in a 2 px band)")
+    annotate.add_argument("--no-refine-edges", action="store_true",
+                          help="keep each frame's mask as the model renders it (default: snap it to the frame's edges "
+                               "with GrabCut in a 1 px band around its boundary)")
     annotate.add_argument("--name", required=True, help="label name (letters, digits, _ - .)")
     annotate.add_argument("--sam", metavar="DIR",
                           help="local SAM weights (a transformers save_pretrained folder); default $ARTHROSPLAT_SAM, "
@@ -154,7 +155,7 @@ def run_annotate(args: argparse.Namespace) -> int:
     from arthrosplat.io import read_image
     from arthrosplat.run import RunPaths
 
-    session = ArRun(RunPaths(args.run), device=args.device, refine_edges=args.refine_edges)
+    session = ArRun(RunPaths(args.run), device=args.device, refine_edges=not args.no_refine_edges)
     check_name(args.name)
     session.pose(args.frame)
     exists = not args.replace and any(r.get("name") == args.name for r in session.labels())

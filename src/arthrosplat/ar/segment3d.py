@@ -52,11 +52,13 @@ class SegmentSettings:
     (a fully seen Gaussian's evidence is ±``evidence``); ``appearance``: weight of the colour term;
     ``evidence_px``: prompt weight (pixels' worth) at which a Gaussian's evidence is trusted fully;
     ``visible_px``: keyframe visibility (pixels' worth) at which its colour is trusted fully;
-    ``bins``: chromaticity histogram bins per axis; ``max_gap``: edges longer than this many
+    ``bins``: chromaticity histogram bins per axis; ``crease_spacings``: how sharply concave
+    creases cut the graph (:func:`neighbour_graph`); ``max_gap``: edges longer than this many
     spacings are dropped.
     """
 
     k: int = 10
+    crease_spacings: float = 4.0
     smoothness: float = 1.0
     evidence: float = 4.0
     appearance: float = 0.6
@@ -101,8 +103,32 @@ def chromaticity(rgb: np.ndarray) -> np.ndarray:
     return np.where(total > 1e-6, rgb[:, :2] / np.maximum(total, 1e-6), 1.0 / 3.0)
 
 
-def neighbour_graph(model: GaussianModel, settings: SegmentSettings = SegmentSettings()) -> Graph:
-    """The ``k``-nearest-neighbour graph of the Gaussians' centres with GaussianCut-style weights."""
+def oriented_normals(model: GaussianModel, eye: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Surface normals ``[N, 3]`` turned towards the camera that sees each Gaussian (``eye [N, 3]``,
+    from :func:`visibility`; an unseen Gaussian faces the mean of the cameras), and flatness ``[N]``."""
+    normals, flatness = model.normals()
+    if eye is None:
+        return normals, flatness
+    means = model.means.detach().cpu().numpy().astype(np.float64)
+    seen = np.isfinite(eye).all(axis=1)
+    towards = np.where(seen[:, None], eye, np.nanmean(eye, axis=0) if seen.any() else means.mean(axis=0)) - means
+    flip = (normals * towards).sum(axis=1) < 0
+    normals[flip] *= -1.0
+    return normals, flatness
+
+
+def neighbour_graph(model: GaussianModel, settings: SegmentSettings = SegmentSettings(),
+                    eye: np.ndarray | None = None) -> Graph:
+    """The ``k``-nearest-neighbour graph of the Gaussians' centres with GaussianCut-style weights.
+
+    ``eye [N, 3]`` (:func:`visibility`) orients the normals so that creases tell convex from
+    concave: an edge across a concave crease (where a ligament meets the bone, or two structures
+    touch) is weakened by exp(−(κ·r)²), κ = −Δp·Δn / |Δp|² its curvature and r =
+    ``crease_spacings`` × spacing, while convex bends (around a ligament) keep full weight — so
+    the cut runs along the creases between parts (the minima rule of part segmentation), not
+    around the bend where the seed view's evidence ends. Without ``eye`` the unoriented
+    alignment |nᵢ·nⱼ|² is used.
+    """
     from scipy.spatial import cKDTree
 
     means = model.means.detach().cpu().numpy().astype(np.float64)
@@ -124,10 +150,15 @@ def neighbour_graph(model: GaussianModel, settings: SegmentSettings = SegmentSet
     chroma = chromaticity(model.rgb())
     contrast = ((chroma[i] - chroma[j]) ** 2).sum(axis=1)
     beta = 1.0 / (2.0 * max(float(contrast.mean()), 1e-12)) if len(contrast) else 0.0
-    normals, flatness = model.normals()
+    normals, flatness = oriented_normals(model, eye)
     flat = flatness < 0.5
-    align = np.abs((normals[i] * normals[j]).sum(axis=1))
-    align = np.where(flat[i] & flat[j], align, 1.0) ** 2
+    if eye is None:
+        align = np.abs((normals[i] * normals[j]).sum(axis=1)) ** 2
+    else:
+        step = means[j] - means[i]
+        kappa = (step * (normals[j] - normals[i])).sum(axis=1) / np.maximum((step**2).sum(axis=1), 1e-12)
+        align = np.exp(-(np.maximum(-kappa, 0.0) * settings.crease_spacings * spacing) ** 2)
+    align = np.where(flat[i] & flat[j], align, 1.0)
     h = 2.0 * spacing
     w = np.exp(-beta * contrast) * align * np.exp(-(d / h) ** 2)
     return Graph(i.astype(np.int64), j.astype(np.int64), w, spacing)
@@ -135,8 +166,12 @@ def neighbour_graph(model: GaussianModel, settings: SegmentSettings = SegmentSet
 
 def view_evidence(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,
                   fg_masks: np.ndarray, bg_masks: np.ndarray, weights: np.ndarray | None = None,
-                  batch: int = 4) -> tuple[np.ndarray, np.ndarray]:
+                  batch: int = 4, facing: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Blending weight of every Gaussian inside foreground and background regions of C views.
+
+    With ``facing`` a flat Gaussian's weight is scaled by cos² of the angle between its normal and
+    its line of sight: seen edge-on, a surfel on the structure's rim straddles the silhouette and
+    spills onto the background; its word is taken from the views that face it (and the graph).
 
     Args:
         T_world_cam: ``[C, 4, 4]``; ``K``: ``[3, 3]``.
@@ -156,22 +191,45 @@ def view_evidence(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, 
         s = slice(start, start + batch)
         maps = np.stack([fg_masks[s], bg_masks[s]], axis=1).astype(np.float32)
         w, _, _ = blending_weights(model, T[s], K, width, height, maps)
-        fg += (w[:, :, 0] * weights[s, None]).sum(axis=0)
-        bg += (w[:, :, 1] * weights[s, None]).sum(axis=0)
+        scale = weights[s, None] * (_facing(model, T[s]) if facing else 1.0)
+        fg += (w[:, :, 0] * scale).sum(axis=0)
+        bg += (w[:, :, 1] * scale).sum(axis=0)
     return fg, bg
 
 
+def _facing(model: GaussianModel, T_world_cam: np.ndarray) -> np.ndarray:
+    """``[C, N]`` cos² of each flat Gaussian's normal to its line of sight from each camera (1 for round ones)."""
+    normals, flatness = model.normals()
+    means = model.means.detach().cpu().numpy().astype(np.float64)
+    sight = T_world_cam[:, None, :3, 3] - means[None]
+    cos = np.abs((sight * normals[None]).sum(axis=2)) / np.maximum(np.linalg.norm(sight, axis=2), 1e-12)
+    return np.where(flatness[None] < 0.5, cos**2, 1.0)
+
+
 def visibility(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,
-               valid: np.ndarray | None = None, batch: int = 4) -> np.ndarray:
-    """``[N]`` float64: each Gaussian's blending weight summed over every pixel of views ``T_world_cam [C, 4, 4]``."""
+               valid: np.ndarray | None = None, batch: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """How much views ``T_world_cam [C, 4, 4]`` see each Gaussian, and from where.
+
+    Returns:
+        ``seen [N]`` float64: blending weight summed over every pixel (inside ``valid``) of every
+        view; ``eye [N, 3]``: the centre of the camera that sees the Gaussian most (world frame;
+        nan for a Gaussian no view shows) — the side its surface faces.
+    """
     T = np.asarray(T_world_cam, dtype=np.float64).reshape(-1, 4, 4)
     ones = np.ones((height, width), np.float32) if valid is None else np.asarray(valid, np.float32)
     total = np.zeros(len(model))
+    best = np.zeros(len(model))
+    eye = np.full((len(model), 3), np.nan)
     for start in range(0, len(T), batch):
         chunk = T[start:start + batch]
         w, _, _ = blending_weights(model, chunk, K, width, height, np.broadcast_to(ones, (len(chunk), 1, height, width)))
-        total += w[:, :, 0].sum(axis=0)
-    return total
+        w = w[:, :, 0]
+        total += w.sum(axis=0)
+        top = w.argmax(axis=0)
+        better = w[top, np.arange(len(model))] > np.maximum(best, 1e-6)
+        best[better] = w[top[better], np.nonzero(better)[0]]
+        eye[better] = chunk[top[better], :3, 3]
+    return total, eye
 
 
 def click_gaussians(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,
@@ -283,7 +341,7 @@ def segment(model: GaussianModel, evidence: Evidence, visible: np.ndarray, *, gr
 
     Args:
         evidence: prompt weights and hard seeds per Gaussian (:func:`view_evidence`, :func:`click_gaussians`).
-        visible: ``[N]`` keyframe visibility (:func:`visibility`), pixels' worth.
+        visible: ``[N]`` keyframe visibility (:func:`visibility`'s ``seen``), pixels' worth.
         graph: a precomputed :func:`neighbour_graph` (built when ``None``).
     """
     n = len(model)

@@ -82,10 +82,12 @@ class ArRun:
         paths: the run folder.
         device: torch device for rendering (``"cpu"``; a CUDA device uses gsplat when installed).
         settings: how surface points are picked.
+        segment_settings: the 3D segmentation's weights (``ar.segment3d``).
+        refine_edges: snap every label mask to its frame's edges (``annotate.refine_edges``).
     """
 
     def __init__(self, paths: RunPaths, *, device: str = "cpu", settings: PickSettings = PickSettings(),
-                 segment_settings: SegmentSettings = SegmentSettings(), refine_edges: bool = False) -> None:
+                 segment_settings: SegmentSettings = SegmentSettings(), refine_edges: bool = True) -> None:
         self.paths = paths
         self.device = device
         self.settings = settings
@@ -335,12 +337,13 @@ class ArRun:
         """The Gaussians' neighbour graph (``ar.segment3d.neighbour_graph``)."""
         from arthrosplat.ar.segment3d import neighbour_graph
 
-        return neighbour_graph(self.model, self.segment_settings)
+        return neighbour_graph(self.model, self.segment_settings, self.gaussian_visibility[1])
 
     @cached_property
-    def gaussian_visibility(self) -> np.ndarray:
-        """``[N]`` each Gaussian's blending weight summed over the keyframes (every registered frame,
-        at most ``VISIBILITY_VIEWS`` of them evenly spaced, when the run has no sparse map)."""
+    def gaussian_visibility(self) -> tuple[np.ndarray, np.ndarray]:
+        """``ar.segment3d.visibility`` from the keyframes (every registered frame, at most
+        ``VISIBILITY_VIEWS`` of them evenly spaced, when the run has no sparse map):
+        ``(seen [N], eye [N, 3])``."""
         from arthrosplat.ar.segment3d import visibility
 
         poses = None
@@ -387,7 +390,7 @@ class ArRun:
         evidence.hard_fg[np.asarray(hard_fg, dtype=np.int64)] = True
         evidence.hard_bg[np.asarray(hard_bg, dtype=np.int64)] = True
         evidence.hard_fg &= ~evidence.hard_bg          # the later word (a removal) wins
-        return segment(self.model, evidence, self.gaussian_visibility, graph=self.gaussian_graph,
+        return segment(self.model, evidence, self.gaussian_visibility[0], graph=self.gaussian_graph,
                        settings=self.segment_settings)
 
     def label_views(self, record: dict[str, Any]) -> list[dict[str, Any]]:
@@ -445,22 +448,16 @@ class ArRun:
         return record
 
     def click_edit(self, name: str, frame: int, uv_input: np.ndarray, *, add: bool) -> dict[str, Any]:
-        """``--add`` / ``--remove`` clicks on ``frame``: the Gaussians under them become hard seeds, and the
-        frame region the click designates (the click's colour-connected part of the label's mask for a
-        removal, of the rest of the view for an addition) a view constraint weighted ``EDIT_WEIGHT``."""
-        from arthrosplat.ar.annotate import click_region
+        """``--add`` / ``--remove`` clicks on ``frame``: the visible Gaussians under them become hard
+        foreground / background seeds of label ``name``, which is re-solved with all its prompts (the
+        cut carries the click over the part it lies on, up to the part's creases)."""
         from arthrosplat.ar.segment3d import click_gaussians
 
-        record = self.label(name)
+        self.label(name)
         uv = self.mapping.to_working(np.asarray(uv_input, np.float64).reshape(-1, 2))
-        T = self.pose(frame)
-        ids = click_gaussians(self.model, T, self.camera.K, self.camera.width, self.camera.height, uv)
-        current = self.render_label(self.label_ids(record), [frame])[1][0]
-        region = click_region(self.frame_image(frame), uv, current if not add else ~current & self.fov_mask)
-        trimap = np.where(region, 255 if add else 0, 128).astype(np.uint8)
-        view = self.view_constraint(frame, trimap, "add" if add else "remove", EDIT_WEIGHT)
+        ids = click_gaussians(self.model, self.pose(frame), self.camera.K, self.camera.width, self.camera.height, uv)
         prompt = {"add" if add else "remove": np.asarray(uv_input, float).reshape(-1, 2).tolist()}
-        return self.segment_label(name, frame, view=view, add_ids=ids if add else (), remove_ids=() if add else ids,
+        return self.segment_label(name, frame, add_ids=ids if add else (), remove_ids=() if add else ids,
                                   prompt=prompt)
 
     def add_label(self, name: str, frame: int, ids: np.ndarray, *, prompt: dict[str, Any] | None = None,

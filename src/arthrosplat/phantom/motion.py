@@ -41,7 +41,7 @@ AMPLITUDES: dict[str, tuple[float, float, float, float]] = {
     "common": (18.0, 11.0, 50.0, 5.0),
     # scripted: orbit angle about the line of sight (deg), look-away (deg), wobble (deg), depth travel (mm)
     "approach": (0.0, 0.0, 1.0, 14.0),
-    "orbit": (70.0, 60.0, 1.0, 4.0),
+    "orbit": (70.0, 80.0, 1.0, 4.0),
 }
 
 PORTAL_XZ = (15.0, 4.0)                         # anterolateral, just above the joint line
