@@ -266,3 +266,20 @@ def test_real_click_in_the_browser_places_a_landmark(viewer):
     assert placed is not None, f"the click never reached the tool; status: {viewer.status.content}"
     depth = placed["point"][2]
     assert min(abs(depth - 4.5), abs(depth - 6.0)) < 0.01, "the landmark is not on the visible surface"
+
+
+def test_add_and_remove_clicks_refine_the_label(viewer):
+    """The viewer's add / remove click tools put hard seeds on the clicked Gaussians and re-solve the label."""
+    from arthrosplat.viewer.app import View
+
+    T = viewer.poses[0]
+    view = View(T, CAMERA.K, CAMERA.width, CAMERA.height)
+    before = set(viewer.annotate_view(view, box=(28, 12, 80, 52), name="edits")["gaussians"])
+    viewer.name_input.value = "edits"
+    viewer.tool.value = "remove from label (click)"
+    record = viewer.handle_click(*click_ray(T, 54.5, 32.5), view)
+    assert record["hard_bg"] and not set(record["hard_bg"]) & set(record["gaussians"])
+    assert set(record["gaussians"]) < before
+    viewer.tool.value = "add to label (click)"
+    record = viewer.handle_click(*click_ray(T, 54.5, 32.5), view)
+    assert record["hard_fg"] and not record["hard_bg"] and set(record["hard_fg"]) <= set(record["gaussians"])

@@ -453,10 +453,19 @@ class ArRun:
         cut carries the click over the part it lies on, up to the part's creases)."""
         from arthrosplat.ar.segment3d import click_gaussians
 
-        self.label(name)
         uv = self.mapping.to_working(np.asarray(uv_input, np.float64).reshape(-1, 2))
-        ids = click_gaussians(self.model, self.pose(frame), self.camera.K, self.camera.width, self.camera.height, uv)
         prompt = {"add" if add else "remove": np.asarray(uv_input, float).reshape(-1, 2).tolist()}
+        return self.click_edit_view(name, frame, self.pose(frame), self.camera.K, self.camera.width,
+                                    self.camera.height, uv, add=add, prompt=prompt)
+
+    def click_edit_view(self, name: str, frame: int, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,
+                        uv: np.ndarray, *, add: bool, prompt: dict[str, Any] | None = None) -> dict[str, Any]:
+        """:meth:`click_edit` on any view (the viewer's browser camera): clicks ``uv [P, 2]`` in its pixels."""
+        from arthrosplat.ar.segment3d import click_gaussians
+
+        self.label(name)
+        ids = click_gaussians(self.model, T_world_cam, K, width, height, uv)
+        prompt = prompt or {"add" if add else "remove": np.asarray(uv, float).reshape(-1, 2).tolist(), "view": "viewer"}
         return self.segment_label(name, frame, add_ids=ids if add else (), remove_ids=() if add else ids,
                                   prompt=prompt)
 

@@ -30,7 +30,7 @@ from arthrosplat.run import RunPaths
 log = logging.getLogger(__name__)
 
 VIEW_LONG_SIDE = 320
-TOOLS = ("measure", "landmark", "annotate (click)", "calibrate")
+TOOLS = ("measure", "landmark", "annotate (click)", "add to label (click)", "remove from label (click)", "calibrate")
 DISPLAYS = ("input + overlay", "side by side", "blend")
 
 
@@ -313,14 +313,16 @@ class ViewerApp:
                      screen_pos: tuple[float, float] | None = None) -> dict[str, Any] | None:
         """Apply the selected click tool to a click ray (world origin ``[3]``, direction ``[3]``)."""
         tool = str(self.tool.value)
-        if tool == "annotate (click)":
+        if tool in ("annotate (click)", "add to label (click)", "remove from label (click)"):
             view = view or self.current_view()
             if screen_pos is None:
                 uv, _ = project_points(view.K, invert_pose(view.T_world_cam), (origin + direction)[None])
                 point_px = uv[0]
             else:
                 point_px = np.array([screen_pos[0] * view.width, screen_pos[1] * view.height])
-            return self.annotate_view(view, points=point_px[None], name=str(self.name_input.value))
+            if tool == "annotate (click)":
+                return self.annotate_view(view, points=point_px[None], name=str(self.name_input.value))
+            return self.edit_label(view, point_px, add=tool == "add to label (click)", name=str(self.name_input.value))
         point, sigma = self.pick(origin, direction, view)
         if tool == "landmark":
             record = self.session.add_landmark(str(self.name_input.value), point, sigma=sigma)
@@ -381,7 +383,7 @@ class ViewerApp:
 
         import torch
 
-        from arthrosplat.ar.annotate import gaussians_under_mask, grabcut_mask, sam_mask
+        from arthrosplat.ar.annotate import grabcut_mask, sam_mask
         from arthrosplat.ar.model import render
 
         with torch.no_grad():
@@ -392,17 +394,32 @@ class ViewerApp:
             mask = sam_mask(image, sam, box=box, points=points, device=self.session.device)
         else:
             mask = grabcut_mask(image, box=box, points=points, valid=alpha[0].numpy() > 0.5)
-        ids, _ = gaussians_under_mask(self.session.model, view.T_world_cam, view.K, view.width, view.height, mask)
-        if len(ids) == 0:
+        if not mask.any():
             raise ArthrosplatError("no visible Gaussian under the selection")
         prompt = {"method": "sam" if sam else "grabcut", "view": "viewer",
                   **({"box": list(map(float, box))} if box is not None else {}),
                   **({"points": np.asarray(points, float).tolist()} if points is not None else {})}
-        record = self.session.add_label(name, self.current_frame, ids, prompt=prompt,
-                                        mask_pixels=int(np.count_nonzero(mask)))
+        # The same 3D segmentation as `arthrosplat annotate`: a new label, or one more prompt on it.
+        from arthrosplat.ar.session import EDIT_WEIGHT, check_name
+
+        exists = any(r.get("name") == check_name(name) for r in self.session.labels())
+        trimap = np.where(mask, 255, np.where(alpha[0].numpy() > 0.5, 0, 128)).astype(np.uint8)
+        constraint = self.session.view_constraint(self.current_frame, trimap, "box" if box is not None else "points",
+                                                  EDIT_WEIGHT if exists else 1.0, view.T_world_cam, view.K)
+        record = self.session.segment_label(name, self.current_frame, view=constraint, prompt=prompt,
+                                            mask_pixels=int(np.count_nonzero(mask)))
+        return self._label_changed(record)
+
+    def edit_label(self, view: View, point_px: np.ndarray, *, add: bool, name: str) -> dict[str, Any]:
+        """An add / remove click (``view``'s pixels) on label ``name``: hard seeds, the label re-solved."""
+        record = self.session.click_edit_view(name, self.current_frame, view.T_world_cam, view.K, view.width,
+                                              view.height, np.asarray(point_px, float)[None], add=add)
+        return self._label_changed(record)
+
+    def _label_changed(self, record: dict[str, Any]) -> dict[str, Any]:
         self._draw_splats()
         self.show_frame(self.current_frame)
-        self.say(f"label **{name}**: {len(ids)} Gaussians")
+        self.say(f"label **{record['name']}**: {len(record['gaussians'])} Gaussians")
         return record
 
     def save(self) -> list[dict[str, Any]]:
