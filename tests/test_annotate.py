@@ -88,7 +88,8 @@ def test_scripted_motions_aim_at_the_acl():
     cam = np.einsum("nij,nj->ni", invert_pose(orbit.T_world_cam)[:, :3, :3], np.broadcast_to(centre, (40, 3))) \
         + invert_pose(orbit.T_world_cam)[:, :3, 3]
     off_axis = np.degrees(np.arccos(cam[:, 2] / np.linalg.norm(cam, axis=1)))
-    assert off_axis[[0, -1]].max() < 10.0 and off_axis[20] > 40.0   # looks away halfway, comes back
+    # Comes onto the ACL from elsewhere, looks away past halfway and comes back.
+    assert off_axis[0] > 40.0 and off_axis[10:16].max() < 10.0 and off_axis[22] > 40.0 and off_axis[-1] < 10.0
 
 
 def test_occluder_in_front_hides_the_label(tmp_path):

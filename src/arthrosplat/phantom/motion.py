@@ -233,8 +233,9 @@ def _aim(target: np.ndarray, depth: float, spin: float, view_angle_deg: float) -
 def _scripted_params(motion: str, rng: np.random.Generator, times: np.ndarray, scale: float,
                      view_angle_deg: float = 30.0) -> np.ndarray:
     """``approach``: the scope advances on the ACL (it grows from small to filling much of the view);
-    ``orbit``: the tip swings around the line of sight to the ACL (seeing it from either side),
-    looking away from it halfway and coming back. One pass lasts ``SCRIPT_SECONDS``."""
+    ``orbit``: the tip swings around the line of sight to the ACL (seeing it from either side); the
+    view comes onto the ACL from the notch roof at the start, and leaves it and comes back past
+    halfway. One pass lasts ``SCRIPT_SECONDS``."""
     from arthrosplat.phantom.anatomy import ACL
 
     spin_deg, away_deg, wobble_deg, travel_mm = np.array(AMPLITUDES[motion]) * scale
@@ -249,8 +250,10 @@ def _scripted_params(motion: str, rng: np.random.Generator, times: np.ndarray, s
     else:
         spin = np.radians(spin_deg) * np.sin(2 * np.pi * s)
         depth = NOMINAL_DEPTH_MM + 2.0 + travel_mm * np.sin(4 * np.pi * s)
-        # Halfway through the view swings up the notch to the femoral roof and back: the ACL leaves.
-        bump = np.exp(-(((s - 0.5) / 0.08) ** 2))
+        # The view starts up the notch on the femoral roof and comes down onto the ACL (the seed
+        # frame then sees it small and partly, at the edge of the view); past halfway it swings
+        # up again and back: the ACL leaves and returns.
+        bump = np.exp(-((s / 0.12) ** 2)) + np.exp(-(((s - 0.55) / 0.08) ** 2))
         offset = np.outer(np.tan(np.radians(away_deg)) * bump * 25.0, np.array([0.0, -0.3, 1.0]) / np.hypot(0.3, 1.0))
     params = np.empty((len(s), 4))
     for i in range(len(s)):
