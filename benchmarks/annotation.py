@@ -20,8 +20,9 @@ import json
 import logging
 import shutil
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -34,7 +35,7 @@ def ideal_run(phantom: Path, run: Path, count: int, seed: int = 0, every: int = 
 
     from arthrosplat.camera import Camera
     from arthrosplat.geometry import invert_pose, project_points, read_tum
-    from arthrosplat.io import read_image, write_image, write_json
+    from arthrosplat.io import read_image, write_json
     from arthrosplat.phantom import load_gt_mesh
     from arthrosplat.run import RunPaths
     from arthrosplat.splat.gaussians import rgb_to_sh0
@@ -91,14 +92,19 @@ def ideal_run(phantom: Path, run: Path, count: int, seed: int = 0, every: int = 
     opac = np.full(len(points), np.log(0.95 / 0.05))
     write_gaussian_ply(paths.splat_ply, points, quats, scales, opac, rgb_to_sh0(rgb)[:, None, :],
                        np.zeros((len(points), 0, 3)))
-    return {"gaussians": int(len(points)), "spacing_mm": spacing, "frames": int(len(indices))}
+    return {"gaussians": len(points), "spacing_mm": spacing, "frames": len(indices)}
 
 
 def score_trial(phantom: Path, run: Path, min_pixels: int) -> dict[str, Any]:
     """mIoU and boundary F of every method on one trial."""
     from arthrosplat.ar.session import ArRun
-    from arthrosplat.evaluate.annotation import (boundary_f, evaluate_masks, first_visible, propagate_by_flow,
-                                                 summarise)
+    from arthrosplat.evaluate.annotation import (
+        boundary_f,
+        evaluate_masks,
+        first_visible,
+        propagate_by_flow,
+        summarise,
+    )
     from arthrosplat.io import read_image
     from arthrosplat.run import RunPaths
 

@@ -95,7 +95,7 @@ def test_scripted_motions_aim_at_the_acl():
 def test_occluder_in_front_hides_the_label(tmp_path):
     """A plate in front of half the ligament: the exported masks never cover the plate, and
     visibility.json counts the hidden pixels."""
-    from test_segment3d import CAMERA, cylinder, front_pose, ligament_scene, scene_run, surfels, views
+    from test_segment3d import CAMERA, ligament_scene, scene_run, surfels
 
     from arthrosplat.ar.annotate import label_masks
     from arthrosplat.ar.model import GaussianModel

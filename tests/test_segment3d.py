@@ -135,10 +135,8 @@ def scene():
 
 def test_label_from_one_side_covers_the_far_side(scene):
     from arthrosplat.ar.annotate import label_masks
-    from arthrosplat.ar.segment3d import segment
+    from arthrosplat.ar.segment3d import neighbour_graph, segment
     from arthrosplat.evaluate.annotation import iou
-
-    from arthrosplat.ar.segment3d import neighbour_graph
 
     model, part, visible, eye = scene
     evidence, seed = seed_evidence(model, part)

@@ -82,7 +82,7 @@ class Evidence:
     hard_bg: np.ndarray
 
     @classmethod
-    def empty(cls, n: int) -> "Evidence":
+    def empty(cls, n: int) -> Evidence:
         return cls(np.zeros(n), np.zeros(n), np.zeros(n, bool), np.zeros(n, bool))
 
 

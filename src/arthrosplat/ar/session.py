@@ -451,8 +451,6 @@ class ArRun:
         """``--add`` / ``--remove`` clicks on ``frame``: the visible Gaussians under them become hard
         foreground / background seeds of label ``name``, which is re-solved with all its prompts (the
         cut carries the click over the part it lies on, up to the part's creases)."""
-        from arthrosplat.ar.segment3d import click_gaussians
-
         uv = self.mapping.to_working(np.asarray(uv_input, np.float64).reshape(-1, 2))
         prompt = {"add" if add else "remove": np.asarray(uv_input, float).reshape(-1, 2).tolist()}
         return self.click_edit_view(name, frame, self.pose(frame), self.camera.K, self.camera.width,
