@@ -23,7 +23,8 @@ min-cut (PyMaxflow, Boykov–Kolmogorov):
   from the mean colour contrast over the edges (GrabCut's rule), ``h`` the typical neighbour
   spacing, normals the flat Gaussians' shortest axes (1 for round ones).
 
-Of the cut's foreground only the connected parts (over the graph) that hold prompt evidence or
+A Gaussian no prompt sees leans slightly (``prior``) to the background, so the label reaches into
+unseen surface only as far as the graph holds it. Of the cut's foreground only the connected parts (over the graph) that hold prompt evidence or
 a hard seed are kept: a structure that is one connected surface comes out whole, a separate
 object of the same colour does not join.
 """
@@ -48,7 +49,8 @@ HARD = 1e9
 class SegmentSettings:
     """Weights of the min-cut energy (the defaults were tuned on the phantom trials, ``docs/ar.md``).
 
-    ``k``: neighbours per Gaussian; ``smoothness``: λ; ``evidence``: weight of the prompt term
+    ``k``: neighbours per Gaussian; ``smoothness``: λ; ``prior``: the lean to the background of a
+    Gaussian no prompt sees; ``evidence``: weight of the prompt term
     (a fully seen Gaussian's evidence is ±``evidence``); ``appearance``: weight of the colour term;
     ``evidence_px``: prompt weight (pixels' worth) at which a Gaussian's evidence is trusted fully;
     ``visible_px``: keyframe visibility (pixels' worth) at which its colour is trusted fully;
@@ -59,7 +61,8 @@ class SegmentSettings:
 
     k: int = 10
     crease_spacings: float = 4.0
-    smoothness: float = 1.0
+    smoothness: float = 0.5
+    prior: float = 0.1
     evidence: float = 4.0
     appearance: float = 0.6
     evidence_px: float = 0.5
@@ -357,6 +360,9 @@ def segment(model: GaussianModel, evidence: Evidence, visible: np.ndarray, *, gr
         raise ArthrosplatError("the prompts select no visible Gaussian")
     negative = ((evidence.bg > evidence.fg) & (evidence.bg >= 0.05)) | evidence.hard_bg
     trust = np.minimum(1.0, np.asarray(visible, np.float64) / settings.visible_px)
+    # Where no prompt saw a Gaussian, a slight lean to "not it": the label reaches into unseen
+    # surface only as far as the graph holds it (the far side of a ligament, not a loose tail).
+    prior = np.where(seen > 0.05 * settings.evidence_px, 0.0, settings.prior)
     # A click is the user's word: its Gaussians weigh as much in the colour model as all the
     # mask evidence together (so a removed neighbour's colour stops pulling its rest in).
     fg_w = np.where(positive, np.maximum(evidence.fg, 1.0), 0.0)
@@ -365,7 +371,7 @@ def segment(model: GaussianModel, evidence: Evidence, visible: np.ndarray, *, gr
     fg_w, bg_w = fg_w + click_fg, bg_w + click_bg
     label = positive
     for _ in range(2):
-        unary = data + settings.appearance * trust * _appearance(chroma, fg_w, bg_w, settings.bins)
+        unary = data + settings.appearance * trust * _appearance(chroma, fg_w, bg_w, settings.bins) - prior
         label = _connected_to_evidence(graph, _cut(graph, unary, evidence, settings.smoothness), positive)
         # GrabCut's second round: the colour models from the first labelling (weighted by how
         # much of each Gaussian is seen), the prompts' background kept.
