@@ -369,7 +369,6 @@ def segment(model: GaussianModel, evidence: Evidence, visible: np.ndarray, *, gr
     bg_w = np.where(negative, np.maximum(evidence.bg, 1.0), 0.0)
     click_fg, click_bg = _click_weights(evidence, fg_w, bg_w)
     fg_w, bg_w = fg_w + click_fg, bg_w + click_bg
-    label = positive
     for _ in range(2):
         unary = data + settings.appearance * trust * _appearance(chroma, fg_w, bg_w, settings.bins) - prior
         label = _connected_to_evidence(graph, _cut(graph, unary, evidence, settings.smoothness), positive)
