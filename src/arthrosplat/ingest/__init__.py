@@ -14,6 +14,7 @@ Public API, imported lazily so that ``arthrosplat --help`` does not load NumPy o
 - :class:`IngestConfig`, :func:`main` (the stage),
 - :func:`load_frames`, :func:`load_mask`, :func:`read_frames_index` (for later stages),
 - :func:`detect_fov_mask`, :func:`detect_field_stop`, :class:`FieldStop` (the pure detector),
+- :func:`specular_mask` (per-frame specular highlights),
 - :func:`add_ingest_arguments`, :func:`ingest_config_from_args` (shared CLI options).
 """
 
@@ -30,6 +31,7 @@ _EXPORTS = {
     "detect_fov_mask": "mask",
     "detect_field_stop": "mask",
     "FieldStop": "mask",
+    "specular_mask": "specular",
     "add_ingest_arguments": "cli",
     "ingest_config_from_args": "cli",
 }
