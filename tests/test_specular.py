@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from arthrosplat.errors import ArthrosplatError
-from arthrosplat.ingest.specular import MAX_BLOB_FRACTION, margin_px, specular_mask
+from arthrosplat.ingest.specular import CORE_LEVEL, HALO_LEVEL, MAX_BLOB_FRACTION, MAX_CHROMA, margin_px, specular_mask
 
 H, W = 120, 160
 
@@ -35,7 +35,7 @@ def test_white_discs_are_found_with_their_margin() -> None:
     image = tissue()
     discs = [(30.0, 30.0, 3.0), (100.0, 40.0, 5.0), (60.0, 90.0, 2.0)]
     for cx, cy, r in discs:
-        paint_disc(image, cx, cy, r, (252, 250, 247))
+        paint_disc(image, cx, cy, r, (254, 252, 249))
     mask = specular_mask(image)
     m = margin_px(H, W)
     for cx, cy, r in discs:
@@ -59,8 +59,10 @@ def test_soft_highlight_grows_into_its_halo() -> None:
     image = np.clip((1.0 - weight) * image + weight * 255.0, 0, 255).astype(np.uint8)
     mask = specular_mask(image)
     rgb = image.astype(int)
-    halo = (rgb.max(axis=2) >= 200) & ((rgb.max(axis=2) - rgb.min(axis=2)) <= 0.25 * rgb.max(axis=2)) & (d < 15)
-    assert halo.sum() > 9
+    halo = ((rgb.max(axis=2) >= HALO_LEVEL) & ((rgb.max(axis=2) - rgb.min(axis=2)) <= MAX_CHROMA * rgb.max(axis=2))
+            & (d < 15))
+    core = (rgb.max(axis=2) >= CORE_LEVEL) & halo
+    assert halo.sum() > core.sum() > 0
     assert mask[halo].all()
     assert not mask[d > 3.0 * 3.0 + margin_px(H, W) + 2].any()
 
@@ -70,7 +72,7 @@ def test_not_highlights() -> None:
     # Saturated red (clipped R, strong chroma): bright synovium, not a highlight.
     red = paint_disc(image, 40.0, 40.0, 6.0, (255, 90, 70))
     # White but not bright enough.
-    dull = paint_disc(image, 120.0, 40.0, 5.0, (215, 212, 210))
+    dull = paint_disc(image, 120.0, 40.0, 5.0, (CORE_LEVEL - 6, CORE_LEVEL - 8, CORE_LEVEL - 9))
     # Bright white but larger than the blob limit: overexposed cartilage.
     side = int(np.ceil(np.sqrt(2.0 * MAX_BLOB_FRACTION * H * W)))
     image[70:70 + side, 20:20 + side] = (250, 250, 250)

@@ -16,6 +16,12 @@ It is found per frame, on three cues:
 The kept blobs are then dilated by a margin (:func:`margin_px`, ~1 % of the image's shorter side,
 at least 2 px) for the halo and the blur around the blob, which carry the highlight's gradient
 (a corner detector fires on it) without crossing the thresholds. Everything is vectorised OpenCV.
+
+The levels are tight because lit cartilage and meniscus are themselves bright and nearly white
+(ivory): on the phantom with ``--speculars`` (192×160, 4 frames) looser levels (235 / 200 / 0.25)
+flagged 10 % of the field of view, mostly diffuse cartilage; these find 99.7 % of the pixels whose
+specular term alone reaches a quarter of full scale, and 54 % of what they flag (margin included)
+carries a specular term of at least a tenth of full scale (``docs/ingest.md``).
 """
 
 from __future__ import annotations
@@ -26,11 +32,11 @@ import numpy as np
 from arthrosplat.errors import ArthrosplatError
 
 #: Brightest channel (of 255) at which a pixel can seed a highlight.
-CORE_LEVEL = 235
+CORE_LEVEL = 245
 #: Brightest channel (of 255) to which a seeded highlight grows.
-HALO_LEVEL = 200
+HALO_LEVEL = 230
 #: Largest ``(max − min) / max`` of a highlight's pixels.
-MAX_CHROMA = 0.25
+MAX_CHROMA = 0.15
 #: Largest blob, as a fraction of the field of view's area (the whole image without ``valid``).
 MAX_BLOB_FRACTION = 0.03
 

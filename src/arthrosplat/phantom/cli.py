@@ -31,6 +31,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="render through OpenCV lens distortion, e.g. --distortion=-0.12,0.02,0,0 (with '=' "
                              "when the first is negative); camera.json then carries it and the ground-truth maps "
                              "follow the distorted pixels (default: none)")
+    parser.add_argument("--instruments", action="store_true",
+                        help="a metal instrument enters and leaves the view in front of the tissue "
+                             "(gt/instrument/ masks, gt/instrument.json per-frame pose)")
+    parser.add_argument("--speculars", action="store_true",
+                        help="a wetter film with stronger highlights, and their masks in gt/specular/")
+    parser.add_argument("--debris", type=int, default=0, metavar="N",
+                        help="N floating debris particles and bubbles (gt/debris/ masks) (default: %(default)s)")
+    parser.add_argument("--blurred-frames", type=float, default=0.0, metavar="FRACTION",
+                        help="blur this fraction of the frames by camera shake (gt/blurred_frames.json) "
+                             "(default: %(default)s)")
     parser.set_defaults(func=run)
 
 
@@ -45,7 +55,9 @@ def run(args: argparse.Namespace) -> int:
         except ValueError:
             raise ArthrosplatError(f"--distortion wants comma-separated numbers, got {args.distortion!r}") from None
     conf = PhantomConfig(frames=args.frames, width=args.width, height=args.height, fps=args.fps,
-                         motion=args.motion, seed=args.seed, motion_blur=args.motion_blur, distortion=distortion)
+                         motion=args.motion, seed=args.seed, motion_blur=args.motion_blur, distortion=distortion,
+                         instruments=args.instruments, speculars=args.speculars, debris=args.debris,
+                         blurred_frames=args.blurred_frames)
     summary = generate(args.out, conf)
     motion = summary["motion"]
     print(f"phantom: {summary['frames']} frames {args.width}x{args.height} @ {args.fps:g} fps, motion "

@@ -25,6 +25,11 @@ from arthrosplat.phantom.render import Optics
 log = logging.getLogger(__name__)
 
 MOTION_BLUR_SAMPLES = 5
+#: Specular strength multiplier of ``PhantomConfig.speculars``.
+SPECULAR_SCALE = 2.5
+#: A ground-truth highlight is a pixel whose specular term alone reaches this linear level after
+#: vignetting and gain (half of full scale, 186 of 255 grey levels after gamma, before the diffuse part).
+SPECULAR_GT_LEVEL = 0.5
 
 
 @dataclass(frozen=True)
@@ -49,6 +54,13 @@ class PhantomConfig:
             ideal pinhole, the default). With it, ``camera.json`` carries the coefficients and
             every ground-truth map is in the distorted frames' pixel grid.
         optics: field stop, light, vignetting, exposure and noise parameters.
+        instruments: render a metal instrument entering and leaving the view in front of the
+            tissue (``gt/instrument/``, ``gt/instrument.json``: its per-frame pose).
+        speculars: a wetter film (``SPECULAR_SCALE`` × every material's specular strength) and the
+            ground-truth highlight masks ``gt/specular/``.
+        debris: number of floating debris particles and bubbles (``gt/debris/``, ``gt/debris.json``).
+        blurred_frames: fraction of frames blurred by camera shake (``gt/blurred_frames.json``).
+        See ``phantom/transient.py``; all off by default.
     """
 
     frames: int = 200
@@ -64,6 +76,10 @@ class PhantomConfig:
     voxel_mm: float = 0.4
     distortion: tuple[float, ...] = ()
     optics: Optics = field(default_factory=Optics)
+    instruments: bool = False
+    speculars: bool = False
+    debris: int = 0
+    blurred_frames: float = 0.0
 
     def validate(self) -> None:
         """Raise ``ArthrosplatError`` naming the first unusable setting."""
@@ -86,6 +102,10 @@ class PhantomConfig:
         if len(self.distortion) not in (0, 4, 5):
             raise ArthrosplatError(f"distortion takes 4 or 5 OpenCV coefficients (k1 k2 p1 p2 [k3]), "
                                    f"got {len(self.distortion)}")
+        if not 0 <= self.debris <= 500:
+            raise ArthrosplatError(f"debris takes 0–500 particles, got {self.debris}")
+        if not 0.0 <= self.blurred_frames <= 0.5:
+            raise ArthrosplatError(f"blurred_frames is a fraction of the frames within 0–0.5, got {self.blurred_frames}")
         if any(abs(c) > 1.0 for c in self.distortion):
             raise ArthrosplatError(f"distortion coefficients beyond ±1 are not a mild lens: {self.distortion}")
 
@@ -118,6 +138,7 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
 
     from arthrosplat.geometry import write_tum
     from arthrosplat.io import save_npy, write_image, write_json
+    from arthrosplat.phantom import transient
     from arthrosplat.phantom.anatomy import PART_NAMES, build_knee_mesh
     from arthrosplat.phantom.landmarks import knee_landmarks
     from arthrosplat.phantom.motion import plan_trajectory, sample_params, scope_poses
@@ -131,10 +152,17 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
     gt = out / "gt"
     knee = build_knee_mesh(conf.voxel_mm)
     camera = scope_camera(conf.width, conf.height, conf.optics, conf.distortion)
-    renderer = Renderer(knee, camera, conf.optics)
+    renderer = Renderer(knee, camera, conf.optics, SPECULAR_SCALE if conf.speculars else 1.0)
     trajectory = plan_trajectory(conf.motion, conf.frames, conf.fps, conf.seed,
                                  view_angle_deg=conf.view_angle_deg, margin_mm=conf.margin_mm)
     poses = trajectory.T_world_cam
+    fov_deg = conf.optics.fov_deg
+    instrument = (transient.instrument_path(poses, trajectory.times, conf.seed, fov_deg)
+                  if conf.instruments else None)
+    debris = (transient.debris_field(conf.debris, poses, trajectory.times, conf.seed, fov_deg)
+              if conf.debris else None)
+    blur_kernels = transient.blurred_frame_kernels(conf.frames, conf.blurred_frames, conf.width, conf.seed)
+    instrument_rows: list[dict[str, Any]] = []
 
     camera.save(out / "camera.json")
     write_image(gt / "fov_mask.png", renderer.mask.astype(np.uint8) * 255)
@@ -152,6 +180,23 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
                                trajectory.amplitude_scale)
         return scope_poses(params, conf.view_angle_deg)[0]
 
+    def with_transients(radiance: np.ndarray, hits, T: np.ndarray, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """Composite the instrument and the debris over the tissue by depth; per field-stop pixel
+        object kind ``[N]`` (0 tissue, 1 instrument, 2 debris)."""
+        if instrument is None and debris is None:
+            return radiance, np.zeros(len(renderer.pixel_index), dtype=np.int64)
+        o = conf.optics
+        tool = None if instrument is None else (instrument.tips[index], instrument.bases[index], instrument.radius_mm)
+        overlay = transient.render_overlay(renderer.rays_cam, T, o.light_offset_mm, o.light_power,
+                                           o.spot_exponent, o.ambient, tool, debris,
+                                           float(trajectory.times[index]))
+        tissue_depth = np.where(hits.depth > 0, hits.depth, np.inf)
+        front = overlay.depth < tissue_depth
+        flat = radiance.reshape(-1, 3)
+        rows = renderer.pixel_index[front]
+        flat[rows] = overlay.radiance[front]
+        return radiance, np.where(front, overlay.kind, 0)
+
     def frames() -> Iterator[np.ndarray]:
         gain = None
         for index in tqdm(range(conf.frames), desc=f"phantom {conf.motion}", unit="frame"):
@@ -159,9 +204,13 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
             hits = renderer.trace(T)
             if conf.motion_blur:
                 sub_poses = sub_exposure_poses(index)
-                radiance = sum(renderer.radiance(renderer.trace(sub), sub) for sub in sub_poses) / len(sub_poses)
+                radiance = sum(with_transients(renderer.radiance(sub_hits, sub), sub_hits, sub, index)[0]
+                               for sub in sub_poses for sub_hits in [renderer.trace(sub)]) / len(sub_poses)
+                kind = with_transients(np.zeros_like(radiance), hits, T, index)[1]
             else:
-                radiance = renderer.radiance(hits, T)
+                radiance, kind = with_transients(renderer.radiance(hits, T), hits, T, index)
+            if index in blur_kernels:
+                radiance = transient.blur_inside(radiance, renderer.mask, blur_kernels[index])
             brightness = renderer.brightness(radiance)
             wanted = conf.optics.exposure_target / max(brightness, 1e-9)
             if gain is None:
@@ -180,6 +229,17 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
             save_npy(gt / "normals" / f"{name}.npy", renderer.to_image_plane(normals_cam))
             write_image(gt / "labels" / f"{name}.png", renderer.to_image_plane(hits.parts.astype(np.uint8)))
             depth_stats.append(float(np.median(hits.depth[hits.depth > 0])))
+            if instrument is not None:
+                write_image(gt / "instrument" / f"{name}.png",
+                            renderer.to_image_plane(((kind == 1) * 255).astype(np.uint8)))
+                instrument_rows.append({"index": index, "tip": instrument.tips[index].tolist(),
+                                        "base": instrument.bases[index].tolist(),
+                                        "visible_px": int((kind == 1).sum())})
+            if debris is not None:
+                write_image(gt / "debris" / f"{name}.png", renderer.to_image_plane(((kind == 2) * 255).astype(np.uint8)))
+            if conf.speculars:
+                highlight = (renderer.specular(hits, T) * gain * renderer.vignette() >= SPECULAR_GT_LEVEL) & (kind == 0)
+                write_image(gt / "specular" / f"{name}.png", renderer.to_image_plane((highlight * 255).astype(np.uint8)))
             yield image
 
     count = write_video(out / "video.mp4", frames(), conf.fps)
@@ -192,6 +252,29 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
                        "radius": conf.optics.field_stop_fraction * min(conf.width, conf.height)},
         "frames": exposure_rows,
     })
+    files: dict[str, str] = {}
+    if instrument is not None:
+        write_json(gt / "instrument.json", {
+            "description": "per frame the instrument's capsule in the world frame: axis from tip to base "
+                           "(mm) and radius; the union over frames is its swept volume",
+            "unit": "mm", "radius_mm": instrument.radius_mm, "frames": instrument_rows})
+        files.update(instrument="gt/instrument/%06d.png", instrument_json="gt/instrument.json")
+    if debris is not None:
+        write_json(gt / "debris.json", {
+            "description": "floating spheres: centre at time t = centre + velocity * t (world mm, s); "
+                           "kind 0 bubble, 1 tissue fragment",
+            "unit": "mm", "particles": [
+                {"centre": c.tolist(), "velocity": v.tolist(), "radius": float(r), "kind": int(k)}
+                for c, v, r, k in zip(debris.centres, debris.velocities, debris.radii, debris.kinds)]})
+        files.update(debris="gt/debris/%06d.png", debris_json="gt/debris.json")
+    if conf.speculars:
+        files.update(specular="gt/specular/%06d.png")
+    if conf.blurred_frames:
+        write_json(gt / "blurred_frames.json", {
+            "description": "frames blurred by camera shake during the exposure (linear kernel, px)",
+            "frames": sorted(blur_kernels),
+            "kernel_length_px": {str(k): float(v.shape[0]) for k, v in sorted(blur_kernels.items())}})
+        files.update(blurred_frames="gt/blurred_frames.json")
     tips = trajectory.tips
     axes = poses[:, :3, 2]
     turn = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", axes[1:], axes[:-1]), -1.0, 1.0)))
@@ -216,6 +299,7 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
             "mesh": "gt/mesh.ply", "labels_json": "gt/labels.json", "trajectory": "gt/trajectory.tum",
             "depth": "gt/depth/%06d.npy", "normals": "gt/normals/%06d.npy", "labels": "gt/labels/%06d.png",
             "fov_mask": "gt/fov_mask.png", "exposure": "gt/exposure.json", "landmarks": "gt/landmarks.json",
+            **files,
         },
         "seconds": round(time.time() - started, 2),
     }

@@ -17,7 +17,7 @@ from numba import njit, prange
 
 from arthrosplat.camera import Camera
 from arthrosplat.phantom.anatomy import PART_NAMES, KneeMesh
-from arthrosplat.phantom.shading import SPECULAR, fibre_frames, material_table, shade
+from arthrosplat.phantom.shading import SPECULAR, fibre_frames, material_table, shade, specular_radiance
 
 
 @dataclass(frozen=True)
@@ -108,7 +108,8 @@ class Hits:
 class Renderer:
     """Renders one camera (intrinsics, field stop) against one knee mesh."""
 
-    def __init__(self, knee: KneeMesh, camera: Camera, optics: Optics) -> None:
+    def __init__(self, knee: KneeMesh, camera: Camera, optics: Optics, specular_scale: float = 1.0) -> None:
+        """``specular_scale`` multiplies every material's specular strength (a wetter film)."""
         import trimesh
         from trimesh.ray.ray_pyembree import RayMeshIntersector
 
@@ -128,6 +129,7 @@ class Renderer:
         self._vignetting = vignetting(camera.width, camera.height, optics)
         self._materials = material_table(max(PART_NAMES))
         self._frames = fibre_frames()
+        self._specular = SPECULAR * np.array([specular_scale, 1.0])
 
     def trace(self, T_world_cam: np.ndarray) -> Hits:
         """First hits of every field-stop pixel's ray from camera pose ``T_world_cam [4, 4]``."""
@@ -148,11 +150,24 @@ class Renderer:
         eye = T_world_cam[:3, 3]
         light = eye + R[:, 1] * o.light_offset_mm
         values = shade(hits.points, hits.normals, hits.parts, light, eye, np.ascontiguousarray(R[:, 2]),
-                       o.light_power, o.spot_exponent, o.ambient, self._materials, SPECULAR, self._frames,
+                       o.light_power, o.spot_exponent, o.ambient, self._materials, self._specular, self._frames,
                        hits.depth, 1.0 / self.camera.fx)
         image = np.zeros((self.camera.height * self.camera.width, 3))
         image[self.pixel_index] = values
         return image.reshape(self.camera.height, self.camera.width, 3)
+
+    def specular(self, hits: Hits, T_world_cam: np.ndarray) -> np.ndarray:
+        """The specular part of ``radiance`` per field-stop pixel ``[N]`` (linear, before exposure)."""
+        o = self.optics
+        R = T_world_cam[:3, :3]
+        eye = T_world_cam[:3, 3]
+        light = eye + R[:, 1] * o.light_offset_mm
+        return specular_radiance(hits.points, hits.normals, hits.parts, light, eye, np.ascontiguousarray(R[:, 2]),
+                                 o.light_power, o.spot_exponent, self._materials, self._specular)
+
+    def vignette(self) -> np.ndarray:
+        """Vignetting per field-stop pixel ``[N]``."""
+        return self._vignetting.ravel()[self.pixel_index]
 
     def to_image_plane(self, values: np.ndarray, fill: float = 0.0) -> np.ndarray:
         """Scatter per-field-stop-pixel ``values [N, ...]`` into an ``[H, W, ...]`` image."""

@@ -235,3 +235,49 @@ def shade(points: np.ndarray, normals: np.ndarray, parts: np.ndarray, light: np.
         out[i, 1] = ag * diffuse + spec * irradiance
         out[i, 2] = ab * diffuse + spec * irradiance
     return out
+
+
+@njit(cache=True, parallel=True)
+def specular_radiance(points: np.ndarray, normals: np.ndarray, parts: np.ndarray, light: np.ndarray,
+                      eye: np.ndarray, axis: np.ndarray, power: float, spot_exponent: float,
+                      materials: np.ndarray, specular: np.ndarray) -> np.ndarray:
+    """The specular term alone ``[N]`` (linear, the same for R, G and B) of ``shade``'s radiance,
+    with the same arguments: what the ground-truth highlight mask is thresholded on."""
+    out = np.zeros(points.shape[0])
+    for i in prange(points.shape[0]):
+        part = parts[i]
+        if part <= 0:
+            continue
+        px = points[i, 0]
+        py = points[i, 1]
+        pz = points[i, 2]
+        lx = light[0] - px
+        ly = light[1] - py
+        lz = light[2] - pz
+        r2 = lx * lx + ly * ly + lz * lz
+        r = math.sqrt(r2)
+        lx /= r
+        ly /= r
+        lz /= r
+        vx = eye[0] - px
+        vy = eye[1] - py
+        vz = eye[2] - pz
+        vn = math.sqrt(vx * vx + vy * vy + vz * vz)
+        vx /= vn
+        vy /= vn
+        vz /= vn
+        nx = normals[i, 0]
+        ny = normals[i, 1]
+        nz = normals[i, 2]
+        cos_in = max(nx * lx + ny * ly + nz * lz, 0.0)
+        cos_axis = max(-(lx * axis[0] + ly * axis[1] + lz * axis[2]), 0.0)
+        irradiance = power * cos_axis**spot_exponent / r2
+        hx = lx + vx
+        hy = ly + vy
+        hz = lz + vz
+        hn = math.sqrt(hx * hx + hy * hy + hz * hz)
+        cos_h = max((nx * hx + ny * hy + nz * hz) / hn, 0.0)
+        material = materials[part]
+        wet = 0.6 + 0.4 * noise3(px / 1.2, py / 1.2, pz / 1.2, 51)
+        out[i] = specular[material, 0] * wet * cos_h ** specular[material, 1] * cos_in * irradiance
+    return out
