@@ -14,7 +14,7 @@ from typing import Any
 
 def add_ingest_arguments(parser: argparse.ArgumentParser) -> None:
     """Add ``INPUT``, ``--camera``, ``--out``, ``--frames``, ``--long-side``, ``--no-undistort``,
-    ``--mask``, ``--fps`` and ``--force`` to ``parser``."""
+    ``--mask``, ``--fps``, ``--masks`` and ``--force`` to ``parser``."""
     parser.add_argument(
         "input", metavar="INPUT",
         help="video file (mp4, mov, avi, mkv) or folder of png/jpg images sorted by name",
@@ -50,6 +50,11 @@ def add_ingest_arguments(parser: argparse.ArgumentParser) -> None:
         "--fps", type=float, metavar="HZ",
         help="frame rate for timestamps (index / fps); default: the video's own, 25 for an image folder",
     )
+    parser.add_argument(
+        "--masks", metavar="DIR",
+        help="per-frame masks of what no stage may learn from (instruments, overlays): PNGs at the native "
+             "resolution named like the frames (%%06d.png by input index, or the image's name), black = ignore",
+    )
     parser.add_argument("--force", action="store_true", help="redo ingest even if the run folder has it finished")
 
 
@@ -65,6 +70,7 @@ def ingest_config_from_args(args: argparse.Namespace) -> Any:
         undistort=args.undistort,
         mask=args.mask,
         fps=args.fps,
+        masks=args.masks,
         force=args.force,
     )
 

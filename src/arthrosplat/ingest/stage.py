@@ -46,6 +46,8 @@ class IngestConfig:
         mask: override field-of-view mask, a PNG at the native resolution (grey > 127 = inside);
             ``None`` detects the field stop.
         fps: frame rate for timestamps; ``None`` takes the video's, or 25 for an image folder.
+        masks: folder of per-frame masks (PNGs named like the frames, 0 = ignore), see
+            ``ingest/user_masks.py``; ``None``: none.
         force: rerun even when a finished ingest with this configuration exists.
     """
 
@@ -56,6 +58,7 @@ class IngestConfig:
     undistort: bool = True
     mask: str | None = None
     fps: float | None = None
+    masks: str | None = None
     force: bool = False
 
 
@@ -112,6 +115,7 @@ def main(conf: IngestConfig, paths: RunPaths) -> dict[str, Any]:
         native_mask, mask_info = _detect_native_mask(samples, native)
     working_mask = rectifier.apply_mask(native_mask)
     mask_info["fraction_inside"] = round(float(working_mask.mean()), 6)
+    robust = _robust_entries(conf, source, written, rectifier, paths, working_mask)
 
     fps = conf.fps or source.fps or DEFAULT_FOLDER_FPS
     source_doc = source.describe()
@@ -131,6 +135,7 @@ def main(conf: IngestConfig, paths: RunPaths) -> dict[str, Any]:
             "undistorted": rectifier.map_x is not None,
         },
         "mask": mask_info,
+        **robust,
         "units": {
             "timestamps": "seconds, input frame index / fps",
             "intrinsics": "pixels, pixel centres at +0.5",
@@ -148,6 +153,25 @@ def main(conf: IngestConfig, paths: RunPaths) -> dict[str, Any]:
     }
     write_stage_record(paths, STAGE, record_config, started, summary=summary)
     return {**summary, "skipped": False}
+
+
+def _robust_entries(conf: IngestConfig, source: FrameSource, written: np.ndarray, rectifier: Rectifier,
+                    paths: RunPaths, working_mask: np.ndarray) -> dict[str, Any]:
+    """``frames.json`` entries for the robust stages: per-frame quality and bad frames
+    (``ingest/quality.py``), and the user's masks stored in ``RUN/masks/`` (``ingest/user_masks.py``)."""
+    import shutil
+
+    from arthrosplat.ingest.quality import assess_frames
+    from arthrosplat.ingest.user_masks import ingest_user_masks, masks_dir
+
+    entries = assess_frames(paths.frames_dir, written, working_mask)
+    if entries["bad_frames"]:
+        log.info("ingest: %d blurred or turbulent frame(s), never keyframes: %s", len(entries["bad_frames"]),
+                 entries["bad_frames"][:10])
+    shutil.rmtree(masks_dir(paths), ignore_errors=True)
+    if conf.masks:
+        entries["user_masks"] = ingest_user_masks(conf.masks, source, written, rectifier, paths)
+    return entries
 
 
 def _write_frames(
@@ -259,6 +283,10 @@ def _record_config(conf: IngestConfig, native: Camera, source: FrameSource) -> d
         "bytes": sum(p.stat().st_size for p in files),
         "mtime_ns": max(p.stat().st_mtime_ns for p in files),
     }
+    if conf.masks:
+        config["masks"] = str(Path(conf.masks).resolve())
+        config["masks_identity"] = sorted([p.name, p.stat().st_size, p.stat().st_mtime_ns]
+                                          for p in Path(conf.masks).glob("*.png"))
     if conf.mask:
         mask_path = Path(conf.mask)
         config["mask"] = str(mask_path.resolve())
