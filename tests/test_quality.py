@@ -92,5 +92,5 @@ def test_phantom_blurred_frames_are_the_bad_frames(tmp_path: Path) -> None:
                                            blurred_frames=0.15, instruments=True))
     truth = json.loads((tmp_path / "ph" / "gt" / "blurred_frames.json").read_text())["frames"]
     paths = RunPaths(tmp_path / "run")
-    main(IngestConfig(str(tmp_path / "ph" / "frames"), str(tmp_path / "ph" / "camera.json")), paths)
+    main(IngestConfig(str(tmp_path / "ph" / "frames"), str(tmp_path / "ph" / "camera.json"), long_side=192), paths)
     assert read_frames_index(paths)["bad_frames"] == truth
