@@ -103,3 +103,42 @@ def test_bad_input() -> None:
         specular_mask(np.zeros((H, W, 3), dtype=np.float32))
     with pytest.raises(ArthrosplatError):
         specular_mask(np.zeros((H, W, 3), dtype=np.uint8), np.ones((H, W + 1), dtype=bool))
+
+
+def test_unreliable_pixels_grow_highlights_and_add_ignored() -> None:
+    from arthrosplat.ingest.specular import unreliable_pixels
+
+    image = tissue(4)
+    paint_disc(image, 50.0, 50.0, 3.0, (255, 255, 255))
+    ignore = np.zeros((H, W), bool)
+    ignore[90:100, 120:140] = True
+    base = specular_mask(image)
+    grown = unreliable_pixels(image, None, ignore, clearance_px=3)
+    assert (grown & ~ignore).sum() > base.sum()
+    assert grown[base].all() and grown[ignore].all()
+    d = distance_to(50.0, 50.0)
+    m = margin_px(H, W)
+    assert grown[d <= 3.0 + m + 3 - 1].all()
+    assert not (grown & ~ignore)[d > 3.0 + m + 3 + 1.5].any()
+
+
+def test_tracks_start_clear_of_highlights() -> None:
+    import cv2
+
+    from arthrosplat.slam.tracking import SPECULAR_CLEARANCE_PX, excluded_pixels, sample_points
+
+    rng = np.random.default_rng(5)
+    coarse = rng.uniform(0.5, 0.9, size=(H // 8, W // 8, 1)).astype(np.float32)
+    level = cv2.resize(coarse, (W, H), interpolation=cv2.INTER_CUBIC)[..., None]
+    image = np.clip(level * np.array([235.0, 120.0, 95.0]), 0, 255).astype(np.uint8)
+    centres = [(30.0 + 25.0 * k, 30.0 + 15.0 * (k % 3)) for k in range(5)]
+    for cx, cy in centres:
+        paint_disc(image, cx, cy, 2.5, (255, 255, 255))
+    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    fov = np.ones((H, W), bool)
+    near = np.min([distance_to(cx, cy) for cx, cy in centres], axis=0) <= 2.5 + margin_px(H, W) + SPECULAR_CLEARANCE_PX
+    c = lambda uv: near[np.floor(uv[:, 1]).astype(int), np.floor(uv[:, 0]).astype(int)]  # noqa: E731
+    everywhere = sample_points(gray, fov, np.zeros((0, 2)), 200, 5.0)
+    assert c(everywhere).sum() >= len(centres)          # the highlights are the strongest corners
+    clear = sample_points(gray, fov & ~excluded_pixels(image, fov), np.zeros((0, 2)), 200, 5.0)
+    assert len(clear) > 20 and not c(clear).any()

@@ -25,6 +25,7 @@ class KeyframeViews:
         sparse_uv: per keyframe ``[n_k, 2]`` float64 pixel positions of the SLAM points it sees
             (pixel centres at +0.5).
         sparse_depth: per keyframe ``[n_k]`` float64 those points' z-depth in its camera (SLAM units).
+        ignore: ``[K, H, W]`` bool, True where the user's masks (``ingest --masks``) say ignore; None: none.
     """
 
     frame_indices: np.ndarray
@@ -34,6 +35,7 @@ class KeyframeViews:
     T_world_cam: np.ndarray
     sparse_uv: list[np.ndarray]
     sparse_depth: list[np.ndarray]
+    ignore: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.frame_indices)

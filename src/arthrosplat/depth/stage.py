@@ -93,6 +93,7 @@ def load_keyframe_views(paths: RunPaths) -> tuple[KeyframeViews, str]:
     Returns the views and the SLAM unit (``"arbitrary"`` or ``"mm"``).
     """
     from arthrosplat.ingest import load_frames, load_mask
+    from arthrosplat.ingest.user_masks import load_ignore_masks
     from arthrosplat.slam import load_sparse_map
 
     camera = Camera.load(paths.camera)
@@ -113,7 +114,7 @@ def load_keyframe_views(paths: RunPaths) -> tuple[KeyframeViews, str]:
     views = KeyframeViews(
         frame_indices=np.asarray(smap.keyframe_indices, dtype=np.int64), images=keyframe_images, camera=camera,
         mask=mask.astype(bool), T_world_cam=np.asarray(smap.T_world_cam, dtype=np.float64),
-        sparse_uv=sparse_uv, sparse_depth=sparse_depth,
+        sparse_uv=sparse_uv, sparse_depth=sparse_depth, ignore=load_ignore_masks(paths, smap.keyframe_indices),
     )
     return views, smap.unit
 

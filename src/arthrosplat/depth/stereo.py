@@ -25,6 +25,7 @@ from arthrosplat.camera import Camera
 from arthrosplat.depth.estimator import DepthPrediction, KeyframeViews
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose
+from arthrosplat.ingest.specular import unreliable_pixels
 
 log = logging.getLogger(__name__)
 
@@ -365,6 +366,10 @@ class StereoEstimator:
                                    f"{all_depths.size} observations")
         medians = np.array([np.median(z) if len(z) else np.nan for z in views.sparse_depth])
         grays = [to_gray(image) for image in views.images]
+        # Specular highlights move with the light and the user's ignored pixels (instruments) with
+        # themselves: neither is evidence for a depth plane, in the reference or in a source.
+        usable = [views.mask & ~unreliable_pixels(image, views.mask, None if views.ignore is None else views.ignore[i])
+                  for i, image in enumerate(views.images)]
         T_cam_world = invert_pose(views.T_world_cam)
         sources = [select_sources(i, views.T_world_cam, medians, count=cfg.sources,
                                   min_baseline_ratio=cfg.min_baseline_ratio) for i in range(count)]
@@ -376,7 +381,7 @@ class StereoEstimator:
             sweeps.append(plane_sweep(
                 grays[i], [grays[j] for j in sources[i]],
                 [T_cam_world[j] @ views.T_world_cam[i] for j in sources[i]], views.camera, depth_range,
-                ref_mask=views.mask, src_masks=[views.mask] * len(sources[i]),
+                ref_mask=usable[i], src_masks=[usable[j] for j in sources[i]],
                 planes=cfg.planes, window=cfg.window, best_k=cfg.best_k,
             ))
         if cfg.median:

@@ -87,3 +87,25 @@ def specular_mask(image: np.ndarray, valid: np.ndarray | None = None) -> np.ndar
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * m + 1, 2 * m + 1))
     grown = cv2.dilate(blobs.astype(np.uint8), kernel).astype(bool)
     return grown & valid
+
+
+def unreliable_pixels(image: np.ndarray, valid: np.ndarray | None = None, ignore: np.ndarray | None = None,
+                      *, clearance_px: int = 0) -> np.ndarray:
+    """Pixels no stage may take as evidence of the static anatomy in this frame.
+
+    Args:
+        image: ``[H, W, 3]`` uint8 RGB frame; ``valid``: ``[H, W]`` bool field of view or None.
+        ignore: ``[H, W]`` bool, True where the user's mask says ignore (``ingest --masks``), or None.
+        clearance_px: the highlights are grown by this many more pixels (a matching window's or a
+            corner detector's half size).
+
+    Returns:
+        ``[H, W]`` bool: specular highlights (:func:`specular_mask`, grown) or ignored pixels.
+    """
+    out = specular_mask(image, valid)
+    if clearance_px > 0 and out.any():
+        size = 2 * clearance_px + 1
+        out = cv2.dilate(out.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))).astype(bool)
+    if ignore is not None:
+        out = out | ignore
+    return out

@@ -35,6 +35,7 @@ def main(conf: SlamConfig, paths: RunPaths, force: bool = False) -> dict[str, An
             initialised (the summary then names the lost frames and why).
     """
     from arthrosplat.ingest import load_frames, load_mask, read_frames_index
+    from arthrosplat.ingest.user_masks import load_ignore_masks
 
     started = time.time()
     conf.validate()
@@ -48,7 +49,8 @@ def main(conf: SlamConfig, paths: RunPaths, force: bool = False) -> dict[str, An
     camera = Camera.load(paths.camera)
     if camera.has_distortion:
         raise ArthrosplatError(f"{paths.camera} has distortion; rerun ingest without --no-undistort")
-    fps = float(read_frames_index(paths)["fps"])
+    frames_index = read_frames_index(paths)
+    fps = float(frames_index["fps"])
     t_load = time.perf_counter()
     indices, images = load_frames(paths)
     mask = load_mask(paths)
@@ -60,7 +62,8 @@ def main(conf: SlamConfig, paths: RunPaths, force: bool = False) -> dict[str, An
 
     t_run = time.perf_counter()
     try:
-        result = run_slam(indices, images, mask, camera, conf)
+        result = run_slam(indices, images, mask, camera, conf, bad_frames=frames_index.get("bad_frames", ()),
+                          ignore=load_ignore_masks(paths, indices))
     except NoMapError as exc:
         reasons: dict[str, int] = {}
         for reason in exc.lost.values():

@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -40,6 +41,7 @@ from arthrosplat.slam.sparse_map import SparseMap
 from arthrosplat.slam.tracking import (
     LKTracker,
     PointTracker,
+    excluded_pixels,
     inside_mask,
     normalise_illumination,
     sample_points,
@@ -288,7 +290,8 @@ def _frame_quality(gray: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
 
 def run_slam(
     indices: np.ndarray, images: np.ndarray, mask: np.ndarray, camera: Camera, conf: SlamConfig,
-    tracker: PointTracker | None = None, progress: bool = True,
+    tracker: PointTracker | None = None, progress: bool = True, bad_frames: Collection[int] = (),
+    ignore: np.ndarray | None = None,
 ) -> SlamResult:
     """Run monocular SLAM on a frame sequence.
 
@@ -299,12 +302,16 @@ def run_slam(
         camera: working-resolution pinhole camera.
         conf: settings.
         tracker: point tracker (default :class:`LKTracker` from ``conf``).
+        bad_frames: input indices of blurred or turbulent frames (``frames.json``): never keyframes.
+        ignore: ``[N, H, W]`` bool, True where the user's masks say ignore; tracks also avoid
+            specular highlights (``tracking.excluded_pixels``).
     """
     if tracker is None:
         tracker = LKTracker(window=conf.lk_window, levels=conf.lk_levels, fb_threshold_px=conf.fb_threshold_px)
     K = camera.K
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * conf.border_px + 1, 2 * conf.border_px + 1))
-    track_mask = cv2.erode(mask.astype(np.uint8), kernel).astype(bool)
+    fov_track_mask = cv2.erode(mask.astype(np.uint8), kernel).astype(bool)
+    bad_frames = frozenset(int(f) for f in bad_frames)
     timings = {"quality": 0.0, "tracking": 0.0, "pose": 0.0, "mapping": 0.0, "bundle_adjustment": 0.0,
                "relocalisation": 0.0, "global_ba": 0.0, "final_localisation": 0.0}
     cpu_front_end = 0.0  # process CPU seconds of quality check, tracking and PnP (all threads)
@@ -345,6 +352,7 @@ def run_slam(
     for i in tqdm(range(len(indices)), desc="slam", unit="frame", **bar_options):
         frame = int(indices[i])
         rgb = images[i]
+        track_mask = fov_track_mask & ~excluded_pixels(rgb, mask, None if ignore is None else ignore[i])
         t0 = time.perf_counter()
         c0 = time.process_time()
         gray = to_gray(rgb)
@@ -415,7 +423,7 @@ def run_slam(
                 continue
             disp = np.median(np.linalg.norm(uv - ref_uv[ref_sel], axis=1)) if len(ids) else 0.0
             init = None
-            if disp > 8.0:
+            if disp > 8.0 and frame not in bad_frames:
                 init = initialise_two_view(K, ref_uv[ref_sel], uv, threshold_px=1.0,
                                            min_parallax_deg=conf.min_parallax_deg,
                                            min_median_parallax_deg=conf.init_min_median_parallax_deg,
@@ -481,7 +489,7 @@ def run_slam(
         reason = None
         if relocalised:
             reason = "relocalised"
-        elif frame - last_kf_frame >= conf.keyframe_min_gap:
+        elif frame - last_kf_frame >= conf.keyframe_min_gap and frame not in bad_frames:
             if n_map < 2 * conf.min_pnp_inliers:
                 reason = "few-points"
             elif similarity < conf.keyframe_similarity:

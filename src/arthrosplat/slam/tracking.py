@@ -170,6 +170,24 @@ def inside_mask(mask: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return result
 
 
+#: Tracks keep this many pixels from a specular highlight beyond the detector's own margin: the
+#: corner detector's half block, so that no corner's window holds the highlight's edge.
+SPECULAR_CLEARANCE_PX = 3
+
+
+def excluded_pixels(rgb: np.ndarray, mask: np.ndarray, ignore: np.ndarray | None = None) -> np.ndarray:
+    """``[H, W]`` bool: where no track may start or stay in this frame.
+
+    Specular highlights (``ingest.specular.specular_mask`` inside the field of view ``mask [H, W]``
+    bool, grown by :data:`SPECULAR_CLEARANCE_PX`) move with the light, not with the tissue, so a
+    track on one follows the light; ``ignore [H, W]`` bool (True = ignore: the user's masks)
+    adds instruments and the like.
+    """
+    from arthrosplat.ingest.specular import unreliable_pixels
+
+    return unreliable_pixels(rgb, mask, ignore, clearance_px=SPECULAR_CLEARANCE_PX)
+
+
 def sample_points(image: np.ndarray, mask: np.ndarray, existing_uv: np.ndarray, count: int,
                   min_distance: float, quality: float = 0.001) -> np.ndarray:
     """New track positions ``[n ≤ count, 2]`` (pixels) at corners inside ``mask``, away from existing ones.
