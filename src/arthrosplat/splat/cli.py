@@ -35,6 +35,10 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--opacity-weight", type=float, default=None, metavar="W",
                        help="weight of the opacity regulariser exp(-(o-0.5)^2/0.05) (default 0: measured worse; "
                             "the paper's is 0.01)")
+    group.add_argument("--robust-percentile", type=float, default=None, metavar="P",
+                       help="robust mask against transient content (instruments, debris): pixels whose residual "
+                            "exceeds a running P-th percentile (0..1) get no weight after a warm-up; 0 switches it "
+                            "off (default 0.9; docs/training.md)")
     group.add_argument("--checkpoint-every", type=int, default=None, metavar="N",
                        help="steps between training checkpoints in RUN/splat/checkpoints (default 200)")
     group.add_argument("--train-seed", type=int, default=None, metavar="S", help="training seed (default 0)")
@@ -100,6 +104,10 @@ def train_config_from_args(args: argparse.Namespace) -> Any:
         if not args.opacity_weight >= 0:
             raise ArthrosplatError(f"--opacity-weight must be ≥ 0, got {args.opacity_weight}")
         changes["losses"] = replace(changes.get("losses", conf.losses), opacity=args.opacity_weight)
+    if getattr(args, "robust_percentile", None) is not None:
+        if not 0.0 <= args.robust_percentile < 1.0:
+            raise ArthrosplatError(f"--robust-percentile must be in [0, 1), got {args.robust_percentile}")
+        changes["losses"] = replace(changes.get("losses", conf.losses), robust_percentile=args.robust_percentile)
     seed = changes.get("seed", conf.seed)
     densify = replace(conf.densify, seed=seed)
     if args.max_gaussians is not None:

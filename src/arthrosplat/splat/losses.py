@@ -19,6 +19,11 @@ opacity                                exp(−(o − 0.5)² / 0.05)      0 (pape
 
 The depth term is divided by the frame's median pseudo depth because SLAM units are arbitrary:
 a plain L1 (the paper) would change its strength with the scene's scale.
+
+Pixels the static model cannot explain (instruments, debris, bubbles: transient content) are
+down-weighted by :class:`RobustMask` (RobustNeRF / SpotLessSplats' percentile mask without
+semantic features) in the photometric and the geometric terms; specular highlights and the user's
+ignored pixels have photometric weight 0 from the start (``View.keep`` in ``train.py``).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import torch
+import torch.nn.functional as F
 
 from arthrosplat.splat.ssim import ssim
 
@@ -129,6 +135,10 @@ class LossWeights:
     the phantom at the same RMSE), and the opacity regulariser is off (0 instead of 0.01; it
     pushed semi-transparent discs into floaters: without it RMSE 1.34 → 1.13 mm and measurement
     1.50 → 1.25 mm on the demo, 1.69 → 1.40 and 2.74 → 2.48 mm on ``pivot``).
+
+    ``robust_percentile``: the percentile (0..1) of the per-pixel residual above which a pixel is
+    an outlier for :class:`RobustMask` (0 switches the robust mask off); ``robust_warmup``: the
+    training progress before which every pixel counts (the model must first explain the scene).
     """
 
     ssim_lambda: float = 0.2
@@ -140,6 +150,8 @@ class LossWeights:
     normal_end: float = 0.01
     smoothness: float = 0.005
     opacity: float = 0.0
+    robust_percentile: float = 0.9
+    robust_warmup: float = 0.1
 
     def at(self, progress: float) -> dict[str, float]:
         """Weights ``{"depth", "consistency", "normal", "smoothness", "opacity"}`` at ``progress``."""
@@ -155,3 +167,53 @@ class LossWeights:
 
     def to_dict(self) -> dict[str, float]:
         return asdict(self)
+
+
+class RobustMask:
+    """Per-pixel weights that drop what the static model cannot explain (RobustNeRF, SpotLessSplats).
+
+    Without semantic features: the per-pixel photometric residual ``[H, W]`` is compared with a
+    *running* percentile of the residuals (an exponential moving average, rate ``rate``, of each
+    step's ``percentile``-th residual inside the weight), so that a frame where an instrument fills a
+    third of the view has most of it above the threshold that frames without it set. Outliers get
+    weight 0 once training progress reaches ``warmup``. Spatial regularisation: a pixel is an inlier
+    when at least half of its 3×3 neighbourhood is (thin structures, edges and noise with large
+    residuals come back, as in RobustNeRF; blobs stay out), then the outliers grow by ``grow`` pixels
+    (an object's soft rim, whose residual is lower, goes with it). RobustNeRF's second rule (a
+    16×16 patch with ≥ 60 % inliers counts whole) is left out: it gave back an instrument's rim
+    rows wherever a patch straddled it.
+
+    ``threshold`` is checkpointed with the training state (``splat/train.py``).
+    """
+
+    def __init__(self, percentile: float, warmup: float, rate: float = 0.1, grow: int = 1) -> None:
+        self.percentile = float(percentile)
+        self.warmup = float(warmup)
+        self.rate = float(rate)
+        self.grow = int(grow)
+        self.threshold: float | None = None
+        self.outlier_share: list[float] = []
+
+    def __call__(self, residual: torch.Tensor, weight: torch.Tensor, progress: float) -> torch.Tensor:
+        """Weights ``[H, W]`` (0 or 1, no gradient) for ``residual [H, W]`` (≥ 0, per pixel) where
+        ``weight [H, W]`` > 0; ``progress`` ∈ [0, 1] is the share of training done."""
+        residual = residual.detach()
+        inside = weight > 0
+        if not bool(inside.any()):
+            return torch.ones_like(residual)
+        values = residual[inside]
+        if values.numel() > 1_000_000:      # torch.quantile's input limit; a sample is as good
+            values = values[torch.randperm(values.numel(), device=values.device)[:1_000_000]]
+        level = float(torch.quantile(values.float(), self.percentile))
+        self.threshold = level if self.threshold is None else (1.0 - self.rate) * self.threshold + self.rate * level
+        if progress < self.warmup:
+            return torch.ones_like(residual)
+        inlier = (residual <= self.threshold).to(residual.dtype)[None, None]
+        near = F.avg_pool2d(F.pad(inlier, (1, 1, 1, 1), mode="replicate"), 3, stride=1) >= 0.5
+        outlier = (~near).to(residual.dtype)
+        if self.grow > 0:
+            g = self.grow
+            outlier = F.max_pool2d(F.pad(outlier, (g, g, g, g), mode="replicate"), 2 * g + 1, stride=1)
+        out = (1.0 - outlier)[0, 0]
+        self.outlier_share.append(float(1.0 - out[inside].mean()))
+        return out

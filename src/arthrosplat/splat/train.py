@@ -41,6 +41,7 @@ from arthrosplat.splat.gaussians import (
 )
 from arthrosplat.splat.losses import (
     LossWeights,
+    RobustMask,
     depth_l1,
     depth_to_normals,
     normal_cosine_loss,
@@ -172,7 +173,9 @@ class View:
 
     image ``[H, W, 3]`` float 0..1; mask ``[H, W]`` float (1 inside the FOV); depth ``[H, W]``
     (0 = invalid), confidence ``[H, W]``, normals ``[H, W, 3]`` (camera frame) or ``None`` for
-    frames without pseudo depth; viewmat ``[4, 4]`` world→camera; K ``[3, 3]``.
+    frames without pseudo depth; viewmat ``[4, 4]`` world→camera; K ``[3, 3]``; keep ``[H, W]``
+    float, 0 where the pixel may not teach the photometric loss (specular highlights, the user's
+    ignored pixels; training views only) or ``None``.
     """
 
     frame: int
@@ -183,6 +186,7 @@ class View:
     depth: torch.Tensor | None = None
     confidence: torch.Tensor | None = None
     normals: torch.Tensor | None = None
+    keep: torch.Tensor | None = None
 
     @property
     def width(self) -> int:
@@ -211,6 +215,8 @@ def resize_view(view: View, factor: int) -> View:
     K[0] *= w / W
     K[1] *= h / H
     out = View(view.frame, area(view.image), (area(view.mask) > 0.999).to(view.mask.dtype), view.viewmat, K)
+    if view.keep is not None:
+        out.keep = (area(view.keep) > 0.999).to(view.keep.dtype)
     if view.depth is not None:
         valid = (view.depth > 0).to(view.depth.dtype)
         valid_share = area(valid)
@@ -246,6 +252,8 @@ def split_keyframes(keyframes: np.ndarray, hold_every: int) -> tuple[np.ndarray,
 def load_scene(paths: RunPaths, conf: TrainConfig, device: torch.device) -> Scene:
     """Read frames, mask, camera, keyframe poses, trajectory and pseudo depth into ``Scene``."""
     from arthrosplat.ingest import load_frames, load_mask
+    from arthrosplat.ingest.specular import unreliable_pixels
+    from arthrosplat.ingest.user_masks import load_ignore_masks
     from arthrosplat.slam import load_sparse_map, load_trajectory
 
     camera = Camera.load(paths.camera)
@@ -286,6 +294,10 @@ def load_scene(paths: RunPaths, conf: TrainConfig, device: torch.device) -> Scen
 
     train_pos, held_pos = split_keyframes(smap.keyframe_indices, conf.hold_every)
     train = [make_view(int(smap.keyframe_indices[p]), smap.T_world_cam[p], True) for p in train_pos]
+    ignore = load_ignore_masks(paths, [v.frame for v in train])
+    for row, view in enumerate(train):
+        excluded = unreliable_pixels(images[row_of_frame[view.frame]], mask, None if ignore is None else ignore[row])
+        view.keep = torch.tensor(~excluded, dtype=torch.float32, device=device)
     held_keyframes = [make_view(int(smap.keyframe_indices[p]), smap.T_world_cam[p], False) for p in held_pos]
     keyframe_set = {int(k) for k in smap.keyframe_indices}
     others = [r for r, f in enumerate(traj_indices) if int(f) not in keyframe_set and int(f) in row_of_frame]
@@ -401,11 +413,21 @@ def render_view(params: torch.nn.ParameterDict, view: View, *, sh_degree: int, f
 
 
 def training_loss(conf: TrainConfig, weights: dict[str, float], view: View, channels: torch.Tensor,
-                  alpha: torch.Tensor, meta: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-    """The total loss of one rendered training view and its terms (for logging)."""
+                  alpha: torch.Tensor, meta: dict[str, Any], robust: RobustMask | None = None,
+                  progress: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
+    """The total loss of one rendered training view and its terms (for logging).
+
+    ``robust`` (with the training ``progress``) weights out the pixels the static model cannot
+    explain, in the photometric and the geometric terms; ``view.keep`` the photometric ones only.
+    """
     rgb = channels[..., :3]
-    terms: dict[str, torch.Tensor] = {"photometric": photometric_loss(rgb, view.image, view.mask, conf.losses.ssim_lambda)}
-    geometric_weight = view.mask * view.confidence
+    photometric_weight = view.mask if view.keep is None else view.mask * view.keep
+    inlier = torch.ones_like(view.mask)
+    if robust is not None:
+        inlier = robust((rgb.detach() - view.image).abs().mean(dim=-1), photometric_weight, progress)
+    terms: dict[str, torch.Tensor] = {"photometric": photometric_loss(rgb, view.image, photometric_weight * inlier,
+                                                                      conf.losses.ssim_lambda)}
+    geometric_weight = view.mask * view.confidence * inlier
     if weights["depth"] > 0 or weights["consistency"] > 0:
         depth = channels[..., 3]
         if weights["depth"] > 0:
@@ -467,6 +489,8 @@ def save_checkpoint(path: Path, step: int, params: torch.nn.ParameterDict, optim
         if strategy_state.get(key) is not None:
             data[f"strategy/{key}"] = strategy_state[key].detach().cpu().clone()
     data["strategy/scene_scale"] = torch.tensor(strategy_state["scene_scale"], dtype=torch.float64)
+    if strategy_state.get("robust_threshold") is not None:
+        data["strategy/robust_threshold"] = torch.tensor(strategy_state["robust_threshold"], dtype=torch.float64)
     buffer = io.BytesIO()
     torch.save(data, buffer)
     write_bytes_atomic(path, buffer.getvalue())
@@ -502,6 +526,8 @@ def load_checkpoint(path: Path, conf: TrainConfig, device: torch.device,
             for name, param in photometric.named_parameters():
                 _restore_adam_moments(photometric_optimizer, param, data, f"photometric/adam/{name}")
     state = {"grad2d": data.get("strategy/grad2d"), "count": data.get("strategy/count"), "scene_scale": scene_scale}
+    if "strategy/robust_threshold" in data:
+        state["robust_threshold"] = float(data["strategy/robust_threshold"])
     return step, params, optimizers, state
 
 
@@ -608,6 +634,10 @@ def train(scene: Scene, conf: TrainConfig, device: torch.device, *, checkpoints:
     levels: dict[int, list[View]] = {}
     history: dict[str, Any] = {"steps": [], "densify": [], "resumed_from": start, "initial_gaussians": len(params["means"])}
     end = conf.iterations if stop_after is None else min(conf.iterations, stop_after)
+    robust = (RobustMask(conf.losses.robust_percentile, conf.losses.robust_warmup)
+              if conf.losses.robust_percentile > 0 else None)
+    if robust is not None:
+        robust.threshold = state.get("robust_threshold")
     progress = tqdm(range(start, end), desc="splat", unit="it", initial=start, total=conf.iterations)
     for step in progress:
         factor = resolution_factor(conf, step)
@@ -620,7 +650,7 @@ def train(scene: Scene, conf: TrainConfig, device: torch.device, *, checkpoints:
         channels, alpha, meta = render_view(params, view, sh_degree=sh_degree, flat_log=flat_log,
                                             render_mode=render_mode_for(weights, conf.depth_render), backend=conf.backend,
                                             photometric=photometric)
-        loss, terms = training_loss(conf, weights, view, channels, alpha, meta)
+        loss, terms = training_loss(conf, weights, view, channels, alpha, meta, robust, step / conf.iterations)
         if photometric is not None:
             loss = loss + photometric.regulariser()
         strategy.step_pre_backward(params, optimizers, state, step, meta)
@@ -637,8 +667,12 @@ def train(scene: Scene, conf: TrainConfig, device: torch.device, *, checkpoints:
             progress.set_postfix(loss=f"{float(loss.detach()):.4f}", n=len(params["means"]))
         done = step + 1
         if checkpoints is not None and ((conf.checkpoint_every and done % conf.checkpoint_every == 0) or done == end):
+            if robust is not None:
+                state["robust_threshold"] = robust.threshold
             _write_checkpoint(checkpoints, done, params, optimizers, state, photometric, photometric_optimizer)
     progress.close()
+    if robust is not None and robust.outlier_share:
+        history["robust_outlier_share"] = float(np.mean(robust.outlier_share))
     return params, history
 
 

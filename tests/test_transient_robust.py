@@ -1,0 +1,87 @@
+"""The robust mask against transient content (``splat/losses.py: RobustMask``) and its use in the loss."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from arthrosplat.splat.losses import RobustMask, photometric_loss
+
+
+def residual_field(seed: int = 0) -> tuple[torch.Tensor, np.ndarray, list[tuple[int, int]]]:
+    """``[64, 80]`` residuals: small noise, a 20×24 block of large ones (an instrument) and a few
+    isolated large ones (edges, noise)."""
+    rng = np.random.default_rng(seed)
+    r = rng.uniform(0.0, 0.05, size=(64, 80))
+    blob = np.zeros((64, 80), bool)
+    blob[10:30, 40:64] = True
+    r[blob] = rng.uniform(0.3, 0.6, size=blob.sum())
+    singles = [(50, 10), (45, 30), (5, 5), (60, 70)]
+    for y, x in singles:
+        r[y, x] = 0.8
+    return torch.tensor(r, dtype=torch.float32), blob, singles
+
+
+def test_threshold_is_a_running_percentile() -> None:
+    r, _, _ = residual_field()
+    robust = RobustMask(0.9, warmup=0.5, rate=0.1)
+    robust(r, torch.ones_like(r), 0.0)
+    first = np.quantile(r.numpy(), 0.9)
+    assert robust.threshold == pytest.approx(first, rel=1e-5)
+    r2 = r * 0.5
+    robust(r2, torch.ones_like(r), 0.0)
+    assert robust.threshold == pytest.approx(0.9 * first + 0.1 * np.quantile(r2.numpy(), 0.9), rel=1e-5)
+
+
+def test_warm_up_keeps_everything_then_blobs_drop_and_isolated_pixels_stay() -> None:
+    r, blob, singles = residual_field()
+    weight = torch.ones_like(r)
+    robust = RobustMask(0.9, warmup=0.5)
+    assert torch.all(robust(r, weight, 0.2) == 1)
+    out = robust(r, weight, 0.6).numpy()
+    inner = np.zeros_like(blob)
+    inner[11:29, 41:63] = True
+    assert np.all(out[inner] == 0)
+    for y, x in singles:
+        assert out[y, x] == 1
+    ring = np.zeros_like(blob)
+    ring[9:31, 39:65] = True
+    assert np.all(out[blob] == 0)
+    assert (out[ring & ~blob] == 0).mean() > 0.95   # the rim goes with the blob (corners are rounded)
+    assert out[~ring].mean() > 0.98
+    assert robust.outlier_share[-1] == pytest.approx(1.0 - out.mean(), abs=1e-6)
+
+
+def test_pixels_outside_the_weight_do_not_set_the_threshold() -> None:
+    r, blob, _ = residual_field()
+    weight = torch.tensor(~blob, dtype=torch.float32)
+    robust = RobustMask(0.9, warmup=0.0)
+    robust(r, weight, 1.0)
+    assert robust.threshold == pytest.approx(np.quantile(r.numpy()[~blob], 0.9), rel=1e-5)
+
+
+def test_training_loss_leaves_the_outliers_and_the_kept_out_pixels_out() -> None:
+    from arthrosplat.splat.train import TrainConfig, View, training_loss
+
+    rng = np.random.default_rng(3)
+    H, W = 48, 64
+    target = torch.tensor(rng.uniform(0.2, 0.8, size=(H, W, 3)), dtype=torch.float32)
+    render = target + torch.tensor(rng.normal(0, 0.01, size=(H, W, 3)), dtype=torch.float32)
+    render[5:25, 10:40] = 1.0                 # an instrument in the target that the model lacks
+    keep = torch.ones(H, W)
+    keep[40:44, 50:54] = 0.0                  # a specular highlight
+    render[40:44, 50:54] = 0.0
+    view = View(0, target, torch.ones(H, W), torch.eye(4), torch.eye(3), confidence=torch.ones(H, W), keep=keep)
+    conf = TrainConfig()
+    weights = {"depth": 0.0, "consistency": 0.0, "normal": 0.0, "smoothness": 0.0, "opacity": 0.0}
+    robust = RobustMask(0.9, warmup=0.0)
+    robust.threshold = 0.05                   # as set by frames without the instrument
+    loss, terms = training_loss(conf, weights, view, render, torch.ones(H, W), {}, robust, 1.0)
+    clean = torch.ones(H, W)
+    clean[4:26, 9:41] = 0.0                   # the instrument and its one-pixel rim
+    clean[40:44, 50:54] = 0.0
+    expected = photometric_loss(render, target, clean, conf.losses.ssim_lambda)
+    assert float(loss) == pytest.approx(float(expected), rel=0.05)
+    plain, _ = training_loss(conf, weights, view, render, torch.ones(H, W), {}, None)
+    assert float(plain) > 3 * float(loss)
