@@ -85,3 +85,23 @@ def test_training_loss_leaves_the_outliers_and_the_kept_out_pixels_out() -> None
     assert float(loss) == pytest.approx(float(expected), rel=0.05)
     plain, _ = training_loss(conf, weights, view, render, torch.ones(H, W), {}, None)
     assert float(plain) > 3 * float(loss)
+
+
+def test_swept_volume_share_counts_opaque_gaussians_inside_the_capsules() -> None:
+    from arthrosplat.evaluate.transient import distance_to_segments, swept_volume_share
+
+    rng = np.random.default_rng(7)
+    tips = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
+    bases = np.array([[0.0, 0.0, 20.0], [10.0, 20.0, 0.0]])
+    points = rng.uniform(-5, 25, size=(4000, 3))
+    # Independent distance: dense samples along both segments.
+    s = np.linspace(0, 1, 4001)[:, None]
+    samples = np.concatenate([tips[0] + s * (bases[0] - tips[0]), tips[1] + s * (bases[1] - tips[1])])
+    brute = np.sqrt(((points[:, None, :] - samples[None]) ** 2).sum(-1)).min(axis=1)
+    np.testing.assert_allclose(distance_to_segments(points, tips, bases), brute, atol=1e-2)
+    opacities = rng.uniform(0, 1, size=len(points))
+    result = swept_volume_share(points, opacities, tips, bases, 2.0)
+    inside = brute <= 2.0
+    assert result["inside"] == inside.sum() and result["opaque"] == (opacities > 0.5).sum()
+    assert result["opaque_inside"] == (inside & (opacities > 0.5)).sum()
+    assert result["share"] == pytest.approx(result["opaque_inside"] / result["opaque"])
