@@ -63,3 +63,29 @@ def test_bad_mask_folders_are_refused(tmp_path: Path, folder: Path) -> None:
     write_image(tmp_path / "small" / "000001.png", np.zeros((10, 10), np.uint8))
     with pytest.raises(ArthrosplatError, match="native size"):
         main(IngestConfig(str(folder), camera, masks=str(tmp_path / "small")), RunPaths(tmp_path / "r3"))
+
+
+def test_depth_stage_gives_ignored_pixels_no_depth() -> None:
+    from arthrosplat.depth.estimator import DepthPrediction, KeyframeViews
+    from arthrosplat.depth.stage import DepthConfig, compute_depth
+
+    h, w = 40, 48
+    ignore = np.zeros((2, h, w), bool)
+    ignore[1, 10:20, 5:30] = True
+
+    class PlaneDepth:
+        """A fixed plane at depth 10 with full confidence (what any estimator might claim)."""
+
+        name = "plane"
+        output = "depth"
+
+        def estimate(self, views):
+            return [DepthPrediction(np.full((h, w), 10.0, np.float32), np.ones((h, w), np.float32)) for _ in range(2)]
+
+    views = KeyframeViews(np.array([0, 1]), np.zeros((2, h, w, 3), np.uint8), Camera(w, h, 40.0, 40.0, w / 2, h / 2),
+                          np.ones((h, w), bool), np.stack([np.eye(4)] * 2), [np.zeros((0, 2))] * 2, [np.zeros(0)] * 2,
+                          ignore=ignore)
+    results = compute_depth(views, PlaneDepth(), DepthConfig())
+    assert np.all(results[0].depth == 10.0)
+    assert np.all(results[1].depth[ignore[1]] == 0) and np.all(results[1].confidence[ignore[1]] == 0)
+    assert np.all(results[1].depth[~ignore[1]] == 10.0)

@@ -184,8 +184,10 @@ def compute_depth(views: KeyframeViews, estimator: DepthEstimator, conf: DepthCo
                 log.warning("depth: keyframe %d sees %d SLAM points (< %d); using keyframe %d's scale",
                             frame, fit.points, conf.min_points, int(views.frame_indices[source]))
             depth = apply_scale(disparity, *applied, model=conf.scale_model)
-        confidence = np.where(views.mask, prediction.confidence, 0.0).astype(np.float32)
-        depth = np.where(views.mask & (confidence >= conf.min_confidence) & (depth > 0), depth, 0.0).astype(np.float32)
+        # The user's ignored pixels (instruments) are no depth of the anatomy, whatever the estimator says.
+        usable = views.mask if views.ignore is None else views.mask & ~views.ignore[k]
+        confidence = np.where(usable, prediction.confidence, 0.0).astype(np.float32)
+        depth = np.where(usable & (confidence >= conf.min_confidence) & (depth > 0), depth, 0.0).astype(np.float32)
         normals = d2nt_normals(smooth_inverse_depth(depth, smoothing), views.camera,
                                sharpness=conf.normals_sharpness, refine=conf.normals_refine)
         results.append(KeyframeDepth(frame, depth, confidence, normals, fit, applied, int(views.frame_indices[source])))
