@@ -22,8 +22,10 @@ def test_instrument_leaves_no_gaussians_and_blurred_frames_are_no_keyframes(tmp_
     from arthrosplat.splat.train import TrainConfig
 
     phantom = tmp_path / "phantom"
-    generate(phantom, PhantomConfig(frames=40, width=160, height=128, seed=0, instruments=True, speculars=True,
-                                    blurred_frames=0.1))
+    # 80 frames: on 40-frame phantoms with the instrument (160×128, seeds 0–3, 10 and 25 fps) the
+    # monocular initialisation finds no pair before the sequence ends, with or without this work.
+    generate(phantom, PhantomConfig(frames=80, width=192, height=160, seed=0, instruments=True, speculars=True,
+                                    debris=8, blurred_frames=0.1))
     train = TrainConfig(iterations=150, init_points=3000, eval_frames=4, checkpoint_every=0, device="cpu",
                         densify=DensifyStrategy(refine_start_iter=30, refine_every=30, max_gaussians=6000))
     paths = RunPaths(tmp_path / "run")
