@@ -11,7 +11,12 @@ import pytest
 
 from arthrosplat.camera import Camera
 from arthrosplat.ingest import IngestConfig, main, read_frames_index
-from arthrosplat.ingest.quality import BAD_RATIO, WINDOW, assess_frames, relative_sharpness
+from arthrosplat.ingest.quality import (
+    BAD_RATIO,
+    WINDOW,
+    assess_frames,
+    relative_sharpness,
+)
 from arthrosplat.io import write_image
 from arthrosplat.run import RunPaths
 

@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 
 from arthrosplat.errors import ArthrosplatError
-from arthrosplat.ingest.specular import CORE_LEVEL, HALO_LEVEL, MAX_BLOB_FRACTION, MAX_CHROMA, margin_px, specular_mask
+from arthrosplat.ingest.specular import (
+    CORE_LEVEL,
+    HALO_LEVEL,
+    MAX_BLOB_FRACTION,
+    MAX_CHROMA,
+    margin_px,
+    specular_mask,
+)
 
 H, W = 120, 160
 
@@ -125,7 +132,11 @@ def test_unreliable_pixels_grow_highlights_and_add_ignored() -> None:
 def test_tracks_start_clear_of_highlights() -> None:
     import cv2
 
-    from arthrosplat.slam.tracking import SPECULAR_CLEARANCE_PX, excluded_pixels, sample_points
+    from arthrosplat.slam.tracking import (
+        SPECULAR_CLEARANCE_PX,
+        excluded_pixels,
+        sample_points,
+    )
 
     rng = np.random.default_rng(5)
     coarse = rng.uniform(0.5, 0.9, size=(H // 8, W // 8, 1)).astype(np.float32)
@@ -137,7 +148,7 @@ def test_tracks_start_clear_of_highlights() -> None:
     gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     fov = np.ones((H, W), bool)
     near = np.min([distance_to(cx, cy) for cx, cy in centres], axis=0) <= 2.5 + margin_px(H, W) + SPECULAR_CLEARANCE_PX
-    c = lambda uv: near[np.floor(uv[:, 1]).astype(int), np.floor(uv[:, 0]).astype(int)]  # noqa: E731
+    c = lambda uv: near[np.floor(uv[:, 1]).astype(int), np.floor(uv[:, 0]).astype(int)]
     everywhere = sample_points(gray, fov, np.zeros((0, 2)), 200, 5.0)
     assert c(everywhere).sum() >= len(centres)          # the highlights are the strongest corners
     clear = sample_points(gray, fov & ~excluded_pixels(image, fov), np.zeros((0, 2)), 200, 5.0)

@@ -77,7 +77,7 @@ def test_training_loss_leaves_the_outliers_and_the_kept_out_pixels_out() -> None
     weights = {"depth": 0.0, "consistency": 0.0, "normal": 0.0, "smoothness": 0.0, "opacity": 0.0}
     robust = RobustMask(0.9, warmup=0.0)
     robust.threshold = 0.05                   # as set by frames without the instrument
-    loss, terms = training_loss(conf, weights, view, render, torch.ones(H, W), {}, robust, 1.0)
+    loss, _ = training_loss(conf, weights, view, render, torch.ones(H, W), {}, robust, 1.0)
     clean = torch.ones(H, W)
     clean[4:26, 9:41] = 0.0                   # the instrument and its one-pixel rim
     clean[40:44, 50:54] = 0.0

@@ -66,7 +66,7 @@ def swept_volume_share(means_mm: np.ndarray, opacities: np.ndarray, tips_mm: np.
     opaque = opacities > opacity_threshold
     n_opaque = int(opaque.sum())
     n_in = int((opaque & inside).sum())
-    return {"gaussians": int(len(means_mm)), "opaque": n_opaque, "inside": int(inside.sum()),
+    return {"gaussians": len(means_mm), "opaque": n_opaque, "inside": int(inside.sum()),
             "opaque_inside": n_in, "share": n_in / n_opaque if n_opaque else 0.0,
             "opacity_threshold": opacity_threshold, "surface_clearance_mm": surface_clearance_mm if mesh is not None else None}
 
