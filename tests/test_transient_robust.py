@@ -9,6 +9,12 @@ import torch
 from arthrosplat.splat.losses import RobustMask, photometric_loss
 
 
+def lower_median(values: np.ndarray) -> float:
+    """The median as torch defines it (the lower of the two middle values)."""
+    ordered = np.sort(np.ravel(values))
+    return float(ordered[(len(ordered) - 1) // 2])
+
+
 def residual_field(seed: int = 0) -> tuple[torch.Tensor, np.ndarray, list[tuple[int, int]]]:
     """``[64, 80]`` residuals: small noise, a 20×24 block of large ones (an instrument) and a few
     isolated large ones (edges, noise)."""
@@ -23,15 +29,23 @@ def residual_field(seed: int = 0) -> tuple[torch.Tensor, np.ndarray, list[tuple[
     return torch.tensor(r, dtype=torch.float32), blob, singles
 
 
-def test_threshold_is_a_running_percentile() -> None:
-    r, _, _ = residual_field()
-    robust = RobustMask(0.9, warmup=0.5, rate=0.1)
-    robust(r, torch.ones_like(r), 0.0)
-    first = np.quantile(r.numpy(), 0.9)
+def test_threshold_is_a_running_percentile_of_relative_residuals() -> None:
+    r, blob, _ = residual_field()
+    robust = RobustMask(0.9, warmup=0.0, rate=0.1)
+    first_mask = robust(r, torch.ones_like(r), 1.0)
+    relative = r.numpy() / lower_median(r.numpy())
+    first = np.quantile(relative, 0.9)
     assert robust.threshold == pytest.approx(first, rel=1e-5)
-    r2 = r * 0.5
-    robust(r2, torch.ones_like(r), 0.0)
-    assert robust.threshold == pytest.approx(0.9 * first + 0.1 * np.quantile(r2.numpy(), 0.9), rel=1e-5)
+    # A frame the model renders twice as bad everywhere (an exposure not yet matched) is not an
+    # outlier as a whole: the same pixels drop, the threshold stays.
+    second_mask = robust(2.0 * r, torch.ones_like(r), 1.0)
+    assert robust.threshold == pytest.approx(first, rel=1e-5)
+    assert torch.equal(first_mask, second_mask)
+    other = r.clone()
+    other[~torch.tensor(blob)] *= 0.5
+    robust(other, torch.ones_like(r), 1.0)
+    relative = other.numpy() / lower_median(other.numpy())
+    assert robust.threshold == pytest.approx(0.9 * first + 0.1 * np.quantile(relative, 0.9), rel=1e-5)
 
 
 def test_warm_up_keeps_everything_then_blobs_drop_and_isolated_pixels_stay() -> None:
@@ -58,7 +72,8 @@ def test_pixels_outside_the_weight_do_not_set_the_threshold() -> None:
     weight = torch.tensor(~blob, dtype=torch.float32)
     robust = RobustMask(0.9, warmup=0.0)
     robust(r, weight, 1.0)
-    assert robust.threshold == pytest.approx(np.quantile(r.numpy()[~blob], 0.9), rel=1e-5)
+    kept = r.numpy()[~blob]
+    assert robust.threshold == pytest.approx(np.quantile(kept / lower_median(kept), 0.9), rel=1e-5)
 
 
 def test_training_loss_leaves_the_outliers_and_the_kept_out_pixels_out() -> None:
@@ -76,7 +91,7 @@ def test_training_loss_leaves_the_outliers_and_the_kept_out_pixels_out() -> None
     conf = TrainConfig()
     weights = {"depth": 0.0, "consistency": 0.0, "normal": 0.0, "smoothness": 0.0, "opacity": 0.0}
     robust = RobustMask(0.9, warmup=0.0)
-    robust.threshold = 0.05                   # as set by frames without the instrument
+    robust.threshold = 5.0                    # relative residual, as set by frames without the instrument
     loss, _ = training_loss(conf, weights, view, render, torch.ones(H, W), {}, robust, 1.0)
     clean = torch.ones(H, W)
     clean[4:26, 9:41] = 0.0                   # the instrument and its one-pixel rim

@@ -172,10 +172,14 @@ class LossWeights:
 class RobustMask:
     """Per-pixel weights that drop what the static model cannot explain (RobustNeRF, SpotLessSplats).
 
-    Without semantic features: the per-pixel photometric residual ``[H, W]`` is compared with a
-    *running* percentile of the residuals (an exponential moving average, rate ``rate``, of each
-    step's ``percentile``-th residual inside the weight), so that a frame where an instrument fills a
-    third of the view has most of it above the threshold that frames without it set. Outliers get
+    Without semantic features: the per-pixel photometric residual ``[H, W]``, divided by the
+    image's median residual, is compared with a *running* percentile of these relative residuals
+    (an exponential moving average, rate ``rate``, of each step's ``percentile``-th inside the
+    weight), so that a frame where an instrument fills a third of the view has most of it above the
+    threshold that frames without it set. The division by the median matters: with raw residuals
+    a frame whose exposure the model has not yet matched is an outlier *as a whole*, gets no
+    gradient, and never catches up (measured: held-out PSNR 22.8 instead of 33.8 dB on the clean
+    phantom). Outliers get
     weight 0 once training progress reaches ``warmup``. Spatial regularisation: a pixel is an inlier
     when at least half of its 3×3 neighbourhood is (thin structures, edges and noise with large
     residuals come back, as in RobustNeRF; blobs stay out), then the outliers grow by ``grow`` pixels
@@ -201,6 +205,7 @@ class RobustMask:
         inside = weight > 0
         if not bool(inside.any()):
             return torch.ones_like(residual)
+        residual = residual / residual[inside].median().clamp_min(1e-6)
         values = residual[inside]
         if values.numel() > 1_000_000:      # torch.quantile's input limit; a sample is as good
             values = values[torch.randperm(values.numel(), device=values.device)[:1_000_000]]
