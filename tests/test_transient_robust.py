@@ -120,3 +120,24 @@ def test_swept_volume_share_counts_opaque_gaussians_inside_the_capsules() -> Non
     assert result["inside"] == inside.sum() and result["opaque"] == (opacities > 0.5).sum()
     assert result["opaque_inside"] == (inside & (opacities > 0.5)).sum()
     assert result["share"] == pytest.approx(result["opaque_inside"] / result["opaque"])
+
+
+def test_resume_with_the_robust_mask_gives_the_identical_model(tmp_path) -> None:
+    from dataclasses import replace
+
+    from test_train import small_config, synthetic_scene
+
+    from arthrosplat.splat.train import load_checkpoint, train
+
+    scene = synthetic_scene()
+    base = small_config(iterations=40, checkpoint_every=5, densify_until=1.0)
+    conf = replace(base, losses=replace(base.losses, robust_percentile=0.8, robust_warmup=0.2))
+    uninterrupted, history = train(scene, conf, torch.device("cpu"))
+    assert history["robust_outlier_share"] > 0
+    folder = tmp_path / "checkpoints"
+    train(scene, conf, torch.device("cpu"), checkpoints=folder, stop_after=25)
+    _, _, _, state = load_checkpoint(folder / "step_000025.pt", conf, torch.device("cpu"))
+    assert state["robust_threshold"] > 0
+    resumed, _ = train(scene, conf, torch.device("cpu"), checkpoints=folder)
+    for name in uninterrupted.keys():
+        assert torch.equal(uninterrupted[name], resumed[name]), name

@@ -37,8 +37,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
                             "the paper's is 0.01)")
     group.add_argument("--robust-percentile", type=float, default=None, metavar="P",
                        help="robust mask against transient content (instruments, debris): pixels whose residual "
-                            "exceeds a running P-th percentile (0..1) get no weight after a warm-up; 0 switches it "
-                            "off (default 0.9; docs/training.md)")
+                            "exceeds a running P-th percentile (0..1, e.g. 0.9) get no weight after a warm-up "
+                            "(default 0: off, see docs/training.md for why)")
     group.add_argument("--checkpoint-every", type=int, default=None, metavar="N",
                        help="steps between training checkpoints in RUN/splat/checkpoints (default 200)")
     group.add_argument("--train-seed", type=int, default=None, metavar="S", help="training seed (default 0)")

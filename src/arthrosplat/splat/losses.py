@@ -136,9 +136,11 @@ class LossWeights:
     pushed semi-transparent discs into floaters: without it RMSE 1.34 → 1.13 mm and measurement
     1.50 → 1.25 mm on the demo, 1.69 → 1.40 and 2.74 → 2.48 mm on ``pivot``).
 
-    ``robust_percentile``: the percentile (0..1) of the per-pixel residual above which a pixel is
-    an outlier for :class:`RobustMask` (0 switches the robust mask off); ``robust_warmup``: the
-    training progress before which every pixel counts (the model must first explain the scene).
+    ``robust_percentile``: the percentile (0..1) of the per-pixel relative residual above which a
+    pixel is an outlier for :class:`RobustMask`; 0 (the default) switches the robust mask off: at
+    0.9 it helped on the phantom with instruments but collapsed training on the clean 80-frame
+    phantom (held-out PSNR 33.8 → 22.6 dB, cause not found yet; ``docs/training.md``).
+    ``robust_warmup``: the training progress before which every pixel counts.
     """
 
     ssim_lambda: float = 0.2
@@ -150,7 +152,7 @@ class LossWeights:
     normal_end: float = 0.01
     smoothness: float = 0.005
     opacity: float = 0.0
-    robust_percentile: float = 0.9
+    robust_percentile: float = 0.0
     robust_warmup: float = 0.1
 
     def at(self, progress: float) -> dict[str, float]:
@@ -176,11 +178,10 @@ class RobustMask:
     image's median residual, is compared with a *running* percentile of these relative residuals
     (an exponential moving average, rate ``rate``, of each step's ``percentile``-th inside the
     weight), so that a frame where an instrument fills a third of the view has most of it above the
-    threshold that frames without it set. The division by the median matters: with raw residuals
-    a frame whose exposure the model has not yet matched is an outlier *as a whole*, gets no
-    gradient, and never catches up (measured: held-out PSNR 22.8 instead of 33.8 dB on the clean
-    phantom). Outliers get
-    weight 0 once training progress reaches ``warmup``. Spatial regularisation: a pixel is an inlier
+    threshold that frames without it set. The division by the median makes the mask blind to a
+    frame-wide error (an exposure the model has not matched yet would otherwise drop a frame as a
+    whole); on the phantom with instruments it rendered the static scene 0.3 dB better than raw
+    residuals (``docs/training.md``). Outliers get weight 0 once training progress reaches ``warmup``. Spatial regularisation: a pixel is an inlier
     when at least half of its 3×3 neighbourhood is (thin structures, edges and noise with large
     residuals come back, as in RobustNeRF; blobs stay out), then the outliers grow by ``grow`` pixels
     (an object's soft rim, whose residual is lower, goes with it). RobustNeRF's second rule (a
