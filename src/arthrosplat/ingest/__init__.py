@@ -6,7 +6,8 @@ frame index), ``RUN/frames.json``, ``RUN/camera.json`` (working intrinsics) and 
 
 Modules: ``source`` (video / image folder, ``START:STOP[:STEP]`` selection), ``rectify``
 (resize + undistortion to the working pinhole camera), ``mask`` (field-stop detection),
-``stage`` (``main`` and the readers), ``cli`` (the command and the shared input options).
+``stage`` (``main`` and the readers), ``cli`` (the command and the shared input options),
+``specular`` (highlights), ``quality`` (bad frames), ``user_masks`` (``--masks DIR``).
 See ``docs/ingest.md``.
 
 Public API, imported lazily so that ``arthrosplat --help`` does not load NumPy or OpenCV:

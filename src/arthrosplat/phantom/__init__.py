@@ -13,7 +13,7 @@ Public API (imported lazily, so ``arthrosplat --help`` stays instant):
 Modules: ``anatomy`` (implicit knee, marching cubes, part labels), ``noise`` (seeded gradient
 noise), ``shading`` (procedural tissue textures, scope light), ``motion`` (portal-constrained
 scope trajectories), ``render`` (embree ray casting, image formation), ``landmarks`` (named surface points for
-measurement ground truth), ``generator`` (files).
+measurement ground truth), ``transient`` (instrument, debris, shaken frames), ``generator`` (files).
 Design and measured figures: ``docs/phantom.md``.
 """
 
