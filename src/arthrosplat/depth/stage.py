@@ -46,6 +46,7 @@ def load_keyframe_views(paths: RunPaths) -> tuple[KeyframeViews, str]:
     Returns the views and the SLAM unit (``"arbitrary"`` or ``"mm"``).
     """
     from arthrosplat.ingest import load_frames, load_mask
+    from arthrosplat.ingest.user_masks import load_ignore_masks
     from arthrosplat.slam import load_sparse_map
 
     camera = Camera.load(paths.camera)
@@ -66,7 +67,7 @@ def load_keyframe_views(paths: RunPaths) -> tuple[KeyframeViews, str]:
     views = KeyframeViews(
         frame_indices=np.asarray(smap.keyframe_indices, dtype=np.int64), images=keyframe_images, camera=camera,
         mask=mask.astype(bool), T_world_cam=np.asarray(smap.T_world_cam, dtype=np.float64),
-        sparse_uv=sparse_uv, sparse_depth=sparse_depth,
+        sparse_uv=sparse_uv, sparse_depth=sparse_depth, ignore=load_ignore_masks(paths, smap.keyframe_indices),
     )
     return views, smap.unit
 
@@ -136,8 +137,10 @@ def compute_depth(views: KeyframeViews, estimator: DepthEstimator, conf: DepthCo
                 log.warning("depth: keyframe %d sees %d SLAM points (< %d); using keyframe %d's scale",
                             frame, fit.points, conf.min_points, int(views.frame_indices[source]))
             depth = apply_scale(disparity, *applied, model=conf.scale_model)
-        confidence = np.where(views.mask, prediction.confidence, 0.0).astype(np.float32)
-        depth = np.where(views.mask & (confidence >= conf.min_confidence) & (depth > 0), depth, 0.0).astype(np.float32)
+        # The user's ignored pixels (instruments) are no depth of the anatomy, whatever the estimator says.
+        usable = views.mask if views.ignore is None else views.mask & ~views.ignore[k]
+        confidence = np.where(usable, prediction.confidence, 0.0).astype(np.float32)
+        depth = np.where(usable & (confidence >= conf.min_confidence) & (depth > 0), depth, 0.0).astype(np.float32)
         normals = d2nt_normals(smooth_inverse_depth(depth, smoothing), views.camera,
                                sharpness=conf.normals_sharpness, refine=conf.normals_refine)
         results.append(KeyframeDepth(frame, depth, confidence, normals, fit, applied, int(views.frame_indices[source])))

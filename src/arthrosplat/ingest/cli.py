@@ -14,7 +14,8 @@ from typing import Any
 
 def add_ingest_arguments(parser: argparse.ArgumentParser) -> None:
     """Add ``INPUT``, ``--camera``, ``--out``, ``--force-out``, ``--frames``, ``--long-side``,
-    ``--no-undistort``, ``--mask``, ``--fps`` and ``--force`` to ``parser`` (defaults from ``IngestConfig``)."""
+    ``--no-undistort``, ``--mask``, ``--fps``, ``--masks`` and ``--force`` to ``parser`` (defaults from
+    ``IngestConfig``)."""
     from arthrosplat.ingest.stage import IngestConfig
 
     d = IngestConfig(input="", camera="")
@@ -60,6 +61,11 @@ def add_ingest_arguments(parser: argparse.ArgumentParser) -> None:
         "--fps", type=_fps, metavar="HZ",
         help="frame rate for timestamps (index / fps); default: the video's own, 25 for an image folder",
     )
+    parser.add_argument(
+        "--masks", metavar="DIR",
+        help="per-frame masks of what no stage may learn from (instruments, overlays): PNGs at the native "
+             "resolution named like the frames (%%06d.png by input index, or the image's name), black = ignore",
+    )
     parser.add_argument("--force", action="store_true", help="redo ingest even if the run folder has it finished")
 
 
@@ -86,6 +92,7 @@ def ingest_config_from_args(args: argparse.Namespace) -> Any:
         undistort=args.undistort,
         mask=args.mask,
         fps=args.fps,
+        masks=args.masks,
     )
 
 

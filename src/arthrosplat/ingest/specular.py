@@ -16,6 +16,12 @@ It is found per frame, on three cues:
 The kept blobs are then dilated by a margin (:func:`margin_px`, ~1 % of the image's shorter side,
 at least 2 px) for the halo and the blur around the blob, which carry the highlight's gradient
 (a corner detector fires on it) without crossing the thresholds. Everything is vectorised OpenCV.
+
+The levels are tight because lit cartilage and meniscus are themselves bright and nearly white
+(ivory): on the phantom with ``--speculars`` (192×160, 4 frames) looser levels (235 / 200 / 0.25)
+flagged 10 % of the field of view, mostly diffuse cartilage; these find 99.7 % of the pixels whose
+specular term alone reaches a quarter of full scale, and 54 % of what they flag (margin included)
+carries a specular term of at least a tenth of full scale (``docs/ingest.md``).
 """
 
 from __future__ import annotations
@@ -26,11 +32,11 @@ import numpy as np
 from arthrosplat.errors import ArthrosplatError
 
 #: Brightest channel (of 255) at which a pixel can seed a highlight.
-CORE_LEVEL = 235
+CORE_LEVEL = 245
 #: Brightest channel (of 255) to which a seeded highlight grows.
-HALO_LEVEL = 200
+HALO_LEVEL = 230
 #: Largest ``(max − min) / max`` of a highlight's pixels.
-MAX_CHROMA = 0.25
+MAX_CHROMA = 0.15
 #: Largest blob, as a fraction of the field of view's area (the whole image without ``valid``).
 MAX_BLOB_FRACTION = 0.03
 
@@ -81,3 +87,25 @@ def specular_mask(image: np.ndarray, valid: np.ndarray | None = None) -> np.ndar
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * m + 1, 2 * m + 1))
     grown = cv2.dilate(blobs.astype(np.uint8), kernel).astype(bool)
     return grown & valid
+
+
+def unreliable_pixels(image: np.ndarray, valid: np.ndarray | None = None, ignore: np.ndarray | None = None,
+                      *, clearance_px: int = 0) -> np.ndarray:
+    """Pixels no stage may take as evidence of the static anatomy in this frame.
+
+    Args:
+        image: ``[H, W, 3]`` uint8 RGB frame; ``valid``: ``[H, W]`` bool field of view or None.
+        ignore: ``[H, W]`` bool, True where the user's mask says ignore (``ingest --masks``), or None.
+        clearance_px: the highlights are grown by this many more pixels (a matching window's or a
+            corner detector's half size).
+
+    Returns:
+        ``[H, W]`` bool: specular highlights (:func:`specular_mask`, grown) or ignored pixels.
+    """
+    out = specular_mask(image, valid)
+    if clearance_px > 0 and out.any():
+        size = 2 * clearance_px + 1
+        out = cv2.dilate(out.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))).astype(bool)
+    if ignore is not None:
+        out = out | ignore
+    return out

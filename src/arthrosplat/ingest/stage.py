@@ -45,6 +45,8 @@ class IngestConfig:
         mask: override field-of-view mask, a PNG at the native resolution (grey > 127 = inside);
             ``None`` detects the field stop.
         fps: frame rate for timestamps; ``None`` takes the video's, or 25 for an image folder.
+        masks: folder of per-frame masks (PNGs named like the frames, 0 = ignore), see
+            ``ingest/user_masks.py``; ``None``: none.
     """
 
     input: str
@@ -54,6 +56,7 @@ class IngestConfig:
     undistort: bool = True
     mask: str | None = None
     fps: float | None = None
+    masks: str | None = None
 
     def validate(self) -> None:
         """Raise ``ArthrosplatError`` for options that cannot work (the files are checked on opening)."""
@@ -117,6 +120,7 @@ def _ingest(conf: IngestConfig, paths: RunPaths, source: FrameSource, indices: n
         native_mask, mask_info = _detect_native_mask(samples, native)
     working_mask = rectifier.apply_mask(native_mask)
     mask_info["fraction_inside"] = round(float(working_mask.mean()), 6)
+    robust = _robust_entries(conf, source, written, rectifier, paths, working_mask)
 
     fps = conf.fps or source.fps or DEFAULT_FOLDER_FPS
     source_doc = source.describe()
@@ -136,6 +140,7 @@ def _ingest(conf: IngestConfig, paths: RunPaths, source: FrameSource, indices: n
             "undistorted": rectifier.map_x is not None,
         },
         "mask": mask_info,
+        **robust,
         "units": {
             "timestamps": "seconds, input frame index / fps",
             "intrinsics": "pixels, pixel centres at +0.5",
@@ -151,7 +156,31 @@ def _ingest(conf: IngestConfig, paths: RunPaths, source: FrameSource, indices: n
         "undistorted": rectifier.map_x is not None, "mask": mask_info["source"],
         "mask_fraction": mask_info["fraction_inside"], "run": str(paths.root),
     }
-    return summary, [paths.frames_dir, paths.frames_index, paths.camera, paths.mask]
+    outputs = [paths.frames_dir, paths.frames_index, paths.camera, paths.mask]
+    if conf.masks:
+        from arthrosplat.ingest.user_masks import masks_dir
+
+        outputs.append(masks_dir(paths))
+    return summary, outputs
+
+
+def _robust_entries(conf: IngestConfig, source: FrameSource, written: np.ndarray, rectifier: Rectifier,
+                    paths: RunPaths, working_mask: np.ndarray) -> dict[str, Any]:
+    """``frames.json`` entries for the robust stages: per-frame quality and bad frames
+    (``ingest/quality.py``), and the user's masks stored in ``RUN/masks/`` (``ingest/user_masks.py``)."""
+    import shutil
+
+    from arthrosplat.ingest.quality import assess_frames
+    from arthrosplat.ingest.user_masks import ingest_user_masks, masks_dir
+
+    entries = assess_frames(paths.frames_dir, written, working_mask)
+    if entries["bad_frames"]:
+        log.info("ingest: %d blurred or turbulent frame(s), never keyframes: %s", len(entries["bad_frames"]),
+                 entries["bad_frames"][:10])
+    shutil.rmtree(masks_dir(paths), ignore_errors=True)
+    if conf.masks:
+        entries["user_masks"] = ingest_user_masks(conf.masks, source, written, rectifier, paths)
+    return entries
 
 
 def _write_frames(
@@ -269,6 +298,9 @@ def _record_config(conf: IngestConfig, native: Camera, source: FrameSource) -> d
     config["native_camera"] = native.to_dict()
     config["input_identity"] = {**input_identity(source.files or [source.path]), "frames": source.count}
     config["camera_identity"] = input_identity([Path(conf.camera)])
+    if conf.masks:
+        config["masks"] = str(Path(conf.masks).resolve())
+        config["masks_identity"] = input_identity(sorted(Path(conf.masks).glob("*.png")))
     if conf.mask:
         config["mask"] = str(Path(conf.mask).resolve())
         config["mask_identity"] = input_identity([Path(conf.mask)])

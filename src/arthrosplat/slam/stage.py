@@ -40,11 +40,13 @@ def main(conf: SlamConfig, paths: RunPaths, *, force: bool = False) -> dict[str,
 def _slam(conf: SlamConfig, paths: RunPaths) -> tuple[dict[str, Any], list[Path]]:
     """Run SLAM and write its artefacts; returns ``slam.json``'s summary and the paths written."""
     from arthrosplat.ingest import load_frames, load_mask, read_frames_index
+    from arthrosplat.ingest.user_masks import load_ignore_masks
 
     camera = Camera.load(paths.camera)
     if camera.has_distortion:
         raise ArthrosplatError(f"{paths.camera} has distortion; rerun ingest without --no-undistort")
-    fps = float(read_frames_index(paths)["fps"])
+    frames_index = read_frames_index(paths)
+    fps = float(frames_index["fps"])
     t_load = time.perf_counter()
     indices, images = load_frames(paths)
     mask = load_mask(paths)
@@ -56,7 +58,8 @@ def _slam(conf: SlamConfig, paths: RunPaths) -> tuple[dict[str, Any], list[Path]
 
     t_run = time.perf_counter()
     try:
-        result = run_slam(indices, images, mask, camera, conf)
+        result = run_slam(indices, images, mask, camera, conf, bad_frames=frames_index.get("bad_frames", ()),
+                          ignore=load_ignore_masks(paths, indices))
     except NoMapError as exc:
         reasons: dict[str, int] = {}
         for reason in exc.lost.values():

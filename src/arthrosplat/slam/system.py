@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -40,6 +41,7 @@ from arthrosplat.slam.sparse_map import SparseMap
 from arthrosplat.slam.tracking import (
     LKTracker,
     PointTracker,
+    excluded_pixels,
     inside_mask,
     normalise_illumination,
     sample_points,
@@ -314,10 +316,12 @@ class _Inputs:
     indices: np.ndarray  # [N] int64 input frame indices
     images: np.ndarray  # [N, H, W, 3] uint8 RGB
     mask: np.ndarray  # [H, W] bool field of view
-    track_mask: np.ndarray  # [H, W] bool field of view less its border: tracks end outside it
+    fov_track_mask: np.ndarray  # [H, W] bool field of view less its border: tracks end outside it
     camera: Camera
     conf: SlamConfig
     tracker: PointTracker
+    bad_frames: frozenset[int]  # input indices of blurred or turbulent frames: never keyframes
+    ignore: np.ndarray | None  # [N, H, W] bool, True where the user's masks say ignore
 
 
 @dataclass
@@ -330,6 +334,7 @@ class _TrackingState:
     """
 
     seg: _Segment  # the segment (map) being built
+    track_mask: np.ndarray  # [H, W] bool this frame's trackable pixels: fov_track_mask less speculars, masks
     segments: list[_Segment]
     timings: dict[str, float]  # wall seconds per phase
     lost: dict[int, str] = field(default_factory=dict)
@@ -386,6 +391,8 @@ def run_slam(
     conf: SlamConfig,
     tracker: PointTracker | None = None,
     progress: bool = True,
+    bad_frames: Collection[int] = (),
+    ignore: np.ndarray | None = None,
 ) -> SlamResult:
     """Run monocular SLAM on a frame sequence.
 
@@ -397,6 +404,9 @@ def run_slam(
         conf: settings.
         tracker: point tracker (default :class:`LKTracker` from ``conf``).
         progress: show a progress bar.
+        bad_frames: input indices of blurred or turbulent frames (``frames.json``): never keyframes.
+        ignore: ``[N, H, W]`` bool, True where the user's masks say ignore; tracks also avoid
+            specular highlights (``tracking.excluded_pixels``).
 
     Raises:
         NoMapError: no frame pair gave a two-view initialisation.
@@ -404,8 +414,9 @@ def run_slam(
     if tracker is None:
         tracker = LKTracker(window=conf.lk_window, levels=conf.lk_levels, fb_threshold_px=conf.fb_threshold_px)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * conf.border_px + 1, 2 * conf.border_px + 1))
-    track_mask = cv2.erode(mask.astype(np.uint8), kernel).astype(bool)
-    ctx = _Inputs(indices, images, mask, track_mask, camera, conf, tracker)
+    fov_track_mask = cv2.erode(mask.astype(np.uint8), kernel).astype(bool)
+    ctx = _Inputs(indices, images, mask, fov_track_mask, camera, conf, tracker,
+                  frozenset(int(f) for f in bad_frames), ignore)
     timings = {
         "quality": 0.0,
         "tracking": 0.0,
@@ -417,12 +428,14 @@ def run_slam(
         "final_localisation": 0.0,
     }
     seg = _Segment(conf, camera, timings)
-    st = _TrackingState(seg=seg, segments=[seg], timings=timings, sharpness=deque(maxlen=conf.blur_history))
+    st = _TrackingState(seg=seg, track_mask=fov_track_mask, segments=[seg], timings=timings,
+                        sharpness=deque(maxlen=conf.blur_history))
 
     # Pass ``disable`` only to switch the bar off, so that TQDM_DISABLE (the CLI's -q) still applies.
     bar_options = {} if progress else {"disable": True}
     for i in tqdm(range(len(indices)), desc="slam", unit="frame", **bar_options):
         frame = int(indices[i])
+        st.track_mask = fov_track_mask & ~excluded_pixels(images[i], mask, None if ignore is None else ignore[i])
         gray = _check_quality(ctx, st, frame, images[i])
         if gray is None:
             continue
@@ -466,7 +479,7 @@ def _check_quality(ctx: _Inputs, st: _TrackingState, frame: int, rgb: np.ndarray
 def _start_reference(ctx: _Inputs, st: _TrackingState, frame: int, gray_n: np.ndarray, prepared: Any) -> None:
     """Make ``frame`` the initialisation reference of the current segment, with fresh tracks."""
     conf = ctx.conf
-    uv = sample_points(gray_n, ctx.track_mask, np.zeros((0, 2)), conf.max_points, conf.min_point_distance_px)
+    uv = sample_points(gray_n, st.track_mask, np.zeros((0, 2)), conf.max_points, conf.min_point_distance_px)
     ids = st.seg.new_tracks(len(uv))
     st.set_previous(prepared, ids, uv, frame)
     st.ref_frame, st.ref_ids, st.ref_uv = frame, ids, uv
@@ -508,7 +521,7 @@ def _track(
         uv, ok = ctx.tracker.track(st.anchor, prepared, st.anchor_uv[pos], guess)
     else:  # tracks born after the anchor (not expected): follow them frame to frame
         uv, ok = ctx.tracker.track(st.prev, prepared, prev_uv, guess)
-    ok &= inside_mask(ctx.track_mask, uv)
+    ok &= inside_mask(st.track_mask, uv)
     return prev_ids[ok], uv[ok], T_pred
 
 
@@ -535,7 +548,7 @@ def _initialise(
         return
     disp = np.median(np.linalg.norm(uv - st.ref_uv[ref_sel], axis=1)) if len(ids) else 0.0
     init = None
-    if disp > conf.init_min_displacement_px:
+    if disp > conf.init_min_displacement_px and frame not in ctx.bad_frames:
         init = initialise_two_view(
             ctx.camera.K,
             st.ref_uv[ref_sel],
@@ -553,7 +566,7 @@ def _initialise(
         st.last_kf_frame = frame
         st.count_keyframes("init", 2)
         # Sample fresh tracks at the new keyframe so the map keeps growing.
-        _resample(seg, conf, gray_n, ctx.track_mask, frame)
+        _resample(seg, conf, gray_n, st.track_mask, frame)
         st.prev_ids, st.prev_uv = seg.frame_tracks[frame]
         st.set_anchor(prepared, st.prev_ids, st.prev_uv)
         _localise_pending(seg, conf)
@@ -594,7 +607,7 @@ def _localise(
         ids, uv = ids[keep], uv[keep]
     else:
         t0 = time.perf_counter()
-        reloc = _relocalise(seg, conf, ctx.tracker, prepared, T_pred, ctx.track_mask)
+        reloc = _relocalise(seg, conf, ctx.tracker, prepared, T_pred, st.track_mask)
         st.add_time("relocalisation", t0)
         if reloc is not None:
             est, ids, uv = reloc
@@ -633,7 +646,7 @@ def _keyframe_decision(
     reason = None
     if located.relocalised:
         reason = "relocalised"
-    elif frame - st.last_kf_frame >= conf.keyframe_min_gap:
+    elif frame - st.last_kf_frame >= conf.keyframe_min_gap and frame not in ctx.bad_frames:
         if located.n_map < conf.keyframe_min_map_points:
             reason = "few-points"
         elif similarity < conf.keyframe_similarity:
@@ -641,7 +654,7 @@ def _keyframe_decision(
         elif motion > conf.keyframe_motion_px:
             reason = "motion"
     if reason is not None:
-        ids, uv = _resample(seg, conf, gray_n, ctx.track_mask, frame, ids, uv)
+        ids, uv = _resample(seg, conf, gray_n, st.track_mask, frame, ids, uv)
         seg.add_keyframe(frame, located.est.T_cam_world, ids, uv, rgb, prepared, reason)
         seg.bundle(conf.ba_window, conf.ba_iterations, tolerance=conf.ba_tolerance)
         st.set_anchor(prepared, ids, uv)

@@ -60,6 +60,10 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--opacity-weight", type=float, default=D("losses.opacity"), metavar="W",
                        help="weight of the opacity regulariser exp(-(o-0.5)^2/0.05) (default: %(default)s, measured "
                             "better than the paper's 0.01)")
+    group.add_argument("--robust-percentile", type=float, default=D("losses.robust_percentile"), metavar="P",
+                       help="robust mask against transient content (instruments, debris): pixels whose residual "
+                            "exceeds a running P-th percentile (0..1, e.g. 0.9) get no weight after a warm-up "
+                            "(default: %(default)s = off, see docs/training.md for why)")
     group.add_argument("--checkpoint-every", type=int, default=D("checkpoint_every"), metavar="N",
                        help="steps between training checkpoints in RUN/splat/checkpoints (default: %(default)s)")
     group.add_argument("--train-seed", type=int, default=D("seed"), metavar="S",
@@ -118,6 +122,8 @@ def train_config_from_args(args: argparse.Namespace) -> Any:
         changes["losses"] = replace(conf.losses, **losses_without(keep))
     if given(getattr(args, "opacity_weight", None)) is not None:
         changes["losses"] = replace(changes.get("losses", conf.losses), opacity=args.opacity_weight)
+    if given(getattr(args, "robust_percentile", None)) is not None:
+        changes["losses"] = replace(changes.get("losses", conf.losses), robust_percentile=args.robust_percentile)
     if given(args.max_gaussians) is not None:
         changes["densify"] = replace(conf.densify, max_gaussians=args.max_gaussians)
     conf = replace(conf, **changes)  # the strategy's seed follows ``seed`` (TrainConfig.__post_init__)
