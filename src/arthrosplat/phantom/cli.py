@@ -31,6 +31,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="render through OpenCV lens distortion, e.g. --distortion=-0.12,0.02,0,0 (with '=' "
                              "when the first is negative); camera.json then carries it and the ground-truth maps "
                              "follow the distorted pixels (default: none)")
+    parser.add_argument("--texture", choices=("none", "fine"), default="none",
+                        help="tissue detail: none (smooth base textures) or fine (high-contrast vessels, "
+                             "fibrillation, villi, fat lobules at 1-3 px) (default: %(default)s)")
     parser.set_defaults(func=run)
 
 
@@ -45,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
         except ValueError:
             raise ArthrosplatError(f"--distortion wants comma-separated numbers, got {args.distortion!r}") from None
     conf = PhantomConfig(frames=args.frames, width=args.width, height=args.height, fps=args.fps,
-                         motion=args.motion, seed=args.seed, motion_blur=args.motion_blur, distortion=distortion)
+                         motion=args.motion, seed=args.seed, motion_blur=args.motion_blur, distortion=distortion,
+                         texture=args.texture)
     summary = generate(args.out, conf)
     motion = summary["motion"]
     print(f"phantom: {summary['frames']} frames {args.width}x{args.height} @ {args.fps:g} fps, motion "

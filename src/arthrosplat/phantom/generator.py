@@ -49,6 +49,8 @@ class PhantomConfig:
             ideal pinhole, the default). With it, ``camera.json`` carries the coefficients and
             every ground-truth map is in the distorted frames' pixel grid.
         optics: field stop, light, vignetting, exposure and noise parameters.
+        texture: ``none`` (the base textures) or ``fine``: high-contrast detail at 1–3 px
+            (vessels, fibrillation, villi, fat lobules; ``texture.py``), the same for every seed.
     """
 
     frames: int = 200
@@ -64,6 +66,7 @@ class PhantomConfig:
     voxel_mm: float = 0.4
     distortion: tuple[float, ...] = ()
     optics: Optics = field(default_factory=Optics)
+    texture: str = "none"
 
     def validate(self) -> None:
         """Raise ``ArthrosplatError`` naming the first unusable setting."""
@@ -71,6 +74,10 @@ class PhantomConfig:
 
         if self.motion not in MOTIONS:
             raise ArthrosplatError(f"unknown motion {self.motion!r}; choose one of {', '.join(MOTIONS)}")
+        from arthrosplat.phantom.texture import TEXTURES
+
+        if self.texture not in TEXTURES:
+            raise ArthrosplatError(f"unknown texture {self.texture!r}; choose one of {', '.join(TEXTURES)}")
         if self.frames < 2:
             raise ArthrosplatError(f"frames must be at least 2, got {self.frames}")
         for name in ("width", "height"):
@@ -131,7 +138,7 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
     gt = out / "gt"
     knee = build_knee_mesh(conf.voxel_mm)
     camera = scope_camera(conf.width, conf.height, conf.optics, conf.distortion)
-    renderer = Renderer(knee, camera, conf.optics)
+    renderer = Renderer(knee, camera, conf.optics, conf.texture)
     trajectory = plan_trajectory(conf.motion, conf.frames, conf.fps, conf.seed,
                                  view_angle_deg=conf.view_angle_deg, margin_mm=conf.margin_mm)
     poses = trajectory.T_world_cam

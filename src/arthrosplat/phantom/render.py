@@ -18,6 +18,7 @@ from numba import njit, prange
 from arthrosplat.camera import Camera
 from arthrosplat.phantom.anatomy import PART_NAMES, KneeMesh
 from arthrosplat.phantom.shading import SPECULAR, fibre_frames, material_table, shade
+from arthrosplat.phantom.texture import fine_detail
 
 
 @dataclass(frozen=True)
@@ -108,13 +109,14 @@ class Hits:
 class Renderer:
     """Renders one camera (intrinsics, field stop) against one knee mesh."""
 
-    def __init__(self, knee: KneeMesh, camera: Camera, optics: Optics) -> None:
+    def __init__(self, knee: KneeMesh, camera: Camera, optics: Optics, texture: str = "none") -> None:
         import trimesh
         from trimesh.ray.ray_pyembree import RayMeshIntersector
 
         self.knee = knee
         self.camera = camera
         self.optics = optics
+        self.texture = texture      # "none" or "fine" (texture.fine_detail on top of the base albedo)
         self.mask = field_stop_mask(camera.width, camera.height, optics)
         self.pixel_index = np.flatnonzero(self.mask.ravel())
         self.rays_cam = camera_rays(camera).reshape(-1, 3)[self.pixel_index]   # z = 1
@@ -147,9 +149,11 @@ class Renderer:
         R = T_world_cam[:3, :3]
         eye = T_world_cam[:3, 3]
         light = eye + R[:, 1] * o.light_offset_mm
+        detail = (fine_detail(hits.points, hits.parts, hits.depth / self.camera.fx) if self.texture == "fine"
+                  else np.ones((len(hits.parts), 3)))
         values = shade(hits.points, hits.normals, hits.parts, light, eye, np.ascontiguousarray(R[:, 2]),
                        o.light_power, o.spot_exponent, o.ambient, self._materials, SPECULAR, self._frames,
-                       hits.depth, 1.0 / self.camera.fx)
+                       hits.depth, 1.0 / self.camera.fx, detail)
         image = np.zeros((self.camera.height * self.camera.width, 3))
         image[self.pixel_index] = values
         return image.reshape(self.camera.height, self.camera.width, 3)

@@ -176,7 +176,7 @@ def _albedo(material: int, part: int, x: float, y: float, z: float, frames: np.n
 def shade(points: np.ndarray, normals: np.ndarray, parts: np.ndarray, light: np.ndarray,
           eye: np.ndarray, axis: np.ndarray, power: float, spot_exponent: float, ambient: float,
           materials: np.ndarray, specular: np.ndarray, frames: np.ndarray, depth: np.ndarray,
-          inv_focal: float) -> np.ndarray:
+          inv_focal: float, detail: np.ndarray) -> np.ndarray:
     """Linear RGB radiance ``[N, 3]`` of hit points lit by the scope's point light.
 
     Args:
@@ -190,6 +190,7 @@ def shade(points: np.ndarray, normals: np.ndarray, parts: np.ndarray, light: np.
         ambient: fraction of light reaching every point regardless of geometry (inter-reflection).
         depth: ``[N]`` z-depth (mm); with ``inv_focal`` (1/f, px⁻¹) it gives each pixel's footprint
             on the surface, which fades texture layers too fine to resolve.
+        detail: ``[N, 3]`` multiplicative albedo detail (``texture.fine_detail``; ones: none).
     """
     out = np.zeros((points.shape[0], 3))
     for i in prange(points.shape[0]):
@@ -227,6 +228,7 @@ def shade(points: np.ndarray, normals: np.ndarray, parts: np.ndarray, light: np.
         cos_h = max((nx * hx + ny * hy + nz * hz) / hn, 0.0)
         material = materials[part]
         ar, ag, ab = _albedo(material, part, px, py, pz, frames, depth[i] * inv_focal)
+        ar, ag, ab = ar * detail[i, 0], ag * detail[i, 1], ab * detail[i, 2]
         # The wet film's sheen varies over the surface, so highlights break up as they do in vivo.
         wet = 0.6 + 0.4 * noise3(px / 1.2, py / 1.2, pz / 1.2, 51)
         spec = specular[material, 0] * wet * cos_h ** specular[material, 1] * cos_in
