@@ -67,11 +67,13 @@ def ssim_map(
     taps = gaussian_window(window_size, sigma, dtype=image_a.dtype).to(image_a.device)
     c1 = (_K1 * data_range) ** 2
     c2 = (_K2 * data_range) ** 2
-    # One conv pass over the five statistics stacked along channels.
+    # Two conv passes, the statistics stacked along channels: those of ``image_b`` alone apart, so
+    # that when it is a constant target (training) autograd neither keeps nor back-propagates
+    # them: 6 of the 15 blurred channels (docs/training.md, "Profile").
     channels = image_a.shape[1]
-    stacked = torch.cat([image_a, image_b, image_a * image_a, image_b * image_b, image_a * image_b], dim=1)
-    blurred = _filter(stacked, taps, padding)
-    mu_a, mu_b, e_aa, e_bb, e_ab = torch.split(blurred, channels, dim=1)
+    mu_a, e_aa, e_ab = torch.split(_filter(torch.cat([image_a, image_a * image_a, image_a * image_b], dim=1),
+                                           taps, padding), channels, dim=1)
+    mu_b, e_bb = torch.split(_filter(torch.cat([image_b, image_b * image_b], dim=1), taps, padding), channels, dim=1)
     var_a = e_aa - mu_a * mu_a
     var_b = e_bb - mu_b * mu_b
     cov_ab = e_ab - mu_a * mu_b

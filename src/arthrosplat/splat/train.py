@@ -347,10 +347,13 @@ def flat_log_scale(scene: Scene, conf: TrainConfig) -> float | None:
 
 
 def make_optimizers(params: torch.nn.ParameterDict, conf: TrainConfig, scene_scale: float) -> dict[str, torch.optim.Adam]:
-    """One Adam per parameter (the strategy swaps tensors in and out of them)."""
+    """One Adam per parameter (the strategy swaps tensors in and out of them).
+
+    PyTorch's fused Adam (one kernel per tensor instead of a dozen elementwise ops): 2.4 instead
+    of 6.1 ms CPU per step for 40 k Gaussians, the same update (docs/training.md, "Profile")."""
     rates = {"means": conf.lr_means * scene_scale, "quats": conf.lr_quats, "scales": conf.lr_scales,
              "opacities": conf.lr_opacities, "sh0": conf.lr_sh0, "shN": conf.lr_shN}
-    return {name: torch.optim.Adam([params[name]], lr=rates[name], eps=1e-15) for name in PARAM_NAMES}
+    return {name: torch.optim.Adam([params[name]], lr=rates[name], eps=1e-15, fused=True) for name in PARAM_NAMES}
 
 
 def means_learning_rate(conf: TrainConfig, scene_scale: float, step: int) -> float:

@@ -1,0 +1,166 @@
+"""Where a training step's CPU time goes: the default trainer under cProfile, grouped by part.
+
+Renders a small phantom (reused from ``--work``), runs ingest → slam → depth once, then trains
+with the default ``TrainConfig`` (only ``iterations`` changed; the resolution, SH and densification
+schedules are fractions of it, so a short run keeps the default's mix of coarse and full-resolution
+steps) under ``cProfile`` with ``time.process_time`` as its clock: every part is charged the CPU time
+of *all* threads (numba's kernels included) while it runs, so the shares are CPU-time shares,
+independent of how busy the machine is. Threads as in ``reconstruct`` (PyTorch's default; the
+rasterizer drops to one PyTorch thread around its numba kernels).
+
+Parts (cumulative CPU time of these functions; nested parts are subtracted from their parent):
+rasterizer forward (projection, SH, binning, compositing), rasterizer backward, photometric
+model forward, SSIM (forward; its backward is inside ``backward other``), the other loss terms,
+normal maps (depth → normals, normalisation), Adam, zero_grad, densification, and the rest of
+the loop (Python overhead, view selection, logging). cProfile's own per-call overhead lands in
+the parts with many small calls (mostly ``other``).
+
+    python benchmarks/train_profile.py --json benchmarks/results/train_profile.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import json
+import os
+import pstats
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+# (part, [(module path suffix, function name)]) — the first matching entry charges the function.
+PARTS: list[tuple[str, list[tuple[str, str]]]] = [
+    ("rasterizer forward", [("splat/rasterizer.py", "rasterization")]),
+    ("rasterizer backward", [("splat/rasterizer.py", "backward")]),
+    ("photometric model", [("splat/photometric.py", "colors_from_sh")]),
+    ("SSIM forward", [("splat/ssim.py", "ssim_map")]),
+    ("normal maps", [("splat/losses.py", "depth_to_normals"), ("splat/losses.py", "normalize_normals")]),
+    ("other losses", [("splat/train.py", "training_loss")]),
+    ("backward other (autograd of torch ops)", [("_tensor.py", "backward")]),
+    ("Adam step", [("torch/optim/adam.py", "step")]),
+    ("zero_grad", [("torch/optim/optimizer.py", "zero_grad")]),
+    ("densification", [("splat/strategy.py", "step_post_backward"), ("splat/strategy.py", "step_pre_backward")]),
+    ("view resize (once per level)", [("splat/train.py", "resize_view")]),
+    ("other (loop, Python overhead)", [("splat/train.py", "train")]),
+]
+
+
+def _cumulative(stats: pstats.Stats, suffix: str, name: str) -> float:
+    """Cumulative seconds of every function ``name`` defined in a file ending in ``suffix``."""
+    total = 0.0
+    for (filename, _, function), (_, _, _, cumulative, _) in stats.stats.items():
+        if function == name and filename.replace("\\", "/").endswith(suffix):
+            total += cumulative
+    return total
+
+
+def breakdown(stats: pstats.Stats) -> dict[str, float]:
+    """Exclusive CPU seconds per part: each part's cumulative time minus the parts nested in it.
+
+    Nesting (by construction of the trainer): ``train`` ⊃ everything; ``backward`` (autograd)
+    ⊃ rasterizer backward; ``training_loss`` ⊃ SSIM and normal maps.
+    """
+    raw = {part: sum(_cumulative(stats, s, n) for s, n in entries) for part, entries in PARTS}
+    out = dict(raw)
+    out["backward other (autograd of torch ops)"] -= raw["rasterizer backward"]
+    out["other losses"] -= raw["SSIM forward"] + raw["normal maps"]
+    inner = ("rasterizer backward", "SSIM forward", "normal maps", "other (loop, Python overhead)")
+    out["other (loop, Python overhead)"] -= sum(value for part, value in raw.items() if part not in inner)
+    return out
+
+
+def prepare(source: Path, run: Path) -> None:
+    """ingest → slam → depth into ``run`` (each stage skips itself when already finished)."""
+    from photometric import prepare as prepare_run
+
+    prepare_run(source, run)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--json", default="-", help="output file ('-': stdout)")
+    parser.add_argument("--work", default="bench-out/train_profile", help="folder for the phantom and the run")
+    parser.add_argument("--motion", default="common")
+    parser.add_argument("--frames", type=int, default=40)
+    parser.add_argument("--width", type=int, default=192)
+    parser.add_argument("--height", type=int, default=160)
+    parser.add_argument("--texture", default="fine", choices=("none", "fine"), help="phantom texture (default fine)")
+    parser.add_argument("--iterations", type=int, default=200,
+                        help="training steps profiled (the schedules scale with it; default 200)")
+    parser.add_argument("--top", type=int, default=25, help="also list this many functions by own CPU time")
+    args = parser.parse_args()
+
+    import torch
+
+    from arthrosplat.phantom import PhantomConfig, generate_or_reuse
+    from arthrosplat.run import RunPaths
+    from arthrosplat.splat.photometric import model_for_scene
+    from arthrosplat.splat.train import TrainConfig, device_for, evaluate_views, flat_log_scale, load_scene, train
+
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    source = work / f"phantom-{args.motion}-{args.frames}-{args.width}x{args.height}-{args.texture}"
+    generate_or_reuse(source, PhantomConfig(frames=args.frames, width=args.width, height=args.height,
+                                            motion=args.motion, texture=args.texture))
+    run = work / f"run-{source.name}"
+    prepare(source, run)
+
+    conf = TrainConfig(iterations=args.iterations, device="cpu")
+    device = device_for(conf)
+    scene = load_scene(RunPaths(run), conf, device)
+    # Two untimed steps first, so numba's JIT compilation (or its cache load) is not profiled.
+    train(scene, replace(conf, iterations=2), device, photometric=model_for_scene(scene, conf.photometric_config))
+    photometric = model_for_scene(scene, conf.photometric_config)
+    load_start = os.getloadavg()
+    profiler = cProfile.Profile(time.process_time)
+    wall = time.perf_counter()
+    cpu = time.process_time()
+    profiler.enable()
+    params, history = train(scene, conf, device, photometric=photometric)
+    profiler.disable()
+    cpu = time.process_time() - cpu
+    wall = time.perf_counter() - wall
+    stats = pstats.Stats(profiler)
+    parts = breakdown(stats)
+    total = sum(parts.values())
+    held = evaluate_views(params, scene.held_keyframes + scene.held_frames, conf, flat_log_scale(scene, conf),
+                          photometric=photometric)
+    own = sorted(((v[2], f"{Path(k[0]).name}:{k[1]}:{k[2]}") for k, v in stats.stats.items()), reverse=True)
+    result = {
+        "command": " ".join(sys.argv),
+        "machine": {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+                    "load_average_start": load_start, "load_average_end": os.getloadavg(),
+                    "note": "2 cores shared with other engineers: wall time is meaningless, CPU shares are not"},
+        "phantom": {"motion": args.motion, "frames": args.frames, "resolution": [args.width, args.height],
+                    "texture": args.texture},
+        "iterations": args.iterations,
+        "train_keyframes": len(scene.train),
+        "gaussians_final": len(params["means"]),
+        "heldout_psnr": held["psnr"], "heldout_ssim": held["ssim"],
+        "cpu_seconds": round(cpu, 3), "wall_seconds": round(wall, 3),
+        "cpu_ms_per_step": round(1000 * cpu / args.iterations, 2),
+        "parts_cpu_seconds": {k: round(v, 4) for k, v in parts.items()},
+        "parts_share": {k: round(v / total, 4) for k, v in parts.items()},
+        "top_functions_own_cpu_s": [[name, round(t, 4)] for t, name in own[:args.top]],
+        "densify": history["densify"],
+    }
+    text = json.dumps(result, indent=2)
+    if args.json == "-":
+        print(text)
+    else:
+        from arthrosplat.io import write_json
+
+        write_json(Path(args.json), result)
+        for part, share in result["parts_share"].items():
+            print(f"{share * 100:5.1f} %  {parts[part]:7.2f} s  {part}")
+        print(f"{result['cpu_ms_per_step']} ms CPU per step, held-out PSNR {held['psnr']:.2f} SSIM {held['ssim']:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
