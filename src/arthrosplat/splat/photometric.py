@@ -25,6 +25,10 @@ s      = g_f · V(ρ) · P(cos θ) · (k + (1 − k)·|n · l|) · (d_ref / d)²
   training frames and interpolated linearly in ``log g`` over the frame index for any other frame
   (held-out frames); a smoothness regulariser keeps ``log g`` changing slowly over time.
 - ``γ``: the display gamma of the frames (fixed; 2.2 for sRGB-like video, 1 for linear frames).
+- optional per-frame **affine colour** (``colour_bias``): ``colour + b_f`` with ``b_f`` ``[3]`` a
+  display-space offset (black level / white balance offset of the scope's processing), learned
+  and interpolated like ``log g`` and pulled towards 0 by ``bias_weight · mean(b²)``. With
+  ``per_channel_gain`` the per-frame colour transform is then a diagonal 3×3 gain plus a bias.
 
 **Gauge.** ``albedo · g^(1/γ)`` only appears as a product, so the scale is fixed by convention:
 the first learned frame has ``g = 1`` exactly (its log gain is subtracted from all), and
@@ -65,6 +69,8 @@ class PhotometricConfig:
             ambient parameters.
         smoothness: weight of the exposure smoothness regulariser (mean squared change of
             ``log g`` per frame between consecutive learned frames).
+        colour_bias: learn a per-frame display-space colour offset ``b_f [3]`` (affine colour).
+        bias_weight: weight of its regulariser towards identity, ``mean(b²)``.
     """
 
     gamma: float = 2.2
@@ -76,6 +82,8 @@ class PhotometricConfig:
     lr_gain: float = 0.01
     lr_light: float = 0.005
     smoothness: float = 0.01
+    colour_bias: bool = False
+    bias_weight: float = 1.0
 
     def validate(self) -> None:
         """Raise ``ArthrosplatError`` for values that cannot work."""
@@ -124,6 +132,9 @@ class PhotometricModel(torch.nn.Module):
         self.vignetting = torch.nn.Parameter(torch.zeros(self.config.vignetting_order, dtype=torch.float64))
         k = self.config.ambient
         self.ambient_logit = torch.nn.Parameter(torch.tensor(math.log(k / (1.0 - k)), dtype=torch.float64))
+        # Only with the option, so checkpoints and state dicts of gain-only models keep their keys.
+        if self.config.colour_bias:
+            self.bias = torch.nn.Parameter(torch.zeros(len(frames), 3, dtype=torch.float64))
 
     # --- the parts of the model ------------------------------------------------------------
     def gains(self) -> torch.Tensor:
@@ -133,7 +144,18 @@ class PhotometricModel(torch.nn.Module):
     def log_gain_of(self, frame: int) -> torch.Tensor:
         """``log g`` ``[G]`` of one input frame: learned, or linearly interpolated over the frame
         index between the nearest learned frames (held at the ends)."""
-        logs = self.gains()
+        return self._per_frame(self.gains(), frame)
+
+    def bias_of(self, frame: int) -> torch.Tensor:
+        """Colour offset ``b_f`` ``[3]`` of one input frame (zeros without ``colour_bias``),
+        interpolated like :meth:`log_gain_of`."""
+        if not self.config.colour_bias:
+            return torch.zeros(3, dtype=self.log_gain.dtype, device=self.log_gain.device)
+        return self._per_frame(self.bias, frame)
+
+    def _per_frame(self, logs: torch.Tensor, frame: int) -> torch.Tensor:
+        """Row of per-learned-frame values ``logs [F, X]`` for ``frame``: its own, or linear in
+        the frame index between the nearest learned frames (held at the ends)."""
         row = self._row_of_frame.get(int(frame))
         if row is not None:
             return logs[row]
@@ -173,7 +195,10 @@ class PhotometricModel(torch.nn.Module):
 
     def regulariser(self) -> torch.Tensor:
         """The weighted regularisers to add to the training loss."""
-        return self.config.smoothness * self.smoothness_loss()
+        total = self.config.smoothness * self.smoothness_loss()
+        if self.config.colour_bias:
+            total = total + self.config.bias_weight * (self.bias**2).mean()
+        return total
 
     # --- per Gaussian per camera ------------------------------------------------------------
     def log_shading(self, means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor,
@@ -231,7 +256,11 @@ class PhotometricModel(torch.nn.Module):
         (or ``[N, 3]``; display space, ≥ 0): ``albedo · s^(1/γ)``. Other arguments as
         :meth:`log_shading`."""
         log_s = self.log_shading(means, quats, scales, viewmats, Ks, width, height, frames)
-        return albedo * torch.exp(log_s / self.config.gamma)
+        colours = albedo * torch.exp(log_s / self.config.gamma)
+        if self.config.colour_bias:
+            bias = torch.stack([self.bias_of(f) for f in frames]).to(colours.dtype)        # [C, 3]
+            colours = colours + bias[:, None, :]
+        return colours
 
     def colors_from_sh(self, means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, sh: torch.Tensor,
                        sh_degree: int, viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int,
@@ -246,8 +275,9 @@ class PhotometricModel(torch.nn.Module):
     # --- training helpers --------------------------------------------------------------------
     def optimizer(self) -> torch.optim.Adam:
         """Adam over the model's parameters with the configured learning rates."""
+        per_frame = [self.log_gain] + ([self.bias] if self.config.colour_bias else [])
         return torch.optim.Adam([
-            {"params": [self.log_gain], "lr": self.config.lr_gain},
+            {"params": per_frame, "lr": self.config.lr_gain},
             {"params": [self.profile, self.vignetting, self.ambient_logit], "lr": self.config.lr_light},
         ], eps=1e-15)
 
@@ -269,8 +299,9 @@ class PhotometricModel(torch.nn.Module):
             "profile": self.profile.detach().cpu().tolist(),
             "vignetting": self.vignetting.detach().cpu().tolist(),
             "ambient": float(self.ambient().detach()),
-            "frames": [{"index": f, "gain": [float(math.exp(x)) for x in row]}
-                       for f, row in zip(self.frames, logs)],
+            "frames": [{"index": f, "gain": [float(math.exp(x)) for x in row],
+                        **({"bias": [float(b) for b in self.bias[i].detach().cpu()]} if self.config.colour_bias else {})}
+                       for i, (f, row) in enumerate(zip(self.frames, logs))],
         }
 
     @classmethod
@@ -293,6 +324,10 @@ class PhotometricModel(torch.nn.Module):
             vignetting = np.asarray(data["vignetting"], dtype=np.float64)
             if profile.shape != (config.profile_order,) or vignetting.shape != (config.vignetting_order,):
                 raise ArthrosplatError("photometric profile/vignetting coefficients do not match their orders")
+            rows = sorted(data["frames"], key=lambda r: r["index"])
+            bias = np.array([row["bias"] for row in rows], dtype=np.float64) if config.colour_bias else None
+            if bias is not None and (bias.shape != (len(rows), 3) or not np.isfinite(bias).all()):
+                raise ArthrosplatError(f"photometric colour biases have shape {bias.shape}, expected ({len(rows)}, 3)")
             ambient = float(data["ambient"])
             if not 0.0 < ambient < 1.0:
                 raise ArthrosplatError(f"photometric ambient must be in (0, 1), got {ambient}")
@@ -303,6 +338,8 @@ class PhotometricModel(torch.nn.Module):
             model.profile.copy_(torch.from_numpy(profile))
             model.vignetting.copy_(torch.from_numpy(vignetting))
             model.ambient_logit.fill_(math.log(ambient / (1.0 - ambient)))
+            if bias is not None:
+                model.bias.copy_(torch.from_numpy(bias))
         return model
 
     @classmethod

@@ -409,16 +409,16 @@ def training_loss(conf: TrainConfig, weights: dict[str, float], view: View, chan
     rgb = channels[..., :3]
     terms: dict[str, torch.Tensor] = {"photometric": photometric_loss(rgb, view.image, view.mask, conf.losses.ssim_lambda)}
     geometric_weight = view.mask * view.confidence
+    if weights["consistency"] > 0 or weights["normal"] > 0 or weights["smoothness"] > 0:
+        rendered = normalize_normals(channels[..., 4:7])      # once for every normal term
     if weights["depth"] > 0 or weights["consistency"] > 0:
         depth = channels[..., 3]
         if weights["depth"] > 0:
             terms["depth"] = depth_l1(depth, view.depth, geometric_weight)
         if weights["consistency"] > 0:
-            rendered = normalize_normals(channels[..., 4:7])
             from_depth = depth_to_normals(depth, view.K)
             terms["consistency"] = normal_cosine_loss(rendered, from_depth, view.mask * alpha.detach())
     if weights["normal"] > 0 or weights["smoothness"] > 0:
-        rendered = normalize_normals(channels[..., 4:7])
         if weights["normal"] > 0:
             terms["normal"] = normal_cosine_loss(rendered, view.normals, geometric_weight)
         if weights["smoothness"] > 0:
