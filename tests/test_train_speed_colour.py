@@ -68,3 +68,27 @@ def test_bias_survives_json_and_state_dict_and_gain_only_models_keep_their_keys(
     fresh.load_state_dict(state)
     assert torch.equal(fresh.bias, model.bias)
     assert any(p is model.bias for group in model.optimizer().param_groups for p in group["params"])
+
+
+def test_training_with_affine_colour_resumes_to_the_identical_model(tmp_path):
+    from dataclasses import replace
+
+    from arthrosplat.splat.photometric import model_for_scene
+    from arthrosplat.splat.train import train
+    from tests.test_train import small_config, synthetic_scene
+
+    scene = synthetic_scene()
+    conf = replace(small_config(iterations=20, checkpoint_every=5, densify_until=1.0), photometric=True,
+                   photometric_config=PhotometricConfig(colour_bias=True, per_channel_gain=True))
+    full_model = model_for_scene(scene, conf.photometric_config)
+    uninterrupted, _ = train(scene, conf, torch.device("cpu"), photometric=full_model)
+    assert float(full_model.bias.detach().abs().max()) > 0        # it was trained
+    folder = tmp_path / "checkpoints"
+    train(scene, conf, torch.device("cpu"), checkpoints=folder, stop_after=10,
+          photometric=model_for_scene(scene, conf.photometric_config))
+    resumed_model = model_for_scene(scene, conf.photometric_config)
+    resumed, history = train(scene, conf, torch.device("cpu"), checkpoints=folder, photometric=resumed_model)
+    assert history["resumed_from"] == 10
+    for name in uninterrupted.keys():
+        assert torch.equal(uninterrupted[name], resumed[name]), name
+    assert torch.equal(full_model.bias, resumed_model.bias)
