@@ -53,7 +53,7 @@ def test_noise_primitives_match_their_definitions():
             for dz in range(-2, 3):
                 c = cell + np.array([dx, dy, dz])
                 h = _hash(c[:, 0], c[:, 1], c[:, 2], 2)
-                jitter = np.stack([(h >> np.uint64(s)) & np.uint64(1023) for s in (0, 10, 20)], axis=1) / 1023.0
+                jitter = np.stack([(h >> np.uint32(s)) & np.uint32(1023) for s in (0, 10, 20)], axis=1) / 1023.0
                 best = np.minimum(best, np.linalg.norm(c + jitter - p, axis=1))
     assert np.allclose(f1, best) and (f2 >= f1).all()
 

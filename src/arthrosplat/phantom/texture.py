@@ -13,8 +13,9 @@ below ~1 px (not 2 px as in the base), so the pixel-scale band keeps its energy 
 sub-pixel sparkle.
 
 Vectorised numpy over the hit points of each material (value noise and 3D Worley cells with an
-integer lattice hash): about 20 ms per 10⁵ points per frame on one core, against ~100 ms for the
-embree trace and shading (measured at 384×320 on a loaded 2-core machine, so indicative only).
+integer lattice hash whose linear part is computed once per point, so each cell corner costs only
+the finaliser): 0.13 s CPU for the 77 k hit points of a 384×320 frame, against 0.07 s for the
+embree trace and 0.05 s for the base shading (measured on a loaded 2-core machine, indicative).
 """
 
 from __future__ import annotations
@@ -36,20 +37,36 @@ ACL_PART = next(part for part, name in PART_NAMES.items() if name == "acl")
 #: Texture options of ``PhantomConfig.texture``.
 TEXTURES = ("none", "fine")
 
-_MASK32 = np.uint64(0xFFFFFFFF)
+# The lattice hash of ``noise.py`` in uint32 arithmetic (numpy wraps modulo 2³², like the mask).
+_PRIMES = (np.uint32(0x8DA6B343), np.uint32(0xD8163841), np.uint32(0xCB1AB31F))
+
+
+def _lattice(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: int) -> np.ndarray:
+    """The linear part of the hash ``[N]`` uint32 of integer lattice corners ``[N]`` int64;
+    neighbouring corners differ from it by a constant, so it is computed once per point."""
+    with np.errstate(over="ignore"):
+        return (ix.astype(np.uint32) * _PRIMES[0] + iy.astype(np.uint32) * _PRIMES[1]
+                + iz.astype(np.uint32) * _PRIMES[2] + np.uint32((seed * 0x165667B1) & 0xFFFFFFFF))
+
+
+def _corner_offset(dx: int, dy: int, dz: int) -> np.uint32:
+    return np.uint32((dx * int(_PRIMES[0]) + dy * int(_PRIMES[1]) + dz * int(_PRIMES[2])) & 0xFFFFFFFF)
+
+
+def _finalise(h: np.ndarray) -> np.ndarray:
+    """Multiply–xorshift finaliser of a uint32 array (a new array)."""
+    with np.errstate(over="ignore"):
+        h = h ^ (h >> np.uint32(15))
+        h *= np.uint32(0x2C1B3C6D)
+        h ^= h >> np.uint32(12)
+        h *= np.uint32(0x297A2D39)
+        h ^= h >> np.uint32(15)
+    return h
 
 
 def _hash(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: int) -> np.ndarray:
-    """32-bit multiply–xorshift hash ``[N]`` uint64 of integer lattice corners ``[N]`` int64."""
-    with np.errstate(over="ignore"):
-        h = (ix.astype(np.uint64) * np.uint64(0x8DA6B343) + iy.astype(np.uint64) * np.uint64(0xD8163841)
-             + iz.astype(np.uint64) * np.uint64(0xCB1AB31F) + np.uint64((seed * 0x165667B1) & 0xFFFFFFFF)) & _MASK32
-        h ^= h >> np.uint64(15)
-        h = (h * np.uint64(0x2C1B3C6D)) & _MASK32
-        h ^= h >> np.uint64(12)
-        h = (h * np.uint64(0x297A2D39)) & _MASK32
-        h ^= h >> np.uint64(15)
-    return h
+    """32-bit multiply–xorshift hash ``[N]`` uint32 of integer lattice corners ``[N]`` int64."""
+    return _finalise(_lattice(ix, iy, iz, seed))
 
 
 def value_noise(p: np.ndarray, seed: int) -> np.ndarray:
@@ -58,16 +75,18 @@ def value_noise(p: np.ndarray, seed: int) -> np.ndarray:
     cell = np.floor(p)
     f = p - cell
     i = cell.astype(np.int64)
+    base = _lattice(i[:, 0], i[:, 1], i[:, 2], seed)
     w = f * f * (3.0 - 2.0 * f)
     out = np.zeros(len(p))
     for dx in (0, 1):
         wx = w[:, 0] if dx else 1.0 - w[:, 0]
         for dy in (0, 1):
-            wy = w[:, 1] if dy else 1.0 - w[:, 1]
+            wxy = wx * (w[:, 1] if dy else 1.0 - w[:, 1])
             for dz in (0, 1):
                 wz = w[:, 2] if dz else 1.0 - w[:, 2]
-                corner = _hash(i[:, 0] + dx, i[:, 1] + dy, i[:, 2] + dz, seed).astype(np.float64)
-                out += wx * wy * wz * corner
+                with np.errstate(over="ignore"):
+                    corner = _finalise(base + _corner_offset(dx, dy, dz))
+                out += wxy * wz * corner
     return out * (2.0 / 4294967295.0) - 1.0
 
 
@@ -75,21 +94,25 @@ def worley(p: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray
     """3D cellular noise at ``p [N, 3]`` (lattice units, one jittered feature point per cell).
 
     Returns ``(f1, f2, cell_hash)``: distances ``[N]`` to the nearest and second-nearest feature
-    point (lattice units) and a uint64 hash of the nearest point's cell (a per-cell random id).
+    point (lattice units) and a uint32 hash of the nearest point's cell (a per-cell random id).
     """
-    cell = np.floor(p).astype(np.int64)
+    cell = np.floor(p)
+    local = p - cell                       # position inside the cell, [0, 1)
+    i = cell.astype(np.int64)
+    base = _lattice(i[:, 0], i[:, 1], i[:, 2], seed)
     f1 = np.full(len(p), np.inf)
     f2 = np.full(len(p), np.inf)
-    owner = np.zeros(len(p), dtype=np.uint64)
+    owner = np.zeros(len(p), dtype=np.uint32)
+    bits = np.uint32(1023)
     for dx in (-1, 0, 1):
         for dy in (-1, 0, 1):
             for dz in (-1, 0, 1):
-                cx, cy, cz = cell[:, 0] + dx, cell[:, 1] + dy, cell[:, 2] + dz
-                h = _hash(cx, cy, cz, seed)
-                jx = (h & np.uint64(1023)).astype(np.float64) / 1023.0
-                jy = ((h >> np.uint64(10)) & np.uint64(1023)).astype(np.float64) / 1023.0
-                jz = ((h >> np.uint64(20)) & np.uint64(1023)).astype(np.float64) / 1023.0
-                d = np.sqrt((cx + jx - p[:, 0]) ** 2 + (cy + jy - p[:, 1]) ** 2 + (cz + jz - p[:, 2]) ** 2)
+                with np.errstate(over="ignore"):
+                    h = _finalise(base + _corner_offset(dx, dy, dz))
+                jx = (h & bits) * (1.0 / 1023.0)
+                jy = ((h >> np.uint32(10)) & bits) * (1.0 / 1023.0)
+                jz = ((h >> np.uint32(20)) & bits) * (1.0 / 1023.0)
+                d = np.sqrt((dx + jx - local[:, 0]) ** 2 + (dy + jy - local[:, 1]) ** 2 + (dz + jz - local[:, 2]) ** 2)
                 nearer = d < f1
                 f2 = np.where(nearer, f1, np.minimum(f2, d))
                 owner = np.where(nearer, h, owner)
@@ -143,7 +166,7 @@ def _cartilage(p: np.ndarray, footprint: np.ndarray, seed: int) -> np.ndarray:
     fissure = 1.0 - _smoothstep(0.0, 0.1, np.abs(_streaks(p, axis, 0.4, 2.0, seed + 12)))
     level -= 0.5 * _band(0.06, footprint) * fissure * _smoothstep(-0.2, 0.3, value_noise(p / 3.0, seed + 13))
     f1, _, owner = worley(p / 0.5, seed + 14)
-    pitted = (owner & np.uint64(3)) == 0        # one cell in four holds a pit
+    pitted = (owner & np.uint32(3)) == 0        # one cell in four holds a pit
     level -= 0.5 * _band(0.12, footprint) * pitted * (1.0 - _smoothstep(0.1, 0.35, f1))
     return np.repeat(level[:, None], 3, axis=1) * np.array([1.0, 0.99, 0.97])
 
@@ -161,7 +184,7 @@ def _synovium(p: np.ndarray, footprint: np.ndarray, seed: int, fat_bias: float) 
     fat = _smoothstep(-0.1, 0.4, value_noise(p / 5.0, seed + 20) + fat_bias)
     f1, f2, owner = worley(p / 1.2, seed + 21)
     septum = (1.0 - _smoothstep(0.03, 0.12, f2 - f1)) * _band(0.1, footprint)
-    shade = 0.85 + 0.3 * (owner & np.uint64(255)).astype(np.float64) / 255.0   # lobules differ in tone
+    shade = 0.85 + 0.3 * (owner & np.uint32(255)) / 255.0   # lobules differ in tone
     lobule = _mix(factor * shade[:, None], (1.25, 1.2, 1.05), 0.5 * fat)
     factor = factor + (lobule - factor) * fat[:, None]
     factor = _mix(factor, (1.7, 1.6, 1.45), fat * septum)
