@@ -74,13 +74,6 @@ def breakdown(stats: pstats.Stats) -> dict[str, float]:
     return out
 
 
-def prepare(source: Path, run: Path) -> None:
-    """ingest → slam → depth into ``run`` (each stage skips itself when already finished)."""
-    from photometric import prepare as prepare_run
-
-    prepare_run(source, run)
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--json", default="-", help="output file ('-': stdout)")
@@ -96,11 +89,19 @@ def main() -> int:
     args = parser.parse_args()
 
     import torch
+    from photometric import prepare     # benchmarks/photometric.py: ingest → slam → depth, resumable
 
     from arthrosplat.phantom import PhantomConfig, generate_or_reuse
     from arthrosplat.run import RunPaths
     from arthrosplat.splat.photometric import model_for_scene
-    from arthrosplat.splat.train import TrainConfig, device_for, evaluate_views, flat_log_scale, load_scene, train
+    from arthrosplat.splat.train import (
+        TrainConfig,
+        device_for,
+        evaluate_views,
+        flat_log_scale,
+        load_scene,
+        train,
+    )
 
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)

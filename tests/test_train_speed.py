@@ -68,12 +68,12 @@ def test_fused_adam_is_adam():
 
 
 def test_training_is_deterministic():
-    from tests.test_train import small_config, synthetic_scene
     from arthrosplat.splat.train import train
+    from tests.test_train import small_config, synthetic_scene
 
     scene = synthetic_scene()
     conf = small_config(iterations=30)
     first, _ = train(scene, conf, torch.device("cpu"))
     second, _ = train(scene, conf, torch.device("cpu"))
-    for name in first.keys():
+    for name in first:
         assert torch.equal(first[name], second[name]), name

@@ -89,6 +89,6 @@ def test_training_with_affine_colour_resumes_to_the_identical_model(tmp_path):
     resumed_model = model_for_scene(scene, conf.photometric_config)
     resumed, history = train(scene, conf, torch.device("cpu"), checkpoints=folder, photometric=resumed_model)
     assert history["resumed_from"] == 10
-    for name in uninterrupted.keys():
+    for name in uninterrupted:
         assert torch.equal(uninterrupted[name], resumed[name]), name
     assert torch.equal(full_model.bias, resumed_model.bias)
