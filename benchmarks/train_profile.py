@@ -89,7 +89,9 @@ def main() -> int:
     args = parser.parse_args()
 
     import torch
-    from photometric import prepare     # benchmarks/photometric.py: ingest → slam → depth, resumable
+
+    # benchmarks/photometric.py's ingest → slam → depth (each stage skips itself when finished).
+    from photometric import prepare
 
     from arthrosplat.phantom import PhantomConfig, generate_or_reuse
     from arthrosplat.run import RunPaths
