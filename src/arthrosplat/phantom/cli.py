@@ -42,6 +42,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--blurred-frames", type=float, default=0.0, metavar="FRACTION",
                         help="blur this fraction of the frames by camera shake (gt/blurred_frames.json) "
                              "(default: %(default)s)")
+    parser.add_argument("--texture", choices=("none", "fine"), default="none",
+                        help="tissue detail: none (smooth base textures) or fine (high-contrast vessels, "
+                             "fibrillation, villi, fat lobules at 1-3 px) (default: %(default)s)")
     parser.set_defaults(func=run)
 
 
@@ -58,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     conf = PhantomConfig(frames=args.frames, width=args.width, height=args.height, fps=args.fps,
                          motion=args.motion, seed=args.seed, motion_blur=args.motion_blur, distortion=distortion,
                          instruments=args.instruments, speculars=args.speculars, debris=args.debris,
-                         blurred_frames=args.blurred_frames)
+                         blurred_frames=args.blurred_frames, texture=args.texture)
     summary = generate(args.out, conf)
     motion = summary["motion"]
     print(f"phantom: {summary['frames']} frames {args.width}x{args.height} @ {args.fps:g} fps, motion "

@@ -60,7 +60,9 @@ class PhantomConfig:
             ground-truth highlight masks ``gt/specular/``.
         debris: number of floating debris particles and bubbles (``gt/debris/``, ``gt/debris.json``).
         blurred_frames: fraction of frames blurred by camera shake (``gt/blurred_frames.json``).
-        See ``phantom/transient.py``; all off by default.
+        texture: ``none`` (the base textures) or ``fine``: high-contrast detail at 1–3 px
+            (vessels, fibrillation, villi, fat lobules; ``texture.py``), the same for every seed.
+        See ``phantom/transient.py`` and ``phantom/texture.py``; all off by default.
     """
 
     frames: int = 200
@@ -80,6 +82,7 @@ class PhantomConfig:
     speculars: bool = False
     debris: int = 0
     blurred_frames: float = 0.0
+    texture: str = "none"
 
     def validate(self) -> None:
         """Raise ``ArthrosplatError`` naming the first unusable setting."""
@@ -87,6 +90,10 @@ class PhantomConfig:
 
         if self.motion not in MOTIONS:
             raise ArthrosplatError(f"unknown motion {self.motion!r}; choose one of {', '.join(MOTIONS)}")
+        from arthrosplat.phantom.texture import TEXTURES
+
+        if self.texture not in TEXTURES:
+            raise ArthrosplatError(f"unknown texture {self.texture!r}; choose one of {', '.join(TEXTURES)}")
         if self.frames < 2:
             raise ArthrosplatError(f"frames must be at least 2, got {self.frames}")
         for name in ("width", "height"):
@@ -152,7 +159,7 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
     gt = out / "gt"
     knee = build_knee_mesh(conf.voxel_mm)
     camera = scope_camera(conf.width, conf.height, conf.optics, conf.distortion)
-    renderer = Renderer(knee, camera, conf.optics, SPECULAR_SCALE if conf.speculars else 1.0)
+    renderer = Renderer(knee, camera, conf.optics, SPECULAR_SCALE if conf.speculars else 1.0, texture=conf.texture)
     trajectory = plan_trajectory(conf.motion, conf.frames, conf.fps, conf.seed,
                                  view_angle_deg=conf.view_angle_deg, margin_mm=conf.margin_mm)
     poses = trajectory.T_world_cam

@@ -374,10 +374,13 @@ def flat_log_scale(scene: Scene, conf: TrainConfig) -> float | None:
 
 
 def make_optimizers(params: torch.nn.ParameterDict, conf: TrainConfig, scene_scale: float) -> dict[str, torch.optim.Adam]:
-    """One Adam per parameter (the strategy swaps tensors in and out of them)."""
+    """One Adam per parameter (the strategy swaps tensors in and out of them).
+
+    PyTorch's fused Adam (one kernel per tensor instead of a dozen elementwise ops): 2.4 instead
+    of 6.1 ms CPU per step for 40 k Gaussians, the same update (docs/training.md, "Profile")."""
     rates = {"means": conf.lr_means * scene_scale, "quats": conf.lr_quats, "scales": conf.lr_scales,
              "opacities": conf.lr_opacities, "sh0": conf.lr_sh0, "shN": conf.lr_shN}
-    return {name: torch.optim.Adam([params[name]], lr=rates[name], eps=1e-15) for name in PARAM_NAMES}
+    return {name: torch.optim.Adam([params[name]], lr=rates[name], eps=1e-15, fused=True) for name in PARAM_NAMES}
 
 
 def means_learning_rate(conf: TrainConfig, scene_scale: float, step: int) -> float:
@@ -443,16 +446,16 @@ def training_loss(conf: TrainConfig, weights: dict[str, float], view: View, chan
     terms: dict[str, torch.Tensor] = {"photometric": photometric_loss(rgb, view.image, photometric_weight * inlier,
                                                                       conf.losses.ssim_lambda)}
     geometric_weight = view.mask * view.confidence * inlier
+    if weights["consistency"] > 0 or weights["normal"] > 0 or weights["smoothness"] > 0:
+        rendered = normalize_normals(channels[..., 4:7])      # once for every normal term
     if weights["depth"] > 0 or weights["consistency"] > 0:
         depth = channels[..., 3]
         if weights["depth"] > 0:
             terms["depth"] = depth_l1(depth, view.depth, geometric_weight)
         if weights["consistency"] > 0:
-            rendered = normalize_normals(channels[..., 4:7])
             from_depth = depth_to_normals(depth, view.K)
             terms["consistency"] = normal_cosine_loss(rendered, from_depth, view.mask * alpha.detach())
     if weights["normal"] > 0 or weights["smoothness"] > 0:
-        rendered = normalize_normals(channels[..., 4:7])
         if weights["normal"] > 0:
             terms["normal"] = normal_cosine_loss(rendered, view.normals, geometric_weight)
         if weights["smoothness"] > 0:
