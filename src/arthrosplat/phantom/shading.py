@@ -172,6 +172,35 @@ def _albedo(material: int, part: int, x: float, y: float, z: float, frames: np.n
     return (_mix(r, 0.25, vessel), _mix(g, 0.01, vessel), _mix(b, 0.02, vessel))
 
 
+@njit(cache=True, inline="always")
+def _light_geometry(point: np.ndarray, normal: np.ndarray, light: np.ndarray, eye: np.ndarray, axis: np.ndarray,
+                    power: float, spot_exponent: float) -> tuple[float, float, float]:
+    """For one surface point: cosine of incidence, irradiance of the spot light, and the cosine
+    between the normal and the Blinn–Phong half vector (what ``shade`` and ``specular_radiance`` share)."""
+    lx = light[0] - point[0]
+    ly = light[1] - point[1]
+    lz = light[2] - point[2]
+    r2 = lx * lx + ly * ly + lz * lz
+    r = math.sqrt(r2)
+    lx /= r
+    ly /= r
+    lz /= r
+    vx = eye[0] - point[0]
+    vy = eye[1] - point[1]
+    vz = eye[2] - point[2]
+    vn = math.sqrt(vx * vx + vy * vy + vz * vz)
+    nx, ny, nz = normal[0], normal[1], normal[2]
+    cos_in = max(nx * lx + ny * ly + nz * lz, 0.0)
+    cos_axis = max(-(lx * axis[0] + ly * axis[1] + lz * axis[2]), 0.0)
+    irradiance = power * cos_axis**spot_exponent / r2
+    hx = lx + vx / vn
+    hy = ly + vy / vn
+    hz = lz + vz / vn
+    hn = math.sqrt(hx * hx + hy * hy + hz * hz)
+    cos_h = max((nx * hx + ny * hy + nz * hz) / hn, 0.0)
+    return cos_in, irradiance, cos_h
+
+
 @njit(cache=True, parallel=True)
 def shade(points: np.ndarray, normals: np.ndarray, parts: np.ndarray, light: np.ndarray,
           eye: np.ndarray, axis: np.ndarray, power: float, spot_exponent: float, ambient: float,
@@ -197,35 +226,8 @@ def shade(points: np.ndarray, normals: np.ndarray, parts: np.ndarray, light: np.
         part = parts[i]
         if part <= 0:
             continue
-        px = points[i, 0]
-        py = points[i, 1]
-        pz = points[i, 2]
-        lx = light[0] - px
-        ly = light[1] - py
-        lz = light[2] - pz
-        r2 = lx * lx + ly * ly + lz * lz
-        r = math.sqrt(r2)
-        lx /= r
-        ly /= r
-        lz /= r
-        vx = eye[0] - px
-        vy = eye[1] - py
-        vz = eye[2] - pz
-        vn = math.sqrt(vx * vx + vy * vy + vz * vz)
-        vx /= vn
-        vy /= vn
-        vz /= vn
-        nx = normals[i, 0]
-        ny = normals[i, 1]
-        nz = normals[i, 2]
-        cos_in = max(nx * lx + ny * ly + nz * lz, 0.0)
-        cos_axis = max(-(lx * axis[0] + ly * axis[1] + lz * axis[2]), 0.0)
-        irradiance = power * cos_axis**spot_exponent / r2
-        hx = lx + vx
-        hy = ly + vy
-        hz = lz + vz
-        hn = math.sqrt(hx * hx + hy * hy + hz * hz)
-        cos_h = max((nx * hx + ny * hy + nz * hz) / hn, 0.0)
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        cos_in, irradiance, cos_h = _light_geometry(points[i], normals[i], light, eye, axis, power, spot_exponent)
         material = materials[part]
         ar, ag, ab = _albedo(material, part, px, py, pz, frames, depth[i] * inv_focal)
         ar, ag, ab = ar * detail[i, 0], ag * detail[i, 1], ab * detail[i, 2]
@@ -250,35 +252,8 @@ def specular_radiance(points: np.ndarray, normals: np.ndarray, parts: np.ndarray
         part = parts[i]
         if part <= 0:
             continue
-        px = points[i, 0]
-        py = points[i, 1]
-        pz = points[i, 2]
-        lx = light[0] - px
-        ly = light[1] - py
-        lz = light[2] - pz
-        r2 = lx * lx + ly * ly + lz * lz
-        r = math.sqrt(r2)
-        lx /= r
-        ly /= r
-        lz /= r
-        vx = eye[0] - px
-        vy = eye[1] - py
-        vz = eye[2] - pz
-        vn = math.sqrt(vx * vx + vy * vy + vz * vz)
-        vx /= vn
-        vy /= vn
-        vz /= vn
-        nx = normals[i, 0]
-        ny = normals[i, 1]
-        nz = normals[i, 2]
-        cos_in = max(nx * lx + ny * ly + nz * lz, 0.0)
-        cos_axis = max(-(lx * axis[0] + ly * axis[1] + lz * axis[2]), 0.0)
-        irradiance = power * cos_axis**spot_exponent / r2
-        hx = lx + vx
-        hy = ly + vy
-        hz = lz + vz
-        hn = math.sqrt(hx * hx + hy * hy + hz * hz)
-        cos_h = max((nx * hx + ny * hy + nz * hz) / hn, 0.0)
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        cos_in, irradiance, cos_h = _light_geometry(points[i], normals[i], light, eye, axis, power, spot_exponent)
         material = materials[part]
         wet = 0.6 + 0.4 * noise3(px / 1.2, py / 1.2, pz / 1.2, 51)
         out[i] = specular[material, 0] * wet * cos_h ** specular[material, 1] * cos_in * irradiance
