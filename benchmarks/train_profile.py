@@ -90,9 +90,6 @@ def main() -> int:
 
     import torch
 
-    # benchmarks/photometric.py's ingest → slam → depth (each stage skips itself when finished).
-    from photometric import prepare
-
     from arthrosplat.phantom import PhantomConfig, generate_or_reuse
     from arthrosplat.run import RunPaths
     from arthrosplat.splat.photometric import model_for_scene
@@ -104,6 +101,9 @@ def main() -> int:
         load_scene,
         train,
     )
+
+    # benchmarks/photometric.py's ingest → slam → depth (each stage skips itself when finished).
+    from photometric import prepare
 
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)

@@ -95,12 +95,11 @@ def test_scripted_motions_aim_at_the_acl():
 def test_occluder_in_front_hides_the_label(tmp_path):
     """A plate in front of half the ligament: the exported masks never cover the plate, and
     visibility.json counts the hidden pixels."""
-    from test_segment3d import CAMERA, ligament_scene, scene_run, surfels
-
     from arthrosplat.ar.annotate import label_masks
     from arthrosplat.ar.model import GaussianModel
     from arthrosplat.ar.session import ArRun
     from arthrosplat.io import read_image
+    from test_segment3d import CAMERA, ligament_scene, scene_run, surfels
 
     model, part = ligament_scene()
     xs, ys = np.meshgrid(np.arange(-1.6, 0.0, 0.05), np.arange(-1.0, 0.6, 0.05))
@@ -131,11 +130,10 @@ def test_occluder_in_front_hides_the_label(tmp_path):
 
 @pytest.mark.slow
 def test_cli_annotate_add_remove_end_to_end(tmp_path):
-    from test_ar import run_cli
-    from test_segment3d import CAMERA, back_pose, ligament_scene, scene_run, truth_masks
-
     from arthrosplat.geometry import invert_pose, project_points
     from arthrosplat.io import write_image
+    from test_ar import run_cli
+    from test_segment3d import CAMERA, back_pose, ligament_scene, scene_run, truth_masks
 
     model, part = ligament_scene()
     paths = scene_run(tmp_path / "run", model)

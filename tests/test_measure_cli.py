@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+
 from test_ar import ligament_scene, make_run, run_cli, scene_poses
 
 

@@ -125,9 +125,8 @@ def test_swept_volume_share_counts_opaque_gaussians_inside_the_capsules() -> Non
 def test_resume_with_the_robust_mask_gives_the_identical_model(tmp_path) -> None:
     from dataclasses import replace
 
-    from test_train import small_config, synthetic_scene
-
     from arthrosplat.splat.train import load_checkpoint, train
+    from test_train import small_config, synthetic_scene
 
     scene = synthetic_scene()
     base = small_config(iterations=40, checkpoint_every=5, densify_until=1.0)

@@ -15,8 +15,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -38,8 +38,15 @@ def box_mask(shape: tuple[int, int], box: Sequence[float]) -> np.ndarray:
     return ((v >= min(y0, y1)) & (v <= max(y0, y1)))[:, None] & ((u >= min(x0, x1)) & (u <= max(x0, x1)))[None, :]
 
 
-def grabcut_mask(image: np.ndarray, *, box: Sequence[float] | None = None, points: np.ndarray | None = None,
-                 point_radius: float = 6.0, iterations: int = 5, valid: np.ndarray | None = None) -> np.ndarray:
+def grabcut_mask(
+    image: np.ndarray,
+    *,
+    box: Sequence[float] | None = None,
+    points: np.ndarray | None = None,
+    point_radius: float = 6.0,
+    iterations: int = 5,
+    valid: np.ndarray | None = None,
+) -> np.ndarray:
     """Segment the structure a prompt designates with GrabCut (no weights needed).
 
     Args:
@@ -76,8 +83,14 @@ def grabcut_mask(image: np.ndarray, *, box: Sequence[float] | None = None, point
     return np.isin(labels, (cv2.GC_FGD, cv2.GC_PR_FGD))
 
 
-def sam_mask(image: np.ndarray, weights: str | Path, *, box: Sequence[float] | None = None,
-             points: np.ndarray | None = None, device: str = "cpu") -> np.ndarray:
+def sam_mask(
+    image: np.ndarray,
+    weights: str | Path,
+    *,
+    box: Sequence[float] | None = None,
+    points: np.ndarray | None = None,
+    device: str = "cpu",
+) -> np.ndarray:
     """Segment with SAM (``transformers.SamModel``) loaded from a local folder.
 
     ``weights`` is a folder written by ``save_pretrained`` (model and processor), e.g. a
@@ -106,16 +119,31 @@ def sam_mask(image: np.ndarray, weights: str | Path, *, box: Sequence[float] | N
         prompt["input_labels"] = [[[1] * len(pts)]]
     inputs = processor(images=np.ascontiguousarray(image, dtype=np.uint8), return_tensors="pt", **prompt)
     with torch.no_grad():
-        outputs = model(**{k: v.to(device) if hasattr(v, "to") else v for k, v in inputs.items()
-                           if k not in ("original_sizes", "reshaped_input_sizes")}, multimask_output=False)
+        outputs = model(
+            **{
+                k: v.to(device) if hasattr(v, "to") else v
+                for k, v in inputs.items()
+                if k not in ("original_sizes", "reshaped_input_sizes")
+            },
+            multimask_output=False,
+        )
     masks = processor.image_processor.post_process_masks(
-        outputs.pred_masks.cpu(), inputs["original_sizes"], inputs["reshaped_input_sizes"])
+        outputs.pred_masks.cpu(), inputs["original_sizes"], inputs["reshaped_input_sizes"]
+    )
     return np.asarray(masks[0][0, 0], dtype=bool)
 
 
-def gaussians_under_mask(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,
-                         mask: np.ndarray, *, min_share: float = 0.5, min_weight: float = 0.05
-                         ) -> tuple[np.ndarray, np.ndarray]:
+def gaussians_under_mask(
+    model: GaussianModel,
+    T_world_cam: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    mask: np.ndarray,
+    *,
+    min_share: float = 0.5,
+    min_weight: float = 0.05,
+) -> tuple[np.ndarray, np.ndarray]:
     """The Gaussians of the visible surface under ``mask`` in one view.
 
     Args:
@@ -137,8 +165,17 @@ def gaussians_under_mask(model: GaussianModel, T_world_cam: np.ndarray, K: np.nd
     return ids, share
 
 
-def label_masks(model: GaussianModel, ids: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray, width: int,
-                height: int, *, threshold: float = 0.5, valid: np.ndarray | None = None) -> np.ndarray:
+def label_masks(
+    model: GaussianModel,
+    ids: np.ndarray,
+    T_world_cam: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    *,
+    threshold: float = 0.5,
+    valid: np.ndarray | None = None,
+) -> np.ndarray:
     """The label's mask in every view: ``[F, H, W]`` bool from poses ``T_world_cam [F, 4, 4]``.
 
     A pixel is inside when at least ``threshold`` of its rendered weight belongs to the label's
@@ -152,8 +189,9 @@ def label_masks(model: GaussianModel, ids: np.ndarray, T_world_cam: np.ndarray, 
     return masks
 
 
-def refine_edges(image: np.ndarray, coverage: np.ndarray, band_px: int = 1, iterations: int = 1,
-                 valid: np.ndarray | None = None) -> np.ndarray:
+def refine_edges(
+    image: np.ndarray, coverage: np.ndarray, band_px: int = 1, iterations: int = 1, valid: np.ndarray | None = None
+) -> np.ndarray:
     """Snap a projected label to the frame's edges: GrabCut in a band around its boundary.
 
     ``coverage [H, W]`` (the label's share of each pixel's rendered weight, 0..1): pixels more than
@@ -181,18 +219,34 @@ def refine_edges(image: np.ndarray, coverage: np.ndarray, band_px: int = 1, iter
     labels[sure_bg] = cv2.GC_BGD
     bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
     cv2.setRNGSeed(0)
-    cv2.grabCut(cv2.cvtColor(np.ascontiguousarray(image, dtype=np.uint8), cv2.COLOR_RGB2BGR), labels, None, bgd, fgd,
-                iterations, cv2.GC_INIT_WITH_MASK)
+    cv2.grabCut(
+        cv2.cvtColor(np.ascontiguousarray(image, dtype=np.uint8), cv2.COLOR_RGB2BGR),
+        labels,
+        None,
+        bgd,
+        fgd,
+        iterations,
+        cv2.GC_INIT_WITH_MASK,
+    )
     return np.isin(labels, (cv2.GC_FGD, cv2.GC_PR_FGD))
 
 
-def label_silhouettes(model: GaussianModel, ids: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray, width: int,
-                      height: int, *, valid: np.ndarray | None = None) -> np.ndarray:
+def label_silhouettes(
+    model: GaussianModel,
+    ids: np.ndarray,
+    T_world_cam: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    *,
+    valid: np.ndarray | None = None,
+) -> np.ndarray:
     """``[F, H, W]`` bool: where the label's Gaussians alone would cover a pixel (alpha ≥ ½), in front
     of whatever hides them. Against :func:`label_masks` it tells the occluded part of the label."""
     ids = np.asarray(ids, dtype=np.int64)
-    alone = GaussianModel(model.means[ids], model.quats[ids], model.scales[ids], model.opacities[ids],
-                          model.sh[ids], model.sh_degree)
+    alone = GaussianModel(
+        model.means[ids], model.quats[ids], model.scales[ids], model.opacities[ids], model.sh[ids], model.sh_degree
+    )
     import torch
 
     T = np.asarray(T_world_cam, dtype=np.float64).reshape(-1, 4, 4)
@@ -201,15 +255,23 @@ def label_silhouettes(model: GaussianModel, ids: np.ndarray, T_world_cam: np.nda
         ones = torch.ones(len(ids), 1, dtype=torch.float32, device=model.device)
         with torch.no_grad():
             for start in range(0, len(T), 8):
-                _, alpha = render(alone, T[start:start + 8], K, width, height, mode="RGB", features=ones)
-                out[start:start + 8] = alpha.cpu().numpy() >= 0.5
+                _, alpha = render(alone, T[start : start + 8], K, width, height, mode="RGB", features=ones)
+                out[start : start + 8] = alpha.cpu().numpy() >= 0.5
     if valid is not None:
         out &= np.asarray(valid, dtype=bool)[None]
     return out
 
 
-def project_landmarks(model: GaussianModel, points: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray,
-                      width: int, height: int, *, tolerance: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+def project_landmarks(
+    model: GaussianModel,
+    points: np.ndarray,
+    T_world_cam: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    *,
+    tolerance: float = 0.02,
+) -> tuple[np.ndarray, np.ndarray]:
     """Where landmarks ``points [L, 3]`` appear in views ``T_world_cam [F, 4, 4]``, and whether they are seen.
 
     A landmark is visible in a view when it projects inside the image, in front of the camera,
@@ -231,12 +293,18 @@ def project_landmarks(model: GaussianModel, points: np.ndarray, T_world_cam: np.
     z = np.zeros((F, L))
     for f in range(F):
         uv[f], z[f] = project_points(K, invert_pose(T[f]), points)
-    inside = np.isfinite(uv).all(axis=2) & (uv[..., 0] >= 0) & (uv[..., 0] < width) & (uv[..., 1] >= 0) \
-        & (uv[..., 1] < height) & (z > 0)
+    inside = (
+        np.isfinite(uv).all(axis=2)
+        & (uv[..., 0] >= 0)
+        & (uv[..., 0] < width)
+        & (uv[..., 1] >= 0)
+        & (uv[..., 1] < height)
+        & (z > 0)
+    )
     frames, marks = np.nonzero(inside)
     ones = torch.ones(len(model), 1, dtype=torch.float32, device=model.device)
     for start in range(0, len(frames), 64):
-        f, m = frames[start:start + 64], marks[start:start + 64]
+        f, m = frames[start : start + 64], marks[start : start + 64]
         Ks = crop_intrinsics(K, uv[f, m], 0)
         with torch.no_grad():
             out, alpha = render(model, T[f], Ks, 1, 1, mode="RGB+ED", features=ones)
@@ -246,10 +314,13 @@ def project_landmarks(model: GaussianModel, points: np.ndarray, T_world_cam: np.
     return uv, visible
 
 
-def overlay(image: np.ndarray, masks: Sequence[tuple[np.ndarray, Sequence[int]]] = (),
-            markers: Sequence[tuple[float, float, Sequence[int], str]] = (),
-            lines: Sequence[tuple[tuple[float, float], tuple[float, float], Sequence[int], str]] = (),
-            alpha: float = 0.45) -> np.ndarray:
+def overlay(
+    image: np.ndarray,
+    masks: Sequence[tuple[np.ndarray, Sequence[int]]] = (),
+    markers: Sequence[tuple[float, float, Sequence[int], str]] = (),
+    lines: Sequence[tuple[tuple[float, float], tuple[float, float], Sequence[int], str]] = (),
+    alpha: float = 0.45,
+) -> np.ndarray:
     """Draw the AR overlay on an RGB frame ``[H, W, 3]`` uint8 (returns a copy).
 
     ``masks``: (mask [H, W] bool, colour) blended with ``alpha`` and outlined; ``markers``:
@@ -267,18 +338,27 @@ def overlay(image: np.ndarray, masks: Sequence[tuple[np.ndarray, Sequence[int]]]
         contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         cv2.drawContours(out, contours, -1, tuple(int(c) for c in colour), 1, cv2.LINE_AA)
     scale = max(1, round(max(out.shape[:2]) / 400))
-    for (a, b, colour, text) in lines:
+    for a, b, colour, text in lines:
         pa = (int(round(a[0] - 0.5)), int(round(a[1] - 0.5)))
         pb = (int(round(b[0] - 0.5)), int(round(b[1] - 0.5)))
         cv2.line(out, pa, pb, tuple(int(c) for c in colour), scale, cv2.LINE_AA)
         if text:
             mid = ((pa[0] + pb[0]) // 2 + 4, (pa[1] + pb[1]) // 2 - 4)
-            cv2.putText(out, text, mid, cv2.FONT_HERSHEY_SIMPLEX, 0.4 * scale, tuple(int(c) for c in colour), scale,
-                        cv2.LINE_AA)
-    for (u, v, colour, text) in markers:
+            cv2.putText(
+                out, text, mid, cv2.FONT_HERSHEY_SIMPLEX, 0.4 * scale, tuple(int(c) for c in colour), scale, cv2.LINE_AA
+            )
+    for u, v, colour, text in markers:
         centre = (int(round(u - 0.5)), int(round(v - 0.5)))
         cv2.drawMarker(out, centre, tuple(int(c) for c in colour), cv2.MARKER_CROSS, 8 * scale, scale, cv2.LINE_AA)
         if text:
-            cv2.putText(out, text, (centre[0] + 5, centre[1] - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4 * scale,
-                        tuple(int(c) for c in colour), scale, cv2.LINE_AA)
+            cv2.putText(
+                out,
+                text,
+                (centre[0] + 5, centre[1] - 5),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.4 * scale,
+                tuple(int(c) for c in colour),
+                scale,
+                cv2.LINE_AA,
+            )
     return out

@@ -12,32 +12,41 @@ def _run_argument(parser: argparse.ArgumentParser) -> None:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     measure = subparsers.add_parser(
-        "measure", help="measure the distance between two pixels of a frame on the model (JSON)",
+        "measure",
+        help="measure the distance between two pixels of a frame on the model (JSON)",
         description=(
             "Pick the visible surface of the Gaussian model at two pixels of an input frame and print the "
             "Euclidean and geodesic (along the surface) distances with their 1-sigma uncertainties as JSON. "
             "Pixels are in the input's own coordinates (pixel centres at +0.5). Distances are in mm when the run "
             "has a scale (arthrosplat calibrate, or the evaluation's alignment), else in arbitrary units. "
             "A pick on a hole, a translucent floater, a depth edge, a specular highlight or a point the nearby "
-            "views disagree on is moved to the nearest reliable pixel within 3 px (reported as \"snapped\") or "
-            "refused: the JSON then holds \"error\" and \"reason\" instead of distances. A refusal is a valid "
-            "answer: the exit code stays 0."),
+            'views disagree on is moved to the nearest reliable pixel within 3 px (reported as "snapped") or '
+            'refused: the JSON then holds "error" and "reason" instead of distances. A refusal is a valid '
+            "answer: the exit code stays 0."
+        ),
     )
     _run_argument(measure)
     measure.add_argument("--frame", type=int, help="input frame index (a registered frame)")
     measure.add_argument("--from", dest="uv_from", metavar="U,V", help="first pixel")
     measure.add_argument("--to", dest="uv_to", metavar="U,V", help="second pixel")
-    measure.add_argument("--pairs", metavar="FILE",
-                         help="JSON list of [frame, u1, v1, u2, v2]; prints a JSON list (instead of --frame/--from/--to)")
-    measure.add_argument("--no-geodesic", action="store_true", help="skip the geodesic distance (faster for many pairs)")
+    measure.add_argument(
+        "--pairs",
+        metavar="FILE",
+        help="JSON list of [frame, u1, v1, u2, v2]; prints a JSON list (instead of --frame/--from/--to)",
+    )
+    measure.add_argument(
+        "--no-geodesic", action="store_true", help="skip the geodesic distance (faster for many pairs)"
+    )
     measure.add_argument("--no-save", action="store_true", help="do not append the results to RUN/ar/measurements.json")
     measure.set_defaults(func=run_measure)
 
     calibrate = subparsers.add_parser(
-        "calibrate", help="set the run's scale from two pixels a known length apart",
+        "calibrate",
+        help="set the run's scale from two pixels a known length apart",
         description=(
             "Mark two points of known separation (e.g. the ends of a probe hook) on an input frame; the run's "
-            "scale becomes length / model distance, stored in RUN/ar/calibration.json and used by measure."),
+            "scale becomes length / model distance, stored in RUN/ar/calibration.json and used by measure."
+        ),
     )
     _run_argument(calibrate)
     calibrate.add_argument("--frame", type=int, required=True, help="input frame index (a registered frame)")
@@ -47,7 +56,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     calibrate.set_defaults(func=run_calibrate)
 
     annotate = subparsers.add_parser(
-        "annotate", help="label a structure on one frame and carry it to every registered frame",
+        "annotate",
+        help="label a structure on one frame and carry it to every registered frame",
         description=(
             "Turn a prompt on one frame into a mask (your mask PNG; or a box / points segmented by SAM from local "
             "weights, or by GrabCut without them), segment the whole structure over the model's Gaussians from it "
@@ -55,7 +65,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "(RUN/ar/labels.json), and write its mask in every registered frame to RUN/annotations/NAME/%%06d.png "
             "(working resolution, 255 inside; where something is in front of it, not), visibility.json and an "
             "overlay video. On an existing label a mask, box or points prompt on any frame, --add or --remove "
-            "refines it: every prompt is kept and the label re-solved."),
+            "refines it: every prompt is kept and the label re-solved."
+        ),
     )
     _run_argument(annotate)
     annotate.add_argument("--frame", type=int, required=True, help="input frame index of the prompt")
@@ -63,26 +74,41 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     prompt.add_argument("--mask", metavar="M.png", help="mask PNG (input or working size, > 127 inside)")
     prompt.add_argument("--box", metavar="X0,Y0,X1,Y1", help="box around the structure, input pixels")
     prompt.add_argument("--points", metavar="U,V[,U,V...]", help="pixels on the structure, input pixels")
-    prompt.add_argument("--add", metavar="U,V[,U,V...]",
-                        help="refine label NAME: the surface at these pixels of --frame belongs to it")
-    prompt.add_argument("--remove", metavar="U,V[,U,V...]",
-                        help="refine label NAME: the surface at these pixels of --frame does not belong to it")
-    annotate.add_argument("--replace", action="store_true",
-                          help="start label NAME afresh from this prompt (default: refine it when it exists)")
-    annotate.add_argument("--no-refine-edges", action="store_true",
-                          help="keep each frame's mask as the model renders it (default: snap it to the frame's edges "
-                               "with GrabCut in a 1 px band around its boundary)")
+    prompt.add_argument(
+        "--add", metavar="U,V[,U,V...]", help="refine label NAME: the surface at these pixels of --frame belongs to it"
+    )
+    prompt.add_argument(
+        "--remove",
+        metavar="U,V[,U,V...]",
+        help="refine label NAME: the surface at these pixels of --frame does not belong to it",
+    )
+    annotate.add_argument(
+        "--replace",
+        action="store_true",
+        help="start label NAME afresh from this prompt (default: refine it when it exists)",
+    )
+    annotate.add_argument(
+        "--no-refine-edges",
+        action="store_true",
+        help="keep each frame's mask as the model renders it (default: snap it to the frame's edges "
+        "with GrabCut in a 1 px band around its boundary)",
+    )
     annotate.add_argument("--name", required=True, help="label name (letters, digits, _ - .)")
-    annotate.add_argument("--sam", metavar="DIR",
-                          help="local SAM weights (a transformers save_pretrained folder); default $ARTHROSPLAT_SAM, "
-                               "else GrabCut")
+    annotate.add_argument(
+        "--sam",
+        metavar="DIR",
+        help="local SAM weights (a transformers save_pretrained folder); default $ARTHROSPLAT_SAM, else GrabCut",
+    )
     annotate.add_argument("--no-video", action="store_true", help="skip the overlay video")
     annotate.set_defaults(func=run_annotate)
 
     landmark = subparsers.add_parser(
-        "landmark", help="anchor a named 3D landmark at a pixel and project it into every frame",
-        description=("Pick the visible surface at a pixel, store it as landmark NAME (RUN/ar/landmarks.json) and "
-                     "print its input-pixel position and visibility in every registered frame as JSON."),
+        "landmark",
+        help="anchor a named 3D landmark at a pixel and project it into every frame",
+        description=(
+            "Pick the visible surface at a pixel, store it as landmark NAME (RUN/ar/landmarks.json) and "
+            "print its input-pixel position and visibility in every registered frame as JSON."
+        ),
     )
     _run_argument(landmark)
     landmark.add_argument("--frame", type=int, required=True, help="input frame index")
@@ -123,8 +149,12 @@ def run_measure(args: argparse.Namespace) -> int:
     else:
         if args.frame is None or args.uv_from is None or args.uv_to is None:
             raise ArthrosplatError("measure needs --frame K --from U,V --to U,V (or --pairs FILE)")
-        records = session.measure(args.frame, [parse_uv(args.uv_from, "--from")], [parse_uv(args.uv_to, "--to")],
-                                  geodesic=not args.no_geodesic)
+        records = session.measure(
+            args.frame,
+            [parse_uv(args.uv_from, "--from")],
+            [parse_uv(args.uv_to, "--to")],
+            geodesic=not args.no_geodesic,
+        )
         output = records[0]
     if not args.no_save:
         session.save_measurements(records)
@@ -147,8 +177,9 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     from arthrosplat.ar.measure import parse_uv
 
     session = _session(args)
-    record = session.calibrate(args.frame, parse_uv(args.uv_from, "--from"), parse_uv(args.uv_to, "--to"),
-                               args.length_mm)
+    record = session.calibrate(
+        args.frame, parse_uv(args.uv_from, "--from"), parse_uv(args.uv_to, "--to"), args.length_mm
+    )
     _print(record)
     return 0
 
@@ -211,15 +242,33 @@ def _run_annotate(args: argparse.Namespace) -> int:
                 mask = grabcut_mask(image, box=box, points=points, valid=session.fov_mask)
                 prompt["method"] = "grabcut"
         kind = ("mask" if args.mask else "box" if args.box else "points") if exists else "seed"
-        view = session.view_constraint(args.frame, session.mask_trimap(mask, args.frame), kind,
-                                       EDIT_WEIGHT if exists else 1.0)
-        record = session.segment_label(args.name, args.frame, view=view, replace=args.replace, prompt=prompt,
-                                       mask_pixels=int(np.count_nonzero(mask)))
+        view = session.view_constraint(
+            args.frame, session.mask_trimap(mask, args.frame), kind, EDIT_WEIGHT if exists else 1.0
+        )
+        record = session.segment_label(
+            args.name,
+            args.frame,
+            view=view,
+            replace=args.replace,
+            prompt=prompt,
+            mask_pixels=int(np.count_nonzero(mask)),
+        )
         method = prompt["method"]
     summary = session.export_label(args.name, video=not args.no_video)
-    _print({"name": args.name, "frame": args.frame, "method": method, "gaussians": len(record["gaussians"]),
-            "mask_pixels": record["mask_pixels"], "color": record["color"], "prompts": len(record["views"]),
-            "hard_fg": len(record["hard_fg"]), "hard_bg": len(record["hard_bg"]), **summary})
+    _print(
+        {
+            "name": args.name,
+            "frame": args.frame,
+            "method": method,
+            "gaussians": len(record["gaussians"]),
+            "mask_pixels": record["mask_pixels"],
+            "color": record["color"],
+            "prompts": len(record["views"]),
+            "hard_fg": len(record["hard_fg"]),
+            "hard_bg": len(record["hard_bg"]),
+            **summary,
+        }
+    )
     return 0
 
 

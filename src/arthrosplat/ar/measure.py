@@ -74,9 +74,16 @@ def _positive(value: Any, source) -> float:
     return number
 
 
-def euclidean_with_sigma(p1: np.ndarray, p2: np.ndarray, r1: np.ndarray, r2: np.ndarray,
-                         s1: np.ndarray, s2: np.ndarray, l1: np.ndarray | float = 0.0,
-                         l2: np.ndarray | float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def euclidean_with_sigma(
+    p1: np.ndarray,
+    p2: np.ndarray,
+    r1: np.ndarray,
+    r2: np.ndarray,
+    s1: np.ndarray,
+    s2: np.ndarray,
+    l1: np.ndarray | float = 0.0,
+    l2: np.ndarray | float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """Distances ``|p2 − p1|`` ``[P]`` and their 1σ ``[P]``.
 
     Args:
@@ -90,8 +97,16 @@ def euclidean_with_sigma(p1: np.ndarray, p2: np.ndarray, r1: np.ndarray, r2: np.
     return d, _propagate(np.einsum("...i,...i", u, r1), np.einsum("...i,...i", u, r2), s1, s2, l1, l2)
 
 
-def geodesic_sigma(start_tangent: np.ndarray, end_tangent: np.ndarray, r1: np.ndarray, r2: np.ndarray,
-                   s1: float, s2: float, l1: float = 0.0, l2: float = 0.0) -> float:
+def geodesic_sigma(
+    start_tangent: np.ndarray,
+    end_tangent: np.ndarray,
+    r1: np.ndarray,
+    r2: np.ndarray,
+    s1: float,
+    s2: float,
+    l1: float = 0.0,
+    l2: float = 0.0,
+) -> float:
     """1σ of a geodesic length from its end tangents ``[3]`` and the picks' rays and σ (along, across)."""
     return float(_propagate(float(start_tangent @ r1), float(end_tangent @ r2), s1, s2, l1, l2))
 

@@ -104,8 +104,13 @@ def crop_intrinsics(K: np.ndarray, uv: np.ndarray, half: int) -> np.ndarray:
     return Ks
 
 
-def pick_pixels(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, uv: np.ndarray,
-                settings: PickSettings = PickSettings()) -> SurfacePicks:
+def pick_pixels(
+    model: GaussianModel,
+    T_world_cam: np.ndarray,
+    K: np.ndarray,
+    uv: np.ndarray,
+    settings: PickSettings = PickSettings(),
+) -> SurfacePicks:
     """The visible surface points at pixels ``uv [P, 2]`` (this camera's pixels, centres at +0.5).
 
     Args:
@@ -116,8 +121,14 @@ def pick_pixels(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, uv
     return _pick(model, poses, crop_intrinsics(K, uv, settings.context_px), settings)
 
 
-def pick_rays(model: GaussianModel, origins: np.ndarray, directions: np.ndarray, focal_px: float,
-              settings: PickSettings = PickSettings(), up: np.ndarray | None = None) -> SurfacePicks:
+def pick_rays(
+    model: GaussianModel,
+    origins: np.ndarray,
+    directions: np.ndarray,
+    focal_px: float,
+    settings: PickSettings = PickSettings(),
+    up: np.ndarray | None = None,
+) -> SurfacePicks:
     """The first visible surface point along world rays (the viewer's clicks).
 
     Args:
@@ -158,8 +169,13 @@ def _pick(model: GaussianModel, poses: np.ndarray, Ks: np.ndarray, settings: Pic
     maps[0, 0, window, window] = 1.0 / (2 * settings.window_px + 1) ** 2
     maps[0, 1, half, half] = 1.0
     # Ray through the crop's centre pixel, in world coordinates.
-    d_cam = np.stack([(half + 0.5 - Ks[:, 0, 2]) / Ks[:, 0, 0], (half + 0.5 - Ks[:, 1, 2]) / Ks[:, 1, 1],
-                      np.ones(P)], axis=1) if P else np.zeros((0, 3))
+    d_cam = (
+        np.stack(
+            [(half + 0.5 - Ks[:, 0, 2]) / Ks[:, 0, 0], (half + 0.5 - Ks[:, 1, 2]) / Ks[:, 1, 1], np.ones(P)], axis=1
+        )
+        if P
+        else np.zeros((0, 3))
+    )
     ray_scale = np.linalg.norm(d_cam, axis=1)
     origins = poses[:, :3, 3].copy()
     directions = np.einsum("pij,pj->pi", poses[:, :3, :3], d_cam) / np.maximum(ray_scale[:, None], 1e-12)
@@ -167,8 +183,9 @@ def _pick(model: GaussianModel, poses: np.ndarray, Ks: np.ndarray, settings: Pic
     for start in range(0, P, settings.batch):
         rows = slice(start, min(P, start + settings.batch))
         n = rows.stop - rows.start
-        weights, depth, alpha = blending_weights(model, poses[rows], Ks[rows], size, size,
-                                                 np.broadcast_to(maps, (n, 2, size, size)), with_depth=True)
+        weights, depth, alpha = blending_weights(
+            model, poses[rows], Ks[rows], size, size, np.broadcast_to(maps, (n, 2, size, size)), with_depth=True
+        )
         crop_alpha[rows] = alpha
         crop_depth[rows] = np.where(alpha >= settings.min_alpha, depth, np.nan)
         for local in range(n):
@@ -210,8 +227,9 @@ def _pick(model: GaussianModel, poses: np.ndarray, Ks: np.ndarray, settings: Pic
             # Spread of everything blended into the pixel, not just the chosen layer: a translucent
             # floater in front of the surface or a second layer behind it widens it.
             t_all_mean = float(np.sum(w_centre * t_centre) / np.sum(w_centre))
-            result["spread"][p] = float(np.sqrt(np.sum(w_centre * (t_centre - t_all_mean) ** 2) / np.sum(w_centre))
-                                        / max(t_mean, 1e-12))
+            result["spread"][p] = float(
+                np.sqrt(np.sum(w_centre * (t_centre - t_all_mean) ** 2) / np.sum(w_centre)) / max(t_mean, 1e-12)
+            )
             flat = flatness[nearest] <= settings.max_flatness
             if flat.any():
                 n_flat = normals[nearest[flat]] * np.sign(normals[nearest[flat]] @ directions[p])[:, None]
@@ -220,9 +238,23 @@ def _pick(model: GaussianModel, poses: np.ndarray, Ks: np.ndarray, settings: Pic
             points[p] = origins[p] + t_mean * directions[p]
             neighbours[p] = len(nearest)
             gaussians[p] = nearest
-    return SurfacePicks(points, result["sigma"], origins, directions, result["distance"], result["rendered"],
-                        result["alpha"], neighbours, gaussians, result["spread"], result["cosine"], crop_depth,
-                        crop_alpha, Ks[:, 0, 0].copy() if P else np.zeros(0), layers)
+    return SurfacePicks(
+        points,
+        result["sigma"],
+        origins,
+        directions,
+        result["distance"],
+        result["rendered"],
+        result["alpha"],
+        neighbours,
+        gaussians,
+        result["spread"],
+        result["cosine"],
+        crop_depth,
+        crop_alpha,
+        Ks[:, 0, 0].copy() if P else np.zeros(0),
+        layers,
+    )
 
 
 def _layers(t: np.ndarray, w: np.ndarray, tolerance: float) -> np.ndarray:
@@ -240,8 +272,14 @@ def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
     return float(values[order][np.searchsorted(cumulative, 0.5 * cumulative[-1])])
 
 
-def _ray_distances(origin: np.ndarray, direction: np.ndarray, centres: np.ndarray, normals: np.ndarray,
-                   flatness: np.ndarray, settings: PickSettings) -> np.ndarray:
+def _ray_distances(
+    origin: np.ndarray,
+    direction: np.ndarray,
+    centres: np.ndarray,
+    normals: np.ndarray,
+    flatness: np.ndarray,
+    settings: PickSettings,
+) -> np.ndarray:
     """Distance along the ray where it meets each Gaussian: its plane if flat and facing the ray, else
     the foot of its centre on the ray. ``centres, normals [M, 3]``, ``flatness [M]`` → ``[M]``."""
     offset = centres - origin

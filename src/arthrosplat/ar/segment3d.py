@@ -24,8 +24,8 @@ min-cut (PyMaxflow, Boykov–Kolmogorov):
   spacing, normals the flat Gaussians' shortest axes (1 for round ones).
 
 A Gaussian no prompt sees leans slightly (``prior``) to the background, so the label reaches into
-unseen surface only as far as the graph holds it. Of the cut's foreground only the connected parts (over the graph) that hold prompt evidence or
-a hard seed are kept: a structure that is one connected surface comes out whole, a separate
+unseen surface only as far as the graph holds it. Of the cut's foreground only the connected
+parts (over the graph) that hold prompt evidence or a hard seed are kept: a structure that is one connected surface comes out whole, a separate
 object of the same colour does not join.
 """
 
@@ -120,8 +120,9 @@ def oriented_normals(model: GaussianModel, eye: np.ndarray | None) -> tuple[np.n
     return normals, flatness
 
 
-def neighbour_graph(model: GaussianModel, settings: SegmentSettings = SegmentSettings(),
-                    eye: np.ndarray | None = None) -> Graph:
+def neighbour_graph(
+    model: GaussianModel, settings: SegmentSettings = SegmentSettings(), eye: np.ndarray | None = None
+) -> Graph:
     """The ``k``-nearest-neighbour graph of the Gaussians' centres with GaussianCut-style weights.
 
     ``eye [N, 3]`` (:func:`visibility`) orients the normals so that creases tell convex from
@@ -160,16 +161,25 @@ def neighbour_graph(model: GaussianModel, settings: SegmentSettings = SegmentSet
     else:
         step = means[j] - means[i]
         kappa = (step * (normals[j] - normals[i])).sum(axis=1) / np.maximum((step**2).sum(axis=1), 1e-12)
-        align = np.exp(-(np.maximum(-kappa, 0.0) * settings.crease_spacings * spacing) ** 2)
+        align = np.exp(-((np.maximum(-kappa, 0.0) * settings.crease_spacings * spacing) ** 2))
     align = np.where(flat[i] & flat[j], align, 1.0)
     h = 2.0 * spacing
-    w = np.exp(-beta * contrast) * align * np.exp(-(d / h) ** 2)
+    w = np.exp(-beta * contrast) * align * np.exp(-((d / h) ** 2))
     return Graph(i.astype(np.int64), j.astype(np.int64), w, spacing)
 
 
-def view_evidence(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,
-                  fg_masks: np.ndarray, bg_masks: np.ndarray, weights: np.ndarray | None = None,
-                  batch: int = 4, facing: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def view_evidence(
+    model: GaussianModel,
+    T_world_cam: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    fg_masks: np.ndarray,
+    bg_masks: np.ndarray,
+    weights: np.ndarray | None = None,
+    batch: int = 4,
+    facing: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
     """Blending weight of every Gaussian inside foreground and background regions of C views.
 
     With ``facing`` a flat Gaussian's weight is scaled by cos² of the angle between its normal and
@@ -209,8 +219,15 @@ def _facing(model: GaussianModel, T_world_cam: np.ndarray) -> np.ndarray:
     return np.where(flatness[None] < 0.5, cos**2, 1.0)
 
 
-def visibility(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,
-               valid: np.ndarray | None = None, batch: int = 4) -> tuple[np.ndarray, np.ndarray]:
+def visibility(
+    model: GaussianModel,
+    T_world_cam: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    valid: np.ndarray | None = None,
+    batch: int = 4,
+) -> tuple[np.ndarray, np.ndarray]:
     """How much views ``T_world_cam [C, 4, 4]`` see each Gaussian, and from where.
 
     Returns:
@@ -224,8 +241,10 @@ def visibility(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, wid
     best = np.zeros(len(model))
     eye = np.full((len(model), 3), np.nan)
     for start in range(0, len(T), batch):
-        chunk = T[start:start + batch]
-        w, _, _ = blending_weights(model, chunk, K, width, height, np.broadcast_to(ones, (len(chunk), 1, height, width)))
+        chunk = T[start : start + batch]
+        w, _, _ = blending_weights(
+            model, chunk, K, width, height, np.broadcast_to(ones, (len(chunk), 1, height, width))
+        )
         w = w[:, :, 0]
         total += w.sum(axis=0)
         top = w.argmax(axis=0)
@@ -235,8 +254,16 @@ def visibility(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, wid
     return total, eye
 
 
-def click_gaussians(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,
-                    uv: np.ndarray, radius_px: float = 2.5, min_share: float = 0.1) -> np.ndarray:
+def click_gaussians(
+    model: GaussianModel,
+    T_world_cam: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    uv: np.ndarray,
+    radius_px: float = 2.5,
+    min_share: float = 0.1,
+) -> np.ndarray:
     """Ids of the visible Gaussians under clicked pixels ``uv [P, 2]`` (working pixels) of one view.
 
     Each click is a disc of ``radius_px``; a Gaussian is taken when its weight in the disc is at
@@ -315,8 +342,8 @@ def _cut(graph: Graph, unary: np.ndarray, evidence: Evidence, smoothness: float)
     if len(graph.i):
         caps = smoothness * graph.w
         g.add_edges(nodes[graph.i], nodes[graph.j], caps, caps)
-    source = np.where(unary > 0, unary, 0.0)   # cost of putting i in the background
-    sink = np.where(unary < 0, -unary, 0.0)    # cost of putting i in the foreground
+    source = np.where(unary > 0, unary, 0.0)  # cost of putting i in the background
+    sink = np.where(unary < 0, -unary, 0.0)  # cost of putting i in the foreground
     source[evidence.hard_fg] = HARD
     sink[evidence.hard_fg] = 0.0
     sink[evidence.hard_bg] = HARD
@@ -338,8 +365,14 @@ def _connected_to_evidence(graph: Graph, label: np.ndarray, anchors: np.ndarray)
     return label & np.isin(comp, good)
 
 
-def segment(model: GaussianModel, evidence: Evidence, visible: np.ndarray, *, graph: Graph | None = None,
-            settings: SegmentSettings = SegmentSettings()) -> np.ndarray:
+def segment(
+    model: GaussianModel,
+    evidence: Evidence,
+    visible: np.ndarray,
+    *,
+    graph: Graph | None = None,
+    settings: SegmentSettings = SegmentSettings(),
+) -> np.ndarray:
     """The 3D label: ``[N]`` bool over the Gaussians from the prompts' ``evidence``.
 
     Args:
@@ -378,6 +411,11 @@ def segment(model: GaussianModel, evidence: Evidence, visible: np.ndarray, *, gr
         bg_w = np.where(~label, trust, 0.0) + np.where(negative, 1.0, 0.0)
         click_fg, click_bg = _click_weights(evidence, fg_w, bg_w)
         fg_w, bg_w = fg_w + click_fg, bg_w + click_bg
-    log.info("3D label: %d of %d Gaussians (%d with prompt evidence, %d hard seeds)", int(label.sum()), n,
-             int(positive.sum()), int(evidence.hard_fg.sum() + evidence.hard_bg.sum()))
+    log.info(
+        "3D label: %d of %d Gaussians (%d with prompt evidence, %d hard seeds)",
+        int(label.sum()),
+        n,
+        int(positive.sum()),
+        int(evidence.hard_fg.sum() + evidence.hard_bg.sum()),
+    )
     return label

@@ -11,22 +11,38 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Sequence
 from functools import cached_property
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
-from arthrosplat.ar.annotate import (PALETTE, gaussians_under_mask, label_silhouettes, overlay, project_landmarks,
-                                     refine_edges)
+from arthrosplat.ar.annotate import (
+    PALETTE,
+    gaussians_under_mask,
+    label_silhouettes,
+    overlay,
+    project_landmarks,
+    refine_edges,
+)
 from arthrosplat.ar.geodesic import surface_geodesic
 from arthrosplat.ar.measure import Scale, calibration_path, euclidean_with_sigma, geodesic_sigma, load_scale
 from arthrosplat.ar.model import GaussianModel, render_coverage, render_depth
 from arthrosplat.ar.picking import PickSettings, SurfacePicks, pick_pixels
-from arthrosplat.ar.uncertainty import (REASONS, CheckedPicks, ReliabilitySettings, local_reason, pick_features,
-                                        reliable_pixels, snap_offsets, view_disagreement, window_range)
 from arthrosplat.ar.pixels import InputMapping
 from arthrosplat.ar.segment3d import SegmentSettings
+from arthrosplat.ar.uncertainty import (
+    REASONS,
+    CheckedPicks,
+    ReliabilitySettings,
+    local_reason,
+    pick_features,
+    reliable_pixels,
+    snap_offsets,
+    view_disagreement,
+    window_range,
+)
 from arthrosplat.camera import Camera
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.io import read_json, write_image, write_json
@@ -89,9 +105,16 @@ class ArRun:
         refine_edges: snap every label mask to its frame's edges (``annotate.refine_edges``).
     """
 
-    def __init__(self, paths: RunPaths, *, device: str = "cpu", settings: PickSettings = PickSettings(),
-                 reliability: ReliabilitySettings = ReliabilitySettings(),
-                 segment_settings: SegmentSettings = SegmentSettings(), refine_edges: bool = True) -> None:
+    def __init__(
+        self,
+        paths: RunPaths,
+        *,
+        device: str = "cpu",
+        settings: PickSettings = PickSettings(),
+        reliability: ReliabilitySettings = ReliabilitySettings(),
+        segment_settings: SegmentSettings = SegmentSettings(),
+        refine_edges: bool = True,
+    ) -> None:
         self.paths = paths
         self.device = device
         self.settings = settings
@@ -105,7 +128,9 @@ class ArRun:
     @cached_property
     def model(self) -> GaussianModel:
         if not self.paths.splat_ply.is_file():
-            raise ArthrosplatError(f"{self.paths.root} has no splat.ply; run `arthrosplat splat` (or reconstruct) first")
+            raise ArthrosplatError(
+                f"{self.paths.root} has no splat.ply; run `arthrosplat splat` (or reconstruct) first"
+            )
         return GaussianModel.from_ply(self.paths.splat_ply, device=self.device)
 
     @cached_property
@@ -150,11 +175,14 @@ class ArRun:
         for path in (calibration_path(self.paths), self.paths.eval_dir / "alignment.json"):
             if path.is_file():  # the first one present is the one load_scale uses
                 data = read_json(path, "scale source")
-                problem = lineage_problem(self.paths, data.get("lineage") if isinstance(data, dict) else None,
-                                          str(path))
+                problem = lineage_problem(
+                    self.paths, data.get("lineage") if isinstance(data, dict) else None, str(path)
+                )
                 if problem is not None:
-                    raise ArthrosplatError(f"{problem}; its scale does not hold for this run: calibrate again "
-                                           f"(`arthrosplat calibrate`) or rerun `arthrosplat evaluate`")
+                    raise ArthrosplatError(
+                        f"{problem}; its scale does not hold for this run: calibrate again "
+                        f"(`arthrosplat calibrate`) or rerun `arthrosplat evaluate`"
+                    )
                 break
         return load_scale(self.paths)
 
@@ -170,7 +198,8 @@ class ArRun:
         if len(rows) == 0:
             raise ArthrosplatError(
                 f"frame {frame} is not registered in {self.paths.trajectory} "
-                f"(registered: {indices.min()}..{indices.max()}, {len(indices)} frames)")
+                f"(registered: {indices.min()}..{indices.max()}, {len(indices)} frames)"
+            )
         return poses[rows[0]]
 
     def frame_image(self, frame: int) -> np.ndarray:
@@ -191,8 +220,9 @@ class ArRun:
         if lighting not in LIGHTINGS:
             raise ArthrosplatError(f"lighting must be one of {', '.join(map(repr, LIGHTINGS))}, got {lighting!r}")
         photometric = self.photometric if lighting == LIGHTINGS[0] else None
-        rgb = render_as_seen(self.model, photometric, self.pose(frame), self.camera.K, self.camera.width,
-                             self.camera.height, frame)
+        rgb = render_as_seen(
+            self.model, photometric, self.pose(frame), self.camera.K, self.camera.width, self.camera.height, frame
+        )
         return np.round(rgb * 255.0).astype(np.uint8)
 
     # --- measurement ---------------------------------------------------------------------
@@ -207,8 +237,14 @@ class ArRun:
         if frame not in self._view_depths:
             if len(self._view_depths) >= 64:
                 self._view_depths.pop(next(iter(self._view_depths)))
-            depth, _ = render_depth(self.model, self.pose(frame), self.camera.K, self.camera.width,
-                                    self.camera.height, self.settings.min_alpha)
+            depth, _ = render_depth(
+                self.model,
+                self.pose(frame),
+                self.camera.K,
+                self.camera.width,
+                self.camera.height,
+                self.settings.min_alpha,
+            )
             depth[~self.fov_mask] = np.nan
             self._view_depths[frame] = depth
         return self._view_depths[frame]
@@ -241,8 +277,9 @@ class ArRun:
         raw = picks.points.copy()
         outside = self._crop_outside(frame, uv)
         centre = self.settings.context_px
-        codes = local_reason(picks.crop_depth, picks.crop_alpha, self.settings.min_alpha, rel,
-                             outside[:, centre, centre])
+        codes = local_reason(
+            picks.crop_depth, picks.crop_alpha, self.settings.min_alpha, rel, outside[:, centre, centre]
+        )
         snapped = np.full((len(uv), 2), np.nan)
         snap_code: list[str | None] = [None] * len(uv)
         refused = [p for p, c in enumerate(codes) if c is not None]
@@ -253,8 +290,13 @@ class ArRun:
             if movable:
                 snapped[movable] = offsets[np.isfinite(offsets).all(axis=1)]
                 again = pick_pixels(self.model, pose, self.camera.K, uv[movable] + snapped[movable], self.settings)
-                again_codes = local_reason(again.crop_depth, again.crop_alpha, self.settings.min_alpha, rel,
-                                           self._crop_outside(frame, uv[movable] + snapped[movable])[:, centre, centre])
+                again_codes = local_reason(
+                    again.crop_depth,
+                    again.crop_alpha,
+                    self.settings.min_alpha,
+                    rel,
+                    self._crop_outside(frame, uv[movable] + snapped[movable])[:, centre, centre],
+                )
                 for j, p in enumerate(movable):
                     if again_codes[j] is None:
                         snap_code[p], codes[p] = codes[p], None
@@ -287,23 +329,40 @@ class ArRun:
         span = window_range(picks.crop_depth, rel.edge_px)[:, centre, centre]
         # Depth relative to the frame's typical depth (the expected-depth map's median, along the ray).
         typical = float(np.nanmedian(self.view_depth(frame))) if np.isfinite(self.view_depth(frame)).any() else np.nan
-        far = picks.distance * (picks.crop_depth[:, centre, centre] / np.maximum(picks.rendered_distance, 1e-12)) / typical
+        far = (
+            picks.distance
+            * (picks.crop_depth[:, centre, centre] / np.maximum(picks.rendered_distance, 1e-12))
+            / typical
+        )
         features = pick_features(picks.spread, views, span, picks.cosine, picks.focal, far)
         along, lateral = rel.sigma_model.relative_sigmas(features)
         refused_rows = np.array([c is not None for c in codes], dtype=bool)
         points[refused_rows] = np.nan
-        return CheckedPicks(points, raw, picks.directions, picks.distance, along * picks.distance,
-                            lateral * picks.distance, features, codes, snapped,
-                            uv + np.nan_to_num(snapped), snap_code, picks.alpha, free_space, relayered)
+        return CheckedPicks(
+            points,
+            raw,
+            picks.directions,
+            picks.distance,
+            along * picks.distance,
+            lateral * picks.distance,
+            features,
+            codes,
+            snapped,
+            uv + np.nan_to_num(snapped),
+            snap_code,
+            picks.alpha,
+            free_space,
+            relayered,
+        )
 
-    def _agreeing_layer(self, picks: SurfacePicks, p: int, frames: list[int], depths: np.ndarray,
-                        poses: np.ndarray) -> tuple[float, float] | None:
+    def _agreeing_layer(
+        self, picks: SurfacePicks, p: int, frames: list[int], depths: np.ndarray, poses: np.ndarray
+    ) -> tuple[float, float] | None:
         """``(distance, disagreement)`` of the layer of pick ``p`` other than its own that the nearby
         views agree on best (within ``max_views``; layers of ≥ 0.05 weight), else ``None``."""
         rel = self.reliability
         own = picks.distance[p]
-        layers = [t for t, w in picks.layers[p]
-                  if w >= 0.05 and abs(t - own) > self.settings.layer_tolerance * own]
+        layers = [t for t, w in picks.layers[p] if w >= 0.05 and abs(t - own) > self.settings.layer_tolerance * own]
         if not layers or not frames:
             return None
         t = np.array(layers)
@@ -339,7 +398,7 @@ class ArRun:
         the pick was refused (``pick_checked``: the protocol goes through the same refusals)."""
         uv1 = np.asarray(uv1, dtype=np.float64).reshape(-1, 2)
         picks = self.pick_checked(frame, np.concatenate([uv1, np.asarray(uv2, dtype=np.float64).reshape(-1, 2)]))
-        return picks.points[: len(uv1)], picks.points[len(uv1):]
+        return picks.points[: len(uv1)], picks.points[len(uv1) :]
 
     def measure(self, frame: int, uv1: np.ndarray, uv2: np.ndarray, *, geodesic: bool = True) -> list[dict[str, Any]]:
         """Measure pairs on one frame: input pixels ``uv1, uv2 [P, 2]`` → one JSON-ready dict per pair.
@@ -371,54 +430,101 @@ class ArRun:
         results = []
         for i in range(P):
             record: dict[str, Any] = {
-                "frame": int(frame), "from": uv1[i].tolist(), "to": uv2[i].tolist(),
-                "unit": scale.unit, "scale_source": scale.source, "mm_per_unit": scale.mm_per_unit,
+                "frame": int(frame),
+                "from": uv1[i].tolist(),
+                "to": uv2[i].tolist(),
+                "unit": scale.unit,
+                "scale_source": scale.source,
+                "mm_per_unit": scale.mm_per_unit,
             }
             ends = (("from", i), ("to", P + i))
-            snaps = {name: {"to": snapped_input[j].tolist(), "px": float(np.hypot(*picks.snapped[j])),
-                            "reason": REASONS[picks.snap_code[j]]}
-                     for name, j in ends if np.isfinite(picks.snapped[j]).all()}
-            snaps.update({name: {"to": snapped_input[j].tolist(), "px": 0.0, "layer": True,
-                                 "depth_change": float(picks.distance[j] - np.linalg.norm(picks.raw_points[j]
-                                                                                          - self.pose(frame)[:3, 3])),
-                                 "reason": REASONS["views"] + "; moved along the ray to the layer they agree on"}
-                          for name, j in ends if picks.relayered[j]})
+            snaps = {
+                name: {
+                    "to": snapped_input[j].tolist(),
+                    "px": float(np.hypot(*picks.snapped[j])),
+                    "reason": REASONS[picks.snap_code[j]],
+                }
+                for name, j in ends
+                if np.isfinite(picks.snapped[j]).all()
+            }
+            snaps.update(
+                {
+                    name: {
+                        "to": snapped_input[j].tolist(),
+                        "px": 0.0,
+                        "layer": True,
+                        "depth_change": float(
+                            picks.distance[j] - np.linalg.norm(picks.raw_points[j] - self.pose(frame)[:3, 3])
+                        ),
+                        "reason": REASONS["views"] + "; moved along the ray to the layer they agree on",
+                    }
+                    for name, j in ends
+                    if picks.relayered[j]
+                }
+            )
             if snaps:
                 record["snapped"] = snaps
             refused = {name: picks.code[j] for name, j in ends if picks.code[j] is not None}
             if refused:
-                record.update(euclidean=None, geodesic=None, sigma_mm=None, p1=None, p2=None, refusal=refused,
-                              error=f"refused: no reliable surface at the {' and '.join(refused)} pixel",
-                              reason="; ".join(f"{name}: {REASONS[code]}" for name, code in refused.items()))
+                record.update(
+                    euclidean=None,
+                    geodesic=None,
+                    sigma_mm=None,
+                    p1=None,
+                    p2=None,
+                    refusal=refused,
+                    error=f"refused: no reliable surface at the {' and '.join(refused)} pixel",
+                    reason="; ".join(f"{name}: {REASONS[code]}" for name, code in refused.items()),
+                )
                 results.append(record)
                 continue
-            record.update(euclidean=scale.apply(euclid[i]), euclidean_sigma=scale.apply(euclid_sigma[i]),
-                          sigma_mm=None if mm is None else float(euclid_sigma[i] * mm))
+            record.update(
+                euclidean=scale.apply(euclid[i]),
+                euclidean_sigma=scale.apply(euclid_sigma[i]),
+                sigma_mm=None if mm is None else float(euclid_sigma[i] * mm),
+            )
             if geodesic:
                 if depth is None:
-                    depth, _ = render_depth(self.model, self.pose(frame), self.camera.K, self.camera.width,
-                                            self.camera.height, self.settings.min_alpha)
+                    depth, _ = render_depth(
+                        self.model,
+                        self.pose(frame),
+                        self.camera.K,
+                        self.camera.width,
+                        self.camera.height,
+                        self.settings.min_alpha,
+                    )
                     depth[~self.fov_mask] = np.nan
                 path = surface_geodesic(depth, self.camera.K, self.pose(frame), p1[i], p2[i])
                 if path is None:
                     record.update(geodesic=None, geodesic_note="the points are not joined by visible surface")
                 else:
-                    points_sigma = geodesic_sigma(path.start_tangent, path.end_tangent, r1[i], r2[i], s1[i], s2[i],
-                                                  l1[i], l2[i])
-                    record.update(geodesic=scale.apply(path.length),
-                                  geodesic_sigma=scale.apply(float(model.length_sigma(points_sigma, path.length,
-                                                                                     scale_variance))),
-                                  geodesic_path=path.points.tolist())
+                    points_sigma = geodesic_sigma(
+                        path.start_tangent, path.end_tangent, r1[i], r2[i], s1[i], s2[i], l1[i], l2[i]
+                    )
+                    record.update(
+                        geodesic=scale.apply(path.length),
+                        geodesic_sigma=scale.apply(
+                            float(model.length_sigma(points_sigma, path.length, scale_variance))
+                        ),
+                        geodesic_path=path.points.tolist(),
+                    )
             else:
                 record["geodesic"] = None
-            record.update(p1=p1[i].tolist(), p2=p2[i].tolist(), p1_sigma=float(s1[i]), p2_sigma=float(s2[i]),
-                          p1_sigma_mm=None if mm is None else float(s1[i] * mm),
-                          p2_sigma_mm=None if mm is None else float(s2[i] * mm), point_unit="run")
+            record.update(
+                p1=p1[i].tolist(),
+                p2=p2[i].tolist(),
+                p1_sigma=float(s1[i]),
+                p2_sigma=float(s2[i]),
+                p1_sigma_mm=None if mm is None else float(s1[i] * mm),
+                p2_sigma_mm=None if mm is None else float(s2[i] * mm),
+                point_unit="run",
+            )
             results.append(record)
         return results
 
-    def measure_rows(self, rows: Sequence[tuple[int, float, float, float, float]], *,
-                     geodesic: bool = True) -> list[dict[str, Any]]:
+    def measure_rows(
+        self, rows: Sequence[tuple[int, float, float, float, float]], *, geodesic: bool = True
+    ) -> list[dict[str, Any]]:
         """Measure ``[frame, u1, v1, u2, v2]`` rows (any order of frames); results in row order."""
         rows = list(rows)
         out: list[dict[str, Any] | None] = [None] * len(rows)
@@ -436,8 +542,10 @@ class ArRun:
         existing = _load_list(path, "measurements")
         stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         made_from = self.lineage("slam", "splat")
-        existing.extend({**{k: v for k, v in r.items() if k != "geodesic_path"}, "created": stamp,
-                         "lineage": made_from} for r in records)
+        existing.extend(
+            {**{k: v for k, v in r.items() if k != "geodesic_path"}, "created": stamp, "lineage": made_from}
+            for r in records
+        )
         write_json(path, jsonable(existing))
 
     def measurements(self) -> list[dict[str, Any]]:
@@ -454,18 +562,31 @@ class ArRun:
         if refused:
             raise ArthrosplatError(f"calibration refused ({'; '.join(refused)}); pick points on a reliable surface")
         # The points' own σ only: the scale term of the σ model is what this calibration replaces.
-        d, sigma = euclidean_with_sigma(picks.points[:1], picks.points[1:], picks.directions[:1], picks.directions[1:],
-                                        picks.sigma_along[:1], picks.sigma_along[1:], picks.sigma_lateral[:1],
-                                        picks.sigma_lateral[1:])
+        d, sigma = euclidean_with_sigma(
+            picks.points[:1],
+            picks.points[1:],
+            picks.directions[:1],
+            picks.directions[1:],
+            picks.sigma_along[:1],
+            picks.sigma_along[1:],
+            picks.sigma_lateral[:1],
+            picks.sigma_lateral[1:],
+        )
         if not d[0] > 0:
             raise ArthrosplatError("calibration: the two points coincide on the model; pick two distinct points")
         record = {
-            "mm_per_unit": float(length_mm / d[0]), "length_mm": float(length_mm),
-            "distance_units": float(d[0]), "distance_sigma_units": float(sigma[0]),
-            "relative_sigma": float(sigma[0] / d[0]), "frame": int(frame),
-            "from": list(map(float, uv1)), "to": list(map(float, uv2)),
-            "p1": picks.points[0].tolist(), "p2": picks.points[1].tolist(),
-            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "lineage": self.lineage("slam"),
+            "mm_per_unit": float(length_mm / d[0]),
+            "length_mm": float(length_mm),
+            "distance_units": float(d[0]),
+            "distance_sigma_units": float(sigma[0]),
+            "relative_sigma": float(sigma[0] / d[0]),
+            "frame": int(frame),
+            "from": list(map(float, uv1)),
+            "to": list(map(float, uv2)),
+            "p1": picks.points[0].tolist(),
+            "p2": picks.points[1].tolist(),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "lineage": self.lineage("slam"),
         }
         write_json(calibration_path(self.paths), jsonable(record))
         return record
@@ -475,9 +596,16 @@ class ArRun:
         d = float(np.linalg.norm(np.asarray(p2, float) - np.asarray(p1, float)))
         if not (length_mm > 0 and d > 0):
             raise ArthrosplatError("calibration needs a positive length and two distinct points")
-        record = {"mm_per_unit": float(length_mm / d), "length_mm": float(length_mm), "distance_units": d,
-                  "p1": np.asarray(p1, float).tolist(), "p2": np.asarray(p2, float).tolist(), **context,
-                  "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "lineage": self.lineage("slam")}
+        record = {
+            "mm_per_unit": float(length_mm / d),
+            "length_mm": float(length_mm),
+            "distance_units": d,
+            "p1": np.asarray(p1, float).tolist(),
+            "p2": np.asarray(p2, float).tolist(),
+            **context,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "lineage": self.lineage("slam"),
+        }
         write_json(calibration_path(self.paths), jsonable(record))
         return record
 
@@ -501,14 +629,16 @@ class ArRun:
         raise ArthrosplatError(
             f"mask is {mask.shape[1]}x{mask.shape[0]}; expected the input's size "
             f"{self.mapping.native.width}x{self.mapping.native.height} or the working size "
-            f"{self.camera.width}x{self.camera.height}")
+            f"{self.camera.width}x{self.camera.height}"
+        )
 
     def gaussians_for_mask(self, frame: int, mask_working: np.ndarray) -> np.ndarray:
         """Ids ``[M]`` of the visible Gaussians under a working-resolution mask of input frame ``frame``
         (the seed view's own selection, without 3D propagation)."""
         mask = self._prompt_mask(frame, mask_working)
-        ids, _ = gaussians_under_mask(self.model, self.pose(frame), self.camera.K, self.camera.width,
-                                      self.camera.height, mask)
+        ids, _ = gaussians_under_mask(
+            self.model, self.pose(frame), self.camera.K, self.camera.width, self.camera.height, mask
+        )
         if len(ids) == 0:
             raise ArthrosplatError(f"no visible Gaussian lies under the mask on frame {frame}")
         return ids
@@ -545,8 +675,15 @@ class ArRun:
             poses = poses[np.round(np.linspace(0, len(poses) - 1, VISIBILITY_VIEWS)).astype(int)]
         return visibility(self.model, poses, self.camera.K, self.camera.width, self.camera.height, self.fov_mask)
 
-    def view_constraint(self, frame: int, trimap: np.ndarray, kind: str, weight: float = 1.0,
-                        T_world_cam: np.ndarray | None = None, K: np.ndarray | None = None) -> dict[str, Any]:
+    def view_constraint(
+        self,
+        frame: int,
+        trimap: np.ndarray,
+        kind: str,
+        weight: float = 1.0,
+        T_world_cam: np.ndarray | None = None,
+        K: np.ndarray | None = None,
+    ) -> dict[str, Any]:
         """A prompt on one view: ``trimap [h, w]`` uint8 (255 the structure, 0 not it, 128 no word).
 
         The view is registered frame ``frame`` at working resolution, or any camera
@@ -554,16 +691,23 @@ class ArRun:
         """
         T = self.pose(frame) if T_world_cam is None else np.asarray(T_world_cam, np.float64)
         K = self.camera.K if K is None else np.asarray(K, np.float64)
-        return {"frame": int(frame), "kind": kind, "weight": float(weight), "T_world_cam": T, "K": K,
-                "trimap": np.asarray(trimap, np.uint8)}
+        return {
+            "frame": int(frame),
+            "kind": kind,
+            "weight": float(weight),
+            "T_world_cam": T,
+            "K": K,
+            "trimap": np.asarray(trimap, np.uint8),
+        }
 
     def mask_trimap(self, mask_working: np.ndarray, frame: int) -> np.ndarray:
         """A whole-frame prompt: the mask is the structure, the rest of the field of view is not."""
         mask = self._prompt_mask(frame, mask_working)
         return np.where(mask, 255, np.where(self.fov_mask, 0, 128)).astype(np.uint8)
 
-    def solve_label(self, views: Sequence[dict[str, Any]], hard_fg: np.ndarray = (), hard_bg: np.ndarray = ()
-                    ) -> np.ndarray:
+    def solve_label(
+        self, views: Sequence[dict[str, Any]], hard_fg: np.ndarray = (), hard_bg: np.ndarray = ()
+    ) -> np.ndarray:
         """The 3D label ``[N]`` bool from view constraints and hard seeds (Gaussian ids)."""
         from arthrosplat.ar.segment3d import Evidence, segment, view_evidence
 
@@ -571,15 +715,24 @@ class ArRun:
         for view in views:
             trimap = view["trimap"]
             h, w = trimap.shape
-            fg, bg = view_evidence(self.model, view["T_world_cam"][None], view["K"], w, h, (trimap == 255)[None],
-                                   (trimap == 0)[None], np.array([view["weight"]]))
+            fg, bg = view_evidence(
+                self.model,
+                view["T_world_cam"][None],
+                view["K"],
+                w,
+                h,
+                (trimap == 255)[None],
+                (trimap == 0)[None],
+                np.array([view["weight"]]),
+            )
             evidence.fg += fg
             evidence.bg += bg
         evidence.hard_fg[np.asarray(hard_fg, dtype=np.int64)] = True
         evidence.hard_bg[np.asarray(hard_bg, dtype=np.int64)] = True
-        evidence.hard_fg &= ~evidence.hard_bg          # the later word (a removal) wins
-        return segment(self.model, evidence, self.gaussian_visibility[0], graph=self.gaussian_graph,
-                       settings=self.segment_settings)
+        evidence.hard_fg &= ~evidence.hard_bg  # the later word (a removal) wins
+        return segment(
+            self.model, evidence, self.gaussian_visibility[0], graph=self.gaussian_graph, settings=self.segment_settings
+        )
 
     def label_views(self, record: dict[str, Any]) -> list[dict[str, Any]]:
         """The stored view constraints of a label, trimaps loaded."""
@@ -588,13 +741,28 @@ class ArRun:
         views = []
         for view in record.get("views", []):
             trimap = read_image(self.paths.inside(view["trimap"]), grayscale=True)
-            views.append({**view, "T_world_cam": np.asarray(view["T_world_cam"], np.float64),
-                          "K": np.asarray(view["K"], np.float64), "trimap": trimap})
+            views.append(
+                {
+                    **view,
+                    "T_world_cam": np.asarray(view["T_world_cam"], np.float64),
+                    "K": np.asarray(view["K"], np.float64),
+                    "trimap": trimap,
+                }
+            )
         return views
 
-    def segment_label(self, name: str, frame: int, *, view: dict[str, Any] | None = None,
-                      add_ids: np.ndarray = (), remove_ids: np.ndarray = (), replace: bool = False,
-                      prompt: dict[str, Any] | None = None, mask_pixels: int | None = None) -> dict[str, Any]:
+    def segment_label(
+        self,
+        name: str,
+        frame: int,
+        *,
+        view: dict[str, Any] | None = None,
+        add_ids: np.ndarray = (),
+        remove_ids: np.ndarray = (),
+        replace: bool = False,
+        prompt: dict[str, Any] | None = None,
+        mask_pixels: int | None = None,
+    ) -> dict[str, Any]:
         """Create or refine label ``name``: its stored prompts plus ``view`` (a :meth:`view_constraint`)
         and hard seeds ``add_ids`` / ``remove_ids``, segmented in 3D and saved in ``labels.json``.
 
@@ -614,7 +782,9 @@ class ArRun:
         if view is not None:
             folder = self.paths.ar_dir / "prompts" / name
             number = len(stored) if existing is not None else 0
-            relative = (folder / f"{number:03d}_{view['kind']}_{int(view['frame']):06d}.png").relative_to(self.paths.root)
+            relative = (folder / f"{number:03d}_{view['kind']}_{int(view['frame']):06d}.png").relative_to(
+                self.paths.root
+            )
             write_image(self.paths.inside(relative), view["trimap"])
             views.append(view)
             stored.append({k: v for k, v in view.items() if k != "trimap"} | {"trimap": str(relative)})
@@ -627,12 +797,19 @@ class ArRun:
         edits = list(existing.get("edits", [])) if existing is not None else []
         if existing is not None and prompt:
             edits.append({"frame": int(frame), **prompt})
-        record = self.add_label(name, existing["frame"] if existing is not None else frame, ids,
-                                prompt=existing["prompt"] if existing is not None else prompt,
-                                color=existing.get("color") if existing is not None else None,
-                                mask_pixels=existing.get("mask_pixels") if existing is not None else mask_pixels,
-                                views=stored, hard_fg=sorted(hard_fg), hard_bg=sorted(hard_bg), edits=edits,
-                                method="segment3d")
+        record = self.add_label(
+            name,
+            existing["frame"] if existing is not None else frame,
+            ids,
+            prompt=existing["prompt"] if existing is not None else prompt,
+            color=existing.get("color") if existing is not None else None,
+            mask_pixels=existing.get("mask_pixels") if existing is not None else mask_pixels,
+            views=stored,
+            hard_fg=sorted(hard_fg),
+            hard_bg=sorted(hard_bg),
+            edits=edits,
+            method="segment3d",
+        )
         return record
 
     def click_edit(self, name: str, frame: int, uv_input: np.ndarray, *, add: bool) -> dict[str, Any]:
@@ -641,22 +818,50 @@ class ArRun:
         cut carries the click over the part it lies on, up to the part's creases)."""
         uv = self.mapping.to_working(np.asarray(uv_input, np.float64).reshape(-1, 2))
         prompt = {"add" if add else "remove": np.asarray(uv_input, float).reshape(-1, 2).tolist()}
-        return self.click_edit_view(name, frame, self.pose(frame), self.camera.K, self.camera.width,
-                                    self.camera.height, uv, add=add, prompt=prompt)
+        return self.click_edit_view(
+            name,
+            frame,
+            self.pose(frame),
+            self.camera.K,
+            self.camera.width,
+            self.camera.height,
+            uv,
+            add=add,
+            prompt=prompt,
+        )
 
-    def click_edit_view(self, name: str, frame: int, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,
-                        uv: np.ndarray, *, add: bool, prompt: dict[str, Any] | None = None) -> dict[str, Any]:
+    def click_edit_view(
+        self,
+        name: str,
+        frame: int,
+        T_world_cam: np.ndarray,
+        K: np.ndarray,
+        width: int,
+        height: int,
+        uv: np.ndarray,
+        *,
+        add: bool,
+        prompt: dict[str, Any] | None = None,
+    ) -> dict[str, Any]:
         """:meth:`click_edit` on any view (the viewer's browser camera): clicks ``uv [P, 2]`` in its pixels."""
         from arthrosplat.ar.segment3d import click_gaussians
 
         self.label(name)
         ids = click_gaussians(self.model, T_world_cam, K, width, height, uv)
         prompt = prompt or {"add" if add else "remove": np.asarray(uv, float).reshape(-1, 2).tolist(), "view": "viewer"}
-        return self.segment_label(name, frame, add_ids=ids if add else (), remove_ids=() if add else ids,
-                                  prompt=prompt)
+        return self.segment_label(name, frame, add_ids=ids if add else (), remove_ids=() if add else ids, prompt=prompt)
 
-    def add_label(self, name: str, frame: int, ids: np.ndarray, *, prompt: dict[str, Any] | None = None,
-                  color: Sequence[int] | None = None, mask_pixels: int | None = None, **extra: Any) -> dict[str, Any]:
+    def add_label(
+        self,
+        name: str,
+        frame: int,
+        ids: np.ndarray,
+        *,
+        prompt: dict[str, Any] | None = None,
+        color: Sequence[int] | None = None,
+        mask_pixels: int | None = None,
+        **extra: Any,
+    ) -> dict[str, Any]:
         """Store (or replace) label ``name`` = Gaussians ``ids`` in ``labels.json`` (``extra``: the
         3D segmentation's stored prompts)."""
         check_name(name)
@@ -664,10 +869,18 @@ class ArRun:
         if color is None:
             used = {tuple(r.get("color", ())) for r in labels}
             color = next((c for c in PALETTE if c not in used), PALETTE[len(labels) % len(PALETTE)])
-        record = {"name": name, "color": [int(c) for c in color], "frame": int(frame), "prompt": prompt or {},
-                  "mask_pixels": mask_pixels, "n_gaussians_model": len(self.model),
-                  "gaussians": np.asarray(ids, dtype=np.int64).tolist(), **extra,
-                  "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "lineage": self.lineage("splat")}
+        record = {
+            "name": name,
+            "color": [int(c) for c in color],
+            "frame": int(frame),
+            "prompt": prompt or {},
+            "mask_pixels": mask_pixels,
+            "n_gaussians_model": len(self.model),
+            "gaussians": np.asarray(ids, dtype=np.int64).tolist(),
+            **extra,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "lineage": self.lineage("splat"),
+        }
         labels.append(record)
         write_json(self.paths.ar_dir / "labels.json", jsonable(labels))
         return record
@@ -678,14 +891,18 @@ class ArRun:
         problem = lineage_problem(self.paths, record.get("lineage"), f"label {record.get('name')!r}")
         if problem is not None:
             raise ArthrosplatError(f"{problem}: its Gaussian ids do not name the same surface; annotate it again")
-        if record.get("n_gaussians_model") not in (None, len(self.model)) or (len(ids) and ids.max() >= len(self.model)):
+        if record.get("n_gaussians_model") not in (None, len(self.model)) or (
+            len(ids) and ids.max() >= len(self.model)
+        ):
             raise ArthrosplatError(
                 f"label {record.get('name')!r} was made on a model with {record.get('n_gaussians_model')} Gaussians; "
-                f"splat.ply now has {len(self.model)}: annotate it again")
+                f"splat.ply now has {len(self.model)}: annotate it again"
+            )
         return ids
 
-    def render_label(self, ids: np.ndarray, frames: np.ndarray | None = None, *,
-                     refine: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def render_label(
+        self, ids: np.ndarray, frames: np.ndarray | None = None, *, refine: bool | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Masks of a label (Gaussian ``ids``) in registered frames: ``(frames [F], masks [F, h, w] bool)``.
 
         A pixel is the label's where most of its rendered weight is (so a structure or instrument
@@ -700,8 +917,13 @@ class ArRun:
         member[np.asarray(ids, dtype=np.int64)] = 1.0
         coverage = render_coverage(self.model, member, poses, self.camera.K, self.camera.width, self.camera.height)
         if self.refine_edges if refine is None else refine:
-            masks = np.stack([refine_edges(self.frame_image(int(i)), c, valid=self.fov_mask)
-                              for i, c in zip(indices, coverage)]) if len(indices) else coverage > 0.5
+            masks = (
+                np.stack(
+                    [refine_edges(self.frame_image(int(i)), c, valid=self.fov_mask) for i, c in zip(indices, coverage)]
+                )
+                if len(indices)
+                else coverage > 0.5
+            )
         else:
             masks = coverage >= 0.5
         return indices, masks & self.fov_mask[None]
@@ -719,21 +941,28 @@ class ArRun:
         ids = self.label_ids(record)
         indices, masks = self.render_label(ids)
         _, poses = self.trajectory
-        silhouettes = label_silhouettes(self.model, ids, poses, self.camera.K, self.camera.width,
-                                        self.camera.height, valid=self.fov_mask)
+        silhouettes = label_silhouettes(
+            self.model, ids, poses, self.camera.K, self.camera.width, self.camera.height, valid=self.fov_mask
+        )
         folder = self.paths.inside(self.paths.annotations_dir.relative_to(self.paths.root) / check_name(name))
         rows = []
-        for index, mask, silhouette in tqdm(zip(indices, masks, silhouettes), total=len(indices), desc=f"masks {name}",
-                                            unit="frame"):
+        for index, mask, silhouette in tqdm(
+            zip(indices, masks, silhouettes), total=len(indices), desc=f"masks {name}", unit="frame"
+        ):
             write_image(folder / f"{int(index):06d}.png", mask.astype(np.uint8) * 255)
             visible, hidden = int(mask.sum()), int((silhouette & ~mask).sum())
             state = "visible" if visible else ("occluded" if hidden else "out of view")
             rows.append({"frame": int(index), "visible_px": visible, "occluded_px": hidden, "state": state})
         write_json(folder / "visibility.json", rows)
-        summary = {"name": name, "frames": int(len(indices)), "folder": str(folder),
-                   "mean_coverage": float(masks.mean()) if len(masks) else 0.0,
-                   "frames_visible": sum(r["state"] == "visible" for r in rows),
-                   "frames_occluded": sum(r["state"] == "occluded" for r in rows), "lineage": record.get("lineage")}
+        summary = {
+            "name": name,
+            "frames": int(len(indices)),
+            "folder": str(folder),
+            "mean_coverage": float(masks.mean()) if len(masks) else 0.0,
+            "frames_visible": sum(r["state"] == "visible" for r in rows),
+            "frames_occluded": sum(r["state"] == "occluded" for r in rows),
+            "lineage": record.get("lineage"),
+        }
         write_json(folder / "label.json", jsonable(summary))
         log.info("label %s: %d masks in %s", name, len(indices), folder)
         if video and len(indices):
@@ -751,16 +980,24 @@ class ArRun:
         marks = self.landmarks()
         if marks:
             points = np.array([m["point"] for m in marks], dtype=np.float64)
-            uv, visible = project_landmarks(self.model, points, poses, self.camera.K, self.camera.width,
-                                            self.camera.height)
+            uv, visible = project_landmarks(
+                self.model, points, poses, self.camera.K, self.camera.width, self.camera.height
+            )
         lookup = {name: dict(zip(map(int, fr), ms)) for name, (fr, ms) in label_masks_by_name.items()}
 
         def frames():
             for row, index in enumerate(indices):
                 image = self.frame_image(int(index))
                 layers = [(lookup[n][int(index)], colors.get(n, PALETTE[0])) for n in lookup if int(index) in lookup[n]]
-                markers = [(uv[row, j, 0], uv[row, j, 1], m.get("color", (255, 255, 0)), m["name"])
-                           for j, m in enumerate(marks) if visible[row, j]] if marks else []
+                markers = (
+                    [
+                        (uv[row, j, 0], uv[row, j, 1], m.get("color", (255, 255, 0)), m["name"])
+                        for j, m in enumerate(marks)
+                        if visible[row, j]
+                    ]
+                    if marks
+                    else []
+                )
                 out = overlay(image, layers, markers)
                 H, W = out.shape[:2]
                 yield np.pad(out, ((0, H % 2), (0, W % 2), (0, 0)))
@@ -781,14 +1018,21 @@ class ArRun:
     def landmarks(self) -> list[dict[str, Any]]:
         return _load_list(self.paths.ar_dir / "landmarks.json", "landmarks")
 
-    def add_landmark(self, name: str, point: np.ndarray, *, sigma: float | None = None,
-                     **context: Any) -> dict[str, Any]:
+    def add_landmark(
+        self, name: str, point: np.ndarray, *, sigma: float | None = None, **context: Any
+    ) -> dict[str, Any]:
         """Store (or replace) landmark ``name`` at world point ``point [3]`` in ``landmarks.json``."""
         check_name(name)
         marks = [m for m in self.landmarks() if m.get("name") != name]
-        record = {"name": name, "point": np.asarray(point, float).reshape(3).tolist(), "sigma": sigma,
-                  "color": list(PALETTE[(len(marks) + 2) % len(PALETTE)]), **context,
-                  "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "lineage": self.lineage("slam")}
+        record = {
+            "name": name,
+            "point": np.asarray(point, float).reshape(3).tolist(),
+            "sigma": sigma,
+            "color": list(PALETTE[(len(marks) + 2) % len(PALETTE)]),
+            **context,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "lineage": self.lineage("slam"),
+        }
         marks.append(record)
         write_json(self.paths.ar_dir / "landmarks.json", jsonable(marks))
         return record
@@ -798,8 +1042,9 @@ class ArRun:
         picks = self.pick(frame, np.asarray(uv, dtype=np.float64).reshape(1, 2))
         if not picks.valid[0]:
             raise ArthrosplatError(f"no surface at pixel {tuple(uv)} of frame {frame}")
-        return self.add_landmark(name, picks.points[0], sigma=float(np.nan_to_num(picks.sigma[0])), frame=int(frame),
-                                 uv=list(map(float, uv)))
+        return self.add_landmark(
+            name, picks.points[0], sigma=float(np.nan_to_num(picks.sigma[0])), frame=int(frame), uv=list(map(float, uv))
+        )
 
     def landmark_tracks(self) -> dict[str, Any]:
         """Every landmark projected into every registered frame: input pixel positions and visibility."""
@@ -812,15 +1057,30 @@ class ArRun:
         tracks = {}
         for j, m in enumerate(marks):
             input_uv = self.mapping.to_input(uv[:, j])
-            tracks[m["name"]] = {"uv": np.where(visible[:, j, None], input_uv, np.nan).tolist(),
-                                 "visible": visible[:, j].tolist()}
+            tracks[m["name"]] = {
+                "uv": np.where(visible[:, j, None], input_uv, np.nan).tolist(),
+                "visible": visible[:, j].tolist(),
+            }
         return {"frames": indices.tolist(), "landmarks": tracks}
 
 
 def _replace(picks: SurfacePicks, row: int, other: SurfacePicks, other_row: int) -> None:
     """Put ``other``'s pick ``other_row`` into ``picks`` at ``row`` (a snap), array by array."""
-    for name in ("points", "sigma", "origins", "directions", "distance", "rendered_distance", "alpha", "neighbours",
-                 "spread", "cosine", "crop_depth", "crop_alpha", "focal"):
+    for name in (
+        "points",
+        "sigma",
+        "origins",
+        "directions",
+        "distance",
+        "rendered_distance",
+        "alpha",
+        "neighbours",
+        "spread",
+        "cosine",
+        "crop_depth",
+        "crop_alpha",
+        "focal",
+    ):
         getattr(picks, name)[row] = getattr(other, name)[other_row]
     picks.gaussians[row] = other.gaussians[other_row]
     picks.layers[row] = other.layers[other_row]

@@ -72,8 +72,9 @@ class SigmaModel:
     scale: float = 0.0
     source: str = ""
 
-    def length_sigma(self, sigma_points: np.ndarray, length: np.ndarray,
-                     scale_variance: float | None = None) -> np.ndarray:
+    def length_sigma(
+        self, sigma_points: np.ndarray, length: np.ndarray, scale_variance: float | None = None
+    ) -> np.ndarray:
         """A length's 1σ ``[P]`` from the points' part (propagated, ``[P]``) and the scale term
         (``scale_variance``: the squared relative σ of the run's scale when it is known, e.g. from a
         calibration; default the fitted c_scale)."""
@@ -96,8 +97,12 @@ class SigmaModel:
 # the random-pairs protocol, 500 pairs each) on the phantoms common seed 0, pivot seed 1 and inout seed 2
 # (80 frames, 192x160, `arthrosplat reconstruct --iterations 400 --long-side 192`); coverage on
 # the other seeds and motions is in benchmarks/results/measure_calibration.json and docs/ar.md.
-DEFAULT_SIGMA_MODEL = SigmaModel(along=(4.592e-08, 2.885, 1.727e-06, 7.704, 34.78, 0.05298), lateral=0.005902,
-                                 scale=0.04114, source="benchmarks/measure_calibration.py: common0, pivot1, inout2")
+DEFAULT_SIGMA_MODEL = SigmaModel(
+    along=(4.592e-08, 2.885, 1.727e-06, 7.704, 34.78, 0.05298),
+    lateral=0.005902,
+    scale=0.04114,
+    source="benchmarks/measure_calibration.py: common0, pivot1, inout2",
+)
 
 
 @dataclass(frozen=True)
@@ -135,22 +140,29 @@ def window_range(crop_depth: np.ndarray, radius: int) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-nan windows: inf below
         span = (np.nanmax(windows, axis=-1) - np.nanmin(windows, axis=-1)) / np.nanmedian(windows, axis=-1)
-    out[:, radius:S - radius, radius:S - radius] = np.where(np.isfinite(span), span, np.inf)
+    out[:, radius : S - radius, radius : S - radius] = np.where(np.isfinite(span), span, np.inf)
     return out
 
 
-def reliable_pixels(crop_depth: np.ndarray, crop_alpha: np.ndarray, settings: ReliabilitySettings,
-                    exclude: np.ndarray | None = None) -> np.ndarray:
+def reliable_pixels(
+    crop_depth: np.ndarray, crop_alpha: np.ndarray, settings: ReliabilitySettings, exclude: np.ndarray | None = None
+) -> np.ndarray:
     """Pixels of each crop ``[P, S, S]`` (bool) that pass the local checks: opaque
     (alpha ≥ ``reliable_alpha``), with a hole-free window whose depth range is ≤ ``max_edge``, and
     not in ``exclude [P, S, S]`` (a specular highlight, outside the field of view)."""
-    ok = (np.asarray(crop_alpha) >= settings.reliable_alpha) & (window_range(crop_depth, settings.edge_px)
-                                                                 <= settings.max_edge)
+    ok = (np.asarray(crop_alpha) >= settings.reliable_alpha) & (
+        window_range(crop_depth, settings.edge_px) <= settings.max_edge
+    )
     return ok if exclude is None else ok & ~np.asarray(exclude, dtype=bool)
 
 
-def local_reason(crop_depth: np.ndarray, crop_alpha: np.ndarray, min_alpha: float, settings: ReliabilitySettings,
-                 specular: np.ndarray | None = None) -> list[str | None]:
+def local_reason(
+    crop_depth: np.ndarray,
+    crop_alpha: np.ndarray,
+    min_alpha: float,
+    settings: ReliabilitySettings,
+    specular: np.ndarray | None = None,
+) -> list[str | None]:
     """The refusal code (``REASONS``) of each crop's centre pixel by the local checks, or ``None``.
 
     Args:
@@ -181,7 +193,7 @@ def snap_offsets(reliable: np.ndarray, radius: float) -> np.ndarray:
     reliable = np.asarray(reliable, dtype=bool)
     P, S, _ = reliable.shape
     c = S // 2
-    dv, du = np.mgrid[-c:S - c, -c:S - c]
+    dv, du = np.mgrid[-c : S - c, -c : S - c]
     dist = np.hypot(du, dv).ravel()
     order = np.argsort(dist, kind="stable")
     order = order[dist[order] <= radius]
@@ -193,8 +205,9 @@ def snap_offsets(reliable: np.ndarray, radius: float) -> np.ndarray:
     return out
 
 
-def view_disagreement(points: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray, depths: np.ndarray,
-                      margin_px: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+def view_disagreement(
+    points: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray, depths: np.ndarray, margin_px: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
     """How the other views' rendered surface agrees with points ``[P, 3]`` (world, run units).
 
     Args:
@@ -236,19 +249,35 @@ def view_disagreement(points: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray
     return disagreement, free_space
 
 
-def pick_features(spread: np.ndarray, views: np.ndarray, edge: np.ndarray, cosine: np.ndarray,
-                  focal: np.ndarray, far: np.ndarray) -> np.ndarray:
+def pick_features(
+    spread: np.ndarray, views: np.ndarray, edge: np.ndarray, cosine: np.ndarray, focal: np.ndarray, far: np.ndarray
+) -> np.ndarray:
     """The ``FEATURES`` matrix ``[P, 6]`` (dimensionless; nan inputs count as 0)."""
     cosine = np.clip(np.nan_to_num(np.asarray(cosine, dtype=np.float64), nan=1.0), 1e-3, 1.0)
     tangent = np.minimum(np.sqrt(1.0 - cosine**2) / cosine, 10.0)
     edge = np.minimum(np.nan_to_num(np.asarray(edge, dtype=np.float64), posinf=1.0), 1.0)
-    columns = [np.ones(len(cosine)), np.nan_to_num(spread), np.minimum(np.nan_to_num(views), 1.0), edge,
-               tangent / np.asarray(focal, dtype=np.float64), np.minimum(np.nan_to_num(far), 10.0)]
+    columns = [
+        np.ones(len(cosine)),
+        np.nan_to_num(spread),
+        np.minimum(np.nan_to_num(views), 1.0),
+        edge,
+        tangent / np.asarray(focal, dtype=np.float64),
+        np.minimum(np.nan_to_num(far), 10.0),
+    ]
     return np.stack(columns, axis=1)
 
 
-def pair_design(u1: np.ndarray, u2: np.ndarray, r1: np.ndarray, r2: np.ndarray, t1: np.ndarray, t2: np.ndarray,
-                f1: np.ndarray, f2: np.ndarray, length: np.ndarray) -> np.ndarray:
+def pair_design(
+    u1: np.ndarray,
+    u2: np.ndarray,
+    r1: np.ndarray,
+    r2: np.ndarray,
+    t1: np.ndarray,
+    t2: np.ndarray,
+    f1: np.ndarray,
+    f2: np.ndarray,
+    length: np.ndarray,
+) -> np.ndarray:
     """Design matrix ``[P, F + 2]`` with σ_L² = design @ ``SigmaModel.coefficients`` for lengths
     ``length [P]`` between two picks.
 
@@ -289,8 +318,14 @@ def fit_variance_coefficients(design: np.ndarray, errors: np.ndarray) -> np.ndar
         gradient = 0.5 * ((1.0 / variance - errors**2 / variance**2) @ design) * c
         return float(value), gradient
 
-    best = minimize(objective, np.zeros(design.shape[1]), jac=True, method="L-BFGS-B",
-                    bounds=[(-40.0, 40.0)] * design.shape[1], options={"maxiter": 2000})
+    best = minimize(
+        objective,
+        np.zeros(design.shape[1]),
+        jac=True,
+        method="L-BFGS-B",
+        bounds=[(-40.0, 40.0)] * design.shape[1],
+        options={"maxiter": 2000},
+    )
     return np.exp(best.x) * scale
 
 

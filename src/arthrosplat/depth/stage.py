@@ -22,6 +22,7 @@ from arthrosplat.run import DEPTH_KINDS, RunPaths, require_stage, run_stage
 
 log = logging.getLogger(__name__)
 
+
 def make_estimator(conf: DepthConfig) -> DepthEstimator:
     """The estimator ``conf`` asks for; ``auto`` falls back to stereo (logged) when weights are missing."""
     if conf.estimator not in ESTIMATORS:
@@ -31,8 +32,9 @@ def make_estimator(conf: DepthConfig) -> DepthEstimator:
     from arthrosplat.depth.anything import DepthAnythingEstimator
 
     try:
-        return DepthAnythingEstimator(conf.model, device=conf.device, batch_size=conf.batch_size,
-                                      allow_download=conf.allow_download)
+        return DepthAnythingEstimator(
+            conf.model, device=conf.device, batch_size=conf.batch_size, allow_download=conf.allow_download
+        )
     except ArthrosplatError as exc:
         if conf.estimator == "depth-anything":
             raise
@@ -61,13 +63,20 @@ def load_keyframe_views(paths: RunPaths) -> tuple[KeyframeViews, str]:
         rows = np.nonzero(smap.obs_keyframe == k)[0]
         X = smap.points[smap.obs_point[rows]] @ T_cam_world[k, :3, :3].T + T_cam_world[k, :3, 3]
         uv = smap.obs_uv[rows]
-        keep = (X[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) & (uv[:, 1] < camera.height)
+        keep = (
+            (X[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) & (uv[:, 1] < camera.height)
+        )
         sparse_uv.append(uv[keep].astype(np.float64))
         sparse_depth.append(X[keep, 2].astype(np.float64))
     views = KeyframeViews(
-        frame_indices=np.asarray(smap.keyframe_indices, dtype=np.int64), images=keyframe_images, camera=camera,
-        mask=mask.astype(bool), T_world_cam=np.asarray(smap.T_world_cam, dtype=np.float64),
-        sparse_uv=sparse_uv, sparse_depth=sparse_depth, ignore=load_ignore_masks(paths, smap.keyframe_indices),
+        frame_indices=np.asarray(smap.keyframe_indices, dtype=np.int64),
+        images=keyframe_images,
+        camera=camera,
+        mask=mask.astype(bool),
+        T_world_cam=np.asarray(smap.T_world_cam, dtype=np.float64),
+        sparse_uv=sparse_uv,
+        sparse_depth=sparse_depth,
+        ignore=load_ignore_masks(paths, smap.keyframe_indices),
     )
     return views, smap.unit
 
@@ -86,9 +95,10 @@ class KeyframeDepth:
     scale_from: int
 
 
-def fit_disparity(prediction: DepthPrediction, output: str, uv: np.ndarray, z: np.ndarray, mask: np.ndarray,
-                  conf: DepthConfig) -> tuple[np.ndarray, ScaleFit]:
-    """Prepare one keyframe's disparity (``[H, W]`` float64) and fit its scale to SLAM depths ``z [n]`` at ``uv [n, 2]``.
+def fit_disparity(
+    prediction: DepthPrediction, output: str, uv: np.ndarray, z: np.ndarray, mask: np.ndarray, conf: DepthConfig
+) -> tuple[np.ndarray, ScaleFit]:
+    """Prepare one keyframe's disparity (``[H, W]`` float64); fit its scale to SLAM depths ``z [n]`` at ``uv [n, 2]``.
 
     A depth estimator's output is turned into disparity ``1 / depth`` (where confident) so that the
     same fit reports how far its scale is from the SLAM scale (``A ≈ 1, B ≈ 0``).
@@ -110,15 +120,20 @@ def compute_depth(views: KeyframeViews, estimator: DepthEstimator, conf: DepthCo
     """Run ``estimator`` on every keyframe, recover scales, mask, and compute D2NT normals."""
     predictions = estimator.estimate(views)
     if len(predictions) != len(views):
-        raise ArthrosplatError(f"estimator {estimator.name} returned {len(predictions)} maps for {len(views)} keyframes")
-    prepared = [fit_disparity(p, estimator.output, uv, z, views.mask, conf)
-                for p, uv, z in zip(predictions, views.sparse_uv, views.sparse_depth)]
+        raise ArthrosplatError(
+            f"estimator {estimator.name} returned {len(predictions)} maps for {len(views)} keyframes"
+        )
+    prepared = [
+        fit_disparity(p, estimator.output, uv, z, views.mask, conf)
+        for p, uv, z in zip(predictions, views.sparse_uv, views.sparse_depth)
+    ]
     fits = [fit for _, fit in prepared]
     own = [fit.points >= conf.min_points and np.isfinite(fit.A) and np.isfinite(fit.B) for fit in fits]
     if estimator.output == "disparity" and not any(own):
         raise ArthrosplatError(
             f"no keyframe sees {conf.min_points} or more SLAM points, so the depth scale cannot be recovered; "
-            "lower --min-points or use --estimator stereo")
+            "lower --min-points or use --estimator stereo"
+        )
     smoothing = conf.normals_smoothing
     if smoothing is None:
         smoothing = 3.0 if estimator.output == "depth" else 0.0
@@ -134,21 +149,31 @@ def compute_depth(views: KeyframeViews, estimator: DepthEstimator, conf: DepthCo
             applied = (fits[source].A, fits[source].B)
             if source != k:
                 # this keyframe's own disparity under the nearest well-fitted keyframe's scale
-                log.warning("depth: keyframe %d sees %d SLAM points (< %d); using keyframe %d's scale",
-                            frame, fit.points, conf.min_points, int(views.frame_indices[source]))
+                log.warning(
+                    "depth: keyframe %d sees %d SLAM points (< %d); using keyframe %d's scale",
+                    frame,
+                    fit.points,
+                    conf.min_points,
+                    int(views.frame_indices[source]),
+                )
             depth = apply_scale(disparity, *applied, model=conf.scale_model)
         # The user's ignored pixels (instruments) are no depth of the anatomy, whatever the estimator says.
         usable = views.mask if views.ignore is None else views.mask & ~views.ignore[k]
         confidence = np.where(usable, prediction.confidence, 0.0).astype(np.float32)
         depth = np.where(usable & (confidence >= conf.min_confidence) & (depth > 0), depth, 0.0).astype(np.float32)
-        normals = d2nt_normals(smooth_inverse_depth(depth, smoothing), views.camera,
-                               sharpness=conf.normals_sharpness, refine=conf.normals_refine)
+        normals = d2nt_normals(
+            smooth_inverse_depth(depth, smoothing),
+            views.camera,
+            sharpness=conf.normals_sharpness,
+            refine=conf.normals_refine,
+        )
         results.append(KeyframeDepth(frame, depth, confidence, normals, fit, applied, int(views.frame_indices[source])))
     return results
 
 
-def main(conf: DepthConfig, paths: RunPaths, *, force: bool = False,
-         estimator: DepthEstimator | None = None) -> dict[str, Any]:
+def main(
+    conf: DepthConfig, paths: RunPaths, *, force: bool = False, estimator: DepthEstimator | None = None
+) -> dict[str, Any]:
     """Run the depth stage on a run folder; returns the summary written to ``RUN/depth/summary.json``.
 
     A finished stage with the same configuration is kept unless ``force``. ``estimator``: any
@@ -159,9 +184,15 @@ def main(conf: DepthConfig, paths: RunPaths, *, force: bool = False,
     config = asdict(conf)
     if estimator is not None:
         config["estimator"] = estimator.name
-    return run_stage("depth", conf, paths, force=force, record_config=config,
-                     prepare=lambda: estimator if estimator is not None else make_estimator(conf),
-                     execute=lambda chosen: _depth(conf, paths, chosen))
+    return run_stage(
+        "depth",
+        conf,
+        paths,
+        force=force,
+        record_config=config,
+        prepare=lambda: estimator if estimator is not None else make_estimator(conf),
+        execute=lambda chosen: _depth(conf, paths, chosen),
+    )
 
 
 def _depth(conf: DepthConfig, paths: RunPaths, estimator: DepthEstimator) -> tuple[dict[str, Any], list[Path]]:
@@ -181,8 +212,11 @@ def _depth(conf: DepthConfig, paths: RunPaths, estimator: DepthEstimator) -> tup
         "scale_applied": estimator.output == "disparity",
         "keyframes": [
             {
-                "frame": r.frame, **r.fit.to_dict(),
-                "applied_A": r.applied[0], "applied_B": r.applied[1], "scale_from": r.scale_from,
+                "frame": r.frame,
+                **r.fit.to_dict(),
+                "applied_A": r.applied[0],
+                "applied_B": r.applied[1],
+                "scale_from": r.scale_from,
                 "valid_share": float((r.depth > 0).sum() / max(views.mask.sum(), 1)),
                 "mean_confidence": float(r.confidence[views.mask].mean()) if views.mask.any() else 0.0,
             }
@@ -211,9 +245,16 @@ def load_depth(paths: RunPaths) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
     require_stage(paths, "depth")
     summary = read_json(paths.depth_summary, "depth summary")
     frames = np.array([entry["frame"] for entry in summary["keyframes"]], dtype=np.int64)
-    arrays = {
-        name: np.stack([load_npy(paths.depth_array(name, int(f)), f"{name} of keyframe {f}") for f in frames])
-        for name in DEPTH_KINDS
-    } if len(frames) else {"depth": np.zeros((0, 0, 0), np.float32), "confidence": np.zeros((0, 0, 0), np.float32),
-                           "normals": np.zeros((0, 0, 0, 3), np.float32)}
+    arrays = (
+        {
+            name: np.stack([load_npy(paths.depth_array(name, int(f)), f"{name} of keyframe {f}") for f in frames])
+            for name in DEPTH_KINDS
+        }
+        if len(frames)
+        else {
+            "depth": np.zeros((0, 0, 0), np.float32),
+            "confidence": np.zeros((0, 0, 0), np.float32),
+            "normals": np.zeros((0, 0, 0, 3), np.float32),
+        }
+    )
     return frames, arrays["depth"], arrays["confidence"], arrays["normals"]

@@ -70,8 +70,15 @@ def _box(image: np.ndarray, window: int) -> np.ndarray:
 
 
 @njit(cache=True)
-def _insert_ncc(top: np.ndarray, mu: np.ndarray, mu2: np.ndarray, mu_rw: np.ndarray, mu_ref: np.ndarray,
-                inv_std_ref: np.ndarray, inside: np.ndarray) -> None:
+def _insert_ncc(
+    top: np.ndarray,
+    mu: np.ndarray,
+    mu2: np.ndarray,
+    mu_rw: np.ndarray,
+    mu_ref: np.ndarray,
+    inv_std_ref: np.ndarray,
+    inside: np.ndarray,
+) -> None:
     """Zero-mean NCC of one warped source from its box moments, inserted into the running top-k.
 
     Fused in numba (serial: under the shared machine's load, numba's parallel threads cost more CPU
@@ -165,7 +172,9 @@ def plane_sweep(
         src_valid.append(cv2.erode(valid, erode))
     # the reference window must lie inside the image and the field of view too
     ref_valid = np.ones((H, W), np.uint8) if ref_mask is None else ref_mask.astype(np.uint8)
-    ref_valid = cv2.erode(np.pad(ref_valid[1:-1, 1:-1], 1), cv2.getStructuringElement(cv2.MORPH_RECT, (window, window))) > 0
+    ref_valid = (
+        cv2.erode(np.pad(ref_valid[1:-1, 1:-1], 1), cv2.getStructuringElement(cv2.MORPH_RECT, (window, window))) > 0
+    )
     homographies = [plane_homographies(camera, T, 1.0 / inv_depths) for T in T_src_ref]
     cost = np.empty((planes, H, W), np.float32)
     coverage = np.zeros((H, W), bool)
@@ -177,10 +186,18 @@ def plane_sweep(
         for s in range(n_src):
             Hm = homographies[s][p]
             warped = cv2.warpPerspective(src_grays[s], Hm, (W, H), flags=flags, borderMode=cv2.BORDER_CONSTANT)
-            inside = cv2.warpPerspective(src_valid[s], Hm, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                                         borderMode=cv2.BORDER_CONSTANT)
-            _insert_ncc(top, _box(warped, window), _box(warped * warped, window), _box(ref * warped, window),
-                        mu_ref, inv_std_ref, inside)
+            inside = cv2.warpPerspective(
+                src_valid[s], Hm, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT
+            )
+            _insert_ncc(
+                top,
+                _box(warped, window),
+                _box(warped * warped, window),
+                _box(ref * warped, window),
+                mu_ref,
+                inv_std_ref,
+                inside,
+            )
         _plane_cost(top, cost[p], coverage)
 
     winner = np.argmin(cost, axis=0)
@@ -300,7 +317,9 @@ def stereo_confidence(sweep: SweepResult, consistency: np.ndarray, config: Stere
     return confidence.astype(np.float32)
 
 
-def sweep_range(sparse_depth: np.ndarray, margin: float, fallback: tuple[float, float] | None) -> tuple[float, float] | None:
+def sweep_range(
+    sparse_depth: np.ndarray, margin: float, fallback: tuple[float, float] | None
+) -> tuple[float, float] | None:
     """``(near, far)`` from the 2nd–98th percentile of a keyframe's SLAM depths ``[n]``, widened in
     inverse depth by ``margin`` of its span at each end; ``fallback`` when fewer than 8 points."""
     z = np.asarray(sparse_depth, dtype=np.float64)
@@ -333,40 +352,62 @@ class StereoEstimator:
         cfg = self.config
         count = len(views)
         if count < 2:
-            raise ArthrosplatError("stereo depth needs at least 2 keyframes; the SLAM map has "
-                                   f"{count}; use --estimator depth-anything or a longer clip")
+            raise ArthrosplatError(
+                "stereo depth needs at least 2 keyframes; the SLAM map has "
+                f"{count}; use --estimator depth-anything or a longer clip"
+            )
         all_depths = np.concatenate([z for z in views.sparse_depth if len(z)] or [np.zeros(0)])
         global_range = sweep_range(all_depths, cfg.range_margin, None)
         if global_range is None:
-            raise ArthrosplatError("stereo depth needs SLAM points to bound its depth range; the map has "
-                                   f"{all_depths.size} observations")
+            raise ArthrosplatError(
+                f"stereo depth needs SLAM points to bound its depth range; the map has {all_depths.size} observations"
+            )
         medians = np.array([np.median(z) if len(z) else np.nan for z in views.sparse_depth])
         grays = [to_gray(image) for image in views.images]
         # Specular highlights move with the light and the user's ignored pixels (instruments) with
         # themselves: neither is evidence for a depth plane, in the reference or in a source.
-        usable = [views.mask & ~unreliable_pixels(image, views.mask, None if views.ignore is None else views.ignore[i])
-                  for i, image in enumerate(views.images)]
+        usable = [
+            views.mask & ~unreliable_pixels(image, views.mask, None if views.ignore is None else views.ignore[i])
+            for i, image in enumerate(views.images)
+        ]
         T_cam_world = invert_pose(views.T_world_cam)
-        sources = [select_sources(i, views.T_world_cam, medians, count=cfg.sources,
-                                  min_baseline_ratio=cfg.min_baseline_ratio) for i in range(count)]
+        sources = [
+            select_sources(i, views.T_world_cam, medians, count=cfg.sources, min_baseline_ratio=cfg.min_baseline_ratio)
+            for i in range(count)
+        ]
         sweeps = []
         for i in tqdm(range(count), desc="plane sweep", unit="keyframe"):
             depth_range = sweep_range(views.sparse_depth[i], cfg.range_margin, global_range)
-            log.debug("keyframe %d: sources %s, depth range %.4g..%.4g", int(views.frame_indices[i]),
-                      [int(views.frame_indices[j]) for j in sources[i]], *depth_range)
-            sweeps.append(plane_sweep(
-                grays[i], [grays[j] for j in sources[i]],
-                [T_cam_world[j] @ views.T_world_cam[i] for j in sources[i]], views.camera, depth_range,
-                ref_mask=usable[i], src_masks=[usable[j] for j in sources[i]],
-                planes=cfg.planes, window=cfg.window, best_k=cfg.best_k,
-            ))
+            log.debug(
+                "keyframe %d: sources %s, depth range %.4g..%.4g",
+                int(views.frame_indices[i]),
+                [int(views.frame_indices[j]) for j in sources[i]],
+                *depth_range,
+            )
+            sweeps.append(
+                plane_sweep(
+                    grays[i],
+                    [grays[j] for j in sources[i]],
+                    [T_cam_world[j] @ views.T_world_cam[i] for j in sources[i]],
+                    views.camera,
+                    depth_range,
+                    ref_mask=usable[i],
+                    src_masks=[usable[j] for j in sources[i]],
+                    planes=cfg.planes,
+                    window=cfg.window,
+                    best_k=cfg.best_k,
+                )
+            )
         if cfg.median:
             import cv2
 
             # an edge-preserving clean-up of isolated wrong planes; it also thins occlusion fattening
             for s in sweeps:
                 s.depth = cv2.medianBlur(s.depth, cfg.median)
-        consistency = consistency_share([s.depth for s in sweeps], views.T_world_cam, views.camera, sources,
-                                        cfg.consistency_tolerance)
-        return [DepthPrediction(values=s.depth, confidence=stereo_confidence(s, c, cfg))
-                for s, c in zip(sweeps, consistency)]
+        consistency = consistency_share(
+            [s.depth for s in sweeps], views.T_world_cam, views.camera, sources, cfg.consistency_tolerance
+        )
+        return [
+            DepthPrediction(values=s.depth, confidence=stereo_confidence(s, c, cfg))
+            for s, c in zip(sweeps, consistency)
+        ]

@@ -13,8 +13,8 @@ scores 0.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Callable, Iterable
 
 import numpy as np
 
@@ -86,8 +86,12 @@ def first_visible(gt_masks: dict[int, np.ndarray], min_pixels: int) -> int | Non
     return None
 
 
-def evaluate_masks(predicted: dict[int, np.ndarray], gt_masks: dict[int, np.ndarray],
-                   min_pixels: int, metric: Callable[[np.ndarray, np.ndarray], float] | None = None) -> dict[int, float]:
+def evaluate_masks(
+    predicted: dict[int, np.ndarray],
+    gt_masks: dict[int, np.ndarray],
+    min_pixels: int,
+    metric: Callable[[np.ndarray, np.ndarray], float] | None = None,
+) -> dict[int, float]:
     """IoU (or ``metric(pred, gt)``, e.g. :func:`boundary_f`) per frame where the GT structure has
     ≥ ``min_pixels`` pixels; a missing prediction counts as empty."""
     metric = iou if metric is None else metric
@@ -125,8 +129,9 @@ def dense_flow(target_gray: np.ndarray, source_gray: np.ndarray, method: str = "
     raise ValueError(f"unknown optical-flow method {method!r} (dis or farneback)")
 
 
-def warp_mask(mask: np.ndarray, flow: np.ndarray, reverse_flow: np.ndarray | None = None,
-              consistency_px: float = 1.0) -> np.ndarray:
+def warp_mask(
+    mask: np.ndarray, flow: np.ndarray, reverse_flow: np.ndarray | None = None, consistency_px: float = 1.0
+) -> np.ndarray:
     """Backward-warp a bool mask ``[H, W]`` with ``flow [H, W, 2]`` (target pixel → source pixel).
 
     With ``reverse_flow`` (source → target) a target pixel whose round trip misses by more than
@@ -139,8 +144,12 @@ def warp_mask(mask: np.ndarray, flow: np.ndarray, reverse_flow: np.ndarray | Non
     H, W = mask.shape
     xs, ys = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
     map_x, map_y = xs + flow[..., 0], ys + flow[..., 1]
-    warped = cv2.remap(mask.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR,
-                       borderMode=cv2.BORDER_CONSTANT, borderValue=0.0) >= 0.5
+    warped = (
+        cv2.remap(
+            mask.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0
+        )
+        >= 0.5
+    )
     if reverse_flow is not None:
         back = cv2.remap(reverse_flow, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         miss = np.linalg.norm(flow + back, axis=-1)
@@ -148,9 +157,14 @@ def warp_mask(mask: np.ndarray, flow: np.ndarray, reverse_flow: np.ndarray | Non
     return warped
 
 
-def propagate_by_flow(images: list[np.ndarray], seed_row: int, seed_mask: np.ndarray,
-                      fov_mask: np.ndarray | None = None, method: str = "dis",
-                      consistency_check: bool = True) -> list[np.ndarray]:
+def propagate_by_flow(
+    images: list[np.ndarray],
+    seed_row: int,
+    seed_mask: np.ndarray,
+    fov_mask: np.ndarray | None = None,
+    method: str = "dis",
+    consistency_check: bool = True,
+) -> list[np.ndarray]:
     """The baseline: carry ``seed_mask`` from ``images[seed_row]`` to every other image along optical flow.
 
     Each image's mask is the neighbouring (towards the seed) image's mask warped by the dense flow
@@ -182,15 +196,19 @@ def propagate_by_flow(images: list[np.ndarray], seed_row: int, seed_mask: np.nda
     return [m for m in masks if m is not None]
 
 
-def summarise(scores: dict[int, float], prefix: str, boundary_scores: dict[int, float] | None = None
-              ) -> dict[str, float]:
+def summarise(
+    scores: dict[int, float], prefix: str, boundary_scores: dict[int, float] | None = None
+) -> dict[str, float]:
     """``{prefix}_miou``, ``{prefix}_iou_median``, ``{prefix}_frames`` from per-frame IoUs, and
     ``{prefix}_boundary_f`` (mean boundary F, 2 px) when ``boundary_scores`` are given."""
     values = np.array([v for v in scores.values() if np.isfinite(v)])
     if len(values) == 0:
         return {f"{prefix}_frames": 0}
-    out = {f"{prefix}_miou": float(values.mean()), f"{prefix}_iou_median": float(np.median(values)),
-           f"{prefix}_frames": int(len(values))}
+    out = {
+        f"{prefix}_miou": float(values.mean()),
+        f"{prefix}_iou_median": float(np.median(values)),
+        f"{prefix}_frames": int(len(values)),
+    }
     if boundary_scores is not None:
         f = np.array([v for v in boundary_scores.values() if np.isfinite(v)])
         if len(f):

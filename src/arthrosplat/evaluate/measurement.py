@@ -11,9 +11,9 @@ resolution of the GT images, which is the input's own resolution.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -36,8 +36,9 @@ class PixelPairs:
         return len(self.frame)
 
 
-def sample_pixel_pairs(frames: np.ndarray, fov_mask: np.ndarray, count: int, seed: int = 0,
-                       min_separation_px: float = 1.0) -> PixelPairs:
+def sample_pixel_pairs(
+    frames: np.ndarray, fov_mask: np.ndarray, count: int, seed: int = 0, min_separation_px: float = 1.0
+) -> PixelPairs:
     """``count`` random pairs: a random frame from ``frames``, two distinct random pixels inside ``fov_mask``.
 
     Args:
@@ -85,14 +86,16 @@ def gt_surface_points(mesh, K: np.ndarray, T_world_cam: np.ndarray, uv: np.ndarr
     return ray_cast_first_hit(mesh, origins, directions)
 
 
-def gt_pair_points(mesh, K: np.ndarray, gt_poses: dict[int, np.ndarray], pairs: PixelPairs) -> tuple[np.ndarray, np.ndarray]:
+def gt_pair_points(
+    mesh, K: np.ndarray, gt_poses: dict[int, np.ndarray], pairs: PixelPairs
+) -> tuple[np.ndarray, np.ndarray]:
     """GT surface points ``(g1 [P, 3], g2 [P, 3])`` of every pair, ray cast frame by frame."""
     g1 = np.full((len(pairs), 3), np.nan)
     g2 = np.full((len(pairs), 3), np.nan)
     for frame in np.unique(pairs.frame):
         rows = np.nonzero(pairs.frame == frame)[0]
         hits = gt_surface_points(mesh, K, gt_poses[int(frame)], np.concatenate([pairs.uv1[rows], pairs.uv2[rows]]))
-        g1[rows], g2[rows] = hits[: len(rows)], hits[len(rows):]
+        g1[rows], g2[rows] = hits[: len(rows)], hits[len(rows) :]
     return g1, g2
 
 
@@ -146,8 +149,10 @@ class MeasurementResult:
         over 2 and 3 mm, by depth band) and the share of refusals among the measurable pairs."""
         e = self.error
         measurable = len(e) + self.refused
-        share = {"measure_refused_share": float(self.refused / measurable) if measurable else float("nan"),
-                 "measure_pairs_refused": int(self.refused)}
+        share = {
+            "measure_refused_share": float(self.refused / measurable) if measurable else float("nan"),
+            "measure_pairs_refused": int(self.refused),
+        }
         if len(e) == 0:
             return {"measure_pairs": 0, "measure_pairs_requested": self.requested, **share}
         out = {
@@ -187,8 +192,14 @@ class MeasurementResult:
         return out
 
 
-def compare_pairs(g1: np.ndarray, g2: np.ndarray, p1: np.ndarray, p2: np.ndarray,
-                  alignment: Similarity, far_depth: np.ndarray | None = None) -> MeasurementResult:
+def compare_pairs(
+    g1: np.ndarray,
+    g2: np.ndarray,
+    p1: np.ndarray,
+    p2: np.ndarray,
+    alignment: Similarity,
+    far_depth: np.ndarray | None = None,
+) -> MeasurementResult:
     """Errors of our pairs ``p1, p2 [P, 3]`` (run frame) against the GT pairs ``g1, g2 [P, 3]`` (mm).
 
     Pairs where either side found no surface (``nan``) are left out; ``requested`` keeps the count,
@@ -200,8 +211,9 @@ def compare_pairs(g1: np.ndarray, g2: np.ndarray, p1: np.ndarray, p2: np.ndarray
     valid = gt_ok & np.all(np.isfinite(np.concatenate([q1, q2], axis=1)), axis=1)
     gt = np.linalg.norm(g1[valid] - g2[valid], axis=1)
     measured = np.linalg.norm(q1[valid] - q2[valid], axis=1)
-    point_error = np.concatenate([np.linalg.norm(q1[valid] - g1[valid], axis=1),
-                                  np.linalg.norm(q2[valid] - g2[valid], axis=1)])
+    point_error = np.concatenate(
+        [np.linalg.norm(q1[valid] - g1[valid], axis=1), np.linalg.norm(q2[valid] - g2[valid], axis=1)]
+    )
     depth = np.zeros(0) if far_depth is None else np.asarray(far_depth, dtype=np.float64)[valid]
     return MeasurementResult(gt, measured, point_error, int(len(g1)), int(np.sum(gt_ok & ~valid)), depth)
 

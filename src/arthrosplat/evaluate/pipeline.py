@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -89,6 +90,7 @@ class EvaluateConfig:
 
 # --- the ground truth ----------------------------------------------------------------------------
 
+
 @dataclass
 class GroundTruth:
     """What a GT folder offers; ``None`` for what it lacks. Poses and depth in mm, GT world frame."""
@@ -137,12 +139,16 @@ def load_ground_truth(gt_dir: str | Path, fps: float) -> GroundTruth:
     except ArthrosplatError:
         raise
     except Exception as exc:  # noqa: BLE001 - any parser failure on a user's file is a bad input
-        raise ArthrosplatError(f"ground-truth mesh {mesh_path} is unreadable ({type(exc).__name__}: {exc}); "
-                               f"give a triangle mesh PLY (docs/formats.md)") from None
+        raise ArthrosplatError(
+            f"ground-truth mesh {mesh_path} is unreadable ({type(exc).__name__}: {exc}); "
+            f"give a triangle mesh PLY (docs/formats.md)"
+        ) from None
     faces = getattr(mesh, "faces", None)
     if faces is None or len(faces) == 0 or not np.all(np.isfinite(mesh.vertices)):
-        raise ArthrosplatError(f"ground-truth mesh {mesh_path} has no triangles or non-finite vertices; "
-                               f"give a triangle mesh PLY (docs/formats.md)")
+        raise ArthrosplatError(
+            f"ground-truth mesh {mesh_path} has no triangles or non-finite vertices; "
+            f"give a triangle mesh PLY (docs/formats.md)"
+        )
     camera, camera_path = None, None
     for candidate in (root / "camera.json", root.parent / "camera.json"):
         if candidate.is_file():
@@ -184,8 +190,10 @@ def check_ground_truth(gt: GroundTruth, index: dict[str, Any], paths: RunPaths) 
     """
     fix = "pass the ground truth of the sequence this run was made from"
     if "native_camera" not in index or "frame_count" not in index.get("source", {}):
-        raise ArthrosplatError(f"{paths.frames_index} lacks native_camera or source.frame_count, which the ground-truth "
-                               f"check needs; rerun `arthrosplat ingest --force`")
+        raise ArthrosplatError(
+            f"{paths.frames_index} lacks native_camera or source.frame_count, which the ground-truth "
+            f"check needs; rerun `arthrosplat ingest --force`"
+        )
     native = Camera.from_dict(index["native_camera"], source=f"{paths.frames_index} (native_camera)")
     count = int(index["source"]["frame_count"])
     fps = float(index["fps"])
@@ -193,8 +201,9 @@ def check_ground_truth(gt: GroundTruth, index: dict[str, Any], paths: RunPaths) 
 
     def same_size(what: Path, width: int, height: int) -> None:
         if (width, height) != (native.width, native.height):
-            raise ArthrosplatError(f"{what} is for {width}x{height} images but the run's input is "
-                                   f"{native.width}x{native.height}; {fix}")
+            raise ArthrosplatError(
+                f"{what} is for {width}x{height} images but the run's input is {native.width}x{native.height}; {fix}"
+            )
 
     if gt.camera is not None:
         same_size(gt.camera_path, gt.camera.width, gt.camera.height)
@@ -215,17 +224,21 @@ def check_ground_truth(gt: GroundTruth, index: dict[str, Any], paths: RunPaths) 
             raise ArthrosplatError(
                 f"{tum}: timestamp {gt.stamps[worst]:.6g} s is not a frame time of the run (index / {fps:g} fps "
                 f"gives {ticks[worst]:.3f}); the GT is another sequence or another frame rate: {fix}, or ingest "
-                f"with the GT's --fps")
+                f"with the GT's --fps"
+            )
         frames = np.rint(ticks).astype(np.int64)
         if len(np.unique(frames)) != len(frames):
             raise ArthrosplatError(f"{tum}: several poses fall on one frame at {fps:g} fps; {fix}")
         if frames.min() < 0 or frames.max() >= count:
-            raise ArthrosplatError(f"{tum} has poses for frames {frames.min()}..{frames.max()} but the run's input "
-                                   f"has {count} frames (0..{count - 1}); {fix}")
+            raise ArthrosplatError(
+                f"{tum} has poses for frames {frames.min()}..{frames.max()} but the run's input "
+                f"has {count} frames (0..{count - 1}); {fix}"
+            )
         gap_free = frames.max() - frames.min() + 1 == len(frames)
         if gap_free and len(frames) != count:
-            raise ArthrosplatError(f"{tum} has one pose per frame for {len(frames)} frames but the run's input has "
-                                   f"{count}; {fix}")
+            raise ArthrosplatError(
+                f"{tum} has one pose per frame for {len(frames)} frames but the run's input has {count}; {fix}"
+            )
     if gt.frames_dir is None:
         notes.append("ground truth: no frames/ beside it, so the pictures were not compared with the run's")
         return notes
@@ -241,8 +254,9 @@ def check_ground_truth(gt: GroundTruth, index: dict[str, Any], paths: RunPaths) 
     return notes
 
 
-def _check_same_pictures(gt: GroundTruth, index: dict[str, Any], native: Camera, paths: RunPaths,
-                         fix: str) -> list[str]:
+def _check_same_pictures(
+    gt: GroundTruth, index: dict[str, Any], native: Camera, paths: RunPaths, fix: str
+) -> list[str]:
     """PSNR of a few ingested frames against the GT sequence's frames of the same index (see above)."""
     from arthrosplat.evaluate.images import masked_psnr
     from arthrosplat.ingest.rectify import Rectifier
@@ -253,8 +267,12 @@ def _check_same_pictures(gt: GroundTruth, index: dict[str, Any], native: Camera,
     rectifier = Rectifier.build(native, long_side, bool(working["undistorted"]))
     mask = read_image(paths.mask, grayscale=True) > 127 if paths.mask.is_file() else np.ones(size[::-1], bool)
     ingested = [int(i) for i in index["indices"]]
-    picks = sorted({ingested[p] for p in np.linspace(0, len(ingested) - 1, min(IDENTITY_FRAMES, len(ingested)))
-                    .round().astype(int)})
+    picks = sorted(
+        {
+            ingested[p]
+            for p in np.linspace(0, len(ingested) - 1, min(IDENTITY_FRAMES, len(ingested))).round().astype(int)
+        }
+    )
     scores = []
     for frame in picks:
         gt_path = gt.frames_dir / f"{frame:06d}.png"
@@ -265,7 +283,8 @@ def _check_same_pictures(gt: GroundTruth, index: dict[str, Any], native: Camera,
         if scores[-1] < SAME_SEQUENCE_MIN_PSNR_DB:
             raise ArthrosplatError(
                 f"{gt_path} does not show the run's frame {frame} (PSNR {scores[-1]:.1f} dB inside the mask, the same "
-                f"sequence gives > {SAME_SEQUENCE_MIN_PSNR_DB:g}): the ground truth is another sequence's; {fix}")
+                f"sequence gives > {SAME_SEQUENCE_MIN_PSNR_DB:g}): the ground truth is another sequence's; {fix}"
+            )
     if not scores:
         return ["ground truth: no GT frame with the index of an ingested frame, so the pictures were not compared"]
     frames = ", ".join(map(str, picks))
@@ -273,6 +292,7 @@ def _check_same_pictures(gt: GroundTruth, index: dict[str, Any], native: Camera,
 
 
 # --- the parts -----------------------------------------------------------------------------------
+
 
 def reconstruction_cloud(paths: RunPaths) -> np.ndarray | None:
     """The run's dense cloud ``[N, 3]`` (run units): ``points.ply``, else the opaque Gaussians of ``splat.ply``."""
@@ -297,13 +317,19 @@ def seen_gt_samples(gt: GroundTruth, frames: list[int], conf: EvaluateConfig) ->
     usable = [(f, d) for f in frames if (d := gt.depth(f)) is not None]
     if not usable:
         return None
-    return seen_surface_samples([d for _, d in usable], gt.camera.K, np.stack([gt.poses[f] for f, _ in usable]),
-                                conf.seen_samples, conf.seed)
+    return seen_surface_samples(
+        [d for _, d in usable], gt.camera.K, np.stack([gt.poses[f] for f, _ in usable]), conf.seen_samples, conf.seed
+    )
 
 
-def align_run(cloud: np.ndarray | None, run_traj: tuple[np.ndarray, np.ndarray] | None, gt: GroundTruth,
-              conf: EvaluateConfig, rng: np.random.Generator,
-              seen: np.ndarray | None = None) -> tuple[Similarity, dict[str, Any]]:
+def align_run(
+    cloud: np.ndarray | None,
+    run_traj: tuple[np.ndarray, np.ndarray] | None,
+    gt: GroundTruth,
+    conf: EvaluateConfig,
+    rng: np.random.Generator,
+    seen: np.ndarray | None = None,
+) -> tuple[Similarity, dict[str, Any]]:
     """The Sim(3) run → GT.
 
     With a trajectory pair: the trajectories' similarity, then a rigid ICP of the cloud onto the GT
@@ -324,19 +350,26 @@ def align_run(cloud: np.ndarray | None, run_traj: tuple[np.ndarray, np.ndarray] 
     if run_traj is not None and gt.poses:
         gt_idx = np.array(sorted(gt.poses))
         try:
-            init, matched = sim3_from_trajectories(run_traj[0], run_traj[1], gt_idx,
-                                                   np.stack([gt.poses[i] for i in gt_idx]))
+            init, matched = sim3_from_trajectories(
+                run_traj[0], run_traj[1], gt_idx, np.stack([gt.poses[i] for i in gt_idx])
+            )
         except ArthrosplatError as exc:
             if cloud is None or not conf.icp:
                 raise
             info["trajectory_alignment_failed"] = str(exc)
         else:
-            info.update(initialisation="trajectory", alignment_frames=matched, scale_trajectory=init.scale,
-                        trajectory_sim3=init.to_dict())
+            info.update(
+                initialisation="trajectory",
+                alignment_frames=matched,
+                scale_trajectory=init.scale,
+                trajectory_sim3=init.to_dict(),
+            )
     if cloud is None or len(cloud) < 3 or not conf.icp:
         if init is None:
-            raise ArthrosplatError("cannot align: the run has no point cloud (points.ply / splat.ply) and there is "
-                                   "no trajectory pair (RUN/trajectory.tum and GT_DIR/trajectory.tum)")
+            raise ArthrosplatError(
+                "cannot align: the run has no point cloud (points.ply / splat.ply) and there is "
+                "no trajectory pair (RUN/trajectory.tum and GT_DIR/trajectory.tum)"
+            )
         info["method"] = "trajectory"
         return init, info
     samples, normals = sample_surface_with_normals(gt.mesh, conf.gt_samples, seed=conf.seed)
@@ -351,25 +384,41 @@ def align_run(cloud: np.ndarray | None, run_traj: tuple[np.ndarray, np.ndarray] 
         common_idx, run_rows, _ = np.intersect1d(run_traj[0], gt_idx, return_indices=True)
         anchors = (run_traj[1][run_rows, :3, 3], np.stack([gt.poses[int(i)] for i in common_idx])[:, :3, 3])
         if conf.icp_scale and seen is not None:
-            result = icp_with_scale(source, tree, init, seen=seen, anchors=anchors, anchor_weight=conf.anchor_weight,
-                                    **common)
+            result = icp_with_scale(
+                source, tree, init, seen=seen, anchors=anchors, anchor_weight=conf.anchor_weight, **common
+            )
             info["method"] = "trajectory-sim3+icp-sim3-symmetric+camera-anchors"
         else:
             if conf.icp_scale:
                 info["icp_scale_unavailable"] = "no GT depth of the registered frames: ICP kept the trajectory's scale"
-            result = icp_with_scale(source, tree, init, estimate_scale=False, anchors=anchors,
-                                    anchor_weight=conf.anchor_weight, **common)
+            result = icp_with_scale(
+                source, tree, init, estimate_scale=False, anchors=anchors, anchor_weight=conf.anchor_weight, **common
+            )
             info["method"] = "trajectory-sim3+icp-rigid+camera-anchors"
         shift = np.linalg.norm(result.transform.apply(anchors[0]) - init.apply(anchors[0]), axis=1)
-        info["icp_camera_shift_mm"] = float(np.sqrt(np.mean(shift ** 2)))
-    info.update(icp_iterations=result.iterations, icp_converged=result.converged, icp_inlier_rmse_mm=result.inlier_rmse,
-                icp_trim_fraction=conf.trim_fraction, icp_points=len(source))
+        info["icp_camera_shift_mm"] = float(np.sqrt(np.mean(shift**2)))
+    info.update(
+        icp_iterations=result.iterations,
+        icp_converged=result.converged,
+        icp_inlier_rmse_mm=result.inlier_rmse,
+        icp_trim_fraction=conf.trim_fraction,
+        icp_points=len(source),
+    )
     return result.transform, info
 
 
-def check_alignment(alignment: Similarity, info: dict[str, Any], cloud: np.ndarray | None,
-                    run_traj: tuple[np.ndarray, np.ndarray] | None, gt: GroundTruth, frames: list[int],
-                    paths: RunPaths, seed: int, max_frames: int = 10, max_points: int = 20_000) -> dict[str, Any]:
+def check_alignment(
+    alignment: Similarity,
+    info: dict[str, Any],
+    cloud: np.ndarray | None,
+    run_traj: tuple[np.ndarray, np.ndarray] | None,
+    gt: GroundTruth,
+    frames: list[int],
+    paths: RunPaths,
+    seed: int,
+    max_frames: int = 10,
+    max_points: int = 20_000,
+) -> dict[str, Any]:
     """Figures that say whether the alignment can be believed, and its flags (``align.alignment_flags``).
 
     ``scale_expected_depth``: the scale the viewing depths imply (GT depth of up to ``max_frames``
@@ -384,8 +433,9 @@ def check_alignment(alignment: Similarity, info: dict[str, Any], cloud: np.ndarr
     if frames:
         run_centres = np.stack([pose_of[f][:3, 3] for f in frames])
         gt_centres = np.stack([gt.poses[f][:3, 3] for f in frames])
-        out["alignment_camera_residual_mm"] = float(np.sqrt(np.mean(
-            np.sum((alignment.apply(run_centres) - gt_centres) ** 2, axis=1))))
+        out["alignment_camera_residual_mm"] = float(
+            np.sqrt(np.mean(np.sum((alignment.apply(run_centres) - gt_centres) ** 2, axis=1)))
+        )
     picks = [frames[i] for i in np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).round().astype(int)]
     medians = {}
     for frame in picks:
@@ -398,19 +448,34 @@ def check_alignment(alignment: Similarity, info: dict[str, Any], cloud: np.ndarr
             camera = Camera.load(paths.camera)
             rng = np.random.default_rng(seed)
             subset = cloud[rng.choice(len(cloud), min(max_points, len(cloud)), replace=False)]
-            expected = depth_implied_scale(subset, np.stack([pose_of[f] for f in medians]), camera.K,
-                                           (camera.width, camera.height), np.array(list(medians.values())))
+            expected = depth_implied_scale(
+                subset,
+                np.stack([pose_of[f] for f in medians]),
+                camera.K,
+                (camera.width, camera.height),
+                np.array(list(medians.values())),
+            )
             if expected is not None:
                 out["scale_expected_depth"] = expected
     out["flags"] = alignment_flags(
-        alignment.scale, expected_scale=out.get("scale_expected_depth"), scale_trajectory=info.get("scale_trajectory"),
-        camera_residual_mm=out.get("alignment_camera_residual_mm"), icp_rmse_mm=info.get("icp_inlier_rmse_mm"),
-        gt_median_depth_mm=out.get("gt_median_depth_mm"))
+        alignment.scale,
+        expected_scale=out.get("scale_expected_depth"),
+        scale_trajectory=info.get("scale_trajectory"),
+        camera_residual_mm=out.get("alignment_camera_residual_mm"),
+        icp_rmse_mm=info.get("icp_inlier_rmse_mm"),
+        gt_median_depth_mm=out.get("gt_median_depth_mm"),
+    )
     return out
 
 
-def evaluate_geometry(cloud_gt: np.ndarray, gt: GroundTruth, seen: np.ndarray | None, conf: EvaluateConfig,
-                      eval_dir: Path, notes: list[str]) -> dict[str, float]:
+def evaluate_geometry(
+    cloud_gt: np.ndarray,
+    gt: GroundTruth,
+    seen: np.ndarray | None,
+    conf: EvaluateConfig,
+    eval_dir: Path,
+    notes: list[str],
+) -> dict[str, float]:
     """Surface distances of the aligned cloud ``[N, 3]`` (mm); error PLY and histogram into ``eval_dir``."""
     from arthrosplat.evaluate.geometry import plot_error_histogram, surface_errors, write_error_ply
 
@@ -424,8 +489,13 @@ def evaluate_geometry(cloud_gt: np.ndarray, gt: GroundTruth, seen: np.ndarray | 
     return stats
 
 
-def evaluate_cloud(cloud: np.ndarray, run_traj: tuple[np.ndarray, np.ndarray] | None, gt: GroundTruth,
-                   conf: EvaluateConfig, eval_dir: Path) -> tuple[Similarity, dict[str, Any], list[str]]:
+def evaluate_cloud(
+    cloud: np.ndarray,
+    run_traj: tuple[np.ndarray, np.ndarray] | None,
+    gt: GroundTruth,
+    conf: EvaluateConfig,
+    eval_dir: Path,
+) -> tuple[Similarity, dict[str, Any], list[str]]:
     """Alignment and geometry of any reconstruction: a cloud ``[N, 3]`` and its camera path (run units).
 
     For baselines (COLMAP's sparse points and its registered images' poses) evaluated exactly like
@@ -450,13 +520,17 @@ def training_split(paths: RunPaths) -> tuple[list[int], list[int]] | None:
         return None
     metrics = read_json(path, "training summary").get("metrics", {})
     train = [int(f["frame"]) for f in metrics.get("train", {}).get("frames", [])]
-    test = [int(f["frame"]) for key in ("heldout_keyframes", "heldout_frames")
-            for f in metrics.get(key, {}).get("frames", [])]
+    test = [
+        int(f["frame"])
+        for key in ("heldout_keyframes", "heldout_frames")
+        for f in metrics.get(key, {}).get("frames", [])
+    ]
     return train, test
 
 
-def evaluate_images(ar_run: Any, split: tuple[list[int], list[int]], conf: EvaluateConfig,
-                    eval_dir: Path) -> dict[str, float]:
+def evaluate_images(
+    ar_run: Any, split: tuple[list[int], list[int]], conf: EvaluateConfig, eval_dir: Path
+) -> dict[str, float]:
     """Masked PSNR / SSIM of renders at the run's poses against the ingested frames; side-by-side PNGs."""
     from arthrosplat.evaluate.images import masked_psnr, masked_ssim, write_side_by_side
 
@@ -479,11 +553,18 @@ def evaluate_images(ar_run: Any, split: tuple[list[int], list[int]], conf: Evalu
     return out
 
 
-def evaluate_measurement(measure: MeasureFn, gt: GroundTruth, frames: np.ndarray, alignment: Similarity,
-                         conf: EvaluateConfig, eval_dir: Path) -> dict[str, float]:
+def evaluate_measurement(
+    measure: MeasureFn, gt: GroundTruth, frames: np.ndarray, alignment: Similarity, conf: EvaluateConfig, eval_dir: Path
+) -> dict[str, float]:
     """The pixel-pair protocol with ``measure`` as our side (pixels in GT resolution = input resolution)."""
-    from arthrosplat.evaluate.measurement import (compare_pairs, gt_pair_points, measured_pair_points,
-                                                  pair_far_depth, plot_measurements, sample_pixel_pairs)
+    from arthrosplat.evaluate.measurement import (
+        compare_pairs,
+        gt_pair_points,
+        measured_pair_points,
+        pair_far_depth,
+        plot_measurements,
+        sample_pixel_pairs,
+    )
 
     if gt.camera is None:
         raise ArthrosplatError(f"{gt.root}: no camera.json beside the GT; the pixel pairs cannot be ray cast")
@@ -493,14 +574,21 @@ def evaluate_measurement(measure: MeasureFn, gt: GroundTruth, frames: np.ndarray
     p1, p2 = measured_pair_points(measure, pairs)
     result = compare_pairs(g1, g2, p1, p2, alignment, pair_far_depth(gt.poses, pairs, g1, g2))
     plot_measurements(eval_dir / "measurement.png", {"ours": result})
+
     def finite_or_none(values: np.ndarray) -> list[float | None]:
         return [float(v) if np.isfinite(v) else None for v in values]
 
-    write_json(eval_dir / "measurement_pairs.json", {
-        "unit": "mm", "frame": pairs.frame, "uv1": pairs.uv1, "uv2": pairs.uv2,
-        "gt_mm": finite_or_none(np.linalg.norm(g1 - g2, axis=1)),
-        "measured_mm": finite_or_none(alignment.scale * np.linalg.norm(p1 - p2, axis=1)),
-    })
+    write_json(
+        eval_dir / "measurement_pairs.json",
+        {
+            "unit": "mm",
+            "frame": pairs.frame,
+            "uv1": pairs.uv1,
+            "uv2": pairs.uv2,
+            "gt_mm": finite_or_none(np.linalg.norm(g1 - g2, axis=1)),
+            "measured_mm": finite_or_none(alignment.scale * np.linalg.norm(p1 - p2, axis=1)),
+        },
+    )
     return result.summary()
 
 
@@ -514,9 +602,16 @@ def gt_structure_masks(gt: GroundTruth, frames: list[int], label: int) -> dict[i
     return masks
 
 
-def evaluate_annotation(annotate: AnnotateFn | None, gt: GroundTruth, registered: list[int], ingested: list[int],
-                        conf: EvaluateConfig, eval_dir: Path, notes: list[str],
-                        run_images: Callable[[int], np.ndarray] | None = None) -> dict[str, float]:
+def evaluate_annotation(
+    annotate: AnnotateFn | None,
+    gt: GroundTruth,
+    registered: list[int],
+    ingested: list[int],
+    conf: EvaluateConfig,
+    eval_dir: Path,
+    notes: list[str],
+    run_images: Callable[[int], np.ndarray] | None = None,
+) -> dict[str, float]:
     """mIoU and boundary F (2 px) of ``annotate`` (ours) and of the flow baseline on the registered frames
     showing the structure.
 
@@ -525,8 +620,15 @@ def evaluate_annotation(annotate: AnnotateFn | None, gt: GroundTruth, registered
     (the video it would see), on the phantom's frames when they are beside ``gt_dir`` (input
     resolution), else on ``run_images(frame)``.
     """
-    from arthrosplat.evaluate.annotation import (boundary_f, evaluate_masks, first_visible, plot_iou_histogram,
-                                                 propagate_by_flow, structure_label, summarise)
+    from arthrosplat.evaluate.annotation import (
+        boundary_f,
+        evaluate_masks,
+        first_visible,
+        plot_iou_histogram,
+        propagate_by_flow,
+        structure_label,
+        summarise,
+    )
 
     label = structure_label(gt.names, conf.structure)
     gt_masks = gt_structure_masks(gt, registered, label)
@@ -540,8 +642,11 @@ def evaluate_annotation(annotate: AnnotateFn | None, gt: GroundTruth, registered
     if annotate is not None:
         predicted = annotate(seed, gt_masks[seed])
         scores["ours"] = evaluate_masks(predicted, scored, conf.min_structure_pixels)
-        out.update(summarise(scores["ours"], "annotation",
-                             evaluate_masks(predicted, scored, conf.min_structure_pixels, boundary_f)))
+        out.update(
+            summarise(
+                scores["ours"], "annotation", evaluate_masks(predicted, scored, conf.min_structure_pixels, boundary_f)
+            )
+        )
     if "baseline" not in conf.skip:
         order = sorted(ingested)
         images = []
@@ -561,14 +666,20 @@ def evaluate_annotation(annotate: AnnotateFn | None, gt: GroundTruth, registered
             masks = propagate_by_flow(images, order.index(seed), gt_masks[seed], fov, method=conf.flow)
             predicted = {f: m for f, m in zip(order, masks)}
             scores["baseline"] = evaluate_masks(predicted, scored, conf.min_structure_pixels)
-            out.update(summarise(scores["baseline"], "baseline",
-                                 evaluate_masks(predicted, scored, conf.min_structure_pixels, boundary_f)))
+            out.update(
+                summarise(
+                    scores["baseline"],
+                    "baseline",
+                    evaluate_masks(predicted, scored, conf.min_structure_pixels, boundary_f),
+                )
+            )
         elif images:
             notes.append(f"baseline: the seed frame {seed} was not ingested")
     if scores:
-        plot_iou_histogram(eval_dir / "annotation_iou.png",
-                           {("ours" if k == "ours" else f"optical flow ({conf.flow})"): v.values()
-                            for k, v in scores.items()})
+        plot_iou_histogram(
+            eval_dir / "annotation_iou.png",
+            {("ours" if k == "ours" else f"optical flow ({conf.flow})"): v.values() for k, v in scores.items()},
+        )
         write_json(eval_dir / "annotation_iou.json", {k: {str(f): s for f, s in v.items()} for k, v in scores.items()})
     return out
 
@@ -580,6 +691,7 @@ def _resize_image(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 
 
 # --- the stage -----------------------------------------------------------------------------------
+
 
 def main(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
     """Evaluate ``paths`` against ``conf.gt_dir``; writes ``RUN/eval/`` and returns the flat metrics.
@@ -610,7 +722,7 @@ def _evaluate(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
     if wants_annotation and gt.names:
         from arthrosplat.evaluate.annotation import structure_label
 
-        structure_label(gt.names, conf.structure)      # an unknown name fails now, not after the other parts
+        structure_label(gt.names, conf.structure)  # an unknown name fails now, not after the other parts
     eval_dir = paths.eval_dir
     eval_dir.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(conf.seed)
@@ -634,11 +746,30 @@ def _evaluate(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
     alignment, align_info = align_run(cloud, run_traj, gt, conf, rng, seen)
     checks = check_alignment(alignment, align_info, cloud, run_traj, gt, gt_frames, paths, conf.seed)
     made_from = finished_lineage(paths)
-    write_json(eval_dir / "alignment.json", {**alignment.to_dict(), **align_info, "checks": checks,
-                                             "maps": "run world frame -> GT world frame (mm)", "lineage": made_from})
+    write_json(
+        eval_dir / "alignment.json",
+        {
+            **alignment.to_dict(),
+            **align_info,
+            "checks": checks,
+            "maps": "run world frame -> GT world frame (mm)",
+            "lineage": made_from,
+        },
+    )
     metrics["scale"] = alignment.scale
-    metrics.update({k: align_info[k] for k in ("scale_trajectory", "icp_iterations", "icp_inlier_rmse_mm",
-                                               "icp_camera_shift_mm", "alignment_frames") if k in align_info})
+    metrics.update(
+        {
+            k: align_info[k]
+            for k in (
+                "scale_trajectory",
+                "icp_iterations",
+                "icp_inlier_rmse_mm",
+                "icp_camera_shift_mm",
+                "alignment_frames",
+            )
+            if k in align_info
+        }
+    )
     metrics.update({k: checks[k] for k in ("scale_expected_depth", "alignment_camera_residual_mm") if k in checks})
     metrics["alignment_flags"] = len(checks["flags"])
     for flag in checks["flags"]:
@@ -662,8 +793,11 @@ def _evaluate(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
 
     ar_run, ar_why = _ar_session(paths)
     split = training_split(paths)
-    if part("images", ar_run is not None and split is not None and run_traj is not None,
-            ar_why or "the run has no splat/train.json (train / held-out split)"):
+    if part(
+        "images",
+        ar_run is not None and split is not None and run_traj is not None,
+        ar_why or "the run has no splat/train.json (train / held-out split)",
+    ):
         t0 = time.time()
         metrics.update(evaluate_images(ar_run, split, conf, eval_dir))
         timings["images"] = time.time() - t0
@@ -672,11 +806,18 @@ def _evaluate(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
         from arthrosplat.evaluate.trajectory import evaluate_trajectory_files
 
         result = evaluate_trajectory_files(paths.trajectory, gt.root / "trajectory.tum")
-        metrics.update(ate_mm=result["ate_rmse"], rpe_mm=result["rpe_trans_rmse"],
-                       rpe_deg=result["rpe_rot_rmse_deg"], trajectory_frames=result["frames_matched"])
+        metrics.update(
+            ate_mm=result["ate_rmse"],
+            rpe_mm=result["rpe_trans_rmse"],
+            rpe_deg=result["rpe_rot_rmse_deg"],
+            trajectory_frames=result["frames_matched"],
+        )
 
-    if part("measurement", ar_run is not None and gt.camera is not None and bool(gt_frames),
-            ar_why or "no GT camera.json or no registered frame with a GT pose"):
+    if part(
+        "measurement",
+        ar_run is not None and gt.camera is not None and bool(gt_frames),
+        ar_why or "no GT camera.json or no registered frame with a GT pose",
+    ):
         t0 = time.time()
         metrics.update(evaluate_measurement(ar_run.measure_points, gt, np.array(gt_frames), alignment, conf, eval_dir))
         timings["measurement"] = time.time() - t0
@@ -690,24 +831,42 @@ def _evaluate(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
             notes.append(f"annotation: skipped, {ar_why}")
         else:
             annotate = ar_run.annotate_mask
-        metrics.update(evaluate_annotation(annotate, gt, registered, ingested, conf, eval_dir, notes,
-                                           run_images=lambda f: read_image(paths.frame_png(f))))
+        metrics.update(
+            evaluate_annotation(
+                annotate,
+                gt,
+                registered,
+                ingested,
+                conf,
+                eval_dir,
+                notes,
+                run_images=lambda f: read_image(paths.frame_png(f)),
+            )
+        )
         timings["annotation"] = time.time() - t0
     elif wants_annotation:
         notes.append("annotation: skipped, no GT labels/ + labels.json or no registered frame")
 
     metrics.update({f"seconds_{k}": round(v, 3) for k, v in timings.items()})
     write_metrics(eval_dir / "metrics.json", metrics)
-    images = [(caption, name) for caption, name in (
-        ("distance to the GT surface", "error_histogram.png"),
-        ("measurement: distributions, violin and box plot of errors", "measurement.png"),
-        ("annotation IoU per frame", "annotation_iou.png"),
-    ) if (eval_dir / name).is_file()]
-    images += [(f"held-out frame {p.stem}: GT | render | error ×4", f"renders/{p.name}")
-               for p in sorted((eval_dir / "renders").glob("*.png"))]
+    images = [
+        (caption, name)
+        for caption, name in (
+            ("distance to the GT surface", "error_histogram.png"),
+            ("measurement: distributions, violin and box plot of errors", "measurement.png"),
+            ("annotation IoU per frame", "annotation_iou.png"),
+        )
+        if (eval_dir / name).is_file()
+    ]
+    images += [
+        (f"held-out frame {p.stem}: GT | render | error ×4", f"renders/{p.name}")
+        for p in sorted((eval_dir / "renders").glob("*.png"))
+    ]
     write_reports(eval_dir, metrics, notes, images, f"Evaluation of {paths.root.name} against {gt.root}")
-    write_json(eval_dir / "evaluation.json", {"config": asdict(conf), "notes": notes, "alignment": align_info,
-                                              "lineage": made_from})
+    write_json(
+        eval_dir / "evaluation.json",
+        {"config": asdict(conf), "notes": notes, "alignment": align_info, "lineage": made_from},
+    )
     write_stage_record(paths, STAGE, asdict(conf), started, notes=notes)
     for note in notes:
         log.info("evaluate: %s", note)

@@ -8,29 +8,78 @@ from __future__ import annotations
 
 import html
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from arthrosplat.io import write_bytes_atomic, write_json
 
 #: Report sections: (title, metric keys shown in it, when present).
 SECTIONS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("Alignment (Sim(3), reconstruction → GT mm)", (
-        "scale", "scale_trajectory", "scale_expected_depth", "icp_iterations", "icp_camera_shift_mm", "icp_inlier_rmse_mm",
-        "alignment_camera_residual_mm", "alignment_frames", "alignment_flags")),
-    ("Geometry (reconstruction → GT surface)", (
-        "rmse_mm", "mean_mm", "median_mm", "p90_mm", "hausdorff_mm", "hausdorff_sym_mm", "completeness_mean_mm",
-        "completeness_pct_2mm", "recon_points")),
-    ("Rendering (inside the FOV mask)", (
-        "psnr_train", "ssim_train", "psnr_test", "ssim_test", "frames_train", "frames_test")),
+    (
+        "Alignment (Sim(3), reconstruction → GT mm)",
+        (
+            "scale",
+            "scale_trajectory",
+            "scale_expected_depth",
+            "icp_iterations",
+            "icp_camera_shift_mm",
+            "icp_inlier_rmse_mm",
+            "alignment_camera_residual_mm",
+            "alignment_frames",
+            "alignment_flags",
+        ),
+    ),
+    (
+        "Geometry (reconstruction → GT surface)",
+        (
+            "rmse_mm",
+            "mean_mm",
+            "median_mm",
+            "p90_mm",
+            "hausdorff_mm",
+            "hausdorff_sym_mm",
+            "completeness_mean_mm",
+            "completeness_pct_2mm",
+            "recon_points",
+        ),
+    ),
+    (
+        "Rendering (inside the FOV mask)",
+        ("psnr_train", "ssim_train", "psnr_test", "ssim_test", "frames_train", "frames_test"),
+    ),
     ("Trajectory (evo, after Sim(3))", ("ate_mm", "rpe_mm", "rpe_deg", "trajectory_frames")),
-    ("Measurement (random pixel pairs)", (
-        "measure_err_mm_mean", "measure_err_mm_std", "measure_err_mm_median", "measure_err_mm_p95",
-        "measure_share_over_2mm", "measure_share_over_3mm", "measure_refused_share", "measure_signed_err_mm_mean", "measure_rel_err_pct_median", "measure_point_err_mm_median",
-        "measure_gt_mm_mean", "measure_pairs", "measure_pairs_requested", "measure_pairs_refused")),
-    ("Annotation (one seed mask, every registered frame)", (
-        "annotation_miou", "annotation_iou_median", "annotation_frames", "baseline_miou", "baseline_iou_median",
-        "baseline_frames", "annotation_seed_frame")),
+    (
+        "Measurement (random pixel pairs)",
+        (
+            "measure_err_mm_mean",
+            "measure_err_mm_std",
+            "measure_err_mm_median",
+            "measure_err_mm_p95",
+            "measure_share_over_2mm",
+            "measure_share_over_3mm",
+            "measure_refused_share",
+            "measure_signed_err_mm_mean",
+            "measure_rel_err_pct_median",
+            "measure_point_err_mm_median",
+            "measure_gt_mm_mean",
+            "measure_pairs",
+            "measure_pairs_requested",
+            "measure_pairs_refused",
+        ),
+    ),
+    (
+        "Annotation (one seed mask, every registered frame)",
+        (
+            "annotation_miou",
+            "annotation_iou_median",
+            "annotation_frames",
+            "baseline_miou",
+            "baseline_iou_median",
+            "baseline_frames",
+            "annotation_seed_frame",
+        ),
+    ),
 )
 
 
@@ -64,8 +113,9 @@ def write_metrics(path: str | Path, metrics: dict[str, Any]) -> None:
     write_json(path, flat)
 
 
-def write_reports(eval_dir: str | Path, metrics: dict[str, Any], notes: Sequence[str],
-                  images: Sequence[tuple[str, str]], title: str) -> None:
+def write_reports(
+    eval_dir: str | Path, metrics: dict[str, Any], notes: Sequence[str], images: Sequence[tuple[str, str]], title: str
+) -> None:
     """``report.md`` and ``report.html`` in ``eval_dir``.
 
     Args:
@@ -94,14 +144,21 @@ def write_reports(eval_dir: str | Path, metrics: dict[str, Any], notes: Sequence
         body.append("<h2>Notes</h2><ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in notes) + "</ul>")
     if images:
         md += ["## Figures", ""] + [f"![{caption}]({name})" for caption, name in images] + [""]
-        body.append("<h2>Figures</h2>" + "".join(
-            f"<figure><img src=\"{html.escape(name)}\" alt=\"{html.escape(caption)}\">"
-            f"<figcaption>{html.escape(caption)}</figcaption></figure>" for caption, name in images))
+        body.append(
+            "<h2>Figures</h2>"
+            + "".join(
+                f'<figure><img src="{html.escape(name)}" alt="{html.escape(caption)}">'
+                f"<figcaption>{html.escape(caption)}</figcaption></figure>"
+                for caption, name in images
+            )
+        )
     write_bytes_atomic(eval_dir / "report.md", "\n".join(md).encode("utf-8"))
-    page = ("<!doctype html><html><head><meta charset=\"utf-8\"><title>" + html.escape(title) + "</title><style>"
-            "body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-collapse:collapse}"
-            "td,th{border:1px solid #ccc;padding:3px 8px;text-align:left}img{max-width:100%}"
-            "figure{margin:1em 0}</style></head><body>" + "".join(body) + "</body></html>\n")
+    page = (
+        '<!doctype html><html><head><meta charset="utf-8"><title>' + html.escape(title) + "</title><style>"
+        "body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-collapse:collapse}"
+        "td,th{border:1px solid #ccc;padding:3px 8px;text-align:left}img{max-width:100%}"
+        "figure{margin:1em 0}</style></head><body>" + "".join(body) + "</body></html>\n"
+    )
     write_bytes_atomic(eval_dir / "report.html", page.encode("utf-8"))
 
 

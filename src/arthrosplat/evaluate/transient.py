@@ -30,16 +30,24 @@ def distance_to_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray, chunk
     ab2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18)
     out = np.empty(len(points))
     for start in range(0, len(points), chunk):
-        p = points[start:start + chunk, None, :] - a[None]                       # [n, F, 3]
+        p = points[start : start + chunk, None, :] - a[None]  # [n, F, 3]
         t = np.clip(np.einsum("nfj,fj->nf", p, ab) / ab2, 0.0, 1.0)
         d = p - t[..., None] * ab[None]
-        out[start:start + chunk] = np.sqrt(np.einsum("nfj,nfj->nf", d, d).min(axis=1))
+        out[start : start + chunk] = np.sqrt(np.einsum("nfj,nfj->nf", d, d).min(axis=1))
     return out
 
 
-def swept_volume_share(means_mm: np.ndarray, opacities: np.ndarray, tips_mm: np.ndarray, bases_mm: np.ndarray,
-                       radius_mm: float, *, opacity_threshold: float = 0.5, mesh=None,
-                       surface_clearance_mm: float = 1.0) -> dict[str, Any]:
+def swept_volume_share(
+    means_mm: np.ndarray,
+    opacities: np.ndarray,
+    tips_mm: np.ndarray,
+    bases_mm: np.ndarray,
+    radius_mm: float,
+    *,
+    opacity_threshold: float = 0.5,
+    mesh=None,
+    surface_clearance_mm: float = 1.0,
+) -> dict[str, Any]:
     """How much of a model sits where the instrument was.
 
     Args:
@@ -66,13 +74,20 @@ def swept_volume_share(means_mm: np.ndarray, opacities: np.ndarray, tips_mm: np.
     opaque = opacities > opacity_threshold
     n_opaque = int(opaque.sum())
     n_in = int((opaque & inside).sum())
-    return {"gaussians": len(means_mm), "opaque": n_opaque, "inside": int(inside.sum()),
-            "opaque_inside": n_in, "share": n_in / n_opaque if n_opaque else 0.0,
-            "opacity_threshold": opacity_threshold, "surface_clearance_mm": surface_clearance_mm if mesh is not None else None}
+    return {
+        "gaussians": len(means_mm),
+        "opaque": n_opaque,
+        "inside": int(inside.sum()),
+        "opaque_inside": n_in,
+        "share": n_in / n_opaque if n_opaque else 0.0,
+        "opacity_threshold": opacity_threshold,
+        "surface_clearance_mm": surface_clearance_mm if mesh is not None else None,
+    }
 
 
-def instrument_residue(run: str | Path, gt_dir: str | Path, *, opacity_threshold: float = 0.5,
-                       surface_clearance_mm: float = 1.0) -> dict[str, Any]:
+def instrument_residue(
+    run: str | Path, gt_dir: str | Path, *, opacity_threshold: float = 0.5, surface_clearance_mm: float = 1.0
+) -> dict[str, Any]:
     """:func:`swept_volume_share` of a finished run's ``splat/splat.ply`` against a phantom's
     ``gt/`` (``instrument.json``, ``trajectory.tum``, ``mesh.ply``); also the alignment scale."""
     import json
@@ -101,7 +116,14 @@ def instrument_residue(run: str | Path, gt_dir: str | Path, *, opacity_threshold
     sim, matched = sim3_from_trajectories(run_idx, run_T, gt_idx, gt_T)
     mesh, _, _ = load_gt_mesh(gt_dir)
     opacities = 1.0 / (1.0 + np.exp(-model["opacities"].astype(np.float64)))
-    result = swept_volume_share(sim.apply(model["means"]), opacities, tips, bases, float(record["radius_mm"]),
-                                opacity_threshold=opacity_threshold, mesh=mesh,
-                                surface_clearance_mm=surface_clearance_mm)
+    result = swept_volume_share(
+        sim.apply(model["means"]),
+        opacities,
+        tips,
+        bases,
+        float(record["radius_mm"]),
+        opacity_threshold=opacity_threshold,
+        mesh=mesh,
+        surface_clearance_mm=surface_clearance_mm,
+    )
     return {**result, "alignment": {"method": "trajectory-sim3", "frames": matched, "scale": sim.scale}}

@@ -20,51 +20,70 @@ def add_ingest_arguments(parser: argparse.ArgumentParser) -> None:
 
     d = IngestConfig(input="", camera="")
     parser.add_argument(
-        "input", metavar="INPUT",
+        "input",
+        metavar="INPUT",
         help="video file (mp4, mov, avi, mkv) or folder of png/jpg images sorted by name",
     )
     parser.add_argument(
-        "--camera", metavar="CAMERA_FILE",
+        "--camera",
+        metavar="CAMERA_FILE",
         help="the intrinsics at the input's native resolution: camera.json, an OpenCV calibration "
-             "(.yaml/.yml/.xml: camera_matrix, distortion_coefficients, image_width, image_height) or COLMAP "
-             "cameras.txt/cameras.bin (docs/formats.md); default: camera.json beside the video, or inside or "
-             "beside the image folder",
+        "(.yaml/.yml/.xml: camera_matrix, distortion_coefficients, image_width, image_height) or COLMAP "
+        "cameras.txt/cameras.bin (docs/formats.md); default: camera.json beside the video, or inside or "
+        "beside the image folder",
     )
-    parser.add_argument("--out", metavar="RUN", required=True,
-                        help="run folder to write (created if needed); an existing folder must be empty or a run "
-                             "folder, and must not hold the input")
-    parser.add_argument("--force-out", action="store_true",
-                        help="write into --out even if it is a non-empty folder of other files or holds the input; "
-                             "files arthrosplat did not write are never replaced or deleted")
     parser.add_argument(
-        "--frames", metavar="START:STOP[:STEP]",
+        "--out",
+        metavar="RUN",
+        required=True,
+        help="run folder to write (created if needed); an existing folder must be empty or a run "
+        "folder, and must not hold the input",
+    )
+    parser.add_argument(
+        "--force-out",
+        action="store_true",
+        help="write into --out even if it is a non-empty folder of other files or holds the input; "
+        "files arthrosplat did not write are never replaced or deleted",
+    )
+    parser.add_argument(
+        "--frames",
+        metavar="START:STOP[:STEP]",
         help="input frames to use, Python slice semantics over input frame indices, STOP exclusive, "
-             "either end may be empty, negatives count from the end (e.g. 100:300, 0:400:2, 50:, "
-             "--frames=-100:); default: all",
+        "either end may be empty, negatives count from the end (e.g. 100:300, 0:400:2, 50:, "
+        "--frames=-100:); default: all",
     )
     parser.add_argument(
-        "--long-side", type=int, default=d.long_side, metavar="PX",
+        "--long-side",
+        type=int,
+        default=d.long_side,
+        metavar="PX",
         help="long side of the working resolution in pixels, intrinsics scaled to match; 0 keeps the "
-             "native size (default: %(default)s)",
+        "native size (default: %(default)s)",
     )
     parser.add_argument(
-        "--no-undistort", dest="undistort", action="store_false",
+        "--no-undistort",
+        dest="undistort",
+        action="store_false",
         help="keep the lens distortion of the camera file instead of removing it (for frames that are "
-             "already undistorted)",
+        "already undistorted)",
     )
     parser.add_argument(
-        "--mask", metavar="PNG",
+        "--mask",
+        metavar="PNG",
         help="field-of-view mask at the native resolution (white = inside) instead of detecting the "
-             "arthroscope's field stop",
+        "arthroscope's field stop",
     )
     parser.add_argument(
-        "--fps", type=_fps, metavar="HZ",
+        "--fps",
+        type=_fps,
+        metavar="HZ",
         help="frame rate for timestamps (index / fps); default: the video's own, 25 for an image folder",
     )
     parser.add_argument(
-        "--masks", metavar="DIR",
+        "--masks",
+        metavar="DIR",
         help="per-frame masks of what no stage may learn from (instruments, overlays): PNGs at the native "
-             "resolution named like the frames (%%06d.png by input index, or the image's name), black = ignore",
+        "resolution named like the frames (%%06d.png by input index, or the image's name), black = ignore",
     )
     parser.add_argument("--force", action="store_true", help="redo ingest even if the run folder has it finished")
 
@@ -134,8 +153,7 @@ def run(args: argparse.Namespace) -> int:
     from arthrosplat.ingest.stage import main
     from arthrosplat.run import RunPaths
 
-    summary = main(ingest_config_from_args(args), RunPaths(Path(args.out)), force=args.force,
-                   force_out=args.force_out)
+    summary = main(ingest_config_from_args(args), RunPaths(Path(args.out)), force=args.force, force_out=args.force_out)
     state = "already finished" if summary["skipped"] else "wrote"
     print(
         f"ingest {state}: {summary['frames']} frames ({summary['first']}..{summary['last']}) at "

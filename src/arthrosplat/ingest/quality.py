@@ -68,7 +68,7 @@ def relative_sharpness(values: np.ndarray, window: int = WINDOW) -> np.ndarray:
     n = len(values)
     out = np.ones(n)
     for i in range(n):
-        around = np.concatenate([values[max(0, i - window):i], values[i + 1:i + 1 + window]])
+        around = np.concatenate([values[max(0, i - window) : i], values[i + 1 : i + 1 + window]])
         if around.size:
             reference = float(np.median(around))
             if reference > 0:
@@ -94,7 +94,8 @@ def assess_frames(frames_dir: Path, indices: np.ndarray, valid: np.ndarray) -> d
         "bad_frames": bad,
         "quality_method": {
             "measure": "variance of the Laplacian at Gaussian sigma 0.7 px over that at 2 px, inside the field "
-                       "of view, off speculars, over the median of the neighbouring frames",
-            "window": WINDOW, "bad_below": BAD_RATIO,
+            "of view, off speculars, over the median of the neighbouring frames",
+            "window": WINDOW,
+            "bad_below": BAD_RATIO,
         },
     }

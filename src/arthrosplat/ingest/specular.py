@@ -66,7 +66,9 @@ def specular_mask(image: np.ndarray, valid: np.ndarray | None = None) -> np.ndar
     else:
         valid = np.asarray(valid, dtype=bool)
         if valid.shape != (height, width):
-            raise ArthrosplatError(f"specular_mask: valid mask {valid.shape} does not match the image {(height, width)}")
+            raise ArthrosplatError(
+                f"specular_mask: valid mask {valid.shape} does not match the image {(height, width)}"
+            )
     brightest = image.max(axis=2)
     darkest = image.min(axis=2)
     white = (brightest - darkest).astype(np.float32) <= MAX_CHROMA * brightest.astype(np.float32)
@@ -89,8 +91,9 @@ def specular_mask(image: np.ndarray, valid: np.ndarray | None = None) -> np.ndar
     return grown & valid
 
 
-def unreliable_pixels(image: np.ndarray, valid: np.ndarray | None = None, ignore: np.ndarray | None = None,
-                      *, clearance_px: int = 0) -> np.ndarray:
+def unreliable_pixels(
+    image: np.ndarray, valid: np.ndarray | None = None, ignore: np.ndarray | None = None, *, clearance_px: int = 0
+) -> np.ndarray:
     """Pixels no stage may take as evidence of the static anatomy in this frame.
 
     Args:

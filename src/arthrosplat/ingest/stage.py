@@ -9,9 +9,10 @@ and swapped in whole, so a rerun never leaves frames of an older selection behin
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -98,21 +99,40 @@ def main(conf: IngestConfig, paths: RunPaths, *, force: bool = False, force_out:
     record_config = _record_config(conf, native, source)
     inputs = [*(source.files or [source.path]), Path(conf.camera), *([Path(conf.mask)] if conf.mask else [])]
     prepare_out(paths, inputs, force_out=force_out)
-    return run_stage(STAGE, conf, paths, force=force, record_config=record_config,
-                     execute=lambda _: _ingest(conf, paths, source, indices, native, rectifier, override))
+    return run_stage(
+        STAGE,
+        conf,
+        paths,
+        force=force,
+        record_config=record_config,
+        execute=lambda _: _ingest(conf, paths, source, indices, native, rectifier, override),
+    )
 
 
-def _ingest(conf: IngestConfig, paths: RunPaths, source: FrameSource, indices: np.ndarray, native: Camera,
-            rectifier: Rectifier, override: np.ndarray | None) -> tuple[dict[str, Any], list[Path]]:
+def _ingest(
+    conf: IngestConfig,
+    paths: RunPaths,
+    source: FrameSource,
+    indices: np.ndarray,
+    native: Camera,
+    rectifier: Rectifier,
+    override: np.ndarray | None,
+) -> tuple[dict[str, Any], list[Path]]:
     """Write the ingest artefacts; returns the summary and the paths written."""
     from arthrosplat.ingest.source import DEFAULT_FOLDER_FPS
 
     if not conf.undistort and native.has_distortion:
-        log.warning("--no-undistort: %s keeps its distortion coefficients; later stages assume a pinhole",
-                    paths.camera)
-    log.info("ingest: %d of %d input frames, %dx%d -> %dx%d%s", len(indices), source.count,
-             native.width, native.height, rectifier.working.width, rectifier.working.height,
-             ", undistorted" if rectifier.map_x is not None else "")
+        log.warning("--no-undistort: %s keeps its distortion coefficients; later stages assume a pinhole", paths.camera)
+    log.info(
+        "ingest: %d of %d input frames, %dx%d -> %dx%d%s",
+        len(indices),
+        source.count,
+        native.width,
+        native.height,
+        rectifier.working.width,
+        rectifier.working.height,
+        ", undistorted" if rectifier.map_x is not None else "",
+    )
     written, samples = _write_frames(source, indices, rectifier, paths, keep_samples=override is None)
     if override is not None:
         native_mask, mask_info = override, {"source": "override", "path": str(Path(conf.mask or "").resolve())}
@@ -126,35 +146,46 @@ def _ingest(conf: IngestConfig, paths: RunPaths, source: FrameSource, indices: n
     source_doc = source.describe()
     if source.kind == "images":
         source_doc["files"] = [source.files[i].name for i in written]  # the image behind each index
-    write_json(paths.frames_index, {
-        "indices": written.tolist(),
-        "timestamps": (written / fps).tolist(),
-        "fps": fps,
-        "count": int(len(written)),
-        "selection": conf.frames or ":",
-        "source": source_doc,
-        "native_camera": native.to_dict(),
-        "working": {
-            "width": rectifier.working.width, "height": rectifier.working.height,
-            "scale_x": rectifier.working.width / native.width, "scale_y": rectifier.working.height / native.height,
-            "undistorted": rectifier.map_x is not None,
+    write_json(
+        paths.frames_index,
+        {
+            "indices": written.tolist(),
+            "timestamps": (written / fps).tolist(),
+            "fps": fps,
+            "count": int(len(written)),
+            "selection": conf.frames or ":",
+            "source": source_doc,
+            "native_camera": native.to_dict(),
+            "working": {
+                "width": rectifier.working.width,
+                "height": rectifier.working.height,
+                "scale_x": rectifier.working.width / native.width,
+                "scale_y": rectifier.working.height / native.height,
+                "undistorted": rectifier.map_x is not None,
+            },
+            "mask": mask_info,
+            **robust,
+            "units": {
+                "timestamps": "seconds, input frame index / fps",
+                "intrinsics": "pixels, pixel centres at +0.5",
+                "indices": "input frame index (decode order of the video, or position in the name-sorted folder)",
+            },
         },
-        "mask": mask_info,
-        **robust,
-        "units": {
-            "timestamps": "seconds, input frame index / fps",
-            "intrinsics": "pixels, pixel centres at +0.5",
-            "indices": "input frame index (decode order of the video, or position in the name-sorted folder)",
-        },
-    })
+    )
     rectifier.working.save(paths.camera)
     write_image(paths.mask, working_mask.astype(np.uint8) * 255)
 
     summary = {
-        "frames": int(len(written)), "first": int(written[0]), "last": int(written[-1]),
-        "width": rectifier.working.width, "height": rectifier.working.height, "fps": fps,
-        "undistorted": rectifier.map_x is not None, "mask": mask_info["source"],
-        "mask_fraction": mask_info["fraction_inside"], "run": str(paths.root),
+        "frames": int(len(written)),
+        "first": int(written[0]),
+        "last": int(written[-1]),
+        "width": rectifier.working.width,
+        "height": rectifier.working.height,
+        "fps": fps,
+        "undistorted": rectifier.map_x is not None,
+        "mask": mask_info["source"],
+        "mask_fraction": mask_info["fraction_inside"],
+        "run": str(paths.root),
     }
     outputs = [paths.frames_dir, paths.frames_index, paths.camera, paths.mask]
     if conf.masks:
@@ -164,8 +195,14 @@ def _ingest(conf: IngestConfig, paths: RunPaths, source: FrameSource, indices: n
     return summary, outputs
 
 
-def _robust_entries(conf: IngestConfig, source: FrameSource, written: np.ndarray, rectifier: Rectifier,
-                    paths: RunPaths, working_mask: np.ndarray) -> dict[str, Any]:
+def _robust_entries(
+    conf: IngestConfig,
+    source: FrameSource,
+    written: np.ndarray,
+    rectifier: Rectifier,
+    paths: RunPaths,
+    working_mask: np.ndarray,
+) -> dict[str, Any]:
     """``frames.json`` entries for the robust stages: per-frame quality and bad frames
     (``ingest/quality.py``), and the user's masks stored in ``RUN/masks/`` (``ingest/user_masks.py``)."""
     import shutil
@@ -175,8 +212,11 @@ def _robust_entries(conf: IngestConfig, source: FrameSource, written: np.ndarray
 
     entries = assess_frames(paths.frames_dir, written, working_mask)
     if entries["bad_frames"]:
-        log.info("ingest: %d blurred or turbulent frame(s), never keyframes: %s", len(entries["bad_frames"]),
-                 entries["bad_frames"][:10])
+        log.info(
+            "ingest: %d blurred or turbulent frame(s), never keyframes: %s",
+            len(entries["bad_frames"]),
+            entries["bad_frames"][:10],
+        )
     shutil.rmtree(masks_dir(paths), ignore_errors=True)
     if conf.masks:
         entries["user_masks"] = ingest_user_masks(conf.masks, source, written, rectifier, paths)
@@ -184,7 +224,11 @@ def _robust_entries(conf: IngestConfig, source: FrameSource, written: np.ndarray
 
 
 def _write_frames(
-    source: FrameSource, indices: np.ndarray, rectifier: Rectifier, paths: RunPaths, keep_samples: bool,
+    source: FrameSource,
+    indices: np.ndarray,
+    rectifier: Rectifier,
+    paths: RunPaths,
+    keep_samples: bool,
 ) -> tuple[np.ndarray, list[tuple[int, np.ndarray]]]:
     """Decode, rectify and write the selected frames; the frame folder is swapped in whole.
 
@@ -216,8 +260,11 @@ def _detect_native_mask(samples: list[tuple[int, np.ndarray]], native: Camera) -
     indices = np.array([index for index, _ in samples], dtype=np.int64)
     brightness = np.stack([image for _, image in samples])
     fov = detect_field_of_view(brightness)
-    info: dict[str, Any] = {"source": "detected" if fov.kind != "none" else "none", **fov.to_dict(),
-                            "frames_used": len(samples)}
+    info: dict[str, Any] = {
+        "source": "detected" if fov.kind != "none" else "none",
+        **fov.to_dict(),
+        "frames_used": len(samples),
+    }
     if fov.kind == "none":
         log.warning("no field stop found: the mask covers the whole image (give --mask to override)")
     segments = field_of_view_changes(brightness, indices, fov)
@@ -225,9 +272,11 @@ def _detect_native_mask(samples: list[tuple[int, np.ndarray]], native: Camera) -
     info["segments"] = segments
     info["moved"] = bool(moved)
     if moved:
-        log.warning("the field of view differs in frames %s from the whole sequence's (scope turned or zoomed?); "
-                    "the mask fits the whole sequence: check it or give --mask",
-                    ", ".join(f"{m['first']}-{m['last']} (IoU {m['iou']:.3f})" for m in moved))
+        log.warning(
+            "the field of view differs in frames %s from the whole sequence's (scope turned or zoomed?); "
+            "the mask fits the whole sequence: check it or give --mask",
+            ", ".join(f"{m['first']}-{m['last']} (IoU {m['iou']:.3f})" for m in moved),
+        )
     return fov.mask(), info
 
 

@@ -36,8 +36,9 @@ def _candidates(source: FrameSource, index: int) -> list[str]:
     return names
 
 
-def ingest_user_masks(folder: str, source: FrameSource, indices: np.ndarray, rectifier: Rectifier,
-                      paths: RunPaths) -> dict[str, Any]:
+def ingest_user_masks(
+    folder: str, source: FrameSource, indices: np.ndarray, rectifier: Rectifier, paths: RunPaths
+) -> dict[str, Any]:
     """Warp the user's masks in ``folder`` for the written input frames ``indices [N]`` into
     ``RUN/masks/`` (swapped in whole); returns the ``frames.json`` entry ``{"source", "frames"}``.
 
@@ -58,14 +59,18 @@ def ingest_user_masks(folder: str, source: FrameSource, indices: np.ndarray, rec
                 continue
             mask = read_image(path, grayscale=True)
             if mask.shape != (source.height, source.width):
-                raise ArthrosplatError(f"mask {path} is {mask.shape[1]}x{mask.shape[0]} but the input is "
-                                       f"{source.width}x{source.height}; masks must have the input's native size")
+                raise ArthrosplatError(
+                    f"mask {path} is {mask.shape[1]}x{mask.shape[0]} but the input is "
+                    f"{source.width}x{source.height}; masks must have the input's native size"
+                )
             use = rectifier.apply_mask(mask > 127)
             write_image(tmp / f"{int(index):06d}.png", use.astype(np.uint8) * 255)
             found.append(int(index))
     if not found:
-        raise ArthrosplatError(f"--masks {folder} holds no PNG named like any selected frame "
-                               f"(e.g. {_candidates(source, int(indices[0]))[0]})")
+        raise ArthrosplatError(
+            f"--masks {folder} holds no PNG named like any selected frame "
+            f"(e.g. {_candidates(source, int(indices[0]))[0]})"
+        )
     return {"source": str(root.resolve()), "frames": found}
 
 

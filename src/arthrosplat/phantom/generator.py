@@ -13,9 +13,10 @@ import logging
 import math
 import shutil
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -107,12 +108,15 @@ class PhantomConfig:
         if not 0.1 <= self.voxel_mm <= 2.0:
             raise ArthrosplatError(f"voxel_mm must be within 0.1–2 mm, got {self.voxel_mm}")
         if len(self.distortion) not in (0, 4, 5):
-            raise ArthrosplatError(f"distortion takes 4 or 5 OpenCV coefficients (k1 k2 p1 p2 [k3]), "
-                                   f"got {len(self.distortion)}")
+            raise ArthrosplatError(
+                f"distortion takes 4 or 5 OpenCV coefficients (k1 k2 p1 p2 [k3]), got {len(self.distortion)}"
+            )
         if not 0 <= self.debris <= 500:
             raise ArthrosplatError(f"debris takes 0–500 particles, got {self.debris}")
         if not 0.0 <= self.blurred_frames <= 0.5:
-            raise ArthrosplatError(f"blurred_frames is a fraction of the frames within 0–0.5, got {self.blurred_frames}")
+            raise ArthrosplatError(
+                f"blurred_frames is a fraction of the frames within 0–0.5, got {self.blurred_frames}"
+            )
         if any(abs(c) > 1.0 for c in self.distortion):
             raise ArthrosplatError(f"distortion coefficients beyond ±1 are not a mild lens: {self.distortion}")
 
@@ -160,14 +164,13 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
     knee = build_knee_mesh(conf.voxel_mm)
     camera = scope_camera(conf.width, conf.height, conf.optics, conf.distortion)
     renderer = Renderer(knee, camera, conf.optics, SPECULAR_SCALE if conf.speculars else 1.0, texture=conf.texture)
-    trajectory = plan_trajectory(conf.motion, conf.frames, conf.fps, conf.seed,
-                                 view_angle_deg=conf.view_angle_deg, margin_mm=conf.margin_mm)
+    trajectory = plan_trajectory(
+        conf.motion, conf.frames, conf.fps, conf.seed, view_angle_deg=conf.view_angle_deg, margin_mm=conf.margin_mm
+    )
     poses = trajectory.T_world_cam
     fov_deg = conf.optics.fov_deg
-    instrument = (transient.instrument_path(poses, trajectory.times, conf.seed, fov_deg)
-                  if conf.instruments else None)
-    debris = (transient.debris_field(conf.debris, poses, trajectory.times, conf.seed, fov_deg)
-              if conf.debris else None)
+    instrument = transient.instrument_path(poses, trajectory.times, conf.seed, fov_deg) if conf.instruments else None
+    debris = transient.debris_field(conf.debris, poses, trajectory.times, conf.seed, fov_deg) if conf.debris else None
     blur_kernels = transient.blurred_frame_kernels(conf.frames, conf.blurred_frames, conf.width, conf.seed)
     instrument_rows: list[dict[str, Any]] = []
 
@@ -183,8 +186,9 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
 
     def sub_exposure_poses(index: int) -> np.ndarray:
         offsets = (np.arange(MOTION_BLUR_SAMPLES) / (MOTION_BLUR_SAMPLES - 1) - 0.5) * conf.shutter / conf.fps
-        params = sample_params(conf.motion, conf.seed, trajectory.attempt, trajectory.times[index] + offsets,
-                               trajectory.amplitude_scale)
+        params = sample_params(
+            conf.motion, conf.seed, trajectory.attempt, trajectory.times[index] + offsets, trajectory.amplitude_scale
+        )
         return scope_poses(params, conf.view_angle_deg)[0]
 
     def with_transients(radiance: np.ndarray, hits, T: np.ndarray, index: int) -> tuple[np.ndarray, np.ndarray]:
@@ -194,9 +198,17 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
             return radiance, np.zeros(len(renderer.pixel_index), dtype=np.int64)
         o = conf.optics
         tool = None if instrument is None else (instrument.tips[index], instrument.bases[index], instrument.radius_mm)
-        overlay = transient.render_overlay(renderer.rays_cam, T, o.light_offset_mm, o.light_power,
-                                           o.spot_exponent, o.ambient, tool, debris,
-                                           float(trajectory.times[index]))
+        overlay = transient.render_overlay(
+            renderer.rays_cam,
+            T,
+            o.light_offset_mm,
+            o.light_power,
+            o.spot_exponent,
+            o.ambient,
+            tool,
+            debris,
+            float(trajectory.times[index]),
+        )
         tissue_depth = np.where(hits.depth > 0, hits.depth, np.inf)
         front = overlay.depth < tissue_depth
         flat = radiance.reshape(-1, 3)
@@ -211,8 +223,11 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
             hits = renderer.trace(T)
             if conf.motion_blur:
                 sub_poses = sub_exposure_poses(index)
-                radiance = sum(with_transients(renderer.radiance(sub_hits, sub), sub_hits, sub, index)[0]
-                               for sub in sub_poses for sub_hits in [renderer.trace(sub)]) / len(sub_poses)
+                radiance = sum(
+                    with_transients(renderer.radiance(sub_hits, sub), sub_hits, sub, index)[0]
+                    for sub in sub_poses
+                    for sub_hits in [renderer.trace(sub)]
+                ) / len(sub_poses)
                 kind = with_transients(np.zeros_like(radiance), hits, T, index)[1]
             else:
                 radiance, kind = with_transients(renderer.radiance(hits, T), hits, T, index)
@@ -231,56 +246,88 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
             name = f"{index:06d}"
             write_image(out / "frames" / f"{name}.png", image)
             depth = renderer.to_image_plane(hits.depth.astype(np.float32))
-            normals_cam = (hits.normals @ T[:3, :3]).astype(np.float32)      # R^T n
+            normals_cam = (hits.normals @ T[:3, :3]).astype(np.float32)  # R^T n
             save_npy(gt / "depth" / f"{name}.npy", depth)
             save_npy(gt / "normals" / f"{name}.npy", renderer.to_image_plane(normals_cam))
             write_image(gt / "labels" / f"{name}.png", renderer.to_image_plane(hits.parts.astype(np.uint8)))
             depth_stats.append(float(np.median(hits.depth[hits.depth > 0])))
             if instrument is not None:
-                write_image(gt / "instrument" / f"{name}.png",
-                            renderer.to_image_plane(((kind == 1) * 255).astype(np.uint8)))
-                instrument_rows.append({"index": index, "tip": instrument.tips[index].tolist(),
-                                        "base": instrument.bases[index].tolist(),
-                                        "visible_px": int((kind == 1).sum())})
+                write_image(
+                    gt / "instrument" / f"{name}.png", renderer.to_image_plane(((kind == 1) * 255).astype(np.uint8))
+                )
+                instrument_rows.append(
+                    {
+                        "index": index,
+                        "tip": instrument.tips[index].tolist(),
+                        "base": instrument.bases[index].tolist(),
+                        "visible_px": int((kind == 1).sum()),
+                    }
+                )
             if debris is not None:
-                write_image(gt / "debris" / f"{name}.png", renderer.to_image_plane(((kind == 2) * 255).astype(np.uint8)))
+                write_image(
+                    gt / "debris" / f"{name}.png", renderer.to_image_plane(((kind == 2) * 255).astype(np.uint8))
+                )
             if conf.speculars:
                 highlight = (renderer.specular(hits, T) * gain * renderer.vignette() >= SPECULAR_GT_LEVEL) & (kind == 0)
-                write_image(gt / "specular" / f"{name}.png", renderer.to_image_plane((highlight * 255).astype(np.uint8)))
+                write_image(
+                    gt / "specular" / f"{name}.png", renderer.to_image_plane((highlight * 255).astype(np.uint8))
+                )
             yield image
 
     count = write_video(out / "video.mp4", frames(), conf.fps)
     optics = dataclasses.asdict(conf.optics)
-    write_json(gt / "exposure.json", {
-        "description": "per-frame auto-exposure gain g and metered brightness b; pixel = "
-                       "255 * clip(g * vignetting * radiance + noise) ** (1 / gamma)",
-        "optics": optics,
-        "field_stop": {"cx": camera.cx, "cy": camera.cy,
-                       "radius": conf.optics.field_stop_fraction * min(conf.width, conf.height)},
-        "frames": exposure_rows,
-    })
+    write_json(
+        gt / "exposure.json",
+        {
+            "description": "per-frame auto-exposure gain g and metered brightness b; pixel = "
+            "255 * clip(g * vignetting * radiance + noise) ** (1 / gamma)",
+            "optics": optics,
+            "field_stop": {
+                "cx": camera.cx,
+                "cy": camera.cy,
+                "radius": conf.optics.field_stop_fraction * min(conf.width, conf.height),
+            },
+            "frames": exposure_rows,
+        },
+    )
     files: dict[str, str] = {}
     if instrument is not None:
-        write_json(gt / "instrument.json", {
-            "description": "per frame the instrument's capsule in the world frame: axis from tip to base "
-                           "(mm) and radius; the union over frames is its swept volume",
-            "unit": "mm", "radius_mm": instrument.radius_mm, "frames": instrument_rows})
+        write_json(
+            gt / "instrument.json",
+            {
+                "description": "per frame the instrument's capsule in the world frame: axis from tip to base "
+                "(mm) and radius; the union over frames is its swept volume",
+                "unit": "mm",
+                "radius_mm": instrument.radius_mm,
+                "frames": instrument_rows,
+            },
+        )
         files.update(instrument="gt/instrument/%06d.png", instrument_json="gt/instrument.json")
     if debris is not None:
-        write_json(gt / "debris.json", {
-            "description": "floating spheres: centre at time t = centre + velocity * t (world mm, s); "
-                           "kind 0 bubble, 1 tissue fragment",
-            "unit": "mm", "particles": [
-                {"centre": c.tolist(), "velocity": v.tolist(), "radius": float(r), "kind": int(k)}
-                for c, v, r, k in zip(debris.centres, debris.velocities, debris.radii, debris.kinds)]})
+        write_json(
+            gt / "debris.json",
+            {
+                "description": "floating spheres: centre at time t = centre + velocity * t (world mm, s); "
+                "kind 0 bubble, 1 tissue fragment",
+                "unit": "mm",
+                "particles": [
+                    {"centre": c.tolist(), "velocity": v.tolist(), "radius": float(r), "kind": int(k)}
+                    for c, v, r, k in zip(debris.centres, debris.velocities, debris.radii, debris.kinds)
+                ],
+            },
+        )
         files.update(debris="gt/debris/%06d.png", debris_json="gt/debris.json")
     if conf.speculars:
         files.update(specular="gt/specular/%06d.png")
     if conf.blurred_frames:
-        write_json(gt / "blurred_frames.json", {
-            "description": "frames blurred by camera shake during the exposure (linear kernel, px)",
-            "frames": sorted(blur_kernels),
-            "kernel_length_px": {str(k): float(v.shape[0]) for k, v in sorted(blur_kernels.items())}})
+        write_json(
+            gt / "blurred_frames.json",
+            {
+                "description": "frames blurred by camera shake during the exposure (linear kernel, px)",
+                "frames": sorted(blur_kernels),
+                "kernel_length_px": {str(k): float(v.shape[0]) for k, v in sorted(blur_kernels.items())},
+            },
+        )
         files.update(blurred_frames="gt/blurred_frames.json")
     tips = trajectory.tips
     axes = poses[:, :3, 2]
@@ -302,10 +349,18 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
             "amplitude_scale": trajectory.amplitude_scale,
         },
         "files": {
-            "video": "video.mp4", "frames": "frames/%06d.png", "camera": "camera.json",
-            "mesh": "gt/mesh.ply", "labels_json": "gt/labels.json", "trajectory": "gt/trajectory.tum",
-            "depth": "gt/depth/%06d.npy", "normals": "gt/normals/%06d.npy", "labels": "gt/labels/%06d.png",
-            "fov_mask": "gt/fov_mask.png", "exposure": "gt/exposure.json", "landmarks": "gt/landmarks.json",
+            "video": "video.mp4",
+            "frames": "frames/%06d.png",
+            "camera": "camera.json",
+            "mesh": "gt/mesh.ply",
+            "labels_json": "gt/labels.json",
+            "trajectory": "gt/trajectory.tum",
+            "depth": "gt/depth/%06d.npy",
+            "normals": "gt/normals/%06d.npy",
+            "labels": "gt/labels/%06d.png",
+            "fov_mask": "gt/fov_mask.png",
+            "exposure": "gt/exposure.json",
+            "landmarks": "gt/landmarks.json",
             **files,
         },
         "seconds": round(time.time() - started, 2),
@@ -331,8 +386,9 @@ def _ply_header(vertex_count: int, face_count: int) -> bytes:
     ).encode("ascii")
 
 
-def write_mesh_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, face_labels: np.ndarray,
-                   vertex_normals: np.ndarray) -> None:
+def write_mesh_ply(
+    path: Path, vertices: np.ndarray, faces: np.ndarray, face_labels: np.ndarray, vertex_normals: np.ndarray
+) -> None:
     """Binary little-endian PLY, atomically: vertices ``x y z`` (float64, mm) with ``nx ny nz``
     (float32, into the cavity); faces ``vertex_indices`` (uchar count, int32) and ``label``
     (uchar part id). Written with numpy (plyfile encodes list properties row by row: 6 s here)."""
@@ -359,13 +415,16 @@ def _read_mesh_ply(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     data = path.read_bytes()
     end = data.find(b"end_header\n")
     if end > 0:
-        header = data[:end + len(b"end_header\n")]
-        counts = [int(line.split()[2]) for line in header.decode("ascii", "replace").splitlines()
-                  if line.startswith("element ")]
+        header = data[: end + len(b"end_header\n")]
+        counts = [
+            int(line.split()[2])
+            for line in header.decode("ascii", "replace").splitlines()
+            if line.startswith("element ")
+        ]
         if len(counts) == 2 and header == _ply_header(*counts):
-            body = memoryview(data)[len(header):]
+            body = memoryview(data)[len(header) :]
             vertex = np.frombuffer(body, dtype=_PLY_VERTEX, count=counts[0])
-            face = np.frombuffer(body[vertex.nbytes:], dtype=_PLY_FACE, count=counts[1])
+            face = np.frombuffer(body[vertex.nbytes :], dtype=_PLY_FACE, count=counts[1])
             vertices = np.stack([vertex["x"], vertex["y"], vertex["z"]], axis=1)
             return vertices, face["vertex_indices"].astype(np.int64), face["label"].astype(np.int64)
     ply = PlyData.read(str(path))

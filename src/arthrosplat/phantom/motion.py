@@ -10,8 +10,8 @@ spinning the image. Each function is a sum of three sinusoids with seeded freque
 
 A draw is accepted only when, at every frame, the tip keeps ``margin_mm`` from all tissue, the
 shaft from 3 mm inside the portal to the tip keeps 1 mm, and the median viewing distance over
-the field of view lies within 5–40 mm; otherwise the next draw from the same seed sequence is tried with amplitudes shrunk
-by 10 %. The result is therefore deterministic for a seed.
+the field of view lies within 5–40 mm; otherwise the next draw from the same seed sequence is
+tried with amplitudes shrunk by 10 %. The result is therefore deterministic for a seed.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ MOTIONS = ("common", "pivot", "inout", "roll", "approach", "orbit")
 
 #: Scripted motions: the scope aims at a structure (the ACL's midpoint) instead of drawing sinusoids.
 SCRIPTED = ("approach", "orbit")
-SCRIPT_SECONDS = 8.0                             # one pass of a scripted motion (200 frames at 25 fps)
+SCRIPT_SECONDS = 8.0  # one pass of a scripted motion (200 frames at 25 fps)
 
 #: Peak amplitudes per motion: yaw (deg), pitch (deg), roll (deg), depth (mm).
 AMPLITUDES: dict[str, tuple[float, float, float, float]] = {
@@ -44,7 +44,7 @@ AMPLITUDES: dict[str, tuple[float, float, float, float]] = {
     "orbit": (70.0, 80.0, 1.0, 4.0),
 }
 
-PORTAL_XZ = (15.0, 4.0)                         # anterolateral, just above the joint line
+PORTAL_XZ = (15.0, 4.0)  # anterolateral, just above the joint line
 
 
 def _portal() -> np.ndarray:
@@ -60,7 +60,7 @@ def _portal() -> np.ndarray:
 PORTAL = _portal()
 NOMINAL_TARGET = np.array([0.0, -6.0, 20.0])  # above the notch: the 30° oblique then sees it
 NOMINAL_DEPTH_MM = 13.0
-VIEW_DOWN = np.array([0.0, 0.0, -1.0])        # roll 0: the 30° oblique looks down at the plateau
+VIEW_DOWN = np.array([0.0, 0.0, -1.0])  # roll 0: the 30° oblique looks down at the plateau
 
 
 @dataclass(frozen=True)
@@ -124,8 +124,9 @@ def _smooth_signals(rng: np.random.Generator, times: np.ndarray, amplitudes: np.
         phases = rng.uniform(0.0, 2 * np.pi, size=3)
         weights = rng.uniform(0.5, 1.0, size=3)
         weights /= weights.sum()
-        out[:, k] = amplitude * (weights[None, :] * np.sin(2 * np.pi * freqs[None, :] * times[:, None]
-                                                          + phases[None, :])).sum(axis=1)
+        out[:, k] = amplitude * (
+            weights[None, :] * np.sin(2 * np.pi * freqs[None, :] * times[:, None] + phases[None, :])
+        ).sum(axis=1)
     return out
 
 
@@ -140,8 +141,9 @@ def _view_rays(fov_deg: float) -> np.ndarray:
     return np.array(rays)
 
 
-def viewing_distances(T_world_cam: np.ndarray, rays_cam: np.ndarray, far_mm: float = 90.0,
-                      step_mm: float = 0.5) -> np.ndarray:
+def viewing_distances(
+    T_world_cam: np.ndarray, rays_cam: np.ndarray, far_mm: float = 90.0, step_mm: float = 0.5
+) -> np.ndarray:
     """Distance ``[N, R]`` (mm) along camera-frame ``rays_cam [R, 3]`` to the first tissue
     (marching the implicit surface; ``far_mm`` where none is met)."""
     steps = np.arange(step_mm, far_mm, step_mm)
@@ -152,8 +154,9 @@ def viewing_distances(T_world_cam: np.ndarray, rays_cam: np.ndarray, far_mm: flo
     return np.where(inside.any(axis=2), steps[inside.argmax(axis=2)], far_mm)
 
 
-def check_trajectory(T_world_cam: np.ndarray, shaft_axes: np.ndarray, depths: np.ndarray,
-                     margin_mm: float, fov_deg: float = 80.0) -> tuple[np.ndarray, str | None]:
+def check_trajectory(
+    T_world_cam: np.ndarray, shaft_axes: np.ndarray, depths: np.ndarray, margin_mm: float, fov_deg: float = 80.0
+) -> tuple[np.ndarray, str | None]:
     """Clearances ``[N]`` of the tips and the first violated rule (``None`` when all hold).
 
     Rules: tip ≥ ``margin_mm`` from tissue; shaft (from 3 mm inside the portal) ≥ 1 mm; the
@@ -164,8 +167,10 @@ def check_trajectory(T_world_cam: np.ndarray, shaft_axes: np.ndarray, depths: np
     if clearance.min() < margin_mm:
         return clearance, f"tip within {clearance.min():.2f} mm of tissue"
     fractions = np.linspace(0.0, 1.0, 12)
-    shaft = PORTAL[None, None, :] + (3.0 + fractions[None, :, None] * (depths[:, None, None] - 3.0)) \
-        * shaft_axes[:, None, :]
+    shaft = (
+        PORTAL[None, None, :]
+        + (3.0 + fractions[None, :, None] * (depths[:, None, None] - 3.0)) * shaft_axes[:, None, :]
+    )
     shaft_clearance = free_space_distance(shaft.reshape(-1, 3))
     if shaft_clearance.min() < 1.0:
         return clearance, f"shaft within {shaft_clearance.min():.2f} mm of tissue"
@@ -175,9 +180,18 @@ def check_trajectory(T_world_cam: np.ndarray, shaft_axes: np.ndarray, depths: np
     return clearance, None
 
 
-def plan_trajectory(motion: str, frames: int, fps: float, seed: int, *, view_angle_deg: float = 30.0,
-                    margin_mm: float = 3.0, fov_deg: float = 80.0, times: np.ndarray | None = None,
-                    max_attempts: int = 40) -> ScopeTrajectory:
+def plan_trajectory(
+    motion: str,
+    frames: int,
+    fps: float,
+    seed: int,
+    *,
+    view_angle_deg: float = 30.0,
+    margin_mm: float = 3.0,
+    fov_deg: float = 80.0,
+    times: np.ndarray | None = None,
+    max_attempts: int = 40,
+) -> ScopeTrajectory:
     """Draw a safe, smooth scope motion of type ``motion`` for ``frames`` frames at ``fps``.
 
     ``times`` (s) overrides the sample times (motion blur samples the same draw inside each
@@ -189,7 +203,7 @@ def plan_trajectory(motion: str, frames: int, fps: float, seed: int, *, view_ang
     if times is None:
         times = np.arange(frames) / fps
     for attempt in range(max_attempts):
-        scale = 0.9 ** attempt
+        scale = 0.9**attempt
         params = sample_params(motion, seed, attempt, times, scale)
         poses, shaft_axes = scope_poses(params, view_angle_deg)
         clearance, problem = check_trajectory(poses, shaft_axes, params[:, 3], margin_mm, fov_deg)
@@ -230,8 +244,9 @@ def _aim(target: np.ndarray, depth: float, spin: float, view_angle_deg: float) -
     return float(yaw), float(pitch), float(roll)
 
 
-def _scripted_params(motion: str, rng: np.random.Generator, times: np.ndarray, scale: float,
-                     view_angle_deg: float = 30.0) -> np.ndarray:
+def _scripted_params(
+    motion: str, rng: np.random.Generator, times: np.ndarray, scale: float, view_angle_deg: float = 30.0
+) -> np.ndarray:
     """``approach``: the scope advances on the ACL (it grows from small to filling much of the view);
     ``orbit``: the tip swings around the line of sight to the ACL (seeing it from either side); the
     view comes onto the ACL from the notch roof at the start, and leaves it and comes back past
@@ -269,8 +284,9 @@ def sample_params(motion: str, seed: int, attempt: int, times: np.ndarray, scale
     if motion in SCRIPTED:
         return _scripted_params(motion, rng, np.asarray(times, dtype=np.float64), scale)
     yaw_deg, pitch_deg, roll_deg, depth_mm = np.array(AMPLITUDES[motion]) * scale
-    signals = _smooth_signals(rng, np.asarray(times, dtype=np.float64),
-                              np.array([yaw_deg, pitch_deg, roll_deg, depth_mm]))
+    signals = _smooth_signals(
+        rng, np.asarray(times, dtype=np.float64), np.array([yaw_deg, pitch_deg, roll_deg, depth_mm])
+    )
     params = np.empty_like(signals)
     params[:, :3] = np.radians(signals[:, :3])
     params[:, 3] = NOMINAL_DEPTH_MM + signals[:, 3]

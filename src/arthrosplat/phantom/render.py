@@ -33,15 +33,15 @@ class Optics:
     """
 
     fov_deg: float = 80.0
-    field_stop_fraction: float = 0.49   # radius / min(width, height)
+    field_stop_fraction: float = 0.49  # radius / min(width, height)
     light_power: float = 120.0
     light_offset_mm: float = 0.8
     spot_exponent: float = 2.0
     ambient: float = 0.04
     vignetting_r2: float = 0.22
     vignetting_r4: float = 0.18
-    exposure_target: float = 0.24       # mean linear brightness auto exposure steers towards
-    exposure_rate: float = 0.25         # fraction of the log-gain error corrected per frame
+    exposure_target: float = 0.24  # mean linear brightness auto exposure steers towards
+    exposure_rate: float = 0.25  # fraction of the log-gain error corrected per frame
     shot_noise: float = 4e-4
     read_noise: float = 2e-3
     gamma: float = 2.2
@@ -67,11 +67,12 @@ def camera_rays(camera: Camera) -> np.ndarray:
 
     if not camera.has_distortion:
         return camera.pixel_rays()
-    v, u = np.mgrid[0:camera.height, 0:camera.width].astype(np.float64)
-    pixels = np.stack([u.ravel(), v.ravel()], axis=1)[:, None, :]       # OpenCV: centres at integers
+    v, u = np.mgrid[0 : camera.height, 0 : camera.width].astype(np.float64)
+    pixels = np.stack([u.ravel(), v.ravel()], axis=1)[:, None, :]  # OpenCV: centres at integers
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-    normalised = cv2.undistortPoints(pixels, camera.K_opencv, np.asarray(camera.distortion),
-                                     criteria=criteria).reshape(-1, 2)
+    normalised = cv2.undistortPoints(pixels, camera.K_opencv, np.asarray(camera.distortion), criteria=criteria).reshape(
+        -1, 2
+    )
     rays = np.concatenate([normalised, np.ones((len(normalised), 1))], axis=1)
     return rays.reshape(camera.height, camera.width, 3)
 
@@ -109,8 +110,9 @@ class Hits:
 class Renderer:
     """Renders one camera (intrinsics, field stop) against one knee mesh."""
 
-    def __init__(self, knee: KneeMesh, camera: Camera, optics: Optics, specular_scale: float = 1.0, *,
-                 texture: str = "none") -> None:
+    def __init__(
+        self, knee: KneeMesh, camera: Camera, optics: Optics, specular_scale: float = 1.0, *, texture: str = "none"
+    ) -> None:
         """``specular_scale`` multiplies every material's specular strength (a wetter film);
         ``texture`` ``"fine"`` adds the 1–3 px tissue detail of ``phantom/texture.py``."""
         import trimesh
@@ -119,17 +121,17 @@ class Renderer:
         self.knee = knee
         self.camera = camera
         self.optics = optics
-        self.texture = texture      # "none" or "fine" (texture.fine_detail on top of the base albedo)
+        self.texture = texture  # "none" or "fine" (texture.fine_detail on top of the base albedo)
         self.mask = field_stop_mask(camera.width, camera.height, optics)
         self.pixel_index = np.flatnonzero(self.mask.ravel())
-        self.rays_cam = camera_rays(camera).reshape(-1, 3)[self.pixel_index]   # z = 1
+        self.rays_cam = camera_rays(camera).reshape(-1, 3)[self.pixel_index]  # z = 1
         mesh = trimesh.Trimesh(knee.vertices, knee.faces, process=False)
         self.intersector = RayMeshIntersector(mesh)
         tri = knee.vertices[knee.faces]
         self._v0 = np.ascontiguousarray(tri[:, 0])
         self._e1 = tri[:, 1] - tri[:, 0]
         self._e2 = tri[:, 2] - tri[:, 0]
-        self._face_normal = np.cross(self._e1, self._e2)     # unnormalised, along the winding
+        self._face_normal = np.cross(self._e1, self._e2)  # unnormalised, along the winding
         self._vignetting = vignetting(camera.width, camera.height, optics)
         self._materials = material_table(max(PART_NAMES))
         self._frames = fibre_frames()
@@ -139,12 +141,21 @@ class Renderer:
         """First hits of every field-stop pixel's ray from camera pose ``T_world_cam [4, 4]``."""
         R = T_world_cam[:3, :3]
         eye = np.ascontiguousarray(T_world_cam[:3, 3])
-        dirs = self.rays_cam @ R.T                       # world, camera-z component 1
+        dirs = self.rays_cam @ R.T  # world, camera-z component 1
         origins = np.broadcast_to(eye, dirs.shape)
         face = np.asarray(self.intersector.intersects_first(origins, dirs), dtype=np.int64)
         points, normals, parts, depth = _hit_geometry(
-            face, dirs, eye, self._v0, self._e1, self._e2, self._face_normal, self.knee.faces,
-            self.knee.vertex_normals, self.knee.face_labels)
+            face,
+            dirs,
+            eye,
+            self._v0,
+            self._e1,
+            self._e2,
+            self._face_normal,
+            self.knee.faces,
+            self.knee.vertex_normals,
+            self.knee.face_labels,
+        )
         return Hits(face, points, normals, parts, depth)
 
     def radiance(self, hits: Hits, T_world_cam: np.ndarray) -> np.ndarray:
@@ -153,11 +164,28 @@ class Renderer:
         R = T_world_cam[:3, :3]
         eye = T_world_cam[:3, 3]
         light = eye + R[:, 1] * o.light_offset_mm
-        detail = (fine_detail(hits.points, hits.parts, hits.depth / self.camera.fx) if self.texture == "fine"
-                  else np.ones((len(hits.parts), 3)))
-        values = shade(hits.points, hits.normals, hits.parts, light, eye, np.ascontiguousarray(R[:, 2]),
-                       o.light_power, o.spot_exponent, o.ambient, self._materials, self._specular, self._frames,
-                       hits.depth, 1.0 / self.camera.fx, detail)
+        detail = (
+            fine_detail(hits.points, hits.parts, hits.depth / self.camera.fx)
+            if self.texture == "fine"
+            else np.ones((len(hits.parts), 3))
+        )
+        values = shade(
+            hits.points,
+            hits.normals,
+            hits.parts,
+            light,
+            eye,
+            np.ascontiguousarray(R[:, 2]),
+            o.light_power,
+            o.spot_exponent,
+            o.ambient,
+            self._materials,
+            self._specular,
+            self._frames,
+            hits.depth,
+            1.0 / self.camera.fx,
+            detail,
+        )
         image = np.zeros((self.camera.height * self.camera.width, 3))
         image[self.pixel_index] = values
         return image.reshape(self.camera.height, self.camera.width, 3)
@@ -168,8 +196,18 @@ class Renderer:
         R = T_world_cam[:3, :3]
         eye = T_world_cam[:3, 3]
         light = eye + R[:, 1] * o.light_offset_mm
-        return specular_radiance(hits.points, hits.normals, hits.parts, light, eye, np.ascontiguousarray(R[:, 2]),
-                                 o.light_power, o.spot_exponent, self._materials, self._specular)
+        return specular_radiance(
+            hits.points,
+            hits.normals,
+            hits.parts,
+            light,
+            eye,
+            np.ascontiguousarray(R[:, 2]),
+            o.light_power,
+            o.spot_exponent,
+            self._materials,
+            self._specular,
+        )
 
     def vignette(self) -> np.ndarray:
         """Vignetting per field-stop pixel ``[N]``."""
@@ -186,8 +224,9 @@ class Renderer:
         o = self.optics
         flat = radiance.reshape(-1, 3)[self.pixel_index]
         noise = rng.standard_normal(flat.shape, dtype=np.float32)
-        encoded = _expose(flat, self._vignetting.ravel()[self.pixel_index], gain, noise,
-                          o.shot_noise, o.read_noise, 1.0 / o.gamma)
+        encoded = _expose(
+            flat, self._vignetting.ravel()[self.pixel_index], gain, noise, o.shot_noise, o.read_noise, 1.0 / o.gamma
+        )
         return self.to_image_plane(encoded)
 
     def brightness(self, radiance: np.ndarray) -> float:
@@ -198,9 +237,18 @@ class Renderer:
 
 
 @njit(cache=True, parallel=True)
-def _hit_geometry(face: np.ndarray, dirs: np.ndarray, eye: np.ndarray, v0: np.ndarray, e1: np.ndarray,
-                  e2: np.ndarray, face_normal: np.ndarray, faces: np.ndarray, vertex_normals: np.ndarray,
-                  face_labels: np.ndarray):
+def _hit_geometry(
+    face: np.ndarray,
+    dirs: np.ndarray,
+    eye: np.ndarray,
+    v0: np.ndarray,
+    e1: np.ndarray,
+    e2: np.ndarray,
+    face_normal: np.ndarray,
+    faces: np.ndarray,
+    vertex_normals: np.ndarray,
+    face_labels: np.ndarray,
+):
     """Exact float64 hit geometry of rays ``eye + t · dirs [N, 3]`` (camera z-component 1, so
     ``t`` is the z-depth) on their embree-reported faces ``[N]`` (−1: miss).
 
@@ -260,8 +308,15 @@ def _hit_geometry(face: np.ndarray, dirs: np.ndarray, eye: np.ndarray, v0: np.nd
 
 
 @njit(cache=True, parallel=True)
-def _expose(radiance: np.ndarray, vignette: np.ndarray, gain: float, noise: np.ndarray, shot_noise: float,
-            read_noise: float, inv_gamma: float) -> np.ndarray:
+def _expose(
+    radiance: np.ndarray,
+    vignette: np.ndarray,
+    gain: float,
+    noise: np.ndarray,
+    shot_noise: float,
+    read_noise: float,
+    inv_gamma: float,
+) -> np.ndarray:
     """Per field-stop pixel ``[N, 3]``: x = clip(gain·V·L), x + σ(x)·noise, gamma, 8 bits."""
     out = np.zeros(radiance.shape, dtype=np.uint8)
     read2 = read_noise * read_noise

@@ -40,13 +40,15 @@ from arthrosplat.phantom.anatomy import (
 from arthrosplat.phantom.noise import fbm3, noise3
 
 #: Specular strength and Blinn–Phong exponent per material (wet cartilage and meniscus shine most).
-SPECULAR = np.array([
-    [0.9, 80.0],    # cartilage
-    [1.1, 100.0],   # meniscus
-    [0.6, 60.0],    # ligament
-    [0.4, 40.0],    # synovium
-    [0.3, 30.0],    # fat
-])
+SPECULAR = np.array(
+    [
+        [0.9, 80.0],  # cartilage
+        [1.1, 100.0],  # meniscus
+        [0.6, 60.0],  # ligament
+        [0.4, 40.0],  # synovium
+        [0.3, 30.0],  # fat
+    ]
+)
 
 
 def material_table(max_part: int) -> np.ndarray:
@@ -62,12 +64,14 @@ def fibre_frames() -> np.ndarray:
     medial and lateral meniscus centres ``(x, y, AP stretch)`` (mm, mm, 1)."""
     acl = ACL[1] - ACL[0]
     pcl = PCL[1] - PCL[0]
-    return np.array([
-        acl / np.linalg.norm(acl),
-        pcl / np.linalg.norm(pcl),
-        [MENISCUS_MEDIAL.centre[0], MENISCUS_MEDIAL.centre[1], MENISCUS_AP_STRETCH],
-        [MENISCUS_LATERAL.centre[0], MENISCUS_LATERAL.centre[1], MENISCUS_AP_STRETCH],
-    ])
+    return np.array(
+        [
+            acl / np.linalg.norm(acl),
+            pcl / np.linalg.norm(pcl),
+            [MENISCUS_MEDIAL.centre[0], MENISCUS_MEDIAL.centre[1], MENISCUS_AP_STRETCH],
+            [MENISCUS_LATERAL.centre[0], MENISCUS_LATERAL.centre[1], MENISCUS_AP_STRETCH],
+        ]
+    )
 
 
 @njit(cache=True, inline="always")
@@ -115,12 +119,16 @@ def _vessels(x: float, y: float, z: float, scale: float, width: float, seed: int
 
 
 @njit(cache=True)
-def _albedo(material: int, part: int, x: float, y: float, z: float, frames: np.ndarray,
-            footprint: float) -> tuple:
+def _albedo(material: int, part: int, x: float, y: float, z: float, frames: np.ndarray, footprint: float) -> tuple:
     """Linear RGB albedo of one surface point (mm, world frame) seen at ``footprint`` mm/pixel."""
     if material == MATERIAL_CARTILAGE:
-        level = (1.0 + 0.35 * _layer(x, y, z, 4.0, 11, footprint) + 0.30 * _layer(x, y, z, 1.2, 12, footprint)
-                 + 0.30 * _layer(x, y, z, 0.4, 13, footprint) + 0.25 * _layer(x, y, z, 0.15, 14, footprint))
+        level = (
+            1.0
+            + 0.35 * _layer(x, y, z, 4.0, 11, footprint)
+            + 0.30 * _layer(x, y, z, 1.2, 12, footprint)
+            + 0.30 * _layer(x, y, z, 0.4, 13, footprint)
+            + 0.25 * _layer(x, y, z, 0.15, 14, footprint)
+        )
         pits = _smoothstep(0.3, 0.55, _layer(x, y, z, 0.3, 15, footprint) / 0.5)
         level -= 0.25 * pits
         tint = noise3(x / 8.0, y / 8.0, z / 8.0, 16)
@@ -130,12 +138,13 @@ def _albedo(material: int, part: int, x: float, y: float, z: float, frames: np.n
         dx = x - frames[row, 0]
         dy = (y - frames[row, 1]) / frames[row, 2]
         rho = math.sqrt(dx * dx + dy * dy)
-        arc = math.atan2(dy, dx) * 10.0       # arc length at a 10 mm radius
+        arc = math.atan2(dy, dx) * 10.0  # arc length at a 10 mm radius
         # Circumferential collagen: fine across the fibres (radius, height), coarse along them.
         fibre_w = _band(0.3, footprint)
         fibres = fibre_w * noise3(rho / 0.3, arc / 4.0, z / 0.3, 21)
-        level = (1.0 + 0.5 * fibres + 0.25 * _layer(x, y, z, 2.0, 22, footprint)
-                 + 0.2 * _layer(x, y, z, 0.15, 23, footprint))
+        level = (
+            1.0 + 0.5 * fibres + 0.25 * _layer(x, y, z, 2.0, 22, footprint) + 0.2 * _layer(x, y, z, 0.15, 23, footprint)
+        )
         return (0.85 * level, 0.74 * level, 0.60 * level)
     if material == MATERIAL_LIGAMENT:
         row = 0 if part == 7 else 1
@@ -160,8 +169,12 @@ def _albedo(material: int, part: int, x: float, y: float, z: float, frames: np.n
     fat_amount = _smoothstep(0.05, 0.45, fbm3(x / 8.0, y / 8.0, z / 8.0, 41, 3))
     if material == MATERIAL_FAT:
         fat_amount = 0.35 + 0.65 * fat_amount
-    level = (1.0 + 0.5 * _layer(x, y, z, 0.5, 42, footprint) + 0.4 * _layer(x, y, z, 3.0, 43, footprint)
-             + 0.3 * _layer(x, y, z, 0.18, 47, footprint))
+    level = (
+        1.0
+        + 0.5 * _layer(x, y, z, 0.5, 42, footprint)
+        + 0.4 * _layer(x, y, z, 3.0, 43, footprint)
+        + 0.3 * _layer(x, y, z, 0.18, 47, footprint)
+    )
     r = _mix(0.62, 0.80, fat_amount) * level
     g = _mix(0.13, 0.52, fat_amount) * level
     b = _mix(0.11, 0.20, fat_amount) * level
@@ -173,8 +186,15 @@ def _albedo(material: int, part: int, x: float, y: float, z: float, frames: np.n
 
 
 @njit(cache=True, inline="always")
-def _light_geometry(point: np.ndarray, normal: np.ndarray, light: np.ndarray, eye: np.ndarray, axis: np.ndarray,
-                    power: float, spot_exponent: float) -> tuple[float, float, float]:
+def _light_geometry(
+    point: np.ndarray,
+    normal: np.ndarray,
+    light: np.ndarray,
+    eye: np.ndarray,
+    axis: np.ndarray,
+    power: float,
+    spot_exponent: float,
+) -> tuple[float, float, float]:
     """For one surface point: cosine of incidence, irradiance of the spot light, and the cosine
     between the normal and the Blinn–Phong half vector (what ``shade`` and ``specular_radiance`` share)."""
     lx = light[0] - point[0]
@@ -202,10 +222,23 @@ def _light_geometry(point: np.ndarray, normal: np.ndarray, light: np.ndarray, ey
 
 
 @njit(cache=True, parallel=True)
-def shade(points: np.ndarray, normals: np.ndarray, parts: np.ndarray, light: np.ndarray,
-          eye: np.ndarray, axis: np.ndarray, power: float, spot_exponent: float, ambient: float,
-          materials: np.ndarray, specular: np.ndarray, frames: np.ndarray, depth: np.ndarray,
-          inv_focal: float, detail: np.ndarray) -> np.ndarray:
+def shade(
+    points: np.ndarray,
+    normals: np.ndarray,
+    parts: np.ndarray,
+    light: np.ndarray,
+    eye: np.ndarray,
+    axis: np.ndarray,
+    power: float,
+    spot_exponent: float,
+    ambient: float,
+    materials: np.ndarray,
+    specular: np.ndarray,
+    frames: np.ndarray,
+    depth: np.ndarray,
+    inv_focal: float,
+    detail: np.ndarray,
+) -> np.ndarray:
     """Linear RGB radiance ``[N, 3]`` of hit points lit by the scope's point light.
 
     Args:
@@ -242,9 +275,18 @@ def shade(points: np.ndarray, normals: np.ndarray, parts: np.ndarray, light: np.
 
 
 @njit(cache=True, parallel=True)
-def specular_radiance(points: np.ndarray, normals: np.ndarray, parts: np.ndarray, light: np.ndarray,
-                      eye: np.ndarray, axis: np.ndarray, power: float, spot_exponent: float,
-                      materials: np.ndarray, specular: np.ndarray) -> np.ndarray:
+def specular_radiance(
+    points: np.ndarray,
+    normals: np.ndarray,
+    parts: np.ndarray,
+    light: np.ndarray,
+    eye: np.ndarray,
+    axis: np.ndarray,
+    power: float,
+    spot_exponent: float,
+    materials: np.ndarray,
+    specular: np.ndarray,
+) -> np.ndarray:
     """The specular term alone ``[N]`` (linear, the same for R, G and B) of ``shade``'s radiance,
     with the same arguments: what the ground-truth highlight mask is thresholded on."""
     out = np.zeros(points.shape[0])

@@ -45,8 +45,12 @@ def _lattice(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: int) -> np.nd
     """The linear part of the hash ``[N]`` uint32 of integer lattice corners ``[N]`` int64;
     neighbouring corners differ from it by a constant, so it is computed once per point."""
     with np.errstate(over="ignore"):
-        return (ix.astype(np.uint32) * _PRIMES[0] + iy.astype(np.uint32) * _PRIMES[1]
-                + iz.astype(np.uint32) * _PRIMES[2] + np.uint32((seed * 0x165667B1) & 0xFFFFFFFF))
+        return (
+            ix.astype(np.uint32) * _PRIMES[0]
+            + iy.astype(np.uint32) * _PRIMES[1]
+            + iz.astype(np.uint32) * _PRIMES[2]
+            + np.uint32((seed * 0x165667B1) & 0xFFFFFFFF)
+        )
 
 
 def _corner_offset(dx: int, dy: int, dz: int) -> np.uint32:
@@ -97,7 +101,7 @@ def worley(p: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray
     point (lattice units) and a uint32 hash of the nearest point's cell (a per-cell random id).
     """
     cell = np.floor(p)
-    local = p - cell                       # position inside the cell, [0, 1)
+    local = p - cell  # position inside the cell, [0, 1)
     i = cell.astype(np.int64)
     base = _lattice(i[:, 0], i[:, 1], i[:, 2], seed)
     f1 = np.full(len(p), np.inf)
@@ -166,15 +170,18 @@ def _cartilage(p: np.ndarray, footprint: np.ndarray, seed: int) -> np.ndarray:
     fissure = 1.0 - _smoothstep(0.0, 0.1, np.abs(_streaks(p, axis, 0.4, 2.0, seed + 12)))
     level -= 0.5 * _band(0.06, footprint) * fissure * _smoothstep(-0.2, 0.3, value_noise(p / 3.0, seed + 13))
     f1, _, owner = worley(p / 0.5, seed + 14)
-    pitted = (owner & np.uint32(3)) == 0        # one cell in four holds a pit
+    pitted = (owner & np.uint32(3)) == 0  # one cell in four holds a pit
     level -= 0.5 * _band(0.12, footprint) * pitted * (1.0 - _smoothstep(0.1, 0.35, f1))
     return np.repeat(level[:, None], 3, axis=1) * np.array([1.0, 0.99, 0.97])
 
 
 def _fibres(p: np.ndarray, axes: np.ndarray, footprint: np.ndarray, seed: int, contrast: float) -> np.ndarray:
     """Collagen fibres along unit ``axes [N, 3]``: grey-level streaks ``[N, 3]``."""
-    level = (1.0 + contrast * _band(0.08, footprint) * _streaks(p, axes, 0.08, 2.0, seed)
-             + contrast * _band(0.25, footprint) * _streaks(p, axes, 0.25, 4.0, seed + 1))
+    level = (
+        1.0
+        + contrast * _band(0.08, footprint) * _streaks(p, axes, 0.08, 2.0, seed)
+        + contrast * _band(0.25, footprint) * _streaks(p, axes, 0.25, 4.0, seed + 1)
+    )
     return np.repeat(level[:, None], 3, axis=1)
 
 
@@ -184,7 +191,7 @@ def _synovium(p: np.ndarray, footprint: np.ndarray, seed: int, fat_bias: float) 
     fat = _smoothstep(-0.1, 0.4, value_noise(p / 5.0, seed + 20) + fat_bias)
     f1, f2, owner = worley(p / 1.2, seed + 21)
     septum = (1.0 - _smoothstep(0.03, 0.12, f2 - f1)) * _band(0.1, footprint)
-    shade = 0.85 + 0.3 * (owner & np.uint32(255)) / 255.0   # lobules differ in tone
+    shade = 0.85 + 0.3 * (owner & np.uint32(255)) / 255.0  # lobules differ in tone
     lobule = _mix(factor * shade[:, None], (1.25, 1.2, 1.05), 0.5 * fat)
     factor = factor + (lobule - factor) * fat[:, None]
     factor = _mix(factor, (1.7, 1.6, 1.45), fat * septum)
@@ -194,11 +201,13 @@ def _synovium(p: np.ndarray, footprint: np.ndarray, seed: int, fat_bias: float) 
     rim = _smoothstep(0.45, 0.7, v1)
     villi = _band(0.12, footprint) * villus_zone
     factor *= (1.0 + villi * (0.6 * bump - 0.45 * rim))[:, None]
-    vessels = np.maximum.reduce([
-        _vessels(p, 4.0, 0.06, seed + 30) * _band(0.2, footprint),
-        0.95 * _vessels(p, 1.5, 0.09, seed + 40) * _band(0.12, footprint),
-        0.85 * _vessels(p, 0.6, 0.14, seed + 50) * _band(0.08, footprint),
-    ])
+    vessels = np.maximum.reduce(
+        [
+            _vessels(p, 4.0, 0.06, seed + 30) * _band(0.2, footprint),
+            0.95 * _vessels(p, 1.5, 0.09, seed + 40) * _band(0.12, footprint),
+            0.85 * _vessels(p, 0.6, 0.14, seed + 50) * _band(0.08, footprint),
+        ]
+    )
     return _mix(factor, (0.45, 0.08, 0.12), vessels)
 
 
@@ -228,8 +237,11 @@ def fine_detail(points: np.ndarray, parts: np.ndarray, footprint: np.ndarray, se
             # Circumferential fibres run around the vertical axis: along the horizontal tangent.
             tangent = np.stack([-p[:, 1], p[:, 0], np.zeros(len(p))], axis=1)
             tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
-            level = (1.0 + 0.35 * _band(0.08, fp) * _streaks(p, tangent, 0.08, 1.5, seed + 60)
-                     + 0.3 * _band(0.2, fp) * _streaks(p, tangent, 0.2, 3.0, seed + 61))
+            level = (
+                1.0
+                + 0.35 * _band(0.08, fp) * _streaks(p, tangent, 0.08, 1.5, seed + 60)
+                + 0.3 * _band(0.2, fp) * _streaks(p, tangent, 0.2, 3.0, seed + 61)
+            )
             out[rows] = np.repeat(level[:, None], 3, axis=1)
         elif material == MATERIAL_LIGAMENT:
             axis = ligament_axes[np.where(np.asarray(parts)[rows] == ACL_PART, 0, 1)]

@@ -127,8 +127,15 @@ def blurred_frame_kernels(frames: int, fraction: float, width: int, seed: int) -
         # Anti-aliased line, then normalised: the shake's path during the exposure.
         shift = 8
         scale = 1 << shift
-        cv2.line(kernel, (round((c - dx + 0.5) * scale), round((c - dy + 0.5) * scale)),
-                 (round((c + dx + 0.5) * scale), round((c + dy + 0.5) * scale)), 1.0, 1, cv2.LINE_AA, shift)
+        cv2.line(
+            kernel,
+            (round((c - dx + 0.5) * scale), round((c - dy + 0.5) * scale)),
+            (round((c + dx + 0.5) * scale), round((c + dy + 0.5) * scale)),
+            1.0,
+            1,
+            cv2.LINE_AA,
+            shift,
+        )
         kernels[int(index)] = kernel.astype(np.float64) / kernel.sum()
     return kernels
 
@@ -198,8 +205,17 @@ def _ray_spheres(rays: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> tu
     return t, which
 
 
-def _shade(points: np.ndarray, normals: np.ndarray, albedo: np.ndarray, strength: np.ndarray,
-           exponent: np.ndarray, light: np.ndarray, power: float, spot_exponent: float, ambient: float) -> np.ndarray:
+def _shade(
+    points: np.ndarray,
+    normals: np.ndarray,
+    albedo: np.ndarray,
+    strength: np.ndarray,
+    exponent: np.ndarray,
+    light: np.ndarray,
+    power: float,
+    spot_exponent: float,
+    ambient: float,
+) -> np.ndarray:
     """Linear radiance ``[N, 3]`` of camera-frame ``points`` lit by the scope's light at ``light``
     (camera frame; eye at the origin, spot axis +z), as ``shading.shade`` lights tissue."""
     to_light = light - points
@@ -212,7 +228,7 @@ def _shade(points: np.ndarray, normals: np.ndarray, albedo: np.ndarray, strength
     half = to_light + to_eye
     half /= np.linalg.norm(half, axis=1, keepdims=True)
     cos_h = np.clip(np.einsum("ij,ij->i", n, half), 0.0, None)
-    spec = strength * cos_h ** exponent * cos_in
+    spec = strength * cos_h**exponent * cos_in
     return albedo * (irradiance * (cos_in + ambient))[:, None] + (spec * irradiance)[:, None]
 
 
@@ -226,9 +242,17 @@ class Overlay:
     kind: np.ndarray
 
 
-def render_overlay(rays_cam: np.ndarray, T_world_cam: np.ndarray, light_offset_mm: float, power: float,
-                   spot_exponent: float, ambient: float, instrument: tuple[np.ndarray, np.ndarray, float] | None,
-                   debris: Debris | None, time: float) -> Overlay:
+def render_overlay(
+    rays_cam: np.ndarray,
+    T_world_cam: np.ndarray,
+    light_offset_mm: float,
+    power: float,
+    spot_exponent: float,
+    ambient: float,
+    instrument: tuple[np.ndarray, np.ndarray, float] | None,
+    debris: Debris | None,
+    time: float,
+) -> Overlay:
     """Ray-cast the instrument (tip, base world mm, radius) and the debris at ``time`` for the
     field-stop rays ``rays_cam [N, 3]`` (camera frame, z = 1) of camera pose ``T_world_cam``."""
     n = len(rays_cam)
@@ -244,8 +268,17 @@ def render_overlay(rays_cam: np.ndarray, T_world_cam: np.ndarray, light_offset_m
         hit = np.isfinite(t_i)
         if hit.any():
             albedo, strength, exponent = _METAL
-            radiance[hit] = _shade(rays_cam[hit] * t_i[hit, None], normal[hit], albedo, np.full(hit.sum(), strength),
-                                   np.full(hit.sum(), exponent), light, power, spot_exponent, ambient)
+            radiance[hit] = _shade(
+                rays_cam[hit] * t_i[hit, None],
+                normal[hit],
+                albedo,
+                np.full(hit.sum(), strength),
+                np.full(hit.sum(), exponent),
+                light,
+                power,
+                spot_exponent,
+                ambient,
+            )
             depth[hit] = t_i[hit]
             kind[hit] = 1
     if debris is not None and len(debris.radii):

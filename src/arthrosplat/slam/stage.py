@@ -15,7 +15,7 @@ from arthrosplat.geometry import write_tum
 from arthrosplat.io import save_npz, write_json
 from arthrosplat.run import RunPaths, run_stage
 from arthrosplat.slam.sparse_map import save_sparse_map
-from arthrosplat.slam.system import SlamConfig, NoMapError, run_slam
+from arthrosplat.slam.system import NoMapError, SlamConfig, run_slam
 
 log = logging.getLogger(__name__)
 
@@ -58,8 +58,15 @@ def _slam(conf: SlamConfig, paths: RunPaths) -> tuple[dict[str, Any], list[Path]
 
     t_run = time.perf_counter()
     try:
-        result = run_slam(indices, images, mask, camera, conf, bad_frames=frames_index.get("bad_frames", ()),
-                          ignore=load_ignore_masks(paths, indices))
+        result = run_slam(
+            indices,
+            images,
+            mask,
+            camera,
+            conf,
+            bad_frames=frames_index.get("bad_frames", ()),
+            ignore=load_ignore_masks(paths, indices),
+        )
     except NoMapError as exc:
         reasons: dict[str, int] = {}
         for reason in exc.lost.values():
@@ -76,14 +83,18 @@ def _slam(conf: SlamConfig, paths: RunPaths) -> tuple[dict[str, Any], list[Path]
     smap = result.sparse_map
     save_sparse_map(paths, smap, camera)
     write_tum(paths.trajectory, registered / fps, T)
-    write_json(paths.keyframes, {
-        "keyframes": smap.keyframe_indices.tolist(),
-        "reasons": result.keyframe_reasons,
-        "criteria": {
-            "similarity": conf.keyframe_similarity, "motion_px": conf.keyframe_motion_px,
-            "min_gap": conf.keyframe_min_gap,
+    write_json(
+        paths.keyframes,
+        {
+            "keyframes": smap.keyframe_indices.tolist(),
+            "reasons": result.keyframe_reasons,
+            "criteria": {
+                "similarity": conf.keyframe_similarity,
+                "motion_px": conf.keyframe_motion_px,
+                "min_gap": conf.keyframe_min_gap,
+            },
         },
-    })
+    )
     save_npz(paths.tracks, **result.tracks)
     lost_by_reason: dict[str, list[int]] = {}
     for frame, reason in result.lost.items():
@@ -96,14 +107,24 @@ def _slam(conf: SlamConfig, paths: RunPaths) -> tuple[dict[str, Any], list[Path]
         "lost_by_reason": {r: len(v) for r, v in lost_by_reason.items()},
         "frames_per_second": round(len(indices) / slam_seconds, 3),
         "tracking_pose_frames_per_second": round(
-            len(indices) / max(result.stats["timings_s"]["tracking"] + result.stats["timings_s"]["pose"]
-                               + result.stats["timings_s"]["quality"], 1e-9), 3),
-        "tracking_pose_frames_per_cpu_second": round(
-            len(indices) / max(result.stats["tracking_pose_cpu_s"], 1e-9), 3),
+            len(indices)
+            / max(
+                result.stats["timings_s"]["tracking"]
+                + result.stats["timings_s"]["pose"]
+                + result.stats["timings_s"]["quality"],
+                1e-9,
+            ),
+            3,
+        ),
+        "tracking_pose_frames_per_cpu_second": round(len(indices) / max(result.stats["tracking_pose_cpu_s"], 1e-9), 3),
         "seconds": {"load": round(load_seconds, 3), "slam": round(slam_seconds, 3)},
     }
     if result.lost:
-        log.warning("slam: %d of %d frames not registered (%s)", len(result.lost), len(indices),
-                    ", ".join(f"{r}: {len(v)}" for r, v in lost_by_reason.items()))
+        log.warning(
+            "slam: %d of %d frames not registered (%s)",
+            len(result.lost),
+            len(indices),
+            ", ".join(f"{r}: {len(v)}" for r, v in lost_by_reason.items()),
+        )
     write_json(paths.slam_summary, summary)
     return summary, [paths.sparse_dir, paths.trajectory, paths.keyframes, paths.tracks, paths.slam_summary]

@@ -415,8 +415,9 @@ def run_slam(
         tracker = LKTracker(window=conf.lk_window, levels=conf.lk_levels, fb_threshold_px=conf.fb_threshold_px)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * conf.border_px + 1, 2 * conf.border_px + 1))
     fov_track_mask = cv2.erode(mask.astype(np.uint8), kernel).astype(bool)
-    ctx = _Inputs(indices, images, mask, fov_track_mask, camera, conf, tracker,
-                  frozenset(int(f) for f in bad_frames), ignore)
+    ctx = _Inputs(
+        indices, images, mask, fov_track_mask, camera, conf, tracker, frozenset(int(f) for f in bad_frames), ignore
+    )
     timings = {
         "quality": 0.0,
         "tracking": 0.0,
@@ -428,8 +429,9 @@ def run_slam(
         "final_localisation": 0.0,
     }
     seg = _Segment(conf, camera, timings)
-    st = _TrackingState(seg=seg, track_mask=fov_track_mask, segments=[seg], timings=timings,
-                        sharpness=deque(maxlen=conf.blur_history))
+    st = _TrackingState(
+        seg=seg, track_mask=fov_track_mask, segments=[seg], timings=timings, sharpness=deque(maxlen=conf.blur_history)
+    )
 
     # Pass ``disable`` only to switch the bar off, so that TQDM_DISABLE (the CLI's -q) still applies.
     bar_options = {} if progress else {"disable": True}

@@ -51,11 +51,13 @@ def scope_brightness(gray: np.ndarray, mask: np.ndarray | None, stride: int = 4)
     r2 = rho2[sample].astype(np.float64)
     design = np.stack([np.ones_like(r2), r2, r2 * r2], axis=1)
     coeffs, *_ = np.linalg.lstsq(design, np.log(gray[sample].astype(np.float64)), rcond=None)
-    r2 = np.minimum(rho2, 1.5)       # outside the stop the polynomial is not evidence
+    r2 = np.minimum(rho2, 1.5)  # outside the stop the polynomial is not evidence
     return np.exp(coeffs[0] + coeffs[1] * r2 + coeffs[2] * r2 * r2).astype(np.float32)
 
 
-def normalise_illumination(gray: np.ndarray, mask: np.ndarray | None, method: str = "local", sigma: float = 8.0) -> np.ndarray:
+def normalise_illumination(
+    gray: np.ndarray, mask: np.ndarray | None, method: str = "local", sigma: float = 8.0
+) -> np.ndarray:
     """Remove slowly varying illumination from a grey image ``[H, W]`` uint8 → uint8.
 
     Args:
@@ -80,8 +82,11 @@ def normalise_illumination(gray: np.ndarray, mask: np.ndarray | None, method: st
         small = (max(w // 4, 1), max(h // 4, 1))
         g = gray.astype(np.float32)
         gs = cv2.resize(g, small, interpolation=cv2.INTER_AREA)
-        ws = (cv2.resize(mask.astype(np.float32), small, interpolation=cv2.INTER_AREA) if mask is not None
-              else np.ones_like(gs))
+        ws = (
+            cv2.resize(mask.astype(np.float32), small, interpolation=cv2.INTER_AREA)
+            if mask is not None
+            else np.ones_like(gs)
+        )
         s = sigma / 4.0
         # Normalised convolution: statistics only from pixels inside the field of view.
         wsum = cv2.GaussianBlur(ws, (0, 0), s) + 1e-6
@@ -108,7 +113,9 @@ class PointTracker(Protocol):
         """Per-frame state from a normalised grey image ``[H, W]`` uint8."""
         ...
 
-    def track(self, prev: Any, cur: Any, uv: np.ndarray, guess: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def track(
+        self, prev: Any, cur: Any, uv: np.ndarray, guess: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Move ``uv [N, 2]`` (pixels in ``prev``) into ``cur``.
 
         ``guess [N, 2]``: predicted positions in ``cur`` (a motion prior), or ``None``.
@@ -147,12 +154,26 @@ class LKTracker:
             p1 = (guess - 0.5).astype(np.float32).reshape(-1, 1, 2)
             flags = cv2.OPTFLOW_USE_INITIAL_FLOW
         win = (self.window, self.window)
-        p1, st1, err1 = cv2.calcOpticalFlowPyrLK(prev, cur, p0, p1, winSize=win, maxLevel=self.levels,
-                                                 criteria=criteria, flags=flags)
-        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, p0.copy(), winSize=win, maxLevel=self.levels,
-                                               criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        p1, st1, err1 = cv2.calcOpticalFlowPyrLK(
+            prev, cur, p0, p1, winSize=win, maxLevel=self.levels, criteria=criteria, flags=flags
+        )
+        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(
+            cur,
+            prev,
+            p1,
+            p0.copy(),
+            winSize=win,
+            maxLevel=self.levels,
+            criteria=criteria,
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        )
         fb = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
-        ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.fb_threshold_px) & (err1.ravel() < self.max_patch_error)
+        ok = (
+            (st1.ravel() == 1)
+            & (st2.ravel() == 1)
+            & (fb < self.fb_threshold_px)
+            & (err1.ravel() < self.max_patch_error)
+        )
         out = p1.reshape(-1, 2).astype(np.float64) + 0.5
         h, w = cur.shape[:2]
         ok &= (out[:, 0] >= 0) & (out[:, 0] < w) & (out[:, 1] >= 0) & (out[:, 1] < h)
@@ -188,8 +209,14 @@ def excluded_pixels(rgb: np.ndarray, mask: np.ndarray, ignore: np.ndarray | None
     return unreliable_pixels(rgb, mask, ignore, clearance_px=SPECULAR_CLEARANCE_PX)
 
 
-def sample_points(image: np.ndarray, mask: np.ndarray, existing_uv: np.ndarray, count: int,
-                  min_distance: float, quality: float = 0.001) -> np.ndarray:
+def sample_points(
+    image: np.ndarray,
+    mask: np.ndarray,
+    existing_uv: np.ndarray,
+    count: int,
+    min_distance: float,
+    quality: float = 0.001,
+) -> np.ndarray:
     """New track positions ``[n ≤ count, 2]`` (pixels) at corners inside ``mask``, away from existing ones.
 
     Shi–Tomasi corners with a low quality level, so that the weak texture of cartilage still
@@ -202,8 +229,9 @@ def sample_points(image: np.ndarray, mask: np.ndarray, existing_uv: np.ndarray, 
     radius = max(int(round(min_distance)), 1)
     for u, v in existing_uv:
         cv2.circle(allowed, (int(u), int(v)), radius, 0, -1)
-    corners = cv2.goodFeaturesToTrack(image, maxCorners=int(count), qualityLevel=quality,
-                                      minDistance=float(min_distance), mask=allowed, blockSize=7)
+    corners = cv2.goodFeaturesToTrack(
+        image, maxCorners=int(count), qualityLevel=quality, minDistance=float(min_distance), mask=allowed, blockSize=7
+    )
     if corners is None:
         return np.zeros((0, 2))
     return corners.reshape(-1, 2).astype(np.float64) + 0.5

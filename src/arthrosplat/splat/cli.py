@@ -38,44 +38,106 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the training options (``--iterations``, ``--init``, ``--flat/--no-flat`` …) to ``parser``."""
     D = TrainDefault
     group = parser.add_argument_group("training (splat stage)")
-    group.add_argument("--iterations", type=int, default=D("iterations"), metavar="N",
-                       help="optimisation steps, one keyframe each (default: %(default)s)")
-    group.add_argument("--init", choices=("depth", "sparse"), default=D("init"),
-                       help="initial Gaussians: depth = back-projected pseudo-depth maps (converges faster), "
-                            "sparse = the SLAM map points (the paper) (default: %(default)s)")
-    group.add_argument("--init-points", type=int, default=D("init_points"), metavar="N",
-                       help="at most this many Gaussians from the depth initialisation (default: %(default)s)")
-    group.add_argument("--max-gaussians", type=int, default=D("densify.max_gaussians"), metavar="N",
-                       help="densification stops growing at this many Gaussians (default: %(default)s)")
-    group.add_argument("--sh-degree", type=int, default=D("sh_degree"), choices=(0, 1, 2, 3),
-                       help="highest spherical-harmonic degree of the colours (default: %(default)s)")
-    group.add_argument("--flat", dest="flat", action="store_true", default=D("flat"),
-                       help="flat Gaussians (surfels; normal = rotation z axis) (default: %(default)s)")
-    group.add_argument("--no-flat", dest="flat", action="store_false",
-                       help="full 3D Gaussians instead of surfels")
-    group.add_argument("--losses", default=None, metavar="TERMS",
-                       help="comma-separated loss terms to keep besides the photometric one, from depth, "
-                            "consistency, normal, smoothness, opacity; 'none' for photometric only "
-                            "(default: all, weights in docs/training.md; the opacity term's default weight is 0)")
-    group.add_argument("--opacity-weight", type=float, default=D("losses.opacity"), metavar="W",
-                       help="weight of the opacity regulariser exp(-(o-0.5)^2/0.05) (default: %(default)s, measured "
-                            "better than the paper's 0.01)")
-    group.add_argument("--robust-percentile", type=float, default=D("losses.robust_percentile"), metavar="P",
-                       help="robust mask against transient content (instruments, debris): pixels whose residual "
-                            "exceeds a running P-th percentile (0..1, e.g. 0.9) get no weight after a warm-up "
-                            "(default: %(default)s = off, see docs/training.md for why)")
-    group.add_argument("--checkpoint-every", type=int, default=D("checkpoint_every"), metavar="N",
-                       help="steps between training checkpoints in RUN/splat/checkpoints (default: %(default)s)")
-    group.add_argument("--train-seed", type=int, default=D("seed"), metavar="S",
-                       help="training seed (default: %(default)s)")
-    group.add_argument("--device", dest="train_device", choices=("auto", "cpu", "cuda"), default=D("device"),
-                       help="where to train: auto = CUDA (with gsplat) when present, else CPU (default: %(default)s)")
-    group.add_argument("--photometric", dest="photometric", action="store_true", default=D("photometric"),
-                       help="model the scope's light (fall-off, cosine, angular profile), vignetting and per-frame "
-                            "exposure; splat.ply then holds evenly lit albedo and RUN/photometric.json the camera's "
-                            "look (docs/photometric.md) (default: %(default)s)")
-    group.add_argument("--no-photometric", dest="photometric", action="store_false",
-                       help="plain 3DGS colours: no light, vignetting or exposure model")
+    group.add_argument(
+        "--iterations",
+        type=int,
+        default=D("iterations"),
+        metavar="N",
+        help="optimisation steps, one keyframe each (default: %(default)s)",
+    )
+    group.add_argument(
+        "--init",
+        choices=("depth", "sparse"),
+        default=D("init"),
+        help="initial Gaussians: depth = back-projected pseudo-depth maps (converges faster), "
+        "sparse = the SLAM map points (the paper) (default: %(default)s)",
+    )
+    group.add_argument(
+        "--init-points",
+        type=int,
+        default=D("init_points"),
+        metavar="N",
+        help="at most this many Gaussians from the depth initialisation (default: %(default)s)",
+    )
+    group.add_argument(
+        "--max-gaussians",
+        type=int,
+        default=D("densify.max_gaussians"),
+        metavar="N",
+        help="densification stops growing at this many Gaussians (default: %(default)s)",
+    )
+    group.add_argument(
+        "--sh-degree",
+        type=int,
+        default=D("sh_degree"),
+        choices=(0, 1, 2, 3),
+        help="highest spherical-harmonic degree of the colours (default: %(default)s)",
+    )
+    group.add_argument(
+        "--flat",
+        dest="flat",
+        action="store_true",
+        default=D("flat"),
+        help="flat Gaussians (surfels; normal = rotation z axis) (default: %(default)s)",
+    )
+    group.add_argument("--no-flat", dest="flat", action="store_false", help="full 3D Gaussians instead of surfels")
+    group.add_argument(
+        "--losses",
+        default=None,
+        metavar="TERMS",
+        help="comma-separated loss terms to keep besides the photometric one, from depth, "
+        "consistency, normal, smoothness, opacity; 'none' for photometric only "
+        "(default: all, weights in docs/training.md; the opacity term's default weight is 0)",
+    )
+    group.add_argument(
+        "--opacity-weight",
+        type=float,
+        default=D("losses.opacity"),
+        metavar="W",
+        help="weight of the opacity regulariser exp(-(o-0.5)^2/0.05) (default: %(default)s, measured "
+        "better than the paper's 0.01)",
+    )
+    group.add_argument(
+        "--robust-percentile",
+        type=float,
+        default=D("losses.robust_percentile"),
+        metavar="P",
+        help="robust mask against transient content (instruments, debris): pixels whose residual "
+        "exceeds a running P-th percentile (0..1, e.g. 0.9) get no weight after a warm-up "
+        "(default: %(default)s = off, see docs/training.md for why)",
+    )
+    group.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=D("checkpoint_every"),
+        metavar="N",
+        help="steps between training checkpoints in RUN/splat/checkpoints (default: %(default)s)",
+    )
+    group.add_argument(
+        "--train-seed", type=int, default=D("seed"), metavar="S", help="training seed (default: %(default)s)"
+    )
+    group.add_argument(
+        "--device",
+        dest="train_device",
+        choices=("auto", "cpu", "cuda"),
+        default=D("device"),
+        help="where to train: auto = CUDA (with gsplat) when present, else CPU (default: %(default)s)",
+    )
+    group.add_argument(
+        "--photometric",
+        dest="photometric",
+        action="store_true",
+        default=D("photometric"),
+        help="model the scope's light (fall-off, cosine, angular profile), vignetting and per-frame "
+        "exposure; splat.ply then holds evenly lit albedo and RUN/photometric.json the camera's "
+        "look (docs/photometric.md) (default: %(default)s)",
+    )
+    group.add_argument(
+        "--no-photometric",
+        dest="photometric",
+        action="store_false",
+        help="plain 3DGS colours: no light, vignetting or exposure model",
+    )
 
 
 LOSS_TERMS = ("depth", "consistency", "normal", "smoothness", "opacity")
@@ -106,10 +168,17 @@ def train_config_from_args(args: argparse.Namespace) -> Any:
 
     conf = TrainConfig()
     changes: dict[str, Any] = {}
-    for option, name in (("iterations", "iterations"), ("init", "init"), ("init_points", "init_points"),
-                         ("sh_degree", "sh_degree"), ("flat", "flat"), ("checkpoint_every", "checkpoint_every"),
-                         ("train_seed", "seed"), ("train_device", "device"),
-                         ("photometric", "photometric")):
+    for option, name in (
+        ("iterations", "iterations"),
+        ("init", "init"),
+        ("init_points", "init_points"),
+        ("sh_degree", "sh_degree"),
+        ("flat", "flat"),
+        ("checkpoint_every", "checkpoint_every"),
+        ("train_seed", "seed"),
+        ("train_device", "device"),
+        ("photometric", "photometric"),
+    ):
         value = given(getattr(args, option, None))
         if value is not None:
             changes[name] = value
@@ -117,8 +186,9 @@ def train_config_from_args(args: argparse.Namespace) -> Any:
         keep = set() if args.losses.strip() == "none" else {t.strip() for t in args.losses.split(",") if t.strip()}
         unknown = keep - set(LOSS_TERMS)
         if unknown:
-            raise ArthrosplatError(f"--losses: unknown term(s) {', '.join(sorted(unknown))}; "
-                                   f"choose from {', '.join(LOSS_TERMS)} or 'none'")
+            raise ArthrosplatError(
+                f"--losses: unknown term(s) {', '.join(sorted(unknown))}; choose from {', '.join(LOSS_TERMS)} or 'none'"
+            )
         changes["losses"] = replace(conf.losses, **losses_without(keep))
     if given(getattr(args, "opacity_weight", None)) is not None:
         changes["losses"] = replace(changes.get("losses", conf.losses), opacity=args.opacity_weight)
@@ -146,8 +216,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("run", metavar="RUN", help="run folder with finished ingest, slam and depth stages")
     add_train_arguments(parser)
-    parser.add_argument("--force", action="store_true",
-                        help="train from scratch even if the stage finished or has checkpoints")
+    parser.add_argument(
+        "--force", action="store_true", help="train from scratch even if the stage finished or has checkpoints"
+    )
     parser.set_defaults(func=run)
 
 
@@ -162,9 +233,11 @@ def run(args: argparse.Namespace) -> int:
     if not root.is_dir():
         raise ArthrosplatError(f"run folder {root} does not exist")
     summary = main(train_config_from_args(args), RunPaths(root), force=args.force)
-    print(f"splat: {summary['gaussians']} Gaussians after {summary['iterations']} iterations; train PSNR "
-          f"{summary['train_psnr']:.2f} SSIM {summary['train_ssim']:.3f}; held-out PSNR "
-          f"{_fmt(summary['heldout_psnr'], 2)} SSIM {_fmt(summary['heldout_ssim'], 3)} -> {root / 'splat.ply'}")
+    print(
+        f"splat: {summary['gaussians']} Gaussians after {summary['iterations']} iterations; train PSNR "
+        f"{summary['train_psnr']:.2f} SSIM {summary['train_ssim']:.3f}; held-out PSNR "
+        f"{_fmt(summary['heldout_psnr'], 2)} SSIM {_fmt(summary['heldout_ssim'], 3)} -> {root / 'splat.ply'}"
+    )
     return 0
 
 

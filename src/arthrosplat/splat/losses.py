@@ -43,8 +43,9 @@ def _weighted_mean(values: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     return (values * weight).sum() / weight.sum().clamp_min(1e-12)
 
 
-def photometric_loss(render: torch.Tensor, target: torch.Tensor, weight: torch.Tensor,
-                     ssim_lambda: float = 0.2) -> torch.Tensor:
+def photometric_loss(
+    render: torch.Tensor, target: torch.Tensor, weight: torch.Tensor, ssim_lambda: float = 0.2
+) -> torch.Tensor:
     """(1 − λ)·L1 + λ·(1 − SSIM) of ``render`` against ``target`` (``[H, W, 3]`` in 0..1).
 
     ``weight [H, W]``: pixels outside it (the FOV mask) neither count in L1 nor in the SSIM mean;
@@ -161,7 +162,8 @@ class LossWeights:
         return {
             "depth": self.depth_start + (self.depth_end - self.depth_start) * p,
             "consistency": self.consistency_start + self.consistency_ramp * min(2.0 * p, 1.0)
-            if (self.consistency_start or self.consistency_ramp) else 0.0,
+            if (self.consistency_start or self.consistency_ramp)
+            else 0.0,
             "normal": self.normal_start + (self.normal_end - self.normal_start) * p,
             "smoothness": self.smoothness,
             "opacity": self.opacity,
@@ -181,7 +183,8 @@ class RobustMask:
     threshold that frames without it set. The division by the median makes the mask blind to a
     frame-wide error (an exposure the model has not matched yet would otherwise drop a frame as a
     whole); on the phantom with instruments it rendered the static scene 0.3 dB better than raw
-    residuals (``docs/training.md``). Outliers get weight 0 once training progress reaches ``warmup``. Spatial regularisation: a pixel is an inlier
+    residuals (``docs/training.md``). Outliers get weight 0 once training progress reaches
+    ``warmup``. Spatial regularisation: a pixel is an inlier
     when at least half of its 3×3 neighbourhood is (thin structures, edges and noise with large
     residuals come back, as in RobustNeRF; blobs stay out), then the outliers grow by ``grow`` pixels
     (an object's soft rim, whose residual is lower, goes with it). RobustNeRF's second rule (a
@@ -208,7 +211,7 @@ class RobustMask:
             return torch.ones_like(residual)
         residual = residual / residual[inside].median().clamp_min(1e-6)
         values = residual[inside]
-        if values.numel() > 1_000_000:      # torch.quantile's input limit; a sample is as good
+        if values.numel() > 1_000_000:  # torch.quantile's input limit; a sample is as good
             values = values[torch.randperm(values.numel(), device=values.device)[:1_000_000]]
         level = float(torch.quantile(values.float(), self.percentile))
         self.threshold = level if self.threshold is None else (1.0 - self.rate) * self.threshold + self.rate * level

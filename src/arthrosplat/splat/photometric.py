@@ -42,9 +42,10 @@ The result of ``to_json`` is ``RUN/photometric.json`` (``docs/photometric.md``);
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -108,9 +109,14 @@ class PhotometricModel(torch.nn.Module):
         config: :class:`PhotometricConfig`.
     """
 
-    def __init__(self, frames: Sequence[int], reference_distance: float,
-                 field_stop: tuple[float, float, float], image_size: tuple[int, int],
-                 config: PhotometricConfig | None = None) -> None:
+    def __init__(
+        self,
+        frames: Sequence[int],
+        reference_distance: float,
+        field_stop: tuple[float, float, float],
+        image_size: tuple[int, int],
+        config: PhotometricConfig | None = None,
+    ) -> None:
         super().__init__()
         self.config = config or PhotometricConfig()
         self.config.validate()
@@ -201,9 +207,17 @@ class PhotometricModel(torch.nn.Module):
         return total
 
     # --- per Gaussian per camera ------------------------------------------------------------
-    def log_shading(self, means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor,
-                    viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int,
-                    frames: Sequence[int]) -> torch.Tensor:
+    def log_shading(
+        self,
+        means: torch.Tensor,
+        quats: torch.Tensor,
+        scales: torch.Tensor,
+        viewmats: torch.Tensor,
+        Ks: torch.Tensor,
+        width: int,
+        height: int,
+        frames: Sequence[int],
+    ) -> torch.Tensor:
         """``log s`` ``[C, N, G]``: the light, vignetting and exposure each Gaussian receives.
 
         Args:
@@ -221,11 +235,11 @@ class PhotometricModel(torch.nn.Module):
         viewmats = viewmats.to(dtype)
         Ks = Ks.to(dtype)
         R = viewmats[:, :3, :3]
-        means_cam = torch.einsum("cij,nj->cni", R, means) + viewmats[:, None, :3, 3]   # [C, N, 3]
-        distance = means_cam.norm(dim=-1).clamp_min(1e-12)                               # [C, N]
+        means_cam = torch.einsum("cij,nj->cni", R, means) + viewmats[:, None, :3, 3]  # [C, N, 3]
+        distance = means_cam.norm(dim=-1).clamp_min(1e-12)  # [C, N]
         to_light = -means_cam / distance[..., None]
         # Normal: the axis of the smallest scale, in the camera frame.
-        rotmats = quats_to_rotmats(quats)                                                # [N, 3, 3]
+        rotmats = quats_to_rotmats(quats)  # [N, 3, 3]
         axis = scales.argmin(dim=-1)
         normals = torch.gather(rotmats, 2, axis[:, None, None].expand(-1, 3, 1))[..., 0]  # [N, 3]
         normals_cam = torch.einsum("cij,nj->cni", R, normals)
@@ -245,26 +259,45 @@ class PhotometricModel(torch.nn.Module):
         # by the rasterizer anyway and must not overflow the polynomial.
         log_vignetting = self.vignetting_log(rho2.clamp_max(4.0))
         log_falloff = self.config.falloff_power * (math.log(self.reference_distance) - torch.log(distance))
-        log_gain = torch.stack([self.log_gain_of(f) for f in frames]).to(dtype)        # [C, G]
-        geometric = log_cos + log_profile + log_vignetting + log_falloff                 # [C, N]
+        log_gain = torch.stack([self.log_gain_of(f) for f in frames]).to(dtype)  # [C, G]
+        geometric = log_cos + log_profile + log_vignetting + log_falloff  # [C, N]
         return geometric[..., None] + log_gain[:, None, :]
 
-    def forward(self, means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, albedo: torch.Tensor,
-                viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int,
-                frames: Sequence[int]) -> torch.Tensor:
+    def forward(
+        self,
+        means: torch.Tensor,
+        quats: torch.Tensor,
+        scales: torch.Tensor,
+        albedo: torch.Tensor,
+        viewmats: torch.Tensor,
+        Ks: torch.Tensor,
+        width: int,
+        height: int,
+        frames: Sequence[int],
+    ) -> torch.Tensor:
         """Colours as the scope sees them ``[C, N, 3]`` from per-camera albedo ``[C, N, 3]``
         (or ``[N, 3]``; display space, ≥ 0): ``albedo · s^(1/γ)``. Other arguments as
         :meth:`log_shading`."""
         log_s = self.log_shading(means, quats, scales, viewmats, Ks, width, height, frames)
         colours = albedo * torch.exp(log_s / self.config.gamma)
         if self.config.colour_bias:
-            bias = torch.stack([self.bias_of(f) for f in frames]).to(colours.dtype)        # [C, 3]
+            bias = torch.stack([self.bias_of(f) for f in frames]).to(colours.dtype)  # [C, 3]
             colours = colours + bias[:, None, :]
         return colours
 
-    def colors_from_sh(self, means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, sh: torch.Tensor,
-                       sh_degree: int, viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int,
-                       frames: Sequence[int]) -> torch.Tensor:
+    def colors_from_sh(
+        self,
+        means: torch.Tensor,
+        quats: torch.Tensor,
+        scales: torch.Tensor,
+        sh: torch.Tensor,
+        sh_degree: int,
+        viewmats: torch.Tensor,
+        Ks: torch.Tensor,
+        width: int,
+        height: int,
+        frames: Sequence[int],
+    ) -> torch.Tensor:
         """:meth:`forward` with the albedo given as SH coefficients ``sh [N, K, 3]`` evaluated at
         ``sh_degree`` for the direction camera → Gaussian (gsplat's convention: +0.5, clamp at 0)."""
         from arthrosplat.splat.rasterizer import gaussian_colors
@@ -276,10 +309,13 @@ class PhotometricModel(torch.nn.Module):
     def optimizer(self) -> torch.optim.Adam:
         """Adam over the model's parameters with the configured learning rates."""
         per_frame = [self.log_gain] + ([self.bias] if self.config.colour_bias else [])
-        return torch.optim.Adam([
-            {"params": per_frame, "lr": self.config.lr_gain},
-            {"params": [self.profile, self.vignetting, self.ambient_logit], "lr": self.config.lr_light},
-        ], eps=1e-15)
+        return torch.optim.Adam(
+            [
+                {"params": per_frame, "lr": self.config.lr_gain},
+                {"params": [self.profile, self.vignetting, self.ambient_logit], "lr": self.config.lr_light},
+            ],
+            eps=1e-15,
+        )
 
     # --- persistence ------------------------------------------------------------------------------
     def to_json(self) -> dict[str, Any]:
@@ -288,10 +324,10 @@ class PhotometricModel(torch.nn.Module):
         return {
             "format": FORMAT,
             "description": "colour = albedo * s^(1/gamma); s = gain(frame) * V(rho) * P(cos_axis) * "
-                           "(ambient + (1 - ambient) * |n.l|) * (reference_distance / d)^falloff_power; "
-                           "V = exp(sum_j vignetting[j-1] * rho^(2j)), P = exp(sum_j profile[j-1] * "
-                           "(1 - cos_axis)^j); gains of other frames: linear in log gain over the frame "
-                           "index. First learned frame has gain 1 (gauge). See docs/photometric.md.",
+            "(ambient + (1 - ambient) * |n.l|) * (reference_distance / d)^falloff_power; "
+            "V = exp(sum_j vignetting[j-1] * rho^(2j)), P = exp(sum_j profile[j-1] * "
+            "(1 - cos_axis)^j); gains of other frames: linear in log gain over the frame "
+            "index. First learned frame has gain 1 (gauge). See docs/photometric.md.",
             "config": asdict(self.config),
             "reference_distance": self.reference_distance,
             "field_stop": {"cx": self.field_stop[0], "cy": self.field_stop[1], "radius": self.field_stop[2]},
@@ -299,13 +335,18 @@ class PhotometricModel(torch.nn.Module):
             "profile": self.profile.detach().cpu().tolist(),
             "vignetting": self.vignetting.detach().cpu().tolist(),
             "ambient": float(self.ambient().detach()),
-            "frames": [{"index": f, "gain": [float(math.exp(x)) for x in row],
-                        **({"bias": [float(b) for b in self.bias[i].detach().cpu()]} if self.config.colour_bias else {})}
-                       for i, (f, row) in enumerate(zip(self.frames, logs))],
+            "frames": [
+                {
+                    "index": f,
+                    "gain": [float(math.exp(x)) for x in row],
+                    **({"bias": [float(b) for b in self.bias[i].detach().cpu()]} if self.config.colour_bias else {}),
+                }
+                for i, (f, row) in enumerate(zip(self.frames, logs))
+            ],
         }
 
     @classmethod
-    def from_json(cls, data: dict[str, Any]) -> "PhotometricModel":
+    def from_json(cls, data: dict[str, Any]) -> PhotometricModel:
         """Rebuild a model written by :meth:`to_json` (bad content → ``ArthrosplatError``)."""
         try:
             if data.get("format") != FORMAT:
@@ -313,13 +354,20 @@ class PhotometricModel(torch.nn.Module):
             config = PhotometricConfig(**data["config"])
             stop = data["field_stop"]
             size = data["image_size"]
-            model = cls([row["index"] for row in data["frames"]], data["reference_distance"],
-                        (stop["cx"], stop["cy"], stop["radius"]), (size["width"], size["height"]), config)
-            gains = np.array([row["gain"] for row in sorted(data["frames"], key=lambda r: r["index"])],
-                             dtype=np.float64)
+            model = cls(
+                [row["index"] for row in data["frames"]],
+                data["reference_distance"],
+                (stop["cx"], stop["cy"], stop["radius"]),
+                (size["width"], size["height"]),
+                config,
+            )
+            gains = np.array(
+                [row["gain"] for row in sorted(data["frames"], key=lambda r: r["index"])], dtype=np.float64
+            )
             if gains.shape != tuple(model.log_gain.shape) or not (gains > 0).all():
-                raise ArthrosplatError(f"photometric gains have shape {gains.shape}, expected "
-                                       f"{tuple(model.log_gain.shape)}, all > 0")
+                raise ArthrosplatError(
+                    f"photometric gains have shape {gains.shape}, expected {tuple(model.log_gain.shape)}, all > 0"
+                )
             profile = np.asarray(data["profile"], dtype=np.float64)
             vignetting = np.asarray(data["vignetting"], dtype=np.float64)
             if profile.shape != (config.profile_order,) or vignetting.shape != (config.vignetting_order,):
@@ -343,7 +391,7 @@ class PhotometricModel(torch.nn.Module):
         return model
 
     @classmethod
-    def load(cls, path: str | Path) -> "PhotometricModel":
+    def load(cls, path: str | Path) -> PhotometricModel:
         """Read ``photometric.json``."""
         from arthrosplat.io import read_json
 
@@ -374,7 +422,11 @@ def model_for_scene(scene: Any, config: PhotometricConfig | None = None) -> Phot
     if not scene.train:
         raise ArthrosplatError("the photometric model needs training views")
     first = scene.train[0]
-    model = PhotometricModel([view.frame for view in scene.train], scene.scene_scale,
-                             field_stop_from_mask(first.mask.detach().cpu().numpy()), (first.width, first.height),
-                             config)
+    model = PhotometricModel(
+        [view.frame for view in scene.train],
+        scene.scene_scale,
+        field_stop_from_mask(first.mask.detach().cpu().numpy()),
+        (first.width, first.height),
+        config,
+    )
     return model.to(first.image.device)

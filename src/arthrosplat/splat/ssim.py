@@ -60,8 +60,10 @@ def ssim_map(
         SSIM map, 1 where the images agree, differentiable in both inputs.
     """
     if image_a.shape != image_b.shape or image_a.dim() != 4:
-        raise ValueError(f"ssim_map needs two [B, C, H, W] images of one shape, got {tuple(image_a.shape)} "
-                         f"and {tuple(image_b.shape)}")
+        raise ValueError(
+            f"ssim_map needs two [B, C, H, W] images of one shape, got {tuple(image_a.shape)} "
+            f"and {tuple(image_b.shape)}"
+        )
     if padding not in ("valid", "same"):
         raise ValueError(f"padding must be 'valid' or 'same', got {padding!r}")
     taps = gaussian_window(window_size, sigma, dtype=image_a.dtype).to(image_a.device)
@@ -71,8 +73,9 @@ def ssim_map(
     # that when it is a constant target (training) autograd neither keeps nor back-propagates
     # them: 6 of the 15 blurred channels (docs/training.md, "Profile").
     channels = image_a.shape[1]
-    mu_a, e_aa, e_ab = torch.split(_filter(torch.cat([image_a, image_a * image_a, image_a * image_b], dim=1),
-                                           taps, padding), channels, dim=1)
+    mu_a, e_aa, e_ab = torch.split(
+        _filter(torch.cat([image_a, image_a * image_a, image_a * image_b], dim=1), taps, padding), channels, dim=1
+    )
     mu_b, e_bb = torch.split(_filter(torch.cat([image_b, image_b * image_b], dim=1), taps, padding), channels, dim=1)
     var_a = e_aa - mu_a * mu_a
     var_b = e_bb - mu_b * mu_b

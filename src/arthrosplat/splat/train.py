@@ -148,8 +148,10 @@ class TrainConfig:
             raise ArthrosplatError("depth_render 'plane' needs flat Gaussians (their z axis is the plane normal)")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ArthrosplatError(f"device must be auto, cpu or cuda, got {self.device!r}")
-        for name, value in (("init_points (--init-points)", self.init_points),
-                            ("densify.max_gaussians (--max-gaussians)", self.densify.max_gaussians)):
+        for name, value in (
+            ("init_points (--init-points)", self.init_points),
+            ("densify.max_gaussians (--max-gaussians)", self.densify.max_gaussians),
+        ):
             if value < 1:
                 raise ArthrosplatError(f"{name} must be at least 1, got {value}")
         if self.checkpoint_every < 0:
@@ -157,15 +159,16 @@ class TrainConfig:
         if not self.losses.opacity >= 0:
             raise ArthrosplatError(f"losses.opacity (--opacity-weight) must be ≥ 0, got {self.losses.opacity}")
         if not 0.0 <= self.losses.robust_percentile < 1.0:
-            raise ArthrosplatError(f"losses.robust_percentile (--robust-percentile) must be in [0, 1), "
-                                   f"got {self.losses.robust_percentile}")
+            raise ArthrosplatError(
+                f"losses.robust_percentile (--robust-percentile) must be in [0, 1), got {self.losses.robust_percentile}"
+            )
         device_for(self)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         data = dict(data)
         losses = LossWeights(**data.pop("losses", {}))
         densify = DensifyStrategy(**data.pop("densify", {}))
@@ -236,8 +239,9 @@ def resize_view(view: View, factor: int) -> View:
     if view.depth is not None:
         valid = (view.depth > 0).to(view.depth.dtype)
         valid_share = area(valid)
-        out.depth = torch.where(valid_share > 0.5, area(view.depth * valid) / valid_share.clamp_min(1e-12),
-                                torch.zeros_like(valid_share))
+        out.depth = torch.where(
+            valid_share > 0.5, area(view.depth * valid) / valid_share.clamp_min(1e-12), torch.zeros_like(valid_share)
+        )
         out.confidence = area(view.confidence * valid) / valid_share.clamp_min(1e-12)
         out.normals = normalize_normals(area(view.normals))
     return out
@@ -282,8 +286,9 @@ def load_scene(paths: RunPaths, conf: TrainConfig, device: torch.device) -> Scen
     row_of_frame = {int(f): r for r, f in enumerate(indices)}
     missing = [int(k) for k in smap.keyframe_indices if int(k) not in row_of_frame]
     if missing:
-        raise ArthrosplatError(f"keyframes {missing[:5]} have no ingested frame in {paths.frames_dir}; "
-                               f"rerun with --force")
+        raise ArthrosplatError(
+            f"keyframes {missing[:5]} have no ingested frame in {paths.frames_dir}; rerun with --force"
+        )
     K = torch.tensor(camera.K, dtype=torch.float32, device=device)
     mask_t = torch.tensor(mask, dtype=torch.float32, device=device)
 
@@ -297,11 +302,14 @@ def load_scene(paths: RunPaths, conf: TrainConfig, device: torch.device) -> Scen
             normals = load_npy(paths.depth_array("normals", frame), "pseudo normals")
             shape = (camera.height, camera.width)
             if depth.shape != shape or confidence.shape != shape or normals.shape != shape + (3,):
-                raise ArthrosplatError(f"pseudo depth of frame {frame} in {paths.depth_dir} does not match the "
-                                       f"{camera.width}x{camera.height} frames; rerun depth with --force")
+                raise ArthrosplatError(
+                    f"pseudo depth of frame {frame} in {paths.depth_dir} does not match the "
+                    f"{camera.width}x{camera.height} frames; rerun depth with --force"
+                )
             if not (np.isfinite(depth).all() and np.isfinite(normals).all()):
-                raise ArthrosplatError(f"pseudo depth of frame {frame} in {paths.depth_dir} has NaN/inf; "
-                                       f"rerun depth with --force")
+                raise ArthrosplatError(
+                    f"pseudo depth of frame {frame} in {paths.depth_dir} has NaN/inf; rerun depth with --force"
+                )
             view.depth = torch.tensor(depth, dtype=torch.float32, device=device)
             view.confidence = torch.tensor(confidence, dtype=torch.float32, device=device).clamp(0, 1)
             view.normals = torch.tensor(normals, dtype=torch.float32, device=device)
@@ -323,14 +331,25 @@ def load_scene(paths: RunPaths, conf: TrainConfig, device: torch.device) -> Scen
         held_frames = []
     # Scene scale: the median z-depth of the map points in the keyframes that see them.
     T_cam_world = invert_pose(smap.T_world_cam)
-    cam_points = np.einsum("oij,oj->oi", T_cam_world[smap.obs_keyframe, :3, :3], smap.points[smap.obs_point]) \
+    cam_points = (
+        np.einsum("oij,oj->oi", T_cam_world[smap.obs_keyframe, :3, :3], smap.points[smap.obs_point])
         + T_cam_world[smap.obs_keyframe, :3, 3]
+    )
     z = cam_points[:, 2][cam_points[:, 2] > 0]
     if z.size == 0:
         z = np.concatenate([v.depth[v.depth > 0].cpu().numpy() for v in train]) if train else np.ones(1)
     scene_scale = float(np.median(z)) if z.size else 1.0
-    return Scene(camera, train, held_keyframes, held_frames, smap.points, smap.colors, scene_scale,
-                 n_frames=len(indices), n_keyframes=len(smap.keyframe_indices))
+    return Scene(
+        camera,
+        train,
+        held_keyframes,
+        held_frames,
+        smap.points,
+        smap.colors,
+        scene_scale,
+        n_frames=len(indices),
+        n_keyframes=len(smap.keyframe_indices),
+    )
 
 
 # --- initialisation ---------------------------------------------------------------------------
@@ -340,12 +359,16 @@ def initial_parameters(scene: Scene, conf: TrainConfig) -> torch.nn.ParameterDic
     if conf.init == "depth":
         K = scene.train[0].K.cpu().numpy().astype(np.float64)
         points, colors, normals = points_from_depth(
-            [v.depth.cpu().numpy() for v in scene.train], [v.confidence.cpu().numpy() for v in scene.train],
+            [v.depth.cpu().numpy() for v in scene.train],
+            [v.confidence.cpu().numpy() for v in scene.train],
             [v.normals.cpu().numpy() for v in scene.train],
             [np.round(v.image.cpu().numpy() * 255).astype(np.uint8) for v in scene.train],
-            scene.train[0].mask.cpu().numpy() > 0.5, K,
+            scene.train[0].mask.cpu().numpy() > 0.5,
+            K,
             np.stack([invert_pose(v.viewmat.cpu().numpy().astype(np.float64)) for v in scene.train]),
-            target_points=conf.init_points, min_confidence=conf.min_confidence, seed=conf.seed,
+            target_points=conf.init_points,
+            min_confidence=conf.min_confidence,
+            seed=conf.seed,
         )
         if len(points) == 0:
             raise ArthrosplatError("no confident pseudo-depth pixel to initialise from; use --init sparse")
@@ -363,8 +386,9 @@ def initial_parameters(scene: Scene, conf: TrainConfig) -> torch.nn.ParameterDic
     quats = quats_from_normals(normals)
     if not conf.flat and conf.init == "sparse":
         quats = rng.normal(size=quats.shape)  # isotropic blobs: orientation carries no information yet
-    params = make_parameters(points, colors, scales, quats, sh_degree=conf.sh_degree, opacity=conf.init_opacity,
-                             flat_log_scale=flat_log)
+    params = make_parameters(
+        points, colors, scales, quats, sh_degree=conf.sh_degree, opacity=conf.init_opacity, flat_log_scale=flat_log
+    )
     return params
 
 
@@ -373,13 +397,21 @@ def flat_log_scale(scene: Scene, conf: TrainConfig) -> float | None:
     return math.log(scene.scene_scale * 1e-4) if conf.flat else None
 
 
-def make_optimizers(params: torch.nn.ParameterDict, conf: TrainConfig, scene_scale: float) -> dict[str, torch.optim.Adam]:
+def make_optimizers(
+    params: torch.nn.ParameterDict, conf: TrainConfig, scene_scale: float
+) -> dict[str, torch.optim.Adam]:
     """One Adam per parameter (the strategy swaps tensors in and out of them).
 
     PyTorch's fused Adam (one kernel per tensor instead of a dozen elementwise ops): 2.4 instead
     of 6.1 ms CPU per step for 40 k Gaussians, the same update (docs/training.md, "Profile")."""
-    rates = {"means": conf.lr_means * scene_scale, "quats": conf.lr_quats, "scales": conf.lr_scales,
-             "opacities": conf.lr_opacities, "sh0": conf.lr_sh0, "shN": conf.lr_shN}
+    rates = {
+        "means": conf.lr_means * scene_scale,
+        "quats": conf.lr_quats,
+        "scales": conf.lr_scales,
+        "opacities": conf.lr_opacities,
+        "sh0": conf.lr_sh0,
+        "shN": conf.lr_shN,
+    }
     return {name: torch.optim.Adam([params[name]], lr=rates[name], eps=1e-15, fused=True) for name in PARAM_NAMES}
 
 
@@ -406,9 +438,16 @@ def camera_for_step(seed: int, step: int, n_views: int) -> int:
 
 
 # --- rendering and losses ----------------------------------------------------------------------
-def render_view(params: torch.nn.ParameterDict, view: View, *, sh_degree: int, flat_log: float | None,
-                render_mode: str, backend: str, photometric: PhotometricModel | None = None
-                ) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
+def render_view(
+    params: torch.nn.ParameterDict,
+    view: View,
+    *,
+    sh_degree: int,
+    flat_log: float | None,
+    render_mode: str,
+    backend: str,
+    photometric: PhotometricModel | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
     """Render one view: ``(channels [H, W, X], alpha [H, W], meta)`` (black background).
 
     With ``photometric`` the SH colour is the albedo, lit by the scope's light and exposed as
@@ -418,21 +457,39 @@ def render_view(params: torch.nn.ParameterDict, view: View, *, sh_degree: int, f
     means, quats, scales, opacities, sh = activated(params, flat_log)
     features, degree = sh, sh_degree
     if photometric is not None:
-        features = photometric.colors_from_sh(means, quats, scales, sh, sh_degree, view.viewmat[None], view.K[None],
-                                              view.width, view.height, [view.frame])
+        features = photometric.colors_from_sh(
+            means, quats, scales, sh, sh_degree, view.viewmat[None], view.K[None], view.width, view.height, [view.frame]
+        )
         degree = None
     colors, alphas, meta = rasterization(
-        means, quats, scales, opacities, features, view.viewmat[None], view.K[None], view.width, view.height,
-        sh_degree=degree, render_mode=render_mode, backend=backend,
+        means,
+        quats,
+        scales,
+        opacities,
+        features,
+        view.viewmat[None],
+        view.K[None],
+        view.width,
+        view.height,
+        sh_degree=degree,
+        render_mode=render_mode,
+        backend=backend,
         backgrounds=torch.zeros(1, 3, device=means.device, dtype=means.dtype),
     )
     meta["activated_opacities"] = opacities
     return colors[0], alphas[0, ..., 0], meta
 
 
-def training_loss(conf: TrainConfig, weights: dict[str, float], view: View, channels: torch.Tensor,
-                  alpha: torch.Tensor, meta: dict[str, Any], robust: RobustMask | None = None,
-                  progress: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
+def training_loss(
+    conf: TrainConfig,
+    weights: dict[str, float],
+    view: View,
+    channels: torch.Tensor,
+    alpha: torch.Tensor,
+    meta: dict[str, Any],
+    robust: RobustMask | None = None,
+    progress: float = 0.0,
+) -> tuple[torch.Tensor, dict[str, float]]:
     """The total loss of one rendered training view and its terms (for logging).
 
     ``robust`` (with the training ``progress``) weights out the pixels the static model cannot
@@ -443,11 +500,12 @@ def training_loss(conf: TrainConfig, weights: dict[str, float], view: View, chan
     inlier = torch.ones_like(view.mask)
     if robust is not None:
         inlier = robust((rgb.detach() - view.image).abs().mean(dim=-1), photometric_weight, progress)
-    terms: dict[str, torch.Tensor] = {"photometric": photometric_loss(rgb, view.image, photometric_weight * inlier,
-                                                                      conf.losses.ssim_lambda)}
+    terms: dict[str, torch.Tensor] = {
+        "photometric": photometric_loss(rgb, view.image, photometric_weight * inlier, conf.losses.ssim_lambda)
+    }
     geometric_weight = view.mask * view.confidence * inlier
     if weights["consistency"] > 0 or weights["normal"] > 0 or weights["smoothness"] > 0:
-        rendered = normalize_normals(channels[..., 4:7])      # once for every normal term
+        rendered = normalize_normals(channels[..., 4:7])  # once for every normal term
     if weights["depth"] > 0 or weights["consistency"] > 0:
         depth = channels[..., 3]
         if weights["depth"] > 0:
@@ -484,9 +542,15 @@ def render_mode_for(weights: dict[str, float], depth_render: str = "expected") -
 
 
 # --- checkpoints ---------------------------------------------------------------------------------
-def save_checkpoint(path: Path, step: int, params: torch.nn.ParameterDict, optimizers: dict[str, torch.optim.Adam],
-                    strategy_state: dict[str, Any], photometric: PhotometricModel | None = None,
-                    photometric_optimizer: torch.optim.Adam | None = None) -> None:
+def save_checkpoint(
+    path: Path,
+    step: int,
+    params: torch.nn.ParameterDict,
+    optimizers: dict[str, torch.optim.Adam],
+    strategy_state: dict[str, Any],
+    photometric: PhotometricModel | None = None,
+    photometric_optimizer: torch.optim.Adam | None = None,
+) -> None:
     """Write a checkpoint atomically: a flat dict of tensors (loadable with ``weights_only=True``).
 
     The photometric model (state and Adam moments) goes into the same file, so a resumed run
@@ -514,31 +578,39 @@ def save_checkpoint(path: Path, step: int, params: torch.nn.ParameterDict, optim
     write_bytes_atomic(path, buffer.getvalue())
 
 
-def load_checkpoint(path: Path, conf: TrainConfig, device: torch.device,
-                    photometric: PhotometricModel | None = None, photometric_optimizer: torch.optim.Adam | None = None
-                    ) -> tuple[int, torch.nn.ParameterDict, dict[str, torch.optim.Adam], dict[str, Any]]:
+def load_checkpoint(
+    path: Path,
+    conf: TrainConfig,
+    device: torch.device,
+    photometric: PhotometricModel | None = None,
+    photometric_optimizer: torch.optim.Adam | None = None,
+) -> tuple[int, torch.nn.ParameterDict, dict[str, torch.optim.Adam], dict[str, Any]]:
     """Restore ``(step, params, optimizers, strategy_state)`` from :func:`save_checkpoint`'s file.
 
     A ``photometric`` model and its optimizer, when given, are restored in place.
     """
     try:
         data = torch.load(path, map_location=device, weights_only=True)
-        params = torch.nn.ParameterDict({name: torch.nn.Parameter(data[f"param/{name}"].contiguous())
-                                         for name in PARAM_NAMES})
+        params = torch.nn.ParameterDict(
+            {name: torch.nn.Parameter(data[f"param/{name}"].contiguous()) for name in PARAM_NAMES}
+        )
         scene_scale = float(data["strategy/scene_scale"])
         step = int(data["step"])
     except (KeyError, RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError) as exc:
-        raise ArthrosplatError(f"checkpoint {path} is unreadable ({type(exc).__name__}: {exc}); "
-                               f"rerun the splat stage with --force") from None
+        raise ArthrosplatError(
+            f"checkpoint {path} is unreadable ({type(exc).__name__}: {exc}); rerun the splat stage with --force"
+        ) from None
     optimizers = make_optimizers(params, conf, scene_scale)
     for name in PARAM_NAMES:
         _restore_adam_moments(optimizers[name], params[name], data, f"adam/{name}")
     if photometric is not None:
         prefix = "photometric/state/"
-        saved = {key[len(prefix):]: value for key, value in data.items() if key.startswith(prefix)}
+        saved = {key[len(prefix) :]: value for key, value in data.items() if key.startswith(prefix)}
         if not saved:
-            raise ArthrosplatError(f"checkpoint {path} holds no photometric model but training asks for one; "
-                                   f"rerun the splat stage with --force")
+            raise ArthrosplatError(
+                f"checkpoint {path} holds no photometric model but training asks for one; "
+                f"rerun the splat stage with --force"
+            )
         photometric.load_state_dict(saved)
         if photometric_optimizer is not None:
             for name, param in photometric.named_parameters():
@@ -551,21 +623,34 @@ def load_checkpoint(path: Path, conf: TrainConfig, device: torch.device,
 
 def _adam_moments(optimizer: torch.optim.Adam, param: torch.Tensor, prefix: str) -> dict[str, torch.Tensor]:
     moments = optimizer.state.get(param, {})
-    return {f"{prefix}/{key}": torch.as_tensor(moments[key]).detach().cpu().clone()
-            for key in ("exp_avg", "exp_avg_sq", "step") if key in moments}
+    return {
+        f"{prefix}/{key}": torch.as_tensor(moments[key]).detach().cpu().clone()
+        for key in ("exp_avg", "exp_avg_sq", "step")
+        if key in moments
+    }
 
 
-def _restore_adam_moments(optimizer: torch.optim.Adam, param: torch.Tensor, data: dict[str, torch.Tensor],
-                          prefix: str) -> None:
+def _restore_adam_moments(
+    optimizer: torch.optim.Adam, param: torch.Tensor, data: dict[str, torch.Tensor], prefix: str
+) -> None:
     if f"{prefix}/exp_avg" in data:
-        optimizer.state[param] = {"step": data[f"{prefix}/step"].cpu(), "exp_avg": data[f"{prefix}/exp_avg"],
-                                  "exp_avg_sq": data[f"{prefix}/exp_avg_sq"]}
+        optimizer.state[param] = {
+            "step": data[f"{prefix}/step"].cpu(),
+            "exp_avg": data[f"{prefix}/exp_avg"],
+            "exp_avg_sq": data[f"{prefix}/exp_avg_sq"],
+        }
 
 
 # --- evaluation ------------------------------------------------------------------------------------
 @torch.no_grad()
-def evaluate_views(params: torch.nn.ParameterDict, views: list[View], conf: TrainConfig, flat_log: float | None,
-                   render_dir: Path | None = None, photometric: PhotometricModel | None = None) -> dict[str, Any]:
+def evaluate_views(
+    params: torch.nn.ParameterDict,
+    views: list[View],
+    conf: TrainConfig,
+    flat_log: float | None,
+    render_dir: Path | None = None,
+    photometric: PhotometricModel | None = None,
+) -> dict[str, Any]:
     """PSNR and SSIM inside the FOV mask for each view; optional side-by-side PNGs ``input | render``.
 
     PSNR uses the mean squared error over FOV pixels and channels (images in 0..1). SSIM is the
@@ -573,8 +658,15 @@ def evaluate_views(params: torch.nn.ParameterDict, views: list[View], conf: Trai
     """
     per_frame = []
     for view in views:
-        channels, _, _ = render_view(params, view, sh_degree=conf.sh_degree, flat_log=flat_log,
-                                     render_mode="RGB", backend=conf.backend, photometric=photometric)
+        channels, _, _ = render_view(
+            params,
+            view,
+            sh_degree=conf.sh_degree,
+            flat_log=flat_log,
+            render_mode="RGB",
+            backend=conf.backend,
+            photometric=photometric,
+        )
         render = channels[..., :3].clamp(0, 1) * view.mask[..., None]
         target = view.image * view.mask[..., None]
         inside = view.mask > 0.5
@@ -607,9 +699,16 @@ def export_model(paths: RunPaths, params: torch.nn.ParameterDict, flat_log: floa
 
 
 # --- the stage -----------------------------------------------------------------------------------------
-def train(scene: Scene, conf: TrainConfig, device: torch.device, *, checkpoints: Path | None = None,
-          resume: bool = True, stop_after: int | None = None, photometric: PhotometricModel | None = None
-          ) -> tuple[torch.nn.ParameterDict, dict[str, Any]]:
+def train(
+    scene: Scene,
+    conf: TrainConfig,
+    device: torch.device,
+    *,
+    checkpoints: Path | None = None,
+    resume: bool = True,
+    stop_after: int | None = None,
+    photometric: PhotometricModel | None = None,
+) -> tuple[torch.nn.ParameterDict, dict[str, Any]]:
     """Optimise the Gaussians on ``scene.train``.
 
     Args:
@@ -628,8 +727,9 @@ def train(scene: Scene, conf: TrainConfig, device: torch.device, *, checkpoints:
     if not scene.train:
         raise ArthrosplatError("no training keyframes (all held out?); lower --hold-every or add frames")
     flat_log = flat_log_scale(scene, conf)
-    strategy = replace(conf.densify, refine_stop_iter=min(conf.densify.refine_stop_iter,
-                                                          int(conf.densify_until * conf.iterations)))
+    strategy = replace(
+        conf.densify, refine_stop_iter=min(conf.densify.refine_stop_iter, int(conf.densify_until * conf.iterations))
+    )
     start = 0
     latest = None
     if checkpoints is not None and resume:
@@ -646,10 +746,18 @@ def train(scene: Scene, conf: TrainConfig, device: torch.device, *, checkpoints:
         state = strategy.initialize_state(scene.scene_scale)
     strategy.check_sanity(params, optimizers)
     levels: dict[int, list[View]] = {}
-    history: dict[str, Any] = {"steps": [], "densify": [], "resumed_from": start, "initial_gaussians": len(params["means"])}
+    history: dict[str, Any] = {
+        "steps": [],
+        "densify": [],
+        "resumed_from": start,
+        "initial_gaussians": len(params["means"]),
+    }
     end = conf.iterations if stop_after is None else min(conf.iterations, stop_after)
-    robust = (RobustMask(conf.losses.robust_percentile, conf.losses.robust_warmup)
-              if conf.losses.robust_percentile > 0 else None)
+    robust = (
+        RobustMask(conf.losses.robust_percentile, conf.losses.robust_warmup)
+        if conf.losses.robust_percentile > 0
+        else None
+    )
     if robust is not None:
         robust.threshold = state.get("robust_threshold")
     progress = tqdm(range(start, end), desc="splat", unit="it", initial=start, total=conf.iterations)
@@ -661,9 +769,15 @@ def train(scene: Scene, conf: TrainConfig, device: torch.device, *, checkpoints:
         weights = conf.losses.at(step / conf.iterations)
         optimizers["means"].param_groups[0]["lr"] = means_learning_rate(conf, state["scene_scale"], step)
         sh_degree = min(conf.sh_degree, step // max(conf.sh_every, 1))
-        channels, alpha, meta = render_view(params, view, sh_degree=sh_degree, flat_log=flat_log,
-                                            render_mode=render_mode_for(weights, conf.depth_render), backend=conf.backend,
-                                            photometric=photometric)
+        channels, alpha, meta = render_view(
+            params,
+            view,
+            sh_degree=sh_degree,
+            flat_log=flat_log,
+            render_mode=render_mode_for(weights, conf.depth_render),
+            backend=conf.backend,
+            photometric=photometric,
+        )
         loss, terms = training_loss(conf, weights, view, channels, alpha, meta, robust, step / conf.iterations)
         if photometric is not None:
             loss = loss + photometric.regulariser()
@@ -676,8 +790,15 @@ def train(scene: Scene, conf: TrainConfig, device: torch.device, *, checkpoints:
         if any(report.values()):
             history["densify"].append({"step": step, **report, "gaussians": len(params["means"])})
         if step % 25 == 0 or step == end - 1:
-            history["steps"].append({"step": step, "loss": float(loss.detach()), **terms,
-                                     "gaussians": len(params["means"]), "resolution": factor})
+            history["steps"].append(
+                {
+                    "step": step,
+                    "loss": float(loss.detach()),
+                    **terms,
+                    "gaussians": len(params["means"]),
+                    "resolution": factor,
+                }
+            )
             progress.set_postfix(loss=f"{float(loss.detach()):.4f}", n=len(params["means"]))
         done = step + 1
         if checkpoints is not None and ((conf.checkpoint_every and done % conf.checkpoint_every == 0) or done == end):
@@ -690,8 +811,9 @@ def train(scene: Scene, conf: TrainConfig, device: torch.device, *, checkpoints:
     return params, history
 
 
-def _write_checkpoint(folder: Path, step: int, params, optimizers, state, photometric=None,
-                      photometric_optimizer=None) -> None:
+def _write_checkpoint(
+    folder: Path, step: int, params, optimizers, state, photometric=None, photometric_optimizer=None
+) -> None:
     path = folder / f"step_{step:06d}.pt"
     save_checkpoint(path, step, params, optimizers, state, photometric, photometric_optimizer)
     for older in folder.glob("step_*.pt"):
@@ -722,8 +844,13 @@ def _train_stage(conf: TrainConfig, paths: RunPaths, force: bool) -> tuple[dict[
         remove_written(ckpt_dir)
         write_json(ckpt_config, expected)
     scene = load_scene(paths, conf, device)
-    log.info("splat: %d training keyframes, %d held-out keyframes, %d held-out frames, scene scale %.4g",
-             len(scene.train), len(scene.held_keyframes), len(scene.held_frames), scene.scene_scale)
+    log.info(
+        "splat: %d training keyframes, %d held-out keyframes, %d held-out frames, scene scale %.4g",
+        len(scene.train),
+        len(scene.held_keyframes),
+        len(scene.held_frames),
+        scene.scene_scale,
+    )
     train_started = time.time()
     from arthrosplat.splat.photometric import model_for_scene
 
@@ -770,10 +897,19 @@ def _train_stage(conf: TrainConfig, paths: RunPaths, force: bool) -> tuple[dict[
         "history": history,
     }
     write_json(paths.train_summary, summary)
-    log.info("splat: %d Gaussians, held-out PSNR %.2f SSIM %.3f", counts["gaussians"],
-             summary["heldout_psnr"] or float("nan"), summary["heldout_ssim"] or float("nan"))
-    outputs = [paths.splat_ply, paths.points_ply, paths.train_summary, *([render_dir] if render_dir.exists() else []),
-               *([paths.photometric] if photometric is not None else [])]
+    log.info(
+        "splat: %d Gaussians, held-out PSNR %.2f SSIM %.3f",
+        counts["gaussians"],
+        summary["heldout_psnr"] or float("nan"),
+        summary["heldout_ssim"] or float("nan"),
+    )
+    outputs = [
+        paths.splat_ply,
+        paths.points_ply,
+        paths.train_summary,
+        *([render_dir] if render_dir.exists() else []),
+        *([paths.photometric] if photometric is not None else []),
+    ]
     return summary, outputs
 
 

@@ -44,7 +44,7 @@ class View:
     height: int
 
     @classmethod
-    def from_viser(cls, position, wxyz, fov: float, aspect: float, long_side: int = VIEW_LONG_SIDE) -> "View":
+    def from_viser(cls, position, wxyz, fov: float, aspect: float, long_side: int = VIEW_LONG_SIDE) -> View:
         """From a viser camera (``fov`` vertical, radians; ``aspect`` width / height)."""
         if aspect >= 1:
             width, height = long_side, max(8, round(long_side / aspect))
@@ -52,7 +52,9 @@ class View:
             width, height = max(8, round(long_side * aspect)), long_side
         f = 0.5 * height / np.tan(0.5 * fov)
         K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
-        return cls(make_pose(quat_wxyz_to_rotmat(np.asarray(wxyz, float)), np.asarray(position, float)), K, width, height)
+        return cls(
+            make_pose(quat_wxyz_to_rotmat(np.asarray(wxyz, float)), np.asarray(position, float)), K, width, height
+        )
 
     def focal(self) -> float:
         return float(self.K[0, 0])
@@ -85,8 +87,10 @@ class ViewerApp:
             # Taken between the check and the server's bind: viser moved to the next port on its own.
             taken = self.server.get_port()
             self.server.stop()
-            raise ArthrosplatError(f"port {port} on {host} was taken while the viewer started (viser fell back to "
-                                   f"{taken}); choose another with --port, or --port 0 for a free one")
+            raise ArthrosplatError(
+                f"port {port} on {host} was taken while the viewer started (viser fell back to "
+                f"{taken}); choose another with --port, or --port 0 for a free one"
+            )
         self._add_scene()
         self._add_gui()
         self.show_frame(int(self.indices[0]))
@@ -103,13 +107,15 @@ class ViewerApp:
     def _add_scene(self) -> None:
         model = self.session.model
         self.extent = float(np.linalg.norm(np.ptp(self.poses[:, :3, 3], axis=0))) or float(
-            np.median(np.linalg.norm(model.means.numpy() - self.poses[0, :3, 3], axis=1)))
+            np.median(np.linalg.norm(model.means.numpy() - self.poses[0, :3, 3], axis=1))
+        )
         self._draw_splats()
         centres = self.poses[:, :3, 3]
         if len(centres) > 1:
             segments = np.stack([centres[:-1], centres[1:]], axis=1)
-            self.server.scene.add_line_segments("/camera_path", segments, (255, 200, 0), thickness=2.0,
-                                                thickness_units="screen")
+            self.server.scene.add_line_segments(
+                "/camera_path", segments, (255, 200, 0), thickness=2.0, thickness_units="screen"
+            )
         camera = self.session.camera
         fov = 2 * np.arctan(camera.height / (2 * camera.fy))
         self.frustum_fov, self.frustum_aspect = float(fov), camera.width / camera.height
@@ -119,9 +125,16 @@ class ViewerApp:
             row = int(np.nonzero(self.indices == index)[0][0])
             T = self.poses[row]
             self.server.scene.add_camera_frustum(
-                f"/keyframes/{int(index):06d}", fov=self.frustum_fov, aspect=self.frustum_aspect,
-                scale=frustum_scale, color=(120, 120, 255), thickness=1.5, thickness_units="screen",
-                wxyz=rotmat_to_quat_wxyz(T[:3, :3]), position=T[:3, 3])
+                f"/keyframes/{int(index):06d}",
+                fov=self.frustum_fov,
+                aspect=self.frustum_aspect,
+                scale=frustum_scale,
+                color=(120, 120, 255),
+                thickness=1.5,
+                thickness_units="screen",
+                wxyz=rotmat_to_quat_wxyz(T[:3, :3]),
+                position=T[:3, 3],
+            )
         self.current_frustum = None
         self.frustum_scale = frustum_scale
         for mark in self.session.landmarks():
@@ -160,24 +173,30 @@ class ViewerApp:
     def _draw_splats(self) -> None:
         model = self.session.model
         self.splats = self.server.scene.add_gaussian_splats(
-            "/model", centers=model.means.numpy().astype(np.float32), covariances=model.covariances().astype(np.float32),
+            "/model",
+            centers=model.means.numpy().astype(np.float32),
+            covariances=model.covariances().astype(np.float32),
             rgbs=self.splat_colours().astype(np.float32),
-            opacities=model.opacities.numpy().astype(np.float32)[:, None])
+            opacities=model.opacities.numpy().astype(np.float32)[:, None],
+        )
 
     def _draw_landmark(self, mark: dict[str, Any]) -> None:
         radius = 0.01 * max(self.extent, 1e-6)
-        self.server.scene.add_icosphere(f"/landmarks/{mark['name']}", radius=radius, color=tuple(mark["color"]),
-                                        position=tuple(mark["point"]))
+        self.server.scene.add_icosphere(
+            f"/landmarks/{mark['name']}", radius=radius, color=tuple(mark["color"]), position=tuple(mark["point"])
+        )
         self.server.scene.add_label(f"/landmarks/{mark['name']}/label", mark["name"])
 
     def _draw_measurement(self, record: dict[str, Any], name: str) -> None:
         p1, p2 = np.asarray(record["p1"], float), np.asarray(record["p2"], float)
         path = np.asarray(record.get("geodesic_path") or [p1, p2], float)
         segments = np.stack([path[:-1], path[1:]], axis=1)
-        self.server.scene.add_line_segments(f"/measurements/{name}", segments, (0, 255, 120), thickness=3.0,
-                                            thickness_units="screen")
-        self.server.scene.add_label(f"/measurements/{name}/label", _distance_text(record),
-                                    position=tuple(0.5 * (p1 + p2)))
+        self.server.scene.add_line_segments(
+            f"/measurements/{name}", segments, (0, 255, 120), thickness=3.0, thickness_units="screen"
+        )
+        self.server.scene.add_label(
+            f"/measurements/{name}/label", _distance_text(record), position=tuple(0.5 * (p1 + p2))
+        )
 
     # --- gui -----------------------------------------------------------------------------
     def _add_gui(self) -> None:
@@ -186,8 +205,9 @@ class ViewerApp:
         self.display = gui.add_dropdown("display", DISPLAYS, initial_value=DISPLAYS[0])
         # A run trained with the scope's light model renders either as the scope saw the frame
         # or as the evenly lit tissue splat.ply holds; without the model both are the SH colours.
-        self.lighting = gui.add_dropdown("rendered view lighting", LIGHTINGS, initial_value=LIGHTINGS[0],
-                                         disabled=self.session.photometric is None)
+        self.lighting = gui.add_dropdown(
+            "rendered view lighting", LIGHTINGS, initial_value=LIGHTINGS[0], disabled=self.session.photometric is None
+        )
         self.frame_image = gui.add_image(np.zeros((8, 8, 3), np.uint8), label="input frame")
         self.tool = gui.add_dropdown("click tool", TOOLS, initial_value=TOOLS[0])
         self.name_input = gui.add_text("name", initial_value="structure")
@@ -219,16 +239,23 @@ class ViewerApp:
         @self.server.scene.on_click()
         def _(event) -> None:
             view = self._client_view(event.client)
-            self._guard(lambda: self.handle_click(np.asarray(event.ray_origin), np.asarray(event.ray_direction),
-                                                  view, screen_pos=event.screen_pos))
+            self._guard(
+                lambda: self.handle_click(
+                    np.asarray(event.ray_origin), np.asarray(event.ray_direction), view, screen_pos=event.screen_pos
+                )
+            )
 
         @self.server.scene.on_rect_select()
         def _(event) -> None:
             view = self._client_view(event.client)
             if view is None:
                 return
-            box = (event.screen_min[0] * view.width, event.screen_min[1] * view.height,
-                   event.screen_max[0] * view.width, event.screen_max[1] * view.height)
+            box = (
+                event.screen_min[0] * view.width,
+                event.screen_min[1] * view.height,
+                event.screen_max[0] * view.width,
+                event.screen_max[1] * view.height,
+            )
             self._guard(lambda: self.annotate_view(view, box=box, name=str(self.name_input.value)))
 
     def _client_view(self, client) -> View | None:
@@ -277,8 +304,9 @@ class ViewerApp:
         marks = session.landmarks()
         markers = []
         if marks:
-            uv, visible = project_landmarks(session.model, np.array([m["point"] for m in marks]), T[None], camera.K,
-                                            camera.width, camera.height)
+            uv, visible = project_landmarks(
+                session.model, np.array([m["point"] for m in marks]), T[None], camera.K, camera.width, camera.height
+            )
             markers = [(uv[0, j, 0], uv[0, j, 1], m["color"], m["name"]) for j, m in enumerate(marks) if visible[0, j]]
         lines = []
         for record in session.measurements()[-20:] + ([self.last_measurement] if self.last_measurement else []):
@@ -302,9 +330,15 @@ class ViewerApp:
             self.frame_image.image = image
             T = self.session.pose(frame)
             self.current_frustum = self.server.scene.add_camera_frustum(
-                "/current_frame", fov=self.frustum_fov, aspect=self.frustum_aspect, scale=2 * self.frustum_scale,
-                color=(255, 80, 80), image=image[:, : self.session.camera.width], wxyz=rotmat_to_quat_wxyz(T[:3, :3]),
-                position=T[:3, 3])
+                "/current_frame",
+                fov=self.frustum_fov,
+                aspect=self.frustum_aspect,
+                scale=2 * self.frustum_scale,
+                color=(255, 80, 80),
+                image=image[:, : self.session.camera.width],
+                wxyz=rotmat_to_quat_wxyz(T[:3, :3]),
+                position=T[:3, 3],
+            )
 
     def current_view(self) -> View:
         camera = self.session.camera
@@ -331,13 +365,19 @@ class ViewerApp:
         centre = settings.context_px
         c = picks.crop_depth[0, centre, centre] / max(float(picks.rendered_distance[0]), 1e-12)
         span = window_range(picks.crop_depth, self.session.reliability.edge_px)[:, centre, centre]
-        features = pick_features(picks.spread, np.array([np.nan]), span, picks.cosine, picks.focal,
-                                 picks.distance * c / typical)
+        features = pick_features(
+            picks.spread, np.array([np.nan]), span, picks.cosine, picks.focal, picks.distance * c / typical
+        )
         along, _ = self.session.reliability.sigma_model.relative_sigmas(features)
         return picks.points[0], float(along[0] * picks.distance[0])
 
-    def handle_click(self, origin: np.ndarray, direction: np.ndarray, view: View | None = None,
-                     screen_pos: tuple[float, float] | None = None) -> dict[str, Any] | None:
+    def handle_click(
+        self,
+        origin: np.ndarray,
+        direction: np.ndarray,
+        view: View | None = None,
+        screen_pos: tuple[float, float] | None = None,
+    ) -> dict[str, Any] | None:
         """Apply the selected click tool to a click ray (world origin ``[3]``, direction ``[3]``)."""
         tool = str(self.tool.value)
         if tool in ("annotate (click)", "add to label (click)", "remove from label (click)"):
@@ -379,18 +419,35 @@ class ViewerApp:
         d, ds = euclidean_with_sigma(p1[None], p2[None], r1[None], r2[None], np.array([s1]), np.array([s2]))
         model = self.session.reliability.sigma_model
         ds = model.length_sigma(ds, d)
-        record: dict[str, Any] = {"euclidean": scale.apply(d[0]), "euclidean_sigma": scale.apply(ds[0]),
-                                  "geodesic": None, "unit": scale.unit, "scale_source": scale.source,
-                                  "mm_per_unit": scale.mm_per_unit, "p1": p1.tolist(), "p2": p2.tolist(),
-                                  "p1_sigma": float(s1), "p2_sigma": float(s2), "point_unit": "run", "source": "viewer"}
+        record: dict[str, Any] = {
+            "euclidean": scale.apply(d[0]),
+            "euclidean_sigma": scale.apply(ds[0]),
+            "geodesic": None,
+            "unit": scale.unit,
+            "scale_source": scale.source,
+            "mm_per_unit": scale.mm_per_unit,
+            "p1": p1.tolist(),
+            "p2": p2.tolist(),
+            "p1_sigma": float(s1),
+            "p2_sigma": float(s2),
+            "point_unit": "run",
+            "source": "viewer",
+        }
         view = view or self.current_view()
         depth, _ = render_depth(self.session.model, view.T_world_cam, view.K, view.width, view.height)
         path = surface_geodesic(depth, view.K, view.T_world_cam, p1, p2)
         if path is not None:
-            record.update(geodesic=scale.apply(path.length),
-                          geodesic_sigma=scale.apply(float(model.length_sigma(
-                              geodesic_sigma(path.start_tangent, path.end_tangent, r1, r2, s1, s2), path.length))),
-                          geodesic_path=path.points.tolist())
+            record.update(
+                geodesic=scale.apply(path.length),
+                geodesic_sigma=scale.apply(
+                    float(
+                        model.length_sigma(
+                            geodesic_sigma(path.start_tangent, path.end_tangent, r1, r2, s1, s2), path.length
+                        )
+                    )
+                ),
+                geodesic_path=path.points.tolist(),
+            )
         self.last_measurement = record
         self.session.save_measurements([record])
         self._draw_measurement(record, "last")
@@ -402,8 +459,9 @@ class ViewerApp:
         """Calibrate the run from the last measurement's two points being ``length_mm`` apart."""
         if self.last_measurement is None:
             raise ArthrosplatError("measure the known length first (two clicks), then set the scale")
-        record = self.session.calibrate_points(np.asarray(self.last_measurement["p1"]),
-                                               np.asarray(self.last_measurement["p2"]), length_mm, source="viewer")
+        record = self.session.calibrate_points(
+            np.asarray(self.last_measurement["p1"]), np.asarray(self.last_measurement["p2"]), length_mm, source="viewer"
+        )
         self.say(f"scale set: {record['mm_per_unit']:.4g} mm per unit")
         return record
 
@@ -426,24 +484,42 @@ class ViewerApp:
             mask = grabcut_mask(image, box=box, points=points, valid=alpha[0].numpy() > 0.5)
         if not mask.any():
             raise ArthrosplatError("no visible Gaussian under the selection")
-        prompt = {"method": "sam" if sam else "grabcut", "view": "viewer",
-                  **({"box": list(map(float, box))} if box is not None else {}),
-                  **({"points": np.asarray(points, float).tolist()} if points is not None else {})}
+        prompt = {
+            "method": "sam" if sam else "grabcut",
+            "view": "viewer",
+            **({"box": list(map(float, box))} if box is not None else {}),
+            **({"points": np.asarray(points, float).tolist()} if points is not None else {}),
+        }
         # The same 3D segmentation as `arthrosplat annotate`: a new label, or one more prompt on it.
         from arthrosplat.ar.session import EDIT_WEIGHT, check_name
 
         exists = any(r.get("name") == check_name(name) for r in self.session.labels())
         trimap = np.where(mask, 255, np.where(alpha[0].numpy() > 0.5, 0, 128)).astype(np.uint8)
-        constraint = self.session.view_constraint(self.current_frame, trimap, "box" if box is not None else "points",
-                                                  EDIT_WEIGHT if exists else 1.0, view.T_world_cam, view.K)
-        record = self.session.segment_label(name, self.current_frame, view=constraint, prompt=prompt,
-                                            mask_pixels=int(np.count_nonzero(mask)))
+        constraint = self.session.view_constraint(
+            self.current_frame,
+            trimap,
+            "box" if box is not None else "points",
+            EDIT_WEIGHT if exists else 1.0,
+            view.T_world_cam,
+            view.K,
+        )
+        record = self.session.segment_label(
+            name, self.current_frame, view=constraint, prompt=prompt, mask_pixels=int(np.count_nonzero(mask))
+        )
         return self._label_changed(record)
 
     def edit_label(self, view: View, point_px: np.ndarray, *, add: bool, name: str) -> dict[str, Any]:
         """An add / remove click (``view``'s pixels) on label ``name``: hard seeds, the label re-solved."""
-        record = self.session.click_edit_view(name, self.current_frame, view.T_world_cam, view.K, view.width,
-                                              view.height, np.asarray(point_px, float)[None], add=add)
+        record = self.session.click_edit_view(
+            name,
+            self.current_frame,
+            view.T_world_cam,
+            view.K,
+            view.width,
+            view.height,
+            np.asarray(point_px, float)[None],
+            add=add,
+        )
         return self._label_changed(record)
 
     def _label_changed(self, record: dict[str, Any]) -> dict[str, Any]:
