@@ -84,8 +84,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"arthrosplat {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"arthrosplat {args.command}: interrupted; finished artefacts are kept, rerun to resume",
-              file=sys.stderr)
+        print(f"arthrosplat {args.command}: interrupted; finished artefacts are kept, rerun to resume", file=sys.stderr)
         return 130
     except Exception as exc:  # noqa: BLE001 - the last line of defence for users
         if args.debug:
@@ -99,8 +98,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             # The environment, not a bug: a read-only or full disk, a missing permission.
             print(f"arthrosplat {args.command}: error: {_os_error_line(exc, args)}", file=sys.stderr)
             return 2
-        print(f"arthrosplat {args.command}: internal error: {type(exc).__name__}: {exc} "
-              f"(rerun with --debug for the traceback)", file=sys.stderr)
+        print(
+            f"arthrosplat {args.command}: internal error: {type(exc).__name__}: {exc} "
+            f"(rerun with --debug for the traceback)",
+            file=sys.stderr,
+        )
         return 1
     return int(result or 0)
 

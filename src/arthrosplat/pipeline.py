@@ -50,8 +50,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     demo.add_argument("dir", metavar="DIR", help="output folder (created)")
     demo.add_argument("--frames", type=int, default=200, help="phantom frames (default 200)")
     demo.add_argument("--seed", type=int, default=0, help="phantom seed (default 0)")
-    demo.add_argument("--motion", default="common", choices=("common", "pivot", "inout", "roll"),
-                      help="phantom scope motion (default common)")
+    demo.add_argument(
+        "--motion",
+        default="common",
+        choices=("common", "pivot", "inout", "roll"),
+        help="phantom scope motion (default common)",
+    )
     demo.add_argument("--force", action="store_true", help="re-render the phantom and recompute every stage")
     demo.set_defaults(func=run_demo)
 
@@ -62,16 +66,31 @@ def add_depth_arguments(parser: argparse.ArgumentParser) -> None:
 
     d = DepthConfig()
     depth = parser.add_argument_group("depth options")
-    depth.add_argument("--estimator", choices=ESTIMATORS, default=d.estimator,
-                       help="pseudo-depth estimator: auto = Depth Anything when its weights load, else weight-free "
-                            "plane-sweep stereo (default: %(default)s)")
-    depth.add_argument("--depth-model", default=d.model, metavar="PATH_OR_ID",
-                       help="Depth Anything weights: a save_pretrained folder or a cached hub id "
-                            "(default: %(default)s)")
+    depth.add_argument(
+        "--estimator",
+        choices=ESTIMATORS,
+        default=d.estimator,
+        help="pseudo-depth estimator: auto = Depth Anything when its weights load, else weight-free "
+        "plane-sweep stereo (default: %(default)s)",
+    )
+    depth.add_argument(
+        "--depth-model",
+        default=d.model,
+        metavar="PATH_OR_ID",
+        help="Depth Anything weights: a save_pretrained folder or a cached hub id (default: %(default)s)",
+    )
 
 
-def reconstruct(ingest_conf: Any, slam_conf: Any, depth_conf: Any, train_conf: Any, paths: Any, *,
-                force: bool = False, force_out: bool = False) -> dict[str, Any]:
+def reconstruct(
+    ingest_conf: Any,
+    slam_conf: Any,
+    depth_conf: Any,
+    train_conf: Any,
+    paths: Any,
+    *,
+    force: bool = False,
+    force_out: bool = False,
+) -> dict[str, Any]:
     """Run ingest → slam → depth → splat on ``paths`` and write ``RUN/summary.json``.
 
     Args:
@@ -131,8 +150,11 @@ def reconstruct(ingest_conf: Any, slam_conf: Any, depth_conf: Any, train_conf: A
             "heldout_ssim": splat["heldout_ssim"],
             "heldout_frames": splat["metrics"]["heldout"]["count"],
             "depth_estimator": results["depth"].get("estimator"),
-            "outputs": {"splat": str(paths.splat_ply), "points": str(paths.points_ply),
-                        "renders": str(paths.renders_dir)},
+            "outputs": {
+                "splat": str(paths.splat_ply),
+                "points": str(paths.points_ply),
+                "renders": str(paths.renders_dir),
+            },
             "lineage": lineage(paths),
         }
         write_json(paths.summary, summary)
@@ -144,8 +166,9 @@ def _depth_config(args: argparse.Namespace) -> Any:
     from arthrosplat.splat.cli import given
 
     # the depth network runs where training does
-    return DepthConfig(estimator=args.estimator, model=args.depth_model,
-                       device=given(args.train_device) or DepthConfig.device)
+    return DepthConfig(
+        estimator=args.estimator, model=args.depth_model, device=given(args.train_device) or DepthConfig.device
+    )
 
 
 def run_reconstruct(args: argparse.Namespace) -> int:
@@ -158,8 +181,15 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     from arthrosplat.splat.cli import train_config_from_args
 
     paths = RunPaths(Path(args.out))
-    summary = reconstruct(ingest_config_from_args(args), slam_config_from_args(args), _depth_config(args),
-                          train_config_from_args(args), paths, force=args.force, force_out=args.force_out)
+    summary = reconstruct(
+        ingest_config_from_args(args),
+        slam_config_from_args(args),
+        _depth_config(args),
+        train_config_from_args(args),
+        paths,
+        force=args.force,
+        force_out=args.force_out,
+    )
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -186,7 +216,8 @@ def run_demo(args: argparse.Namespace) -> int:
     elif generate_or_reuse(phantom_dir, conf)[1]:
         print(f"demo: reusing the phantom in {phantom_dir}")
     ingest_conf = IngestConfig(input=str(phantom_dir / "video.mp4"), camera=str(phantom_dir / "camera.json"))
-    summary = reconstruct(ingest_conf, SlamConfig(), DepthConfig(), TrainConfig(), RunPaths(out / "run"),
-                          force=args.force)
+    summary = reconstruct(
+        ingest_conf, SlamConfig(), DepthConfig(), TrainConfig(), RunPaths(out / "run"), force=args.force
+    )
     print(json.dumps(summary, indent=2))
     return 0

@@ -29,7 +29,15 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Protocol, Sequence
 
 from arthrosplat.errors import ArthrosplatError
-from arthrosplat.io import MANIFEST_NAME, is_temp_name, jsonable, read_json, register_written, write_json, written_by_project
+from arthrosplat.io import (
+    MANIFEST_NAME,
+    is_temp_name,
+    jsonable,
+    read_json,
+    register_written,
+    write_json,
+    written_by_project,
+)
 
 log = logging.getLogger(__name__)
 
@@ -247,7 +255,9 @@ def outputs_manifest(paths: RunPaths, outputs: Sequence[Path]) -> dict[str, dict
             if any(is_temp_name(part) for part in path.relative_to(paths.root).parts) or not written_by_project(path):
                 continue
             manifest[path.relative_to(paths.root).as_posix()] = {
-                "bytes": path.stat().st_size, "blake2b": file_digest(path)}
+                "bytes": path.stat().st_size,
+                "blake2b": file_digest(path),
+            }
     return manifest
 
 
@@ -268,7 +278,7 @@ def _outputs_problem(paths: RunPaths, outputs: dict[str, dict[str, Any]]) -> str
 def upstream_of(stage: str) -> tuple[str, ...]:
     """The stages whose artefacts ``stage`` reads: every earlier pipeline stage (all of them for
     a stage outside the pipeline such as ``evaluate``)."""
-    return STAGES[:STAGES.index(stage)] if stage in STAGES else STAGES
+    return STAGES[: STAGES.index(stage)] if stage in STAGES else STAGES
 
 
 def _read_record(paths: RunPaths, stage: str) -> dict[str, Any] | None:
@@ -318,8 +328,15 @@ def stage_finished(paths: RunPaths, stage: str, config: dict[str, Any]) -> bool:
 def _record_digest(record: dict[str, Any]) -> str:
     timed = set(record.get("timed", []))
     outputs = {name: entry for name, entry in (record.get("outputs") or {}).items() if name not in timed}
-    return _text_digest({"stage": record.get("stage"), "config": record.get("config"),
-                         "inputs": record.get("inputs"), "outputs": outputs, "timed": sorted(timed)})
+    return _text_digest(
+        {
+            "stage": record.get("stage"),
+            "config": record.get("config"),
+            "inputs": record.get("inputs"),
+            "outputs": outputs,
+            "timed": sorted(timed),
+        }
+    )
 
 
 def stage_digest(paths: RunPaths, stage: str) -> str:
@@ -335,8 +352,11 @@ def lineage(paths: RunPaths, stages: Sequence[str] = STAGES) -> dict[str, str]:
 
 def finished_lineage(paths: RunPaths) -> dict[str, str]:
     """:func:`lineage` of the pipeline stages that are finished (for artefacts of a partial run)."""
-    return {stage: _read_record(paths, stage)["digest"]  # type: ignore[index]
-            for stage in STAGES if stage_problem(paths, stage) is None}
+    return {
+        stage: _read_record(paths, stage)["digest"]  # type: ignore[index]
+        for stage in STAGES
+        if stage_problem(paths, stage) is None
+    }
 
 
 def lineage_problem(paths: RunPaths, recorded: Any, what: str) -> str | None:
@@ -358,17 +378,22 @@ def lineage_problem(paths: RunPaths, recorded: Any, what: str) -> str | None:
     return None
 
 
-def write_stage_record(paths: RunPaths, stage: str, config: dict[str, Any], started: float, *,
-                       outputs: Sequence[Path] = (), **extra: Any) -> None:
+def write_stage_record(
+    paths: RunPaths, stage: str, config: dict[str, Any], started: float, *, outputs: Sequence[Path] = (), **extra: Any
+) -> None:
     """Mark ``stage`` finished with ``config``; call it after every artefact is in place.
 
     ``started`` is the ``time.time()`` at which the stage began; ``outputs`` are the files and
     folders the stage wrote (sizes and checksums go into the record); ``extra`` goes into it as is.
     """
     record: dict[str, Any] = {
-        "stage": stage, "config": jsonable(config),
-        "inputs": {upstream: _read_record(paths, upstream)["digest"]  # type: ignore[index]
-                   for upstream in upstream_of(stage) if _read_record(paths, upstream) is not None},
+        "stage": stage,
+        "config": jsonable(config),
+        "inputs": {
+            upstream: _read_record(paths, upstream)["digest"]  # type: ignore[index]
+            for upstream in upstream_of(stage)
+            if _read_record(paths, upstream) is not None
+        },
         "outputs": outputs_manifest(paths, outputs),
         "timed": sorted(p.relative_to(paths.root).as_posix() for p in paths.timed_outputs(stage)),
     }
@@ -380,7 +405,7 @@ def invalidate_from(paths: RunPaths, stage: str) -> None:
     """Remove the records of ``stage`` and every later stage (their inputs are about to change)."""
     if stage not in STAGES:
         return
-    for later in STAGES[STAGES.index(stage):]:
+    for later in STAGES[STAGES.index(stage) :]:
         paths.stage_record(later).unlink(missing_ok=True)
 
 
@@ -416,11 +441,13 @@ def prepare_out(paths: RunPaths, inputs: Sequence[Path], *, force_out: bool = Fa
         if (holds or inside) and not force_out:
             raise ArthrosplatError(
                 f"--out {root} holds the input {item} (or lies inside its folder); choose another run folder "
-                f"(or --force-out to write beside the input; no input file is ever replaced)")
+                f"(or --force-out to write beside the input; no input file is ever replaced)"
+            )
     if root.is_dir() and not is_run_folder(root) and any(root.iterdir()) and not force_out:
         raise ArthrosplatError(
             f"--out {root} is a non-empty folder that is not an arthrosplat run folder; choose an empty or "
-            f"new folder (or --force-out to add a run to it; its files are kept)")
+            f"new folder (or --force-out to add a run to it; its files are kept)"
+        )
     root.mkdir(parents=True, exist_ok=True)
     _adopt(paths, new=True)
 
@@ -526,10 +553,16 @@ def check_config(conf: StageConfig) -> None:
                 raise ArthrosplatError(f"{field.name} must be an integer in 0..2^32-1, got {value!r}")
 
 
-def run_stage(stage: str, conf: StageConfig, paths: RunPaths, *, force: bool,
-              execute: Callable[[Any], tuple[dict[str, Any], Sequence[Path]]],
-              record_config: dict[str, Any] | None = None,
-              prepare: Callable[[], Any] | None = None) -> dict[str, Any]:
+def run_stage(
+    stage: str,
+    conf: StageConfig,
+    paths: RunPaths,
+    *,
+    force: bool,
+    execute: Callable[[Any], tuple[dict[str, Any], Sequence[Path]]],
+    record_config: dict[str, Any] | None = None,
+    prepare: Callable[[], Any] | None = None,
+) -> dict[str, Any]:
     """Run one stage by the protocol every stage follows; returns its summary with ``skipped``.
 
     1. ``check_config(conf)``: options and devices, before anything on disk changes;

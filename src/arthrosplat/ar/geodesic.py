@@ -84,8 +84,9 @@ class _Surface:
         return out
 
 
-def shorten_on_surface(path: np.ndarray, surface: _Surface, final_vertices: int = 64, tolerance: float = 1e-7,
-                       max_iterations: int = 400) -> np.ndarray:
+def shorten_on_surface(
+    path: np.ndarray, surface: _Surface, final_vertices: int = 64, tolerance: float = 1e-7, max_iterations: int = 400
+) -> np.ndarray:
     """Coarse-to-fine string shortening of ``path [M, 3]`` (camera frame, ends fixed) on ``surface``."""
     vertices = min(8, final_vertices)
     current = _resample(path, vertices)
@@ -108,9 +109,17 @@ def shorten_on_surface(path: np.ndarray, surface: _Surface, final_vertices: int 
         vertices = len(current)
 
 
-def surface_geodesic(depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray, p1: np.ndarray, p2: np.ndarray,
-                     *, max_relative_jump: float = 0.1, final_vertices: int = 64,
-                     pixels_per_vertex: float = 2.0) -> GeodesicPath | None:
+def surface_geodesic(
+    depth: np.ndarray,
+    K: np.ndarray,
+    T_world_cam: np.ndarray,
+    p1: np.ndarray,
+    p2: np.ndarray,
+    *,
+    max_relative_jump: float = 0.1,
+    final_vertices: int = 64,
+    pixels_per_vertex: float = 2.0,
+) -> GeodesicPath | None:
     """The shortest path between ``p1`` and ``p2`` (world ``[3]``) on the surface of a depth map.
 
     Args:
@@ -185,8 +194,9 @@ def surface_geodesic(depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray, 
     nonzero = [s for s in segments if np.linalg.norm(s) > 0]
     if not nonzero:
         return GeodesicPath(shortened, length, np.zeros(3), np.zeros(3))
-    return GeodesicPath(shortened, length, nonzero[0] / np.linalg.norm(nonzero[0]),
-                        nonzero[-1] / np.linalg.norm(nonzero[-1]))
+    return GeodesicPath(
+        shortened, length, nonzero[0] / np.linalg.norm(nonzero[0]), nonzero[-1] / np.linalg.norm(nonzero[-1])
+    )
 
 
 def _nearest_valid_pixel(valid: np.ndarray, uv: np.ndarray, radius: int = 3) -> int | None:

@@ -53,13 +53,24 @@ class GaussianModel:
             raise ArthrosplatError(f"{path} holds no Gaussians")
         t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32, device=device)
         return cls(
-            means=t(raw["means"]), quats=t(raw["quats"]), scales=t(np.exp(raw["scales"])),
-            opacities=t(1.0 / (1.0 + np.exp(-raw["opacities"].astype(np.float64)))), sh=t(sh), sh_degree=degree,
+            means=t(raw["means"]),
+            quats=t(raw["quats"]),
+            scales=t(np.exp(raw["scales"])),
+            opacities=t(1.0 / (1.0 + np.exp(-raw["opacities"].astype(np.float64)))),
+            sh=t(sh),
+            sh_degree=degree,
         )
 
     @classmethod
-    def from_arrays(cls, means: np.ndarray, quats: np.ndarray, scales: np.ndarray, opacities: np.ndarray,
-                    rgb: np.ndarray, device: str | torch.device = "cpu") -> "GaussianModel":
+    def from_arrays(
+        cls,
+        means: np.ndarray,
+        quats: np.ndarray,
+        scales: np.ndarray,
+        opacities: np.ndarray,
+        rgb: np.ndarray,
+        device: str | torch.device = "cpu",
+    ) -> "GaussianModel":
         """Build from activated arrays; ``rgb [N, 3]`` in 0..1 becomes the degree-0 SH term."""
         from arthrosplat.splat.gaussians import rgb_to_sh0
 
@@ -109,9 +120,17 @@ def _tensor(array: np.ndarray, model: GaussianModel) -> torch.Tensor:
     return torch.as_tensor(np.array(array, dtype=np.float32), device=model.device)
 
 
-def render(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int, *,
-           mode: str = "RGB+ED", features: torch.Tensor | None = None,
-           backgrounds: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def render(
+    model: GaussianModel,
+    T_world_cam: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    *,
+    mode: str = "RGB+ED",
+    features: torch.Tensor | None = None,
+    backgrounds: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Render the model into C cameras (no gradients unless ``features`` requires them).
 
     Args:
@@ -130,15 +149,31 @@ def render(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, width: 
     Ks = np.broadcast_to(np.asarray(K, dtype=np.float64).reshape(-1, 3, 3), (len(T), 3, 3))
     colors, sh_degree = (model.sh, model.sh_degree) if features is None else (features, None)
     out, alpha, _ = rasterization(
-        model.means, model.quats, model.scales, model.opacities, colors,
-        _tensor(invert_pose(T), model), _tensor(Ks, model), int(width), int(height),
-        sh_degree=sh_degree, render_mode=mode, backgrounds=backgrounds,
+        model.means,
+        model.quats,
+        model.scales,
+        model.opacities,
+        colors,
+        _tensor(invert_pose(T), model),
+        _tensor(Ks, model),
+        int(width),
+        int(height),
+        sh_degree=sh_degree,
+        render_mode=mode,
+        backgrounds=backgrounds,
     )
     return out, alpha[..., 0]
 
 
-def scope_colors(model: GaussianModel, photometric: Any, T_world_cam: np.ndarray, K: np.ndarray,
-                 width: int, height: int, frame: int | None = None) -> torch.Tensor:
+def scope_colors(
+    model: GaussianModel,
+    photometric: Any,
+    T_world_cam: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    frame: int | None = None,
+) -> torch.Tensor:
     """Per-Gaussian colours ``[1, N, 3]`` as the scope saw input frame ``frame``.
 
     ``splat.ply`` of a run trained with ``--photometric`` holds evenly lit albedo; the scope's
@@ -154,13 +189,29 @@ def scope_colors(model: GaussianModel, photometric: Any, T_world_cam: np.ndarray
     lookup = photometric.frames[0] if frame is None else int(frame)
     with torch.no_grad():
         colors = photometric.to(model.device).colors_from_sh(
-            model.means, model.quats, model.scales, model.sh, model.sh_degree, viewmats, Ks,
-            int(width), int(height), [lookup])
+            model.means,
+            model.quats,
+            model.scales,
+            model.sh,
+            model.sh_degree,
+            viewmats,
+            Ks,
+            int(width),
+            int(height),
+            [lookup],
+        )
     return colors.to(model.means.dtype)
 
 
-def render_as_seen(model: GaussianModel, photometric: Any, T_world_cam: np.ndarray, K: np.ndarray,
-                   width: int, height: int, frame: int | None = None) -> np.ndarray:
+def render_as_seen(
+    model: GaussianModel,
+    photometric: Any,
+    T_world_cam: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    frame: int | None = None,
+) -> np.ndarray:
     """One RGB render ``[H, W, 3]`` float32 in 0..1 (black background) as the scope saw ``frame``.
 
     ``photometric``: the run's scope model (``PhotometricModel.load(RUN/photometric.json)``), or
@@ -173,8 +224,9 @@ def render_as_seen(model: GaussianModel, photometric: Any, T_world_cam: np.ndarr
     return out[0].clamp(0, 1).cpu().numpy()
 
 
-def render_depth(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,
-                 min_alpha: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+def render_depth(
+    model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int, min_alpha: float = 0.5
+) -> tuple[np.ndarray, np.ndarray]:
     """Expected z-depth ``[H, W]`` float64 (run units) of one camera and its alpha ``[H, W]``.
 
     Pixels whose accumulated alpha is below ``min_alpha`` show no surface: their depth is ``nan``.
@@ -188,9 +240,16 @@ def render_depth(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, w
     return depth, alpha_np
 
 
-def blending_weights(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,
-                     pixel_weights: np.ndarray, *, with_depth: bool = False
-                     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+def blending_weights(
+    model: GaussianModel,
+    T_world_cam: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    pixel_weights: np.ndarray,
+    *,
+    with_depth: bool = False,
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     """Each Gaussian's blending weight summed over weighted pixels, per camera and weight map.
 
     ``out[c, n, j] = Σ_p pixel_weights[c, j, p] · w_n(p)`` in camera ``c``, where w_n(p) = αₙTₙ is
@@ -216,8 +275,15 @@ def blending_weights(model: GaussianModel, T_world_cam: np.ndarray, K: np.ndarra
     return weights, depth, alpha.detach().cpu().numpy().astype(np.float64)
 
 
-def render_coverage(model: GaussianModel, member: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray,
-                    width: int, height: int, batch: int = 8) -> np.ndarray:
+def render_coverage(
+    model: GaussianModel,
+    member: np.ndarray,
+    T_world_cam: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    batch: int = 8,
+) -> np.ndarray:
     """The fraction of each pixel's rendered weight that belongs to the Gaussians in ``member``.
 
     Args:
@@ -232,8 +298,8 @@ def render_coverage(model: GaussianModel, member: np.ndarray, T_world_cam: np.nd
     out = np.zeros((len(T), height, width), dtype=np.float32)
     with torch.no_grad():
         for start in range(0, len(T), batch):
-            chunk = T[start:start + batch]
+            chunk = T[start : start + batch]
             colour, alpha = render(model, chunk, K, width, height, mode="RGB", features=indicator)
             share = colour[..., 0] / alpha.clamp_min(1e-6)
-            out[start:start + len(chunk)] = torch.where(alpha > 1e-3, share, 0.0).clamp(0, 1).cpu().numpy()
+            out[start : start + len(chunk)] = torch.where(alpha > 1e-3, share, 0.0).clamp(0, 1).cpu().numpy()
     return out

@@ -69,8 +69,7 @@ class InputMapping:
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         if self._needs_undistortion() and len(uv):
             K = self.working.K
-            rays = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1],
-                             np.ones(len(uv))], axis=1)
+            rays = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))], axis=1)
             uv = self._resized.project_rays(rays)
         return uv * [self.native.width / self.working.width, self.native.height / self.working.height]
 
@@ -82,7 +81,8 @@ class InputMapping:
         if mask.shape != (self.native.height, self.native.width):
             raise ArthrosplatError(
                 f"mask is {mask.shape[1]}x{mask.shape[0]}; expected the input's size "
-                f"{self.native.width}x{self.native.height}")
+                f"{self.native.width}x{self.native.height}"
+            )
         if self.native == self.working and not self._needs_undistortion():
             return mask
         rectifier = Rectifier.build(self.native, max(self.working.width, self.working.height), self.undistorted)
@@ -102,6 +102,12 @@ class InputMapping:
             return mask
         u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
         working_uv = self.to_working(np.stack([u.ravel(), v.ravel()], axis=1)).astype(np.float32) - 0.5
-        coverage = cv2.remap(mask.astype(np.float32), working_uv[:, 0].reshape(H, W), working_uv[:, 1].reshape(H, W),
-                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        coverage = cv2.remap(
+            mask.astype(np.float32),
+            working_uv[:, 0].reshape(H, W),
+            working_uv[:, 1].reshape(H, W),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0.0,
+        )
         return coverage >= 0.5

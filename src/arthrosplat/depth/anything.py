@@ -21,7 +21,6 @@ from arthrosplat.extras import optional_imports
 log = logging.getLogger(__name__)
 
 
-
 def weights_help(model: str) -> str:
     """The instructions for providing Depth Anything weights (part of every loading error)."""
     return (
@@ -58,8 +57,9 @@ class DepthAnythingEstimator:
     name = "depth-anything"
     output = "disparity"
 
-    def __init__(self, model: str = DEFAULT_MODEL, *, device: str = "auto", batch_size: int = 4,
-                 allow_download: bool = False) -> None:
+    def __init__(
+        self, model: str = DEFAULT_MODEL, *, device: str = "auto", batch_size: int = 4, allow_download: bool = False
+    ) -> None:
         import torch
 
         with optional_imports("the Depth Anything estimator"):
@@ -76,7 +76,9 @@ class DepthAnythingEstimator:
             self.processor = AutoImageProcessor.from_pretrained(source, local_files_only=not allow_download)
             self.model = AutoModelForDepthEstimation.from_pretrained(source, local_files_only=not allow_download)
         except (OSError, ValueError) as exc:
-            raise ArthrosplatError(weights_help(self.model_id) + f" (loading said: {str(exc).splitlines()[0]})") from None
+            raise ArthrosplatError(
+                weights_help(self.model_id) + f" (loading said: {str(exc).splitlines()[0]})"
+            ) from None
         self.model.to(self.device).eval()
         self._torch = torch
 
@@ -90,14 +92,15 @@ class DepthAnythingEstimator:
         N, H, W = images.shape[:3]
         out = np.empty((N, H, W), np.float32)
         for start in range(0, N, self.batch_size):
-            batch = [image for image in images[start:start + self.batch_size]]
+            batch = [image for image in images[start : start + self.batch_size]]
             inputs = self.processor(images=batch, return_tensors="pt")
             with torch.inference_mode():
                 pixel_values = inputs["pixel_values"].to(self.device)
                 predicted = self.model(pixel_values=pixel_values).predicted_depth
-                resized = torch.nn.functional.interpolate(predicted[:, None].float(), size=(H, W), mode="bilinear",
-                                                          align_corners=False)[:, 0]
-            out[start:start + len(batch)] = resized.cpu().numpy()
+                resized = torch.nn.functional.interpolate(
+                    predicted[:, None].float(), size=(H, W), mode="bilinear", align_corners=False
+                )[:, 0]
+            out[start : start + len(batch)] = resized.cpu().numpy()
         return out
 
     def estimate(self, views: KeyframeViews) -> list[DepthPrediction]:
@@ -107,6 +110,6 @@ class DepthAnythingEstimator:
         predictions = []
         confidence = views.mask.astype(np.float32)
         for start in tqdm(range(0, len(views), self.batch_size), desc="depth-anything", unit="batch"):
-            disparity = self.predict(views.images[start:start + self.batch_size])
+            disparity = self.predict(views.images[start : start + self.batch_size])
             predictions += [DepthPrediction(values=d, confidence=confidence.copy()) for d in disparity]
         return predictions

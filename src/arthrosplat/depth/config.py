@@ -86,8 +86,12 @@ class DepthConfig:
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ArthrosplatError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
-        for name, value, low in (("batch_size", self.batch_size, 1), ("planes", self.stereo.planes, 3),
-                                 ("sources", self.stereo.sources, 1), ("min_points", self.min_points, 3)):
+        for name, value, low in (
+            ("batch_size", self.batch_size, 1),
+            ("planes", self.stereo.planes, 3),
+            ("sources", self.stereo.sources, 1),
+            ("min_points", self.min_points, 3),
+        ):
             if value < low:
                 raise ArthrosplatError(f"{name} must be at least {low}, got {value}")
         if not 0.0 <= self.min_confidence <= 1.0:

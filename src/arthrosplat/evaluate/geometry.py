@@ -46,8 +46,8 @@ def point_to_mesh_distances(points: np.ndarray, mesh, chunk: int = 20000) -> np.
     points = np.asarray(points, dtype=np.float64)
     out = np.empty(len(points))
     for start in range(0, len(points), chunk):
-        _, distance, _ = trimesh.proximity.closest_point(mesh, points[start:start + chunk])
-        out[start:start + chunk] = distance
+        _, distance, _ = trimesh.proximity.closest_point(mesh, points[start : start + chunk])
+        out[start : start + chunk] = distance
     return out
 
 
@@ -79,7 +79,7 @@ class SurfaceErrors:
         """Flat metrics: RMSE, mean, median, 90th percentile, one-sided and symmetric Hausdorff, completeness."""
         d = self.to_gt
         stats = {
-            "rmse_mm": float(np.sqrt(np.mean(d ** 2))),
+            "rmse_mm": float(np.sqrt(np.mean(d**2))),
             "mean_mm": float(np.mean(d)),
             "median_mm": float(np.median(d)),
             "p90_mm": float(np.percentile(d, 90)),
@@ -104,8 +104,9 @@ def surface_errors(points_gt_frame: np.ndarray, mesh, seen_gt_points: np.ndarray
     return SurfaceErrors(to_gt, to_recon)
 
 
-def seen_surface_samples(depths: list[np.ndarray], K: np.ndarray, T_world_cam: np.ndarray,
-                         count: int, seed: int = 0) -> np.ndarray:
+def seen_surface_samples(
+    depths: list[np.ndarray], K: np.ndarray, T_world_cam: np.ndarray, count: int, seed: int = 0
+) -> np.ndarray:
     """Points of the GT surface in view of the given frames, ``[≤count, 3]`` (GT world, mm).
 
     Args:
@@ -149,8 +150,18 @@ def write_error_ply(path: str | Path, points: np.ndarray, errors_mm: np.ndarray,
     from arthrosplat.io import atomic_path
 
     colors = error_colors(errors_mm, max_mm)
-    vertex = np.empty(len(points), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"),
-                                          ("blue", "u1"), ("error_mm", "f4")])
+    vertex = np.empty(
+        len(points),
+        dtype=[
+            ("x", "f4"),
+            ("y", "f4"),
+            ("z", "f4"),
+            ("red", "u1"),
+            ("green", "u1"),
+            ("blue", "u1"),
+            ("error_mm", "f4"),
+        ],
+    )
     vertex["x"], vertex["y"], vertex["z"] = np.asarray(points, dtype=np.float32).T
     vertex["red"], vertex["green"], vertex["blue"] = colors.T
     vertex["error_mm"] = errors_mm
@@ -166,12 +177,15 @@ def plot_error_histogram(path: str | Path, errors_mm: np.ndarray, title: str = "
     fig, ax = new_figure()
     upper = float(np.percentile(errors_mm, 99.5)) if len(errors_mm) else 1.0
     ax.hist(np.clip(errors_mm, 0, upper), bins=60, color="#4c72b0")
-    rmse = float(np.sqrt(np.mean(errors_mm ** 2)))
-    for value, label, style in ((rmse, f"RMSE {rmse:.2f} mm", "-"),
-                                (float(np.median(errors_mm)), f"median {np.median(errors_mm):.2f} mm", "--")):
+    rmse = float(np.sqrt(np.mean(errors_mm**2)))
+    for value, label, style in (
+        (rmse, f"RMSE {rmse:.2f} mm", "-"),
+        (float(np.median(errors_mm)), f"median {np.median(errors_mm):.2f} mm", "--"),
+    ):
         ax.axvline(value, color="k", linestyle=style, label=label)
-    ax.set_xlabel(f"distance to GT surface (mm), clipped at the 99.5th percentile ({upper:.2f});"
-                  f" max {errors_mm.max():.2f}")
+    ax.set_xlabel(
+        f"distance to GT surface (mm), clipped at the 99.5th percentile ({upper:.2f}); max {errors_mm.max():.2f}"
+    )
     ax.set_ylabel("points")
     ax.set_title(title)
     ax.legend()

@@ -96,8 +96,11 @@ class FrameSource:
     def describe(self) -> dict:
         """JSON description for ``frames.json`` (absolute path, kind, native size, count)."""
         return {
-            "kind": self.kind, "path": str(self.path.resolve()), "width": self.width,
-            "height": self.height, "frame_count": self.count,
+            "kind": self.kind,
+            "path": str(self.path.resolve()),
+            "width": self.width,
+            "height": self.height,
+            "frame_count": self.count,
             **({"fps": self.fps} if self.fps else {}),
         }
 
@@ -196,9 +199,7 @@ def open_source(path: str | Path) -> FrameSource:
     if not path.exists():
         raise ArthrosplatError(f"input not found: {path} (give a video file or a folder of images)")
     if path.suffix.lower() not in VIDEO_SUFFIXES:
-        raise ArthrosplatError(
-            f"input {path} is neither a folder nor a video ({', '.join(VIDEO_SUFFIXES)})"
-        )
+        raise ArthrosplatError(f"input {path} is neither a folder nor a video ({', '.join(VIDEO_SUFFIXES)})")
     return _open_video(path)
 
 

@@ -47,15 +47,23 @@ PART_NAMES: dict[int, str] = {
 #: Which procedural material each part wears (see ``shading.py``).
 MATERIAL_CARTILAGE, MATERIAL_MENISCUS, MATERIAL_LIGAMENT, MATERIAL_SYNOVIUM, MATERIAL_FAT = range(5)
 PART_MATERIAL: dict[int, int] = {
-    1: MATERIAL_CARTILAGE, 2: MATERIAL_CARTILAGE, 3: MATERIAL_CARTILAGE, 4: MATERIAL_CARTILAGE,
-    5: MATERIAL_MENISCUS, 6: MATERIAL_MENISCUS, 7: MATERIAL_LIGAMENT, 8: MATERIAL_LIGAMENT,
-    9: MATERIAL_SYNOVIUM, 10: MATERIAL_CARTILAGE, 11: MATERIAL_FAT,
+    1: MATERIAL_CARTILAGE,
+    2: MATERIAL_CARTILAGE,
+    3: MATERIAL_CARTILAGE,
+    4: MATERIAL_CARTILAGE,
+    5: MATERIAL_MENISCUS,
+    6: MATERIAL_MENISCUS,
+    7: MATERIAL_LIGAMENT,
+    8: MATERIAL_LIGAMENT,
+    9: MATERIAL_SYNOVIUM,
+    10: MATERIAL_CARTILAGE,
+    11: MATERIAL_FAT,
 }
 
 # --- dimensions (mm) -------------------------------------------------------------------------
 CAPSULE_CENTRE = np.array([0.0, 6.0, 6.0])
 CAPSULE_RADII = np.array([37.0, 35.0, 27.0])
-CAPSULE_FOLD_MM = 1.3          # amplitude of the synovial folds on the capsule wall
+CAPSULE_FOLD_MM = 1.3  # amplitude of the synovial folds on the capsule wall
 CAPSULE_FOLD_SCALE_MM = 6.0
 
 CONDYLE_MEDIAL = (np.array([-17.0, -7.0, 15.0]), np.array([10.5, 17.0, 13.0]))
@@ -65,8 +73,8 @@ PATELLA = (np.array([0.0, 40.0, 19.0]), np.array([13.0, 6.0, 11.0]))
 FAT_PAD = (np.array([-2.0, 36.0, -5.0]), np.array([13.0, 6.0, 6.0]))
 
 PLATEAU_Z = -7.0
-ACL = (np.array([-2.0, 5.0, -4.0]), np.array([8.0, -15.0, 17.0]), 3.5)     # tibia → lateral condyle
-PCL = (np.array([0.0, -21.0, -5.0]), np.array([-8.0, 0.0, 15.0]), 4.0)     # tibia → medial condyle
+ACL = (np.array([-2.0, 5.0, -4.0]), np.array([8.0, -15.0, 17.0]), 3.5)  # tibia → lateral condyle
+PCL = (np.array([0.0, -21.0, -5.0]), np.array([-8.0, 0.0, 15.0]), 4.0)  # tibia → medial condyle
 
 
 @dataclass(frozen=True)
@@ -77,15 +85,15 @@ class Meniscus:
     inner_mm: float
     outer_mm: float
     rim_height_mm: float
-    gap_angle: float       # direction of the opening (radians, 0 = +x)
+    gap_angle: float  # direction of the opening (radians, 0 = +x)
     gap_half_width: float  # radians
 
 
 MENISCUS_MEDIAL = Meniscus((-16.0, -3.0), 7.0, 14.5, 5.2, 0.0, np.radians(38.0))
 MENISCUS_LATERAL = Meniscus((16.0, -2.0), 6.5, 13.5, 4.8, np.pi, np.radians(22.0))
 MENISCUS_AP_STRETCH = 1.25
-MENISCUS_EDGE_MM = 0.6       # thickness of the free inner edge
-SMOOTH_UNION_MM = 1.2        # fillet radius where parts meet
+MENISCUS_EDGE_MM = 0.6  # thickness of the free inner edge
+SMOOTH_UNION_MM = 1.2  # fillet radius where parts meet
 
 
 # --- signed-distance primitives (all vectorised over points [N, 3]) ---------------------------
@@ -113,8 +121,7 @@ def _segment(p: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float) -> np.n
 
 def plateau_height(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Height ``z`` (mm) of the tibial plateau: two shallow bowls and the intercondylar eminence."""
-    return (PLATEAU_Z + 0.008 * (np.abs(x) - 16.0) ** 2 + 0.004 * y**2
-            + 3.5 * np.exp(-((x / 3.5) ** 2) - (y / 9.0) ** 2))
+    return PLATEAU_Z + 0.008 * (np.abs(x) - 16.0) ** 2 + 0.004 * y**2 + 3.5 * np.exp(-((x / 3.5) ** 2) - (y / 9.0) ** 2)
 
 
 def _plateau_gradient(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -139,7 +146,7 @@ def _meniscus(p: np.ndarray, m: Meniscus) -> np.ndarray:
     # A rounded wedge: the free edge and the rim are filleted rather than knife-sharp.
     wedge = _smooth_max(m.inner_mm - rho, (z_rel - top) / np.sqrt(1.0 + slope**2), 1.0)
     wedge = _smooth_max(wedge, rho - m.outer_mm, 1.0)
-    wedge = np.maximum(wedge, -z_rel - 2.0)             # reaches into the tibia: no seam below
+    wedge = np.maximum(wedge, -z_rel - 2.0)  # reaches into the tibia: no seam below
     angle = np.angle(np.exp(1j * (np.arctan2(dy, dx) - m.gap_angle)))
     gap = (m.gap_half_width - np.abs(angle)) * np.maximum(rho, 1e-6)
     return _smooth_max(wedge, gap, 1.5)
@@ -262,15 +269,21 @@ def build_knee_mesh(voxel_mm: float = 0.4) -> KneeMesh:
     knee = mesh_knee(voxel_mm)
     if cache is not None:
         try:
-            save_npz(cache, vertices=knee.vertices, faces=knee.faces, face_labels=knee.face_labels,
-                     vertex_normals=knee.vertex_normals)
+            save_npz(
+                cache,
+                vertices=knee.vertices,
+                faces=knee.faces,
+                face_labels=knee.face_labels,
+                vertex_normals=knee.vertex_normals,
+            )
         except OSError as exc:
             log.warning("could not cache the knee mesh at %s: %s", cache, exc)
     return knee
 
 
-def _distance_volume(lo: np.ndarray, hi: np.ndarray, voxel_mm: float, coarse_factor: int = 4,
-                     band_mm: float = 3.0) -> np.ndarray:
+def _distance_volume(
+    lo: np.ndarray, hi: np.ndarray, voxel_mm: float, coarse_factor: int = 4, band_mm: float = 3.0
+) -> np.ndarray:
     """:func:`free_space_distance` on the grid ``lo + voxel_mm · (i, j, k)`` covering ``[lo, hi]``.
 
     Evaluated exactly only in a band around the surface: a grid ``coarse_factor`` times coarser
@@ -294,7 +307,7 @@ def _distance_volume(lo: np.ndarray, hi: np.ndarray, voxel_mm: float, coarse_fac
     flat = volume.reshape(-1)
     chunk = 1 << 20
     for start in range(0, len(near), chunk):
-        flat[near[start:start + chunk]] = free_space_distance(lo + voxel_mm * ijk[start:start + chunk])
+        flat[near[start : start + chunk]] = free_space_distance(lo + voxel_mm * ijk[start : start + chunk])
     return volume
 
 
@@ -326,8 +339,7 @@ def mesh_knee(voxel_mm: float) -> KneeMesh:
     facet_normals = np.asarray(mesh.vertex_normals)
     crease = np.einsum("ij,ij->i", normals, facet_normals) < np.cos(np.radians(20.0))
     normals[crease] = facet_normals[crease]
-    log.info("knee mesh: %d vertices, %d faces, watertight=%s", len(mesh.vertices), len(mesh.faces),
-             mesh.is_watertight)
+    log.info("knee mesh: %d vertices, %d faces, watertight=%s", len(mesh.vertices), len(mesh.faces), mesh.is_watertight)
     return KneeMesh(
         vertices=np.asarray(mesh.vertices, dtype=np.float64),
         faces=np.asarray(mesh.faces, dtype=np.int64),

@@ -12,23 +12,52 @@ def add_slam_arguments(parser: argparse.ArgumentParser) -> None:
 
     d = SlamConfig()
     group = parser.add_argument_group("slam options")
-    group.add_argument("--max-points", type=int, default=d.max_points, metavar="N",
-                       help="points tracked per frame; new ones are sampled at keyframes (default: %(default)s)")
-    group.add_argument("--illumination", choices=("local", "scope", "clahe", "none"), default=d.illumination,
-                       help="photometric normalisation before tracking: local mean/std, a per-frame model of the "
-                            "scope's exposure and radial fall-off, CLAHE or none "
-                            "(default: %(default)s)")
-    group.add_argument("--keyframe-similarity", type=float, default=d.keyframe_similarity, metavar="SHARE",
-                       help="new keyframe when less than this share of the last keyframe's points is still "
-                            "tracked (default: %(default)s)")
-    group.add_argument("--keyframe-motion-px", type=float, default=d.keyframe_motion_px, metavar="PX",
-                       help="new keyframe when the shared points moved more than this on average since the "
-                            "last keyframe (default: %(default)s)")
-    group.add_argument("--ba-window", type=int, default=d.ba_window, metavar="N",
-                       help="keyframes optimised by the sliding-window bundle adjustment; older ones are "
-                            "held fixed (default: %(default)s)")
-    group.add_argument("--pnp-threshold-px", type=float, default=d.pnp_threshold_px, metavar="PX",
-                       help="PnP-RANSAC inlier threshold in pixels (default: %(default)s)")
+    group.add_argument(
+        "--max-points",
+        type=int,
+        default=d.max_points,
+        metavar="N",
+        help="points tracked per frame; new ones are sampled at keyframes (default: %(default)s)",
+    )
+    group.add_argument(
+        "--illumination",
+        choices=("local", "scope", "clahe", "none"),
+        default=d.illumination,
+        help="photometric normalisation before tracking: local mean/std, a per-frame model of the "
+        "scope's exposure and radial fall-off, CLAHE or none "
+        "(default: %(default)s)",
+    )
+    group.add_argument(
+        "--keyframe-similarity",
+        type=float,
+        default=d.keyframe_similarity,
+        metavar="SHARE",
+        help="new keyframe when less than this share of the last keyframe's points is still "
+        "tracked (default: %(default)s)",
+    )
+    group.add_argument(
+        "--keyframe-motion-px",
+        type=float,
+        default=d.keyframe_motion_px,
+        metavar="PX",
+        help="new keyframe when the shared points moved more than this on average since the "
+        "last keyframe (default: %(default)s)",
+    )
+    group.add_argument(
+        "--ba-window",
+        type=int,
+        default=d.ba_window,
+        metavar="N",
+        help="keyframes optimised by the sliding-window bundle adjustment; older ones are "
+        "held fixed (default: %(default)s)",
+    )
+    group.add_argument(
+        "--pnp-threshold-px",
+        type=float,
+        default=d.pnp_threshold_px,
+        metavar="PX",
+        help="PnP-RANSAC inlier threshold in pixels (default: %(default)s)",
+    )
     group.add_argument("--seed", type=int, default=d.seed, help="seed of every random choice (default: %(default)s)")
 
 
@@ -37,9 +66,13 @@ def slam_config_from_args(args: argparse.Namespace):
     from arthrosplat.slam.config import SlamConfig
 
     return SlamConfig(
-        max_points=args.max_points, illumination=args.illumination,
-        keyframe_similarity=args.keyframe_similarity, keyframe_motion_px=args.keyframe_motion_px,
-        ba_window=args.ba_window, pnp_threshold_px=args.pnp_threshold_px, seed=args.seed,
+        max_points=args.max_points,
+        illumination=args.illumination,
+        keyframe_similarity=args.keyframe_similarity,
+        keyframe_motion_px=args.keyframe_motion_px,
+        ba_window=args.ba_window,
+        pnp_threshold_px=args.pnp_threshold_px,
+        seed=args.seed,
     )
 
 
@@ -71,8 +104,11 @@ def run(args: argparse.Namespace) -> int:
     conf = slam_config_from_args(args)
     check_config(conf)  # before a possibly long ingest
     ingest_conf = ingest_config_from_args(args)
-    prepare_out(paths, [Path(p) for p in (ingest_conf.input, ingest_conf.camera, ingest_conf.mask) if p],
-                force_out=args.force_out)
+    prepare_out(
+        paths,
+        [Path(p) for p in (ingest_conf.input, ingest_conf.camera, ingest_conf.mask) if p],
+        force_out=args.force_out,
+    )
     with run_lock(paths):
         ingest_main(ingest_conf, paths, force=args.force, force_out=args.force_out)
         summary = main(conf, paths, force=args.force)
@@ -81,7 +117,8 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"slam {state}: {summary['frames_registered']}/{summary['frames_total']} frames registered, "
         f"{summary['frames_lost']} lost, {summary['keyframes']} keyframes, {summary['points']} points, "
-        f"mean reprojection error {error:.3f} px -> {args.out}" if error is not None else
-        f"slam {state}: {summary['frames_registered']}/{summary['frames_total']} frames registered -> {args.out}"
+        f"mean reprojection error {error:.3f} px -> {args.out}"
+        if error is not None
+        else f"slam {state}: {summary['frames_registered']}/{summary['frames_total']} frames registered -> {args.out}"
     )
     return 0

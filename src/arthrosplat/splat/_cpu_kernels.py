@@ -100,9 +100,25 @@ def bin_gaussians(means2d, radii, order, n_visible, width, height, tile_size, ti
 
 
 @njit(parallel=True, cache=True)
-def rasterize_forward(tile_offsets, tile_entries, boxes, means2d, conics, opacities, max_powers,
-                      features, backgrounds, width, height, tile_size, tiles_x, tiles_y,
-                      out_features, out_transmittance, out_n_walked):
+def rasterize_forward(
+    tile_offsets,
+    tile_entries,
+    boxes,
+    means2d,
+    conics,
+    opacities,
+    max_powers,
+    features,
+    backgrounds,
+    width,
+    height,
+    tile_size,
+    tiles_x,
+    tiles_y,
+    out_features,
+    out_transmittance,
+    out_n_walked,
+):
     """Front-to-back compositing of every tile.
 
     max_powers ``[M]``: log(255·opacity) plus a hair, the power beyond which α < 1/255 (it
@@ -183,9 +199,27 @@ def rasterize_forward(tile_offsets, tile_entries, boxes, means2d, conics, opacit
 
 
 @njit(parallel=True, cache=True)
-def rasterize_backward(tile_offsets, tile_entries, boxes, means2d, conics, opacities, max_powers,
-                       features, backgrounds, width, height, tile_size, tiles_x, tiles_y,
-                       transmittance, n_walked, grad_features, grad_alphas, entry_grads):
+def rasterize_backward(
+    tile_offsets,
+    tile_entries,
+    boxes,
+    means2d,
+    conics,
+    opacities,
+    max_powers,
+    features,
+    backgrounds,
+    width,
+    height,
+    tile_size,
+    tiles_x,
+    tiles_y,
+    transmittance,
+    n_walked,
+    grad_features,
+    grad_alphas,
+    entry_grads,
+):
     """Back-to-front pass of every tile; gradient rows per tile-list entry.
 
     grad_features ``[C, H, W, D]`` and grad_alphas ``[C, H, W]`` are dL/d(output). Writes

@@ -23,11 +23,21 @@ MAX_RADIUS = float(1 << 24)
 SH_C0 = 0.28209479177387814
 SH_C1 = 0.4886025119029199
 SH_C2_0, SH_C2_1, SH_C2_2, SH_C2_3, SH_C2_4 = (
-    1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
-    0.5462742152960396)
+    1.0925484305920792,
+    -1.0925484305920792,
+    0.31539156525252005,
+    -1.0925484305920792,
+    0.5462742152960396,
+)
 SH_C3_0, SH_C3_1, SH_C3_2, SH_C3_3, SH_C3_4, SH_C3_5, SH_C3_6 = (
-    -0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
-    -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
+    -0.5900435899266435,
+    2.890611442640554,
+    -0.4570457994644658,
+    0.3731763325901154,
+    -0.4570457994644658,
+    1.445305721320277,
+    -0.5900435899266435,
+)
 
 
 @njit(inline="always", cache=True)
@@ -49,8 +59,24 @@ def _rotation(qw, qx, qy, qz, rot):
 
 
 @njit(parallel=True, cache=True)
-def project_forward(means, quats, scales, opacities, viewmats, Ks, width, height, near_plane,
-                    far_plane, eps2d, means2d, conics, depths, normals, radii):
+def project_forward(
+    means,
+    quats,
+    scales,
+    opacities,
+    viewmats,
+    Ks,
+    width,
+    height,
+    near_plane,
+    far_plane,
+    eps2d,
+    means2d,
+    conics,
+    depths,
+    normals,
+    radii,
+):
     """means [N, 3], quats [N, 4], scales [N, 3], opacities [N], viewmats [C, 4, 4], Ks [C, 3, 3]
     → means2d [C, N, 2], conics [C, N, 3], depths [C, N], normals [C, N, 3] (camera frame,
     facing the camera), radii [C, N, 2] int32 (0 = culled; culled rows are zeros)."""
@@ -58,8 +84,9 @@ def project_forward(means, quats, scales, opacities, viewmats, Ks, width, height
     n = means.shape[0]
     for g in prange(n):
         rot = np.empty((3, 3))
-        _rotation(np.float64(quats[g, 0]), np.float64(quats[g, 1]), np.float64(quats[g, 2]),
-                  np.float64(quats[g, 3]), rot)
+        _rotation(
+            np.float64(quats[g, 0]), np.float64(quats[g, 1]), np.float64(quats[g, 2]), np.float64(quats[g, 3]), rot
+        )
         sx, sy, sz = np.float64(scales[g, 0]), np.float64(scales[g, 1]), np.float64(scales[g, 2])
         mwx, mwy, mwz = np.float64(means[g, 0]), np.float64(means[g, 1]), np.float64(means[g, 2])
         opac = np.float64(opacities[g])
@@ -106,8 +133,14 @@ def project_forward(means, quats, scales, opacities, viewmats, Ks, width, height
             rad_y = min(math.ceil(extent * math.sqrt(c11)), MAX_RADIUS)
             mx = fx * u + cx
             my = fy * v + cy
-            if (rad_x <= 0.0 or rad_y <= 0.0 or mx + rad_x <= 0.0 or mx - rad_x >= width
-                    or my + rad_y <= 0.0 or my - rad_y >= height):
+            if (
+                rad_x <= 0.0
+                or rad_y <= 0.0
+                or mx + rad_x <= 0.0
+                or mx - rad_x >= width
+                or my + rad_y <= 0.0
+                or my - rad_y >= height
+            ):
                 continue
             means2d[c, g, 0] = mx
             means2d[c, g, 1] = my
@@ -126,8 +159,24 @@ def project_forward(means, quats, scales, opacities, viewmats, Ks, width, height
 
 
 @njit(parallel=True, cache=True)
-def project_backward(means, quats, scales, viewmats, Ks, width, height, eps2d, radii,
-                     v_means2d, v_conics, v_depths, v_normals, v_means, v_quats, v_scales):
+def project_backward(
+    means,
+    quats,
+    scales,
+    viewmats,
+    Ks,
+    width,
+    height,
+    eps2d,
+    radii,
+    v_means2d,
+    v_conics,
+    v_depths,
+    v_normals,
+    v_means,
+    v_quats,
+    v_scales,
+):
     """Gradients of project_forward's differentiable outputs (means2d, conics, depths,
     normals; each [C, N, ...]) → v_means [N, 3], v_quats [N, 4], v_scales [N, 3]. Culled
     (camera, Gaussian) pairs contribute nothing."""
@@ -135,8 +184,12 @@ def project_backward(means, quats, scales, viewmats, Ks, width, height, eps2d, r
     n = means.shape[0]
     for g in prange(n):
         rot = np.empty((3, 3))
-        qw, qx, qy, qz = (np.float64(quats[g, 0]), np.float64(quats[g, 1]),
-                          np.float64(quats[g, 2]), np.float64(quats[g, 3]))
+        qw, qx, qy, qz = (
+            np.float64(quats[g, 0]),
+            np.float64(quats[g, 1]),
+            np.float64(quats[g, 2]),
+            np.float64(quats[g, 3]),
+        )
         qnorm = _rotation(qw, qx, qy, qz, rot)
         s = np.array([np.float64(scales[g, 0]), np.float64(scales[g, 1]), np.float64(scales[g, 2])])
         mwx, mwy, mwz = np.float64(means[g, 0]), np.float64(means[g, 1]), np.float64(means[g, 2])
@@ -189,15 +242,25 @@ def project_backward(means, quats, scales, viewmats, Ks, width, height, eps2d, r
             for k in range(3):
                 v_rx = 2.0 * v_c00 * rx[k] + v_c01 * ry[k]
                 v_ry = 2.0 * v_c11 * ry[k] + v_c01 * rx[k]
-                g_s[k] += (v_rx * (jx[0] * rot[0, k] + jx[1] * rot[1, k] + jx[2] * rot[2, k])
-                           + v_ry * (jy[0] * rot[0, k] + jy[1] * rot[1, k] + jy[2] * rot[2, k]))
+                g_s[k] += v_rx * (jx[0] * rot[0, k] + jx[1] * rot[1, k] + jx[2] * rot[2, k]) + v_ry * (
+                    jy[0] * rot[0, k] + jy[1] * rot[1, k] + jy[2] * rot[2, k]
+                )
                 for j in range(3):
                     g_rot[j, k] += (jx[j] * v_rx + jy[j] * v_ry) * s[k]
                     v_jx[j] += rot[j, k] * s[k] * v_rx
                     v_jy[j] += rot[j, k] * s[k] * v_ry
             # jx = fx/z (W0 − uc W2), jy = fy/z (W1 − vc W2).
-            v_z = -(v_jx[0] * jx[0] + v_jx[1] * jx[1] + v_jx[2] * jx[2]
-                    + v_jy[0] * jy[0] + v_jy[1] * jy[1] + v_jy[2] * jy[2]) / pz
+            v_z = (
+                -(
+                    v_jx[0] * jx[0]
+                    + v_jx[1] * jx[1]
+                    + v_jx[2] * jx[2]
+                    + v_jy[0] * jy[0]
+                    + v_jy[1] * jy[1]
+                    + v_jy[2] * jy[2]
+                )
+                / pz
+            )
             v_u = fx * np.float64(v_means2d[c, g, 0])
             v_v = fy * np.float64(v_means2d[c, g, 1])
             if u_lo < u < u_hi:
@@ -227,12 +290,36 @@ def project_backward(means, quats, scales, viewmats, Ks, width, height, eps2d, r
         w_, x, y, z = qw * inv, qx * inv, qy * inv, qz * inv
         G = g_rot
         gw = 2.0 * (-z * G[0, 1] + y * G[0, 2] + z * G[1, 0] - x * G[1, 2] - y * G[2, 0] + x * G[2, 1])
-        gx = 2.0 * (y * G[0, 1] + z * G[0, 2] + y * G[1, 0] - 2.0 * x * G[1, 1] - w_ * G[1, 2]
-                    + z * G[2, 0] + w_ * G[2, 1] - 2.0 * x * G[2, 2])
-        gy = 2.0 * (-2.0 * y * G[0, 0] + x * G[0, 1] + w_ * G[0, 2] + x * G[1, 0] + z * G[1, 2]
-                    - w_ * G[2, 0] + z * G[2, 1] - 2.0 * y * G[2, 2])
-        gz = 2.0 * (-2.0 * z * G[0, 0] - w_ * G[0, 1] + x * G[0, 2] + w_ * G[1, 0]
-                    - 2.0 * z * G[1, 1] + y * G[1, 2] + x * G[2, 0] + y * G[2, 1])
+        gx = 2.0 * (
+            y * G[0, 1]
+            + z * G[0, 2]
+            + y * G[1, 0]
+            - 2.0 * x * G[1, 1]
+            - w_ * G[1, 2]
+            + z * G[2, 0]
+            + w_ * G[2, 1]
+            - 2.0 * x * G[2, 2]
+        )
+        gy = 2.0 * (
+            -2.0 * y * G[0, 0]
+            + x * G[0, 1]
+            + w_ * G[0, 2]
+            + x * G[1, 0]
+            + z * G[1, 2]
+            - w_ * G[2, 0]
+            + z * G[2, 1]
+            - 2.0 * y * G[2, 2]
+        )
+        gz = 2.0 * (
+            -2.0 * z * G[0, 0]
+            - w_ * G[0, 1]
+            + x * G[0, 2]
+            + w_ * G[1, 0]
+            - 2.0 * z * G[1, 1]
+            + y * G[1, 2]
+            + x * G[2, 0]
+            + y * G[2, 1]
+        )
         dot = gw * w_ + gx * x + gy * y + gz * z
         v_quats[g, 0] = (gw - w_ * dot) * inv
         v_quats[g, 1] = (gx - x * dot) * inv
@@ -294,7 +381,11 @@ def _sh_basis(degree, x, y, z, basis, d_basis):
         d_basis[13, 0] = SH_C3_4 * (4.0 * zz - 3.0 * xx - yy)
         d_basis[13, 1] = -2.0 * SH_C3_4 * x * y
         d_basis[13, 2] = 8.0 * SH_C3_4 * x * z
-        d_basis[14, 0], d_basis[14, 1], d_basis[14, 2] = 2.0 * SH_C3_5 * x * z, -2.0 * SH_C3_5 * y * z, SH_C3_5 * (xx - yy)
+        d_basis[14, 0], d_basis[14, 1], d_basis[14, 2] = (
+            2.0 * SH_C3_5 * x * z,
+            -2.0 * SH_C3_5 * y * z,
+            SH_C3_5 * (xx - yy),
+        )
         d_basis[15, 0], d_basis[15, 1] = SH_C3_6 * (3.0 * xx - 3.0 * yy), -6.0 * SH_C3_6 * x * y
 
 

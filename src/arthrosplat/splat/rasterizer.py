@@ -107,14 +107,31 @@ def rasterization(
     whose rotation z axis is their thin axis.
     """
     has_rgb, depth_kind, has_normals = _parse_render_mode(render_mode)
-    n_cams, n = _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width,
-                              height, sh_degree, backgrounds, tile_size, has_rgb)
+    n_cams, n = _check_inputs(
+        means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, backgrounds, tile_size, has_rgb
+    )
     if depth_kind == "PD":
-        return _rasterize_plane_depth(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
-                                      near_plane=near_plane, far_plane=far_plane, eps2d=eps2d,
-                                      sh_degree=sh_degree, backgrounds=backgrounds, tile_size=tile_size,
-                                      backend=backend, has_rgb=has_rgb, has_normals=has_normals,
-                                      render_mode=render_mode)
+        return _rasterize_plane_depth(
+            means,
+            quats,
+            scales,
+            opacities,
+            colors,
+            viewmats,
+            Ks,
+            width,
+            height,
+            near_plane=near_plane,
+            far_plane=far_plane,
+            eps2d=eps2d,
+            sh_degree=sh_degree,
+            backgrounds=backgrounds,
+            tile_size=tile_size,
+            backend=backend,
+            has_rgb=has_rgb,
+            has_normals=has_normals,
+            render_mode=render_mode,
+        )
     chosen = _choose_backend(backend, means)
     viewmats = viewmats.to(means.dtype)
     Ks = Ks.to(means.dtype)
@@ -123,15 +140,48 @@ def rasterization(
         from arthrosplat.splat._gsplat_backend import rasterize_with_gsplat
 
         return rasterize_with_gsplat(
-            means, quats, scales, opacities, colors, viewmats, Ks, width, height,
-            near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, sh_degree=sh_degree,
-            backgrounds=backgrounds, has_rgb=has_rgb, depth_kind=depth_kind,
-            has_normals=has_normals, tile_size=tile_size, render_mode=render_mode,
+            means,
+            quats,
+            scales,
+            opacities,
+            colors,
+            viewmats,
+            Ks,
+            width,
+            height,
+            near_plane=near_plane,
+            far_plane=far_plane,
+            eps2d=eps2d,
+            sh_degree=sh_degree,
+            backgrounds=backgrounds,
+            has_rgb=has_rgb,
+            depth_kind=depth_kind,
+            has_normals=has_normals,
+            tile_size=tile_size,
+            render_mode=render_mode,
         )
 
-    return _rasterize_cpu(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
-                          near_plane, far_plane, eps2d, sh_degree, backgrounds, render_mode,
-                          tile_size, has_rgb, depth_kind, has_normals)
+    return _rasterize_cpu(
+        means,
+        quats,
+        scales,
+        opacities,
+        colors,
+        viewmats,
+        Ks,
+        width,
+        height,
+        near_plane,
+        far_plane,
+        eps2d,
+        sh_degree,
+        backgrounds,
+        render_mode,
+        tile_size,
+        has_rgb,
+        depth_kind,
+        has_normals,
+    )
 
 
 def _torch_single_threaded(fn):
@@ -155,20 +205,39 @@ def _torch_single_threaded(fn):
 
 
 @_torch_single_threaded
-def _rasterize_cpu(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
-                   near_plane, far_plane, eps2d, sh_degree, backgrounds, render_mode, tile_size,
-                   has_rgb, depth_kind, has_normals):
+def _rasterize_cpu(
+    means,
+    quats,
+    scales,
+    opacities,
+    colors,
+    viewmats,
+    Ks,
+    width,
+    height,
+    near_plane,
+    far_plane,
+    eps2d,
+    sh_degree,
+    backgrounds,
+    render_mode,
+    tile_size,
+    has_rgb,
+    depth_kind,
+    has_normals,
+):
     n_cams, n = viewmats.shape[0], means.shape[0]
     # The fused numba projection has no gradient for cameras; PyTorch's autograd one has.
     fused = not (viewmats.requires_grad or Ks.requires_grad)
     if fused:
         means2d, conics, depths, normals, radii = _ProjectCPU.apply(
-            means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, far_plane, eps2d)
+            means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, far_plane, eps2d
+        )
     else:
-        projected = proj.project_gaussians(means, quats, scales, opacities, viewmats, Ks, width,
-                                           height, near_plane, far_plane, eps2d)
-        means2d, conics, depths, radii = (projected.means2d, projected.conics, projected.depths,
-                                          projected.radii)
+        projected = proj.project_gaussians(
+            means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, far_plane, eps2d
+        )
+        means2d, conics, depths, radii = (projected.means2d, projected.conics, projected.depths, projected.radii)
     features = []
     n_color = 0
     if has_rgb:
@@ -189,13 +258,12 @@ def _rasterize_cpu(means, quats, scales, opacities, colors, viewmats, Ks, width,
     full_backgrounds = None
     if backgrounds is not None:
         full_backgrounds = torch.zeros(n_cams, n_feat, dtype=features.dtype, device=features.device)
-        full_backgrounds = torch.cat(
-            (backgrounds.to(features.dtype), full_backgrounds[:, n_color:]), dim=-1)
+        full_backgrounds = torch.cat((backgrounds.to(features.dtype), full_backgrounds[:, n_color:]), dim=-1)
     opacities_cam = opacities[None, :].expand(n_cams, n)
 
     render, alphas, n_isect = _RasterizeToPixelsCPU.apply(
-        means2d, conics, opacities_cam, features, full_backgrounds, radii, depths.detach(),
-        width, height, tile_size)
+        means2d, conics, opacities_cam, features, full_backgrounds, radii, depths.detach(), width, height, tile_size
+    )
     if depth_kind == "ED":
         render = _expected_depth(render, alphas, n_color)
 
@@ -222,27 +290,61 @@ PLANE_DEPTH_MIN_FACING = 0.1
 """``PD`` falls back to ``ED`` where ``−Σ wᵢ nᵢ · r`` is below this times the pixel's alpha."""
 
 
-def _rasterize_plane_depth(means, quats, scales, opacities, colors, viewmats, Ks, width, height, *,
-                           near_plane, far_plane, eps2d, sh_degree, backgrounds, tile_size, backend,
-                           has_rgb, has_normals, render_mode):
+def _rasterize_plane_depth(
+    means,
+    quats,
+    scales,
+    opacities,
+    colors,
+    viewmats,
+    Ks,
+    width,
+    height,
+    *,
+    near_plane,
+    far_plane,
+    eps2d,
+    sh_degree,
+    backgrounds,
+    tile_size,
+    backend,
+    has_rgb,
+    has_normals,
+    render_mode,
+):
     """The ``PD`` render modes: one ``+ED+N`` pass with each Gaussian's plane offset as an extra
     colour channel, then the ray–plane depth per pixel (both backends share this)."""
     viewmats = viewmats.to(means.dtype)
     Ks = Ks.to(means.dtype)
     means_cam = torch.matmul(means[None], viewmats[:, :3, :3].transpose(1, 2)) + viewmats[:, None, :3, 3]
     normals = proj.camera_normals(proj.quats_to_rotmats(quats), viewmats, means_cam)
-    offsets = (normals * means_cam).sum(-1, keepdim=True)                       # [C, N, 1], ≤ 0
+    offsets = (normals * means_cam).sum(-1, keepdim=True)  # [C, N, 1], ≤ 0
     features = [gaussian_colors(means, colors, viewmats, sh_degree)] if has_rgb else []
     features = torch.cat(features + [offsets.to(means.dtype)], dim=-1)
     n_color = features.shape[-1] - 1
     if backgrounds is not None:
         backgrounds = torch.cat((backgrounds.to(means.dtype), torch.zeros_like(backgrounds[:, :1])), dim=-1)
     render, alphas, meta = rasterization(
-        means, quats, scales, opacities, features, viewmats, Ks, width, height, near_plane=near_plane,
-        far_plane=far_plane, eps2d=eps2d, sh_degree=None, backgrounds=backgrounds, render_mode="RGB+ED+N",
-        tile_size=tile_size, backend=backend)
+        means,
+        quats,
+        scales,
+        opacities,
+        features,
+        viewmats,
+        Ks,
+        width,
+        height,
+        near_plane=near_plane,
+        far_plane=far_plane,
+        eps2d=eps2d,
+        sh_degree=None,
+        backgrounds=backgrounds,
+        render_mode="RGB+ED+N",
+        tile_size=tile_size,
+        backend=backend,
+    )
     offset, centre_depth = render[..., n_color], render[..., n_color + 1]
-    blended_normals = render[..., n_color + 2:n_color + 5]
+    blended_normals = render[..., n_color + 2 : n_color + 5]
     x = (torch.arange(width, dtype=render.dtype, device=render.device) + 0.5)[None, None, :]
     y = (torch.arange(height, dtype=render.dtype, device=render.device) + 0.5)[None, :, None]
     K = Ks.to(render.dtype)
@@ -261,21 +363,21 @@ def _rasterize_plane_depth(means, quats, scales, opacities, colors, viewmats, Ks
 
 
 def _expected_depth(render: torch.Tensor, alphas: torch.Tensor, depth_channel: int) -> torch.Tensor:
-    depth = render[..., depth_channel:depth_channel + 1] / alphas.clamp_min(1e-10)
-    return torch.cat((render[..., :depth_channel], depth, render[..., depth_channel + 1:]), dim=-1)
+    depth = render[..., depth_channel : depth_channel + 1] / alphas.clamp_min(1e-10)
+    return torch.cat((render[..., :depth_channel], depth, render[..., depth_channel + 1 :]), dim=-1)
 
 
 def _parse_render_mode(render_mode: str) -> tuple[bool, str | None, bool]:
     if render_mode not in RENDER_MODES:
-        raise ArthrosplatError(
-            f"render_mode {render_mode!r} is not supported; choose one of {', '.join(RENDER_MODES)}")
+        raise ArthrosplatError(f"render_mode {render_mode!r} is not supported; choose one of {', '.join(RENDER_MODES)}")
     parts = render_mode.split("+")
     depth_kind = next((kind for kind in ("ED", "PD", "D") if kind in parts), None)
     return "RGB" in parts, depth_kind, "N" in parts
 
 
-def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
-                  sh_degree, backgrounds, tile_size, has_rgb) -> tuple[int, int]:
+def _check_inputs(
+    means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, backgrounds, tile_size, has_rgb
+) -> tuple[int, int]:
     def fail(message: str) -> None:
         raise ArthrosplatError(f"rasterization: {message}")
 
@@ -300,20 +402,26 @@ def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, 
     if int(tile_size) <= 0:
         fail(f"tile_size must be positive, got {tile_size}")
     if sh_degree is None:
-        if not ((colors.dim() == 2 and colors.shape[0] == n)
-                or (colors.dim() == 3 and colors.shape[:2] == (n_cams, n))):
-            fail(f"colors must be [N, D] or [C, N, D] (N={n}, C={n_cams}) without sh_degree, "
-                 f"got {list(colors.shape)}")
+        if not (
+            (colors.dim() == 2 and colors.shape[0] == n) or (colors.dim() == 3 and colors.shape[:2] == (n_cams, n))
+        ):
+            fail(f"colors must be [N, D] or [C, N, D] (N={n}, C={n_cams}) without sh_degree, got {list(colors.shape)}")
     else:
         if not 0 <= sh_degree <= 3:
             fail(f"sh_degree must be 0..3, got {sh_degree}")
         need = proj.sh_basis_count(sh_degree)
-        ok_shape = colors.shape[-1] == 3 and colors.shape[-2] >= need and (
-            (colors.dim() == 3 and colors.shape[0] == n)
-            or (colors.dim() == 4 and colors.shape[:2] == (n_cams, n)))
+        ok_shape = (
+            colors.shape[-1] == 3
+            and colors.shape[-2] >= need
+            and (
+                (colors.dim() == 3 and colors.shape[0] == n) or (colors.dim() == 4 and colors.shape[:2] == (n_cams, n))
+            )
+        )
         if not ok_shape:
-            fail(f"SH colors must be [N, K, 3] or [C, N, K, 3] with K ≥ {need} for degree "
-                 f"{sh_degree} (N={n}, C={n_cams}), got {list(colors.shape)}")
+            fail(
+                f"SH colors must be [N, K, 3] or [C, N, K, 3] with K ≥ {need} for degree "
+                f"{sh_degree} (N={n}, C={n_cams}), got {list(colors.shape)}"
+            )
     if backgrounds is not None:
         if not has_rgb:
             fail("backgrounds apply to colour channels; this render_mode has none")
@@ -332,7 +440,8 @@ def _choose_backend(backend: str, means: torch.Tensor) -> str:
     if backend == "gsplat" and not gsplat_ok:
         raise ArthrosplatError(
             "backend 'gsplat' needs CUDA tensors and the gsplat package "
-            "(pip install 'arthrosplat[gpu]'); use backend='cpu'")
+            "(pip install 'arthrosplat[gpu]'); use backend='cpu'"
+        )
     return "gsplat" if gsplat_ok else "cpu"
 
 
@@ -348,8 +457,9 @@ def _to_numpy_f32(tensor: torch.Tensor, shape: tuple[int, ...]) -> np.ndarray:
     return tensor.detach().to(device="cpu", dtype=torch.float32).reshape(shape).contiguous().numpy()
 
 
-def prepare_tiles(means2d: torch.Tensor, radii: torch.Tensor, depths: torch.Tensor, width: int,
-                  height: int, tile_size: int) -> tuple:
+def prepare_tiles(
+    means2d: torch.Tensor, radii: torch.Tensor, depths: torch.Tensor, width: int, height: int, tile_size: int
+) -> tuple:
     """Depth sort and tile binning of C×N projected Gaussians (CPU backend).
 
     means2d ``[C, N, 2]``, radii ``[C, N, 2]`` int32, depths ``[C, N]``. Returns
@@ -371,12 +481,24 @@ def prepare_tiles(means2d: torch.Tensor, radii: torch.Tensor, depths: torch.Tens
     boxes, tile_offsets, tile_entries = kernels.bin_gaussians(
         _to_numpy_f32(means2d, (n_cams * n, 2)),
         radii_cpu.reshape(n_cams * n, 2).to(torch.int32).contiguous().numpy(),
-        order.numpy(), n_visible, width, height, tile_size, tiles_x, tiles_y)
+        order.numpy(),
+        n_visible,
+        width,
+        height,
+        tile_size,
+        tiles_x,
+        tiles_y,
+    )
     return boxes, tile_offsets, tile_entries, tiles_x, tiles_y
 
 
-def kernel_arrays(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor,
-                  features: torch.Tensor, backgrounds: torch.Tensor | None) -> tuple:
+def kernel_arrays(
+    means2d: torch.Tensor,
+    conics: torch.Tensor,
+    opacities: torch.Tensor,
+    features: torch.Tensor,
+    backgrounds: torch.Tensor | None,
+) -> tuple:
     """float32 numpy views of the per-Gaussian inputs of the compositing kernels:
     ``(means2d [M, 2], conics [M, 3], opacities [M], max_powers [M], features [M, D],
     backgrounds [C, D])``; max_powers = log(255·opacity) + 1e-4, the power beyond which
@@ -391,8 +513,14 @@ def kernel_arrays(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.
     opac = _to_numpy_f32(opacities, (m,))
     with np.errstate(divide="ignore"):
         max_powers = (np.log(np.maximum(opac, 0) * np.float32(255.0)) + np.float32(1e-4)).astype(np.float32)
-    return (_to_numpy_f32(means2d, (m, 2)), _to_numpy_f32(conics, (m, 3)), opac, max_powers,
-            _to_numpy_f32(features, (m, n_feat)), bg)
+    return (
+        _to_numpy_f32(means2d, (m, 2)),
+        _to_numpy_f32(conics, (m, 3)),
+        opac,
+        max_powers,
+        _to_numpy_f32(features, (m, n_feat)),
+        bg,
+    )
 
 
 def composite(prepared: tuple, arrays: tuple, width: int, height: int, tile_size: int) -> tuple:
@@ -406,14 +534,38 @@ def composite(prepared: tuple, arrays: tuple, width: int, height: int, tile_size
     out = np.empty((n_cams, height, width, n_feat), dtype=np.float32)
     trans = np.empty((n_cams, height, width), dtype=np.float32)
     n_walked = np.empty((n_cams, height, width), dtype=np.int32)
-    kernels.rasterize_forward(tile_offsets, tile_entries, boxes, means2d, conics, opacities,
-                              max_powers, features, backgrounds, width, height, tile_size, tiles_x, tiles_y,
-                              out, trans, n_walked)
+    kernels.rasterize_forward(
+        tile_offsets,
+        tile_entries,
+        boxes,
+        means2d,
+        conics,
+        opacities,
+        max_powers,
+        features,
+        backgrounds,
+        width,
+        height,
+        tile_size,
+        tiles_x,
+        tiles_y,
+        out,
+        trans,
+        n_walked,
+    )
     return out, trans, n_walked
 
 
-def composite_backward(prepared: tuple, arrays: tuple, forward: tuple, grad_render: torch.Tensor,
-                       grad_alphas: torch.Tensor, width: int, height: int, tile_size: int) -> tuple:
+def composite_backward(
+    prepared: tuple,
+    arrays: tuple,
+    forward: tuple,
+    grad_render: torch.Tensor,
+    grad_alphas: torch.Tensor,
+    width: int,
+    height: int,
+    tile_size: int,
+) -> tuple:
     """Gradients of the compositing, per flattened Gaussian (M = C·N): ``(means2d [M, 2],
     conics [M, 3], opacities [M], features [M, D])`` numpy float32."""
     from arthrosplat.splat import _cpu_kernels as kernels
@@ -424,10 +576,26 @@ def composite_backward(prepared: tuple, arrays: tuple, forward: tuple, grad_rend
     n_cams, n_feat = backgrounds.shape
     entry_grads = np.zeros((tile_entries.shape[0], 6 + n_feat), dtype=np.float32)
     kernels.rasterize_backward(
-        tile_offsets, tile_entries, boxes, means2d, conics, opacities, max_powers, features,
-        backgrounds, width, height, tile_size, tiles_x, tiles_y, trans, n_walked,
+        tile_offsets,
+        tile_entries,
+        boxes,
+        means2d,
+        conics,
+        opacities,
+        max_powers,
+        features,
+        backgrounds,
+        width,
+        height,
+        tile_size,
+        tiles_x,
+        tiles_y,
+        trans,
+        n_walked,
         _to_numpy_f32(grad_render, (n_cams, height, width, n_feat)),
-        _to_numpy_f32(grad_alphas, (n_cams, height, width)), entry_grads)
+        _to_numpy_f32(grad_alphas, (n_cams, height, width)),
+        entry_grads,
+    )
     grads = kernels.sum_entry_grads(tile_entries, entry_grads, means2d.shape[0])
     return grads[:, 0:2], grads[:, 2:5], grads[:, 5], grads[:, 6:]
 
@@ -437,8 +605,7 @@ class _RasterizeToPixelsCPU(torch.autograd.Function):
     conics, opacities, features and backgrounds."""
 
     @staticmethod
-    def forward(ctx, means2d, conics, opacities, features, backgrounds, radii, depths,
-                width, height, tile_size):
+    def forward(ctx, means2d, conics, opacities, features, backgrounds, radii, depths, width, height, tile_size):
         prepared = prepare_tiles(means2d, radii, depths, width, height, tile_size)
         arrays = kernel_arrays(means2d, conics, opacities, features, backgrounds)
         forward = composite(prepared, arrays, width, height, tile_size)
@@ -455,8 +622,7 @@ class _RasterizeToPixelsCPU(torch.autograd.Function):
     def backward(ctx, grad_render, grad_alphas, _grad_count):
         prepared, arrays, forward, width, height, tile_size = ctx.state
         n_cams = arrays[5].shape[0]
-        grads = composite_backward(prepared, arrays, forward, grad_render, grad_alphas, width,
-                                   height, tile_size)
+        grads = composite_backward(prepared, arrays, forward, grad_render, grad_alphas, width, height, tile_size)
         device = grad_render.device
         out = []
         for grad, dtype in zip(grads, ctx.dtypes):
@@ -473,31 +639,41 @@ class _ProjectCPU(torch.autograd.Function):
     """Fused numba projection (see ``_cpu_projection``): gradients to means, quats, scales."""
 
     @staticmethod
-    def forward(ctx, means, quats, scales, opacities, viewmats, Ks, width, height, near_plane,
-                far_plane, eps2d):
+    def forward(ctx, means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, far_plane, eps2d):
         from arthrosplat.splat import _cpu_projection as kernels
 
         n = means.shape[0]
         n_cams = viewmats.shape[0]
-        inputs = (_to_numpy_f32(means, (n, 3)), _to_numpy_f32(quats, (n, 4)),
-                  _to_numpy_f32(scales, (n, 3)))
-        cams = (viewmats.detach().cpu().double().contiguous().numpy(),
-                Ks.detach().cpu().double().contiguous().numpy())
+        inputs = (_to_numpy_f32(means, (n, 3)), _to_numpy_f32(quats, (n, 4)), _to_numpy_f32(scales, (n, 3)))
+        cams = (viewmats.detach().cpu().double().contiguous().numpy(), Ks.detach().cpu().double().contiguous().numpy())
         means2d = np.empty((n_cams, n, 2), dtype=np.float32)
         conics = np.empty((n_cams, n, 3), dtype=np.float32)
         depths = np.empty((n_cams, n), dtype=np.float32)
         normals = np.empty((n_cams, n, 3), dtype=np.float32)
         radii = np.empty((n_cams, n, 2), dtype=np.int32)
-        kernels.project_forward(*inputs, _to_numpy_f32(opacities, (n,)), *cams, width, height,
-                                near_plane, far_plane, eps2d, means2d, conics, depths, normals,
-                                radii)
+        kernels.project_forward(
+            *inputs,
+            _to_numpy_f32(opacities, (n,)),
+            *cams,
+            width,
+            height,
+            near_plane,
+            far_plane,
+            eps2d,
+            means2d,
+            conics,
+            depths,
+            normals,
+            radii,
+        )
         ctx.state = (inputs, cams, width, height, eps2d, radii)
         ctx.dtypes = (means.dtype, quats.dtype, scales.dtype)
         device = means.device
         radii_t = torch.from_numpy(radii).to(device)
         ctx.mark_non_differentiable(radii_t)
-        return tuple(torch.from_numpy(a).to(device=device, dtype=means.dtype)
-                     for a in (means2d, conics, depths, normals)) + (radii_t,)
+        return tuple(
+            torch.from_numpy(a).to(device=device, dtype=means.dtype) for a in (means2d, conics, depths, normals)
+        ) + (radii_t,)
 
     @staticmethod
     @_torch_single_threaded
@@ -506,13 +682,25 @@ class _ProjectCPU(torch.autograd.Function):
 
         inputs, cams, width, height, eps2d, radii = ctx.state
         n = inputs[0].shape[0]
-        out = (np.empty((n, 3), dtype=np.float32), np.empty((n, 4), dtype=np.float32),
-               np.empty((n, 3), dtype=np.float32))
+        out = (
+            np.empty((n, 3), dtype=np.float32),
+            np.empty((n, 4), dtype=np.float32),
+            np.empty((n, 3), dtype=np.float32),
+        )
         n_cams = cams[0].shape[0]
         kernels.project_backward(
-            *inputs, *cams, width, height, eps2d, radii,
-            _to_numpy_f32(v_means2d, (n_cams, n, 2)), _to_numpy_f32(v_conics, (n_cams, n, 3)),
-            _to_numpy_f32(v_depths, (n_cams, n)), _to_numpy_f32(v_normals, (n_cams, n, 3)), *out)
+            *inputs,
+            *cams,
+            width,
+            height,
+            eps2d,
+            radii,
+            _to_numpy_f32(v_means2d, (n_cams, n, 2)),
+            _to_numpy_f32(v_conics, (n_cams, n, 3)),
+            _to_numpy_f32(v_depths, (n_cams, n)),
+            _to_numpy_f32(v_normals, (n_cams, n, 3)),
+            *out,
+        )
         device = v_means2d.device
         grads = [torch.from_numpy(a).to(device=device, dtype=dt) for a, dt in zip(out, ctx.dtypes)]
         return (*grads, None, None, None, None, None, None, None, None)
@@ -543,11 +731,19 @@ class _SHColorsCPU(torch.autograd.Function):
         degree, means_np, coeffs_np, centres, coeffs_shape = ctx.state
         v_coeffs = np.zeros(coeffs_np.shape, dtype=np.float32)
         v_means = np.empty(means_np.shape, dtype=np.float32)
-        kernels.sh_backward(degree, means_np, coeffs_np, centres,
-                            _to_numpy_f32(v_colors, (centres.shape[0],) + means_np.shape),
-                            v_coeffs, v_means)
+        kernels.sh_backward(
+            degree,
+            means_np,
+            coeffs_np,
+            centres,
+            _to_numpy_f32(v_colors, (centres.shape[0],) + means_np.shape),
+            v_coeffs,
+            v_means,
+        )
         device = v_colors.device
-        return (None, torch.from_numpy(v_means).to(device=device, dtype=ctx.dtypes[0]),
-                torch.from_numpy(v_coeffs).reshape(coeffs_shape).to(device=device, dtype=ctx.dtypes[1]),
-                None)
-
+        return (
+            None,
+            torch.from_numpy(v_means).to(device=device, dtype=ctx.dtypes[0]),
+            torch.from_numpy(v_coeffs).reshape(coeffs_shape).to(device=device, dtype=ctx.dtypes[1]),
+            None,
+        )

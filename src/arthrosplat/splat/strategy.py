@@ -69,14 +69,16 @@ class DensifyStrategy:
             if name not in optimizers or optimizers[name].param_groups[0]["params"][0] is not param:
                 raise ValueError(f"parameter {name!r} has no optimizer of its own")
 
-    def step_pre_backward(self, params: Params, optimizers: Optimizers, state: dict[str, Any], step: int,
-                          info: dict[str, Any]) -> None:
+    def step_pre_backward(
+        self, params: Params, optimizers: Optimizers, state: dict[str, Any], step: int, info: dict[str, Any]
+    ) -> None:
         """Keep the gradient of the screen-space means (``info["means2d"]``) for the post step."""
         if step < self.refine_stop_iter and info["means2d"].requires_grad:
             info["means2d"].retain_grad()
 
-    def step_post_backward(self, params: Params, optimizers: Optimizers, state: dict[str, Any], step: int,
-                           info: dict[str, Any]) -> dict[str, int]:
+    def step_post_backward(
+        self, params: Params, optimizers: Optimizers, state: dict[str, Any], step: int, info: dict[str, Any]
+    ) -> dict[str, int]:
         """Accumulate gradient statistics; at refinement steps grow and prune; reset opacities.
 
         Returns the counts ``{"cloned", "split", "pruned", "reset"}`` of what happened this step.
@@ -160,12 +162,22 @@ class DensifyStrategy:
 
     def _reset_opacity(self, params: Params, optimizers: Optimizers) -> None:
         ceiling = math.log(2 * self.prune_opa / (1 - 2 * self.prune_opa))
-        _replace(params, optimizers, lambda name, p: torch.clamp_max(p, ceiling),
-                 lambda name, key, s: torch.zeros_like(s), names=["opacities"])
+        _replace(
+            params,
+            optimizers,
+            lambda name, p: torch.clamp_max(p, ceiling),
+            lambda name, key, s: torch.zeros_like(s),
+            names=["opacities"],
+        )
 
 
-def _replace(params: Params, optimizers: Optimizers, param_fn: Callable[[str, torch.Tensor], torch.Tensor],
-             state_fn: Callable[[str, str, torch.Tensor], torch.Tensor], names: list[str] | None = None) -> None:
+def _replace(
+    params: Params,
+    optimizers: Optimizers,
+    param_fn: Callable[[str, torch.Tensor], torch.Tensor],
+    state_fn: Callable[[str, str, torch.Tensor], torch.Tensor],
+    names: list[str] | None = None,
+) -> None:
     """Swap each named parameter for ``param_fn(name, old)``, mapping its Adam moments by ``state_fn``."""
     for name in list(names or params.keys()):
         old = params[name]
@@ -186,8 +198,12 @@ def _select(params: Params, optimizers: Optimizers, keep: torch.Tensor) -> None:
 
 
 def _append_copies(params: Params, optimizers: Optimizers, chosen: torch.Tensor) -> None:
-    _replace(params, optimizers, lambda name, p: torch.cat([p, p[chosen]]),
-             lambda name, key, s: torch.cat([s, torch.zeros_like(s[chosen])]))
+    _replace(
+        params,
+        optimizers,
+        lambda name, p: torch.cat([p, p[chosen]]),
+        lambda name, key, s: torch.cat([s, torch.zeros_like(s[chosen])]),
+    )
 
 
 def _split(params: Params, optimizers: Optimizers, chosen: torch.Tensor, generator: torch.Generator) -> None:
