@@ -38,7 +38,12 @@ import numpy as np
 
 from arthrosplat.camera import Camera
 from arthrosplat.depth.estimator import DepthPrediction, KeyframeViews, sample_bilinear
-from arthrosplat.depth.normals import angular_error_degrees, d2nt_normals, finite_difference_normals, smooth_inverse_depth
+from arthrosplat.depth.normals import (
+    angular_error_degrees,
+    d2nt_normals,
+    finite_difference_normals,
+    smooth_inverse_depth,
+)
 from arthrosplat.depth.scale import apply_scale
 from arthrosplat.depth.stage import DepthConfig, compute_depth, fit_disparity, load_keyframe_views
 from arthrosplat.depth.stereo import StereoEstimator

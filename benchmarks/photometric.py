@@ -113,13 +113,12 @@ def depth_cue(source: Path, run: Path, iterations: int, work: Path) -> dict:
     (plain vs photometric training, same iterations, geometry RMSE of both)."""
     import shutil
 
-    from depth import SimulatedMonocularNetwork
-
     from arthrosplat.depth.stage import DepthConfig
     from arthrosplat.depth.stage import main as depth_main
     from arthrosplat.io import load_npy
     from arthrosplat.run import RunPaths
     from arthrosplat.slam import load_sparse_map
+    from depth import SimulatedMonocularNetwork
 
     cue = work / f"cue-{run.name}"
     if cue.exists():

@@ -201,9 +201,9 @@ def main() -> None:
     args = parser.parse_args()
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from arthrosplat.splat import rasterization
-
     import numba
+
+    from arthrosplat.splat import rasterization
 
     threads = min(2, os.cpu_count() or 1)
     torch.set_num_threads(threads)
@@ -310,9 +310,9 @@ def small_scene_comparison(repeats: int) -> dict:
     """CPU backend vs the dense float64 reference where the reference fits: 2,000 Gaussians
     at 96×80 (the scene scaled down)."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from reference_rasterizer import render_reference
-
     from arthrosplat.splat import rasterization
+
+    from reference_rasterizer import render_reference
 
     global WIDTH, HEIGHT, FOCAL
     saved = (WIDTH, HEIGHT, FOCAL)

@@ -29,6 +29,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from _common import geometry_of, phantom  # noqa: E402
+
 ABLATION = {
     "photometric loss only": "none",
     "+depth": "depth",
@@ -77,13 +78,14 @@ def ablation(run: Path, source: Path, iterations: int | None) -> dict:
     renders (no export); images and geometry (``source``: its phantom) of each. Plain colours:
     ``train`` gets no light model, so the variants compare the losses alone
     (``benchmarks/photometric.py`` measures the light model)."""
+    from dataclasses import replace
+
     import torch
 
     from arthrosplat.evaluate.pipeline import load_ground_truth
     from arthrosplat.run import RunPaths
     from arthrosplat.splat.cli import losses_without
     from arthrosplat.splat.train import TrainConfig, evaluate_views, flat_log_scale, load_scene, train
-    from dataclasses import replace
 
     base = TrainConfig() if iterations is None else TrainConfig(iterations=iterations)
     device = torch.device("cpu")

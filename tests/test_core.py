@@ -13,7 +13,6 @@ from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import (
     invert_pose,
     look_at,
-    make_pose,
     project_points,
     quat_wxyz_to_rotmat,
     read_tum,
@@ -22,7 +21,7 @@ from arthrosplat.geometry import (
     unproject_depth,
     write_tum,
 )
-from arthrosplat.io import atomic_path, load_npy, read_json, save_npy, write_image, read_image, write_json
+from arthrosplat.io import atomic_path, load_npy, read_image, read_json, save_npy, write_image, write_json
 from arthrosplat.run import RunPaths, invalidate_from, require_stage, stage_finished, write_stage_record
 
 

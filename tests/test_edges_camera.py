@@ -276,6 +276,7 @@ def test_fisheye_project_rays_follows_the_formula():
 def test_ingest_takes_any_format_with_camera(tmp_path):
     """``--camera`` with a COLMAP fisheye camera: ingest undistorts with it and records the native model."""
     import pycolmap
+
     from test_ingest import scope_frames, write_folder
 
     folder = write_folder(tmp_path / "input", scope_frames(3, width=160, height=120))

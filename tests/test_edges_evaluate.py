@@ -13,10 +13,10 @@ import shutil
 
 import numpy as np
 import pytest
-from test_evaluate_command import TRUTH, make_phantom, synthetic_run
 
 from arthrosplat.cli import main
 from arthrosplat.geometry import read_tum, write_tum
+from test_evaluate_command import TRUTH, make_phantom, synthetic_run
 
 
 def _other_phantom(out, seed: int, width: int = 96, height: int = 80, frames: int = 16):

@@ -12,9 +12,9 @@ import os
 from pathlib import Path
 
 import pytest
-from test_ingest import default_camera, scope_frames, write_camera, write_folder
 
 from arthrosplat.cli import main
+from test_ingest import default_camera, scope_frames, write_camera, write_folder
 
 
 @pytest.fixture()

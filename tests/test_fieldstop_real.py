@@ -80,7 +80,6 @@ def test_committed_clips_convert_to_the_input_layout(tmp_path: Path) -> None:
 
     sys.path.insert(0, str(DATA.parents[1]))
     import real_data
-
     from arthrosplat.camera import Camera
 
     surgt = real_data.convert("surgt-left", DATA / "surgt-left", tmp_path / "surgt")

@@ -290,11 +290,10 @@ def test_ar_run_renders_a_photometric_run_as_seen_or_evenly_lit(tmp_path):
     """``ArRun.render_frame`` (evaluation, viewer) reads RUN/photometric.json: "as seen by the scope"
     is the scope's look of that frame, "evenly lit" the albedo; a run without the model gives
     the same image for both."""
-    from test_ar import CAMERA, ligament_scene, make_run, scene_poses
-
     from arthrosplat.ar.model import render_as_seen
     from arthrosplat.ar.session import ArRun
     from arthrosplat.errors import ArthrosplatError
+    from test_ar import CAMERA, ligament_scene, make_run, scene_poses
 
     model, _ = ligament_scene()
     paths = make_run(tmp_path, model, scene_poses())
@@ -322,10 +321,9 @@ def trainer_scene():
     """A textured plane of surfels lit by the scope's light, seen from four distances with known gains
     (three training views, frame 4 held out)."""
     from arthrosplat.camera import Camera
+    from arthrosplat.splat.gaussians import quats_from_normals
     from arthrosplat.splat.rasterizer import rasterization
     from arthrosplat.splat.train import Scene, View
-
-    from arthrosplat.splat.gaussians import quats_from_normals
 
     # A wavy sheet seen obliquely: a flat sheet seen head-on cannot tell the exposure from the
     # fall-off (1/d² = cos²θ / h², so gains ∝ h^x and a profile ∝ cos^−x fit it equally well).

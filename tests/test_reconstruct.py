@@ -11,7 +11,6 @@ import pytest
 import torch
 
 from arthrosplat.cli import main as cli_main
-from arthrosplat.errors import ArthrosplatError
 from arthrosplat.run import RunPaths
 
 ITERATIONS = 80

@@ -18,7 +18,7 @@ import importlib
 import logging
 import os
 import sys
-from typing import Sequence
+from collections.abc import Sequence
 
 from arthrosplat import __version__
 from arthrosplat.errors import ArthrosplatError

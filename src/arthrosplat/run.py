@@ -23,10 +23,11 @@ import logging
 import os
 import shutil
 import time
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Protocol, Sequence
+from typing import Any, Protocol
 
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.io import (

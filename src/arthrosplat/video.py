@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Iterable, Iterator
 
 import numpy as np
 
@@ -57,8 +57,9 @@ def write_video(path: str | os.PathLike[str], frames: Iterable[np.ndarray], fps:
 
     ``crf`` 18 is visually lossless; pass 0 for lossless ``yuv444p``-free tests at higher size.
     """
-    import av
     from fractions import Fraction
+
+    import av
 
     path = Path(path)
     count = 0

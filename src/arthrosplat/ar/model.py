@@ -40,7 +40,7 @@ class GaussianModel:
     sh_degree: int
 
     @classmethod
-    def from_ply(cls, path: str | Path, device: str | torch.device = "cpu") -> "GaussianModel":
+    def from_ply(cls, path: str | Path, device: str | torch.device = "cpu") -> GaussianModel:
         """Read a 3DGS PLY (``RUN/splat.ply``) with the trainer's reader and activate it."""
         from arthrosplat.splat.ply import read_gaussian_ply
 
@@ -70,7 +70,7 @@ class GaussianModel:
         opacities: np.ndarray,
         rgb: np.ndarray,
         device: str | torch.device = "cpu",
-    ) -> "GaussianModel":
+    ) -> GaussianModel:
         """Build from activated arrays; ``rgb [N, 3]`` in 0..1 becomes the degree-0 SH term."""
         from arthrosplat.splat.gaussians import rgb_to_sh0
 

@@ -32,12 +32,12 @@ class InputMapping:
     undistorted: bool
 
     @classmethod
-    def identity(cls, camera: Camera) -> "InputMapping":
+    def identity(cls, camera: Camera) -> InputMapping:
         """The mapping of a run whose input already had the working size and no distortion."""
         return cls(camera, camera, False)
 
     @classmethod
-    def load(cls, paths: RunPaths) -> "InputMapping":
+    def load(cls, paths: RunPaths) -> InputMapping:
         """From ``RUN/frames.json`` and ``RUN/camera.json``."""
         from arthrosplat.ingest import read_frames_index
 

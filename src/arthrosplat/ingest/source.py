@@ -10,9 +10,9 @@ from __future__ import annotations
 import logging
 import math
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -41,7 +41,7 @@ class FrameRange:
     text: str = ":"
 
     @classmethod
-    def parse(cls, text: str | None) -> "FrameRange":
+    def parse(cls, text: str | None) -> FrameRange:
         """Parse ``"100:300"``, ``"::2"``, ``"50:"``…; ``None`` or ``""`` selects every frame."""
         if text is None or not text.strip():
             return cls()

@@ -25,8 +25,9 @@ Split noise comes from a generator seeded by ``(seed, step)``, so resuming repro
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Any, Callable
+from typing import Any
 
 import torch
 
