@@ -133,11 +133,12 @@ def phase_breakdown(scene, repeats: int, render_mode: str, clock_fn=time.perf_co
     for _ in range(repeats):
         params = {k: v.clone().requires_grad_(k in ("means", "quats", "scales", "opacities", "colors"))
                   for k, v in scene.items()}
-        means2d, conics, depths, normals, radii = clock("project_forward", lambda: rmod._ProjectCPU.apply(
-            params["means"], params["quats"], params["scales"], params["opacities"],
-            params["viewmats"], params["Ks"], WIDTH, HEIGHT, 0.01, 1e10, 0.3))
-        features = clock("colors_sh_forward", lambda: rmod._SHColorsCPU.apply(
-            3, params["means"], params["colors"], params["viewmats"]))
+        # The closures run at once inside clock(); binding this iteration's tensors as defaults says so.
+        means2d, conics, depths, normals, radii = clock("project_forward", lambda p=params: rmod._ProjectCPU.apply(
+            p["means"], p["quats"], p["scales"], p["opacities"],
+            p["viewmats"], p["Ks"], WIDTH, HEIGHT, 0.01, 1e10, 0.3))
+        features = clock("colors_sh_forward", lambda p=params: rmod._SHColorsCPU.apply(
+            3, p["means"], p["colors"], p["viewmats"]))
         extra = []
         if "D" in render_mode:
             extra.append(depths[..., None])
@@ -145,19 +146,20 @@ def phase_breakdown(scene, repeats: int, render_mode: str, clock_fn=time.perf_co
             extra.append(normals)
         features = torch.cat([features] + extra, -1)
         opac = params["opacities"][None]
-        prepared = clock("sort_and_bin", lambda: rmod.prepare_tiles(
-            means2d, radii, depths, WIDTH, HEIGHT, 16))
-        inputs = clock("to_numpy", lambda: rmod.kernel_arrays(means2d, conics, opac, features, None))
-        out = clock("raster_forward", lambda: rmod.composite(prepared, inputs, WIDTH, HEIGHT, 16))
+        prepared = clock("sort_and_bin", lambda m=means2d, r=radii, d=depths: rmod.prepare_tiles(
+            m, r, d, WIDTH, HEIGHT, 16))
+        inputs = clock("to_numpy", lambda m=means2d, c=conics, o=opac, f=features: rmod.kernel_arrays(
+            m, c, o, f, None))
+        out = clock("raster_forward", lambda pr=prepared, i=inputs: rmod.composite(pr, i, WIDTH, HEIGHT, 16))
         render = torch.from_numpy(out[0])
         grad = torch.rand(render.shape, generator=torch.Generator().manual_seed(0))
-        grads = clock("raster_backward", lambda: rmod.composite_backward(
-            prepared, inputs, out, grad, torch.ones(out[1].shape), WIDTH, HEIGHT, 16))
+        grads = clock("raster_backward", lambda pr=prepared, i=inputs, o=out, g=grad: rmod.composite_backward(
+            pr, i, o, g, torch.ones(o[1].shape), WIDTH, HEIGHT, 16))
         g_means2d, g_conics, g_opac, g_feat = (torch.from_numpy(np.ascontiguousarray(a)) for a in grads)
-        clock("project_and_sh_backward", lambda: torch.autograd.backward(
-            [means2d, conics, opac, features],
-            [g_means2d.reshape(means2d.shape), g_conics.reshape(conics.shape),
-             g_opac.reshape(opac.shape), g_feat.reshape(features.shape)]))
+        tensors = [means2d, conics, opac, features]
+        flat_grads = (g_means2d, g_conics, g_opac, g_feat)
+        clock("project_and_sh_backward", lambda t=tensors, g=flat_grads: torch.autograd.backward(
+            t, [gi.reshape(ti.shape) for gi, ti in zip(g, t)]))
     return {k: round(statistics.median(v), 2) for k, v in phases.items()}
 
 
