@@ -1,8 +1,9 @@
 """Benchmark: render the default phantom (200 frames at 384×320) and time it.
 
 Goal (issue 2): ≤ 60 s on 2 cores, with progress printed. Reports wall and CPU seconds: on a
-shared machine the wall clock includes waiting for other jobs, the CPU time does not. The knee mesh is built once per machine
-and cached (``$ARTHROSPLAT_CACHE``); pass ``--cold`` to time that build too. Numba kernels are
+shared machine the wall clock includes waiting for other jobs, the CPU time does not. The knee mesh
+is built once per machine and cached (``$ARTHROSPLAT_CACHE``); pass ``--cold`` to time that build
+too. Numba kernels are
 compiled (and cached) by a warm-up render before the clock starts.
 
     .venv/bin/python benchmarks/phantom.py --json benchmarks/results/phantom.json

@@ -94,7 +94,8 @@ def tracking_comparison(source: Path, work: Path) -> dict:
     out = {}
     for method in TRACKING_NORMALISATIONS:
         paths = RunPaths(work / f"track-{source.name}-{method}")
-        ingest_main(IngestConfig(input=str(source / "video.mp4"), camera=str(source / "camera.json"), long_side=0), paths)
+        config = IngestConfig(input=str(source / "video.mp4"), camera=str(source / "camera.json"), long_side=0)
+        ingest_main(config, paths)
         started = time.time()
         summary = slam_main(SlamConfig(illumination=method), paths, force=True)
         metrics = evaluate_trajectory_files(paths.trajectory, source / "gt" / "trajectory.tum")
@@ -178,7 +179,9 @@ def main() -> int:
     parser.add_argument("--frames", type=int, default=60, help="phantom frames (default 60)")
     parser.add_argument("--width", type=int, default=192, help="phantom width (default 192)")
     parser.add_argument("--height", type=int, default=160, help="phantom height (default 160)")
-    parser.add_argument("--iterations", type=int, default=300, help="training iterations of both variants (default 300)")
+    parser.add_argument(
+        "--iterations", type=int, default=300, help="training iterations of both variants (default 300)"
+    )
     parser.add_argument("--work", default="bench-out/photometric", help="folder for phantoms and runs")
     parser.add_argument("--depth-cue", action="store_true",
                         help="only the brightness-as-depth-cue study: plain vs photometric training on pseudo "

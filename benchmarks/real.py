@@ -35,7 +35,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-import real_data
+import real_data  # noqa: E402 -- found through the sys.path entry added just above
 
 MIN_FRAMES_FOR_SLAM = 5
 # Sequences whose camera does not move (EndoNeRF) or whose frames are not in time order.
@@ -79,7 +79,8 @@ def reconstruct(sequence: Path, run: Path, fps: float, iterations: int, long_sid
                str(sequence / "camera.json"), "--out", str(run), "--fps", str(fps), "--iterations", str(iterations),
                "--long-side", str(long_side)]
     start = time.perf_counter()
-    done = subprocess.run(command, capture_output=True, text=True, check=False, env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
+    done = subprocess.run(command, capture_output=True, text=True, check=False, env=env)
     wall = time.perf_counter() - start
     if done.returncode != 0:
         return {"ok": False, "error": (done.stderr.strip().splitlines() or ["?"])[-1], "wall_s": round(wall, 1)}

@@ -146,13 +146,16 @@ def _convert_c3vd(source: Path, out: Path) -> dict:
     _write_frames(out, native, "native_frames")
     _write_frames(out, [cv2.remap(f, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT) for f in native])
     native_mask = HAND_MASKS["c3vd-cecum-t1a"]().astype(np.float32)
-    warped = cv2.remap(native_mask, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    warped = cv2.remap(
+        native_mask, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+    )
     write_image(out / "reference_mask.png", ((warped > 0.5) * 255).astype(np.uint8))
     write_image(out / "reference_mask_native.png", (native_mask > 0.5).astype(np.uint8) * 255)
-    Camera(width=width, height=height, fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5).save(out / "camera.json")
+    camera = Camera(width=width, height=height, fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5)
+    camera.save(out / "camera.json")
     write_tum(out / "reference.tum", np.arange(len(files)) / 1.0, T_world_cam)
-    return {"frames": len(files), "original_frame_numbers": numbers, "undistorted": "fisheye (k1-k4) -> pinhole, same K",
-            "reference_poses": "pose.txt, camera->world, mm"}
+    return {"frames": len(files), "original_frame_numbers": numbers,
+            "undistorted": "fisheye (k1-k4) -> pinhole, same K", "reference_poses": "pose.txt, camera->world, mm"}
 
 
 def _llff_intrinsics(poses_bounds: Path) -> tuple[int, int, float]:
@@ -266,7 +269,8 @@ SEQUENCES: dict[str, Sequence] = {s.name: s for s in [
              _convert_surgt),
     Sequence("open-cas-liver", "UCL/scikit-surgerysurfacematch", "240b1fa",
              "tests/data/open_cas_tmi/Stereo_SD_d_complete_22/",
-             "BSD-3-Clause (cite Maier-Hein et al. 2014): committed in benchmarks/data/real/open-cas-liver/", True, 25.0,
+             "BSD-3-Clause (cite Maier-Hein et al. 2014): committed in benchmarks/data/real/open-cas-liver/",
+             True, 25.0,
              "ex-vivo porcine liver, one 720x576 PAL frame: round field stop seen as an ellipse, soft rim, "
              "dark-grey surround, black bars", _convert_open_cas),
 ]}

@@ -176,8 +176,12 @@ def _ba_comparison() -> dict:
     fixed = np.zeros(n_kf, dtype=bool)
     fixed[:2] = True
     out = {"keyframes": n_kf, "points": int(len(points)), "observations": int(len(obs_kf))}
-    for name, solver, iterations in (("ours_lm_schur", bundle_adjust, 20), ("scipy_least_squares", bundle_adjust_scipy, 20),
-                                     ("scipy_least_squares_200", bundle_adjust_scipy, 200)):
+    solvers = (
+        ("ours_lm_schur", bundle_adjust, 20),
+        ("scipy_least_squares", bundle_adjust_scipy, 20),
+        ("scipy_least_squares_200", bundle_adjust_scipy, 200),
+    )
+    for name, solver, iterations in solvers:
         wall = time.perf_counter()
         result = solver(K, T0, P0, obs_kf, obs_pt, obs_uv, fixed, huber_px=2.0, max_iterations=iterations)
         out[name] = {"seconds": round(time.perf_counter() - wall, 3), "iterations": result.iterations,
