@@ -35,7 +35,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-import real_data  # noqa: E402 -- found through the sys.path entry added just above
+import real_data  # noqa: E402 - found through the sys.path entry added just above
 
 MIN_FRAMES_FOR_SLAM = 5
 # Sequences whose camera does not move (EndoNeRF) or whose frames are not in time order.

@@ -56,9 +56,10 @@ def sh_rgb(degree: int, coeffs: torch.Tensor, dirs: torch.Tensor) -> torch.Tenso
     return torch.clamp(rgb + 0.5, min=0.0)
 
 
-def render_reference(means, quats, scales, opacities, colors, viewmats, Ks, width, height, *,
-                     near_plane=0.01, far_plane=1e10, eps2d=0.3, sh_degree=None,
-                     backgrounds=None, render_mode="RGB"):
+def render_reference(  # noqa: PLR0915 - the dense reference reads top to bottom as the 3DGS maths
+    means, quats, scales, opacities, colors, viewmats, Ks, width, height, *,
+    near_plane=0.01, far_plane=1e10, eps2d=0.3, sh_degree=None, backgrounds=None, render_mode="RGB",
+):
     """Same signature and outputs (render [C,H,W,X], alphas [C,H,W,1]) as ``rasterization``;
     float64 throughout. Returns also per camera the radii [C, N, 2] and means2d [C, N, 2]."""
     f64 = torch.float64

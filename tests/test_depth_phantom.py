@@ -20,7 +20,8 @@ def test_stereo_depth_on_a_tiny_phantom_matches_ground_truth(tmp_path):
     phantom = tmp_path / "phantom"
     generate(phantom, PhantomConfig(frames=60, width=192, height=160, motion="common", seed=1))
     paths = RunPaths(tmp_path / "run")
-    ingest(IngestConfig(input=str(phantom / "frames"), camera=str(phantom / "camera.json"), fps=25.0, long_side=192), paths)
+    config = IngestConfig(input=str(phantom / "frames"), camera=str(phantom / "camera.json"), fps=25.0, long_side=192)
+    ingest(config, paths)
     slam(SlamConfig(), paths)
     summary = main(DepthConfig(estimator="stereo"), paths)
     assert summary["estimator"] == "stereo" and len(summary["keyframes"]) >= 2

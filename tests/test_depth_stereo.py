@@ -37,7 +37,6 @@ def test_plane_sweep_recovers_plane(normal):
 def test_stereo_estimator_confident_and_accurate_on_a_sequence():
     poses, images, depths = plane_sequence((0.3, -0.2, -1.0), count=6)
     mask = np.ones((CAMERA.height, CAMERA.width), bool)
-    T_cam_world = invert_pose(poses)
     # sparse depths bounding the sweep, as SLAM points would
     rng = np.random.default_rng(0)
     uv = rng.uniform([10, 10], [CAMERA.width - 10, CAMERA.height - 10], (60, 2))

@@ -72,7 +72,8 @@ def synthetic_run(phantom, root, model_frames=(0, 5, 10, 15), gaussians=6000, se
     scales = np.log(np.tile([sigma, sigma, sigma * 0.05], (gaussians, 1)))
     write_gaussian_ply(paths.splat_ply, means.astype(np.float32), quats_from_normals(normals_run).astype(np.float32),
                        scales.astype(np.float32), np.full(gaussians, 4.0, np.float32),
-                       rgb_to_sh0(colors / 255.0)[:, None, :].astype(np.float32), np.zeros((gaussians, 0, 3), np.float32))
+                       rgb_to_sh0(colors / 255.0)[:, None, :].astype(np.float32),
+                       np.zeros((gaussians, 0, 3), np.float32))
     write_point_ply(paths.points_ply, means, colors, normals_run)
     held = [3, 11]
     write_json(paths.splat_dir / "train.json", {"metrics": {

@@ -42,7 +42,8 @@ def known_similarity() -> Similarity:
 def bumpy_surface(size: float = 60.0, n: int = 80) -> trimesh.Trimesh:
     """A height field with asymmetric bumps (mm): no symmetry ICP could slide along."""
     x, y = np.meshgrid(np.linspace(-size / 2, size / 2, n), np.linspace(-size / 2, size / 2, n))
-    z = 6 * np.exp(-((x - 8) ** 2 + (y + 5) ** 2) / 80) - 4 * np.exp(-((x + 12) ** 2 + (y - 10) ** 2) / 40) + 0.05 * x * y / 10
+    z = (6 * np.exp(-((x - 8) ** 2 + (y + 5) ** 2) / 80) - 4 * np.exp(-((x + 12) ** 2 + (y - 10) ** 2) / 40)
+         + 0.05 * x * y / 10)
     vertices = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
     idx = np.arange(n * n).reshape(n, n)
     a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
@@ -114,7 +115,8 @@ def test_icp_with_scale_recovers_a_known_sim3_from_a_perturbed_start(point_to_pl
     patch = patch[(np.abs(patch[:, 0]) < 22) & (np.abs(patch[:, 1]) < 18)]
     truth = known_similarity().inverse()   # run → GT
     source = truth.inverse().apply(patch)
-    error = Similarity(1.12, Rotation.from_euler("xyz", [6, -4, 5], degrees=True).as_matrix(), np.array([2.0, -1.5, 1.0]))
+    rotation = Rotation.from_euler("xyz", [6, -4, 5], degrees=True).as_matrix()
+    error = Similarity(1.12, rotation, np.array([2.0, -1.5, 1.0]))
     start = error.compose(truth)
     if point_to_plane:      # converges in a few iterations, to the sampling noise
         result = icp_with_scale(source, target, start, target_normals=normals, trim_fraction=0.95)

@@ -66,7 +66,8 @@ def test_photometric_loss_is_l1_plus_dssim_and_ignores_outside_mask():
     assert full == pytest.approx(0.8 * l1 + 0.2 * d_ssim)
     changed = render.clone()
     changed[:5] = 0.0  # outside the mask
-    assert photometric_loss(changed, target, weight).item() == pytest.approx(photometric_loss(render, target, weight).item())
+    unchanged = photometric_loss(render, target, weight).item()
+    assert photometric_loss(changed, target, weight).item() == pytest.approx(unchanged)
 
 
 def test_depth_l1_is_relative_to_the_median_and_skips_invalid():

@@ -116,7 +116,8 @@ def test_image_formation_follows_the_documented_model(sequence):
     expected = row["gain"] * radiance
     H, W = frame.shape[:2]
     v, u = np.mgrid[0:H, 0:W] + 0.5
-    rho = np.hypot(u - exposure["field_stop"]["cx"], v - exposure["field_stop"]["cy"]) / exposure["field_stop"]["radius"]
+    stop = exposure["field_stop"]
+    rho = np.hypot(u - stop["cx"], v - stop["cy"]) / stop["radius"]
     usable = (expected > 0.08) & (expected < 0.6) & (rho < 1.0)[:, :, None]
     rho3 = np.broadcast_to(rho[:, :, None], expected.shape)
     for lo in (0.0, 0.3, 0.6, 0.8):

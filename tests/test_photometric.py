@@ -130,7 +130,8 @@ def test_gradients_match_finite_differences():
         params = dict(zip(names, (log_gain, profile, vignetting, ambient_logit)))
         return torch.func.functional_call(model, params, (m, q, s, a, viewmats, Ks, WIDTH, HEIGHT, [0, 5]))
 
-    inputs = [torch.tensor(x, requires_grad=True) for x in (means, quats, scales, rng.uniform(0.2, 0.9, (len(means), 3)))]
+    colors = rng.uniform(0.2, 0.9, (len(means), 3))
+    inputs = [torch.tensor(x, requires_grad=True) for x in (means, quats, scales, colors)]
     inputs += [getattr(model, name).detach().clone().requires_grad_(True) for name in names]
     assert torch.autograd.gradcheck(colours, inputs, eps=1e-6, atol=1e-7, rtol=1e-5)
 
@@ -353,7 +354,8 @@ def trainer_scene():
         views.append(View(frame, out[0, ..., :3].clamp(0, 1), mask, viewmat, K, out[0, ..., 3],
                           (alpha[0, ..., 0] > 0.5).float(), normals))
     camera = Camera(WIDTH, HEIGHT, FOCAL, FOCAL, WIDTH / 2, HEIGHT / 2)
-    return Scene(camera, [views[0], views[2], views[3]], [replace(views[1], depth=None, confidence=None, normals=None)], [],
+    heldout = [replace(views[1], depth=None, confidence=None, normals=None)]
+    return Scene(camera, [views[0], views[2], views[3]], heldout, [],
                  means[::10].copy(), np.round(albedo[::10] * 255).astype(np.uint8), 12.0, 4, 4)
 
 

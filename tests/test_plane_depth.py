@@ -81,7 +81,8 @@ def test_edge_on_pixels_fall_back_to_expected_depth():
     grid = scene["means"]
     scene["means"] = torch.stack([torch.zeros(len(grid), dtype=torch.float64), grid[:, 1], 4.0 + grid[:, 0]], dim=1)
     half = math.pi / 4
-    scene["quats"] = torch.tensor([math.cos(half), 0.0, math.sin(half), 0.0], dtype=torch.float64).expand_as(scene["quats"]).clone()
+    quat = torch.tensor([math.cos(half), 0.0, math.sin(half), 0.0], dtype=torch.float64)
+    scene["quats"] = quat.expand_as(scene["quats"]).clone()
     scene["scales"] = torch.tensor([0.25, 0.25, 0.02], dtype=torch.float64).expand_as(scene["scales"]).clone()
     pd, alpha, _ = rasterization(**scene, width=W, height=H, render_mode="PD")
     ed, _, _ = rasterization(**scene, width=W, height=H, render_mode="ED")

@@ -220,7 +220,7 @@ def icp_with_scale(
     keep_seen = 0 if seen is None else max(3, int(round(trim_fraction * len(seen))))
     converged = False
     iteration = 0
-    for iteration in range(1, max_iterations + 1):
+    for iteration in range(1, max_iterations + 1):  # noqa: B007 - the count after the loop is the result
         moved = current.apply(source)
         distances, nearest = tree.query(moved, workers=-1)
         rows = _closest(distances, keep)

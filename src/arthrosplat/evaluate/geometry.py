@@ -28,7 +28,8 @@ def sample_surface(mesh, count: int, seed: int = 0) -> np.ndarray:
 
 
 def sample_surface_with_normals(mesh, count: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """``count`` area-uniform samples on ``mesh``: points ``[count, 3]`` and their faces' unit normals ``[count, 3]``."""
+    """``count`` area-uniform samples on ``mesh``: points ``[count, 3]`` and their faces' unit normals
+    ``[count, 3]``."""
     import trimesh
 
     points, faces = trimesh.sample.sample_surface(mesh, int(count), seed=seed)
@@ -144,7 +145,8 @@ def error_colors(errors_mm: np.ndarray, max_mm: float) -> np.ndarray:
 
 
 def write_error_ply(path: str | Path, points: np.ndarray, errors_mm: np.ndarray, max_mm: float) -> None:
-    """Write ``points [N, 3]`` (mm) coloured by error (turbo, saturating at ``max_mm``) with an ``error_mm`` property."""
+    """Write ``points [N, 3]`` (mm) coloured by error (turbo, saturating at ``max_mm``) with an
+    ``error_mm`` property."""
     from plyfile import PlyData, PlyElement
 
     from arthrosplat.io import atomic_path

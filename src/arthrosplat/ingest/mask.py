@@ -412,7 +412,8 @@ def _edge_midpoint(smooth: np.ndarray, hull_mask: np.ndarray, sigma: float) -> f
     """Midpoint between the level in a band just inside the hull's edge and just outside it.
 
     The bands start beyond the blur; distances are to the hull's edge inside the image (OpenCV's
-    distance transform does not count the image border as an edge). Medians: dark tissue at the rim and overlays on the surround are a minority.
+    distance transform does not count the image border as an edge). Medians: dark tissue at the rim
+    and overlays on the surround are a minority.
     """
     import cv2
 

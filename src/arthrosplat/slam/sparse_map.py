@@ -56,16 +56,16 @@ class SparseMap:
         """Raise ``ValueError`` when shapes, dtypes or indices disagree."""
         K = len(self.keyframe_indices)
         M = len(self.points)
-        O = len(self.obs_point)
+        n_obs = len(self.obs_point)
         if self.T_world_cam.shape != (K, 4, 4):
             raise ValueError(f"T_world_cam has shape {self.T_world_cam.shape}, expected ({K}, 4, 4)")
         if self.points.shape != (M, 3) or self.colors.shape != (M, 3):
             raise ValueError(f"points {self.points.shape} / colors {self.colors.shape} must be [M, 3]")
-        if self.obs_keyframe.shape != (O,) or self.obs_uv.shape != (O, 2):
+        if self.obs_keyframe.shape != (n_obs,) or self.obs_uv.shape != (n_obs, 2):
             raise ValueError("obs_point, obs_keyframe and obs_uv must have the same length")
-        if O and (self.obs_point.min() < 0 or self.obs_point.max() >= M):
+        if n_obs and (self.obs_point.min() < 0 or self.obs_point.max() >= M):
             raise ValueError("obs_point refers to a point that does not exist")
-        if O and (self.obs_keyframe.min() < 0 or self.obs_keyframe.max() >= K):
+        if n_obs and (self.obs_keyframe.min() < 0 or self.obs_keyframe.max() >= K):
             raise ValueError("obs_keyframe refers to a keyframe that does not exist")
 
     def reprojection_errors(self, K: np.ndarray) -> np.ndarray:

@@ -199,7 +199,7 @@ def rasterize_forward(
 
 
 @njit(parallel=True, cache=True)
-def rasterize_backward(
+def rasterize_backward(  # noqa: PLR0915 - one fused numba loop: per-pixel state stays in locals, no per-call overhead
     tile_offsets,
     tile_entries,
     boxes,

@@ -159,7 +159,7 @@ def project_forward(
 
 
 @njit(parallel=True, cache=True)
-def project_backward(
+def project_backward(  # noqa: PLR0915 - one fused numba loop over Gaussians: the chain rule step by step in locals
     means,
     quats,
     scales,

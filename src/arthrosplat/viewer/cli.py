@@ -13,7 +13,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "Serve a viser web app showing the Gaussian model, the camera path and keyframe frustums, and a frame "
             "slider with the input frame and its AR overlay (labels, landmarks, measurements), side by side with or "
             "blended into the rendered view. Click two points to measure, drag a box or click to annotate, place "
-            "landmarks, set the scale from a known length. Binds 127.0.0.1 unless --host says otherwise; prints the URL."
+            "landmarks, set the scale from a known length. Binds 127.0.0.1 unless --host says otherwise; "
+            "prints the URL."
         ),
     )
     view.add_argument("run", metavar="RUN", help="run folder with a trained model (splat.ply) and trajectory")
