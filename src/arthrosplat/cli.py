@@ -109,6 +109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _os_error_line(exc: OSError, args: argparse.Namespace) -> str:
     """``PATH: reason`` for an OS error; without a file name (a failed ``write``), the command's folder."""
+    assert exc.errno is not None  # main() sends only the system's errors here
     reason = exc.strerror or os.strerror(exc.errno)
     if exc.filename is not None:
         target = f" -> {exc.filename2}" if exc.filename2 is not None else ""

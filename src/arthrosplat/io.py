@@ -246,7 +246,9 @@ def load_npy(path: str | os.PathLike[str], what: str = "array") -> np.ndarray:
 def save_npz(path: str | os.PathLike[str], **arrays: np.ndarray) -> None:
     """Save named arrays as a compressed ``.npz`` atomically (no pickle)."""
     buffer = io.BytesIO()
-    np.savez_compressed(buffer, **{k: np.asarray(v) for k, v in arrays.items()})
+    # numpy's stub lets **kwds fill its bool allow_pickle; passing allow_pickle here would save it as an
+    # array on numpy before 2.1 (the floor is 2.0), which lacks that parameter.
+    np.savez_compressed(buffer, **{k: np.asarray(v) for k, v in arrays.items()})  # type: ignore[arg-type]
     write_bytes_atomic(path, buffer.getvalue())
 
 

@@ -270,6 +270,7 @@ def blending_weights(
     out, alpha = render(model, T, K, width, height, mode="RGB+ED" if with_depth else "RGB", features=features)
     colour = out[..., :n_maps].permute(0, 3, 1, 2)
     (colour * maps).sum().backward()
+    assert features.grad is not None  # a leaf that requires grad, reached by backward() just above
     weights = features.grad.detach().cpu().numpy().astype(np.float64)
     depth = out[..., n_maps].detach().cpu().numpy().astype(np.float64) if with_depth else None
     return weights, depth, alpha.detach().cpu().numpy().astype(np.float64)

@@ -97,14 +97,11 @@ def write_summary(
 
     rows = [sequence_row(seq, root, records.get(seq.name), seq.name in skipped) for seq in sequences]
     failed = sum(row["status"] == "failed" for row in rows)
-    summary = {
-        "root": str(root),
-        "counts": {"total": len(rows), "finished": len(rows) - failed, "failed": failed, "skipped": len(skipped)},
-        "sequences": rows,
-    }
+    counts = {"total": len(rows), "finished": len(rows) - failed, "failed": failed, "skipped": len(skipped)}
+    summary = {"root": str(root), "counts": counts, "sequences": rows}
     write_json(root / "batch.json", summary)
     write_bytes_atomic(root / "batch.csv", _csv(rows).encode("utf-8"))
-    write_bytes_atomic(root / "batch.html", _html(rows, root, summary["counts"]).encode("utf-8"))
+    write_bytes_atomic(root / "batch.html", _html(rows, root, counts).encode("utf-8"))
     return summary
 
 

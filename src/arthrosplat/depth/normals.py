@@ -75,7 +75,8 @@ def discontinuity_aware_gradients(depth: np.ndarray, *, sharpness: float = 20.0)
 def central_gradients(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Plain central finite differences ``(Gu, Gv)`` (``np.gradient``), ``[H, W]`` float64 each."""
     gv, gu = np.gradient(np.asarray(depth, dtype=np.float64))
-    return gu, gv
+    # numpy's stub types the 2-D result's items as scalars; they are the [H, W] arrays (asarray: no copy).
+    return np.asarray(gu), np.asarray(gv)
 
 
 def normals_from_gradients(depth: np.ndarray, gu: np.ndarray, gv: np.ndarray, camera: Camera) -> np.ndarray:

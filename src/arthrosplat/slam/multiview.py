@@ -187,7 +187,7 @@ def initialise_two_view(
         return None
     inlier_mask = inliers.astype(np.uint8).reshape(-1, 1)
     _, R, t, _ = cv2.recoverPose(E, x0, x1, np.eye(3), mask=inlier_mask)
-    T10 = make_pose(R, t.ravel() / max(np.linalg.norm(t), 1e-12))
+    T10 = make_pose(R, t.ravel() / max(float(np.linalg.norm(t)), 1e-12))
     n = len(uv0)
     idx = np.flatnonzero(inliers)
     obs_point = np.concatenate([np.arange(len(idx)), np.arange(len(idx))])
