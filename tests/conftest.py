@@ -6,6 +6,7 @@ section names the test files that use it.
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -13,12 +14,15 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
 import arthrosplat  # noqa: F401  - sets OMP_WAIT_POLICY before torch or numba start their OpenMP runtime
 from arthrosplat.ar.model import GaussianModel, render
 from arthrosplat.camera import Camera
-from arthrosplat.geometry import look_at, write_tum
-from arthrosplat.io import write_image, write_json
+from arthrosplat.evaluate.align import Similarity
+from arthrosplat.geometry import look_at, read_tum, transform_points, unproject_depth, write_tum
+from arthrosplat.ingest import FieldStop
+from arthrosplat.io import load_npy, read_image, write_image, write_json
 from arthrosplat.run import RunPaths
 
 # ---------------------------------------------------------------------------------------------
@@ -139,7 +143,8 @@ def plane_sequence(normal, count=5, point=(0.0, 0.0, 30.0), step=1.2):
 
 
 # ---------------------------------------------------------------------------------------------
-# Analytic Gaussian scenes and run folders for the AR tools (test_ar.py, test_viewer.py)
+# Analytic Gaussian scenes and run folders for the AR tools (test_ar.py, test_viewer.py,
+# test_edges_viewer.py, test_photometric.py)
 
 
 def plane_gaussians(
@@ -253,3 +258,135 @@ def tiny_phantom_32(tmp_path_factory):
     out = tmp_path_factory.mktemp("phantom32")
     generate(out, PhantomConfig(frames=32, width=160, height=128))
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Synthetic scope frames and ingest inputs (test_ingest.py, test_edges_exit.py, test_edges_camera.py)
+
+SCOPE_WIDTH, SCOPE_HEIGHT = 160, 120
+DISC = FieldStop(cx=81.3, cy=58.7, radius=54.2)
+
+
+def scope_frames(n: int, width: int = SCOPE_WIDTH, height: int = SCOPE_HEIGHT, disc: FieldStop = DISC, *,
+                 dark_fraction: float = 0.0, seed: int = 0) -> np.ndarray:
+    """``[n, H, W, 3]`` uint8: moving red tissue texture inside ``disc``, vignetting, noise, black outside.
+
+    A ``dark_fraction`` of the frames is black or nearly so (scope against tissue, light off).
+    """
+    rng = np.random.default_rng(seed)
+    u = np.arange(width) + 0.5 - disc.cx
+    v = np.arange(height) + 0.5 - disc.cy
+    r = np.hypot(u[None, :], v[:, None])
+    inside = r < disc.radius
+    vignette = 1.0 - 0.55 * (r / disc.radius) ** 2
+    frames = np.empty((n, height, width, 3), dtype=np.uint8)
+    for i in range(n):
+        coarse = rng.uniform(0.25, 1.0, size=(height // 10 + 2, width // 10 + 2)).astype(np.float32)
+        texture = cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC)
+        gain = rng.uniform(0.6, 1.0)
+        if rng.uniform() < dark_fraction:
+            gain = float(rng.choice([0.0, 0.02, 0.06]))
+        shade = (texture * vignette * inside * gain)[..., None] * np.array([235.0, 125.0, 95.0])
+        frames[i] = np.clip(shade + rng.normal(0.0, 2.5, shade.shape), 0, 255).astype(np.uint8)
+    return frames
+
+
+def write_folder(folder: Path, frames: np.ndarray, suffix: str = ".png") -> Path:
+    """Write ``frames [n, H, W, 3]`` uint8 as ``frame_<i><suffix>`` images in ``folder``; returns ``folder``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, frame in enumerate(frames):
+        write_image(folder / f"frame_{i}{suffix}", frame)  # unpadded: natural sort must order them
+    return folder
+
+
+def write_camera(path: Path, camera: Camera) -> Path:
+    """Save ``camera`` as ``camera.json`` at ``path``; returns ``path``."""
+    camera.save(path)
+    return path
+
+
+def default_camera(distortion: tuple[float, ...] = ()) -> Camera:
+    """Intrinsics of the ``SCOPE_WIDTH`` × ``SCOPE_HEIGHT`` scope frames (px), optional OpenCV distortion."""
+    return Camera(SCOPE_WIDTH, SCOPE_HEIGHT, 140.0, 141.0, 80.5, 60.25, distortion)
+
+
+# ---------------------------------------------------------------------------------------------
+# A run with a known answer for the evaluation (test_evaluate_command.py, test_edges_evaluate.py)
+
+#: run frame → GT millimetres
+TRUTH = Similarity(
+    2.5, Rotation.from_euler("xyz", [30, -20, 110], degrees=True).as_matrix(), np.array([4.0, -7.0, 11.0])
+)
+
+
+def make_phantom(out, frames=16, width=96, height=80, fps=25.0):
+    from arthrosplat.phantom import PhantomConfig, generate
+
+    generate(out, PhantomConfig(frames=frames, width=width, height=height, fps=fps, voxel_mm=1.0, seed=1))
+    return out
+
+
+def synthetic_run(phantom, root, model_frames=(0, 5, 10, 15), gaussians=6000, seed=0) -> RunPaths:
+    """A run whose trajectory and model are the GT's, seen through ``TRUTH.inverse()``."""
+    from arthrosplat.camera import Camera
+    from arthrosplat.ingest import IngestConfig
+    from arthrosplat.ingest import main as ingest_main
+    from arthrosplat.splat.gaussians import quats_from_normals, rgb_to_sh0
+    from arthrosplat.splat.ply import write_gaussian_ply, write_point_ply
+
+    paths = RunPaths(root)
+    fps = json.loads((phantom / "phantom.json").read_text())["config"]["fps"]
+    ingest_main(IngestConfig(input=str(phantom / "frames"), camera=str(phantom / "camera.json"), long_side=0,
+                             fps=fps), paths)
+    to_run = TRUTH.inverse()
+    stamps, T_gt = read_tum(phantom / "gt" / "trajectory.tum")
+    write_tum(paths.trajectory, stamps, to_run.apply_poses(T_gt))
+    camera = Camera.load(phantom / "camera.json")
+    points, normals, colors = [], [], []
+    for frame in model_frames:
+        depth = load_npy(phantom / "gt" / "depth" / f"{frame:06d}.npy")
+        normal = load_npy(phantom / "gt" / "normals" / f"{frame:06d}.npy")
+        image = read_image(phantom / "frames" / f"{frame:06d}.png")
+        valid = depth > 0
+        T = T_gt[frame]
+        points.append(transform_points(T, unproject_depth(camera.K, depth)[valid]))
+        normals.append(normal[valid] @ T[:3, :3].T)
+        colors.append(image[valid])
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(sum(len(p) for p in points), gaussians, replace=False)
+    points, normals, colors = (np.concatenate(a)[pick] for a in (points, normals, colors))
+    means = to_run.apply(points)
+    normals_run = normals @ to_run.rotation.T
+    sigma = 0.35 / TRUTH.scale                                    # 0.35 mm in run units
+    scales = np.log(np.tile([sigma, sigma, sigma * 0.05], (gaussians, 1)))
+    write_gaussian_ply(paths.splat_ply, means.astype(np.float32), quats_from_normals(normals_run).astype(np.float32),
+                       scales.astype(np.float32), np.full(gaussians, 4.0, np.float32),
+                       rgb_to_sh0(colors / 255.0)[:, None, :].astype(np.float32),
+                       np.zeros((gaussians, 0, 3), np.float32))
+    write_point_ply(paths.points_ply, means, colors, normals_run)
+    held = [3, 11]
+    write_json(paths.splat_dir / "train.json", {"metrics": {
+        "train": {"frames": [{"frame": f} for f in model_frames]},
+        "heldout_keyframes": {"frames": [{"frame": f} for f in held]},
+        "heldout_frames": {"frames": []}}})
+    return paths
+
+
+# ---------------------------------------------------------------------------------------------
+# A tiny random Depth Anything checkpoint (test_depth_anything.py, test_depth_stage.py)
+
+
+def save_tiny_depth_anything(folder) -> None:
+    """A randomly initialised Depth Anything (tiny DINOv2 backbone) + image processor, save_pretrained."""
+    import torch
+    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config, DPTImageProcessorPil
+
+    backbone = Dinov2Config(hidden_size=32, num_hidden_layers=4, num_attention_heads=2, mlp_ratio=2,
+                            image_size=56, patch_size=14, reshape_hidden_states=False,
+                            out_features=["stage1", "stage2", "stage3", "stage4"])
+    config = DepthAnythingConfig(backbone_config=backbone, reassemble_hidden_size=32,
+                                 neck_hidden_sizes=[8, 16, 32, 32], fusion_hidden_size=16, head_hidden_size=8)
+    torch.manual_seed(0)
+    DepthAnythingForDepthEstimation(config).save_pretrained(folder)
+    DPTImageProcessorPil(size={"height": 56, "width": 56}, keep_aspect_ratio=True, ensure_multiple_of=14,
+                         image_mean=[0.485, 0.456, 0.406], image_std=[0.229, 0.224, 0.225]).save_pretrained(folder)

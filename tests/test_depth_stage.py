@@ -95,7 +95,8 @@ def test_stereo_stage_writes_every_artefact_in_slam_units(tmp_path):
 
 def test_depth_anything_stage_recovers_scale_on_tiny_model(tmp_path):
     from arthrosplat.depth.stage import DepthConfig, main
-    from test_depth_anything import save_tiny_depth_anything
+
+    from conftest import save_tiny_depth_anything
 
     paths, frames, _, mask = build_run(tmp_path / "run", count=3)
     save_tiny_depth_anything(tmp_path / "model")

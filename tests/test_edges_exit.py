@@ -14,7 +14,8 @@ from pathlib import Path
 import pytest
 
 from arthrosplat.cli import main
-from test_ingest import default_camera, scope_frames, write_camera, write_folder
+
+from conftest import default_camera, scope_frames, write_camera, write_folder
 
 
 @pytest.fixture()

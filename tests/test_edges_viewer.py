@@ -75,7 +75,8 @@ def test_cli_refuses_without_hanging_in_a_fresh_process(tmp_path):
 
 def test_port_zero_picks_a_free_port_and_serves_it(tmp_path):
     from arthrosplat.viewer.app import ViewerApp
-    from test_ar import ligament_scene, make_run, scene_poses
+
+    from conftest import ligament_scene, make_run, scene_poses
 
     model, _ = ligament_scene()
     app = ViewerApp(make_run(tmp_path / "run", model, scene_poses()), host="127.0.0.1", port=0)

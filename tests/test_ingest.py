@@ -29,42 +29,11 @@ from arthrosplat.ingest.source import FrameRange, natural_key
 from arthrosplat.io import read_image, write_image
 from arthrosplat.run import RunPaths
 
-W, H = 160, 120
-DISC = FieldStop(cx=81.3, cy=58.7, radius=54.2)
-
+from conftest import DISC, default_camera, scope_frames, write_camera, write_folder
+from conftest import SCOPE_HEIGHT as H
+from conftest import SCOPE_WIDTH as W
 
 # --------------------------------------------------------------------------- synthetic inputs
-
-def scope_frames(n: int, width: int = W, height: int = H, disc: FieldStop = DISC, *, dark_fraction: float = 0.0,
-                 seed: int = 0) -> np.ndarray:
-    """``[n, H, W, 3]`` uint8: moving red tissue texture inside ``disc``, vignetting, noise, black outside.
-
-    A ``dark_fraction`` of the frames is black or nearly so (scope against tissue, light off).
-    """
-    rng = np.random.default_rng(seed)
-    u = np.arange(width) + 0.5 - disc.cx
-    v = np.arange(height) + 0.5 - disc.cy
-    r = np.hypot(u[None, :], v[:, None])
-    inside = r < disc.radius
-    vignette = 1.0 - 0.55 * (r / disc.radius) ** 2
-    frames = np.empty((n, height, width, 3), dtype=np.uint8)
-    for i in range(n):
-        coarse = rng.uniform(0.25, 1.0, size=(height // 10 + 2, width // 10 + 2)).astype(np.float32)
-        texture = cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC)
-        gain = rng.uniform(0.6, 1.0)
-        if rng.uniform() < dark_fraction:
-            gain = float(rng.choice([0.0, 0.02, 0.06]))
-        shade = (texture * vignette * inside * gain)[..., None] * np.array([235.0, 125.0, 95.0])
-        frames[i] = np.clip(shade + rng.normal(0.0, 2.5, shade.shape), 0, 255).astype(np.uint8)
-    return frames
-
-
-def write_folder(folder: Path, frames: np.ndarray, suffix: str = ".png") -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    for i, frame in enumerate(frames):
-        write_image(folder / f"frame_{i}{suffix}", frame)  # unpadded: natural sort must order them
-    return folder
-
 
 def write_lossless_video(path: Path, frames: np.ndarray, fps: int = 30) -> Path:
     """H.264 in RGB with crf 0 (libx264rgb): mathematically lossless, so decoded frames equal ``frames``."""
@@ -81,15 +50,6 @@ def write_lossless_video(path: Path, frames: np.ndarray, fps: int = 30) -> Path:
         for packet in stream.encode():
             container.mux(packet)
     return path
-
-
-def write_camera(path: Path, camera: Camera) -> Path:
-    camera.save(path)
-    return path
-
-
-def default_camera(distortion: tuple[float, ...] = ()) -> Camera:
-    return Camera(W, H, 140.0, 141.0, 80.5, 60.25, distortion)
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:

@@ -294,7 +294,9 @@ def test_ar_run_renders_a_photometric_run_as_seen_or_evenly_lit(tmp_path):
     from arthrosplat.ar.model import render_as_seen
     from arthrosplat.ar.session import ArRun
     from arthrosplat.errors import ArthrosplatError
-    from test_ar import CAMERA, ligament_scene, make_run, scene_poses
+
+    from conftest import AR_CAMERA as CAMERA
+    from conftest import ligament_scene, make_run, scene_poses
 
     model, _ = ligament_scene()
     paths = make_run(tmp_path, model, scene_poses())
