@@ -130,7 +130,8 @@ def test_gradients_match_finite_differences():
         params = dict(zip(names, (log_gain, profile, vignetting, ambient_logit)))
         return torch.func.functional_call(model, params, (m, q, s, a, viewmats, Ks, WIDTH, HEIGHT, [0, 5]))
 
-    inputs = [torch.tensor(x, requires_grad=True) for x in (means, quats, scales, rng.uniform(0.2, 0.9, (len(means), 3)))]
+    colors = rng.uniform(0.2, 0.9, (len(means), 3))
+    inputs = [torch.tensor(x, requires_grad=True) for x in (means, quats, scales, colors)]
     inputs += [getattr(model, name).detach().clone().requires_grad_(True) for name in names]
     assert torch.autograd.gradcheck(colours, inputs, eps=1e-6, atol=1e-7, rtol=1e-5)
 
@@ -290,11 +291,12 @@ def test_ar_run_renders_a_photometric_run_as_seen_or_evenly_lit(tmp_path):
     """``ArRun.render_frame`` (evaluation, viewer) reads RUN/photometric.json: "as seen by the scope"
     is the scope's look of that frame, "evenly lit" the albedo; a run without the model gives
     the same image for both."""
-    from test_ar import CAMERA, ligament_scene, make_run, scene_poses
-
     from arthrosplat.ar.model import render_as_seen
     from arthrosplat.ar.session import ArRun
     from arthrosplat.errors import ArthrosplatError
+
+    from conftest import AR_CAMERA as CAMERA
+    from conftest import ligament_scene, make_run, scene_poses
 
     model, _ = ligament_scene()
     paths = make_run(tmp_path, model, scene_poses())
@@ -322,10 +324,9 @@ def trainer_scene():
     """A textured plane of surfels lit by the scope's light, seen from four distances with known gains
     (three training views, frame 4 held out)."""
     from arthrosplat.camera import Camera
+    from arthrosplat.splat.gaussians import quats_from_normals
     from arthrosplat.splat.rasterizer import rasterization
     from arthrosplat.splat.train import Scene, View
-
-    from arthrosplat.splat.gaussians import quats_from_normals
 
     # A wavy sheet seen obliquely: a flat sheet seen head-on cannot tell the exposure from the
     # fall-off (1/d² = cos²θ / h², so gains ∝ h^x and a profile ∝ cos^−x fit it equally well).
@@ -355,7 +356,8 @@ def trainer_scene():
         views.append(View(frame, out[0, ..., :3].clamp(0, 1), mask, viewmat, K, out[0, ..., 3],
                           (alpha[0, ..., 0] > 0.5).float(), normals))
     camera = Camera(WIDTH, HEIGHT, FOCAL, FOCAL, WIDTH / 2, HEIGHT / 2)
-    return Scene(camera, [views[0], views[2], views[3]], [replace(views[1], depth=None, confidence=None, normals=None)], [],
+    heldout = [replace(views[1], depth=None, confidence=None, normals=None)]
+    return Scene(camera, [views[0], views[2], views[3]], heldout, [],
                  means[::10].copy(), np.round(albedo[::10] * 255).astype(np.uint8), 12.0, 4, 4)
 
 

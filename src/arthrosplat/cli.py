@@ -18,7 +18,7 @@ import importlib
 import logging
 import os
 import sys
-from typing import Sequence
+from collections.abc import Sequence
 
 from arthrosplat import __version__
 from arthrosplat.errors import ArthrosplatError
@@ -84,8 +84,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"arthrosplat {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"arthrosplat {args.command}: interrupted; finished artefacts are kept, rerun to resume",
-              file=sys.stderr)
+        print(f"arthrosplat {args.command}: interrupted; finished artefacts are kept, rerun to resume", file=sys.stderr)
         return 130
     except Exception as exc:  # noqa: BLE001 - the last line of defence for users
         if args.debug:
@@ -99,14 +98,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             # The environment, not a bug: a read-only or full disk, a missing permission.
             print(f"arthrosplat {args.command}: error: {_os_error_line(exc, args)}", file=sys.stderr)
             return 2
-        print(f"arthrosplat {args.command}: internal error: {type(exc).__name__}: {exc} "
-              f"(rerun with --debug for the traceback)", file=sys.stderr)
+        print(
+            f"arthrosplat {args.command}: internal error: {type(exc).__name__}: {exc} "
+            f"(rerun with --debug for the traceback)",
+            file=sys.stderr,
+        )
         return 1
     return int(result or 0)
 
 
 def _os_error_line(exc: OSError, args: argparse.Namespace) -> str:
     """``PATH: reason`` for an OS error; without a file name (a failed ``write``), the command's folder."""
+    assert exc.errno is not None  # main() sends only the system's errors here
     reason = exc.strerror or os.strerror(exc.errno)
     if exc.filename is not None:
         target = f" -> {exc.filename2}" if exc.filename2 is not None else ""

@@ -10,9 +10,9 @@ from __future__ import annotations
 import logging
 import math
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -41,7 +41,7 @@ class FrameRange:
     text: str = ":"
 
     @classmethod
-    def parse(cls, text: str | None) -> "FrameRange":
+    def parse(cls, text: str | None) -> FrameRange:
         """Parse ``"100:300"``, ``"::2"``, ``"50:"``…; ``None`` or ``""`` selects every frame."""
         if text is None or not text.strip():
             return cls()
@@ -96,8 +96,11 @@ class FrameSource:
     def describe(self) -> dict:
         """JSON description for ``frames.json`` (absolute path, kind, native size, count)."""
         return {
-            "kind": self.kind, "path": str(self.path.resolve()), "width": self.width,
-            "height": self.height, "frame_count": self.count,
+            "kind": self.kind,
+            "path": str(self.path.resolve()),
+            "width": self.width,
+            "height": self.height,
+            "frame_count": self.count,
             **({"fps": self.fps} if self.fps else {}),
         }
 
@@ -196,9 +199,7 @@ def open_source(path: str | Path) -> FrameSource:
     if not path.exists():
         raise ArthrosplatError(f"input not found: {path} (give a video file or a folder of images)")
     if path.suffix.lower() not in VIDEO_SUFFIXES:
-        raise ArthrosplatError(
-            f"input {path} is neither a folder nor a video ({', '.join(VIDEO_SUFFIXES)})"
-        )
+        raise ArthrosplatError(f"input {path} is neither a folder nor a video ({', '.join(VIDEO_SUFFIXES)})")
     return _open_video(path)
 
 
