@@ -165,8 +165,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     (args.out / "results.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
                                                        "results": results}, indent=2))
     for motion, r in results.items():
-        print(motion, " ".join(f"{m}: mIoU {r.get(m + '_miou', float('nan')):.3f} F {r.get(m + '_boundary_f', float('nan')):.3f}"
-                               for m in ("seed_view", "segment3d_plain", "segment3d", "flow")))
+        nan = float("nan")
+        scores = (f"{m}: mIoU {r.get(m + '_miou', nan):.3f} F {r.get(m + '_boundary_f', nan):.3f}"
+                  for m in ("seed_view", "segment3d_plain", "segment3d", "flow"))
+        print(motion, " ".join(scores))
     return 0
 
 

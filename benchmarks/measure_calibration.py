@@ -126,7 +126,9 @@ def summarise(data: dict[str, Any]) -> dict[str, Any]:
         "before": before.summary(), "after": after.summary(),
         "refusals_by_reason": reasons,
         "refused_raw_error_mm_mean_by_reason": {k: float(np.mean(v)) for k, v in refused_errors.items()},
-        "refused_raw_share_over_3mm_by_reason": {k: float(np.mean(np.array(v) > 3.0)) for k, v in refused_errors.items()},
+        "refused_raw_share_over_3mm_by_reason": {
+            k: float(np.mean(np.array(v) > 3.0)) for k, v in refused_errors.items()
+        },
         "snapped_pairs": int(np.sum(gt_ok & answered & data["snapped"].any(axis=1))),
         "relayered_pairs": int(np.sum(gt_ok & answered & data["relayered"].any(axis=1))),
         "tail_pairs_before": int(big.sum()),

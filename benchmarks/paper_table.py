@@ -200,7 +200,8 @@ def results_markdown(results: dict[str, dict[str, dict[str, Any]]], machine: dic
         f"Paper: {m} ± {s} mm. Distributions: `measurement.png`.", "",
         "## Annotation accuracy (one seed mask of the ACL)", "", annotation_table(results), "",
         "Boundary F: DAVIS' contour F-score with a 2 px tolerance; the seed frame is not scored.", "",
-        f"Paper (cadaver sequence H): ours {PAPER['annotation_miou']['ours']}, Cutie {PAPER['annotation_miou']['Cutie']}.",
+        f"Paper (cadaver sequence H): ours {PAPER['annotation_miou']['ours']}, "
+        f"Cutie {PAPER['annotation_miou']['Cutie']}.",
         "",
     ]
     if notes:

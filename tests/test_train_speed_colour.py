@@ -30,7 +30,8 @@ def test_colours_are_the_gain_model_plus_the_frame_bias_interpolated_between_fra
     # Frame 4 lies a third of the way from learned frame 3 to 6; beyond the ends the bias is held.
     np.testing.assert_allclose(model.bias_of(4).detach().numpy(), bias[1] + (bias[2] - bias[1]) / 3, atol=1e-12)
     np.testing.assert_allclose(model.bias_of(40).detach().numpy(), bias[-1], atol=1e-12)
-    assert float((model.regulariser() - truth.regulariser()).detach()) == pytest.approx(float((bias**2).mean()), rel=1e-12)
+    expected = float((bias**2).mean())
+    assert float((model.regulariser() - truth.regulariser()).detach()) == pytest.approx(expected, rel=1e-12)
     assert np.array_equal(truth.bias_of(4).numpy(), np.zeros(3))
 
 

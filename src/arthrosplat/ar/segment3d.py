@@ -25,8 +25,8 @@ min-cut (PyMaxflow, Boykov–Kolmogorov):
 
 A Gaussian no prompt sees leans slightly (``prior``) to the background, so the label reaches into
 unseen surface only as far as the graph holds it. Of the cut's foreground only the connected
-parts (over the graph) that hold prompt evidence or a hard seed are kept: a structure that is one connected surface comes out whole, a separate
-object of the same colour does not join.
+parts (over the graph) that hold prompt evidence or a hard seed are kept: a structure that is one
+connected surface comes out whole, a separate object of the same colour does not join.
 """
 
 from __future__ import annotations
