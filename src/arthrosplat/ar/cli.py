@@ -62,7 +62,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "Turn a prompt on one frame into a mask (your mask PNG; or a box / points segmented by SAM from local "
             "weights, or by GrabCut without them), segment the whole structure over the model's Gaussians from it "
             "(a min-cut over their neighbour graph: the far side the prompt cannot see comes too) as label NAME "
-            "(RUN/ar/labels.json), and write its mask in every registered frame to RUN/annotations/NAME/%%06d.png "
+            "(RUN/ar/labels.json), and write its mask in every registered frame to RUN/annotations/NAME/%06d.png "
             "(working resolution, 255 inside; where something is in front of it, not), visibility.json and an "
             "overlay video. On an existing label a mask, box or points prompt on any frame, --add or --remove "
             "refines it: every prompt is kept and the label re-solved."

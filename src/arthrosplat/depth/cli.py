@@ -13,7 +13,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "Estimate a depth map per SLAM keyframe, bring it to the SLAM scale (1/D = A*d + B, or the "
             "paper's D = A/d + B, fitted per keyframe by Nelder-Mead to its SLAM points; stereo depth is in "
             "SLAM scale already and its fit is only reported), and compute D2NT normals. Writes "
-            "RUN/depth/{depth,confidence,normals}/%%06d.npy and RUN/depth/summary.json."
+            "RUN/depth/{depth,confidence,normals}/%06d.npy and RUN/depth/summary.json."
         ),
     )
     parser.add_argument("run", metavar="RUN", help="run folder with finished ingest and slam stages")
