@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from arthrosplat.depth.config import DEFAULT_MODEL
-from arthrosplat.depth.estimator import DepthPrediction, KeyframeViews
+from arthrosplat.depth.estimator import DepthPrediction, KeyframeViews, Output
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.extras import optional_imports
 
@@ -55,7 +55,7 @@ class DepthAnythingEstimator:
     """
 
     name = "depth-anything"
-    output = "disparity"
+    output: Output = "disparity"
 
     def __init__(
         self, model: str = DEFAULT_MODEL, *, device: str = "auto", batch_size: int = 4, allow_download: bool = False

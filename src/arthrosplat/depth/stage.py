@@ -200,7 +200,7 @@ def _depth(conf: DepthConfig, paths: RunPaths, estimator: DepthEstimator) -> tup
     views, unit = load_keyframe_views(paths)
     log.info("depth: %d keyframes with the %s estimator", len(views), estimator.name)
     results = compute_depth(views, estimator, conf)
-    summary = {
+    summary: dict[str, Any] = {
         "estimator": estimator.name,
         "estimator_requested": conf.estimator,
         "model": conf.model if estimator.name == "depth-anything" else None,

@@ -23,7 +23,7 @@ from numba import njit
 
 from arthrosplat.camera import Camera
 from arthrosplat.depth.config import StereoConfig
-from arthrosplat.depth.estimator import DepthPrediction, KeyframeViews
+from arthrosplat.depth.estimator import DepthPrediction, KeyframeViews, Output
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose
 from arthrosplat.ingest.specular import unreliable_pixels
@@ -171,9 +171,9 @@ def plane_sweep(
         valid = np.pad(valid[1:-1, 1:-1], 1)
         src_valid.append(cv2.erode(valid, erode))
     # the reference window must lie inside the image and the field of view too
-    ref_valid = np.ones((H, W), np.uint8) if ref_mask is None else ref_mask.astype(np.uint8)
+    ref_inside = np.ones((H, W), np.uint8) if ref_mask is None else ref_mask.astype(np.uint8)
     ref_valid = (
-        cv2.erode(np.pad(ref_valid[1:-1, 1:-1], 1), cv2.getStructuringElement(cv2.MORPH_RECT, (window, window))) > 0
+        cv2.erode(np.pad(ref_inside[1:-1, 1:-1], 1), cv2.getStructuringElement(cv2.MORPH_RECT, (window, window))) > 0
     )
     homographies = [plane_homographies(camera, T, 1.0 / inv_depths) for T in T_src_ref]
     cost = np.empty((planes, H, W), np.float32)
@@ -340,7 +340,7 @@ class StereoEstimator:
     """
 
     name = "stereo"
-    output = "depth"
+    output: Output = "depth"
 
     def __init__(self, config: StereoConfig | None = None) -> None:
         self.config = config or StereoConfig()
@@ -377,7 +377,7 @@ class StereoEstimator:
         ]
         sweeps = []
         for i in tqdm(range(count), desc="plane sweep", unit="keyframe"):
-            depth_range = sweep_range(views.sparse_depth[i], cfg.range_margin, global_range)
+            depth_range = sweep_range(views.sparse_depth[i], cfg.range_margin, None) or global_range
             log.debug(
                 "keyframe %d: sources %s, depth range %.4g..%.4g",
                 int(views.frame_indices[i]),

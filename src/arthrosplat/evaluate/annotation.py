@@ -123,7 +123,9 @@ def dense_flow(target_gray: np.ndarray, source_gray: np.ndarray, method: str = "
     import cv2
 
     if method == "dis":
-        return cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(target_gray, source_gray, None)
+        # the stubs make the output argument required; OpenCV allocates it when it is None
+        flow = cv2.DISOpticalFlow.create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+        return flow.calc(target_gray, source_gray, None)  # type: ignore[call-overload]
     if method == "farneback":
         return cv2.calcOpticalFlowFarneback(target_gray, source_gray, None, 0.5, 4, 21, 5, 5, 1.1, 0)
     raise ValueError(f"unknown optical-flow method {method!r} (dis or farneback)")
@@ -184,14 +186,14 @@ def propagate_by_flow(
 
     gray = [cv2.cvtColor(np.asarray(image, dtype=np.uint8), cv2.COLOR_RGB2GRAY) for image in images]
     masks: list[np.ndarray | None] = [None] * len(images)
-    masks[seed_row] = np.asarray(seed_mask, dtype=bool)
+    masks[seed_row] = seed = np.asarray(seed_mask, dtype=bool)
     for step in (1, -1):
-        row = seed_row + step
+        row, previous = seed_row + step, seed
         while 0 <= row < len(images):
             flow = dense_flow(gray[row], gray[row - step], method)
             reverse = dense_flow(gray[row - step], gray[row], method) if consistency_check else None
-            mask = warp_mask(masks[row - step], flow, reverse)
-            masks[row] = mask if fov_mask is None else mask & fov_mask
+            mask = warp_mask(previous, flow, reverse)
+            masks[row] = previous = mask if fov_mask is None else mask & fov_mask
             row += step
     return [m for m in masks if m is not None]
 

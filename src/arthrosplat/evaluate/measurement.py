@@ -51,7 +51,9 @@ def sample_pixel_pairs(
     if len(rows) < 2 or len(frames) == 0:
         raise ValueError("need at least one frame and two pixels inside the field of view")
     centres = np.stack([cols, rows], axis=1).astype(np.float64) + 0.5
-    chosen_frames, uv1, uv2 = [], [], []
+    chosen_frames: list[np.ndarray] = []
+    uv1: list[np.ndarray] = []
+    uv2: list[np.ndarray] = []
     while sum(len(f) for f in chosen_frames) < count:
         need = count - sum(len(f) for f in chosen_frames)
         a = centres[rng.integers(0, len(centres), need)]

@@ -14,6 +14,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -206,14 +207,16 @@ def check_ground_truth(gt: GroundTruth, index: dict[str, Any], paths: RunPaths) 
             )
 
     if gt.camera is not None:
+        assert gt.camera_path is not None, "load_ground_truth sets the camera and its path together"
         same_size(gt.camera_path, gt.camera.width, gt.camera.height)
     if gt.fov_mask is not None:
         same_size(gt.root / "fov_mask.png", gt.fov_mask.shape[1], gt.fov_mask.shape[0])
     for folder, pattern in (("depth", "*.npy"), ("labels", "*.png")):
         first = next(iter(sorted(p for p in (gt.root / folder).glob(pattern) if p.stem.isdigit())), None)
         if first is not None:
-            shape = (gt.depth(int(first.stem)) if folder == "depth" else gt.labels(int(first.stem))).shape
-            same_size(first, shape[1], shape[0])
+            image = gt.depth(int(first.stem)) if folder == "depth" else gt.labels(int(first.stem))
+            assert image is not None, "first is a file listed just above"
+            same_size(first, image.shape[1], image.shape[0])
 
     tum = gt.root / "trajectory.tum"
     if gt.stamps is not None:
@@ -261,6 +264,7 @@ def _check_same_pictures(
     from arthrosplat.evaluate.images import masked_psnr
     from arthrosplat.ingest.rectify import Rectifier
 
+    assert gt.frames_dir is not None, "the caller checks that the GT has frames/"
     working = index["working"]
     size = (int(working["width"]), int(working["height"]))
     long_side = 0 if size == (native.width, native.height) else max(size)
@@ -375,25 +379,22 @@ def align_run(
     samples, normals = sample_surface_with_normals(gt.mesh, conf.gt_samples, seed=conf.seed)
     tree = cKDTree(samples)
     source = cloud[rng.choice(len(cloud), min(conf.icp_points, len(cloud)), replace=False)]
-    common = dict(target_normals=normals, trim_fraction=conf.trim_fraction, max_iterations=100)
+    icp = partial(icp_with_scale, target_normals=normals, trim_fraction=conf.trim_fraction, max_iterations=100)
     if init is None:
         init, starts = global_initialisation(source, samples, target_normals=normals, seed=conf.seed)
-        result = icp_with_scale(source, tree, init, **common)
+        result = icp(source, tree, init)
         info.update(initialisation="global-pca-search", global_starts=len(starts), method="global-search+icp-sim3")
     else:
+        assert run_traj is not None, "an initialisation without the global search comes from the trajectory pair"
         common_idx, run_rows, _ = np.intersect1d(run_traj[0], gt_idx, return_indices=True)
         anchors = (run_traj[1][run_rows, :3, 3], np.stack([gt.poses[int(i)] for i in common_idx])[:, :3, 3])
         if conf.icp_scale and seen is not None:
-            result = icp_with_scale(
-                source, tree, init, seen=seen, anchors=anchors, anchor_weight=conf.anchor_weight, **common
-            )
+            result = icp(source, tree, init, seen=seen, anchors=anchors, anchor_weight=conf.anchor_weight)
             info["method"] = "trajectory-sim3+icp-sim3-symmetric+camera-anchors"
         else:
             if conf.icp_scale:
                 info["icp_scale_unavailable"] = "no GT depth of the registered frames: ICP kept the trajectory's scale"
-            result = icp_with_scale(
-                source, tree, init, estimate_scale=False, anchors=anchors, anchor_weight=conf.anchor_weight, **common
-            )
+            result = icp(source, tree, init, estimate_scale=False, anchors=anchors, anchor_weight=conf.anchor_weight)
             info["method"] = "trajectory-sim3+icp-rigid+camera-anchors"
         shift = np.linalg.norm(result.transform.apply(anchors[0]) - init.apply(anchors[0]), axis=1)
         info["icp_camera_shift_mm"] = float(np.sqrt(np.mean(shift**2)))
@@ -706,7 +707,7 @@ def main(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
 
 
 def _evaluate(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
-    from arthrosplat.evaluate.report import write_metrics, write_reports
+    from arthrosplat.evaluate.report import write_metrics
     from arthrosplat.ingest import read_frames_index
 
     conf.validate()
@@ -743,38 +744,7 @@ def _evaluate(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
     t0 = time.time()
     cloud = reconstruction_cloud(paths)
     seen = seen_gt_samples(gt, gt_frames, conf)
-    alignment, align_info = align_run(cloud, run_traj, gt, conf, rng, seen)
-    checks = check_alignment(alignment, align_info, cloud, run_traj, gt, gt_frames, paths, conf.seed)
-    made_from = finished_lineage(paths)
-    write_json(
-        eval_dir / "alignment.json",
-        {
-            **alignment.to_dict(),
-            **align_info,
-            "checks": checks,
-            "maps": "run world frame -> GT world frame (mm)",
-            "lineage": made_from,
-        },
-    )
-    metrics["scale"] = alignment.scale
-    metrics.update(
-        {
-            k: align_info[k]
-            for k in (
-                "scale_trajectory",
-                "icp_iterations",
-                "icp_inlier_rmse_mm",
-                "icp_camera_shift_mm",
-                "alignment_frames",
-            )
-            if k in align_info
-        }
-    )
-    metrics.update({k: checks[k] for k in ("scale_expected_depth", "alignment_camera_residual_mm") if k in checks})
-    metrics["alignment_flags"] = len(checks["flags"])
-    for flag in checks["flags"]:
-        log.warning("evaluate: %s", flag)
-        notes.append(f"WARNING alignment: {flag}")
+    alignment, align_info, made_from = _align(conf, paths, gt, cloud, run_traj, gt_frames, seen, rng, metrics, notes)
     timings["alignment"] = time.time() - t0
 
     def part(name: str, ready: bool, why: str) -> bool:
@@ -786,6 +756,7 @@ def _evaluate(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
         return ready
 
     if part("geometry", cloud is not None, "the run has no points.ply or splat.ply"):
+        assert cloud is not None, "part() is ready only with a cloud"
         t0 = time.time()
         subset = cloud[rng.choice(len(cloud), min(conf.max_points, len(cloud)), replace=False)]
         metrics.update(evaluate_geometry(alignment.apply(subset), gt, seen, conf, eval_dir, notes))
@@ -798,6 +769,7 @@ def _evaluate(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
         ar_run is not None and split is not None and run_traj is not None,
         ar_why or "the run has no splat/train.json (train / held-out split)",
     ):
+        assert split is not None, "part() is ready only with a split"
         t0 = time.time()
         metrics.update(evaluate_images(ar_run, split, conf, eval_dir))
         timings["images"] = time.time() - t0
@@ -849,6 +821,73 @@ def _evaluate(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
 
     metrics.update({f"seconds_{k}": round(v, 3) for k, v in timings.items()})
     write_metrics(eval_dir / "metrics.json", metrics)
+    _write_report(eval_dir, metrics, notes, f"Evaluation of {paths.root.name} against {gt.root}")
+    write_json(
+        eval_dir / "evaluation.json",
+        {"config": asdict(conf), "notes": notes, "alignment": align_info, "lineage": made_from},
+    )
+    write_stage_record(paths, STAGE, asdict(conf), started, notes=notes)
+    for note in notes:
+        log.info("evaluate: %s", note)
+    return metrics
+
+
+def _align(
+    conf: EvaluateConfig,
+    paths: RunPaths,
+    gt: GroundTruth,
+    cloud: np.ndarray | None,
+    run_traj: tuple[np.ndarray, np.ndarray] | None,
+    gt_frames: list[int],
+    seen: np.ndarray | None,
+    rng: np.random.Generator,
+    metrics: dict[str, Any],
+    notes: list[str],
+) -> tuple[Similarity, dict[str, Any], dict[str, str]]:
+    """Align the run to the GT (:func:`align_run`), check it and write ``eval/alignment.json``.
+
+    Adds the alignment's figures to ``metrics`` and its warnings to ``notes``; returns the Sim(3)
+    run → GT, its description and the lineage (stage digests) it was made from.
+    """
+    alignment, align_info = align_run(cloud, run_traj, gt, conf, rng, seen)
+    checks = check_alignment(alignment, align_info, cloud, run_traj, gt, gt_frames, paths, conf.seed)
+    made_from = finished_lineage(paths)
+    write_json(
+        paths.eval_dir / "alignment.json",
+        {
+            **alignment.to_dict(),
+            **align_info,
+            "checks": checks,
+            "maps": "run world frame -> GT world frame (mm)",
+            "lineage": made_from,
+        },
+    )
+    metrics["scale"] = alignment.scale
+    metrics.update(
+        {
+            k: align_info[k]
+            for k in (
+                "scale_trajectory",
+                "icp_iterations",
+                "icp_inlier_rmse_mm",
+                "icp_camera_shift_mm",
+                "alignment_frames",
+            )
+            if k in align_info
+        }
+    )
+    metrics.update({k: checks[k] for k in ("scale_expected_depth", "alignment_camera_residual_mm") if k in checks})
+    metrics["alignment_flags"] = len(checks["flags"])
+    for flag in checks["flags"]:
+        log.warning("evaluate: %s", flag)
+        notes.append(f"WARNING alignment: {flag}")
+    return alignment, align_info, made_from
+
+
+def _write_report(eval_dir: Path, metrics: dict[str, Any], notes: list[str], title: str) -> None:
+    """``eval/report.md`` and ``eval/report.html`` with the figures the parts wrote into ``eval_dir``."""
+    from arthrosplat.evaluate.report import write_reports
+
     images = [
         (caption, name)
         for caption, name in (
@@ -862,15 +901,7 @@ def _evaluate(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
         (f"held-out frame {p.stem}: GT | render | error ×4", f"renders/{p.name}")
         for p in sorted((eval_dir / "renders").glob("*.png"))
     ]
-    write_reports(eval_dir, metrics, notes, images, f"Evaluation of {paths.root.name} against {gt.root}")
-    write_json(
-        eval_dir / "evaluation.json",
-        {"config": asdict(conf), "notes": notes, "alignment": align_info, "lineage": made_from},
-    )
-    write_stage_record(paths, STAGE, asdict(conf), started, notes=notes)
-    for note in notes:
-        log.info("evaluate: %s", note)
-    return metrics
+    write_reports(eval_dir, metrics, notes, images, title)
 
 
 def _ar_session(paths: RunPaths) -> tuple[Any, str]:

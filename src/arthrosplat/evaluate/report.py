@@ -127,7 +127,7 @@ def write_reports(
     eval_dir = Path(eval_dir)
     md = [f"# {title}", ""]
     body = [f"<h1>{html.escape(title)}</h1>"]
-    shown = set()
+    shown: set[str] = set()
     for section, keys in SECTIONS:
         rows = [(key, metrics[key]) for key in keys if key in metrics]
         if not rows:

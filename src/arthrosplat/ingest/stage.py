@@ -134,6 +134,7 @@ def _ingest(
         ", undistorted" if rectifier.map_x is not None else "",
     )
     written, samples = _write_frames(source, indices, rectifier, paths, keep_samples=override is None)
+    mask_info: dict[str, Any]
     if override is not None:
         native_mask, mask_info = override, {"source": "override", "path": str(Path(conf.mask or "").resolve())}
     else:
