@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -79,7 +80,8 @@ def grabcut_mask(
     bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
     bgr = cv2.cvtColor(np.ascontiguousarray(image, dtype=np.uint8), cv2.COLOR_RGB2BGR)
     cv2.setRNGSeed(0)
-    cv2.grabCut(bgr, labels, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
+    # rect=None is what OpenCV takes with GC_INIT_WITH_MASK; its stubs want a Sequence[int] regardless.
+    cv2.grabCut(bgr, labels, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)  # type: ignore[call-overload]
     return np.isin(labels, (cv2.GC_FGD, cv2.GC_PR_FGD))
 
 
@@ -109,8 +111,9 @@ def sam_mask(
     if box is None and (points is None or len(points) == 0):
         raise ArthrosplatError("a prompt needs a box or at least one point")
     processor = SamProcessor.from_pretrained(str(folder), local_files_only=True)
-    model = SamModel.from_pretrained(str(folder), local_files_only=True).to(device).eval()
-    prompt = {}
+    # transformers' typed wrapper of ``to`` drops the bound self and so rejects the device argument.
+    model = SamModel.from_pretrained(str(folder), local_files_only=True).to(device).eval()  # type: ignore[arg-type]
+    prompt: dict[str, list[Any]] = {}
     if box is not None:
         prompt["input_boxes"] = [[[float(c) for c in box]]]
     if points is not None and len(points):
@@ -219,7 +222,7 @@ def refine_edges(
     labels[sure_bg] = cv2.GC_BGD
     bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
     cv2.setRNGSeed(0)
-    cv2.grabCut(
+    cv2.grabCut(  # type: ignore[call-overload]  # rect=None with GC_INIT_WITH_MASK, as above
         cv2.cvtColor(np.ascontiguousarray(image, dtype=np.uint8), cv2.COLOR_RGB2BGR),
         labels,
         None,
@@ -291,8 +294,8 @@ def project_landmarks(
     if L == 0 or F == 0:
         return uv, visible
     z = np.zeros((F, L))
-    for f in range(F):
-        uv[f], z[f] = project_points(K, invert_pose(T[f]), points)
+    for frame in range(F):
+        uv[frame], z[frame] = project_points(K, invert_pose(T[frame]), points)
     inside = (
         np.isfinite(uv).all(axis=2)
         & (uv[..., 0] >= 0)

@@ -132,16 +132,16 @@ def parse_pairs(data: Any, source: str) -> list[tuple[int, float, float, float, 
     """A JSON list of ``[frame, u1, v1, u2, v2]`` rows, validated."""
     if not isinstance(data, list):
         raise ArthrosplatError(f"{source}: expected a JSON list of [frame, u1, v1, u2, v2]")
-    rows = []
+    rows: list[tuple[int, float, float, float, float]] = []
     for number, row in enumerate(data):
         if not (isinstance(row, (list, tuple)) and len(row) == 5):
             raise ArthrosplatError(f"{source}: entry {number} is not [frame, u1, v1, u2, v2]: {row!r}")
         try:
             frame = int(row[0])
-            values = [float(v) for v in row[1:]]
+            u1, v1, u2, v2 = (float(v) for v in row[1:])
         except (TypeError, ValueError):
             raise ArthrosplatError(f"{source}: entry {number} has non-numeric values: {row!r}") from None
-        if frame != row[0] or not all(math.isfinite(v) for v in values):
+        if frame != row[0] or not all(math.isfinite(v) for v in (u1, v1, u2, v2)):
             raise ArthrosplatError(f"{source}: entry {number} needs an integer frame and finite pixels: {row!r}")
-        rows.append((frame, *values))
+        rows.append((frame, u1, v1, u2, v2))
     return rows

@@ -186,6 +186,7 @@ def _pick(model: GaussianModel, poses: np.ndarray, Ks: np.ndarray, settings: Pic
         weights, depth, alpha = blending_weights(
             model, poses[rows], Ks[rows], size, size, np.broadcast_to(maps, (n, 2, size, size)), with_depth=True
         )
+        assert depth is not None  # asked for with_depth=True
         crop_alpha[rows] = alpha
         crop_depth[rows] = np.where(alpha >= settings.min_alpha, depth, np.nan)
         for local in range(n):
@@ -206,6 +207,7 @@ def _pick(model: GaussianModel, poses: np.ndarray, Ks: np.ndarray, settings: Pic
             if centres is None:
                 centres = model.means.detach().cpu().numpy().astype(np.float64)
                 normals, flatness = model.normals()
+            assert normals is not None and flatness is not None  # loaded together with the centres
             ray = (origins[p], directions[p])
             # The surface layer that owns the pixel: the weighted median of where its own
             # Gaussians meet the ray. Expected depth would average across a silhouette instead.

@@ -504,7 +504,7 @@ class ArRun:
                     record.update(
                         geodesic=scale.apply(path.length),
                         geodesic_sigma=scale.apply(
-                            float(model.length_sigma(points_sigma, path.length, scale_variance))
+                            float(model.length_sigma(np.asarray(points_sigma), np.asarray(path.length), scale_variance))
                         ),
                         geodesic_path=path.points.tolist(),
                     )
@@ -706,7 +706,10 @@ class ArRun:
         return np.where(mask, 255, np.where(self.fov_mask, 0, 128)).astype(np.uint8)
 
     def solve_label(
-        self, views: Sequence[dict[str, Any]], hard_fg: np.ndarray = (), hard_bg: np.ndarray = ()
+        self,
+        views: Sequence[dict[str, Any]],
+        hard_fg: np.ndarray | Sequence[int] = (),
+        hard_bg: np.ndarray | Sequence[int] = (),
     ) -> np.ndarray:
         """The 3D label ``[N]`` bool from view constraints and hard seeds (Gaussian ids)."""
         from arthrosplat.ar.segment3d import Evidence, segment, view_evidence
@@ -757,8 +760,8 @@ class ArRun:
         frame: int,
         *,
         view: dict[str, Any] | None = None,
-        add_ids: np.ndarray = (),
-        remove_ids: np.ndarray = (),
+        add_ids: np.ndarray | Sequence[int] = (),
+        remove_ids: np.ndarray | Sequence[int] = (),
         replace: bool = False,
         prompt: dict[str, Any] | None = None,
         mask_pixels: int | None = None,

@@ -16,12 +16,19 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.phantom.render import Optics
+
+if TYPE_CHECKING:
+    from arthrosplat.camera import Camera
+    from arthrosplat.phantom.anatomy import KneeMesh
+    from arthrosplat.phantom.motion import ScopeTrajectory
+    from arthrosplat.phantom.render import Hits, Renderer
+    from arthrosplat.phantom.transient import Debris, InstrumentPath
 
 log = logging.getLogger(__name__)
 
@@ -147,11 +154,9 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
     """
     from tqdm import tqdm
 
-    from arthrosplat.geometry import write_tum
-    from arthrosplat.io import save_npy, write_image, write_json
+    from arthrosplat.io import write_image, write_json
     from arthrosplat.phantom import transient
-    from arthrosplat.phantom.anatomy import PART_NAMES, build_knee_mesh
-    from arthrosplat.phantom.landmarks import knee_landmarks
+    from arthrosplat.phantom.anatomy import build_knee_mesh
     from arthrosplat.phantom.motion import plan_trajectory, sample_params, scope_poses
     from arthrosplat.phantom.render import Renderer, scope_camera
     from arthrosplat.video import write_video
@@ -175,11 +180,7 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
     instrument_rows: list[dict[str, Any]] = []
 
     camera.save(out / "camera.json")
-    write_image(gt / "fov_mask.png", renderer.mask.astype(np.uint8) * 255)
-    write_json(gt / "labels.json", {"0": "none", **{str(k): v for k, v in PART_NAMES.items()}})
-    write_mesh_ply(gt / "mesh.ply", knee.vertices, knee.faces, knee.face_labels, knee.vertex_normals)
-    write_tum(gt / "trajectory.tum", trajectory.times, poses)
-    write_json(gt / "landmarks.json", knee_landmarks(knee, renderer.intersector))
+    _write_scene_gt(gt, knee, renderer, trajectory)
 
     exposure_rows: list[dict[str, float]] = []
     depth_stats: list[float] = []
@@ -223,10 +224,13 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
             hits = renderer.trace(T)
             if conf.motion_blur:
                 sub_poses = sub_exposure_poses(index)
-                radiance = sum(
-                    with_transients(renderer.radiance(sub_hits, sub), sub_hits, sub, index)[0]
-                    for sub in sub_poses
-                    for sub_hits in [renderer.trace(sub)]
+                radiance = np.sum(
+                    [
+                        with_transients(renderer.radiance(sub_hits, sub), sub_hits, sub, index)[0]
+                        for sub in sub_poses
+                        for sub_hits in [renderer.trace(sub)]
+                    ],
+                    axis=0,
                 ) / len(sub_poses)
                 kind = with_transients(np.zeros_like(radiance), hits, T, index)[1]
             else:
@@ -245,16 +249,9 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
 
             name = f"{index:06d}"
             write_image(out / "frames" / f"{name}.png", image)
-            depth = renderer.to_image_plane(hits.depth.astype(np.float32))
-            normals_cam = (hits.normals @ T[:3, :3]).astype(np.float32)  # R^T n
-            save_npy(gt / "depth" / f"{name}.npy", depth)
-            save_npy(gt / "normals" / f"{name}.npy", renderer.to_image_plane(normals_cam))
-            write_image(gt / "labels" / f"{name}.png", renderer.to_image_plane(hits.parts.astype(np.uint8)))
+            _write_frame_gt(gt, name, renderer, hits, T, kind, gain, conf)
             depth_stats.append(float(np.median(hits.depth[hits.depth > 0])))
             if instrument is not None:
-                write_image(
-                    gt / "instrument" / f"{name}.png", renderer.to_image_plane(((kind == 1) * 255).astype(np.uint8))
-                )
                 instrument_rows.append(
                     {
                         "index": index,
@@ -263,25 +260,92 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
                         "visible_px": int((kind == 1).sum()),
                     }
                 )
-            if debris is not None:
-                write_image(
-                    gt / "debris" / f"{name}.png", renderer.to_image_plane(((kind == 2) * 255).astype(np.uint8))
-                )
-            if conf.speculars:
-                highlight = (renderer.specular(hits, T) * gain * renderer.vignette() >= SPECULAR_GT_LEVEL) & (kind == 0)
-                write_image(
-                    gt / "specular" / f"{name}.png", renderer.to_image_plane((highlight * 255).astype(np.uint8))
-                )
             yield image
 
     count = write_video(out / "video.mp4", frames(), conf.fps)
-    optics = dataclasses.asdict(conf.optics)
+    _write_exposure_gt(gt, conf, camera, exposure_rows)
+    files = _write_transient_gt(gt, conf, instrument, instrument_rows, debris, blur_kernels)
+    summary: dict[str, Any] = {
+        "out": str(out),
+        "config": conf.to_dict(),
+        "frames": count,
+        "camera": camera.to_dict(),
+        "fov_deg": conf.optics.fov_deg,
+        "mesh": {"vertices": len(knee.vertices), "faces": len(knee.faces), "unit": "mm"},
+        "motion": _motion_summary(trajectory, depth_stats),
+        "files": {
+            "video": "video.mp4",
+            "frames": "frames/%06d.png",
+            "camera": "camera.json",
+            "mesh": "gt/mesh.ply",
+            "labels_json": "gt/labels.json",
+            "trajectory": "gt/trajectory.tum",
+            "depth": "gt/depth/%06d.npy",
+            "normals": "gt/normals/%06d.npy",
+            "labels": "gt/labels/%06d.png",
+            "fov_mask": "gt/fov_mask.png",
+            "exposure": "gt/exposure.json",
+            "landmarks": "gt/landmarks.json",
+            **files,
+        },
+        "seconds": round(time.time() - started, 2),
+    }
+    write_json(out / "phantom.json", summary)
+    return summary
+
+
+def _write_scene_gt(gt: Path, knee: KneeMesh, renderer: Renderer, trajectory: ScopeTrajectory) -> None:
+    """The static ground truth under ``gt``: field-stop mask, part names, mesh (mm), trajectory, landmarks."""
+    from arthrosplat.geometry import write_tum
+    from arthrosplat.io import write_image, write_json
+    from arthrosplat.phantom.anatomy import PART_NAMES
+    from arthrosplat.phantom.landmarks import knee_landmarks
+
+    write_image(gt / "fov_mask.png", renderer.mask.astype(np.uint8) * 255)
+    write_json(gt / "labels.json", {"0": "none", **{str(k): v for k, v in PART_NAMES.items()}})
+    write_mesh_ply(gt / "mesh.ply", knee.vertices, knee.faces, knee.face_labels, knee.vertex_normals)
+    write_tum(gt / "trajectory.tum", trajectory.times, trajectory.T_world_cam)
+    write_json(gt / "landmarks.json", knee_landmarks(knee, renderer.intersector))
+
+
+def _write_frame_gt(
+    gt: Path,
+    name: str,
+    renderer: Renderer,
+    hits: Hits,
+    T: np.ndarray,
+    kind: np.ndarray,
+    gain: float,
+    conf: PhantomConfig,
+) -> None:
+    """One frame's ground-truth maps under ``gt``: z-depth (mm), camera-frame normals, part labels,
+    and the masks of the transients the sequence has (``kind [N]`` per field-stop pixel)."""
+    from arthrosplat.io import save_npy, write_image
+
+    depth = renderer.to_image_plane(hits.depth.astype(np.float32))
+    normals_cam = (hits.normals @ T[:3, :3]).astype(np.float32)  # R^T n
+    save_npy(gt / "depth" / f"{name}.npy", depth)
+    save_npy(gt / "normals" / f"{name}.npy", renderer.to_image_plane(normals_cam))
+    write_image(gt / "labels" / f"{name}.png", renderer.to_image_plane(hits.parts.astype(np.uint8)))
+    if conf.instruments:
+        write_image(gt / "instrument" / f"{name}.png", renderer.to_image_plane(((kind == 1) * 255).astype(np.uint8)))
+    if conf.debris:
+        write_image(gt / "debris" / f"{name}.png", renderer.to_image_plane(((kind == 2) * 255).astype(np.uint8)))
+    if conf.speculars:
+        highlight = (renderer.specular(hits, T) * gain * renderer.vignette() >= SPECULAR_GT_LEVEL) & (kind == 0)
+        write_image(gt / "specular" / f"{name}.png", renderer.to_image_plane((highlight * 255).astype(np.uint8)))
+
+
+def _write_exposure_gt(gt: Path, conf: PhantomConfig, camera: Camera, exposure_rows: list[dict[str, float]]) -> None:
+    """``gt/exposure.json``: the optics, the field stop and each frame's gain and metered brightness."""
+    from arthrosplat.io import write_json
+
     write_json(
         gt / "exposure.json",
         {
             "description": "per-frame auto-exposure gain g and metered brightness b; pixel = "
             "255 * clip(g * vignetting * radiance + noise) ** (1 / gamma)",
-            "optics": optics,
+            "optics": dataclasses.asdict(conf.optics),
             "field_stop": {
                 "cx": camera.cx,
                 "cy": camera.cy,
@@ -290,6 +354,19 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
             "frames": exposure_rows,
         },
     )
+
+
+def _write_transient_gt(
+    gt: Path,
+    conf: PhantomConfig,
+    instrument: InstrumentPath | None,
+    instrument_rows: list[dict[str, Any]],
+    debris: Debris | None,
+    blur_kernels: dict[int, np.ndarray],
+) -> dict[str, str]:
+    """The JSON ground truth of the optional transients; returns their entries of the summary's ``files``."""
+    from arthrosplat.io import write_json
+
     files: dict[str, str] = {}
     if instrument is not None:
         write_json(
@@ -329,44 +406,24 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
             },
         )
         files.update(blurred_frames="gt/blurred_frames.json")
+    return files
+
+
+def _motion_summary(trajectory: ScopeTrajectory, depth_stats: list[float]) -> dict[str, Any]:
+    """Path length and extent of the scope tip (mm), total view rotation (degrees), clearance and
+    the median of the frames' median depths (mm), and which draw of the motion was accepted."""
     tips = trajectory.tips
-    axes = poses[:, :3, 2]
+    axes = trajectory.T_world_cam[:, :3, 2]
     turn = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", axes[1:], axes[:-1]), -1.0, 1.0)))
-    summary: dict[str, Any] = {
-        "out": str(out),
-        "config": conf.to_dict(),
-        "frames": count,
-        "camera": camera.to_dict(),
-        "fov_deg": conf.optics.fov_deg,
-        "mesh": {"vertices": len(knee.vertices), "faces": len(knee.faces), "unit": "mm"},
-        "motion": {
-            "path_length_mm": float(np.linalg.norm(np.diff(tips, axis=0), axis=1).sum()),
-            "extent_mm": float(np.linalg.norm(tips.max(axis=0) - tips.min(axis=0))),
-            "view_rotation_deg": float(turn.sum()),
-            "min_clearance_mm": float(trajectory.clearance_mm.min()),
-            "median_depth_mm": float(np.median(depth_stats)),
-            "draw": trajectory.attempt,
-            "amplitude_scale": trajectory.amplitude_scale,
-        },
-        "files": {
-            "video": "video.mp4",
-            "frames": "frames/%06d.png",
-            "camera": "camera.json",
-            "mesh": "gt/mesh.ply",
-            "labels_json": "gt/labels.json",
-            "trajectory": "gt/trajectory.tum",
-            "depth": "gt/depth/%06d.npy",
-            "normals": "gt/normals/%06d.npy",
-            "labels": "gt/labels/%06d.png",
-            "fov_mask": "gt/fov_mask.png",
-            "exposure": "gt/exposure.json",
-            "landmarks": "gt/landmarks.json",
-            **files,
-        },
-        "seconds": round(time.time() - started, 2),
+    return {
+        "path_length_mm": float(np.linalg.norm(np.diff(tips, axis=0), axis=1).sum()),
+        "extent_mm": float(np.linalg.norm(tips.max(axis=0) - tips.min(axis=0))),
+        "view_rotation_deg": float(turn.sum()),
+        "min_clearance_mm": float(trajectory.clearance_mm.min()),
+        "median_depth_mm": float(np.median(depth_stats)),
+        "draw": trajectory.attempt,
+        "amplitude_scale": trajectory.amplitude_scale,
     }
-    write_json(out / "phantom.json", summary)
-    return summary
 
 
 _PLY_VERTEX = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")])

@@ -124,7 +124,7 @@ def worley(p: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return f1, f2, owner
 
 
-def _smoothstep(a: float, b: float, x: np.ndarray) -> np.ndarray:
+def _smoothstep(a: float | np.ndarray, b: float | np.ndarray, x: np.ndarray) -> np.ndarray:
     t = np.clip((x - a) / (b - a), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
 

@@ -292,9 +292,9 @@ def render_overlay(
             kinds = debris.kinds[which[hit]]
             table = (_BUBBLE, _FRAGMENT)
             albedo = np.stack([table[k][0] for k in kinds])
-            strength = np.array([table[k][1] for k in kinds])
-            exponent = np.array([table[k][2] for k in kinds])
-            radiance[hit] = _shade(points, normal, albedo, strength, exponent, light, power, spot_exponent, ambient)
+            strengths = np.array([table[k][1] for k in kinds])
+            exponents = np.array([table[k][2] for k in kinds])
+            radiance[hit] = _shade(points, normal, albedo, strengths, exponents, light, power, spot_exponent, ambient)
             depth[hit] = t_d[hit]
             kind[hit] = 2
     return Overlay(depth, radiance, kind)

@@ -25,14 +25,14 @@ Split noise comes from a generator seeded by ``(seed, step)``, so resuming repro
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
 
 Params = torch.nn.ParameterDict
-Optimizers = dict[str, torch.optim.Optimizer]
+Optimizers = Mapping[str, torch.optim.Optimizer]
 
 
 @dataclass

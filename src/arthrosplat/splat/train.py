@@ -211,6 +211,13 @@ class View:
     def width(self) -> int:
         return int(self.image.shape[1])
 
+    def pseudo_depth(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(depth, confidence, normals)`` of a view loaded with pseudo depth (every training view is)."""
+        assert self.depth is not None and self.confidence is not None and self.normals is not None, (
+            f"frame {self.frame} has no pseudo depth"
+        )
+        return self.depth, self.confidence, self.normals
+
     @property
     def height(self) -> int:
         return int(self.image.shape[0])
@@ -237,13 +244,14 @@ def resize_view(view: View, factor: int) -> View:
     if view.keep is not None:
         out.keep = (area(view.keep) > 0.999).to(view.keep.dtype)
     if view.depth is not None:
-        valid = (view.depth > 0).to(view.depth.dtype)
+        depth, confidence, normals = view.pseudo_depth()
+        valid = (depth > 0).to(depth.dtype)
         valid_share = area(valid)
         out.depth = torch.where(
-            valid_share > 0.5, area(view.depth * valid) / valid_share.clamp_min(1e-12), torch.zeros_like(valid_share)
+            valid_share > 0.5, area(depth * valid) / valid_share.clamp_min(1e-12), torch.zeros_like(valid_share)
         )
-        out.confidence = area(view.confidence * valid) / valid_share.clamp_min(1e-12)
-        out.normals = normalize_normals(area(view.normals))
+        out.confidence = area(confidence * valid) / valid_share.clamp_min(1e-12)
+        out.normals = normalize_normals(area(normals))
     return out
 
 
@@ -317,7 +325,7 @@ def load_scene(paths: RunPaths, conf: TrainConfig, device: torch.device) -> Scen
 
     train_pos, held_pos = split_keyframes(smap.keyframe_indices, conf.hold_every)
     train = [make_view(int(smap.keyframe_indices[p]), smap.T_world_cam[p], True) for p in train_pos]
-    ignore = load_ignore_masks(paths, [v.frame for v in train])
+    ignore = load_ignore_masks(paths, np.array([v.frame for v in train]))
     for row, view in enumerate(train):
         excluded = unreliable_pixels(images[row_of_frame[view.frame]], mask, None if ignore is None else ignore[row])
         view.keep = torch.tensor(~excluded, dtype=torch.float32, device=device)
@@ -337,7 +345,11 @@ def load_scene(paths: RunPaths, conf: TrainConfig, device: torch.device) -> Scen
     )
     z = cam_points[:, 2][cam_points[:, 2] > 0]
     if z.size == 0:
-        z = np.concatenate([v.depth[v.depth > 0].cpu().numpy() for v in train]) if train else np.ones(1)
+        z = (
+            np.concatenate([d[d > 0].cpu().numpy() for d in (v.pseudo_depth()[0] for v in train)])
+            if train
+            else np.ones(1)
+        )
     scene_scale = float(np.median(z)) if z.size else 1.0
     return Scene(
         camera,
@@ -359,9 +371,9 @@ def initial_parameters(scene: Scene, conf: TrainConfig) -> torch.nn.ParameterDic
     if conf.init == "depth":
         K = scene.train[0].K.cpu().numpy().astype(np.float64)
         points, colors, normals = points_from_depth(
-            [v.depth.cpu().numpy() for v in scene.train],
-            [v.confidence.cpu().numpy() for v in scene.train],
-            [v.normals.cpu().numpy() for v in scene.train],
+            [v.pseudo_depth()[0].cpu().numpy() for v in scene.train],
+            [v.pseudo_depth()[1].cpu().numpy() for v in scene.train],
+            [v.pseudo_depth()[2].cpu().numpy() for v in scene.train],
             [np.round(v.image.cpu().numpy() * 255).astype(np.uint8) for v in scene.train],
             scene.train[0].mask.cpu().numpy() > 0.5,
             K,
@@ -455,7 +467,8 @@ def render_view(
     from arthrosplat.splat.rasterizer import rasterization
 
     means, quats, scales, opacities, sh = activated(params, flat_log)
-    features, degree = sh, sh_degree
+    features = sh
+    degree: int | None = sh_degree
     if photometric is not None:
         features = photometric.colors_from_sh(
             means, quats, scales, sh, sh_degree, view.viewmat[None], view.K[None], view.width, view.height, [view.frame]
@@ -503,19 +516,20 @@ def training_loss(
     terms: dict[str, torch.Tensor] = {
         "photometric": photometric_loss(rgb, view.image, photometric_weight * inlier, conf.losses.ssim_lambda)
     }
-    geometric_weight = view.mask * view.confidence * inlier
+    target_depth, confidence, target_normals = view.pseudo_depth()
+    geometric_weight = view.mask * confidence * inlier
     if weights["consistency"] > 0 or weights["normal"] > 0 or weights["smoothness"] > 0:
         rendered = normalize_normals(channels[..., 4:7])  # once for every normal term
     if weights["depth"] > 0 or weights["consistency"] > 0:
         depth = channels[..., 3]
         if weights["depth"] > 0:
-            terms["depth"] = depth_l1(depth, view.depth, geometric_weight)
+            terms["depth"] = depth_l1(depth, target_depth, geometric_weight)
         if weights["consistency"] > 0:
             from_depth = depth_to_normals(depth, view.K)
             terms["consistency"] = normal_cosine_loss(rendered, from_depth, view.mask * alpha.detach())
     if weights["normal"] > 0 or weights["smoothness"] > 0:
         if weights["normal"] > 0:
-            terms["normal"] = normal_cosine_loss(rendered, view.normals, geometric_weight)
+            terms["normal"] = normal_cosine_loss(rendered, target_normals, geometric_weight)
         if weights["smoothness"] > 0:
             terms["smoothness"] = normal_smoothness(rendered, view.mask)
     if weights["opacity"] > 0:
@@ -783,7 +797,10 @@ def train(
             loss = loss + photometric.regulariser()
         strategy.step_pre_backward(params, optimizers, state, step, meta)
         loss.backward()
-        for optimizer in [*optimizers.values(), *([photometric_optimizer] if photometric is not None else [])]:
+        for optimizer in [
+            *optimizers.values(),
+            *([photometric_optimizer] if photometric_optimizer is not None else []),
+        ]:
             optimizer.step()
             optimizer.zero_grad(set_to_none=True)
         report = strategy.step_post_backward(params, optimizers, state, step, meta)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 import threading
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -26,6 +26,9 @@ from arthrosplat.ar.session import LIGHTINGS, ArRun
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose, make_pose, project_points, quat_wxyz_to_rotmat, rotmat_to_quat_wxyz
 from arthrosplat.run import RunPaths
+
+if TYPE_CHECKING:
+    import viser
 
 log = logging.getLogger(__name__)
 
@@ -135,7 +138,7 @@ class ViewerApp:
                 wxyz=rotmat_to_quat_wxyz(T[:3, :3]),
                 position=T[:3, 3],
             )
-        self.current_frustum = None
+        self.current_frustum: viser.CameraFrustumHandle | None = None
         self.frustum_scale = frustum_scale
         for mark in self.session.landmarks():
             self._draw_landmark(mark)
@@ -300,7 +303,7 @@ class ViewerApp:
                 ids = session.label_ids(record)
             except ArthrosplatError:
                 continue
-            layers.append((session.render_label(ids, [frame])[1][0], record["color"]))
+            layers.append((session.render_label(ids, np.array([frame]))[1][0], record["color"]))
         marks = session.landmarks()
         markers = []
         if marks:
@@ -442,7 +445,8 @@ class ViewerApp:
                 geodesic_sigma=scale.apply(
                     float(
                         model.length_sigma(
-                            geodesic_sigma(path.start_tangent, path.end_tangent, r1, r2, s1, s2), path.length
+                            np.asarray(geodesic_sigma(path.start_tangent, path.end_tangent, r1, r2, s1, s2)),
+                            np.asarray(path.length),
                         )
                     )
                 ),
