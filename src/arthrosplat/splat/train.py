@@ -516,20 +516,22 @@ def training_loss(
     terms: dict[str, torch.Tensor] = {
         "photometric": photometric_loss(rgb, view.image, photometric_weight * inlier, conf.losses.ssim_lambda)
     }
-    target_depth, confidence, target_normals = view.pseudo_depth()
-    geometric_weight = view.mask * confidence * inlier
+    assert view.confidence is not None, f"training view {view.frame} has no depth confidence"
+    geometric_weight = view.mask * view.confidence * inlier
     if weights["consistency"] > 0 or weights["normal"] > 0 or weights["smoothness"] > 0:
         rendered = normalize_normals(channels[..., 4:7])  # once for every normal term
     if weights["depth"] > 0 or weights["consistency"] > 0:
         depth = channels[..., 3]
         if weights["depth"] > 0:
-            terms["depth"] = depth_l1(depth, target_depth, geometric_weight)
+            assert view.depth is not None, f"the depth term needs pseudo depth in view {view.frame}"
+            terms["depth"] = depth_l1(depth, view.depth, geometric_weight)
         if weights["consistency"] > 0:
             from_depth = depth_to_normals(depth, view.K)
             terms["consistency"] = normal_cosine_loss(rendered, from_depth, view.mask * alpha.detach())
     if weights["normal"] > 0 or weights["smoothness"] > 0:
         if weights["normal"] > 0:
-            terms["normal"] = normal_cosine_loss(rendered, target_normals, geometric_weight)
+            assert view.normals is not None, f"the normal term needs pseudo normals in view {view.frame}"
+            terms["normal"] = normal_cosine_loss(rendered, view.normals, geometric_weight)
         if weights["smoothness"] > 0:
             terms["smoothness"] = normal_smoothness(rendered, view.mask)
     if weights["opacity"] > 0:
