@@ -400,6 +400,32 @@ class ArRun:
         picks = self.pick_checked(frame, np.concatenate([uv1, np.asarray(uv2, dtype=np.float64).reshape(-1, 2)]))
         return picks.points[: len(uv1)], picks.points[len(uv1) :]
 
+    def _snap_report(
+        self, frame: int, picks: CheckedPicks, ends: Sequence[tuple[str, int]], snapped_input: np.ndarray
+    ) -> dict[str, dict[str, Any]]:
+        """``measure``'s ``snapped`` entry for the pair's ends ``(name, row in picks)``: each end moved
+        to a reliable pixel, or along its ray to the layer the other views agree on."""
+        snaps = {
+            name: {
+                "to": snapped_input[j].tolist(),
+                "px": float(np.hypot(*picks.snapped[j])),
+                "reason": REASONS[picks.snap_code[j]],
+            }
+            for name, j in ends
+            if np.isfinite(picks.snapped[j]).all()
+        }
+        centre = self.pose(frame)[:3, 3]
+        for name, j in ends:
+            if picks.relayered[j]:
+                snaps[name] = {
+                    "to": snapped_input[j].tolist(),
+                    "px": 0.0,
+                    "layer": True,
+                    "depth_change": float(picks.distance[j] - np.linalg.norm(picks.raw_points[j] - centre)),
+                    "reason": REASONS["views"] + "; moved along the ray to the layer they agree on",
+                }
+        return snaps
+
     def measure(self, frame: int, uv1: np.ndarray, uv2: np.ndarray, *, geodesic: bool = True) -> list[dict[str, Any]]:
         """Measure pairs on one frame: input pixels ``uv1, uv2 [P, 2]`` → one JSON-ready dict per pair.
 
@@ -438,30 +464,7 @@ class ArRun:
                 "mm_per_unit": scale.mm_per_unit,
             }
             ends = (("from", i), ("to", P + i))
-            snaps = {
-                name: {
-                    "to": snapped_input[j].tolist(),
-                    "px": float(np.hypot(*picks.snapped[j])),
-                    "reason": REASONS[picks.snap_code[j]],
-                }
-                for name, j in ends
-                if np.isfinite(picks.snapped[j]).all()
-            }
-            snaps.update(
-                {
-                    name: {
-                        "to": snapped_input[j].tolist(),
-                        "px": 0.0,
-                        "layer": True,
-                        "depth_change": float(
-                            picks.distance[j] - np.linalg.norm(picks.raw_points[j] - self.pose(frame)[:3, 3])
-                        ),
-                        "reason": REASONS["views"] + "; moved along the ray to the layer they agree on",
-                    }
-                    for name, j in ends
-                    if picks.relayered[j]
-                }
-            )
+            snaps = self._snap_report(frame, picks, ends, snapped_input)
             if snaps:
                 record["snapped"] = snaps
             refused = {name: picks.code[j] for name, j in ends if picks.code[j] is not None}

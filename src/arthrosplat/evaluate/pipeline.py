@@ -706,6 +706,50 @@ def main(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
         return _evaluate(conf, paths)
 
 
+def _trajectory_metrics(paths: RunPaths, gt: GroundTruth) -> dict[str, Any]:
+    """ATE and RPE of the run's trajectory against the GT's (mm, degrees; evo after Sim(3))."""
+    from arthrosplat.evaluate.trajectory import evaluate_trajectory_files
+
+    result = evaluate_trajectory_files(paths.trajectory, gt.root / "trajectory.tum")
+    return {
+        "ate_mm": result["ate_rmse"],
+        "rpe_mm": result["rpe_trans_rmse"],
+        "rpe_deg": result["rpe_rot_rmse_deg"],
+        "trajectory_frames": result["frames_matched"],
+    }
+
+
+def _annotation_metrics(
+    conf: EvaluateConfig,
+    paths: RunPaths,
+    gt: GroundTruth,
+    ar_run: Any,
+    ar_why: str | None,
+    registered: list[int],
+    ingested: list[int],
+    notes: list[str],
+) -> dict[str, Any]:
+    """The annotation part: the run's own labels (unless skipped, or without an AR session) beside
+    the optical-flow baseline, against the GT label masks."""
+    annotate = None
+    if "annotation" in conf.skip:
+        notes.append("annotation: skipped (--skip-annotation)")
+    elif ar_run is None:
+        notes.append(f"annotation: skipped, {ar_why}")
+    else:
+        annotate = ar_run.annotate_mask
+    return evaluate_annotation(
+        annotate,
+        gt,
+        registered,
+        ingested,
+        conf,
+        paths.eval_dir,
+        notes,
+        run_images=lambda f: read_image(paths.frame_png(f)),
+    )
+
+
 def _evaluate(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
     from arthrosplat.evaluate.report import write_metrics
     from arthrosplat.ingest import read_frames_index
@@ -775,15 +819,7 @@ def _evaluate(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
         timings["images"] = time.time() - t0
 
     if part("trajectory", run_traj is not None and gt.poses != {}, "no trajectory pair (run and GT)"):
-        from arthrosplat.evaluate.trajectory import evaluate_trajectory_files
-
-        result = evaluate_trajectory_files(paths.trajectory, gt.root / "trajectory.tum")
-        metrics.update(
-            ate_mm=result["ate_rmse"],
-            rpe_mm=result["rpe_trans_rmse"],
-            rpe_deg=result["rpe_rot_rmse_deg"],
-            trajectory_frames=result["frames_matched"],
-        )
+        metrics.update(_trajectory_metrics(paths, gt))
 
     if part(
         "measurement",
@@ -796,25 +832,7 @@ def _evaluate(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
 
     if wants_annotation and gt.names and bool(registered) and (gt.root / "labels").is_dir():
         t0 = time.time()
-        annotate = None
-        if "annotation" in conf.skip:
-            notes.append("annotation: skipped (--skip-annotation)")
-        elif ar_run is None:
-            notes.append(f"annotation: skipped, {ar_why}")
-        else:
-            annotate = ar_run.annotate_mask
-        metrics.update(
-            evaluate_annotation(
-                annotate,
-                gt,
-                registered,
-                ingested,
-                conf,
-                eval_dir,
-                notes,
-                run_images=lambda f: read_image(paths.frame_png(f)),
-            )
-        )
+        metrics.update(_annotation_metrics(conf, paths, gt, ar_run, ar_why, registered, ingested, notes))
         timings["annotation"] = time.time() - t0
     elif wants_annotation:
         notes.append("annotation: skipped, no GT labels/ + labels.json or no registered frame")

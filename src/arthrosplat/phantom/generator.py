@@ -157,7 +157,7 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
     from arthrosplat.io import write_image, write_json
     from arthrosplat.phantom import transient
     from arthrosplat.phantom.anatomy import build_knee_mesh
-    from arthrosplat.phantom.motion import plan_trajectory, sample_params, scope_poses
+    from arthrosplat.phantom.motion import plan_trajectory
     from arthrosplat.phantom.render import Renderer, scope_camera
     from arthrosplat.video import write_video
 
@@ -185,58 +185,13 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
     exposure_rows: list[dict[str, float]] = []
     depth_stats: list[float] = []
 
-    def sub_exposure_poses(index: int) -> np.ndarray:
-        offsets = (np.arange(MOTION_BLUR_SAMPLES) / (MOTION_BLUR_SAMPLES - 1) - 0.5) * conf.shutter / conf.fps
-        params = sample_params(
-            conf.motion, conf.seed, trajectory.attempt, trajectory.times[index] + offsets, trajectory.amplitude_scale
-        )
-        return scope_poses(params, conf.view_angle_deg)[0]
-
-    def with_transients(radiance: np.ndarray, hits, T: np.ndarray, index: int) -> tuple[np.ndarray, np.ndarray]:
-        """Composite the instrument and the debris over the tissue by depth; per field-stop pixel
-        object kind ``[N]`` (0 tissue, 1 instrument, 2 debris)."""
-        if instrument is None and debris is None:
-            return radiance, np.zeros(len(renderer.pixel_index), dtype=np.int64)
-        o = conf.optics
-        tool = None if instrument is None else (instrument.tips[index], instrument.bases[index], instrument.radius_mm)
-        overlay = transient.render_overlay(
-            renderer.rays_cam,
-            T,
-            o.light_offset_mm,
-            o.light_power,
-            o.spot_exponent,
-            o.ambient,
-            tool,
-            debris,
-            float(trajectory.times[index]),
-        )
-        tissue_depth = np.where(hits.depth > 0, hits.depth, np.inf)
-        front = overlay.depth < tissue_depth
-        flat = radiance.reshape(-1, 3)
-        rows = renderer.pixel_index[front]
-        flat[rows] = overlay.radiance[front]
-        return radiance, np.where(front, overlay.kind, 0)
+    sequence = _Sequence(conf, renderer, trajectory, instrument, debris, blur_kernels)
 
     def frames() -> Iterator[np.ndarray]:
         gain = None
         for index in tqdm(range(conf.frames), desc=f"phantom {conf.motion}", unit="frame"):
             T = poses[index]
-            hits = renderer.trace(T)
-            if conf.motion_blur:
-                sub_poses = sub_exposure_poses(index)
-                radiance = np.sum(
-                    [
-                        with_transients(renderer.radiance(sub_hits, sub), sub_hits, sub, index)[0]
-                        for sub in sub_poses
-                        for sub_hits in [renderer.trace(sub)]
-                    ],
-                    axis=0,
-                ) / len(sub_poses)
-                kind = with_transients(np.zeros_like(radiance), hits, T, index)[1]
-            else:
-                radiance, kind = with_transients(renderer.radiance(hits, T), hits, T, index)
-            if index in blur_kernels:
-                radiance = transient.blur_inside(radiance, renderer.mask, blur_kernels[index])
+            hits, radiance, kind = sequence.radiance(index)
             brightness = renderer.brightness(radiance)
             wanted = conf.optics.exposure_target / max(brightness, 1e-9)
             if gain is None:
@@ -292,6 +247,84 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
     }
     write_json(out / "phantom.json", summary)
     return summary
+
+
+@dataclass
+class _Sequence:
+    """What every frame of one phantom sequence is rendered from: the scope's path, the renderer
+    and the transient content (instrument, debris, shaken frames)."""
+
+    conf: PhantomConfig
+    renderer: Renderer
+    trajectory: ScopeTrajectory
+    instrument: InstrumentPath | None
+    debris: Debris | None
+    blur_kernels: dict[int, np.ndarray]  # frame -> camera-shake kernel
+
+    def radiance(self, index: int) -> tuple[Hits, np.ndarray, np.ndarray]:
+        """Frame ``index``: the tissue hits at its pose, linear radiance ``[H, W, 3]`` (motion blur,
+        transients and camera shake included) and per field-stop pixel object kind ``[N]``."""
+        from arthrosplat.phantom import transient
+
+        T = self.trajectory.T_world_cam[index]
+        hits = self.renderer.trace(T)
+        if self.conf.motion_blur:
+            sub_poses = self.sub_exposure_poses(index)
+            radiance = np.sum(
+                [
+                    self.with_transients(self.renderer.radiance(sub_hits, sub), sub_hits, sub, index)[0]
+                    for sub in sub_poses
+                    for sub_hits in [self.renderer.trace(sub)]
+                ],
+                axis=0,
+            ) / len(sub_poses)
+            kind = self.with_transients(np.zeros_like(radiance), hits, T, index)[1]
+        else:
+            radiance, kind = self.with_transients(self.renderer.radiance(hits, T), hits, T, index)
+        if index in self.blur_kernels:
+            radiance = transient.blur_inside(radiance, self.renderer.mask, self.blur_kernels[index])
+        return hits, radiance, kind
+
+    def sub_exposure_poses(self, index: int) -> np.ndarray:
+        """Camera→world poses ``[S, 4, 4]`` spread over frame ``index``'s exposure (motion blur)."""
+        from arthrosplat.phantom.motion import sample_params, scope_poses
+
+        conf, trajectory = self.conf, self.trajectory
+        offsets = (np.arange(MOTION_BLUR_SAMPLES) / (MOTION_BLUR_SAMPLES - 1) - 0.5) * conf.shutter / conf.fps
+        params = sample_params(
+            conf.motion, conf.seed, trajectory.attempt, trajectory.times[index] + offsets, trajectory.amplitude_scale
+        )
+        return scope_poses(params, conf.view_angle_deg)[0]
+
+    def with_transients(
+        self, radiance: np.ndarray, hits: Hits, T: np.ndarray, index: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Composite the instrument and the debris over the tissue by depth; per field-stop pixel
+        object kind ``[N]`` (0 tissue, 1 instrument, 2 debris)."""
+        from arthrosplat.phantom import transient
+
+        renderer, instrument, debris = self.renderer, self.instrument, self.debris
+        if instrument is None and debris is None:
+            return radiance, np.zeros(len(renderer.pixel_index), dtype=np.int64)
+        o = self.conf.optics
+        tool = None if instrument is None else (instrument.tips[index], instrument.bases[index], instrument.radius_mm)
+        overlay = transient.render_overlay(
+            renderer.rays_cam,
+            T,
+            o.light_offset_mm,
+            o.light_power,
+            o.spot_exponent,
+            o.ambient,
+            tool,
+            debris,
+            float(self.trajectory.times[index]),
+        )
+        tissue_depth = np.where(hits.depth > 0, hits.depth, np.inf)
+        front = overlay.depth < tissue_depth
+        flat = radiance.reshape(-1, 3)
+        rows = renderer.pixel_index[front]
+        flat[rows] = overlay.radiance[front]
+        return radiance, np.where(front, overlay.kind, 0)
 
 
 def _write_scene_gt(gt: Path, knee: KneeMesh, renderer: Renderer, trajectory: ScopeTrajectory) -> None:
