@@ -252,11 +252,12 @@ def make_run(
 
 @pytest.fixture(scope="session")
 def tiny_phantom_32(tmp_path_factory):
-    """A 32-frame 160x128 phantom: the smallest on which SLAM initialises (seconds to render)."""
+    """A 32-frame 192x160 phantom: about the smallest on which SLAM initialises with margin (at 160x128
+    the frames hold only ~70 trackable corners against the 60 a two-view initialisation needs)."""
     from arthrosplat.phantom import PhantomConfig, generate
 
     out = tmp_path_factory.mktemp("phantom32")
-    generate(out, PhantomConfig(frames=32, width=160, height=128))
+    generate(out, PhantomConfig(frames=32, width=192, height=160))
     return out
 
 

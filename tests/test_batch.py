@@ -23,7 +23,7 @@ from arthrosplat.io import write_json
 from arthrosplat.run import STAGES
 
 SRC = Path(__file__).resolve().parents[1] / "src"
-#: The smallest reconstruct that still initialises SLAM on the phantom (32 frames, 160x128).
+#: A small reconstruct that initialises SLAM with margin on the phantom (32 frames, 192x160).
 TINY = ["--estimator", "stereo", "--iterations", "20", "--init-points", "500", "--max-gaussians", "1000",
         "--checkpoint-every", "10", "--long-side", "0"]
 CAMERA = {"model": "pinhole", "width": 160, "height": 128, "fx": 120.0, "fy": 120.0, "cx": 80.0, "cy": 64.0}
@@ -279,7 +279,7 @@ def phantom(tmp_path_factory):
     from arthrosplat.phantom import PhantomConfig, generate
 
     out = tmp_path_factory.mktemp("batch-phantom") / "phantom"
-    generate(out, PhantomConfig(frames=32, width=160, height=128))
+    generate(out, PhantomConfig(frames=32, width=192, height=160))
     return out
 
 

@@ -97,12 +97,12 @@ def test_bad_inputs_are_one_line_errors(tiny, tmp_path, capsys):
 @pytest.mark.slow
 def test_evaluate_after_a_real_reconstruct(tmp_path):
     """The real pipeline on a tiny phantom, then every metric; the accuracy bounds fail on a 2x
-    regression of what this clip reaches (measured: RMSE 4.87 mm, median 2.17 mm, ATE 0.64 mm,
-    held-out PSNR 18.1 dB)."""
+    regression of what this clip reaches (measured at 192x160: RMSE 3.20 mm, median 2.23 mm,
+    ATE 0.51 mm, held-out PSNR 19.0 dB; a 2x larger squared error is 3 dB of PSNR)."""
     from arthrosplat.cli import main
 
     # 5 fps: the scope moves enough between frames for the SLAM to initialise on 30 frames
-    phantom = make_phantom(tmp_path / "phantom", frames=30, width=160, height=128, fps=5.0)
+    phantom = make_phantom(tmp_path / "phantom", frames=30, width=192, height=160, fps=5.0)
     run = tmp_path / "run"
     assert main(["-q", "reconstruct", str(phantom / "video.mp4"), "--out", str(run), "--long-side", "0",
                  "--iterations", "40", "--init-points", "4000"]) == 0
@@ -110,5 +110,5 @@ def test_evaluate_after_a_real_reconstruct(tmp_path):
     metrics = json.loads((run / "eval" / "metrics.json").read_text())
     missing = [key for key in EVERY_KEY if key not in metrics]
     assert not missing, f"missing metrics: {missing}"
-    assert 0 < metrics["rmse_mm"] < 7.5 and 0 < metrics["median_mm"] < 3.5 and metrics["scale"] > 0
-    assert metrics["ate_mm"] < 1.0 and metrics["psnr_test"] > 15.5
+    assert 0 < metrics["rmse_mm"] < 6.4 and 0 < metrics["median_mm"] < 3.5 and metrics["scale"] > 0
+    assert metrics["ate_mm"] < 1.0 and metrics["psnr_test"] > 16.0

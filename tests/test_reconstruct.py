@@ -35,7 +35,7 @@ def finished_run(tmp_path_factory):
     from arthrosplat.pipeline import reconstruct
 
     root = tmp_path_factory.mktemp("reconstruct")
-    generate(root / "phantom", PhantomConfig(frames=32, width=160, height=128))
+    generate(root / "phantom", PhantomConfig(frames=32, width=192, height=160))
     paths = RunPaths(root / "run")
     summary = reconstruct(*_configs(root / "phantom"), paths)
     return root, paths, summary

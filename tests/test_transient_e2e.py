@@ -30,7 +30,7 @@ def test_instrument_leaves_no_gaussians_and_blurred_frames_are_no_keyframes(tmp_
                         densify=DensifyStrategy(refine_start_iter=30, refine_every=30, max_gaussians=6000))
     paths = RunPaths(tmp_path / "run")
     reconstruct(IngestConfig(input=str(phantom / "frames"), camera=str(phantom / "camera.json"), long_side=0),
-                SlamConfig(), DepthConfig(estimator="stereo"), train, paths)
+                SlamConfig(exclude_speculars=True), DepthConfig(estimator="stereo"), train, paths)
     blurred = set(json.loads((phantom / "gt" / "blurred_frames.json").read_text())["frames"])
     assert blurred
     keyframes = set(json.loads(paths.keyframes.read_text())["keyframes"])

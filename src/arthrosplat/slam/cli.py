@@ -28,6 +28,13 @@ def add_slam_arguments(parser: argparse.ArgumentParser) -> None:
         "(default: %(default)s)",
     )
     group.add_argument(
+        "--exclude-speculars",
+        action="store_true",
+        default=d.exclude_speculars,
+        help="keep tracks off specular highlights (they move with the light, not the tissue); "
+        "off by default, see docs/slam.md",
+    )
+    group.add_argument(
         "--keyframe-similarity",
         type=float,
         default=d.keyframe_similarity,
@@ -68,6 +75,7 @@ def slam_config_from_args(args: argparse.Namespace):
     return SlamConfig(
         max_points=args.max_points,
         illumination=args.illumination,
+        exclude_speculars=args.exclude_speculars,
         keyframe_similarity=args.keyframe_similarity,
         keyframe_motion_px=args.keyframe_motion_px,
         ba_window=args.ba_window,

@@ -19,6 +19,10 @@ class SlamConfig:
             share of ``max_points`` is missing.
         illumination: photometric normalisation before tracking, ``local`` / ``scope`` / ``clahe``
             / ``none`` (``tracking.normalise_illumination``; ``local`` measured best, docs/slam.md).
+        exclude_speculars: no track starts or stays on a specular highlight
+            (``tracking.excluded_pixels``). Off by default: on small frames it costs the two-view
+            initialisation its margin (docs/slam.md, "Specular highlights"). The user's ignore masks
+            (``--masks``) are always honoured.
         lk_window, lk_levels: Lucas–Kanade window size (px) and pyramid levels.
         fb_threshold_px: forward–backward tracking error above which a track ends.
         border_px: tracks end this close to the field-of-view edge.
@@ -66,6 +70,7 @@ class SlamConfig:
     min_point_distance_px: float = 8.0
     resample_min_missing_share: float = 0.1
     illumination: str = "local"
+    exclude_speculars: bool = False
     lk_window: int = 21
     lk_levels: int = 3
     fb_threshold_px: float = 0.5
@@ -146,6 +151,10 @@ class SlamConfig:
             "dark_threshold",
         )
         checks = [
+            (
+                isinstance(self.exclude_speculars, bool),
+                f"exclude_speculars must be true or false, got {self.exclude_speculars!r}",
+            ),
             (
                 self.illumination in ("local", "scope", "clahe", "none"),
                 f"illumination must be local, scope, clahe or none, got {self.illumination!r}",

@@ -334,7 +334,7 @@ class _TrackingState:
     """
 
     seg: _Segment  # the segment (map) being built
-    track_mask: np.ndarray  # [H, W] bool this frame's trackable pixels: fov_track_mask less speculars, masks
+    track_mask: np.ndarray  # [H, W] bool this frame's trackable pixels: fov_track_mask less masks (and speculars)
     segments: list[_Segment]
     timings: dict[str, float]  # wall seconds per phase
     lost: dict[int, str] = field(default_factory=dict)
@@ -405,8 +405,8 @@ def run_slam(
         tracker: point tracker (default :class:`LKTracker` from ``conf``).
         progress: show a progress bar.
         bad_frames: input indices of blurred or turbulent frames (``frames.json``): never keyframes.
-        ignore: ``[N, H, W]`` bool, True where the user's masks say ignore; tracks also avoid
-            specular highlights (``tracking.excluded_pixels``).
+        ignore: ``[N, H, W]`` bool, True where the user's masks say ignore; with
+            ``conf.exclude_speculars`` tracks also avoid specular highlights (``tracking.excluded_pixels``).
 
     Raises:
         NoMapError: no frame pair gave a two-view initialisation.
@@ -437,7 +437,13 @@ def run_slam(
     bar_options = {} if progress else {"disable": True}
     for i in tqdm(range(len(indices)), desc="slam", unit="frame", **bar_options):
         frame = int(indices[i])
-        st.track_mask = fov_track_mask & ~excluded_pixels(images[i], mask, None if ignore is None else ignore[i])
+        ignore_i = None if ignore is None else ignore[i]
+        if conf.exclude_speculars:
+            st.track_mask = fov_track_mask & ~excluded_pixels(images[i], mask, ignore_i)
+        elif ignore_i is not None:
+            st.track_mask = fov_track_mask & ~ignore_i
+        else:
+            st.track_mask = fov_track_mask
         gray = _check_quality(ctx, st, frame, images[i])
         if gray is None:
             continue
