@@ -452,7 +452,6 @@ class ArRun:
         euclid_sigma = model.length_sigma(euclid_sigma, euclid, scale_variance)
         snapped_input = self.mapping.to_input(picks.uv)
         mm = scale.mm_per_unit
-        depth = None
         results = []
         for i in range(P):
             record: dict[str, Any] = {
@@ -487,17 +486,7 @@ class ArRun:
                 sigma_mm=None if mm is None else float(euclid_sigma[i] * mm),
             )
             if geodesic:
-                if depth is None:
-                    depth, _ = render_depth(
-                        self.model,
-                        self.pose(frame),
-                        self.camera.K,
-                        self.camera.width,
-                        self.camera.height,
-                        self.settings.min_alpha,
-                    )
-                    depth[~self.fov_mask] = np.nan
-                path = surface_geodesic(depth, self.camera.K, self.pose(frame), p1[i], p2[i])
+                path = surface_geodesic(self.view_depth(frame), self.camera.K, self.pose(frame), p1[i], p2[i])
                 if path is None:
                     record.update(geodesic=None, geodesic_note="the points are not joined by visible surface")
                 else:
