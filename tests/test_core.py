@@ -21,7 +21,7 @@ from arthrosplat.geometry import (
     unproject_depth,
     write_tum,
 )
-from arthrosplat.io import atomic_path, load_npy, read_image, read_json, save_npy, write_image, write_json
+from arthrosplat.io import atomic_path, jsonable, load_npy, read_image, read_json, save_npy, write_image, write_json
 from arthrosplat.run import RunPaths, invalidate_from, require_stage, stage_finished, write_stage_record
 
 
@@ -51,6 +51,14 @@ def test_json_and_npy_round_trip(tmp_path):
     data = np.random.default_rng(0).normal(size=(4, 5)).astype(np.float32)
     save_npy(tmp_path / "d.npy", data)
     np.testing.assert_array_equal(load_npy(tmp_path / "d.npy"), data)
+
+
+def test_jsonable_strict_mode_nulls_only_non_finite_floats():
+    obj = {"a": np.float64("nan"), "b": [1.0, np.inf, -np.inf], 3: np.array([0.5, np.nan]), "c": "nan"}
+    strict = jsonable(obj, nonfinite_as_null=True)
+    assert strict == {"a": None, "b": [1.0, None, None], "3": [0.5, None], "c": "nan"}
+    json.loads(json.dumps(strict, allow_nan=False))  # strict JSON: no NaN literal left
+    assert jsonable(obj)["b"][1] == float("inf")  # the default keeps floats as they are
 
 
 def test_corrupt_artefacts_are_clear_errors(tmp_path):

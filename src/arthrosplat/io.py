@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import tempfile
 from collections.abc import Iterator
@@ -198,10 +199,24 @@ def write_json(path: str | os.PathLike[str], obj: Any) -> None:
     write_bytes_atomic(path, text.encode("utf-8"))
 
 
-def jsonable(obj: Any) -> Any:
+def jsonable(obj: Any, *, nonfinite_as_null: bool = False) -> Any:
     """``obj`` as plain JSON types (numpy scalars and arrays, paths converted): what ``write_json``
-    stores and ``read_json`` gives back, so that a config compares equal to its record."""
-    return json.loads(json.dumps(obj, default=_json_default))
+    stores and ``read_json`` gives back, so that a config compares equal to its record.
+
+    ``nonfinite_as_null`` turns NaN and ±inf into ``None``: strict JSON, which browsers and other
+    languages' parsers accept (Python's own ``NaN`` literal is not JSON)."""
+    plain = json.loads(json.dumps(obj, default=_json_default))
+    return _nonfinite_to_null(plain) if nonfinite_as_null else plain
+
+
+def _nonfinite_to_null(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {key: _nonfinite_to_null(value) for key, value in obj.items()}
+    if isinstance(obj, list):
+        return [_nonfinite_to_null(value) for value in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
 
 
 def _json_default(value: Any) -> Any:

@@ -127,9 +127,9 @@ def _session(args: argparse.Namespace):
 def _print(obj) -> None:
     import json
 
-    from arthrosplat.ar.session import jsonable
+    from arthrosplat.io import jsonable
 
-    print(json.dumps(jsonable(obj), indent=2))
+    print(json.dumps(jsonable(obj, nonfinite_as_null=True), indent=2))
 
 
 def run_measure(args: argparse.Namespace) -> int:

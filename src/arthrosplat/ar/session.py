@@ -45,7 +45,7 @@ from arthrosplat.ar.uncertainty import (
 )
 from arthrosplat.camera import Camera
 from arthrosplat.errors import ArthrosplatError
-from arthrosplat.io import read_json, write_image, write_json
+from arthrosplat.io import jsonable, read_json, write_image, write_json
 from arthrosplat.run import RunPaths, finished_lineage, lineage_problem
 
 log = logging.getLogger(__name__)
@@ -67,21 +67,6 @@ def check_name(name: str) -> str:
     if not name or not set(name) <= _NAME_CHARS or name.startswith("."):
         raise ArthrosplatError(f"name {name!r}: use letters, digits, '_', '-' or '.' (not leading)")
     return name
-
-
-def jsonable(obj: Any) -> Any:
-    """``obj`` with numpy values converted and non-finite floats as ``None`` (strict JSON)."""
-    if isinstance(obj, dict):
-        return {str(k): jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
 
 
 def _load_list(path: Path, what: str) -> list[dict[str, Any]]:
@@ -538,7 +523,7 @@ class ArRun:
             {**{k: v for k, v in r.items() if k != "geodesic_path"}, "created": stamp, "lineage": made_from}
             for r in records
         )
-        write_json(path, jsonable(existing))
+        write_json(path, jsonable(existing, nonfinite_as_null=True))
 
     def measurements(self) -> list[dict[str, Any]]:
         return _load_list(self.paths.ar_dir / "measurements.json", "measurements")
@@ -580,7 +565,7 @@ class ArRun:
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "lineage": self.lineage("slam"),
         }
-        write_json(calibration_path(self.paths), jsonable(record))
+        write_json(calibration_path(self.paths), jsonable(record, nonfinite_as_null=True))
         return record
 
     def calibrate_points(self, p1: np.ndarray, p2: np.ndarray, length_mm: float, **context: Any) -> dict[str, Any]:
@@ -598,7 +583,7 @@ class ArRun:
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "lineage": self.lineage("slam"),
         }
-        write_json(calibration_path(self.paths), jsonable(record))
+        write_json(calibration_path(self.paths), jsonable(record, nonfinite_as_null=True))
         return record
 
     # --- labels --------------------------------------------------------------------------
@@ -877,7 +862,7 @@ class ArRun:
             "lineage": self.lineage("splat"),
         }
         labels.append(record)
-        write_json(self.paths.ar_dir / "labels.json", jsonable(labels))
+        write_json(self.paths.ar_dir / "labels.json", jsonable(labels, nonfinite_as_null=True))
         return record
 
     def label_ids(self, record: dict[str, Any]) -> np.ndarray:
@@ -958,7 +943,7 @@ class ArRun:
             "frames_occluded": sum(r["state"] == "occluded" for r in rows),
             "lineage": record.get("lineage"),
         }
-        write_json(folder / "label.json", jsonable(summary))
+        write_json(folder / "label.json", jsonable(summary, nonfinite_as_null=True))
         log.info("label %s: %d masks in %s", name, len(indices), folder)
         if video and len(indices):
             summary["overlay"] = str(self.write_overlay_video(folder / "overlay.mp4", {name: (indices, masks)}))
@@ -1029,7 +1014,7 @@ class ArRun:
             "lineage": self.lineage("slam"),
         }
         marks.append(record)
-        write_json(self.paths.ar_dir / "landmarks.json", jsonable(marks))
+        write_json(self.paths.ar_dir / "landmarks.json", jsonable(marks, nonfinite_as_null=True))
         return record
 
     def landmark_at(self, name: str, frame: int, uv: Sequence[float]) -> dict[str, Any]:
