@@ -11,7 +11,8 @@ committed ones are converted into ``--work`` first). Per sequence:
 - ``reconstruct`` (sequences with intrinsics, at least 5 frames in time order): the whole
   pipeline (``arthrosplat reconstruct``, ``--iterations`` modest on this CPU machine) from the
   converted frames; registered frames, held-out PSNR/SSIM inside the run's detected mask, and
-  the same renders re-scored inside the hand-made mask (at working resolution);
+  the saved renders re-scored inside the hand-made mask (at working resolution, as ``evaluate``
+  scores images), also with the frames' specular highlights left out (``…_no_specular``);
 - ``ate`` (sequences with ``reference.tum``): ATE after Sim(3) alignment as % of the reference
   path length, ours and pycolmap's (SIFT, sequential matching, incremental mapping with our
   working intrinsics held fixed, on the same ingested frames), each on its own registered frames
@@ -35,12 +36,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-import real_data  # noqa: E402 - found through the sys.path entry added just above
-
-MIN_FRAMES_FOR_SLAM = 5
-# Sequences whose camera does not move (EndoNeRF) or whose frames are not in time order.
-NO_SLAM = {"endonerf-cutting": "static camera", "endonerf-pulling": "static camera",
-           "endovis17-short": "frames not in time order, no intrinsics", "open-cas-liver": "a single frame"}
+from _common import real_sequences, score_saved_renders, why_not_reconstructable  # noqa: E402
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -86,34 +82,6 @@ def reconstruct(sequence: Path, run: Path, fps: float, iterations: int, long_sid
         return {"ok": False, "error": (done.stderr.strip().splitlines() or ["?"])[-1], "wall_s": round(wall, 1)}
     summary = json.loads((run / "summary.json").read_text())
     return {"ok": True, "wall_s": round(wall, 1), "summary": summary}
-
-
-def rescore_inside_reference(run: Path, sequence: Path) -> dict:
-    """Held-out PSNR/SSIM of the saved renders (``input | render`` PNGs) inside the hand-made mask."""
-    import cv2
-    import torch
-
-    from arthrosplat.io import read_image
-    from arthrosplat.splat.ssim import ssim
-
-    reference = read_image(sequence / "reference_mask.png", grayscale=True).astype(np.float32) / 255
-    renders = sorted((run / "splat" / "renders").glob("*.png"))
-    if not renders:
-        return {}
-    psnrs, ssims = [], []
-    for path in renders:
-        pair = read_image(path).astype(np.float32) / 255
-        width = pair.shape[1] // 2
-        target, render = pair[:, :width], pair[:, width:]
-        mask = cv2.resize(reference, (width, pair.shape[0]), interpolation=cv2.INTER_AREA) > 0.999
-        inside = mask & (target.max(axis=2) > 0)  # the run's own mask blacked out what it left out
-        mse = float(((render - target) ** 2)[inside].mean())
-        psnrs.append(10 * np.log10(1.0 / max(mse, 1e-12)))
-        weight = torch.from_numpy(inside.astype(np.float32))
-        render_t, target_t = (torch.from_numpy(a).permute(2, 0, 1)[None] * weight for a in (render, target))
-        ssims.append(float(ssim(render_t, target_t, weight[None, None])))
-    return {"heldout_psnr_inside_reference": round(float(np.mean(psnrs)), 2),
-            "heldout_ssim_inside_reference": round(float(np.mean(ssims)), 4), "renders": len(renders)}
 
 
 def ate(run: Path, sequence: Path, work: Path, colmap: bool) -> dict:
@@ -189,8 +157,9 @@ def run_sequence(name: str, sequence: Path, work: Path, args: argparse.Namespace
     info = json.loads((sequence / "sequence.json").read_text())
     entry: dict = {"what": info["what"], "origin": f"{info['repository']} @ {info['commit']}: {info['path']}",
                    "licence": info["licence"], "frames": info["frames"], "field_stop": field_stop(sequence)}
-    if name in NO_SLAM or info["frames"] < MIN_FRAMES_FOR_SLAM or not (sequence / "camera.json").is_file():
-        entry["reconstruct"] = {"skipped": NO_SLAM.get(name, "too few frames or no intrinsics")}
+    skipped = why_not_reconstructable(name, sequence)
+    if skipped:
+        entry["reconstruct"] = {"skipped": skipped}
         return entry
     if args.no_reconstruct:
         return entry
@@ -209,10 +178,22 @@ def run_sequence(name: str, sequence: Path, work: Path, args: argparse.Namespace
                             "run_mask_iou_vs_reference": _run_mask_iou(run, sequence),
                             "heldout_frames": s.get("heldout_frames"), "heldout_psnr": s.get("heldout_psnr"),
                             "heldout_ssim": s.get("heldout_ssim"), "train_psnr": s.get("train_psnr"),
-                            "train_ssim": s.get("train_ssim"), **rescore_inside_reference(run, sequence)}
+                            "train_ssim": s.get("train_ssim"), **inside_reference(run, sequence)}
     if (sequence / "reference.tum").is_file():
         entry["ate"] = ate(run, sequence, work / "colmap" / name, colmap=not args.no_colmap)
     return entry
+
+
+def inside_reference(run: Path, sequence: Path) -> dict:
+    """Held-out PSNR/SSIM of the saved renders inside the run's and the hand-made mask, with and
+    without the specular highlights (``_common.score_saved_renders``)."""
+    scores = score_saved_renders(run, sequence / "reference_mask.png")
+    if not scores:
+        return {}
+    return {"heldout_psnr_inside_reference": scores["psnr"], "heldout_ssim_inside_reference": scores["ssim"],
+            "heldout_psnr_inside_reference_no_specular": scores["psnr_no_specular"],
+            "heldout_ssim_inside_reference_no_specular": scores["ssim_no_specular"],
+            "specular_share": scores["specular_share"], "renders": scores["renders"]}
 
 
 def _run_mask_iou(run: Path, sequence: Path) -> float:
@@ -241,13 +222,7 @@ def main() -> int:
     from arthrosplat.io import write_json
 
     args.work.mkdir(parents=True, exist_ok=True)
-    folders: dict[str, Path] = {}
-    for name, seq in real_data.SEQUENCES.items():
-        if args.data and (args.data / name / "sequence.json").is_file():
-            folders[name] = args.data / name
-        elif seq.committed:
-            folders[name] = args.work / "converted" / name
-            real_data.convert(name, real_data.COMMITTED / name, folders[name])
+    folders = real_sequences(args.data, args.work)
     wanted = args.sequences.split(",") if args.sequences else list(folders)
     results = {"iterations": args.iterations, "long_side": args.long_side, "load_average": os.getloadavg(),
                "cpus": os.cpu_count(), "sequences": {}}

@@ -90,6 +90,7 @@ def reconstruct(
     *,
     force: bool = False,
     force_out: bool = False,
+    on_step: Any = None,
 ) -> dict[str, Any]:
     """Run ingest → slam → depth → splat on ``paths`` and write ``RUN/summary.json``.
 
@@ -99,6 +100,7 @@ def reconstruct(
         paths: the run folder (``RunPaths``); held with :func:`arthrosplat.run.run_lock` throughout.
         force: recompute every stage.
         force_out: accept a ``paths`` that is a foreign non-empty folder or holds the input.
+        on_step: the splat stage's per-step hook (``splat.train.train``'s ``on_step``), or None.
 
     Returns:
         The summary (as written): ``frames``, ``keyframes``, ``gaussians``, ``seconds`` (per stage
@@ -123,7 +125,7 @@ def reconstruct(
         "ingest": lambda: ingest_main(ingest_conf, paths, force=force, force_out=force_out),
         "slam": lambda: slam_main(slam_conf, paths, force=force),
         "depth": lambda: depth_main(depth_conf, paths, force=force),
-        "splat": lambda: splat_main(train_conf, paths, force=force),
+        "splat": lambda: splat_main(train_conf, paths, force=force, on_step=on_step),
     }
     inputs = [Path(p) for p in (ingest_conf.input, ingest_conf.camera, ingest_conf.mask) if p]
     prepare_out(paths, inputs, force_out=force_out)

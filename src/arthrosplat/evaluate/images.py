@@ -5,6 +5,12 @@ counting those pixels would inflate PSNR (the paper's COLMAP remark is about the
 Both metrics therefore average over the FOV mask only. With a full mask they equal
 ``skimage.metrics.peak_signal_noise_ratio`` and ``structural_similarity`` exactly.
 
+:func:`fov_scores` also gives both with the frame's specular highlights left out
+(``ingest.specular.specular_mask`` of the input frame, the detection training keeps out of its
+loss): a highlight follows the light, not the tissue, so a static model cannot reproduce it at a
+held-out pose, and its squared error is large. The pair of figures tells how much of a PSNR gap
+the highlights explain.
+
 LPIPS is not computed: it needs pretrained network weights (AlexNet/VGG), which are not shipped
 and cannot be fetched here.
 """
@@ -95,25 +101,62 @@ def ssim_map(
 
 
 def masked_ssim(
-    pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None, data_range: float = 255.0, **options
+    pred: np.ndarray,
+    gt: np.ndarray,
+    mask: np.ndarray | None = None,
+    data_range: float = 255.0,
+    *,
+    exclude: np.ndarray | None = None,
+    **options,
 ) -> float:
     """Mean SSIM over the pixels inside ``mask`` (and away from the image border), averaged over channels.
 
     Pixels outside the mask are set to 0 in both images first, so that whatever a render shows
     outside the field stop does not leak into the windows of pixels near its edge. With a full
     mask this is ``structural_similarity(pred, gt, data_range=..., channel_axis=-1, **options)``.
-    ``options`` are those of :func:`ssim_map`.
+    ``exclude``: ``[H, W]`` bool pixels left out of the mean only (they stay in their neighbours'
+    windows, as they are in the image). ``options`` are those of :func:`ssim_map`.
     """
     mask = _check(pred, gt, mask)
     keep = mask[..., None] if np.asarray(gt).ndim == 3 else mask
     S, pad = ssim_map(np.where(keep, pred, 0), np.where(keep, gt, 0), data_range, **options)
     inside = mask.copy()
+    if exclude is not None:
+        inside &= ~np.asarray(exclude, dtype=bool)
     if pad:
         inside[:pad, :] = inside[-pad:, :] = False
         inside[:, :pad] = inside[:, -pad:] = False
     if not inside.any():
         raise ValueError("mask has no pixel away from the image border")
     return float(np.mean(S[inside]))
+
+
+def fov_scores(pred: np.ndarray, gt: np.ndarray, fov: np.ndarray | None = None) -> dict[str, float]:
+    """PSNR (dB) and SSIM of a render inside the field of view, with and without the specular highlights.
+
+    Args:
+        pred, gt: ``[H, W, 3]`` uint8 RGB render and input frame (the highlights are found in ``gt``).
+        fov: ``[H, W]`` bool field of view, ``None`` for the whole image.
+
+    Returns:
+        ``psnr``, ``ssim`` (:func:`masked_psnr`, :func:`masked_ssim` inside ``fov``),
+        ``psnr_no_specular``, ``ssim_no_specular`` (the same, the highlights of
+        ``ingest.specular.specular_mask(gt, fov)`` left out) and ``specular_share`` (their share of
+        the field of view). Without a highlight the pairs are equal.
+    """
+    from arthrosplat.ingest.specular import specular_mask
+
+    fov = _check(pred, gt, fov)
+    highlight = specular_mask(np.asarray(gt, dtype=np.uint8), fov)
+    keep = fov & ~highlight
+    out = {"psnr": masked_psnr(pred, gt, fov), "ssim": masked_ssim(pred, gt, fov)}
+    if keep.any():
+        out["psnr_no_specular"] = masked_psnr(pred, gt, keep)
+        out["ssim_no_specular"] = masked_ssim(pred, gt, fov, exclude=highlight)
+    else:
+        out["psnr_no_specular"] = out["ssim_no_specular"] = float("nan")
+    out["specular_share"] = float(highlight.sum() / fov.sum())
+    return out
 
 
 def side_by_side(gt: np.ndarray, pred: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:

@@ -532,24 +532,27 @@ def training_split(paths: RunPaths) -> tuple[list[int], list[int]] | None:
 def evaluate_images(
     ar_run: Any, split: tuple[list[int], list[int]], conf: EvaluateConfig, eval_dir: Path
 ) -> dict[str, float]:
-    """Masked PSNR / SSIM of renders at the run's poses against the ingested frames; side-by-side PNGs."""
-    from arthrosplat.evaluate.images import masked_psnr, masked_ssim, write_side_by_side
+    """Masked PSNR / SSIM of renders at the run's poses against the ingested frames, also with the
+    frames' specular highlights left out (``psnr_test_no_specular``, …; ``evaluate.images.fov_scores``);
+    side-by-side PNGs."""
+    from arthrosplat.evaluate.images import fov_scores, write_side_by_side
 
     mask = ar_run.fov_mask
     out: dict[str, float] = {}
     for name, frames in (("train", split[0]), ("test", split[1])):
-        psnrs, ssims = [], []
+        scores = []
         for number, frame in enumerate(frames):
             # A model trained with the scope's light holds albedo: compare what the scope would have seen.
             pred = ar_run.render_frame(frame, "as seen by the scope")
             image = ar_run.frame_image(frame)
-            psnrs.append(masked_psnr(pred, image, mask))
-            ssims.append(masked_ssim(pred, image, mask))
+            scores.append(fov_scores(pred, image, mask))
             if name == "test" and number < conf.side_by_side:
                 write_side_by_side(eval_dir / "renders" / f"{frame:06d}.png", image, pred, mask)
         if frames:
-            out[f"psnr_{name}"] = float(np.mean(psnrs))
-            out[f"ssim_{name}"] = float(np.mean(ssims))
+            keys = {"psnr": f"psnr_{name}", "ssim": f"ssim_{name}", "psnr_no_specular": f"psnr_{name}_no_specular",
+                    "ssim_no_specular": f"ssim_{name}_no_specular", "specular_share": f"specular_share_{name}"}
+            for key, flat in keys.items():
+                out[flat] = float(np.nanmean([s[key] for s in scores]))
             out[f"frames_{name}"] = len(frames)
     return out
 

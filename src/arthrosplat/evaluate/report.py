@@ -46,7 +46,17 @@ SECTIONS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ),
     (
         "Rendering (inside the FOV mask)",
-        ("psnr_train", "ssim_train", "psnr_test", "ssim_test", "frames_train", "frames_test"),
+        (
+            "psnr_train",
+            "ssim_train",
+            "psnr_test",
+            "ssim_test",
+            "psnr_test_no_specular",
+            "ssim_test_no_specular",
+            "specular_share_test",
+            "frames_train",
+            "frames_test",
+        ),
     ),
     ("Trajectory (evo, after Sim(3))", ("ate_mm", "rpe_mm", "rpe_deg", "trajectory_frames")),
     (

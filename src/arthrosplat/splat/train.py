@@ -18,6 +18,7 @@ import logging
 import math
 import pickle
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -715,6 +716,10 @@ def export_model(paths: RunPaths, params: torch.nn.ParameterDict, flat_log: floa
 
 
 # --- the stage -----------------------------------------------------------------------------------------
+#: ``train``'s per-step hook: ``(steps_done, params, scene, photometric)``.
+StepHook = Callable[[int, torch.nn.ParameterDict, Scene, PhotometricModel | None], None]
+
+
 def train(
     scene: Scene,
     conf: TrainConfig,
@@ -724,6 +729,7 @@ def train(
     resume: bool = True,
     stop_after: int | None = None,
     photometric: PhotometricModel | None = None,
+    on_step: StepHook | None = None,
 ) -> tuple[torch.nn.ParameterDict, dict[str, Any]]:
     """Optimise the Gaussians on ``scene.train``.
 
@@ -734,6 +740,10 @@ def train(
             interrupted run in tests.
         photometric: the scope's photometric model, optimised in place with the Gaussians
             (``None``: plain SH colours); its state and Adam moments go into the same checkpoint file.
+        on_step: called as ``on_step(steps_done, params, scene, photometric)`` once before the
+            first step and after every step (benchmarks sample a quality curve with it). It must
+            not change what it is given; the hook picks its own steps, so it should return at once
+            on the others.
 
     Returns:
         The parameters and a history ``{"steps": [...], "densify": [...], "resumed_from": int}``.
@@ -777,6 +787,8 @@ def train(
     if robust is not None:
         robust.threshold = state.get("robust_threshold")
     progress = tqdm(range(start, end), desc="splat", unit="it", initial=start, total=conf.iterations)
+    if on_step is not None:
+        on_step(start, params, scene, photometric)
     for step in progress:
         factor = resolution_factor(conf, step)
         if factor not in levels:
@@ -820,6 +832,8 @@ def train(
             )
             progress.set_postfix(loss=f"{float(loss.detach()):.4f}", n=len(params["means"]))
         done = step + 1
+        if on_step is not None:
+            on_step(done, params, scene, photometric)
         if checkpoints is not None and ((conf.checkpoint_every and done % conf.checkpoint_every == 0) or done == end):
             if robust is not None:
                 state["robust_threshold"] = robust.threshold
@@ -840,18 +854,21 @@ def _write_checkpoint(
             remove_written(older)
 
 
-def main(conf: TrainConfig, paths: RunPaths, *, force: bool = False) -> dict[str, Any]:
+def main(conf: TrainConfig, paths: RunPaths, *, force: bool = False, on_step: StepHook | None = None) -> dict[str, Any]:
     """Run the splat stage; returns the summary stored in ``RUN/splat/train.json`` and the stage record.
 
     A finished stage with the same configuration (and the same upstream results) is kept unless
     ``force``. Without ``force`` an interrupted training continues from its newest checkpoint when
     the checkpoints were made with this configuration from the same ingest, slam and depth results
     (``checkpoints/config.json`` records both); otherwise, and with ``force``, it starts from scratch.
+    ``on_step``: :func:`train`'s hook.
     """
-    return run_stage(STAGE, conf, paths, force=force, execute=lambda _: _train_stage(conf, paths, force))
+    return run_stage(STAGE, conf, paths, force=force, execute=lambda _: _train_stage(conf, paths, force, on_step))
 
 
-def _train_stage(conf: TrainConfig, paths: RunPaths, force: bool) -> tuple[dict[str, Any], list[Path]]:
+def _train_stage(
+    conf: TrainConfig, paths: RunPaths, force: bool, on_step: StepHook | None = None
+) -> tuple[dict[str, Any], list[Path]]:
     """Train (or continue), evaluate and export; returns the summary and the paths written."""
     device = device_for(conf)
     ckpt_dir = paths.checkpoints_dir
@@ -874,7 +891,9 @@ def _train_stage(conf: TrainConfig, paths: RunPaths, force: bool) -> tuple[dict[
     from arthrosplat.splat.photometric import model_for_scene
 
     photometric = model_for_scene(scene, conf.photometric_config) if conf.photometric else None
-    params, history = train(scene, conf, device, checkpoints=ckpt_dir, resume=True, photometric=photometric)
+    params, history = train(
+        scene, conf, device, checkpoints=ckpt_dir, resume=True, photometric=photometric, on_step=on_step
+    )
     train_seconds = time.time() - train_started
     flat_log = flat_log_scale(scene, conf)
     render_dir = paths.renders_dir
