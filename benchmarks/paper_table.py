@@ -19,12 +19,16 @@ approaches, or is seen from either side, leaves and returns as the scope orbits 
 In every trial the annotation is seeded with the GT mask of the first registered frame where the
 ACL covers ``min_structure_pixels`` (small and partly seen in E and F) and scored on all others.
 
+``--texture`` picks the phantom's tissue texture: ``none`` (default; the smooth textures of the
+historical table) or ``fine`` (issue 14's high-contrast 1–3 px detail, which issues 15 and 16 are
+judged on). Each texture has its own phantom, run and COLMAP folders, so both are kept.
+
 Writes into ``--out DIR``: ``results.md`` (the paper-layout Markdown tables), ``results.json``,
 ``measurement.png`` (Fig. 3 layout over the trials), and per trial the phantom, the run (with its
 ``eval/``) and the COLMAP workspace. Usage::
 
     python benchmarks/paper_table.py --out bench-out/paper [--trials A B] [--frames-scale 0.5]
-        [--skip-colmap] [--pairs 500] [--json OUT.json] [-- RECONSTRUCT OPTIONS...]
+        [--texture none|fine] [--skip-colmap] [--pairs 500] [--json OUT.json] [-- RECONSTRUCT OPTIONS...]
 
 Everything after ``--`` is passed to ``arthrosplat reconstruct`` (e.g. ``-- --iterations 3000``).
 """
@@ -142,20 +146,21 @@ def time_table(results: dict[str, dict[str, dict[str, Any]]]) -> str:
 
 
 def measurement_table(results: dict[str, dict[str, dict[str, Any]]], method: str = "Ours") -> str:
-    """Measurement error per trial: answered pairs, mean ± std, median, 95th percentile (mm), share of the
-    answered pairs over 3 mm and share of refused pairs (%), and the mean of trials."""
-    lines = ["| Trial | Pairs | Error mean ± std (mm) | Median (mm) | 95th pct (mm) | > 3 mm (%) | Refused (%) |",
-             "|---|---|---|---|---|---|---|"]
+    """Measurement error per trial, of the answered pairs: their count, mean ± std, median, 95th
+    percentile (mm), their shares over 2 mm and over 3 mm (%); then the share of refused pairs among
+    the measurable ones (%); and the mean of trials."""
+    lines = ["| Trial | Answered pairs | Error mean ± std (mm) | Median (mm) | 95th pct (mm) | > 2 mm (%) | "
+             "> 3 mm (%) | Refused (%) |", "|---|---|---|---|---|---|---|---|"]
     rows = [(t, results[t][method]) for t in results if method in results[t]]
+    percent = ("measure_share_over_2mm", "measure_share_over_3mm", "measure_refused_share")
     for trial, m in rows + [("Average", {k: _mean([r.get(k) for _, r in rows]) for k in (
-            "measure_err_mm_mean", "measure_err_mm_std", "measure_err_mm_median", "measure_err_mm_p95",
-            "measure_share_over_3mm", "measure_refused_share")})]:
+            "measure_err_mm_mean", "measure_err_mm_std", "measure_err_mm_median", "measure_err_mm_p95", *percent)})]:
         pairs = m.get("measure_pairs")
-        over, refused = m.get("measure_share_over_3mm"), m.get("measure_refused_share")
+        shares = [m.get(k) for k in percent]
         lines.append(f"| {trial} | {pairs if pairs is not None else '-'} | {_cell(m.get('measure_err_mm_mean'))} ± "
                      f"{_cell(m.get('measure_err_mm_std'))} | {_cell(m.get('measure_err_mm_median'))} | "
-                     f"{_cell(m.get('measure_err_mm_p95'))} | {_cell(None if over is None else 100 * over, 1)} | "
-                     f"{_cell(None if refused is None else 100 * refused, 1)} |")
+                     f"{_cell(m.get('measure_err_mm_p95'))} | "
+                     + " | ".join(_cell(None if v is None else 100 * v, 1) for v in shares) + " |")
     return "\n".join(lines)
 
 
@@ -182,14 +187,14 @@ def paper_reference_table() -> str:
 
 
 def results_markdown(results: dict[str, dict[str, dict[str, Any]]], machine: dict[str, Any],
-                     notes: Sequence[str] = ()) -> str:
+                     notes: Sequence[str] = (), texture: str = "none") -> str:
     """The whole ``results.md``: reconstruction, time, measurement and annotation tables, notes, machine."""
     trials = ", ".join(f"{t.name}: {t.description} ({t.motion}, {t.frames} frames, seed {t.seed})"
                        for t in TRIALS if t.name in results)
     m, s = PAPER["measurement_mm"]
     parts = [
         "# The paper's tables on the synthetic phantom", "",
-        f"Trials — {trials}.", "",
+        f"Trials — {trials}. Tissue texture: `{texture}`.", "",
         "## 3D reconstruction (Table 2 layout)", "", reconstruction_table(results), "",
         "PSNR / SSIM are on held-out frames inside the FOV; COLMAP is sparse (no PSNR/SSIM, see the notes).", "",
         "The paper's averages on its real phantom:", "", paper_reference_table(), "",
@@ -264,8 +269,15 @@ def run_colmap(frames_dir: Path, work: Path, mask_png: Path | None) -> dict[str,
                      f"(pycolmap.has_cuda = {bool(getattr(pycolmap, 'has_cuda', False))})"}
 
 
+def trial_folder(out: Path, trial: str, texture: str) -> Path:
+    """A trial's folder (phantom, run, COLMAP): ``OUT/TRIAL`` for ``none`` (as before the option),
+    ``OUT/TRIAL-TEXTURE`` otherwise."""
+    return out / (trial if texture == "none" else f"{trial}-{texture}")
+
+
 def run_trial(trial: Trial, out: Path, *, frames_scale: float, width: int, height: int, pairs: int,
-              colmap: bool, reconstruct_args: Sequence[str]) -> tuple[dict[str, dict[str, Any]], list[str]]:
+              colmap: bool, reconstruct_args: Sequence[str],
+              texture: str = "none") -> tuple[dict[str, dict[str, Any]], list[str]]:
     """Phantom → reconstruct → evaluate, and COLMAP → evaluate, for one trial."""
     from arthrosplat.cli import main as cli
     from arthrosplat.evaluate.pipeline import EvaluateConfig, evaluate_cloud, load_ground_truth
@@ -278,13 +290,14 @@ def run_trial(trial: Trial, out: Path, *, frames_scale: float, width: int, heigh
     frames = max(10, int(round(trial.frames * frames_scale)))
     # fewer frames over the same motion (same duration), so a scaled-down trial still moves as much
     conf = PhantomConfig(frames=frames, width=width, height=height, fps=25.0 * frames / trial.frames,
-                         motion=trial.motion, seed=trial.seed)
-    phantom = out / trial.name / "phantom"
+                         motion=trial.motion, seed=trial.seed, texture=texture)
+    folder = trial_folder(out, trial.name, texture)
+    phantom = folder / "phantom"
     generate_or_reuse(phantom, conf)
     gt_dir = phantom / "gt"
     result: dict[str, dict[str, Any]] = {}
 
-    run = out / trial.name / "run"
+    run = folder / "run"
     started = time.time()
     errors = io.StringIO()
     with contextlib.redirect_stderr(errors):
@@ -300,7 +313,7 @@ def run_trial(trial: Trial, out: Path, *, frames_scale: float, width: int, heigh
         result["Ours"] = {**metrics, "seconds": summary.get("seconds", {}).get("total", seconds)}
 
     if colmap:
-        work = out / trial.name / "colmap"
+        work = folder / "colmap"
         sparse = run_colmap(phantom / "frames", work, gt_dir / "fov_mask.png")
         entry: dict[str, Any] = {"seconds": sparse["seconds"], "registered": sparse["registered"],
                                  "images": sparse["images"]}
@@ -319,13 +332,13 @@ def run_trial(trial: Trial, out: Path, *, frames_scale: float, width: int, heigh
     return result, notes
 
 
-def measurement_figure(out: Path, trials: Sequence[str]) -> None:
+def measurement_figure(out: Path, trials: Sequence[str], texture: str = "none") -> None:
     """``measurement.png``: the Fig. 3 layout with one violin / box per trial (from each run's pairs)."""
     from arthrosplat.evaluate.measurement import MeasurementResult, plot_measurements
 
     results = {}
     for trial in trials:
-        path = out / trial / "run" / "eval" / "measurement_pairs.json"
+        path = trial_folder(out, trial, texture) / "run" / "eval" / "measurement_pairs.json"
         if not path.is_file():
             continue
         data = json.loads(path.read_text())
@@ -353,6 +366,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--height", type=int, default=320, help="phantom height (default 320)")
     parser.add_argument("--pairs", type=int, default=500, help="measurement pairs per trial (default 500)")
     parser.add_argument("--skip-colmap", action="store_true", help="do not run the COLMAP baseline")
+    parser.add_argument("--texture", choices=("none", "fine"), default="none",
+                        help="the phantom's tissue texture (default none, the historical table; "
+                             "issues 15 and 16 are judged on fine)")
     parser.add_argument("--json", type=Path, help="also write the results as JSON here")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -365,14 +381,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.info("trial %s: %s", trial.name, trial.description)
         results[trial.name], trial_notes = run_trial(
             trial, args.out, frames_scale=args.frames_scale, width=args.width, height=args.height, pairs=args.pairs,
-            colmap=not args.skip_colmap, reconstruct_args=extra)
+            colmap=not args.skip_colmap, reconstruct_args=extra, texture=args.texture)
         notes += trial_notes
     machine = machine_info()
-    measurement_figure(args.out, list(results))
-    text = results_markdown(results, machine, notes)
+    measurement_figure(args.out, list(results), args.texture)
+    text = results_markdown(results, machine, notes, args.texture)
     (args.out / "results.md").write_text(text)
     payload = {"results": results, "notes": notes, "machine": machine, "reconstruct_args": extra,
-               "frames_scale": args.frames_scale}
+               "frames_scale": args.frames_scale, "texture": args.texture}
     (args.out / "results.json").write_text(json.dumps(payload, indent=2, default=float))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

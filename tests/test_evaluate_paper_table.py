@@ -23,7 +23,8 @@ def table():
 RESULTS = {
     "A": {"Ours": {"rmse_mm": 2.0, "hausdorff_mm": 10.0, "psnr_test": 31.0, "ssim_test": 0.9, "seconds": 400.0,
                    "measure_pairs": 500, "measure_err_mm_mean": 1.5, "measure_err_mm_std": 1.0,
-                   "measure_err_mm_median": 1.2, "measure_err_mm_p95": 3.5, "measure_share_over_3mm": 0.08,
+                   "measure_err_mm_median": 1.2, "measure_err_mm_p95": 3.5, "measure_share_over_2mm": 0.12,
+                   "measure_share_over_3mm": 0.08,
                    "measure_refused_share": 0.02, "annotation_miou": 0.8,
                    "baseline_miou": 0.6, "annotation_frames": 150},
           "COLMAP": {"rmse_mm": 3.0, "hausdorff_mm": 40.0, "seconds": 800.0}},
@@ -57,9 +58,9 @@ def test_time_measurement_and_annotation_tables(table):
     time_rows = rows(table.time_table(RESULTS))
     assert time_rows == [["COLMAP", "800.0", "1"], ["Ours", "300.0", "2"]]
     measure_rows = rows(table.measurement_table(RESULTS))
-    assert measure_rows[0] == ["A", "500", "1.50 ± 1.00", "1.20", "3.50", "8.0", "2.0"]
-    assert measure_rows[1][5:] == ["-", "-"]  # a trial evaluated before the tail was reported
-    assert measure_rows[-1] == ["Average", "-", "1.00 ± 0.70", "0.75", "2.50", "8.0", "2.0"]
+    assert measure_rows[0] == ["A", "500", "1.50 ± 1.00", "1.20", "3.50", "12.0", "8.0", "2.0"]
+    assert measure_rows[1][5:] == ["-", "-", "-"]  # a trial evaluated before the tail was reported
+    assert measure_rows[-1] == ["Average", "-", "1.00 ± 0.70", "0.75", "2.50", "12.0", "8.0", "2.0"]
     annotation_rows = rows(table.annotation_table(RESULTS))
     assert annotation_rows[1] == ["B", "120", "-", "0.900", "-", "0.400", "-"]
     assert annotation_rows[-1] == ["Average", "-", "-", "0.850", "-", "0.500", "-"]
