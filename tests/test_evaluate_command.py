@@ -21,7 +21,8 @@ from conftest import TRUTH, make_phantom, synthetic_run
 
 EVERY_KEY = (
     "rmse_mm", "mean_mm", "median_mm", "hausdorff_mm", "hausdorff_sym_mm", "psnr_train", "ssim_train",
-    "psnr_test", "ssim_test", "ate_mm", "rpe_mm", "measure_err_mm_mean", "measure_err_mm_std",
+    "psnr_test", "ssim_test", "psnr_test_no_specular", "ssim_test_no_specular", "ate_mm", "rpe_mm",
+    "measure_err_mm_mean", "measure_err_mm_std",
     "measure_err_mm_median", "measure_err_mm_p95", "annotation_miou", "baseline_miou", "scale",
 )
 
