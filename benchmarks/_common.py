@@ -121,8 +121,8 @@ class TrainingCurve:
     ``TrainConfig``). Steps are counted as done; step 0 is the initial model.
     """
 
-    def __init__(self, iterations: int, evaluate: Callable[[Any, Any, Any], tuple[float, float]], points: int = 8,
-                 clock: Callable[[], float] = time.process_time) -> None:
+    def __init__(self, iterations: int, evaluate: Callable[[Any, Any, Any], tuple[float | None, float | None]],
+                 points: int = 8, clock: Callable[[], float] = time.process_time) -> None:
         self.steps = {int(s) for s in np.linspace(0, iterations, points + 1).round()}
         self.evaluate = evaluate
         self.clock = clock
@@ -142,23 +142,25 @@ class TrainingCurve:
         self.evaluating_cpu_s += self.clock() - now
 
 
-def heldout_scores(conf) -> Callable[[Any, Any, Any], tuple[float, float]]:
+def heldout_scores(conf) -> Callable[[Any, Any, Any], tuple[float | None, float | None]]:
     """Mean held-out PSNR and SSIM (``splat.train.evaluate_views``, as the trainer's summary reports
-    them) of the model being trained with ``conf`` (``TrainConfig``); for :class:`TrainingCurve`."""
+    them) of the model being trained with ``conf`` (``TrainConfig``), ``None`` for a scene without
+    held-out views; for :class:`TrainingCurve`."""
     from arthrosplat.splat.train import evaluate_views, flat_log_scale
 
-    def evaluate(params, scene, photometric) -> tuple[float, float]:
+    def evaluate(params, scene, photometric) -> tuple[float | None, float | None]:
         frames = evaluate_views(params, scene.held_keyframes + scene.held_frames, conf, flat_log_scale(scene, conf),
                                 photometric=photometric)["frames"]
         if not frames:
-            return float("nan"), float("nan")
+            return None, None
         return float(np.mean([f["psnr"] for f in frames])), float(np.mean([f["ssim"] for f in frames]))
 
     return evaluate
 
 
 def plot_curves(path: Path, curves: dict[str, list[dict[str, Any]]]) -> None:
-    """A PNG of held-out PSNR (and SSIM) against training CPU seconds, one line per named curve."""
+    """A PNG of held-out PSNR (and SSIM) against training CPU seconds, one line per named curve
+    (points without a held-out score left out)."""
     import matplotlib
 
     from arthrosplat.io import write_bytes_atomic
@@ -168,6 +170,7 @@ def plot_curves(path: Path, curves: dict[str, list[dict[str, Any]]]) -> None:
 
     figure, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
     for name, curve in curves.items():
+        curve = [c for c in curve if c["heldout_psnr"] is not None]
         cpu = [c["cpu_s"] for c in curve]
         left.plot(cpu, [c["heldout_psnr"] for c in curve], marker="o", label=name)
         right.plot(cpu, [c["heldout_ssim"] for c in curve], marker="o", label=name)

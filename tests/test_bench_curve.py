@@ -102,3 +102,14 @@ def test_saved_renders_are_scored_inside_the_run_mask_with_and_without_highlight
     write_image(tmp_path / "reference.png", reference)
     half = score_saved_renders(tmp_path, tmp_path / "reference.png")
     assert half["psnr"] != out["psnr"]
+
+
+def test_the_plot_skips_points_without_a_held_out_score(tmp_path):
+    from _common import plot_curves
+
+    curves = {"a": [{"step": 0, "cpu_s": 0.0, "heldout_psnr": 20.0, "heldout_ssim": 0.7, "gaussians": 5},
+                    {"step": 10, "cpu_s": 1.0, "heldout_psnr": 22.0, "heldout_ssim": 0.8, "gaussians": 5}],
+              "no held-out views": [{"step": 0, "cpu_s": 0.0, "heldout_psnr": None, "heldout_ssim": None,
+                                     "gaussians": 5}]}
+    plot_curves(tmp_path / "curve.png", curves)
+    assert (tmp_path / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
