@@ -236,10 +236,11 @@ def main() -> int:
                                                           None)
     if not args.no_real:
         results["real"] = {"long_side": args.long_side, "sequences": real_runs(args, work)}
-    curves = {f"{name} ({args.texture})": entry["curve"] for name, entry in results["motions"].items()
-              if entry.get("curve")}
-    curves.update({f"real {name}": entry["curve"] for name, entry in results.get("real", {}).get(
-        "sequences", {}).items() if entry.get("curve")})
+    curves = {f"{name} ({args.texture})": entry.get("curve") for name, entry in results["motions"].items()}
+    curves.update({f"real {name}": entry.get("curve") for name, entry in results.get("real", {}).get(
+        "sequences", {}).items()})
+    # a run without held-out views (a short real clip) has a curve of Gaussians only: nothing to plot
+    curves = {name: c for name, c in curves.items() if c and any(p["heldout_psnr"] is not None for p in c)}
     if curves:
         plot = (work / "reconstruct.curve.png") if args.json == "-" else Path(args.json).with_suffix(".curve.png")
         plot_curves(plot, curves)
