@@ -117,6 +117,31 @@ def depth_metrics(pred_mm: np.ndarray, gt_mm: np.ndarray, valid: np.ndarray) -> 
             "delta_1_25": float(np.mean(ratio < 1.25)), "pixels": int(ok.sum())}
 
 
+DEPTH_BANDS_MM = (0.0, 15.0, 20.0, 25.0, 30.0, 35.0, 50.0, np.inf)
+
+
+def band_table(pred_mm: list[np.ndarray], gt_mm: list[np.ndarray], fov: list[np.ndarray]) -> list[dict]:
+    """Per GT depth band: share of the band's field-of-view pixels with depth, AbsRel and median
+    signed relative error (``pred / gt − 1``; negative = too near) of those pixels.
+
+    ``pred_mm``, ``gt_mm``, ``fov``: per keyframe ``[H, W]`` (pred 0 = no depth).
+    """
+    p = np.concatenate([x[m] for x, m in zip(pred_mm, fov)]).astype(np.float64)
+    g = np.concatenate([x[m] for x, m in zip(gt_mm, fov)]).astype(np.float64)
+    rows = []
+    for low, high in zip(DEPTH_BANDS_MM[:-1], DEPTH_BANDS_MM[1:]):
+        in_band = (g >= low) & (g < high)
+        if not in_band.any():
+            continue
+        has = in_band & (p > 0)
+        rel = p[has] / g[has] - 1.0
+        rows.append({"band_mm": [low, None if np.isinf(high) else high], "fov_pixels": int(in_band.sum()),
+                     "coverage": float(has.sum() / in_band.sum()),
+                     "abs_rel": float(np.mean(np.abs(rel))) if rel.size else float("nan"),
+                     "median_signed_rel": float(np.median(rel)) if rel.size else float("nan")})
+    return rows
+
+
 def gt_views(phantom_dir: Path, camera: Camera, mask: np.ndarray, gt_indices: np.ndarray, T_gt: np.ndarray,
              keyframe_step: int, seed: int) -> KeyframeViews:
     """Keyframes from GT poses (translation × ``KNOWN_SCALE``) and sparse points from GT depth at corners."""
@@ -192,7 +217,8 @@ def run_motion(motion: str, args: argparse.Namespace, workdir: Path) -> dict:
 
     phantom_dir = workdir / f"phantom-{motion}"
     t0 = time.perf_counter()
-    pconf = PhantomConfig(frames=args.frames, width=args.width, height=args.height, motion=motion, seed=args.seed)
+    pconf = PhantomConfig(frames=args.frames, width=args.width, height=args.height, motion=motion, seed=args.seed,
+                          texture=args.texture)
     generate_or_reuse(phantom_dir, pconf)
     phantom_seconds = time.perf_counter() - t0
     fps = float(getattr(pconf, "fps", 25.0))
@@ -339,6 +365,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--width", type=int, default=384, help="phantom width (default 384)")
     parser.add_argument("--height", type=int, default=320, help="phantom height (default 320)")
     parser.add_argument("--seed", type=int, default=0, help="phantom and simulation seed")
+    parser.add_argument("--texture", default="none", choices=("none", "fine"), help="phantom tissue detail")
     parser.add_argument("--gt-poses", action="store_true",
                         help="use GT poses scaled by a known factor instead of running ingest + SLAM")
     parser.add_argument("--keyframe-step", type=int, default=4, help="GT-pose mode: every N-th frame is a keyframe")

@@ -81,7 +81,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--min-confidence",
         type=float,
         default=d.min_confidence,
-        help="depth below this confidence is written as 0 = invalid (default: %(default)s)",
+        help="depth below this confidence is not measured: written as 0 = invalid unless filled "
+        "(default: %(default)s)",
+    )
+    parser.add_argument(
+        "--fill-radius",
+        type=float,
+        default=d.fill_radius,
+        help="fill holes from measured depth up to this share of the image width away (image-guided "
+        "plane fit; filled pixels get a confidence below --min-confidence); 0: no filling "
+        "(default: %(default)s)",
     )
     parser.add_argument("--refine-normals", action="store_true", help="apply D2NT's smallest-Laplacian refinement")
     parser.add_argument(
@@ -117,6 +126,7 @@ def run(args: argparse.Namespace) -> int:
         normalise_disparity=args.normalise,
         min_points=args.min_points,
         min_confidence=args.min_confidence,
+        fill_radius=args.fill_radius,
         normals_refine=args.refine_normals,
         stereo=replace(defaults.stereo, planes=args.planes, sources=args.sources),
     )

@@ -26,9 +26,11 @@ class StereoConfig:
     """
 
     planes: int = 64
-    window: int = 9
-    sources: int = 4
+    window: int = 5
+    sources: int = 6
     best_k: int = 2
+    guide_radius: int = 4
+    guide_eps: float = 1e-3
     min_baseline_ratio: float = 0.02
     range_margin: float = 0.3
     median: int = 5
@@ -57,7 +59,10 @@ class DepthConfig:
             reciprocal model, no effect on the affine one). See ``docs/depth.md``.
         min_points: SLAM points a keyframe needs for its own fit; fewer → the nearest good keyframe's
             ``A, B`` are used and the keyframe is flagged.
-        min_confidence: depth with lower confidence is written as 0 (invalid).
+        min_confidence: depth with lower confidence is not measured: 0 (invalid) unless filled.
+        fill_radius: holes of the field of view are filled from measured depth up to this share
+            of the image width away (joint-bilateral, ``depth/fill.py``); their confidence is
+            written below ``min_confidence``. 0: no filling.
         normals_refine: D2NT's smallest-Laplacian refinement.
         normals_sharpness: soft-min sharpness of D2NT's discontinuity-aware gradients.
         normals_smoothing: Gaussian sigma (pixels) on inverse depth before the normals; ``None``: 3 for
@@ -75,6 +80,7 @@ class DepthConfig:
     normalise_disparity: bool = False
     min_points: int = 20
     min_confidence: float = 0.5
+    fill_radius: float = 0.03
     normals_refine: bool = False
     normals_sharpness: float = 20.0
     normals_smoothing: float | None = None
@@ -96,6 +102,8 @@ class DepthConfig:
                 raise ArthrosplatError(f"{name} must be at least {low}, got {value}")
         if not 0.0 <= self.min_confidence <= 1.0:
             raise ArthrosplatError(f"min_confidence must be within 0..1, got {self.min_confidence}")
+        if not 0.0 <= self.fill_radius <= 0.5:
+            raise ArthrosplatError(f"fill_radius must be within 0..0.5 of the image width, got {self.fill_radius}")
         if self.normals_smoothing is not None and not self.normals_smoothing >= 0:
             raise ArthrosplatError(f"normals_smoothing must be ≥ 0, got {self.normals_smoothing}")
         if self.estimator != "stereo" and self.device.startswith("cuda"):

@@ -12,6 +12,7 @@ import numpy as np
 from arthrosplat.camera import Camera
 from arthrosplat.depth.config import ESTIMATORS, DepthConfig, StereoConfig  # noqa: F401 - DepthConfig, StereoConfig re-exported
 from arthrosplat.depth.estimator import DepthEstimator, DepthPrediction, KeyframeViews, sample_bilinear
+from arthrosplat.depth.fill import fill_depth
 from arthrosplat.depth.normals import d2nt_normals, smooth_inverse_depth
 from arthrosplat.depth.scale import ScaleFit, apply_scale, fit_scale, normalise_disparity
 from arthrosplat.depth.stereo import StereoEstimator
@@ -21,6 +22,11 @@ from arthrosplat.io import atomic_dir, read_json, save_npy, write_json
 from arthrosplat.run import DEPTH_KINDS, RunPaths, require_stage, run_stage
 
 log = logging.getLogger(__name__)
+
+#: A filled pixel's confidence is at most this share of ``min_confidence`` …
+FILL_SHARE = 0.9
+#: … reached with this much support (total bilateral weight, ≈ full-confidence pixels close by).
+FULL_SUPPORT = 4.0
 
 
 def make_estimator(conf: DepthConfig) -> DepthEstimator:
@@ -84,7 +90,8 @@ def load_keyframe_views(paths: RunPaths) -> tuple[KeyframeViews, str]:
 @dataclass
 class KeyframeDepth:
     """The stage's result for one keyframe: ``depth [H, W]`` float32 (SLAM units, 0 = invalid),
-    ``confidence [H, W]`` float32, ``normals [H, W, 3]`` float32, the scale fit and what was applied."""
+    ``confidence [H, W]`` float32, ``normals [H, W, 3]`` float32, the scale fit and what was applied,
+    ``filled [H, W]`` bool: depth propagated into a hole (not measured)."""
 
     frame: int
     depth: np.ndarray
@@ -93,6 +100,7 @@ class KeyframeDepth:
     fit: ScaleFit
     applied: tuple[float, float]
     scale_from: int
+    filled: np.ndarray
 
 
 def fit_disparity(
@@ -161,13 +169,31 @@ def compute_depth(views: KeyframeViews, estimator: DepthEstimator, conf: DepthCo
         usable = views.mask if views.ignore is None else views.mask & ~views.ignore[k]
         confidence = np.where(usable, prediction.confidence, 0.0).astype(np.float32)
         depth = np.where(usable & (confidence >= conf.min_confidence) & (depth > 0), depth, 0.0).astype(np.float32)
+        filled = np.zeros(depth.shape, bool)
+        if conf.fill_radius > 0:
+            depth, support = fill_depth(
+                depth,
+                confidence,
+                depth > 0,
+                usable,
+                views.images[k],
+                radius=max(1, round(conf.fill_radius * depth.shape[1])),
+            )
+            filled = support > 0
+            # Filled pixels stay below min_confidence, so that the confidence map alone says which
+            # depth was measured (≥ min_confidence) and which propagated (depth > 0, below it).
+            confidence = np.where(
+                filled, FILL_SHARE * conf.min_confidence * np.clip(support / FULL_SUPPORT, 0.0, 1.0), confidence
+            ).astype(np.float32)
         normals = d2nt_normals(
             smooth_inverse_depth(depth, smoothing),
             views.camera,
             sharpness=conf.normals_sharpness,
             refine=conf.normals_refine,
         )
-        results.append(KeyframeDepth(frame, depth, confidence, normals, fit, applied, int(views.frame_indices[source])))
+        results.append(
+            KeyframeDepth(frame, depth, confidence, normals, fit, applied, int(views.frame_indices[source]), filled)
+        )
     return results
 
 
@@ -210,6 +236,8 @@ def _depth(conf: DepthConfig, paths: RunPaths, estimator: DepthEstimator) -> tup
         "scale_loss": conf.scale_loss,
         "normalise_disparity": conf.normalise_disparity if estimator.output == "disparity" else None,
         "scale_applied": estimator.output == "disparity",
+        "min_confidence": conf.min_confidence,
+        "fill_radius": conf.fill_radius,
         "keyframes": [
             {
                 "frame": r.frame,
@@ -218,6 +246,8 @@ def _depth(conf: DepthConfig, paths: RunPaths, estimator: DepthEstimator) -> tup
                 "applied_B": r.applied[1],
                 "scale_from": r.scale_from,
                 "valid_share": float((r.depth > 0).sum() / max(views.mask.sum(), 1)),
+                "measured_share": float(((r.depth > 0) & ~r.filled).sum() / max(views.mask.sum(), 1)),
+                "filled_share": float(r.filled.sum() / max(views.mask.sum(), 1)),
                 "mean_confidence": float(r.confidence[views.mask].mean()) if views.mask.any() else 0.0,
             }
             for r in results

@@ -134,6 +134,8 @@ def plane_sweep(
     planes: int = 64,
     window: int = 9,
     best_k: int = 2,
+    guide_radius: int = 0,
+    guide_eps: float = 1e-3,
 ) -> SweepResult:
     """Plane-sweep one reference image against source images.
 
@@ -181,6 +183,7 @@ def plane_sweep(
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     inv_std_ref = (1.0 / np.sqrt(var_ref)).astype(np.float32)
     top = np.empty((k, H, W), np.float32)
+    guide = _GuidedFilter(ref, guide_radius, guide_eps) if guide_radius else None
     for p in range(planes):
         top.fill(-np.inf)
         for s in range(n_src):
@@ -199,6 +202,8 @@ def plane_sweep(
                 inside,
             )
         _plane_cost(top, cost[p], coverage)
+        if guide_radius:
+            cost[p] = guide.filter(cost[p])
 
     winner = np.argmin(cost, axis=0)
     rows, cols = np.indices((H, W))
@@ -216,6 +221,23 @@ def plane_sweep(
     # terraces: with neighbours at their own noisy depths the warped window jitters, and it measured
     # worse on the phantom — 2 % inliers 0.48 → 0.41.)
     return SweepResult(depth=depth, ncc=ncc_best, coverage=valid)
+
+
+class _GuidedFilter:
+    """He et al.'s guided filter with a grey guide ``[H, W]``: edge-preserving smoothing of cost slices."""
+
+    def __init__(self, guide: np.ndarray, radius: int, eps: float) -> None:
+        self.size = 2 * radius + 1
+        self.guide = guide
+        self.mean_I = _box(guide, self.size)
+        self.var_I = _box(guide * guide, self.size) - self.mean_I * self.mean_I
+        self.inv = 1.0 / (self.var_I + eps)
+
+    def filter(self, p: np.ndarray) -> np.ndarray:
+        mean_p = _box(p, self.size)
+        a = (_box(self.guide * p, self.size) - self.mean_I * mean_p) * self.inv
+        b = mean_p - a * self.mean_I
+        return _box(a, self.size) * self.guide + _box(b, self.size)
 
 
 def _parabola_offset(cm: np.ndarray, c0: np.ndarray, cp: np.ndarray, limit: float) -> np.ndarray:
@@ -396,6 +418,8 @@ class StereoEstimator:
                     planes=cfg.planes,
                     window=cfg.window,
                     best_k=cfg.best_k,
+                    guide_radius=cfg.guide_radius,
+                    guide_eps=cfg.guide_eps,
                 )
             )
         if cfg.median:
