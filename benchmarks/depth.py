@@ -142,6 +142,46 @@ def band_table(pred_mm: list[np.ndarray], gt_mm: list[np.ndarray], fov: list[np.
     return rows
 
 
+def pair_errors(pred_mm: list[np.ndarray], gt_mm: list[np.ndarray], fov: list[np.ndarray], camera: Camera,
+                pairs_per_frame: int, seed: int) -> dict:
+    """The random-pairs protocol on the pseudo depth itself: two random field-of-view pixels per pair,
+    their 3-D distance from the pseudo depth against the one from GT depth (mm, camera frame).
+
+    A pair is answered when both pixels have depth. Returns mean ± std, median, p95, the share over
+    2 and 3 mm, signed mean, answered share and the error by the far point's GT depth band.
+    """
+    from arthrosplat.geometry import unproject_depth
+
+    rng = np.random.default_rng(seed)
+    errors, signed, far, asked = [], [], [], 0
+    for p, g, m in zip(pred_mm, gt_mm, fov):
+        rows, cols = np.nonzero(m)
+        if rows.size < 2:
+            continue
+        pick = rng.integers(0, rows.size, (pairs_per_frame, 2))
+        asked += pairs_per_frame
+        P, G = unproject_depth(camera.K, p.astype(np.float64)), unproject_depth(camera.K, g.astype(np.float64))
+        a, b = (rows[pick[:, 0]], cols[pick[:, 0]]), (rows[pick[:, 1]], cols[pick[:, 1]])
+        ok = (p[a] > 0) & (p[b] > 0)
+        d_pred = np.linalg.norm(P[a] - P[b], axis=1)[ok]
+        d_gt = np.linalg.norm(G[a] - G[b], axis=1)[ok]
+        errors.append(np.abs(d_pred - d_gt))
+        signed.append(d_pred - d_gt)
+        far.append(np.maximum(g[a], g[b])[ok])
+    e, s, f = np.concatenate(errors), np.concatenate(signed), np.concatenate(far)
+    bands = []
+    for low, high in ((0, 25), (25, 35), (35, 50), (50, np.inf)):
+        sel = (f >= low) & (f < high)
+        if sel.any():
+            bands.append({"far_band_mm": [low, None if np.isinf(high) else high], "pairs": int(sel.sum()),
+                          "mean_mm": float(e[sel].mean()), "signed_mean_mm": float(s[sel].mean()),
+                          "over_3mm": float(np.mean(e[sel] > 3))})
+    return {"pairs": int(e.size), "answered": float(e.size / max(asked, 1)), "mean_mm": float(e.mean()),
+            "std_mm": float(e.std()), "median_mm": float(np.median(e)), "p95_mm": float(np.percentile(e, 95)),
+            "over_2mm": float(np.mean(e > 2)), "over_3mm": float(np.mean(e > 3)),
+            "signed_mean_mm": float(s.mean()), "by_far_band": bands}
+
+
 def gt_views(phantom_dir: Path, camera: Camera, mask: np.ndarray, gt_indices: np.ndarray, T_gt: np.ndarray,
              keyframe_step: int, seed: int) -> KeyframeViews:
     """Keyframes from GT poses (translation × ``KNOWN_SCALE``) and sparse points from GT depth at corners."""
@@ -179,8 +219,9 @@ def slam_views(phantom_dir: Path, run_dir: Path, gt_indices: np.ndarray, T_gt: n
     from arthrosplat.slam.system import SlamConfig
 
     paths = RunPaths(run_dir)
-    ingest_main(IngestConfig(input=str(phantom_dir / "frames"), camera=str(phantom_dir / "camera.json"), fps=fps),
-                paths)
+    # native size: the GT maps are compared pixel for pixel
+    ingest_main(IngestConfig(input=str(phantom_dir / "frames"), camera=str(phantom_dir / "camera.json"), fps=fps,
+                             long_side=0), paths)
     t0 = time.perf_counter()
     slam_summary = slam_main(SlamConfig(), paths)
     slam_seconds = time.perf_counter() - t0
@@ -282,7 +323,23 @@ def run_motion(motion: str, args: argparse.Namespace, workdir: Path) -> dict:
                        "fit_A": r.fit.A, "fit_B_mm": r.fit.B * slam_to_mm, "fit_flags": r.fit.flags})
         normal_stats.append(normals_errors(r.depth, gt_normals[r.frame], camera, confident, smoothing=3.0))
     p, p_map, g = np.concatenate(pred_all), np.concatenate(pred_map_all), np.concatenate(gt_all)
+    frames = [r.frame for r in stereo]
+    # at each keyframe's map scale: SLAM's own trajectory-vs-map scale error is not the depth stage's
+    written_mm = [r.depth * map_scale[r.frame] for r in stereo]
+    measured_mm = [np.where(getattr(r, "filled", np.zeros(r.depth.shape, bool)), 0.0, d)
+                   for r, d in zip(stereo, written_mm)]
+    gts, fovs = [gt_depth[f] for f in frames], [fov[f] for f in frames]
     result["stereo"] = {
+        "fov_coverage": float(sum(((d > 0) & m).sum() for d, m in zip(written_mm, fovs)) / sum(m.sum() for m in fovs)),
+        "fov_coverage_measured": float(sum(((d > 0) & m).sum() for d, m in zip(measured_mm, fovs))
+                                       / sum(m.sum() for m in fovs)),
+        "abs_rel_measured": depth_metrics(np.concatenate([d[m] for d, m in zip(measured_mm, fovs)]),
+                                          np.concatenate([x[m] for x, m in zip(gts, fovs)]),
+                                          np.ones(sum(m.sum() for m in fovs), bool))["abs_rel"],
+        "by_depth_band": band_table(written_mm, gts, fovs),
+        "pairs": pair_errors(written_mm, gts, fovs, camera, 200, args.seed),
+        "pairs_measured_only": pair_errors(measured_mm, gts, fovs, camera, 200, args.seed),
+        "by_depth_band_measured": band_table(measured_mm, gts, fovs),
         **depth_metrics(p, g, np.ones_like(p, bool)),
         "with_keyframe_map_scale": depth_metrics(p_map, g, np.ones_like(p, bool)),
         "cpu_seconds": round(stereo_cpu, 2),
@@ -399,6 +456,17 @@ def main(argv: list[str] | None = None) -> int:
     for motion, r in results["motions"].items():
         s = r["stereo"]
         net = r["simulated_network"]["variants"][r["simulated_network"]["default_variant"]]
+        print(f"{motion:7s} coverage {s['fov_coverage']:.3f} (measured {s['fov_coverage_measured']:.3f}, AbsRel "
+              f"{s['abs_rel_measured']:.4f}) | by band (mm: coverage, AbsRel, median signed) "
+              + "; ".join(f"{b['band_mm'][0]:.0f}-{b['band_mm'][1]}: {b['coverage']:.2f} {b['abs_rel']:.3f} "
+                          f"{b['median_signed_rel']:+.3f}" for b in s["by_depth_band"]))
+        for key in ("pairs", "pairs_measured_only"):
+            q = s[key]
+            print(f"{motion:7s} {key}: {q['mean_mm']:.2f} ± {q['std_mm']:.2f} mm, median {q['median_mm']:.2f}, p95 "
+                  f"{q['p95_mm']:.2f}, >3 mm {q['over_3mm']:.3f}, signed {q['signed_mean_mm']:+.2f}, answered "
+                  f"{q['answered']:.3f}; far band " + "; ".join(
+                      f"{b['far_band_mm'][0]}-{b['far_band_mm'][1]}: {b['mean_mm']:.2f} ({b['signed_mean_mm']:+.2f})"
+                      for b in q["by_far_band"]))
         print(f"{motion:7s} stereo AbsRel {s['abs_rel']:.4f} RMSE {s['rmse_mm']:.3f} mm δ {s['delta_1_25']:.3f} "
               f"confident {s['confident_share_mean']:.2f} ({s['seconds']:.1f} s) | simulated network "
               f"scale err max {net['scale_error_max']:.4f} (vs map {net['scale_error_vs_keyframe_map_max']:.4f}) | "

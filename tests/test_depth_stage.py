@@ -147,3 +147,44 @@ def test_a_users_estimator_replaces_the_configured_one(tmp_path):
         valid = depth > 0
         assert valid.sum() > 0.6 * mask.sum()
         assert np.median(np.abs(depth[valid] / truth[k][valid] - 1.0)) < 0.01
+
+
+def test_stage_fills_holes_and_marks_them_in_the_confidence(tmp_path):
+    from dataclasses import replace
+
+    from arthrosplat.depth.stage import DepthConfig, StereoConfig, compute_depth, load_keyframe_views, main
+
+    paths, frames, truth, mask = build_run(tmp_path / "run")
+    conf = DepthConfig(estimator="stereo", stereo=StereoConfig(planes=48, sources=3))
+    views, _ = load_keyframe_views(paths)
+    from arthrosplat.depth.stereo import StereoEstimator
+
+    estimator = StereoEstimator(conf.stereo)
+    predictions = estimator.estimate(views)
+
+    class Replay:
+        name, output = "stereo", "depth"
+
+        def estimate(self, _views):
+            return predictions
+
+    filled = compute_depth(views, Replay(), conf)
+    plain = compute_depth(views, Replay(), replace(conf, fill_radius=0.0))
+    for k, (a, b) in enumerate(zip(filled, plain)):
+        assert not b.filled.any()
+        # measured pixels are untouched; holes gain depth, flagged by a confidence below the threshold
+        measured = b.depth > 0
+        np.testing.assert_array_equal(a.depth[measured], b.depth[measured])
+        assert np.all(a.confidence[measured] >= conf.min_confidence)
+        assert a.filled.any() and not (a.filled & measured).any()
+        assert np.all(a.depth[a.filled] > 0) and np.all(a.confidence[a.filled] < conf.min_confidence)
+        assert np.all(a.confidence[a.filled] > 0)
+        assert (a.depth > 0).sum() > (b.depth > 0).sum()
+        assert np.all(a.depth[~mask] == 0)
+        rel = np.abs(a.depth[a.filled] / truth[k][a.filled] - 1.0)
+        assert np.median(rel) < 0.03  # the plane fit extends the (noisy) measured plane
+    summary = main(conf, paths)
+    for entry in summary["keyframes"]:
+        assert entry["filled_share"] > 0
+        assert entry["measured_share"] + entry["filled_share"] == pytest.approx(entry["valid_share"])
+    assert summary["fill_radius"] == conf.fill_radius and summary["min_confidence"] == conf.min_confidence

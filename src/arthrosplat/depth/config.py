@@ -22,7 +22,11 @@ class StereoConfig:
     inverse-depth range of the SLAM points is widened by this share at each end;
     ``median``: median filter size (0, 3 or 5) applied to each depth map before the multi-view check;
     ``consistency_tolerance``: relative depth difference accepted by the multi-view check;
-    ``min_ncc``, ``good_ncc``: NCC mapped linearly to a 0..1 matching confidence between these.
+    ``min_ncc``, ``good_ncc``: NCC mapped linearly to a 0..1 matching confidence between these;
+    ``guide_radius``, ``guide_eps``: each plane's cost is aggregated by a guided filter (He et al.)
+    of this radius (pixels; 0 = none) with the reference grey image as guide and this
+    regularisation (on 0..1 intensities), so that a window does not average across a depth step
+    whose two sides look different (foreground fattening, see ``docs/depth.md``).
     """
 
     planes: int = 64

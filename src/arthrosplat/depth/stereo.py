@@ -5,7 +5,9 @@ of its SLAM points. Each source keyframe is warped onto every plane by the plane
 (``cv2.warpPerspective``) and compared with the reference by zero-mean normalised cross-correlation
 over a box window — invariant to the local gain and offset that the scope's moving light causes. The
 per-source scores are aggregated by the mean of the best ``best_k`` sources (occlusion robust), the
-winning plane is refined to sub-plane precision by a parabola on the cost, and confidence combines
+cost slice of each plane is aggregated further by a guided filter on the reference image (edge
+aware: a small NCC window plus guided aggregation keeps a bright foreground's texture from pulling
+the background next to it onto its depth), the winning plane is refined to sub-plane precision by a parabola on the cost, and confidence combines
 the matching score and a multi-view consistency check (after a median clean-up) against the source
 keyframes' own depth maps. Depth comes out in SLAM units.
 
@@ -149,6 +151,9 @@ def plane_sweep(
         planes: number of fronto-parallel planes, uniform in inverse depth.
         window: NCC box size in pixels (odd).
         best_k: per pixel, the mean NCC of the best ``best_k`` covering sources is the score.
+        guide_radius: radius (pixels) of the guided filter applied to each plane's cost, with the
+            reference image as guide; 0 = none.
+        guide_eps: the guided filter's regularisation (intensities 0..1).
 
     Returns:
         :class:`SweepResult` (depth refined to sub-plane precision, 0 where no source covers).
