@@ -64,3 +64,18 @@ def test_fill_leaves_holes_without_support():
                                  np.zeros((H, W), np.uint8), radius=6)
     assert (filled[40:, 40:] == 0).all() and (support[40:, 40:] == 0).all()
     assert (filled[measured] == 30.0).all()
+
+
+def test_fill_refuses_a_hole_whose_support_straddles_a_step_it_cannot_see():
+    # the same grey on both sides: the guide cannot separate them, and one plane fits neither side
+    truth = np.where(np.arange(W)[None, :] < W // 2, 20.0, 45.0) * np.ones((H, 1))
+    measured = np.ones((H, W), bool)
+    measured[:, W // 2 - 3 : W // 2 + 3] = False
+    filled, support = fill_depth(truth.astype(np.float32), np.ones((H, W), np.float32), measured,
+                                 np.ones((H, W), bool), np.full((H, W, 3), 100, np.uint8), radius=8)
+    hole = ~measured
+    assert (filled[hole] == 0).all() and (support[hole] == 0).all()
+    # with a spread tolerance wide enough the same hole is filled, between the two surfaces
+    loose, _ = fill_depth(truth.astype(np.float32), np.ones((H, W), np.float32), measured,
+                          np.ones((H, W), bool), np.full((H, W, 3), 100, np.uint8), radius=8, max_spread=10.0)
+    assert (loose[hole] > 20.5).any() and (loose[hole] < 44.5).any()

@@ -8,7 +8,8 @@ surface that looks like the pixel (tissue boundaries are mostly colour boundarie
 depth is fitted because it is linear in image coordinates across a plane: a first-order fit
 extrapolates a slanted surface into a hole at the field-stop border, where a weighted mean would
 flatten it (measured: filled pixels +4 % too far on the phantom's slanted floor). A pixel with too little
-support (no measured pixel of its look nearby) stays a hole.
+support (no measured pixel of its look nearby), or whose support does not fit one plane (it
+straddles a depth step), stays a hole.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ def _bilateral_fill(
     min_spread: float,
     out: np.ndarray,
     support: np.ndarray,
+    spread: np.ndarray,
 ) -> None:
     H, W = inverse.shape
     C = guide.shape[2]
@@ -44,6 +46,7 @@ def _bilateral_fill(
             suv = 0.0
             svv = 0.0
             sx = 0.0
+            sxx = 0.0
             sux = 0.0
             svx = 0.0
             for dr in range(-radius, radius + 1):
@@ -70,12 +73,14 @@ def _bilateral_fill(
                     suv += w * dc * dr
                     svv += w * dr * dr
                     sx += w * x
+                    sxx += w * x * x
                     sux += w * dc * x
                     svx += w * dr * x
             support[r, c] = s0
             if s0 <= 0.0:
                 continue
             mean = sx / s0
+            cxx = sxx / s0 - mean * mean
             # centred second moments; the slope is used only where the support spreads in 2-D
             cuu = suu / s0 - (su / s0) ** 2
             cuv = suv / s0 - (su / s0) * (sv / s0)
@@ -87,8 +92,11 @@ def _bilateral_fill(
                 b = (cvv * cux - cuv * cvx) / det
                 e = (cuu * cvx - cuv * cux) / det
                 out[r, c] = mean - b * (su / s0) - e * (sv / s0)
+                residual = cxx - b * cux - e * cvx
             else:
                 out[r, c] = mean
+                residual = cxx
+            spread[r, c] = np.sqrt(max(residual, 0.0)) / max(mean, 1e-12)
 
 
 def fill_depth(
@@ -101,6 +109,7 @@ def fill_depth(
     radius: int,
     sigma_colour: float = 0.08,
     min_support: float = 3.0,
+    max_spread: float = 0.03,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Fill the holes of one depth map from its measured pixels.
 
@@ -114,6 +123,9 @@ def fill_depth(
         sigma_colour: σ of the guide difference (RGB in 0..1, Euclidean).
         min_support: smallest total weight (≈ full-confidence pixels near in space and look)
             a filled pixel needs.
+        max_spread: largest weighted RMS residual of the fit, relative to the fitted inverse depth:
+            a support that straddles a depth step does not fit one plane, and a fill there would
+            land between the surfaces.
 
     Returns:
         ``filled_depth [H, W]`` float32 (0 where neither measured nor filled), and
@@ -128,6 +140,7 @@ def fill_depth(
     holes = region & ~valid
     out = np.zeros(depth.shape, np.float64)
     support = np.zeros(depth.shape, np.float64)
+    spread = np.zeros(depth.shape, np.float64)
     sigma_s = max(radius / 2.0, 0.5)
     _bilateral_fill(
         inverse,
@@ -140,8 +153,9 @@ def fill_depth(
         max(1.0, radius / 4.0),
         out,
         support,
+        spread,
     )
-    filled = holes & (support >= min_support) & (out > 0)
+    filled = holes & (support >= min_support) & (spread <= max_spread) & (out > 0)
     result = np.where(valid, depth, 0.0).astype(np.float32)
     result[filled] = (1.0 / out[filled]).astype(np.float32)
     return result, np.where(filled, support, 0.0).astype(np.float32)
