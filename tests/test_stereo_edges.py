@@ -49,7 +49,9 @@ def _render_step(T_world_cam: np.ndarray, near_tex: np.ndarray, far_tex: np.ndar
 @pytest.fixture(scope="module")
 def step_scene():
     near_tex, far_tex = make_texture(1), make_texture(2)
-    poses = np.array([look_at([1.0 * (i - 2), 0.0, 0.0], [1.0 * (i - 2), 0.0, 30.0], [0.0, -1.0, 0.0]) for i in range(5)])
+    poses = np.array(
+        [look_at([1.0 * (i - 2), 0.0, 0.0], [1.0 * (i - 2), 0.0, 30.0], [0.0, -1.0, 0.0]) for i in range(5)]
+    )
     renders = [_render_step(T, near_tex, far_tex) for T in poses]
     return poses, [r[0] for r in renders], [r[1] for r in renders]
 

@@ -2,14 +2,14 @@
 
 Where the estimator is unsure (low matching score, no multi-view agreement, a window that left the
 field of view) the depth is missing. Each such pixel of the field of view takes a joint-bilateral
-weighted plane fit of the *measured* inverse depths around it, evaluated at the pixel: weights are the measured pixels' confidence ×
-a spatial Gaussian × a Gaussian on the guide-image difference, so that the average stays on the
-surface that looks like the pixel (tissue boundaries are mostly colour boundaries too). Inverse
-depth is fitted because it is linear in image coordinates across a plane: a first-order fit
-extrapolates a slanted surface into a hole at the field-stop border, where a weighted mean would
-flatten it (measured: filled pixels +4 % too far on the phantom's slanted floor). A pixel with too little
-support (no measured pixel of its look nearby), or whose support does not fit one plane (it
-straddles a depth step), stays a hole.
+weighted plane fit of the *measured* inverse depths around it, evaluated at the pixel: weights are
+the measured pixels' confidence × a spatial Gaussian × a Gaussian on the guide-image difference,
+so that the fit stays on the surface that looks like the pixel (tissue boundaries are mostly
+colour boundaries too). Inverse depth is fitted because it is linear in image coordinates across a
+plane: a first-order fit extrapolates a slanted surface into a hole at the field-stop border, where
+a weighted mean would flatten it (measured: filled pixels +4 % too far on the phantom's slanted
+floor). A pixel with too little support (no measured pixel of its look nearby), or whose support
+does not fit one plane (it straddles a depth step), stays a hole.
 """
 
 from __future__ import annotations

@@ -7,9 +7,9 @@ over a box window — invariant to the local gain and offset that the scope's mo
 per-source scores are aggregated by the mean of the best ``best_k`` sources (occlusion robust), the
 cost slice of each plane is aggregated further by a guided filter on the reference image (edge
 aware: a small NCC window plus guided aggregation keeps a bright foreground's texture from pulling
-the background next to it onto its depth), the winning plane is refined to sub-plane precision by a parabola on the cost, and confidence combines
-the matching score and a multi-view consistency check (after a median clean-up) against the source
-keyframes' own depth maps. Depth comes out in SLAM units.
+the background next to it onto its depth), the winning plane is refined to sub-plane precision by
+a parabola on the cost, and confidence combines the matching score and a multi-view consistency
+check (after a median clean-up) against the source keyframes' own depth maps. Depth comes out in SLAM units.
 
 OpenCV does the warps and box filters (vectorised, multi-threaded C++); a hand-written loop would
 only be slower.
