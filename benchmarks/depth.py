@@ -15,10 +15,14 @@ the known factor in the GT-pose mode):
   cavities; its disparity goes through the stage's scale recovery for every combination of model
   (reciprocal / affine-disparity), objective (l2 / huber / trimmed) and normalisation (on / off);
   reported: per-keyframe scale error |median(D·s / D_gt) − 1|, AbsRel, RMSE, δ<1.25;
+- **depth bands and pairs** (at each keyframe's map scale): share of field-of-view pixels with depth
+  (measured, and measured + filled), AbsRel and median signed error per GT depth band, and the
+  random-pairs protocol on the pseudo depth (3-D distance of two random pixels against GT's);
 - **normals**: mean angular error vs GT normals for D2NT (with and without refinement) and plain
   finite differences, on GT depth, stereo depth and the simulated network's depth.
 
-Usage: ``python benchmarks/depth.py --json OUT.json [--motions common pivot] [--frames 120]``.
+Usage: ``python benchmarks/depth.py --json OUT.json [--motions common pivot] [--frames 120]
+[--texture fine] [--gt-poses]``.
 """
 
 from __future__ import annotations
@@ -441,7 +445,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} CPUs (shared; timings are noisy)",
         "python": sys.version.split()[0],
         "settings": {k: v for k, v in vars(args).items() if k not in ("json", "workdir")},
-        "goals": {"stereo_abs_rel_max": 0.05, "stereo_confident_share_min": 0.7,
+        "goals": {"stereo_abs_rel_max": 0.05, "stereo_confident_share_min": 0.7, "fov_coverage_min": 0.8,
                   "network_scale_error_max": 0.02, "d2nt_better_than_finite_differences": True},
         "motions": {},
     }
