@@ -15,10 +15,14 @@ the known factor in the GT-pose mode):
   cavities; its disparity goes through the stage's scale recovery for every combination of model
   (reciprocal / affine-disparity), objective (l2 / huber / trimmed) and normalisation (on / off);
   reported: per-keyframe scale error |median(D·s / D_gt) − 1|, AbsRel, RMSE, δ<1.25;
+- **depth bands and pairs** (at each keyframe's map scale): share of field-of-view pixels with depth
+  (measured, and measured + filled), AbsRel and median signed error per GT depth band, and the
+  random-pairs protocol on the pseudo depth (3-D distance of two random pixels against GT's);
 - **normals**: mean angular error vs GT normals for D2NT (with and without refinement) and plain
   finite differences, on GT depth, stereo depth and the simulated network's depth.
 
-Usage: ``python benchmarks/depth.py --json OUT.json [--motions common pivot] [--frames 120]``.
+Usage: ``python benchmarks/depth.py --json OUT.json [--motions common pivot] [--frames 120]
+[--texture fine] [--gt-poses]``.
 """
 
 from __future__ import annotations
@@ -117,6 +121,71 @@ def depth_metrics(pred_mm: np.ndarray, gt_mm: np.ndarray, valid: np.ndarray) -> 
             "delta_1_25": float(np.mean(ratio < 1.25)), "pixels": int(ok.sum())}
 
 
+DEPTH_BANDS_MM = (0.0, 15.0, 20.0, 25.0, 30.0, 35.0, 50.0, np.inf)
+
+
+def band_table(pred_mm: list[np.ndarray], gt_mm: list[np.ndarray], fov: list[np.ndarray]) -> list[dict]:
+    """Per GT depth band: share of the band's field-of-view pixels with depth, AbsRel and median
+    signed relative error (``pred / gt − 1``; negative = too near) of those pixels.
+
+    ``pred_mm``, ``gt_mm``, ``fov``: per keyframe ``[H, W]`` (pred 0 = no depth).
+    """
+    p = np.concatenate([x[m] for x, m in zip(pred_mm, fov)]).astype(np.float64)
+    g = np.concatenate([x[m] for x, m in zip(gt_mm, fov)]).astype(np.float64)
+    rows = []
+    for low, high in zip(DEPTH_BANDS_MM[:-1], DEPTH_BANDS_MM[1:]):
+        in_band = (g >= low) & (g < high)
+        if not in_band.any():
+            continue
+        has = in_band & (p > 0)
+        rel = p[has] / g[has] - 1.0
+        rows.append({"band_mm": [low, None if np.isinf(high) else high], "fov_pixels": int(in_band.sum()),
+                     "coverage": float(has.sum() / in_band.sum()),
+                     "abs_rel": float(np.mean(np.abs(rel))) if rel.size else float("nan"),
+                     "median_signed_rel": float(np.median(rel)) if rel.size else float("nan")})
+    return rows
+
+
+def pair_errors(pred_mm: list[np.ndarray], gt_mm: list[np.ndarray], fov: list[np.ndarray], camera: Camera,
+                pairs_per_frame: int, seed: int) -> dict:
+    """The random-pairs protocol on the pseudo depth itself: two random field-of-view pixels per pair,
+    their 3-D distance from the pseudo depth against the one from GT depth (mm, camera frame).
+
+    A pair is answered when both pixels have depth. Returns mean ± std, median, p95, the share over
+    2 and 3 mm, signed mean, answered share and the error by the far point's GT depth band.
+    """
+    from arthrosplat.geometry import unproject_depth
+
+    rng = np.random.default_rng(seed)
+    errors, signed, far, asked = [], [], [], 0
+    for p, g, m in zip(pred_mm, gt_mm, fov):
+        rows, cols = np.nonzero(m)
+        if rows.size < 2:
+            continue
+        pick = rng.integers(0, rows.size, (pairs_per_frame, 2))
+        asked += pairs_per_frame
+        P, G = unproject_depth(camera.K, p.astype(np.float64)), unproject_depth(camera.K, g.astype(np.float64))
+        a, b = (rows[pick[:, 0]], cols[pick[:, 0]]), (rows[pick[:, 1]], cols[pick[:, 1]])
+        ok = (p[a] > 0) & (p[b] > 0)
+        d_pred = np.linalg.norm(P[a] - P[b], axis=1)[ok]
+        d_gt = np.linalg.norm(G[a] - G[b], axis=1)[ok]
+        errors.append(np.abs(d_pred - d_gt))
+        signed.append(d_pred - d_gt)
+        far.append(np.maximum(g[a], g[b])[ok])
+    e, s, f = np.concatenate(errors), np.concatenate(signed), np.concatenate(far)
+    bands = []
+    for low, high in ((0, 25), (25, 35), (35, 50), (50, np.inf)):
+        sel = (f >= low) & (f < high)
+        if sel.any():
+            bands.append({"far_band_mm": [low, None if np.isinf(high) else high], "pairs": int(sel.sum()),
+                          "mean_mm": float(e[sel].mean()), "signed_mean_mm": float(s[sel].mean()),
+                          "over_3mm": float(np.mean(e[sel] > 3))})
+    return {"pairs": int(e.size), "answered": float(e.size / max(asked, 1)), "mean_mm": float(e.mean()),
+            "std_mm": float(e.std()), "median_mm": float(np.median(e)), "p95_mm": float(np.percentile(e, 95)),
+            "over_2mm": float(np.mean(e > 2)), "over_3mm": float(np.mean(e > 3)),
+            "signed_mean_mm": float(s.mean()), "by_far_band": bands}
+
+
 def gt_views(phantom_dir: Path, camera: Camera, mask: np.ndarray, gt_indices: np.ndarray, T_gt: np.ndarray,
              keyframe_step: int, seed: int) -> KeyframeViews:
     """Keyframes from GT poses (translation × ``KNOWN_SCALE``) and sparse points from GT depth at corners."""
@@ -154,8 +223,9 @@ def slam_views(phantom_dir: Path, run_dir: Path, gt_indices: np.ndarray, T_gt: n
     from arthrosplat.slam.system import SlamConfig
 
     paths = RunPaths(run_dir)
-    ingest_main(IngestConfig(input=str(phantom_dir / "frames"), camera=str(phantom_dir / "camera.json"), fps=fps),
-                paths)
+    # native size: the GT maps are compared pixel for pixel
+    ingest_main(IngestConfig(input=str(phantom_dir / "frames"), camera=str(phantom_dir / "camera.json"), fps=fps,
+                             long_side=0), paths)
     t0 = time.perf_counter()
     slam_summary = slam_main(SlamConfig(), paths)
     slam_seconds = time.perf_counter() - t0
@@ -192,7 +262,8 @@ def run_motion(motion: str, args: argparse.Namespace, workdir: Path) -> dict:
 
     phantom_dir = workdir / f"phantom-{motion}"
     t0 = time.perf_counter()
-    pconf = PhantomConfig(frames=args.frames, width=args.width, height=args.height, motion=motion, seed=args.seed)
+    pconf = PhantomConfig(frames=args.frames, width=args.width, height=args.height, motion=motion, seed=args.seed,
+                          texture=args.texture)
     generate_or_reuse(phantom_dir, pconf)
     phantom_seconds = time.perf_counter() - t0
     fps = float(getattr(pconf, "fps", 25.0))
@@ -256,7 +327,23 @@ def run_motion(motion: str, args: argparse.Namespace, workdir: Path) -> dict:
                        "fit_A": r.fit.A, "fit_B_mm": r.fit.B * slam_to_mm, "fit_flags": r.fit.flags})
         normal_stats.append(normals_errors(r.depth, gt_normals[r.frame], camera, confident, smoothing=3.0))
     p, p_map, g = np.concatenate(pred_all), np.concatenate(pred_map_all), np.concatenate(gt_all)
+    frames = [r.frame for r in stereo]
+    # at each keyframe's map scale: SLAM's own trajectory-vs-map scale error is not the depth stage's
+    written_mm = [r.depth * map_scale[r.frame] for r in stereo]
+    measured_mm = [np.where(getattr(r, "filled", np.zeros(r.depth.shape, bool)), 0.0, d)
+                   for r, d in zip(stereo, written_mm)]
+    gts, fovs = [gt_depth[f] for f in frames], [fov[f] for f in frames]
     result["stereo"] = {
+        "fov_coverage": float(sum(((d > 0) & m).sum() for d, m in zip(written_mm, fovs)) / sum(m.sum() for m in fovs)),
+        "fov_coverage_measured": float(sum(((d > 0) & m).sum() for d, m in zip(measured_mm, fovs))
+                                       / sum(m.sum() for m in fovs)),
+        "abs_rel_measured": depth_metrics(np.concatenate([d[m] for d, m in zip(measured_mm, fovs)]),
+                                          np.concatenate([x[m] for x, m in zip(gts, fovs)]),
+                                          np.ones(sum(m.sum() for m in fovs), bool))["abs_rel"],
+        "by_depth_band": band_table(written_mm, gts, fovs),
+        "pairs": pair_errors(written_mm, gts, fovs, camera, 200, args.seed),
+        "pairs_measured_only": pair_errors(measured_mm, gts, fovs, camera, 200, args.seed),
+        "by_depth_band_measured": band_table(measured_mm, gts, fovs),
         **depth_metrics(p, g, np.ones_like(p, bool)),
         "with_keyframe_map_scale": depth_metrics(p_map, g, np.ones_like(p, bool)),
         "cpu_seconds": round(stereo_cpu, 2),
@@ -339,6 +426,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--width", type=int, default=384, help="phantom width (default 384)")
     parser.add_argument("--height", type=int, default=320, help="phantom height (default 320)")
     parser.add_argument("--seed", type=int, default=0, help="phantom and simulation seed")
+    parser.add_argument("--texture", default="none", choices=("none", "fine"), help="phantom tissue detail")
     parser.add_argument("--gt-poses", action="store_true",
                         help="use GT poses scaled by a known factor instead of running ingest + SLAM")
     parser.add_argument("--keyframe-step", type=int, default=4, help="GT-pose mode: every N-th frame is a keyframe")
@@ -357,7 +445,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} CPUs (shared; timings are noisy)",
         "python": sys.version.split()[0],
         "settings": {k: v for k, v in vars(args).items() if k not in ("json", "workdir")},
-        "goals": {"stereo_abs_rel_max": 0.05, "stereo_confident_share_min": 0.7,
+        "goals": {"stereo_abs_rel_max": 0.05, "stereo_confident_share_min": 0.7, "fov_coverage_min": 0.8,
                   "network_scale_error_max": 0.02, "d2nt_better_than_finite_differences": True},
         "motions": {},
     }
@@ -372,6 +460,17 @@ def main(argv: list[str] | None = None) -> int:
     for motion, r in results["motions"].items():
         s = r["stereo"]
         net = r["simulated_network"]["variants"][r["simulated_network"]["default_variant"]]
+        print(f"{motion:7s} coverage {s['fov_coverage']:.3f} (measured {s['fov_coverage_measured']:.3f}, AbsRel "
+              f"{s['abs_rel_measured']:.4f}) | by band (mm: coverage, AbsRel, median signed) "
+              + "; ".join(f"{b['band_mm'][0]:.0f}-{b['band_mm'][1]}: {b['coverage']:.2f} {b['abs_rel']:.3f} "
+                          f"{b['median_signed_rel']:+.3f}" for b in s["by_depth_band"]))
+        for key in ("pairs", "pairs_measured_only"):
+            q = s[key]
+            print(f"{motion:7s} {key}: {q['mean_mm']:.2f} ± {q['std_mm']:.2f} mm, median {q['median_mm']:.2f}, p95 "
+                  f"{q['p95_mm']:.2f}, >3 mm {q['over_3mm']:.3f}, signed {q['signed_mean_mm']:+.2f}, answered "
+                  f"{q['answered']:.3f}; far band " + "; ".join(
+                      f"{b['far_band_mm'][0]}-{b['far_band_mm'][1]}: {b['mean_mm']:.2f} ({b['signed_mean_mm']:+.2f})"
+                      for b in q["by_far_band"]))
         print(f"{motion:7s} stereo AbsRel {s['abs_rel']:.4f} RMSE {s['rmse_mm']:.3f} mm δ {s['delta_1_25']:.3f} "
               f"confident {s['confident_share_mean']:.2f} ({s['seconds']:.1f} s) | simulated network "
               f"scale err max {net['scale_error_max']:.4f} (vs map {net['scale_error_vs_keyframe_map_max']:.4f}) | "

@@ -5,9 +5,11 @@ of its SLAM points. Each source keyframe is warped onto every plane by the plane
 (``cv2.warpPerspective``) and compared with the reference by zero-mean normalised cross-correlation
 over a box window — invariant to the local gain and offset that the scope's moving light causes. The
 per-source scores are aggregated by the mean of the best ``best_k`` sources (occlusion robust), the
-winning plane is refined to sub-plane precision by a parabola on the cost, and confidence combines
-the matching score and a multi-view consistency check (after a median clean-up) against the source
-keyframes' own depth maps. Depth comes out in SLAM units.
+cost slice of each plane is aggregated further by a guided filter on the reference image (edge
+aware: a small NCC window plus guided aggregation keeps a bright foreground's texture from pulling
+the background next to it onto its depth), the winning plane is refined to sub-plane precision by
+a parabola on the cost, and confidence combines the matching score and a multi-view consistency
+check (after a median clean-up) against the source keyframes' own depth maps. Depth comes out in SLAM units.
 
 OpenCV does the warps and box filters (vectorised, multi-threaded C++); a hand-written loop would
 only be slower.
@@ -134,6 +136,8 @@ def plane_sweep(
     planes: int = 64,
     window: int = 9,
     best_k: int = 2,
+    guide_radius: int = 0,
+    guide_eps: float = 1e-3,
 ) -> SweepResult:
     """Plane-sweep one reference image against source images.
 
@@ -147,6 +151,9 @@ def plane_sweep(
         planes: number of fronto-parallel planes, uniform in inverse depth.
         window: NCC box size in pixels (odd).
         best_k: per pixel, the mean NCC of the best ``best_k`` covering sources is the score.
+        guide_radius: radius (pixels) of the guided filter applied to each plane's cost, with the
+            reference image as guide; 0 = none.
+        guide_eps: the guided filter's regularisation (intensities 0..1).
 
     Returns:
         :class:`SweepResult` (depth refined to sub-plane precision, 0 where no source covers).
@@ -181,6 +188,7 @@ def plane_sweep(
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     inv_std_ref = (1.0 / np.sqrt(var_ref)).astype(np.float32)
     top = np.empty((k, H, W), np.float32)
+    guide = _GuidedFilter(ref, guide_radius, guide_eps) if guide_radius else None
     for p in range(planes):
         top.fill(-np.inf)
         for s in range(n_src):
@@ -199,6 +207,8 @@ def plane_sweep(
                 inside,
             )
         _plane_cost(top, cost[p], coverage)
+        if guide_radius:
+            cost[p] = guide.filter(cost[p])
 
     winner = np.argmin(cost, axis=0)
     rows, cols = np.indices((H, W))
@@ -216,6 +226,23 @@ def plane_sweep(
     # terraces: with neighbours at their own noisy depths the warped window jitters, and it measured
     # worse on the phantom — 2 % inliers 0.48 → 0.41.)
     return SweepResult(depth=depth, ncc=ncc_best, coverage=valid)
+
+
+class _GuidedFilter:
+    """He et al.'s guided filter with a grey guide ``[H, W]``: edge-preserving smoothing of cost slices."""
+
+    def __init__(self, guide: np.ndarray, radius: int, eps: float) -> None:
+        self.size = 2 * radius + 1
+        self.guide = guide
+        self.mean_I = _box(guide, self.size)
+        self.var_I = _box(guide * guide, self.size) - self.mean_I * self.mean_I
+        self.inv = 1.0 / (self.var_I + eps)
+
+    def filter(self, p: np.ndarray) -> np.ndarray:
+        mean_p = _box(p, self.size)
+        a = (_box(self.guide * p, self.size) - self.mean_I * mean_p) * self.inv
+        b = mean_p - a * self.mean_I
+        return _box(a, self.size) * self.guide + _box(b, self.size)
 
 
 def _parabola_offset(cm: np.ndarray, c0: np.ndarray, cp: np.ndarray, limit: float) -> np.ndarray:
@@ -396,6 +423,8 @@ class StereoEstimator:
                     planes=cfg.planes,
                     window=cfg.window,
                     best_k=cfg.best_k,
+                    guide_radius=cfg.guide_radius,
+                    guide_eps=cfg.guide_eps,
                 )
             )
         if cfg.median:
