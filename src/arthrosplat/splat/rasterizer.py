@@ -78,7 +78,7 @@ def rasterization(
       camera; alpha-blended, not renormalised). One of ``RENDER_MODES``.
     - ``near_plane``, ``far_plane``: Gaussians whose centre z lies outside are culled.
     - ``eps2d``: added to the diagonal of every 2D covariance (px², gsplat "classic").
-    - ``tile_size``: tile edge in pixels for binning (CPU backend; gsplat uses it too).
+    - ``tile_size``: tile edge in pixels for binning, 1..256 (CPU backend; gsplat uses it too).
     - ``backend``: ``"cpu"``, ``"gsplat"`` or ``"auto"``.
 
     Returns ``(render_colors [C, H, W, X], render_alphas [C, H, W, 1], meta)`` where X is the
@@ -353,8 +353,8 @@ def _check_inputs(
         fail(f"Ks must be [C, 3, 3] = [{n_cams}, 3, 3], got {list(Ks.shape)}")
     if int(width) <= 0 or int(height) <= 0:
         fail(f"width and height must be positive, got {width}×{height}")
-    if int(tile_size) <= 0:
-        fail(f"tile_size must be positive, got {tile_size}")
+    if not 0 < int(tile_size) <= 256:
+        fail(f"tile_size must be 1..256, got {tile_size}")
     if sh_degree is None:
         if not (
             (colors.dim() == 2 and colors.shape[0] == n) or (colors.dim() == 3 and colors.shape[:2] == (n_cams, n))
@@ -418,32 +418,28 @@ def prepare_tiles(
 
     means2d ``[C, N, 2]``, radii ``[C, N, 2]`` int32, depths ``[C, N]``. Returns
     ``(boxes [C·N, 4] int32, tile_offsets [C·T + 1] int64, tile_entries [n_isect] int32,
-    tiles_x, tiles_y)`` (see ``_cpu_kernels.bin_gaussians``).
+    visit_offsets [C·T + 1] int64, tile_order [C·T] int64, tiles_x, tiles_y)`` (see
+    ``_cpu_kernels.bin_gaussians``); tile_order hands the tiles with the most box area to the
+    threads first, so the two threads finish together.
     """
     from arthrosplat.splat import _cpu_kernels as kernels
 
     n_cams, n = means2d.shape[:2]
     tiles_x = math.ceil(width / tile_size)
     tiles_y = math.ceil(height / tile_size)
-    radii_cpu = radii.detach().cpu()
-    visible = (radii_cpu > 0).all(dim=-1)
-    depth_cpu = depths.detach().cpu()
-    depth_key = torch.where(visible, depth_cpu, torch.full_like(depth_cpu, math.inf))
-    order = torch.argsort(depth_key, dim=1, stable=True).to(torch.int32)
-    order += (torch.arange(n_cams, dtype=torch.int32) * n)[:, None]
-    n_visible = visible.sum(dim=1).to(torch.int64).numpy()
-    boxes, tile_offsets, tile_entries = kernels.bin_gaussians(
+    boxes, tile_offsets, tile_entries, visit_offsets = kernels.bin_gaussians(
         _to_numpy_f32(means2d, (n_cams * n, 2)),
-        radii_cpu.reshape(n_cams * n, 2).to(torch.int32).contiguous().numpy(),
-        order.numpy(),
-        n_visible,
+        radii.detach().cpu().reshape(n_cams * n, 2).to(torch.int32).contiguous().numpy(),
+        _to_numpy_f32(depths, (n_cams * n,)),
+        n_cams,
         width,
         height,
         tile_size,
         tiles_x,
         tiles_y,
     )
-    return boxes, tile_offsets, tile_entries, tiles_x, tiles_y
+    tile_order = np.argsort(-np.diff(visit_offsets), kind="stable")
+    return boxes, tile_offsets, tile_entries, visit_offsets, tile_order, tiles_x, tiles_y
 
 
 def kernel_arrays(
@@ -477,37 +473,52 @@ def kernel_arrays(
     )
 
 
+# Tiles handed to a thread at a time: the heaviest-first order with small chunks lets the
+# thread that finishes early take the next tile, instead of a fixed half of the image each.
+_TILE_CHUNK = 4
+
+
 def composite(prepared: tuple, arrays: tuple, width: int, height: int, tile_size: int) -> tuple:
-    """Forward compositing: ``(render [C, H, W, D], transmittance [C, H, W],
-    n_walked [C, H, W] int32)`` numpy float32."""
+    """Forward compositing: ``(render [C, H, W, D], transmittance [C, H, W], visits)`` numpy
+    float32, visits the records the backward pass replays (``_cpu_kernels.rasterize_forward``)."""
+    import numba
+
     from arthrosplat.splat import _cpu_kernels as kernels
 
-    boxes, tile_offsets, tile_entries, tiles_x, tiles_y = prepared
+    boxes, tile_offsets, tile_entries, visit_offsets, tile_order, tiles_x, tiles_y = prepared
     means2d, conics, opacities, max_powers, features, backgrounds = arrays
     n_cams, n_feat = backgrounds.shape
     out = np.empty((n_cams, height, width, n_feat), dtype=np.float32)
     trans = np.empty((n_cams, height, width), dtype=np.float32)
-    n_walked = np.empty((n_cams, height, width), dtype=np.int32)
-    kernels.rasterize_forward(
-        tile_offsets,
-        tile_entries,
-        boxes,
-        means2d,
-        conics,
-        opacities,
-        max_powers,
-        features,
-        backgrounds,
-        width,
-        height,
-        tile_size,
-        tiles_x,
-        tiles_y,
-        out,
-        trans,
-        n_walked,
+    n_visit_bound = int(visit_offsets[-1])
+    visits = (
+        np.empty(n_visit_bound, dtype=np.uint16),
+        np.empty(n_visit_bound, dtype=np.float32),
+        np.empty(tile_entries.shape[0], dtype=np.int64),
     )
-    return out, trans, n_walked
+    with numba.parallel_chunksize(_TILE_CHUNK):
+        kernels.rasterize_forward(
+            tile_order,
+            tile_offsets,
+            tile_entries,
+            visit_offsets,
+            boxes,
+            means2d,
+            conics,
+            opacities,
+            max_powers,
+            features,
+            backgrounds,
+            width,
+            height,
+            tile_size,
+            tiles_x,
+            tiles_y,
+            out,
+            trans,
+            *visits,
+        )
+    return out, trans, visits
 
 
 def composite_backward(
@@ -522,34 +533,37 @@ def composite_backward(
 ) -> tuple:
     """Gradients of the compositing, per flattened Gaussian (M = C·N): ``(means2d [M, 2],
     conics [M, 3], opacities [M], features [M, D])`` numpy float32."""
+    import numba
+
     from arthrosplat.splat import _cpu_kernels as kernels
 
-    boxes, tile_offsets, tile_entries, tiles_x, tiles_y = prepared
+    boxes, tile_offsets, tile_entries, visit_offsets, tile_order, tiles_x, tiles_y = prepared
     means2d, conics, opacities, max_powers, features, backgrounds = arrays
-    _, trans, n_walked = forward
+    _, trans, visits = forward
     n_cams, n_feat = backgrounds.shape
     entry_grads = np.zeros((tile_entries.shape[0], 6 + n_feat), dtype=np.float32)
-    kernels.rasterize_backward(
-        tile_offsets,
-        tile_entries,
-        boxes,
-        means2d,
-        conics,
-        opacities,
-        max_powers,
-        features,
-        backgrounds,
-        width,
-        height,
-        tile_size,
-        tiles_x,
-        tiles_y,
-        trans,
-        n_walked,
-        _to_numpy_f32(grad_render, (n_cams, height, width, n_feat)),
-        _to_numpy_f32(grad_alphas, (n_cams, height, width)),
-        entry_grads,
-    )
+    with numba.parallel_chunksize(_TILE_CHUNK):
+        kernels.rasterize_backward(
+            tile_order,
+            tile_offsets,
+            tile_entries,
+            visit_offsets,
+            means2d,
+            conics,
+            opacities,
+            features,
+            backgrounds,
+            width,
+            height,
+            tile_size,
+            tiles_x,
+            tiles_y,
+            trans,
+            *visits,
+            _to_numpy_f32(grad_render, (n_cams, height, width, n_feat)),
+            _to_numpy_f32(grad_alphas, (n_cams, height, width)),
+            entry_grads,
+        )
     grads = kernels.sum_entry_grads(tile_entries, entry_grads, means2d.shape[0])
     return grads[:, 0:2], grads[:, 2:5], grads[:, 5], grads[:, 6:]
 
