@@ -239,17 +239,21 @@ def rasterize_forward(
             cc = conics[e, 2]
             opac = opacities[e]
             max_power = max_powers[e]
+            half_ca = np.float32(0.5) * ca
             for py in range(y0, y1 + 1):
                 dy = my - (np.float32(py) + np.float32(0.5))
                 row = (py - tile_y0) * tile_size - tile_x0
                 code_row = (py - tile_y0) << 8
                 sx0, sx1 = _row_span(mx, dy, ca, cb, cc, max_power, x0, x1)
+                # power = ½a·dx² + b·dy·dx + ½c·dy²: the terms without dx are the row's.
+                row_b = cb * dy
+                row_c = np.float32(0.5) * cc * dy * dy
                 for px in range(sx0, sx1 + 1):
                     p = row + px
                     if done[p]:
                         continue
                     dx = mx - (np.float32(px) + np.float32(0.5))
-                    power = np.float32(0.5) * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                    power = (half_ca * dx + row_b) * dx + row_c
                     if power < 0 or power > max_power:
                         continue
                     alpha_raw = opac * np.exp(-power)
