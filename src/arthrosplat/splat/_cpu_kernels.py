@@ -28,17 +28,18 @@ T_MIN = np.float32(1e-4)
 
 
 @njit(inline="always", cache=True)
-def _row_span(mx, dy, ca, cb, cc, max_power, x0, x1):
+def _row_span(mx, dy, cb, inv_ca, span_k, span_det, x0, x1):
     """Inclusive pixel-column range of one row where the Gaussian's power can be ≤ max_power
     (its α ≥ 1/255), clipped to [x0, x1]; empty when the first value exceeds the second.
+    Per-Gaussian constants: inv_ca = 1/a, span_k = 2·a·max_power, span_det = a·c − b².
     Rounded outwards: the per-pixel tests still decide, this only skips pixels that must fail.
     """
-    disc = np.float32(2.0) * ca * max_power - dy * dy * (ca * cc - cb * cb)
+    disc = span_k - dy * dy * span_det
     if disc < 0:
         return 1, 0
     root = np.sqrt(disc)
-    lo = mx - (-cb * dy + root) / ca - np.float32(0.5)
-    hi = mx - (-cb * dy - root) / ca - np.float32(0.5)
+    lo = mx + (cb * dy - root) * inv_ca - np.float32(0.5)
+    hi = mx + (cb * dy + root) * inv_ca - np.float32(0.5)
     return max(x0, int(np.ceil(lo - np.float32(0.01)))), min(x1, int(np.floor(hi + np.float32(0.01))))
 
 
@@ -240,11 +241,14 @@ def rasterize_forward(
             opac = opacities[e]
             max_power = max_powers[e]
             half_ca = np.float32(0.5) * ca
+            inv_ca = np.float32(1.0) / ca
+            span_k = np.float32(2.0) * ca * max_power
+            span_det = ca * cc - cb * cb
             for py in range(y0, y1 + 1):
                 dy = my - (np.float32(py) + np.float32(0.5))
                 row = (py - tile_y0) * tile_size - tile_x0
                 code_row = (py - tile_y0) << 8
-                sx0, sx1 = _row_span(mx, dy, ca, cb, cc, max_power, x0, x1)
+                sx0, sx1 = _row_span(mx, dy, cb, inv_ca, span_k, span_det, x0, x1)
                 # power = ½a·dx² + b·dy·dx + ½c·dy²: the terms without dx are the row's.
                 row_b = cb * dy
                 row_c = np.float32(0.5) * cc * dy * dy

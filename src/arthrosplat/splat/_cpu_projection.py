@@ -386,22 +386,35 @@ def sh_backward(degree, means, coeffs, cam_centres, v_colors, v_coeffs, v_means)
             x, y, z = dx * inv, dy * inv, dz * inv
             _sh_basis(degree, x, y, z, basis, d_basis)
             cc = 0 if shared else c
+            # dL/dcolour per channel, zero where the clamp at 0 was active.
+            vc0 = 0.0
+            vc1 = 0.0
+            vc2 = 0.0
+            acc0 = 0.5
+            acc1 = 0.5
+            acc2 = 0.5
+            for b in range(n_basis):
+                acc0 += basis[b] * coeffs[cc, g, b, 0]
+                acc1 += basis[b] * coeffs[cc, g, b, 1]
+                acc2 += basis[b] * coeffs[cc, g, b, 2]
+            if acc0 >= 0.0:
+                vc0 = np.float64(v_colors[c, g, 0])
+            if acc1 >= 0.0:
+                vc1 = np.float64(v_colors[c, g, 1])
+            if acc2 >= 0.0:
+                vc2 = np.float64(v_colors[c, g, 2])
             gx = 0.0
             gy = 0.0
             gz = 0.0
-            for ch in range(3):
-                acc = 0.0
-                for b in range(n_basis):
-                    acc += basis[b] * coeffs[cc, g, b, ch]
-                if acc + 0.5 < 0.0:
-                    continue
-                vc = np.float64(v_colors[c, g, ch])
-                for b in range(n_basis):
-                    v_coeffs[cc, g, b, ch] += basis[b] * vc
-                    coeff_v = coeffs[cc, g, b, ch] * vc
-                    gx += d_basis[b, 0] * coeff_v
-                    gy += d_basis[b, 1] * coeff_v
-                    gz += d_basis[b, 2] * coeff_v
+            for b in range(n_basis):
+                v_coeffs[cc, g, b, 0] += basis[b] * vc0
+                v_coeffs[cc, g, b, 1] += basis[b] * vc1
+                v_coeffs[cc, g, b, 2] += basis[b] * vc2
+                # dL/d(basis b), then through the basis to the direction.
+                v_b = coeffs[cc, g, b, 0] * vc0 + coeffs[cc, g, b, 1] * vc1 + coeffs[cc, g, b, 2] * vc2
+                gx += d_basis[b, 0] * v_b
+                gy += d_basis[b, 1] * v_b
+                gz += d_basis[b, 2] * v_b
             # Through the normalisation d / |d|.
             dot = gx * x + gy * y + gz * z
             gm0 += (gx - x * dot) * inv
