@@ -216,7 +216,8 @@ def main() -> None:
                    f"shared with other users",
         "threads": threads, "width": WIDTH, "height": HEIGHT, "sh_degree": 3,
         "render_mode": args.render_mode, "repeats": args.repeats,
-        "cpu_ms": {}, "cpu_ms_min": {}, "process_cpu_ms": {}, "cpu_ms_rgb_ed_n": {}, "phases_ms": {},
+        "cpu_ms": {}, "cpu_ms_min": {}, "process_cpu_ms": {}, "process_cpu_ms_min": {}, "cpu_ms_rgb_ed_n": {},
+        "phases_ms": {},
         "n_intersections": {}, "reference_ms": {},
     }
     for n in args.sizes:
@@ -226,6 +227,7 @@ def main() -> None:
                           args.warmup, args.render_mode, cpu_times)
         result["cpu_ms"][str(n)] = round(statistics.median(times), 1)
         result["process_cpu_ms"][str(n)] = round(statistics.median(cpu_times), 1)
+        result["process_cpu_ms_min"][str(n)] = round(min(cpu_times), 1)
         result["cpu_ms_min"][str(n)] = round(min(times), 1)
         if args.main_only:
             continue
@@ -277,7 +279,7 @@ def one_thread_cpu(args) -> dict:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     numba.set_num_threads(1)
-    out: dict = {"step_ms": {}, "phases_ms": {}}
+    out: dict = {"step_ms": {}, "step_ms_min": {}, "phases_ms": {}}
     try:
         for n in args.sizes:
             scene = trained_like_scene(n)
@@ -285,6 +287,7 @@ def one_thread_cpu(args) -> dict:
             time_step(scene, lambda **kw: rasterization(**kw, backend="cpu"), args.repeats,
                       1, args.render_mode, cpu)
             out["step_ms"][str(n)] = round(statistics.median(cpu), 1)
+            out["step_ms_min"][str(n)] = round(min(cpu), 1)
             out["phases_ms"][str(n)] = phase_breakdown(scene, max(3, args.repeats // 2),
                                                        args.render_mode, time.process_time)
             print(f"N={n}: one thread, {out['step_ms'][str(n)]} ms CPU per step, "
@@ -305,7 +308,7 @@ def passive_run(args) -> dict:
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
     sub = json.loads(out.stdout.strip().splitlines()[-1])
     # (Not its peak RSS: Linux carries the parent's high-water mark across fork + exec.)
-    return {k: sub[k] for k in ("cpu_ms", "cpu_ms_min", "process_cpu_ms")}
+    return {k: sub[k] for k in ("cpu_ms", "cpu_ms_min", "process_cpu_ms", "process_cpu_ms_min")}
 
 
 def small_scene_comparison(repeats: int) -> dict:

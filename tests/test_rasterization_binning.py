@@ -54,8 +54,16 @@ def test_binning_equals_an_argsort_binning(tile_size):
     # Few distinct depths (ties test the stability), negative ones and both signed zeros.
     depths = rng.choice(np.array([-2.5, -0.0, 0.0, 0.3, 1.0, 1.0 + 2**-20, 7.0], dtype=np.float32), n_cams * n)
     boxes, offsets, entries, visit_offsets = kernels.bin_gaussians(
-        means2d, radii, depths, n_cams, width, height, tile_size,
-        math.ceil(width / tile_size), math.ceil(height / tile_size))
+        means2d,
+        radii,
+        depths,
+        n_cams,
+        width,
+        height,
+        tile_size,
+        math.ceil(width / tile_size),
+        math.ceil(height / tile_size),
+    )
     ref_offsets, ref_entries, ref_areas = reference_binning(means2d, radii, depths, n_cams, width, height, tile_size)
     assert entries.shape[0] > 1000
     np.testing.assert_array_equal(offsets, ref_offsets)
@@ -67,8 +75,13 @@ def test_binning_equals_an_argsort_binning(tile_size):
 
 def test_radix_argsort_is_a_stable_argsort():
     rng = np.random.default_rng(3)
-    values = np.concatenate([rng.normal(0, 100, 5000), rng.choice([-1.0, 0.0, -0.0, 2.0], 5000),
-                             [np.float32(3.4e38), np.float32(-3.4e38), 1e-42, -1e-42]]).astype(np.float32)
+    values = np.concatenate(
+        [
+            rng.normal(0, 100, 5000),
+            rng.choice([-1.0, 0.0, -0.0, 2.0], 5000),
+            [np.float32(3.4e38), np.float32(-3.4e38), 1e-42, -1e-42],
+        ]
+    ).astype(np.float32)
     values = values[rng.permutation(values.shape[0])]
     perm = kernels._radix_argsort(kernels._depth_keys(values))
     np.testing.assert_array_equal(perm, np.argsort(values, kind="stable"))
@@ -78,8 +91,18 @@ def test_tile_schedule_does_not_change_the_result():
     """Tiles are independent: any order of handing them to threads gives the same bits."""
     scene = make_scene(seed=5, n=200, n_cams=2, dtype=torch.float32)
     means2d, conics, depths, _, radii = rmod._ProjectCPU.apply(
-        scene["means"], scene["quats"], scene["scales"], scene["opacities"], scene["viewmats"], scene["Ks"],
-        WIDTH, HEIGHT, 0.01, 1e10, 0.3)
+        scene["means"],
+        scene["quats"],
+        scene["scales"],
+        scene["opacities"],
+        scene["viewmats"],
+        scene["Ks"],
+        WIDTH,
+        HEIGHT,
+        0.01,
+        1e10,
+        0.3,
+    )
     features = torch.rand(2, 200, 4, generator=torch.Generator().manual_seed(0))
     opacities = scene["opacities"][None].expand(2, -1)
     prepared = rmod.prepare_tiles(means2d, radii, depths, WIDTH, HEIGHT, 8)
