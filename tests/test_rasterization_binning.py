@@ -124,3 +124,31 @@ def test_tile_size_is_limited_to_what_visit_records_hold():
     scene = make_scene(n=5, n_cams=1)
     with pytest.raises(ArthrosplatError, match="tile_size"):
         rasterization(**scene, width=WIDTH, height=HEIGHT, tile_size=257, backend="cpu")
+
+
+def test_renders_without_gradient_skip_the_visit_records_and_match():
+    scene = make_scene(seed=4, n=120, n_cams=2)
+    inputs = {k: v.clone().requires_grad_(k == "means") for k, v in scene.items()}
+    with_grad, alphas, _ = rasterization(**inputs, width=WIDTH, height=HEIGHT, backend="cpu")
+    with torch.no_grad():
+        without, alphas_ng, _ = rasterization(**inputs, width=WIDTH, height=HEIGHT, backend="cpu")
+    assert torch.equal(with_grad.detach(), without) and torch.equal(alphas.detach(), alphas_ng)
+    means2d, conics, depths, _, radii = rmod._ProjectCPU.apply(
+        scene["means"],
+        scene["quats"],
+        scene["scales"],
+        scene["opacities"],
+        scene["viewmats"],
+        scene["Ks"],
+        WIDTH,
+        HEIGHT,
+        0.01,
+        1e10,
+        0.3,
+    )
+    prepared = rmod.prepare_tiles(means2d, radii, depths, WIDTH, HEIGHT, 16)
+    arrays = rmod.kernel_arrays(means2d, conics, scene["opacities"][None].expand(2, -1), torch.rand(2, 120, 3), None)
+    _, _, visits = rmod.composite(prepared, arrays, WIDTH, HEIGHT, 16, record=False)
+    assert all(v.shape[0] == 0 for v in visits)
+    _, _, visits = rmod.composite(prepared, arrays, WIDTH, HEIGHT, 16)
+    assert visits[2].shape[0] == prepared[2].shape[0] and int(visits[2].max()) > 0

@@ -190,6 +190,7 @@ def rasterize_forward(
     tiles_y,
     out_features,
     out_transmittance,
+    record,
     visit_pixels,
     visit_alphas,
     entry_visit_end,
@@ -203,7 +204,8 @@ def rasterize_forward(
     the visit records the backward pass replays: for tile t, from ``visit_offsets[t]`` on,
     visit_pixels ``[n_visit_bound]`` u16 (``local_y << 8 | local_x``) and visit_alphas f32
     (αᵢ of that pixel, negated where the 0.999 cap clipped it), in walking order; entry_visit_end
-    ``[n_isect]`` i64 the end of each tile-list entry's records.
+    ``[n_isect]`` i64 the end of each tile-list entry's records; nothing is recorded
+    without ``record`` (no backward pass to come; the visit arrays may then be empty).
     """
     n_tiles_cam = tiles_x * tiles_y
     n_feat = features.shape[1]
@@ -226,7 +228,8 @@ def rasterize_forward(
         w = visit_offsets[t]
         for k in range(start, end):
             if n_done == n_pixels:
-                entry_visit_end[k] = w
+                if record:
+                    entry_visit_end[k] = w
                 continue
             e = tile_entries[k]
             x0 = max(boxes[e, 0], tile_x0)
@@ -274,10 +277,12 @@ def rasterize_forward(
                     for d in range(n_feat):
                         accum[p, d] += weight * features[e, d]
                     trans[p] = t_next
-                    visit_pixels[w] = code_row | (px - tile_x0)
-                    visit_alphas[w] = -alpha if alpha_raw > ALPHA_MAX else alpha
-                    w += 1
-            entry_visit_end[k] = w
+                    if record:
+                        visit_pixels[w] = code_row | (px - tile_x0)
+                        visit_alphas[w] = -alpha if alpha_raw > ALPHA_MAX else alpha
+                        w += 1
+            if record:
+                entry_visit_end[k] = w
         for py in range(tile_y0, tile_y1 + 1):
             for px in range(tile_x0, tile_x1 + 1):
                 p = (py - tile_y0) * tile_size + px - tile_x0

@@ -215,8 +215,11 @@ def _rasterize_cpu(
         full_backgrounds = torch.cat((backgrounds.to(features.dtype), full_backgrounds[:, n_color:]), dim=-1)
     opacities_cam = opacities[None, :].expand(n_cams, n)
 
+    # Without a backward pass to come, the forward pass need not record its pixel visits.
+    differentiable = (means2d, conics, opacities_cam, features, full_backgrounds)
+    record = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in differentiable)
     render, alphas, n_isect = _RasterizeToPixelsCPU.apply(
-        means2d, conics, opacities_cam, features, full_backgrounds, radii, depths.detach(), width, height, tile_size
+        *differentiable, radii, depths.detach(), width, height, tile_size, record
     )
     if depth_kind == "ED":
         render = _expected_depth(render, alphas, n_color)
@@ -478,9 +481,10 @@ def kernel_arrays(
 _TILE_CHUNK = 4
 
 
-def composite(prepared: tuple, arrays: tuple, width: int, height: int, tile_size: int) -> tuple:
+def composite(prepared: tuple, arrays: tuple, width: int, height: int, tile_size: int, record: bool = True) -> tuple:
     """Forward compositing: ``(render [C, H, W, D], transmittance [C, H, W], visits)`` numpy
-    float32, visits the records the backward pass replays (``_cpu_kernels.rasterize_forward``)."""
+    float32, visits the records the backward pass replays (``_cpu_kernels.rasterize_forward``;
+    empty without ``record``, when no gradient is wanted)."""
     import numba
 
     from arthrosplat.splat import _cpu_kernels as kernels
@@ -490,11 +494,11 @@ def composite(prepared: tuple, arrays: tuple, width: int, height: int, tile_size
     n_cams, n_feat = backgrounds.shape
     out = np.empty((n_cams, height, width, n_feat), dtype=np.float32)
     trans = np.empty((n_cams, height, width), dtype=np.float32)
-    n_visit_bound = int(visit_offsets[-1])
+    n_visit_bound = int(visit_offsets[-1]) if record else 0
     visits = (
         np.empty(n_visit_bound, dtype=np.uint16),
         np.empty(n_visit_bound, dtype=np.float32),
-        np.empty(tile_entries.shape[0], dtype=np.int64),
+        np.empty(tile_entries.shape[0] if record else 0, dtype=np.int64),
     )
     with numba.parallel_chunksize(_TILE_CHUNK):
         kernels.rasterize_forward(
@@ -516,6 +520,7 @@ def composite(prepared: tuple, arrays: tuple, width: int, height: int, tile_size
             tiles_y,
             out,
             trans,
+            record,
             *visits,
         )
     return out, trans, visits
@@ -573,10 +578,12 @@ class _RasterizeToPixelsCPU(torch.autograd.Function):
     conics, opacities, features and backgrounds."""
 
     @staticmethod
-    def forward(ctx, means2d, conics, opacities, features, backgrounds, radii, depths, width, height, tile_size):
+    def forward(
+        ctx, means2d, conics, opacities, features, backgrounds, radii, depths, width, height, tile_size, record
+    ):
         prepared = prepare_tiles(means2d, radii, depths, width, height, tile_size)
         arrays = kernel_arrays(means2d, conics, opacities, features, backgrounds)
-        forward = composite(prepared, arrays, width, height, tile_size)
+        forward = composite(prepared, arrays, width, height, tile_size, record)
         ctx.state = (prepared, arrays, forward, width, height, tile_size)
         ctx.has_backgrounds = backgrounds is not None
         ctx.dtypes = (means2d.dtype, conics.dtype, opacities.dtype, features.dtype)
@@ -600,7 +607,7 @@ class _RasterizeToPixelsCPU(torch.autograd.Function):
         if ctx.has_backgrounds:
             weight = torch.from_numpy(forward[1]).to(device=device, dtype=ctx.dtypes[3])[..., None]
             grad_bg = (weight * grad_render.to(ctx.dtypes[3])).sum(dim=(1, 2))
-        return (*out, grad_bg, None, None, None, None, None)
+        return (*out, grad_bg, None, None, None, None, None, None)
 
 
 class _ProjectCPU(torch.autograd.Function):
