@@ -79,6 +79,9 @@ def _endonerf_mask() -> np.ndarray:
 HAND_MASKS: dict[str, Callable[[], np.ndarray]] = {
     "c3vd-cecum-t1a": lambda: convex_polygon_mask(1350, 1080, [
         (201, 0), (1147.5, 0), (1350, 251), (1350, 828.5), (1147.5, 1080), (202.5, 1080), (0, 829), (0, 251)]),
+    # The same scope's octagon (checked on 6x enlargements of its four corners), less the grey codec line that
+    # the preview's last row becomes (native rows from 1077.6 on).
+    "c3vd-preview": lambda: HAND_MASKS["c3vd-cecum-t1a"]() & (np.arange(1080)[:, None] + 0.5 < 447 / (448 / 1080)),
     "endovis17-short": lambda: convex_polygon_mask(1920, 1080, [(327.5, 36), (1592, 36), (1592, 1047), (327.5, 1047)]),
     "open-cas-liver": lambda: ellipse_mask(720, 576, 364.0, 300.0, 269.0, 290.0),
     "surgt-left": lambda: np.ones((1024, 1280), dtype=bool),  # no field stop: the whole frame is picture
@@ -121,31 +124,26 @@ def _decode(video: Path) -> list[np.ndarray]:
         return [frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)]
 
 
-def _convert_c3vd(source: Path, out: Path) -> dict:
-    """C3VD cecum_t1_a: every 30th frame (``N_color.png``), ``pose.txt`` (column-major 4x4 camera→world, mm,
-    one line per original frame), the public fisheye calibration."""
+C3VD_SIZE = (1350, 1080)
+
+
+def _write_c3vd(out: Path, native: list[np.ndarray], mask_name: str) -> None:
+    """Write C3VD's native fisheye frames (``[1080, 1350, 3]`` uint8) beside their undistortion to a pinhole with
+    the same K, the hand mask (native and undistorted) and ``camera.json``, with the public fisheye calibration."""
     import cv2
 
     from arthrosplat.camera import Camera
-    from arthrosplat.geometry import write_tum
-    from arthrosplat.io import read_image, write_image
+    from arthrosplat.io import write_image
 
-    files = sorted(source.glob("*_color.png"), key=_numeric_key)
-    if not files:
-        raise SystemExit(f"{source}: no *_color.png (expected the C3VD cecum_t1_a folder)")
-    numbers = [int(f.name.split("_")[0]) for f in files]
-    lines = [line for line in (source / "pose.txt").read_text().splitlines() if line.strip()]
-    T_world_cam = np.stack([np.array([float(v) for v in lines[n].split(",")]).reshape(4, 4).T for n in numbers])
     K = np.array([[767.386, 0.0, 679.054], [0.0, 767.506, 543.647], [0.0, 0.0, 1.0]])  # OpenCV: centres at 0
     D = np.array([-0.18867, -0.003927, 0.030525, -0.012757])
-    width, height = 1350, 1080
+    width, height = C3VD_SIZE
     # Undistort to a pinhole with the same K (frames and mask alike); rays outside the native image are no picture.
     map_x, map_y = cv2.fisheye.initUndistortRectifyMap(K, D, np.eye(3), K, (width, height), cv2.CV_32FC1)
-    native = [read_image(f) for f in files]
     # Undistorted at the same K the picture fills the frame: the field stop is measured on the native frames.
     _write_frames(out, native, "native_frames")
     _write_frames(out, [cv2.remap(f, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT) for f in native])
-    native_mask = HAND_MASKS["c3vd-cecum-t1a"]().astype(np.float32)
+    native_mask = HAND_MASKS[mask_name]().astype(np.float32)
     warped = cv2.remap(
         native_mask, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
     )
@@ -153,9 +151,62 @@ def _convert_c3vd(source: Path, out: Path) -> dict:
     write_image(out / "reference_mask_native.png", (native_mask > 0.5).astype(np.uint8) * 255)
     camera = Camera(width=width, height=height, fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5)
     camera.save(out / "camera.json")
+
+
+def _convert_c3vd(source: Path, out: Path) -> dict:
+    """C3VD cecum_t1_a: every 30th frame (``N_color.png``), ``pose.txt`` (column-major 4x4 camera→world, mm,
+    one line per original frame), the public fisheye calibration."""
+    from arthrosplat.geometry import write_tum
+    from arthrosplat.io import read_image
+
+    files = sorted(source.glob("*_color.png"), key=_numeric_key)
+    if not files:
+        raise SystemExit(f"{source}: no *_color.png (expected the C3VD cecum_t1_a folder)")
+    numbers = [int(f.name.split("_")[0]) for f in files]
+    lines = [line for line in (source / "pose.txt").read_text().splitlines() if line.strip()]
+    T_world_cam = np.stack([np.array([float(v) for v in lines[n].split(",")]).reshape(4, 4).T for n in numbers])
+    _write_c3vd(out, [read_image(f) for f in files], "c3vd-cecum-t1a")
     write_tum(out / "reference.tum", np.arange(len(files)) / 1.0, T_world_cam)
     return {"frames": len(files), "original_frame_numbers": numbers,
             "undistorted": "fisheye (k1-k4) -> pinhole, same K", "reference_poses": "pose.txt, camera->world, mm"}
+
+
+# C3VDv3's project-page preview: six panels side by side (colour, depth, normals, flow, occlusion, ...), each a
+# whole 1350x1080 frame squeezed to 2678/6 x 448 px; its top and bottom rim rows sit where the cecum octagon's
+# do with this vertical scale (448 / 1080), not with 446 / 1080 (the last row is a grey codec line).
+C3VD_PREVIEW_SCALE = (2678 / 6 / 1350, 448 / 1080)
+# The 60 fps video repeats each frame 3-5 times: a frame is new when its mean absolute difference from the last
+# kept one exceeds this (repeats differ by < 0.2 grey levels, new frames by > 0.7).
+C3VD_PREVIEW_NEW_FRAME = 0.5
+
+
+def _convert_c3vd_preview(source: Path, out: Path) -> dict:
+    """C3VDv3 ``assets/aligned_prev_final.mp4``: the colour panel, repeats dropped, brought back to 1350x1080."""
+    import cv2
+
+    video = source / "aligned_prev_final.mp4" if source.is_dir() else source
+    if not video.is_file():
+        raise SystemExit(f"{video} not found: SOURCE must hold aligned_prev_final.mp4 (DurrLab/C3VDv3, assets/)")
+    frames = _decode(video)
+    if frames[0].shape[:2] != (448, 2678):
+        raise SystemExit(f"{video}: expected the 2678x448 six-panel preview, got {frames[0].shape[1]}x{frames[0].shape[0]}")
+    panel = int(np.ceil(C3VD_PREVIEW_SCALE[0] * C3VD_SIZE[0]))
+    kept, last = [], None
+    for i, frame in enumerate(frames):
+        colour = frame[:, :panel].astype(np.int16)
+        if last is None or np.abs(colour - last).mean() > C3VD_PREVIEW_NEW_FRAME:
+            kept.append(i)
+            last = colour
+    sx, sy = C3VD_PREVIEW_SCALE
+    # Native pixel centre u + 0.5 sits at panel coordinate (u + 0.5) * s: the inverse map of the resampling.
+    to_panel = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5]])
+    native = [cv2.warpAffine(np.ascontiguousarray(frames[i][:, :panel]), to_panel, C3VD_SIZE,
+                             flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+              for i in kept]
+    _write_c3vd(out, native, "c3vd-preview")
+    return {"frames": len(kept), "original_frame_numbers": kept, "video_frames": len(frames),
+            "resampled": f"colour panel ({panel}x448 of 2678x448) -> 1350x1080, cubic",
+            "undistorted": "fisheye (k1-k4) -> pinhole, same K", "reference_poses": None}
 
 
 def _llff_intrinsics(poses_bounds: Path) -> tuple[int, int, float]:
@@ -248,6 +299,11 @@ SEQUENCES: dict[str, Sequence] = {s.name: s for s in [
              "C3VD: CC BY-NC-SA 4.0 (non-commercial): not committed", False, 1.0,
              "real Olympus colonoscope in a silicone colon phantom, 1350x1080, every 30th frame (10, ~1 s apart), "
              "octagonal field of view, reference poses in mm", _convert_c3vd),
+    Sequence("c3vd-preview", "DurrLab/C3VDv3", "ad9391d", "assets/aligned_prev_final.mp4",
+             "C3VD: CC BY-NC-SA 4.0 (non-commercial): not committed", False, 15.0,
+             "real Olympus colonoscope in a silicone colon phantom, the project page's 289-frame 60 fps preview: "
+             "75 distinct consecutive frames (~15 fps) of forward motion, colour panel squeezed to 446x448 and "
+             "resampled to 1350x1080, octagonal field of view; no poses", _convert_c3vd_preview),
     Sequence("endonerf-cutting", "CUHK-AIM-Group/EndoGaussian (branch page) + xwx0924/SurgicalGaussian",
              "9331cf7 / 309dbde", "cutting_gt.mp4 + data/endonerf/cutting_tissues_twice/poses_bounds.npy",
              "Inria Gaussian-splatting licence (video): not committed", False, 30.0,
