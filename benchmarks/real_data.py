@@ -189,7 +189,8 @@ def _convert_c3vd_preview(source: Path, out: Path) -> dict:
         raise SystemExit(f"{video} not found: SOURCE must hold aligned_prev_final.mp4 (DurrLab/C3VDv3, assets/)")
     frames = _decode(video)
     if frames[0].shape[:2] != (448, 2678):
-        raise SystemExit(f"{video}: expected the 2678x448 six-panel preview, got {frames[0].shape[1]}x{frames[0].shape[0]}")
+        got = f"{frames[0].shape[1]}x{frames[0].shape[0]}"
+        raise SystemExit(f"{video}: expected the 2678x448 six-panel preview, got {got}")
     panel = int(np.ceil(C3VD_PREVIEW_SCALE[0] * C3VD_SIZE[0]))
     kept, last = [], None
     for i, frame in enumerate(frames):

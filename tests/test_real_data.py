@@ -16,7 +16,7 @@ import real_data  # noqa: E402 - found through the sys.path entry added just abo
 
 
 def _spot_frame(x: float, y: float) -> np.ndarray:
-    """``[1080, 1350, 3]`` uint8: a dim background with a bright Gaussian spot (sigma 60 px) centred at native (x, y)."""
+    """``[1080, 1350, 3]`` uint8: a dim background, a bright Gaussian spot (sigma 60 px) centred at native (x, y)."""
     u = np.arange(1350)[None, :] + 0.5
     v = np.arange(1080)[:, None] + 0.5
     spot = 40 + 200 * np.exp(-((u - x) ** 2 + (v - y) ** 2) / (2 * 60.0**2))
