@@ -40,7 +40,8 @@ import real_data  # noqa: E402 - found through the sys.path entry added just abo
 MIN_FRAMES_FOR_SLAM = 5
 # Sequences whose camera does not move (EndoNeRF) or whose frames are not in time order.
 NO_SLAM = {"endonerf-cutting": "static camera", "endonerf-pulling": "static camera",
-           "endovis17-short": "frames not in time order, no intrinsics", "open-cas-liver": "a single frame"}
+           "endovis17-short": "frames not in time order, no intrinsics", "open-cas-liver": "a single frame",
+           "kalia-colonoscopy": "no intrinsics, cuts between shots"}
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:

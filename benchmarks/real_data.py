@@ -82,6 +82,9 @@ HAND_MASKS: dict[str, Callable[[], np.ndarray]] = {
     # The same scope's octagon (checked on 6x enlargements of its four corners), less the grey codec line that
     # the preview's last row becomes (native rows from 1077.6 on).
     "c3vd-preview": lambda: HAND_MASKS["c3vd-cecum-t1a"]() & (np.arange(1080)[:, None] + 0.5 < 447 / (448 / 1080)),
+    # Not drawn: the per-pixel 90th percentile over the 600 frames, its rim's half-level crossings fitted with a
+    # circle (residual 0.5 px mean), then checked on 8x enlargements of the four arcs, which it follows within a px.
+    "kalia-colonoscopy": lambda: ellipse_mask(192, 192, 95.25, 96.0, 110.6, 110.6),
     "endovis17-short": lambda: convex_polygon_mask(1920, 1080, [(327.5, 36), (1592, 36), (1592, 1047), (327.5, 1047)]),
     "open-cas-liver": lambda: ellipse_mask(720, 576, 364.0, 300.0, 269.0, 290.0),
     "surgt-left": lambda: np.ones((1024, 1280), dtype=bool),  # no field stop: the whole frame is picture
@@ -251,6 +254,21 @@ def _convert_endovis(source: Path, out: Path) -> dict:
             "note": "no intrinsics published with the clip; frames are not in time order (field stop only)"}
 
 
+def _convert_kalia(source: Path, out: Path) -> dict:
+    """meghakalia/unsupervised_pose_estimation ``assets/colonoscopy.mp4``: input | predicted depth, 192 px each."""
+    from arthrosplat.io import write_image
+
+    video = source / "colonoscopy.mp4" if source.is_dir() else source
+    frames = _decode(video)
+    if frames[0].shape[:2] != (192, 384):
+        got = f"{frames[0].shape[1]}x{frames[0].shape[0]}"
+        raise SystemExit(f"{video}: expected 384x192 (colour | depth), got {got}")
+    _write_frames(out, [np.ascontiguousarray(f[:, :192]) for f in frames])
+    write_image(out / "reference_mask.png", HAND_MASKS["kalia-colonoscopy"]().astype(np.uint8) * 255)
+    return {"frames": len(frames), "reference_poses": None,
+            "note": "no intrinsics; 6 fps with cuts between shots (field stop only)"}
+
+
 def _opencv_yaml_matrix(fs, key: str) -> np.ndarray:
     node = fs.getNode(key)
     if node.empty():
@@ -320,6 +338,11 @@ SEQUENCES: dict[str, Sequence] = {s.name: s for s in [
              "no licence stated: not committed", False, 10.0,
              "EndoVis 2017 robotic instruments, 1920x1080 with a rectangular picture in black bars, 20 frames "
              "not in time order", _convert_endovis),
+    Sequence("kalia-colonoscopy", "meghakalia/unsupervised_pose_estimation", "75da29a", "assets/colonoscopy.mp4",
+             "monodepth2's Niantic licence (non-commercial, all rights reserved); frames' origin not stated: "
+             "not committed", False, 6.0,
+             "colonoscopy (in-vivo or ex-vivo, not stated) beside its predicted depth: 600 frames, 192x192 colour, "
+             "a round field stop clipped by all four image edges; no intrinsics", _convert_kalia),
     Sequence("surgt-left", "Cartucho/SurgT_labelling", "abf95a3", "data/video.mp4, data/calibration.yaml",
              "Apache-2.0: committed in benchmarks/data/real/surgt-left/", True, 25.0,
              "stereo endoscopy clip, 10 frames, left view 1280x1024, full-frame picture (no field stop)",

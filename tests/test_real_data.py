@@ -84,3 +84,29 @@ def test_preview_converter_refuses_another_video(tmp_path: Path) -> None:
         container.mux(stream.encode())
     with pytest.raises(SystemExit, match="2678x448"):
         real_data.convert("c3vd-preview", tmp_path, tmp_path / "out")
+
+
+def test_kalia_converter_keeps_the_colour_half(tmp_path: Path) -> None:
+    """colour | depth side by side (192 px each): the frames written are the left half, the mask the fitted circle."""
+    import av
+
+    with av.open(str(tmp_path / "colonoscopy.mp4"), "w") as container:
+        stream = container.add_stream("libx264", rate=6)
+        stream.width, stream.height, stream.pix_fmt = 384, 192, "yuv420p"
+        stream.options = {"crf": "0"}
+        for level in (60, 120, 180):
+            frame = np.zeros((192, 384, 3), np.uint8)
+            frame[:, :192] = level  # colour half
+            frame[:, 192:] = 250  # the depth map beside it
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")))
+        container.mux(stream.encode())
+    record = real_data.convert("kalia-colonoscopy", tmp_path, tmp_path / "out")
+    assert record["frames"] == 3 and not (tmp_path / "out" / "camera.json").exists()
+    for i, level in enumerate((60, 120, 180)):
+        image = read_image(tmp_path / "out" / "frames" / f"{i:06d}.png")
+        assert image.shape == (192, 192, 3) and abs(float(image.mean()) - level) < 3
+    mask = read_image(tmp_path / "out" / "reference_mask.png", grayscale=True) > 127
+    # Circle centre (95.25, 96.0), r 110.6: the image centre is inside, the corners (distance ~135 px) are not,
+    # and the stop clips every border (the middle of each edge is inside).
+    assert mask[96, 96] and not mask[0, 0] and not mask[191, 191] and not mask[0, 191] and not mask[191, 0]
+    assert mask[0, 95] and mask[191, 95] and mask[96, 0] and mask[96, 191]
