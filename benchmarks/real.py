@@ -15,7 +15,8 @@ committed ones are converted into ``--work`` first). Per sequence:
 - ``ate`` (sequences with ``reference.tum``): ATE after Sim(3) alignment as % of the reference
   path length, ours and pycolmap's (SIFT, sequential matching, incremental mapping with our
   working intrinsics held fixed, on the same ingested frames), each on its own registered frames
-  and both on the frames they both registered.
+  and both on the frames they both registered; ``pycolmap`` (sequences without reference poses): the
+  frames it registered on the same ingested frames.
 
 Times depend on the machine's load (recorded beside them): on the shared 2-core machine they
 are not meaningful.
@@ -213,6 +214,14 @@ def run_sequence(name: str, sequence: Path, work: Path, args: argparse.Namespace
                             "train_ssim": s.get("train_ssim"), **rescore_inside_reference(run, sequence)}
     if (sequence / "reference.tum").is_file():
         entry["ate"] = ate(run, sequence, work / "colmap" / name, colmap=not args.no_colmap)
+    elif not args.no_colmap:
+        from arthrosplat.run import RunPaths
+        from slam import _colmap
+
+        # No reference poses: only pycolmap's registered count is kept (its scoring is pointed at our own
+        # trajectory, which it needs to run, and dropped).
+        stamps, _ = _colmap_trajectory(_colmap, RunPaths(run), RunPaths(run).trajectory, work / "colmap" / name)
+        entry["pycolmap"] = {"frames_registered": len(stamps), "frames_total": slam["frames_total"]}
     return entry
 
 
