@@ -14,7 +14,8 @@ import numpy as np
 
 #: Real sequences ``reconstruct`` cannot run on, and why.
 NO_SLAM = {"endonerf-cutting": "static camera", "endonerf-pulling": "static camera",
-           "endovis17-short": "frames not in time order, no intrinsics", "open-cas-liver": "a single frame"}
+           "endovis17-short": "frames not in time order, no intrinsics", "open-cas-liver": "a single frame",
+           "kalia-colonoscopy": "no intrinsics, cuts between shots"}
 MIN_FRAMES_FOR_SLAM = 5
 
 
