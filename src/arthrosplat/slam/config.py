@@ -62,7 +62,22 @@ class SlamConfig:
         blur_history: good frames whose Laplacian variance makes that recent median.
         blur_min_history: frames needed in that history before the blur test applies.
         relocalise_keyframes: recent keyframes tried, newest first, when tracking fails.
+        relocalise_descriptors: when that fails too, match SIFT descriptors of the frame's grid pixels
+            to those every keyframe stored for its map points and solve PnP-RANSAC
+            (``slam.relocalise``): this recovers views that turned or jumped too far for tracking.
+        descriptor_size_px: keypoint diameter of those descriptors.
+        descriptor_ratio: Lowe's ratio test of a descriptor match.
+        relocalise_grid_px: a lost frame is described every this many pixels (a dense grid).
+        relocalise_ransac_iterations: PnP-RANSAC iterations over descriptor matches (many are
+            outliers, unlike tracks).
         reinit_after: consecutive lost frames after which a new map is started.
+        merge_segments: at the end, merge every other map into the largest by a similarity
+            (Sim(3)) when one of its keyframes relocalises there; else their frames stay lost.
+        merge_min_points: fewest PnP inliers of that keyframe for a merge.
+        merge_scale_radius_px: an inlier's depth ratio (the scale) uses the other map's nearest
+            point in that keyframe within this distance.
+        merge_fuse_px: inliers this close to one of the other map's points fuse the two points
+            (they tie the merged maps together in the global bundle adjustment).
         seed: seed of the RANSAC samplers.
     """
 
@@ -102,7 +117,16 @@ class SlamConfig:
     blur_history: int = 30
     blur_min_history: int = 5
     relocalise_keyframes: int = 3
+    relocalise_descriptors: bool = True
+    descriptor_size_px: float = 8.0
+    descriptor_ratio: float = 0.8
+    relocalise_grid_px: int = 2
+    relocalise_ransac_iterations: int = 1000
     reinit_after: int = 10
+    merge_segments: bool = True
+    merge_min_points: int = 20
+    merge_scale_radius_px: float = 6.0
+    merge_fuse_px: float = 1.5
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -119,6 +143,9 @@ class SlamConfig:
             "keyframe_motion_px",
             "init_threshold_px",
             "huber_px",
+            "descriptor_size_px",
+            "merge_scale_radius_px",
+            "merge_fuse_px",
             "max_reprojection_px",
             "ba_tolerance",
             "global_ba_tolerance",
@@ -142,8 +169,17 @@ class SlamConfig:
             "blur_min_history": 1,
             "relocalise_keyframes": 0,
             "reinit_after": 1,
+            "relocalise_grid_px": 1,
+            "relocalise_ransac_iterations": 10,
+            "merge_min_points": 6,
         }
-        shares = ("resample_min_missing_share", "keyframe_similarity", "init_min_track_share", "blur_ratio")
+        shares = (
+            "resample_min_missing_share",
+            "keyframe_similarity",
+            "init_min_track_share",
+            "blur_ratio",
+            "descriptor_ratio",
+        )
         non_negative = (
             "init_min_displacement_px",
             "init_min_median_parallax_deg",
@@ -154,6 +190,14 @@ class SlamConfig:
             (
                 isinstance(self.exclude_speculars, bool),
                 f"exclude_speculars must be true or false, got {self.exclude_speculars!r}",
+            ),
+            (
+                isinstance(self.merge_segments, bool),
+                f"merge_segments must be true or false, got {self.merge_segments!r}",
+            ),
+            (
+                isinstance(self.relocalise_descriptors, bool),
+                f"relocalise_descriptors must be true or false, got {self.relocalise_descriptors!r}",
             ),
             (
                 self.illumination in ("local", "scope", "clahe", "none"),

@@ -37,6 +37,13 @@ from arthrosplat.geometry import invert_pose
 from arthrosplat.slam.bundle import bundle_adjust
 from arthrosplat.slam.config import SlamConfig
 from arthrosplat.slam.multiview import estimate_pose, initialise_two_view, project, triangulate_tracks
+from arthrosplat.slam.relocalise import (
+    Similarity,
+    describe,
+    grid_points,
+    match_descriptors,
+    relocalise_by_descriptors,
+)
 from arthrosplat.slam.sparse_map import SparseMap
 from arthrosplat.slam.tracking import (
     LKTracker,
@@ -113,6 +120,9 @@ class _Segment:
         self.kf_reasons: list[str] = []
         self.kf_tracks: list[tuple[np.ndarray, np.ndarray]] = []  # (track ids, uv) at each keyframe
         self.kf_images: deque = deque(maxlen=max(conf.relocalise_keyframes, 1))  # (kf row, prepared)
+        # Per keyframe: the map points it observed, their pixels and descriptors there (relocalisation).
+        self.kf_descriptors: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self.kf_gray: list[np.ndarray | None] = []  # normalised keyframe images: corners for merging
         self.points = _Grow((3,), np.float64)
         self.colors = _Grow((3,), np.uint8)
         self.point_alive = _Grow((), bool, False)
@@ -139,8 +149,21 @@ class _Segment:
 
     # -- map building ---------------------------------------------------------------------------
     def add_keyframe(
-        self, frame: int, T: np.ndarray, ids: np.ndarray, uv: np.ndarray, rgb: np.ndarray, prepared: Any, reason: str
+        self,
+        frame: int,
+        T: np.ndarray,
+        ids: np.ndarray,
+        uv: np.ndarray,
+        rgb: np.ndarray,
+        prepared: Any,
+        reason: str,
+        gray_n: np.ndarray | None = None,
     ) -> int:
+        """Add a keyframe observing tracks ``ids [n]`` at ``uv [n, 2]``; triangulate what it completes.
+
+        ``gray_n [H, W]`` uint8: the normalised frame, where the descriptors of its map points are
+        computed for relocalisation (none stored when ``None`` or when that is switched off).
+        """
         k = len(self.kf_frames)
         self.kf_frames.append(frame)
         self.kf_T.append(T.copy())
@@ -153,7 +176,28 @@ class _Segment:
         for tid, p in zip(ids[~has], uv[~has]):
             self.pending.setdefault(int(tid), []).append((k, p))
         self._triangulate_pending(ids[~has], rgb)
+        self.kf_descriptors.append(self._describe(ids, uv, gray_n))
+        self.kf_gray.append(gray_n if self.conf.merge_segments else None)
         return k
+
+    def _describe(
+        self, ids: np.ndarray, uv: np.ndarray, gray_n: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(point rows [m], uv [m, 2], descriptors [m, 128])`` of the tracks with a map point."""
+        pts = self.points_of(ids)
+        has = pts >= 0
+        if gray_n is None or not self.conf.relocalise_descriptors or not has.any():
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros((0, 128), dtype=np.float32)
+        return pts[has], uv[has], describe(gray_n, uv[has], self.conf.descriptor_size_px)
+
+    def descriptor_database(self) -> tuple[np.ndarray, np.ndarray]:
+        """Descriptors ``[B, 128]`` of live map points over all keyframes, and their point rows ``[B]``."""
+        if not self.kf_descriptors:
+            return np.zeros((0, 128), dtype=np.float32), np.zeros(0, dtype=np.int64)
+        pts = np.concatenate([p for p, _, _ in self.kf_descriptors])
+        desc = np.concatenate([d for _, _, d in self.kf_descriptors])
+        live = self.point_alive.view[pts] if len(pts) else np.zeros(0, dtype=bool)
+        return desc[live], pts[live]
 
     def _add_obs(self, pts: np.ndarray, kfs: np.ndarray, uv: np.ndarray) -> None:
         self.obs_pt.extend(pts)
@@ -280,6 +324,45 @@ class _Segment:
         sel = np.flatnonzero(pts >= 0)
         return sel, self.points.view[pts[sel]], uv[sel]
 
+    def absorb(self, other: _Segment, sim: Similarity, fused_other: np.ndarray, fused_self: np.ndarray) -> None:
+        """Append ``other`` mapped into this world by ``sim``; its points ``fused_other [m]`` become
+        this map's ``fused_self [m]`` (their observations then tie the two maps in BA)."""
+        pt_off, kf_off, tr_off = self.points.n, len(self.kf_frames), self.track_point.n
+        pt_map = np.arange(other.points.n, dtype=np.int64) + pt_off
+        pt_map[fused_other] = fused_self
+        self.points.extend(sim.apply(other.points.view))
+        self.colors.extend(other.colors.view)
+        alive = other.point_alive.view.copy()
+        alive[fused_other] = False
+        self.point_alive.extend(alive)
+        self.obs_pt.extend(pt_map[other.obs_pt.view])
+        self.obs_kf.extend(other.obs_kf.view + kf_off)
+        self.obs_uv.extend(other.obs_uv.view)
+        self.obs_valid.extend(other.obs_valid.view)
+        tp = other.track_point.view
+        self.track_point.extend(np.where(tp >= 0, pt_map[np.maximum(tp, 0)], -1))
+        self.kf_frames.extend(other.kf_frames)
+        self.kf_T.extend(sim.apply_to_pose(T) for T in other.kf_T)
+        self.kf_reasons.extend(other.kf_reasons)
+        self.kf_tracks.extend((ids + tr_off, uv) for ids, uv in other.kf_tracks)
+        self.kf_descriptors.extend((pt_map[p], uv, d) for p, uv, d in other.kf_descriptors)
+        for f, (ids, uv) in other.frame_tracks.items():
+            self.frame_tracks.setdefault(f, (ids + tr_off, uv))
+        for f, T in other.poses.items():
+            self.poses.setdefault(f, sim.apply_to_pose(T))
+        self.init_failed.extend(other.init_failed)
+        # Keyframes in frame order again (the sparse model's images, the anchor of global BA).
+        order = np.argsort(self.kf_frames, kind="stable")
+        new_of_old = np.empty(len(order), dtype=np.int64)
+        new_of_old[order] = np.arange(len(order))
+        self.kf_gray.extend(other.kf_gray)
+        for name in ("kf_frames", "kf_T", "kf_reasons", "kf_tracks", "kf_descriptors", "kf_gray"):
+            values = getattr(self, name)
+            setattr(self, name, [values[k] for k in order])
+        self.obs_kf.data[: self.obs_kf.n] = new_of_old[self.obs_kf.view]
+        self.kf_images.clear()
+        self.pending.clear()
+
     def sparse_map(self) -> tuple[SparseMap, np.ndarray]:
         """The map with live points renumbered; also the new row of every old point (−1 if dropped)."""
         alive = self.point_alive.view.copy()
@@ -352,6 +435,7 @@ class _TrackingState:
     consecutive_lost: int = 0
     last_kf_frame: int = -1
     relocalisations: int = 0
+    relocalisation_kinds: dict[str, int] = field(default_factory=dict)  # "tracks" / "descriptors" → count
     reinitialisations: int = 0
     keyframe_reasons: dict[str, int] = field(default_factory=dict)
     cpu_front_end: float = 0.0  # process CPU seconds of quality check, tracking and PnP (all threads)
@@ -569,7 +653,19 @@ def _initialise(
         )
     if init is not None:
         _initialise_map(
-            seg, init, ids, st.ref_ids, st.ref_uv, ref_sel, uv, st.ref_frame, frame, ctx.images, ctx.indices, prepared
+            seg,
+            init,
+            ids,
+            st.ref_ids,
+            st.ref_uv,
+            ref_sel,
+            uv,
+            st.ref_frame,
+            frame,
+            ctx.images,
+            ctx.indices,
+            prepared,
+            gray_n,
         )
         st.last_kf_frame = frame
         st.count_keyframes("init", 2)
@@ -616,11 +712,19 @@ def _localise(
     else:
         t0 = time.perf_counter()
         reloc = _relocalise(seg, conf, ctx.tracker, prepared, T_pred, st.track_mask)
+        kind = "tracks"
+        if reloc is None and conf.relocalise_descriptors:
+            reloc = _relocalise_descriptors(seg, conf, gray_n, st.track_mask)
+            kind = "descriptors"
         st.add_time("relocalisation", t0)
         if reloc is not None:
             est, ids, uv = reloc
             relocalised = True
             st.relocalisations += 1
+            st.relocalisation_kinds[kind] = st.relocalisation_kinds.get(kind, 0) + 1
+            log.debug("frame %d relocalised by %s: %d inliers", frame, kind, len(ids))
+        else:
+            log.debug("frame %d lost: %d tracks, %d with a map point, PnP and relocalisation failed", frame, len(ids), len(sel))
     if est is None:
         st.consecutive_lost += 1
         st.lost[frame] = "tracking"
@@ -663,7 +767,7 @@ def _keyframe_decision(
             reason = "motion"
     if reason is not None:
         ids, uv = _resample(seg, conf, gray_n, st.track_mask, frame, ids, uv)
-        seg.add_keyframe(frame, located.est.T_cam_world, ids, uv, rgb, prepared, reason)
+        seg.add_keyframe(frame, located.est.T_cam_world, ids, uv, rgb, prepared, reason, gray_n)
         seg.bundle(conf.ba_window, conf.ba_iterations, tolerance=conf.ba_tolerance)
         st.set_anchor(prepared, ids, uv)
         st.last_kf_frame = frame
@@ -683,10 +787,11 @@ def _finish(ctx: _Inputs, st: _TrackingState) -> SlamResult:
     every tracked frame against the final map."""
     conf, indices, lost = ctx.conf, ctx.indices, st.lost
     best = max(st.segments, key=lambda s: len(s.poses) if s.initialised else -1)
+    merged = _merge_segments(best, [s for s in st.segments if s is not best and s.initialised], conf, ctx.fov_track_mask)
     for s in st.segments:
         frames = set(s.frame_tracks) | set(s.poses) | set(s.init_failed)
         for f in frames:
-            if s is not best and f not in lost:
+            if s is not best and s not in merged and f not in lost:
                 lost[f] = "other-segment"
     for f in best.init_failed:
         if f not in best.poses:
@@ -722,7 +827,9 @@ def _finish(ctx: _Inputs, st: _TrackingState) -> SlamResult:
         "mean_reprojection_error_px": float(errors.mean()) if len(errors) else None,
         "median_reprojection_error_px": float(np.median(errors)) if len(errors) else None,
         "segments": len([s for s in st.segments if s.initialised]),
+        "segments_merged": len(merged),
         "relocalisations": st.relocalisations,
+        "relocalisations_by": dict(st.relocalisation_kinds),
         "reinitialisations": st.reinitialisations,
         "keyframe_reasons": st.keyframe_reasons,
         "timings_s": {k: round(v, 3) for k, v in st.timings.items()},
@@ -736,6 +843,102 @@ def _finish(ctx: _Inputs, st: _TrackingState) -> SlamResult:
         tracks=_track_arrays(best, new_row),
         stats=stats,
     )
+
+
+def _merge_segments(
+    best: _Segment, others: list[_Segment], conf: SlamConfig, track_mask: np.ndarray
+) -> list[_Segment]:
+    """Merge into ``best`` every segment one of whose keyframes relocalises in ``best``'s map;
+    returns the merged segments (see :func:`_similarity_between`). A merge grows ``best``'s
+    descriptors, so the segments left over are tried again until none merges."""
+    merged: list[_Segment] = []
+    if not conf.merge_segments:
+        return merged
+    pending = sorted(others, key=lambda s: len(s.poses), reverse=True)
+    progress = True
+    while pending and progress:
+        progress = False
+        for other in list(pending):
+            sim, pairs = _similarity_between(other, best, conf, track_mask)
+            if sim is None:
+                continue
+            log.info(
+                "merged a segment of %d frames (%d fused points, scale %.3f)", len(other.poses), len(pairs), sim.scale
+            )
+            best.absorb(other, sim, pairs[:, 0], pairs[:, 1])
+            merged.append(other)
+            pending.remove(other)
+            progress = True
+    return merged
+
+
+def _similarity_between(
+    other: _Segment, best: _Segment, conf: SlamConfig, track_mask: np.ndarray
+) -> tuple[Similarity | None, np.ndarray]:
+    """The similarity taking ``other``'s world into ``best``'s and the point pairs to fuse
+    ``[m, 2]`` (other's row, best's row), or ``(None, empty)``.
+
+    Each keyframe of ``other`` is relocalised in ``best``'s map as a lost frame would be (its
+    grid pixels' descriptors matched to ``best``'s map points, PnP-RANSAC); the keyframe with most
+    inliers gives the rotation and translation. The scale is the median ratio of depths in that
+    keyframe: of each inlier's ``best`` point, over that of ``other``'s nearest map point seen
+    there within ``merge_scale_radius_px``. Pairs closer than ``merge_fuse_px`` are fused.
+    """
+    none = (None, np.zeros((0, 2), dtype=np.int64))
+    db, db_pts = best.descriptor_database()
+    found = None
+    for k, gray in enumerate(other.kf_gray):
+        if gray is None:
+            continue
+        corners = grid_points(track_mask, conf.relocalise_grid_px)
+        match = relocalise_by_descriptors(
+            best.K,
+            gray,
+            corners,
+            db,
+            db_pts,
+            best.points.view,
+            size_px=conf.descriptor_size_px,
+            ratio=conf.descriptor_ratio,
+            threshold_px=conf.pnp_threshold_px,
+            min_inliers=conf.merge_min_points,
+            iterations=conf.relocalise_ransac_iterations,
+            seed=conf.seed,
+        )
+        if match is not None and (found is None or match.est.inliers.sum() > found[1].est.inliers.sum()):
+            found = (k, match)
+    if found is None:
+        log.debug("segment of %d frames: no keyframe relocalises in the main map", len(other.poses))
+        return none
+    k, match = found
+    inl = match.est.inliers
+    corner_uv, targets = match.uv[inl], match.points[inl]
+    own_pts, own_uv, _ = other.kf_descriptors[k]
+    live = other.point_alive.view[own_pts] if len(own_pts) else np.zeros(0, dtype=bool)
+    own_pts, own_uv = own_pts[live], own_uv[live]
+    if len(own_pts) == 0:
+        return none
+    dist = np.linalg.norm(corner_uv[:, None] - own_uv[None], axis=2)
+    nearest = np.argmin(dist, axis=1)
+    near = dist[np.arange(len(corner_uv)), nearest]
+    T_other, T_best = other.kf_T[k], match.est.T_cam_world
+    z_other = (other.points.view[own_pts[nearest]] @ T_other[:3, :3].T + T_other[:3, 3])[:, 2]
+    z_best = (best.points.view[targets] @ T_best[:3, :3].T + T_best[:3, 3])[:, 2]
+    usable = (near < conf.merge_scale_radius_px) & (z_other > 0) & (z_best > 0)
+    if usable.sum() < conf.merge_min_points // 2:
+        log.debug("segment of %d frames: relocalised, but too few points for the scale", len(other.poses))
+        return none
+    scale = float(np.median(z_best[usable] / z_other[usable]))
+    # x (other's world) → keyframe k's camera → scaled → best's world through the PnP pose.
+    T_world_cam = invert_pose(T_best)
+    R = T_world_cam[:3, :3] @ T_other[:3, :3]
+    t = T_world_cam[:3, :3] @ (scale * T_other[:3, 3]) + T_world_cam[:3, 3]
+    fuse = near < conf.merge_fuse_px
+    pairs = np.column_stack([own_pts[nearest[fuse]], targets[fuse]])
+    # One partner per point on either side.
+    pairs = pairs[np.unique(pairs[:, 0], return_index=True)[1]]
+    pairs = pairs[np.unique(pairs[:, 1], return_index=True)[1]]
+    return Similarity(scale, R, t, usable), pairs
 
 
 def _track_arrays(seg: _Segment, new_row: np.ndarray) -> dict[str, np.ndarray]:
@@ -765,7 +968,7 @@ class NoMapError(Exception):
 
 
 def _initialise_map(
-    seg: _Segment, init, ids, ref_ids, ref_uv, ref_sel, uv, ref_frame, frame, images, indices, prepared
+    seg: _Segment, init, ids, ref_ids, ref_uv, ref_sel, uv, ref_frame, frame, images, indices, prepared, gray_n
 ) -> None:
     """Turn a two-view initialisation into the first two keyframes and their points."""
     good = init.good
@@ -785,7 +988,7 @@ def _initialise_map(
     seg.poses[ref_frame] = T0
     seg.poses[frame] = T1
     seg.add_keyframe(ref_frame, T0, ref_ids[ref_sel], ref_uv[ref_sel], rgb_ref, None, "init")
-    seg.add_keyframe(frame, T1, ids, uv, rgb_cur, prepared, "init")
+    seg.add_keyframe(frame, T1, ids, uv, rgb_cur, prepared, "init", gray_n)
     seg.bundle(None, seg.conf.ba_iterations, tolerance=seg.conf.global_ba_tolerance)
 
 
@@ -877,6 +1080,36 @@ def _relocalise(
         ids = kf_ids[sel][ok][est.inliers]
         return est, ids, uv[ok][est.inliers]
     return None
+
+
+def _relocalise_descriptors(seg: _Segment, conf: SlamConfig, gray_n: np.ndarray, track_mask: np.ndarray):
+    """Match the frame's grid pixels to every keyframe's map-point descriptors and solve PnP-RANSAC.
+
+    Returns ``(pose estimate, track ids [n], uv [n, 2])`` with one new track per matched inlier
+    point (tracking restarts from them), or ``None``.
+    """
+    database, db_points = seg.descriptor_database()
+    corners = grid_points(track_mask, conf.relocalise_grid_px)
+    match = relocalise_by_descriptors(
+        seg.K,
+        gray_n,
+        corners,
+        database,
+        db_points,
+        seg.points.view,
+        size_px=conf.descriptor_size_px,
+        ratio=conf.descriptor_ratio,
+        threshold_px=conf.pnp_threshold_px,
+        min_inliers=conf.min_pnp_inliers,
+        iterations=conf.relocalise_ransac_iterations,
+        seed=conf.seed,
+    )
+    if match is None:
+        return None
+    inl = match.est.inliers
+    ids = seg.new_tracks(int(inl.sum()))
+    seg.track_point.data[ids] = match.points[inl]
+    return match.est, ids, match.uv[inl]
 
 
 def _final_localisation(seg: _Segment, conf: SlamConfig, smap: SparseMap, new_row: np.ndarray) -> dict[int, np.ndarray]:
