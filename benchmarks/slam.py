@@ -1,8 +1,9 @@
-"""SLAM benchmark: our SLAM against pycolmap's sparse SfM on the phantom's four motion types.
+"""SLAM benchmark: our SLAM against pycolmap's sparse SfM on the phantom's motion types.
 
-For each motion (``common``, ``pivot``, ``inout``, ``roll``) a phantom sequence is rendered (once;
-cached in ``--work``), ingested, and reconstructed twice from the same working-resolution frames
-and intrinsics:
+For each motion (``common``, ``pivot``, ``inout``, ``roll``; ``orbit`` on request: the scripted
+swing around the ACL with its fast sweeps) a phantom sequence is rendered (once; cached in
+``--work``), ingested, and reconstructed twice from the same working-resolution frames and
+intrinsics:
 
 - ours: ``arthrosplat.slam.stage.main`` with the default ``SlamConfig``;
 - pycolmap 4.2.1: SIFT extraction (one PINHOLE camera with the known intrinsics), sequential
@@ -11,12 +12,16 @@ and intrinsics:
 Both trajectories are scored with ``arthrosplat.evaluate.trajectory`` (ATE after Sim(3)
 alignment, mm). Written per motion and method: frames registered, models (COLMAP may split the
 sequence; its largest model is scored), ATE, wall and CPU seconds; for ours also the
-tracking + PnP rate. ``--ba`` adds a bundle-adjustment solver comparison (our LM/Schur against
+tracking + PnP rate, the relocalisations and the merged segments. ``--baseline`` runs ours without
+relocalisation by descriptors and segment merging, and with the earlier ``reinit_after`` of 10
+(the SLAM before issue 16). ``--ba`` adds a bundle-adjustment solver comparison (our LM/Schur against
 SciPy's ``least_squares``) on a synthetic problem.
 
 Usage::
 
     .venv/bin/python benchmarks/slam.py --json benchmarks/results/slam.json [--frames 150] [--work DIR]
+    .venv/bin/python benchmarks/slam.py --json OUT --skip-colmap --motions orbit --frames 120 --fps 15 \
+        --width 192 --height 160
 
 Timings depend on the machine and on its load (reported in the JSON): compare the two methods
 within one run of this script, not across machines.
@@ -38,13 +43,14 @@ from pathlib import Path
 import numpy as np
 
 MOTIONS = ("common", "pivot", "inout", "roll")
+EXTRA_MOTIONS = ("orbit",)
 
 
-def _phantom(work: Path, motion: str, frames: int, seed: int) -> Path:
+def _phantom(work: Path, motion: str, frames: int, seed: int, width: int, height: int, fps: float) -> Path:
     from arthrosplat.phantom import PhantomConfig, generate_or_reuse
 
-    out = work / f"phantom-{motion}-{frames}-s{seed}"
-    generate_or_reuse(out, PhantomConfig(frames=frames, motion=motion, seed=seed))
+    out = work / f"phantom-{motion}-{frames}-s{seed}-{width}x{height}-{fps:g}fps"
+    generate_or_reuse(out, PhantomConfig(frames=frames, motion=motion, seed=seed, width=width, height=height, fps=fps))
     return out
 
 
@@ -58,13 +64,14 @@ def _ingest(phantom: Path, run_dir: Path):
     return paths
 
 
-def _ours(paths, gt: Path) -> dict:
+def _ours(paths, gt: Path, baseline: bool) -> dict:
     from arthrosplat.evaluate.trajectory import evaluate_trajectory_files
     from arthrosplat.slam.config import SlamConfig
     from arthrosplat.slam.stage import main
 
+    conf = SlamConfig(relocalise_descriptors=False, merge_segments=False, reinit_after=10) if baseline else SlamConfig()
     wall, cpu = time.perf_counter(), time.process_time()
-    summary = main(SlamConfig(), paths, force=True)
+    summary = main(conf, paths, force=True)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     metrics = evaluate_trajectory_files(paths.trajectory, gt)
     timings = summary["timings_s"]
@@ -76,7 +83,11 @@ def _ours(paths, gt: Path) -> dict:
         "keyframes": summary["keyframes"],
         "points": summary["points"],
         "mean_reprojection_error_px": summary["mean_reprojection_error_px"],
+        "segments_merged": summary.get("segments_merged", 0),
+        "relocalisations": summary["relocalisations"],
+        "relocalisations_by": summary.get("relocalisations_by", {}),
         "ate_rmse_mm": metrics["ate_rmse"],
+        "ate_percent_of_path": 100.0 * metrics["ate_rmse"] / metrics["gt_path_length"],
         "rpe_trans_rmse_mm": metrics["rpe_trans_rmse"],
         "rpe_rot_rmse_deg": metrics["rpe_rot_rmse_deg"],
         "wall_s": round(wall, 3),
@@ -194,12 +205,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", required=True, metavar="OUT", help="result file to write")
     parser.add_argument("--frames", type=int, default=150, help="frames per phantom sequence (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="phantom seed (default: %(default)s)")
-    parser.add_argument("--motions", nargs="+", default=list(MOTIONS), choices=MOTIONS, help="motion types to run")
+    parser.add_argument("--motions", nargs="+", default=list(MOTIONS), choices=MOTIONS + EXTRA_MOTIONS,
+                        help="motion types to run (default: %(default)s)")
+    parser.add_argument("--width", type=int, default=384, help="phantom width, px (default: %(default)s)")
+    parser.add_argument("--height", type=int, default=320, help="phantom height, px (default: %(default)s)")
+    parser.add_argument("--fps", type=float, default=25.0, help="phantom frame rate (default: %(default)s)")
+    parser.add_argument("--baseline", action="store_true",
+                        help="ours without descriptor relocalisation and segment merging (the SLAM before issue 16)")
     parser.add_argument("--work", default="/tmp/arthrosplat-bench-slam",
                         help="folder for phantoms (reused) and runs (default: %(default)s)")
     parser.add_argument("--skip-colmap", action="store_true", help="run only our SLAM")
     parser.add_argument("--ba", action="store_true", help="also compare the bundle-adjustment solvers")
-    parser.add_argument("--colmap-motions", nargs="+", choices=MOTIONS,
+    parser.add_argument("--colmap-motions", nargs="+", choices=MOTIONS + EXTRA_MOTIONS,
                         help="motions on which to run pycolmap too (default: all that are run)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
@@ -211,14 +228,15 @@ def main(argv: list[str] | None = None) -> int:
             "platform": platform.platform(), "processor": platform.processor() or platform.machine(),
             "cpu_count": os.cpu_count(), "load_average_start": os.getloadavg(),
         },
-        "config": {"frames": args.frames, "seed": args.seed, "resolution": "384x320"},
+        "config": {"frames": args.frames, "seed": args.seed, "resolution": f"{args.width}x{args.height}",
+                   "fps": args.fps, "baseline": args.baseline},
         "motions": {},
     }
     for motion in args.motions:
-        phantom = _phantom(work, motion, args.frames, args.seed)
-        paths = _ingest(phantom, work / f"run-{motion}")
+        phantom = _phantom(work, motion, args.frames, args.seed, args.width, args.height, args.fps)
+        paths = _ingest(phantom, work / f"run-{phantom.name}")
         gt = phantom / "gt" / "trajectory.tum"
-        entry = {"ours": _ours(paths, gt)}
+        entry = {"ours": _ours(paths, gt, args.baseline)}
         if not args.skip_colmap and (args.colmap_motions is None or motion in args.colmap_motions):
             entry["pycolmap"] = _colmap(paths, gt, work / f"colmap-{motion}")
             entry["speedup_wall"] = round(entry["pycolmap"]["wall_s"] / entry["ours"]["wall_s"], 2)

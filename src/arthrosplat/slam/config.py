@@ -122,7 +122,7 @@ class SlamConfig:
     descriptor_ratio: float = 0.8
     relocalise_grid_px: int = 2
     relocalise_ransac_iterations: int = 1000
-    reinit_after: int = 10
+    reinit_after: int = 2
     merge_segments: bool = True
     merge_min_points: int = 20
     merge_scale_radius_px: float = 6.0

@@ -41,7 +41,6 @@ from arthrosplat.slam.relocalise import (
     Similarity,
     describe,
     grid_points,
-    match_descriptors,
     relocalise_by_descriptors,
 )
 from arthrosplat.slam.sparse_map import SparseMap
@@ -724,7 +723,12 @@ def _localise(
             st.relocalisation_kinds[kind] = st.relocalisation_kinds.get(kind, 0) + 1
             log.debug("frame %d relocalised by %s: %d inliers", frame, kind, len(ids))
         else:
-            log.debug("frame %d lost: %d tracks, %d with a map point, PnP and relocalisation failed", frame, len(ids), len(sel))
+            log.debug(
+                "frame %d lost: %d tracks, %d with a map point; PnP and relocalisation failed",
+                frame,
+                len(ids),
+                len(sel),
+            )
     if est is None:
         st.consecutive_lost += 1
         st.lost[frame] = "tracking"
@@ -787,7 +791,8 @@ def _finish(ctx: _Inputs, st: _TrackingState) -> SlamResult:
     every tracked frame against the final map."""
     conf, indices, lost = ctx.conf, ctx.indices, st.lost
     best = max(st.segments, key=lambda s: len(s.poses) if s.initialised else -1)
-    merged = _merge_segments(best, [s for s in st.segments if s is not best and s.initialised], conf, ctx.fov_track_mask)
+    others = [s for s in st.segments if s is not best and s.initialised]
+    merged = _merge_segments(best, others, conf, ctx.fov_track_mask)
     for s in st.segments:
         frames = set(s.frame_tracks) | set(s.poses) | set(s.init_failed)
         for f in frames:
