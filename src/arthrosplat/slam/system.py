@@ -10,13 +10,15 @@ nothing of run folders. It processes frames in input order:
 3. *Initialisation*: until a map exists, the tracks since a reference frame are tested for a
    two-view initialisation with enough parallax.
 4. *Localisation*: PnP-RANSAC on tracked map points. On failure, relocalisation tracks the
-   recent keyframes' map points into the frame directly; after ``reinit_after`` consecutive
+   recent keyframes' map points into the frame directly, then matches descriptors of the
+   frame to all keyframes' map points (``slam.relocalise``); after ``reinit_after`` consecutive
    failures a new map (segment) is started.
 5. *Keyframes* by point-set similarity (share of the last keyframe's tracks still tracked) and
    mean pixel motion of those shared tracks; at a keyframe new points are sampled, tracks seen
    in two keyframes triangulated, and a sliding window of keyframes bundle-adjusted.
-6. *Finish*: global BA over all keyframes of the largest segment, point filtering, and every
-   tracked frame re-localised against the final map.
+6. *Finish*: the other segments that relocalise in the largest are merged into it by a
+   similarity, then global BA over all its keyframes, point filtering, and every tracked frame
+   re-localised against the final map.
 """
 
 from __future__ import annotations
@@ -787,8 +789,8 @@ def _keyframe_decision(
 
 
 def _finish(ctx: _Inputs, st: _TrackingState) -> SlamResult:
-    """Keep the segment that registered the most frames, bundle-adjust it globally and localise
-    every tracked frame against the final map."""
+    """Keep the segment that registered the most frames, merge into it the segments that
+    relocalise there, bundle-adjust it globally and localise every tracked frame against the final map."""
     conf, indices, lost = ctx.conf, ctx.indices, st.lost
     best = max(st.segments, key=lambda s: len(s.poses) if s.initialised else -1)
     others = [s for s in st.segments if s is not best and s.initialised]
