@@ -139,3 +139,54 @@ def test_similarity_moves_poses_and_points_together():
     assert np.all(z > 0)
     np.testing.assert_allclose(uv2, uv, atol=1e-9)
     np.testing.assert_allclose(z2, 2.5 * z, rtol=1e-9)
+
+
+def test_merge_recovers_a_known_similarity():
+    """Two maps of one plane, the second in a world scaled, turned and moved by a known Sim(3),
+    its keyframe rolled by 120° from the first's: the merge's similarity is the known one."""
+    from arthrosplat.camera import Camera
+    from arthrosplat.slam.config import SlamConfig
+    from arthrosplat.slam.system import _Segment, _similarity_between
+
+    conf = SlamConfig()
+    camera = Camera(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    texture, mask = _texture(), _disc()
+    R_b = Rotation.from_euler("zx", [120.0, 6.0], degrees=True).as_matrix()
+    T_a, T_b = np.eye(4), make_pose(R_b, np.array([1.0, -0.6, 0.8]))
+    known = Similarity(0.4, Rotation.random(random_state=5).as_matrix(), np.array([3.0, -1.0, 2.0]), np.ones(1, bool))
+
+    def segment(T_world: np.ndarray, view: np.ndarray, to_own_world) -> _Segment:
+        seg = _Segment(conf, camera, {})
+        uv = sample_points(view, mask, np.zeros((0, 2)), 400, 6)
+        rays = np.column_stack([(uv - K[:2, 2]) / K[0, 0], np.ones(len(uv))])
+        # On the plane z = DEPTH of the first map's world, seen from camera T_world.
+        R, t = T_world[:3, :3], T_world[:3, 3]
+        centre, dirs = -R.T @ t, rays @ R
+        xyz = centre + dirs * ((DEPTH - centre[2]) / dirs[:, 2])[:, None]
+        own = to_own_world(xyz)
+        seg.points.extend(own)
+        seg.point_alive.extend(np.ones(len(own), dtype=bool))
+        seg.kf_frames.append(0)
+        seg.kf_descriptors.append((np.arange(len(uv)), uv, describe(view, uv, conf.descriptor_size_px)))
+        seg.kf_gray.append(view)
+        return seg
+
+    best = segment(T_a, _render(texture, T_a), lambda y: y)
+    # x = Rᵀ (y − t) / s: the second map's own world; its camera pose there follows.
+    other = segment(T_b, _render(texture, T_b), lambda y: (y - known.t) @ known.R / known.scale)
+    other.kf_T.append(make_pose(R_b @ known.R, (R_b @ known.t + T_b[:3, 3]) / known.scale))
+    sim, pairs = _similarity_between(other, best, conf, mask)
+    assert sim is not None
+    assert abs(sim.scale / known.scale - 1) < 0.03
+    dR = sim.R @ known.R.T
+    assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) < 1.5
+    # Mapped through the estimate, the second map's points land on the plane where they belong.
+    truth = known.apply(other.points.view)
+    print(
+        f"scale {sim.scale:.4f} (known {known.scale}), point error "
+        f"{np.median(np.linalg.norm(sim.apply(other.points.view) - truth, axis=1)):.4f} mm, {len(pairs)} fused"
+    )
+    assert np.median(np.linalg.norm(sim.apply(other.points.view) - truth, axis=1)) < 0.3
+    # Fused pairs are the same place on the plane in both maps.
+    assert len(pairs) >= 10
+    assert np.median(np.linalg.norm(truth[pairs[:, 0]] - best.points.view[pairs[:, 1]], axis=1)) < 0.3
