@@ -67,6 +67,39 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         help="densification stops growing at this many Gaussians (default: %(default)s)",
     )
     group.add_argument(
+        "--strategy",
+        choices=("default", "budget"),
+        default=D("strategy"),
+        help="who changes the set of Gaussians: default = 3DGS clone/split/prune up to --max-gaussians, "
+        "budget = exactly --budget Gaussians, grown where the gradient is, dead ones relocated "
+        "(3DGS-MCMC / Taming 3DGS; docs/training.md, 'Budget') (default: %(default)s)",
+    )
+    group.add_argument(
+        "--budget",
+        type=int,
+        default=D("budget.budget"),
+        metavar="N",
+        help="Gaussian count the budget strategy reaches exactly (default: %(default)s)",
+    )
+    group.add_argument(
+        "--schedule",
+        choices=("fixed", "scene"),
+        default=D("schedule"),
+        help="fixed = --iterations and --max-gaussians/--budget as given; scene = both scaled with the "
+        "training keyframes, FOV pixels and image detail (default: %(default)s)",
+    )
+    group.add_argument(
+        "--prune-floaters",
+        dest="prune_floaters",
+        action="store_true",
+        default=D("prune_floaters"),
+        help="remove (or, with --strategy budget, relocate) Gaussians that other keyframes' pseudo depth "
+        "sees through (default: %(default)s)",
+    )
+    group.add_argument(
+        "--no-prune-floaters", dest="prune_floaters", action="store_false", help="keep floaters (see above)"
+    )
+    group.add_argument(
         "--sh-degree",
         type=int,
         default=D("sh_degree"),
@@ -178,6 +211,9 @@ def train_config_from_args(args: argparse.Namespace) -> Any:
         ("train_seed", "seed"),
         ("train_device", "device"),
         ("photometric", "photometric"),
+        ("strategy", "strategy"),
+        ("schedule", "schedule"),
+        ("prune_floaters", "prune_floaters"),
     ):
         value = given(getattr(args, option, None))
         if value is not None:
@@ -196,6 +232,8 @@ def train_config_from_args(args: argparse.Namespace) -> Any:
         changes["losses"] = replace(changes.get("losses", conf.losses), robust_percentile=args.robust_percentile)
     if given(args.max_gaussians) is not None:
         changes["densify"] = replace(conf.densify, max_gaussians=args.max_gaussians)
+    if given(getattr(args, "budget", None)) is not None:
+        changes["budget"] = replace(conf.budget, budget=args.budget)
     conf = replace(conf, **changes)  # the strategy's seed follows ``seed`` (TrainConfig.__post_init__)
     conf.validate()
     return conf

@@ -19,6 +19,9 @@ centres drawn from the Gaussian, scales / 1.6); then Gaussians with opacity belo
 ``prune_opa`` (and, after the first opacity reset, larger than ``prune_scale3d`` × scene
 scale) are removed. Every ``reset_every`` steps all opacities are clamped to 2 × ``prune_opa``.
 ``max_gaussians`` caps growth (the strongest gradients win), which bounds the CPU time per step.
+With ``state["floater_views"]`` (``TrainConfig.prune_floaters``) the prune step also removes the
+floaters of :func:`arthrosplat.splat.visibility.floaters`. The fixed-budget alternative is
+:class:`arthrosplat.splat.budget.BudgetStrategy`.
 Split noise comes from a generator seeded by ``(seed, step)``, so resuming reproduces it.
 """
 
@@ -62,13 +65,7 @@ class DensifyStrategy:
         return {"grad2d": None, "count": None, "scene_scale": float(scene_scale)}
 
     def check_sanity(self, params: Params, optimizers: Optimizers) -> None:
-        """Every parameter needs its own optimizer holding exactly that tensor."""
-        for name in ("means", "quats", "scales", "opacities"):
-            if name not in params:
-                raise ValueError(f"strategy needs parameter {name!r}")
-        for name, param in params.items():
-            if name not in optimizers or optimizers[name].param_groups[0]["params"][0] is not param:
-                raise ValueError(f"parameter {name!r} has no optimizer of its own")
+        check_sanity(params, optimizers)
 
     def step_pre_backward(
         self, params: Params, optimizers: Optimizers, state: dict[str, Any], step: int, info: dict[str, Any]
@@ -87,7 +84,7 @@ class DensifyStrategy:
         report = {"cloned": 0, "split": 0, "pruned": 0, "reset": 0}
         if step >= self.refine_stop_iter:
             return report
-        self._accumulate(params, state, info)
+        accumulate_screen_gradients(params, state, info)
         if step > self.refine_start_iter and step % self.refine_every == 0:
             report["cloned"], report["split"] = self._grow(params, optimizers, state, step)
             report["pruned"] = self._prune(params, optimizers, state, step)
@@ -98,31 +95,6 @@ class DensifyStrategy:
             self._reset_opacity(params, optimizers)
             report["reset"] = 1
         return report
-
-    # --- bookkeeping -------------------------------------------------------------------------
-    def _accumulate(self, params: Params, state: dict[str, Any], info: dict[str, Any]) -> None:
-        n = len(params["means"])
-        if state["grad2d"] is None or len(state["grad2d"]) != n:
-            state["grad2d"] = torch.zeros(n, device=params["means"].device)
-            state["count"] = torch.zeros(n, device=params["means"].device)
-        grad = info["means2d"].grad
-        if grad is None:
-            return
-        grad = grad.detach().clone()
-        grad[..., 0] *= info["width"] / 2.0 * info["n_cameras"]
-        grad[..., 1] *= info["height"] / 2.0 * info["n_cameras"]
-        radii = info["radii"]
-        if radii.dim() == grad.dim():  # gsplat ≥ 1.5 gives [.., 2] radii
-            radii = radii.amax(dim=-1)
-        norms = grad.norm(dim=-1)
-        if "gaussian_ids" in info and info["gaussian_ids"] is not None and grad.dim() == 2:
-            ids = info["gaussian_ids"].long()  # packed layout: one row per visible (camera, Gaussian)
-        else:
-            visible = radii > 0  # [C, N]
-            ids = visible.nonzero()[:, -1]
-            norms = norms[visible]
-        state["grad2d"].index_add_(0, ids, norms.float())
-        state["count"].index_add_(0, ids, torch.ones_like(norms, dtype=torch.float32))
 
     # --- growth ------------------------------------------------------------------------------
     def _grow(self, params: Params, optimizers: Optimizers, state: dict[str, Any], step: int) -> tuple[int, int]:
@@ -153,6 +125,10 @@ class DensifyStrategy:
     def _prune(self, params: Params, optimizers: Optimizers, state: dict[str, Any], step: int) -> int:
         opacity = torch.sigmoid(params["opacities"].detach())
         remove = opacity < self.prune_opa
+        if state.get("floater_views"):
+            from arthrosplat.splat.visibility import floaters
+
+            remove |= floaters(params["means"].detach(), state["floater_views"])
         if step > self.reset_every:
             remove |= torch.exp(params["scales"].detach()).amax(dim=-1) > self.prune_scale3d * state["scene_scale"]
         n_remove = int(remove.sum())
@@ -170,6 +146,42 @@ class DensifyStrategy:
             lambda name, key, s: torch.zeros_like(s),
             names=["opacities"],
         )
+
+
+def check_sanity(params: Params, optimizers: Optimizers) -> None:
+    """Every parameter needs its own optimizer holding exactly that tensor."""
+    for name in ("means", "quats", "scales", "opacities"):
+        if name not in params:
+            raise ValueError(f"strategy needs parameter {name!r}")
+    for name, param in params.items():
+        if name not in optimizers or optimizers[name].param_groups[0]["params"][0] is not param:
+            raise ValueError(f"parameter {name!r} has no optimizer of its own")
+
+
+def accumulate_screen_gradients(params: Params, state: dict[str, Any], info: dict[str, Any]) -> None:
+    """Add each visible Gaussian's screen-space gradient norm to ``state["grad2d"]`` and one to ``state["count"]``."""
+    n = len(params["means"])
+    if state["grad2d"] is None or len(state["grad2d"]) != n:
+        state["grad2d"] = torch.zeros(n, device=params["means"].device)
+        state["count"] = torch.zeros(n, device=params["means"].device)
+    grad = info["means2d"].grad
+    if grad is None:
+        return
+    grad = grad.detach().clone()
+    grad[..., 0] *= info["width"] / 2.0 * info["n_cameras"]
+    grad[..., 1] *= info["height"] / 2.0 * info["n_cameras"]
+    radii = info["radii"]
+    if radii.dim() == grad.dim():  # gsplat ≥ 1.5 gives [.., 2] radii
+        radii = radii.amax(dim=-1)
+    norms = grad.norm(dim=-1)
+    if "gaussian_ids" in info and info["gaussian_ids"] is not None and grad.dim() == 2:
+        ids = info["gaussian_ids"].long()  # packed layout: one row per visible (camera, Gaussian)
+    else:
+        visible = radii > 0  # [C, N]
+        ids = visible.nonzero()[:, -1]
+        norms = norms[visible]
+    state["grad2d"].index_add_(0, ids, norms.float())
+    state["count"].index_add_(0, ids, torch.ones_like(norms, dtype=torch.float32))
 
 
 def _replace(

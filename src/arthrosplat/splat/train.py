@@ -51,6 +51,7 @@ from arthrosplat.splat.losses import (
 )
 from arthrosplat.splat.photometric import PhotometricConfig, PhotometricModel
 from arthrosplat.splat.ssim import ssim
+from arthrosplat.splat.budget import BudgetStrategy, SceneSchedule, image_detail
 from arthrosplat.splat.strategy import DensifyStrategy
 
 log = logging.getLogger(__name__)
@@ -89,6 +90,14 @@ class TrainConfig:
             ``docs/photometric.md``; the default, measured better); off: colours are the SH colours
             (plain 3DGS).
         photometric_config: that model's options.
+        strategy: who changes the set of Gaussians: ``"default"`` (3DGS adaptive density control,
+            ``densify``) or ``"budget"`` (exact budget, score-guided growth, dead Gaussians
+            relocated, ``budget``; ``splat/budget.py``). Measured in ``docs/training.md`` ("Budget").
+        schedule: ``"fixed"`` (``iterations`` and the strategy's count as given) or ``"scene"``
+            (both scaled with the training keyframes, the FOV pixels and the image detail by
+            ``scene_schedule``, resolved when the scene is loaded: :func:`resolve_schedule`).
+        prune_floaters: also remove (default strategy) or relocate (budget) the Gaussians that
+            other keyframes' pseudo depth sees through (``splat/visibility.py``).
         depth_render: depth the geometric losses compare: ``"expected"`` (Σ wᵢ zᵢ / Σ wᵢ, the
             default, as the authors) or ``"plane"`` (ray–surfel plane depth, flat Gaussians only;
             unbiased on tilted surfaces, see ``arthrosplat.splat.rasterization``; measured in
@@ -115,6 +124,11 @@ class TrainConfig:
     losses: LossWeights = field(default_factory=LossWeights)
     densify: DensifyStrategy = field(default_factory=lambda: DensifyStrategy(max_gaussians=40_000))
     densify_until: float = 0.7
+    strategy: str = "default"
+    budget: BudgetStrategy = field(default_factory=BudgetStrategy)
+    schedule: str = "fixed"
+    scene_schedule: SceneSchedule = field(default_factory=SceneSchedule)
+    prune_floaters: bool = False
     hold_every: int = 8
     eval_frames: int = 16
     checkpoint_every: int = 200
@@ -129,6 +143,8 @@ class TrainConfig:
         # One seed for the run: the strategy's split noise follows the training seed, also in the record.
         if self.densify.seed != self.seed:
             object.__setattr__(self, "densify", replace(self.densify, seed=self.seed))
+        if self.budget.seed != self.seed:
+            object.__setattr__(self, "budget", replace(self.budget, seed=self.seed))
 
     def validate(self) -> None:
         """Raise ``ArthrosplatError`` for values (or a device) that cannot work."""
@@ -146,11 +162,16 @@ class TrainConfig:
             raise ArthrosplatError(f"depth_render must be 'expected' or 'plane', got {self.depth_render!r}")
         if self.depth_render == "plane" and not self.flat:
             raise ArthrosplatError("depth_render 'plane' needs flat Gaussians (their z axis is the plane normal)")
+        if self.strategy not in ("default", "budget"):
+            raise ArthrosplatError(f"strategy (--strategy) must be 'default' or 'budget', got {self.strategy!r}")
+        if self.schedule not in ("fixed", "scene"):
+            raise ArthrosplatError(f"schedule (--schedule) must be 'fixed' or 'scene', got {self.schedule!r}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ArthrosplatError(f"device must be auto, cpu or cuda, got {self.device!r}")
         for name, value in (
             ("init_points (--init-points)", self.init_points),
             ("densify.max_gaussians (--max-gaussians)", self.densify.max_gaussians),
+            ("budget.budget (--budget)", self.budget.budget),
         ):
             if value < 1:
                 raise ArthrosplatError(f"{name} must be at least 1, got {value}")
@@ -172,8 +193,48 @@ class TrainConfig:
         data = dict(data)
         losses = LossWeights(**data.pop("losses", {}))
         densify = DensifyStrategy(**data.pop("densify", {}))
+        budget = BudgetStrategy(**data.pop("budget", {}))
+        scene_schedule = SceneSchedule(**data.pop("scene_schedule", {}))
         photometric_config = PhotometricConfig(**data.pop("photometric_config", {}))
-        return cls(**data, losses=losses, densify=densify, photometric_config=photometric_config)
+        return cls(
+            **data,
+            losses=losses,
+            densify=densify,
+            budget=budget,
+            scene_schedule=scene_schedule,
+            photometric_config=photometric_config,
+        )
+
+
+def resolve_schedule(conf: TrainConfig, scene: Scene) -> TrainConfig:
+    """With ``schedule == "scene"``: the config with its step count and Gaussian count set for ``scene``.
+
+    Views: the training keyframes; FOV pixels: of the first one's mask; detail: the mean squared
+    luminance gradient of the training images (:func:`arthrosplat.splat.budget.image_detail`).
+    The count is ``budget.budget`` with the budget strategy, ``densify.max_gaussians`` otherwise.
+    """
+    if conf.schedule != "scene":
+        return conf
+    views = len(scene.train)
+    mask = scene.train[0].mask
+    detail = image_detail([v.image for v in scene.train], mask)
+    fov_pixels = int((mask > 0.5).sum())
+    count = conf.scene_schedule.budget(views, fov_pixels, detail)
+    log.info(
+        "splat: %d views, %d FOV pixels, detail %.3g: %d steps, %d Gaussians",
+        views,
+        fov_pixels,
+        detail,
+        conf.scene_schedule.steps(views, detail),
+        count,
+    )
+    return replace(
+        conf,
+        schedule="fixed",
+        iterations=conf.scene_schedule.steps(views, detail),
+        densify=replace(conf.densify, max_gaussians=count),
+        budget=replace(conf.budget, budget=count),
+    )
 
 
 def device_for(conf: TrainConfig) -> torch.device:
@@ -742,10 +803,10 @@ def train(
 
     if not scene.train:
         raise ArthrosplatError("no training keyframes (all held out?); lower --hold-every or add frames")
+    conf = resolve_schedule(conf, scene)
     flat_log = flat_log_scale(scene, conf)
-    strategy = replace(
-        conf.densify, refine_stop_iter=min(conf.densify.refine_stop_iter, int(conf.densify_until * conf.iterations))
-    )
+    policy: DensifyStrategy | BudgetStrategy = conf.budget if conf.strategy == "budget" else conf.densify
+    strategy = replace(policy, refine_stop_iter=min(policy.refine_stop_iter, int(conf.densify_until * conf.iterations)))
     start = 0
     latest = None
     if checkpoints is not None and resume:
@@ -761,6 +822,10 @@ def train(
         optimizers = make_optimizers(params, conf, scene.scene_scale)
         state = strategy.initialize_state(scene.scene_scale)
     strategy.check_sanity(params, optimizers)
+    if conf.prune_floaters:
+        from arthrosplat.splat.visibility import DepthView
+
+        state["floater_views"] = [DepthView(v.viewmat, v.K, v.pseudo_depth()[0], v.mask) for v in scene.train]
     levels: dict[int, list[View]] = {}
     history: dict[str, Any] = {
         "steps": [],
@@ -863,6 +928,7 @@ def _train_stage(conf: TrainConfig, paths: RunPaths, force: bool) -> tuple[dict[
         remove_written(ckpt_dir)
         write_json(ckpt_config, expected)
     scene = load_scene(paths, conf, device)
+    conf = resolve_schedule(conf, scene)
     log.info(
         "splat: %d training keyframes, %d held-out keyframes, %d held-out frames, scene scale %.4g",
         len(scene.train),
