@@ -9,12 +9,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from test_strategy import _model, _step
-from test_train import small_config, synthetic_scene
 
 from arthrosplat.geometry import invert_pose, look_at
 from arthrosplat.splat.budget import BudgetStrategy, SceneSchedule, image_detail, relocation_opacity_scale
 from arthrosplat.splat.visibility import DepthView, floaters
+from test_strategy import _model, _step
+from test_train import small_config, synthetic_scene
 
 
 def test_growth_follows_the_schedule_to_the_exact_budget():

@@ -272,13 +272,13 @@ class SceneSchedule:
     grows slower than their number. Constants measured in ``docs/training.md`` ("Budget").
     """
 
-    steps_per_view: float = 30.0
+    steps_per_view: float = 25.0
     min_steps: int = 600
     max_steps: int = 4000
-    gaussians_per_kpx: float = 60.0
+    gaussians_per_kpx: float = 70.0
     min_budget: int = 5_000
     max_budget: int = 100_000
-    reference_detail: float = 2e-3
+    reference_detail: float = 1.4e-3
     max_detail_factor: float = 2.5
 
     def detail_factor(self, detail: float) -> float:

@@ -66,39 +66,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="densification stops growing at this many Gaussians (default: %(default)s)",
     )
-    group.add_argument(
-        "--strategy",
-        choices=("default", "budget"),
-        default=D("strategy"),
-        help="who changes the set of Gaussians: default = 3DGS clone/split/prune up to --max-gaussians, "
-        "budget = exactly --budget Gaussians, grown where the gradient is, dead ones relocated "
-        "(3DGS-MCMC / Taming 3DGS; docs/training.md, 'Budget') (default: %(default)s)",
-    )
-    group.add_argument(
-        "--budget",
-        type=int,
-        default=D("budget.budget"),
-        metavar="N",
-        help="Gaussian count the budget strategy reaches exactly (default: %(default)s)",
-    )
-    group.add_argument(
-        "--schedule",
-        choices=("fixed", "scene"),
-        default=D("schedule"),
-        help="fixed = --iterations and --max-gaussians/--budget as given; scene = both scaled with the "
-        "training keyframes, FOV pixels and image detail (default: %(default)s)",
-    )
-    group.add_argument(
-        "--prune-floaters",
-        dest="prune_floaters",
-        action="store_true",
-        default=D("prune_floaters"),
-        help="remove (or, with --strategy budget, relocate) Gaussians that other keyframes' pseudo depth "
-        "sees through (default: %(default)s)",
-    )
-    group.add_argument(
-        "--no-prune-floaters", dest="prune_floaters", action="store_false", help="keep floaters (see above)"
-    )
+    _add_strategy_arguments(group)
     group.add_argument(
         "--sh-degree",
         type=int,
@@ -170,6 +138,44 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         dest="photometric",
         action="store_false",
         help="plain 3DGS colours: no light, vignetting or exposure model",
+    )
+
+
+def _add_strategy_arguments(group: argparse._ArgumentGroup) -> None:
+    """The options of who changes the set of Gaussians and how many steps and Gaussians there are."""
+    D = TrainDefault
+    group.add_argument(
+        "--strategy",
+        choices=("default", "budget"),
+        default=D("strategy"),
+        help="who changes the set of Gaussians: default = 3DGS clone/split/prune up to --max-gaussians, "
+        "budget = exactly --budget Gaussians, grown where the gradient is, dead ones relocated "
+        "(3DGS-MCMC / Taming 3DGS; docs/training.md, 'Budget') (default: %(default)s)",
+    )
+    group.add_argument(
+        "--budget",
+        type=int,
+        default=D("budget.budget"),
+        metavar="N",
+        help="Gaussian count the budget strategy reaches exactly (default: %(default)s)",
+    )
+    group.add_argument(
+        "--schedule",
+        choices=("fixed", "scene"),
+        default=D("schedule"),
+        help="fixed = --iterations and --max-gaussians/--budget as given; scene = both scaled with the "
+        "training keyframes, FOV pixels and image detail (default: %(default)s)",
+    )
+    group.add_argument(
+        "--prune-floaters",
+        dest="prune_floaters",
+        action="store_true",
+        default=D("prune_floaters"),
+        help="remove (or, with --strategy budget, relocate) Gaussians that other keyframes' pseudo depth "
+        "sees through (default: %(default)s)",
+    )
+    group.add_argument(
+        "--no-prune-floaters", dest="prune_floaters", action="store_false", help="keep floaters (see above)"
     )
 
 

@@ -30,6 +30,7 @@ from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose
 from arthrosplat.io import jsonable, load_npy, read_json, remove_written, write_bytes_atomic, write_image, write_json
 from arthrosplat.run import RunPaths, lineage, run_stage, upstream_of
+from arthrosplat.splat.budget import BudgetStrategy, SceneSchedule, image_detail
 from arthrosplat.splat.gaussians import (
     activated,
     estimate_point_normals,
@@ -51,7 +52,6 @@ from arthrosplat.splat.losses import (
 )
 from arthrosplat.splat.photometric import PhotometricConfig, PhotometricModel
 from arthrosplat.splat.ssim import ssim
-from arthrosplat.splat.budget import BudgetStrategy, SceneSchedule, image_detail
 from arthrosplat.splat.strategy import DensifyStrategy
 
 log = logging.getLogger(__name__)
