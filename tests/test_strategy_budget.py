@@ -85,6 +85,18 @@ def test_dead_gaussians_move_onto_their_source_as_mcmc_describes():
             torch.testing.assert_close(after[name][untouched], before[name][untouched])
 
 
+def test_oversized_gaussians_are_relocated_too():
+    n = 5
+    params, optimizers = _model(n, np.ones(n, dtype=bool), np.full(n, 0.6))
+    with torch.no_grad():
+        params["scales"][1] = math.log(0.5)  # > prune_scale3d (0.1) × scene scale 1
+    strategy = BudgetStrategy(budget=n, refine_start_iter=0, refine_every=1)
+    state = strategy.initialize_state(1.0)
+    report = _step(strategy, params, optimizers, state, 1, np.full((n, 2), 0.01))
+    assert report["relocated"] == 1 and len(params["means"]) == n
+    assert float(torch.exp(params["scales"].detach()).max()) < 0.1
+
+
 def test_relocation_formula_is_the_identity_for_one_copy():
     o = torch.tensor([0.2, 0.7, 0.99], dtype=torch.float64)
     new_opacity, factor = relocation_opacity_scale(o, torch.ones(3, dtype=torch.long))

@@ -6,7 +6,9 @@ selected by ``TrainConfig.strategy = "budget"`` (``--strategy budget``).
 Rule, every ``refine_every`` steps between ``refine_start_iter`` and ``refine_stop_iter``:
 
 1. **Relocate** (3DGS-MCMC, Kheradmand et al. 2024): Gaussians whose opacity fell below
-   ``dead_opa`` (and, with ``TrainConfig.prune_floaters``, the floaters that
+   ``dead_opa`` or whose largest scale exceeds ``prune_scale3d`` × scene scale (3DGS's rule
+   against blobs that smear over the view; a relocated copy is drawn inside its source, so a
+   huge source would throw copies far off the surface) (and, with ``TrainConfig.prune_floaters``, the floaters that
    :func:`arthrosplat.splat.visibility.floaters` finds) are not deleted but moved onto live
    Gaussians drawn with probability ∝ score (below), so the count never drops. A source drawn
    ``n`` times is shared by ``N = n + 1`` copies: each gets opacity ``1 − (1 − o)^(1/N)`` and its
@@ -62,6 +64,7 @@ class BudgetStrategy:
     budget: int = 40_000
     dead_opa: float = 0.005
     grow_scale3d: float = 0.01
+    prune_scale3d: float = 0.1
     refine_start_iter: int = 200
     refine_stop_iter: int = 15_000
     refine_every: int = 100
@@ -99,6 +102,7 @@ class BudgetStrategy:
             generator = torch.Generator().manual_seed(int(self.seed) * 1_000_003 + int(step))
             score = self._score(params, state)
             dead = torch.sigmoid(params["opacities"].detach()) < self.dead_opa
+            dead |= torch.exp(params["scales"].detach()).amax(dim=-1) > self.prune_scale3d * state["scene_scale"]
             views = state.get("floater_views")
             if views:
                 from arthrosplat.splat.visibility import floaters
