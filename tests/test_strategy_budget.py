@@ -200,3 +200,19 @@ def test_training_with_the_budget_ends_at_the_budget_and_learns(scene):
     assert {d["step"] for d in history["densify"]} <= set(range(20, 71, 10))
     after = evaluate_views(params, scene.held_keyframes, conf, flat)
     assert after["psnr"] > before["psnr"] + 5.0
+
+
+@pytest.mark.slow
+def test_resume_with_the_budget_strategy_gives_the_identical_model(scene, tmp_path):
+    from arthrosplat.splat.train import train
+
+    # Relocation and growth at steps 20 and 30 run on both sides of the interruption at 25.
+    conf = replace(small_config(iterations=40, checkpoint_every=5, densify_until=1.0), strategy="budget",
+                   prune_floaters=True, budget=BudgetStrategy(budget=800, refine_start_iter=10, refine_every=10))
+    uninterrupted, _ = train(scene, conf, torch.device("cpu"))
+    folder = tmp_path / "checkpoints"
+    train(scene, conf, torch.device("cpu"), checkpoints=folder, stop_after=25)
+    resumed, history = train(scene, conf, torch.device("cpu"), checkpoints=folder)
+    assert history["resumed_from"] == 25 and len(resumed["means"]) == 800
+    for name in uninterrupted.keys():
+        assert torch.equal(uninterrupted[name], resumed[name]), name
