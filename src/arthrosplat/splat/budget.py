@@ -214,7 +214,7 @@ def relocate(
     new_opacity, factor = relocation_opacity_scale(opacity[touched].double(), copies[touched])
     opacity_logit = torch.logit(new_opacity.clamp(1e-6, 1 - 1e-6)).to(params["opacities"].dtype)
     log_factor = torch.log(factor).to(params["scales"].dtype)
-    scales = torch.exp(params["scales"].detach()[sources] + log_factor_of(touched, log_factor, sources))
+    scales = torch.exp(params["scales"].detach()[sources] + _log_factor_of(touched, log_factor, sources))
     rotations = quats_to_rotmats(params["quats"].detach()[sources])
     noise = torch.randn(scales.shape, generator=generator, dtype=scales.dtype).to(scales.device)
     offsets = torch.einsum("nij,nj->ni", rotations, noise * scales)
@@ -235,7 +235,7 @@ def relocate(
     return n_dead
 
 
-def log_factor_of(touched: torch.Tensor, log_factor: torch.Tensor, sources: torch.Tensor) -> torch.Tensor:
+def _log_factor_of(touched: torch.Tensor, log_factor: torch.Tensor, sources: torch.Tensor) -> torch.Tensor:
     """The log scale factor ``[M, 1]`` of each drawn source (``sources [M]`` index the touched rows)."""
     per_row = torch.zeros(len(touched), dtype=log_factor.dtype, device=log_factor.device)
     per_row[touched] = log_factor
