@@ -66,6 +66,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="densification stops growing at this many Gaussians (default: %(default)s)",
     )
+    _add_strategy_arguments(group)
     group.add_argument(
         "--sh-degree",
         type=int,
@@ -140,6 +141,44 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_strategy_arguments(group: argparse._ArgumentGroup) -> None:
+    """The options of who changes the set of Gaussians and how many steps and Gaussians there are."""
+    D = TrainDefault
+    group.add_argument(
+        "--strategy",
+        choices=("default", "budget"),
+        default=D("strategy"),
+        help="who changes the set of Gaussians: default = 3DGS clone/split/prune up to --max-gaussians, "
+        "budget = exactly --budget Gaussians, grown where the gradient is, dead ones relocated "
+        "(3DGS-MCMC / Taming 3DGS; docs/training.md, 'Budget') (default: %(default)s)",
+    )
+    group.add_argument(
+        "--budget",
+        type=int,
+        default=D("budget.budget"),
+        metavar="N",
+        help="Gaussian count the budget strategy reaches exactly (default: %(default)s)",
+    )
+    group.add_argument(
+        "--schedule",
+        choices=("fixed", "scene"),
+        default=D("schedule"),
+        help="fixed = --iterations and --max-gaussians/--budget as given; scene = both scaled with the "
+        "training keyframes, FOV pixels and image detail (default: %(default)s)",
+    )
+    group.add_argument(
+        "--prune-floaters",
+        dest="prune_floaters",
+        action="store_true",
+        default=D("prune_floaters"),
+        help="remove (or, with --strategy budget, relocate) Gaussians that other keyframes' pseudo depth "
+        "sees through (default: %(default)s)",
+    )
+    group.add_argument(
+        "--no-prune-floaters", dest="prune_floaters", action="store_false", help="keep floaters (see above)"
+    )
+
+
 LOSS_TERMS = ("depth", "consistency", "normal", "smoothness", "opacity")
 
 
@@ -178,6 +217,9 @@ def train_config_from_args(args: argparse.Namespace) -> Any:
         ("train_seed", "seed"),
         ("train_device", "device"),
         ("photometric", "photometric"),
+        ("strategy", "strategy"),
+        ("schedule", "schedule"),
+        ("prune_floaters", "prune_floaters"),
     ):
         value = given(getattr(args, option, None))
         if value is not None:
@@ -196,6 +238,8 @@ def train_config_from_args(args: argparse.Namespace) -> Any:
         changes["losses"] = replace(changes.get("losses", conf.losses), robust_percentile=args.robust_percentile)
     if given(args.max_gaussians) is not None:
         changes["densify"] = replace(conf.densify, max_gaussians=args.max_gaussians)
+    if given(getattr(args, "budget", None)) is not None:
+        changes["budget"] = replace(conf.budget, budget=args.budget)
     conf = replace(conf, **changes)  # the strategy's seed follows ``seed`` (TrainConfig.__post_init__)
     conf.validate()
     return conf
