@@ -179,7 +179,7 @@ def test_cli_selects_the_budget_strategy():
     assert (conf.strategy, conf.budget.budget, conf.schedule, conf.prune_floaters) == ("budget", 1234, "scene", True)
     assert conf.budget.seed == 4
     default = train_config_from_args(parser.parse_args([]))
-    assert (default.strategy, default.schedule, default.prune_floaters) == ("default", "fixed", False)
+    assert (default.strategy, default.schedule, default.prune_floaters) == ("default", "fixed", True)
 
 
 @pytest.fixture(scope="module")

@@ -129,7 +129,7 @@ class TrainConfig:
     budget: BudgetStrategy = field(default_factory=BudgetStrategy)
     schedule: str = "fixed"
     scene_schedule: SceneSchedule = field(default_factory=SceneSchedule)
-    prune_floaters: bool = False
+    prune_floaters: bool = True
     hold_every: int = 8
     eval_frames: int = 16
     checkpoint_every: int = 200
@@ -817,25 +817,20 @@ def train(
     flat_log = flat_log_scale(scene, conf)
     policy: DensifyStrategy | BudgetStrategy = conf.budget if conf.strategy == "budget" else conf.densify
     strategy = replace(policy, refine_stop_iter=min(policy.refine_stop_iter, int(conf.densify_until * conf.iterations)))
-    start = 0
-    latest = None
-    if checkpoints is not None and resume:
-        found = sorted(checkpoints.glob("step_*.pt")) if checkpoints.is_dir() else []
-        latest = found[-1] if found else None
     photometric_optimizer = photometric.optimizer() if photometric is not None else None
+    latest = _latest_checkpoint(checkpoints) if resume else None
     if latest is not None:
         start, params, optimizers, state = load_checkpoint(latest, conf, device, photometric, photometric_optimizer)
         log.info("splat: resuming from %s (step %d)", latest, start)
     else:
+        start = 0
         torch.manual_seed(conf.seed)
         params = initial_parameters(scene, conf).to(device)
         optimizers = make_optimizers(params, conf, scene.scene_scale)
         state = strategy.initialize_state(scene.scene_scale)
     strategy.check_sanity(params, optimizers)
     if conf.prune_floaters:
-        from arthrosplat.splat.visibility import DepthView
-
-        state["floater_views"] = [DepthView(v.viewmat, v.K, v.pseudo_depth()[0], v.mask) for v in scene.train]
+        state["floater_views"] = _floater_views(scene)
     levels: dict[int, list[View]] = {}
     history: dict[str, Any] = {
         "steps": [],
@@ -844,13 +839,7 @@ def train(
         "initial_gaussians": len(params["means"]),
     }
     end = conf.iterations if stop_after is None else min(conf.iterations, stop_after)
-    robust = (
-        RobustMask(conf.losses.robust_percentile, conf.losses.robust_warmup)
-        if conf.losses.robust_percentile > 0
-        else None
-    )
-    if robust is not None:
-        robust.threshold = state.get("robust_threshold")
+    robust = _robust_mask(conf, state)
     progress = tqdm(range(start, end), desc="splat", unit="it", initial=start, total=conf.iterations)
     if on_step is not None:
         on_step(start, params, scene, photometric)
@@ -907,6 +896,28 @@ def train(
     if robust is not None and robust.outlier_share:
         history["robust_outlier_share"] = float(np.mean(robust.outlier_share))
     return params, history
+
+
+def _robust_mask(conf: TrainConfig, state: dict[str, Any]) -> RobustMask | None:
+    """The robust pixel mask when ``--robust-percentile`` is on, with a resumed run's threshold."""
+    if conf.losses.robust_percentile <= 0:
+        return None
+    robust = RobustMask(conf.losses.robust_percentile, conf.losses.robust_warmup)
+    robust.threshold = state.get("robust_threshold")
+    return robust
+
+
+def _floater_views(scene: Scene) -> list:
+    """The training keyframes' pseudo depth, which floater pruning tests Gaussians against."""
+    from arthrosplat.splat.visibility import DepthView
+
+    return [DepthView(v.viewmat, v.K, v.pseudo_depth()[0], v.mask) for v in scene.train]
+
+
+def _latest_checkpoint(folder: Path | None) -> Path | None:
+    """The newest ``step_%06d.pt`` in ``folder``, or ``None``."""
+    found = sorted(folder.glob("step_*.pt")) if folder is not None and folder.is_dir() else []
+    return found[-1] if found else None
 
 
 def _write_checkpoint(
