@@ -74,6 +74,63 @@ def breakdown(stats: pstats.Stats) -> dict[str, float]:
     return out
 
 
+def full_resolution_step(width: int, height: int, gaussians: int, repeats: int = 5) -> dict[str, float]:
+    """Median CPU ms (``time.process_time``) of one training step's render → photometric model →
+    L1 + SSIM loss → backward at ``width × height`` with ``gaussians`` random Gaussians 3 units in
+    front of the camera, on the fused numba paths and on the PyTorch ones (``_fusable`` off in
+    ``splat/ssim.py`` and ``splat/photometric.py``), in one process, alternating."""
+    import torch
+
+    from arthrosplat.splat import photometric as photometric_module
+    from arthrosplat.splat import ssim as ssim_module
+    from arthrosplat.splat.losses import photometric_loss
+    from arthrosplat.splat.photometric import PhotometricModel
+    from arthrosplat.splat.rasterizer import rasterization
+
+    g = torch.Generator().manual_seed(0)
+    f = 0.8 * width
+    K = torch.tensor([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]])
+    viewmat = torch.eye(4)
+    spread = torch.tensor([1.5 * width / f, 1.5 * height / f, 0.3])
+    means = (torch.rand(gaussians, 3, generator=g) - 0.5) * 2 * spread + torch.tensor([0.0, 0.0, 3.0])
+    leaves = {
+        "means": means,
+        "quats": torch.randn(gaussians, 4, generator=g),
+        "log_scales": torch.log(torch.full((gaussians, 3), 0.01)) + 0.3 * torch.randn(gaussians, 3, generator=g),
+        "opacity_logits": torch.randn(gaussians, generator=g),
+        "sh": 0.5 * torch.randn(gaussians, 4, 3, generator=g),
+    }
+    target = torch.rand(height, width, 3, generator=g)
+    yy, xx = torch.meshgrid(torch.arange(height) + 0.5, torch.arange(width) + 0.5, indexing="ij")
+    mask = (((xx - width / 2) ** 2 + (yy - height / 2) ** 2) < (0.48 * width) ** 2).float()
+    model = PhotometricModel([0, 1], 3.0, (width / 2, height / 2, 0.48 * width), (width, height))
+
+    def step() -> float:
+        params = {k: v.clone().requires_grad_() for k, v in leaves.items()}
+        start = time.process_time()
+        colours = model.colors_from_sh(params["means"], params["quats"], params["log_scales"].exp(), params["sh"], 1,
+                                       viewmat[None], K[None], width, height, [0])
+        render, _, _ = rasterization(params["means"], params["quats"], params["log_scales"].exp(),
+                                     torch.sigmoid(params["opacity_logits"]), colours, viewmat[None], K[None], width,
+                                     height, backgrounds=torch.zeros(1, 3))
+        photometric_loss(render[0], target, mask).backward()
+        return 1000 * (time.process_time() - start)
+
+    times: dict[str, list[float]] = {"fused": [], "torch": []}
+    originals = (ssim_module._fusable, photometric_module._fusable)
+    try:
+        step()  # compile / load the kernels
+        for _ in range(repeats):
+            for name in ("fused", "torch"):
+                fused = name == "fused"
+                ssim_module._fusable = originals[0] if fused else (lambda *_: False)
+                photometric_module._fusable = originals[1] if fused else (lambda *_: False)
+                times[name].append(step())
+    finally:
+        ssim_module._fusable, photometric_module._fusable = originals
+    return {f"{name}_cpu_ms": round(sorted(values)[len(values) // 2], 1) for name, values in times.items()}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--json", default="-", help="output file ('-': stdout)")
@@ -86,7 +143,20 @@ def main() -> int:
     parser.add_argument("--iterations", type=int, default=200,
                         help="training steps profiled (the schedules scale with it; default 200)")
     parser.add_argument("--top", type=int, default=25, help="also list this many functions by own CPU time")
+    parser.add_argument("--full-step", default="384x320",
+                        help="also time one synthetic step at this WxH, fused vs PyTorch paths ('' to skip)")
+    parser.add_argument("--full-step-gaussians", type=int, default=20000)
+    parser.add_argument("--full-step-only", action="store_true", help="only the full-resolution step timing")
     args = parser.parse_args()
+    full_step = None
+    if args.full_step:
+        w, h = (int(v) for v in args.full_step.lower().split("x"))
+        full_step = {"resolution": [w, h], "gaussians": args.full_step_gaussians,
+                     **full_resolution_step(w, h, args.full_step_gaussians)}
+        print(f"one {w}x{h} step, {args.full_step_gaussians} Gaussians: {full_step}", file=sys.stderr)
+        if args.full_step_only:
+            print(json.dumps(full_step))
+            return 0
 
     import torch
 
@@ -151,6 +221,7 @@ def main() -> int:
         "parts_share": {k: round(v / total, 4) for k, v in parts.items()},
         "top_functions_own_cpu_s": [[name, round(t, 4)] for t, name in own[:args.top]],
         "densify": history["densify"],
+        "full_resolution_step": full_step,
     }
     text = json.dumps(result, indent=2)
     if args.json == "-":

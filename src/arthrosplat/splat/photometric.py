@@ -278,12 +278,52 @@ class PhotometricModel(torch.nn.Module):
         """Colours as the scope sees them ``[C, N, 3]`` from per-camera albedo ``[C, N, 3]``
         (or ``[N, 3]``; display space, ≥ 0): ``albedo · s^(1/γ)``. Other arguments as
         :meth:`log_shading`."""
-        log_s = self.log_shading(means, quats, scales, viewmats, Ks, width, height, frames)
-        colours = albedo * torch.exp(log_s / self.config.gamma)
+        if _fusable(means, albedo, viewmats, Ks):
+            colours = self._fused_colours(means, quats, scales, albedo, viewmats, Ks, width, height, frames)
+        else:
+            log_s = self.log_shading(means, quats, scales, viewmats, Ks, width, height, frames)
+            colours = albedo * torch.exp(log_s / self.config.gamma)
         if self.config.colour_bias:
             bias = torch.stack([self.bias_of(f) for f in frames]).to(colours.dtype)  # [C, 3]
             colours = colours + bias[:, None, :]
         return colours
+
+    def _fused_colours(
+        self,
+        means: torch.Tensor,
+        quats: torch.Tensor,
+        scales: torch.Tensor,
+        albedo: torch.Tensor,
+        viewmats: torch.Tensor,
+        Ks: torch.Tensor,
+        width: int,
+        height: int,
+        frames: Sequence[int],
+    ) -> torch.Tensor:
+        """:meth:`forward`'s ``albedo · s^(1/γ)`` (no bias) by ``_photometric_kernels`` on CPU:
+        one numba pass each way instead of ~60 small autograd ops (``docs/training.md``)."""
+        from arthrosplat.splat import _photometric_kernels as kernels
+
+        if len(frames) != viewmats.shape[0]:
+            raise ArthrosplatError(f"{len(frames)} frame indices for {viewmats.shape[0]} cameras")
+        n_cams = viewmats.shape[0]
+        dtype = means.dtype
+        viewmats = viewmats.detach().to(torch.float64)
+        log_gain = torch.stack([self.log_gain_of(f) for f in frames])  # [C, G]
+        consts = kernels.pack_consts(
+            float(self.ambient().detach()), self.config.gamma, self.config.falloff_power, math.log(self.reference_distance),
+            self.field_stop, (width / self.image_size[0], height / self.image_size[1]),
+        )
+        cameras = (
+            viewmats[:, :3, :3].contiguous().numpy(),
+            viewmats[:, :3, 3].contiguous().numpy(),
+            Ks.detach().to(torch.float64).contiguous().numpy(),
+            scales.detach().argmin(dim=-1).numpy().astype(np.int64),
+            consts,
+        )
+        albedo = albedo.to(dtype).expand(n_cams, means.shape[0], 3)
+        return _FusedShading.apply(means, quats, albedo, log_gain, self.profile, self.vignetting, self.ambient(),
+                                   cameras)
 
     def colors_from_sh(
         self,
@@ -402,6 +442,57 @@ class PhotometricModel(torch.nn.Module):
         from arthrosplat.io import write_json
 
         write_json(path, self.to_json())
+
+
+def _fusable(means: torch.Tensor, albedo: torch.Tensor, viewmats: torch.Tensor, Ks: torch.Tensor) -> bool:
+    """The numba shading's domain: CPU float32/float64 tensors, no gradient to the cameras."""
+    return (
+        means.device.type == "cpu"
+        and albedo.device.type == "cpu"
+        and means.dtype in (torch.float32, torch.float64)
+        and not viewmats.requires_grad
+        and not Ks.requires_grad
+    )
+
+
+class _FusedShading(torch.autograd.Function):
+    """``albedo · exp((log s + log g) / γ)`` ``[C, N, 3]`` by ``_photometric_kernels``; gradients
+    to the means, quaternions, albedo, log gains ``[C, G]``, profile, vignetting and ambient ``k``.
+    ``cameras``: (R ``[C, 3, 3]``, t ``[C, 3]``, Ks ``[C, 3, 3]``, normal axis ``[N]``, consts)."""
+
+    @staticmethod
+    def forward(ctx, means, quats, albedo, log_gain, profile, vignetting, k, cameras):  # noqa: PLR0913 - autograd's signature
+        from arthrosplat.splat import _photometric_kernels as kernels
+
+        R, t, Ks, axis, consts = cameras
+        inputs = [x.detach().contiguous() for x in (means, quats, albedo)]
+        small = [x.detach().to(torch.float64).contiguous().numpy() for x in (log_gain, profile, vignetting)]
+        out = torch.empty(albedo.shape, dtype=albedo.dtype)
+        kernels.shade_forward(inputs[0].numpy(), inputs[1].numpy(), axis, inputs[2].numpy(), R, t, Ks, *small,
+                              consts, out.numpy())
+        ctx.save_for_backward(*inputs)
+        ctx.state = (small, cameras, [(x.dtype, x.shape) for x in (log_gain, profile, vignetting, k)])
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        from arthrosplat.splat import _photometric_kernels as kernels
+
+        means, quats, albedo = ctx.saved_tensors
+        small, (R, t, Ks, axis, consts), specs = ctx.state
+        log_gain, profile, vignetting = small
+        grad_means = torch.empty_like(means)
+        grad_quats = torch.empty_like(quats)
+        grad_albedo = torch.empty_like(albedo)
+        partial = np.zeros((kernels.CHUNKS, log_gain.size + profile.size + vignetting.size + 1))
+        kernels.shade_backward(grad_out.contiguous().numpy(), means.numpy(), quats.numpy(), axis, albedo.numpy(),
+                               R, t, Ks, log_gain, profile, vignetting, consts, grad_means.numpy(),
+                               grad_quats.numpy(), grad_albedo.numpy(), partial)
+        totals = torch.from_numpy(partial.sum(axis=0))
+        pieces = torch.split(totals, [log_gain.size, profile.size, vignetting.size, 1])
+        small_grads = [piece.reshape(shape).to(dtype) for piece, (dtype, shape) in zip(pieces, specs)]
+        return (grad_means, grad_quats, grad_albedo, *small_grads, None)
 
 
 def field_stop_from_mask(mask: np.ndarray) -> tuple[float, float, float]:
