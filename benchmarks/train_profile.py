@@ -10,7 +10,8 @@ rasterizer drops to one PyTorch thread around its numba kernels).
 
 Parts (cumulative CPU time of these functions; nested parts are subtracted from their parent):
 rasterizer forward (projection, SH, binning, compositing), rasterizer backward, photometric
-model forward, SSIM (forward; its backward is inside ``backward other``), the other loss terms,
+model forward, SSIM forward, the numba backward passes of the fused SSIM and photometric
+shading (on the PyTorch paths those backwards are inside ``backward other``), the other loss terms,
 normal maps (depth → normals, normalisation), Adam, zero_grad, densification, and the rest of
 the loop (Python overhead, view selection, logging). cProfile's own per-call overhead lands in
 the parts with many small calls (mostly ``other``).
@@ -38,7 +39,9 @@ PARTS: list[tuple[str, list[tuple[str, str]]]] = [
     ("rasterizer forward", [("splat/rasterizer.py", "rasterization")]),
     ("rasterizer backward", [("splat/rasterizer.py", "backward")]),
     ("photometric model", [("splat/photometric.py", "colors_from_sh")]),
-    ("SSIM forward", [("splat/ssim.py", "ssim_map")]),
+    ("SSIM forward", [("splat/ssim.py", "ssim")]),
+    ("SSIM backward (fused)", [("splat/ssim.py", "backward")]),
+    ("photometric backward (fused)", [("splat/photometric.py", "backward")]),
     ("normal maps", [("splat/losses.py", "depth_to_normals"), ("splat/losses.py", "normalize_normals")]),
     ("other losses", [("splat/train.py", "training_loss")]),
     ("backward other (autograd of torch ops)", [("_tensor.py", "backward")]),
@@ -63,13 +66,14 @@ def breakdown(stats: pstats.Stats) -> dict[str, float]:
     """Exclusive CPU seconds per part: each part's cumulative time minus the parts nested in it.
 
     Nesting (by construction of the trainer): ``train`` ⊃ everything; ``backward`` (autograd)
-    ⊃ rasterizer backward; ``training_loss`` ⊃ SSIM and normal maps.
+    ⊃ the rasterizer's, SSIM's and the shading's backward; ``training_loss`` ⊃ SSIM and normal maps.
     """
     raw = {part: sum(_cumulative(stats, s, n) for s, n in entries) for part, entries in PARTS}
     out = dict(raw)
-    out["backward other (autograd of torch ops)"] -= raw["rasterizer backward"]
+    fused_backward = ("rasterizer backward", "SSIM backward (fused)", "photometric backward (fused)")
+    out["backward other (autograd of torch ops)"] -= sum(raw[part] for part in fused_backward)
     out["other losses"] -= raw["SSIM forward"] + raw["normal maps"]
-    inner = ("rasterizer backward", "SSIM forward", "normal maps", "other (loop, Python overhead)")
+    inner = (*fused_backward, "SSIM forward", "normal maps", "other (loop, Python overhead)")
     out["other (loop, Python overhead)"] -= sum(value for part, value in raw.items() if part not in inner)
     return out
 
