@@ -21,7 +21,8 @@ def _setup(per_channel: bool, colour_bias: bool, n: int = 40, cams: int = 2):
         for param in model.parameters():
             param.copy_(0.3 * torch.randn(param.shape, generator=g, dtype=torch.float64))
         model.ambient_logit.fill_(-1.0)
-    means = torch.randn(n, 3, generator=g, dtype=torch.float64) * 0.8 + torch.tensor([0.0, 0.0, 3.0], dtype=torch.float64)
+    means = torch.randn(n, 3, generator=g, dtype=torch.float64) * 0.8
+    means[:, 2] += 3.0
     quats = torch.randn(n, 4, generator=g, dtype=torch.float64)
     scales = torch.rand(n, 3, generator=g, dtype=torch.float64)
     albedo = torch.rand(cams, n, 3, generator=g, dtype=torch.float64)

@@ -148,6 +148,6 @@ def ssim_backward(x_img, y_img, g, g_div, scale, d_mu, d_sq, d_cross, taps, back
                 z[q, pad + 1 + i] += z[q, pad - 1 - i]
                 z[q, pad + width - 2 - i] += z[q, pad + width + i]
         for x in range(width):
-            grad[p, r, x] = (
-                z[0, pad + x] + 2.0 * np.float64(x_img[p, r, x]) * z[1, pad + x] + np.float64(y_img[p, r, x]) * z[2, pad + x]
-            )
+            xv = np.float64(x_img[p, r, x])
+            yv = np.float64(y_img[p, r, x])
+            grad[p, r, x] = z[0, pad + x] + 2.0 * xv * z[1, pad + x] + yv * z[2, pad + x]

@@ -311,8 +311,9 @@ class PhotometricModel(torch.nn.Module):
         viewmats = viewmats.detach().to(torch.float64)
         log_gain = torch.stack([self.log_gain_of(f) for f in frames])  # [C, G]
         consts = kernels.pack_consts(
-            float(self.ambient().detach()), self.config.gamma, self.config.falloff_power, math.log(self.reference_distance),
-            self.field_stop, (width / self.image_size[0], height / self.image_size[1]),
+            float(self.ambient().detach()), self.config.gamma, self.config.falloff_power,
+            math.log(self.reference_distance), self.field_stop,
+            (width / self.image_size[0], height / self.image_size[1]),
         )
         cameras = (
             viewmats[:, :3, :3].contiguous().numpy(),
