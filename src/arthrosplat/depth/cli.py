@@ -81,8 +81,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--min-confidence",
         type=float,
         default=d.min_confidence,
-        help="depth below this confidence is not measured: written as 0 = invalid unless filled "
-        "(default: %(default)s)",
+        help="depth below this confidence is not measured: written as 0 = invalid unless filled (default: %(default)s)",
     )
     parser.add_argument(
         "--fill-radius",

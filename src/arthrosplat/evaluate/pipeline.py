@@ -549,8 +549,13 @@ def evaluate_images(
             if name == "test" and number < conf.side_by_side:
                 write_side_by_side(eval_dir / "renders" / f"{frame:06d}.png", image, pred, mask)
         if frames:
-            keys = {"psnr": f"psnr_{name}", "ssim": f"ssim_{name}", "psnr_no_specular": f"psnr_{name}_no_specular",
-                    "ssim_no_specular": f"ssim_{name}_no_specular", "specular_share": f"specular_share_{name}"}
+            keys = {
+                "psnr": f"psnr_{name}",
+                "ssim": f"ssim_{name}",
+                "psnr_no_specular": f"psnr_{name}_no_specular",
+                "ssim_no_specular": f"ssim_{name}_no_specular",
+                "specular_share": f"specular_share_{name}",
+            }
             for key, flat in keys.items():
                 out[flat] = float(np.nanmean([s[key] for s in scores]))
             out[f"frames_{name}"] = len(frames)

@@ -852,9 +852,7 @@ def _finish(ctx: _Inputs, st: _TrackingState) -> SlamResult:
     )
 
 
-def _merge_segments(
-    best: _Segment, others: list[_Segment], conf: SlamConfig, track_mask: np.ndarray
-) -> list[_Segment]:
+def _merge_segments(best: _Segment, others: list[_Segment], conf: SlamConfig, track_mask: np.ndarray) -> list[_Segment]:
     """Merge into ``best`` every segment one of whose keyframes relocalises in ``best``'s map;
     returns the merged segments (see :func:`_similarity_between`). A merge grows ``best``'s
     descriptors, so the segments left over are tried again until none merges."""

@@ -20,8 +20,9 @@ from numba import njit, prange
 CHUNKS = 64
 
 
-def pack_consts(k: float, gamma: float, falloff: float, log_ref: float, stop: tuple[float, float, float],
-                scale: tuple[float, float]) -> np.ndarray:
+def pack_consts(
+    k: float, gamma: float, falloff: float, log_ref: float, stop: tuple[float, float, float], scale: tuple[float, float]
+) -> np.ndarray:
     """``[k, γ, falloff, log d_ref, cx·sx, cy·sy, radius·sx, radius·sy]`` as float64."""
     cx, cy, radius = stop
     sx, sy = scale
@@ -124,8 +125,24 @@ def shade_forward(means, quats, axis, albedo, R, t, Ks, log_gain, profile, vigne
 
 
 @njit(parallel=True, cache=True)
-def shade_backward(grad_out, means, quats, axis, albedo, R, t, Ks, log_gain, profile, vignetting, consts,  # noqa: PLR0915 - the chain rule step by step in locals
-                   grad_means, grad_quats, grad_albedo, partial):
+def shade_backward(
+    grad_out,
+    means,
+    quats,
+    axis,
+    albedo,
+    R,
+    t,
+    Ks,
+    log_gain,
+    profile,
+    vignetting,
+    consts,  # noqa: PLR0915 - the chain rule step by step in locals
+    grad_means,
+    grad_quats,
+    grad_albedo,
+    partial,
+):
     """Gradients of ``Σ grad_out · out`` (``shade_forward``): writes grad_means ``[N, 3]``,
     grad_quats ``[N, 4]``, grad_albedo ``[C, N, 3]`` and ``partial [CHUNKS, C·G + P + V + 1]``
     (per chunk: log gains, profile, vignetting, k)."""

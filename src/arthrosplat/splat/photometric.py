@@ -311,8 +311,11 @@ class PhotometricModel(torch.nn.Module):
         viewmats = viewmats.detach().to(torch.float64)
         log_gain = torch.stack([self.log_gain_of(f) for f in frames])  # [C, G]
         consts = kernels.pack_consts(
-            float(self.ambient().detach()), self.config.gamma, self.config.falloff_power,
-            math.log(self.reference_distance), self.field_stop,
+            float(self.ambient().detach()),
+            self.config.gamma,
+            self.config.falloff_power,
+            math.log(self.reference_distance),
+            self.field_stop,
             (width / self.image_size[0], height / self.image_size[1]),
         )
         cameras = (
@@ -323,8 +326,9 @@ class PhotometricModel(torch.nn.Module):
             consts,
         )
         albedo = albedo.to(dtype).expand(n_cams, means.shape[0], 3)
-        return _FusedShading.apply(means, quats, albedo, log_gain, self.profile, self.vignetting, self.ambient(),
-                                   cameras)
+        return _FusedShading.apply(
+            means, quats, albedo, log_gain, self.profile, self.vignetting, self.ambient(), cameras
+        )
 
     def colors_from_sh(
         self,
@@ -469,8 +473,9 @@ class _FusedShading(torch.autograd.Function):
         inputs = [x.detach().contiguous() for x in (means, quats, albedo)]
         small = [x.detach().to(torch.float64).contiguous().numpy() for x in (log_gain, profile, vignetting)]
         out = torch.empty(albedo.shape, dtype=albedo.dtype)
-        kernels.shade_forward(inputs[0].numpy(), inputs[1].numpy(), axis, inputs[2].numpy(), R, t, Ks, *small,
-                              consts, out.numpy())
+        kernels.shade_forward(
+            inputs[0].numpy(), inputs[1].numpy(), axis, inputs[2].numpy(), R, t, Ks, *small, consts, out.numpy()
+        )
         ctx.save_for_backward(*inputs)
         ctx.state = (small, cameras, [(x.dtype, x.shape) for x in (log_gain, profile, vignetting, k)])
         return out
@@ -487,9 +492,24 @@ class _FusedShading(torch.autograd.Function):
         grad_quats = torch.empty_like(quats)
         grad_albedo = torch.empty_like(albedo)
         partial = np.zeros((kernels.CHUNKS, log_gain.size + profile.size + vignetting.size + 1))
-        kernels.shade_backward(grad_out.contiguous().numpy(), means.numpy(), quats.numpy(), axis, albedo.numpy(),
-                               R, t, Ks, log_gain, profile, vignetting, consts, grad_means.numpy(),
-                               grad_quats.numpy(), grad_albedo.numpy(), partial)
+        kernels.shade_backward(
+            grad_out.contiguous().numpy(),
+            means.numpy(),
+            quats.numpy(),
+            axis,
+            albedo.numpy(),
+            R,
+            t,
+            Ks,
+            log_gain,
+            profile,
+            vignetting,
+            consts,
+            grad_means.numpy(),
+            grad_quats.numpy(),
+            grad_albedo.numpy(),
+            partial,
+        )
         totals = torch.from_numpy(partial.sum(axis=0))
         pieces = torch.split(totals, [log_gain.size, profile.size, vignetting.size, 1])
         small_grads = [piece.reshape(shape).to(dtype) for piece, (dtype, shape) in zip(pieces, specs)]

@@ -96,14 +96,34 @@ class _FusedSSIM(torch.autograd.Function):
                 grads.append(None)
                 continue
             grad = torch.empty_like(a)
-            kernels.ssim_backward(x.numpy(), y.numpy(), g.numpy(), g_div, scale, d_mu, d[1], d[2], taps_np,
-                                  back_index, back_weight, pad, grad.numpy())
+            kernels.ssim_backward(
+                x.numpy(),
+                y.numpy(),
+                g.numpy(),
+                g_div,
+                scale,
+                d_mu,
+                d[1],
+                d[2],
+                taps_np,
+                back_index,
+                back_weight,
+                pad,
+                grad.numpy(),
+            )
             grads.append(grad.view(shape))
         return grads[0], grads[1], None, None, None, None, None
 
 
-def _fused(image_a: torch.Tensor, image_b: torch.Tensor, weights: torch.Tensor | None, window_size: int,
-           sigma: float, data_range: float, padding: str) -> torch.Tensor:
+def _fused(
+    image_a: torch.Tensor,
+    image_b: torch.Tensor,
+    weights: torch.Tensor | None,
+    window_size: int,
+    sigma: float,
+    data_range: float,
+    padding: str,
+) -> torch.Tensor:
     """:class:`_FusedSSIM` with the window and constants of ``ssim_map``."""
     from arthrosplat.splat.rasterizer import _torch_single_threaded
 
@@ -135,8 +155,10 @@ def _check(image_a: torch.Tensor, image_b: torch.Tensor, window_size: int, paddi
         raise ValueError(f"window_size must be odd, got {window_size}")
     smallest = window_size // 2 + 1 if padding == "same" else window_size
     if min(image_a.shape[2:]) < smallest:
-        raise ValueError(f"images of {tuple(image_a.shape[2:])} px are too small for a {window_size}-tap "
-                         f"window with {padding!r} padding")
+        raise ValueError(
+            f"images of {tuple(image_a.shape[2:])} px are too small for a {window_size}-tap "
+            f"window with {padding!r} padding"
+        )
 
 
 def ssim_map(
@@ -194,8 +216,9 @@ def ssim(image_a: torch.Tensor, image_b: torch.Tensor, mask: torch.Tensor | None
     if _fusable(image_a, image_b):
         window_size = kwargs.get("window_size", 11)
         _check(image_a, image_b, window_size, "same")
-        return _fused(image_a, image_b, mask, window_size, kwargs.get("sigma", 1.5), kwargs.get("data_range", 1.0),
-                      "same")
+        return _fused(
+            image_a, image_b, mask, window_size, kwargs.get("sigma", 1.5), kwargs.get("data_range", 1.0), "same"
+        )
     values = ssim_map(image_a, image_b, padding="same", **kwargs)
     weights = mask.to(values.dtype).expand_as(values)
     return (values * weights).sum() / weights.sum().clamp_min(1e-12)
