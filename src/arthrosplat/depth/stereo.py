@@ -207,7 +207,7 @@ def plane_sweep(
                 inside,
             )
         _plane_cost(top, cost[p], coverage)
-        if guide_radius:
+        if guide is not None:
             cost[p] = guide.filter(cost[p])
 
     winner = np.argmin(cost, axis=0)

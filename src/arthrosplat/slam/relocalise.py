@@ -72,7 +72,7 @@ def describe(image: np.ndarray, uv: np.ndarray, size_px: float) -> np.ndarray:
     keypoints = [
         cv2.KeyPoint(float(u - 0.5), float(v - 0.5), float(size_px), float(a)) for (u, v), a in zip(uv, angles)
     ]
-    sift = cv2.SIFT_create()
+    sift = cv2.SIFT_create()  # type: ignore[attr-defined]  # (missing from the OpenCV stubs)
     out_kp, desc = sift.compute(image, keypoints)
     if desc is None or len(out_kp) != len(uv):
         # SIFT keeps every provided keypoint; anything else would misalign the rows.

@@ -21,7 +21,7 @@ CHUNKS = 64
 
 
 def pack_consts(
-    k: float, gamma: float, falloff: float, log_ref: float, stop: tuple[float, float, float], scale: tuple[float, float]
+    k: float, gamma: float, falloff: float, log_ref: float, stop: tuple[float, ...], scale: tuple[float, float]
 ) -> np.ndarray:
     """``[k, γ, falloff, log d_ref, cx·sx, cy·sy, radius·sx, radius·sy]`` as float64."""
     cx, cy, radius = stop

@@ -548,7 +548,7 @@ def composite_backward(
     n_cams, n_feat = backgrounds.shape
     entry_grads = np.zeros((tile_entries.shape[0], 6 + n_feat), dtype=np.float32)
     with numba.parallel_chunksize(_TILE_CHUNK):
-        kernels.rasterize_backward(
+        kernels.rasterize_backward(  # type: ignore[call-arg]  # (*visits: mypy cannot count a starred tuple)
             tile_order,
             tile_offsets,
             tile_entries,
