@@ -78,6 +78,7 @@ def run_one(args: argparse.Namespace) -> None:
     """Child process: one reconstruct of ``--one`` (a video or a frame folder) with ``--camera``;
     prints a JSON line with the summary, the training curve, CPU time and peak RSS."""
     from arthrosplat.depth.stage import DepthConfig
+    from arthrosplat.errors import ArthrosplatError
     from arthrosplat.ingest.stage import IngestConfig
     from arthrosplat.pipeline import reconstruct
     from arthrosplat.run import RunPaths
@@ -87,9 +88,14 @@ def run_one(args: argparse.Namespace) -> None:
     conf = TrainConfig() if args.iterations is None else TrainConfig(iterations=args.iterations)
     curve = TrainingCurve(conf.iterations, heldout_scores(conf), args.curve_points)
     cpu_started = time.process_time()
-    summary = reconstruct(IngestConfig(input=args.one, camera=args.camera, long_side=args.long_side, fps=args.fps),
-                          SlamConfig(), DepthConfig(estimator="stereo"), conf, RunPaths(Path(args.run)), force=True,
-                          on_step=curve)
+    try:
+        summary = reconstruct(IngestConfig(input=args.one, camera=args.camera, long_side=args.long_side,
+                                           fps=args.fps),
+                              SlamConfig(), DepthConfig(estimator="stereo"), conf, RunPaths(Path(args.run)),
+                              force=True, on_step=curve)
+    except ArthrosplatError as exc:  # the pipeline's own refusal: its message, not a traceback
+        print("ERROR " + json.dumps(str(exc)))
+        sys.exit(2)
     summary["cpu_seconds"] = round(time.process_time() - cpu_started, 2)
     summary["curve_eval_cpu_s"] = round(curve.evaluating_cpu_s, 2)  # inside cpu_seconds and the splat stage's
     summary["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
@@ -111,6 +117,11 @@ def reconstruct_in_child(args: argparse.Namespace, source: Path, camera: Path, r
     child = subprocess.run(command, capture_output=True, text=True, env={**os.environ, "TQDM_DISABLE": "1"})
     wall = time.time() - started
     lines = [line for line in child.stdout.splitlines() if line.startswith("RESULT ")]
+    refusals = [line for line in child.stdout.splitlines() if line.startswith("ERROR ")]
+    if refusals:
+        message = json.loads(refusals[-1][len("ERROR "):])
+        print(f"{run.name}: {message}", file=sys.stderr)
+        return {"error": message, "wall_s": round(wall, 1)}
     if child.returncode != 0 or not lines:
         print(f"{run.name}: failed\n{child.stderr[-2000:]}", file=sys.stderr)
         return {"error": child.stderr[-2000:], "wall_s": round(wall, 1)}
