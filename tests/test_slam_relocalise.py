@@ -190,3 +190,49 @@ def test_merge_recovers_a_known_similarity():
     # Fused pairs are the same place on the plane in both maps.
     assert len(pairs) >= 10
     assert np.median(np.linalg.norm(truth[pairs[:, 0]] - best.points.view[pairs[:, 1]], axis=1)) < 0.3
+
+
+def test_frames_before_the_first_keyframe_are_tracked_backwards():
+    """A camera sliding over the plane; the map starts at frame 5 (what a late initial pair leaves):
+    frames 0–4 are placed by tracking the first keyframe's points backwards, at their true poses."""
+    from arthrosplat.camera import Camera
+    from arthrosplat.slam.config import SlamConfig
+    from arthrosplat.slam.sparse_map import SparseMap
+    from arthrosplat.slam.system import _Inputs, _track_backwards
+    from arthrosplat.slam.tracking import LKTracker
+
+    texture, mask = _texture(3), _disc()
+    poses = [make_pose(Rotation.from_euler("z", 2.0 * f, degrees=True).as_matrix(), np.array([0.4 * f, 0.1 * f, 0]))
+             for f in range(8)]  # T_cam_world per frame
+    gray = [_render(texture, T) for T in poses]
+    images = np.stack([np.repeat(g[..., None], 3, axis=2) for g in gray])
+    first = 5
+    uv = sample_points(gray[first], mask, np.zeros((0, 2)), 300, 6)
+    R, t = poses[first][:3, :3], poses[first][:3, 3]
+    rays = np.column_stack([(uv - K[:2, 2]) / K[0, 0], np.ones(len(uv))])
+    centre, dirs = -R.T @ t, rays @ R
+    points = centre + dirs * ((DEPTH - centre[2]) / dirs[:, 2])[:, None]
+    smap = SparseMap(
+        keyframe_indices=np.array([first, 7]),
+        T_world_cam=np.stack([np.linalg.inv(poses[first]), np.linalg.inv(poses[7])]),
+        points=points,
+        colors=np.zeros((len(points), 3)),
+        obs_point=np.arange(len(points)),
+        obs_keyframe=np.zeros(len(points), dtype=np.int64),
+        obs_uv=uv,
+    )
+    ctx = _Inputs(indices=np.arange(8), images=images, mask=mask, fov_track_mask=mask,
+                  camera=Camera(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2]), conf=SlamConfig(), tracker=LKTracker(),
+                  bad_frames=frozenset(), ignore=None)
+    lost = {f: "initialising" for f in range(first)} | {6: "tracking"}
+    placed = _track_backwards(ctx, smap, lost, {first: poses[first], 7: poses[7]})
+    assert sorted(placed) == [0, 1, 2, 3, 4]  # frame 6 is not before the map: not this pass's
+    for f, T in placed.items():
+        centre_error = np.linalg.norm(-T[:3, :3].T @ T[:3, 3] + poses[f][:3, :3].T @ poses[f][:3, 3])
+        # 1 % of the 20 mm depth (LK's ~0.1 px and a plane's PnP); half of one frame's 0.41 mm step
+        assert centre_error < 0.2, (f, centre_error)
+
+    # A frame that cannot be placed ends the pass: nothing earlier than it is placed either.
+    images[2] = 0
+    placed = _track_backwards(ctx, smap, lost, {first: poses[first], 7: poses[7]})
+    assert sorted(placed) == [3, 4]

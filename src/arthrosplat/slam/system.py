@@ -815,6 +815,7 @@ def _finish(ctx: _Inputs, st: _TrackingState) -> SlamResult:
     t0 = time.perf_counter()
     smap, new_row = best.sparse_map()
     registered = _final_localisation(best, conf, smap, new_row)
+    registered.update(_track_backwards(ctx, smap, lost, registered))
     st.add_time("final_localisation", t0)
     for f in indices:
         f = int(f)
@@ -1115,6 +1116,74 @@ def _relocalise_descriptors(seg: _Segment, conf: SlamConfig, gray_n: np.ndarray,
     ids = seg.new_tracks(int(inl.sum()))
     seg.track_point.data[ids] = match.points[inl]
     return match.est, ids, match.uv[inl]
+
+
+def _track_backwards(
+    ctx: _Inputs, smap: SparseMap, lost: dict[int, str], registered: dict[int, np.ndarray]
+) -> dict[int, np.ndarray]:
+    """Poses ``T_cam_world [4, 4]`` of the frames before the map's first keyframe, which tracking
+    passed while it was still looking for an initial pair (``initialising``).
+
+    The first keyframe's map points are tracked backwards frame by frame from it, and each frame is
+    localised by PnP-RANSAC on them, as forward tracking does, until a frame cannot be placed. The
+    anchor moves to the current frame when fewer than half of its tracks survive.
+    """
+    conf = ctx.conf
+    if not len(smap.keyframe_indices):
+        return {}
+    first = int(np.argmin(smap.keyframe_indices))
+    first_frame = int(smap.keyframe_indices[first])
+    position = {int(f): i for i, f in enumerate(ctx.indices)}
+    before = [f for f in sorted(position, reverse=True) if f < first_frame and lost.get(f) == "initialising"]
+    if not before:
+        return {}
+    seen = smap.obs_keyframe == first
+    points, uv = smap.points[smap.obs_point[seen]], smap.obs_uv[seen].astype(np.float64)
+
+    def prepared(frame: int) -> Any:
+        i = position[frame]
+        gray_n = normalise_illumination(to_gray(ctx.images[i]), ctx.mask, conf.illumination)
+        return ctx.tracker.prepare(gray_n)
+
+    def trackable(frame: int) -> np.ndarray:
+        ignore = None if ctx.ignore is None else ctx.ignore[position[frame]]
+        return ctx.fov_track_mask if ignore is None else ctx.fov_track_mask & ~ignore
+
+    anchor, anchor_uv, anchor_points = prepared(first_frame), uv, points
+    last_uv, last_pose = uv, registered.get(first_frame)
+    placed: dict[int, np.ndarray] = {}
+    for frame in before:
+        if frame != first_frame - len(placed) - 1:
+            break  # a gap (a dark or blurred frame): tracking cannot bridge it
+        current = prepared(frame)
+        moved, ok = ctx.tracker.track(anchor, current, anchor_uv, last_uv)
+        ok &= inside_mask(trackable(frame), moved)
+        est = estimate_pose(
+            ctx.camera.K,
+            anchor_points[ok],
+            moved[ok],
+            guess=last_pose,
+            threshold_px=conf.pnp_threshold_px,
+            min_inliers=conf.min_pnp_inliers,
+            seed=conf.seed,
+        )
+        if est is None:
+            break
+        placed[frame] = last_pose = est.T_cam_world
+        log.debug(
+            "slam: frame %d placed backwards, %d of %d tracks inliers",
+            frame,
+            int(np.count_nonzero(est.inliers)),
+            int(ok.sum()),
+        )
+        keep = np.flatnonzero(ok)[est.inliers]
+        if len(keep) < 0.5 * len(anchor_uv):
+            anchor, anchor_uv, anchor_points, last_uv = current, moved[keep], anchor_points[keep], moved[keep]
+        else:
+            last_uv = np.where(ok[:, None], moved, last_uv)
+    if placed:
+        log.info("slam: %d frames before the first keyframe placed by tracking backwards", len(placed))
+    return placed
 
 
 def _final_localisation(seg: _Segment, conf: SlamConfig, smap: SparseMap, new_row: np.ndarray) -> dict[int, np.ndarray]:
