@@ -40,6 +40,7 @@ from arthrosplat.slam.bundle import bundle_adjust
 from arthrosplat.slam.config import SlamConfig
 from arthrosplat.slam.multiview import estimate_pose, initialise_two_view, project, triangulate_tracks
 from arthrosplat.slam.relocalise import (
+    DescriptorMatch,
     Similarity,
     describe,
     grid_points,
@@ -891,26 +892,12 @@ def _similarity_between(
     there within ``merge_scale_radius_px``. Pairs closer than ``merge_fuse_px`` are fused.
     """
     none = (None, np.zeros((0, 2), dtype=np.int64))
-    db, db_pts = best.descriptor_database()
+    database = best.descriptor_database()
     found = None
     for k, gray in enumerate(other.kf_gray):
         if gray is None:
             continue
-        corners = grid_points(track_mask, conf.relocalise_grid_px)
-        match = relocalise_by_descriptors(
-            best.K,
-            gray,
-            corners,
-            db,
-            db_pts,
-            best.points.view,
-            size_px=conf.descriptor_size_px,
-            ratio=conf.descriptor_ratio,
-            threshold_px=conf.pnp_threshold_px,
-            min_inliers=conf.merge_min_points,
-            iterations=conf.relocalise_ransac_iterations,
-            seed=conf.seed,
-        )
+        match = _match_in_map(best, conf, gray, track_mask, database, conf.merge_min_points)
         if match is not None and (found is None or match.est.inliers.sum() > found[1].est.inliers.sum()):
             found = (k, match)
     if found is None:
@@ -1088,28 +1075,40 @@ def _relocalise(
     return None
 
 
+def _match_in_map(
+    seg: _Segment,
+    conf: SlamConfig,
+    gray_n: np.ndarray,
+    track_mask: np.ndarray,
+    database: tuple[np.ndarray, np.ndarray],
+    min_inliers: int,
+) -> DescriptorMatch | None:
+    """``gray_n [H, W]`` (a normalised frame) localised in ``seg``'s map by the descriptors of its
+    grid pixels inside ``track_mask`` against ``database`` (:meth:`_Segment.descriptor_database`)."""
+    descriptors, points = database
+    return relocalise_by_descriptors(
+        seg.K,
+        gray_n,
+        grid_points(track_mask, conf.relocalise_grid_px),
+        descriptors,
+        points,
+        seg.points.view,
+        size_px=conf.descriptor_size_px,
+        ratio=conf.descriptor_ratio,
+        threshold_px=conf.pnp_threshold_px,
+        min_inliers=min_inliers,
+        iterations=conf.relocalise_ransac_iterations,
+        seed=conf.seed,
+    )
+
+
 def _relocalise_descriptors(seg: _Segment, conf: SlamConfig, gray_n: np.ndarray, track_mask: np.ndarray):
     """Match the frame's grid pixels to every keyframe's map-point descriptors and solve PnP-RANSAC.
 
     Returns ``(pose estimate, track ids [n], uv [n, 2])`` with one new track per matched inlier
     point (tracking restarts from them), or ``None``.
     """
-    database, db_points = seg.descriptor_database()
-    corners = grid_points(track_mask, conf.relocalise_grid_px)
-    match = relocalise_by_descriptors(
-        seg.K,
-        gray_n,
-        corners,
-        database,
-        db_points,
-        seg.points.view,
-        size_px=conf.descriptor_size_px,
-        ratio=conf.descriptor_ratio,
-        threshold_px=conf.pnp_threshold_px,
-        min_inliers=conf.min_pnp_inliers,
-        iterations=conf.relocalise_ransac_iterations,
-        seed=conf.seed,
-    )
+    match = _match_in_map(seg, conf, gray_n, track_mask, seg.descriptor_database(), conf.min_pnp_inliers)
     if match is None:
         return None
     inl = match.est.inliers

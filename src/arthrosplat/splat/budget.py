@@ -34,12 +34,13 @@ All random draws come from generators seeded by ``(seed, step)``, so resuming re
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 
 from arthrosplat.splat.strategy import (
+    GradientStatistics,
     Optimizers,
     Params,
     _append_copies,
@@ -47,14 +48,13 @@ from arthrosplat.splat.strategy import (
     _select,
     _split,
     accumulate_screen_gradients,
-    check_sanity,
 )
 
 MAX_COPIES = 51  # MCMC's cap on the copies of one source (its binomial sum grows with N)
 
 
 @dataclass
-class BudgetStrategy:
+class BudgetStrategy(GradientStatistics):
     """Configuration of the fixed-budget policy; see the module docstring for the rule.
 
     ``budget``: the exact Gaussian count reached at the last refinement step (``TrainConfig``
@@ -69,23 +69,6 @@ class BudgetStrategy:
     refine_stop_iter: int = 15_000
     refine_every: int = 100
     seed: int = 0
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    def initialize_state(self, scene_scale: float = 1.0) -> dict[str, Any]:
-        """Fresh bookkeeping: per-Gaussian ``grad2d`` (sum of norms), ``count`` (visible steps)."""
-        return {"grad2d": None, "count": None, "scene_scale": float(scene_scale)}
-
-    def check_sanity(self, params: Params, optimizers: Optimizers) -> None:
-        check_sanity(params, optimizers)
-
-    def step_pre_backward(
-        self, params: Params, optimizers: Optimizers, state: dict[str, Any], step: int, info: dict[str, Any]
-    ) -> None:
-        """Keep the gradient of the screen-space means (``info["means2d"]``) for the post step."""
-        if step < self.refine_stop_iter and info["means2d"].requires_grad:
-            info["means2d"].retain_grad()
 
     def step_post_backward(
         self, params: Params, optimizers: Optimizers, state: dict[str, Any], step: int, info: dict[str, Any]

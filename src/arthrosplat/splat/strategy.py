@@ -38,8 +38,33 @@ Params = torch.nn.ParameterDict
 Optimizers = Mapping[str, torch.optim.Optimizer]
 
 
+class GradientStatistics:
+    """What both strategies share: they accumulate the screen-space position gradient of the
+    visible Gaussians until ``refine_stop_iter`` and refine from it (a dataclass mixin: fields
+    stay with each strategy)."""
+
+    refine_stop_iter: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)  # type: ignore[call-overload]  # (each subclass is a dataclass)
+
+    def initialize_state(self, scene_scale: float = 1.0) -> dict[str, Any]:
+        """Fresh bookkeeping: per-Gaussian ``grad2d`` (sum of norms), ``count`` (visible steps)."""
+        return {"grad2d": None, "count": None, "scene_scale": float(scene_scale)}
+
+    def check_sanity(self, params: Params, optimizers: Optimizers) -> None:
+        check_sanity(params, optimizers)
+
+    def step_pre_backward(
+        self, params: Params, optimizers: Optimizers, state: dict[str, Any], step: int, info: dict[str, Any]
+    ) -> None:
+        """Keep the gradient of the screen-space means (``info["means2d"]``) for the post step."""
+        if step < self.refine_stop_iter and info["means2d"].requires_grad:
+            info["means2d"].retain_grad()
+
+
 @dataclass
-class DensifyStrategy:
+class DensifyStrategy(GradientStatistics):
     """Configuration of adaptive density control; see the module docstring for the rule.
 
     Defaults follow the authors' code where it states them (start 200, prune opacity 0.1,
@@ -56,23 +81,6 @@ class DensifyStrategy:
     reset_every: int = 1000
     max_gaussians: int = 100_000
     seed: int = 0
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    def initialize_state(self, scene_scale: float = 1.0) -> dict[str, Any]:
-        """Fresh bookkeeping: per-Gaussian ``grad2d`` (sum of norms), ``count`` (visible steps)."""
-        return {"grad2d": None, "count": None, "scene_scale": float(scene_scale)}
-
-    def check_sanity(self, params: Params, optimizers: Optimizers) -> None:
-        check_sanity(params, optimizers)
-
-    def step_pre_backward(
-        self, params: Params, optimizers: Optimizers, state: dict[str, Any], step: int, info: dict[str, Any]
-    ) -> None:
-        """Keep the gradient of the screen-space means (``info["means2d"]``) for the post step."""
-        if step < self.refine_stop_iter and info["means2d"].requires_grad:
-            info["means2d"].retain_grad()
 
     def step_post_backward(
         self, params: Params, optimizers: Optimizers, state: dict[str, Any], step: int, info: dict[str, Any]
