@@ -40,6 +40,46 @@ def test_summarise_reports_boundary_f():
     assert out["x_boundary_f"] == pytest.approx((1 + 22 / 36) / 2)
 
 
+def test_correction_click_goes_deepest_into_the_thickest_error():
+    from arthrosplat.evaluate.annotation import correction_click
+
+    gt = np.zeros((40, 40), bool)
+    gt[5:25, 5:25] = True
+    pred = gt.copy()
+    pred[5:25, 25:32] = True                    # a 7 px wide spill to the right
+    pred[5:8, 5:25] = False                     # and a 3 px strip missed at the top
+    u, v, add = correction_click(pred, gt)
+    # the spill is thicker: remove, on its middle column (28), 4 px from its ends (rows 8–21)
+    assert not add and u == 28.5 and 8 < v < 22
+    assert correction_click(gt, gt) is None
+    # a region touching the image border is measured to the border: the middle of a 6 px strip
+    missed = np.zeros_like(gt)
+    missed[:, :6] = True
+    u, v, add = correction_click(np.zeros_like(gt), missed)
+    assert add and u in (2.5, 3.5)
+    with pytest.raises(Exception, match="differ in size"):
+        correction_click(gt[:10], gt)
+
+
+def test_the_click_goes_to_the_worst_frame_that_a_click_can_fix():
+    from arthrosplat.evaluate.annotation import iou, worst_frame_click
+
+    gt = np.zeros((40, 40), bool)
+    gt[10:14, 10:30] = True                     # frame 0: a thin structure, 2 rows missed (IoU 0.5)
+    thin = gt.copy()
+    thin[12:14] = False
+    big = np.zeros_like(gt)
+    big[5:35, 5:35] = True                      # frame 1: a 10 px wide strip of it missed (IoU 0.67)
+    missed = big.copy()
+    missed[5:35, 25:35] = False
+    predicted, gt_masks = {0: thin, 1: missed}, {0: gt, 1: big}
+    scores = {f: iou(predicted[f], gt_masks[f]) for f in predicted}
+    assert scores[0] < scores[1]
+    frame, u, v, add = worst_frame_click(predicted, gt_masks, scores)
+    assert frame == 1 and add and 25 < u < 35
+    assert worst_frame_click({0: gt}, {0: gt}, {0: 1.0}) is None
+
+
 def _disc_image(shift: float = 0.0):
     """A bright disc (radius 12 px) on a dark textured background, 64×64, and its true mask."""
     rng = np.random.default_rng(0)
@@ -90,6 +130,19 @@ def test_scripted_motions_aim_at_the_acl():
     off_axis = np.degrees(np.arccos(cam[:, 2] / np.linalg.norm(cam, axis=1)))
     # Comes onto the ACL from elsewhere, looks away past halfway and comes back.
     assert off_axis[0] > 40.0 and off_axis[10:16].max() < 10.0 and off_axis[22] > 40.0 and off_axis[-1] < 10.0
+
+
+@pytest.mark.parametrize("motion", ["approach", "orbit"])
+def test_scripted_motions_move_as_a_hand_can(motion):
+    """At 25 fps no frame turns the view by more than 10° or moves the tip by more than 1 mm (the
+    orbit's aim once flipped between solutions and jumped 160° and 15 mm in one frame)."""
+    from arthrosplat.phantom.motion import plan_trajectory
+
+    T = plan_trajectory(motion, 200, 25.0, 5).T_world_cam
+    relative = np.einsum("nji,njk->nik", T[:-1, :3, :3], T[1:, :3, :3])
+    turn = np.degrees(np.arccos(np.clip((np.trace(relative, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    step = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)
+    assert turn.max() < 10.0 and step.max() < 1.0
 
 
 def test_occluder_in_front_hides_the_label(tmp_path):
@@ -170,3 +223,41 @@ def test_cli_annotate_add_remove_end_to_end(tmp_path):
     assert code == 0, err
     assert json.loads(out)["prompts"] == 1
     assert len(list((paths.annotations_dir / "acl").glob("0*.png"))) == 8          # every registered frame
+
+
+def test_evaluation_gives_one_click_on_the_worst_frame_and_scores_again(tmp_path):
+    """A tool that spills onto a neighbour in frame 2 gets one remove click there, inside the spill;
+    its corrected masks are scored on every frame (the seed frame excepted)."""
+    from arthrosplat.evaluate.pipeline import EvaluateConfig, GroundTruth, evaluate_annotation
+    from arthrosplat.io import write_image
+
+    (tmp_path / "labels").mkdir()
+    truth = np.zeros((40, 48), bool)
+    truth[10:30, 10:26] = True
+    for frame in range(4):
+        write_image(tmp_path / "labels" / f"{frame:06d}.png", np.where(truth, 7, 4).astype(np.uint8))
+    gt = GroundTruth(tmp_path, None, {0: "none", 4: "tibial_plateau", 7: "acl"}, None, {}, None, None)
+    spill = truth.copy()
+    spill[10:30, 26:40] = True
+    seen: list = []
+
+    def annotate(seed, mask):
+        return {0: truth, 1: truth, 2: spill, 3: truth}
+
+    def correct(seed, mask, clicks):
+        seen.extend(clicks)
+        return {0: truth, 1: truth, 2: truth, 3: truth}
+
+    notes: list[str] = []
+    conf = EvaluateConfig(gt_dir=str(tmp_path), min_structure_pixels=10, skip=("baseline",))
+    out = evaluate_annotation(annotate, gt, [0, 1, 2, 3], [0, 1, 2, 3], conf, tmp_path, notes, correct=correct)
+    assert out["annotation_seed_frame"] == 0 and out["annotation_frames"] == 3
+    assert out["annotation_miou"] == pytest.approx((1 + 1 + 320 / 600) / 3)
+    [(frame, u, v, add)] = seen
+    assert frame == 2 and not add and 26 <= u <= 40 and 10 <= v <= 30
+    assert out["annotation_click_frame"] == 2 and out["annotation_click_add"] == 0
+    assert out["annotation_click_miou"] == 1.0 and out["annotation_click_frames"] == 3
+    # --seed-pixels: a seed must show that much of the structure; here no frame does
+    larger = EvaluateConfig(gt_dir=str(tmp_path), min_structure_pixels=10, seed_pixels=321, skip=("baseline",))
+    assert evaluate_annotation(annotate, gt, [0, 1, 2, 3], [0, 1, 2, 3], larger, tmp_path, notes) == {}
+    assert notes[-1] == "annotation: acl covers ≥ 321 px in no registered frame"

@@ -93,6 +93,8 @@ def test_bad_inputs_are_one_line_errors(tiny, tmp_path, capsys):
     assert "mesh.ply" in capsys.readouterr().err
     assert main(["evaluate", str(paths.root), "--gt", str(phantom / "gt"), "--structure", "tendon"]) == 2
     assert "tendon" in capsys.readouterr().err
+    assert main(["evaluate", str(paths.root), "--gt", str(phantom / "gt"), "--seed-pixels", "0"]) == 2
+    assert "--seed-pixels" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -239,3 +239,27 @@ def test_one_remove_click_takes_out_a_hidden_neighbour_of_the_same_colour(run_fo
     label[session.click_edit("acl", int(indices[1]), uv, add=False)["gaussians"]] = True
     assert label[part == 4].mean() < 0.1, f"{label[part == 4].mean():.2f} of the knob is still labelled"
     assert label[part == 0].mean() > 0.95
+
+
+def test_a_remove_click_of_the_structures_colour_leaves_a_small_seeds_label_whole(scene):
+    """A seed that shows 8 px columns of the ligament's end, and a --remove click on the knob of its
+    colour: the click's colour is the structure's, so it must not turn the colour model against the
+    structure (it did: the label fell from 91 % of the ligament to 6 %, as on the orbit trial)."""
+    from arthrosplat.ar.segment3d import Evidence, click_gaussians, neighbour_graph, segment, view_evidence
+    from arthrosplat.geometry import invert_pose, project_points
+
+    model, part, visible, eye = scene
+    graph = neighbour_graph(model, eye=eye)
+    ligament = truth_masks(model, part, [0], front_pose()[None])[0]
+    seed = ligament.copy()
+    seed[:, np.nonzero(ligament.any(axis=0))[0][0] + 8:] = False
+    fg, bg = view_evidence(model, front_pose()[None], CAMERA.K, CAMERA.width, CAMERA.height, seed[None],
+                           ~ligament[None])
+    evidence = Evidence(fg, bg, np.zeros(len(model), bool), np.zeros(len(model), bool))
+    before = segment(model, evidence, visible, graph=graph)
+    assert before[part == 0].mean() > 0.85
+    uv, _ = project_points(CAMERA.K, invert_pose(back_pose()), np.array([[-1.55, -0.1, 6.1]]))
+    evidence.hard_bg[click_gaussians(model, back_pose(), CAMERA.K, CAMERA.width, CAMERA.height, uv)] = True
+    after = segment(model, evidence, visible, graph=graph)
+    assert after[part == 0].mean() > 0.85, f"{after[part == 0].mean():.2f} of the ligament is left"
+    assert after[part == 4].mean() < 0.1

@@ -1,4 +1,4 @@
-"""SLAM on the orbit phantom: fast sweeps onto the ACL, views that turn and jump (slow: renders it)."""
+"""SLAM on the orbit phantom: the view rolls onto the ACL, swings around it, rolls away and back (slow: renders it)."""
 
 from __future__ import annotations
 
@@ -12,12 +12,11 @@ from arthrosplat.run import RunPaths
 pytestmark = pytest.mark.slow
 
 FRAMES = 60
-# Measured on this clip (docs/slam.md): before relocalisation by descriptors and segment merging
-# 35 of 60 frames were kept (the sweep at frames 33-43 turns the view by up to 160 degrees
-# between frames); now 39, in one map, with an ATE of 1.0 % of the path. Frames 41-59 see the
-# ACL from a side no earlier frame saw, so they form their own map and are reported lost.
-MIN_REGISTERED = 38
-MAX_ATE_PERCENT = 2.0
+# Measured on this clip (docs/slam.md): 60/60 frames in one map, ATE 0.29 % of the path, no
+# relocalisation needed. The orbit's first version jumped 160 degrees between frames (a fault of
+# the phantom's motion, docs/phantom.md); then 39 of 60 were kept, with relocalisation.
+MIN_REGISTERED = 58
+MAX_ATE_PERCENT = 1.0
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +33,6 @@ def test_orbit_registers_through_the_sweep(orbit, tmp_path):
     assert cli_main(["-q", "slam", str(orbit / "frames"), "--out", str(run)]) == 0
     summary = json.loads(RunPaths(run).slam_summary.read_text())
     assert summary["frames_registered"] >= MIN_REGISTERED
-    assert summary["relocalisations_by"].get("descriptors", 0) >= 1
     # Every frame is either registered or reported lost with a reason.
     assert summary["frames_registered"] + len(summary["lost"]) == FRAMES
     out = tmp_path / "ate.json"

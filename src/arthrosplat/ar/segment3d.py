@@ -14,7 +14,9 @@ min-cut (PyMaxflow, Boykov–Kolmogorov):
   (``blending_weights``: hidden Gaussians have none). Labelling it foreground costs its background
   weight and vice versa, so a Gaussian hidden in all constraint views is no evidence either way.
 - **Hard seeds**: Gaussians under an ``--add`` / ``--remove`` click are fixed to the label or
-  out of it (infinite terminal capacity).
+  out of it (infinite terminal capacity). A click also weighs in the colour models, except a
+  removal of the structure's own colour: that says nothing about colour, and with a small seed
+  it would outweigh the seed's colour and take the structure out with the neighbour.
 - **Appearance** (as GrabCut does, on the Gaussians instead of pixels): colour histograms of the
   evidence's foreground and background Gaussians in chromaticity (brightness falls off with the
   scope's light, hue does not), refitted once from the first cut. Scaled by each Gaussian's
@@ -303,34 +305,32 @@ def _appearance(chroma: np.ndarray, fg_w: np.ndarray, bg_w: np.ndarray, bins: in
     return np.clip(ratio / 3.0, -1.0, 1.0)
 
 
-def _click_weights(evidence: Evidence, fg_w: np.ndarray, bg_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _click_weights(
+    evidence: Evidence, fg_w: np.ndarray, bg_w: np.ndarray, removal_colour: bool
+) -> tuple[np.ndarray, np.ndarray]:
     total = float(fg_w.sum() + bg_w.sum())
     fg = np.where(evidence.hard_fg, total / max(int(evidence.hard_fg.sum()), 1), 0.0)
-    bg = np.where(evidence.hard_bg, total / max(int(evidence.hard_bg.sum()), 1), 0.0)
+    bg = np.where(evidence.hard_bg & removal_colour, total / max(int(evidence.hard_bg.sum()), 1), 0.0)
     return fg, bg
 
 
-def _overruled(evidence: Evidence, chroma: np.ndarray, bins: int) -> np.ndarray:
-    """The prompts' foreground weight ``[N]`` with what a removal click overrules taken out.
-
-    A mask that spilled onto a neighbour gives the neighbour's seen side foreground evidence that
-    a click on its other side cannot outweigh. The click says "this colour is not it": prompt
-    evidence on Gaussians whose colour is likelier under the removed Gaussians' colour model than
-    under the rest of the prompt's foreground is dropped (left to the cut), unless that would drop
-    most of the foreground (the removed part has the structure's own colour and says nothing).
+def _removed_colour(evidence: Evidence, chroma: np.ndarray, bins: int) -> np.ndarray | None:
+    """``[N]`` bool: the Gaussians whose colour is likelier under the removal clicks' colour model
+    than under the prompts' foreground; ``None`` without a removal, or when the removal has the
+    structure's own colour (it would take most of the foreground): then colour says nothing about it.
     """
     if not evidence.hard_bg.any():
-        return evidence.fg
+        return None
     positive = (evidence.fg > evidence.bg) & ~evidence.hard_bg
     if not positive.any():
-        return evidence.fg
+        return None
     removed = _histogram(chroma, evidence.hard_bg.astype(np.float64), bins)
     kept = _histogram(chroma, np.where(positive, evidence.fg, 0.0), bins)
     idx = np.clip((chroma * bins).astype(int), 0, bins - 1)
     overruled = (removed[idx[:, 0], idx[:, 1]] > kept[idx[:, 0], idx[:, 1]]) & ~evidence.hard_fg
     if (overruled & positive).sum() > 0.5 * positive.sum():
-        return evidence.fg
-    return np.where(overruled, 0.0, evidence.fg)
+        return None
+    return overruled
 
 
 def _cut(graph: Graph, unary: np.ndarray, evidence: Evidence, smoothness: float) -> np.ndarray:
@@ -384,7 +384,11 @@ def segment(
     if graph is None:
         graph = neighbour_graph(model, settings)
     chroma = chromaticity(model.rgb())
-    fg_soft = _overruled(evidence, chroma, settings.bins)
+    # A mask that spilled onto a neighbour gives the neighbour's seen side foreground evidence that
+    # a click on its other side cannot outweigh: where the removal has a colour of its own, the
+    # prompts' evidence on Gaussians of that colour is dropped (left to the cut).
+    overruled = _removed_colour(evidence, chroma, settings.bins)
+    fg_soft = evidence.fg if overruled is None else np.where(overruled, 0.0, evidence.fg)
     seen = fg_soft + evidence.bg
     data = np.where(seen > 0, (fg_soft - evidence.bg) / np.maximum(seen, 1e-12), 0.0)
     data *= np.minimum(1.0, seen / settings.evidence_px) * settings.evidence
@@ -397,10 +401,11 @@ def segment(
     # surface only as far as the graph holds it (the far side of a ligament, not a loose tail).
     prior = np.where(seen > 0.05 * settings.evidence_px, 0.0, settings.prior)
     # A click is the user's word: its Gaussians weigh as much in the colour model as all the
-    # mask evidence together (so a removed neighbour's colour stops pulling its rest in).
+    # mask evidence together (so a removed neighbour's colour stops pulling its rest in), unless
+    # a removal has the structure's own colour.
     fg_w = np.where(positive, np.maximum(evidence.fg, 1.0), 0.0)
     bg_w = np.where(negative, np.maximum(evidence.bg, 1.0), 0.0)
-    click_fg, click_bg = _click_weights(evidence, fg_w, bg_w)
+    click_fg, click_bg = _click_weights(evidence, fg_w, bg_w, overruled is not None)
     fg_w, bg_w = fg_w + click_fg, bg_w + click_bg
     for _ in range(2):
         unary = data + settings.appearance * trust * _appearance(chroma, fg_w, bg_w, settings.bins) - prior
@@ -409,7 +414,7 @@ def segment(
         # much of each Gaussian is seen), the prompts' background kept.
         fg_w = np.where(label, trust, 0.0)
         bg_w = np.where(~label, trust, 0.0) + np.where(negative, 1.0, 0.0)
-        click_fg, click_bg = _click_weights(evidence, fg_w, bg_w)
+        click_fg, click_bg = _click_weights(evidence, fg_w, bg_w, overruled is not None)
         fg_w, bg_w = fg_w + click_fg, bg_w + click_bg
     log.info(
         "3D label: %d of %d Gaussians (%d with prompt evidence, %d hard seeds)",

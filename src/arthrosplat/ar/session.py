@@ -985,12 +985,27 @@ class ArRun:
         write_video(path, frames(), fps)
         return path
 
-    def annotate_mask(self, seed_frame: int, seed_mask: np.ndarray) -> dict[int, np.ndarray]:
-        """``arthrosplat.evaluate``'s ``AnnotateFn``: seed mask (input resolution) → masks of every
-        registered frame at the input resolution (nothing is saved)."""
+    def annotate_mask(
+        self, seed_frame: int, seed_mask: np.ndarray, clicks: Sequence[tuple[int, float, float, bool]] = ()
+    ) -> dict[int, np.ndarray]:
+        """``arthrosplat.evaluate``'s ``AnnotateFn`` (and, with ``clicks``, its ``CorrectFn``): seed
+        mask (input resolution) → masks of every registered frame at the input resolution.
+
+        ``clicks``: ``(frame, u, v, add)`` in input pixels, applied as ``--add`` / ``--remove``
+        would be (hard seeds on the visible Gaussians under them). Nothing is saved.
+        """
+        from arthrosplat.ar.segment3d import click_gaussians
+
         mask = self.working_mask(seed_mask)
         view = self.view_constraint(seed_frame, self.mask_trimap(mask, seed_frame), "seed")
-        ids = np.nonzero(self.solve_label([view]))[0]
+        seeds: dict[bool, list[np.ndarray]] = {True: [], False: []}
+        for frame, u, v, add in clicks:
+            uv = self.mapping.to_working(np.array([[u, v]], dtype=np.float64))
+            seeds[bool(add)].append(
+                click_gaussians(self.model, self.pose(frame), self.camera.K, self.camera.width, self.camera.height, uv)
+            )
+        hard_fg, hard_bg = (np.concatenate(seeds[k]) if seeds[k] else np.zeros(0, np.int64) for k in (True, False))
+        ids = np.nonzero(self.solve_label([view], hard_fg, hard_bg))[0]
         indices, masks = self.render_label(ids)
         return {int(i): self.mapping.mask_to_input(m) for i, m in zip(indices, masks)}
 

@@ -13,7 +13,7 @@ scores 0.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +23,14 @@ from arthrosplat.errors import ArthrosplatError
 AnnotateFn = Callable[[int, np.ndarray], dict[int, np.ndarray]]
 """``annotate(seed_frame, seed_mask [H, W] bool) -> {frame: mask [H, W] bool}``: the annotation tool seeded
 on input frame ``seed_frame`` with a mask in GT resolution, returning its masks for the frames it covers."""
+
+Click = tuple[int, float, float, bool]
+"""A correction click: ``(frame, u, v, add)`` in GT pixel coordinates (centres at +0.5); ``add``
+says the pixel belongs to the structure (``False``: remove what is there)."""
+
+CorrectFn = Callable[[int, np.ndarray, Sequence[Click]], dict[int, np.ndarray]]
+"""``correct(seed_frame, seed_mask, clicks) -> {frame: mask}``: the same tool seeded the same way and
+then given the correction ``clicks`` (the tool's own ``--add`` / ``--remove``)."""
 
 #: Names accepted for a structure besides its own ``labels.json`` name.
 STRUCTURE_ALIASES: dict[str, tuple[str, ...]] = {
@@ -83,6 +91,61 @@ def first_visible(gt_masks: dict[int, np.ndarray], min_pixels: int) -> int | Non
     for frame in sorted(gt_masks):
         if np.count_nonzero(gt_masks[frame]) >= min_pixels:
             return frame
+    return None
+
+
+def correction_click(pred: np.ndarray, gt: np.ndarray, min_depth_px: float = 3.0) -> tuple[float, float, bool] | None:
+    """Where a user fixes ``pred`` with one click (the click simulation of interactive segmentation
+    benchmarks, as in RITM): at the pixel deepest inside the thickest error region, an *add* click
+    where the structure was missed, a *remove* click where something else was taken.
+
+    Args:
+        pred, gt: ``[H, W]`` bool; the image border counts as the regions' edge.
+        min_depth_px: the least distance from the click to the error region's edge. A thinner
+            error is a boundary a click cannot point at (a click covers a disc of 2.5 px,
+            ``segment3d.click_gaussians``), so it gets none.
+
+    Returns:
+        ``(u, v, add)`` (pixel centre coordinates), or ``None`` when no error is that thick.
+
+    Example:
+        >>> gt = np.zeros((9, 9), bool); gt[2:7, 2:7] = True
+        >>> correction_click(np.zeros_like(gt), gt)
+        (4.5, 4.5, True)
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    pred = np.asarray(pred, dtype=bool)
+    gt = np.asarray(gt, dtype=bool)
+    if pred.shape != gt.shape:
+        raise ArthrosplatError(f"masks differ in size: {pred.shape} and {gt.shape}")
+    depth = {
+        add: distance_transform_edt(np.pad(region, 1))[1:-1, 1:-1]
+        for add, region in ((True, gt & ~pred), (False, pred & ~gt))
+    }
+    add = bool(depth[True].max() >= depth[False].max())
+    if depth[add].max() < min_depth_px:
+        return None
+    v, u = np.unravel_index(int(depth[add].argmax()), gt.shape)
+    return float(u) + 0.5, float(v) + 0.5, add
+
+
+def worst_frame_click(
+    predicted: dict[int, np.ndarray], gt_masks: dict[int, np.ndarray], scores: dict[int, float]
+) -> Click | None:
+    """The one correction click a user gives: on the scored frame with the lowest score (of
+    ``scores``, frame → IoU) that has an error a click can point at (:func:`correction_click`).
+
+    Returns:
+        ``(frame, u, v, add)`` in GT pixels, or ``None`` when no scored frame has such an error.
+    """
+    for frame in sorted((f for f, v in scores.items() if np.isfinite(v)), key=lambda f: scores[f]):
+        gt = gt_masks[frame]
+        pred = predicted.get(frame)
+        pred = np.zeros_like(gt) if pred is None else (resize_mask(pred, gt.shape) if pred.shape != gt.shape else pred)
+        click = correction_click(pred, gt)
+        if click is not None:
+            return frame, *click
     return None
 
 

@@ -45,6 +45,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="NAME",
         help="structure annotated from one seed mask, a name from GT_DIR/labels.json (default acl)",
     )
+    parser.add_argument(
+        "--seed-pixels",
+        type=int,
+        default=None,
+        metavar="N",
+        help="seed the annotation on the first registered frame where the structure covers at least N px "
+        "(default: the least a frame must show to be scored, 50)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
     parser.add_argument(
         "--flow",
@@ -83,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
         gt_dir=args.gt,
         pairs=args.pairs,
         structure=args.structure,
+        seed_pixels=args.seed_pixels,
         seed=args.seed,
         flow=args.flow,
         trim_fraction=args.trim,

@@ -23,7 +23,7 @@ import numpy as np
 from arthrosplat.camera import Camera
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.evaluate.align import Similarity
-from arthrosplat.evaluate.annotation import AnnotateFn
+from arthrosplat.evaluate.annotation import AnnotateFn, CorrectFn
 from arthrosplat.evaluate.measurement import MeasureFn
 from arthrosplat.evaluate.parts import PARTS
 from arthrosplat.io import read_image, read_json, write_json
@@ -55,6 +55,8 @@ class EvaluateConfig:
         seen_samples: GT-surface samples in view (from GT depth) for completeness / symmetric Hausdorff.
         completeness_mm: distance under which a seen GT sample counts as reconstructed.
         min_structure_pixels: a frame shows the structure when its GT mask has this many pixels.
+        seed_pixels: the annotation's seed frame is the first registered one where the structure
+            covers this many pixels (``None``: ``min_structure_pixels``).
         flow: optical flow of the annotation baseline (``dis`` or ``farneback``).
         side_by_side: how many held-out frames get a GT | render | error image.
     """
@@ -74,6 +76,7 @@ class EvaluateConfig:
     seen_samples: int = 100_000
     completeness_mm: float = 2.0
     min_structure_pixels: int = 50
+    seed_pixels: int | None = None
     flow: str = "dis"
     side_by_side: int = 4
 
@@ -87,6 +90,8 @@ class EvaluateConfig:
             raise ArthrosplatError(f"--trim must be within 0.1..1, got {self.trim_fraction}")
         if self.flow not in ("dis", "farneback"):
             raise ArthrosplatError(f"unknown optical flow {self.flow!r}; use dis or farneback")
+        if self.seed_pixels is not None and self.seed_pixels < 1:
+            raise ArthrosplatError(f"--seed-pixels must be at least 1, got {self.seed_pixels}")
 
 
 # --- the ground truth ----------------------------------------------------------------------------
@@ -620,14 +625,18 @@ def evaluate_annotation(
     eval_dir: Path,
     notes: list[str],
     run_images: Callable[[int], np.ndarray] | None = None,
+    correct: CorrectFn | None = None,
 ) -> dict[str, float]:
     """mIoU and boundary F (2 px) of ``annotate`` (ours) and of the flow baseline on the registered frames
     showing the structure.
 
-    Both are seeded with the GT mask of the first registered frame where the structure is visible;
+    Both are seeded with the GT mask of the first registered frame where the structure covers
+    ``seed_pixels`` (default: where it is visible);
     that seed frame itself is not scored. The baseline runs over every ingested frame in order
     (the video it would see), on the phantom's frames when they are beside ``gt_dir`` (input
-    resolution), else on ``run_images(frame)``.
+    resolution), else on ``run_images(frame)``. With ``correct``, one correction click
+    (:func:`~arthrosplat.evaluate.annotation.correction_click`) on the worst frame of ours is
+    given to the tool and the whole sequence scored again (``annotation_click_*``).
     """
     from arthrosplat.evaluate.annotation import (
         boundary_f,
@@ -637,13 +646,15 @@ def evaluate_annotation(
         propagate_by_flow,
         structure_label,
         summarise,
+        worst_frame_click,
     )
 
     label = structure_label(gt.names, conf.structure)
     gt_masks = gt_structure_masks(gt, registered, label)
-    seed = first_visible(gt_masks, conf.min_structure_pixels)
+    seed_pixels = conf.min_structure_pixels if conf.seed_pixels is None else conf.seed_pixels
+    seed = first_visible(gt_masks, seed_pixels)
     if seed is None:
-        notes.append(f"annotation: {conf.structure} covers ≥ {conf.min_structure_pixels} px in no registered frame")
+        notes.append(f"annotation: {conf.structure} covers ≥ {seed_pixels} px in no registered frame")
         return {}
     scored = {f: m for f, m in gt_masks.items() if f != seed}
     out: dict[str, float] = {"annotation_seed_frame": int(seed)}
@@ -656,6 +667,21 @@ def evaluate_annotation(
                 scores["ours"], "annotation", evaluate_masks(predicted, scored, conf.min_structure_pixels, boundary_f)
             )
         )
+        click = worst_frame_click(predicted, gt_masks, scores["ours"]) if correct is not None else None
+        if correct is not None and click is None:
+            notes.append("annotation: no frame has an error of ours 3 px thick; no correction click")
+        elif correct is not None and click is not None:
+            corrected = correct(seed, gt_masks[seed], [click])
+            scores["ours_click"] = evaluate_masks(corrected, scored, conf.min_structure_pixels)
+            out.update(
+                summarise(
+                    scores["ours_click"],
+                    "annotation_click",
+                    evaluate_masks(corrected, scored, conf.min_structure_pixels, boundary_f),
+                )
+            )
+            out["annotation_click_frame"] = int(click[0])
+            out["annotation_click_add"] = int(click[3])  # 1: an add click, 0: a remove click
     if "baseline" not in conf.skip:
         order = sorted(ingested)
         images = []
@@ -687,7 +713,10 @@ def evaluate_annotation(
     if scores:
         plot_iou_histogram(
             eval_dir / "annotation_iou.png",
-            {("ours" if k == "ours" else f"optical flow ({conf.flow})"): v.values() for k, v in scores.items()},
+            {
+                {"ours": "ours", "ours_click": "ours + 1 click"}.get(k, f"optical flow ({conf.flow})"): v.values()
+                for k, v in scores.items()
+            },
         )
         write_json(eval_dir / "annotation_iou.json", {k: {str(f): s for f, s in v.items()} for k, v in scores.items()})
     return out
@@ -755,6 +784,7 @@ def _annotation_metrics(
         paths.eval_dir,
         notes,
         run_images=lambda f: read_image(paths.frame_png(f)),
+        correct=None if annotate is None else ar_run.annotate_mask,
     )
 
 

@@ -39,9 +39,9 @@ AMPLITUDES: dict[str, tuple[float, float, float, float]] = {
     "roll": (4.0, 3.0, 80.0, 1.0),
     "inout": (5.0, 4.0, 5.0, 7.0),
     "common": (18.0, 11.0, 50.0, 5.0),
-    # scripted: orbit angle about the line of sight (deg), look-away (deg), wobble (deg), depth travel (mm)
+    # scripted: orbit angle about the line of sight (deg), look-away roll (deg), wobble (deg), depth travel (mm)
     "approach": (0.0, 0.0, 1.0, 14.0),
-    "orbit": (70.0, 80.0, 1.0, 4.0),
+    "orbit": (90.0, 150.0, 1.0, 6.0),
 }
 
 PORTAL_XZ = (15.0, 4.0)  # anterolateral, just above the joint line
@@ -218,22 +218,32 @@ def _aim(target: np.ndarray, depth: float, spin: float, view_angle_deg: float) -
     """Yaw, pitch, roll (rad) that put ``target`` on the optical axis of a scope inserted ``depth`` mm.
 
     The shaft must lie ``view_angle_deg`` off the line of sight; of that cone of shafts the one
-    nearest the nominal direction, turned by ``spin`` (rad) about the line of sight, is taken (so
-    ``spin`` moves the tip around the target). Fixed-point iteration: the tip moves with the shaft.
+    above the line of sight (the oblique then looks down), turned by ``spin`` (rad) about the line
+    of sight, is taken, so ``spin`` moves the tip around the target. "Above" is taken across the
+    nominal side direction, which no line of sight into the notch comes near: a reference that
+    depends on the sight's angle to the shaft's nominal direction turns over where the two align
+    and made the view jump by up to 160° between frames. The tip moves with the shaft, so the
+    shaft is a fixed point, found by damped iteration.
     """
     nominal = NOMINAL_TARGET - PORTAL
     nominal /= np.linalg.norm(nominal)
     down, side = _basis(nominal)
     alpha = np.radians(view_angle_deg)
     axis = nominal.copy()
-    for _ in range(12):
+    for _ in range(_AIM_ITERATIONS):
         sight = target - (PORTAL + depth * axis)
         sight /= np.linalg.norm(sight)
-        ortho = nominal - sight * (nominal @ sight)
-        ortho /= np.linalg.norm(ortho)
-        other = np.cross(sight, ortho)
-        towards_shaft = np.cos(spin) * ortho + np.sin(spin) * other
-        axis = np.cos(alpha) * sight + np.sin(alpha) * towards_shaft
+        above = np.cross(sight, side)
+        above /= np.linalg.norm(above)
+        towards_shaft = np.cos(spin) * above + np.sin(spin) * np.cross(sight, above)
+        new_axis = np.cos(alpha) * sight + np.sin(alpha) * towards_shaft
+        change = float(np.linalg.norm(new_axis - axis))
+        axis = 0.5 * (axis + new_axis)
+        axis /= np.linalg.norm(axis)
+        if change < 1e-9:
+            break
+    else:
+        raise ArthrosplatError(f"no scope pose aims at {np.round(target, 1).tolist()} from depth {depth:.1f} mm")
     yaw = np.arctan2(axis @ side, axis @ nominal)
     pitch = np.arctan2(axis @ down, axis @ nominal)
     axis_n = nominal + np.tan(yaw) * side + np.tan(pitch) * down
@@ -244,13 +254,16 @@ def _aim(target: np.ndarray, depth: float, spin: float, view_angle_deg: float) -
     return float(yaw), float(pitch), float(roll)
 
 
+_AIM_ITERATIONS = 200
+
+
 def _scripted_params(
     motion: str, rng: np.random.Generator, times: np.ndarray, scale: float, view_angle_deg: float = 30.0
 ) -> np.ndarray:
     """``approach``: the scope advances on the ACL (it grows from small to filling much of the view);
-    ``orbit``: the tip swings around the line of sight to the ACL (seeing it from either side); the
-    view comes onto the ACL from the notch roof at the start, and leaves it and comes back past
-    halfway. One pass lasts ``SCRIPT_SECONDS``."""
+    ``orbit``: the tip swings around the line of sight to the ACL (seeing it from either side), and
+    the oblique view is rolled away from the ACL at the start and again past halfway, then back:
+    the view comes onto the ACL from elsewhere, leaves it and returns. One pass lasts ``SCRIPT_SECONDS``."""
     from arthrosplat.phantom.anatomy import ACL
 
     spin_deg, away_deg, wobble_deg, travel_mm = np.array(AMPLITUDES[motion]) * scale
@@ -261,18 +274,18 @@ def _scripted_params(
         ease = s * s * (3 - 2 * s)
         depth = NOMINAL_DEPTH_MM - 5.0 + travel_mm * ease
         spin = np.zeros_like(s)
-        offset = np.zeros((len(s), 3))
+        look_away = np.zeros_like(s)
     else:
         spin = np.radians(spin_deg) * np.sin(2 * np.pi * s)
         depth = NOMINAL_DEPTH_MM + 2.0 + travel_mm * np.sin(4 * np.pi * s)
-        # The view starts up the notch on the femoral roof and comes down onto the ACL (the seed
-        # frame then sees it small and partly, at the edge of the view); past halfway it swings
-        # up again and back: the ACL leaves and returns.
-        bump = np.exp(-((s / 0.12) ** 2)) + np.exp(-(((s - 0.55) / 0.08) ** 2))
-        offset = np.outer(np.tan(np.radians(away_deg)) * bump * 25.0, np.array([0.0, -0.3, 1.0]) / np.hypot(0.3, 1.0))
+        # Rolling a 30° oblique scope turns its view over a 60° cone without moving the tip (the
+        # surgeon's way of looking elsewhere): rolled away at the start, the first frame that shows
+        # the ACL sees it small, at the edge of the view; past halfway it rolls away and back.
+        look_away = np.radians(away_deg) * (np.exp(-((s / 0.12) ** 2)) + np.exp(-(((s - 0.55) / 0.1) ** 2)))
     params = np.empty((len(s), 4))
     for i in range(len(s)):
-        params[i, :3] = _aim(centre + offset[i], depth[i], spin[i], view_angle_deg)
+        params[i, :3] = _aim(centre, depth[i], spin[i], view_angle_deg)
+    params[:, 2] += look_away
     params[:, :3] += wobble
     params[:, 3] = depth
     return params
