@@ -28,7 +28,8 @@ Writes into ``--out DIR``: ``results.md`` (the paper-layout Markdown tables), ``
 ``eval/``) and the COLMAP workspace. Usage::
 
     python benchmarks/paper_table.py --out bench-out/paper [--trials A B] [--frames-scale 0.5]
-        [--texture none|fine] [--skip-colmap] [--pairs 500] [--json OUT.json] [-- RECONSTRUCT OPTIONS...]
+        [--texture none|fine] [--skip-colmap] [--pairs 500] [--evaluate-only] [--json OUT.json]
+        [-- RECONSTRUCT OPTIONS...]
 
 Everything after ``--`` is passed to ``arthrosplat reconstruct`` (e.g. ``-- --iterations 3000``).
 """
@@ -282,7 +283,7 @@ def trial_folder(out: Path, trial: str, texture: str) -> Path:
 
 def run_trial(trial: Trial, out: Path, *, frames_scale: float, width: int, height: int, pairs: int,
               colmap: bool, reconstruct_args: Sequence[str],
-              texture: str = "none") -> tuple[dict[str, dict[str, Any]], list[str]]:
+              texture: str = "none", evaluate_only: bool = False) -> tuple[dict[str, dict[str, Any]], list[str]]:
     """Phantom → reconstruct → evaluate, and COLMAP → evaluate, for one trial."""
     from arthrosplat.cli import main as cli
     from arthrosplat.evaluate.pipeline import EvaluateConfig, evaluate_cloud, load_ground_truth
@@ -305,13 +306,19 @@ def run_trial(trial: Trial, out: Path, *, frames_scale: float, width: int, heigh
     run = folder / "run"
     started = time.time()
     errors = io.StringIO()
-    with contextlib.redirect_stderr(errors):
-        code = cli(["-q", "reconstruct", str(phantom / "video.mp4"), "--out", str(run), "--long-side", "0",
-                    *reconstruct_args])
-    if code != 0:
-        last = (errors.getvalue().strip().splitlines() or [""])[-1]
-        notes.append(f"{trial.name}: reconstruct failed (exit {code}): {last}")
+    if evaluate_only:
+        # Score the run already there again (after a change to the evaluation alone).
+        code = 0 if (run / "summary.json").is_file() else 2
+        if code:
+            notes.append(f"{trial.name}: no finished run in {run} to evaluate again")
     else:
+        with contextlib.redirect_stderr(errors):
+            code = cli(["-q", "reconstruct", str(phantom / "video.mp4"), "--out", str(run), "--long-side", "0",
+                        *reconstruct_args])
+        if code != 0:
+            last = (errors.getvalue().strip().splitlines() or [""])[-1]
+            notes.append(f"{trial.name}: reconstruct failed (exit {code}): {last}")
+    if code == 0:
         seconds = time.time() - started
         summary = read_json(run / "summary.json")
         metrics = evaluate(EvaluateConfig(gt_dir=str(gt_dir), pairs=pairs), RunPaths(run))
@@ -374,6 +381,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--texture", choices=("none", "fine"), default="none",
                         help="the phantom's tissue texture (default none, the historical table; "
                              "issues 15 and 16 are judged on fine)")
+    parser.add_argument("--evaluate-only", action="store_true",
+                        help="evaluate the runs already in --out again instead of reconstructing (after a change "
+                             "to the evaluation alone); their timings are the ones recorded")
     parser.add_argument("--json", type=Path, help="also write the results as JSON here")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -386,14 +396,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.info("trial %s: %s", trial.name, trial.description)
         results[trial.name], trial_notes = run_trial(
             trial, args.out, frames_scale=args.frames_scale, width=args.width, height=args.height, pairs=args.pairs,
-            colmap=not args.skip_colmap, reconstruct_args=extra, texture=args.texture)
+            colmap=not args.skip_colmap, reconstruct_args=extra, texture=args.texture,
+            evaluate_only=args.evaluate_only)
         notes += trial_notes
     machine = machine_info()
     measurement_figure(args.out, list(results), args.texture)
     text = results_markdown(results, machine, notes, args.texture)
     (args.out / "results.md").write_text(text)
     payload = {"results": results, "notes": notes, "machine": machine, "reconstruct_args": extra,
-               "frames_scale": args.frames_scale, "texture": args.texture}
+               "frames_scale": args.frames_scale, "texture": args.texture, "evaluate_only": args.evaluate_only}
     (args.out / "results.json").write_text(json.dumps(payload, indent=2, default=float))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -78,6 +78,8 @@ def test_the_click_goes_to_the_worst_frame_that_a_click_can_fix():
     frame, u, v, add = worst_frame_click(predicted, gt_masks, scores)
     assert frame == 1 and add and 25 < u < 35
     assert worst_frame_click({0: gt}, {0: gt}, {0: 1.0}) is None
+    # a frame that is right (IoU ≥ 0.85) gets no click, however thick its error
+    assert worst_frame_click(predicted, gt_masks, scores, wrong_below=0.6) is None
 
 
 def _disc_image(shift: float = 0.0):

@@ -27,3 +27,13 @@ def test_texture_keys_the_trial_folders_and_is_named_in_the_results():
     text = table.results_markdown(results, {}, (), "fine")
     assert "Tissue texture: `fine`" in text
     assert "| A | 10 | 1.00 ± - | - | - | 25.0 | 10.0 | 5.0 |" in text
+
+
+def test_evaluate_only_scores_no_run_it_cannot_find(tmp_path):
+    """``--evaluate-only`` never reconstructs: a trial without a finished run gets a note, not a run."""
+    table = load()
+    result, notes = table.run_trial(table.TRIALS[0], tmp_path, frames_scale=0.05, width=64, height=48, pairs=10,
+                                    colmap=False, reconstruct_args=[], texture="none", evaluate_only=True)
+    assert result == {}
+    assert notes == [f"A: no finished run in {tmp_path / 'A' / 'run'} to evaluate again"]
+    assert (tmp_path / "A" / "phantom" / "phantom.json").is_file() and not (tmp_path / "A" / "run").exists()

@@ -190,6 +190,11 @@ def test_merge_recovers_a_known_similarity():
     # Fused pairs are the same place on the plane in both maps.
     assert len(pairs) >= 10
     assert np.median(np.linalg.norm(truth[pairs[:, 0]] - best.points.view[pairs[:, 1]], axis=1)) < 0.3
+    # Pairs whose depths agree with the scale fuse as well as those nearest in the image.
+    import dataclasses
+
+    _, nearest_only = _similarity_between(other, best, dataclasses.replace(conf, merge_fuse_depth=1e-9), mask)
+    assert len(pairs) > len(nearest_only)
 
 
 def test_frames_before_the_first_keyframe_are_tracked_backwards():

@@ -131,15 +131,23 @@ def correction_click(pred: np.ndarray, gt: np.ndarray, min_depth_px: float = 3.0
 
 
 def worst_frame_click(
-    predicted: dict[int, np.ndarray], gt_masks: dict[int, np.ndarray], scores: dict[int, float]
+    predicted: dict[int, np.ndarray],
+    gt_masks: dict[int, np.ndarray],
+    scores: dict[int, float],
+    wrong_below: float = 0.85,
 ) -> Click | None:
     """The one correction click a user gives: on the scored frame with the lowest score (of
     ``scores``, frame → IoU) that has an error a click can point at (:func:`correction_click`).
 
+    Only a wrong frame gets one: IoU below ``wrong_below`` (issue 16's goal). On a frame that is
+    already right, the thickest error is a strip along an attachment, and a click there takes
+    Gaussians of both sides.
+
     Returns:
-        ``(frame, u, v, add)`` in GT pixels, or ``None`` when no scored frame has such an error.
+        ``(frame, u, v, add)`` in GT pixels, or ``None`` when no wrong frame has such an error.
     """
-    for frame in sorted((f for f, v in scores.items() if np.isfinite(v)), key=lambda f: scores[f]):
+    wrong = (f for f, v in scores.items() if np.isfinite(v) and v < wrong_below)
+    for frame in sorted(wrong, key=lambda f: scores[f]):
         gt = gt_masks[frame]
         pred = predicted.get(frame)
         pred = np.zeros_like(gt) if pred is None else (resize_mask(pred, gt.shape) if pred.shape != gt.shape else pred)

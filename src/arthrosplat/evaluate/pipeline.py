@@ -659,27 +659,22 @@ def evaluate_annotation(
     scored = {f: m for f, m in gt_masks.items() if f != seed}
     out: dict[str, float] = {"annotation_seed_frame": int(seed)}
     scores: dict[str, dict[int, float]] = {}
+
+    def score(key: str, prefix: str, predicted: dict[int, np.ndarray]) -> None:
+        scores[key] = evaluate_masks(predicted, scored, conf.min_structure_pixels)
+        boundary = evaluate_masks(predicted, scored, conf.min_structure_pixels, boundary_f)
+        out.update(summarise(scores[key], prefix, boundary))
+
     if annotate is not None:
         predicted = annotate(seed, gt_masks[seed])
-        scores["ours"] = evaluate_masks(predicted, scored, conf.min_structure_pixels)
-        out.update(
-            summarise(
-                scores["ours"], "annotation", evaluate_masks(predicted, scored, conf.min_structure_pixels, boundary_f)
-            )
-        )
+        score("ours", "annotation", predicted)
         click = worst_frame_click(predicted, gt_masks, scores["ours"]) if correct is not None else None
         if correct is not None and click is None:
-            notes.append("annotation: no frame has an error of ours 3 px thick; no correction click")
-        elif correct is not None and click is not None:
-            corrected = correct(seed, gt_masks[seed], [click])
-            scores["ours_click"] = evaluate_masks(corrected, scored, conf.min_structure_pixels)
-            out.update(
-                summarise(
-                    scores["ours_click"],
-                    "annotation_click",
-                    evaluate_masks(corrected, scored, conf.min_structure_pixels, boundary_f),
-                )
+            notes.append(
+                "annotation: no frame of ours is wrong (IoU < 0.85) by an error 3 px thick; no correction click"
             )
+        elif correct is not None and click is not None:
+            score("ours_click", "annotation_click", correct(seed, gt_masks[seed], [click]))
             out["annotation_click_frame"] = int(click[0])
             out["annotation_click_add"] = int(click[3])  # 1: an add click, 0: a remove click
     if "baseline" not in conf.skip:
@@ -699,15 +694,7 @@ def evaluate_annotation(
             images = [im if im.shape[:2] == shape else _resize_image(im, shape) for im in images]
             fov = gt.fov_mask if gt.fov_mask is not None and gt.fov_mask.shape == shape else None
             masks = propagate_by_flow(images, order.index(seed), gt_masks[seed], fov, method=conf.flow)
-            predicted = {f: m for f, m in zip(order, masks)}
-            scores["baseline"] = evaluate_masks(predicted, scored, conf.min_structure_pixels)
-            out.update(
-                summarise(
-                    scores["baseline"],
-                    "baseline",
-                    evaluate_masks(predicted, scored, conf.min_structure_pixels, boundary_f),
-                )
-            )
+            score("baseline", "baseline", {f: m for f, m in zip(order, masks)})
         elif images:
             notes.append(f"baseline: the seed frame {seed} was not ingested")
     if scores:

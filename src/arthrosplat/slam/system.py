@@ -889,7 +889,8 @@ def _similarity_between(
     grid pixels' descriptors matched to ``best``'s map points, PnP-RANSAC); the keyframe with most
     inliers gives the rotation and translation. The scale is the median ratio of depths in that
     keyframe: of each inlier's ``best`` point, over that of ``other``'s nearest map point seen
-    there within ``merge_scale_radius_px``. Pairs closer than ``merge_fuse_px`` are fused.
+    there within ``merge_scale_radius_px``. Pairs closer than ``merge_fuse_px``, or whose depth
+    ratio agrees with the scale to ``merge_fuse_depth``, are fused.
     """
     none = (None, np.zeros((0, 2), dtype=np.int64))
     database = best.descriptor_database()
@@ -921,12 +922,25 @@ def _similarity_between(
     if usable.sum() < conf.merge_min_points // 2:
         log.debug("segment of %d frames: relocalised, but too few points for the scale", len(other.poses))
         return none
-    scale = float(np.median(z_best[usable] / z_other[usable]))
+    ratios = z_best[usable] / z_other[usable]
+    scale = float(np.median(ratios))
+    log.debug(
+        "segment of %d frames: scale %.3f from %d depth ratios (median |log deviation| %.3f), %d PnP inliers",
+        len(other.poses),
+        scale,
+        len(ratios),
+        float(np.median(np.abs(np.log(ratios / scale)))),
+        int(inl.sum()),
+    )
     # x (other's world) → keyframe k's camera → scaled → best's world through the PnP pose.
     T_world_cam = invert_pose(T_best)
     R = T_world_cam[:3, :3] @ T_other[:3, :3]
     t = T_world_cam[:3, :3] @ (scale * T_other[:3, 3]) + T_world_cam[:3, 3]
-    fuse = near < conf.merge_fuse_px
+    # Fuse the pairs that agree with the similarity, not only the nearest in the image: with a
+    # couple of fused points the global bundle adjustment cannot correct a scale from one keyframe.
+    agree = np.zeros(len(near), dtype=bool)
+    agree[np.nonzero(usable)[0]] = np.abs(np.log(ratios / scale)) < np.log1p(conf.merge_fuse_depth)
+    fuse = (near < conf.merge_fuse_px) | agree
     pairs = np.column_stack([own_pts[nearest[fuse]], targets[fuse]])
     # One partner per point on either side.
     pairs = pairs[np.unique(pairs[:, 0], return_index=True)[1]]
