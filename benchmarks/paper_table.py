@@ -167,7 +167,7 @@ def measurement_table(results: dict[str, dict[str, dict[str, Any]]], method: str
 
 def annotation_table(results: dict[str, dict[str, dict[str, Any]]], method: str = "Ours") -> str:
     """Annotation per trial: mIoU and boundary F (2 px) of ours (AR tool) from the seed alone and after one
-    correction click on its worst frame (``evaluate``'s click simulation), and of the optical-flow baseline."""
+    correction click on its worst wrong frame (``evaluate``'s click simulation), and of the optical-flow baseline."""
     keys = ("annotation_miou", "annotation_boundary_f", "annotation_click_miou", "annotation_click_boundary_f",
             "baseline_miou", "baseline_boundary_f")
     lines = ["| Trial | Frames | Seed frame | Ours mIoU | Ours boundary F | Ours + 1 click mIoU | "
@@ -209,8 +209,9 @@ def results_markdown(results: dict[str, dict[str, dict[str, Any]]], machine: dic
         f"Paper: {m} ± {s} mm. Distributions: `measurement.png`.", "",
         "## Annotation accuracy (one seed mask of the ACL)", "", annotation_table(results), "",
         "Boundary F: DAVIS' contour F-score with a 2 px tolerance; the seed frame is not scored. One click: "
-        "on ours' worst frame, at the pixel deepest inside its thickest error region (add where the ACL was "
-        "missed, remove where something else was taken), given as `annotate --add/--remove` would.", "",
+        "on ours' worst wrong frame (IoU < 0.85), at the pixel deepest inside its thickest error region (add "
+        "where the ACL was missed, remove where something else was taken), given as `annotate --add/--remove` "
+        "would; `-` where no frame is wrong by an error 3 px thick (no click needed).", "",
         f"Paper (cadaver sequence H): ours {PAPER['annotation_miou']['ours']}, "
         f"Cutie {PAPER['annotation_miou']['Cutie']}.",
         "",
