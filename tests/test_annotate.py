@@ -4,9 +4,12 @@ occlusion in the exported masks, the scripted phantom motions and the CLI's edit
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
 def test_boundary_f_against_a_hand_count():
@@ -263,3 +266,37 @@ def test_evaluation_gives_one_click_on_the_worst_frame_and_scores_again(tmp_path
     larger = EvaluateConfig(gt_dir=str(tmp_path), min_structure_pixels=10, seed_pixels=321, skip=("baseline",))
     assert evaluate_annotation(annotate, gt, [0, 1, 2, 3], [0, 1, 2, 3], larger, tmp_path, notes) == {}
     assert notes[-1] == "annotation: acl covers ≥ 321 px in no registered frame"
+
+
+@pytest.mark.slow
+def test_orbit_phantom_label_from_a_sliver_covers_the_acl_from_every_side(tmp_path):
+    """The phantom's orbit (the ACL comes into view at the edge, is seen from either side, leaves and
+    returns) on an ideal model of its GT surface: from the first sliver of the ACL the 3D label is
+    the whole ACL in every later frame, also after it came back, and stops at the PCL it touches."""
+    import importlib.util
+
+    from arthrosplat.ar.session import ArRun
+    from arthrosplat.evaluate.annotation import first_visible, iou
+    from arthrosplat.io import read_image
+    from arthrosplat.phantom import PhantomConfig, generate_or_reuse
+    from arthrosplat.run import RunPaths
+
+    spec = importlib.util.spec_from_file_location("annotation_bench", SCRIPTS / "annotation.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    phantom = tmp_path / "phantom"
+    generate_or_reuse(phantom, PhantomConfig(frames=30, width=160, height=128, fps=30 / 8.0, motion="orbit", seed=0))
+    bench.ideal_run(phantom, tmp_path / "run", 30000)
+    session = ArRun(RunPaths(tmp_path / "run"))
+    labels = {f: read_image(phantom / "gt" / "labels" / f"{f:06d}.png", grayscale=True)
+              for f in map(int, session.trajectory[0])}
+    acl = {f: lab == 7 for f, lab in labels.items()}
+    seed = first_visible(acl, 50)
+    assert acl[seed].sum() < 0.1 * max(m.sum() for m in acl.values()), "the seed should be a sliver"
+    masks = session.annotate_mask(seed, acl[seed])
+    scores = {f: iou(masks[f], acl[f]) for f in acl if f != seed and acl[f].sum() >= 50}
+    returned = [f for f in scores if f >= 20]                  # after the view rolled away and back
+    assert len(returned) >= 5 and min(scores[f] for f in returned) > 0.8
+    assert np.mean(list(scores.values())) > 0.85
+    pcl = sum(int((masks[f] & (labels[f] == 8)).sum()) for f in scores)
+    assert pcl < 0.02 * sum(int(m.sum()) for m in masks.values()), "the label spilled onto the PCL"
