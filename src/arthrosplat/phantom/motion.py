@@ -214,6 +214,9 @@ def plan_trajectory(
     raise ArthrosplatError(f"no safe {motion} scope motion found for seed {seed}")
 
 
+_AIM_ITERATIONS = 200  # the damped iteration takes 10-23 steps on the scripted motions
+
+
 def _aim(target: np.ndarray, depth: float, spin: float, view_angle_deg: float) -> tuple[float, float, float]:
     """Yaw, pitch, roll (rad) that put ``target`` on the optical axis of a scope inserted ``depth`` mm.
 
@@ -252,9 +255,6 @@ def _aim(target: np.ndarray, depth: float, spin: float, view_angle_deg: float) -
     sight = target - (PORTAL + depth * axis_n)
     roll = np.arctan2(sight @ e2, sight @ e1)
     return float(yaw), float(pitch), float(roll)
-
-
-_AIM_ITERATIONS = 200
 
 
 def _scripted_params(
