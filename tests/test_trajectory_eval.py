@@ -66,6 +66,17 @@ def test_association_by_timestamp_and_missing_frames():
         evaluate_trajectory(t[:2], T[:2], t, T)
 
 
+def test_the_same_frames_timed_at_another_frame_rate_are_refused():
+    """A run timed at 25 fps against a ground truth at 30: association by timestamp would pair
+    the wrong frames (every 6th run pose meets a GT stamp) and report a meaningless ATE."""
+    t, T = _gt(120)
+    with pytest.raises(ArthrosplatError, match="different frame rates"):
+        evaluate_trajectory(np.arange(119) / 25.0, T[:119], t, T)
+    # A run that covers only part of the ground truth is fine.
+    result = evaluate_trajectory(t[:50], T[:50], t, T)
+    assert result["frames_matched"] == 50 and result["ate_rmse"] < 1e-9
+
+
 def test_cli_writes_json(tmp_path, capsys):
     t, T = _gt()
     run = RunPaths(tmp_path / "run")

@@ -61,6 +61,7 @@ def evaluate_trajectory(
     except sync.SyncException as exc:
         raise ArthrosplatError(f"no poses of the estimate match the ground truth by timestamp: {exc}") from None
     n = est_sync.num_poses
+    _check_frame_rates(np.asarray(est_stamps, np.float64), np.asarray(gt_stamps, np.float64), n)
     if n < 3:
         raise ArthrosplatError(f"only {n} poses match the ground truth by timestamp; at least 3 are needed")
     aligned = copy.deepcopy(est_sync)
@@ -90,6 +91,24 @@ def evaluate_trajectory(
         "frames_gt": int(len(gt_stamps)),
         "gt_frames_missing": int(len(gt_stamps) - n),
     }
+
+
+def _check_frame_rates(est_stamps: np.ndarray, gt_stamps: np.ndarray, matched: int) -> None:
+    """Refuse two trajectories of about the same frames timed at different frame rates.
+
+    Association by timestamp then pairs the wrong frames, and the ATE is silently meaningless.
+    The sign: about as many poses on both sides, spans that differ, and most poses unmatched.
+    """
+    if min(len(est_stamps), len(gt_stamps)) < 10:
+        return
+    spans = float(np.ptp(est_stamps)), float(np.ptp(gt_stamps))
+    similar_counts = abs(len(est_stamps) - len(gt_stamps)) <= 0.1 * max(len(est_stamps), len(gt_stamps))
+    if similar_counts and abs(spans[0] - spans[1]) > 0.1 * max(spans) and matched < 0.5 * len(est_stamps):
+        raise ArthrosplatError(
+            f"only {matched} of the estimate's {len(est_stamps)} poses match the ground truth by timestamp, and the "
+            f"estimate spans {spans[0]:.2f} s against {spans[1]:.2f} s: the two were timed at different frame rates "
+            "(a run from an image folder is timed at 25 fps unless `ingest --fps` gives the rate)"
+        )
 
 
 def evaluate_trajectory_files(est_path: str | Path, gt_path: str | Path, **kwargs: Any) -> dict[str, Any]:
