@@ -52,7 +52,8 @@ def free_port() -> int:
 def screenshot(chromium: str, url: str, out: Path, budget_ms: int = 15000) -> np.ndarray:
     from arthrosplat.io import read_image
 
-    with tempfile.TemporaryDirectory() as profile:
+    # Chromium's helper processes can still be writing the profile as the browser exits.
+    with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as profile:
         result = subprocess.run(
             [
                 chromium,
@@ -229,7 +230,8 @@ def test_real_click_in_the_browser_places_a_landmark(viewer):
     viewer.tool.value = "landmark"
     viewer.name_input.value = "clicked"
     debug_port = free_port()
-    with tempfile.TemporaryDirectory() as profile:
+    # Chromium's helper processes can still be writing the profile as the browser exits.
+    with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as profile:
         browser = subprocess.Popen(
             [
                 chromium,
