@@ -38,7 +38,7 @@ from arthrosplat.camera import Camera
 from arthrosplat.geometry import invert_pose
 from arthrosplat.slam.bundle import bundle_adjust
 from arthrosplat.slam.config import SlamConfig
-from arthrosplat.slam.multiview import estimate_pose, initialise_two_view, project, triangulate_tracks
+from arthrosplat.slam.multiview import PoseEstimate, estimate_pose, initialise_two_view, project, triangulate_tracks
 from arthrosplat.slam.relocalise import (
     DescriptorMatch,
     Similarity,
@@ -679,6 +679,22 @@ def _initialise(
     st.add_time("mapping", t0)
 
 
+def _pnp_on_map(
+    K: np.ndarray, points: np.ndarray, uv: np.ndarray, guess: np.ndarray | None, conf: SlamConfig
+) -> PoseEstimate | None:
+    """A frame's pose from its tracks' map points ``points [N, 3]`` at pixels ``uv [N, 2]``:
+    PnP-RANSAC with the tracking thresholds of ``conf`` (``guess``: a predicted ``T_cam_world``)."""
+    return estimate_pose(
+        K,
+        points,
+        uv,
+        guess=guess,
+        threshold_px=conf.pnp_threshold_px,
+        min_inliers=conf.min_pnp_inliers,
+        seed=conf.seed,
+    )
+
+
 def _localise(
     ctx: _Inputs,
     st: _TrackingState,
@@ -695,15 +711,7 @@ def _localise(
     t0 = time.perf_counter()
     c0 = time.process_time()
     sel, pts, obs = seg.map_correspondences(ids, uv)
-    est = estimate_pose(
-        ctx.camera.K,
-        pts,
-        obs,
-        guess=T_pred,
-        threshold_px=conf.pnp_threshold_px,
-        min_inliers=conf.min_pnp_inliers,
-        seed=conf.seed,
-    )
+    est = _pnp_on_map(ctx.camera.K, pts, obs, T_pred, conf)
     st.add_time("pose", t0, c0)
     relocalised = False
     if est is not None:
@@ -924,12 +932,13 @@ def _similarity_between(
         return none
     ratios = z_best[usable] / z_other[usable]
     scale = float(np.median(ratios))
+    deviation = np.abs(np.log(ratios / scale))
     log.debug(
         "segment of %d frames: scale %.3f from %d depth ratios (median |log deviation| %.3f), %d PnP inliers",
         len(other.poses),
         scale,
         len(ratios),
-        float(np.median(np.abs(np.log(ratios / scale)))),
+        float(np.median(deviation)),
         int(inl.sum()),
     )
     # x (other's world) → keyframe k's camera → scaled → best's world through the PnP pose.
@@ -938,8 +947,8 @@ def _similarity_between(
     t = T_world_cam[:3, :3] @ (scale * T_other[:3, 3]) + T_world_cam[:3, 3]
     # Fuse the pairs that agree with the similarity, not only the nearest in the image: with a
     # couple of fused points the global bundle adjustment cannot correct a scale from one keyframe.
-    agree = np.zeros(len(near), dtype=bool)
-    agree[np.nonzero(usable)[0]] = np.abs(np.log(ratios / scale)) < np.log1p(conf.merge_fuse_depth)
+    agree = usable.copy()
+    agree[usable] = deviation < np.log1p(conf.merge_fuse_depth)
     fuse = (near < conf.merge_fuse_px) | agree
     pairs = np.column_stack([own_pts[nearest[fuse]], targets[fuse]])
     # One partner per point on either side.
@@ -1036,15 +1045,7 @@ def _localise_pending(seg: _Segment, conf: SlamConfig) -> None:
             continue
         ids, uv = seg.frame_tracks[f]
         _, pts, obs = seg.map_correspondences(ids, uv)
-        est = estimate_pose(
-            seg.K,
-            pts,
-            obs,
-            guess=guess,
-            threshold_px=conf.pnp_threshold_px,
-            min_inliers=conf.min_pnp_inliers,
-            seed=conf.seed,
-        )
+        est = _pnp_on_map(seg.K, pts, obs, guess, conf)
         if est is not None:
             seg.poses[f] = est.T_cam_world
             guess = est.T_cam_world
@@ -1073,15 +1074,7 @@ def _relocalise(
         ok &= inside_mask(track_mask, uv)
         if ok.sum() < conf.min_pnp_inliers:
             continue
-        est = estimate_pose(
-            seg.K,
-            pts[ok],
-            uv[ok],
-            guess=None,
-            threshold_px=conf.pnp_threshold_px,
-            min_inliers=conf.min_pnp_inliers,
-            seed=conf.seed,
-        )
+        est = _pnp_on_map(seg.K, pts[ok], uv[ok], None, conf)
         if est is None:
             continue
         ids = kf_ids[sel][ok][est.inliers]
@@ -1171,15 +1164,7 @@ def _track_backwards(
         current = prepared(frame)
         moved, ok = ctx.tracker.track(anchor, current, anchor_uv, last_uv)
         ok &= inside_mask(trackable(frame), moved)
-        est = estimate_pose(
-            ctx.camera.K,
-            anchor_points[ok],
-            moved[ok],
-            guess=last_pose,
-            threshold_px=conf.pnp_threshold_px,
-            min_inliers=conf.min_pnp_inliers,
-            seed=conf.seed,
-        )
+        est = _pnp_on_map(ctx.camera.K, anchor_points[ok], moved[ok], last_pose, conf)
         if est is None:
             break
         placed[frame] = last_pose = est.T_cam_world
@@ -1211,15 +1196,7 @@ def _final_localisation(seg: _Segment, conf: SlamConfig, smap: SparseMap, new_ro
         p = seg.track_point.view[ids]
         rows = np.where(p >= 0, new_row[np.maximum(p, 0)], -1)
         sel = rows >= 0
-        est = estimate_pose(
-            seg.K,
-            points[rows[sel]],
-            uv[sel],
-            guess=seg.poses.get(f),
-            threshold_px=conf.pnp_threshold_px,
-            min_inliers=conf.min_pnp_inliers,
-            seed=conf.seed,
-        )
+        est = _pnp_on_map(seg.K, points[rows[sel]], uv[sel], seg.poses.get(f), conf)
         if est is not None:
             registered[f] = est.T_cam_world
     return registered
