@@ -306,11 +306,11 @@ def _appearance(chroma: np.ndarray, fg_w: np.ndarray, bg_w: np.ndarray, bins: in
 
 
 def _click_weights(
-    evidence: Evidence, fg_w: np.ndarray, bg_w: np.ndarray, removal_colour: bool
+    evidence: Evidence, fg_w: np.ndarray, bg_w: np.ndarray, removal_has_own_colour: bool
 ) -> tuple[np.ndarray, np.ndarray]:
     total = float(fg_w.sum() + bg_w.sum())
     fg = np.where(evidence.hard_fg, total / max(int(evidence.hard_fg.sum()), 1), 0.0)
-    bg = np.where(evidence.hard_bg & removal_colour, total / max(int(evidence.hard_bg.sum()), 1), 0.0)
+    bg = np.where(evidence.hard_bg & removal_has_own_colour, total / max(int(evidence.hard_bg.sum()), 1), 0.0)
     return fg, bg
 
 

@@ -998,14 +998,13 @@ class ArRun:
 
         mask = self.working_mask(seed_mask)
         view = self.view_constraint(seed_frame, self.mask_trimap(mask, seed_frame), "seed")
-        seeds: dict[bool, list[np.ndarray]] = {True: [], False: []}
+        seeds: dict[bool, list[np.ndarray]] = {True: [np.zeros(0, np.int64)], False: [np.zeros(0, np.int64)]}
         for frame, u, v, add in clicks:
             uv = self.mapping.to_working(np.array([[u, v]], dtype=np.float64))
             seeds[bool(add)].append(
                 click_gaussians(self.model, self.pose(frame), self.camera.K, self.camera.width, self.camera.height, uv)
             )
-        hard_fg, hard_bg = (np.concatenate(seeds[k]) if seeds[k] else np.zeros(0, np.int64) for k in (True, False))
-        ids = np.nonzero(self.solve_label([view], hard_fg, hard_bg))[0]
+        ids = np.nonzero(self.solve_label([view], np.concatenate(seeds[True]), np.concatenate(seeds[False])))[0]
         indices, masks = self.render_label(ids)
         return {int(i): self.mapping.mask_to_input(m) for i, m in zip(indices, masks)}
 

@@ -94,7 +94,13 @@ def first_visible(gt_masks: dict[int, np.ndarray], min_pixels: int) -> int | Non
     return None
 
 
-def correction_click(pred: np.ndarray, gt: np.ndarray, min_depth_px: float = 3.0) -> tuple[float, float, bool] | None:
+CLICK_MIN_DEPTH_PX = 3.0
+"""How far inside an error region a correction click must land (a click covers a 2.5 px disc)."""
+
+
+def correction_click(
+    pred: np.ndarray, gt: np.ndarray, min_depth_px: float = CLICK_MIN_DEPTH_PX
+) -> tuple[float, float, bool] | None:
     """Where a user fixes ``pred`` with one click (the click simulation of interactive segmentation
     benchmarks, as in RITM): at the pixel deepest inside the thickest error region, an *add* click
     where the structure was missed, a *remove* click where something else was taken.
@@ -130,11 +136,15 @@ def correction_click(pred: np.ndarray, gt: np.ndarray, min_depth_px: float = 3.0
     return float(u) + 0.5, float(v) + 0.5, add
 
 
+WRONG_BELOW = 0.85
+"""A frame whose IoU is below this is wrong, and gets the correction click (issue 16's goal)."""
+
+
 def worst_frame_click(
     predicted: dict[int, np.ndarray],
     gt_masks: dict[int, np.ndarray],
     scores: dict[int, float],
-    wrong_below: float = 0.85,
+    wrong_below: float = WRONG_BELOW,
 ) -> Click | None:
     """The one correction click a user gives: on the scored frame with the lowest score (of
     ``scores``, frame → IoU) that has an error a click can point at (:func:`correction_click`).
@@ -149,9 +159,7 @@ def worst_frame_click(
     wrong = (f for f, v in scores.items() if np.isfinite(v) and v < wrong_below)
     for frame in sorted(wrong, key=lambda f: scores[f]):
         gt = gt_masks[frame]
-        pred = predicted.get(frame)
-        pred = np.zeros_like(gt) if pred is None else (resize_mask(pred, gt.shape) if pred.shape != gt.shape else pred)
-        click = correction_click(pred, gt)
+        click = correction_click(prediction_at(predicted, frame, gt.shape), gt)
         if click is not None:
             return frame, *click
     return None
@@ -170,13 +178,17 @@ def evaluate_masks(
     for frame, gt in sorted(gt_masks.items()):
         if np.count_nonzero(gt) < min_pixels:
             continue
-        pred = predicted.get(frame)
-        if pred is None:
-            pred = np.zeros_like(gt, dtype=bool)
-        elif pred.shape != gt.shape:
-            pred = resize_mask(pred, gt.shape)
-        scores[frame] = metric(pred, gt)
+        scores[frame] = metric(prediction_at(predicted, frame, gt.shape), gt)
     return scores
+
+
+def prediction_at(predicted: dict[int, np.ndarray], frame: int, shape: tuple[int, int]) -> np.ndarray:
+    """A method's mask of ``frame`` at the GT's ``shape`` ``(H, W)``: resized when the method
+    predicts at another size, empty when it predicts nothing there."""
+    pred = predicted.get(frame)
+    if pred is None:
+        return np.zeros(shape, dtype=bool)
+    return resize_mask(pred, shape) if pred.shape != shape else np.asarray(pred, dtype=bool)
 
 
 def resize_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

@@ -639,6 +639,8 @@ def evaluate_annotation(
     given to the tool and the whole sequence scored again (``annotation_click_*``).
     """
     from arthrosplat.evaluate.annotation import (
+        CLICK_MIN_DEPTH_PX,
+        WRONG_BELOW,
         boundary_f,
         evaluate_masks,
         first_visible,
@@ -668,15 +670,17 @@ def evaluate_annotation(
     if annotate is not None:
         predicted = annotate(seed, gt_masks[seed])
         score("ours", "annotation", predicted)
-        click = worst_frame_click(predicted, gt_masks, scores["ours"]) if correct is not None else None
-        if correct is not None and click is None:
-            notes.append(
-                "annotation: no frame of ours is wrong (IoU < 0.85) by an error 3 px thick; no correction click"
-            )
-        elif correct is not None and click is not None:
-            score("ours_click", "annotation_click", correct(seed, gt_masks[seed], [click]))
-            out["annotation_click_frame"] = int(click[0])
-            out["annotation_click_add"] = int(click[3])  # 1: an add click, 0: a remove click
+        if correct is not None:
+            click = worst_frame_click(predicted, gt_masks, scores["ours"])
+            if click is None:
+                notes.append(
+                    f"annotation: no frame of ours is wrong (IoU < {WRONG_BELOW}) by an error "
+                    f"{CLICK_MIN_DEPTH_PX:g} px thick; no correction click"
+                )
+            else:
+                score("ours_click", "annotation_click", correct(seed, gt_masks[seed], [click]))
+                out["annotation_click_frame"] = int(click[0])
+                out["annotation_click_add"] = int(click[3])  # 1: an add click, 0: a remove click
     if "baseline" not in conf.skip:
         order = sorted(ingested)
         images = []
