@@ -87,22 +87,18 @@ def test_radix_argsort_is_a_stable_argsort():
     np.testing.assert_array_equal(perm, np.argsort(values, kind="stable"))
 
 
+def project(scene):
+    """``(means2d, conics, depths, _, radii)`` of ``scene`` by the CPU projection (near 0.01, far 1e10, eps2d 0.3)."""
+    return rmod._ProjectCPU.apply(
+        scene["means"], scene["quats"], scene["scales"], scene["opacities"], scene["viewmats"], scene["Ks"],
+        WIDTH, HEIGHT, 0.01, 1e10, 0.3,
+    )
+
+
 def test_tile_schedule_does_not_change_the_result():
     """Tiles are independent: any order of handing them to threads gives the same bits."""
     scene = make_scene(seed=5, n=200, n_cams=2, dtype=torch.float32)
-    means2d, conics, depths, _, radii = rmod._ProjectCPU.apply(
-        scene["means"],
-        scene["quats"],
-        scene["scales"],
-        scene["opacities"],
-        scene["viewmats"],
-        scene["Ks"],
-        WIDTH,
-        HEIGHT,
-        0.01,
-        1e10,
-        0.3,
-    )
+    means2d, conics, depths, _, radii = project(scene)
     features = torch.rand(2, 200, 4, generator=torch.Generator().manual_seed(0))
     opacities = scene["opacities"][None].expand(2, -1)
     prepared = rmod.prepare_tiles(means2d, radii, depths, WIDTH, HEIGHT, 8)
@@ -133,19 +129,7 @@ def test_renders_without_gradient_skip_the_visit_records_and_match():
     with torch.no_grad():
         without, alphas_ng, _ = rasterization(**inputs, width=WIDTH, height=HEIGHT, backend="cpu")
     assert torch.equal(with_grad.detach(), without) and torch.equal(alphas.detach(), alphas_ng)
-    means2d, conics, depths, _, radii = rmod._ProjectCPU.apply(
-        scene["means"],
-        scene["quats"],
-        scene["scales"],
-        scene["opacities"],
-        scene["viewmats"],
-        scene["Ks"],
-        WIDTH,
-        HEIGHT,
-        0.01,
-        1e10,
-        0.3,
-    )
+    means2d, conics, depths, _, radii = project(scene)
     prepared = rmod.prepare_tiles(means2d, radii, depths, WIDTH, HEIGHT, 16)
     arrays = rmod.kernel_arrays(means2d, conics, scene["opacities"][None].expand(2, -1), torch.rand(2, 120, 3), None)
     _, _, visits = rmod.composite(prepared, arrays, WIDTH, HEIGHT, 16, record=False)
