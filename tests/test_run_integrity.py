@@ -494,3 +494,250 @@ def test_command_line_defaults_are_the_dataclass_defaults():
     depth_args = build_parser().parse_args(["depth", "R"])
     assert {k: getattr(depth_args, k) for k in ("estimator", "model", "device", "batch_size", "min_points")} == \
         {k: getattr(DepthConfig(), k) for k in ("estimator", "model", "device", "batch_size", "min_points")}
+
+
+# --- issue 24: what a hostile probe still broke ---------------------------------------------------------
+def _scope_input(tmp_path: Path, frames: int = 8) -> tuple[Path, Path]:
+    """A small image-folder input (160x120 scope frames) and its camera.json."""
+    from conftest import default_camera, scope_frames, write_camera, write_folder
+
+    folder = write_folder(tmp_path / "images", scope_frames(frames, seed=3))
+    return folder, write_camera(tmp_path / "camera.json", default_camera())
+
+
+def _ingested(tmp_path: Path) -> tuple[RunPaths, Path, Path]:
+    """A real ingest of :func:`_scope_input` with a (fake) slam record made from it."""
+    folder, camera = _scope_input(tmp_path)
+    paths = RunPaths(tmp_path / "run")
+    assert _cli("ingest", folder, "--camera", camera, "--out", paths.root) == 0
+    _fake_stage(paths, "slam", "b.json", "map")
+    return paths, folder, camera
+
+
+def test_a_folder_that_only_looks_like_a_run_is_the_users(tmp_path, capsys):
+    """24.1: ``stages/``, ``frames/``, even a record-shaped file, do not make a run folder: the
+    user's files are neither adopted nor destroyed, with or without --force-out."""
+    from arthrosplat.run import is_run_folder
+
+    folder, camera = _scope_input(tmp_path)
+    user = tmp_path / "U"
+    for name, data in (("frames/my_photo.png", b"mine"), ("depth/mydepth.txt", b"d"), ("camera.json", b"mycam"),
+                       ("stages/ingest.json", b'{"stage": "ingest", "digest": "0"}')):
+        (user / name).parent.mkdir(parents=True, exist_ok=True)
+        (user / name).write_bytes(data)
+    snapshot = {p: p.read_bytes() for p in user.rglob("*") if p.is_file()}
+    assert not is_run_folder(user)
+    assert _cli("ingest", folder, "--camera", camera, "--out", user) == 2
+    assert "not an arthrosplat run folder (no .arthrosplat-run)" in capsys.readouterr().err
+    assert _cli("ingest", folder, "--camera", camera, "--out", user, "--force-out") == 2
+    assert "stages/ingest.json was not written by arthrosplat" in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in snapshot} == snapshot
+    (user / "stages" / "ingest.json").unlink()
+    del snapshot[user / "stages" / "ingest.json"]
+    assert _cli("ingest", folder, "--camera", camera, "--out", user, "--force-out") == 2
+    assert "camera.json was not written by arthrosplat" in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in snapshot} == snapshot
+
+
+def test_a_run_folder_proves_itself_by_its_marker(tmp_path):
+    """24.1: a new run folder gets a marker with its format version; a garbage marker is not ours, a
+    newer format is refused, and a run made before the marker (manifest + a record that verifies)
+    is recognised and marked on its next write."""
+    from arthrosplat.run import RUN_FORMAT_VERSION, is_run_folder
+
+    paths = _run_folder(tmp_path)
+    assert read_json(paths.marker) == {"format": "arthrosplat run folder", "version": RUN_FORMAT_VERSION}
+    assert is_run_folder(paths.root)
+    _fake_stage(paths, "ingest", "a.json", "one")
+    paths.marker.write_text('{"format": "something else", "version": 1}')
+    assert not is_run_folder(paths.root)
+    paths.marker.write_text(f'{{"format": "arthrosplat run folder", "version": {RUN_FORMAT_VERSION + 1}}}')
+    with pytest.raises(ArthrosplatError, match="run folder of a newer arthrosplat"):
+        prepare_out(paths, [], force_out=True)
+    with pytest.raises(ArthrosplatError, match="run folder of a newer arthrosplat"):
+        with run_lock(paths):
+            pass
+    paths.marker.unlink()  # as an older version left it: manifest and verified records
+    assert is_run_folder(paths.root)
+    with run_lock(paths):
+        pass
+    assert read_json(paths.marker)["version"] == RUN_FORMAT_VERSION
+    paths.marker.unlink()
+    record = read_json(paths.stage_record("ingest"))
+    write_json(paths.stage_record("ingest"), {**record, "digest": "0" * 32})  # a record that does not verify
+    assert not is_run_folder(paths.root)
+
+
+def test_a_stage_that_fails_puts_back_the_records_whose_files_it_did_not_change(tmp_path):
+    """24.2 (the mechanism): a stage that raises before replacing an output leaves every record as it
+    was; one that replaced an output leaves its own and every later record removed."""
+    from dataclasses import dataclass
+
+    from arthrosplat.run import run_stage
+
+    @dataclass(frozen=True)
+    class Conf:
+        value: str = "new"
+
+        def validate(self) -> None:
+            pass
+
+    paths = _run_folder(tmp_path)
+    for stage, name in (("ingest", "a.json"), ("slam", "b.json"), ("depth", "c.json")):
+        _fake_stage(paths, stage, name, stage)
+    records = _records(paths)
+
+    def fails_early(_):
+        raise ArthrosplatError("bad input found while decoding")
+
+    with pytest.raises(ArthrosplatError, match="while decoding"):
+        run_stage("ingest", Conf(), paths, force=False, execute=fails_early)
+    assert _records(paths) == records
+
+    def fails_after_writing(_):
+        write_json(paths.root / "b.json", {"value": "half-made"})
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_stage("slam", Conf(), paths, force=False, execute=fails_after_writing)
+    assert sorted(_records(paths)) == ["ingest.json"]
+    assert _records(paths)["ingest.json"] == records["ingest.json"]
+
+
+def test_a_failing_ingest_keeps_every_finished_record(tmp_path, capsys):
+    """24.2: a wrong --masks (no folder, no matching file, a mask of the wrong size found while
+    writing) and an image that cannot be decoded exit 2 and leave the records byte-identical."""
+    paths, folder, camera = _ingested(tmp_path)
+    records = _records(paths)
+    frames = {p.name: p.read_bytes() for p in paths.frames_dir.iterdir()}
+    ingest = ("ingest", folder, "--camera", camera, "--out", paths.root)
+    assert _cli(*ingest, "--masks", tmp_path / "nope") == 2
+    assert "--masks" in capsys.readouterr().err
+    unmatched = tmp_path / "unmatched"
+    unmatched.mkdir()
+    write_image_gray(unmatched / "other.png", (120, 160))
+    assert _cli(*ingest, "--masks", unmatched) == 2
+    assert "holds no PNG named like any selected frame" in capsys.readouterr().err
+    small = tmp_path / "small"
+    small.mkdir()
+    write_image_gray(small / "frame_5.png", (10, 10))
+    assert _cli(*ingest, "--masks", small) == 2
+    assert "masks must have the input's native size" in capsys.readouterr().err
+    assert _records(paths) == records
+    broken = sorted(folder.iterdir())[5]
+    broken.write_bytes(b"not a png" * 20)
+    assert _cli(*ingest) == 2
+    assert str(broken.name) in capsys.readouterr().err
+    assert _records(paths) == records
+    assert {p.name: p.read_bytes() for p in paths.frames_dir.iterdir()} == frames
+    assert all(stage_problem(paths, stage) is None for stage in ("ingest", "slam"))
+
+
+def write_image_gray(path: Path, shape: tuple[int, int]) -> None:
+    from arthrosplat.io import write_image
+
+    write_image(path, np.full(shape, 255, dtype=np.uint8))
+
+
+def test_impossible_sizes_are_refused_before_anything_changes(tmp_path, capsys, monkeypatch):
+    """24.3: --long-side beyond OpenCV's limit, or a working size whose frames cannot fit in memory,
+    is exit 2 before a record is touched or a buffer allocated."""
+    import arthrosplat.resources
+
+    paths, folder, camera = _ingested(tmp_path)
+    records = _records(paths)
+    ingest = ("ingest", folder, "--camera", camera, "--out", paths.root)
+    assert _cli(*ingest, "--long-side", "100000") == 2
+    assert "at most 16384 pixels, got 100000" in capsys.readouterr().err
+    monkeypatch.setattr(arthrosplat.resources, "physical_memory_bytes", lambda: 8 << 30)
+    assert _cli(*ingest, "--long-side", "12000") == 2  # 8 frames at 12000x9000, 15 bytes a pixel
+    err = capsys.readouterr().err
+    assert "needs about 12.1 GiB of memory but this machine has 8.0 GiB; lower --long-side" in err
+    assert _records(paths) == records
+
+
+def test_out_inside_an_image_folder_input_is_refused(tmp_path, capsys):
+    """24.7: ``ingest FRAMES --out FRAMES/sub`` is refused and creates nothing in the input folder."""
+    folder, camera = _scope_input(tmp_path)
+    before = sorted(p.name for p in folder.iterdir())
+    assert _cli("ingest", folder, "--camera", camera, "--out", folder / "sub") == 2
+    assert "holds the input" in capsys.readouterr().err
+    assert sorted(p.name for p in folder.iterdir()) == before
+
+
+def test_a_colmap_model_folder_as_camera_is_identified_by_its_cameras_file(tmp_path):
+    """24.9: ``--camera MODEL_FOLDER`` ingests; the record identifies the cameras file it read, so an
+    edit of that file reruns ingest."""
+    from arthrosplat.ingest.stage import IngestConfig, main
+    from arthrosplat.run import input_identity
+
+    folder, camera = _scope_input(tmp_path)
+    model = tmp_path / "sparse"
+    model.mkdir()
+    cameras = model / "cameras.txt"
+    cameras.write_text("1 PINHOLE 160 120 140 141 80.5 60.25\n")
+    paths = RunPaths(tmp_path / "run")
+    summary = main(IngestConfig(str(folder), str(model)), paths)
+    assert not summary["skipped"]
+    assert read_json(paths.stage_record("ingest"))["config"]["camera_identity"] == input_identity([cameras])
+    assert main(IngestConfig(str(folder), str(model)), paths)["skipped"]
+    cameras.write_text("1 PINHOLE 160 120 150 151 80.5 60.25\n")
+    assert not main(IngestConfig(str(folder), str(model)), paths)["skipped"]
+
+
+def test_a_focal_length_that_cannot_be_is_refused(tmp_path):
+    """24 (low): fx = 1e-300 passed ingest and SLAM died with rc 1; a focal length implying a field of
+    view over 170° (pinhole) or 300° (fisheye) is refused by name."""
+    from arthrosplat.camera import Camera
+
+    good = {"width": 192, "height": 160, "fx": 93.4, "fy": 93.4, "cx": 96.0, "cy": 80.0}
+    assert Camera.from_dict(good).fx == 93.4
+    with pytest.raises(ArthrosplatError, match="key fx = 1e-300 gives a field of view of over 170°"):
+        Camera.from_dict({**good, "fx": 1e-300})
+    with pytest.raises(ArthrosplatError, match="key fy = 6.9 gives a field of view of over 170°"):
+        Camera.from_dict({**good, "fy": 6.9})  # 2 atan(80 / 6.9) = 170.1°
+    Camera.from_dict({**good, "fy": 7.1})  # 169.9°
+    fisheye = {**good, "distortion_model": "fisheye", "distortion": [0.0, 0.0, 0.0, 0.0]}
+    Camera.from_dict({**fisheye, "fx": 40.0})  # 2 x 96 / 40 rad = 275°: a very wide fisheye, still a lens
+    with pytest.raises(ArthrosplatError, match="over 300°.*fisheye model"):
+        Camera.from_dict({**fisheye, "fx": 30.0})
+
+
+def test_a_random_cameras_bin_is_one_line_not_an_internal_error(tmp_path, capsys):
+    """24 (low): random bytes as cameras.bin exited 1 with a TypeError (pycolmap's enum takes any id)."""
+    import struct
+
+    folder, _ = _scope_input(tmp_path)
+    rng = np.random.default_rng(5)
+    path = tmp_path / "cameras.bin"
+    path.write_bytes(struct.pack("<QiiQQ", 1, 1, 1_234_567, 160, 120) + rng.bytes(64))
+    assert _cli("ingest", folder, "--camera", path, "--out", tmp_path / "run") == 2
+    assert "unknown COLMAP model id 1234567" in capsys.readouterr().err
+    for seed in range(20):
+        path.write_bytes(np.random.default_rng(seed).bytes(300))
+        assert _cli("ingest", folder, "--camera", path, "--out", tmp_path / "run") == 2
+        assert "error:" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_video_corrupt_in_the_middle_or_an_impossible_size_keeps_a_finished_run(finished, tiny_phantom_32,
+                                                                                   tmp_path, capsys):
+    """24.2 and 24.3 end to end: ``reconstruct`` of a video that breaks after some frames, and
+    ``--long-side 100000``, exit 2 and leave all four records and the frames as they were."""
+    paths = _copy(finished, tmp_path)
+    records = _records(paths)
+    frames = {p.name: p.read_bytes() for p in paths.frames_dir.iterdir()}
+    data = bytearray((tiny_phantom_32 / "video.mp4").read_bytes())
+    middle = len(data) // 2
+    data[middle : middle + len(data) // 3] = np.random.default_rng(0).bytes(len(data) // 3)
+    corrupt = tmp_path / "corrupt.mp4"
+    corrupt.write_bytes(bytes(data))
+    camera = tiny_phantom_32 / "camera.json"
+    assert _cli("reconstruct", corrupt, "--camera", camera, "--out", paths.root, *TINY) == 2
+    assert "cannot decode video" in capsys.readouterr().err
+    assert _cli("reconstruct", tiny_phantom_32 / "video.mp4", "--out", paths.root, *TINY[2:],
+                "--long-side", "100000") == 2
+    assert "--long-side must be positive (or 0 for the native size) and at most" in capsys.readouterr().err
+    assert _records(paths) == records
+    assert {p.name: p.read_bytes() for p in paths.frames_dir.iterdir()} == frames
+    assert all(stage_problem(paths, stage) is None for stage in PIPELINE)

@@ -50,6 +50,10 @@ _LENGTHS = {"opencv": (4, 5, 8), "fisheye": (4,)}
 #: How far the principal point may sit outside the image, as a share of its size (cropped sensors
 #: put it off-centre, never this far).
 _PRINCIPAL_POINT_MARGIN = 0.25
+# The widest field of view a focal length may imply across the image, degrees: a pinhole (rectilinear)
+# lens cannot reach 180°, and the widest fisheye scopes stay well under 300° (angle = radius / f).
+_MAX_PINHOLE_FOV_DEG = 170.0
+_MAX_FISHEYE_FOV_DEG = 300.0
 #: Least share of the undistorted field of view whose rays land inside the input: below it the
 #: coefficients map the picture to (almost) nothing.
 _MIN_COVERED_FRACTION = 0.25
@@ -235,6 +239,15 @@ class Camera:
                     f"{'left' if key == 'cx' else 'top'} edge, near {size / 2:g} for most scopes"
                 )
         model, distortion = _distortion(data, source, name)
+        for key, focal, size in (("fx", fx, width), ("fy", fy, height)):
+            fisheye = model == "fisheye"
+            half = (size / 2) / focal if fisheye else math.atan((size / 2) / focal)
+            limit = _MAX_FISHEYE_FOV_DEG if fisheye else _MAX_PINHOLE_FOV_DEG
+            if 2 * math.degrees(half) > limit:
+                raise ArthrosplatError(
+                    f"{source}: key {name(key)} = {focal:g} gives a field of view of over {limit:g}° across the "
+                    f"{size}-pixel image ({model} model); a focal length is in pixels, about size / (2 tan(fov / 2))"
+                )
         camera = cls(width, height, fx, fy, cx, cy, distortion, model)
         if camera.has_distortion:
             camera._check_lens(f"{source}: key {name('distortion')} {list(distortion)} ({model} model)")
@@ -278,6 +291,21 @@ class Camera:
                 f"already undistorted"
             )
 
+    @staticmethod
+    def calibration_file(path: str | Path) -> Path:
+        """The file :meth:`load` reads for ``path``: ``path`` itself, or a COLMAP model folder's
+        ``cameras.bin`` (else ``cameras.txt``). What a run records as its camera input."""
+        path = Path(path)
+        if not path.is_dir():
+            return path
+        found = [path / name for name in ("cameras.bin", "cameras.txt") if (path / name).is_file()]
+        if not found:
+            raise ArthrosplatError(
+                f"camera folder {path} holds no COLMAP cameras.bin or cameras.txt; "
+                f"pass the calibration file itself (docs/formats.md)"
+            )
+        return found[0]
+
     @classmethod
     def load(cls, path: str | Path) -> Camera:
         """Read any supported calibration file (see the module docstring; ``docs/formats.md``).
@@ -285,15 +313,7 @@ class Camera:
         ``.json``: our ``camera.json``; ``.yaml`` / ``.yml`` / ``.xml``: OpenCV ``FileStorage``;
         ``cameras.txt`` / ``cameras.bin`` (or a COLMAP model folder holding one): COLMAP.
         """
-        path = Path(path)
-        if path.is_dir():
-            found = [path / name for name in ("cameras.bin", "cameras.txt") if (path / name).is_file()]
-            if not found:
-                raise ArthrosplatError(
-                    f"camera folder {path} holds no COLMAP cameras.bin or cameras.txt; "
-                    f"pass the calibration file itself (docs/formats.md)"
-                )
-            path = found[0]
+        path = cls.calibration_file(path)
         if not path.is_file():
             raise ArthrosplatError(
                 f"camera file not found: {path} (pass --camera with camera.json, an OpenCV "
@@ -554,12 +574,13 @@ def _read_colmap_binary(path: Path) -> Camera:
         for number in range(count):
             camera_id, model_id, width, height = struct.unpack_from("<iiQQ", data, offset)
             offset += 24
-            try:
-                model = pycolmap.CameraModelId(model_id)
-            except ValueError:
+            # pycolmap's enum accepts any integer (as ``CameraModelId.???``), so the id is checked by value.
+            known = {int(m.value): m for m in pycolmap.CameraModelId.__members__.values() if m.name != "INVALID"}
+            if model_id not in known:
                 raise ArthrosplatError(
                     f"{path}: camera {number + 1} has an unknown COLMAP model id {model_id}; is it a cameras.bin?"
-                ) from None
+                )
+            model = known[model_id]
             size = len(pycolmap.Camera.create_from_model_id(camera_id, model, 1.0, 1, 1).params)
             params = list(struct.unpack_from(f"<{size}d", data, offset))
             offset += 8 * size

@@ -36,6 +36,7 @@ from arthrosplat.io import (
     jsonable,
     read_json,
     register_written,
+    write_bytes_atomic,
     write_json,
     written_by_project,
 )
@@ -44,6 +45,11 @@ log = logging.getLogger(__name__)
 
 STAGES = ("ingest", "slam", "depth", "splat")
 DEPTH_KINDS = ("depth", "confidence", "normals")
+# The run marker: a folder is a run folder only when it holds this file with this format, so a
+# user's folder that merely looks like one (``stages/``, ``frames/``) is never taken for ours.
+RUN_MARKER_NAME = ".arthrosplat-run"
+RUN_FORMAT = "arthrosplat run folder"
+RUN_FORMAT_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -186,8 +192,13 @@ class RunPaths:
 
     @property
     def manifest(self) -> Path:
-        """``.written``: every file the project wrote here (relative paths); it marks a run folder."""
+        """``.written``: every file the project wrote here (relative paths)."""
         return self.root / MANIFEST_NAME
+
+    @property
+    def marker(self) -> Path:
+        """``.arthrosplat-run``: JSON naming the run-folder format and its version; it marks a run folder."""
+        return self.root / RUN_MARKER_NAME
 
     def inside(self, relative: str | Path) -> Path:
         """Resolve a path from a browser or a config against the run folder, refusing escapes."""
@@ -402,12 +413,48 @@ def write_stage_record(
     write_json(paths.stage_record(stage), {**record, "seconds": round(time.time() - started, 3), **jsonable(extra)})
 
 
-def invalidate_from(paths: RunPaths, stage: str) -> None:
-    """Remove the records of ``stage`` and every later stage (their inputs are about to change)."""
+def invalidate_from(paths: RunPaths, stage: str) -> dict[str, bytes]:
+    """Remove the records of ``stage`` and every later stage (their inputs are about to change).
+
+    Returns the removed records' bytes by stage, for :func:`restore_records` should the change fail.
+    """
+    removed: dict[str, bytes] = {}
     if stage not in STAGES:
-        return
-    for later in STAGES[STAGES.index(stage) :]:
-        paths.stage_record(later).unlink(missing_ok=True)
+        return removed
+    records = [paths.stage_record(later) for later in STAGES[STAGES.index(stage) :]]
+    for record in records:
+        if record.exists() and not written_by_project(record):
+            raise ArthrosplatError(f"{record} was not written by arthrosplat; refusing to replace it (move it away)")
+    for later, record in zip(STAGES[STAGES.index(stage) :], records):
+        if record.is_file():
+            removed[later] = record.read_bytes()
+            record.unlink()
+    return removed
+
+
+def restore_records(paths: RunPaths, removed: dict[str, bytes]) -> list[str]:
+    """Put back the records :func:`invalidate_from` removed, keeping only those that still verify.
+
+    A stage that failed before it replaced an output (bad input found while decoding, a crash, an
+    interrupt) leaves every earlier result intact, so its record is true again; one whose outputs
+    were replaced or damaged on the way fails :func:`stage_problem` and stays removed. Returns
+    the stages restored.
+    """
+    for stage, content in removed.items():
+        write_bytes_atomic(paths.stage_record(stage), content)
+    restored = []
+    for stage in removed:  # pipeline order: a later record verifies against the earlier ones kept
+        if stage_problem(paths, stage) is None:
+            restored.append(stage)
+        else:
+            paths.stage_record(stage).unlink(missing_ok=True)
+    if restored:
+        log.info(
+            "kept the finished %s record(s) of %s: the failed step changed none of their files",
+            ", ".join(restored),
+            paths.root,
+        )
+    return restored
 
 
 def require_stage(paths: RunPaths, stage: str) -> dict[str, Any]:
@@ -419,9 +466,46 @@ def require_stage(paths: RunPaths, stage: str) -> dict[str, Any]:
 
 
 # --- the run folder: safe --out, lock, temp files -------------------------------------------------
+def run_folder_problem(root: Path) -> str | None:
+    """Why ``root`` is not a run folder this version may write, or ``None`` when it is.
+
+    A run folder proves itself: either its marker names our format at a version this code reads,
+    or (made before the marker existed) it has the manifest and a stage record whose digest
+    verifies. Folders that merely look like a run (``stages/``, ``frames/``) are the user's.
+    """
+    marker = Path(root) / RUN_MARKER_NAME
+    if marker.is_file():
+        version = _marker_version(marker)
+        if version is None:
+            return f"{marker} is not a run marker arthrosplat wrote"
+        if version > RUN_FORMAT_VERSION:
+            return f"{root} is a run folder of a newer arthrosplat (format {version}); update arthrosplat to use it"
+        return None
+    paths = RunPaths(Path(root))
+    if paths.manifest.is_file() and any(_verified_record(paths, stage) for stage in STAGES):
+        return None
+    return f"{root} is not an arthrosplat run folder (no {RUN_MARKER_NAME})"
+
+
+def _marker_version(marker: Path) -> int | None:
+    """The format version a run marker names, or ``None`` for a file that is not our marker."""
+    try:
+        content = json.loads(marker.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    version = content.get("version") if isinstance(content, dict) and content.get("format") == RUN_FORMAT else None
+    return version if isinstance(version, int) and not isinstance(version, bool) and version >= 1 else None
+
+
 def is_run_folder(root: Path) -> bool:
-    """A folder this project made: it has the manifest, or (older versions) stage records."""
-    return (root / MANIFEST_NAME).is_file() or (root / "stages").is_dir()
+    """Whether ``root`` is a run folder this version may write (see :func:`run_folder_problem`)."""
+    return run_folder_problem(root) is None
+
+
+def _verified_record(paths: RunPaths, stage: str) -> bool:
+    """Whether ``stage``'s record is one the project wrote (its own digest verifies; outputs unchecked)."""
+    record = _read_record(paths, stage)
+    return record is not None and "digest" in record and record["digest"] == _record_digest(record)
 
 
 def prepare_out(paths: RunPaths, inputs: Sequence[Path], *, force_out: bool = False) -> None:
@@ -429,7 +513,8 @@ def prepare_out(paths: RunPaths, inputs: Sequence[Path], *, force_out: bool = Fa
 
     Refused unless ``force_out``: a non-empty folder that is not a run folder, and a folder that
     holds an input or lies inside an input folder. Even with ``force_out`` no file the project did
-    not write is ever replaced or deleted (see ``arthrosplat.io``).
+    not write is ever replaced or deleted (see ``arthrosplat.io``): the files already in a folder
+    that was not a run folder stay the user's. A run folder of a newer format is always refused.
     """
     root = paths.root
     if root.exists() and not root.is_dir():
@@ -444,26 +529,25 @@ def prepare_out(paths: RunPaths, inputs: Sequence[Path], *, force_out: bool = Fa
                 f"--out {root} holds the input {item} (or lies inside its folder); choose another run folder "
                 f"(or --force-out to write beside the input; no input file is ever replaced)"
             )
+    version = _marker_version(paths.marker) if paths.marker.is_file() else None
+    if version is not None and version > RUN_FORMAT_VERSION:
+        raise ArthrosplatError(str(run_folder_problem(root)))
     if root.is_dir() and not is_run_folder(root) and any(root.iterdir()) and not force_out:
         raise ArthrosplatError(
-            f"--out {root} is a non-empty folder that is not an arthrosplat run folder; choose an empty or "
-            f"new folder (or --force-out to add a run to it; its files are kept)"
+            f"--out {root} is a non-empty folder that is not an arthrosplat run folder (no {RUN_MARKER_NAME}); "
+            f"choose an empty or new folder (or --force-out to add a run to it; its files are kept)"
         )
     root.mkdir(parents=True, exist_ok=True)
-    _adopt(paths, new=True)
+    _mark(paths)
 
 
-def _adopt(paths: RunPaths, *, new: bool) -> None:
-    """Give a run folder its manifest. One of an older version (``stages/``, no manifest) has all
-    its files listed, as the project wrote them; in a ``new`` run folder (``prepare_out``) the files
-    already there stay the user's (never replaced or deleted). A folder that is neither (one put
-    together by hand for ``measure``/``calibrate``) gets none: nothing in it is tracked, as before."""
-    if paths.manifest.is_file():
+def _mark(paths: RunPaths) -> None:
+    """Give a run folder its manifest and marker. The files already in a folder that had no manifest
+    stay the user's (never replaced or deleted): only what the project writes from now on is listed."""
+    if paths.marker.is_file() and paths.manifest.is_file():
         return
-    if (paths.root / "stages").is_dir():
-        register_written(paths.root, [p for p in paths.root.rglob("*") if p.is_file()], create=True)
-    elif new:
-        register_written(paths.root, [], create=True)
+    register_written(paths.root, [], create=True)
+    write_json(paths.marker, {"format": RUN_FORMAT, "version": RUN_FORMAT_VERSION})
 
 
 # Roots whose lock this process holds, with their nesting depth (``reconstruct`` holds it around the stages).
@@ -490,6 +574,8 @@ def run_lock(paths: RunPaths) -> Iterator[None]:
         return
     if not paths.root.is_dir():
         raise ArthrosplatError(f"run folder {paths.root} does not exist")
+    if paths.marker.is_file() and (problem := run_folder_problem(paths.root)) is not None:
+        raise ArthrosplatError(problem)
     fd = os.open(paths.lock_file, os.O_RDWR | os.O_CREAT, 0o666)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -503,7 +589,8 @@ def run_lock(paths: RunPaths) -> Iterator[None]:
     os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
     _held_locks[key] = (fd, 1)
     try:
-        _adopt(paths, new=False)
+        if paths.manifest.is_file() and run_folder_problem(paths.root) is None:
+            _mark(paths)  # a run folder made before the marker existed gets one
         clean_temp(paths)
         yield
     finally:
@@ -574,7 +661,8 @@ def run_stage(
        and every later stage's records removed;
     5. ``execute(prepared) -> (summary, outputs)`` writes the artefacts; the record (config,
        lineage, output checksums, summary) is written last, and ``{**summary, "skipped": False}``
-       returned.
+       returned. Should ``execute`` raise (bad input found on the way, an interrupt), every
+       removed record whose files are still the ones it lists is put back (:func:`restore_records`).
     """
     check_config(conf)
     config = dataclasses.asdict(conf) if record_config is None else record_config  # type: ignore[call-overload]
@@ -589,7 +677,11 @@ def run_stage(
             log.info("%s: running (%s)", stage, problem)
         prepared = prepare() if prepare is not None else None
         started = time.time()
-        invalidate_from(paths, stage)
-        summary, outputs = execute(prepared)
+        removed = invalidate_from(paths, stage)
+        try:
+            summary, outputs = execute(prepared)
+        except BaseException:
+            restore_records(paths, removed)
+            raise
         write_stage_record(paths, stage, config, started, outputs=outputs, summary=summary)
         return {**summary, "skipped": False}

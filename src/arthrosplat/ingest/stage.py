@@ -18,7 +18,7 @@ import numpy as np
 
 from arthrosplat.camera import Camera
 from arthrosplat.errors import ArthrosplatError
-from arthrosplat.io import atomic_dir, read_image, read_json, write_image, write_json
+from arthrosplat.io import atomic_dir, read_image, read_json, remove_written, write_image, write_json
 from arthrosplat.run import RunPaths, input_identity, prepare_out, run_stage
 
 if TYPE_CHECKING:
@@ -30,6 +30,13 @@ log = logging.getLogger(__name__)
 STAGE = "ingest"
 # Native frames kept for the field-stop detection, spread evenly over the selection.
 MASK_SAMPLE_FRAMES = 48
+# OpenCV's remap takes maps of at most SHRT_MAX pixels a side; no scope comes near half of it.
+MAX_LONG_SIDE = 16384
+# Bytes per working pixel of one frame that the later stages hold at once for every frame: slam
+# and splat load all frames as uint8 RGB (3), training also keeps them as float32 RGB (12).
+PIPELINE_BYTES_PER_PIXEL = 15
+# Bytes per working pixel while one frame is rectified: two float32 maps, the RGB result and its PNG.
+RECTIFY_BYTES_PER_PIXEL = 14
 
 
 @dataclass(frozen=True)
@@ -65,6 +72,11 @@ class IngestConfig:
 
         if self.fps is not None:
             check_fps(self.fps)
+        if not isinstance(self.long_side, int) or not 0 <= self.long_side <= MAX_LONG_SIDE:
+            raise ArthrosplatError(
+                f"--long-side must be positive (or 0 for the native size) and at most {MAX_LONG_SIDE} pixels, "
+                f"got {self.long_side}"
+            )
 
 
 def main(conf: IngestConfig, paths: RunPaths, *, force: bool = False, force_out: bool = False) -> dict[str, Any]:
@@ -94,10 +106,15 @@ def main(conf: IngestConfig, paths: RunPaths, *, force: bool = False, force_out:
             f"{source.width}x{source.height}; camera.json must describe the input's native resolution"
         )
     indices = selection.resolve(source.count)
+    _check_working_memory(native, conf.long_side, len(indices))
     override = _load_override_mask(conf.mask, native) if conf.mask else None
+    if conf.masks:
+        from arthrosplat.ingest.user_masks import match_user_masks
+
+        match_user_masks(conf.masks, source, indices)  # every input is checked before a record is removed
     rectifier = Rectifier.build(native, conf.long_side, conf.undistort)
     record_config = _record_config(conf, native, source)
-    inputs = [*(source.files or [source.path]), Path(conf.camera), *([Path(conf.mask)] if conf.mask else [])]
+    inputs = [source.path, *source.files, Path(conf.camera), *([Path(conf.mask)] if conf.mask else [])]
     prepare_out(paths, inputs, force_out=force_out)
     return run_stage(
         STAGE,
@@ -206,8 +223,6 @@ def _robust_entries(
 ) -> dict[str, Any]:
     """``frames.json`` entries for the robust stages: per-frame quality and bad frames
     (``ingest/quality.py``), and the user's masks stored in ``RUN/masks/`` (``ingest/user_masks.py``)."""
-    import shutil
-
     from arthrosplat.ingest.quality import assess_frames
     from arthrosplat.ingest.user_masks import ingest_user_masks, masks_dir
 
@@ -218,7 +233,7 @@ def _robust_entries(
             len(entries["bad_frames"]),
             entries["bad_frames"][:10],
         )
-    shutil.rmtree(masks_dir(paths), ignore_errors=True)
+    remove_written(masks_dir(paths))
     if conf.masks:
         entries["user_masks"] = ingest_user_masks(conf.masks, source, written, rectifier, paths)
     return entries
@@ -327,6 +342,18 @@ def load_mask(paths: RunPaths) -> np.ndarray:
     return read_image(paths.mask, grayscale=True) > 127
 
 
+def _check_working_memory(native: Camera, long_side: int, frames: int) -> None:
+    """Refuse a working size whose frames cannot fit in memory, before the rectifier allocates."""
+    from arthrosplat.ingest.rectify import working_size
+    from arthrosplat.resources import check_memory
+
+    width, height = working_size(native.width, native.height, long_side)
+    what = f"{frames} frames at {width}x{height} (--long-side {long_side} on a {native.width}x{native.height} input)"
+    fix = "lower --long-side or select fewer --frames"
+    check_memory(width * height * RECTIFY_BYTES_PER_PIXEL, f"rectifying one frame at {width}x{height}", fix)
+    check_memory(frames * width * height * PIPELINE_BYTES_PER_PIXEL, what, fix)
+
+
 def _load_override_mask(path: str, native: Camera) -> np.ndarray:
     mask = read_image(Path(path), grayscale=True)
     if mask.shape != (native.height, native.width):
@@ -347,7 +374,7 @@ def _record_config(conf: IngestConfig, native: Camera, source: FrameSource) -> d
     config["camera"] = str(Path(conf.camera).resolve())
     config["native_camera"] = native.to_dict()
     config["input_identity"] = {**input_identity(source.files or [source.path]), "frames": source.count}
-    config["camera_identity"] = input_identity([Path(conf.camera)])
+    config["camera_identity"] = input_identity([Camera.calibration_file(conf.camera)])
     if conf.masks:
         config["masks"] = str(Path(conf.masks).resolve())
         config["masks_identity"] = input_identity(sorted(Path(conf.masks).glob("*.png")))

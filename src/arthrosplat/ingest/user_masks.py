@@ -36,6 +36,30 @@ def _candidates(source: FrameSource, index: int) -> list[str]:
     return names
 
 
+def match_user_masks(folder: str, source: FrameSource, indices: np.ndarray) -> list[tuple[int, Path]]:
+    """The user's mask file of each input frame in ``indices [N]`` that has one: ``(index, path)``.
+
+    Ingest calls it before anything in the run folder changes, so a wrong ``--masks`` removes nothing.
+
+    Raises:
+        ArthrosplatError: ``folder`` is not a folder or holds no mask for any selected frame.
+    """
+    root = Path(folder)
+    if not root.is_dir():
+        raise ArthrosplatError(f"--masks {folder} is not a folder (PNGs named like the frames, 0 = ignore)")
+    found = []
+    for index in indices:
+        path = next((root / n for n in _candidates(source, int(index)) if (root / n).is_file()), None)
+        if path is not None:
+            found.append((int(index), path))
+    if not found:
+        raise ArthrosplatError(
+            f"--masks {folder} holds no PNG named like any selected frame "
+            f"(e.g. {_candidates(source, int(indices[0]))[0]})"
+        )
+    return found
+
+
 def ingest_user_masks(
     folder: str, source: FrameSource, indices: np.ndarray, rectifier: Rectifier, paths: RunPaths
 ) -> dict[str, Any]:
@@ -43,20 +67,13 @@ def ingest_user_masks(
     ``RUN/masks/`` (swapped in whole); returns the ``frames.json`` entry ``{"source", "frames"}``.
 
     Raises:
-        ArthrosplatError: ``folder`` is not a folder, holds no mask for any frame, or a mask has
-            another size than the input.
+        ArthrosplatError: as :func:`match_user_masks`, or a mask has another size than the input.
     """
     from arthrosplat.io import atomic_dir, read_image, write_image
 
-    root = Path(folder)
-    if not root.is_dir():
-        raise ArthrosplatError(f"--masks {folder} is not a folder (PNGs named like the frames, 0 = ignore)")
-    found: list[int] = []
+    matched = match_user_masks(folder, source, indices)
     with atomic_dir(masks_dir(paths)) as tmp:
-        for index in indices:
-            path = next((root / n for n in _candidates(source, int(index)) if (root / n).is_file()), None)
-            if path is None:
-                continue
+        for index, path in matched:
             mask = read_image(path, grayscale=True)
             if mask.shape != (source.height, source.width):
                 raise ArthrosplatError(
@@ -64,14 +81,8 @@ def ingest_user_masks(
                     f"{source.width}x{source.height}; masks must have the input's native size"
                 )
             use = rectifier.apply_mask(mask > 127)
-            write_image(tmp / f"{int(index):06d}.png", use.astype(np.uint8) * 255)
-            found.append(int(index))
-    if not found:
-        raise ArthrosplatError(
-            f"--masks {folder} holds no PNG named like any selected frame "
-            f"(e.g. {_candidates(source, int(indices[0]))[0]})"
-        )
-    return {"source": str(root.resolve()), "frames": found}
+            write_image(tmp / f"{index:06d}.png", use.astype(np.uint8) * 255)
+    return {"source": str(Path(folder).resolve()), "frames": [index for index, _ in matched]}
 
 
 def load_ignore_masks(paths: RunPaths, indices: np.ndarray) -> np.ndarray | None:
