@@ -741,3 +741,22 @@ def test_a_video_corrupt_in_the_middle_or_an_impossible_size_keeps_a_finished_ru
     assert _records(paths) == records
     assert {p.name: p.read_bytes() for p in paths.frames_dir.iterdir()} == frames
     assert all(stage_problem(paths, stage) is None for stage in PIPELINE)
+
+
+def test_every_size_option_is_bounded_by_the_machine(monkeypatch):
+    """24.3: the phantom's image size and frame count, and training's Gaussian counts, are refused
+    up front when they cannot fit in memory (the kernel's OOM killer ended them without a word)."""
+    import arthrosplat.resources
+    from arthrosplat.phantom import PhantomConfig
+    from arthrosplat.splat.strategy import DensifyStrategy
+    from arthrosplat.splat.train import TrainConfig
+
+    with pytest.raises(ArthrosplatError, match="width must be an even number of pixels within 32..16384"):
+        PhantomConfig(width=100000).validate()
+    monkeypatch.setattr(arthrosplat.resources, "physical_memory_bytes", lambda: 4 << 30)
+    PhantomConfig(frames=200, width=384, height=320).validate()
+    with pytest.raises(ArthrosplatError, match="200-frame phantom at 4096x3072 needs about 27.0 GiB"):
+        PhantomConfig(frames=200, width=4096, height=3072).validate()
+    TrainConfig().validate()
+    with pytest.raises(ArthrosplatError, match="training up to 10,000,000 Gaussians needs about 9.5 GiB"):
+        TrainConfig(densify=DensifyStrategy(max_gaussians=10_000_000)).validate()

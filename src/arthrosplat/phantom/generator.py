@@ -38,6 +38,12 @@ SPECULAR_SCALE = 2.5
 #: A ground-truth highlight is a pixel whose specular term alone reaches this linear level after
 #: vignetting and gain (half of full scale, 186 of 255 grey levels after gamma, before the diffuse part).
 SPECULAR_GT_LEVEL = 0.5
+#: Largest image side the phantom renders, pixels.
+MAX_SIDE = 16384
+#: Memory per pixel while one frame renders (rays, hits, motion-blur samples: about 260 bytes measured
+#: at 768x640) and per pixel and frame kept until the sequence is written (about 8 measured), bytes.
+RENDER_BYTES_PER_PIXEL = 300
+KEPT_BYTES_PER_PIXEL = 10
 
 
 @dataclass(frozen=True)
@@ -106,8 +112,16 @@ class PhantomConfig:
             raise ArthrosplatError(f"frames must be at least 2, got {self.frames}")
         for name in ("width", "height"):
             value = getattr(self, name)
-            if value < 32 or value % 2:
-                raise ArthrosplatError(f"{name} must be an even number of pixels ≥ 32, got {value}")
+            if value < 32 or value > MAX_SIDE or value % 2:
+                raise ArthrosplatError(f"{name} must be an even number of pixels within 32..{MAX_SIDE}, got {value}")
+        from arthrosplat.resources import check_memory
+
+        pixels = self.width * self.height
+        check_memory(
+            pixels * (RENDER_BYTES_PER_PIXEL + self.frames * KEPT_BYTES_PER_PIXEL),
+            f"a {self.frames}-frame phantom at {self.width}x{self.height}",
+            "lower --width/--height or --frames",
+        )
         if not (math.isfinite(self.fps) and self.fps > 0):
             raise ArthrosplatError(f"fps must be positive, got {self.fps}")
         if not 0.0 < self.shutter <= 1.0:

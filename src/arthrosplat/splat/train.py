@@ -58,6 +58,10 @@ from arthrosplat.splat.strategy import DensifyStrategy
 log = logging.getLogger(__name__)
 STAGE = "splat"
 PARAM_NAMES = ("means", "quats", "scales", "opacities", "sh0", "shN")
+# Memory one Gaussian takes in training, bytes: 59 float32 parameters (SH degree 3) with their gradient
+# and Adam's two moments (944), plus the densification statistics and the rasterizer's per-Gaussian
+# buffers; rounded up to 1 KiB.
+GAUSSIAN_TRAINING_BYTES = 1024
 
 
 @dataclass(frozen=True)
@@ -176,6 +180,14 @@ class TrainConfig:
         ):
             if value < 1:
                 raise ArthrosplatError(f"{name} must be at least 1, got {value}")
+        from arthrosplat.resources import check_memory
+
+        most = max(self.init_points, self.densify.max_gaussians, self.budget.budget)
+        check_memory(
+            most * GAUSSIAN_TRAINING_BYTES,
+            f"training up to {most:,} Gaussians",
+            "lower --max-gaussians, --init-points or --budget",
+        )
         if self.checkpoint_every < 0:
             raise ArthrosplatError(f"checkpoint_every (--checkpoint-every) must be ≥ 0, got {self.checkpoint_every}")
         if not self.losses.opacity >= 0:
