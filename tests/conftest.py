@@ -391,3 +391,21 @@ def save_tiny_depth_anything(folder) -> None:
     DepthAnythingForDepthEstimation(config).save_pretrained(folder)
     DPTImageProcessorPil(size={"height": 56, "width": 56}, keep_aspect_ratio=True, ensure_multiple_of=14,
                          image_mean=[0.485, 0.456, 0.406], image_std=[0.229, 0.224, 0.225]).save_pretrained(folder)
+
+
+def record_stages(paths: RunPaths) -> None:
+    """Stage records for a :func:`make_run` folder, as the pipeline writes them: ingest (frames,
+    camera, mask), slam (trajectory), depth (no outputs) and splat (``splat.ply``), each with its
+    lineage and output checksums, so the readers' verification has something to check."""
+    import time
+
+    from arthrosplat.run import write_stage_record
+
+    outputs = {
+        "ingest": [paths.frames_dir, paths.frames_index, paths.camera, paths.mask],
+        "slam": [paths.trajectory],
+        "depth": [],
+        "splat": [paths.splat_ply],
+    }
+    for stage, files in outputs.items():
+        write_stage_record(paths, stage, {"made_by": "tests"}, time.time(), outputs=files)

@@ -31,6 +31,7 @@ from arthrosplat.ar.measure import Scale, calibration_path, euclidean_with_sigma
 from arthrosplat.ar.model import GaussianModel, render_coverage, render_depth
 from arthrosplat.ar.picking import PickSettings, SurfacePicks, pick_pixels
 from arthrosplat.ar.pixels import InputMapping
+from arthrosplat.ar.records import verified_stage
 from arthrosplat.ar.segment3d import SegmentSettings
 from arthrosplat.ar.uncertainty import (
     REASONS,
@@ -108,6 +109,14 @@ class ArRun:
         self.refine_edges = refine_edges
         self._view_depths: dict[int, np.ndarray] = {}
         self._speculars: dict[int, np.ndarray] = {}
+        self._verified: set[str] = set()
+
+    def _verify(self, stage: str) -> None:
+        """Refuse ``stage``'s artefacts unless its record vouches for them (``records.verified_stage``),
+        checked once per session: the files are read once too."""
+        if stage not in self._verified:
+            verified_stage(self.paths, stage)
+            self._verified.add(stage)
 
     # --- loaded once -------------------------------------------------------------------
     @cached_property
@@ -116,15 +125,18 @@ class ArRun:
             raise ArthrosplatError(
                 f"{self.paths.root} has no splat.ply; run `arthrosplat splat` (or reconstruct) first"
             )
+        self._verify("splat")
         return GaussianModel.from_ply(self.paths.splat_ply, device=self.device)
 
     @cached_property
     def camera(self) -> Camera:
         """The working camera (``RUN/camera.json``)."""
+        self._verify("ingest")
         return Camera.load(self.paths.camera)
 
     @cached_property
     def mapping(self) -> InputMapping:
+        self._verify("ingest")
         return InputMapping.load(self.paths)
 
     @cached_property
@@ -132,6 +144,7 @@ class ArRun:
         """``(indices [F] int64, T_world_cam [F, 4, 4])`` of every registered frame."""
         from arthrosplat.slam import load_trajectory
 
+        self._verify("slam")
         return load_trajectory(self.paths)
 
     @cached_property
@@ -141,6 +154,7 @@ class ArRun:
             return np.ones((self.camera.height, self.camera.width), dtype=bool)
         from arthrosplat.ingest import load_mask
 
+        self._verify("ingest")
         return load_mask(self.paths)
 
     @cached_property
@@ -149,6 +163,7 @@ class ArRun:
         with ``--photometric`` (a ``PhotometricModel``), else ``None``."""
         if not self.paths.photometric.is_file():
             return None
+        self._verify("splat")
         from arthrosplat.splat.photometric import PhotometricModel
 
         return PhotometricModel.load(self.paths.photometric)
@@ -191,6 +206,7 @@ class ArRun:
         """The working-resolution RGB frame ``[H, W, 3]`` uint8."""
         from arthrosplat.io import read_image
 
+        self._verify("ingest")
         return read_image(self.paths.frame_png(int(frame)))
 
     def render_frame(self, frame: int, lighting: str = LIGHTINGS[0]) -> np.ndarray:
@@ -642,6 +658,7 @@ class ArRun:
         from arthrosplat.ar.segment3d import visibility
 
         poses = None
+        self._verify("slam")
         if (self.paths.sparse_dir / "images.bin").is_file():
             from arthrosplat.slam import load_sparse_map
 
