@@ -73,3 +73,111 @@ def test_measure_refuses_an_edited_pose_or_a_corrupt_model_naming_the_file_and_t
     shutil.copy(recorded_run.splat_ply, paths.splat_ply)
     code, out, err = _measure(paths, capsys, "--no-save")
     assert code == 0 and json.loads(out)["euclidean"] == good, err
+
+
+# --- item 6: concurrent AR writes keep every entry --------------------------------------------------
+PARALLEL = 6
+
+
+def test_parallel_measure_calls_all_land_their_entries(recorded_run, tmp_path):
+    """Six ``measure`` processes at once (and landmarks from this process meanwhile): every entry lands."""
+    import subprocess
+    import sys
+
+    from arthrosplat.ar.session import ArRun
+
+    paths = _copy(recorded_run, tmp_path)
+    procs = [
+        subprocess.Popen([sys.executable, "-m", "arthrosplat", "-q", "measure", str(paths.root), "--frame", "0",
+                          "--from", f"{40 + i},60", "--to", "150,100", "--no-geodesic"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        for i in range(PARALLEL)
+    ]
+    session = ArRun(paths)
+    for i in range(3):
+        session.add_landmark(f"mark{i}", np.array([0.0, 0.0, 6.0 + i]))
+    for proc in procs:
+        assert proc.wait(timeout=300) == 0, proc.stderr.read().decode()
+    saved = json.loads((paths.ar_dir / "measurements.json").read_text())
+    assert sorted(entry["from"][0] for entry in saved) == [40.0 + i for i in range(PARALLEL)]
+    assert [m["name"] for m in session.landmarks()] == ["mark0", "mark1", "mark2"]
+    assert not [p for p in paths.ar_dir.iterdir() if p.name.endswith(".tmp")]
+
+
+SAVERS, SAVES = 4, 30
+
+
+def test_racing_saves_from_processes_and_threads_all_land(recorded_run, tmp_path):
+    """Processes and threads appending measurements in a tight loop, released together: none is lost."""
+    import subprocess
+    import sys
+    import textwrap
+    import threading
+    import time
+
+    from arthrosplat.ar.session import ArRun
+
+    paths = _copy(recorded_run, tmp_path)
+    go = tmp_path / "go"
+    saver = textwrap.dedent(f"""
+        import sys, time
+        from pathlib import Path
+        from arthrosplat.ar.session import ArRun
+        from arthrosplat.run import RunPaths
+        session, who = ArRun(RunPaths({str(paths.root)!r})), int(sys.argv[1])
+        session.lineage("slam")  # verified before the race, so the loop only appends
+        print("ready", flush=True)
+        while not Path({str(go)!r}).exists():
+            time.sleep(0.001)
+        for k in range({SAVES}):
+            session.save_measurements([{{"from": [who, k]}}])
+    """)
+    procs = [subprocess.Popen([sys.executable, "-c", saver, str(who)], stdout=subprocess.PIPE, text=True)
+             for who in range(SAVERS)]
+    for proc in procs:
+        assert proc.stdout.readline().strip() == "ready"
+    session = ArRun(paths)
+    threads = [threading.Thread(target=lambda who=who: [session.save_measurements([{"from": [who, k]}])
+                                                         for k in range(SAVES)])
+               for who in range(SAVERS, SAVERS + 2)]
+    go.touch()
+    time.sleep(0.01)
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    for proc in procs:
+        assert proc.wait(timeout=300) == 0
+    saved = {tuple(entry["from"]) for entry in session.measurements()}
+    assert saved == {(who, k) for who in range(SAVERS + 2) for k in range(SAVES)}
+
+
+def test_the_ar_lock_is_reentrant_waits_for_another_process_and_names_the_holder(tmp_path):
+    import subprocess
+    import sys
+    import textwrap
+
+    from arthrosplat.ar.records import ar_lock
+    from arthrosplat.errors import ArthrosplatError
+
+    paths = RunPaths(tmp_path)
+    with ar_lock(paths), ar_lock(paths):  # nested in one process (annotate's label inside its commit)
+        pass
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import time
+        from arthrosplat.ar.records import ar_lock
+        from arthrosplat.run import RunPaths
+        with ar_lock(RunPaths({str(tmp_path)!r})):
+            print("locked", flush=True)
+            time.sleep(60)
+    """)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(ArthrosplatError, match=f"ar/.lock is held by PID {holder.pid} for over 0.3 s"):
+            with ar_lock(paths, timeout_s=0.3):
+                pass
+    finally:
+        holder.kill()
+        holder.wait()
+    with ar_lock(paths, timeout_s=5):  # the lock goes with its holder's death
+        pass

@@ -19,12 +19,13 @@ import os
 import shutil
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 from arthrosplat.errors import ArthrosplatError
-from arthrosplat.io import is_temp_name
+from arthrosplat.io import is_temp_name, jsonable, read_json, write_json
 from arthrosplat.run import STAGES, RunPaths, stage_problem
 
 log = logging.getLogger(__name__)
@@ -80,7 +81,7 @@ def ar_lock(paths: RunPaths, timeout_s: float = AR_LOCK_TIMEOUT_S) -> Iterator[N
     with _registry:
         thread_lock = _thread_locks.setdefault(key, threading.RLock())
     if not thread_lock.acquire(timeout=timeout_s):
-        raise ArthrosplatError(f"{lock_path(paths)} is held by another thread for over {timeout_s:.0f} s")
+        raise ArthrosplatError(f"{lock_path(paths)} is held by another thread for over {timeout_s:g} s")
     try:
         if key in _held:
             fd, depth = _held[key]
@@ -120,7 +121,7 @@ def _acquire(paths: RunPaths, timeout_s: float) -> int:
                 holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
                 os.close(fd)
                 raise ArthrosplatError(
-                    f"{lock_path(paths)} is held by PID {holder} for over {timeout_s:.0f} s; "
+                    f"{lock_path(paths)} is held by PID {holder} for over {timeout_s:g} s; "
                     f"wait for that AR command to finish (or end it) and try again"
                 ) from None
             time.sleep(0.01)
@@ -159,3 +160,25 @@ def recover(paths: RunPaths) -> list[Path]:
     if removed:
         log.info("removed %d temp file(s) an interrupted AR command left in %s", len(removed), paths.root)
     return removed
+
+
+def load_list(path: Path, what: str) -> list[dict[str, Any]]:
+    """The JSON list of records in ``path`` (``[]`` when there is none yet), else an error naming it."""
+    if not path.is_file():
+        return []
+    data = read_json(path, what)
+    if not isinstance(data, list):
+        raise ArthrosplatError(f"{path} should hold a JSON list of {what}")
+    return data
+
+
+def update_list(
+    paths: RunPaths, path: Path, what: str, change: Callable[[list[dict[str, Any]]], list[dict[str, Any]]]
+) -> list[dict[str, Any]]:
+    """Read-modify-write the record list ``path`` (in ``RUN/ar/``) under :func:`ar_lock`: ``change``
+    gets the list as it is on disk now and returns the new one, written atomically and returned.
+    Two commands appending at once both land (each sees the other's entries)."""
+    with ar_lock(paths):
+        records = change(load_list(path, what))
+        write_json(path, jsonable(records, nonfinite_as_null=True))
+    return records

@@ -31,7 +31,7 @@ from arthrosplat.ar.measure import Scale, calibration_path, euclidean_with_sigma
 from arthrosplat.ar.model import GaussianModel, render_coverage, render_depth
 from arthrosplat.ar.picking import PickSettings, SurfacePicks, pick_pixels
 from arthrosplat.ar.pixels import InputMapping
-from arthrosplat.ar.records import verified_stage
+from arthrosplat.ar.records import ar_lock, load_list, update_list, verified_stage
 from arthrosplat.ar.segment3d import SegmentSettings
 from arthrosplat.ar.uncertainty import (
     REASONS,
@@ -68,15 +68,6 @@ def check_name(name: str) -> str:
     if not name or not set(name) <= _NAME_CHARS or name.startswith("."):
         raise ArthrosplatError(f"name {name!r}: use letters, digits, '_', '-' or '.' (not leading)")
     return name
-
-
-def _load_list(path: Path, what: str) -> list[dict[str, Any]]:
-    if not path.is_file():
-        return []
-    data = read_json(path, what)
-    if not isinstance(data, list):
-        raise ArthrosplatError(f"{path} should hold a JSON list of {what}")
-    return data
 
 
 class ArRun:
@@ -531,18 +522,16 @@ class ArRun:
 
     def save_measurements(self, records: Sequence[dict[str, Any]]) -> None:
         """Append measurement records to ``RUN/ar/measurements.json`` (path vertices left out)."""
-        path = self.paths.ar_dir / "measurements.json"
-        existing = _load_list(path, "measurements")
         stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         made_from = self.lineage("slam", "splat")
-        existing.extend(
+        new = [
             {**{k: v for k, v in r.items() if k != "geodesic_path"}, "created": stamp, "lineage": made_from}
             for r in records
-        )
-        write_json(path, jsonable(existing, nonfinite_as_null=True))
+        ]
+        update_list(self.paths, self.paths.ar_dir / "measurements.json", "measurements", lambda saved: saved + new)
 
     def measurements(self) -> list[dict[str, Any]]:
-        return _load_list(self.paths.ar_dir / "measurements.json", "measurements")
+        return load_list(self.paths.ar_dir / "measurements.json", "measurements")
 
     # --- calibration -------------------------------------------------------------------
     def calibrate(self, frame: int, uv1: Sequence[float], uv2: Sequence[float], length_mm: float) -> dict[str, Any]:
@@ -581,7 +570,8 @@ class ArRun:
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "lineage": self.lineage("slam"),
         }
-        write_json(calibration_path(self.paths), jsonable(record, nonfinite_as_null=True))
+        with ar_lock(self.paths):
+            write_json(calibration_path(self.paths), jsonable(record, nonfinite_as_null=True))
         return record
 
     def calibrate_points(self, p1: np.ndarray, p2: np.ndarray, length_mm: float, **context: Any) -> dict[str, Any]:
@@ -599,12 +589,13 @@ class ArRun:
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "lineage": self.lineage("slam"),
         }
-        write_json(calibration_path(self.paths), jsonable(record, nonfinite_as_null=True))
+        with ar_lock(self.paths):
+            write_json(calibration_path(self.paths), jsonable(record, nonfinite_as_null=True))
         return record
 
     # --- labels --------------------------------------------------------------------------
     def labels(self) -> list[dict[str, Any]]:
-        return _load_list(self.paths.ar_dir / "labels.json", "labels")
+        return load_list(self.paths.ar_dir / "labels.json", "labels")
 
     def label(self, name: str) -> dict[str, Any]:
         for record in self.labels():
@@ -862,13 +853,8 @@ class ArRun:
         """Store (or replace) label ``name`` = Gaussians ``ids`` in ``labels.json`` (``extra``: the
         3D segmentation's stored prompts)."""
         check_name(name)
-        labels = [r for r in self.labels() if r.get("name") != name]
-        if color is None:
-            used = {tuple(r.get("color", ())) for r in labels}
-            color = next((c for c in PALETTE if c not in used), PALETTE[len(labels) % len(PALETTE)])
-        record = {
+        fields = {
             "name": name,
-            "color": [int(c) for c in color],
             "frame": int(frame),
             "prompt": prompt or {},
             "mask_pixels": mask_pixels,
@@ -878,9 +864,16 @@ class ArRun:
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "lineage": self.lineage("splat"),
         }
-        labels.append(record)
-        write_json(self.paths.ar_dir / "labels.json", jsonable(labels, nonfinite_as_null=True))
-        return record
+
+        def replace(saved: list[dict[str, Any]]) -> list[dict[str, Any]]:
+            labels = [r for r in saved if r.get("name") != name]
+            chosen = color
+            if chosen is None:
+                used = {tuple(r.get("color", ())) for r in labels}
+                chosen = next((c for c in PALETTE if c not in used), PALETTE[len(labels) % len(PALETTE)])
+            return [*labels, {"name": name, "color": [int(c) for c in chosen], **fields}]
+
+        return update_list(self.paths, self.paths.ar_dir / "labels.json", "labels", replace)[-1]
 
     def label_ids(self, record: dict[str, Any]) -> np.ndarray:
         """The Gaussian ids ``[M]`` of a label, refused when the model was retrained since it was made."""
@@ -1027,26 +1020,31 @@ class ArRun:
 
     # --- landmarks -----------------------------------------------------------------------
     def landmarks(self) -> list[dict[str, Any]]:
-        return _load_list(self.paths.ar_dir / "landmarks.json", "landmarks")
+        return load_list(self.paths.ar_dir / "landmarks.json", "landmarks")
 
     def add_landmark(
         self, name: str, point: np.ndarray, *, sigma: float | None = None, **context: Any
     ) -> dict[str, Any]:
         """Store (or replace) landmark ``name`` at world point ``point [3]`` in ``landmarks.json``."""
         check_name(name)
-        marks = [m for m in self.landmarks() if m.get("name") != name]
-        record = {
-            "name": name,
-            "point": np.asarray(point, float).reshape(3).tolist(),
-            "sigma": sigma,
-            "color": list(PALETTE[(len(marks) + 2) % len(PALETTE)]),
-            **context,
-            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "lineage": self.lineage("slam"),
-        }
-        marks.append(record)
-        write_json(self.paths.ar_dir / "landmarks.json", jsonable(marks, nonfinite_as_null=True))
-        return record
+        made_from = self.lineage("slam")
+        stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+        def replace(saved: list[dict[str, Any]]) -> list[dict[str, Any]]:
+            marks = [m for m in saved if m.get("name") != name]
+            record = {
+                "name": name,
+                "point": np.asarray(point, float).reshape(3).tolist(),
+                "sigma": sigma,
+                "color": list(PALETTE[(len(marks) + 2) % len(PALETTE)]),
+                **context,
+                "created": stamp,
+                "lineage": made_from,
+            }
+            return [*marks, record]
+
+        marks = update_list(self.paths, self.paths.ar_dir / "landmarks.json", "landmarks", replace)
+        return marks[-1]
 
     def landmark_at(self, name: str, frame: int, uv: Sequence[float]) -> dict[str, Any]:
         """Pick the surface at input pixel ``uv`` of ``frame`` and store it as landmark ``name``."""
