@@ -409,3 +409,22 @@ def record_stages(paths: RunPaths) -> None:
     }
     for stage, files in outputs.items():
         write_stage_record(paths, stage, {"made_by": "tests"}, time.time(), outputs=files)
+
+
+def labels_agree(paths: RunPaths) -> None:
+    """Assert that ``labels.json`` and ``RUN/annotations/`` agree: every label listed has a mask for
+    every registered frame, equal to its Gaussians rendered again (labels made with
+    ``--no-refine-edges``), and every mask folder is a listed label."""
+    from arthrosplat.ar.session import ArRun
+
+    labels_path = paths.ar_dir / "labels.json"
+    labels = json.loads(labels_path.read_text()) if labels_path.is_file() else []
+    folders = {p.name for p in paths.annotations_dir.glob("*") if p.is_dir() and not p.name.startswith(".")}
+    assert {r["name"] for r in labels} == folders
+    session = ArRun(paths, refine_edges=False)
+    for record in labels:
+        indices, masks = session.render_label(np.asarray(record["gaussians"]))
+        for index, mask in zip(indices, masks):
+            png = paths.annotations_dir / record["name"] / f"{int(index):06d}.png"
+            assert png.is_file(), png
+            assert np.array_equal(read_image(png, grayscale=True) > 127, mask), png

@@ -181,3 +181,77 @@ def test_the_ar_lock_is_reentrant_waits_for_another_process_and_names_the_holder
         holder.wait()
     with ar_lock(paths, timeout_s=5):  # the lock goes with its holder's death
         pass
+
+
+# --- item 10: a label and its masks are one commit ------------------------------------------------
+class Killed(BaseException):
+    """Stands for a SIGKILL in-process: nothing catches it (the slow test sends real ones)."""
+
+
+def _annotate(paths: RunPaths, mask_png: Path, *extra: str) -> int:
+    return cli_main(["-q", "annotate", str(paths.root), "--frame", "0", "--mask", str(mask_png), "--name", "acl",
+                     "--no-refine-edges", "--no-video", *extra])
+
+
+def _seed_masks(tmp_path: Path) -> tuple[Path, Path]:
+    """Two prompts at the input size (192x160): the patch, and a box over part of it."""
+    from conftest import write_image
+
+    whole, part = np.zeros((160, 192), np.uint8), np.zeros((160, 192), np.uint8)
+    whole[50:100, 80:140] = 255
+    part[55:80, 85:115] = 255
+    write_image(tmp_path / "whole.png", whole)
+    write_image(tmp_path / "part.png", part)
+    return tmp_path / "whole.png", tmp_path / "part.png"
+
+
+def test_an_interrupted_replace_leaves_the_label_and_its_masks_agreeing(recorded_run, tmp_path, monkeypatch):
+    import os
+
+    import arthrosplat.ar.session as session_module
+    from arthrosplat.ar.session import ArRun
+
+    from conftest import labels_agree
+
+    whole, part = _seed_masks(tmp_path)
+    reference = _copy(recorded_run, tmp_path / "reference")
+    assert _annotate(reference, whole) == 0 and _annotate(reference, part, "--replace") == 0
+    paths = _copy(recorded_run, tmp_path)
+    assert _annotate(paths, whole) == 0
+    labels_agree(paths)
+
+    # killed while the masks are written (the prompt's trimap is the first image, then two masks)
+    real_write_image, calls = session_module.write_image, []
+
+    def dies_on_the_third(path, image):
+        calls.append(path)
+        if len(calls) == 3:
+            raise Killed
+        real_write_image(path, image)
+
+    monkeypatch.setattr(session_module, "write_image", dies_on_the_third)
+    with pytest.raises(Killed):
+        _annotate(paths, part, "--replace")
+    monkeypatch.undo()
+    labels_agree(paths)
+
+    # killed after the masks, before labels.json is replaced: the next AR command completes it
+    real_replace = os.replace
+
+    def dies_before_labels_json(source, target):
+        if Path(target).name == "labels.json":
+            raise Killed
+        real_replace(source, target)
+
+    monkeypatch.setattr(os, "replace", dies_before_labels_json)
+    with pytest.raises(Killed):
+        _annotate(paths, part, "--replace")
+    monkeypatch.undo()
+    ArRun(paths).labels()
+    labels_agree(paths)
+    assert not [p for p in paths.root.rglob("*") if p.name.endswith(".tmp") or p.name.endswith(".old")]
+
+    assert _annotate(paths, part, "--replace") == 0
+    labels_agree(paths)
+    for png in sorted((reference.annotations_dir / "acl").glob("*.png")):
+        assert (paths.annotations_dir / "acl" / png.name).read_bytes() == png.read_bytes()

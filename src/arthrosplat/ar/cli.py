@@ -211,7 +211,9 @@ def _run_annotate(args: argparse.Namespace) -> int:
         values = _numbers(text, option)
         if len(values) < 2 or len(values) % 2:
             raise ArthrosplatError(f"{option} expects U,V[,U,V...], got {text!r}")
-        record = session.click_edit(args.name, args.frame, np.array(values).reshape(-1, 2), add=bool(args.add))
+        record = session.click_edit(
+            args.name, args.frame, np.array(values).reshape(-1, 2), add=bool(args.add), save=False
+        )
         method = "add" if args.add else "remove"
     else:
         image = session.frame_image(args.frame)
@@ -252,9 +254,11 @@ def _run_annotate(args: argparse.Namespace) -> int:
             replace=args.replace,
             prompt=prompt,
             mask_pixels=int(np.count_nonzero(mask)),
+            save=False,
         )
         method = prompt["method"]
-    summary = session.export_label(args.name, video=not args.no_video)
+    # The label is saved with its masks, in one commit (ArRun.export_label).
+    summary = session.export_label(args.name, video=not args.no_video, record=record)
     _print(
         {
             "name": args.name,

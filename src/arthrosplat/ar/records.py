@@ -159,7 +159,31 @@ def recover(paths: RunPaths) -> list[Path]:
                     removed.append(Path(here) / name)
     if removed:
         log.info("removed %d temp file(s) an interrupted AR command left in %s", len(removed), paths.root)
+    _catch_up_labels(paths)
     return removed
+
+
+def _catch_up_labels(paths: RunPaths) -> None:
+    """Complete label commits killed after their mask folder was swapped in: a folder whose
+    ``label.json`` holds a newer ``revision`` of its label than ``labels.json`` (or a label it
+    lacks) puts that record into ``labels.json``."""
+    if not paths.annotations_dir.is_dir():
+        return
+    labels_path = paths.ar_dir / "labels.json"
+    labels = load_list(labels_path, "labels")
+    revisions = {r.get("name"): int(r.get("revision", 0)) for r in labels}
+    caught_up = []
+    for folder in sorted(p for p in paths.annotations_dir.iterdir() if p.is_dir() and not is_temp_name(p.name)):
+        summary_path = folder / "label.json"
+        committed = read_json(summary_path, "label summary").get("label") if summary_path.is_file() else None
+        if not isinstance(committed, dict) or committed.get("name") != folder.name:
+            continue  # an older version's folder: its label was written before its masks
+        if folder.name not in revisions or int(committed.get("revision", 0)) > revisions[folder.name]:
+            labels = [r for r in labels if r.get("name") != folder.name] + [committed]
+            caught_up.append(folder.name)
+    if caught_up:
+        write_json(labels_path, jsonable(labels, nonfinite_as_null=True))
+        log.info("labels.json: completed the interrupted commit of %s", ", ".join(caught_up))
 
 
 def load_list(path: Path, what: str) -> list[dict[str, Any]]:

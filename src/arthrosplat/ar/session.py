@@ -9,6 +9,7 @@ signatures of ``arthrosplat.evaluate``'s ``MeasureFn`` and ``AnnotateFn``) all g
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import time
 from collections.abc import Sequence
@@ -595,7 +596,9 @@ class ArRun:
 
     # --- labels --------------------------------------------------------------------------
     def labels(self) -> list[dict[str, Any]]:
-        return load_list(self.paths.ar_dir / "labels.json", "labels")
+        """The labels of ``labels.json``, after any interrupted commit was completed (``records.recover``)."""
+        with ar_lock(self.paths):
+            return load_list(self.paths.ar_dir / "labels.json", "labels")
 
     def label(self, name: str) -> dict[str, Any]:
         for record in self.labels():
@@ -750,12 +753,15 @@ class ArRun:
         replace: bool = False,
         prompt: dict[str, Any] | None = None,
         mask_pixels: int | None = None,
+        save: bool = True,
     ) -> dict[str, Any]:
         """Create or refine label ``name``: its stored prompts plus ``view`` (a :meth:`view_constraint`)
         and hard seeds ``add_ids`` / ``remove_ids``, segmented in 3D and saved in ``labels.json``.
 
-        Trimaps go to ``RUN/ar/prompts/NAME/``; the label keeps every prompt, so each edit
-        re-solves the whole label (``replace`` starts afresh).
+        Trimaps go to ``RUN/ar/prompts/NAME/``, named by their content (a killed edit leaves the
+        stored label's own trimaps untouched); the label keeps every prompt, so each edit re-solves
+        the whole label (``replace`` starts afresh). ``save=False`` returns the record without
+        writing ``labels.json``: :meth:`export_label` commits it together with its masks.
         """
         check_name(name)
         existing = None if replace else next((r for r in self.labels() if r.get("name") == name), None)
@@ -770,10 +776,12 @@ class ArRun:
         if view is not None:
             folder = self.paths.ar_dir / "prompts" / name
             number = len(stored) if existing is not None else 0
-            relative = (folder / f"{number:03d}_{view['kind']}_{int(view['frame']):06d}.png").relative_to(
-                self.paths.root
-            )
-            write_image(self.paths.inside(relative), view["trimap"])
+            content = hashlib.blake2b(np.ascontiguousarray(view["trimap"]).tobytes(), digest_size=4).hexdigest()
+            relative = (
+                folder / f"{number:03d}_{view['kind']}_{int(view['frame']):06d}_{content}.png"
+            ).relative_to(self.paths.root)
+            with ar_lock(self.paths):
+                write_image(self.paths.inside(relative), view["trimap"])
             views.append(view)
             stored.append({k: v for k, v in view.items() if k != "trimap"} | {"trimap": str(relative)})
         if not views and not hard_fg:
@@ -797,10 +805,13 @@ class ArRun:
             hard_bg=sorted(hard_bg),
             edits=edits,
             method="segment3d",
+            save=save,
         )
         return record
 
-    def click_edit(self, name: str, frame: int, uv_input: np.ndarray, *, add: bool) -> dict[str, Any]:
+    def click_edit(
+        self, name: str, frame: int, uv_input: np.ndarray, *, add: bool, save: bool = True
+    ) -> dict[str, Any]:
         """``--add`` / ``--remove`` clicks on ``frame``: the visible Gaussians under them become hard
         foreground / background seeds of label ``name``, which is re-solved with all its prompts (the
         cut carries the click over the part it lies on, up to the part's creases)."""
@@ -816,6 +827,7 @@ class ArRun:
             uv,
             add=add,
             prompt=prompt,
+            save=save,
         )
 
     def click_edit_view(
@@ -830,6 +842,7 @@ class ArRun:
         *,
         add: bool,
         prompt: dict[str, Any] | None = None,
+        save: bool = True,
     ) -> dict[str, Any]:
         """:meth:`click_edit` on any view (the viewer's browser camera): clicks ``uv [P, 2]`` in its pixels."""
         from arthrosplat.ar.segment3d import click_gaussians
@@ -837,7 +850,9 @@ class ArRun:
         self.label(name)
         ids = click_gaussians(self.model, T_world_cam, K, width, height, uv)
         prompt = prompt or {"add" if add else "remove": np.asarray(uv, float).reshape(-1, 2).tolist(), "view": "viewer"}
-        return self.segment_label(name, frame, add_ids=ids if add else (), remove_ids=() if add else ids, prompt=prompt)
+        return self.segment_label(
+            name, frame, add_ids=ids if add else (), remove_ids=() if add else ids, prompt=prompt, save=save
+        )
 
     def add_label(
         self,
@@ -848,10 +863,15 @@ class ArRun:
         prompt: dict[str, Any] | None = None,
         color: Sequence[int] | None = None,
         mask_pixels: int | None = None,
+        save: bool = True,
         **extra: Any,
     ) -> dict[str, Any]:
         """Store (or replace) label ``name`` = Gaussians ``ids`` in ``labels.json`` (``extra``: the
-        3D segmentation's stored prompts)."""
+        3D segmentation's stored prompts); ``save=False`` only makes the record (see :meth:`export_label`).
+
+        Each version of a label has a ``revision`` one above the one it replaces: the newer of the
+        label in ``labels.json`` and the one committed with its masks wins (``records.recover``).
+        """
         check_name(name)
         fields = {
             "name": name,
@@ -867,12 +887,16 @@ class ArRun:
 
         def replace(saved: list[dict[str, Any]]) -> list[dict[str, Any]]:
             labels = [r for r in saved if r.get("name") != name]
+            before = next((r for r in saved if r.get("name") == name), {})
             chosen = color
             if chosen is None:
                 used = {tuple(r.get("color", ())) for r in labels}
                 chosen = next((c for c in PALETTE if c not in used), PALETTE[len(labels) % len(PALETTE)])
-            return [*labels, {"name": name, "color": [int(c) for c in chosen], **fields}]
+            revision = int(before.get("revision", 0)) + 1
+            return [*labels, {"name": name, "color": [int(c) for c in chosen], **fields, "revision": revision}]
 
+        if not save:
+            return replace(self.labels())[-1]
         return update_list(self.paths, self.paths.ar_dir / "labels.json", "labels", replace)[-1]
 
     def label_ids(self, record: dict[str, Any]) -> np.ndarray:
@@ -918,16 +942,29 @@ class ArRun:
             masks = coverage >= 0.5
         return indices, masks & self.fov_mask[None]
 
-    def export_label(self, name: str, *, video: bool = True) -> dict[str, Any]:
+    def export_label(
+        self, name: str, *, video: bool = True, record: dict[str, Any] | None = None
+    ) -> dict[str, Any]:
         """Write ``RUN/annotations/NAME/%06d.png`` for every registered frame, ``visibility.json`` and ``overlay.mp4``.
 
         ``visibility.json``: per frame the label's visible pixels and the pixels where it lies behind
         something else (its own silhouette minus its mask), and ``state``: ``visible``,
         ``occluded`` (in view but wholly hidden) or ``out of view``.
+
+        ``record``: a label not saved yet (``segment_label(save=False)``), default the stored one.
+        Everything is computed first (the video encoded outside the run folder); then, under the AR
+        lock, the folder is swapped in whole (its ``label.json`` holds the record) and the record
+        goes into ``labels.json``: the swap is the commit, and ``records.recover`` completes a
+        commit killed before ``labels.json`` caught up, so the label and its masks always agree.
         """
+        import shutil
+        import tempfile
+
         from tqdm import tqdm
 
-        record = self.label(name)
+        from arthrosplat.io import atomic_dir
+
+        record = self.label(name) if record is None else record
         ids = self.label_ids(record)
         indices, masks = self.render_label(ids)
         _, poses = self.trajectory
@@ -936,14 +973,10 @@ class ArRun:
         )
         folder = self.paths.inside(self.paths.annotations_dir.relative_to(self.paths.root) / check_name(name))
         rows = []
-        for index, mask, silhouette in tqdm(
-            zip(indices, masks, silhouettes), total=len(indices), desc=f"masks {name}", unit="frame"
-        ):
-            write_image(folder / f"{int(index):06d}.png", mask.astype(np.uint8) * 255)
+        for index, mask, silhouette in zip(indices, masks, silhouettes):
             visible, hidden = int(mask.sum()), int((silhouette & ~mask).sum())
             state = "visible" if visible else ("occluded" if hidden else "out of view")
             rows.append({"frame": int(index), "visible_px": visible, "occluded_px": hidden, "state": state})
-        write_json(folder / "visibility.json", rows)
         summary = {
             "name": name,
             "frames": int(len(indices)),
@@ -953,20 +986,45 @@ class ArRun:
             "frames_occluded": sum(r["state"] == "occluded" for r in rows),
             "lineage": record.get("lineage"),
         }
-        write_json(folder / "label.json", jsonable(summary, nonfinite_as_null=True))
+        with tempfile.TemporaryDirectory(prefix="arthrosplat-overlay-") as scratch:
+            overlay = None
+            if video and len(indices):
+                overlay = self.write_overlay_video(
+                    Path(scratch) / "overlay.mp4", {name: (indices, masks)}, {name: record["color"]}
+                )
+            with ar_lock(self.paths):
+                with atomic_dir(folder) as tmp:
+                    for index, mask in tqdm(zip(indices, masks), total=len(indices), desc=f"masks {name}", unit="frame"):
+                        write_image(tmp / f"{int(index):06d}.png", mask.astype(np.uint8) * 255)
+                    write_json(tmp / "visibility.json", rows)
+                    write_json(tmp / "label.json", jsonable({**summary, "label": record}, nonfinite_as_null=True))
+                    if overlay is not None:
+                        shutil.copyfile(overlay, tmp / "overlay.mp4")
+                update_list(
+                    self.paths,
+                    self.paths.ar_dir / "labels.json",
+                    "labels",
+                    lambda saved: [r for r in saved if r.get("name") != name] + [record],
+                )
+        if overlay is not None:
+            summary["overlay"] = str(folder / "overlay.mp4")
         log.info("label %s: %d masks in %s", name, len(indices), folder)
-        if video and len(indices):
-            summary["overlay"] = str(self.write_overlay_video(folder / "overlay.mp4", {name: (indices, masks)}))
         return summary
 
-    def write_overlay_video(self, path: Path, label_masks_by_name: dict[str, tuple[np.ndarray, np.ndarray]]) -> Path:
-        """The input frames with the labels' masks and the landmarks drawn, as an MP4 at the run's fps."""
+    def write_overlay_video(
+        self,
+        path: Path,
+        label_masks_by_name: dict[str, tuple[np.ndarray, np.ndarray]],
+        colors: dict[str, Sequence[int]] | None = None,
+    ) -> Path:
+        """The input frames with the labels' masks and the landmarks drawn, as an MP4 at the run's fps
+        (``colors``: a label's colour by name, for labels not in ``labels.json`` yet)."""
         from arthrosplat.ingest import read_frames_index
         from arthrosplat.video import write_video
 
         indices, poses = self.trajectory
         fps = float(read_frames_index(self.paths).get("fps", 25.0))
-        colors = {r["name"]: r["color"] for r in self.labels()}
+        colors = {**{r["name"]: r["color"] for r in self.labels()}, **(colors or {})}
         marks = self.landmarks()
         if marks:
             points = np.array([m["point"] for m in marks], dtype=np.float64)
