@@ -9,6 +9,7 @@ rate, a garbage mesh.
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 
 import numpy as np
@@ -164,3 +165,34 @@ def test_alignment_flags_name_a_collapsed_scale_and_large_residuals():
     assert len(flags) == 3
     assert flags[0].startswith("degenerate alignment: scale 0.35 but the viewing depths imply 0.9")
     assert "trajectories gave 0.89" in flags[1] and flags[2].startswith("large camera residual: 3 mm")
+
+
+def test_a_flagged_alignment_is_no_mm_scale_unless_accepted(runs, capsys, caplog, tmp_path):
+    """Issue 24, item 11: evaluate against another scene warns once per flag; measure then reports
+    arbitrary units with one warning naming the flags and the option, until the user accepts it."""
+    from arthrosplat.ar.measure import load_scale
+
+    root, _, paths = runs
+    other = root / "seed2" if (root / "seed2").is_dir() else _other_phantom(root / "seed2", seed=2)
+    shutil.copytree(other / "gt", tmp_path / "gt")
+    caplog.set_level(logging.INFO)
+    code, err = _evaluate(paths, tmp_path / "gt", capsys)
+    assert code == 0, err
+    logged = [r.getMessage() for r in caplog.records]
+    alignment = json.loads((paths.eval_dir / "alignment.json").read_text())
+    flags = alignment["checks"]["flags"]
+    assert flags and alignment["accepted_flagged"] is False
+    assert all(sum(flag in m for m in logged) == 1 for flag in flags), logged
+    caplog.clear()
+    assert load_scale(paths).unit == "arbitrary" and load_scale(paths).unit == "arbitrary"
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and flags[0] in warnings[0] and "--accept-flagged-alignment" in warnings[0], warnings
+
+    capsys.readouterr()
+    code = main(["-q", "evaluate", str(paths.root), "--gt", str(tmp_path / "gt"), "--pairs", "20", "--skip-annotation",
+                 "--skip-baseline", "--skip-images", "--skip-measurement", "--accept-flagged-alignment"])
+    assert code == 0
+    alignment = json.loads((paths.eval_dir / "alignment.json").read_text())
+    assert alignment["accepted_flagged"] is True
+    scale = load_scale(paths)
+    assert (scale.unit, scale.source, scale.mm_per_unit) == ("mm", "evaluate", alignment["scale"])

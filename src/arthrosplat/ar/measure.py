@@ -10,11 +10,14 @@ in quadrature.
 Scale: a monocular model has no unit. ``calibration.json`` (``arthrosplat calibrate``: two
 points of a known length) wins, as the user's explicit statement; otherwise the similarity the
 evaluation fitted against the ground truth (``RUN/eval/alignment.json``, or the ``alignment``
-entry of ``RUN/eval/metrics.json``); otherwise distances are in arbitrary run units.
+entry of ``RUN/eval/metrics.json``), unless its checks flagged it (``checks.flags``, e.g. a GT of
+another scene) and ``evaluate --accept-flagged-alignment`` did not accept it; otherwise distances
+are in arbitrary run units.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -24,6 +27,10 @@ import numpy as np
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.io import read_json
 from arthrosplat.run import RunPaths
+
+log = logging.getLogger(__name__)
+# (alignment file, flag count) already warned about: measure asks for the scale once per frame.
+_warned: set[tuple[str, int]] = set()
 
 
 @dataclass(frozen=True)
@@ -60,6 +67,18 @@ def load_scale(paths: RunPaths) -> Scale:
         if key is not None:
             data = data.get(key) if isinstance(data, dict) else None
         if isinstance(data, dict) and "scale" in data:
+            flags = (data.get("checks") or {}).get("flags") or []
+            if flags and not data.get("accepted_flagged"):
+                if (str(candidate), len(flags)) not in _warned:  # once per process, not once per frame
+                    _warned.add((str(candidate), len(flags)))
+                    log.warning(
+                        "%s is flagged (%s): its scale is not used, lengths are in arbitrary units; rerun "
+                        "`arthrosplat evaluate` with the right ground truth, or with --accept-flagged-alignment "
+                        "to use it anyway",
+                        candidate,
+                        "; ".join(map(str, flags)),
+                    )
+                return Scale()
             return Scale(_positive(data["scale"], candidate), "evaluate")
     return Scale()
 

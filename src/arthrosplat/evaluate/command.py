@@ -76,6 +76,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="let ICP also change the trajectory's scale (symmetric ICP with the seen GT surface; "
         "biased for incomplete or noisy clouds, see docs/evaluation.md); default: rigid ICP",
     )
+    parser.add_argument(
+        "--accept-flagged-alignment",
+        action="store_true",
+        help="let measure report mm from this alignment even when its checks flag it (recorded in "
+        "RUN/eval/alignment.json); default: a flagged alignment gives no scale",
+    )
     for part in PARTS:
         parser.add_argument(f"--skip-{part}", action="store_true", help=f"do not compute the {part} part")
     parser.set_defaults(func=run)
@@ -97,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
         trim_fraction=args.trim,
         icp=not args.no_icp,
         icp_scale=args.icp_scale,
+        accept_flagged_alignment=args.accept_flagged_alignment,
         skip=tuple(part for part in PARTS if getattr(args, f"skip_{part.replace('-', '_')}")),
     )
     metrics = main(conf, RunPaths(args.run))

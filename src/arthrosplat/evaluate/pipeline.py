@@ -59,6 +59,8 @@ class EvaluateConfig:
             covers this many pixels (``None``: ``min_structure_pixels``).
         flow: optical flow of the annotation baseline (``dis`` or ``farneback``).
         side_by_side: how many held-out frames get a GT | render | error image.
+        accept_flagged_alignment: let ``measure`` take its mm from an alignment that the checks
+            flagged (recorded in ``alignment.json``; without it such an alignment gives no scale).
     """
 
     gt_dir: str
@@ -68,6 +70,7 @@ class EvaluateConfig:
     skip: tuple[str, ...] = ()
     icp: bool = True
     icp_scale: bool = False
+    accept_flagged_alignment: bool = False
     anchor_weight: float = 1.0
     trim_fraction: float = 0.9
     gt_samples: int = 300_000
@@ -875,7 +878,8 @@ def _evaluate(conf: EvaluateConfig, paths: RunPaths) -> dict[str, Any]:
     )
     write_stage_record(paths, STAGE, asdict(conf), started, notes=notes)
     for note in notes:
-        log.info("evaluate: %s", note)
+        if not note.startswith("WARNING"):  # the warnings were logged as such when they arose
+            log.info("evaluate: %s", note)
     return metrics
 
 
@@ -907,6 +911,7 @@ def _align(
             "checks": checks,
             "maps": "run world frame -> GT world frame (mm)",
             "lineage": made_from,
+            "accepted_flagged": bool(checks["flags"]) and conf.accept_flagged_alignment,
         },
     )
     metrics["scale"] = alignment.scale
