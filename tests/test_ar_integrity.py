@@ -255,3 +255,55 @@ def test_an_interrupted_replace_leaves_the_label_and_its_masks_agreeing(recorded
     labels_agree(paths)
     for png in sorted((reference.annotations_dir / "acl").glob("*.png")):
         assert (paths.annotations_dir / "acl" / png.name).read_bytes() == png.read_bytes()
+
+
+# --- the low items: what the user gave is checked and named ---------------------------------------------
+@pytest.mark.parametrize("row, fragment", [
+    ([True, 40, 60, 150, 100], "entry 0 needs an integer frame"),
+    ([0, "40", 60, 150, 100], "entry 0 needs an integer frame and four finite pixel numbers"),
+    ([0.0, 40, 60, 150, 100], "got [0.0, 40, 60, 150, 100]"),
+    ([0, 40, False, 150, 100], "four finite pixel numbers"),
+])
+def test_pairs_json_types_are_checked_strictly(recorded_run, tmp_path, capsys, row, fragment):
+    pairs = tmp_path / "pairs.json"
+    pairs.write_text(json.dumps([row]))
+    capsys.readouterr()
+    assert cli_main(["-q", "measure", str(recorded_run.root), "--pairs", str(pairs), "--no-save"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and fragment in err and "pairs.json" in err, err
+
+
+def test_pixels_outside_the_image_or_the_field_of_view_are_named_as_such(recorded_run, tmp_path):
+    from arthrosplat.ar.session import ArRun
+    from arthrosplat.errors import ArthrosplatError
+    from arthrosplat.io import write_image
+
+    paths = _copy(recorded_run, tmp_path)
+    disc = np.zeros((80, 96), np.uint8)
+    disc[10:70, 10:86] = 255
+    write_image(paths.mask, disc)
+    record_stages(paths)  # the run as ingest would leave it with this field stop
+    session = ArRun(paths)
+    with pytest.raises(ArthrosplatError, match=r"pixel \(200, 60\) is outside the image \(192×160\)"):
+        session.measure(0, [[200.0, 60.0]], [[150.0, 100.0]])
+    with pytest.raises(ArthrosplatError, match=r"pixel \(4, 4\) is outside the field of view"):
+        session.calibrate(0, (4.0, 4.0), (150.0, 100.0), 10.0)
+    with pytest.raises(ArthrosplatError, match=r"outside the image"):
+        session.landmark_at("tip", 0, (-1.0, 80.0))
+
+
+def test_calibration_with_points_too_close_is_refused_and_a_loose_one_warns(recorded_run, tmp_path, caplog):
+    import logging
+
+    from arthrosplat.ar.session import CALIBRATION_MAX_RELATIVE_SIGMA, ArRun
+    from arthrosplat.errors import ArthrosplatError
+
+    paths = _copy(recorded_run, tmp_path)
+    session = ArRun(paths)
+    with pytest.raises(ArthrosplatError, match=r"calibration refused: its scale would be uncertain by \d+ %"):
+        session.calibrate(0, (100.0, 80.0), (100.1, 80.0), 1.0)
+    assert not (paths.ar_dir / "calibration.json").exists()
+    caplog.set_level(logging.WARNING)
+    record = session.calibrate(0, (40.0, 60.0), (150.0, 100.0), 10.0)
+    assert record["relative_sigma"] <= CALIBRATION_MAX_RELATIVE_SIGMA
+    assert ("uncertain by" in caplog.text) == (record["relative_sigma"] > 0.05)

@@ -17,6 +17,7 @@ are in arbitrary run units.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 from dataclasses import dataclass
@@ -155,12 +156,13 @@ def parse_pairs(data: Any, source: str) -> list[tuple[int, float, float, float, 
     for number, row in enumerate(data):
         if not (isinstance(row, (list, tuple)) and len(row) == 5):
             raise ArthrosplatError(f"{source}: entry {number} is not [frame, u1, v1, u2, v2]: {row!r}")
-        try:
-            frame = int(row[0])
-            u1, v1, u2, v2 = (float(v) for v in row[1:])
-        except (TypeError, ValueError):
-            raise ArthrosplatError(f"{source}: entry {number} has non-numeric values: {row!r}") from None
-        if frame != row[0] or not all(math.isfinite(v) for v in (u1, v1, u2, v2)):
-            raise ArthrosplatError(f"{source}: entry {number} needs an integer frame and finite pixels: {row!r}")
-        rows.append((frame, u1, v1, u2, v2))
+        # JSON types, strictly: true is no frame 1 (bool is an int in Python) and "12" no pixel.
+        frame_ok = isinstance(row[0], int) and not isinstance(row[0], bool)
+        pixels_ok = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in row[1:])
+        if not (frame_ok and pixels_ok and all(math.isfinite(v) for v in row[1:])):
+            raise ArthrosplatError(
+                f"{source}: entry {number} needs an integer frame and four finite pixel numbers "
+                f"[frame, u1, v1, u2, v2], got {json.dumps(row)}"
+            )
+        rows.append((row[0], float(row[1]), float(row[2]), float(row[3]), float(row[4])))
     return rows

@@ -61,6 +61,13 @@ EDIT_WEIGHT = 4.0
 LIGHTINGS = ("as seen by the scope", "evenly lit")
 """How a render is lit: the scope's look of the frame, or the model's albedo (``ArRun.render_frame``)."""
 
+CALIBRATION_MAX_RELATIVE_SIGMA = 0.25
+"""``calibrate`` refuses a scale whose relative 1σ (from its two picks) is above this: every length
+would carry it (two points 0.1 px apart give ≈ 200)."""
+
+CALIBRATION_WARN_RELATIVE_SIGMA = 0.05
+"""``calibrate`` warns above this relative 1σ of the scale: pick points farther apart."""
+
 _NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-.")
 
 
@@ -219,6 +226,19 @@ class ArRun:
         return np.round(rgb * 255.0).astype(np.uint8)
 
     # --- measurement ---------------------------------------------------------------------
+    def check_in_view(self, uv_input: np.ndarray) -> None:
+        """Refuse input pixels ``uv_input [P, 2]`` outside the image or the scope's field of view,
+        saying so (they are what the user gave, not a hole in the model)."""
+        native = self.mapping.native
+        uv = self.mapping.to_working(uv_input)
+        for (u, v), (x, y) in zip(np.asarray(uv_input, np.float64).reshape(-1, 2), uv):
+            if not (0 <= u < native.width and 0 <= v < native.height):
+                raise ArthrosplatError(f"pixel ({u:g}, {v:g}) is outside the image ({native.width}×{native.height})")
+            col, row = int(np.floor(x)), int(np.floor(y))
+            H, W = self.fov_mask.shape
+            if not (0 <= col < W and 0 <= row < H and self.fov_mask[row, col]):
+                raise ArthrosplatError(f"pixel ({u:g}, {v:g}) is outside the field of view (the scope's disc)")
+
     def pick(self, frame: int, uv_input: np.ndarray) -> SurfacePicks:
         """Visible surface points at input pixels ``uv_input [P, 2]`` of input frame ``frame``."""
         uv = self.mapping.to_working(uv_input)
@@ -432,6 +452,7 @@ class ArRun:
         """
         uv1 = np.asarray(uv1, dtype=np.float64).reshape(-1, 2)
         uv2 = np.asarray(uv2, dtype=np.float64).reshape(-1, 2)
+        self.check_in_view(np.concatenate([uv1, uv2]))
         picks = self.pick_checked(frame, np.concatenate([uv1, uv2]))
         P = len(uv1)
         scale = self.scale
@@ -539,6 +560,7 @@ class ArRun:
         """Set the scale from two input pixels whose surface points are ``length_mm`` apart; saved."""
         if not (length_mm > 0 and np.isfinite(length_mm)):
             raise ArthrosplatError(f"--length-mm must be a positive length, got {length_mm}")
+        self.check_in_view(np.array([uv1, uv2], dtype=np.float64))
         # The same checks as a measurement: a scale taken across a depth edge would skew every length.
         picks = self.pick_checked(frame, np.array([uv1, uv2], dtype=np.float64))
         refused = [f"{name}: {REASONS[code]}" for name, code in zip(("--from", "--to"), picks.code) if code]
@@ -557,12 +579,23 @@ class ArRun:
         )
         if not d[0] > 0:
             raise ArthrosplatError("calibration: the two points coincide on the model; pick two distinct points")
+        relative_sigma = float(sigma[0] / d[0])
+        if relative_sigma > CALIBRATION_MAX_RELATIVE_SIGMA:
+            raise ArthrosplatError(
+                f"calibration refused: its scale would be uncertain by {100 * relative_sigma:.0f} % (1σ; the most "
+                f"accepted is {100 * CALIBRATION_MAX_RELATIVE_SIGMA:.0f} %); pick --from and --to farther apart"
+            )
+        if relative_sigma > CALIBRATION_WARN_RELATIVE_SIGMA:
+            log.warning(
+                "calibration: the scale is uncertain by %.0f %% (1σ); points farther apart give a better one",
+                100 * relative_sigma,
+            )
         record = {
             "mm_per_unit": float(length_mm / d[0]),
             "length_mm": float(length_mm),
             "distance_units": float(d[0]),
             "distance_sigma_units": float(sigma[0]),
-            "relative_sigma": float(sigma[0] / d[0]),
+            "relative_sigma": relative_sigma,
             "frame": int(frame),
             "from": list(map(float, uv1)),
             "to": list(map(float, uv2)),
@@ -777,9 +810,9 @@ class ArRun:
             folder = self.paths.ar_dir / "prompts" / name
             number = len(stored) if existing is not None else 0
             content = hashlib.blake2b(np.ascontiguousarray(view["trimap"]).tobytes(), digest_size=4).hexdigest()
-            relative = (
-                folder / f"{number:03d}_{view['kind']}_{int(view['frame']):06d}_{content}.png"
-            ).relative_to(self.paths.root)
+            relative = (folder / f"{number:03d}_{view['kind']}_{int(view['frame']):06d}_{content}.png").relative_to(
+                self.paths.root
+            )
             with ar_lock(self.paths):
                 write_image(self.paths.inside(relative), view["trimap"])
             views.append(view)
@@ -942,9 +975,7 @@ class ArRun:
             masks = coverage >= 0.5
         return indices, masks & self.fov_mask[None]
 
-    def export_label(
-        self, name: str, *, video: bool = True, record: dict[str, Any] | None = None
-    ) -> dict[str, Any]:
+    def export_label(self, name: str, *, video: bool = True, record: dict[str, Any] | None = None) -> dict[str, Any]:
         """Write ``RUN/annotations/NAME/%06d.png`` for every registered frame, ``visibility.json`` and ``overlay.mp4``.
 
         ``visibility.json``: per frame the label's visible pixels and the pixels where it lies behind
@@ -994,7 +1025,9 @@ class ArRun:
                 )
             with ar_lock(self.paths):
                 with atomic_dir(folder) as tmp:
-                    for index, mask in tqdm(zip(indices, masks), total=len(indices), desc=f"masks {name}", unit="frame"):
+                    for index, mask in tqdm(
+                        zip(indices, masks), total=len(indices), desc=f"masks {name}", unit="frame"
+                    ):
                         write_image(tmp / f"{int(index):06d}.png", mask.astype(np.uint8) * 255)
                     write_json(tmp / "visibility.json", rows)
                     write_json(tmp / "label.json", jsonable({**summary, "label": record}, nonfinite_as_null=True))
@@ -1106,6 +1139,7 @@ class ArRun:
 
     def landmark_at(self, name: str, frame: int, uv: Sequence[float]) -> dict[str, Any]:
         """Pick the surface at input pixel ``uv`` of ``frame`` and store it as landmark ``name``."""
+        self.check_in_view(np.asarray(uv, dtype=np.float64).reshape(1, 2))
         picks = self.pick(frame, np.asarray(uv, dtype=np.float64).reshape(1, 2))
         if not picks.valid[0]:
             raise ArthrosplatError(f"no surface at pixel {tuple(uv)} of frame {frame}")
