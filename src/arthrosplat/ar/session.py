@@ -61,9 +61,11 @@ EDIT_WEIGHT = 4.0
 LIGHTINGS = ("as seen by the scope", "evenly lit")
 """How a render is lit: the scope's look of the frame, or the model's albedo (``ArRun.render_frame``)."""
 
-CALIBRATION_MAX_RELATIVE_SIGMA = 0.25
-"""``calibrate`` refuses a scale whose relative 1σ (from its two picks) is above this: every length
-would carry it (two points 0.1 px apart give ≈ 200)."""
+CALIBRATION_MAX_RELATIVE_SIGMA = 1.0
+"""``calibrate`` refuses a scale whose relative 1σ (from its two picks) is above this: its 1σ interval
+then reaches zero, so the picks say nothing about the scale (two points 0.1 px apart give ≈ 200). The
+calibrated σ of a short length on a small model is honestly large (38–43 % for 5 mm picks 40–80 px
+apart on a 192×160 phantom), so a tighter bound would refuse calibrations that do carry a scale."""
 
 CALIBRATION_WARN_RELATIVE_SIGMA = 0.05
 """``calibrate`` warns above this relative 1σ of the scale: pick points farther apart."""
