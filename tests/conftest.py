@@ -391,3 +391,40 @@ def save_tiny_depth_anything(folder) -> None:
     DepthAnythingForDepthEstimation(config).save_pretrained(folder)
     DPTImageProcessorPil(size={"height": 56, "width": 56}, keep_aspect_ratio=True, ensure_multiple_of=14,
                          image_mean=[0.485, 0.456, 0.406], image_std=[0.229, 0.224, 0.225]).save_pretrained(folder)
+
+
+def record_stages(paths: RunPaths) -> None:
+    """Stage records for a :func:`make_run` folder, as the pipeline writes them: ingest (frames,
+    camera, mask), slam (trajectory), depth (no outputs) and splat (``splat.ply``), each with its
+    lineage and output checksums, so the readers' verification has something to check."""
+    import time
+
+    from arthrosplat.run import write_stage_record
+
+    outputs = {
+        "ingest": [paths.frames_dir, paths.frames_index, paths.camera, paths.mask],
+        "slam": [paths.trajectory],
+        "depth": [],
+        "splat": [paths.splat_ply],
+    }
+    for stage, files in outputs.items():
+        write_stage_record(paths, stage, {"made_by": "tests"}, time.time(), outputs=files)
+
+
+def labels_agree(paths: RunPaths) -> None:
+    """Assert that ``labels.json`` and ``RUN/annotations/`` agree: every label listed has a mask for
+    every registered frame, equal to its Gaussians rendered again (labels made with
+    ``--no-refine-edges``), and every mask folder is a listed label."""
+    from arthrosplat.ar.session import ArRun
+
+    labels_path = paths.ar_dir / "labels.json"
+    labels = json.loads(labels_path.read_text()) if labels_path.is_file() else []
+    folders = {p.name for p in paths.annotations_dir.glob("*") if p.is_dir() and not p.name.startswith(".")}
+    assert {r["name"] for r in labels} == folders
+    session = ArRun(paths, refine_edges=False)
+    for record in labels:
+        indices, masks = session.render_label(np.asarray(record["gaussians"]))
+        for index, mask in zip(indices, masks):
+            png = paths.annotations_dir / record["name"] / f"{int(index):06d}.png"
+            assert png.is_file(), png
+            assert np.array_equal(read_image(png, grayscale=True) > 127, mask), png

@@ -10,11 +10,15 @@ in quadrature.
 Scale: a monocular model has no unit. ``calibration.json`` (``arthrosplat calibrate``: two
 points of a known length) wins, as the user's explicit statement; otherwise the similarity the
 evaluation fitted against the ground truth (``RUN/eval/alignment.json``, or the ``alignment``
-entry of ``RUN/eval/metrics.json``); otherwise distances are in arbitrary run units.
+entry of ``RUN/eval/metrics.json``), unless its checks flagged it (``checks.flags``, e.g. a GT of
+another scene) and ``evaluate --accept-flagged-alignment`` did not accept it; otherwise distances
+are in arbitrary run units.
 """
 
 from __future__ import annotations
 
+import json
+import logging
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -24,6 +28,10 @@ import numpy as np
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.io import read_json
 from arthrosplat.run import RunPaths
+
+log = logging.getLogger(__name__)
+# (alignment file, flag count) already warned about: measure asks for the scale once per frame.
+_warned: set[tuple[str, int]] = set()
 
 
 @dataclass(frozen=True)
@@ -60,6 +68,18 @@ def load_scale(paths: RunPaths) -> Scale:
         if key is not None:
             data = data.get(key) if isinstance(data, dict) else None
         if isinstance(data, dict) and "scale" in data:
+            flags = (data.get("checks") or {}).get("flags") or []
+            if flags and not data.get("accepted_flagged"):
+                if (str(candidate), len(flags)) not in _warned:  # once per process, not once per frame
+                    _warned.add((str(candidate), len(flags)))
+                    log.warning(
+                        "%s is flagged (%s): its scale is not used, lengths are in arbitrary units; rerun "
+                        "`arthrosplat evaluate` with the right ground truth, or with --accept-flagged-alignment "
+                        "to use it anyway",
+                        candidate,
+                        "; ".join(map(str, flags)),
+                    )
+                return Scale()
             return Scale(_positive(data["scale"], candidate), "evaluate")
     return Scale()
 
@@ -136,12 +156,13 @@ def parse_pairs(data: Any, source: str) -> list[tuple[int, float, float, float, 
     for number, row in enumerate(data):
         if not (isinstance(row, (list, tuple)) and len(row) == 5):
             raise ArthrosplatError(f"{source}: entry {number} is not [frame, u1, v1, u2, v2]: {row!r}")
-        try:
-            frame = int(row[0])
-            u1, v1, u2, v2 = (float(v) for v in row[1:])
-        except (TypeError, ValueError):
-            raise ArthrosplatError(f"{source}: entry {number} has non-numeric values: {row!r}") from None
-        if frame != row[0] or not all(math.isfinite(v) for v in (u1, v1, u2, v2)):
-            raise ArthrosplatError(f"{source}: entry {number} needs an integer frame and finite pixels: {row!r}")
-        rows.append((frame, u1, v1, u2, v2))
+        # JSON types, strictly: true is no frame 1 (bool is an int in Python) and "12" no pixel.
+        frame_ok = isinstance(row[0], int) and not isinstance(row[0], bool)
+        pixels_ok = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in row[1:])
+        if not (frame_ok and pixels_ok and all(math.isfinite(v) for v in row[1:])):
+            raise ArthrosplatError(
+                f"{source}: entry {number} needs an integer frame and four finite pixel numbers "
+                f"[frame, u1, v1, u2, v2], got {json.dumps(row)}"
+            )
+        rows.append((row[0], float(row[1]), float(row[2]), float(row[3]), float(row[4])))
     return rows

@@ -9,6 +9,7 @@ signatures of ``arthrosplat.evaluate``'s ``MeasureFn`` and ``AnnotateFn``) all g
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import time
 from collections.abc import Sequence
@@ -31,6 +32,7 @@ from arthrosplat.ar.measure import Scale, calibration_path, euclidean_with_sigma
 from arthrosplat.ar.model import GaussianModel, render_coverage, render_depth
 from arthrosplat.ar.picking import PickSettings, SurfacePicks, pick_pixels
 from arthrosplat.ar.pixels import InputMapping
+from arthrosplat.ar.records import ar_lock, load_list, update_list, verified_stage
 from arthrosplat.ar.segment3d import SegmentSettings
 from arthrosplat.ar.uncertainty import (
     REASONS,
@@ -59,6 +61,15 @@ EDIT_WEIGHT = 4.0
 LIGHTINGS = ("as seen by the scope", "evenly lit")
 """How a render is lit: the scope's look of the frame, or the model's albedo (``ArRun.render_frame``)."""
 
+CALIBRATION_MAX_RELATIVE_SIGMA = 1.0
+"""``calibrate`` refuses a scale whose relative 1σ (from its two picks) is above this: its 1σ interval
+then reaches zero, so the picks say nothing about the scale (two points 0.1 px apart give ≈ 200). The
+calibrated σ of a short length on a small model is honestly large (38–43 % for 5 mm picks 40–80 px
+apart on a 192×160 phantom), so a tighter bound would refuse calibrations that do carry a scale."""
+
+CALIBRATION_WARN_RELATIVE_SIGMA = 0.05
+"""``calibrate`` warns above this relative 1σ of the scale: pick points farther apart."""
+
 _NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-.")
 
 
@@ -67,15 +78,6 @@ def check_name(name: str) -> str:
     if not name or not set(name) <= _NAME_CHARS or name.startswith("."):
         raise ArthrosplatError(f"name {name!r}: use letters, digits, '_', '-' or '.' (not leading)")
     return name
-
-
-def _load_list(path: Path, what: str) -> list[dict[str, Any]]:
-    if not path.is_file():
-        return []
-    data = read_json(path, what)
-    if not isinstance(data, list):
-        raise ArthrosplatError(f"{path} should hold a JSON list of {what}")
-    return data
 
 
 class ArRun:
@@ -108,6 +110,14 @@ class ArRun:
         self.refine_edges = refine_edges
         self._view_depths: dict[int, np.ndarray] = {}
         self._speculars: dict[int, np.ndarray] = {}
+        self._verified: set[str] = set()
+
+    def _verify(self, stage: str) -> None:
+        """Refuse ``stage``'s artefacts unless its record vouches for them (``records.verified_stage``),
+        checked once per session: the files are read once too."""
+        if stage not in self._verified:
+            verified_stage(self.paths, stage)
+            self._verified.add(stage)
 
     # --- loaded once -------------------------------------------------------------------
     @cached_property
@@ -116,15 +126,18 @@ class ArRun:
             raise ArthrosplatError(
                 f"{self.paths.root} has no splat.ply; run `arthrosplat splat` (or reconstruct) first"
             )
+        self._verify("splat")
         return GaussianModel.from_ply(self.paths.splat_ply, device=self.device)
 
     @cached_property
     def camera(self) -> Camera:
         """The working camera (``RUN/camera.json``)."""
+        self._verify("ingest")
         return Camera.load(self.paths.camera)
 
     @cached_property
     def mapping(self) -> InputMapping:
+        self._verify("ingest")
         return InputMapping.load(self.paths)
 
     @cached_property
@@ -132,6 +145,7 @@ class ArRun:
         """``(indices [F] int64, T_world_cam [F, 4, 4])`` of every registered frame."""
         from arthrosplat.slam import load_trajectory
 
+        self._verify("slam")
         return load_trajectory(self.paths)
 
     @cached_property
@@ -141,6 +155,7 @@ class ArRun:
             return np.ones((self.camera.height, self.camera.width), dtype=bool)
         from arthrosplat.ingest import load_mask
 
+        self._verify("ingest")
         return load_mask(self.paths)
 
     @cached_property
@@ -149,6 +164,7 @@ class ArRun:
         with ``--photometric`` (a ``PhotometricModel``), else ``None``."""
         if not self.paths.photometric.is_file():
             return None
+        self._verify("splat")
         from arthrosplat.splat.photometric import PhotometricModel
 
         return PhotometricModel.load(self.paths.photometric)
@@ -191,6 +207,7 @@ class ArRun:
         """The working-resolution RGB frame ``[H, W, 3]`` uint8."""
         from arthrosplat.io import read_image
 
+        self._verify("ingest")
         return read_image(self.paths.frame_png(int(frame)))
 
     def render_frame(self, frame: int, lighting: str = LIGHTINGS[0]) -> np.ndarray:
@@ -211,6 +228,19 @@ class ArRun:
         return np.round(rgb * 255.0).astype(np.uint8)
 
     # --- measurement ---------------------------------------------------------------------
+    def check_in_view(self, uv_input: np.ndarray) -> None:
+        """Refuse input pixels ``uv_input [P, 2]`` outside the image or the scope's field of view,
+        saying so (they are what the user gave, not a hole in the model)."""
+        native = self.mapping.native
+        uv = self.mapping.to_working(uv_input)
+        for (u, v), (x, y) in zip(np.asarray(uv_input, np.float64).reshape(-1, 2), uv):
+            if not (0 <= u < native.width and 0 <= v < native.height):
+                raise ArthrosplatError(f"pixel ({u:g}, {v:g}) is outside the image ({native.width}×{native.height})")
+            col, row = int(np.floor(x)), int(np.floor(y))
+            H, W = self.fov_mask.shape
+            if not (0 <= col < W and 0 <= row < H and self.fov_mask[row, col]):
+                raise ArthrosplatError(f"pixel ({u:g}, {v:g}) is outside the field of view (the scope's disc)")
+
     def pick(self, frame: int, uv_input: np.ndarray) -> SurfacePicks:
         """Visible surface points at input pixels ``uv_input [P, 2]`` of input frame ``frame``."""
         uv = self.mapping.to_working(uv_input)
@@ -424,6 +454,7 @@ class ArRun:
         """
         uv1 = np.asarray(uv1, dtype=np.float64).reshape(-1, 2)
         uv2 = np.asarray(uv2, dtype=np.float64).reshape(-1, 2)
+        self.check_in_view(np.concatenate([uv1, uv2]))
         picks = self.pick_checked(frame, np.concatenate([uv1, uv2]))
         P = len(uv1)
         scale = self.scale
@@ -515,24 +546,23 @@ class ArRun:
 
     def save_measurements(self, records: Sequence[dict[str, Any]]) -> None:
         """Append measurement records to ``RUN/ar/measurements.json`` (path vertices left out)."""
-        path = self.paths.ar_dir / "measurements.json"
-        existing = _load_list(path, "measurements")
         stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         made_from = self.lineage("slam", "splat")
-        existing.extend(
+        new = [
             {**{k: v for k, v in r.items() if k != "geodesic_path"}, "created": stamp, "lineage": made_from}
             for r in records
-        )
-        write_json(path, jsonable(existing, nonfinite_as_null=True))
+        ]
+        update_list(self.paths, self.paths.ar_dir / "measurements.json", "measurements", lambda saved: saved + new)
 
     def measurements(self) -> list[dict[str, Any]]:
-        return _load_list(self.paths.ar_dir / "measurements.json", "measurements")
+        return load_list(self.paths.ar_dir / "measurements.json", "measurements")
 
     # --- calibration -------------------------------------------------------------------
     def calibrate(self, frame: int, uv1: Sequence[float], uv2: Sequence[float], length_mm: float) -> dict[str, Any]:
         """Set the scale from two input pixels whose surface points are ``length_mm`` apart; saved."""
         if not (length_mm > 0 and np.isfinite(length_mm)):
             raise ArthrosplatError(f"--length-mm must be a positive length, got {length_mm}")
+        self.check_in_view(np.array([uv1, uv2], dtype=np.float64))
         # The same checks as a measurement: a scale taken across a depth edge would skew every length.
         picks = self.pick_checked(frame, np.array([uv1, uv2], dtype=np.float64))
         refused = [f"{name}: {REASONS[code]}" for name, code in zip(("--from", "--to"), picks.code) if code]
@@ -551,12 +581,23 @@ class ArRun:
         )
         if not d[0] > 0:
             raise ArthrosplatError("calibration: the two points coincide on the model; pick two distinct points")
+        relative_sigma = float(sigma[0] / d[0])
+        if relative_sigma > CALIBRATION_MAX_RELATIVE_SIGMA:
+            raise ArthrosplatError(
+                f"calibration refused: its scale would be uncertain by {100 * relative_sigma:.0f} % (1σ; the most "
+                f"accepted is {100 * CALIBRATION_MAX_RELATIVE_SIGMA:.0f} %); pick --from and --to farther apart"
+            )
+        if relative_sigma > CALIBRATION_WARN_RELATIVE_SIGMA:
+            log.warning(
+                "calibration: the scale is uncertain by %.0f %% (1σ); points farther apart give a better one",
+                100 * relative_sigma,
+            )
         record = {
             "mm_per_unit": float(length_mm / d[0]),
             "length_mm": float(length_mm),
             "distance_units": float(d[0]),
             "distance_sigma_units": float(sigma[0]),
-            "relative_sigma": float(sigma[0] / d[0]),
+            "relative_sigma": relative_sigma,
             "frame": int(frame),
             "from": list(map(float, uv1)),
             "to": list(map(float, uv2)),
@@ -565,7 +606,8 @@ class ArRun:
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "lineage": self.lineage("slam"),
         }
-        write_json(calibration_path(self.paths), jsonable(record, nonfinite_as_null=True))
+        with ar_lock(self.paths):
+            write_json(calibration_path(self.paths), jsonable(record, nonfinite_as_null=True))
         return record
 
     def calibrate_points(self, p1: np.ndarray, p2: np.ndarray, length_mm: float, **context: Any) -> dict[str, Any]:
@@ -583,12 +625,15 @@ class ArRun:
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "lineage": self.lineage("slam"),
         }
-        write_json(calibration_path(self.paths), jsonable(record, nonfinite_as_null=True))
+        with ar_lock(self.paths):
+            write_json(calibration_path(self.paths), jsonable(record, nonfinite_as_null=True))
         return record
 
     # --- labels --------------------------------------------------------------------------
     def labels(self) -> list[dict[str, Any]]:
-        return _load_list(self.paths.ar_dir / "labels.json", "labels")
+        """The labels of ``labels.json``, after any interrupted commit was completed (``records.recover``)."""
+        with ar_lock(self.paths):
+            return load_list(self.paths.ar_dir / "labels.json", "labels")
 
     def label(self, name: str) -> dict[str, Any]:
         for record in self.labels():
@@ -642,6 +687,7 @@ class ArRun:
         from arthrosplat.ar.segment3d import visibility
 
         poses = None
+        self._verify("slam")
         if (self.paths.sparse_dir / "images.bin").is_file():
             from arthrosplat.slam import load_sparse_map
 
@@ -742,12 +788,15 @@ class ArRun:
         replace: bool = False,
         prompt: dict[str, Any] | None = None,
         mask_pixels: int | None = None,
+        save: bool = True,
     ) -> dict[str, Any]:
         """Create or refine label ``name``: its stored prompts plus ``view`` (a :meth:`view_constraint`)
         and hard seeds ``add_ids`` / ``remove_ids``, segmented in 3D and saved in ``labels.json``.
 
-        Trimaps go to ``RUN/ar/prompts/NAME/``; the label keeps every prompt, so each edit
-        re-solves the whole label (``replace`` starts afresh).
+        Trimaps go to ``RUN/ar/prompts/NAME/``, named by their content (a killed edit leaves the
+        stored label's own trimaps untouched); the label keeps every prompt, so each edit re-solves
+        the whole label (``replace`` starts afresh). ``save=False`` returns the record without
+        writing ``labels.json``: :meth:`export_label` commits it together with its masks.
         """
         check_name(name)
         existing = None if replace else next((r for r in self.labels() if r.get("name") == name), None)
@@ -762,10 +811,12 @@ class ArRun:
         if view is not None:
             folder = self.paths.ar_dir / "prompts" / name
             number = len(stored) if existing is not None else 0
-            relative = (folder / f"{number:03d}_{view['kind']}_{int(view['frame']):06d}.png").relative_to(
+            content = hashlib.blake2b(np.ascontiguousarray(view["trimap"]).tobytes(), digest_size=4).hexdigest()
+            relative = (folder / f"{number:03d}_{view['kind']}_{int(view['frame']):06d}_{content}.png").relative_to(
                 self.paths.root
             )
-            write_image(self.paths.inside(relative), view["trimap"])
+            with ar_lock(self.paths):
+                write_image(self.paths.inside(relative), view["trimap"])
             views.append(view)
             stored.append({k: v for k, v in view.items() if k != "trimap"} | {"trimap": str(relative)})
         if not views and not hard_fg:
@@ -789,10 +840,13 @@ class ArRun:
             hard_bg=sorted(hard_bg),
             edits=edits,
             method="segment3d",
+            save=save,
         )
         return record
 
-    def click_edit(self, name: str, frame: int, uv_input: np.ndarray, *, add: bool) -> dict[str, Any]:
+    def click_edit(
+        self, name: str, frame: int, uv_input: np.ndarray, *, add: bool, save: bool = True
+    ) -> dict[str, Any]:
         """``--add`` / ``--remove`` clicks on ``frame``: the visible Gaussians under them become hard
         foreground / background seeds of label ``name``, which is re-solved with all its prompts (the
         cut carries the click over the part it lies on, up to the part's creases)."""
@@ -808,6 +862,7 @@ class ArRun:
             uv,
             add=add,
             prompt=prompt,
+            save=save,
         )
 
     def click_edit_view(
@@ -822,6 +877,7 @@ class ArRun:
         *,
         add: bool,
         prompt: dict[str, Any] | None = None,
+        save: bool = True,
     ) -> dict[str, Any]:
         """:meth:`click_edit` on any view (the viewer's browser camera): clicks ``uv [P, 2]`` in its pixels."""
         from arthrosplat.ar.segment3d import click_gaussians
@@ -829,7 +885,9 @@ class ArRun:
         self.label(name)
         ids = click_gaussians(self.model, T_world_cam, K, width, height, uv)
         prompt = prompt or {"add" if add else "remove": np.asarray(uv, float).reshape(-1, 2).tolist(), "view": "viewer"}
-        return self.segment_label(name, frame, add_ids=ids if add else (), remove_ids=() if add else ids, prompt=prompt)
+        return self.segment_label(
+            name, frame, add_ids=ids if add else (), remove_ids=() if add else ids, prompt=prompt, save=save
+        )
 
     def add_label(
         self,
@@ -840,18 +898,18 @@ class ArRun:
         prompt: dict[str, Any] | None = None,
         color: Sequence[int] | None = None,
         mask_pixels: int | None = None,
+        save: bool = True,
         **extra: Any,
     ) -> dict[str, Any]:
         """Store (or replace) label ``name`` = Gaussians ``ids`` in ``labels.json`` (``extra``: the
-        3D segmentation's stored prompts)."""
+        3D segmentation's stored prompts); ``save=False`` only makes the record (see :meth:`export_label`).
+
+        Each version of a label has a ``revision`` one above the one it replaces: the newer of the
+        label in ``labels.json`` and the one committed with its masks wins (``records.recover``).
+        """
         check_name(name)
-        labels = [r for r in self.labels() if r.get("name") != name]
-        if color is None:
-            used = {tuple(r.get("color", ())) for r in labels}
-            color = next((c for c in PALETTE if c not in used), PALETTE[len(labels) % len(PALETTE)])
-        record = {
+        fields = {
             "name": name,
-            "color": [int(c) for c in color],
             "frame": int(frame),
             "prompt": prompt or {},
             "mask_pixels": mask_pixels,
@@ -861,9 +919,20 @@ class ArRun:
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "lineage": self.lineage("splat"),
         }
-        labels.append(record)
-        write_json(self.paths.ar_dir / "labels.json", jsonable(labels, nonfinite_as_null=True))
-        return record
+
+        def replace(saved: list[dict[str, Any]]) -> list[dict[str, Any]]:
+            labels = [r for r in saved if r.get("name") != name]
+            before = next((r for r in saved if r.get("name") == name), {})
+            chosen = color
+            if chosen is None:
+                used = {tuple(r.get("color", ())) for r in labels}
+                chosen = next((c for c in PALETTE if c not in used), PALETTE[len(labels) % len(PALETTE)])
+            revision = int(before.get("revision", 0)) + 1
+            return [*labels, {"name": name, "color": [int(c) for c in chosen], **fields, "revision": revision}]
+
+        if not save:
+            return replace(self.labels())[-1]
+        return update_list(self.paths, self.paths.ar_dir / "labels.json", "labels", replace)[-1]
 
     def label_ids(self, record: dict[str, Any]) -> np.ndarray:
         """The Gaussian ids ``[M]`` of a label, refused when the model was retrained since it was made."""
@@ -908,16 +977,27 @@ class ArRun:
             masks = coverage >= 0.5
         return indices, masks & self.fov_mask[None]
 
-    def export_label(self, name: str, *, video: bool = True) -> dict[str, Any]:
+    def export_label(self, name: str, *, video: bool = True, record: dict[str, Any] | None = None) -> dict[str, Any]:
         """Write ``RUN/annotations/NAME/%06d.png`` for every registered frame, ``visibility.json`` and ``overlay.mp4``.
 
         ``visibility.json``: per frame the label's visible pixels and the pixels where it lies behind
         something else (its own silhouette minus its mask), and ``state``: ``visible``,
         ``occluded`` (in view but wholly hidden) or ``out of view``.
+
+        ``record``: a label not saved yet (``segment_label(save=False)``), default the stored one.
+        Everything is computed first (the video encoded outside the run folder); then, under the AR
+        lock, the folder is swapped in whole (its ``label.json`` holds the record) and the record
+        goes into ``labels.json``: the swap is the commit, and ``records.recover`` completes a
+        commit killed before ``labels.json`` caught up, so the label and its masks always agree.
         """
+        import shutil
+        import tempfile
+
         from tqdm import tqdm
 
-        record = self.label(name)
+        from arthrosplat.io import atomic_dir
+
+        record = self.label(name) if record is None else record
         ids = self.label_ids(record)
         indices, masks = self.render_label(ids)
         _, poses = self.trajectory
@@ -926,14 +1006,10 @@ class ArRun:
         )
         folder = self.paths.inside(self.paths.annotations_dir.relative_to(self.paths.root) / check_name(name))
         rows = []
-        for index, mask, silhouette in tqdm(
-            zip(indices, masks, silhouettes), total=len(indices), desc=f"masks {name}", unit="frame"
-        ):
-            write_image(folder / f"{int(index):06d}.png", mask.astype(np.uint8) * 255)
+        for index, mask, silhouette in zip(indices, masks, silhouettes):
             visible, hidden = int(mask.sum()), int((silhouette & ~mask).sum())
             state = "visible" if visible else ("occluded" if hidden else "out of view")
             rows.append({"frame": int(index), "visible_px": visible, "occluded_px": hidden, "state": state})
-        write_json(folder / "visibility.json", rows)
         summary = {
             "name": name,
             "frames": int(len(indices)),
@@ -943,20 +1019,47 @@ class ArRun:
             "frames_occluded": sum(r["state"] == "occluded" for r in rows),
             "lineage": record.get("lineage"),
         }
-        write_json(folder / "label.json", jsonable(summary, nonfinite_as_null=True))
+        with tempfile.TemporaryDirectory(prefix="arthrosplat-overlay-") as scratch:
+            overlay = None
+            if video and len(indices):
+                overlay = self.write_overlay_video(
+                    Path(scratch) / "overlay.mp4", {name: (indices, masks)}, {name: record["color"]}
+                )
+            with ar_lock(self.paths):
+                with atomic_dir(folder) as tmp:
+                    for index, mask in tqdm(
+                        zip(indices, masks), total=len(indices), desc=f"masks {name}", unit="frame"
+                    ):
+                        write_image(tmp / f"{int(index):06d}.png", mask.astype(np.uint8) * 255)
+                    write_json(tmp / "visibility.json", rows)
+                    write_json(tmp / "label.json", jsonable({**summary, "label": record}, nonfinite_as_null=True))
+                    if overlay is not None:
+                        shutil.copyfile(overlay, tmp / "overlay.mp4")
+                update_list(
+                    self.paths,
+                    self.paths.ar_dir / "labels.json",
+                    "labels",
+                    lambda saved: [r for r in saved if r.get("name") != name] + [record],
+                )
+        if overlay is not None:
+            summary["overlay"] = str(folder / "overlay.mp4")
         log.info("label %s: %d masks in %s", name, len(indices), folder)
-        if video and len(indices):
-            summary["overlay"] = str(self.write_overlay_video(folder / "overlay.mp4", {name: (indices, masks)}))
         return summary
 
-    def write_overlay_video(self, path: Path, label_masks_by_name: dict[str, tuple[np.ndarray, np.ndarray]]) -> Path:
-        """The input frames with the labels' masks and the landmarks drawn, as an MP4 at the run's fps."""
+    def write_overlay_video(
+        self,
+        path: Path,
+        label_masks_by_name: dict[str, tuple[np.ndarray, np.ndarray]],
+        colors: dict[str, Sequence[int]] | None = None,
+    ) -> Path:
+        """The input frames with the labels' masks and the landmarks drawn, as an MP4 at the run's fps
+        (``colors``: a label's colour by name, for labels not in ``labels.json`` yet)."""
         from arthrosplat.ingest import read_frames_index
         from arthrosplat.video import write_video
 
         indices, poses = self.trajectory
         fps = float(read_frames_index(self.paths).get("fps", 25.0))
-        colors = {r["name"]: r["color"] for r in self.labels()}
+        colors = {**{r["name"]: r["color"] for r in self.labels()}, **(colors or {})}
         marks = self.landmarks()
         if marks:
             points = np.array([m["point"] for m in marks], dtype=np.float64)
@@ -1010,29 +1113,35 @@ class ArRun:
 
     # --- landmarks -----------------------------------------------------------------------
     def landmarks(self) -> list[dict[str, Any]]:
-        return _load_list(self.paths.ar_dir / "landmarks.json", "landmarks")
+        return load_list(self.paths.ar_dir / "landmarks.json", "landmarks")
 
     def add_landmark(
         self, name: str, point: np.ndarray, *, sigma: float | None = None, **context: Any
     ) -> dict[str, Any]:
         """Store (or replace) landmark ``name`` at world point ``point [3]`` in ``landmarks.json``."""
         check_name(name)
-        marks = [m for m in self.landmarks() if m.get("name") != name]
-        record = {
-            "name": name,
-            "point": np.asarray(point, float).reshape(3).tolist(),
-            "sigma": sigma,
-            "color": list(PALETTE[(len(marks) + 2) % len(PALETTE)]),
-            **context,
-            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "lineage": self.lineage("slam"),
-        }
-        marks.append(record)
-        write_json(self.paths.ar_dir / "landmarks.json", jsonable(marks, nonfinite_as_null=True))
-        return record
+        made_from = self.lineage("slam")
+        stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+        def replace(saved: list[dict[str, Any]]) -> list[dict[str, Any]]:
+            marks = [m for m in saved if m.get("name") != name]
+            record = {
+                "name": name,
+                "point": np.asarray(point, float).reshape(3).tolist(),
+                "sigma": sigma,
+                "color": list(PALETTE[(len(marks) + 2) % len(PALETTE)]),
+                **context,
+                "created": stamp,
+                "lineage": made_from,
+            }
+            return [*marks, record]
+
+        marks = update_list(self.paths, self.paths.ar_dir / "landmarks.json", "landmarks", replace)
+        return marks[-1]
 
     def landmark_at(self, name: str, frame: int, uv: Sequence[float]) -> dict[str, Any]:
         """Pick the surface at input pixel ``uv`` of ``frame`` and store it as landmark ``name``."""
+        self.check_in_view(np.asarray(uv, dtype=np.float64).reshape(1, 2))
         picks = self.pick(frame, np.asarray(uv, dtype=np.float64).reshape(1, 2))
         if not picks.valid[0]:
             raise ArthrosplatError(f"no surface at pixel {tuple(uv)} of frame {frame}")
