@@ -82,7 +82,7 @@ def test_port_zero_picks_a_free_port_and_serves_it(tmp_path):
     app = ViewerApp(make_run(tmp_path / "run", model, scene_poses()), host="127.0.0.1", port=0)
     try:
         port = app.server.get_port()
-        assert 0 < port <= 65535 and app.url == f"http://127.0.0.1:{port}/"
+        assert 0 < port <= 65535 and app.url == f"http://127.0.0.1:{port}/?token={app.access.token}"
         with urllib.request.urlopen(app.url, timeout=30) as response:
             assert response.status == 200
     finally:

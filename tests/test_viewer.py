@@ -207,7 +207,7 @@ def test_view_command_prints_the_url_and_serves_the_page(viewer):
                 break
             if line.startswith("arthrosplat viewer: "):
                 url = line.split()[2]
-        assert url == f"http://127.0.0.1:{port}/", url
+        assert url is not None and url.startswith(f"http://127.0.0.1:{port}/?token="), url
         with urllib.request.urlopen(url, timeout=30) as response:
             assert response.status == 200 and b"<html" in response.read(2000).lower()
     finally:

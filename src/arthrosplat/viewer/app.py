@@ -26,6 +26,7 @@ from arthrosplat.ar.session import LIGHTINGS, ArRun
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose, make_pose, project_points, quat_wxyz_to_rotmat, rotmat_to_quat_wxyz
 from arthrosplat.run import RunPaths
+from arthrosplat.viewer.access import TOKEN_PARAMETER, AccessGuard, start_guarded_server
 
 if TYPE_CHECKING:
     import viser
@@ -71,11 +72,12 @@ class ViewerApp:
         host, port: where viser listens (127.0.0.1 unless asked otherwise); port 0 picks a free one.
             A port in use, a port outside 0..65535 or a host not of this machine raise ArthrosplatError.
         device: torch device for renders.
+
+    Only the page opened from :attr:`url` (it carries this start's random token) may connect; other
+    pages, other origins and rebound host names get 403 (``arthrosplat.viewer.access``).
     """
 
     def __init__(self, paths: RunPaths, host: str = "127.0.0.1", port: int = 8080, device: str = "cpu") -> None:
-        import viser
-
         from arthrosplat.viewer.address import check_listen_address
 
         check_listen_address(host, port)
@@ -85,7 +87,8 @@ class ViewerApp:
         self.pending: list[np.ndarray] = []
         self.last_measurement: dict[str, Any] | None = None
         self.indices, self.poses = self.session.trajectory
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.access = AccessGuard(host)
+        self.server = start_guarded_server(host, port, self.access)
         if port and self.server.get_port() != port:
             # Taken between the check and the server's bind: viser moved to the next port on its own.
             taken = self.server.get_port()
@@ -101,7 +104,8 @@ class ViewerApp:
 
     @property
     def url(self) -> str:
-        return f"http://{self.server.get_host()}:{self.server.get_port()}/"
+        """The address to open: the page, with this start's token (without it, 403)."""
+        return f"http://{self.server.get_host()}:{self.server.get_port()}/?{TOKEN_PARAMETER}={self.access.token}"
 
     def stop(self) -> None:
         self.server.stop()

@@ -16,6 +16,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "landmarks, set the scale from a known length. Binds 127.0.0.1 unless --host says otherwise; "
             "prints the URL."
         ),
+        epilog=(
+            "Access: the printed URL ends in ?token=..., a secret drawn afresh at every start; open that URL "
+            "(the page then keeps the token in a cookie for its websocket). Requests without the token, from "
+            "another web page (a foreign Origin) or naming another host (DNS rebinding) are refused with 403, "
+            "so no other page can read the model. A script may connect to ws://HOST:PORT/?token=..."
+        ),
     )
     view.add_argument("run", metavar="RUN", help="run folder with a trained model (splat.ply) and trajectory")
     view.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
