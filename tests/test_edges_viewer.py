@@ -2,11 +2,12 @@
 
 A port outside 0..65535, a host that is not an address of this machine (binding only: nothing is
 sent anywhere) and a port in use are refused before the model loads; ``--port 0`` picks a free
-port and the URL names it.
+port and the URL names it. Issue 24: SIGTERM and Ctrl-C stop a running viewer quietly, exit 0.
 """
 
 from __future__ import annotations
 
+import signal
 import socket
 import subprocess
 import sys
@@ -87,3 +88,41 @@ def test_port_zero_picks_a_free_port_and_serves_it(tmp_path):
             assert response.status == 200
     finally:
         app.stop()
+
+
+@pytest.mark.parametrize("stop_signal", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_signal_stops_the_viewer_quietly_with_status_0(tmp_path, stop_signal):
+    """SIGTERM used to kill `view` with glog's native stack dump (pycolmap's failure handler), Ctrl-C
+    with exit 130 and a "rerun to resume" line. Now either stops the server cleanly: exit 0 within
+    seconds, nothing on stderr after the signal, at most viser's one "Server stopped" line."""
+    from conftest import ligament_scene, make_run, scene_poses
+
+    model, _ = ligament_scene()
+    paths = make_run(tmp_path / "run", model, scene_poses())
+    stderr_path = tmp_path / "stderr.txt"
+    with open(stderr_path, "w") as stderr:
+        process = subprocess.Popen([sys.executable, "-m", "arthrosplat", "view", str(paths.root), "--port", "0"],
+                                   stdout=subprocess.PIPE, stderr=stderr, text=True)
+    try:
+        url = None
+        while url is None:
+            line = process.stdout.readline()
+            assert line or process.poll() is None, "view exited before printing its URL"
+            url = line.split()[2] if line.startswith("arthrosplat viewer: ") else None
+        with urllib.request.urlopen(url, timeout=30) as response:  # a client has been served
+            assert response.status == 200
+        before_signal = stderr_path.stat().st_size  # the start-up log lines
+        started = time.monotonic()
+        process.send_signal(stop_signal)
+        stdout_after, _ = process.communicate(timeout=60)
+        seconds = time.monotonic() - started
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    stderr_after = stderr_path.read_bytes()[before_signal:].decode()
+    for marker in ("Traceback", "Fatal Python error", "Current thread", "stack trace", "Aborted at"):
+        assert marker not in stderr_after, stderr_after
+    assert process.returncode == 0, (process.returncode, stderr_after)
+    assert stderr_after == "" and len(stdout_after.splitlines()) <= 1, (stderr_after, stdout_after)
+    assert seconds < 15.0
