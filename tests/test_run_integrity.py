@@ -760,3 +760,29 @@ def test_every_size_option_is_bounded_by_the_machine(monkeypatch):
     TrainConfig().validate()
     with pytest.raises(ArthrosplatError, match="training up to 10,000,000 Gaussians needs about 9.5 GiB"):
         TrainConfig(densify=DensifyStrategy(max_gaussians=10_000_000)).validate()
+
+
+@pytest.mark.slow
+def test_sigterm_during_a_stage_is_one_line_and_keeps_every_record_it_did_not_change(finished, tiny_phantom_32,
+                                                                                    tmp_path):
+    """24 (SIGTERM): pycolmap's glog handler printed a native stack dump and the process died by the
+    signal with the records removed; now SIGTERM unwinds: one line, status 143, and a stage stopped
+    before it replaced an output leaves every record as it was."""
+    import signal
+    import time
+
+    paths = _copy(finished, tmp_path)
+    records = _records(paths)
+    proc = subprocess.Popen([sys.executable, "-m", "arthrosplat", "-q", "slam", str(tiny_phantom_32 / "video.mp4"),
+                             "--out", str(paths.root), "--long-side", "0", "--max-points", "400"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while paths.stage_record("slam").is_file():  # removed once slam runs
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert err.strip().splitlines() == ["arthrosplat slam: terminated; finished artefacts are kept, rerun to resume"]
+    assert _records(paths) == records
+    _honest(paths)

@@ -17,6 +17,7 @@ import argparse
 import importlib
 import logging
 import os
+import signal
 import sys
 from collections.abc import Sequence
 
@@ -76,6 +77,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     level = logging.DEBUG if args.debug else (logging.WARNING if args.quiet else logging.INFO)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    _terminate_as_an_exception()
     try:
         result = args.func(args)
     except ArthrosplatError as exc:
@@ -83,9 +85,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"arthrosplat {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"arthrosplat {args.command}: interrupted; finished artefacts are kept, rerun to resume", file=sys.stderr)
-        return 130
+    except (KeyboardInterrupt, Terminated) as exc:
+        what = "terminated" if isinstance(exc, Terminated) else "interrupted"
+        print(f"arthrosplat {args.command}: {what}; finished artefacts are kept, rerun to resume", file=sys.stderr)
+        return 128 + signal.SIGTERM if isinstance(exc, Terminated) else 130
     except Exception as exc:  # noqa: BLE001 - the last line of defence for users
         if args.debug:
             raise
@@ -105,6 +108,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         return 1
     return int(result or 0)
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised where the process is, so that a stage unwinds (its records are put back,
+    ``arthrosplat.run.restore_records``) and the command ends with one line and status 143."""
+
+
+def _terminate_as_an_exception() -> None:
+    """Turn SIGTERM into :class:`Terminated`. pycolmap is imported first: its import installs glog's
+    failure handler on SIGTERM natively (a stack dump, then death by the signal), which would
+    silently replace a Python handler set before it."""
+    import pycolmap  # noqa: F401 - imported for its side effect on the signal handlers
+
+    def terminate(_signum: int, _frame: object) -> None:
+        raise Terminated
+
+    signal.signal(signal.SIGTERM, terminate)
 
 
 def _os_error_line(exc: OSError, args: argparse.Namespace) -> str:
