@@ -53,6 +53,24 @@ RUN_FORMAT_VERSION = 1
 
 
 @dataclass(frozen=True)
+class FolderFormat:
+    """A kind of folder the project owns, proven by a marker file ``marker_name`` holding
+    ``{"format": format, "version": N}``; ``noun`` names it in messages (``"run"``: "run folder")."""
+
+    marker_name: str
+    format: str
+    version: int
+    noun: str
+
+    @property
+    def what(self) -> str:
+        return f"{self.noun} folder"
+
+
+RUN_FOLDER = FolderFormat(RUN_MARKER_NAME, RUN_FORMAT, RUN_FORMAT_VERSION, "run")
+
+
+@dataclass(frozen=True)
 class RunPaths:
     """Paths of one run folder (``root``). Nothing here touches the disk."""
 
@@ -473,27 +491,34 @@ def run_folder_problem(root: Path) -> str | None:
     or (made before the marker existed) it has the manifest and a stage record whose digest
     verifies. Folders that merely look like a run (``stages/``, ``frames/``) are the user's.
     """
-    marker = Path(root) / RUN_MARKER_NAME
-    if marker.is_file():
-        version = _marker_version(marker)
-        if version is None:
-            return f"{marker} is not a run marker arthrosplat wrote"
-        if version > RUN_FORMAT_VERSION:
-            return f"{root} is a run folder of a newer arthrosplat (format {version}); update arthrosplat to use it"
-        return None
+    if (Path(root) / RUN_MARKER_NAME).is_file():
+        return marked_folder_problem(root, RUN_FOLDER)
     paths = RunPaths(Path(root))
     if paths.manifest.is_file() and any(_verified_record(paths, stage) for stage in STAGES):
         return None
-    return f"{root} is not an arthrosplat run folder (no {RUN_MARKER_NAME})"
+    return marked_folder_problem(root, RUN_FOLDER)
 
 
-def _marker_version(marker: Path) -> int | None:
-    """The format version a run marker names, or ``None`` for a file that is not our marker."""
+def marked_folder_problem(root: Path, fmt: FolderFormat) -> str | None:
+    """Why ``root`` is not a folder of ``fmt`` this version may write by its marker, or ``None``."""
+    marker = Path(root) / fmt.marker_name
+    if not marker.is_file():
+        return f"{root} is not an arthrosplat {fmt.what} (no {fmt.marker_name})"
+    version = _marker_version(marker, fmt)
+    if version is None:
+        return f"{marker} is not a {fmt.noun} marker arthrosplat wrote"
+    if version > fmt.version:
+        return f"{root} is a {fmt.what} of a newer arthrosplat (format {version}); update arthrosplat to use it"
+    return None
+
+
+def _marker_version(marker: Path, fmt: FolderFormat) -> int | None:
+    """The format version a marker of ``fmt`` names, or ``None`` for a file that is not our marker."""
     try:
         content = json.loads(marker.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError):
         return None
-    version = content.get("version") if isinstance(content, dict) and content.get("format") == RUN_FORMAT else None
+    version = content.get("version") if isinstance(content, dict) and content.get("format") == fmt.format else None
     return version if isinstance(version, int) and not isinstance(version, bool) and version >= 1 else None
 
 
@@ -516,9 +541,24 @@ def prepare_out(paths: RunPaths, inputs: Sequence[Path], *, force_out: bool = Fa
     not write is ever replaced or deleted (see ``arthrosplat.io``): the files already in a folder
     that was not a run folder stay the user's. A run folder of a newer format is always refused.
     """
-    root = paths.root
+    prepare_owned_folder(paths.root, inputs, RUN_FOLDER, run_folder_problem, force_out=force_out)
+
+
+def prepare_owned_folder(
+    root: Path,
+    inputs: Sequence[Path],
+    fmt: FolderFormat,
+    folder_problem: Callable[[Path], str | None],
+    *,
+    force_out: bool = False,
+) -> None:
+    """Make ``root`` a folder of ``fmt`` (marker + manifest) by the rules of :func:`prepare_out`.
+
+    ``folder_problem(root)`` says why ``root`` is not (yet) such a folder, or ``None`` when it is.
+    """
+    root = Path(root)
     if root.exists() and not root.is_dir():
-        raise ArthrosplatError(f"run folder {root} exists and is not a folder")
+        raise ArthrosplatError(f"{fmt.what} {root} exists and is not a folder")
     resolved = root.resolve()
     for item in inputs:
         item = Path(item).resolve()
@@ -526,28 +566,29 @@ def prepare_out(paths: RunPaths, inputs: Sequence[Path], *, force_out: bool = Fa
         inside = item.is_dir() and item in resolved.parents
         if (holds or inside) and not force_out:
             raise ArthrosplatError(
-                f"--out {root} holds the input {item} (or lies inside its folder); choose another run folder "
+                f"--out {root} holds the input {item} (or lies inside its folder); choose another {fmt.what} "
                 f"(or --force-out to write beside the input; no input file is ever replaced)"
             )
-    version = _marker_version(paths.marker) if paths.marker.is_file() else None
-    if version is not None and version > RUN_FORMAT_VERSION:
-        raise ArthrosplatError(str(run_folder_problem(root)))
-    if root.is_dir() and not is_run_folder(root) and any(root.iterdir()) and not force_out:
+    marker = root / fmt.marker_name
+    version = _marker_version(marker, fmt) if marker.is_file() else None
+    if version is not None and version > fmt.version:
+        raise ArthrosplatError(str(folder_problem(root)))
+    if root.is_dir() and folder_problem(root) is not None and any(root.iterdir()) and not force_out:
         raise ArthrosplatError(
-            f"--out {root} is a non-empty folder that is not an arthrosplat run folder (no {RUN_MARKER_NAME}); "
-            f"choose an empty or new folder (or --force-out to add a run to it; its files are kept)"
+            f"--out {root} is a non-empty folder that is not an arthrosplat {fmt.what} (no {fmt.marker_name}); "
+            f"choose an empty or new folder (or --force-out to add a {fmt.noun} to it; its files are kept)"
         )
     root.mkdir(parents=True, exist_ok=True)
-    _mark(paths)
+    mark_folder(root, fmt)
 
 
-def _mark(paths: RunPaths) -> None:
-    """Give a run folder its manifest and marker. The files already in a folder that had no manifest
-    stay the user's (never replaced or deleted): only what the project writes from now on is listed."""
-    if paths.marker.is_file() and paths.manifest.is_file():
+def mark_folder(root: Path, fmt: FolderFormat) -> None:
+    """Give a folder of ``fmt`` its manifest and marker. The files already in a folder that had no
+    manifest stay the user's (never replaced or deleted): only what the project writes from now on is listed."""
+    if (root / fmt.marker_name).is_file() and (root / MANIFEST_NAME).is_file():
         return
-    register_written(paths.root, [], create=True)
-    write_json(paths.marker, {"format": RUN_FORMAT, "version": RUN_FORMAT_VERSION})
+    register_written(root, [], create=True)
+    write_json(root / fmt.marker_name, {"format": fmt.format, "version": fmt.version})
 
 
 # Roots whose lock this process holds, with their nesting depth (``reconstruct`` holds it around the stages).
@@ -590,7 +631,7 @@ def run_lock(paths: RunPaths) -> Iterator[None]:
     _held_locks[key] = (fd, 1)
     try:
         if paths.manifest.is_file() and run_folder_problem(paths.root) is None:
-            _mark(paths)  # a run folder made before the marker existed gets one
+            mark_folder(paths.root, RUN_FOLDER)  # a run folder made before the marker existed gets one
         clean_temp(paths)
         yield
     finally:
