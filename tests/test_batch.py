@@ -257,6 +257,105 @@ def test_task_records_the_one_line_error_and_forces_only_its_first_attempt(tmp_p
     assert [line.endswith(" --force") for line in commands] == [True, False, True]
 
 
+# --- the batch root (--out ROOT) -------------------------------------------------------------------
+def _one_video_inputs(tmp_path: Path) -> Path:
+    """INPUTS with one (unreadable) video and its camera.json: enough for every --out check, which
+    comes before Ray starts and before any video is read."""
+    inputs = tmp_path / "in"
+    _touch(inputs / "knee.mp4", b"not a video")
+    write_json(inputs / "camera.json", CAMERA)
+    return inputs
+
+
+def _batch_line(capsys, *argv) -> tuple[int, str]:
+    """Exit code and the one stderr line of ``arthrosplat batch ARGV``."""
+    code = cli_main(["batch", *map(str, argv)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("arthrosplat batch: error:"), err
+    return code, err[0]
+
+
+def test_batch_root_holding_or_inside_an_input_is_refused(tmp_path, capsys):
+    """24.8: ROOT = INPUTS, ROOT inside INPUTS, ROOT inside a sequence's image folder, ROOT holding
+    the manifest: exit 2 naming the input, nothing written there, the inputs untouched."""
+    inputs = _one_video_inputs(tmp_path)
+    images = tmp_path / "images"
+    _touch(images / "000000.png")
+    manifest = tmp_path / "list.csv"
+    manifest.write_text("name,input,camera\nknee,images,in/camera.json\n")
+    before = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*")}
+    for source, root in ((inputs, inputs), (inputs, inputs / "runs"), (manifest, images / "runs"),
+                         (manifest, tmp_path)):
+        code, line = _batch_line(capsys, source, "--out", root)
+        assert code == 2 and f"--out {root} holds the input" in line and "--force-out" in line
+    assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*")} == before  # nothing created, nothing touched
+
+
+def test_batch_root_that_is_a_foreign_folder_or_a_run_folder_is_refused(tmp_path, capsys):
+    """24.8: a non-empty folder without the batch marker, a run folder, and a batch root of a newer
+    format are refused before anything is written; --force-out accepts the foreign folder and keeps its files."""
+    from arthrosplat.batch.manifest import BATCH_MARKER_NAME
+    from arthrosplat.run import RunPaths, prepare_out
+
+    inputs = _one_video_inputs(tmp_path)
+    mine = tmp_path / "mine"
+    _touch(mine / "thesis.txt", b"years of work")
+    code, line = _batch_line(capsys, inputs, "--out", mine)
+    assert code == 2 and "not an arthrosplat batch folder (no .arthrosplat-batch)" in line
+    assert sorted(p.name for p in mine.iterdir()) == ["thesis.txt"]
+    run = RunPaths(tmp_path / "run")
+    prepare_out(run, [])
+    for force in ([], ["--force-out"]):
+        code, line = _batch_line(capsys, inputs, "--out", run.root, *force)
+        assert code == 2 and "is a run folder; a batch's ROOT holds one run folder per sequence" in line
+    newer = tmp_path / "newer"
+    _touch(newer / BATCH_MARKER_NAME, b'{"format": "arthrosplat batch folder", "version": 2}')
+    code, line = _batch_line(capsys, inputs, "--out", newer, "--force-out")
+    assert code == 2 and "batch folder of a newer arthrosplat (format 2)" in line
+    from arthrosplat.batch.manifest import load_sequences, prepare_root
+
+    prepare_root(mine, load_sequences(inputs), force_out=True)
+    assert (mine / "thesis.txt").read_bytes() == b"years of work"
+    assert json.loads((mine / BATCH_MARKER_NAME).read_text()) == {"format": "arthrosplat batch folder", "version": 1}
+
+
+@pytest.mark.parametrize("name", ["batch.json", "batch.csv"])
+def test_a_users_batch_summary_survives_force_out(tmp_path, capsys, name):
+    """24.8: a batch.json/batch.csv the user put in ROOT is never replaced, --force-out or not: one line
+    naming it, before Ray starts; the summary writer refuses it too."""
+    from arthrosplat.batch.summary import write_summary
+
+    inputs = _one_video_inputs(tmp_path)
+    root = tmp_path / "root"
+    _touch(root / name, b"my own table")
+    code, line = _batch_line(capsys, inputs, "--out", root)
+    assert code == 2 and "not an arthrosplat batch folder" in line
+    code, line = _batch_line(capsys, inputs, "--out", root, "--force-out")
+    assert code == 2 and f"{root / name} was not written by arthrosplat; refusing to replace it" in line
+    assert (root / name).read_bytes() == b"my own table"
+    with pytest.raises(ArthrosplatError, match="was not written by arthrosplat"):
+        write_summary(load_sequences(inputs), root, {}, skipped=[])
+    assert (root / name).read_bytes() == b"my own table"
+
+
+def test_a_batch_root_is_marked_and_accepted_again(tmp_path):
+    """A new ROOT gets the batch marker and a manifest; a second call accepts it, non-empty as it is,
+    and rewrites the summary the project wrote there."""
+    from arthrosplat.batch.manifest import BATCH_MARKER_NAME, prepare_root
+    from arthrosplat.batch.summary import write_summary
+    from arthrosplat.io import MANIFEST_NAME
+
+    inputs = _one_video_inputs(tmp_path)
+    sequences, root = load_sequences(inputs), tmp_path / "runs" / "root"
+    prepare_root(root, sequences, (inputs,))
+    assert json.loads((root / BATCH_MARKER_NAME).read_text()) == {"format": "arthrosplat batch folder", "version": 1}
+    assert (root / MANIFEST_NAME).is_file()
+    for _ in range(2):
+        write_summary(sequences, root, {}, skipped=[])
+        prepare_root(root, sequences, (inputs,))
+    assert json.loads((root / "batch.json").read_text())["counts"]["failed"] == 1
+
+
 # --- end to end on local Ray -----------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def ray_local():
@@ -449,11 +548,13 @@ def test_a_locked_run_folder_is_not_written(ray_local, phantom, tmp_path):
     """Another writer holds RUN/.lock: the batch's task fails on it and changes nothing in RUN."""
     import fcntl
 
+    from arthrosplat.batch.manifest import prepare_root
     from arthrosplat.run import RunPaths
 
     inputs = tmp_path / "inputs"
     _sequence_folder(phantom, inputs / "knee")
     paths = RunPaths(tmp_path / "root" / "knee")
+    prepare_root(paths.root.parent, [])  # a batch root, as the first batch call made it
     assert cli_main(["-q", "ingest", str(inputs / "knee" / "video.mp4"), "--out", str(paths.root),
                      "--long-side", "0"]) == 0  # a real run folder, as a first writer left it
     before = sorted((p.relative_to(paths.root), p.stat().st_mtime_ns) for p in paths.root.rglob("*"))

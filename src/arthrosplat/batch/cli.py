@@ -53,7 +53,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             )
         elif action.dest == "out":
             action.metavar = "ROOT"
-            action.help = "batch folder: ROOT/NAME/ per sequence, ROOT/batch.{json,csv,html} (created if needed)"
+            action.help = (
+                "batch folder: ROOT/NAME/ per sequence, ROOT/batch.{json,csv,html} (created if needed); an existing "
+                "folder must be empty or a batch folder, and must not hold an input"
+            )
+        elif action.dest == "force_out":
+            action.help = (
+                "write into ROOT (and each ROOT/NAME) even if it is a non-empty folder of other files or holds an "
+                "input; files arthrosplat did not write (a batch.json of yours too) are never replaced or deleted"
+            )
         elif action.dest == "camera":
             action.help = (
                 "camera.json for the sequences that have none of their own (beside or inside them, or in the manifest)"
@@ -142,6 +150,8 @@ def run(args: argparse.Namespace) -> int:
         address=args.address,
         cpus_per_task=args.cpus_per_task,
         gpus_per_task=args.gpus_per_task,
+        force_out=args.force_out,
+        sources=(Path(args.input),),
     )
     result = run_batch(sequences, Path(args.out), options)
     counts = result["counts"]

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from arthrosplat.batch.manifest import Sequence, batch_dir, sequence_record_path
+from arthrosplat.batch.manifest import Sequence, batch_dir, prepare_root, sequence_record_path
 from arthrosplat.run import STAGES
 
 log = logging.getLogger(__name__)
@@ -43,7 +43,10 @@ class BatchOptions:
     ``force``: recompute every stage; ``address``: Ray cluster to join (``None``: start a local
     one, or use the one this process already joined); ``cpus_per_task`` (also the task's torch
     threads) and ``gpus_per_task``: Ray resources of one sequence; ``ray_init``: extra
-    ``ray.init`` keywords for a local cluster (``num_cpus``, ``object_store_memory``...).
+    ``ray.init`` keywords for a local cluster (``num_cpus``, ``object_store_memory``...);
+    ``force_out``: accept a ``ROOT`` that is a non-empty folder of other files or holds an input
+    (``batch.manifest.prepare_root``); ``sources``: inputs of the batch besides the sequences'
+    own files (``INPUTS``), which ``ROOT`` must not hold or lie in.
     """
 
     reconstruct_options: list[str] = field(default_factory=list)
@@ -53,6 +56,8 @@ class BatchOptions:
     cpus_per_task: float = 1.0
     gpus_per_task: float = 0.0
     ray_init: dict[str, Any] = field(default_factory=dict)
+    force_out: bool = False
+    sources: tuple[Path, ...] = ()
 
 
 def reconstruct_argv(seq: Sequence, root: Path, options: BatchOptions) -> list[str]:
@@ -187,6 +192,9 @@ def _command(argv: list[str], log_path: Path) -> tuple[int, str | None]:
 def run_batch(sequences: list[Sequence], root: Path, options: BatchOptions) -> dict[str, Any]:
     """Run every sequence not already finished as a Ray task into ``root/NAME/``; write the summary.
 
+    ``root`` must be new, empty or a batch root (see ``batch.manifest.prepare_root``); that is
+    checked before Ray starts.
+
     Returns the summary as written to ``ROOT/batch.json``: ``counts`` (``total``, ``finished``,
     ``failed``, ``skipped``) and ``sequences`` (one row each, see ``batch.summary``).
     """
@@ -204,7 +212,7 @@ def run_batch(sequences: list[Sequence], root: Path, options: BatchOptions) -> d
         raise ArthrosplatError("arthrosplat batch needs Ray: pip install 'arthrosplat[batch]' (ray>=2.40)") from None
 
     root = Path(root).resolve()
-    root.mkdir(parents=True, exist_ok=True)
+    prepare_root(root, sequences, options.sources, force_out=options.force_out)
     argvs = {seq.name: reconstruct_argv(seq, root, options) for seq in sequences}
     skipped = [] if options.force else [seq.name for seq in sequences if is_finished(seq, root, argvs[seq.name])]
     todo = [seq for seq in sequences if seq.name not in skipped]

@@ -189,3 +189,40 @@ def batch_dir(root: Path) -> Path:
 def sequence_record_path(root: Path, name: str) -> Path:
     """``ROOT/.batch/NAME.json``: one sequence's options, state, error and timings."""
     return batch_dir(root) / f"{name}.json"
+
+
+# A batch root holds one run folder per sequence and the batch's own files; it is not a run folder.
+BATCH_MARKER_NAME = ".arthrosplat-batch"
+BATCH_FORMAT = "arthrosplat batch folder"
+BATCH_FORMAT_VERSION = 1
+
+
+def prepare_root(
+    root: Path, sequences: list[Sequence], sources: tuple[Path, ...] = (), *, force_out: bool = False
+) -> None:
+    """Make ``root`` a batch root, by the rules of a run folder's ``--out`` (``run.prepare_out``).
+
+    Refused unless ``force_out``: a non-empty folder that is not a batch root (no
+    ``.arthrosplat-batch``), and a folder that holds an input (a sequence's input, camera or
+    ground truth, or one of ``sources``: ``INPUTS`` itself) or lies inside an input folder.
+    Always refused: a run folder (a batch root holds run folders), a batch root of a newer
+    format, and a ``batch.json``/``batch.csv``/``batch.html`` there that arthrosplat did not
+    write (it would be replaced at the end). The root gets its marker and its ``.written``
+    manifest, so that no file of the user's in it is ever replaced (``arthrosplat.io``).
+    """
+    from arthrosplat.io import written_by_project
+    from arthrosplat.run import FolderFormat, is_run_folder, marked_folder_problem, prepare_owned_folder
+
+    fmt = FolderFormat(BATCH_MARKER_NAME, BATCH_FORMAT, BATCH_FORMAT_VERSION, "batch")
+    if root.is_dir() and is_run_folder(root):
+        raise ArthrosplatError(
+            f"--out {root} is a run folder; a batch's ROOT holds one run folder per sequence: choose another folder"
+        )
+    inputs = [*sources, *(Path(item) for seq in sequences for item in (seq.input, seq.camera, seq.gt) if item)]
+    prepare_owned_folder(root, inputs, fmt, lambda folder: marked_folder_problem(folder, fmt), force_out=force_out)
+    for name in sorted(RESERVED_NAMES):
+        if (root / name).exists() and not written_by_project(root / name):
+            raise ArthrosplatError(
+                f"{root / name} was not written by arthrosplat; refusing to replace it (move it away or choose "
+                f"another --out)"
+            )
