@@ -567,3 +567,129 @@ def test_a_locked_run_folder_is_not_written(ray_local, phantom, tmp_path):
     assert code == 2 and f"in use by PID {os.getpid()}" in summary["sequences"][0]["error"]
     after = sorted((p.relative_to(paths.root), p.stat().st_mtime_ns) for p in paths.root.rglob("*"))
     assert [item for item in after if item[0].name != ".lock"] == [item for item in before if item[0].name != ".lock"]
+
+
+# --- a killed driver: no Ray process left, honest records, the same results -----------------------
+def _processes_under(folder: Path) -> dict[int, tuple[int, str]]:
+    """``{pid: (start time, name)}`` of this user's processes that hold a file under ``folder`` or name
+    it on their command line (every process of a Ray session keeps its logs in its temp folder)."""
+    prefix = str(folder) + "/"
+    found = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            named = prefix.encode() in (entry / "cmdline").read_bytes()
+            if named or any(os.readlink(fd).startswith(prefix) for fd in (entry / "fd").iterdir()):
+                stat = (entry / "stat").read_text()
+                found[int(entry.name)] = (int(stat.rsplit(")", 1)[1].split()[19]), (entry / "comm").read_text().strip())
+        except OSError:
+            continue
+    return found
+
+
+def _still_running(pid: int, start: int) -> bool:
+    """The process exists with that start time and one of its threads is not a zombie."""
+    try:
+        if int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]) != start:
+            return False
+        states = [(task / "stat").read_text().rsplit(")", 1)[1].split()[0]
+                  for task in Path(f"/proc/{pid}/task").iterdir()]
+    except OSError:
+        return False
+    return any(state != "Z" for state in states)
+
+
+class _Session:
+    """``arthrosplat batch`` in a subprocess whose Ray session lives under ``ray_tmp`` (TMPDIR), and
+    every process of that session seen while it ran."""
+
+    def __init__(self, inputs: Path, root: Path, ray_tmp: Path):
+        env = {**os.environ, "PYTHONPATH": str(SRC), "TMPDIR": str(ray_tmp),
+               "RAY_DEFAULT_OBJECT_STORE_MEMORY_PROPORTION": "0.01"}
+        self.ray_tmp, self.seen = ray_tmp, {}
+        self.driver = subprocess.Popen([sys.executable, "-m", "arthrosplat", "-q", "batch", str(inputs), "--out",
+                                        str(root), *TINY], env=env, stdout=subprocess.DEVNULL,
+                                       stderr=subprocess.PIPE)
+
+    def watch(self, seconds: float) -> bool:
+        """Note the session's processes for ``seconds`` or until the driver ends; True when it ended."""
+        deadline = time.monotonic() + seconds
+        while self.driver.poll() is None and time.monotonic() < deadline:
+            self.seen.update(_processes_under(self.ray_tmp))
+            time.sleep(0.05)
+        return self.driver.poll() is not None
+
+    def left_over(self, within: float) -> dict[int, str]:
+        """The session's processes still running ``within`` seconds after the driver ended (name by PID)."""
+        deadline = time.monotonic() + within
+        while True:
+            self.seen.update(_processes_under(self.ray_tmp))
+            alive = {pid: name for pid, (start, name) in self.seen.items() if _still_running(pid, start)}
+            if not alive or time.monotonic() > deadline:
+                return alive
+            time.sleep(0.1)
+
+    def kill_left_over(self) -> None:
+        """SIGKILL what the session left (only its own processes: those found under its temp folder)."""
+        for pid, (start, _) in self.seen.items():
+            if _still_running(pid, start):
+                os.kill(pid, signal.SIGKILL)
+
+
+@pytest.fixture
+def ray_tmp():
+    """A short temp folder for Ray (its socket paths must stay under 107 bytes), removed after the test."""
+    import tempfile
+
+    folder = Path(tempfile.mkdtemp(prefix="ray-", dir="/tmp"))
+    yield folder
+    shutil.rmtree(folder, ignore_errors=True)
+
+
+def test_the_reaper_stops_only_the_processes_of_its_session(tmp_path):
+    """``reap(folder)`` stops a process holding a file in its session folder, also one that ignores
+    SIGTERM, and leaves alone one of another session's folder."""
+    from arthrosplat.batch.reaper import reap
+
+    ours, theirs = tmp_path / "ours", tmp_path / "theirs"
+    code = ("import signal, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+            "log = open(sys.argv[1] + '/x.log', 'w'); print('up', flush=True); time.sleep(60)")
+    procs = []
+    for folder in (ours, ours, theirs):
+        folder.mkdir(exist_ok=True)
+        proc = subprocess.Popen([sys.executable, "-c", code, str(folder)], stdout=subprocess.PIPE)
+        assert proc.stdout.readline() == b"up\n"
+        procs.append(proc)
+    try:
+        stopped = reap(ours, spare=frozenset({os.getpid()}))
+        assert stopped == {procs[0].pid, procs[1].pid}
+        assert procs[0].wait(timeout=5) == -signal.SIGKILL and procs[1].wait(timeout=5) == -signal.SIGKILL
+        assert procs[2].poll() is None
+    finally:
+        for proc in procs:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.mark.slow
+def test_a_killed_driver_leaves_no_ray_process(phantom, tmp_path, ray_tmp):
+    """Low: SIGKILL of the driver alone (not its group) mid-batch: within 20 s no process of its Ray
+    session runs (Ray's dashboard and runtime-env agents used to hang on for a minute)."""
+    inputs = tmp_path / "inputs"
+    for name in ("knee_a", "knee_b"):
+        _sequence_folder(phantom, inputs / name)
+    root = tmp_path / "root"
+    session = _Session(inputs, root, ray_tmp)
+    try:
+        deadline = time.monotonic() + 120
+        while not (root / "knee_a" / "stages" / "ingest.json").is_file() and time.monotonic() < deadline:
+            assert not session.watch(0.2), session.driver.stderr.read().decode()
+        session.watch(1.0)
+        names = {name for _, name in session.seen.values()}
+        assert {"ray::DashboardA", "ray::RuntimeEnv"} <= names, names  # the agents run, and are seen
+        session.driver.kill()
+        session.driver.wait()
+        assert session.left_over(within=20.0) == {}
+    finally:
+        session.kill_left_over()

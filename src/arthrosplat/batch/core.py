@@ -16,6 +16,7 @@ when it has a ground truth).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from dataclasses import dataclass, field
@@ -217,22 +218,9 @@ def run_batch(sequences: list[Sequence], root: Path, options: BatchOptions) -> d
     skipped = [] if options.force else [seq.name for seq in sequences if is_finished(seq, root, argvs[seq.name])]
     todo = [seq for seq in sequences if seq.name not in skipped]
     results: dict[str, dict[str, Any]] = {}
-    started_ray = False
-    if todo and not ray.is_initialized():
-        # "local": a fresh cluster of this machine even when another one runs here; joining one is
-        # asked for explicitly (--address, or Ray's own RAY_ADDRESS).
-        address = options.address or os.environ.get("RAY_ADDRESS") or "local"
-        try:
-            ray.init(
-                address=address,
-                include_dashboard=False,
-                log_to_driver=False,
-                **(options.ray_init if address == "local" else {}),
-            )
-        except (ConnectionError, ValueError, RuntimeError) as exc:
-            raise ArthrosplatError(f"could not start or join the Ray cluster {address!r}: {exc}") from None
-        started_ray = True
-    try:
+    with contextlib.ExitStack() as cleanup:
+        if todo and not ray.is_initialized():
+            _start_ray(ray, options, cleanup)
         task = ray.remote(
             num_cpus=options.cpus_per_task, num_gpus=options.gpus_per_task, max_retries=MAX_RETRIES, max_calls=1
         )(run_sequence)
@@ -250,10 +238,28 @@ def run_batch(sequences: list[Sequence], root: Path, options: BatchOptions) -> d
                     results[seq.name] = _result(ref, seq, root, argvs[seq.name])
                     bar.update(1)
                 bar.set_postfix_str(_running(pending.values(), root, call_started), refresh=True)
-    finally:
-        if started_ray:
-            ray.shutdown()
     return write_summary(sequences, root, results, skipped)
+
+
+def _start_ray(ray: Any, options: BatchOptions, cleanup: contextlib.ExitStack) -> None:
+    """Start or join the Ray cluster for this call; ``cleanup`` shuts it down (and, for a local
+    cluster, stops what is left of it, also after the driver was killed: ``batch.reaper``)."""
+    import os
+
+    from arthrosplat.batch.reaper import fate_shared_session
+    from arthrosplat.errors import ArthrosplatError
+
+    # "local": a fresh cluster of this machine even when another one runs here; joining one is
+    # asked for explicitly (--address, or Ray's own RAY_ADDRESS).
+    address = options.address or os.environ.get("RAY_ADDRESS") or "local"
+    local: dict[str, Any] = {}
+    if address == "local":  # a cluster this call starts: its processes end with it (batch.reaper)
+        local = {"_temp_dir": str(cleanup.enter_context(fate_shared_session())), **options.ray_init}
+    try:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, **local)
+    except (ConnectionError, ValueError, RuntimeError) as exc:
+        raise ArthrosplatError(f"could not start or join the Ray cluster {address!r}: {exc}") from None
+    cleanup.callback(ray.shutdown)
 
 
 def _result(ref: Any, seq: Sequence, root: Path, argv: list[str]) -> dict[str, Any]:
