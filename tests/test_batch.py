@@ -693,3 +693,107 @@ def test_a_killed_driver_leaves_no_ray_process(phantom, tmp_path, ray_tmp):
         assert session.left_over(within=20.0) == {}
     finally:
         session.kill_left_over()
+
+
+#: Driver SIGKILLs of the fault injection (every fourth during Ray's start, the others while the
+#: sequences run), and the most episodes (fresh ROOTs) it may take.
+BATCH_KILLS = 5
+BATCH_EPISODES = 6
+
+
+def _comparable_summary(root: Path) -> tuple[dict, list[dict], list[dict]]:
+    """``batch.json``'s counts and rows and ``batch.csv``'s rows, less what differs between two
+    equal batches: wall times (``seconds_*``), ``root``, and ``skipped`` (which sequences a rerun
+    found finished depends on where the kills landed)."""
+    def keep(row: dict) -> dict:
+        return {key: value for key, value in row.items() if not key.startswith("seconds_") and key != "skipped"}
+
+    summary = json.loads((root / "batch.json").read_text())
+    with open(root / "batch.csv", newline="") as handle:
+        table = [keep(row) for row in csv.DictReader(handle)]
+    counts = {key: value for key, value in summary["counts"].items() if key != "skipped"}
+    return counts, [keep(row) for row in summary["sequences"]], table
+
+
+def _tasks_started(root: Path, since: float) -> bool:
+    """Whether a sequence task of the batch started at ``since`` has begun (its record written)."""
+    return any(path.stat().st_mtime >= since for path in (root / ".batch").glob("*.json"))
+
+
+def _wait_for_tasks(session: _Session, root: Path, since: float) -> bool:
+    """Watch ``session`` until one of its tasks began; False when the driver ended first."""
+    while not _tasks_started(root, since):
+        if session.watch(0.05):
+            return False
+    return True
+
+
+def _where(root: Path, names: tuple[str, ...], since: float) -> str:
+    """Where a kill landed: Ray's start, or each sequence's stage."""
+    from arthrosplat.batch.core import current_stage
+
+    if not _tasks_started(root, since):
+        return "ray start"
+    return " ".join(f"{name}:{current_stage(root / name)}" for name in names)
+
+
+@pytest.mark.slow
+def test_sigkill_the_batch_driver_at_random_points_then_rerun(phantom, tmp_path, ray_tmp):
+    """SIGKILLs of the driver at seeded random points of a two-sequence batch, each followed by a
+    rerun: after every kill no process of its Ray session is left within 20 s and every stage record
+    present verifies; the finished batch's batch.json/batch.csv equal an uninterrupted batch's apart
+    from wall times, and each splat.ply is byte-identical to the uninterrupted run's."""
+    import numpy as np
+
+    from arthrosplat.run import RunPaths, stage_problem
+
+    names = ("knee_a", "knee_b")
+    inputs = tmp_path / "inputs"
+    for name in names:
+        _sequence_folder(phantom, inputs / name)
+    started = time.time()
+    reference = _Session(inputs, tmp_path / "reference", ray_tmp)
+    assert _wait_for_tasks(reference, tmp_path / "reference", started)
+    ray_start = time.time() - started
+    assert reference.watch(600) and reference.driver.returncode == 0, reference.driver.stderr.read().decode()
+    work = time.time() - started - ray_start
+    assert reference.left_over(within=20.0) == {}
+    expected = _comparable_summary(tmp_path / "reference")
+    rng = np.random.default_rng(24)
+    kills: list[str] = []
+    for episode in range(1, BATCH_EPISODES + 1):
+        root = tmp_path / f"episode{episode}"
+        while True:  # kill, rerun, kill… until a run finishes (the last one once every kill is spent)
+            since = time.time()
+            session = _Session(inputs, root, ray_tmp)
+            try:
+                if len(kills) == BATCH_KILLS:
+                    ended = True
+                elif len(kills) % 4 == 0:
+                    ended = session.watch(rng.uniform(0.5, ray_start))
+                else:
+                    ended = not _wait_for_tasks(session, root, since) or session.watch(rng.uniform(0.0, work))
+                if ended:
+                    assert session.watch(600) and session.driver.returncode == 0, session.driver.stderr.read().decode()
+                    assert session.left_over(within=20.0) == {}
+                    break
+                session.driver.kill()
+                session.driver.wait()
+                kills.append(_where(root, names, since))
+                assert session.left_over(within=20.0) == {}, f"after the kill in {kills[-1]}"
+            finally:
+                session.kill_left_over()
+            for name in names:  # every record present tells the truth
+                paths = RunPaths(root / name)
+                for stage in STAGES:
+                    if paths.stage_record(stage).is_file():
+                        assert stage_problem(paths, stage) is None, f"after the kill in {kills[-1]}"
+        assert _comparable_summary(root) == expected
+        for name in names:
+            ply = f"{name}/splat.ply"
+            assert (root / ply).read_bytes() == (tmp_path / "reference" / ply).read_bytes()
+        if len(kills) == BATCH_KILLS:
+            break
+    assert len(kills) == BATCH_KILLS, f"the kills kept missing: {kills}"
+    print(f"{len(kills)} driver SIGKILLs in {episode} episode(s), landed in: {kills}; uninterrupted batch: "
+          f"Ray start {ray_start:.0f} s, sequences {work:.0f} s")
