@@ -319,10 +319,10 @@ def test_batch_root_that_is_a_foreign_folder_or_a_run_folder_is_refused(tmp_path
     assert json.loads((mine / BATCH_MARKER_NAME).read_text()) == {"format": "arthrosplat batch folder", "version": 1}
 
 
-@pytest.mark.parametrize("name", ["batch.json", "batch.csv"])
+@pytest.mark.parametrize("name", ["batch.json", "batch.csv", ".batch/knee.json"])
 def test_a_users_batch_summary_survives_force_out(tmp_path, capsys, name):
-    """24.8: a batch.json/batch.csv the user put in ROOT is never replaced, --force-out or not: one line
-    naming it, before Ray starts; the summary writer refuses it too."""
+    """24.8: a batch.json/batch.csv (or a sequence record) the user put in ROOT is never replaced,
+    --force-out or not: one line naming it, before Ray starts; the writers refuse it too."""
     from arthrosplat.batch.summary import write_summary
 
     inputs = _one_video_inputs(tmp_path)
@@ -334,7 +334,10 @@ def test_a_users_batch_summary_survives_force_out(tmp_path, capsys, name):
     assert code == 2 and f"{root / name} was not written by arthrosplat; refusing to replace it" in line
     assert (root / name).read_bytes() == b"my own table"
     with pytest.raises(ArthrosplatError, match="was not written by arthrosplat"):
-        write_summary(load_sequences(inputs), root, {}, skipped=[])
+        if name.startswith(".batch"):
+            write_json(root / name, {})  # as the task writes its record
+        else:
+            write_summary(load_sequences(inputs), root, {}, skipped=[])
     assert (root / name).read_bytes() == b"my own table"
 
 

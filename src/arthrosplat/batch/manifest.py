@@ -206,8 +206,8 @@ def prepare_root(
     ``.arthrosplat-batch``), and a folder that holds an input (a sequence's input, camera or
     ground truth, or one of ``sources``: ``INPUTS`` itself) or lies inside an input folder.
     Always refused: a run folder (a batch root holds run folders), a batch root of a newer
-    format, and a ``batch.json``/``batch.csv``/``batch.html`` there that arthrosplat did not
-    write (it would be replaced at the end). The root gets its marker and its ``.written``
+    format, and a ``batch.json``/``batch.csv``/``batch.html`` or ``.batch/NAME.json`` there that
+    arthrosplat did not write (it would be replaced). The root gets its marker and its ``.written``
     manifest, so that no file of the user's in it is ever replaced (``arthrosplat.io``).
     """
     from arthrosplat.io import written_by_project
@@ -220,9 +220,9 @@ def prepare_root(
         )
     inputs = [*sources, *(Path(item) for seq in sequences for item in (seq.input, seq.camera, seq.gt) if item)]
     prepare_owned_folder(root, inputs, fmt, lambda folder: marked_folder_problem(folder, fmt), force_out=force_out)
-    for name in sorted(RESERVED_NAMES):
-        if (root / name).exists() and not written_by_project(root / name):
+    ours = [root / name for name in sorted(RESERVED_NAMES)] + sorted(batch_dir(root).glob("*.json"))
+    for path in ours:
+        if path.exists() and not written_by_project(path):
             raise ArthrosplatError(
-                f"{root / name} was not written by arthrosplat; refusing to replace it (move it away or choose "
-                f"another --out)"
+                f"{path} was not written by arthrosplat; refusing to replace it (move it away or choose another --out)"
             )
