@@ -257,6 +257,108 @@ def test_task_records_the_one_line_error_and_forces_only_its_first_attempt(tmp_p
     assert [line.endswith(" --force") for line in commands] == [True, False, True]
 
 
+# --- the batch root (--out ROOT) -------------------------------------------------------------------
+def _one_video_inputs(tmp_path: Path) -> Path:
+    """INPUTS with one (unreadable) video and its camera.json: enough for every --out check, which
+    comes before Ray starts and before any video is read."""
+    inputs = tmp_path / "in"
+    _touch(inputs / "knee.mp4", b"not a video")
+    write_json(inputs / "camera.json", CAMERA)
+    return inputs
+
+
+def _batch_line(capsys, *argv) -> tuple[int, str]:
+    """Exit code and the one stderr line of ``arthrosplat batch ARGV``."""
+    code = cli_main(["batch", *map(str, argv)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("arthrosplat batch: error:"), err
+    return code, err[0]
+
+
+def test_batch_root_holding_or_inside_an_input_is_refused(tmp_path, capsys):
+    """24.8: ROOT = INPUTS, ROOT inside INPUTS, ROOT inside a sequence's image folder, ROOT holding
+    the manifest: exit 2 naming the input, nothing written there, the inputs untouched."""
+    inputs = _one_video_inputs(tmp_path)
+    images = tmp_path / "images"
+    _touch(images / "000000.png")
+    manifest = tmp_path / "list.csv"
+    manifest.write_text("name,input,camera\nknee,images,in/camera.json\n")
+    before = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*")}
+    for source, root in ((inputs, inputs), (inputs, inputs / "runs"), (manifest, images / "runs"),
+                         (manifest, tmp_path)):
+        code, line = _batch_line(capsys, source, "--out", root)
+        assert code == 2 and f"--out {root} holds the input" in line and "--force-out" in line
+    assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*")} == before  # nothing created, nothing touched
+
+
+def test_batch_root_that_is_a_foreign_folder_or_a_run_folder_is_refused(tmp_path, capsys):
+    """24.8: a non-empty folder without the batch marker, a run folder, and a batch root of a newer
+    format are refused before anything is written; --force-out accepts the foreign folder and keeps its files."""
+    from arthrosplat.batch.manifest import BATCH_MARKER_NAME
+    from arthrosplat.run import RunPaths, prepare_out
+
+    inputs = _one_video_inputs(tmp_path)
+    mine = tmp_path / "mine"
+    _touch(mine / "thesis.txt", b"years of work")
+    code, line = _batch_line(capsys, inputs, "--out", mine)
+    assert code == 2 and "not an arthrosplat batch folder (no .arthrosplat-batch)" in line
+    assert sorted(p.name for p in mine.iterdir()) == ["thesis.txt"]
+    run = RunPaths(tmp_path / "run")
+    prepare_out(run, [])
+    for force in ([], ["--force-out"]):
+        code, line = _batch_line(capsys, inputs, "--out", run.root, *force)
+        assert code == 2 and "is a run folder; a batch's ROOT holds one run folder per sequence" in line
+    newer = tmp_path / "newer"
+    _touch(newer / BATCH_MARKER_NAME, b'{"format": "arthrosplat batch folder", "version": 2}')
+    code, line = _batch_line(capsys, inputs, "--out", newer, "--force-out")
+    assert code == 2 and "batch folder of a newer arthrosplat (format 2)" in line
+    from arthrosplat.batch.manifest import load_sequences, prepare_root
+
+    prepare_root(mine, load_sequences(inputs), force_out=True)
+    assert (mine / "thesis.txt").read_bytes() == b"years of work"
+    assert json.loads((mine / BATCH_MARKER_NAME).read_text()) == {"format": "arthrosplat batch folder", "version": 1}
+
+
+@pytest.mark.parametrize("name", ["batch.json", "batch.csv", ".batch/knee.json"])
+def test_a_users_batch_summary_survives_force_out(tmp_path, capsys, name):
+    """24.8: a batch.json/batch.csv (or a sequence record) the user put in ROOT is never replaced,
+    --force-out or not: one line naming it, before Ray starts; the writers refuse it too."""
+    from arthrosplat.batch.summary import write_summary
+
+    inputs = _one_video_inputs(tmp_path)
+    root = tmp_path / "root"
+    _touch(root / name, b"my own table")
+    code, line = _batch_line(capsys, inputs, "--out", root)
+    assert code == 2 and "not an arthrosplat batch folder" in line
+    code, line = _batch_line(capsys, inputs, "--out", root, "--force-out")
+    assert code == 2 and f"{root / name} was not written by arthrosplat; refusing to replace it" in line
+    assert (root / name).read_bytes() == b"my own table"
+    with pytest.raises(ArthrosplatError, match="was not written by arthrosplat"):
+        if name.startswith(".batch"):
+            write_json(root / name, {})  # as the task writes its record
+        else:
+            write_summary(load_sequences(inputs), root, {}, skipped=[])
+    assert (root / name).read_bytes() == b"my own table"
+
+
+def test_a_batch_root_is_marked_and_accepted_again(tmp_path):
+    """A new ROOT gets the batch marker and a manifest; a second call accepts it, non-empty as it is,
+    and rewrites the summary the project wrote there."""
+    from arthrosplat.batch.manifest import BATCH_MARKER_NAME, prepare_root
+    from arthrosplat.batch.summary import write_summary
+    from arthrosplat.io import MANIFEST_NAME
+
+    inputs = _one_video_inputs(tmp_path)
+    sequences, root = load_sequences(inputs), tmp_path / "runs" / "root"
+    prepare_root(root, sequences, (inputs,))
+    assert json.loads((root / BATCH_MARKER_NAME).read_text()) == {"format": "arthrosplat batch folder", "version": 1}
+    assert (root / MANIFEST_NAME).is_file()
+    for _ in range(2):
+        write_summary(sequences, root, {}, skipped=[])
+        prepare_root(root, sequences, (inputs,))
+    assert json.loads((root / "batch.json").read_text())["counts"]["failed"] == 1
+
+
 # --- end to end on local Ray -----------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def ray_local():
@@ -449,11 +551,13 @@ def test_a_locked_run_folder_is_not_written(ray_local, phantom, tmp_path):
     """Another writer holds RUN/.lock: the batch's task fails on it and changes nothing in RUN."""
     import fcntl
 
+    from arthrosplat.batch.manifest import prepare_root
     from arthrosplat.run import RunPaths
 
     inputs = tmp_path / "inputs"
     _sequence_folder(phantom, inputs / "knee")
     paths = RunPaths(tmp_path / "root" / "knee")
+    prepare_root(paths.root.parent, [])  # a batch root, as the first batch call made it
     assert cli_main(["-q", "ingest", str(inputs / "knee" / "video.mp4"), "--out", str(paths.root),
                      "--long-side", "0"]) == 0  # a real run folder, as a first writer left it
     before = sorted((p.relative_to(paths.root), p.stat().st_mtime_ns) for p in paths.root.rglob("*"))
@@ -466,3 +570,233 @@ def test_a_locked_run_folder_is_not_written(ray_local, phantom, tmp_path):
     assert code == 2 and f"in use by PID {os.getpid()}" in summary["sequences"][0]["error"]
     after = sorted((p.relative_to(paths.root), p.stat().st_mtime_ns) for p in paths.root.rglob("*"))
     assert [item for item in after if item[0].name != ".lock"] == [item for item in before if item[0].name != ".lock"]
+
+
+# --- a killed driver: no Ray process left, honest records, the same results -----------------------
+def _processes_under(folder: Path) -> dict[int, tuple[int, str]]:
+    """``{pid: (start time, name)}`` of this user's processes that hold a file under ``folder`` or name
+    it on their command line (every process of a Ray session keeps its logs in its temp folder)."""
+    prefix = str(folder) + "/"
+    found = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            named = prefix.encode() in (entry / "cmdline").read_bytes()
+            if named or any(os.readlink(fd).startswith(prefix) for fd in (entry / "fd").iterdir()):
+                stat = (entry / "stat").read_text()
+                found[int(entry.name)] = (int(stat.rsplit(")", 1)[1].split()[19]), (entry / "comm").read_text().strip())
+        except OSError:
+            continue
+    return found
+
+
+def _still_running(pid: int, start: int) -> bool:
+    """The process exists with that start time and one of its threads is not a zombie."""
+    try:
+        if int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]) != start:
+            return False
+        states = [(task / "stat").read_text().rsplit(")", 1)[1].split()[0]
+                  for task in Path(f"/proc/{pid}/task").iterdir()]
+    except OSError:
+        return False
+    return any(state != "Z" for state in states)
+
+
+class _Session:
+    """``arthrosplat batch`` in a subprocess whose Ray session lives under ``ray_tmp`` (TMPDIR), and
+    every process of that session seen while it ran."""
+
+    def __init__(self, inputs: Path, root: Path, ray_tmp: Path):
+        env = {**os.environ, "PYTHONPATH": str(SRC), "TMPDIR": str(ray_tmp),
+               "RAY_DEFAULT_OBJECT_STORE_MEMORY_PROPORTION": "0.01"}
+        self.ray_tmp, self.seen = ray_tmp, {}
+        self.driver = subprocess.Popen([sys.executable, "-m", "arthrosplat", "-q", "batch", str(inputs), "--out",
+                                        str(root), *TINY], env=env, stdout=subprocess.DEVNULL,
+                                       stderr=subprocess.PIPE)
+
+    def watch(self, seconds: float) -> bool:
+        """Note the session's processes for ``seconds`` or until the driver ends; True when it ended."""
+        deadline = time.monotonic() + seconds
+        while self.driver.poll() is None and time.monotonic() < deadline:
+            self.seen.update(_processes_under(self.ray_tmp))
+            time.sleep(0.05)
+        return self.driver.poll() is not None
+
+    def left_over(self, within: float) -> dict[int, str]:
+        """The session's processes still running ``within`` seconds after the driver ended (name by PID)."""
+        deadline = time.monotonic() + within
+        while True:
+            self.seen.update(_processes_under(self.ray_tmp))
+            alive = {pid: name for pid, (start, name) in self.seen.items() if _still_running(pid, start)}
+            if not alive or time.monotonic() > deadline:
+                return alive
+            time.sleep(0.1)
+
+    def kill_left_over(self) -> None:
+        """SIGKILL what the session left (only its own processes: those found under its temp folder)."""
+        for pid, (start, _) in self.seen.items():
+            if _still_running(pid, start):
+                os.kill(pid, signal.SIGKILL)
+
+
+@pytest.fixture
+def ray_tmp():
+    """A short temp folder for Ray (its socket paths must stay under 107 bytes), removed after the test."""
+    import tempfile
+
+    folder = Path(tempfile.mkdtemp(prefix="ray-", dir="/tmp"))
+    yield folder
+    shutil.rmtree(folder, ignore_errors=True)
+
+
+def test_the_reaper_stops_only_the_processes_of_its_session(tmp_path):
+    """``reap(folder)`` stops a process holding a file in its session folder, also one that ignores
+    SIGTERM, and leaves alone one of another session's folder."""
+    from arthrosplat.batch.reaper import reap
+
+    ours, theirs = tmp_path / "ours", tmp_path / "theirs"
+    code = ("import signal, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+            "log = open(sys.argv[1] + '/x.log', 'w'); print('up', flush=True); time.sleep(60)")
+    procs = []
+    for folder in (ours, ours, theirs):
+        folder.mkdir(exist_ok=True)
+        proc = subprocess.Popen([sys.executable, "-c", code, str(folder)], stdout=subprocess.PIPE)
+        assert proc.stdout.readline() == b"up\n"
+        procs.append(proc)
+    try:
+        stopped = reap(ours, spare=frozenset({os.getpid()}))
+        assert stopped == {procs[0].pid, procs[1].pid}
+        assert procs[0].wait(timeout=5) == -signal.SIGKILL and procs[1].wait(timeout=5) == -signal.SIGKILL
+        assert procs[2].poll() is None
+    finally:
+        for proc in procs:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.mark.slow
+def test_a_killed_driver_leaves_no_ray_process(phantom, tmp_path, ray_tmp):
+    """Low: SIGKILL of the driver alone (not its group) mid-batch: within 20 s no process of its Ray
+    session runs (Ray's dashboard and runtime-env agents used to hang on for a minute)."""
+    inputs = tmp_path / "inputs"
+    for name in ("knee_a", "knee_b"):
+        _sequence_folder(phantom, inputs / name)
+    root = tmp_path / "root"
+    session = _Session(inputs, root, ray_tmp)
+    try:
+        deadline = time.monotonic() + 120
+        while not (root / "knee_a" / "stages" / "ingest.json").is_file() and time.monotonic() < deadline:
+            assert not session.watch(0.2), session.driver.stderr.read().decode()
+        session.watch(1.0)
+        names = {name for _, name in session.seen.values()}
+        assert {"ray::DashboardA", "ray::RuntimeEnv"} <= names, names  # the agents run, and are seen
+        session.driver.kill()
+        session.driver.wait()
+        assert session.left_over(within=20.0) == {}
+    finally:
+        session.kill_left_over()
+
+
+#: Driver SIGKILLs of the fault injection (every fourth during Ray's start, the others while the
+#: sequences run), and the most episodes (fresh ROOTs) it may take.
+BATCH_KILLS = 5
+BATCH_EPISODES = 6
+
+
+def _comparable_summary(root: Path) -> tuple[dict, list[dict], list[dict]]:
+    """``batch.json``'s counts and rows and ``batch.csv``'s rows, less what differs between two
+    equal batches: wall times (``seconds_*``), ``root``, and ``skipped`` (which sequences a rerun
+    found finished depends on where the kills landed)."""
+    def keep(row: dict) -> dict:
+        return {key: value for key, value in row.items() if not key.startswith("seconds_") and key != "skipped"}
+
+    summary = json.loads((root / "batch.json").read_text())
+    with open(root / "batch.csv", newline="") as handle:
+        table = [keep(row) for row in csv.DictReader(handle)]
+    counts = {key: value for key, value in summary["counts"].items() if key != "skipped"}
+    return counts, [keep(row) for row in summary["sequences"]], table
+
+
+def _tasks_started(root: Path, since: float) -> bool:
+    """Whether a sequence task of the batch started at ``since`` has begun (its record written)."""
+    return any(path.stat().st_mtime >= since for path in (root / ".batch").glob("*.json"))
+
+
+def _wait_for_tasks(session: _Session, root: Path, since: float) -> bool:
+    """Watch ``session`` until one of its tasks began; False when the driver ended first."""
+    while not _tasks_started(root, since):
+        if session.watch(0.05):
+            return False
+    return True
+
+
+def _where(root: Path, names: tuple[str, ...], since: float) -> str:
+    """Where a kill landed: Ray's start, or each sequence's stage."""
+    from arthrosplat.batch.core import current_stage
+
+    if not _tasks_started(root, since):
+        return "ray start"
+    return " ".join(f"{name}:{current_stage(root / name)}" for name in names)
+
+
+@pytest.mark.slow
+def test_sigkill_the_batch_driver_at_random_points_then_rerun(phantom, tmp_path, ray_tmp):
+    """SIGKILLs of the driver at seeded random points of a two-sequence batch, each followed by a
+    rerun: after every kill no process of its Ray session is left within 20 s and every stage record
+    present verifies; the finished batch's batch.json/batch.csv equal an uninterrupted batch's apart
+    from wall times, and each splat.ply is byte-identical to the uninterrupted run's."""
+    import numpy as np
+
+    from arthrosplat.run import RunPaths, stage_problem
+
+    names = ("knee_a", "knee_b")
+    inputs = tmp_path / "inputs"
+    for name in names:
+        _sequence_folder(phantom, inputs / name)
+    started = time.time()
+    reference = _Session(inputs, tmp_path / "reference", ray_tmp)
+    assert _wait_for_tasks(reference, tmp_path / "reference", started)
+    ray_start = time.time() - started
+    assert reference.watch(600) and reference.driver.returncode == 0, reference.driver.stderr.read().decode()
+    work = time.time() - started - ray_start
+    assert reference.left_over(within=20.0) == {}
+    expected = _comparable_summary(tmp_path / "reference")
+    rng = np.random.default_rng(24)
+    kills: list[str] = []
+    for episode in range(1, BATCH_EPISODES + 1):
+        root = tmp_path / f"episode{episode}"
+        while True:  # kill, rerun, kill… until a run finishes (the last one once every kill is spent)
+            since = time.time()
+            session = _Session(inputs, root, ray_tmp)
+            try:
+                if len(kills) == BATCH_KILLS:
+                    ended = True
+                elif len(kills) % 4 == 0:
+                    ended = session.watch(rng.uniform(0.5, ray_start))
+                else:
+                    ended = not _wait_for_tasks(session, root, since) or session.watch(rng.uniform(0.0, work))
+                if ended:
+                    assert session.watch(600) and session.driver.returncode == 0, session.driver.stderr.read().decode()
+                    assert session.left_over(within=20.0) == {}
+                    break
+                session.driver.kill()
+                session.driver.wait()
+                kills.append(_where(root, names, since))
+                assert session.left_over(within=20.0) == {}, f"after the kill in {kills[-1]}"
+            finally:
+                session.kill_left_over()
+            for name in names:  # every record present tells the truth
+                paths = RunPaths(root / name)
+                for stage in STAGES:
+                    if paths.stage_record(stage).is_file():
+                        assert stage_problem(paths, stage) is None, f"after the kill in {kills[-1]}"
+        assert _comparable_summary(root) == expected
+        for name in names:
+            ply = f"{name}/splat.ply"
+            assert (root / ply).read_bytes() == (tmp_path / "reference" / ply).read_bytes()
+        if len(kills) == BATCH_KILLS:
+            break
+    assert len(kills) == BATCH_KILLS, f"the kills kept missing: {kills}"
+    print(f"{len(kills)} driver SIGKILLs in {episode} episode(s), landed in: {kills}; uninterrupted batch: "
+          f"Ray start {ray_start:.0f} s, sequences {work:.0f} s")

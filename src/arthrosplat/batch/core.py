@@ -16,13 +16,14 @@ when it has a ground truth).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from arthrosplat.batch.manifest import Sequence, batch_dir, sequence_record_path
+from arthrosplat.batch.manifest import Sequence, batch_dir, prepare_root, sequence_record_path
 from arthrosplat.run import STAGES
 
 log = logging.getLogger(__name__)
@@ -43,7 +44,10 @@ class BatchOptions:
     ``force``: recompute every stage; ``address``: Ray cluster to join (``None``: start a local
     one, or use the one this process already joined); ``cpus_per_task`` (also the task's torch
     threads) and ``gpus_per_task``: Ray resources of one sequence; ``ray_init``: extra
-    ``ray.init`` keywords for a local cluster (``num_cpus``, ``object_store_memory``...).
+    ``ray.init`` keywords for a local cluster (``num_cpus``, ``object_store_memory``...);
+    ``force_out``: accept a ``ROOT`` that is a non-empty folder of other files or holds an input
+    (``batch.manifest.prepare_root``); ``sources``: inputs of the batch besides the sequences'
+    own files (``INPUTS``), which ``ROOT`` must not hold or lie in.
     """
 
     reconstruct_options: list[str] = field(default_factory=list)
@@ -53,6 +57,8 @@ class BatchOptions:
     cpus_per_task: float = 1.0
     gpus_per_task: float = 0.0
     ray_init: dict[str, Any] = field(default_factory=dict)
+    force_out: bool = False
+    sources: tuple[Path, ...] = ()
 
 
 def reconstruct_argv(seq: Sequence, root: Path, options: BatchOptions) -> list[str]:
@@ -187,6 +193,9 @@ def _command(argv: list[str], log_path: Path) -> tuple[int, str | None]:
 def run_batch(sequences: list[Sequence], root: Path, options: BatchOptions) -> dict[str, Any]:
     """Run every sequence not already finished as a Ray task into ``root/NAME/``; write the summary.
 
+    ``root`` must be new, empty or a batch root (see ``batch.manifest.prepare_root``); that is
+    checked before Ray starts.
+
     Returns the summary as written to ``ROOT/batch.json``: ``counts`` (``total``, ``finished``,
     ``failed``, ``skipped``) and ``sequences`` (one row each, see ``batch.summary``).
     """
@@ -204,27 +213,14 @@ def run_batch(sequences: list[Sequence], root: Path, options: BatchOptions) -> d
         raise ArthrosplatError("arthrosplat batch needs Ray: pip install 'arthrosplat[batch]' (ray>=2.40)") from None
 
     root = Path(root).resolve()
-    root.mkdir(parents=True, exist_ok=True)
+    prepare_root(root, sequences, options.sources, force_out=options.force_out)
     argvs = {seq.name: reconstruct_argv(seq, root, options) for seq in sequences}
     skipped = [] if options.force else [seq.name for seq in sequences if is_finished(seq, root, argvs[seq.name])]
     todo = [seq for seq in sequences if seq.name not in skipped]
     results: dict[str, dict[str, Any]] = {}
-    started_ray = False
-    if todo and not ray.is_initialized():
-        # "local": a fresh cluster of this machine even when another one runs here; joining one is
-        # asked for explicitly (--address, or Ray's own RAY_ADDRESS).
-        address = options.address or os.environ.get("RAY_ADDRESS") or "local"
-        try:
-            ray.init(
-                address=address,
-                include_dashboard=False,
-                log_to_driver=False,
-                **(options.ray_init if address == "local" else {}),
-            )
-        except (ConnectionError, ValueError, RuntimeError) as exc:
-            raise ArthrosplatError(f"could not start or join the Ray cluster {address!r}: {exc}") from None
-        started_ray = True
-    try:
+    with contextlib.ExitStack() as cleanup:
+        if todo and not ray.is_initialized():
+            _start_ray(ray, options, cleanup)
         task = ray.remote(
             num_cpus=options.cpus_per_task, num_gpus=options.gpus_per_task, max_retries=MAX_RETRIES, max_calls=1
         )(run_sequence)
@@ -242,10 +238,28 @@ def run_batch(sequences: list[Sequence], root: Path, options: BatchOptions) -> d
                     results[seq.name] = _result(ref, seq, root, argvs[seq.name])
                     bar.update(1)
                 bar.set_postfix_str(_running(pending.values(), root, call_started), refresh=True)
-    finally:
-        if started_ray:
-            ray.shutdown()
     return write_summary(sequences, root, results, skipped)
+
+
+def _start_ray(ray: Any, options: BatchOptions, cleanup: contextlib.ExitStack) -> None:
+    """Start or join the Ray cluster for this call; ``cleanup`` shuts it down (and, for a local
+    cluster, stops what is left of it, also after the driver was killed: ``batch.reaper``)."""
+    import os
+
+    from arthrosplat.batch.reaper import fate_shared_session
+    from arthrosplat.errors import ArthrosplatError
+
+    # "local": a fresh cluster of this machine even when another one runs here; joining one is
+    # asked for explicitly (--address, or Ray's own RAY_ADDRESS).
+    address = options.address or os.environ.get("RAY_ADDRESS") or "local"
+    local: dict[str, Any] = {}
+    if address == "local":  # a cluster this call starts: its processes end with it (batch.reaper)
+        local = {"_temp_dir": str(cleanup.enter_context(fate_shared_session())), **options.ray_init}
+    try:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, **local)
+    except (ConnectionError, ValueError, RuntimeError) as exc:
+        raise ArthrosplatError(f"could not start or join the Ray cluster {address!r}: {exc}") from None
+    cleanup.callback(ray.shutdown)
 
 
 def _result(ref: Any, seq: Sequence, root: Path, argv: list[str]) -> dict[str, Any]:
