@@ -28,6 +28,7 @@ from arthrosplat.extras import missing_extra
 _COMMAND_MODULES = (
     "arthrosplat.pipeline",
     "arthrosplat.phantom.cli",
+    "arthrosplat.intrinsics.cli",
     "arthrosplat.ingest.cli",
     "arthrosplat.slam.cli",
     "arthrosplat.depth.cli",

@@ -94,7 +94,9 @@ class BoardRenderer:
         fov = np.hypot(np.arange(camera.width) + 0.5 - camera.cx, (np.arange(camera.height) + 0.5 - camera.cy)[:, None])
         self.field_stop = fov < fov_radius  # [H, W] the picture's disc, about the principal point
 
-    def render(self, pose: BoardPose, *, rng: np.random.Generator, noise: float = 1.5, blur_px: float = 0.6) -> np.ndarray:
+    def render(
+        self, pose: BoardPose, *, rng: np.random.Generator, noise: float = 1.5, blur_px: float = 0.6
+    ) -> np.ndarray:
         """One view ``[H, W, 3]`` uint8: the board on a grey background, black outside the field stop.
 
         ``noise``: sensor noise σ in grey levels; ``blur_px``: Gaussian optical blur σ, pixels.
@@ -110,8 +112,12 @@ class BoardRenderer:
         map_xy = ((board_xy + self.margin_mm) * self.pixels_per_mm - 0.5).astype(np.float32)
         map_xy[~(depth > 0)] = -1.0e6  # behind the camera: background
         sampled = cv2.remap(
-            self.texture, map_xy[..., 0], map_xy[..., 1], cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_CONSTANT, borderValue=110,
+            self.texture,
+            map_xy[..., 0],
+            map_xy[..., 1],
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=110,
         ).astype(np.float32)
         s = _SUPERSAMPLE
         image = sampled.reshape(self.camera.height, s, self.camera.width, s).mean(axis=(1, 3))
