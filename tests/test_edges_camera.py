@@ -304,3 +304,28 @@ def test_ar_pixel_mapping_follows_the_fisheye_lens():
     ud, vd = _fisheye_pixel(FISHEYE, (grid[:, 0] - pinhole.cx) / pinhole.fx, (grid[:, 1] - pinhole.cy) / pinhole.fy)
     np.testing.assert_allclose(mapping.to_input(grid), np.stack([ud, vd], axis=1), atol=1e-6)
     np.testing.assert_allclose(mapping.to_working(np.stack([ud, vd], axis=1)), grid, atol=1e-6)
+
+
+SURGT_CALIBRATION = Path(__file__).parents[1] / "benchmarks" / "data" / "real" / "surgt-left" / "calibration.yaml"
+
+
+def test_stereo_calibration_without_image_size_says_what_to_add():
+    """SurgT's shipped stereo calibration (M1/D1, M2/D2, no size): named as such, not "camera_matrix is missing"."""
+    with pytest.raises(
+        ArthrosplatError,
+        match=r"stereo calibration \(left camera M1, D1; right M2, D2\) without the "
+        r"image size; add image_width and image_height of one view",
+    ):
+        Camera.load(SURGT_CALIBRATION)
+
+
+def test_stereo_calibration_gives_its_left_camera(tmp_path, caplog):
+    path = tmp_path / "calibration.yaml"
+    path.write_text(SURGT_CALIBRATION.read_text() + "image_width: 1280\nimage_height: 1024\n")
+    with caplog.at_level("WARNING", logger="arthrosplat.camera"):
+        camera = Camera.load(path)
+    assert "using its left camera (M1, D1)" in caplog.text
+    assert (camera.width, camera.height) == (1280, 1024)
+    np.testing.assert_allclose([camera.fx, camera.fy], [1035.30811, 1035.08765], rtol=1e-7)
+    np.testing.assert_allclose([camera.cx, camera.cy], [596.955017 + 0.5, 520.410034 + 0.5], rtol=1e-7)
+    np.testing.assert_allclose(camera.distortion, [-5.95157442e-04, -5.46629308e-04, 0.0, 0.0, 1.82959007e-03])

@@ -18,6 +18,7 @@ hand them :meth:`Camera.K_opencv` and add 0.5 to the pixel positions they return
 from __future__ import annotations
 
 import json
+import logging
 import math
 import struct
 from dataclasses import dataclass, field, replace
@@ -28,6 +29,8 @@ import numpy as np
 
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.io import read_json, write_json
+
+log = logging.getLogger(__name__)
 
 _REQUIRED_KEYS = ("width", "height", "fx", "fy", "cx", "cy")
 
@@ -438,7 +441,7 @@ def _read_opencv_storage(path: Path) -> Camera:
     import cv2
 
     try:
-        data = _opencv_storage_fields(path)
+        data, (matrix, distortion) = _opencv_storage_fields(path)
     except (cv2.error, SystemError) as exc:  # the parser's cv2.error arrives wrapped in a SystemError
         cause = exc.__cause__ or exc.__context__ or exc
         reason = str(cause).strip().splitlines()[-1] if str(cause).strip() else type(cause).__name__
@@ -449,41 +452,64 @@ def _read_opencv_storage(path: Path) -> Camera:
     keys = {
         "width": "image_width",
         "height": "image_height",
-        "fx": "camera_matrix[0][0]",
-        "fy": "camera_matrix[1][1]",
-        "cx": "camera_matrix[0][2]",
-        "cy": "camera_matrix[1][2]",
-        "distortion": "distortion_coefficients",
+        "fx": f"{matrix}[0][0]",
+        "fy": f"{matrix}[1][1]",
+        "cx": f"{matrix}[0][2]",
+        "cy": f"{matrix}[1][2]",
+        "distortion": distortion,
     }
     return Camera.from_dict(data, source=str(path), keys=keys)
 
 
-def _opencv_storage_fields(path: Path) -> dict[str, Any]:
-    """The calibration's values under our ``camera.json`` keys (cx, cy already +0.5)."""
+#: An OpenCV stereo calibration's left camera (``cv2.stereoCalibrate`` users' ``M1``, ``D1``; the right
+#: one is ``M2``, ``D2``): what a monocular run of the left view needs.
+_STEREO_LEFT = ("M1", "D1")
+
+
+def _stereo_left_camera(storage: Any, path: Path) -> tuple[str, str]:
+    """The keys of a stereo calibration's left camera; refused without the image size (one view's,
+    which the file cannot imply: side-by-side videos are twice as wide)."""
+    if storage.getNode("image_width").empty() or storage.getNode("image_height").empty():
+        raise ArthrosplatError(
+            f"{path} is an OpenCV stereo calibration (left camera {_STEREO_LEFT[0]}, {_STEREO_LEFT[1]}; right M2, "
+            f"D2) without the image size; add image_width and image_height of one view (e.g. 1280 and 1024 for "
+            f"the left half of a 2560x1024 side-by-side video) and give the left view's frames, or convert a "
+            f"shipped sample with benchmarks/real_data.py (docs/real.md)"
+        )
+    log.warning("camera file %s: a stereo calibration; using its left camera (%s, %s)", path, *_STEREO_LEFT)
+    return _STEREO_LEFT
+
+
+def _opencv_storage_fields(path: Path) -> tuple[dict[str, Any], tuple[str, str]]:
+    """The calibration's values under our ``camera.json`` keys (cx, cy already +0.5), and the file's
+    names of the camera matrix and the distortion (``camera_matrix``, or a stereo file's ``M1``)."""
     import cv2
 
     storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     try:
         if not storage.isOpened():
             raise ArthrosplatError(f"camera file {path} cannot be opened as an OpenCV FileStorage YAML/XML")
-        node = storage.getNode("camera_matrix")
+        matrix_key, distortion_key = "camera_matrix", "distortion_coefficients"
+        if storage.getNode(matrix_key).empty() and not storage.getNode(_STEREO_LEFT[0]).empty():
+            matrix_key, distortion_key = _stereo_left_camera(storage, path)
+        node = storage.getNode(matrix_key)
         K = node.mat() if node.isMap() or node.isSeq() else None
         if K is None or K.shape != (3, 3):
             raise ArthrosplatError(
-                f"{path}: key camera_matrix is missing or not a 3x3 matrix "
+                f"{path}: key {matrix_key} is missing or not a 3x3 matrix "
                 f"(an OpenCV calibration: camera_matrix, distortion_coefficients, "
                 f"image_width, image_height)"
             )
         if abs(K[0, 1]) > 1e-9 * abs(K[0, 0]) or not np.allclose(K[2], [0.0, 0.0, 1.0]):
             raise ArthrosplatError(
-                f"{path}: key camera_matrix must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), got {K.tolist()}"
+                f"{path}: key {matrix_key} must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), got {K.tolist()}"
             )
         data: dict[str, Any] = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2] + 0.5, "cy": K[1, 2] + 0.5}
         for key, ours in (("image_width", "width"), ("image_height", "height")):
             size = storage.getNode(key)
             if not size.empty():
                 data[ours] = size.real() if size.isReal() or size.isInt() else size.string()
-        node = storage.getNode("distortion_coefficients")
+        node = storage.getNode(distortion_key)
         if not node.empty():
             coefficients = node.mat()
             data["distortion"] = [] if coefficients is None else coefficients.ravel().tolist()
@@ -492,7 +518,7 @@ def _opencv_storage_fields(path: Path) -> dict[str, Any]:
             data["distortion_model"] = model.string()
         elif not storage.getNode("fisheye_model").empty() and storage.getNode("fisheye_model").real() != 0:
             data["distortion_model"] = "fisheye"
-        return data
+        return data, (matrix_key, distortion_key)
     finally:
         storage.release()
 
