@@ -90,6 +90,8 @@ class Board:
         """The ``cv2.aruco.CharucoBoard`` (ChArUco boards only)."""
         import cv2
 
+        if self.marker_mm is None:
+            raise ArthrosplatError("a chessboard has no ArUco markers")
         dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
         return cv2.aruco.CharucoBoard((self.cols, self.rows), self.square_mm, self.marker_mm, dictionary)
 

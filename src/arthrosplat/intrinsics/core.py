@@ -309,8 +309,8 @@ def fit(views: list[View], board: Board, model: str, size: tuple[int, int]) -> F
                 [o.reshape(-1, 1, 3) for o in objects],
                 [p.reshape(-1, 1, 2) for p in images],
                 size,
-                None,
-                None,
+                np.zeros((3, 3)),  # outputs: without CALIB_USE_INTRINSIC_GUESS OpenCV initialises them
+                np.zeros(4),
                 flags=flags,
                 criteria=_CRITERIA,
             )
@@ -320,8 +320,8 @@ def fit(views: list[View], board: Board, model: str, size: tuple[int, int]) -> F
                 [o.astype(np.float32) for o in objects],
                 [p.astype(np.float32) for p in images],
                 size,
-                None,
-                None,
+                np.zeros((3, 3)),
+                np.zeros(5),
                 flags=0,
                 criteria=_CRITERIA,
             )
