@@ -17,7 +17,16 @@ import pytest
 from arthrosplat.camera import Camera
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.intrinsics.board import Board, parse_squares
-from arthrosplat.intrinsics.core import MIN_FRAMES, calibrate_camera, intrinsic_sigma
+from arthrosplat.intrinsics.core import (
+    MAX_RMS_PX,
+    MIN_FRAMES,
+    View,
+    _refuse_poor,
+    calibrate_camera,
+    intrinsic_sigma,
+    rim_margin_px,
+    usable_views,
+)
 from arthrosplat.intrinsics.synthetic import BoardRenderer, spread_poses
 from arthrosplat.io import write_image
 
@@ -116,6 +125,41 @@ def test_video_without_a_board_is_refused(tmp_path):
         write_image(folder / f"{i}.png", image)
     with pytest.raises(ArthrosplatError, match=r"no ChArUco board 9x7 found in any of the 6 frames .*--dictionary"):
         calibrate_camera(folder, CHARUCO, "pinhole")
+
+
+def test_large_residual_and_uncertain_focal_length_are_refused(pinhole_views):
+    calibration = calibrate_camera(pinhole_views, CHARUCO, "pinhole")
+    fit, coverage = calibration.fit, calibration.coverage
+    _refuse_poor(fit, coverage, len(calibration.views))  # the good calibration passes
+    good_residuals, good_sigma = fit.residuals, fit.sigma.copy()
+    fit.residuals = [r * (1.5 * MAX_RMS_PX / fit.rms_px) for r in good_residuals]
+    with pytest.raises(ArthrosplatError, match=r"reprojection error 1.50 px RMS \(limit 1 px\).*--model fisheye"):
+        _refuse_poor(fit, coverage, len(calibration.views))
+    fit.residuals, fit.sigma = good_residuals, good_sigma
+    fit.sigma[1] = 0.01 * fit.K[1, 1]
+    with pytest.raises(ArthrosplatError, match=r"focal length is not determined: fy = 42\d\.\d ± 4\.2 px \(1\.00%"):
+        _refuse_poor(fit, coverage, len(calibration.views))
+
+
+def test_views_off_the_field_stop_blurred_or_repeated_are_skipped():
+    """Corners outside the disc or on its rim are dropped; a blurred view and a near-repeat are skipped."""
+    i, j = np.meshgrid(np.arange(8), np.arange(6))
+    grid = np.stack([200 + 25.0 * i.ravel(), 150 + 25.0 * j.ravel()], axis=1)  # 48 corners, x 200..375
+    ids = np.arange(48)
+    views = [
+        View(0, ids, grid, sharpness=100.0),
+        View(1, ids, grid + 0.5, sharpness=100.0),  # the same view, 0.7 px on: a near-repeat
+        View(2, ids, grid + [30.0, 0.0], sharpness=100.0),
+        View(3, ids, grid + [60.0, 0.0], sharpness=10.0),  # blurred
+        View(4, ids, grid + [250.0, 0.0], sharpness=100.0),  # x 450..625: mostly outside the disc
+        View(5, ids, grid + [290.0, 0.0], sharpness=100.0),  # x 490..665: under 12 corners inside
+    ]
+    disc = np.hypot(np.arange(640) + 0.5 - 320, np.arange(480)[:, None] + 0.5 - 240) < 200
+    kept = usable_views(views, CHARUCO, disc)
+    assert [v.index for v in kept] == [0, 2, 4]
+    assert len(kept[0].ids) == len(kept[1].ids) == 48 and kept[0].cells
+    off_centre = np.hypot(kept[2].pixels[:, 0] + 0.5 - 320, kept[2].pixels[:, 1] + 0.5 - 240)
+    assert 12 <= len(kept[2].ids) < 48 and off_centre.max() < 200 - rim_margin_px(640, 480) + 1
 
 
 def test_fit_of_the_wrong_board_geometry_is_not_silently_accepted(pinhole_views):

@@ -400,7 +400,7 @@ def pose_of(view: View, board: Board, result: Fit) -> np.ndarray:
         normalised = cv2.fisheye.undistortPoints(pixels, result.K, result.D)
     else:
         normalised = cv2.undistortPoints(pixels, result.K, result.D)
-    ok, rvec, _ = cv2.solvePnP(board.corner_points()[view.ids], normalised, np.eye(3), None)
+    _, rvec, _ = cv2.solvePnP(board.corner_points()[view.ids], normalised, np.eye(3), None)
     normal = cv2.Rodrigues(rvec)[0][:, 2]
     return normal if normal[2] > 0 else -normal
 
