@@ -25,6 +25,7 @@ from arthrosplat.intrinsics.core import (
     calibrate_camera,
     intrinsic_sigma,
     rim_margin_px,
+    select_views,
     usable_views,
 )
 from arthrosplat.intrinsics.synthetic import BoardRenderer, spread_poses
@@ -67,6 +68,8 @@ def assert_goals(found: Camera, truth: Camera, rms_px: float) -> None:
 def test_pinhole_board_video_recovers_the_camera(pinhole_views):
     calibration = calibrate_camera(pinhole_views, CHARUCO, "pinhole")
     assert_goals(calibration.camera, PINHOLE, calibration.fit.rms_px)
+    stop = calibration.field_of_view.circle  # the picture's disc, found on the board video itself
+    assert calibration.field_of_view.kind == "circle" and abs(stop.radius - FOV_RADIUS) < 3
     # The lens as a whole (principal point included): rays land within 0.5 px of the truth in the field stop.
     rays = PINHOLE.without_distortion().pixel_rays()[::20, ::20].reshape(-1, 3)
     inside = np.hypot(*(PINHOLE.project_rays(rays) - [PINHOLE.cx, PINHOLE.cy]).T) < FOV_RADIUS - 20
@@ -139,6 +142,17 @@ def test_large_residual_and_uncertain_focal_length_are_refused(pinhole_views):
     fit.sigma[1] = 0.01 * fit.K[1, 1]
     with pytest.raises(ArthrosplatError, match=r"focal length is not determined: fy = 42\d\.\d ± 4\.2 px \(1\.00%"):
         _refuse_poor(fit, coverage, len(calibration.views))
+
+
+def test_selection_prefers_new_cells_then_new_tilts():
+    views = [
+        View(0, np.arange(12), np.zeros((12, 2)), cells=frozenset({1, 2, 3}), tilt_bin=(2, 0)),
+        View(1, np.arange(12), np.zeros((12, 2)), cells=frozenset({1, 2, 3}), tilt_bin=(2, 0)),
+        View(2, np.arange(12), np.zeros((12, 2)), cells=frozenset({1, 2, 3}), tilt_bin=(3, 1)),
+        View(3, np.arange(12), np.zeros((12, 2)), cells=frozenset({7, 8}), tilt_bin=(2, 0)),
+    ]
+    assert [v.index for v in select_views(views, 2, use_tilt=False)] == [0, 3]
+    assert [v.index for v in select_views(views, 3, use_tilt=True)] == [0, 2, 3]
 
 
 def test_views_off_the_field_stop_blurred_or_repeated_are_skipped():
