@@ -134,7 +134,9 @@ class Board:
                 return None
             return ids.ravel().astype(np.int64), corners.reshape(-1, 2).astype(np.float64)
         pattern = (self.cols - 1, self.rows - 1)
-        found, corners = cv2.findChessboardCornersSB(gray, pattern, flags=cv2.CALIB_CB_EXHAUSTIVE)
+        # The default search: CALIB_CB_EXHAUSTIVE finds no more on board videos and is ~7x slower (0.8 s a
+        # 640x480 frame), which a video with long stretches without the board would pay on every frame.
+        found, corners = cv2.findChessboardCornersSB(gray, pattern)
         if not found:
             return None
         window = (_SUBPIX_HALF_WINDOW, _SUBPIX_HALF_WINDOW)
