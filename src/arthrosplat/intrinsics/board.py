@@ -134,8 +134,8 @@ class Board:
                 return None
             return ids.ravel().astype(np.int64), corners.reshape(-1, 2).astype(np.float64)
         pattern = (self.cols - 1, self.rows - 1)
-        # The default search: CALIB_CB_EXHAUSTIVE finds no more on board videos and is ~7x slower (0.8 s a
-        # 640x480 frame), which a video with long stretches without the board would pay on every frame.
+        # The default search finds all 14 views of the tests' chessboard video; CALIB_CB_EXHAUSTIVE is ~7x
+        # slower (0.8 s a 640x480 frame), paid on every frame of a video's stretches without the board.
         found, corners = cv2.findChessboardCornersSB(gray, pattern)
         if not found:
             return None
