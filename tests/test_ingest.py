@@ -26,7 +26,7 @@ from arthrosplat.ingest import (
 )
 from arthrosplat.ingest.mask import brightness_statistic
 from arthrosplat.ingest.source import FrameRange, natural_key
-from arthrosplat.io import read_image, write_image
+from arthrosplat.io import read_image, write_image, write_json
 from arthrosplat.run import RunPaths
 
 from conftest import DISC, default_camera, scope_frames, write_camera, write_folder
@@ -423,8 +423,7 @@ def test_rerun_is_skipped_unless_something_changed(tmp_path: Path, folder_input)
     conf = IngestConfig(str(folder), str(camera), frames="0:6", long_side=80)
     assert main(conf, paths)["skipped"] is False
     later = paths.stage_record("slam")
-    later.parent.mkdir(parents=True, exist_ok=True)
-    later.write_text("{}")
+    write_json(later, {})  # as the project writes a record: one the user put there is never deleted
     assert main(conf, paths)["skipped"] is True
     assert later.exists()
     assert main(conf, paths, force=True)["skipped"] is False
