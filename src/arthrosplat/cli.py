@@ -37,6 +37,7 @@ _COMMAND_MODULES = (
     "arthrosplat.viewer.cli",
     "arthrosplat.evaluate.cli",
     "arthrosplat.evaluate.command",
+    "arthrosplat.export.cli",
     "arthrosplat.batch.cli",
 )
 
