@@ -150,3 +150,29 @@ def test_ingest_command_writes_a_run(capsys: pytest.CaptureFixture, tmp_path: Pa
     code, out, _ = in_process(capsys, "-q", "ingest", str(tmp_path / "seq" / "frames"), "--out", str(tmp_path / "run"),
                               "--long-side", "32", "--frames", "1:")
     assert code == 0 and "ingest already finished" in out
+
+
+def _into_a_closed_pipe(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    """``arthrosplat ARGS | head -c 0``, made deterministic: the reader is gone before the CLI writes."""
+    script = Path(sys.executable).with_name("arthrosplat")
+    command = [str(script)] if script.is_file() else [sys.executable, "-m", "arthrosplat"]
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        return subprocess.run([*command, *args], cwd=cwd, stdout=write_end, stderr=subprocess.PIPE, text=True,
+                              timeout=180)
+    finally:
+        os.close(write_end)
+
+
+def test_a_closed_pipe_ends_quietly(tmp_path: Path) -> None:
+    """`arthrosplat measure … | head` must not end in a BrokenPipeError trace or an error line (it blamed
+    the --out file): the reader chose to stop. Status 141 (128 + SIGPIPE), as for any writer a pipe stopped."""
+    from arthrosplat.splat.ply import write_gaussian_ply
+
+    write_gaussian_ply(tmp_path / "run" / "splat.ply", np.zeros((4, 3)), np.tile([1.0, 0, 0, 0], (4, 1)),
+                       np.zeros((4, 3)), np.zeros(4), np.zeros((4, 1, 3)), np.zeros((4, 0, 3)))
+    result = _into_a_closed_pipe("export", "run", "--format", "ply", "--out", "model.ply", cwd=tmp_path)
+    assert result.stderr == ""
+    assert result.returncode == 141
+    assert (tmp_path / "model.ply").is_file()  # the work was done; only its report had no reader

@@ -66,7 +66,28 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Exit status when the reader of stdout went away (``measure | head``): 128 + SIGPIPE, what a shell
+#: reports for a writer that a closed pipe stopped.
+EXIT_CLOSED_PIPE = 128 + 13
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; a closed stdout (the reader of a pipe exited) ends it quietly with 141."""
+    try:
+        try:
+            return _main(argv)
+        finally:
+            # Flushed here, not at interpreter exit, where a closed pipe would print a trace.
+            sys.stdout.flush()
+    except BrokenPipeError:
+        # Nothing more can be said on stdout: point it at /dev/null so the exit's flush is silent.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return EXIT_CLOSED_PIPE
+
+
+def _main(argv: Sequence[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if _global_flag(argv, "-q", "--quiet"):
         # Before any stage module (and tqdm with it) is imported: tqdm reads this once.
@@ -86,6 +107,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"arthrosplat {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        raise  # the reader of stdout stopped: not an error (see main)
     except (KeyboardInterrupt, Terminated) as exc:
         what = "terminated" if isinstance(exc, Terminated) else "interrupted"
         print(f"arthrosplat {args.command}: {what}; finished artefacts are kept, rerun to resume", file=sys.stderr)
