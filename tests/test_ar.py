@@ -382,6 +382,24 @@ def test_cli_measure_calibrate_pairs_json(ligament_run, tmp_path):
     assert code == 2 and "--from" in err
 
 
+def test_cli_landmark_prints_one_line_and_writes_the_tracks(ligament_run, tmp_path):
+    """A landmark's track has one entry per frame (397 lines of JSON on a real run): it goes to
+    RUN/ar/landmark_tracks.json, and the terminal gets one line."""
+    paths = fresh_run(tmp_path, ligament_run[0])
+    code, out, err = run_cli("-q", "landmark", str(paths.root), "--frame", "0", "--at", "100,80", "--name", "tip")
+    assert code == 0, err
+    tracks_file = paths.ar_dir / "landmark_tracks.json"
+    assert out.count("\n") == 1 and "landmark tip at (" in out and "visible in 5 of 5" in out, out
+    assert str(tracks_file) in out
+    tracks = json.loads(tracks_file.read_text())
+    assert len(tracks["frames"]) == 5 and len(tracks["landmarks"]["tip"]["uv"]) == 5
+    code, out, err = run_cli("-q", "landmark", str(paths.root), "--frame", "2", "--at", "90,70", "--name", "base",
+                             "--json")
+    assert code == 0, err
+    assert json.loads(out)["landmark"]["name"] == "base"
+    assert sorted(json.loads(tracks_file.read_text())["landmarks"]) == ["base", "tip"]
+
+
 def test_cli_annotate_and_landmark(ligament_run, tmp_path):
     base, member = ligament_run
     paths = fresh_run(tmp_path, base)
@@ -404,7 +422,8 @@ def test_cli_annotate_and_landmark(ligament_run, tmp_path):
     assert code == 0, err
     assert json.loads(out)["method"] == "grabcut"
     assert [r["name"] for r in ArRun(paths).labels()] == ["acl", "acl2"]
-    code, out, err = run_cli("-q", "landmark", str(paths.root), "--frame", "0", "--at", "100,80", "--name", "tip")
+    code, out, err = run_cli("-q", "landmark", str(paths.root), "--frame", "0", "--at", "100,80", "--name", "tip",
+                             "--json")
     assert code == 0, err
     assert len(json.loads(out)["track"]["visible"]) == 5
     code, _, err = run_cli("annotate", str(paths.root), "--frame", "0", "--points", "1,2,3", "--name", "x")

@@ -106,14 +106,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "landmark",
         help="anchor a named 3D landmark at a pixel and project it into every frame",
         description=(
-            "Pick the visible surface at a pixel, store it as landmark NAME (RUN/ar/landmarks.json) and "
-            "print its input-pixel position and visibility in every registered frame as JSON."
+            "Pick the visible surface at a pixel, store it as landmark NAME (RUN/ar/landmarks.json), write every "
+            "landmark's input-pixel position and visibility in every registered frame to "
+            "RUN/ar/landmark_tracks.json and print a one-line summary (--json: the landmark and its track as JSON)."
         ),
     )
     _run_argument(landmark)
     landmark.add_argument("--frame", type=int, required=True, help="input frame index")
     landmark.add_argument("--at", dest="uv", metavar="U,V", required=True, help="pixel of the landmark, input pixels")
     landmark.add_argument("--name", required=True, help="landmark name (letters, digits, _ - .)")
+    landmark.add_argument(
+        "--json", action="store_true", help="print the landmark and its track in every frame as JSON instead"
+    )
     landmark.set_defaults(func=run_landmark)
 
 
@@ -292,12 +296,31 @@ def run_landmark(args: argparse.Namespace) -> int:
 
 def _run_landmark(args: argparse.Namespace) -> int:
     from arthrosplat.ar.measure import parse_uv
+    from arthrosplat.ar.records import ar_lock
+    from arthrosplat.io import write_json
 
     session = _session(args)
     record = session.landmark_at(args.name, args.frame, parse_uv(args.uv, "--at"))
     tracks = session.landmark_tracks()
-    _print({"landmark": record, "frames": tracks["frames"], "track": tracks["landmarks"][args.name]})
+    track = tracks["landmarks"][args.name]
+    # A track is one entry per registered frame: hundreds of lines, for a file rather than the terminal.
+    tracks_file = session.paths.ar_dir / LANDMARK_TRACKS_NAME
+    with ar_lock(session.paths):  # taking it clears RUN/ar's temp files: write only while holding it
+        write_json(tracks_file, tracks)
+    if args.json:
+        _print({"landmark": record, "frames": tracks["frames"], "track": track})
+        return 0
+    x, y, z = record["point"]
+    sigma = f" ± {record['sigma']:.3g}" if record.get("sigma") else ""
+    print(
+        f"landmark {args.name} at ({x:.4g}, {y:.4g}, {z:.4g}){sigma} (world, run units), visible in "
+        f"{sum(track['visible'])} of {len(tracks['frames'])} registered frames; tracks: {tracks_file}"
+    )
     return 0
+
+
+#: Every landmark's track (input pixel and visibility per registered frame), in ``RUN/ar/``.
+LANDMARK_TRACKS_NAME = "landmark_tracks.json"
 
 
 def _writer_lock(args: argparse.Namespace):
