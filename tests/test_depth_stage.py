@@ -188,3 +188,54 @@ def test_stage_fills_holes_and_marks_them_in_the_confidence(tmp_path):
         assert entry["filled_share"] > 0
         assert entry["measured_share"] + entry["filled_share"] == pytest.approx(entry["valid_share"])
     assert summary["fill_radius"] == conf.fill_radius and summary["min_confidence"] == conf.min_confidence
+
+
+@pytest.mark.parametrize(("model_flag", "other_flag"), [("--model", "--depth-model"), ("--depth-model", "--model ")])
+def test_the_fallback_to_stereo_is_one_short_warning_naming_the_commands_flag(tmp_path, caplog, model_flag,
+                                                                              other_flag):
+    """`auto` without weights: one WARNING line (not a 1 226-character INFO), naming the option of the command
+    that runs (`depth --model`, `reconstruct --depth-model`) and the hub CLI that huggingface_hub installs."""
+    import logging
+
+    from arthrosplat.depth.stage import DepthConfig, make_estimator
+    from arthrosplat.depth.stereo import StereoEstimator
+
+    with caplog.at_level(logging.INFO, logger="arthrosplat"):
+        chosen = make_estimator(DepthConfig(estimator="auto", model=str(tmp_path / "none")), model_flag)
+    assert isinstance(chosen, StereoEstimator)
+    shown = [r for r in caplog.records if r.levelno >= logging.INFO]
+    assert [r.levelname for r in shown] == ["WARNING"]
+    line = shown[0].getMessage()
+    assert "\n" not in line and len(line) < 300, line
+    assert f"{model_flag} DIR" in line and other_flag not in line
+    assert "`hf download " in line and "huggingface-cli" not in line
+
+
+def test_reconstruct_names_its_own_depth_model_flag(tmp_path, monkeypatch, capsys):
+    """`reconstruct` calls Depth Anything's weights `--depth-model`: its depth stage is told so."""
+    import arthrosplat.depth.stage as depth_stage
+    import arthrosplat.ingest.stage as ingest_stage
+    import arthrosplat.slam.stage as slam_stage
+    from arthrosplat.cli import main as cli
+    from arthrosplat.errors import ArthrosplatError
+
+    def depth_main(conf, paths, *, force=False, model_flag="--model"):
+        raise ArthrosplatError(f"the depth stage was given {model_flag}")
+
+    monkeypatch.setattr(ingest_stage, "main", lambda *args, **kwargs: {"skipped": True})
+    monkeypatch.setattr(slam_stage, "main", lambda *args, **kwargs: {"skipped": True})
+    monkeypatch.setattr(depth_stage, "main", depth_main)
+    (tmp_path / "video.mp4").write_bytes(b"")
+    (tmp_path / "camera.json").write_text("{}")
+    code = cli(["reconstruct", str(tmp_path / "video.mp4"), "--camera", str(tmp_path / "camera.json"),
+                "--out", str(tmp_path / "run")])
+    assert code == 2
+    assert "the depth stage was given --depth-model" in capsys.readouterr().err
+
+
+def test_a_missing_model_error_names_the_hf_cli(tmp_path):
+    from arthrosplat.depth.anything import weights_help
+
+    text = weights_help(str(tmp_path / "none"), "--depth-model")
+    assert "`hf download " in text and "huggingface-cli" not in text
+    assert "--depth-model DIR" in text and "--model DIR" not in text.replace("--depth-model DIR", "")

@@ -124,7 +124,7 @@ def reconstruct(
     mains = {
         "ingest": lambda: ingest_main(ingest_conf, paths, force=force, force_out=force_out),
         "slam": lambda: slam_main(slam_conf, paths, force=force),
-        "depth": lambda: depth_main(depth_conf, paths, force=force),
+        "depth": lambda: depth_main(depth_conf, paths, force=force, model_flag="--depth-model"),
         "splat": lambda: splat_main(train_conf, paths, force=force, on_step=on_step),
     }
     inputs = [Path(p) for p in (ingest_conf.input, ingest_conf.camera, ingest_conf.mask) if p]

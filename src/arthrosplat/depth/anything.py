@@ -21,16 +21,18 @@ from arthrosplat.extras import optional_imports
 log = logging.getLogger(__name__)
 
 
-def weights_help(model: str) -> str:
-    """The instructions for providing Depth Anything weights (part of every loading error)."""
+def weights_help(model: str, model_flag: str = "--model") -> str:
+    """The instructions for providing Depth Anything weights (part of every loading error);
+    ``model_flag`` is the option of the command that runs (``depth --model``, ``reconstruct
+    --depth-model``)."""
     return (
         f"no Depth Anything weights at {model!r}. Provide them in one of two ways: "
         f"(1) a local folder holding the model and its image processor saved with `save_pretrained` "
         f"(on a machine with internet: `from transformers import AutoModelForDepthEstimation, "
         f"AutoImageProcessor; m = '{DEFAULT_MODEL}'; AutoModelForDepthEstimation.from_pretrained(m)"
         f".save_pretrained('DIR'); AutoImageProcessor.from_pretrained(m).save_pretrained('DIR')`, "
-        f"then pass --model DIR), or (2) a hub id already in the Hugging Face cache "
-        f"(`huggingface-cli download {DEFAULT_MODEL}`, then --model {DEFAULT_MODEL}); "
+        f"then pass {model_flag} DIR), or (2) a hub id already in the Hugging Face cache "
+        f"(`hf download {DEFAULT_MODEL}`, then {model_flag} {DEFAULT_MODEL}); "
         f"or run with --estimator stereo, which needs no weights"
     )
 
@@ -52,13 +54,20 @@ class DepthAnythingEstimator:
         device: ``"auto"``, ``"cpu"``, ``"cuda"`` or any torch device string.
         batch_size: images per forward pass.
         allow_download: let ``transformers`` fetch a hub id that is not cached.
+        model_flag: the option that gave ``model``, named in the errors.
     """
 
     name = "depth-anything"
     output: Output = "disparity"
 
     def __init__(
-        self, model: str = DEFAULT_MODEL, *, device: str = "auto", batch_size: int = 4, allow_download: bool = False
+        self,
+        model: str = DEFAULT_MODEL,
+        *,
+        device: str = "auto",
+        batch_size: int = 4,
+        allow_download: bool = False,
+        model_flag: str = "--model",
     ) -> None:
         import torch
 
@@ -71,13 +80,15 @@ class DepthAnythingEstimator:
         local = Path(self.model_id).expanduser()
         source = str(local) if local.is_dir() else self.model_id
         if not local.is_dir() and (local.is_absolute() or self.model_id.startswith((".", "~"))):
-            raise ArthrosplatError(f"model folder {self.model_id} does not exist; " + weights_help(self.model_id))
+            raise ArthrosplatError(
+                f"model folder {self.model_id} does not exist; " + weights_help(self.model_id, model_flag)
+            )
         try:
             self.processor = AutoImageProcessor.from_pretrained(source, local_files_only=not allow_download)
             self.model = AutoModelForDepthEstimation.from_pretrained(source, local_files_only=not allow_download)
         except (OSError, ValueError) as exc:
             raise ArthrosplatError(
-                weights_help(self.model_id) + f" (loading said: {str(exc).splitlines()[0]})"
+                weights_help(self.model_id, model_flag) + f" (loading said: {str(exc).splitlines()[0]})"
             ) from None
         self.model.to(self.device).eval()
         self._torch = torch

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from arthrosplat.camera import Camera
-from arthrosplat.depth.config import ESTIMATORS, DepthConfig, StereoConfig  # noqa: F401 - DepthConfig, StereoConfig re-exported
+from arthrosplat.depth.config import DEFAULT_MODEL, ESTIMATORS, DepthConfig, StereoConfig  # noqa: F401 - DepthConfig, StereoConfig re-exported
 from arthrosplat.depth.estimator import DepthEstimator, DepthPrediction, KeyframeViews, sample_bilinear
 from arthrosplat.depth.fill import fill_depth
 from arthrosplat.depth.normals import d2nt_normals, smooth_inverse_depth
@@ -29,8 +29,10 @@ FILL_SHARE = 0.9
 FULL_SUPPORT = 4.0
 
 
-def make_estimator(conf: DepthConfig) -> DepthEstimator:
-    """The estimator ``conf`` asks for; ``auto`` falls back to stereo (logged) when weights are missing."""
+def make_estimator(conf: DepthConfig, model_flag: str = "--model") -> DepthEstimator:
+    """The estimator ``conf`` asks for; ``auto`` falls back to stereo (one WARNING line) when Depth
+    Anything does not load. ``model_flag``: the option of the running command that sets
+    ``conf.model`` (``depth --model``, ``reconstruct --depth-model``), named in the messages."""
     if conf.estimator not in ESTIMATORS:
         raise ArthrosplatError(f"unknown depth estimator {conf.estimator!r}; choose one of {', '.join(ESTIMATORS)}")
     if conf.estimator == "stereo":
@@ -39,12 +41,23 @@ def make_estimator(conf: DepthConfig) -> DepthEstimator:
 
     try:
         return DepthAnythingEstimator(
-            conf.model, device=conf.device, batch_size=conf.batch_size, allow_download=conf.allow_download
+            conf.model,
+            device=conf.device,
+            batch_size=conf.batch_size,
+            allow_download=conf.allow_download,
+            model_flag=model_flag,
         )
     except ArthrosplatError as exc:
         if conf.estimator == "depth-anything":
             raise
-        log.info("depth: Depth Anything is not available (%s); using the weight-free stereo estimator", exc)
+        log.debug("depth: Depth Anything did not load: %s", exc)
+        log.warning(
+            "depth: Depth Anything could not load %r, using the weight-free stereo estimator "
+            "(weights: %s DIR or `hf download %s`; --debug says why; --estimator stereo skips the try)",
+            conf.model,
+            model_flag,
+            DEFAULT_MODEL,
+        )
         return StereoEstimator(conf.stereo)
 
 
@@ -198,7 +211,12 @@ def compute_depth(views: KeyframeViews, estimator: DepthEstimator, conf: DepthCo
 
 
 def main(
-    conf: DepthConfig, paths: RunPaths, *, force: bool = False, estimator: DepthEstimator | None = None
+    conf: DepthConfig,
+    paths: RunPaths,
+    *,
+    force: bool = False,
+    estimator: DepthEstimator | None = None,
+    model_flag: str = "--model",
 ) -> dict[str, Any]:
     """Run the depth stage on a run folder; returns the summary written to ``RUN/depth/summary.json``.
 
@@ -206,6 +224,7 @@ def main(
     :class:`DepthEstimator` instead of the one ``conf.estimator`` names (its ``name`` goes into
     the stage record and the summary), e.g. a model of one's own. The estimator is built (its
     weights loaded) before any record is removed, so missing weights leave the run as it was.
+    ``model_flag``: the calling command's option for ``conf.model``, named in the messages.
     """
     config = asdict(conf)
     if estimator is not None:
@@ -216,7 +235,7 @@ def main(
         paths,
         force=force,
         record_config=config,
-        prepare=lambda: estimator if estimator is not None else make_estimator(conf),
+        prepare=lambda: estimator if estimator is not None else make_estimator(conf, model_flag),
         execute=lambda chosen: _depth(conf, paths, chosen),
     )
 
