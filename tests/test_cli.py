@@ -176,3 +176,25 @@ def test_a_closed_pipe_ends_quietly(tmp_path: Path) -> None:
     assert result.stderr == ""
     assert result.returncode == 141
     assert (tmp_path / "model.ply").is_file()  # the work was done; only its report had no reader
+
+
+@pytest.mark.parametrize("command", ["phantom", "demo"])
+def test_a_failed_phantom_leaves_no_folder_behind(capsys: pytest.CaptureFixture, tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch, command: str) -> None:
+    """A phantom that fails after creating its output (here: its camera path cannot be planned) takes
+    back the folders it made, parents included; a folder that was there before stays."""
+    import arthrosplat.phantom.motion as motion
+    from arthrosplat.errors import ArthrosplatError
+
+    def cannot_plan(*args: object, **kwargs: object) -> None:
+        raise ArthrosplatError("no camera path fits the knee")
+
+    monkeypatch.setattr(motion, "plan_trajectory", cannot_plan)
+    new = tmp_path / "new" / "out"
+    code, _, err = in_process(capsys, command, str(new), "--frames", "4")
+    assert_one_line_error(code, err, "no camera path fits the knee")
+    assert not (tmp_path / "new").exists()
+    existing = tmp_path / "existing"
+    existing.mkdir()
+    code, _, err = in_process(capsys, command, str(existing), "--frames", "4")
+    assert code == 2 and existing.is_dir()

@@ -203,6 +203,7 @@ def run_demo(args: argparse.Namespace) -> int:
     from arthrosplat.depth.stage import DepthConfig
     from arthrosplat.errors import ArthrosplatError
     from arthrosplat.ingest.stage import IngestConfig
+    from arthrosplat.outputs import removed_if_failed
     from arthrosplat.phantom import PhantomConfig, generate, generate_or_reuse
     from arthrosplat.run import RunPaths
     from arthrosplat.slam.config import SlamConfig
@@ -213,10 +214,12 @@ def run_demo(args: argparse.Namespace) -> int:
     out = Path(args.dir)
     phantom_dir = out / "phantom"
     conf = PhantomConfig(frames=args.frames, seed=args.seed, motion=args.motion)
-    if args.force:
-        generate(phantom_dir, conf)
-    elif generate_or_reuse(phantom_dir, conf)[1]:
-        print(f"demo: reusing the phantom in {phantom_dir}")
+    # A phantom that fails takes back the folders it made; a finished one stays for the run to resume.
+    with removed_if_failed(out), removed_if_failed(phantom_dir):
+        if args.force:
+            generate(phantom_dir, conf)
+        elif generate_or_reuse(phantom_dir, conf)[1]:
+            print(f"demo: reusing the phantom in {phantom_dir}")
     ingest_conf = IngestConfig(input=str(phantom_dir / "video.mp4"), camera=str(phantom_dir / "camera.json"))
     summary = reconstruct(
         ingest_conf, SlamConfig(), DepthConfig(), TrainConfig(), RunPaths(out / "run"), force=args.force

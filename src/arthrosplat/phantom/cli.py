@@ -81,6 +81,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from arthrosplat.errors import ArthrosplatError
+    from arthrosplat.outputs import removed_if_failed
     from arthrosplat.phantom import PhantomConfig, generate
 
     distortion: tuple[float, ...] = ()
@@ -104,7 +105,8 @@ def run(args: argparse.Namespace) -> int:
         blurred_frames=args.blurred_frames,
         texture=args.texture,
     )
-    summary = generate(args.out, conf)
+    with removed_if_failed(args.out):
+        summary = generate(args.out, conf)
     motion = summary["motion"]
     print(
         f"phantom: {summary['frames']} frames {args.width}x{args.height} @ {args.fps:g} fps, motion "
