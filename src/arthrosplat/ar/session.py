@@ -993,9 +993,8 @@ class ArRun:
         import shutil
         import tempfile
 
-        from tqdm import tqdm
-
         from arthrosplat.io import atomic_dir
+        from arthrosplat.progress import progress_bar
 
         record = self.label(name) if record is None else record
         ids = self.label_ids(record)
@@ -1027,7 +1026,7 @@ class ArRun:
                 )
             with ar_lock(self.paths):
                 with atomic_dir(folder) as tmp:
-                    for index, mask in tqdm(
+                    for index, mask in progress_bar(
                         zip(indices, masks), total=len(indices), desc=f"masks {name}", unit="frame"
                     ):
                         write_image(tmp / f"{int(index):06d}.png", mask.astype(np.uint8) * 255)

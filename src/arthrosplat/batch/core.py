@@ -193,10 +193,9 @@ def run_batch(sequences: list[Sequence], root: Path, options: BatchOptions) -> d
     import os
     import socket
 
-    from tqdm import tqdm
-
     from arthrosplat.batch.summary import write_summary
     from arthrosplat.errors import ArthrosplatError
+    from arthrosplat.progress import progress_bar
 
     try:
         import ray
@@ -234,7 +233,7 @@ def run_batch(sequences: list[Sequence], root: Path, options: BatchOptions) -> d
         pending = {
             task.remote(seq.to_dict(), str(root), argvs[seq.name], options.force, threads, call): seq for seq in todo
         }
-        with tqdm(total=len(sequences), initial=len(skipped), unit="seq", desc="batch") as bar:
+        with progress_bar(total=len(sequences), initial=len(skipped), unit="seq", desc="batch") as bar:
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=1, timeout=POLL_SECONDS)
                 for ref in done:

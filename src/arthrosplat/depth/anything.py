@@ -116,11 +116,11 @@ class DepthAnythingEstimator:
 
     def estimate(self, views: KeyframeViews) -> list[DepthPrediction]:
         """Disparity for every keyframe; confidence is 1 inside the field of view (the network gives none)."""
-        from tqdm import tqdm
+        from arthrosplat.progress import progress_bar
 
         predictions = []
         confidence = views.mask.astype(np.float32)
-        for start in tqdm(range(0, len(views), self.batch_size), desc="depth-anything", unit="batch"):
+        for start in progress_bar(range(0, len(views), self.batch_size), desc="depth-anything", unit="batch"):
             disparity = self.predict(views.images[start : start + self.batch_size])
             predictions += [DepthPrediction(values=d, confidence=confidence.copy()) for d in disparity]
         return predictions

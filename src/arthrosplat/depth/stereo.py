@@ -374,7 +374,7 @@ class StereoEstimator:
 
     def estimate(self, views: KeyframeViews) -> list[DepthPrediction]:
         """Depth and confidence for every keyframe of ``views`` (needs ≥ 2 keyframes)."""
-        from tqdm import tqdm
+        from arthrosplat.progress import progress_bar
 
         cfg = self.config
         count = len(views)
@@ -403,7 +403,7 @@ class StereoEstimator:
             for i in range(count)
         ]
         sweeps = []
-        for i in tqdm(range(count), desc="plane sweep", unit="keyframe"):
+        for i in progress_bar(range(count), desc="plane sweep", unit="keyframe"):
             depth_range = sweep_range(views.sparse_depth[i], cfg.range_margin, None) or global_range
             log.debug(
                 "keyframe %d: sources %s, depth range %.4g..%.4g",

@@ -166,13 +166,12 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
     paths, camera, motion statistics (path length in mm, rotation in degrees, clearance) and
     timing. Same ``conf`` → byte-identical frames, PNGs and ``.npy`` files.
     """
-    from tqdm import tqdm
-
     from arthrosplat.io import write_image, write_json
     from arthrosplat.phantom import transient
     from arthrosplat.phantom.anatomy import build_knee_mesh
     from arthrosplat.phantom.motion import plan_trajectory
     from arthrosplat.phantom.render import Renderer, scope_camera
+    from arthrosplat.progress import progress_bar
     from arthrosplat.video import write_video
 
     conf.validate()
@@ -203,7 +202,7 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
 
     def frames() -> Iterator[np.ndarray]:
         gain = None
-        for index in tqdm(range(conf.frames), desc=f"phantom {conf.motion}", unit="frame"):
+        for index in progress_bar(range(conf.frames), desc=f"phantom {conf.motion}", unit="frame"):
             T = poses[index]
             hits, radiance, kind = sequence.radiance(index)
             brightness = renderer.brightness(radiance)

@@ -32,10 +32,10 @@ from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from arthrosplat.camera import Camera
 from arthrosplat.geometry import invert_pose
+from arthrosplat.progress import progress_bar
 from arthrosplat.slam.bundle import bundle_adjust
 from arthrosplat.slam.config import SlamConfig
 from arthrosplat.slam.multiview import PoseEstimate, estimate_pose, initialise_two_view, project, triangulate_tracks
@@ -521,7 +521,7 @@ def run_slam(
 
     # Pass ``disable`` only to switch the bar off, so that TQDM_DISABLE (the CLI's -q) still applies.
     bar_options = {} if progress else {"disable": True}
-    for i in tqdm(range(len(indices)), desc="slam", unit="frame", **bar_options):
+    for i in progress_bar(range(len(indices)), desc="slam", unit="frame", **bar_options):
         frame = int(indices[i])
         ignore_i = None if ignore is None else ignore[i]
         if conf.exclude_speculars:

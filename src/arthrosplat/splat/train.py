@@ -821,7 +821,7 @@ def train(
     Returns:
         The parameters and a history ``{"steps": [...], "densify": [...], "resumed_from": int}``.
     """
-    from tqdm import tqdm
+    from arthrosplat.progress import progress_bar
 
     if not scene.train:
         raise ArthrosplatError("no training keyframes (all held out?); lower --hold-every or add frames")
@@ -852,7 +852,7 @@ def train(
     }
     end = conf.iterations if stop_after is None else min(conf.iterations, stop_after)
     robust = _robust_mask(conf, state)
-    progress = tqdm(range(start, end), desc="splat", unit="it", initial=start, total=conf.iterations)
+    progress = progress_bar(range(start, end), desc="splat", unit="it", initial=start, total=conf.iterations)
     if on_step is not None:
         on_step(start, params, scene, photometric)
     for step in progress:
