@@ -14,7 +14,7 @@ from typing import Any
 from tqdm import tqdm
 
 
-class _TimedFromFirstStep(tqdm):  # type: ignore[type-arg]  # tqdm's stubs are generic, the class is not
+class _TimedFromFirstStep(tqdm):
     """A tqdm bar whose rate (and so ETA) counts only the steps after the first one it saw done."""
 
     # (steps, time) when a step was first seen completed; a class default, because tqdm's __init__
@@ -36,6 +36,6 @@ class _TimedFromFirstStep(tqdm):  # type: ignore[type-arg]  # tqdm's stubs are g
         return values
 
 
-def progress_bar(iterable: Iterable[Any] | None = None, **options: Any) -> tqdm:  # type: ignore[type-arg]
+def progress_bar(iterable: Iterable[Any] | None = None, **options: Any) -> tqdm:
     """``tqdm(iterable, **options)`` whose ETA appears only once a step has been timed (see the module)."""
     return _TimedFromFirstStep(iterable, **options)
