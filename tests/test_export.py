@@ -95,7 +95,8 @@ def _splat_transform(spz: Path, ply: Path) -> None:
     done = subprocess.run(
         ["npx", "--yes", SPLAT_TRANSFORM, "-w", str(spz), str(ply)], capture_output=True, text=True, timeout=300
     )
-    if done.returncode != 0 and "ENOTFOUND" in done.stderr + done.stdout:
+    offline = ("ENOTFOUND", "EAI_AGAIN", "ECONNREFUSED", "ETIMEDOUT", "ENETUNREACH")
+    if done.returncode != 0 and any(code in done.stderr + done.stdout for code in offline):
         pytest.skip(f"npm could not fetch {SPLAT_TRANSFORM} (no network to the npm registry)")
     assert done.returncode == 0, done.stderr[-2000:]
 
