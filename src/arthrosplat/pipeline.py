@@ -124,7 +124,7 @@ def reconstruct(
     mains = {
         "ingest": lambda: ingest_main(ingest_conf, paths, force=force, force_out=force_out),
         "slam": lambda: slam_main(slam_conf, paths, force=force),
-        "depth": lambda: depth_main(depth_conf, paths, force=force),
+        "depth": lambda: depth_main(depth_conf, paths, force=force, model_flag="--depth-model"),
         "splat": lambda: splat_main(train_conf, paths, force=force, on_step=on_step),
     }
     inputs = [Path(p) for p in (ingest_conf.input, ingest_conf.camera, ingest_conf.mask) if p]
@@ -203,6 +203,7 @@ def run_demo(args: argparse.Namespace) -> int:
     from arthrosplat.depth.stage import DepthConfig
     from arthrosplat.errors import ArthrosplatError
     from arthrosplat.ingest.stage import IngestConfig
+    from arthrosplat.outputs import removed_if_failed
     from arthrosplat.phantom import PhantomConfig, generate, generate_or_reuse
     from arthrosplat.run import RunPaths
     from arthrosplat.slam.config import SlamConfig
@@ -213,10 +214,12 @@ def run_demo(args: argparse.Namespace) -> int:
     out = Path(args.dir)
     phantom_dir = out / "phantom"
     conf = PhantomConfig(frames=args.frames, seed=args.seed, motion=args.motion)
-    if args.force:
-        generate(phantom_dir, conf)
-    elif generate_or_reuse(phantom_dir, conf)[1]:
-        print(f"demo: reusing the phantom in {phantom_dir}")
+    # A phantom that fails takes back the folders it made; a finished one stays for the run to resume.
+    with removed_if_failed(out), removed_if_failed(phantom_dir):
+        if args.force:
+            generate(phantom_dir, conf)
+        elif generate_or_reuse(phantom_dir, conf)[1]:
+            print(f"demo: reusing the phantom in {phantom_dir}")
     ingest_conf = IngestConfig(input=str(phantom_dir / "video.mp4"), camera=str(phantom_dir / "camera.json"))
     summary = reconstruct(
         ingest_conf, SlamConfig(), DepthConfig(), TrainConfig(), RunPaths(out / "run"), force=args.force
