@@ -31,11 +31,10 @@ def test_no_eta_until_a_step_is_timed_and_the_first_step_stays_out_of_it():
 
 
 def test_every_bar_in_src_comes_from_the_factory():
-    """One factory, so every stage's bar behaves alike. ingest/stage.py is still to convert (another
-    engineer's file at the time of writing): it is the one listed exception."""
+    """One factory, so every stage's bar behaves alike."""
     direct = sorted(
         str(path.relative_to(SRC))
         for path in SRC.rglob("*.py")
         if path.name != "progress.py" and re.search(r"^\s*(from tqdm import|import tqdm)", path.read_text(), re.M)
     )
-    assert direct == ["ingest/stage.py"], direct
+    assert direct == [], direct

@@ -251,16 +251,15 @@ def _write_frames(
     Returns the written input indices ``[N]`` int64 and, when ``keep_samples``, ``(input index,
     brightness)`` (``[H, W]`` uint8, native) of up to ``MASK_SAMPLE_FRAMES`` frames spread over the selection.
     """
-    from tqdm import tqdm
-
     from arthrosplat.ingest.mask import channel_max
+    from arthrosplat.progress import progress_bar
 
     spread = np.linspace(0, len(indices) - 1, min(MASK_SAMPLE_FRAMES, len(indices))).round().astype(int)
     sample_indices = {int(indices[p]) for p in spread} if keep_samples else set()
     samples: list[tuple[int, np.ndarray]] = []
     written: list[int] = []
     with atomic_dir(paths.frames_dir) as frames_tmp:
-        for index, image in tqdm(source.read(indices), total=len(indices), desc="ingest", unit="frame"):
+        for index, image in progress_bar(source.read(indices), total=len(indices), desc="ingest", unit="frame"):
             if index in sample_indices:
                 samples.append((index, channel_max(image)))  # all the detector needs, a third of the memory
             write_image(frames_tmp / f"{index:06d}.png", rectifier.apply(image))

@@ -154,16 +154,16 @@ def read_views(video: str | Path, board: Board) -> tuple[list[View], Any, int]:
     field of view (``FieldOfView`` at native resolution) and how many frames were read.
     """
     import cv2
-    from tqdm import tqdm
 
     from arthrosplat.ingest.mask import channel_max, detect_field_of_view
     from arthrosplat.ingest.source import open_source
+    from arthrosplat.progress import progress_bar
 
     source = open_source(video)
     indices = _spread(source.count, MAX_CANDIDATE_FRAMES)
     sampled = {int(indices[i]) for i in _spread(len(indices), _FIELD_SAMPLES)}
     views, brightness = [], []
-    for index, image in tqdm(source.read(indices), total=len(indices), desc="board", unit="frame"):
+    for index, image in progress_bar(source.read(indices), total=len(indices), desc="board", unit="frame"):
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
         if index in sampled:
             brightness.append(channel_max(image))
