@@ -29,6 +29,10 @@ import numpy as np
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.io import read_json, write_json
 
+#: ``--camera auto`` (and a manifest's camera ``auto``): no calibration file; the slam stage
+#: self-calibrates the focal length (docs/slam.md, "--camera auto").
+AUTO_CAMERA = "auto"
+
 _REQUIRED_KEYS = ("width", "height", "fx", "fy", "cx", "cy")
 
 #: The lens models: none, OpenCV's (Brown–Conrady: k1 k2 p1 p2 [k3 [k4 k5 k6]]) and OpenCV's

@@ -31,8 +31,9 @@ MANIFEST_COLUMNS = ("name", "input", "camera")
 class Sequence:
     """One recording of a batch.
 
-    ``input``: video file or image folder (absolute path); ``camera``: its ``camera.json`` or
-    ``None`` for ``reconstruct``'s default lookup; ``gt``: a ground-truth folder as the phantom
+    ``input``: video file or image folder (absolute path); ``camera``: its ``camera.json``,
+    ``"auto"`` (``--camera auto``: the focal length self-calibrated) or ``None`` for
+    ``reconstruct``'s default lookup; ``gt``: a ground-truth folder as the phantom
     writes it (``OUT/gt``) or ``None`` (no evaluation).
     """
 
@@ -161,11 +162,21 @@ def _from_rows(rows: list[dict[str, Any]], manifest: Path) -> list[Sequence]:
             Sequence(
                 name,
                 str(base / source),
-                None if camera is None else str(base / str(camera)),
+                _camera_of(camera, base),
                 None if gt is None else str(base / str(gt)),
             )
         )
     return sequences
+
+
+def _camera_of(camera: Any, base: Path) -> str | None:
+    """A manifest's camera entry: ``None``, ``auto`` (self-calibration, kept as is) or a path
+    relative to the manifest's folder."""
+    from arthrosplat.camera import AUTO_CAMERA
+
+    if camera is None:
+        return None
+    return AUTO_CAMERA if str(camera) == AUTO_CAMERA else str(base / str(camera))
 
 
 def _check_names(names: list[str], inputs: Path) -> None:

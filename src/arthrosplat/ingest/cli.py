@@ -30,7 +30,9 @@ def add_ingest_arguments(parser: argparse.ArgumentParser) -> None:
         help="the intrinsics at the input's native resolution: camera.json, an OpenCV calibration "
         "(.yaml/.yml/.xml: camera_matrix, distortion_coefficients, image_width, image_height) or COLMAP "
         "cameras.txt/cameras.bin (docs/formats.md); default: camera.json beside the video, or inside or "
-        "beside the image folder",
+        "beside the image folder; `auto`: no calibration, the slam stage estimates the focal length from the "
+        "video (principal point at the field-stop centre; refused when the motion cannot determine it, "
+        "docs/slam.md)",
     )
     parser.add_argument(
         "--out",

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from arthrosplat.camera import Camera
+from arthrosplat.camera import AUTO_CAMERA, Camera
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.io import atomic_dir, read_image, read_json, remove_written, write_image, write_json
 from arthrosplat.run import RunPaths, input_identity, prepare_out, run_stage
@@ -45,7 +45,10 @@ class IngestConfig:
 
     Attributes:
         input: video file (mp4/mov/avi/mkv…) or folder of png/jpg images sorted by name.
-        camera: ``camera.json`` with the intrinsics at the input's native resolution.
+        camera: ``camera.json`` with the intrinsics at the input's native resolution, or ``"auto"``:
+            the slam stage self-calibrates the focal length (``slam/autocalib.py``); ingest then
+            writes no ``camera.json``, only the provisional camera in ``frames.json``'s
+            ``intrinsics`` (principal point at the field-stop centre, :func:`provisional_camera`).
         frames: ``"START:STOP[:STEP]"`` over input frame indices, Python slice semantics
             (STOP exclusive, either end may be empty, negative counts from the end); ``None``: all.
         long_side: working resolution's long side in pixels (0 keeps the native size).
@@ -99,7 +102,8 @@ def main(conf: IngestConfig, paths: RunPaths, *, force: bool = False, force_out:
     conf.validate()
     selection = FrameRange.parse(conf.frames)
     source = open_source(conf.input)
-    native = Camera.load(conf.camera)
+    auto = conf.camera == AUTO_CAMERA
+    native = provisional_camera(source.width, source.height) if auto else Camera.load(conf.camera)
     if (native.width, native.height) != (source.width, source.height):
         raise ArthrosplatError(
             f"camera file {conf.camera} is for {native.width}x{native.height} but the input {conf.input} is "
@@ -114,7 +118,12 @@ def main(conf: IngestConfig, paths: RunPaths, *, force: bool = False, force_out:
         match_user_masks(conf.masks, source, indices)  # every input is checked before a record is removed
     rectifier = Rectifier.build(native, conf.long_side, conf.undistort)
     record_config = _record_config(conf, native, source)
-    inputs = [source.path, *source.files, Path(conf.camera), *([Path(conf.mask)] if conf.mask else [])]
+    inputs = [
+        source.path,
+        *source.files,
+        *([] if auto else [Path(conf.camera)]),
+        *([Path(conf.mask)] if conf.mask else []),
+    ]
     prepare_out(paths, inputs, force_out=force_out)
     return run_stage(
         STAGE,
@@ -159,6 +168,10 @@ def _ingest(
     working_mask = rectifier.apply_mask(native_mask)
     mask_info["fraction_inside"] = round(float(working_mask.mean()), 6)
     robust = _robust_entries(conf, source, written, rectifier, paths, working_mask)
+    auto = conf.camera == AUTO_CAMERA
+    if auto:  # the provisional camera's principal point and focal come from the field stop just found
+        native = provisional_camera(native.width, native.height, _field_stop_circle(native_mask, mask_info))
+    working_camera = native.resized(rectifier.working.width, rectifier.working.height) if auto else rectifier.working
 
     fps = conf.fps or source.fps or DEFAULT_FOLDER_FPS
     source_doc = source.describe()
@@ -182,6 +195,7 @@ def _ingest(
                 "undistorted": rectifier.map_x is not None,
             },
             "mask": mask_info,
+            **({"intrinsics": {"source": AUTO_CAMERA, "provisional": working_camera.to_dict()}} if auto else {}),
             **robust,
             "units": {
                 "timestamps": "seconds, input frame index / fps",
@@ -190,7 +204,10 @@ def _ingest(
             },
         },
     )
-    rectifier.working.save(paths.camera)
+    if auto:
+        remove_written(paths.camera)  # the slam stage writes the self-calibrated one
+    else:
+        rectifier.working.save(paths.camera)
     write_image(paths.mask, working_mask.astype(np.uint8) * 255)
 
     summary = {
@@ -201,11 +218,12 @@ def _ingest(
         "height": rectifier.working.height,
         "fps": fps,
         "undistorted": rectifier.map_x is not None,
+        "camera": AUTO_CAMERA if auto else "given",
         "mask": mask_info["source"],
         "mask_fraction": mask_info["fraction_inside"],
         "run": str(paths.root),
     }
-    outputs = [paths.frames_dir, paths.frames_index, paths.camera, paths.mask]
+    outputs = [paths.frames_dir, paths.frames_index, *([] if auto else [paths.camera]), paths.mask]
     if conf.masks:
         from arthrosplat.ingest.user_masks import masks_dir
 
@@ -367,14 +385,44 @@ def _load_override_mask(path: str, native: Camera) -> np.ndarray:
     return inside
 
 
+# Field of view of the provisional camera of ``--camera auto`` across the field stop's diameter:
+# the middle of the 50–150° that the slam stage's focal sweep spans (slam/autocalib.py).
+PROVISIONAL_FOV_DEG = 90.0
+
+
+def provisional_camera(width: int, height: int, field_stop: tuple[float, float, float] | None = None) -> Camera:
+    """The pinhole camera ``--camera auto`` ingests with, at ``width × height`` (px).
+
+    ``field_stop``: ``(cx, cy, radius)`` in pixels (centres at +0.5); the principal point is its
+    centre and the focal length gives it ``PROVISIONAL_FOV_DEG`` across its diameter. ``None``
+    (not known yet, or no field stop): the image centre and its inscribed circle.
+    """
+    cx, cy, radius = field_stop if field_stop is not None else (width / 2, height / 2, min(width, height) / 2)
+    focal = radius / np.tan(np.radians(PROVISIONAL_FOV_DEG) / 2)
+    return Camera(int(width), int(height), float(focal), float(focal), float(cx), float(cy))
+
+
+def _field_stop_circle(native_mask: np.ndarray, mask_info: dict[str, Any]) -> tuple[float, float, float] | None:
+    """``(cx, cy, radius)`` (native px) of the field stop: the detected circle, else the centroid
+    and equal-area radius of the mask (an ellipse, a polygon, an override); ``None`` without one."""
+    circle = mask_info.get("circle_native_px")
+    if circle is not None:
+        return float(circle["cx"]), float(circle["cy"]), float(circle["radius"])
+    if native_mask.all():
+        return None
+    rows, cols = np.nonzero(native_mask)
+    return float(cols.mean() + 0.5), float(rows.mean() + 0.5), float(np.sqrt(len(rows) / np.pi))
+
+
 def _record_config(conf: IngestConfig, native: Camera, source: FrameSource) -> dict[str, Any]:
     """The configuration a finished ingest is recognised by: options, camera, and input identity."""
     config = asdict(conf)
     config["input"] = str(Path(conf.input).resolve())
-    config["camera"] = str(Path(conf.camera).resolve())
-    config["native_camera"] = native.to_dict()
     config["input_identity"] = {**input_identity(source.files or [source.path]), "frames": source.count}
-    config["camera_identity"] = input_identity([Camera.calibration_file(conf.camera)])
+    if conf.camera != AUTO_CAMERA:
+        config["camera"] = str(Path(conf.camera).resolve())
+        config["native_camera"] = native.to_dict()
+        config["camera_identity"] = input_identity([Camera.calibration_file(conf.camera)])
     if conf.masks:
         config["masks"] = str(Path(conf.masks).resolve())
         config["masks_identity"] = input_identity(sorted(Path(conf.masks).glob("*.png")))

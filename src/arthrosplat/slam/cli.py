@@ -103,6 +103,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from arthrosplat.camera import AUTO_CAMERA
     from arthrosplat.ingest import ingest_config_from_args
     from arthrosplat.ingest import main as ingest_main
     from arthrosplat.run import RunPaths, check_config, prepare_out, run_lock
@@ -114,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
     ingest_conf = ingest_config_from_args(args)
     prepare_out(
         paths,
-        [Path(p) for p in (ingest_conf.input, ingest_conf.camera, ingest_conf.mask) if p],
+        [Path(p) for p in (ingest_conf.input, ingest_conf.camera, ingest_conf.mask) if p and p != AUTO_CAMERA],
         force_out=args.force_out,
     )
     with run_lock(paths):
@@ -122,6 +123,12 @@ def run(args: argparse.Namespace) -> int:
         summary = main(conf, paths, force=args.force)
     state = "already finished" if summary["skipped"] else "wrote"
     error = summary.get("mean_reprojection_error_px")
+    intrinsics = summary.get("intrinsics", {})
+    if intrinsics.get("source") == AUTO_CAMERA:
+        print(
+            f"camera auto: fx {intrinsics['fx']:.2f} ± {intrinsics['sigma_f']:.2f} px "
+            f"({intrinsics['fov_deg']:.1f}° across the field stop)"
+        )
     print(
         f"slam {state}: {summary['frames_registered']}/{summary['frames_total']} frames registered, "
         f"{summary['frames_lost']} lost, {summary['keyframes']} keyframes, {summary['points']} points, "

@@ -4,16 +4,18 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from arthrosplat.camera import Camera
+from arthrosplat.camera import AUTO_CAMERA, Camera
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import write_tum
 from arthrosplat.io import save_npz, write_json
 from arthrosplat.run import RunPaths, run_stage
+from arthrosplat.slam.autocalib import AutoIntrinsics, self_calibrate
 from arthrosplat.slam.sparse_map import save_sparse_map
 from arthrosplat.slam.system import NoMapError, SlamConfig, run_slam
 
@@ -34,39 +36,79 @@ def main(conf: SlamConfig, paths: RunPaths, *, force: bool = False) -> dict[str,
         ArthrosplatError: an unusable setting, no finished ingest, or no frame pair from which a map could be
             initialised (the summary then names the lost frames and why).
     """
-    return run_stage(STAGE, conf, paths, force=force, execute=lambda _: _slam(conf, paths))
+    return run_stage(
+        STAGE, conf, paths, force=force, prepare=lambda: _prepare(conf, paths), execute=lambda p: _slam(conf, paths, p)
+    )
 
 
-def _slam(conf: SlamConfig, paths: RunPaths) -> tuple[dict[str, Any], list[Path]]:
-    """Run SLAM and write its artefacts; returns ``slam.json``'s summary and the paths written."""
+@dataclass
+class _Prepared:
+    """What :func:`_prepare` loaded (and, for ``--camera auto``, estimated) before any record is removed."""
+
+    camera: Camera
+    frames_index: dict[str, Any]
+    indices: np.ndarray  # [N] input frame indices
+    images: np.ndarray  # [N, H, W, 3] uint8
+    mask: np.ndarray  # [H, W] bool
+    ignore: np.ndarray | None  # [N, H, W] bool
+    load_seconds: float
+    calibrate_seconds: float  # the self-calibration's (its SLAM runs), 0 without --camera auto
+    auto: AutoIntrinsics | None  # the self-calibration of --camera auto (its SLAM result included)
+
+
+def _prepare(conf: SlamConfig, paths: RunPaths) -> _Prepared:
+    """Load the ingested frames; with ``--camera auto`` self-calibrate the focal length here, so
+    that a motion which cannot determine it is refused before any finished record is removed."""
     from arthrosplat.ingest import load_frames, load_mask, read_frames_index
     from arthrosplat.ingest.user_masks import load_ignore_masks
 
-    camera = Camera.load(paths.camera)
+    frames_index = read_frames_index(paths)
+    intrinsics = frames_index.get("intrinsics", {})
+    auto = intrinsics.get("source") == AUTO_CAMERA
+    if auto:
+        camera = Camera.from_dict(intrinsics.get("provisional"), source=f"{paths.frames_index} intrinsics.provisional")
+    else:
+        camera = Camera.load(paths.camera)
     if camera.has_distortion:
         raise ArthrosplatError(f"{paths.camera} has distortion; rerun ingest without --no-undistort")
-    frames_index = read_frames_index(paths)
-    fps = float(frames_index["fps"])
     t_load = time.perf_counter()
     indices, images = load_frames(paths)
     mask = load_mask(paths)
+    ignore = load_ignore_masks(paths, indices)
     load_seconds = time.perf_counter() - t_load
     if len(indices) < 2:
         raise ArthrosplatError(f"slam needs at least 2 frames, {paths.root} has {len(indices)}")
     if images.shape[1:3] != (camera.height, camera.width) or mask.shape != images.shape[1:3]:
         raise ArthrosplatError(f"frames, mask and {paths.camera} disagree in size; rerun ingest with --force")
+    estimate = None
+    t_calibrate = time.perf_counter()
+    if auto:
+        bad = frames_index.get("bad_frames", ())
+        estimate = self_calibrate(indices, images, mask, camera, conf, bad_frames=bad, ignore=ignore)
+        camera = estimate.camera
+    calibrate_seconds = time.perf_counter() - t_calibrate
+    return _Prepared(camera, frames_index, indices, images, mask, ignore, load_seconds, calibrate_seconds, estimate)
 
+
+def _slam(conf: SlamConfig, paths: RunPaths, prepared: _Prepared) -> tuple[dict[str, Any], list[Path]]:
+    """Run SLAM and write its artefacts; returns ``slam.json``'s summary and the paths written."""
+    camera, frames_index, indices = prepared.camera, prepared.frames_index, prepared.indices
+    fps = float(frames_index["fps"])
+    load_seconds = prepared.load_seconds
     t_run = time.perf_counter()
     try:
-        result = run_slam(
-            indices,
-            images,
-            mask,
-            camera,
-            conf,
-            bad_frames=frames_index.get("bad_frames", ()),
-            ignore=load_ignore_masks(paths, indices),
-        )
+        if prepared.auto is not None:
+            result = prepared.auto.result  # the self-calibration's last SLAM ran with this camera
+        else:
+            result = run_slam(
+                indices,
+                prepared.images,
+                prepared.mask,
+                camera,
+                conf,
+                bad_frames=frames_index.get("bad_frames", ()),
+                ignore=prepared.ignore,
+            )
     except NoMapError as exc:
         reasons: dict[str, int] = {}
         for reason in exc.lost.values():
@@ -76,7 +118,7 @@ def _slam(conf: SlamConfig, paths: RunPaths) -> tuple[dict[str, Any], list[Path]
             f"(lost: {reasons or 'none'}); the camera needs to translate, not only rotate, and the "
             f"frames need texture"
         ) from None
-    slam_seconds = time.perf_counter() - t_run
+    slam_seconds = time.perf_counter() - t_run + prepared.calibrate_seconds
 
     registered = np.array(sorted(result.registered), dtype=np.int64)
     T = np.stack([result.registered[int(f)] for f in registered])
@@ -118,6 +160,7 @@ def _slam(conf: SlamConfig, paths: RunPaths) -> tuple[dict[str, Any], list[Path]
         ),
         "tracking_pose_frames_per_cpu_second": round(len(indices) / max(result.stats["tracking_pose_cpu_s"], 1e-9), 3),
         "seconds": {"load": round(load_seconds, 3), "slam": round(slam_seconds, 3)},
+        "intrinsics": prepared.auto.record() if prepared.auto is not None else {"source": "given", **camera.to_dict()},
     }
     if result.lost:
         log.warning(
@@ -126,5 +169,9 @@ def _slam(conf: SlamConfig, paths: RunPaths) -> tuple[dict[str, Any], list[Path]
             len(indices),
             ", ".join(f"{r}: {len(v)}" for r, v in lost_by_reason.items()),
         )
+    outputs = [paths.sparse_dir, paths.trajectory, paths.keyframes, paths.tracks, paths.slam_summary]
+    if prepared.auto is not None:
+        camera.save(paths.camera)  # the working camera of every later stage: the self-calibrated one
+        outputs.append(paths.camera)
     write_json(paths.slam_summary, summary)
-    return summary, [paths.sparse_dir, paths.trajectory, paths.keyframes, paths.tracks, paths.slam_summary]
+    return summary, outputs

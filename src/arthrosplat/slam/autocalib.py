@@ -1,0 +1,223 @@
+"""``--camera auto``: the focal length from the video itself (self-calibration in SLAM).
+
+Ingest wrote frames through a provisional pinhole camera (``ingest.stage.provisional_camera``:
+principal point at the field-stop centre, 90° across the field stop). :func:`self_calibrate`
+
+1. *sweeps* candidate focal lengths, log-spaced over 50–150° across the field stop: the SLAM
+   runs on the first ``AUTO_SWEEP_FRAMES`` frames with each, then its keyframes, points and the
+   focal length go into one bundle adjustment with a shared focal block
+   (:func:`arthrosplat.slam.bundle.bundle_adjust_intrinsics`, as COLMAP's
+   ``refine_focal_length``). The true focal length is a fixed point of that map; the candidate
+   the refinement moves least wins, and its refined value starts
+2. the *rounds*: the whole SLAM with that focal length, refined again (the marginal covariance
+   of the focal block gives ``sigma_f``), until the refinement moves it by less than
+   ``AUTO_CONVERGED_SHARE``. The last round's SLAM is the result, so ``trajectory.tum``,
+   ``sparse/`` and ``camera.json`` all come from one camera.
+
+It refuses (``ArthrosplatError``) rather than guess when no candidate initialises a map (a pure
+rotation, too little parallax), when ``sigma_f / f`` exceeds ``AUTO_MAX_RELATIVE_SIGMA`` or when
+the rounds do not settle. The principal point and square pixels are held: an arthroscope's
+optical axis passes through its field stop's centre, and with it free the focal length is
+far less determined from the small baselines of a scope in a joint.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Collection
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from arthrosplat.camera import AUTO_CAMERA, Camera
+from arthrosplat.errors import ArthrosplatError
+from arthrosplat.geometry import invert_pose
+from arthrosplat.slam.bundle import bundle_adjust_intrinsics
+from arthrosplat.slam.config import SlamConfig
+from arthrosplat.slam.system import NoMapError, SlamResult, run_slam
+
+log = logging.getLogger(__name__)
+
+#: Fields of view (degrees, across the field stop's diameter) that the focal sweep spans:
+#: arthroscopes are 70–120°, endoscopes and zoomed scopes reach the ends.
+AUTO_FOV_RANGE_DEG = (50.0, 150.0)
+#: Candidates of the sweep, log-spaced in focal length (neighbours ~20 % apart, within the
+#: bundle adjustment's reach).
+AUTO_CANDIDATES = 8
+#: Frames each candidate's SLAM runs on (the whole sequence when shorter).
+AUTO_SWEEP_FRAMES = 60
+#: A focal length whose 1σ exceeds this share of it is not determined by the motion: refused.
+AUTO_MAX_RELATIVE_SIGMA = 0.02
+#: The rounds of rerun + refine stop once the focal length moves less than this share ...
+AUTO_CONVERGED_SHARE = 0.005
+#: ... and refuse after this many rounds without settling.
+AUTO_MAX_ROUNDS = 4
+
+_REFUSAL_FIX = "record the scope translating (not only pivoting or rolling), or calibrate it (--camera CAMERA_FILE)"
+
+
+@dataclass
+class AutoIntrinsics:
+    """What :func:`self_calibrate` found.
+
+    Attributes:
+        camera: the self-calibrated working camera (pinhole, principal point of the provisional one).
+        sigma_f: 1σ of ``camera.fx`` (px), from the last refinement's covariance (pixel noise
+            only: tracking bias is not in it, docs/slam.md).
+        field_stop_radius_px: the field stop's radius (working px) the fields of view refer to.
+        result: the SLAM run with ``camera`` (its map and trajectory go to the run folder).
+        sweep: per candidate ``{"fx", "fov_deg", "registered", "median_error_px"}`` (``None``s
+            when it did not initialise).
+        rounds: the focal length (px) each rerun used, then the refinement's estimate.
+    """
+
+    camera: Camera
+    sigma_f: float
+    field_stop_radius_px: float
+    result: SlamResult
+    sweep: list[dict[str, Any]]
+    rounds: list[tuple[float, float]]
+
+    def record(self) -> dict[str, Any]:
+        """The ``intrinsics`` entry of ``slam.json`` and the stage record (px, degrees)."""
+        return {
+            "source": AUTO_CAMERA,
+            "fx": self.camera.fx,
+            "fy": self.camera.fy,
+            "cx": self.camera.cx,
+            "cy": self.camera.cy,
+            "sigma_f": self.sigma_f,
+            "relative_sigma_f": self.sigma_f / self.camera.fx,
+            "k1": 0.0,
+            "fov_deg": fov_across(self.camera.fx, self.field_stop_radius_px),
+            "sweep": self.sweep,
+            "rounds": [{"fx_used": used, "fx_refined": refined} for used, refined in self.rounds],
+            "thresholds": {"max_relative_sigma_f": AUTO_MAX_RELATIVE_SIGMA, "converged_share": AUTO_CONVERGED_SHARE},
+        }
+
+
+def field_stop_radius(camera: Camera) -> float:
+    """Radius (px) of the field stop the provisional ``camera`` was made for: its focal length
+    gives ``PROVISIONAL_FOV_DEG`` across it."""
+    from arthrosplat.ingest.stage import PROVISIONAL_FOV_DEG
+
+    return camera.fx * float(np.tan(np.radians(PROVISIONAL_FOV_DEG) / 2))
+
+
+def fov_across(focal_px: float, radius_px: float) -> float:
+    """Field of view (degrees) across a field stop of ``radius_px`` through a focal length ``focal_px``."""
+    return float(np.degrees(2 * np.arctan(radius_px / focal_px)))
+
+
+def focal_candidates(radius_px: float) -> np.ndarray:
+    """``[AUTO_CANDIDATES]`` focal lengths (px, ascending, log-spaced) whose fields of view across a
+    field stop of ``radius_px`` span ``AUTO_FOV_RANGE_DEG``."""
+    widest, narrowest = (radius_px / np.tan(np.radians(fov) / 2) for fov in reversed(AUTO_FOV_RANGE_DEG))
+    return np.geomspace(widest, narrowest, AUTO_CANDIDATES)
+
+
+def self_calibrate(
+    indices: np.ndarray,
+    images: np.ndarray,
+    mask: np.ndarray,
+    provisional: Camera,
+    conf: SlamConfig,
+    *,
+    bad_frames: Collection[int] = (),
+    ignore: np.ndarray | None = None,
+) -> AutoIntrinsics:
+    """Estimate the focal length of ``provisional`` (its principal point kept) from the frames.
+
+    Arguments as :func:`arthrosplat.slam.system.run_slam` (``images [N, H, W, 3]`` uint8 at
+    ``provisional``'s size, ``mask [H, W]`` bool, ``ignore [N, H, W]`` bool or ``None``).
+
+    Raises:
+        ArthrosplatError: the motion does not determine the focal length (no candidate
+            initialises a map, ``sigma_f / f`` above ``AUTO_MAX_RELATIVE_SIGMA``, no convergence).
+    """
+    radius = field_stop_radius(provisional)
+    common = {"bad_frames": bad_frames, "progress": False}
+    sweep: list[dict[str, Any]] = []
+    best: tuple[float, float] | None = None  # (how far the refinement moved it, refined focal)
+    head = min(len(indices), AUTO_SWEEP_FRAMES)
+    for focal in focal_candidates(radius):
+        camera = _with_focal(provisional, float(focal))
+        entry: dict[str, Any] = {"fx": float(focal), "fov_deg": fov_across(float(focal), radius)}
+        try:
+            result = run_slam(
+                indices[:head],
+                images[:head],
+                mask,
+                camera,
+                conf,
+                ignore=None if ignore is None else ignore[:head],
+                **common,
+            )
+        except NoMapError:
+            sweep.append({**entry, "registered": None, "fx_refined": None})
+            continue
+        refined, _ = refine_focal(result, camera, conf)
+        sweep.append({**entry, "registered": len(result.registered), "fx_refined": refined})
+        # The true focal length is a fixed point of "SLAM with f, then refine f": the candidate
+        # that the refinement moves least (relatively) is nearest to it.
+        moved = abs(float(np.log(refined / focal))) if refined > 0 else float("inf")
+        if best is None or moved < best[0]:
+            best = (moved, refined)
+    log.info("auto camera sweep: %s", ", ".join(f"{s['fx']:.1f}->{s['fx_refined'] or 0:.1f}px" for s in sweep))
+    if best is None:
+        raise ArthrosplatError(
+            f"--camera auto: no focal length over {AUTO_FOV_RANGE_DEG[0]:g}-{AUTO_FOV_RANGE_DEG[1]:g}° "
+            f"initialised a map from the first {head} frames: the motion cannot determine the focal length "
+            f"(pure rotation or too little parallax); {_REFUSAL_FIX}"
+        )
+    focal = best[1]
+    rounds: list[tuple[float, float]] = []
+    for _ in range(AUTO_MAX_ROUNDS):
+        try:
+            result = run_slam(indices, images, mask, _with_focal(provisional, focal), conf, ignore=ignore, **common)
+        except NoMapError:
+            break
+        refined, sigma = refine_focal(result, _with_focal(provisional, focal), conf)
+        rounds.append((focal, refined))
+        log.info("auto camera: fx %.2f -> %.2f px (sigma %.2f px)", focal, refined, sigma)
+        if sigma > AUTO_MAX_RELATIVE_SIGMA * refined or not np.isfinite(sigma):
+            raise ArthrosplatError(
+                f"--camera auto: the motion does not determine the focal length (fx {refined:.1f} px ± {sigma:.1f}, "
+                f"{100 * sigma / refined:.1f} % > {100 * AUTO_MAX_RELATIVE_SIGMA:g} %: too little parallax); "
+                f"{_REFUSAL_FIX}"
+            )
+        if abs(refined - focal) < AUTO_CONVERGED_SHARE * focal:
+            return AutoIntrinsics(_with_focal(provisional, focal), sigma, radius, result, sweep, rounds)
+        focal = refined
+    raise ArthrosplatError(
+        f"--camera auto: the focal length did not settle in {AUTO_MAX_ROUNDS} rounds "
+        f"({', '.join(f'{used:.1f}->{new:.1f}' for used, new in rounds)} px); {_REFUSAL_FIX}"
+    )
+
+
+def refine_focal(result: SlamResult, camera: Camera, conf: SlamConfig) -> tuple[float, float]:
+    """The focal length ``fx`` (px) and its 1σ that a bundle adjustment with a free focal block
+    finds on ``result``'s map (made with ``camera``); the first keyframe holds the gauge."""
+    smap = result.sparse_map
+    fixed = np.zeros(len(smap.keyframe_indices), dtype=bool)
+    fixed[0] = True
+    if len(fixed) < 2:
+        return camera.fx, float("inf")
+    refined = bundle_adjust_intrinsics(
+        camera.K,
+        invert_pose(smap.T_world_cam),
+        smap.points,
+        smap.obs_keyframe,
+        smap.obs_point,
+        smap.obs_uv,
+        fixed,
+        huber_px=conf.huber_px,
+        max_iterations=conf.global_ba_iterations,
+    )
+    return refined.fx, refined.sigma_fx
+
+
+def _with_focal(camera: Camera, fx: float) -> Camera:
+    """``camera`` with focal length ``fx`` (``fy`` keeps its ratio to ``fx``)."""
+    return replace(camera, fx=fx, fy=fx * camera.fy / camera.fx)
