@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from arthrosplat.camera import Camera
 from arthrosplat.geometry import invert_pose, look_at, make_pose
 from arthrosplat.slam.bundle import bundle_adjust_intrinsics, project_radial
+
+from conftest import make_texture, render_plane
 
 K_TRUE = np.array([[300.0, 0.0, 192.0], [0.0, 300.0, 160.0], [0.0, 0.0, 1.0]])
 
@@ -61,3 +66,86 @@ def test_focal_and_k1_refinement_recovers_both():
     assert abs(freed.k1 + 0.1) < 3 * freed.sigma_k1
     assert abs(freed.fx - K_TRUE[0, 0]) < 3 * freed.sigma_fx
     assert freed.bundle.final_rms_px < held.bundle.final_rms_px  # the lens model explains what a pinhole cannot
+
+
+def test_a_pure_rotation_is_refused_not_guessed():
+    """A scope turning about its own centre gives no parallax: the map a candidate initialises
+    from tracking noise leaves the focal length uncertain by far more than the 2 % threshold, so
+    ``--camera auto`` refuses with one line naming the motion instead of returning a guess."""
+    from arthrosplat.errors import ArthrosplatError
+    from arthrosplat.ingest.stage import provisional_camera
+    from arthrosplat.slam.autocalib import self_calibrate
+    from arthrosplat.slam.config import SlamConfig
+
+    camera = Camera(192, 160, 150.0, 150.0, 96.0, 80.0)
+    texture = make_texture()
+    frames = []
+    for i in range(24):  # 0.8° a frame about a tilted axis through the camera centre
+        R = Rotation.from_rotvec(np.radians(0.8 * i) * np.array([0.6, 0.8, 0.0])).as_matrix()
+        frames.append(
+            render_plane(camera, make_pose(R, np.zeros(3)), np.array([0.0, 0.0, 30.0]), [0.2, 0.1, -1.0], texture)[0]
+        )
+    images = np.stack(frames)
+    mask = np.ones((160, 192), dtype=bool)
+    with pytest.raises(ArthrosplatError, match="does not determine the focal length .*pure rotation"):
+        self_calibrate(np.arange(len(images)), images, mask, provisional_camera(192, 160), SlamConfig())
+
+
+@pytest.fixture(scope="module")
+def auto_run(tmp_path_factory):
+    """``slam --camera auto`` on a 64-frame 384x320 phantom of the clinical motion mix (at 192x160
+    the tracks' noise leaves the focal length 2 % uncertain, which is refused)."""
+    from arthrosplat.cli import main as cli_main
+    from arthrosplat.phantom import PhantomConfig, generate
+
+    phantom = tmp_path_factory.mktemp("auto") / "common"
+    generate(phantom, PhantomConfig(frames=64, width=384, height=320, motion="common", seed=0))
+    run = phantom.parent / "run"
+    code = cli_main(["-q", "slam", str(phantom / "frames"), "--camera", "auto", "--long-side", "0", "--out", str(run)])
+    assert code == 0
+    return phantom, run
+
+
+@pytest.mark.slow
+def test_slam_camera_auto_recovers_the_phantom_focal_and_every_artefact_agrees(auto_run):
+    import pycolmap
+
+    from arthrosplat.run import RunPaths, stage_problem
+
+    phantom, run = auto_run
+    paths = RunPaths(run)
+    truth = Camera.load(phantom / "camera.json")
+    camera = Camera.load(paths.camera)
+    intrinsics = json.loads(paths.slam_summary.read_text())["intrinsics"]
+    assert intrinsics["source"] == "auto"
+    assert abs(camera.fx / truth.fx - 1) < 0.03
+    assert (camera.fx, camera.fy) == (intrinsics["fx"], intrinsics["fy"])
+    assert 0 < intrinsics["sigma_f"] < 0.02 * camera.fx
+    assert abs(camera.cx - truth.cx) < 1.0 and abs(camera.cy - truth.cy) < 1.0  # the field-stop centre
+    model = pycolmap.Reconstruction(str(paths.sparse_dir))
+    assert list(model.cameras[1].params) == pytest.approx([camera.fx, camera.fy, camera.cx, camera.cy])
+    # camera.json is the slam stage's output (ingest wrote none): both records verify.
+    assert stage_problem(paths, "ingest") is None and stage_problem(paths, "slam") is None
+    assert "intrinsics" in json.loads(paths.frames_index.read_text())
+
+
+@pytest.mark.slow
+def test_camera_auto_refuses_before_removing_the_finished_records(auto_run, monkeypatch):
+    """A refusal of the self-calibration (here forced) comes from the stage's prepare step: the
+    finished slam record, its camera.json and sparse map stay as they were."""
+    from arthrosplat.errors import ArthrosplatError
+    from arthrosplat.run import RunPaths, stage_problem
+    from arthrosplat.slam import stage as slam_stage
+    from arthrosplat.slam.config import SlamConfig
+
+    paths = RunPaths(auto_run[1])
+    before = {p: p.read_bytes() for p in (paths.camera, paths.stage_record("slam"), paths.trajectory)}
+
+    def undetermined(*args, **kwargs):
+        raise ArthrosplatError("--camera auto: the motion does not determine the focal length")
+
+    monkeypatch.setattr(slam_stage, "self_calibrate", undetermined)
+    with pytest.raises(ArthrosplatError, match="does not determine"):
+        slam_stage.main(SlamConfig(), paths, force=True)
+    assert {p: p.read_bytes() for p in before} == before
+    assert stage_problem(paths, "slam") is None

@@ -168,8 +168,8 @@ def self_calibrate(
     if best is None:
         raise ArthrosplatError(
             f"--camera auto: no focal length over {AUTO_FOV_RANGE_DEG[0]:g}-{AUTO_FOV_RANGE_DEG[1]:g}° "
-            f"initialised a map from the first {head} frames: the motion cannot determine the focal length "
-            f"(pure rotation or too little parallax); {_REFUSAL_FIX}"
+            f"initialised a map from the first {head} frames: the motion does not determine the focal length "
+            f"(a pure rotation or too little parallax); {_REFUSAL_FIX}"
         )
     focal = best[1]
     rounds: list[tuple[float, float]] = []
@@ -184,7 +184,8 @@ def self_calibrate(
         if sigma > AUTO_MAX_RELATIVE_SIGMA * refined or not np.isfinite(sigma):
             raise ArthrosplatError(
                 f"--camera auto: the motion does not determine the focal length (fx {refined:.1f} px ± {sigma:.1f}, "
-                f"{100 * sigma / refined:.1f} % > {100 * AUTO_MAX_RELATIVE_SIGMA:g} %: too little parallax); "
+                f"{100 * sigma / refined:.1f} % > {100 * AUTO_MAX_RELATIVE_SIGMA:g} %: a pure rotation or too little "
+                f"parallax); "
                 f"{_REFUSAL_FIX}"
             )
         if abs(refined - focal) < AUTO_CONVERGED_SHARE * focal:
