@@ -137,7 +137,14 @@ def self_calibrate(
             initialises a map, ``sigma_f / f`` above ``AUTO_MAX_RELATIVE_SIGMA``, no convergence).
     """
     radius = field_stop_radius(provisional)
-    common = {"bad_frames": bad_frames, "progress": False}
+
+    def slam(camera: Camera, count: int) -> SlamResult:
+        """The SLAM on the first ``count`` frames with ``camera``."""
+        part = None if ignore is None else ignore[:count]
+        return run_slam(
+            indices[:count], images[:count], mask, camera, conf, progress=False, bad_frames=bad_frames, ignore=part
+        )
+
     sweep: list[dict[str, Any]] = []
     best: tuple[float, float] | None = None  # (how far the refinement moved it, refined focal)
     head = min(len(indices), AUTO_SWEEP_FRAMES)
@@ -145,15 +152,7 @@ def self_calibrate(
         camera = _with_focal(provisional, float(focal))
         entry: dict[str, Any] = {"fx": float(focal), "fov_deg": fov_across(float(focal), radius)}
         try:
-            result = run_slam(
-                indices[:head],
-                images[:head],
-                mask,
-                camera,
-                conf,
-                ignore=None if ignore is None else ignore[:head],
-                **common,
-            )
+            result = slam(camera, head)
         except NoMapError:
             sweep.append({**entry, "registered": None, "fx_refined": None})
             continue
@@ -175,7 +174,7 @@ def self_calibrate(
     rounds: list[tuple[float, float]] = []
     for _ in range(AUTO_MAX_ROUNDS):
         try:
-            result = run_slam(indices, images, mask, _with_focal(provisional, focal), conf, ignore=ignore, **common)
+            result = slam(_with_focal(provisional, focal), len(indices))
         except NoMapError:
             break
         refined, sigma = refine_focal(result, _with_focal(provisional, focal), conf)
