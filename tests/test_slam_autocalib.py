@@ -12,7 +12,7 @@ from arthrosplat.camera import Camera
 from arthrosplat.geometry import invert_pose, look_at, make_pose
 from arthrosplat.slam.bundle import bundle_adjust_intrinsics, project_radial
 
-from conftest import make_texture, render_plane
+from conftest import DISC, make_texture, render_plane, scope_frames, write_folder
 
 K_TRUE = np.array([[300.0, 0.0, 192.0], [0.0, 300.0, 160.0], [0.0, 0.0, 1.0]])
 
@@ -149,3 +149,29 @@ def test_camera_auto_refuses_before_removing_the_finished_records(auto_run, monk
         slam_stage.main(SlamConfig(), paths, force=True)
     assert {p: p.read_bytes() for p in before} == before
     assert stage_problem(paths, "slam") is None
+
+
+def test_ingest_camera_auto_records_a_provisional_camera_at_the_field_stop(tmp_path):
+    """``ingest --camera auto``: no calibration file is read or written; ``frames.json`` holds the
+    provisional camera, principal point at the detected field stop's centre, 90° across it."""
+    from arthrosplat.cli import main as cli_main
+    from arthrosplat.run import RunPaths, stage_problem
+
+    folder = write_folder(tmp_path / "images", scope_frames(8))
+    run = tmp_path / "run"
+    assert cli_main(["-q", "ingest", str(folder), "--camera", "auto", "--long-side", "0", "--out", str(run)]) == 0
+    paths = RunPaths(run)
+    assert not paths.camera.exists()  # the slam stage writes the self-calibrated one
+    provisional = Camera.from_dict(json.loads(paths.frames_index.read_text())["intrinsics"]["provisional"])
+    assert abs(provisional.cx - DISC.cx) < 0.5 and abs(provisional.cy - DISC.cy) < 0.5
+    assert provisional.fx == pytest.approx(DISC.radius, rel=0.02)  # tan(45°) = 1
+    assert stage_problem(paths, "ingest") is None
+
+
+def test_a_manifest_camera_auto_is_kept_not_made_a_path(tmp_path):
+    from arthrosplat.batch.manifest import load_sequences
+
+    (tmp_path / "list.csv").write_text("name, input, camera\nknee1, one.mp4, auto\nknee2, two.mp4, cams/two.json\n")
+    first, second = load_sequences(tmp_path / "list.csv")
+    assert first.camera == "auto"
+    assert second.camera == str(tmp_path.resolve() / "cams/two.json")
