@@ -53,6 +53,9 @@ AUTO_MAX_RELATIVE_SIGMA = 0.02
 AUTO_CONVERGED_SHARE = 0.005
 #: ... and refuse after this many rounds without settling.
 AUTO_MAX_ROUNDS = 4
+#: Levenberg–Marquardt iterations of each focal refinement (its own setting: the SLAM's global BA
+#: may be switched off with ``global_ba_iterations 0``, the self-calibration may not).
+AUTO_BA_ITERATIONS = 50
 
 _REFUSAL_FIX = "record the scope translating (not only pivoting or rolling), or calibrate it (--camera CAMERA_FILE)"
 
@@ -213,7 +216,7 @@ def refine_focal(result: SlamResult, camera: Camera, conf: SlamConfig) -> tuple[
         smap.obs_uv,
         fixed,
         huber_px=conf.huber_px,
-        max_iterations=conf.global_ba_iterations,
+        max_iterations=AUTO_BA_ITERATIONS,
     )
     return refined.fx, refined.sigma_fx
 
