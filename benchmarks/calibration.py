@@ -13,7 +13,12 @@ Sections (each a function returning a JSON-able dict, stored under its name):
   coverage, and the lens error: the largest distance between the calibrated and the true
   projection of rays inside the field stop (px).
 
-Goal (issue 29): focal error ≤ 0.3 %, principal point within 1 px, RMS ≤ 0.3 px, for both models.
+- ``auto`` (``_calibration_auto.auto_figures``): ``--camera auto`` against the true intrinsics on
+  the phantom's four motions (focal error, σ, ATE with auto and with the true camera) and the real
+  clip ``surgt-left``.
+
+Goals (issue 29): focal error ≤ 0.3 %, principal point within 1 px, RMS ≤ 0.3 px, for both models
+(``board``); focal error ≤ 2 % and ATE ≤ 1.5× the ATE with the true intrinsics (``auto``).
 """
 
 from __future__ import annotations
@@ -28,6 +33,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _calibration_auto import auto_figures  # noqa: E402 - after the sys.path entry above
 
 WIDTH, HEIGHT = 1280, 1024
 FOV_RADIUS = 490.0
@@ -108,7 +116,10 @@ def board_figures(work: Path) -> dict[str, Any]:
 
 
 #: The report's sections by name, in order; each takes the work folder.
-SECTIONS: dict[str, Callable[[Path], dict[str, Any]]] = {"board": board_figures}
+SECTIONS: dict[str, Callable[[Path], dict[str, Any]]] = {
+    "board": board_figures,
+    "auto": lambda work: auto_figures(work / "auto"),
+}
 
 
 def main() -> int:

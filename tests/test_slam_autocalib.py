@@ -1,0 +1,177 @@
+"""``--camera auto``: focal self-calibration in bundle adjustment, and its refusals."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from arthrosplat.camera import Camera
+from arthrosplat.geometry import invert_pose, look_at, make_pose
+from arthrosplat.slam.bundle import bundle_adjust_intrinsics, project_radial
+
+from conftest import DISC, make_texture, render_plane, scope_frames, write_folder
+
+K_TRUE = np.array([[300.0, 0.0, 192.0], [0.0, 300.0, 160.0], [0.0, 0.0, 1.0]])
+
+
+def _calibration_problem(seed: int, k1: float = 0.0, noise_px: float = 0.3, n_points: int = 400):
+    """Points in a 24 x 24 x 25 mm volume seen by 7 cameras on a ±30° arc (the viewing directions
+    and depths vary, so the focal length is determined), observations with Gaussian pixel noise;
+    returns the truth, the start (poses and points perturbed, focal 20 % too long) and the observations."""
+    rng = np.random.default_rng(seed)
+    points = rng.uniform([-12, -12, 20], [12, 12, 45], size=(n_points, 3))
+    angles = np.radians(np.linspace(-30, 30, 7))
+    eyes = [np.array([30 * np.sin(a), 6 * np.cos(3 * a), 30 - 30 * np.cos(a)]) for a in angles]
+    T = np.stack([invert_pose(look_at(e, np.array([0, 0, 32.0]), np.array([0, -1, 0]))) for e in eyes])
+    obs_kf = np.repeat(np.arange(len(T)), n_points)
+    obs_pt = np.tile(np.arange(n_points), len(T))
+    uv, _ = project_radial(K_TRUE, k1, T, points, obs_kf, obs_pt)
+    obs_uv = uv + rng.normal(scale=noise_px, size=uv.shape)
+    T_start = T.copy()
+    for v in range(1, len(T)):
+        dR = Rotation.from_rotvec(rng.normal(scale=0.01, size=3)).as_matrix()
+        T_start[v] = make_pose(dR @ T[v][:3, :3], T[v][:3, 3] + rng.normal(scale=0.2, size=3))
+    K_start = K_TRUE.copy()
+    K_start[0, 0] = K_start[1, 1] = 1.2 * K_TRUE[0, 0]
+    fixed = np.zeros(len(T), dtype=bool)
+    fixed[0] = True
+    points_start = points + rng.normal(scale=0.5, size=points.shape)
+    return K_start, T_start, points_start, obs_kf, obs_pt, obs_uv, fixed
+
+
+def test_focal_refinement_recovers_the_focal_from_20_percent_off_with_an_honest_sigma():
+    errors, sigmas = [], []
+    for seed in range(6):
+        K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed = _calibration_problem(seed)
+        result = bundle_adjust_intrinsics(K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed, huber_px=3.0)
+        assert abs(result.fx / K_TRUE[0, 0] - 1) < 0.005
+        assert result.fy == pytest.approx(result.fx)  # square pixels stay square
+        assert result.bundle.final_rms_px < 0.3 * np.sqrt(2) * 1.05  # at the noise floor
+        assert result.residual_sigma_px == pytest.approx(0.3, rel=0.1)
+        errors.append(result.fx - K_TRUE[0, 0])
+        sigmas.append(result.sigma_fx)
+    # σ is what the estimates scatter by: their RMS error within a factor of two of the mean σ.
+    spread = float(np.sqrt(np.mean(np.square(errors))))
+    assert 0.5 < spread / np.mean(sigmas) < 2.0
+
+
+def test_focal_and_k1_refinement_recovers_both():
+    K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed = _calibration_problem(11, k1=-0.1)
+    held = bundle_adjust_intrinsics(K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed, huber_px=3.0)
+    freed = bundle_adjust_intrinsics(K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed, huber_px=3.0, refine_k1=True)
+    assert freed.sigma_k1 is not None and held.sigma_k1 is None
+    assert abs(freed.k1 + 0.1) < 3 * freed.sigma_k1
+    assert abs(freed.fx - K_TRUE[0, 0]) < 3 * freed.sigma_fx
+    assert freed.bundle.final_rms_px < held.bundle.final_rms_px  # the lens model explains what a pinhole cannot
+
+
+def test_a_pure_rotation_is_refused_not_guessed():
+    """A scope turning about its own centre gives no parallax: the map a candidate initialises
+    from tracking noise leaves the focal length uncertain by far more than the 2 % threshold, so
+    ``--camera auto`` refuses with one line naming the motion instead of returning a guess."""
+    from arthrosplat.errors import ArthrosplatError
+    from arthrosplat.ingest.stage import provisional_camera
+    from arthrosplat.slam.autocalib import self_calibrate
+    from arthrosplat.slam.config import SlamConfig
+
+    camera = Camera(192, 160, 150.0, 150.0, 96.0, 80.0)
+    texture = make_texture()
+    frames = []
+    for i in range(24):  # 0.8° a frame about a tilted axis through the camera centre
+        R = Rotation.from_rotvec(np.radians(0.8 * i) * np.array([0.6, 0.8, 0.0])).as_matrix()
+        frames.append(
+            render_plane(camera, make_pose(R, np.zeros(3)), np.array([0.0, 0.0, 30.0]), [0.2, 0.1, -1.0], texture)[0]
+        )
+    images = np.stack(frames)
+    mask = np.ones((160, 192), dtype=bool)
+    with pytest.raises(ArthrosplatError, match="does not determine the focal length .*pure rotation"):
+        self_calibrate(np.arange(len(images)), images, mask, provisional_camera(192, 160), SlamConfig())
+
+
+@pytest.fixture(scope="module")
+def auto_run(tmp_path_factory):
+    """``slam --camera auto`` on a 64-frame 384x320 phantom of the clinical motion mix (at 192x160
+    the tracks' noise leaves the focal length 2 % uncertain, which is refused)."""
+    from arthrosplat.cli import main as cli_main
+    from arthrosplat.phantom import PhantomConfig, generate
+
+    phantom = tmp_path_factory.mktemp("auto") / "common"
+    generate(phantom, PhantomConfig(frames=64, width=384, height=320, motion="common", seed=0))
+    run = phantom.parent / "run"
+    code = cli_main(["-q", "slam", str(phantom / "frames"), "--camera", "auto", "--long-side", "0", "--out", str(run)])
+    assert code == 0
+    return phantom, run
+
+
+@pytest.mark.slow
+def test_slam_camera_auto_recovers_the_phantom_focal_and_every_artefact_agrees(auto_run):
+    import pycolmap
+
+    from arthrosplat.run import RunPaths, stage_problem
+
+    phantom, run = auto_run
+    paths = RunPaths(run)
+    truth = Camera.load(phantom / "camera.json")
+    camera = Camera.load(paths.camera)
+    intrinsics = json.loads(paths.slam_summary.read_text())["intrinsics"]
+    assert intrinsics["source"] == "auto"
+    assert abs(camera.fx / truth.fx - 1) < 0.03
+    assert (camera.fx, camera.fy) == (intrinsics["fx"], intrinsics["fy"])
+    assert 0 < intrinsics["sigma_f"] < 0.02 * camera.fx
+    assert abs(camera.cx - truth.cx) < 1.0 and abs(camera.cy - truth.cy) < 1.0  # the field-stop centre
+    model = pycolmap.Reconstruction(str(paths.sparse_dir))
+    assert list(model.cameras[1].params) == pytest.approx([camera.fx, camera.fy, camera.cx, camera.cy])
+    # camera.json is the slam stage's output (ingest wrote none): both records verify.
+    assert stage_problem(paths, "ingest") is None and stage_problem(paths, "slam") is None
+    assert "intrinsics" in json.loads(paths.frames_index.read_text())
+
+
+@pytest.mark.slow
+def test_camera_auto_refuses_before_removing_the_finished_records(auto_run, monkeypatch):
+    """A refusal of the self-calibration (here forced) comes from the stage's prepare step: the
+    finished slam record, its camera.json and sparse map stay as they were."""
+    from arthrosplat.errors import ArthrosplatError
+    from arthrosplat.run import RunPaths, stage_problem
+    from arthrosplat.slam import stage as slam_stage
+    from arthrosplat.slam.config import SlamConfig
+
+    paths = RunPaths(auto_run[1])
+    before = {p: p.read_bytes() for p in (paths.camera, paths.stage_record("slam"), paths.trajectory)}
+
+    def undetermined(*args, **kwargs):
+        raise ArthrosplatError("--camera auto: the motion does not determine the focal length")
+
+    monkeypatch.setattr(slam_stage, "self_calibrate", undetermined)
+    with pytest.raises(ArthrosplatError, match="does not determine"):
+        slam_stage.main(SlamConfig(), paths, force=True)
+    assert {p: p.read_bytes() for p in before} == before
+    assert stage_problem(paths, "slam") is None
+
+
+def test_ingest_camera_auto_records_a_provisional_camera_at_the_field_stop(tmp_path):
+    """``ingest --camera auto``: no calibration file is read or written; ``frames.json`` holds the
+    provisional camera, principal point at the detected field stop's centre, 90° across it."""
+    from arthrosplat.cli import main as cli_main
+    from arthrosplat.run import RunPaths, stage_problem
+
+    folder = write_folder(tmp_path / "images", scope_frames(8))
+    run = tmp_path / "run"
+    assert cli_main(["-q", "ingest", str(folder), "--camera", "auto", "--long-side", "0", "--out", str(run)]) == 0
+    paths = RunPaths(run)
+    assert not paths.camera.exists()  # the slam stage writes the self-calibrated one
+    provisional = Camera.from_dict(json.loads(paths.frames_index.read_text())["intrinsics"]["provisional"])
+    assert abs(provisional.cx - DISC.cx) < 0.5 and abs(provisional.cy - DISC.cy) < 0.5
+    assert provisional.fx == pytest.approx(DISC.radius, rel=0.02)  # tan(45°) = 1
+    assert stage_problem(paths, "ingest") is None
+
+
+def test_a_manifest_camera_auto_is_kept_not_made_a_path(tmp_path):
+    from arthrosplat.batch.manifest import load_sequences
+
+    (tmp_path / "list.csv").write_text("name, input, camera\nknee1, one.mp4, auto\nknee2, two.mp4, cams/two.json\n")
+    first, second = load_sequences(tmp_path / "list.csv")
+    assert first.camera == "auto"
+    assert second.camera == str(tmp_path.resolve() / "cams/two.json")
