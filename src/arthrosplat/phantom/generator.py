@@ -181,6 +181,10 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
     gt = out / "gt"
     knee = build_knee_mesh(conf.voxel_mm)
     camera = scope_camera(conf.width, conf.height, conf.optics, conf.distortion)
+    from arthrosplat.kernels import announce_compilation
+    from arthrosplat.phantom import noise, render, shading
+
+    announce_compilation("the phantom's rendering kernels", (noise, render, shading), seconds=35)
     renderer = Renderer(knee, camera, conf.optics, SPECULAR_SCALE if conf.speculars else 1.0, texture=conf.texture)
     trajectory = plan_trajectory(
         conf.motion, conf.frames, conf.fps, conf.seed, view_angle_deg=conf.view_angle_deg, margin_mm=conf.margin_mm

@@ -826,6 +826,12 @@ def train(
     if not scene.train:
         raise ArthrosplatError("no training keyframes (all held out?); lower --hold-every or add frames")
     conf = resolve_schedule(conf, scene)
+    if device.type == "cpu":
+        from arthrosplat.kernels import announce_compilation
+        from arthrosplat.splat import _cpu_kernels, _cpu_projection, _photometric_kernels, _ssim_kernels
+
+        kernels = (_cpu_kernels, _cpu_projection, _photometric_kernels, _ssim_kernels)
+        announce_compilation("the rasterizer's CPU kernels", kernels, seconds=40)
     flat_log = flat_log_scale(scene, conf)
     policy: DensifyStrategy | BudgetStrategy = conf.budget if conf.strategy == "budget" else conf.densify
     strategy = replace(policy, refine_stop_iter=min(policy.refine_stop_iter, int(conf.densify_until * conf.iterations)))
