@@ -544,15 +544,20 @@ class ArRun:
                 out[i] = record
         return [r for r in out if r is not None]
 
-    def save_measurements(self, records: Sequence[dict[str, Any]]) -> None:
-        """Append measurement records to ``RUN/ar/measurements.json`` (path vertices left out)."""
+    def save_measurements(self, records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+        """Append measurement records to ``RUN/ar/measurements.json`` (path vertices left out);
+        returns them as stored (plain JSON values, so they compare equal to what is read back)."""
         stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         made_from = self.lineage("slam", "splat")
-        new = [
-            {**{k: v for k, v in r.items() if k != "geodesic_path"}, "created": stamp, "lineage": made_from}
-            for r in records
-        ]
+        new = jsonable(
+            [
+                {**{k: v for k, v in r.items() if k != "geodesic_path"}, "created": stamp, "lineage": made_from}
+                for r in records
+            ],
+            nonfinite_as_null=True,
+        )
         update_list(self.paths, self.paths.ar_dir / "measurements.json", "measurements", lambda saved: saved + new)
+        return new
 
     def measurements(self) -> list[dict[str, Any]]:
         return load_list(self.paths.ar_dir / "measurements.json", "measurements")
