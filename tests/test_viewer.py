@@ -79,6 +79,130 @@ def red_fraction(image: np.ndarray) -> float:
     return float(red.mean())
 
 
+class Browser:
+    """Headless Chromium on a page, driven over the DevTools protocol (mouse, keys, page script,
+    screenshots): what the browser tests use to act as a user."""
+
+    def __init__(self, url: str, width: int = 800, height: int = 600) -> None:
+        import time
+        import urllib.request
+
+        from websockets.sync.client import connect
+
+        chromium = find_chromium()
+        debug_port = free_port()
+        # Chromium's helper processes can still be writing the profile as the browser exits.
+        self.profile = tempfile.TemporaryDirectory(ignore_cleanup_errors=True)
+        flags = [flag for flag in CHROMIUM_FLAGS if not flag.startswith("--window-size")]
+        self.process = subprocess.Popen(
+            [
+                chromium,
+                *flags,
+                f"--window-size={width},{height}",
+                f"--user-data-dir={self.profile.name}",
+                f"--remote-debugging-port={debug_port}",
+                url,
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        page = None
+        deadline = time.time() + 90
+        while page is None and time.time() < deadline:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{debug_port}/json/list", timeout=5) as response:
+                    targets = json.load(response)
+                page = next((t["webSocketDebuggerUrl"] for t in targets if t.get("type") == "page"), None)
+            except OSError:
+                time.sleep(0.3)
+        if page is None:
+            self.close()
+            raise AssertionError("Chromium's DevTools endpoint did not come up")
+        self.ws = connect(page, max_size=None)
+        self.counter = 0
+
+    def call(self, method: str, **params):
+        self.counter += 1
+        number = self.counter
+        self.ws.send(json.dumps({"id": number, "method": method, "params": params}))
+        while True:
+            message = json.loads(self.ws.recv(timeout=60))
+            if message.get("id") == number:
+                return message.get("result", {})
+
+    def evaluate(self, expression: str):
+        return self.call("Runtime.evaluate", expression=expression, returnByValue=True)["result"].get("value")
+
+    def click(self, x: float, y: float) -> None:
+        self.call("Input.dispatchMouseEvent", type="mouseMoved", x=x, y=y, button="none")
+        for kind in ("mousePressed", "mouseReleased"):
+            self.call("Input.dispatchMouseEvent", type=kind, x=x, y=y, button="left", clickCount=1)
+
+    def drag(self, start: tuple[float, float], end: tuple[float, float], steps: int = 8) -> None:
+        self.call("Input.dispatchMouseEvent", type="mouseMoved", x=start[0], y=start[1], button="none")
+        # `buttons` (held) on the press too: viser starts a drag gesture only from a held button.
+        self.call(
+            "Input.dispatchMouseEvent",
+            type="mousePressed",
+            x=start[0],
+            y=start[1],
+            button="left",
+            buttons=1,
+            clickCount=1,
+        )
+        for t in np.linspace(0, 1, steps)[1:]:
+            x, y = start[0] + t * (end[0] - start[0]), start[1] + t * (end[1] - start[1])
+            self.call("Input.dispatchMouseEvent", type="mouseMoved", x=x, y=y, button="left", buttons=1)
+        self.call("Input.dispatchMouseEvent", type="mouseReleased", x=end[0], y=end[1], button="left", clickCount=1)
+
+    def press_button(self, text: str) -> None:
+        """Click the page's button labelled ``text`` where it is on the screen."""
+        found = json.dumps(text)
+        rect = self.evaluate(
+            "(() => { const b = [...document.querySelectorAll('button')].find("
+            f"b => b.innerText.trim() === {found}); if (!b) return null; b.scrollIntoView();"
+            " const r = b.getBoundingClientRect(); return [r.x + r.width / 2, r.y + r.height / 2]; })()"
+        )
+        assert rect is not None, f"no button {text!r} on the page"
+        self.click(*rect)
+
+    def hide_notifications(self) -> None:
+        """Hide viser's toasts (in headless Chromium: "Software WebGL rendering detected"), which
+        sit over the canvas's top left and would take the mouse events meant for the canvas."""
+        self.evaluate(
+            "(() => { const style = document.createElement('style');"
+            " style.textContent = '.mantine-Notifications-root { display: none !important; }';"
+            " document.head.appendChild(style); })()"
+        )
+
+    def canvas(self) -> tuple[float, float, float, float]:
+        """The 3D canvas on the page: ``(x, y, width, height)`` in CSS pixels."""
+        return tuple(
+            self.evaluate(
+                "(() => { const r = document.querySelector('canvas').getBoundingClientRect();"
+                " return [r.x, r.y, r.width, r.height]; })()"
+            )
+        )
+
+    def text(self) -> str:
+        return self.evaluate("document.body.innerText") or ""
+
+    def screenshot(self) -> np.ndarray:
+        import base64
+
+        import cv2
+
+        data = base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
+        return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+    def close(self) -> None:
+        if getattr(self, "ws", None) is not None:
+            self.ws.close()
+        self.process.terminate()
+        self.process.wait(timeout=30)
+        self.profile.cleanup()
+
+
 @pytest.fixture(scope="module")
 def viewer(tmp_path_factory):
     from arthrosplat.viewer.app import ViewerApp
@@ -86,9 +210,6 @@ def viewer(tmp_path_factory):
     model, member = ligament_scene()
     paths = make_run(tmp_path_factory.mktemp("viewer_run"), model, scene_poses())
     app = ViewerApp(paths, host="127.0.0.1", port=free_port())
-    # The frame shown on its frustum is a picture of the same splats: hide it so that what the
-    # screenshot shows of the patch can only come from the splats.
-    app.current_frustum.visible = False
     yield app
     app.stop()
 
@@ -98,7 +219,19 @@ def test_viewer_binds_localhost_and_prints_url(viewer):
     assert viewer.server.get_host() == "127.0.0.1"
 
 
-def test_page_loads_and_splats_are_drawn(viewer, tmp_path):
+@pytest.fixture
+def free_view(viewer):
+    """The viewer in its free 3D view (it opens on the scope's view) for the test. The frame shown
+    on its frustum is a picture of the same splats: hidden, so that what a screenshot shows of the
+    patch can only come from the splats."""
+    viewer.free_view.value = True
+    viewer.current_frustum.visible = False
+    yield viewer
+    viewer.free_view.value = False
+
+
+def test_page_loads_and_splats_are_drawn(free_view, tmp_path):
+    viewer = free_view
     chromium = find_chromium()
     # The page streams the scene over a websocket in real time; on a loaded machine it may not be
     # complete within the first virtual-time budget, so allow two longer tries.
@@ -112,8 +245,9 @@ def test_page_loads_and_splats_are_drawn(viewer, tmp_path):
 
 
 @pytest.mark.slow
-def test_screenshot_without_splats_shows_no_patch(viewer, tmp_path):
+def test_screenshot_without_splats_shows_no_patch(free_view, tmp_path):
     """Control for the test above: with the splat node hidden the red disappears."""
+    viewer = free_view
     chromium = find_chromium()
     viewer.splats.visible = False
     try:
@@ -220,78 +354,32 @@ def test_real_click_in_the_browser_places_a_landmark(viewer):
     """A mouse click sent to the headless Chromium (DevTools protocol) reaches the app as a ray,
     is intersected with the model and stored as a landmark on the visible surface."""
     import time
-    import urllib.request
-
-    from websockets.sync.client import connect
 
     from arthrosplat.ar.session import ArRun
 
-    chromium = find_chromium()
+    viewer.free_view.value = True
     viewer.tool.value = "landmark"
     viewer.name_input.value = "clicked"
-    debug_port = free_port()
-    # Chromium's helper processes can still be writing the profile as the browser exits.
-    with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as profile:
-        browser = subprocess.Popen(
-            [
-                chromium,
-                *CHROMIUM_FLAGS,
-                f"--user-data-dir={profile}",
-                f"--remote-debugging-port={debug_port}",
-                viewer.url,
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        try:
-            page = None
-            deadline = time.time() + 90
-            while page is None and time.time() < deadline:
-                try:
-                    with urllib.request.urlopen(f"http://127.0.0.1:{debug_port}/json/list", timeout=5) as response:
-                        targets = json.load(response)
-                    page = next((t["webSocketDebuggerUrl"] for t in targets if t.get("type") == "page"), None)
-                except OSError:
-                    time.sleep(0.5)
-            assert page, "Chromium's DevTools endpoint did not come up"
-            while not viewer.server.get_clients() and time.time() < deadline:
+    browser = Browser(viewer.url)
+    try:
+        deadline = time.time() + 90
+        while not viewer.server.get_clients() and time.time() < deadline:
+            time.sleep(0.5)
+        assert viewer.server.get_clients(), "the page never connected to the viewer"
+        placed = None
+        while placed is None and time.time() < deadline:
+            time.sleep(2.0)  # let the scene stream in (and the panel dock) before (re)trying
+            # The middle of the canvas, left of the docked GUI panel, shows the model (the free view looks at it).
+            x, y, width, height = browser.canvas()
+            browser.click(x + 0.5 * width, y + 0.5 * height)
+            for _ in range(10):
+                placed = next((m for m in ArRun(viewer.paths).landmarks() if m["name"] == "clicked"), None)
+                if placed:
+                    break
                 time.sleep(0.5)
-            assert viewer.server.get_clients(), "the page never connected to the viewer"
-            with connect(page, max_size=None) as ws:
-                counter = iter(range(1, 10_000))
-
-                def call(method: str, **params):
-                    number = next(counter)
-                    ws.send(json.dumps({"id": number, "method": method, "params": params}))
-                    while True:
-                        message = json.loads(ws.recv(timeout=60))
-                        if message.get("id") == number:
-                            return message.get("result", {})
-
-                size = call("Runtime.evaluate", expression="[innerWidth, innerHeight]", returnByValue=True)
-                width, height = size["result"]["value"]
-                # The centre of the canvas, left of the GUI panel, shows the model (the initial camera looks at it).
-                x, y = 0.5 * width, 0.5 * height
-                placed = None
-                while placed is None and time.time() < deadline:
-                    time.sleep(2.0)  # let the scene stream in before (re)trying
-                    for kind in ("mouseMoved", "mousePressed", "mouseReleased"):
-                        call(
-                            "Input.dispatchMouseEvent",
-                            type=kind,
-                            x=x,
-                            y=y,
-                            clickCount=1,
-                            button="none" if kind == "mouseMoved" else "left",
-                        )
-                    for _ in range(10):
-                        placed = next((m for m in ArRun(viewer.paths).landmarks() if m["name"] == "clicked"), None)
-                        if placed:
-                            break
-                        time.sleep(0.5)
-        finally:
-            browser.terminate()
-            browser.wait(timeout=30)
+    finally:
+        browser.close()
+        viewer.free_view.value = False
     assert placed is not None, f"the click never reached the tool; status: {viewer.status.content}"
     depth = placed["point"][2]
     assert min(abs(depth - 4.5), abs(depth - 6.0)) < 0.01, "the landmark is not on the visible surface"

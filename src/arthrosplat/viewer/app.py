@@ -161,14 +161,12 @@ class ViewerApp:
 
         @self.server.on_client_connect
         def _(client) -> None:
-            self._guard(lambda: self._set_client_view(client))
-
             @client.camera.on_update
             def _(_camera) -> None:
-                # The canvas's size arrives with the camera's first report (and changes with the
-                # window): the letterbox follows it.
+                # The camera (and the canvas's size) arrive with the browser's first camera report:
+                # only then can the camera be placed; the letterbox follows the window's size.
                 shown = self.letterboxes.get(client.client_id)
-                if not self.free_view.value and (shown is None or shown.canvas_aspect != client.camera.aspect):
+                if shown is None or (not self.free_view.value and shown.canvas_aspect != client.camera.aspect):
                     self._guard(lambda: self._set_client_view(client))
 
         @self.server.on_client_disconnect
@@ -496,15 +494,19 @@ class ViewerApp:
     def _apply_view_mode(self) -> None:
         """Show the scope's view (frame as background, camera at the scope) or the free 3D view."""
         free = bool(self.free_view.value)
-        for node in [self.splats, *self.free_view_nodes, *self.record_nodes]:
+        for node in [self.splats, self.current_frustum, *self.free_view_nodes, *self.record_nodes]:
             if node is not None:
                 node.visible = free
         for client in self.server.get_clients().values():
             self._set_client_view(client)
 
     def _set_client_view(self, client) -> None:
-        """Put ``client``'s camera at the scope's pose with the frame behind (or outside, free view)."""
+        """Put ``client``'s camera at the scope's pose with the frame behind (or outside, free view);
+        nothing before the browser's first camera report (its camera callback calls this again)."""
+        if not _has_reported(client):
+            return
         with client.atomic():
+            self._letterbox(client)
             if self.free_view.value:
                 client.scene.set_background_image(None)
                 client.camera.position = tuple(self.outside_position)
@@ -539,7 +541,12 @@ class ViewerApp:
 
     def _send_background(self, client) -> None:
         letterbox = self._letterbox(client)
-        client.scene.set_background_image(letterbox.pad(self.current_image), format="jpeg", jpeg_quality=92)
+        # PNG keeps a still frame's thin overlay lines and their colours exact; JPEG keeps up with playback.
+        image = letterbox.pad(self.current_image)
+        if self.playing.is_set():
+            client.scene.set_background_image(image, format="jpeg", jpeg_quality=90)
+        else:
+            client.scene.set_background_image(image, format="png")
 
     def canvas_to_frame(self, client_id: int, screen_pos, clip: bool = False) -> np.ndarray | None:
         """A canvas position (0..1 across, down) of a browser → the working-resolution frame pixel
@@ -701,9 +708,10 @@ class ViewerApp:
             )
             if not self.free_view.value:
                 for client in self.server.get_clients().values():
-                    with client.atomic():
-                        self._place_scope_camera(client)
-                        self._send_background(client)
+                    if client.client_id in self.letterboxes:  # else its first camera report will
+                        with client.atomic():
+                            self._place_scope_camera(client)
+                            self._send_background(client)
 
     def current_view(self) -> View:
         camera = self.session.camera
@@ -1105,6 +1113,14 @@ class ViewerApp:
                 shutil.copyfile(video, tmp)
         self.say(f"saved {len(summaries)} label(s) to {self.paths.annotations_dir}; overlay video {path}")
         return summaries
+
+
+def _has_reported(client) -> bool:
+    """Whether a browser has sent its first camera report (viser asserts on its camera before it)."""
+    try:
+        return client.camera.update_timestamp > 0
+    except AssertionError:
+        return False
 
 
 def measurement_text(record: dict[str, Any]) -> str:
