@@ -400,3 +400,72 @@ def test_add_and_remove_clicks_refine_the_label(viewer):
     viewer.tool.value = "add to label (click)"
     record = viewer.handle_click(*click_ray(T, 54.5, 32.5), view)
     assert record["hard_fg"] and not record["hard_bg"] and set(record["hard_fg"]) <= set(record["gaussians"])
+
+
+def test_record_list_exports_csv_json_screenshot_and_video(viewer):
+    """The export buttons: the record list as CSV and JSON, the composed frame as PNG, one overlay video."""
+    import csv
+
+    from arthrosplat.io import read_image
+    from arthrosplat.viewer.app import measurement_text
+
+    viewer.tool.value = "measure"
+    viewer.handle_frame_click(np.array([10.5, 70.5]))
+    record = viewer.handle_frame_click(np.array([85.5, 70.5]))
+    csv_path, json_path = viewer.export_records()
+    rows = list(csv.DictReader(csv_path.open()))
+    stored = json.loads(json_path.read_text())
+    assert len(rows) == len(stored) == len(viewer.listed)
+    assert rows[len(viewer.session.measurements()) - 1]["text"] == measurement_text(record)
+    assert {row["kind"] for row in rows} >= {"measurement"} and stored[0]["kind"] == "measurement"
+    (png,) = viewer.screenshot()
+    np.testing.assert_array_equal(read_image(png), viewer.current_image)
+    viewer.save()
+    assert (viewer.export_dir / "overlay.mp4").stat().st_size > 1000
+
+
+def test_play_steps_through_the_frames_and_pause_stops(viewer):
+    import time
+
+    viewer.show_frame(int(viewer.indices[0]))
+    viewer.play()
+    try:
+        deadline = time.time() + 30
+        while viewer.current_frame == int(viewer.indices[0]) and time.time() < deadline:
+            time.sleep(0.05)
+        assert viewer.current_frame != int(viewer.indices[0]) and viewer.play_button.label == "pause"
+    finally:
+        viewer.pause()
+    stopped = viewer.current_frame
+    time.sleep(3.0 / viewer.fps)
+    assert viewer.current_frame == stopped and viewer.play_button.label == "play"
+
+
+def test_labels_of_measurements_at_one_place_are_apart_in_3d(viewer):
+    """Issue 30: two measurements at the same place printed their labels on top of each other."""
+    anchor = np.array([0.2, -0.1, 4.5])
+    first, second = viewer._spread_label_positions([anchor, anchor.copy()])
+    assert np.linalg.norm(first - second) > 0.02
+    to_camera = np.linalg.inv(viewer.session.pose(viewer.current_frame))
+    depth = (to_camera @ np.append(anchor, 1))[2]
+    for position in (first, second):  # each stays at its anchor's depth
+        assert (to_camera @ np.append(position, 1))[2] == pytest.approx(depth)
+
+
+def test_free_view_toggle_shows_the_model_and_the_scope_frustum(viewer):
+    assert not viewer.splats.visible and not viewer.current_frustum.visible, "the scope's view opens first"
+    viewer.free_view.value = True
+    try:
+        assert viewer.splats.visible and viewer.current_frustum.visible
+        assert all(node.visible for node in viewer.free_view_nodes)
+    finally:
+        viewer.free_view.value = False
+    assert not viewer.splats.visible and not viewer.current_frustum.visible
+
+
+def test_frame_click_outside_the_frame_says_so(viewer):
+    from arthrosplat.errors import ArthrosplatError
+
+    viewer.tool.value = "landmark"
+    with pytest.raises(ArthrosplatError, match="outside the image"):
+        viewer.handle_frame_click(np.array([-3.0, 10.0]))
