@@ -453,14 +453,15 @@ def test_labels_of_measurements_at_one_place_are_apart_in_3d(viewer):
 
 
 def test_free_view_toggle_shows_the_model_and_the_scope_frustum(viewer):
-    assert not viewer.splats.visible and not viewer.current_frustum.visible, "the scope's view opens first"
+    # The scope's view opens first, with no splats at all (viser draws hidden ones as a grey veil).
+    assert viewer.splats is None and not viewer.current_frustum.visible
     viewer.free_view.value = True
     try:
-        assert viewer.splats.visible and viewer.current_frustum.visible
+        assert viewer.splats is not None and viewer.current_frustum.visible
         assert all(node.visible for node in viewer.free_view_nodes)
     finally:
         viewer.free_view.value = False
-    assert not viewer.splats.visible and not viewer.current_frustum.visible
+    assert viewer.splats is None and not viewer.current_frustum.visible
 
 
 def test_frame_click_outside_the_frame_says_so(viewer):

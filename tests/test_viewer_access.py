@@ -28,6 +28,9 @@ def viewer(tmp_path_factory):
 
     model, _ = ligament_scene()
     app = ViewerApp(make_run(tmp_path_factory.mktemp("access_run"), model, scene_poses()), port=0)
+    # In the free 3D view the scene's backlog holds the model's splats (the scope's view sends its
+    # frame only once a browser reports its camera), so a connection that is let in gets the model.
+    app.free_view.value = True
     yield app
     app.stop()
 

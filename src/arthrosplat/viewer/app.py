@@ -191,7 +191,6 @@ class ViewerApp:
             np.median(np.linalg.norm(model.means.numpy() - self.poses[0, :3, 3], axis=1))
         )
         self.splats: viser.GaussianSplatHandle | None = None
-        self._draw_splats()
         # Everything of the free 3D view, hidden while the scope's view is shown (the model is in
         # the composed frame then, rendered from the scope's pose).
         self.free_view_nodes: list[Any] = []
@@ -257,15 +256,20 @@ class ViewerApp:
         return rgb
 
     def _draw_splats(self) -> None:
+        """The model's splats, in the free 3D view only: viser 1.1.1 still composites hidden splats
+        (a grey veil over the scope's frame), so the scope's view has none (``splats`` is ``None``)."""
+        if self.splats is not None:
+            self.splats.remove()
+            self.splats = None
+        if not self.free_view.value:
+            return
         model = self.session.model
-        visible = self.splats.visible if self.splats is not None else False
         self.splats = self.server.scene.add_gaussian_splats(
             "/model",
             centers=model.means.numpy().astype(np.float32),
             covariances=model.covariances().astype(np.float32),
             rgbs=self.splat_colours().astype(np.float32),
             opacities=model.opacities.numpy().astype(np.float32)[:, None],
-            visible=visible,
         )
 
     def _draw_records_3d(self) -> None:
@@ -494,7 +498,8 @@ class ViewerApp:
     def _apply_view_mode(self) -> None:
         """Show the scope's view (frame as background, camera at the scope) or the free 3D view."""
         free = bool(self.free_view.value)
-        for node in [self.splats, self.current_frustum, *self.free_view_nodes, *self.record_nodes]:
+        self._draw_splats()
+        for node in [self.current_frustum, *self.free_view_nodes, *self.record_nodes]:
             if node is not None:
                 node.visible = free
         for client in self.server.get_clients().values():
@@ -960,7 +965,6 @@ class ViewerApp:
 
     def _label_changed(self, before: dict[str, Any] | None, record: dict[str, Any]) -> dict[str, Any]:
         self._note_added("label", before, record, self.session.labels())
-        self._draw_splats()
         self.say(f"label **{record['name']}**: {len(record['gaussians'])} Gaussians")
         self._records_changed()
         return record
