@@ -325,7 +325,8 @@ class ViewerApp:
         uv, z = project_points(camera.K, invert_pose(T), points)
         if not (np.isfinite(uv).all() and (z > 0).all()):
             return list(points)
-        # Labels in the 3D view are about 9 px tall and 7 px a character at viser's default size.
+        # A 3D label is about 14 px tall and 18 characters of 7 px wide on a canvas ~480 px high:
+        # that box in the frame's pixels. Labels may reach past the frame (they are drawn in 3D).
         sizes = np.array([[7.0 * 18, 14.0]] * len(points)) * camera.height / 480
         corners = place_labels(uv, sizes, (camera.width * 4, camera.height * 4))
         centres = corners + 0.5 * sizes
@@ -457,12 +458,12 @@ class ViewerApp:
                 )
                 self._guard(lambda: self.annotate_view(view, box=box, name=str(self.name_input.value)))
                 return
-            corners = [
-                self.canvas_to_frame(event.client_id, p, clip=True) for p in (event.screen_min, event.screen_max)
-            ]
-            if any(c is None for c in corners):
+            low = self.canvas_to_frame(event.client_id, event.screen_min, clip=True)
+            high = self.canvas_to_frame(event.client_id, event.screen_max, clip=True)
+            if low is None or high is None:
                 return
-            self._guard(lambda: self.annotate_frame_box((*corners[0], *corners[1])))
+            box = (float(low[0]), float(low[1]), float(high[0]), float(high[1]))
+            self._guard(lambda: self.annotate_frame_box(box))
 
     def _send(self, client, files: list[Path]) -> None:
         """Offer what an export wrote to the browser that asked, as downloads (it stays in the run too)."""
@@ -598,8 +599,7 @@ class ViewerApp:
         while self.playing.is_set():
             started = time.monotonic()
             row = (int(self.frame_slider.value) + 1) % len(self.indices)
-            self.frame_slider.value = row  # its callback shows the frame
-            self.playing.wait(0)  # a pause in between is seen at once
+            self.frame_slider.value = row  # type: ignore[misc]  # viser's setter; its callback shows the frame
             time.sleep(max(0.0, period - (time.monotonic() - started)))
 
     # --- frame view ----------------------------------------------------------------------
@@ -686,7 +686,7 @@ class ViewerApp:
             self.current_frame = int(frame)
             row = int(np.nonzero(self.indices == self.current_frame)[0][0])
             if int(self.frame_slider.value) != row:
-                self.frame_slider.value = row
+                self.frame_slider.value = row  # type: ignore[misc]  # viser's setter (mypy: no asymmetric properties)
             camera = self.session.camera
             self.display_scale = max(1, math.ceil(DISPLAY_LONG_SIDE / max(camera.width, camera.height)))
             self.current_image = self.compose_frame(
@@ -993,7 +993,7 @@ class ViewerApp:
         )
         options = tuple(f"{n + 1}. {kind}: {title}" for n, (kind, title) in enumerate(self._titles(listed)))
         self.record_choice.options = options or (NO_RECORD,)
-        self.record_choice.value = options[-1] if options else NO_RECORD
+        self.record_choice.value = options[-1] if options else NO_RECORD  # type: ignore[misc]  # viser's setter
 
     @staticmethod
     def _titles(listed: list[tuple[str, dict[str, Any]]]) -> list[tuple[str, str]]:

@@ -184,7 +184,7 @@ class Letterbox:
         out[y0 : y0 + self.height, x0 : x0 + self.width] = image
         return out
 
-    def to_image(self, screen_pos: Sequence[float]) -> np.ndarray | None:
+    def to_image(self, screen_pos: Sequence[float] | np.ndarray) -> np.ndarray | None:
         """A canvas position (0..1, 0..1) → image pixel ``[2]`` (u, v; pixel centres at +0.5), or
         ``None`` on the bars."""
         padded_w, padded_h = self.padded_size
@@ -194,7 +194,7 @@ class Letterbox:
             return None
         return np.array([u, v], dtype=np.float64)
 
-    def to_screen(self, uv: Sequence[float]) -> tuple[float, float]:
+    def to_screen(self, uv: Sequence[float] | np.ndarray) -> tuple[float, float]:
         """An image pixel (u, v) → canvas position (0..1, 0..1); the inverse of :meth:`to_image`."""
         padded_w, padded_h = self.padded_size
         x0, y0 = self.offset
