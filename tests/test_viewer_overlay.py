@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from arthrosplat.viewer.overlay import Label, Letterbox, draw_labels, format_length, place_labels
+from arthrosplat.viewer.overlay import Label, Letterbox, draw_labels, format_length, place_labels, segment_boxes
 
 
 @pytest.mark.parametrize(
@@ -55,6 +55,24 @@ def test_labels_at_one_place_do_not_overlap():
     # Near the image's edge the labels stay inside it.
     corners = place_labels(np.array([[318.0, 2.0]] * 3), sizes[:3], (320, 240))
     assert (corners >= 0).all() and (corners + sizes[:3] <= [320, 240]).all() and overlaps(corners, sizes[:3]) == 0
+
+
+def test_labels_keep_off_the_lines_they_name():
+    """A measurement's value is not printed over its own (slanted) line when there is room beside it."""
+    line = ((20.0, 80.0), (180.0, 40.0))
+    anchor = np.array([[100.0, 60.0]])
+    size = np.array([[50.0, 14.0]])
+    obstacles = segment_boxes([line], 2.0)
+    (corner,) = place_labels(anchor, size, (200, 120), obstacles)
+    box = np.array([*corner, *(corner + size[0])])
+    assert not any(min(box[2], o[2]) > max(box[0], o[0]) and min(box[3], o[3]) > max(box[1], o[1]) for o in obstacles)
+    # Without the line, the nearest spot (right above the anchor) crosses it.
+    (plain,) = place_labels(anchor, size, (200, 120))
+    plain_box = np.array([*plain, *(plain + size[0])])
+    assert any(
+        min(plain_box[2], o[2]) > max(plain_box[0], o[0]) and min(plain_box[3], o[3]) > max(plain_box[1], o[1])
+        for o in obstacles
+    )
 
 
 def test_drawn_labels_are_separate_boxes():

@@ -672,7 +672,7 @@ class ViewerApp:
                     texts.append(Label(measurement_text(record), at(0.5 * (uv[0] + uv[1])), MEASUREMENT_COLOUR))
         for uv in self.pending_pixels if frame == self.current_frame else []:
             markers.append((*at(uv), MEASUREMENT_COLOUR, ""))
-        shown = draw_labels(overlay(up(image), layers, markers, lines), texts)
+        shown = draw_labels(overlay(up(image), layers, markers, lines), texts, avoid=[(a, b) for a, b, _, _ in lines])
         if display == DISPLAYS[1]:
             assert rendered is not None
             return np.concatenate([shown, up(rendered)], axis=1)

@@ -109,9 +109,15 @@ class Label:
     colour: tuple[int, int, int]
 
 
-def draw_labels(image: np.ndarray, labels: Sequence[Label]) -> np.ndarray:
+def draw_labels(
+    image: np.ndarray, labels: Sequence[Label], avoid: Sequence[tuple[Sequence[float], Sequence[float]]] = ()
+) -> np.ndarray:
     """Draw ``labels`` on an RGB frame ``[H, W, 3]`` uint8 (a copy), placed by :func:`place_labels`:
-    each on a dark box for contrast, with a leader line to its anchor when it had to move away."""
+    each on a dark box for contrast, with a leader line to its anchor when it had to move away.
+
+    ``avoid``: line segments ``((u1, v1), (u2, v2))`` (px) the labels should not cover (a
+    measurement's own line), where there is room elsewhere.
+    """
     import cv2
 
     out = np.ascontiguousarray(image, dtype=np.uint8).copy()
@@ -121,7 +127,7 @@ def draw_labels(image: np.ndarray, labels: Sequence[Label]) -> np.ndarray:
     scale = label_scale(long_side)
     sizes = np.array([text_size(label.text, long_side) for label in labels], dtype=np.float64)
     anchors = np.array([label.anchor for label in labels], dtype=np.float64)
-    corners = place_labels(anchors, sizes, (out.shape[1], out.shape[0]))
+    corners = place_labels(anchors, sizes, (out.shape[1], out.shape[0]), segment_boxes(avoid, 2.0 * scale))
     for label, (x0, y0), (w, h) in zip(labels, corners, sizes):
         colour = tuple(int(c) for c in label.colour)
         x0, y0, w, h = int(round(x0)), int(round(y0)), int(w), int(h)
@@ -143,6 +149,19 @@ def draw_labels(image: np.ndarray, labels: Sequence[Label]) -> np.ndarray:
             cv2.LINE_AA,
         )
     return out
+
+
+def segment_boxes(segments: Sequence[tuple[Sequence[float], Sequence[float]]], half_width: float) -> list[np.ndarray]:
+    """Line segments as a chain of small boxes ``[x0, y0, x1, y1]`` (about ``4·half_width`` px
+    apart), obstacles for :func:`place_labels` that follow a slanted line instead of its bounding box."""
+    boxes = []
+    for a, b in segments:
+        a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+        steps = max(1, int(np.ceil(np.linalg.norm(b - a) / (4 * half_width))))
+        for t in np.linspace(0.0, 1.0, steps + 1):
+            u, v = a + t * (b - a)
+            boxes.append(np.array([u - 2 * half_width, v - half_width, u + 2 * half_width, v + half_width]))
+    return boxes
 
 
 def _px(point: np.ndarray) -> tuple[int, int]:
