@@ -338,6 +338,38 @@ def test_landmark_hidden_behind_the_patch(ligament_run):
     assert not visible.any()
 
 
+def test_a_landmark_is_seen_in_the_view_it_was_picked_in_and_its_sigma_widens_the_test(ligament_run, tmp_path,
+                                                                                         monkeypatch):
+    """A landmark is picked on the layer that owns its pixel (a weighted median); the rendered expected
+    depth, which a translucent layer pulls ahead by a few per cent, called it hidden in its own frame
+    (3 of 4 picks on a phantom run). Visibility is now judged by the same pick; its σ widens the test."""
+    import arthrosplat.ar.annotate as annotate
+    from arthrosplat.ar.picking import pick_views
+    from arthrosplat.ar.session import ArRun
+
+    session = ArRun(fresh_run(tmp_path, ligament_run[0]))
+    frame = int(session.trajectory[0][0])
+    for number, uv in enumerate(((30.0, 30.0), (60.0, 60.0), (48.0, 20.0), (20.0, 60.0))):
+        session.landmark_at(f"mark{number}", frame, uv)
+    marks = session.landmarks()
+    _, visible = session.project_landmarks(marks, session.pose(frame)[None])
+    assert visible.all()
+
+    def nearer(model, T, K, uv, settings=None):  # a surface found 3 % in front of every landmark
+        picks = pick_views(model, T, K, uv)
+        picks.distance[:] = picks.distance * 0.97
+        return picks
+
+    monkeypatch.setattr(annotate, "pick_views", nearer)
+    points = np.array([m["point"] for m in marks])
+    pose = session.pose(frame)[None]
+    _, fixed = annotate.project_landmarks(session.model, points, pose, CAMERA.K, 96, 80)
+    assert not fixed.any()
+    own = np.linalg.norm(points - pose[0, :3, 3], axis=1)
+    _, widened = annotate.project_landmarks(session.model, points, pose, CAMERA.K, 96, 80, sigmas=0.02 * own)
+    assert widened.all()  # 2 σ = 4 % covers the 3 %
+
+
 # ---------------------------------------------------------------------------------------------
 # CLI
 

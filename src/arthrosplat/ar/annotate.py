@@ -9,8 +9,8 @@
   not, as with picking by projected centre, whatever lies behind it.
 - Label → frames: render the label's indicator as a colour channel; the share of each pixel's
   weight that belongs to the label, thresholded at ½, is the mask in that view.
-- Landmarks: a 3D point projected into every frame, visible where the rendered surface at its
-  pixel is not in front of it.
+- Landmarks: a 3D point projected into every frame, visible where the surface a pick finds at its
+  pixel (the layer that owns it, as the landmark was picked) is not in front of it.
 """
 
 from __future__ import annotations
@@ -22,9 +22,12 @@ from typing import Any
 import numpy as np
 
 from arthrosplat.ar.model import GaussianModel, blending_weights, render, render_coverage
-from arthrosplat.ar.picking import crop_intrinsics
+from arthrosplat.ar.picking import pick_views
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose, project_points
+
+#: How many of its pick's σ a landmark may lie behind the rendered expected depth and still be seen.
+LANDMARK_SIGMAS = 2.0
 
 #: Highlight colours given to labels in turn (RGB 0..255).
 PALETTE = ((255, 64, 64), (64, 200, 255), (255, 200, 0), (120, 255, 120), (255, 96, 255), (255, 160, 64))
@@ -273,22 +276,25 @@ def project_landmarks(
     width: int,
     height: int,
     *,
+    sigmas: np.ndarray | None = None,
     tolerance: float = 0.02,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Where landmarks ``points [L, 3]`` appear in views ``T_world_cam [F, 4, 4]``, and whether they are seen.
 
-    A landmark is visible in a view when it projects inside the image, in front of the camera,
-    and the rendered expected depth at its pixel is not nearer than its own depth by more than
-    ``tolerance`` (relative).
+    A landmark is visible in a view when it projects inside the image, in front of the camera, and
+    the surface a pick finds at its pixel (:func:`arthrosplat.ar.picking.pick_views`: the layer that
+    owns the pixel, as the landmark itself was picked) is not nearer along the ray than the landmark
+    by more than ``tolerance`` (relative) or, when wider, ``LANDMARK_SIGMAS`` times its pick's 1σ
+    (``sigmas [L]``, run units). Judged by the same rule that placed it, a landmark is always seen
+    in the view it was picked in; a pixel without surface hides nothing.
 
     Returns:
         ``uv [F, L, 2]`` pixel positions (nan behind the camera) and ``visible [F, L]`` bool.
     """
-    import torch
-
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     T = np.asarray(T_world_cam, dtype=np.float64).reshape(-1, 4, 4)
     F, L = len(T), len(points)
+    own_sigma = np.zeros(L) if sigmas is None else np.nan_to_num(np.asarray(sigmas, dtype=np.float64).reshape(L))
     uv = np.full((F, L, 2), np.nan)
     visible = np.zeros((F, L), dtype=bool)
     if L == 0 or F == 0:
@@ -305,15 +311,12 @@ def project_landmarks(
         & (z > 0)
     )
     frames, marks = np.nonzero(inside)
-    ones = torch.ones(len(model), 1, dtype=torch.float32, device=model.device)
     for start in range(0, len(frames), 64):
         f, m = frames[start : start + 64], marks[start : start + 64]
-        Ks = crop_intrinsics(K, uv[f, m], 0)
-        with torch.no_grad():
-            out, alpha = render(model, T[f], Ks, 1, 1, mode="RGB+ED", features=ones)
-        depth = out[:, 0, 0, 1].cpu().numpy().astype(np.float64)
-        seen = (alpha[:, 0, 0].cpu().numpy() < 0.5) | (depth >= z[f, m] * (1.0 - tolerance))
-        visible[f, m] = seen
+        picks = pick_views(model, T[f], K, uv[f, m])
+        own = np.linalg.norm(points[m] - T[f, :3, 3], axis=1)  # the landmark's distance along the ray
+        slack = np.maximum(tolerance * own, LANDMARK_SIGMAS * own_sigma[m])
+        visible[f, m] = ~np.isfinite(picks.distance) | (picks.distance >= own - slack)
     return uv, visible
 
 

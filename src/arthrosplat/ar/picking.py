@@ -118,6 +118,22 @@ def pick_pixels(
     """
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
     poses = np.repeat(np.asarray(T_world_cam, dtype=np.float64)[None], len(uv), axis=0)
+    return pick_views(model, poses, K, uv, settings)
+
+
+def pick_views(
+    model: GaussianModel,
+    T_world_cam: np.ndarray,
+    K: np.ndarray,
+    uv: np.ndarray,
+    settings: PickSettings = PickSettings(),
+) -> SurfacePicks:
+    """:func:`pick_pixels` with a pose per pick: pixel ``uv[p]`` (``[P, 2]``) of the camera at
+    ``T_world_cam[p]`` (``[P, 4, 4]`` camera→world), all with intrinsics ``K [3, 3]``."""
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    poses = np.asarray(T_world_cam, dtype=np.float64).reshape(-1, 4, 4)
+    if len(poses) != len(uv):
+        raise ValueError(f"pick_views needs a pose per pixel, got {len(poses)} poses for {len(uv)} pixels")
     return _pick(model, poses, crop_intrinsics(K, uv, settings.context_px), settings)
 
 

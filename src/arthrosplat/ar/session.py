@@ -1066,10 +1066,7 @@ class ArRun:
         colors = {**{r["name"]: r["color"] for r in self.labels()}, **(colors or {})}
         marks = self.landmarks()
         if marks:
-            points = np.array([m["point"] for m in marks], dtype=np.float64)
-            uv, visible = project_landmarks(
-                self.model, points, poses, self.camera.K, self.camera.width, self.camera.height
-            )
+            uv, visible = self.project_landmarks(marks, poses)
         lookup = {name: dict(zip(map(int, fr), ms)) for name, (fr, ms) in label_masks_by_name.items()}
 
         def frames():
@@ -1153,14 +1150,23 @@ class ArRun:
             name, picks.points[0], sigma=float(np.nan_to_num(picks.sigma[0])), frame=int(frame), uv=list(map(float, uv))
         )
 
+    def project_landmarks(self, marks: Sequence[dict[str, Any]], poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Working-pixel positions ``[F, L, 2]`` and visibility ``[F, L]`` of landmark records ``marks``
+        in views ``T_world_cam [F, 4, 4]`` (:func:`arthrosplat.ar.annotate.project_landmarks`, each
+        landmark's own σ widening its depth test)."""
+        points = np.array([m["point"] for m in marks], dtype=np.float64).reshape(-1, 3)
+        sigmas = np.array([float(m.get("sigma") or 0.0) for m in marks])
+        return project_landmarks(
+            self.model, points, poses, self.camera.K, self.camera.width, self.camera.height, sigmas=sigmas
+        )
+
     def landmark_tracks(self) -> dict[str, Any]:
         """Every landmark projected into every registered frame: input pixel positions and visibility."""
         marks = self.landmarks()
         indices, poses = self.trajectory
         if not marks:
             return {"frames": indices.tolist(), "landmarks": {}}
-        points = np.array([m["point"] for m in marks], dtype=np.float64)
-        uv, visible = project_landmarks(self.model, points, poses, self.camera.K, self.camera.width, self.camera.height)
+        uv, visible = self.project_landmarks(marks, poses)
         tracks = {}
         for j, m in enumerate(marks):
             input_uv = self.mapping.to_input(uv[:, j])

@@ -622,7 +622,7 @@ class ViewerApp:
         """
         import cv2
 
-        from arthrosplat.ar.annotate import overlay, project_landmarks
+        from arthrosplat.ar.annotate import overlay
 
         session = self.session
         camera = session.camera
@@ -656,9 +656,7 @@ class ViewerApp:
         marks = session.landmarks()
         markers = []
         if marks:
-            uv, visible = project_landmarks(
-                session.model, np.array([m["point"] for m in marks]), T[None], camera.K, camera.width, camera.height
-            )
+            uv, visible = session.project_landmarks(marks, T[None])
             for j, mark in enumerate(marks):
                 if visible[0, j]:
                     markers.append((*at(uv[0, j]), mark["color"], ""))
