@@ -793,6 +793,15 @@ def export_model(paths: RunPaths, params: torch.nn.ParameterDict, flat_log: floa
 StepHook = Callable[[int, torch.nn.ParameterDict, Scene, PhotometricModel | None], None]
 
 
+def _announce_cpu_kernels() -> None:
+    """One line before the CPU rasterizer's kernels compile on a cold cache (``arthrosplat.kernels``)."""
+    from arthrosplat.kernels import announce_compilation
+    from arthrosplat.splat import _cpu_kernels, _cpu_projection, _photometric_kernels, _ssim_kernels
+
+    kernels = (_cpu_kernels, _cpu_projection, _photometric_kernels, _ssim_kernels)
+    announce_compilation("the rasterizer's CPU kernels", kernels, seconds=40)
+
+
 def train(
     scene: Scene,
     conf: TrainConfig,
@@ -827,11 +836,7 @@ def train(
         raise ArthrosplatError("no training keyframes (all held out?); lower --hold-every or add frames")
     conf = resolve_schedule(conf, scene)
     if device.type == "cpu":
-        from arthrosplat.kernels import announce_compilation
-        from arthrosplat.splat import _cpu_kernels, _cpu_projection, _photometric_kernels, _ssim_kernels
-
-        kernels = (_cpu_kernels, _cpu_projection, _photometric_kernels, _ssim_kernels)
-        announce_compilation("the rasterizer's CPU kernels", kernels, seconds=40)
+        _announce_cpu_kernels()
     flat_log = flat_log_scale(scene, conf)
     policy: DensifyStrategy | BudgetStrategy = conf.budget if conf.strategy == "budget" else conf.densify
     strategy = replace(policy, refine_stop_iter=min(policy.refine_stop_iter, int(conf.densify_until * conf.iterations)))
