@@ -92,3 +92,20 @@ def test_letterbox_round_trip_and_bars():
     assert box.to_image((0.05, 0.5)) is None, "a click on the bar is not on the frame"
     tall = Letterbox(96, 80, 0.5)
     assert tall.padded_size == (96, 192) and tall.pad(np.ones((80, 96, 3), np.uint8)).shape == (192, 96, 3)
+
+
+def test_a_labels_uncertain_band_is_hatched_in_its_colour_and_the_rest_untouched():
+    """Issue 30: labels with their confidence band — the pixels whose rendered weight is split between
+    the label and the rest (share within 0.2–0.8) are hatched, one pixel in four along the diagonals."""
+    from arthrosplat.ar.annotate import BAND_STRIPE_PX, overlay, uncertain_band
+
+    coverage = np.zeros((20, 30))
+    coverage[:, 10:20] = np.linspace(0.0, 1.0, 10)[None]  # a blurred edge from 0 to 1
+    band = uncertain_band(coverage)
+    assert band[:, 12:18].all() and not band[:, :12].any() and not band[:, 18:].any()
+    image = np.full((20, 30, 3), 50, dtype=np.uint8)
+    out = overlay(image, bands=[(band, (255, 0, 0))])
+    changed = (out != image).any(axis=2)
+    rows, cols = np.nonzero(changed)
+    assert changed.sum() == (band & ((np.indices(band.shape).sum(axis=0) % BAND_STRIPE_PX) == 0)).sum() > 0
+    assert band[rows, cols].all() and (out[rows, cols] == (255, 0, 0)).all()

@@ -28,6 +28,11 @@ from arthrosplat.geometry import invert_pose, project_points
 
 #: How many of its pick's σ a landmark may lie behind the rendered expected depth and still be seen.
 LANDMARK_SIGMAS = 2.0
+#: A label's uncertain band: pixels whose rendered weight is between these shares the label's (the mask
+#: takes ½); the model sees the label's edge blurred over them, so which side they belong to is a guess.
+BAND_LOW, BAND_HIGH = 0.2, 0.8
+#: The band's hatching: one pixel of every this many along the diagonals.
+BAND_STRIPE_PX = 4
 
 #: Highlight colours given to labels in turn (RGB 0..255).
 PALETTE = ((255, 64, 64), (64, 200, 255), (255, 200, 0), (120, 255, 120), (255, 96, 255), (255, 160, 64))
@@ -320,21 +325,40 @@ def project_landmarks(
     return uv, visible
 
 
+def uncertain_band(coverage: np.ndarray, low: float = BAND_LOW, high: float = BAND_HIGH) -> np.ndarray:
+    """Pixels ``[H, W]`` bool where a label's share of the rendered weight (``coverage [H, W]``, 0..1)
+    lies strictly between ``low`` and ``high``: the model cannot say whether they are the label's.
+
+    >>> uncertain_band(np.array([[0.0, 0.3, 0.5, 0.9, 1.0]])).tolist()
+    [[False, True, True, False, False]]
+    """
+    coverage = np.asarray(coverage, dtype=np.float64)
+    return (coverage > low) & (coverage < high)
+
+
 def overlay(
     image: np.ndarray,
     masks: Sequence[tuple[np.ndarray, Sequence[int]]] = (),
     markers: Sequence[tuple[float, float, Sequence[int], str]] = (),
     lines: Sequence[tuple[tuple[float, float], tuple[float, float], Sequence[int], str]] = (),
     alpha: float = 0.45,
+    bands: Sequence[tuple[np.ndarray, Sequence[int]]] = (),
 ) -> np.ndarray:
     """Draw the AR overlay on an RGB frame ``[H, W, 3]`` uint8 (returns a copy).
 
-    ``masks``: (mask [H, W] bool, colour) blended with ``alpha`` and outlined; ``markers``:
-    (u, v, colour, text); ``lines``: ((u1, v1), (u2, v2), colour, text) — pixel coordinates.
+    ``masks``: (mask [H, W] bool, colour) blended with ``alpha`` and outlined; ``bands``: (band
+    [H, W] bool, colour), a label's uncertain band (:func:`uncertain_band`) hatched in its colour
+    (diagonal stripes: the frame stays readable through it); ``markers``: (u, v, colour, text);
+    ``lines``: ((u1, v1), (u2, v2), colour, text) — pixel coordinates.
     """
     import cv2
 
     out = np.ascontiguousarray(image, dtype=np.uint8).copy()
+    rows, cols = np.indices(out.shape[:2])
+    stripes = (rows + cols) % BAND_STRIPE_PX == 0
+    for band, colour in bands:
+        hatch = np.asarray(band, dtype=bool) & stripes
+        out[hatch] = np.asarray(colour, dtype=np.uint8)
     for mask, colour in masks:
         mask = np.asarray(mask, dtype=bool)
         if not mask.any():

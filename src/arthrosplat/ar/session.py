@@ -963,6 +963,13 @@ class ArRun:
         of the model in front hides it); ``refine`` (default ``self.refine_edges``) snaps each mask
         to its frame's edges (``annotate.refine_edges``).
         """
+        indices, coverage = self.label_coverage(ids, frames)
+        return indices, self.label_masks(indices, coverage, refine=refine)
+
+    def label_coverage(self, ids: np.ndarray, frames: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The label's share of each pixel's rendered weight: ``(frames [F], coverage [F, h, w] float 0..1)``
+        in the registered frames ``frames`` (default all); where it is neither near 0 nor near 1 the
+        model is unsure (``annotate.uncertain_band``)."""
         indices, poses = self.trajectory
         if frames is not None:
             keep = np.isin(indices, np.asarray(frames, dtype=np.int64))
@@ -970,6 +977,10 @@ class ArRun:
         member = np.zeros(len(self.model), dtype=np.float32)
         member[np.asarray(ids, dtype=np.int64)] = 1.0
         coverage = render_coverage(self.model, member, poses, self.camera.K, self.camera.width, self.camera.height)
+        return indices, coverage
+
+    def label_masks(self, indices: np.ndarray, coverage: np.ndarray, *, refine: bool | None = None) -> np.ndarray:
+        """:meth:`render_label`'s masks ``[F, h, w]`` bool from :meth:`label_coverage`'s ``(indices, coverage)``."""
         if self.refine_edges if refine is None else refine:
             masks = (
                 np.stack(
@@ -980,7 +991,7 @@ class ArRun:
             )
         else:
             masks = coverage >= 0.5
-        return indices, masks & self.fov_mask[None]
+        return masks & self.fov_mask[None]
 
     def export_label(self, name: str, *, video: bool = True, record: dict[str, Any] | None = None) -> dict[str, Any]:
         """Write ``RUN/annotations/NAME/%06d.png`` for every registered frame, ``visibility.json`` and ``overlay.mp4``.

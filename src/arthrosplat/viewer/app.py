@@ -622,7 +622,7 @@ class ViewerApp:
         """
         import cv2
 
-        from arthrosplat.ar.annotate import overlay
+        from arthrosplat.ar.annotate import overlay, uncertain_band
 
         session = self.session
         camera = session.camera
@@ -642,14 +642,17 @@ class ViewerApp:
             return float(uv[0]) * scale, float(uv[1]) * scale
 
         T = session.pose(frame)
-        layers, texts = [], []
+        layers, bands, texts = [], [], []
         for record in session.labels():
             try:
                 ids = session.label_ids(record)
             except ArthrosplatError:
                 continue
-            mask = session.render_label(ids, np.array([frame]))[1][0]
+            indices, coverage = session.label_coverage(ids, np.array([frame]))
+            mask = session.label_masks(indices, coverage)[0]
             layers.append((up(mask.astype(np.uint8), cv2.INTER_NEAREST) > 0, record["color"]))
+            band = uncertain_band(coverage[0]) & session.fov_mask
+            bands.append((up(band.astype(np.uint8), cv2.INTER_NEAREST) > 0, record["color"]))
             if mask.any():
                 rows, cols = np.nonzero(mask)
                 texts.append(Label(record["name"], at((cols.mean() + 0.5, rows.mean() + 0.5)), tuple(record["color"])))
@@ -670,7 +673,9 @@ class ViewerApp:
                     texts.append(Label(measurement_text(record), at(0.5 * (uv[0] + uv[1])), MEASUREMENT_COLOUR))
         for uv in self.pending_pixels if frame == self.current_frame else []:
             markers.append((*at(uv), MEASUREMENT_COLOUR, ""))
-        shown = draw_labels(overlay(up(image), layers, markers, lines), texts, avoid=[(a, b) for a, b, _, _ in lines])
+        shown = draw_labels(
+            overlay(up(image), layers, markers, lines, bands=bands), texts, avoid=[(a, b) for a, b, _, _ in lines]
+        )
         if display == DISPLAYS[1]:
             assert rendered is not None
             return np.concatenate([shown, up(rendered)], axis=1)
