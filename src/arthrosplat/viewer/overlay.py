@@ -155,8 +155,8 @@ def segment_boxes(segments: Sequence[tuple[Sequence[float], Sequence[float]]], h
     """Line segments as a chain of small boxes ``[x0, y0, x1, y1]`` (about ``4·half_width`` px
     apart), obstacles for :func:`place_labels` that follow a slanted line instead of its bounding box."""
     boxes = []
-    for a, b in segments:
-        a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    for first, second in segments:
+        a, b = np.asarray(first, dtype=np.float64), np.asarray(second, dtype=np.float64)
         steps = max(1, int(np.ceil(np.linalg.norm(b - a) / (4 * half_width))))
         for t in np.linspace(0.0, 1.0, steps + 1):
             u, v = a + t * (b - a)
