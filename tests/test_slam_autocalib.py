@@ -175,3 +175,44 @@ def test_a_manifest_camera_auto_is_kept_not_made_a_path(tmp_path):
     first, second = load_sequences(tmp_path / "list.csv")
     assert first.camera == "auto"
     assert second.camera == str(tmp_path.resolve() / "cams/two.json")
+
+
+def test_the_total_sigma_covers_a_focal_error_that_the_keyframes_share():
+    """Tracks whose error is coherent within each view (here each view's observations magnified
+    about the principal point by its own 1 % draw, as a tracker's viewpoint-dependent error) bias
+    the focal length far beyond the pixel-noise σ; the jackknife over keyframe blocks sees that
+    spread, so ``sigma_f_total`` covers the error (within 2.5σ) where ``sigma_f`` does not."""
+    from types import SimpleNamespace
+
+    from arthrosplat.slam.autocalib import AUTO_TRACKING_BIAS_SHARE, AutoIntrinsics, jackknife_focal_sigma
+    from arthrosplat.slam.config import SlamConfig
+    from arthrosplat.slam.sparse_map import SparseMap
+
+    camera = Camera(384, 320, K_TRUE[0, 0], K_TRUE[1, 1], K_TRUE[0, 2], K_TRUE[1, 2])
+    noise_z, blocks_z = [], []
+    for seed in range(4):
+        K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed = _calibration_problem(seed, noise_px=0.1, n_points=200)
+        magnification = 1.0 + np.random.default_rng(100 + seed).normal(scale=0.01, size=len(T0))
+        centre = K_TRUE[:2, 2]
+        obs_uv = centre + (obs_uv - centre) * magnification[obs_kf, None]
+        fit = bundle_adjust_intrinsics(K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed, huber_px=3.0)
+        smap = SparseMap(
+            keyframe_indices=np.arange(len(T0)),
+            T_world_cam=invert_pose(fit.bundle.T_cam_world),
+            points=fit.bundle.points,
+            colors=np.zeros((len(P0), 3), np.uint8),
+            obs_point=obs_pt,
+            obs_keyframe=obs_kf,
+            obs_uv=obs_uv,
+        )
+        start = Camera(384, 320, fit.fx, fit.fy, camera.cx, camera.cy)
+        blocks = jackknife_focal_sigma(SimpleNamespace(sparse_map=smap), start, SlamConfig(huber_px=3.0))
+        auto = AutoIntrinsics(start, fit.sigma_fx, blocks, 200.0, None, [], [])  # type: ignore[arg-type]
+        error = abs(fit.fx - K_TRUE[0, 0])
+        noise_z.append(error / fit.sigma_fx)
+        blocks_z.append(error / max(fit.sigma_fx, blocks))
+        expected = np.hypot(max(fit.sigma_fx, blocks), AUTO_TRACKING_BIAS_SHARE * fit.fx)
+        assert auto.sigma_f_total == pytest.approx(expected)
+        assert auto.record()["sigma_f_total"] == pytest.approx(auto.sigma_f_total)
+    assert max(noise_z) > 3.0  # the pixel-noise σ alone does not cover this error
+    assert max(blocks_z) < 2.5

@@ -13,6 +13,10 @@ principal point at the field-stop centre, 90° across the field stop). :func:`se
    of the focal block gives ``sigma_f``), until the refinement moves it by less than
    ``AUTO_CONVERGED_SHARE``. The last round's SLAM is the result, so ``trajectory.tum``,
    ``sparse/`` and ``camera.json`` all come from one camera.
+3. the *σ of the estimate* (``sigma_f_total``): ``sigma_f`` counts independent pixel noise only,
+   but the tracks' errors are coherent over a keyframe and over the sequence (docs/slam.md). A
+   block jackknife over the keyframes (:func:`jackknife_focal_sigma`) measures the part that
+   varies along the sequence; ``AUTO_TRACKING_BIAS_SHARE`` stands for the part common to all of it.
 
 It refuses (``ArthrosplatError``) rather than guess when no candidate initialises a map (a pure
 rotation, too little parallax), when ``sigma_f / f`` exceeds ``AUTO_MAX_RELATIVE_SIGMA`` or when
@@ -53,6 +57,15 @@ AUTO_MAX_RELATIVE_SIGMA = 0.02
 AUTO_CONVERGED_SHARE = 0.005
 #: ... and refuse after this many rounds without settling.
 AUTO_MAX_ROUNDS = 4
+#: Contiguous blocks of keyframes the jackknife of ``sigma_f_total`` leaves out one at a time.
+AUTO_JACKKNIFE_BLOCKS = 4
+#: 1σ (share of the focal length) of the focal error that the tracks' coherent error gives, which
+#: no resampling of one sequence sees: the RMS of the refinement's error when started from the map
+#: that SLAM made with the *true* camera of the phantom (120 frames, 384x320, seed 0): +1.22 %
+#: (common), +1.86 % (pivot), +0.70 % (inout), −0.95 % (roll) -> 1.26 % (docs/slam.md). The tracks'
+#: error, not the bundle adjustment's model, causes it: with the tracks replaced by the ground
+#: truth's correspondences the same refinement returns the true focal length to 0.01 %.
+AUTO_TRACKING_BIAS_SHARE = 0.0126
 #: Levenberg–Marquardt iterations of each focal refinement (its own setting: the SLAM's global BA
 #: may be switched off with ``global_ba_iterations 0``, the self-calibration may not).
 AUTO_BA_ITERATIONS = 50
@@ -66,8 +79,10 @@ class AutoIntrinsics:
 
     Attributes:
         camera: the self-calibrated working camera (pinhole, principal point of the provisional one).
-        sigma_f: 1σ of ``camera.fx`` (px), from the last refinement's covariance (pixel noise
-            only: tracking bias is not in it, docs/slam.md).
+        sigma_f: 1σ of ``camera.fx`` (px), from the last refinement's covariance (independent
+            pixel noise only: what the refusals test, whether the motion determines the focal length).
+        sigma_f_blocks: 1σ (px) from the spread of the refinement over the keyframe blocks
+            (:func:`jackknife_focal_sigma`): the tracks' error that varies along the sequence.
         field_stop_radius_px: the field stop's radius (working px) the fields of view refer to.
         result: the SLAM run with ``camera`` (its map and trajectory go to the run folder).
         sweep: per candidate ``{"fx", "fov_deg", "registered", "median_error_px"}`` (``None``s
@@ -77,10 +92,18 @@ class AutoIntrinsics:
 
     camera: Camera
     sigma_f: float
+    sigma_f_blocks: float
     field_stop_radius_px: float
     result: SlamResult
     sweep: list[dict[str, Any]]
     rounds: list[tuple[float, float]]
+
+    @property
+    def sigma_f_total(self) -> float:
+        """1σ (px) of ``camera.fx`` against the true focal length: the larger of ``sigma_f`` and
+        ``sigma_f_blocks`` (the jackknife holds the pixel noise too, but from few blocks) and the
+        coherent tracking error ``AUTO_TRACKING_BIAS_SHARE`` in quadrature."""
+        return float(np.hypot(max(self.sigma_f, self.sigma_f_blocks), AUTO_TRACKING_BIAS_SHARE * self.camera.fx))
 
     def record(self) -> dict[str, Any]:
         """The ``intrinsics`` entry of ``slam.json`` and the stage record (px, degrees)."""
@@ -92,11 +115,20 @@ class AutoIntrinsics:
             "cy": self.camera.cy,
             "sigma_f": self.sigma_f,
             "relative_sigma_f": self.sigma_f / self.camera.fx,
+            # null where the map has too few keyframes for the jackknife (JSON has no infinity)
+            "sigma_f_blocks": _finite_or_none(self.sigma_f_blocks),
+            "sigma_f_total": _finite_or_none(self.sigma_f_total),
+            "relative_sigma_f_total": _finite_or_none(self.sigma_f_total / self.camera.fx),
             "k1": 0.0,
             "fov_deg": fov_across(self.camera.fx, self.field_stop_radius_px),
             "sweep": self.sweep,
             "rounds": [{"fx_used": used, "fx_refined": refined} for used, refined in self.rounds],
-            "thresholds": {"max_relative_sigma_f": AUTO_MAX_RELATIVE_SIGMA, "converged_share": AUTO_CONVERGED_SHARE},
+            "thresholds": {
+                "max_relative_sigma_f": AUTO_MAX_RELATIVE_SIGMA,
+                "converged_share": AUTO_CONVERGED_SHARE,
+                "tracking_bias_share": AUTO_TRACKING_BIAS_SHARE,
+                "jackknife_blocks": AUTO_JACKKNIFE_BLOCKS,
+            },
         }
 
 
@@ -191,7 +223,9 @@ def self_calibrate(
                 f"{_REFUSAL_FIX}"
             )
         if abs(refined - focal) < AUTO_CONVERGED_SHARE * focal:
-            return AutoIntrinsics(_with_focal(provisional, focal), sigma, radius, result, sweep, rounds)
+            camera = _with_focal(provisional, focal)
+            blocks = jackknife_focal_sigma(result, camera, conf)
+            return AutoIntrinsics(camera, sigma, blocks, radius, result, sweep, rounds)
         focal = refined
     raise ArthrosplatError(
         f"--camera auto: the focal length did not settle in {AUTO_MAX_ROUNDS} rounds "
@@ -199,26 +233,66 @@ def self_calibrate(
     )
 
 
-def refine_focal(result: SlamResult, camera: Camera, conf: SlamConfig) -> tuple[float, float]:
+def refine_focal(
+    result: SlamResult, camera: Camera, conf: SlamConfig, left_out: np.ndarray | None = None
+) -> tuple[float, float]:
     """The focal length ``fx`` (px) and its 1σ that a bundle adjustment with a free focal block
-    finds on ``result``'s map (made with ``camera``); the first keyframe holds the gauge."""
+    finds on ``result``'s map (made with ``camera``); the first keyframe holds the gauge.
+
+    ``left_out``: ``[K]`` bool, keyframes whose observations are dropped (held fixed, unused); the
+    first keyframe still used then holds the gauge.
+    """
     smap = result.sparse_map
-    fixed = np.zeros(len(smap.keyframe_indices), dtype=bool)
-    fixed[0] = True
-    if len(fixed) < 2:
+    count = len(smap.keyframe_indices)
+    dropped = np.zeros(count, dtype=bool) if left_out is None else np.asarray(left_out, dtype=bool)
+    used = np.flatnonzero(~dropped)
+    if len(used) < 2:
         return camera.fx, float("inf")
+    fixed = dropped.copy()
+    fixed[used[0]] = True
+    keep = ~dropped[smap.obs_keyframe]
     refined = bundle_adjust_intrinsics(
         camera.K,
         invert_pose(smap.T_world_cam),
         smap.points,
-        smap.obs_keyframe,
-        smap.obs_point,
-        smap.obs_uv,
+        smap.obs_keyframe[keep],
+        smap.obs_point[keep],
+        smap.obs_uv[keep],
         fixed,
         huber_px=conf.huber_px,
         max_iterations=AUTO_BA_ITERATIONS,
     )
     return refined.fx, refined.sigma_fx
+
+
+def jackknife_focal_sigma(
+    result: SlamResult, camera: Camera, conf: SlamConfig, blocks: int = AUTO_JACKKNIFE_BLOCKS
+) -> float:
+    """1σ (px) of the refined focal length from a delete-one-block jackknife over ``blocks``
+    contiguous runs of keyframes: ``sqrt((B-1)/B · Σ (f_b - mean f)²)``.
+
+    Errors that a keyframe's observations share (the appearance of its frame, its lighting, the
+    baseline to its neighbours) move the estimate coherently, which the covariance of independent
+    pixel errors does not see; the jackknife's spread does. ``inf`` with fewer than three keyframes
+    or when a block's refinement has no gauge left.
+    """
+    count = len(result.sparse_map.keyframe_indices)
+    if count < 3:
+        return float("inf")
+    estimates = []
+    for block in np.array_split(np.arange(count), min(blocks, count)):
+        left_out = np.zeros(count, dtype=bool)
+        left_out[block] = True
+        estimates.append(refine_focal(result, camera, conf, left_out)[0])
+    values = np.asarray(estimates)
+    if not np.all(np.isfinite(values)):
+        return float("inf")
+    return float(np.sqrt((len(values) - 1) / len(values) * np.sum((values - values.mean()) ** 2)))
+
+
+def _finite_or_none(value: float) -> float | None:
+    """``value``, or ``None`` when it is not finite."""
+    return value if np.isfinite(value) else None
 
 
 def _with_focal(camera: Camera, fx: float) -> Camera:

@@ -126,8 +126,8 @@ def run(args: argparse.Namespace) -> int:
     intrinsics = summary.get("intrinsics", {})
     if intrinsics.get("source") == AUTO_CAMERA:
         print(
-            f"camera auto: fx {intrinsics['fx']:.2f} ± {intrinsics['sigma_f']:.2f} px "
-            f"({intrinsics['fov_deg']:.1f}° across the field stop)"
+            f"camera auto: fx {intrinsics['fx']:.2f} ± {intrinsics['sigma_f_total'] or float('inf'):.2f} px "
+            f"(pixel noise alone ± {intrinsics['sigma_f']:.2f}; {intrinsics['fov_deg']:.1f}° across the field stop)"
         )
     print(
         f"slam {state}: {summary['frames_registered']}/{summary['frames_total']} frames registered, "
