@@ -8,6 +8,13 @@ auto and with the true intrinsics and their ratio (goal ≤ 1.5×), or the refus
 The real clip with motion (``surgt-left``, 10 frames) is tried too; its focal length would be
 quoted against its published calibration if SLAM initialised.
 
+With ``measure`` (``benchmarks/calibration.py --measure``), each motion that is not refused is
+also reconstructed in full with both cameras (``arthrosplat reconstruct --iterations
+MEASURE_ITERATIONS``: a short training, the same for both) and evaluated with ``arthrosplat
+evaluate --skip-images --skip-annotation --skip-baseline``; reported: the measurement protocol's
+error (500 random pixel pairs, mean and p95 in mm) of each run and the ratio auto / true (goal:
+within 10 % of the calibrated run).
+
 ``auto_figures()`` returns the dict that ``benchmarks/calibration.py`` stores under ``"auto"``
 (``python benchmarks/calibration.py --json OUT --sections auto``).
 """
@@ -15,6 +22,7 @@ quoted against its published calibration if SLAM initialised.
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -24,6 +32,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import phantom  # noqa: E402 - after the sys.path entry above
 
 MOTIONS = ("common", "pivot", "inout", "roll")
+#: Training iterations of the measurement figure's reconstructions (the default's 7000 would take
+#: an hour per run on a CPU; both cameras get the same, so the ratio compares like with like).
+MEASURE_ITERATIONS = 300
 
 
 def _slam_run(frames: Path, camera: str, run: Path, fps: float) -> tuple[dict[str, Any] | None, str | None, float]:
@@ -70,6 +81,8 @@ def _motion(work: Path, motion: str, frames: int, width: int, height: int) -> di
                 entry.update(
                     fx=intrinsics["fx"],
                     sigma_f=intrinsics["sigma_f"],
+                    sigma_f_blocks=intrinsics["sigma_f_blocks"],
+                    sigma_f_total=intrinsics["sigma_f_total"],
                     focal_error_percent=100.0 * (intrinsics["fx"] / truth.fx - 1.0),
                     fov_deg=intrinsics["fov_deg"],
                     sweep=intrinsics["sweep"],
@@ -78,6 +91,38 @@ def _motion(work: Path, motion: str, frames: int, width: int, height: int) -> di
         out[name] = entry
     if "ate_rmse_mm" in out["auto"] and "ate_rmse_mm" in out["true"]:
         out["ate_ratio_auto_over_true"] = out["auto"]["ate_rmse_mm"] / out["true"]["ate_rmse_mm"]
+    if "fx" in out["auto"] and out["auto"]["sigma_f_total"] is not None:
+        out["auto"]["error_over_sigma_total"] = abs(out["auto"]["fx"] - truth.fx) / out["auto"]["sigma_f_total"]
+    return out
+
+
+def _measurement(work: Path, motion: str, folder: Path) -> dict[str, Any]:
+    """Reconstruct ``folder``'s frames with the true camera and with ``auto`` and evaluate both:
+    the measurement protocol's error (mm) of each and their ratio."""
+    out: dict[str, Any] = {"iterations": MEASURE_ITERATIONS}
+    for name, camera in (("true", str(folder / "camera.json")), ("auto", "auto")):
+        run = work / f"reconstruct-{motion}-{name}"
+        started = time.perf_counter()
+        for command in (
+            ["reconstruct", str(folder / "frames"), "--camera", camera, "--out", str(run), "--force"]
+            + ["--iterations", str(MEASURE_ITERATIONS)],
+            ["evaluate", str(run), "--gt", str(folder / "gt"), "--skip-images", "--skip-annotation", "--skip-baseline"],
+        ):
+            done = subprocess.run([sys.executable, "-m", "arthrosplat", *command], capture_output=True, text=True)
+            if done.returncode != 0:
+                out[name] = {"error": (done.stderr.strip().splitlines() or ["(no message)"])[-1]}
+                break
+        else:
+            metrics = json.loads((run / "eval" / "metrics.json").read_text())
+            out[name] = {
+                "measure_err_mm_mean": metrics["measure_err_mm_mean"],
+                "measure_err_mm_p95": metrics["measure_err_mm_p95"],
+                "measure_pairs": metrics["measure_pairs"],
+                "wall_s": round(time.perf_counter() - started, 1),
+            }
+    if all("measure_err_mm_mean" in out[name] for name in ("true", "auto")):
+        out["mean_ratio_auto_over_true"] = out["auto"]["measure_err_mm_mean"] / out["true"]["measure_err_mm_mean"]
+        out["p95_ratio_auto_over_true"] = out["auto"]["measure_err_mm_p95"] / out["true"]["measure_err_mm_p95"]
     return out
 
 
@@ -99,19 +144,28 @@ def _real(work: Path) -> dict[str, Any]:
 
 
 def auto_figures(
-    work: Path = Path("/tmp/arthrosplat-bench-calibration-auto"), frames: int = 120, width: int = 384, height: int = 320
+    work: Path = Path("/tmp/arthrosplat-bench-calibration-auto"),
+    frames: int = 120,
+    width: int = 384,
+    height: int = 320,
+    measure: bool = False,
 ) -> dict[str, Any]:
     """The ``"auto"`` section of ``benchmarks/calibration.py``: per motion the focal error (%),
-    σ, ATE with auto and with the true intrinsics, their ratio; the real clip; the goals."""
+    σ, ATE with auto and with the true intrinsics, their ratio (and with ``measure`` the
+    measurement error of full reconstructions with both); the real clip; the goals."""
     work.mkdir(parents=True, exist_ok=True)
     motions = {motion: _motion(work, motion, frames, width, height) for motion in MOTIONS}
+    if measure:
+        for motion, figures in motions.items():
+            if "fx" in figures["auto"]:
+                figures["measurement"] = _measurement(work, motion, phantom(work, motion, frames, width, height))
     try:
         real = {"surgt-left": _real(work)}
     except Exception as exc:  # a clip that does not even ingest is reported, not fatal to the figures
         real = {"surgt-left": {"error": f"{type(exc).__name__}: {exc}"}}
     return {
         "config": {"frames": frames, "resolution": f"{width}x{height}", "seed": 0, "long_side": 0},
-        "goals": {"focal_error_percent": 2.0, "ate_ratio_auto_over_true": 1.5},
+        "goals": {"focal_error_percent": 2.0, "ate_ratio_auto_over_true": 1.5, "measure_ratio_auto_over_true": 1.1},
         "motions": motions,
         "real": real,
     }

@@ -1,6 +1,6 @@
 """Camera calibration figures: ``calibrate-camera`` on synthetic board videos of known scopes.
 
-    .venv/bin/python benchmarks/calibration.py --json OUT.json [--sections board] [--work DIR]
+    .venv/bin/python benchmarks/calibration.py --json OUT.json [--sections board] [--work DIR] [--measure]
 
 Sections (each a function returning a JSON-able dict, stored under its name):
 
@@ -15,10 +15,12 @@ Sections (each a function returning a JSON-able dict, stored under its name):
 
 - ``auto`` (``_calibration_auto.auto_figures``): ``--camera auto`` against the true intrinsics on
   the phantom's four motions (focal error, σ, ATE with auto and with the true camera) and the real
-  clip ``surgt-left``.
+  clip ``surgt-left``; with ``--measure`` also the measurement error of full reconstructions with
+  both cameras (some minutes per motion, so not in ``make bench``).
 
 Goals (issue 29): focal error ≤ 0.3 %, principal point within 1 px, RMS ≤ 0.3 px, for both models
-(``board``); focal error ≤ 2 % and ATE ≤ 1.5× the ATE with the true intrinsics (``auto``).
+(``board``); focal error ≤ 2 %, ATE ≤ 1.5× the ATE with the true intrinsics and measurement error
+within 10 % of the calibrated run's (``auto``).
 """
 
 from __future__ import annotations
@@ -115,10 +117,10 @@ def board_figures(work: Path) -> dict[str, Any]:
     return results
 
 
-#: The report's sections by name, in order; each takes the work folder.
-SECTIONS: dict[str, Callable[[Path], dict[str, Any]]] = {
-    "board": board_figures,
-    "auto": lambda work: auto_figures(work / "auto"),
+#: The report's sections by name, in order; each takes the work folder and the --measure flag.
+SECTIONS: dict[str, Callable[[Path, bool], dict[str, Any]]] = {
+    "board": lambda work, measure: board_figures(work),
+    "auto": lambda work, measure: auto_figures(work / "auto", measure=measure),
 }
 
 
@@ -127,6 +129,9 @@ def main() -> int:
     parser.add_argument("--json", required=True, help="where to write the results ('-': stdout)")
     parser.add_argument("--sections", default=",".join(SECTIONS), help="comma-separated sections (default: all)")
     parser.add_argument("--work", default="bench-out/calibration", help="folder for the rendered board views")
+    parser.add_argument("--measure", action="store_true",
+                        help="auto: also reconstruct and evaluate each motion with both cameras (the "
+                             "measurement figure; some minutes per motion)")
     args = parser.parse_args()
     names = [s.strip() for s in args.sections.split(",") if s.strip()]
     unknown = [s for s in names if s not in SECTIONS]
@@ -135,7 +140,7 @@ def main() -> int:
     work = Path(args.work)
     report: dict[str, Any] = {"load_average_start": os.getloadavg()}
     for name in names:
-        report[name] = SECTIONS[name](work)
+        report[name] = SECTIONS[name](work, args.measure)
     if args.json == "-":
         print(json.dumps(report, indent=2))
     else:
