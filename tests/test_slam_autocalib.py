@@ -216,3 +216,75 @@ def test_the_total_sigma_covers_a_focal_error_that_the_keyframes_share():
         assert auto.record()["sigma_f_total"] == pytest.approx(auto.sigma_f_total)
     assert max(noise_z) > 3.0  # the pixel-noise σ alone does not cover this error
     assert max(blocks_z) < 2.5
+
+
+def _two_keyframe_map(uv_first: np.ndarray, uv_second: np.ndarray):
+    """A map of two keyframes (frames 0 and 5) that both observe every point once."""
+    from arthrosplat.slam.sparse_map import SparseMap
+
+    n = len(uv_first)
+    return SparseMap(
+        keyframe_indices=np.array([0, 5]),
+        T_world_cam=np.stack([np.eye(4)] * 2),
+        points=np.zeros((n, 3)),
+        colors=np.zeros((n, 3), np.uint8),
+        obs_point=np.tile(np.arange(n), 2),
+        obs_keyframe=np.repeat([0, 1], n),
+        obs_uv=np.concatenate([uv_first, uv_second]),
+    )
+
+
+def test_affine_remeasurement_follows_a_window_that_the_viewpoint_scaled_and_sheared():
+    """Between keyframes far apart a point's window is scaled and sheared, not only moved: the
+    tracker's translation leaves a fraction of a pixel that biased the focal length by 1-2 % on the
+    phantom. The affine re-measurement against the point's first keyframe recovers the true
+    position (to 0.05 px here) from 0.6 px off, and keeps the first keyframe's observation."""
+    import cv2
+
+    from arthrosplat.slam.remeasure import affine_remeasure
+
+    first = (make_texture(3, 256) * 255).astype(np.float32)
+    A = np.array([[1.08, 0.05], [-0.03, 0.95]])
+    shift = np.array([6.3, -4.1])
+    # continuous pixel frame (centres at +0.5): x2 = A x1 + shift; OpenCV's integer centres need
+    # the offset folded into its translation
+    cv_shift = A @ np.full(2, 0.5) + shift - 0.5
+    second = cv2.warpAffine(first, np.hstack([A, cv_shift[:, None]]), (256, 256), flags=cv2.INTER_CUBIC)
+    rng = np.random.default_rng(0)
+    uv_first = rng.uniform(60, 190, size=(40, 2))
+    truth = uv_first @ A.T + shift
+    start = truth + rng.normal(scale=0.6, size=truth.shape)
+    smap = _two_keyframe_map(uv_first, start)
+    out = affine_remeasure(smap, {0: first, 5: second}, window=21)
+    np.testing.assert_array_equal(out[:40], uv_first)
+    assert np.median(np.linalg.norm(start - truth, axis=1)) > 0.5
+    assert np.median(np.linalg.norm(out[40:] - truth, axis=1)) < 0.05
+
+
+def test_focal_refinement_leaves_out_tracks_that_are_no_fixed_point():
+    """A few tracks that slide over the views (a texture along an occluding contour) pull the focal
+    length by several σ although the Huber loss bounds each; ``refine_focal`` drops the tracks beyond
+    3 robust σ and refines again, which returns the true focal length within 3σ."""
+    from types import SimpleNamespace
+
+    from arthrosplat.slam.autocalib import refine_focal
+    from arthrosplat.slam.config import SlamConfig
+    from arthrosplat.slam.sparse_map import SparseMap
+
+    K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed = _calibration_problem(4, noise_px=0.1, n_points=300)
+    sliding = np.isin(obs_pt, np.arange(0, 300, 6))  # one track in six
+    obs_uv = obs_uv + sliding[:, None] * np.array([0.8, 0.0]) * obs_kf[:, None]  # 0.8 px to the right each view
+    plain = bundle_adjust_intrinsics(K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed, huber_px=3.0)
+    assert abs(plain.fx - K_TRUE[0, 0]) > 4 * plain.sigma_fx
+    smap = SparseMap(
+        keyframe_indices=np.arange(len(T0)),
+        T_world_cam=invert_pose(T0),
+        points=P0,
+        colors=np.zeros((len(P0), 3), np.uint8),
+        obs_point=obs_pt,
+        obs_keyframe=obs_kf,
+        obs_uv=obs_uv,
+    )
+    start = Camera(384, 320, K0[0, 0], K0[1, 1], K0[0, 2], K0[1, 2])
+    fx, sigma = refine_focal(SimpleNamespace(sparse_map=smap), start, SlamConfig(huber_px=3.0))
+    assert abs(fx - K_TRUE[0, 0]) < 3 * sigma

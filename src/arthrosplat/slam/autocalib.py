@@ -39,7 +39,9 @@ from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose
 from arthrosplat.slam.bundle import bundle_adjust_intrinsics
 from arthrosplat.slam.config import SlamConfig
+from arthrosplat.slam.remeasure import affine_remeasure
 from arthrosplat.slam.system import NoMapError, SlamResult, run_slam
+from arthrosplat.slam.tracking import normalise_illumination, to_gray
 
 log = logging.getLogger(__name__)
 
@@ -59,13 +61,18 @@ AUTO_CONVERGED_SHARE = 0.005
 AUTO_MAX_ROUNDS = 4
 #: Contiguous blocks of keyframes the jackknife of ``sigma_f_total`` leaves out one at a time.
 AUTO_JACKKNIFE_BLOCKS = 4
-#: 1σ (share of the focal length) of the focal error that the tracks' coherent error gives, which
-#: no resampling of one sequence sees: the RMS of the refinement's error when started from the map
-#: that SLAM made with the *true* camera of the phantom (120 frames, 384x320, seed 0): +1.22 %
-#: (common), +1.86 % (pivot), +0.70 % (inout), −0.95 % (roll) -> 1.26 % (docs/slam.md). The tracks'
-#: error, not the bundle adjustment's model, causes it: with the tracks replaced by the ground
+#: 1σ (share of the focal length) of the focal error that the tracks' coherent error still gives,
+#: which no resampling of one sequence sees: the RMS of the refinement's error (affine
+#: re-measurement and track rejection included) when started from the map that SLAM made with the
+#: *true* camera of the phantom (120 frames, 384x320, seed 0): +0.30 % (common), +0.32 % (pivot),
+#: −0.07 % (inout), −0.37 % (roll) -> 0.29 % (docs/slam.md). With the tracks replaced by the ground
 #: truth's correspondences the same refinement returns the true focal length to 0.01 %.
-AUTO_TRACKING_BIAS_SHARE = 0.0126
+AUTO_TRACKING_BIAS_SHARE = 0.0029
+#: A track with an observation beyond this many robust standard deviations of the refinement's
+#: errors is left out of it (3: what Gaussian errors exceed once in a few hundred) ...
+AUTO_OUTLIER_MADS = 3.0
+#: ... over at most this many rounds of refine, reject.
+AUTO_REJECTION_ROUNDS = 6
 #: Levenberg–Marquardt iterations of each focal refinement (its own setting: the SLAM's global BA
 #: may be switched off with ``global_ba_iterations 0``, the self-calibration may not).
 AUTO_BA_ITERATIONS = 50
@@ -212,7 +219,8 @@ def self_calibrate(
             result = slam(_with_focal(provisional, focal), len(indices))
         except NoMapError:
             break
-        refined, sigma = refine_focal(result, _with_focal(provisional, focal), conf)
+        observed = focal_observations(result, indices, images, mask, conf)
+        refined, sigma = refine_focal(result, _with_focal(provisional, focal), conf, obs_uv=observed)
         rounds.append((focal, refined))
         log.info("auto camera: fx %.2f -> %.2f px (sigma %.2f px)", focal, refined, sigma)
         if sigma > AUTO_MAX_RELATIVE_SIGMA * refined or not np.isfinite(sigma):
@@ -224,7 +232,7 @@ def self_calibrate(
             )
         if abs(refined - focal) < AUTO_CONVERGED_SHARE * focal:
             camera = _with_focal(provisional, focal)
-            blocks = jackknife_focal_sigma(result, camera, conf)
+            blocks = jackknife_focal_sigma(result, camera, conf, obs_uv=observed)
             return AutoIntrinsics(camera, sigma, blocks, radius, result, sweep, rounds)
         focal = refined
     raise ArthrosplatError(
@@ -233,14 +241,40 @@ def self_calibrate(
     )
 
 
+def focal_observations(
+    result: SlamResult, indices: np.ndarray, images: np.ndarray, mask: np.ndarray, conf: SlamConfig
+) -> np.ndarray:
+    """``result``'s observations re-measured ``[O, 2]`` (px) by affine window alignment between
+    keyframes (:func:`arthrosplat.slam.remeasure.affine_remeasure`) on the frames as the tracker
+    saw them; ``indices [N]`` and ``images [N, H, W, 3]`` as :func:`self_calibrate` got them."""
+    row_of = {int(frame): row for row, frame in enumerate(indices)}
+    gray = {
+        int(k): normalise_illumination(to_gray(images[row_of[int(k)]]), mask, conf.illumination)
+        for k in result.sparse_map.keyframe_indices
+    }
+    return affine_remeasure(result.sparse_map, gray, conf.lk_window)
+
+
 def refine_focal(
-    result: SlamResult, camera: Camera, conf: SlamConfig, left_out: np.ndarray | None = None
+    result: SlamResult,
+    camera: Camera,
+    conf: SlamConfig,
+    left_out: np.ndarray | None = None,
+    obs_uv: np.ndarray | None = None,
 ) -> tuple[float, float]:
     """The focal length ``fx`` (px) and its 1σ that a bundle adjustment with a free focal block
     finds on ``result``'s map (made with ``camera``); the first keyframe holds the gauge.
 
-    ``left_out``: ``[K]`` bool, keyframes whose observations are dropped (held fixed, unused); the
-    first keyframe still used then holds the gauge.
+    Tracks that are no fixed point of the scene (a texture sliding along an occluding contour, a
+    specular glint, a track that jumped) pull the focal length although the Huber loss bounds each
+    one's weight; so after each adjustment the tracks with an observation beyond
+    ``AUTO_OUTLIER_MADS`` robust standard deviations are left out and the adjustment is repeated
+    (from its last solution), until none is or ``AUTO_REJECTION_ROUNDS`` have passed.
+
+    Args:
+        left_out: ``[K]`` bool, keyframes whose observations are dropped (held fixed, unused); the
+            first keyframe still used then holds the gauge.
+        obs_uv: ``[O, 2]`` observations to use instead of the map's (:func:`focal_observations`).
     """
     smap = result.sparse_map
     count = len(smap.keyframe_indices)
@@ -250,23 +284,41 @@ def refine_focal(
         return camera.fx, float("inf")
     fixed = dropped.copy()
     fixed[used[0]] = True
+    uv = smap.obs_uv if obs_uv is None else obs_uv
     keep = ~dropped[smap.obs_keyframe]
-    refined = bundle_adjust_intrinsics(
-        camera.K,
-        invert_pose(smap.T_world_cam),
-        smap.points,
-        smap.obs_keyframe[keep],
-        smap.obs_point[keep],
-        smap.obs_uv[keep],
-        fixed,
-        huber_px=conf.huber_px,
-        max_iterations=AUTO_BA_ITERATIONS,
-    )
+    K, T_cam_world, points = camera.K, invert_pose(smap.T_world_cam), smap.points
+    for _ in range(AUTO_REJECTION_ROUNDS):
+        refined = bundle_adjust_intrinsics(
+            K,
+            T_cam_world,
+            points,
+            smap.obs_keyframe[keep],
+            smap.obs_point[keep],
+            uv[keep],
+            fixed,
+            huber_px=conf.huber_px,
+            max_iterations=AUTO_BA_ITERATIONS,
+        )
+        errors = refined.bundle.errors_px
+        # 1.4826 x the median absolute error: the standard deviation of Gaussian errors, robustly
+        outliers = errors > AUTO_OUTLIER_MADS * 1.4826 * np.median(errors)
+        if not outliers.any():
+            break
+        bad = np.zeros(len(points), dtype=bool)
+        bad[smap.obs_point[keep][outliers]] = True
+        keep &= ~bad[smap.obs_point]
+        K = camera.K.copy()
+        K[0, 0], K[1, 1] = refined.fx, refined.fy
+        T_cam_world, points = refined.bundle.T_cam_world, refined.bundle.points
     return refined.fx, refined.sigma_fx
 
 
 def jackknife_focal_sigma(
-    result: SlamResult, camera: Camera, conf: SlamConfig, blocks: int = AUTO_JACKKNIFE_BLOCKS
+    result: SlamResult,
+    camera: Camera,
+    conf: SlamConfig,
+    blocks: int = AUTO_JACKKNIFE_BLOCKS,
+    obs_uv: np.ndarray | None = None,
 ) -> float:
     """1σ (px) of the refined focal length from a delete-one-block jackknife over ``blocks``
     contiguous runs of keyframes: ``sqrt((B-1)/B · Σ (f_b - mean f)²)``.
@@ -274,7 +326,7 @@ def jackknife_focal_sigma(
     Errors that a keyframe's observations share (the appearance of its frame, its lighting, the
     baseline to its neighbours) move the estimate coherently, which the covariance of independent
     pixel errors does not see; the jackknife's spread does. ``inf`` with fewer than three keyframes
-    or when a block's refinement has no gauge left.
+    or when a block's refinement has no gauge left. ``obs_uv`` as :func:`refine_focal`.
     """
     count = len(result.sparse_map.keyframe_indices)
     if count < 3:
@@ -283,7 +335,7 @@ def jackknife_focal_sigma(
     for block in np.array_split(np.arange(count), min(blocks, count)):
         left_out = np.zeros(count, dtype=bool)
         left_out[block] = True
-        estimates.append(refine_focal(result, camera, conf, left_out)[0])
+        estimates.append(refine_focal(result, camera, conf, left_out, obs_uv)[0])
     values = np.asarray(estimates)
     if not np.all(np.isfinite(values)):
         return float("inf")
