@@ -218,6 +218,12 @@ def self_calibrate(
         try:
             result = slam(_with_focal(provisional, focal), len(indices))
         except NoMapError:
+            if not rounds:  # the sweep's focal length maps 60 frames but not the sequence
+                raise ArthrosplatError(
+                    f"--camera auto: the motion does not determine the focal length (no map of all {len(indices)} "
+                    f"frames initialised with the sweep's fx {focal:.1f} px: a pure rotation or too little parallax); "
+                    f"{_REFUSAL_FIX}"
+                ) from None
             break
         observed = focal_observations(result, indices, images, mask, conf)
         refined, sigma = refine_focal(result, _with_focal(provisional, focal), conf, obs_uv=observed)
