@@ -181,7 +181,8 @@ def test_the_total_sigma_covers_a_focal_error_that_the_keyframes_share():
     """Tracks whose error is coherent within each view (here each view's observations magnified
     about the principal point by its own 1 % draw, as a tracker's viewpoint-dependent error) bias
     the focal length far beyond the pixel-noise σ; the jackknife over keyframe blocks sees that
-    spread, so ``sigma_f_total`` covers the error (within 2.5σ) where ``sigma_f`` does not."""
+    spread and covers the error (within 2.5σ) where ``sigma_f`` does not; ``sigma_f_total`` adds
+    the coherent part common to all views (``AUTO_TRACKING_BIAS_SHARE``) in quadrature."""
     from types import SimpleNamespace
 
     from arthrosplat.slam.autocalib import AUTO_TRACKING_BIAS_SHARE, AutoIntrinsics, jackknife_focal_sigma
