@@ -289,3 +289,17 @@ def test_focal_refinement_leaves_out_tracks_that_are_no_fixed_point():
     start = Camera(384, 320, K0[0, 0], K0[1, 1], K0[0, 2], K0[1, 2])
     fx, sigma = refine_focal(SimpleNamespace(sparse_map=smap), start, SlamConfig(huber_px=3.0))
     assert abs(fx - K_TRUE[0, 0]) < 3 * sigma
+
+
+def test_the_committed_auto_figures_lie_within_their_total_sigma():
+    """``benchmarks/results/calibration.json`` (the figures docs/slam.md quotes): every motion that
+    self-calibrated has its focal error within 2 ``sigma_f_total`` and within the 2 % goal."""
+    from pathlib import Path
+
+    figures = json.loads((Path(__file__).parents[1] / "benchmarks/results/calibration.json").read_text())["auto"]
+    calibrated = {name: m for name, m in figures["motions"].items() if "fx" in m["auto"]}
+    assert calibrated
+    for name, motion in calibrated.items():
+        error = abs(motion["auto"]["fx"] - motion["true_fx"])
+        assert error <= 2 * motion["auto"]["sigma_f_total"], name
+        assert abs(motion["auto"]["focal_error_percent"]) <= figures["goals"]["focal_error_percent"], name
