@@ -18,14 +18,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from arthrosplat.ar.records import verified_stage
 from arthrosplat.errors import ArthrosplatError
-from arthrosplat.io import atomic_dir, atomic_path, read_json, write_bytes_atomic, write_json
-from arthrosplat.run import RunPaths
+from arthrosplat.io import atomic_dir, atomic_path, write_bytes_atomic, write_json
+from arthrosplat.run import FolderFormat, RunPaths, marked_folder_problem
 
 FORMATS = ("ply", "spz", "colmap")
 _SUFFIX = {"ply": ".ply", "spz": ".spz"}
 EXPORT_MARKER = ".arthrosplat-export"
-_MARKER_FORMAT = "arthrosplat colmap export"
+#: A colmap export folder, proven by its marker as a run folder is (``arthrosplat.run.FolderFormat``).
+EXPORT_FOLDER = FolderFormat(EXPORT_MARKER, "arthrosplat colmap export", 1, "export")
 
 
 @dataclass(frozen=True)
@@ -79,34 +81,17 @@ def _check_file_target(out: Path, fmt: str, force: bool) -> None:
 def _check_folder_target(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise ArthrosplatError(f"--out {out} is a file; a colmap export is a folder")
-    if out.is_dir() and any(out.iterdir()) and not _is_export(out):
+    if out.is_dir() and any(out.iterdir()) and marked_folder_problem(out, EXPORT_FOLDER) is not None:
         raise ArthrosplatError(
             f"--out {out} is a non-empty folder that is not an arthrosplat export (no {EXPORT_MARKER}); "
             f"choose an empty or new folder"
         )
 
 
-def _is_export(folder: Path) -> bool:
-    marker = folder / EXPORT_MARKER
-    if not marker.is_file():
-        return False
-    try:
-        content = read_json(marker, "export marker")
-    except ArthrosplatError:
-        return False
-    return isinstance(content, dict) and content.get("format") == _MARKER_FORMAT
-
-
-def _verified(paths: RunPaths, stage: str) -> None:
-    from arthrosplat.ar.records import verified_stage
-
-    verified_stage(paths, stage)
-
-
 def _export_ply(paths: RunPaths, out: Path) -> dict[str, Any]:
     from arthrosplat.splat.ply import read_gaussian_ply
 
-    _verified(paths, "splat")
+    verified_stage(paths, "splat")
     count = len(read_gaussian_ply(paths.splat_ply)["means"])  # refuses a torn or non-3DGS file
     with atomic_path(out) as tmp:
         shutil.copyfile(paths.splat_ply, tmp)
@@ -117,7 +102,7 @@ def _export_spz(paths: RunPaths, out: Path) -> dict[str, Any]:
     from arthrosplat.export.spz import encode_spz, fractional_bits_for
     from arthrosplat.splat.ply import read_gaussian_ply
 
-    _verified(paths, "splat")
+    verified_stage(paths, "splat")
     gaussians = read_gaussian_ply(paths.splat_ply)
     write_bytes_atomic(out, encode_spz(gaussians))
     return {
@@ -132,7 +117,7 @@ def _export_spz(paths: RunPaths, out: Path) -> dict[str, Any]:
 def _export_colmap(paths: RunPaths, out: Path) -> dict[str, Any]:
     import pycolmap
 
-    _verified(paths, "slam")
+    verified_stage(paths, "slam")
     sparse = paths.sparse_dir
     if not (sparse / "images.bin").is_file():
         raise ArthrosplatError(f"no COLMAP model in {sparse}; run `arthrosplat slam {paths.root}` first")
@@ -155,5 +140,6 @@ def _export_colmap(paths: RunPaths, out: Path) -> dict[str, Any]:
             shutil.copyfile(paths.frames_dir / name, tmp / "images" / name)
         for model_file in sorted(p for p in sparse.iterdir() if p.suffix == ".bin"):
             shutil.copyfile(model_file, tmp / "sparse" / "0" / model_file.name)
-        write_json(tmp / EXPORT_MARKER, {"format": _MARKER_FORMAT, "version": 1, "run": str(paths.root.resolve())})
+        marker = {"format": EXPORT_FOLDER.format, "version": EXPORT_FOLDER.version, "run": str(paths.root.resolve())}
+        write_json(tmp / EXPORT_MARKER, marker)
     return {"format": "colmap", "out": str(out), "images": len(names), "camera": "PINHOLE"}
