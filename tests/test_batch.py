@@ -800,3 +800,17 @@ def test_sigkill_the_batch_driver_at_random_points_then_rerun(phantom, tmp_path,
     assert len(kills) == BATCH_KILLS, f"the kills kept missing: {kills}"
     print(f"{len(kills)} driver SIGKILLs in {episode} episode(s), landed in: {kills}; uninterrupted batch: "
           f"Ray start {ray_start:.0f} s, sequences {work:.0f} s")
+
+
+def test_a_camera_of_auto_is_no_input_path_of_the_root_check(tmp_path, monkeypatch):
+    """A sequence's camera ``auto`` names no file: it must not be taken for ``./auto`` (here a folder
+    the batch root lies in, which would be refused as "inside an input folder")."""
+    from arthrosplat.batch.manifest import BATCH_MARKER_NAME, prepare_root
+
+    monkeypatch.chdir(tmp_path)
+    video = tmp_path / "clip.mp4"
+    video.write_bytes(b"")
+    root = tmp_path / "auto" / "root"
+    root.parent.mkdir()
+    prepare_root(root, [Sequence(name="clip", input=str(video), camera="auto")])
+    assert (root / BATCH_MARKER_NAME).is_file()

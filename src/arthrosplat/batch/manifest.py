@@ -229,7 +229,12 @@ def prepare_root(
         raise ArthrosplatError(
             f"--out {root} is a run folder; a batch's ROOT holds one run folder per sequence: choose another folder"
         )
-    inputs = [*sources, *(Path(item) for seq in sequences for item in (seq.input, seq.camera, seq.gt) if item)]
+    from arthrosplat.camera import AUTO_CAMERA
+
+    inputs = [
+        *sources,
+        *(Path(item) for seq in sequences for item in (seq.input, seq.camera, seq.gt) if item and item != AUTO_CAMERA),
+    ]
     prepare_owned_folder(root, inputs, fmt, lambda folder: marked_folder_problem(folder, fmt), force_out=force_out)
     ours = [root / name for name in sorted(RESERVED_NAMES)] + sorted(batch_dir(root).glob("*.json"))
     for path in ours:
