@@ -109,9 +109,7 @@ def reconstruct(
     """
     import logging
     import time
-    from pathlib import Path
 
-    from arthrosplat.camera import AUTO_CAMERA
     from arthrosplat.depth.stage import main as depth_main
     from arthrosplat.ingest.stage import main as ingest_main
     from arthrosplat.io import write_json
@@ -128,8 +126,7 @@ def reconstruct(
         "depth": lambda: depth_main(depth_conf, paths, force=force, model_flag="--depth-model"),
         "splat": lambda: splat_main(train_conf, paths, force=force, on_step=on_step),
     }
-    inputs = [Path(p) for p in (ingest_conf.input, ingest_conf.camera, ingest_conf.mask) if p and p != AUTO_CAMERA]
-    prepare_out(paths, inputs, force_out=force_out)
+    prepare_out(paths, ingest_conf.input_paths(), force_out=force_out)
     this_call: dict[str, float] = {}
     results: dict[str, Any] = {}
     with run_lock(paths):

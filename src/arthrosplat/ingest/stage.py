@@ -81,6 +81,12 @@ class IngestConfig:
                 f"got {self.long_side}"
             )
 
+    def input_paths(self) -> list[Path]:
+        """The input, camera file and override mask this ingest reads (``camera`` ``auto`` names none):
+        what a run folder's ``--out`` must neither hold nor lie inside (``run.prepare_out``)."""
+        named = (self.input, None if self.camera == AUTO_CAMERA else self.camera, self.mask)
+        return [Path(item) for item in named if item]
+
 
 def main(conf: IngestConfig, paths: RunPaths, *, force: bool = False, force_out: bool = False) -> dict[str, Any]:
     """Run ingest into the run folder ``paths``; return a summary (also stored in the stage record).
@@ -118,13 +124,7 @@ def main(conf: IngestConfig, paths: RunPaths, *, force: bool = False, force_out:
         match_user_masks(conf.masks, source, indices)  # every input is checked before a record is removed
     rectifier = Rectifier.build(native, conf.long_side, conf.undistort)
     record_config = _record_config(conf, native, source)
-    inputs = [
-        source.path,
-        *source.files,
-        *([] if auto else [Path(conf.camera)]),
-        *([Path(conf.mask)] if conf.mask else []),
-    ]
-    prepare_out(paths, inputs, force_out=force_out)
+    prepare_out(paths, [*conf.input_paths(), *source.files], force_out=force_out)
     return run_stage(
         STAGE,
         conf,

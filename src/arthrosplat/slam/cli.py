@@ -115,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
     ingest_conf = ingest_config_from_args(args)
     prepare_out(
         paths,
-        [Path(p) for p in (ingest_conf.input, ingest_conf.camera, ingest_conf.mask) if p and p != AUTO_CAMERA],
+        ingest_conf.input_paths(),
         force_out=args.force_out,
     )
     with run_lock(paths):
