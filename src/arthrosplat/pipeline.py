@@ -126,6 +126,10 @@ def reconstruct(
         "depth": lambda: depth_main(depth_conf, paths, force=force, model_flag="--depth-model"),
         "splat": lambda: splat_main(train_conf, paths, force=force, on_step=on_step),
     }
+    if slam_conf.auto_k1:  # ingest + slam in two passes (slam/autok1.py); the loop keeps its order
+        from arthrosplat.slam.autok1 import two_pass_mains
+
+        mains.update(two_pass_mains(ingest_conf, slam_conf, paths, force=force, force_out=force_out))
     prepare_out(paths, ingest_conf.input_paths(), force_out=force_out)
     this_call: dict[str, float] = {}
     results: dict[str, Any] = {}

@@ -96,6 +96,12 @@ class RunPaths:
         return self.root / "camera.json"
 
     @property
+    def native_camera(self) -> Path:
+        """``camera_native.json``: ``--auto-k1``'s self-calibrated camera of the input at its native
+        size, lens included (a ``--camera`` file for other videos of the same scope; slam writes it)."""
+        return self.root / "camera_native.json"
+
+    @property
     def mask(self) -> Path:
         """Field-of-view mask PNG at working resolution, 255 inside the scope's disc."""
         return self.root / "mask.png"

@@ -9,7 +9,7 @@ and swapped in whole, so a rerun never leaves frames of an older selection behin
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -58,6 +58,12 @@ class IngestConfig:
         fps: frame rate for timestamps; ``None`` takes the video's, or 25 for an image folder.
         masks: folder of per-frame masks (PNGs named like the frames, 0 = ignore), see
             ``ingest/user_masks.py``; ``None``: none.
+        camera_estimate: with ``camera`` ``"auto"``, the slam stage's self-calibration (its
+            ``intrinsics`` record, ``native_camera`` included: the input's camera, ``k1`` as its
+            distortion) to ingest with: the second pass of ``--auto-k1`` (``slam/autok1.py``).
+            The frames are undistorted with it, ``camera.json`` is written and ``frames.json``'s
+            ``intrinsics`` carries it as ``estimate``. Data, not a path: the estimate lives in the
+            run folder, which an input may not (``run.prepare_out``).
     """
 
     input: str
@@ -68,6 +74,7 @@ class IngestConfig:
     mask: str | None = None
     fps: float | None = None
     masks: str | None = None
+    camera_estimate: Mapping[str, Any] | None = None
 
     def validate(self) -> None:
         """Raise ``ArthrosplatError`` for options that cannot work (the files are checked on opening)."""
@@ -75,6 +82,8 @@ class IngestConfig:
 
         if self.fps is not None:
             check_fps(self.fps)
+        if self.camera_estimate is not None and self.camera != AUTO_CAMERA:
+            raise ArthrosplatError("ingest: a camera estimate is only taken with camera auto")
         if not isinstance(self.long_side, int) or not 0 <= self.long_side <= MAX_LONG_SIDE:
             raise ArthrosplatError(
                 f"--long-side must be positive (or 0 for the native size) and at most {MAX_LONG_SIDE} pixels, "
@@ -108,8 +117,7 @@ def main(conf: IngestConfig, paths: RunPaths, *, force: bool = False, force_out:
     conf.validate()
     selection = FrameRange.parse(conf.frames)
     source = open_source(conf.input)
-    auto = conf.camera == AUTO_CAMERA
-    native = provisional_camera(source.width, source.height) if auto else Camera.load(conf.camera)
+    native = _native_camera(conf, source)
     if (native.width, native.height) != (source.width, source.height):
         raise ArthrosplatError(
             f"camera file {conf.camera} is for {native.width}x{native.height} but the input {conf.input} is "
@@ -168,11 +176,12 @@ def _ingest(
     working_mask = rectifier.apply_mask(native_mask)
     mask_info["fraction_inside"] = round(float(working_mask.mean()), 6)
     robust = _robust_entries(conf, source, written, rectifier, paths, working_mask)
-    auto = conf.camera == AUTO_CAMERA
+    auto = conf.camera == AUTO_CAMERA and conf.camera_estimate is None  # the estimate is a given camera here
     if auto:  # the provisional camera's principal point and focal come from the field stop just found
         native = provisional_camera(native.width, native.height, _field_stop_circle(native_mask, mask_info))
     working_camera = native.resized(rectifier.working.width, rectifier.working.height) if auto else rectifier.working
 
+    estimated = conf.camera_estimate is not None
     fps = conf.fps or source.fps or DEFAULT_FOLDER_FPS
     source_doc = source.describe()
     if source.kind == "images":
@@ -196,6 +205,7 @@ def _ingest(
             },
             "mask": mask_info,
             **({"intrinsics": {"source": AUTO_CAMERA, "provisional": working_camera.to_dict()}} if auto else {}),
+            **({"intrinsics": {"source": AUTO_CAMERA, "estimate": dict(conf.camera_estimate)}} if estimated else {}),
             **robust,
             "units": {
                 "timestamps": "seconds, input frame index / fps",
@@ -218,7 +228,7 @@ def _ingest(
         "height": rectifier.working.height,
         "fps": fps,
         "undistorted": rectifier.map_x is not None,
-        "camera": AUTO_CAMERA if auto else "given",
+        "camera": AUTO_CAMERA if auto else ("estimated" if estimated else "given"),
         "mask": mask_info["source"],
         "mask_fraction": mask_info["fraction_inside"],
         "run": str(paths.root),
@@ -401,6 +411,16 @@ def provisional_camera(width: int, height: int, field_stop: tuple[float, float, 
     return Camera(int(width), int(height), float(focal), float(focal), float(cx), float(cy))
 
 
+def _native_camera(conf: IngestConfig, source: FrameSource) -> Camera:
+    """The input's camera at its native size: the provisional pinhole of ``--camera auto``, the
+    carried estimate of ``--auto-k1``'s second pass, or the calibration file."""
+    if conf.camera != AUTO_CAMERA:
+        return Camera.load(conf.camera)
+    if conf.camera_estimate is None:
+        return provisional_camera(source.width, source.height)
+    return Camera.from_dict(conf.camera_estimate.get("native_camera"), source="the self-calibration's native_camera")
+
+
 def _field_stop_circle(native_mask: np.ndarray, mask_info: dict[str, Any]) -> tuple[float, float, float] | None:
     """``(cx, cy, radius)`` (native px) of the field stop: the detected circle, else the centroid
     and equal-area radius of the mask (an ellipse, a polygon, an override); ``None`` without one."""
@@ -429,3 +449,14 @@ def _record_config(conf: IngestConfig, native: Camera, source: FrameSource) -> d
         config["mask"] = str(Path(conf.mask).resolve())
         config["mask_identity"] = input_identity([Path(conf.mask)])
     return config
+
+
+def would_keep(conf: IngestConfig, paths: RunPaths) -> bool:
+    """Whether :func:`main` with ``conf`` would keep the finished ingest in ``paths`` (same options,
+    camera and input files, record intact) instead of redoing it; opens the input's header only."""
+    from arthrosplat.ingest.source import open_source
+    from arthrosplat.run import stage_problem
+
+    conf.validate()
+    source = open_source(conf.input)
+    return stage_problem(paths, STAGE, _record_config(conf, _native_camera(conf, source), source)) is None

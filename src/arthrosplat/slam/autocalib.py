@@ -18,8 +18,14 @@ principal point at the field-stop centre, 90° across the field stop). :func:`se
    block jackknife over the keyframes (:func:`jackknife_focal_sigma`) measures the part that
    varies along the sequence; ``AUTO_TRACKING_BIAS_SHARE`` stands for the part common to all of it.
 
+With ``refine_k1`` (``--auto-k1``) every refinement frees the radial coefficient ``k1`` too, and
+each round's SLAM runs on the frames re-undistorted with the round's ``k1`` (``slam/lens.py``: the
+SLAM's geometry stays a pinhole's); the refinement sees the map's observations mapped back into
+the distorted image, where ``k1`` acts.
+
 It refuses (``ArthrosplatError``) rather than guess when no candidate initialises a map (a pure
-rotation, too little parallax), when ``sigma_f / f`` exceeds ``AUTO_MAX_RELATIVE_SIGMA`` or when
+rotation, too little parallax), when ``sigma_f / f`` exceeds ``AUTO_MAX_RELATIVE_SIGMA``, when
+``sigma_k1`` moves the field stop's rim by more than ``AUTO_MAX_SIGMA_K1_RIM_PX``, or when
 the rounds do not settle. The principal point and square pixels are held: an arthroscope's
 optical axis passes through its field stop's centre, and with it free the focal length is
 far less determined from the small baselines of a scope in a joint.
@@ -39,6 +45,7 @@ from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose
 from arthrosplat.slam.bundle import bundle_adjust_intrinsics
 from arthrosplat.slam.config import SlamConfig
+from arthrosplat.slam.lens import distort_pixels, rim_displacement_px, undistort_frames, with_k1
 from arthrosplat.slam.remeasure import affine_remeasure
 from arthrosplat.slam.system import NoMapError, SlamResult, run_slam
 from arthrosplat.slam.tracking import normalise_illumination, to_gray
@@ -55,7 +62,12 @@ AUTO_CANDIDATES = 8
 AUTO_SWEEP_FRAMES = 60
 #: A focal length whose 1σ exceeds this share of it is not determined by the motion: refused.
 AUTO_MAX_RELATIVE_SIGMA = 0.02
-#: The rounds of rerun + refine stop once the focal length moves less than this share ...
+#: A ``k1`` whose 1σ moves the field stop's rim (``rim_displacement_px``) by more than this (px) is
+#: not determined by the motion: refused. Half a pixel: beyond it the undistortion that ``k1``
+#: makes is less certain than the tracker's sub-pixel positions it is meant to correct.
+AUTO_MAX_SIGMA_K1_RIM_PX = 0.5
+#: The rounds of rerun + refine stop once the focal length moves less than this share (and, with
+#: ``--auto-k1``, ``k1`` moves the rim by less than this share of its radius) ...
 AUTO_CONVERGED_SHARE = 0.005
 #: ... and refuse after this many rounds without settling.
 AUTO_MAX_ROUNDS = 4
@@ -104,6 +116,18 @@ class AutoIntrinsics:
     result: SlamResult
     sweep: list[dict[str, Any]]
     rounds: list[tuple[float, float]]
+    k1: float = 0.0
+    sigma_k1: float | None = None
+    sigma_k1_blocks: float | None = None
+    k1_rounds: list[tuple[float, float]] | None = None
+
+    @property
+    def sigma_k1_total(self) -> float | None:
+        """1σ of ``k1`` against the truth: the larger of ``sigma_k1`` and ``sigma_k1_blocks`` (the
+        tracks' coherent error, as for the focal length); ``None`` when ``k1`` was held at 0."""
+        if self.sigma_k1 is None:
+            return None
+        return max(self.sigma_k1, self.sigma_k1_blocks if self.sigma_k1_blocks is not None else float("inf"))
 
     @property
     def sigma_f_total(self) -> float:
@@ -126,7 +150,7 @@ class AutoIntrinsics:
             "sigma_f_blocks": _finite_or_none(self.sigma_f_blocks),
             "sigma_f_total": _finite_or_none(self.sigma_f_total),
             "relative_sigma_f_total": _finite_or_none(self.sigma_f_total / self.camera.fx),
-            "k1": 0.0,
+            **self._k1_record(),
             "fov_deg": fov_across(self.camera.fx, self.field_stop_radius_px),
             "sweep": self.sweep,
             "rounds": [{"fx_used": used, "fx_refined": refined} for used, refined in self.rounds],
@@ -135,7 +159,30 @@ class AutoIntrinsics:
                 "converged_share": AUTO_CONVERGED_SHARE,
                 "tracking_bias_share": AUTO_TRACKING_BIAS_SHARE,
                 "jackknife_blocks": AUTO_JACKKNIFE_BLOCKS,
+                "max_sigma_k1_rim_px": AUTO_MAX_SIGMA_K1_RIM_PX,
             },
+        }
+
+    def _k1_record(self) -> dict[str, Any]:
+        """``k1``, its σs and their effect at the field stop's rim (px); only ``k1`` 0 when held."""
+        if self.sigma_k1 is None:
+            return {"k1": 0.0}
+
+        def rim(value: float | None) -> float | None:
+            if value is None or not np.isfinite(value):
+                return None
+            return abs(rim_displacement_px(value, self.camera.fx, self.field_stop_radius_px))
+
+        total = self.sigma_k1_total
+        return {
+            "k1": self.k1,
+            "sigma_k1": _finite_or_none(self.sigma_k1),
+            "sigma_k1_blocks": None if self.sigma_k1_blocks is None else _finite_or_none(self.sigma_k1_blocks),
+            "sigma_k1_total": None if total is None else _finite_or_none(total),
+            "k1_rim_px": rim_displacement_px(self.k1, self.camera.fx, self.field_stop_radius_px),
+            "sigma_k1_rim_px": rim(self.sigma_k1),
+            "sigma_k1_total_rim_px": rim(total),
+            "k1_rounds": [{"k1_used": used, "k1_refined": refined} for used, refined in self.k1_rounds or []],
         }
 
 
@@ -159,6 +206,16 @@ def focal_candidates(radius_px: float) -> np.ndarray:
     return np.geomspace(widest, narrowest, AUTO_CANDIDATES)
 
 
+@dataclass(frozen=True)
+class LensFit:
+    """One refinement's lens: ``fx`` (px) and ``k1`` with their 1σ (``sigma_k1`` ``None`` when held)."""
+
+    fx: float
+    sigma_fx: float
+    k1: float = 0.0
+    sigma_k1: float | None = None
+
+
 def self_calibrate(
     indices: np.ndarray,
     images: np.ndarray,
@@ -168,43 +225,66 @@ def self_calibrate(
     *,
     bad_frames: Collection[int] = (),
     ignore: np.ndarray | None = None,
+    refine_k1: bool = False,
 ) -> AutoIntrinsics:
-    """Estimate the focal length of ``provisional`` (its principal point kept) from the frames.
+    """Estimate the focal length of ``provisional`` (its principal point kept) from the frames,
+    and with ``refine_k1`` the radial coefficient ``k1`` of the lens they were seen through.
 
     Arguments as :func:`arthrosplat.slam.system.run_slam` (``images [N, H, W, 3]`` uint8 at
     ``provisional``'s size, ``mask [H, W]`` bool, ``ignore [N, H, W]`` bool or ``None``).
 
+    Returns:
+        the estimate; ``camera`` carries ``k1`` as its distortion (``(k1, 0, 0, 0)``) when freed,
+        and ``result`` is then the SLAM on the frames undistorted with it (pinhole ``camera``'s ``K``).
+
     Raises:
         ArthrosplatError: the motion does not determine the focal length (no candidate
-            initialises a map, ``sigma_f / f`` above ``AUTO_MAX_RELATIVE_SIGMA``, no convergence).
+            initialises a map, ``sigma_f / f`` above ``AUTO_MAX_RELATIVE_SIGMA``, no convergence)
+            or ``k1`` (its σ moves the rim by more than ``AUTO_MAX_SIGMA_K1_RIM_PX``).
     """
     radius = field_stop_radius(provisional)
 
-    def slam(camera: Camera, count: int) -> SlamResult:
-        """The SLAM on the first ``count`` frames with ``camera``."""
+    def slam(lens: Camera, count: int) -> tuple[SlamResult, np.ndarray, np.ndarray]:
+        """The SLAM on the first ``count`` frames undistorted through ``lens``; also the frames and mask it saw."""
         part = None if ignore is None else ignore[:count]
-        return run_slam(
-            indices[:count], images[:count], mask, camera, conf, progress=False, bad_frames=bad_frames, ignore=part
+        frames = undistort_frames(images[:count], mask, part, lens)
+        result = run_slam(
+            indices[:count],
+            frames.images,
+            frames.mask,
+            frames.camera,
+            conf,
+            progress=False,
+            bad_frames=bad_frames,
+            ignore=frames.ignore,
         )
+        return result, frames.images, frames.mask
 
     sweep: list[dict[str, Any]] = []
-    best: tuple[float, float] | None = None  # (how far the refinement moved it, refined focal)
+    best: tuple[float, LensFit] | None = None  # (how far the refinement moved it, refined lens)
     head = min(len(indices), AUTO_SWEEP_FRAMES)
     for focal in focal_candidates(radius):
         camera = _with_focal(provisional, float(focal))
         entry: dict[str, Any] = {"fx": float(focal), "fov_deg": fov_across(float(focal), radius)}
         try:
-            result = slam(camera, head)
+            result = slam(camera, head)[0]
         except NoMapError:
             sweep.append({**entry, "registered": None, "fx_refined": None})
             continue
-        refined, _ = refine_focal(result, camera, conf)
-        sweep.append({**entry, "registered": len(result.registered), "fx_refined": refined})
+        fit = refine_lens(result, camera, conf, refine_k1=refine_k1)
+        sweep.append(
+            {
+                **entry,
+                "registered": len(result.registered),
+                "fx_refined": fit.fx,
+                **({"k1": fit.k1} if refine_k1 else {}),
+            }
+        )
         # The true focal length is a fixed point of "SLAM with f, then refine f": the candidate
         # that the refinement moves least (relatively) is nearest to it.
-        moved = abs(float(np.log(refined / focal))) if refined > 0 else float("inf")
+        moved = abs(float(np.log(fit.fx / focal))) if fit.fx > 0 else float("inf")
         if best is None or moved < best[0]:
-            best = (moved, refined)
+            best = (moved, fit)
     log.info("auto camera sweep: %s", ", ".join(f"{s['fx']:.1f}->{s['fx_refined'] or 0:.1f}px" for s in sweep))
     if best is None:
         raise ArthrosplatError(
@@ -212,11 +292,13 @@ def self_calibrate(
             f"initialised a map from the first {head} frames: the motion does not determine the focal length "
             f"(a pure rotation or too little parallax); {_REFUSAL_FIX}"
         )
-    focal = best[1]
+    focal, k1 = best[1].fx, best[1].k1
     rounds: list[tuple[float, float]] = []
+    k1_rounds: list[tuple[float, float]] = []
     for _ in range(AUTO_MAX_ROUNDS):
+        lens = with_k1(_with_focal(provisional, focal), k1)
         try:
-            result = slam(_with_focal(provisional, focal), len(indices))
+            result, seen, seen_mask = slam(lens, len(indices))
         except NoMapError:
             if not rounds:  # the sweep's focal length maps 60 frames but not the sequence
                 raise ArthrosplatError(
@@ -225,26 +307,55 @@ def self_calibrate(
                     f"{_REFUSAL_FIX}"
                 ) from None
             break
-        observed = focal_observations(result, indices, images, mask, conf)
-        refined, sigma = refine_focal(result, _with_focal(provisional, focal), conf, obs_uv=observed)
-        rounds.append((focal, refined))
-        log.info("auto camera: fx %.2f -> %.2f px (sigma %.2f px)", focal, refined, sigma)
-        if sigma > AUTO_MAX_RELATIVE_SIGMA * refined or not np.isfinite(sigma):
-            raise ArthrosplatError(
-                f"--camera auto: the motion does not determine the focal length (fx {refined:.1f} px ± {sigma:.1f}, "
-                f"{100 * sigma / refined:.1f} % > {100 * AUTO_MAX_RELATIVE_SIGMA:g} %: a pure rotation or too little "
-                f"parallax); "
-                f"{_REFUSAL_FIX}"
+        pinhole = lens.without_distortion()
+        observed = distort_pixels(focal_observations(result, indices, seen, seen_mask, conf), pinhole, k1)
+        fit = refine_lens(result, pinhole, conf, obs_uv=observed, k1=k1, refine_k1=refine_k1)
+        rounds.append((focal, fit.fx))
+        k1_rounds.append((k1, fit.k1))
+        log.info(
+            "auto camera: fx %.2f -> %.2f px (sigma %.2f px), k1 %.4f -> %.4f", focal, fit.fx, fit.sigma_fx, k1, fit.k1
+        )
+        _refuse_undetermined(fit, radius)
+        moved_k1 = abs(rim_displacement_px(fit.k1 - k1, focal, radius))
+        if abs(fit.fx - focal) < AUTO_CONVERGED_SHARE * focal and moved_k1 < AUTO_CONVERGED_SHARE * radius:
+            f_blocks, k1_blocks = jackknife_lens_sigma(
+                result, pinhole, conf, obs_uv=observed, k1=k1, refine_k1=refine_k1
             )
-        if abs(refined - focal) < AUTO_CONVERGED_SHARE * focal:
-            camera = _with_focal(provisional, focal)
-            blocks = jackknife_focal_sigma(result, camera, conf, obs_uv=observed)
-            return AutoIntrinsics(camera, sigma, blocks, radius, result, sweep, rounds)
-        focal = refined
+            if not refine_k1:
+                return AutoIntrinsics(lens, fit.sigma_fx, f_blocks, radius, result, sweep, rounds)
+            return AutoIntrinsics(
+                lens, fit.sigma_fx, f_blocks, radius, result, sweep, rounds, k1, fit.sigma_k1, k1_blocks, k1_rounds
+            )
+        focal, k1 = fit.fx, fit.k1
     raise ArthrosplatError(
-        f"--camera auto: the focal length did not settle in {AUTO_MAX_ROUNDS} rounds "
-        f"({', '.join(f'{used:.1f}->{new:.1f}' for used, new in rounds)} px); {_REFUSAL_FIX}"
+        f"--camera auto: the focal length{' and k1' if refine_k1 else ''} did not settle in {AUTO_MAX_ROUNDS} rounds "
+        f"({', '.join(f'{used:.1f}->{new:.1f}' for used, new in rounds)} px"
+        + (f"; k1 {', '.join(f'{used:.4f}->{new:.4f}' for used, new in k1_rounds)}" if refine_k1 else "")
+        + f"); {_REFUSAL_FIX}"
     )
+
+
+def _refuse_undetermined(fit: LensFit, radius: float) -> None:
+    """Raise ``ArthrosplatError`` when ``fit``'s focal length (relative σ above
+    ``AUTO_MAX_RELATIVE_SIGMA``) or ``k1`` (σ at the rim of ``radius`` px above
+    ``AUTO_MAX_SIGMA_K1_RIM_PX``) is not determined by the motion."""
+    sigma, refined = fit.sigma_fx, fit.fx
+    if sigma > AUTO_MAX_RELATIVE_SIGMA * refined or not np.isfinite(sigma):
+        raise ArthrosplatError(
+            f"--camera auto: the motion does not determine the focal length (fx {refined:.1f} px ± {sigma:.1f}, "
+            f"{100 * sigma / refined:.1f} % > {100 * AUTO_MAX_RELATIVE_SIGMA:g} %: a pure rotation or too little "
+            f"parallax); "
+            f"{_REFUSAL_FIX}"
+        )
+    if fit.sigma_k1 is not None:
+        rim = abs(rim_displacement_px(fit.sigma_k1, refined, radius)) if np.isfinite(fit.sigma_k1) else float("inf")
+        if rim > AUTO_MAX_SIGMA_K1_RIM_PX:
+            raise ArthrosplatError(
+                f"--auto-k1: the motion does not determine k1 ({fit.k1:.4f} ± {fit.sigma_k1:.4f}, which moves the "
+                f"field stop's rim by ± {rim:.2f} px > {AUTO_MAX_SIGMA_K1_RIM_PX:g} px: too few tracks near the rim "
+                f"or too little parallax); leave out --auto-k1, or calibrate the scope "
+                f"(arthrosplat calibrate-camera, --camera CAMERA_FILE)"
+            )
 
 
 def focal_observations(
@@ -252,7 +363,8 @@ def focal_observations(
 ) -> np.ndarray:
     """``result``'s observations re-measured ``[O, 2]`` (px) by affine window alignment between
     keyframes (:func:`arthrosplat.slam.remeasure.affine_remeasure`) on the frames as the tracker
-    saw them; ``indices [N]`` and ``images [N, H, W, 3]`` as :func:`self_calibrate` got them."""
+    saw them; ``indices [N]`` and ``images [N, H, W, 3]`` as :func:`self_calibrate` got them
+    (undistorted as the SLAM saw them, with ``--auto-k1``)."""
     row_of = {int(frame): row for row, frame in enumerate(indices)}
     gray = {
         int(k): normalise_illumination(to_gray(images[row_of[int(k)]]), mask, conf.illumination)
@@ -268,8 +380,24 @@ def refine_focal(
     left_out: np.ndarray | None = None,
     obs_uv: np.ndarray | None = None,
 ) -> tuple[float, float]:
-    """The focal length ``fx`` (px) and its 1σ that a bundle adjustment with a free focal block
-    finds on ``result``'s map (made with ``camera``); the first keyframe holds the gauge.
+    """The focal length ``fx`` (px) and its 1σ that :func:`refine_lens` finds with ``k1`` held at 0."""
+    fit = refine_lens(result, camera, conf, left_out, obs_uv)
+    return fit.fx, fit.sigma_fx
+
+
+def refine_lens(
+    result: SlamResult,
+    camera: Camera,
+    conf: SlamConfig,
+    left_out: np.ndarray | None = None,
+    obs_uv: np.ndarray | None = None,
+    *,
+    k1: float = 0.0,
+    refine_k1: bool = False,
+) -> LensFit:
+    """The focal length ``fx`` (px), and with ``refine_k1`` the radial ``k1``, with their 1σ that a
+    bundle adjustment with a free intrinsics block finds on ``result``'s map (made with the pinhole
+    ``camera``); the first keyframe holds the gauge.
 
     Tracks that are no fixed point of the scene (a texture sliding along an occluding contour, a
     specular glint, a track that jumped) pull the focal length although the Huber loss bounds each
@@ -280,19 +408,21 @@ def refine_focal(
     Args:
         left_out: ``[K]`` bool, keyframes whose observations are dropped (held fixed, unused); the
             first keyframe still used then holds the gauge.
-        obs_uv: ``[O, 2]`` observations to use instead of the map's (:func:`focal_observations`).
+        obs_uv: ``[O, 2]`` observations to use instead of the map's (:func:`focal_observations`);
+            in the image seen through ``k1`` (the map's own are in ``camera``'s, so ``k1`` 0).
+        k1: the lens the observations were seen through (the start of a free ``k1``, else held).
     """
     smap = result.sparse_map
     count = len(smap.keyframe_indices)
     dropped = np.zeros(count, dtype=bool) if left_out is None else np.asarray(left_out, dtype=bool)
     used = np.flatnonzero(~dropped)
     if len(used) < 2:
-        return camera.fx, float("inf")
+        return LensFit(camera.fx, float("inf"), k1, float("inf") if refine_k1 else None)
     fixed = dropped.copy()
     fixed[used[0]] = True
     uv = smap.obs_uv if obs_uv is None else obs_uv
     keep = ~dropped[smap.obs_keyframe]
-    K, T_cam_world, points = camera.K, invert_pose(smap.T_world_cam), smap.points
+    K, T_cam_world, points, start_k1 = camera.K, invert_pose(smap.T_world_cam), smap.points, k1
     for _ in range(AUTO_REJECTION_ROUNDS):
         refined = bundle_adjust_intrinsics(
             K,
@@ -302,6 +432,8 @@ def refine_focal(
             smap.obs_point[keep],
             uv[keep],
             fixed,
+            k1=start_k1,
+            refine_k1=refine_k1,
             huber_px=conf.huber_px,
             max_iterations=AUTO_BA_ITERATIONS,
         )
@@ -315,8 +447,8 @@ def refine_focal(
         keep &= ~bad[smap.obs_point]
         K = camera.K.copy()
         K[0, 0], K[1, 1] = refined.fx, refined.fy
-        T_cam_world, points = refined.bundle.T_cam_world, refined.bundle.points
-    return refined.fx, refined.sigma_fx
+        T_cam_world, points, start_k1 = refined.bundle.T_cam_world, refined.bundle.points, refined.k1
+    return LensFit(refined.fx, refined.sigma_fx, refined.k1, refined.sigma_k1)
 
 
 def jackknife_focal_sigma(
@@ -326,26 +458,44 @@ def jackknife_focal_sigma(
     blocks: int = AUTO_JACKKNIFE_BLOCKS,
     obs_uv: np.ndarray | None = None,
 ) -> float:
-    """1σ (px) of the refined focal length from a delete-one-block jackknife over ``blocks``
-    contiguous runs of keyframes: ``sqrt((B-1)/B · Σ (f_b - mean f)²)``.
+    """1σ (px) of the refined focal length from :func:`jackknife_lens_sigma` with ``k1`` held at 0."""
+    return jackknife_lens_sigma(result, camera, conf, blocks, obs_uv)[0]
+
+
+def jackknife_lens_sigma(
+    result: SlamResult,
+    camera: Camera,
+    conf: SlamConfig,
+    blocks: int = AUTO_JACKKNIFE_BLOCKS,
+    obs_uv: np.ndarray | None = None,
+    *,
+    k1: float = 0.0,
+    refine_k1: bool = False,
+) -> tuple[float, float | None]:
+    """1σ of the refined focal length (px) and of ``k1`` (``None`` when held) from a delete-one-block
+    jackknife over ``blocks`` contiguous runs of keyframes: ``sqrt((B-1)/B · Σ (f_b - mean f)²)``.
 
     Errors that a keyframe's observations share (the appearance of its frame, its lighting, the
     baseline to its neighbours) move the estimate coherently, which the covariance of independent
     pixel errors does not see; the jackknife's spread does. ``inf`` with fewer than three keyframes
-    or when a block's refinement has no gauge left. ``obs_uv`` as :func:`refine_focal`.
+    or when a block's refinement has no gauge left. ``obs_uv``, ``k1`` as :func:`refine_lens`.
     """
     count = len(result.sparse_map.keyframe_indices)
+    held_k1 = None if not refine_k1 else float("inf")
     if count < 3:
-        return float("inf")
-    estimates = []
+        return float("inf"), held_k1
+    fits = []
     for block in np.array_split(np.arange(count), min(blocks, count)):
         left_out = np.zeros(count, dtype=bool)
         left_out[block] = True
-        estimates.append(refine_focal(result, camera, conf, left_out, obs_uv)[0])
-    values = np.asarray(estimates)
-    if not np.all(np.isfinite(values)):
-        return float("inf")
-    return float(np.sqrt((len(values) - 1) / len(values) * np.sum((values - values.mean()) ** 2)))
+        fits.append(refine_lens(result, camera, conf, left_out, obs_uv, k1=k1, refine_k1=refine_k1))
+    sigmas = []
+    for values in (np.array([f.fx for f in fits]), np.array([f.k1 for f in fits])):
+        if not np.all(np.isfinite(values)) or not np.all(np.isfinite([f.sigma_fx for f in fits])):
+            sigmas.append(float("inf"))
+            continue
+        sigmas.append(float(np.sqrt((len(values) - 1) / len(values) * np.sum((values - values.mean()) ** 2))))
+    return sigmas[0], (sigmas[1] if refine_k1 else None)
 
 
 def _finite_or_none(value: float) -> float | None:

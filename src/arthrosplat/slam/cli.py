@@ -66,6 +66,14 @@ def add_slam_arguments(parser: argparse.ArgumentParser) -> None:
         help="PnP-RANSAC inlier threshold in pixels (default: %(default)s)",
     )
     group.add_argument("--seed", type=int, default=d.seed, help="seed of every random choice (default: %(default)s)")
+    group.add_argument(
+        "--auto-k1",
+        action="store_true",
+        default=d.auto_k1,
+        help="with --camera auto: estimate the lens's radial distortion k1 with the focal length, then ingest "
+        "again undistorting with the estimate and redo slam with it held (two passes; refused when the motion "
+        "does not determine k1, docs/slam.md)",
+    )
 
 
 def slam_config_from_args(args: argparse.Namespace):
@@ -81,6 +89,7 @@ def slam_config_from_args(args: argparse.Namespace):
         ba_window=args.ba_window,
         pnp_threshold_px=args.pnp_threshold_px,
         seed=args.seed,
+        auto_k1=args.auto_k1,
     )
 
 
@@ -105,9 +114,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from arthrosplat.camera import AUTO_CAMERA
     from arthrosplat.ingest import ingest_config_from_args
-    from arthrosplat.ingest import main as ingest_main
     from arthrosplat.run import RunPaths, check_config, prepare_out, run_lock
-    from arthrosplat.slam.stage import main
+    from arthrosplat.slam.autok1 import check_auto_k1, ingest_and_slam
 
     paths = RunPaths(Path(args.out))
     conf = slam_config_from_args(args)
@@ -118,17 +126,14 @@ def run(args: argparse.Namespace) -> int:
         ingest_conf.input_paths(),
         force_out=args.force_out,
     )
+    check_auto_k1(ingest_conf, conf)
     with run_lock(paths):
-        ingest_main(ingest_conf, paths, force=args.force, force_out=args.force_out)
-        summary = main(conf, paths, force=args.force)
+        summary = ingest_and_slam(ingest_conf, conf, paths, force=args.force, force_out=args.force_out)[1]
     state = "already finished" if summary["skipped"] else "wrote"
     error = summary.get("mean_reprojection_error_px")
     intrinsics = summary.get("intrinsics", {})
     if intrinsics.get("source") == AUTO_CAMERA:
-        print(
-            f"camera auto: fx {intrinsics['fx']:.2f} ± {intrinsics['sigma_f_total'] or float('inf'):.2f} px "
-            f"(pixel noise alone ± {intrinsics['sigma_f']:.2f}; {intrinsics['fov_deg']:.1f}° across the field stop)"
-        )
+        print(auto_camera_line(intrinsics))
     print(
         f"slam {state}: {summary['frames_registered']}/{summary['frames_total']} frames registered, "
         f"{summary['frames_lost']} lost, {summary['keyframes']} keyframes, {summary['points']} points, "
@@ -137,3 +142,19 @@ def run(args: argparse.Namespace) -> int:
         else f"slam {state}: {summary['frames_registered']}/{summary['frames_total']} frames registered -> {args.out}"
     )
     return 0
+
+
+def auto_camera_line(intrinsics: dict) -> str:
+    """The printed line of a self-calibration (``slam.json``'s ``intrinsics``): ``fx ± σ``, and
+    with ``--auto-k1`` ``k1 ± σ`` and its effect at the field stop's rim."""
+    line = (
+        f"camera auto: fx {intrinsics['fx']:.2f} ± {intrinsics['sigma_f_total'] or float('inf'):.2f} px "
+        f"(pixel noise alone ± {intrinsics['sigma_f']:.2f}; {intrinsics['fov_deg']:.1f}° across the field stop)"
+    )
+    if intrinsics.get("sigma_k1") is None:
+        return line
+    total = intrinsics.get("sigma_k1_total")
+    return (
+        f"{line}; k1 {intrinsics['k1']:.4f} ± {total if total is not None else float('inf'):.4f} "
+        f"(pixel noise alone ± {intrinsics['sigma_k1']:.4f}; {intrinsics['k1_rim_px']:+.2f} px at the rim)"
+    )

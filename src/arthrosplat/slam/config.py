@@ -82,6 +82,8 @@ class SlamConfig:
             with the scale to this share fuses too (17 fused points instead of 2 on the 15 fps
             orbit, whose merged ATE fell from 1.96 to 0.35 mm).
         seed: seed of the RANSAC samplers.
+        auto_k1: with ``--camera auto``, self-calibrate the lens's radial ``k1`` with the focal
+            length (``--auto-k1``; ``slam/autocalib.py``, the two passes of ``slam/autok1.py``).
     """
 
     max_points: int = 800
@@ -132,6 +134,7 @@ class SlamConfig:
     merge_fuse_px: float = 1.5
     merge_fuse_depth: float = 0.05
     seed: int = 0
+    auto_k1: bool = False
 
     def __post_init__(self) -> None:
         self.validate()
@@ -200,6 +203,7 @@ class SlamConfig:
                 isinstance(self.merge_segments, bool),
                 f"merge_segments must be true or false, got {self.merge_segments!r}",
             ),
+            (isinstance(self.auto_k1, bool), f"auto_k1 must be true or false, got {self.auto_k1!r}"),
             (
                 isinstance(self.relocalise_descriptors, bool),
                 f"relocalise_descriptors must be true or false, got {self.relocalise_descriptors!r}",

@@ -54,6 +54,7 @@ class _Prepared:
     load_seconds: float
     calibrate_seconds: float  # the self-calibration's (its SLAM runs), 0 without --camera auto
     auto: AutoIntrinsics | None  # the self-calibration of --camera auto (its SLAM result included)
+    held: dict[str, Any] | None = None  # --auto-k1's second pass: the first pass's estimate, held
 
 
 def _prepare(conf: SlamConfig, paths: RunPaths) -> _Prepared:
@@ -64,7 +65,10 @@ def _prepare(conf: SlamConfig, paths: RunPaths) -> _Prepared:
 
     frames_index = read_frames_index(paths)
     intrinsics = frames_index.get("intrinsics", {})
-    auto = intrinsics.get("source") == AUTO_CAMERA
+    held = intrinsics.get("estimate")  # ingest undistorted with the first pass's estimate
+    auto = intrinsics.get("source") == AUTO_CAMERA and held is None
+    if conf.auto_k1 and intrinsics.get("source") != AUTO_CAMERA:
+        raise ArthrosplatError("--auto-k1 needs --camera auto (it self-calibrates k1 with the focal length)")
     if auto:
         camera = Camera.from_dict(intrinsics.get("provisional"), source=f"{paths.frames_index} intrinsics.provisional")
     else:
@@ -84,10 +88,14 @@ def _prepare(conf: SlamConfig, paths: RunPaths) -> _Prepared:
     t_calibrate = time.perf_counter()
     if auto:
         bad = frames_index.get("bad_frames", ())
-        estimate = self_calibrate(indices, images, mask, camera, conf, bad_frames=bad, ignore=ignore)
+        estimate = self_calibrate(
+            indices, images, mask, camera, conf, bad_frames=bad, ignore=ignore, refine_k1=conf.auto_k1
+        )
         camera = estimate.camera
     calibrate_seconds = time.perf_counter() - t_calibrate
-    return _Prepared(camera, frames_index, indices, images, mask, ignore, load_seconds, calibrate_seconds, estimate)
+    return _Prepared(
+        camera, frames_index, indices, images, mask, ignore, load_seconds, calibrate_seconds, estimate, held
+    )
 
 
 def _slam(conf: SlamConfig, paths: RunPaths, prepared: _Prepared) -> tuple[dict[str, Any], list[Path]]:
@@ -123,7 +131,7 @@ def _slam(conf: SlamConfig, paths: RunPaths, prepared: _Prepared) -> tuple[dict[
     registered = np.array(sorted(result.registered), dtype=np.int64)
     T = np.stack([result.registered[int(f)] for f in registered])
     smap = result.sparse_map
-    save_sparse_map(paths, smap, camera)
+    save_sparse_map(paths, smap, camera.without_distortion())  # --auto-k1: the map is in the undistorted frames
     write_tum(paths.trajectory, registered / fps, T)
     write_json(
         paths.keyframes,
@@ -160,7 +168,7 @@ def _slam(conf: SlamConfig, paths: RunPaths, prepared: _Prepared) -> tuple[dict[
         ),
         "tracking_pose_frames_per_cpu_second": round(len(indices) / max(result.stats["tracking_pose_cpu_s"], 1e-9), 3),
         "seconds": {"load": round(load_seconds, 3), "slam": round(slam_seconds, 3)},
-        "intrinsics": prepared.auto.record() if prepared.auto is not None else {"source": "given", **camera.to_dict()},
+        "intrinsics": _intrinsics_record(prepared, camera),
     }
     if result.lost:
         log.warning(
@@ -173,5 +181,19 @@ def _slam(conf: SlamConfig, paths: RunPaths, prepared: _Prepared) -> tuple[dict[
     if prepared.auto is not None:
         camera.save(paths.camera)  # the working camera of every later stage: the self-calibrated one
         outputs.append(paths.camera)
+    if prepared.held is not None:  # --auto-k1's second pass: the input's camera, for other videos
+        Camera.from_dict(prepared.held.get("native_camera"), source="the estimate").save(paths.native_camera)
+        outputs.append(paths.native_camera)
     write_json(paths.slam_summary, summary)
     return summary, outputs
+
+
+def _intrinsics_record(prepared: _Prepared, camera: Camera) -> dict[str, Any]:
+    """``slam.json``'s ``intrinsics``: the self-calibration (with the input's ``native_camera``, the
+    lens included), the first pass's estimate held in ``--auto-k1``'s second, or the given camera."""
+    if prepared.held is not None:
+        return {**prepared.held, "held": True}
+    if prepared.auto is None:
+        return {"source": "given", **camera.to_dict()}
+    native = Camera.from_dict(prepared.frames_index["native_camera"], source="frames.json native_camera")
+    return {**prepared.auto.record(), "native_camera": camera.resized(native.width, native.height).to_dict()}
