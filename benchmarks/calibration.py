@@ -18,6 +18,12 @@ Sections (each a function returning a JSON-able dict, stored under its name):
   clip ``surgt-left``; with ``--measure`` also the measurement error of full reconstructions with
   both cameras (some minutes per motion, so not in ``make bench``).
 
+- ``auto-k1`` (``_calibration_k1.auto_k1_figures``): ``--camera auto --auto-k1`` against the true
+  camera on the four motions rendered through a barrel lens (``k1`` -0.15) and without a lens:
+  focal and ``k1`` errors against their σ, ATE with auto-k1 and with the true camera.
+
+An existing ``--json`` file keeps the sections this call does not run.
+
 Goals (issue 29): focal error ≤ 0.3 %, principal point within 1 px, RMS ≤ 0.3 px, for both models
 (``board``); focal error ≤ 2 %, ATE ≤ 1.5× the ATE with the true intrinsics and measurement error
 within 10 % of the calibrated run's (``auto``).
@@ -38,6 +44,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _calibration_auto import auto_figures  # noqa: E402 - after the sys.path entry above
+from _calibration_k1 import auto_k1_figures  # noqa: E402
 
 WIDTH, HEIGHT = 1280, 1024
 FOV_RADIUS = 490.0
@@ -121,6 +128,7 @@ def board_figures(work: Path) -> dict[str, Any]:
 SECTIONS: dict[str, Callable[[Path, bool], dict[str, Any]]] = {
     "board": lambda work, measure: board_figures(work),
     "auto": lambda work, measure: auto_figures(work / "auto", measure=measure),
+    "auto-k1": lambda work, measure: auto_k1_figures(work / "auto-k1"),
 }
 
 
@@ -138,7 +146,10 @@ def main() -> int:
     if unknown:
         parser.error(f"unknown section(s) {', '.join(unknown)}; choose from {', '.join(SECTIONS)}")
     work = Path(args.work)
-    report: dict[str, Any] = {"load_average_start": os.getloadavg()}
+    report: dict[str, Any] = {}
+    if args.json != "-" and Path(args.json).is_file():  # the sections not run this time stay
+        report = json.loads(Path(args.json).read_text())
+    report["load_average_start"] = os.getloadavg()
     for name in names:
         report[name] = SECTIONS[name](work, args.measure)
     if args.json == "-":

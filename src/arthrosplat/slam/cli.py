@@ -121,12 +121,12 @@ def run(args: argparse.Namespace) -> int:
     conf = slam_config_from_args(args)
     check_config(conf)  # before a possibly long ingest
     ingest_conf = ingest_config_from_args(args)
+    check_auto_k1(ingest_conf, conf)
     prepare_out(
         paths,
         ingest_conf.input_paths(),
         force_out=args.force_out,
     )
-    check_auto_k1(ingest_conf, conf)
     with run_lock(paths):
         summary = ingest_and_slam(ingest_conf, conf, paths, force=args.force, force_out=args.force_out)[1]
     state = "already finished" if summary["skipped"] else "wrote"
