@@ -132,3 +132,78 @@ def test_auto_k1_without_camera_auto_is_refused_in_one_line(tmp_path, capsys):
         assert code == 2
         assert "--auto-k1 needs --camera auto" in err and len(err.splitlines()) == 1
         assert not (tmp_path / command).exists()
+
+
+def test_a_manifest_auto_k1_key_adds_auto_k1_to_that_sequence_only(tmp_path):
+    """A batch manifest mirrors ``camera: auto`` with ``auto_k1: true`` (CSV column or JSON key):
+    that sequence's ``reconstruct`` gets ``--auto-k1``; ``auto_k1`` with another camera is refused."""
+    from arthrosplat.batch.core import BatchOptions, reconstruct_argv
+    from arthrosplat.batch.manifest import load_sequences
+    from arthrosplat.errors import ArthrosplatError
+
+    (tmp_path / "a.mp4").write_bytes(b"")
+    (tmp_path / "b.mp4").write_bytes(b"")
+    manifest = tmp_path / "m.csv"
+    manifest.write_text("name,input,camera,auto_k1\na,a.mp4,auto,true\nb,b.mp4,auto,\n")
+    first, second = load_sequences(manifest)
+    assert (first.auto_k1, second.auto_k1) == (True, False)
+    options = BatchOptions(reconstruct_options=("--iterations", "10"))
+    assert reconstruct_argv(first, tmp_path / "root", options)[-4:] == ["auto", "--auto-k1", "--iterations", "10"]
+    assert "--auto-k1" not in reconstruct_argv(second, tmp_path / "root", options)
+    as_json = tmp_path / "m.json"
+    as_json.write_text(json.dumps([{"name": "a", "input": "a.mp4", "camera": "auto", "auto_k1": True}]))
+    assert load_sequences(as_json)[0].auto_k1 is True
+    as_json.write_text(json.dumps([{"name": "a", "input": "a.mp4", "camera": "cam.json", "auto_k1": True}]))
+    with pytest.raises(ArthrosplatError, match="auto_k1 needs camera auto"):
+        load_sequences(as_json)
+
+
+@pytest.fixture(scope="module")
+def auto_k1_run(tmp_path_factory):
+    """``reconstruct --camera auto --auto-k1`` on a 40-frame 288x240 phantom seen through a barrel
+    lens (``k1`` -0.15: the field stop's rim moves ~13 px), with a short training."""
+    from arthrosplat.depth.stage import DepthConfig
+    from arthrosplat.ingest.stage import IngestConfig
+    from arthrosplat.phantom import PhantomConfig, generate
+    from arthrosplat.pipeline import reconstruct
+    from arthrosplat.run import RunPaths
+    from arthrosplat.slam.config import SlamConfig
+    from arthrosplat.splat.strategy import DensifyStrategy
+    from arthrosplat.splat.train import TrainConfig
+
+    root = tmp_path_factory.mktemp("auto-k1")
+    generate(root / "phantom", PhantomConfig(frames=40, width=288, height=240, distortion=(-0.15, 0.0, 0.0, 0.0)))
+    confs = (
+        IngestConfig(input=str(root / "phantom" / "frames"), camera="auto", long_side=0),
+        SlamConfig(auto_k1=True),
+        DepthConfig(estimator="stereo"),
+        TrainConfig(iterations=10, init_points=500, eval_frames=2, densify=DensifyStrategy(max_gaussians=1000)),
+    )
+    paths = RunPaths(root / "run")
+    summary = reconstruct(*confs, paths)
+    return root, paths, confs, summary
+
+
+@pytest.mark.slow
+def test_reconstruct_auto_k1_recovers_the_lens_and_undistorts_the_frames_for_every_later_stage(auto_k1_run):
+    from arthrosplat.pipeline import reconstruct
+    from arthrosplat.run import STAGES, stage_problem
+
+    root, paths, confs, summary = auto_k1_run
+    truth = Camera.load(root / "phantom" / "camera.json")
+    intrinsics = json.loads(paths.slam_summary.read_text())["intrinsics"]
+    assert intrinsics["source"] == "auto" and intrinsics["held"] is True  # the second pass held the first's
+    assert abs(intrinsics["k1"] - truth.distortion[0]) < 3 * intrinsics["sigma_k1_total"]
+    assert intrinsics["sigma_k1_total_rim_px"] < 0.5
+    assert abs(intrinsics["fx"] - truth.fx) < 3 * intrinsics["sigma_f_total"]
+    native = Camera.load(paths.native_camera)  # the reusable calibration: the lens included
+    assert native.distortion[0] == intrinsics["k1"] and native.fx == intrinsics["fx"]
+    working = Camera.load(paths.camera)  # what frames/ are in: undistorted, the same K
+    assert not working.has_distortion and working.fx == intrinsics["fx"]
+    frames = json.loads(paths.frames_index.read_text())
+    assert frames["working"]["undistorted"] and frames["intrinsics"]["estimate"]["k1"] == intrinsics["k1"]
+    assert all(stage_problem(paths, stage) is None for stage in STAGES)
+    assert summary["gaussians"] > 0
+    again = reconstruct(*confs, paths)  # resumed: the second pass is kept, the first not redone
+    assert again["seconds_this_call"]["total"] < 10
+    assert json.loads(paths.slam_summary.read_text())["intrinsics"] == intrinsics

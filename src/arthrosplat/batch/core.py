@@ -67,6 +67,8 @@ def reconstruct_argv(seq: Sequence, root: Path, options: BatchOptions) -> list[s
     camera = seq.camera or options.camera
     if camera:
         argv += ["--camera", str(camera)]
+    if seq.auto_k1 and "--auto-k1" not in options.reconstruct_options:
+        argv.append("--auto-k1")
     return argv + list(options.reconstruct_options)
 
 

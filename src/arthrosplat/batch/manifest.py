@@ -13,7 +13,7 @@ from __future__ import annotations
 import csv
 import logging
 import re
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -34,13 +34,15 @@ class Sequence:
     ``input``: video file or image folder (absolute path); ``camera``: its ``camera.json``,
     ``"auto"`` (``--camera auto``: the focal length self-calibrated) or ``None`` for
     ``reconstruct``'s default lookup; ``gt``: a ground-truth folder as the phantom
-    writes it (``OUT/gt``) or ``None`` (no evaluation).
+    writes it (``OUT/gt``) or ``None`` (no evaluation); ``auto_k1``: a manifest's ``auto_k1``
+    (``--auto-k1`` for this sequence, with camera ``auto`` only).
     """
 
     name: str
     input: str
     camera: str | None = None
     gt: str | None = None
+    auto_k1: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -74,7 +76,7 @@ def load_sequences(inputs: str | Path, gt_root: str | Path | None = None) -> lis
     if gt_root is not None:
         gt_root = Path(gt_root).resolve()
         sequences = [
-            seq if seq.gt else Sequence(seq.name, seq.input, seq.camera, str(_gt_of(gt_root, seq.name)))
+            seq if seq.gt else replace(seq, gt=str(_gt_of(gt_root, seq.name)))
             for seq in sequences
         ]
     _check_names([seq.name for seq in sequences], inputs)
@@ -164,9 +166,29 @@ def _from_rows(rows: list[dict[str, Any]], manifest: Path) -> list[Sequence]:
                 str(base / source),
                 _camera_of(camera, base),
                 None if gt is None else str(base / str(gt)),
+                _auto_k1_of(row.get("auto_k1"), camera, manifest, number),
             )
         )
     return sequences
+
+
+def _auto_k1_of(value: Any, camera: Any, manifest: Path, number: int) -> bool:
+    """A manifest's ``auto_k1`` entry: empty/absent, ``true``/``false`` (JSON booleans, or in a CSV
+    ``true``, ``false``, ``1``, ``0``, ``yes``, ``no``); ``true`` needs camera ``auto``."""
+    from arthrosplat.camera import AUTO_CAMERA
+
+    if value is None or value == "":
+        return False
+    words = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+    flag = value if isinstance(value, bool) else words.get(str(value).strip().lower())
+    if flag is None:
+        raise ArthrosplatError(f"manifest {manifest}: row {number}'s auto_k1 must be true or false, got {value!r}")
+    if flag and str(camera) != AUTO_CAMERA:
+        raise ArthrosplatError(
+            f"manifest {manifest}: row {number} has auto_k1 true but camera {camera or '(default)'}; "
+            f"auto_k1 needs camera auto"
+        )
+    return flag
 
 
 def _camera_of(camera: Any, base: Path) -> str | None:
