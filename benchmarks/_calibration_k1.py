@@ -123,7 +123,7 @@ def auto_k1_figures(
         figures[name] = _entry(folder, camera, work / f"run-{lens}-{motion}-{name}", name == "auto-k1")
         if "ate_rmse_mm" in figures.get("auto-k1", {}) and "ate_rmse_mm" in figures.get("true", {}):
             figures["ate_ratio_auto_k1_over_true"] = figures["auto-k1"]["ate_rmse_mm"] / figures["true"]["ate_rmse_mm"]
-        print(f"auto-k1 {lens} {motion} {name}: {json.dumps({k: v for k, v in figures[name].items() if 'rounds' not in k})}",
-              file=sys.stderr)
+        brief = {k: v for k, v in figures[name].items() if "rounds" not in k}
+        print(f"auto-k1 {lens} {motion} {name}: {json.dumps(brief)}", file=sys.stderr)
         write_json(work / "progress.json", result)
     return result

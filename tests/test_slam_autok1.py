@@ -10,10 +10,9 @@ import pytest
 
 from arthrosplat.camera import Camera
 from arthrosplat.geometry import invert_pose
-from arthrosplat.slam.bundle import bundle_adjust_intrinsics
+from test_slam_autocalib import K_TRUE, _calibration_problem
 
 from conftest import make_texture
-from test_slam_autocalib import K_TRUE, _calibration_problem
 
 CAMERA = Camera(384, 320, K_TRUE[0, 0], K_TRUE[1, 1], K_TRUE[0, 2], K_TRUE[1, 2])
 

@@ -75,10 +75,7 @@ def load_sequences(inputs: str | Path, gt_root: str | Path | None = None) -> lis
         )
     if gt_root is not None:
         gt_root = Path(gt_root).resolve()
-        sequences = [
-            seq if seq.gt else replace(seq, gt=str(_gt_of(gt_root, seq.name)))
-            for seq in sequences
-        ]
+        sequences = [seq if seq.gt else replace(seq, gt=str(_gt_of(gt_root, seq.name))) for seq in sequences]
     _check_names([seq.name for seq in sequences], inputs)
     return sequences
 

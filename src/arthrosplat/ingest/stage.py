@@ -205,7 +205,11 @@ def _ingest(
             },
             "mask": mask_info,
             **({"intrinsics": {"source": AUTO_CAMERA, "provisional": working_camera.to_dict()}} if auto else {}),
-            **({"intrinsics": {"source": AUTO_CAMERA, "estimate": dict(conf.camera_estimate)}} if estimated else {}),
+            **(
+                {"intrinsics": {"source": AUTO_CAMERA, "estimate": dict(conf.camera_estimate or {})}}
+                if estimated
+                else {}
+            ),
             **robust,
             "units": {
                 "timestamps": "seconds, input frame index / fps",
@@ -436,6 +440,8 @@ def _field_stop_circle(native_mask: np.ndarray, mask_info: dict[str, Any]) -> tu
 def _record_config(conf: IngestConfig, native: Camera, source: FrameSource) -> dict[str, Any]:
     """The configuration a finished ingest is recognised by: options, camera, and input identity."""
     config = asdict(conf)
+    if conf.camera_estimate is None:  # only --auto-k1's second pass has one: older records stay valid
+        del config["camera_estimate"]
     config["input"] = str(Path(conf.input).resolve())
     config["input_identity"] = {**input_identity(source.files or [source.path]), "frames": source.count}
     if conf.camera != AUTO_CAMERA:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import asdict, replace
+from dataclasses import replace
 from typing import Any
 
 from arthrosplat.camera import AUTO_CAMERA
@@ -57,6 +57,7 @@ def ingest_and_slam(
     from arthrosplat.ingest.stage import would_keep
     from arthrosplat.run import stage_problem
     from arthrosplat.slam.stage import main as slam_main
+    from arthrosplat.slam.stage import record_config
 
     check_auto_k1(ingest_conf, slam_conf)
     if not slam_conf.auto_k1:
@@ -66,7 +67,7 @@ def ingest_and_slam(
         estimate = _recorded_estimate(paths)
         if estimate is not None:
             second = replace(ingest_conf, camera_estimate=estimate)
-            if would_keep(second, paths) and stage_problem(paths, "slam", asdict(slam_conf)) is None:
+            if would_keep(second, paths) and stage_problem(paths, "slam", record_config(slam_conf)) is None:
                 log.info("--auto-k1: the second pass in %s is finished with these options; kept", paths.root)
                 return ingest_main(second, paths, force_out=force_out), slam_main(slam_conf, paths)
     log.info("--auto-k1 pass 1 of 2: ingest with a provisional pinhole, self-calibrate the focal length and k1")

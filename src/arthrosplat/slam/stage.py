@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -37,8 +38,23 @@ def main(conf: SlamConfig, paths: RunPaths, *, force: bool = False) -> dict[str,
             initialised (the summary then names the lost frames and why).
     """
     return run_stage(
-        STAGE, conf, paths, force=force, prepare=lambda: _prepare(conf, paths), execute=lambda p: _slam(conf, paths, p)
+        STAGE,
+        conf,
+        paths,
+        force=force,
+        record_config=record_config(conf),
+        prepare=lambda: _prepare(conf, paths),
+        execute=lambda p: _slam(conf, paths, p),
     )
+
+
+def record_config(conf: SlamConfig) -> dict[str, Any]:
+    """The configuration a finished slam stage is recognised by: ``conf``'s fields, ``auto_k1``
+    only when set (so the records of runs made before the option still count as finished)."""
+    config = dataclasses.asdict(conf)
+    if not conf.auto_k1:
+        del config["auto_k1"]
+    return config
 
 
 @dataclass
