@@ -203,6 +203,10 @@ def test_reconstruct_auto_k1_recovers_the_lens_and_undistorts_the_frames_for_eve
     assert frames["working"]["undistorted"] and frames["intrinsics"]["estimate"]["k1"] == intrinsics["k1"]
     assert all(stage_problem(paths, stage) is None for stage in STAGES)
     assert summary["gaussians"] > 0
+    assert summary["camera"] == {key: intrinsics[key] for key in summary["camera"] if key != "source"} | {
+        "source": "auto"
+    }
+    assert set(summary["camera"]) >= {"fx", "sigma_f_total", "k1", "sigma_k1_total", "k1_rim_px"}
     again = reconstruct(*confs, paths)  # resumed: the second pass is kept, the first not redone
     assert again["seconds_this_call"]["total"] < 10
     assert json.loads(paths.slam_summary.read_text())["intrinsics"] == intrinsics

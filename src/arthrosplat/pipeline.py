@@ -114,6 +114,7 @@ def reconstruct(
     from arthrosplat.ingest.stage import main as ingest_main
     from arthrosplat.io import write_json
     from arthrosplat.run import STAGES, check_config, lineage, prepare_out, require_stage, run_lock
+    from arthrosplat.slam.autok1 import auto_camera_entry
     from arthrosplat.slam.stage import main as slam_main
     from arthrosplat.splat.train import main as splat_main
 
@@ -154,6 +155,7 @@ def reconstruct(
             "heldout_ssim": splat["heldout_ssim"],
             "heldout_frames": splat["metrics"]["heldout"]["count"],
             "depth_estimator": results["depth"].get("estimator"),
+            **auto_camera_entry(results["slam"]),
             "outputs": {
                 "splat": str(paths.splat_ply),
                 "points": str(paths.points_ply),

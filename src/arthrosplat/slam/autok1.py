@@ -100,6 +100,17 @@ def two_pass_mains(
     return {"ingest": ingest, "slam": lambda: done[-1][1]}
 
 
+def auto_camera_entry(slam_summary: dict[str, Any]) -> dict[str, Any]:
+    """``reconstruct``'s summary entry ``camera`` for a self-calibrated run (``{}`` with a
+    calibration file): ``fx``, ``sigma_f_total`` (px) and, with ``--auto-k1``, ``k1``,
+    ``sigma_k1_total`` and ``k1_rim_px`` from the slam record's ``intrinsics``."""
+    intrinsics = slam_summary.get("intrinsics", {})
+    if intrinsics.get("source") != AUTO_CAMERA:
+        return {}
+    keys = ("fx", "sigma_f_total", "k1", "sigma_k1_total", "k1_rim_px")
+    return {"camera": {"source": AUTO_CAMERA, **{key: intrinsics[key] for key in keys if key in intrinsics}}}
+
+
 def _recorded_estimate(paths: Any) -> dict[str, Any] | None:
     """The estimate the finished ingest in ``paths`` undistorted with (its recorded
     ``camera_estimate``), or ``None`` (no record, or a first pass)."""
