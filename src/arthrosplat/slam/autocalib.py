@@ -295,6 +295,7 @@ def self_calibrate(
     focal, k1 = best[1].fx, best[1].k1
     rounds: list[tuple[float, float]] = []
     k1_rounds: list[tuple[float, float]] = []
+    lost = ""  # why the rounds stopped early
     for _ in range(AUTO_MAX_ROUNDS):
         lens = with_k1(_with_focal(provisional, focal), k1)
         try:
@@ -306,6 +307,7 @@ def self_calibrate(
                     f"frames initialised with the sweep's fx {focal:.1f} px: a pure rotation or too little parallax); "
                     f"{_REFUSAL_FIX}"
                 ) from None
+            lost = f"fx {focal:.1f} px{f', k1 {k1:.4f}' if refine_k1 else ''} initialised no map of the sequence"
             break
         pinhole = lens.without_distortion()
         observed = distort_pixels(focal_observations(result, indices, seen, seen_mask, conf), pinhole, k1)
@@ -328,8 +330,9 @@ def self_calibrate(
             )
         focal, k1 = fit.fx, fit.k1
     raise ArthrosplatError(
-        f"--camera auto: the focal length{' and k1' if refine_k1 else ''} did not settle in {AUTO_MAX_ROUNDS} rounds "
-        f"({', '.join(f'{used:.1f}->{new:.1f}' for used, new in rounds)} px"
+        f"--camera auto: the focal length{' and k1' if refine_k1 else ''} did not settle in {len(rounds)} rounds"
+        + (f" (then {lost})" if lost else "")
+        + f" ({', '.join(f'{used:.1f}->{new:.1f}' for used, new in rounds)} px"
         + (f"; k1 {', '.join(f'{used:.4f}->{new:.4f}' for used, new in k1_rounds)}" if refine_k1 else "")
         + f"); {_REFUSAL_FIX}"
     )
