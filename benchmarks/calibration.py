@@ -149,9 +149,10 @@ def main() -> int:
     report: dict[str, Any] = {}
     if args.json != "-" and Path(args.json).is_file():  # the sections not run this time stay
         report = json.loads(Path(args.json).read_text())
-    report["load_average_start"] = os.getloadavg()
+    report.setdefault("load_average_start", os.getloadavg())  # the first call's; each section has its own
     for name in names:
-        report[name] = SECTIONS[name](work, args.measure)
+        load = os.getloadavg()
+        report[name] = {**SECTIONS[name](work, args.measure), "load_average_start": load}
     if args.json == "-":
         print(json.dumps(report, indent=2))
     else:
