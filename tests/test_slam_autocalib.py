@@ -303,3 +303,23 @@ def test_the_committed_auto_figures_lie_within_their_total_sigma():
         error = abs(motion["auto"]["fx"] - motion["true_fx"])
         assert error <= 2 * motion["auto"]["sigma_f_total"], name
         assert abs(motion["auto"]["focal_error_percent"]) <= figures["goals"]["focal_error_percent"], name
+
+
+def test_a_focal_length_the_keyframe_blocks_disagree_on_is_refused():
+    """The pixel-noise σ alone passes (0.1 %), but the blocks' spread (5 %, as an unmodelled lens
+    gave on the phantom) makes ``sigma_f_total`` exceed ``AUTO_MAX_RELATIVE_SIGMA``: refused, with
+    ``--auto-k1`` suggested; the same estimate with a small spread is accepted."""
+    from arthrosplat.errors import ArthrosplatError
+    from arthrosplat.slam.autocalib import AUTO_MAX_RELATIVE_SIGMA, AutoIntrinsics, _refuse_inconsistent
+
+    camera = Camera(384, 320, 300.0, 300.0, 192.0, 160.0)
+
+    def estimate(blocks_px: float) -> AutoIntrinsics:
+        return AutoIntrinsics(camera, 0.3, blocks_px, 150.0, None, [], [(300.0, 300.0)])  # type: ignore[arg-type]
+
+    _refuse_inconsistent(estimate(0.5 * AUTO_MAX_RELATIVE_SIGMA * 300.0), refine_k1=False)
+    with pytest.raises(ArthrosplatError, match="disagree on the focal length.*--auto-k1"):
+        _refuse_inconsistent(estimate(15.0), refine_k1=False)
+    with pytest.raises(ArthrosplatError, match="disagree") as refused:
+        _refuse_inconsistent(estimate(15.0), refine_k1=True)
+    assert "--auto-k1" not in str(refused.value)
