@@ -36,6 +36,7 @@ _COMMAND_MODULES = (
     "arthrosplat.splat.cli",
     "arthrosplat.ar.cli",
     "arthrosplat.viewer.cli",
+    "arthrosplat.track.cli",
     "arthrosplat.evaluate.cli",
     "arthrosplat.evaluate.command",
     "arthrosplat.export.cli",

@@ -36,6 +36,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="port (default 8080); a port in use is an error, 0 picks a free one (printed)",
     )
     view.add_argument("--device", default="cpu", help="torch device for renders (default cpu)")
+    view.add_argument(
+        "--source",
+        metavar="VIDEO",
+        help="live mode: track VIDEO (a file, played at its rate, or device:N) in RUN and show it with the overlay",
+    )
+    view.add_argument("--camera", metavar="CAM", help="live mode: the source's camera (default: RUN's input camera)")
     view.set_defaults(func=run)
 
 
@@ -51,8 +57,13 @@ def run(args: argparse.Namespace) -> int:
         logging.getLogger("websockets").setLevel(logging.WARNING)
     with _stop_on_signals() as stop_requested:
         from arthrosplat.viewer.app import ViewerApp
+        from arthrosplat.viewer.live import LiveViewer
 
-        app = ViewerApp(RunPaths(args.run), host=args.host, port=args.port, device=args.device)
+        app: ViewerApp | LiveViewer
+        if args.source is not None:
+            app = LiveViewer(RunPaths(args.run), args.source, host=args.host, port=args.port, camera=args.camera)
+        else:
+            app = ViewerApp(RunPaths(args.run), host=args.host, port=args.port, device=args.device)
         try:
             if not stop_requested.is_set():
                 print(f"arthrosplat viewer: {app.url}  (Ctrl-C to stop)", flush=True)
