@@ -66,7 +66,7 @@ class LocaliseSettings:
     threshold_px: float = 2.0
     reacquire_gate_px: float = 4.0
     dark_threshold: float = 12.0
-    grid_px: int = 4
+    grid_px: int = 6
     descriptor_size_px: float = 8.0
     descriptor_ratio: float = 0.8
     reloc_iterations: int = 500
