@@ -184,9 +184,9 @@ def _scene_model(tmp_path):
     labelled), its camera, and poses around it."""
     from types import SimpleNamespace
 
-    from conftest import AR_CAMERA, ligament_scene, scene_poses
-
     from arthrosplat.track.model import TrackLabel
+
+    from conftest import AR_CAMERA, ligament_scene, scene_poses
 
     model, patch = ligament_scene()
     poses = scene_poses()
@@ -232,7 +232,8 @@ def _cli(*argv) -> int:
 
 
 def _digest(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): hashlib.md5(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
+    files = (p for p in sorted(folder.rglob("*")) if p.is_file())
+    return {str(p.relative_to(folder)): hashlib.md5(p.read_bytes()).hexdigest() for p in files}
 
 
 @pytest.fixture(scope="module")
