@@ -136,27 +136,41 @@ class Tracker:
         return FrameOutput(result.status, T, masks, uv, visible, result.inliers, refined)
 
     def overlay(self, image: np.ndarray, out: FrameOutput, fps: float | None = None) -> np.ndarray:
-        """``image`` with the labels, landmarks, RUN's measurements and the status drawn (input pixels)."""
+        """``image`` with the labels, landmarks, RUN's measurements and the status drawn (input pixels).
+
+        The look of ``ar.annotate.overlay`` (tinted masks with their outline, dots with names, lines
+        with their length), drawn with OpenCV alone: it runs on every frame of a live feed.
+        """
         import cv2
 
-        from arthrosplat.ar.annotate import overlay
-
-        layers = [(m, label.color) for m, label in zip(out.masks, self.model.labels)]
-        marks = [
-            (
-                float(out.landmarks_uv[j, 0]),
-                float(out.landmarks_uv[j, 1]),
-                mark.get("color", (255, 255, 0)),
-                mark["name"],
-            )
-            for j, mark in enumerate(self.model.landmarks)
-            if out.landmarks_visible[j]
-        ]
-        lines = self._measurement_lines(out.T_world_cam) if out.T_world_cam is not None else []
-        drawn = overlay(image, layers, marks, lines)
+        drawn = np.ascontiguousarray(image, dtype=np.uint8).copy()
+        for mask, label in zip(out.masks, self.model.labels):
+            if not mask.any():
+                continue
+            tint = np.asarray(label.color, dtype=np.float32)
+            drawn[mask] = (0.55 * drawn[mask] + 0.45 * tint).astype(np.uint8)
+            contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+            cv2.drawContours(drawn, contours, -1, tuple(int(c) for c in label.color), 1, cv2.LINE_AA)
+        font = cv2.FONT_HERSHEY_SIMPLEX
+        for j, mark in enumerate(self.model.landmarks):
+            if not out.landmarks_visible[j]:
+                continue
+            centre = (int(round(out.landmarks_uv[j, 0] - 0.5)), int(round(out.landmarks_uv[j, 1] - 0.5)))
+            colour = tuple(int(c) for c in mark.get("color", (255, 255, 0)))
+            cv2.circle(drawn, centre, 3, colour, -1, cv2.LINE_AA)
+            cv2.putText(drawn, str(mark["name"]), (centre[0] + 5, centre[1] - 4), font, 0.35, colour, 1, cv2.LINE_AA)
+        if out.T_world_cam is not None:
+            for a, b, colour, text in self._measurement_lines(out.T_world_cam):
+                p, q = (
+                    (int(round(a[0] - 0.5)), int(round(a[1] - 0.5))),
+                    (int(round(b[0] - 0.5)), int(round(b[1] - 0.5))),
+                )
+                cv2.line(drawn, p, q, colour, 1, cv2.LINE_AA)
+                mid = ((p[0] + q[0]) // 2 + 4, (p[1] + q[1]) // 2 - 4)
+                cv2.putText(drawn, text, mid, font, 0.35, colour, 1, cv2.LINE_AA)
         text = out.status if fps is None else f"{out.status}  {fps:.1f} fps"
         colour = (255, 80, 80) if out.status == LOST else (120, 255, 120)
-        cv2.putText(drawn, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
+        cv2.putText(drawn, text, (6, 16), font, 0.45, colour, 1, cv2.LINE_AA)
         return drawn
 
     def _measurement_lines(
@@ -231,7 +245,7 @@ def track(
     try:
         bar = progress_bar(feed.frames, desc="track", unit="frame", total=None if feed.live else None)
         for frame in bar:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             if started is None:
                 started, cpu_start = t0, time.process_time()
             result = tracker.step(frame.image)
@@ -247,6 +261,7 @@ def track(
                 result.landmarks_visible,
                 picture,
                 inliers=result.inliers,
+                cpu_ms=round((time.thread_time() - c0) * 1000.0, 3),
             )
     finally:
         feed.close()

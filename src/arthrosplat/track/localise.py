@@ -48,7 +48,7 @@ class LocaliseSettings:
     """How frames are localised (pixels at RUN's working size).
 
     Attributes:
-        target_tracks: re-acquire map points when fewer are tracked.
+        target_tracks: re-acquire map points when fewer than ``reacquire_below`` × this are tracked.
         min_inliers: PnP inliers a pose needs (tracking and relocalisation).
         threshold_px: PnP-RANSAC inlier threshold.
         reacquire_gate_px: how far from its projection LK may find a re-acquired point.
@@ -62,6 +62,7 @@ class LocaliseSettings:
     """
 
     target_tracks: int = 160
+    reacquire_below: float = 0.75
     min_inliers: int = 15
     threshold_px: float = 2.0
     reacquire_gate_px: float = 4.0
@@ -91,7 +92,7 @@ class Localiser:
         self.model = model
         self.settings = settings
         self.K = model.camera.K
-        self.lk = LKTracker()
+        self.lk = LKTracker(window=15, levels=3)
         self.reacquire_lk = LKTracker(window=21, levels=2, fb_threshold_px=1.0, max_patch_error=40.0)
         centres = model.kf_T_world_cam[:, :3, 3]
         self.kf_centres = centres
@@ -192,7 +193,7 @@ class Localiser:
 
     def _finish(self, gray: np.ndarray, T: np.ndarray, ids: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, int]:
         """Top up the tracks from the nearest keyframe, refine the pose on all of them, keep the agreeing ones."""
-        if len(ids) < self.settings.target_tracks:
+        if len(ids) < self.settings.reacquire_below * self.settings.target_tracks:
             new_ids, new_uv = self._reacquire(gray, T, exclude=ids)
             ids, uv = np.concatenate([ids, new_ids]), np.concatenate([uv, new_uv])
         T = self._refine_lm(T, ids, uv)

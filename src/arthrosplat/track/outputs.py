@@ -81,7 +81,7 @@ class VideoSink:
 
     def put(self, image: np.ndarray) -> None:
         H, W = image.shape[:2]
-        self.queue.put(np.pad(image, ((0, H % 2), (0, W % 2), (0, 0))))
+        self.queue.put(np.pad(image, ((0, H % 2), (0, W % 2), (0, 0))) if H % 2 or W % 2 else image)
 
     def close(self) -> None:
         self.queue.put(None)
@@ -189,6 +189,9 @@ class TrackOutputs:
             "fps": round(n / wall_s, 2) if wall_s > 0 else None,
             "latency_ms_p95": round(float(np.percentile(latency, 95)), 2) if n else None,
             "latency_ms_median": round(float(np.median(latency)), 2) if n else None,
+            # The loop's own CPU time per frame (its thread's): what a frame costs on a core of its own.
+            "cpu_ms_p95": round(float(np.percentile([r.get("cpu_ms", 0.0) for r in self.rows], 95)), 2) if n else None,
+            "cpu_ms_median": round(float(np.median([r.get("cpu_ms", 0.0) for r in self.rows])), 2) if n else None,
             "dropped": int(dropped),
             "wall_s": round(wall_s, 3),
             "startup_s": round(startup_s, 3),

@@ -58,6 +58,10 @@ class LowResRenderer:
         labels = [torch.as_tensor(label.member, device=g.device)[:, None] for label in model.labels]
         self.features = torch.cat([rgb, *labels], dim=1).contiguous()
         self.n_labels = len(model.labels)
+        u, v = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
+        self.rays = np.stack(
+            [(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1], np.ones_like(u)], axis=-1
+        )
         rows, cols = np.mgrid[grid_px // 2 : self.height : grid_px, grid_px // 2 : self.width : grid_px]
         self.grid_rc = (rows.ravel(), cols.ravel())
         self.lk = LKTracker(window=15, levels=2, fb_threshold_px=0.5, max_patch_error=30.0)
@@ -106,17 +110,13 @@ class LowResRenderer:
         """The render's label coverage ``[L, h, w]`` seen from ``T_frame`` instead of ``T_render``.
 
         Backward warp by the rendered depth: each pixel of the new view takes the depth the render
-        has at the same pixel (refined once at the pixel it then lands on), is lifted to 3D with the
-        new pose and projected into the render, where the coverage is sampled (bilinear). Exact for
-        a planar patch up to that depth guess; the render is at most a few frames old.
+        has at the same pixel, refined once to the render's depth where that guess lands, is lifted
+        to 3D with the new pose and projected into the render, where the coverage is sampled
+        (bilinear). The render is at most a few frames old, so the guess is close.
         """
-        h, w = self.height, self.width
         depth = rendered.depth.astype(np.float64)
         fallback = float(np.median(depth[depth > 0])) if np.any(depth > 0) else 1.0
-        u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-        rays = np.stack(
-            [(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1], np.ones_like(u)], axis=-1
-        )
+        rays = self.rays
         M = invert_pose(T_render) @ T_frame  # frame camera -> render camera
         a = rays @ M[2, :3]  # the render camera's z of a frame-camera point at depth d: a·d + b
         b = M[2, 3]
@@ -129,15 +129,12 @@ class LowResRenderer:
             my = (self.K[1, 1] * X[..., 1] / z + self.K[1, 2] - 0.5).astype(np.float32)
             return mx, my
 
-        for _ in range(2):
-            mx, my = landing(d)
-            seen = cv2.remap(
-                depth.astype(np.float32), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0
-            )
-            update = (seen > 0) & (np.abs(a) > 1e-6)
-            d = np.where(update, (seen - b) / np.where(update, a, 1.0), d)
-            d = np.where(d > 0, d, fallback)
+        # One refinement: the depth the render has where the first guess lands.
         mx, my = landing(d)
+        seen = cv2.remap(rendered.depth, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        update = (seen > 0) & (np.abs(a) > 1e-6)
+        d = np.where(update, (seen - b) / np.where(update, a, 1.0), d)
+        mx, my = landing(np.where(d > 0, d, fallback))
         out = np.empty_like(rendered.coverage)
         for j in range(self.n_labels):
             out[j] = cv2.remap(

@@ -166,6 +166,44 @@ def _open_device(index: int, spec: str) -> FrameFeed:
     return _live_feed(spec, width, height, fps, produce)
 
 
+def _prefetched(spec: str, source: Any, indices: np.ndarray, fps: float, depth: int = 4) -> FrameFeed:
+    """Every frame of a file, in order, decoded a few frames ahead by a thread (decoding overlaps
+    the tracking; nothing is dropped)."""
+    import queue
+
+    ahead: queue.Queue[Frame | BaseException | None] = queue.Queue(maxsize=depth)
+    feed: FrameFeed
+
+    def put(item: Frame | BaseException | None) -> bool:
+        while not feed._stop.is_set():
+            try:
+                ahead.put(item, timeout=0.2)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def worker() -> None:
+        try:
+            for i, image in source.read(indices):
+                if not put(Frame(int(i), image)):
+                    return
+            put(None)
+        except BaseException as exc:  # noqa: BLE001 - handed to the consumer, which raises it
+            put(exc)
+
+    def frames() -> Iterator[Frame]:
+        while (item := ahead.get()) is not None:
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+
+    feed = FrameFeed(spec, source.width, source.height, fps, False, frames())
+    feed._thread = threading.Thread(target=worker, name="track-decode", daemon=True)
+    feed._thread.start()
+    return feed
+
+
 def open_feed(spec: str, *, realtime: bool, default_fps: float = 25.0) -> FrameFeed:
     """Open ``VIDEO`` (a video file, an image folder or ``device:N``) for the tracker.
 
@@ -181,8 +219,7 @@ def open_feed(spec: str, *, realtime: bool, default_fps: float = 25.0) -> FrameF
     fps = float(source.fps or default_fps)
     indices = np.arange(source.count)
     if not realtime:
-        frames = (Frame(i, image) for i, image in source.read(indices))
-        return FrameFeed(spec, source.width, source.height, fps, False, frames)
+        return _prefetched(spec, source, indices, fps)
 
     def produce(slot: _LatestSlot, stop: threading.Event) -> None:
         start = time.perf_counter()
