@@ -111,8 +111,9 @@ def blackout_copy(ph: Path, out: Path, start: int, count: int) -> Path:
     return out
 
 
-def score(run: Path, ph: Path, out: Path) -> dict[str, Any]:
-    """The goal figures of one track output ``out`` of recording ``ph`` against RUN."""
+def score(run: Path, ph: Path, out: Path, skip: range = range(0)) -> dict[str, Any]:
+    """The goal figures of one track output ``out`` of recording ``ph`` against RUN (``skip``: frames
+    left out of the mask IoU: a blackout's, whose ground truth shows what the black frame hides)."""
     from arthrosplat.evaluate.align import Similarity
     from arthrosplat.geometry import read_tum
 
@@ -130,6 +131,8 @@ def score(run: Path, ph: Path, out: Path) -> dict[str, Any]:
         ate = float(np.sqrt(np.mean(err**2)))
     ious = []
     for row in rows:
+        if row["frame"] in skip:
+            continue
         gt = read_image(ph / "gt" / "labels" / f"{row['frame']:06d}.png", unchanged=True) == ACL_ID
         if not gt.any():
             continue
@@ -146,6 +149,10 @@ def score(run: Path, ph: Path, out: Path) -> dict[str, Any]:
         "fps": summary["fps"],
         "latency_ms_p95": summary["latency_ms_p95"],
         "latency_ms_median": summary["latency_ms_median"],
+        "cpu_ms_median": summary.get("cpu_ms_median"),
+        "cpu_ms_p95": summary.get("cpu_ms_p95"),
+        "process_cpu_ms_per_frame": round(1000 * summary["cpu_s"] / max(summary["frames"], 1), 2),
+        "load_average": summary.get("load_average"),
         "startup_s": summary["startup_s"],
     }
 
@@ -197,7 +204,10 @@ def main() -> None:
         trials[f"second_recording_refine{refine}"] = score(run, ph_b, out)
         out_dark = work / f"track-b-blackout-refine{refine}"
         track(run, dark, out_dark, refine)
-        trials[f"blackout_refine{refine}"] = {**score(run, ph_b, out_dark), **blackout_figures(out_dark, start, count)}
+        trials[f"blackout_refine{refine}"] = {
+            **score(run, ph_b, out_dark, range(start, start + count)),
+            **blackout_figures(out_dark, start, count),
+        }
     run_eval = json.loads((run / "eval" / "metrics.json").read_text())
     result = {
         "benchmark": "track",

@@ -10,6 +10,7 @@ masks and landmark pixels mapped back to the input's resolution (``ar.pixels.Inp
 from __future__ import annotations
 
 import logging
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -283,6 +284,7 @@ def track(
         refine_every=settings.refine_every,
         render_async=settings.render_async,
         cpu_s=round(cpu, 3),
+        load_average=round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
         renders=tracker.worker.renders if tracker.worker is not None else None,
     )
     log.info(

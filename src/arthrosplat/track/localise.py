@@ -56,6 +56,8 @@ class LocaliseSettings:
         grid_px: spacing of the relocalisation grid.
         descriptor_size_px, descriptor_ratio: as SLAM's (``SlamConfig``).
         reloc_iterations: PnP-RANSAC iterations over descriptor matches.
+        confirm_factor: a descriptor relocalisation stands when its pose, topped up from the nearest
+            keyframe, has this many times ``min_inliers`` agreeing points.
         max_step: a pose that moves the camera by more than this times the map's median keyframe
             spacing in one frame is refused (a wrong PnP solution, not motion).
         seed: RANSAC seed.
@@ -72,6 +74,7 @@ class LocaliseSettings:
     descriptor_ratio: float = 0.8
     reloc_iterations: int = 500
     max_step: float = 4.0
+    confirm_factor: float = 2.0
     seed: int = 0
 
 
@@ -285,4 +288,9 @@ class Localiser:
             return None, 0
         inl = match.est.inliers
         self.T_cw = None  # a jump: no plausibility against the pose before the loss
-        return self._finish(gray, match.est.T_cam_world, match.points[inl], match.uv[inl])
+        T, inliers = self._finish(gray, match.est.T_cam_world, match.points[inl], match.uv[inl])
+        if inliers < s.confirm_factor * s.min_inliers:
+            # The map around that pose does not confirm it (re-acquisition found too little): lost.
+            self.track_ids, self.track_uv = np.zeros(0, np.int64), np.zeros((0, 2))
+            return None, 0
+        return T, inliers
