@@ -401,3 +401,13 @@ def test_viewer_live_mode_processes_frames_and_serves_the_status(tracked_world):
     finally:
         app.stop()
     assert not any(t.name == "live-viewer" and t.is_alive() for t in threading.enumerate())
+
+
+def test_view_takes_a_live_source():
+    from arthrosplat.cli import build_parser
+
+    args = build_parser().parse_args(["view", "RUN", "--source", "device:0", "--camera", "cam.json"])
+    assert (args.source, args.camera) == ("device:0", "cam.json")
+    assert build_parser().parse_args(["view", "RUN"]).source is None
+    args = build_parser().parse_args(["track", "RUN", "clip.mp4", "--out", "DIR", "--realtime", "--labels", "acl,pcl"])
+    assert (args.run, args.video, args.out, args.realtime, args.labels) == ("RUN", "clip.mp4", "DIR", True, "acl,pcl")
