@@ -228,19 +228,27 @@ def track(
     out = Path(out)
     model = load_track_model(paths, labels, descriptor_size_px=settings.localise.descriptor_size_px)
     cam = resolve_camera(model, camera)
-    tracker = Tracker(model, cam, settings)
-    prepare_out_dir(out, paths.root, video)
     run_fps = float(read_frames_index(paths).get("fps", 25.0))
     feed = open_feed(video, realtime=realtime, default_fps=run_fps)
-    if (feed.width, feed.height) != (cam.width, cam.height):
+    try:
+        if (feed.width, feed.height) != (cam.width, cam.height):
+            raise ArthrosplatError(
+                f"camera mismatch: {video} is {feed.width}x{feed.height}, the camera is {cam.width}x{cam.height} "
+                "(give the recording's camera with --camera)"
+            )
+        tracker = Tracker(model, cam, settings)
+    except BaseException:
         feed.close()
-        raise ArthrosplatError(
-            f"camera mismatch: {video} is {feed.width}x{feed.height}, the camera is {cam.width}x{cam.height} "
-            "(give the recording's camera with --camera)"
+        raise
+    try:
+        prepare_out_dir(out, paths.root, video)
+        outputs = TrackOutputs(
+            out, [lb.name for lb in model.labels], [m["name"] for m in model.landmarks], feed.fps, write_video
         )
-    outputs = TrackOutputs(
-        out, [lb.name for lb in model.labels], [m["name"] for m in model.landmarks], feed.fps, write_video
-    )
+    except BaseException:
+        feed.close()
+        tracker.close()
+        raise
     started: float | None = None
     cpu_start = 0.0
     try:
@@ -264,6 +272,9 @@ def track(
                 inliers=result.inliers,
                 cpu_ms=round((time.thread_time() - c0) * 1000.0, 3),
             )
+    except BaseException:
+        outputs.abort()
+        raise
     finally:
         feed.close()
         tracker.close()

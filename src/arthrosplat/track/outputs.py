@@ -15,6 +15,7 @@ fed through a short queue, so encoding overlaps the tracking of the next frames.
 
 from __future__ import annotations
 
+import logging
 import queue
 import shutil
 import threading
@@ -27,6 +28,8 @@ import numpy as np
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.io import write_image, write_json
 from arthrosplat.track.model import label_path
+
+log = logging.getLogger(__name__)
 
 OUTPUT_NAMES = ("trajectory.tum", "annotations", "landmarks.json", "overlay.mp4", "track.json")
 
@@ -163,6 +166,16 @@ class TrackOutputs:
         self.rows.append({"frame": int(frame), "status": status, "latency_ms": round(float(latency_ms), 3), **extra})
         if self.video is not None and overlay is not None:
             self.video.put(overlay)
+
+    def abort(self) -> None:
+        """Stop the writer threads after a failure: what they wrote so far stays, as after a kill."""
+        for sink in (self.images, self.video):
+            if sink is None:
+                continue
+            try:
+                sink.close()
+            except BaseException:  # noqa: BLE001 - the failure that aborted the run is the one to report
+                log.debug("track: a writer failed while stopping", exc_info=True)
 
     def finish(self, wall_s: float, startup_s: float, dropped: int, unit: str, **extra: Any) -> dict[str, Any]:
         """Write the trajectory, ``landmarks.json`` and ``track.json``; return ``track.json``'s totals."""
