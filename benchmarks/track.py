@@ -152,6 +152,7 @@ def score(run: Path, ph: Path, out: Path, skip: range = range(0)) -> dict[str, A
         "cpu_ms_median": summary.get("cpu_ms_median"),
         "cpu_ms_p95": summary.get("cpu_ms_p95"),
         "process_cpu_ms_per_frame": round(1000 * summary["cpu_s"] / max(summary["frames"], 1), 2),
+        "render_cpu_ms_per_frame": round(1000 * summary.get("render_cpu_s", 0.0) / max(summary["frames"], 1), 2),
         "load_average": summary.get("load_average"),
         "startup_s": summary["startup_s"],
     }
@@ -183,7 +184,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=200)
     parser.add_argument("--size", default="384x320")
     parser.add_argument("--second-motion", default="pivot")
-    parser.add_argument("--refine", default="0", help="comma-separated --refine-every values to compare")
+    parser.add_argument("--refine", default="1,0", help="comma-separated --refine-every values to compare")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "track.json")
     args = parser.parse_args()
     size = tuple(int(v) for v in args.size.split("x"))

@@ -30,13 +30,15 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class TrackSettings:
     """``render_scale``: the per-frame render's size relative to RUN's working size;
-    ``refine_every``: render-and-compare on every n-th localised frame (0: never);
-    ``render_async``: render in a thread of its own and warp its newest render to each frame
-    (``render.RenderWorker``), else render every frame at its pose before answering;
+    ``refine_every``: render-and-compare on every n-th localised frame (0: never), at a grid of
+    ``refine_grid_px`` render pixels;
+    ``render_async``: render in a process of its own and warp its newest render to each frame
+    (``worker.RenderWorker``), else render every frame at its pose before answering;
     ``localise``: :class:`LocaliseSettings`."""
 
     render_scale: float = 0.5
-    refine_every: int = 0
+    refine_every: int = 1
+    refine_grid_px: int = 12
     render_async: bool = True
     localise: LocaliseSettings = LocaliseSettings()
 
@@ -61,7 +63,8 @@ class Tracker:
     def __init__(self, model: TrackModel, camera: Camera, settings: TrackSettings = TrackSettings()) -> None:
         from arthrosplat.ar.pixels import InputMapping
         from arthrosplat.ingest.rectify import Rectifier
-        from arthrosplat.track.render import LowResRenderer, RenderWorker
+        from arthrosplat.track.render import LowResRenderer
+        from arthrosplat.track.worker import RenderWorker
 
         check_camera(camera, model.camera)
         work = model.camera
@@ -78,8 +81,8 @@ class Tracker:
         self.camera = camera
         self.settings = settings
         self.localiser = Localiser(model, settings.localise)
-        self.renderer = LowResRenderer(model, settings.render_scale)
-        self.worker = RenderWorker(self.renderer) if settings.render_async else None
+        self.renderer = LowResRenderer(model, settings.render_scale, grid_px=settings.refine_grid_px)
+        self.worker = RenderWorker(self.renderer, str(model.paths.splat_ply)) if settings.render_async else None
         self.localised = 0
 
     def close(self) -> None:
@@ -279,6 +282,7 @@ def track(
         feed.close()
         tracker.close()
     cpu = time.process_time() - cpu_start if started is not None else 0.0
+    render_cpu = tracker.worker.cpu_s if tracker.worker is not None else 0.0
     wall = time.perf_counter() - (started if started is not None else time.perf_counter())
     startup = (started if started is not None else time.perf_counter()) - t_start
     summary = outputs.finish(
@@ -295,6 +299,7 @@ def track(
         refine_every=settings.refine_every,
         render_async=settings.render_async,
         cpu_s=round(cpu, 3),
+        render_cpu_s=round(render_cpu, 3),
         load_average=round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
         renders=tracker.worker.renders if tracker.worker is not None else None,
     )

@@ -80,8 +80,10 @@ class LowResRenderer:
                 mode="RGB+ED",
                 features=self.features,
             )
-        out_np = out[0].cpu().numpy()
-        a = alpha[0].cpu().numpy()
+        return self.finish(out[0].cpu().numpy(), alpha[0].cpu().numpy())
+
+    def finish(self, out_np: np.ndarray, a: np.ndarray) -> Render:
+        """:class:`Render` from the rasterizer's ``[h, w, 3 + L + 1]`` output and alpha ``[h, w]``."""
         safe = np.maximum(a, 1e-6)
         rgb = np.clip(out_np[..., :3] / safe[..., None], 0, 1)
         coverage = np.where(a > 1e-3, out_np[..., 3 : 3 + self.n_labels].transpose(2, 0, 1) / safe, 0.0)
@@ -236,88 +238,3 @@ def _robust_pose(
         T[:3, 3] = tvec.ravel()
         keep = np.linalg.norm(_project(K, T, world)[0] - uv, axis=1) < threshold_px
     return invert_pose(T), int(keep.sum())
-
-
-class RenderWorker:
-    """Renders in a thread of its own, always the newest pose asked for (older requests are
-    superseded), so that the tracking loop never waits for the rasterizer: each frame takes the
-    newest finished render and warps it to its own pose (:meth:`LowResRenderer.warp`).
-
-    The thread's numba kernels run single-threaded, leaving the other core to the tracking loop.
-    """
-
-    def __init__(self, renderer: LowResRenderer) -> None:
-        import threading
-
-        self.renderer = renderer
-        self.cond = threading.Condition()
-        self.pending: np.ndarray | None = None
-        self.latest: tuple[np.ndarray, Render] | None = None
-        self.error: BaseException | None = None
-        self.stopped = False
-        self.renders = 0
-        self.thread = threading.Thread(target=self._work, name="track-render", daemon=True)
-        self.thread.start()
-
-    def _work(self) -> None:
-        try:
-            import numba
-
-            numba.set_num_threads(1)
-        except (ImportError, ValueError):  # pragma: no cover - numba is a core dependency
-            pass
-        while True:
-            with self.cond:
-                while self.pending is None and not self.stopped:
-                    self.cond.wait()
-                if self.stopped or self.pending is None:
-                    return
-                T: np.ndarray = self.pending
-                self.pending = None
-            try:
-                rendered = self.renderer.render(T)
-            except BaseException as exc:  # noqa: BLE001 - handed to the tracking loop
-                with self.cond:
-                    self.error = exc
-                    self.cond.notify_all()
-                return
-            with self.cond:
-                self.latest = (T, rendered)
-                self.renders += 1
-                self.cond.notify_all()
-
-    def request(self, T_world_cam: np.ndarray) -> None:
-        """Render ``T_world_cam`` next (replacing a request not started yet)."""
-        with self.cond:
-            self.pending = np.array(T_world_cam, dtype=np.float64)
-            self.cond.notify_all()
-
-    def newest(self) -> tuple[np.ndarray, Render] | None:
-        """``(T_render, render)`` of the newest finished render, or ``None``."""
-        with self.cond:
-            if self.error is not None:
-                raise self.error
-            return self.latest
-
-    def render_now(self, T_world_cam: np.ndarray, timeout: float = 60.0) -> tuple[np.ndarray, Render]:
-        """Ask for ``T_world_cam`` and wait for its render (the first frame, or after a jump)."""
-        self.request(T_world_cam)
-        with self.cond:
-            self.cond.wait_for(
-                lambda: (
-                    self.error is not None
-                    or self.stopped
-                    or (self.latest is not None and np.array_equal(self.latest[0], T_world_cam))
-                ),
-                timeout,
-            )
-        got = self.newest()
-        if got is None:
-            raise RuntimeError("the render thread stopped")
-        return got
-
-    def close(self) -> None:
-        with self.cond:
-            self.stopped = True
-            self.cond.notify_all()
-        self.thread.join(timeout=10.0)
