@@ -232,17 +232,19 @@ def track(
     model = load_track_model(paths, labels, descriptor_size_px=settings.localise.descriptor_size_px)
     cam = resolve_camera(model, camera)
     run_fps = float(read_frames_index(paths).get("fps", 25.0))
-    feed = open_feed(video, realtime=realtime, default_fps=run_fps)
+    tracker = Tracker(model, cam, settings)  # before the source opens: a live one is read from then on
     try:
-        if (feed.width, feed.height) != (cam.width, cam.height):
-            raise ArthrosplatError(
-                f"camera mismatch: {video} is {feed.width}x{feed.height}, the camera is {cam.width}x{cam.height} "
-                "(give the recording's camera with --camera)"
-            )
-        tracker = Tracker(model, cam, settings)
+        feed = open_feed(video, realtime=realtime, default_fps=run_fps)
     except BaseException:
-        feed.close()
+        tracker.close()
         raise
+    if (feed.width, feed.height) != (cam.width, cam.height):
+        feed.close()
+        tracker.close()
+        raise ArthrosplatError(
+            f"camera mismatch: {video} is {feed.width}x{feed.height}, the camera is {cam.width}x{cam.height} "
+            "(give the recording's camera with --camera)"
+        )
     try:
         prepare_out_dir(out, paths.root, video)
         outputs = TrackOutputs(
