@@ -35,7 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="render-and-compare pose refinement on every N-th localised frame (0: off; default: TrackSettings)",
+        help="render-and-compare pose refinement on every N-th localised frame (default 1: every frame; 0: off)",
     )
     parser.set_defaults(func=run)
 
