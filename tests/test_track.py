@@ -411,3 +411,32 @@ def test_view_takes_a_live_source():
     assert build_parser().parse_args(["view", "RUN"]).source is None
     args = build_parser().parse_args(["track", "RUN", "clip.mp4", "--out", "DIR", "--realtime", "--labels", "acl,pcl"])
     assert (args.run, args.video, args.out, args.realtime, args.labels) == ("RUN", "clip.mp4", "DIR", True, "acl,pcl")
+
+
+@pytest.mark.slow
+def test_the_render_process_renders_what_the_renderer_does(tmp_path):
+    """``worker.RenderWorker`` (a child process reading splat.ply, poses on its stdin, the result in
+    shared memory) gives the same render as ``LowResRenderer.render`` in process, newest pose first."""
+    from conftest import save_model_ply
+
+    from arthrosplat.track.render import LowResRenderer
+    from arthrosplat.track.worker import RenderWorker
+
+    model, poses = _scene_model(tmp_path)
+    save_model_ply(model.gaussians, tmp_path / "splat.ply")
+    renderer = LowResRenderer(model, scale=0.5)
+    worker = RenderWorker(renderer, str(tmp_path / "splat.ply"))
+    try:
+        for T in poses[:2]:
+            T_done, got = worker.render_now(T)
+            assert np.array_equal(T_done, T)
+            want = renderer.render(T)
+            for a, b in zip(got, want):
+                np.testing.assert_allclose(a, b, atol=1e-5)
+        worker.request(poses[2])
+        worker.request(poses[3])  # supersedes the request before it, unless that one started already
+        T_done, _ = worker.render_now(poses[3])
+        assert np.array_equal(T_done, poses[3]) and worker.renders <= 5
+    finally:
+        worker.close()
+    assert worker.process.returncode == 0
