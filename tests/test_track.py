@@ -417,10 +417,10 @@ def test_view_takes_a_live_source():
 def test_the_render_process_renders_what_the_renderer_does(tmp_path):
     """``worker.RenderWorker`` (a child process reading splat.ply, poses on its stdin, the result in
     shared memory) gives the same render as ``LowResRenderer.render`` in process, newest pose first."""
-    from conftest import save_model_ply
-
     from arthrosplat.track.render import LowResRenderer
     from arthrosplat.track.worker import RenderWorker
+
+    from conftest import save_model_ply
 
     model, poses = _scene_model(tmp_path)
     save_model_ply(model.gaussians, tmp_path / "splat.ply")
