@@ -1,4 +1,4 @@
-"""The paper's Table 2 (and its time, measurement and annotation results) on six phantom trials.
+"""The paper's Table 2 (and its time, measurement and annotation results) on seven phantom trials.
 
 Four trials shaped like the paper's A–D are rendered with ``arthrosplat.phantom``, reconstructed
 with ``arthrosplat reconstruct`` and evaluated with ``arthrosplat evaluate``; the COLMAP baseline
@@ -15,6 +15,10 @@ approaches, or is seen from either side, leaves and returns as the scope orbits 
     A  common motion       200 frames     B  pivoting           200 frames
     C  pivoting (2nd draw) 300 frames     D  forward/backward   200 frames
     E  approach (ACL)      200 frames     F  orbit (ACL)        200 frames
+    G  far tissue          200 frames     (the scope withdrawn to the portal, viewing 40-60 mm away)
+
+Besides the paper's tables, the measurement error by depth band (the GT depth of a pair's farther
+point) and the pseudo depth's coverage and AbsRel against the GT depth are reported per trial.
 
 In every trial the annotation is seeded with the GT mask of the first registered frame where the
 ACL covers ``min_structure_pixels`` (small and partly seen in E and F) and scored on all others.
@@ -72,6 +76,7 @@ TRIALS = (
     Trial("D", "inout", 200, 3, "forward/backward"),
     Trial("E", "approach", 200, 4, "approach to the ACL (annotation)"),
     Trial("F", "orbit", 200, 5, "orbit around the ACL, away and back (annotation)"),
+    Trial("G", "far", 200, 6, "withdrawn to the portal, far tissue 40-60 mm (the tail)"),
 )
 
 #: The paper's own figures (Table 2, Table 4 and Sec. 5), shown beside ours.
@@ -165,6 +170,86 @@ def measurement_table(results: dict[str, dict[str, dict[str, Any]]], method: str
     return "\n".join(lines)
 
 
+#: The depth bands of ``evaluate``'s measurement figures (``DEPTH_BANDS_MM``), as their key suffixes.
+DEPTH_BANDS = (("< 15", "0_15"), ("15-20", "15_20"), ("20-30", "20_30"), ("30-40", "30_40"), ("40-60", "40_60"),
+               ("> 60", "60_up"))
+
+
+def depth_band_table(results: dict[str, dict[str, dict[str, Any]]], method: str = "Ours") -> str:
+    """Signed and absolute mean measurement error (mm) and the pair count, per depth band of the pair's
+    farther point (GT z-depth, mm), per trial: ``signed / absolute (pairs)``; ``-`` for an empty band."""
+    lines = ["| Trial | " + " | ".join(f"{label} mm" for label, _ in DEPTH_BANDS) + " |",
+             "|---|" + "---|" * len(DEPTH_BANDS)]
+    for trial in results:
+        m = results[trial].get(method)
+        if m is None:
+            continue
+        cells = []
+        for _, band in DEPTH_BANDS:
+            pairs = m.get(f"measure_pairs_depth_{band}")
+            cells.append("-" if not pairs else f"{_cell(m.get(f'measure_signed_err_mm_mean_depth_{band}'))} / "
+                         f"{_cell(m.get(f'measure_err_mm_mean_depth_{band}'))} ({pairs})")
+        lines.append(f"| {trial} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def pseudo_depth_table(results: dict[str, dict[str, dict[str, Any]]], method: str = "Ours") -> str:
+    """The pseudo depth against GT per trial: FOV coverage, mean and median AbsRel (at the evaluation's scale)."""
+    lines = ["| Trial | Keyframes | FOV coverage | AbsRel mean | AbsRel median | coverage at AbsRel <= 0.05 |",
+             "|---|---|---|---|---|---|"]
+    for trial in results:
+        m = results[trial].get(method)
+        if m is None or m.get("pseudo_depth_keyframes") is None:
+            continue
+        lines.append(f"| {trial} | {m['pseudo_depth_keyframes']} | {_cell(m.get('pseudo_depth_coverage'), 3)} | "
+                     f"{_cell(m.get('pseudo_depth_absrel_mean'), 3)} | {_cell(m.get('pseudo_depth_absrel_median'), 3)} | "
+                     f"{_cell(m.get('pseudo_depth_coverage_absrel_05'), 3)} |")
+    return "\n".join(lines)
+
+
+def pseudo_depth_figures(run: Path, gt_dir: Path) -> dict[str, Any]:
+    """The run's pseudo depth (``RUN/depth/depth/%06d.npy``, SLAM units) against the GT depth
+    (``gt/depth/%06d.npy``, mm) over the GT field of view where GT has a surface, every keyframe
+    pooled, at the scale of ``evaluate``'s Sim(3) (``RUN/eval/alignment.json``).
+
+    Returns ``pseudo_depth_keyframes``, ``pseudo_depth_coverage`` (share of those pixels with depth),
+    ``pseudo_depth_absrel_mean`` / ``_median`` (``|D·s − D_gt| / D_gt`` of the covered pixels) and
+    ``pseudo_depth_coverage_absrel_05`` (share of the pixels covered with AbsRel ≤ 0.05); ``{}``
+    without depth maps or alignment."""
+    import cv2
+
+    alignment = run / "eval" / "alignment.json"
+    maps = sorted((run / "depth" / "depth").glob("*.npy"))
+    if not alignment.is_file() or not maps:
+        return {}
+    scale = float(json.loads(alignment.read_text())["scale"])
+    fov = cv2.imread(str(gt_dir / "fov_mask.png"), cv2.IMREAD_GRAYSCALE) > 127
+    counted = covered = good = 0
+    absrel: list[np.ndarray] = []
+    for path in maps:
+        gt_path = gt_dir / "depth" / path.name
+        if not gt_path.is_file():
+            continue
+        depth = np.load(path, allow_pickle=False).astype(np.float64) * scale
+        gt = np.load(gt_path, allow_pickle=False).astype(np.float64)
+        if depth.shape != gt.shape:
+            depth = cv2.resize(depth, gt.shape[::-1], interpolation=cv2.INTER_NEAREST)
+        inside = fov & (gt > 0)
+        has = inside & (depth > 0)
+        rel = np.abs(depth[has] - gt[has]) / gt[has]
+        counted += int(inside.sum())
+        covered += int(has.sum())
+        good += int((rel <= 0.05).sum())
+        absrel.append(rel)
+    if counted == 0:
+        return {}
+    rel_all = np.concatenate(absrel)
+    return {"pseudo_depth_keyframes": len(absrel), "pseudo_depth_coverage": covered / counted,
+            "pseudo_depth_absrel_mean": float(rel_all.mean()) if len(rel_all) else None,
+            "pseudo_depth_absrel_median": float(np.median(rel_all)) if len(rel_all) else None,
+            "pseudo_depth_coverage_absrel_05": good / counted}
+
+
 def annotation_table(results: dict[str, dict[str, dict[str, Any]]], method: str = "Ours") -> str:
     """Annotation per trial: mIoU and boundary F (2 px) of ours (AR tool) from the seed alone and after one
     correction click on its worst wrong frame (``evaluate``'s click simulation), and of the optical-flow baseline."""
@@ -207,6 +292,10 @@ def results_markdown(results: dict[str, dict[str, dict[str, Any]]], machine: dic
         f"{PAPER['seconds']['COLMAP (paper)']} s.", "",
         "## Measurement accuracy (random pixel pairs)", "", measurement_table(results), "",
         f"Paper: {m} ± {s} mm. Distributions: `measurement.png`.", "",
+        "### By depth band (GT z-depth of the pair's farther point): signed / absolute mean error, mm (pairs)", "",
+        depth_band_table(results), "",
+        "### Pseudo depth against GT (FOV pixels with a GT surface, every keyframe, evaluation's scale)", "",
+        pseudo_depth_table(results), "",
         "## Annotation accuracy (one seed mask of the ACL)", "", annotation_table(results), "",
         "Boundary F: DAVIS' contour F-score with a 2 px tolerance; the seed frame is not scored. One click: "
         "on ours' worst wrong frame (IoU < 0.85), at the pixel deepest inside its thickest error region (add "
@@ -323,7 +412,8 @@ def run_trial(trial: Trial, out: Path, *, frames_scale: float, width: int, heigh
         seconds = time.time() - started
         summary = read_json(run / "summary.json")
         metrics = evaluate(EvaluateConfig(gt_dir=str(gt_dir), pairs=pairs), RunPaths(run))
-        result["Ours"] = {**metrics, "seconds": summary.get("seconds", {}).get("total", seconds)}
+        result["Ours"] = {**metrics, "seconds": summary.get("seconds", {}).get("total", seconds),
+                          **pseudo_depth_figures(run, gt_dir)}
 
     if colmap:
         work = folder / "colmap"
@@ -372,7 +462,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, type=Path, help="output folder (phantoms, runs, tables)")
     parser.add_argument("--trials", nargs="+", default=[t.name for t in TRIALS], choices=[t.name for t in TRIALS],
-                        help="which trials (default all six)")
+                        help="which trials (default all seven)")
     parser.add_argument("--frames-scale", type=float, default=1.0,
                         help="multiply every trial's frame count (and the fps: the motion stays the same)")
     parser.add_argument("--width", type=int, default=384, help="phantom width (default 384)")

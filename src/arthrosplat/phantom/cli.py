@@ -18,11 +18,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("out", metavar="OUT", help="output folder (created; a previous phantom there is replaced)")
     parser.add_argument(
         "--motion",
-        choices=("common", "pivot", "inout", "roll", "approach", "orbit"),
+        choices=("common", "pivot", "inout", "roll", "approach", "orbit", "far"),
         default="common",
         help="scope motion through the portal: common (clinical mix), pivot (about the "
         "portal), inout (along the shaft), roll (about the shaft); scripted at the ACL: approach "
-        "(advancing on it), orbit (around it, looking away and back) (default: %(default)s)",
+        "(advancing on it), orbit (around it, looking away and back); far (withdrawn to the portal, "
+        "looking across the joint at tissue 40-60 mm away for most of the pass) (default: %(default)s)",
     )
     parser.add_argument("--frames", type=int, default=200, help="number of frames (default: %(default)s)")
     parser.add_argument(

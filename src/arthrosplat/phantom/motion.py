@@ -27,10 +27,10 @@ from arthrosplat.phantom.anatomy import free_space_distance
 
 log = logging.getLogger(__name__)
 
-MOTIONS = ("common", "pivot", "inout", "roll", "approach", "orbit")
+MOTIONS = ("common", "pivot", "inout", "roll", "approach", "orbit", "far")
 
 #: Scripted motions: the scope aims at a structure (the ACL's midpoint) instead of drawing sinusoids.
-SCRIPTED = ("approach", "orbit")
+SCRIPTED = ("approach", "orbit", "far")
 SCRIPT_SECONDS = 8.0  # one pass of a scripted motion (200 frames at 25 fps)
 
 #: Peak amplitudes per motion: yaw (deg), pitch (deg), roll (deg), depth (mm).
@@ -42,7 +42,19 @@ AMPLITUDES: dict[str, tuple[float, float, float, float]] = {
     # scripted: orbit angle about the line of sight (deg), look-away roll (deg), wobble (deg), depth travel (mm)
     "approach": (0.0, 0.0, 1.0, 14.0),
     "orbit": (90.0, 150.0, 1.0, 6.0),
+    # far: spin about the line of sight (deg), unused, wobble (deg), in/out travel while far (mm)
+    "far": (35.0, 0.0, 1.0, 1.5),
 }
+
+#: Largest median viewing distance (mm) a frame may have, per motion (default 40 mm). ``far``
+#: withdraws the scope to the portal and looks across the joint at tissue 40-60 mm away.
+MAX_MEDIAN_VIEW_MM = {"far": 60.0}
+
+#: ``far``'s aim points (mm): the medial gutter and the posterior capsule, seen from the portal
+#: across the notch, in the order the view sweeps them.
+FAR_TARGETS = np.array([[-10.0, 5.0, 12.0], [-20.0, -5.0, 12.0], [-30.0, -15.0, 12.0], [-20.0, -15.0, 12.0],
+                        [-10.0, -25.0, 12.0]])
+FAR_DEPTH_MM = 5.5  # insertion while the scope is withdrawn (the tip keeps > 3 mm from the capsule)
 
 PORTAL_XZ = (15.0, 4.0)  # anterolateral, just above the joint line
 
@@ -155,12 +167,17 @@ def viewing_distances(
 
 
 def check_trajectory(
-    T_world_cam: np.ndarray, shaft_axes: np.ndarray, depths: np.ndarray, margin_mm: float, fov_deg: float = 80.0
+    T_world_cam: np.ndarray,
+    shaft_axes: np.ndarray,
+    depths: np.ndarray,
+    margin_mm: float,
+    fov_deg: float = 80.0,
+    max_view_mm: float = 40.0,
 ) -> tuple[np.ndarray, str | None]:
     """Clearances ``[N]`` of the tips and the first violated rule (``None`` when all hold).
 
     Rules: tip ≥ ``margin_mm`` from tissue; shaft (from 3 mm inside the portal) ≥ 1 mm; the
-    median viewing distance over the field of view 5–40 mm at every frame.
+    median viewing distance over the field of view 5–``max_view_mm`` mm at every frame.
     """
     tips = T_world_cam[:, :3, 3]
     clearance = free_space_distance(tips)
@@ -175,7 +192,7 @@ def check_trajectory(
     if shaft_clearance.min() < 1.0:
         return clearance, f"shaft within {shaft_clearance.min():.2f} mm of tissue"
     typical = np.median(viewing_distances(T_world_cam, _view_rays(fov_deg)), axis=1)
-    if typical.min() < 5.0 or typical.max() > 40.0:
+    if typical.min() < 5.0 or typical.max() > max_view_mm:
         return clearance, f"median viewing distance {typical.min():.1f}–{typical.max():.1f} mm"
     return clearance, None
 
@@ -206,7 +223,9 @@ def plan_trajectory(
         scale = 0.9**attempt
         params = sample_params(motion, seed, attempt, times, scale)
         poses, shaft_axes = scope_poses(params, view_angle_deg)
-        clearance, problem = check_trajectory(poses, shaft_axes, params[:, 3], margin_mm, fov_deg)
+        clearance, problem = check_trajectory(
+            poses, shaft_axes, params[:, 3], margin_mm, fov_deg, MAX_MEDIAN_VIEW_MM.get(motion, 40.0)
+        )
         if problem is None:
             log.info("scope motion %s: draw %d accepted (amplitudes × %.2f)", motion, attempt, scale)
             return ScopeTrajectory(times, poses, params, clearance, scale, attempt)
@@ -266,6 +285,8 @@ def _scripted_params(
     the view comes onto the ACL from elsewhere, leaves it and returns. One pass lasts ``SCRIPT_SECONDS``."""
     from arthrosplat.phantom.anatomy import ACL
 
+    if motion == "far":
+        return _far_params(rng, times, scale, view_angle_deg)
     spin_deg, away_deg, wobble_deg, travel_mm = np.array(AMPLITUDES[motion]) * scale
     s = np.clip(np.asarray(times, dtype=np.float64) / SCRIPT_SECONDS, 0.0, 1.0)
     centre = 0.5 * (ACL[0] + ACL[1])
@@ -286,6 +307,37 @@ def _scripted_params(
     for i in range(len(s)):
         params[i, :3] = _aim(centre, depth[i], spin[i], view_angle_deg)
     params[:, 2] += look_away
+    params[:, :3] += wobble
+    params[:, 3] = depth
+    return params
+
+
+def _far_params(rng: np.random.Generator, times: np.ndarray, scale: float, view_angle_deg: float) -> np.ndarray:
+    """``far``: the scope starts on the ACL at the nominal insertion, withdraws to the portal over the
+    first 15 % of the pass, sweeps its view over :data:`FAR_TARGETS` (tissue 40-60 mm away: the
+    medial gutter and the posterior capsule across the notch) with a slow spin and a small in/out
+    travel, and over the last 15 % advances on the ACL again. About 70 % of the frames look far."""
+    from arthrosplat.phantom.anatomy import ACL
+
+    spin_deg, _, wobble_deg, travel_mm = np.array(AMPLITUDES["far"]) * scale
+    s = np.clip(np.asarray(times, dtype=np.float64) / SCRIPT_SECONDS, 0.0, 1.0)
+    near = 0.5 * (ACL[0] + ACL[1])
+    # 0 → 1 over the withdrawal, 1 while far, 1 → 0 over the return (smoothstep both ways)
+    out_ = np.clip(s / 0.15, 0.0, 1.0)
+    back = np.clip((1.0 - s) / 0.15, 0.0, 1.0)
+    far = np.minimum(out_ * out_ * (3 - 2 * out_), back * back * (3 - 2 * back))
+    sweep = np.clip((s - 0.15) / 0.7, 0.0, 1.0) * (len(FAR_TARGETS) - 1)
+    low = np.minimum(sweep.astype(int), len(FAR_TARGETS) - 2)
+    t = sweep - low
+    t = t * t * (3 - 2 * t)
+    target_far = (1 - t)[:, None] * FAR_TARGETS[low] + t[:, None] * FAR_TARGETS[low + 1]
+    targets = (1 - far)[:, None] * near[None, :] + far[:, None] * target_far
+    depth = (1 - far) * NOMINAL_DEPTH_MM + far * (FAR_DEPTH_MM + travel_mm * (1 + np.sin(6 * np.pi * s)) / 2)
+    spin = far * np.radians(spin_deg) * np.sin(2 * np.pi * s)
+    wobble = np.radians(_smooth_signals(rng, times, np.full(3, wobble_deg)))
+    params = np.empty((len(s), 4))
+    for i in range(len(s)):
+        params[i, :3] = _aim(targets[i], depth[i], spin[i], view_angle_deg)
     params[:, :3] += wobble
     params[:, 3] = depth
     return params
