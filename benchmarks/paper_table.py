@@ -201,9 +201,10 @@ def pseudo_depth_table(results: dict[str, dict[str, dict[str, Any]]], method: st
         m = results[trial].get(method)
         if m is None or m.get("pseudo_depth_keyframes") is None:
             continue
-        lines.append(f"| {trial} | {m['pseudo_depth_keyframes']} | {_cell(m.get('pseudo_depth_coverage'), 3)} | "
-                     f"{_cell(m.get('pseudo_depth_absrel_mean'), 3)} | {_cell(m.get('pseudo_depth_absrel_median'), 3)} | "
-                     f"{_cell(m.get('pseudo_depth_coverage_absrel_05'), 3)} |")
+        keys = ("pseudo_depth_coverage", "pseudo_depth_absrel_mean", "pseudo_depth_absrel_median",
+                "pseudo_depth_coverage_absrel_05")
+        cells = " | ".join(_cell(m.get(k), 3) for k in keys)
+        lines.append(f"| {trial} | {m['pseudo_depth_keyframes']} | {cells} |")
     return "\n".join(lines)
 
 
