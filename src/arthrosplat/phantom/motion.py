@@ -52,8 +52,9 @@ MAX_MEDIAN_VIEW_MM = {"far": 60.0}
 
 #: ``far``'s aim points (mm): the medial gutter and the posterior capsule, seen from the portal
 #: across the notch, in the order the view sweeps them.
-FAR_TARGETS = np.array([[-10.0, 5.0, 12.0], [-20.0, -5.0, 12.0], [-30.0, -15.0, 12.0], [-20.0, -15.0, 12.0],
-                        [-10.0, -25.0, 12.0]])
+FAR_TARGETS = np.array(
+    [[-10.0, 5.0, 12.0], [-20.0, -5.0, 12.0], [-30.0, -15.0, 12.0], [-20.0, -15.0, 12.0], [-10.0, -25.0, 12.0]]
+)
 FAR_DEPTH_MM = 5.5  # insertion while the scope is withdrawn (the tip keeps > 3 mm from the capsule)
 
 PORTAL_XZ = (15.0, 4.0)  # anterolateral, just above the joint line

@@ -177,6 +177,14 @@ def _add_strategy_arguments(group: argparse._ArgumentGroup) -> None:
     group.add_argument(
         "--no-prune-floaters", dest="prune_floaters", action="store_false", help="keep floaters (see above)"
     )
+    group.add_argument(
+        "--no-prune-unsupported",
+        dest="prune_unsupported",
+        action="store_false",
+        default=D("prune_unsupported"),
+        help="keep the Gaussians that no training keyframe's rendered and pseudo depth supports when "
+        "training ends (default: they are removed; docs/training.md)",
+    )
 
 
 LOSS_TERMS = ("depth", "consistency", "normal", "smoothness", "opacity")
@@ -220,6 +228,7 @@ def train_config_from_args(args: argparse.Namespace) -> Any:
         ("strategy", "strategy"),
         ("schedule", "schedule"),
         ("prune_floaters", "prune_floaters"),
+        ("prune_unsupported", "prune_unsupported"),
     ):
         value = given(getattr(args, option, None))
         if value is not None:

@@ -103,6 +103,8 @@ class TrainConfig:
             ``scene_schedule``, resolved when the scene is loaded: :func:`resolve_schedule`).
         prune_floaters: also remove (default strategy) or relocate (budget) the Gaussians that
             other keyframes' pseudo depth sees through (``splat/visibility.py``).
+        prune_unsupported: when training ends, remove the Gaussians no training keyframe supports
+            by its rendered and pseudo depth (``splat/support.py``).
         depth_render: depth the geometric losses compare: ``"expected"`` (Σ wᵢ zᵢ / Σ wᵢ, the
             default, as the authors) or ``"plane"`` (ray–surfel plane depth, flat Gaussians only;
             unbiased on tilted surfaces, see ``arthrosplat.splat.rasterization``; measured in
@@ -134,6 +136,7 @@ class TrainConfig:
     schedule: str = "fixed"
     scene_schedule: SceneSchedule = field(default_factory=SceneSchedule)
     prune_floaters: bool = True
+    prune_unsupported: bool = True
     hold_every: int = 8
     eval_frames: int = 16
     checkpoint_every: int = 200
@@ -996,6 +999,10 @@ def _train_stage(
     )
     train_seconds = time.time() - train_started
     flat_log = flat_log_scale(scene, conf)
+    if conf.prune_unsupported:
+        from arthrosplat.splat.support import prune_trained
+
+        history["unsupported"] = prune_trained(params, scene.train, render_view, flat_log, conf.backend)
     render_dir = paths.renders_dir
     remove_written(render_dir)
     eval_started = time.time()

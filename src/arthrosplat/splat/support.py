@@ -1,0 +1,177 @@
+"""The final pruning: Gaussians that no training view supports, by multi-view depth consistency.
+
+Run once when training ends (``TrainConfig.prune_unsupported``), after the densification's own
+floater test (``splat/visibility.py``), which needs two keyframes that see through a Gaussian and
+so keeps whatever only one keyframe contradicts, and everything hidden behind the surface.
+
+Per training keyframe the trained model's depth is rendered (plane depth ``PD`` for flat
+Gaussians, else the expected depth ``ED``: camera z, scene units) and every Gaussian centre is
+projected (OpenCV axes, pixel centres at +0.5). Where it falls inside the field of view on a pixel
+the model covers (alpha ≥ ``min_alpha``), the keyframe **observes** it, and **supports** it unless
+
+- it is **hidden** there: behind the model's surface, ``z > (1 + rel_tol) · D`` (a Gaussian in
+  front of or on the surface passes, so a thin structure, whose rendered depth blends with the
+  background behind it, is not hidden by that blend), or
+- it is **seen through** there: the keyframe's pseudo depth (independent of the model, so a
+  floater cannot vouch for itself) is valid and ``z < (1 − rel_tol) · min₃ₓ₃ d`` (the minimum of
+  the 3×3 pixels around keeps a thin foreground structure, whose neighbours see the background,
+  from counting as seen through).
+
+A Gaussian that no keyframe supports is pruned: it is hidden behind the model's surface in every
+view that looks its way (it shows in no training image), or floats in front of it where every
+such view's pseudo depth looks past it (a floater, even one that only one keyframe sees), or lies
+in no keyframe's field of view (unconstrained by the data). Far tissue, whose pseudo depth errs
+too near (``docs/depth.md``), stays: a pseudo depth nearer than the centre never sees through it.
+A thin structure stays as long as one keyframe's pseudo depth has it within a pixel.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+
+@dataclass(frozen=True)
+class SupportView:
+    """One training keyframe for the test.
+
+    ``viewmat [4, 4]`` world→camera; ``K [3, 3]`` (pixels); ``rendered [H, W]`` the model's depth
+    (camera z, scene units); ``alpha [H, W]`` the model's accumulated opacity; ``pseudo [H, W]``
+    the keyframe's pseudo depth (scene units, 0 = invalid); ``mask [H, W]`` (1 inside the FOV).
+    """
+
+    viewmat: torch.Tensor
+    K: torch.Tensor
+    rendered: torch.Tensor
+    alpha: torch.Tensor
+    pseudo: torch.Tensor
+    mask: torch.Tensor
+
+
+@dataclass(frozen=True)
+class Support:
+    """Per Gaussian ``[N]`` int32: keyframes that ``observed`` it, that ``supported`` it, those that
+    had it ``hidden`` behind the model's surface and those whose pseudo depth saw ``through`` it."""
+
+    observed: torch.Tensor
+    supported: torch.Tensor
+    hidden: torch.Tensor
+    through: torch.Tensor
+
+    @property
+    def unsupported(self) -> torch.Tensor:
+        """``[N]`` bool: no keyframe supports the Gaussian (the prune rule)."""
+        return self.supported == 0
+
+
+def _nearest3(depth: torch.Tensor) -> torch.Tensor:
+    """``[H, W]``: the smallest valid (> 0) depth of the 3×3 pixels around each pixel (inf where none)."""
+    negated = torch.where(depth > 0, -depth, torch.full_like(depth, -torch.inf))
+    return -F.max_pool2d(negated[None, None], 3, stride=1, padding=1)[0, 0]
+
+
+def support(means: torch.Tensor, views: list[SupportView], rel_tol: float = 0.1, min_alpha: float = 0.5) -> Support:
+    """Which keyframes observe and support each Gaussian centre ``means [N, 3]`` (world, scene units).
+
+    Rule: module docstring. ``rel_tol``: relative depth tolerance of "hidden" and of "seen
+    through"; ``min_alpha``: a pixel the model covers less than this observes nothing.
+    """
+    n = len(means)
+    observed = torch.zeros(n, dtype=torch.int32, device=means.device)
+    supported = torch.zeros_like(observed)
+    hidden = torch.zeros_like(observed)
+    through = torch.zeros_like(observed)
+    for view in views:
+        cam = means @ view.viewmat[:3, :3].T + view.viewmat[:3, 3]
+        z = cam[:, 2]
+        height, width = view.rendered.shape
+        front = z > 1e-9
+        zs = torch.where(front, z, torch.ones_like(z))
+        u = torch.floor(view.K[0, 0] * cam[:, 0] / zs + view.K[0, 2]).long()
+        v = torch.floor(view.K[1, 1] * cam[:, 1] / zs + view.K[1, 2]).long()
+        inside = front & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        u, v = u.clamp(0, width - 1), v.clamp(0, height - 1)
+        rendered = view.rendered[v, u]
+        looks = inside & (view.mask[v, u] > 0.5) & (view.alpha[v, u] >= min_alpha) & (rendered > 0)
+        pseudo = torch.where(view.mask > 0.5, view.pseudo, torch.zeros_like(view.pseudo))
+        nearest = _nearest3(pseudo)[v, u]
+        seen_through = looks & (pseudo[v, u] > 0) & torch.isfinite(nearest) & (z < (1 - rel_tol) * nearest)
+        behind = looks & (z > (1 + rel_tol) * rendered)
+        observed += looks.int()
+        hidden += behind.int()
+        through += seen_through.int()
+        supported += (looks & ~behind & ~seen_through).int()
+    return Support(observed, supported, hidden, through)
+
+
+#: ``render_depth(view) -> (depth [H, W], alpha [H, W])``: the trained model's depth of a training view.
+RenderDepth = Callable[[Any], tuple[torch.Tensor, torch.Tensor]]
+
+
+def _select(params: torch.nn.ParameterDict, keep: torch.Tensor) -> None:
+    for name in list(params.keys()):
+        old = params[name]
+        params[name] = torch.nn.Parameter(old.detach()[keep].contiguous(), requires_grad=old.requires_grad)
+
+
+def prune_unsupported(
+    params: torch.nn.ParameterDict,
+    views: Sequence[Any],
+    render_depth: RenderDepth,
+    rel_tol: float = 0.1,
+    min_alpha: float = 0.5,
+) -> dict[str, int]:
+    """Remove from ``params`` (in place, ``means [N, 3]`` and every other per-Gaussian entry) the
+    Gaussians that no view of ``views`` (``splat.train.View``s with pseudo depth) supports.
+
+    Two passes: the first removes the unsupported Gaussians that are not merely hidden (floaters
+    and the unobserved), the second renders the model again and removes every unsupported one, so
+    tissue that only a floater hid is judged without it. ``render_depth`` renders the model as it
+    is. Returns the counts ``before``, ``pruned`` and, of the pruned ones, ``unobserved`` (in no
+    keyframe's field of view on covered pixels), ``seen_through`` (by at least one keyframe's pseudo
+    depth) and ``hidden`` (behind the model's surface in every keyframe that observes them). A
+    test that would remove every Gaussian (no usable data) removes none.
+    """
+    report = {"before": len(params["means"]), "pruned": 0, "unobserved": 0, "seen_through": 0, "hidden": 0}
+    with torch.no_grad():
+        for only_visible in (True, False):
+            support_views = []
+            for view in views:
+                rendered, alpha = render_depth(view)
+                support_views.append(SupportView(view.viewmat, view.K, rendered, alpha, view.depth, view.mask))
+            found = support(params["means"].detach(), support_views, rel_tol, min_alpha)
+            hidden = (found.observed > 0) & (found.hidden == found.observed)
+            drop = found.unsupported & ~hidden if only_visible else found.unsupported
+            if not drop.any() or drop.all():
+                continue
+            report["pruned"] += int(drop.sum())
+            report["unobserved"] += int((drop & (found.observed == 0)).sum())
+            report["seen_through"] += int((drop & (found.through > 0)).sum())
+            report["hidden"] += int((drop & hidden).sum())
+            _select(params, ~drop)
+    return report
+
+
+def prune_trained(
+    params: torch.nn.ParameterDict,
+    views: Sequence[Any],
+    render_view: Callable[..., Any],
+    flat_log: float | None,
+    backend: str,
+) -> dict[str, int]:
+    """:func:`prune_unsupported` on a trained model, its depth rendered by ``splat.train.render_view``
+    (passed in: this module does not import the trainer): plane depth ``PD`` for flat Gaussians
+    (``flat_log`` set), else the expected depth ``ED`` (the channel after the three colours)."""
+    mode = "RGB+PD" if flat_log is not None else "RGB+ED"  # the trainer's render gives colours too
+
+    def render_depth(view: Any) -> tuple[torch.Tensor, torch.Tensor]:
+        channels, alpha, _ = render_view(
+            params, view, sh_degree=0, flat_log=flat_log, render_mode=mode, backend=backend
+        )
+        return channels[..., 3], alpha
+
+    return prune_unsupported(params, views, render_depth)
