@@ -194,15 +194,18 @@ def depth_band_table(results: dict[str, dict[str, dict[str, Any]]], method: str 
 
 
 def pseudo_depth_table(results: dict[str, dict[str, dict[str, Any]]], method: str = "Ours") -> str:
-    """The pseudo depth against GT per trial: FOV coverage, mean and median AbsRel (at the evaluation's scale)."""
-    lines = ["| Trial | Keyframes | FOV coverage | AbsRel mean | AbsRel median | coverage at AbsRel <= 0.05 |",
-             "|---|---|---|---|---|---|"]
+    """The pseudo depth against GT per trial: FOV coverage, mean and median AbsRel and the share covered with
+    AbsRel ≤ 0.05, at the evaluation's scale and with each keyframe at its own (``pseudo_depth_figures``)."""
+    lines = ["| Trial | Keyframes | FOV coverage | AbsRel mean | AbsRel median | coverage at AbsRel <= 0.05 | "
+             "per-keyframe scale: AbsRel mean | median | coverage at AbsRel <= 0.05 |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for trial in results:
         m = results[trial].get(method)
         if m is None or m.get("pseudo_depth_keyframes") is None:
             continue
         keys = ("pseudo_depth_coverage", "pseudo_depth_absrel_mean", "pseudo_depth_absrel_median",
-                "pseudo_depth_coverage_absrel_05")
+                "pseudo_depth_coverage_absrel_05", "pseudo_depth_absrel_mean_kf_scale",
+                "pseudo_depth_absrel_median_kf_scale", "pseudo_depth_coverage_absrel_05_kf_scale")
         cells = " | ".join(_cell(m.get(k), 3) for k in keys)
         lines.append(f"| {trial} | {m['pseudo_depth_keyframes']} | {cells} |")
     return "\n".join(lines)
@@ -215,7 +218,9 @@ def pseudo_depth_figures(run: Path, gt_dir: Path) -> dict[str, Any]:
 
     Returns ``pseudo_depth_keyframes``, ``pseudo_depth_coverage`` (share of those pixels with depth),
     ``pseudo_depth_absrel_mean`` / ``_median`` (``|D·s − D_gt| / D_gt`` of the covered pixels) and
-    ``pseudo_depth_coverage_absrel_05`` (share of the pixels covered with AbsRel ≤ 0.05); ``{}``
+    ``pseudo_depth_coverage_absrel_05`` (share of the pixels covered with AbsRel ≤ 0.05); the same
+    three with the suffix ``_kf_scale`` with each keyframe at its own scale (``s`` = the median of
+    ``D_gt / D`` over its covered pixels: the relief alone, without the run's scale error); ``{}``
     without depth maps or alignment."""
     import cv2
 
@@ -225,8 +230,9 @@ def pseudo_depth_figures(run: Path, gt_dir: Path) -> dict[str, Any]:
         return {}
     scale = float(json.loads(alignment.read_text())["scale"])
     fov = cv2.imread(str(gt_dir / "fov_mask.png"), cv2.IMREAD_GRAYSCALE) > 127
-    counted = covered = good = 0
+    counted = covered = good = good_kf = 0
     absrel: list[np.ndarray] = []
+    absrel_kf: list[np.ndarray] = []
     for path in maps:
         gt_path = gt_dir / "depth" / path.name
         if not gt_path.is_file():
@@ -238,17 +244,23 @@ def pseudo_depth_figures(run: Path, gt_dir: Path) -> dict[str, Any]:
         inside = fov & (gt > 0)
         has = inside & (depth > 0)
         rel = np.abs(depth[has] - gt[has]) / gt[has]
+        own = depth[has] * float(np.median(gt[has] / depth[has])) if has.any() else depth[has]
+        rel_kf = np.abs(own - gt[has]) / gt[has]
         counted += int(inside.sum())
         covered += int(has.sum())
         good += int((rel <= 0.05).sum())
+        good_kf += int((rel_kf <= 0.05).sum())
         absrel.append(rel)
+        absrel_kf.append(rel_kf)
     if counted == 0:
         return {}
-    rel_all = np.concatenate(absrel)
-    return {"pseudo_depth_keyframes": len(absrel), "pseudo_depth_coverage": covered / counted,
-            "pseudo_depth_absrel_mean": float(rel_all.mean()) if len(rel_all) else None,
-            "pseudo_depth_absrel_median": float(np.median(rel_all)) if len(rel_all) else None,
-            "pseudo_depth_coverage_absrel_05": good / counted}
+    out: dict[str, Any] = {"pseudo_depth_keyframes": len(absrel), "pseudo_depth_coverage": covered / counted}
+    for suffix, parts, share in (("", absrel, good), ("_kf_scale", absrel_kf, good_kf)):
+        rel_all = np.concatenate(parts)
+        out[f"pseudo_depth_absrel_mean{suffix}"] = float(rel_all.mean()) if len(rel_all) else None
+        out[f"pseudo_depth_absrel_median{suffix}"] = float(np.median(rel_all)) if len(rel_all) else None
+        out[f"pseudo_depth_coverage_absrel_05{suffix}"] = share / counted
+    return out
 
 
 def annotation_table(results: dict[str, dict[str, dict[str, Any]]], method: str = "Ours") -> str:

@@ -49,7 +49,7 @@ def test_trial_g_is_the_far_motion_and_the_tables_report_depth_bands_and_pseudo_
             "pseudo_depth_absrel_median": 0.02, "pseudo_depth_coverage_absrel_05": 0.7}
     results = {"G": {"Ours": ours}}
     assert "| G | - | - | -0.50 / 0.75 (3) | - | -1.70 / 1.70 (1) | - |" in table.depth_band_table(results)
-    assert "| G | 2 | 0.812 | 0.030 | 0.020 | 0.700 |" in table.pseudo_depth_table(results)
+    assert "| G | 2 | 0.812 | 0.030 | 0.020 | 0.700 | - | - | - |" in table.pseudo_depth_table(results)
     text = table.results_markdown(results, {}, (), "fine")
     assert "By depth band" in text and "Pseudo depth against GT" in text
 
@@ -82,4 +82,9 @@ def test_pseudo_depth_figures_score_the_run_depth_at_the_alignment_scale(tmp_pat
     assert figures["pseudo_depth_coverage"] == 6 / 7
     assert figures["pseudo_depth_coverage_absrel_05"] == 5 / 7
     assert abs(figures["pseudo_depth_absrel_mean"] - 0.1 / 6) < 1e-9 and figures["pseudo_depth_absrel_median"] == 0.0
+    # at its own scale (median ratio 2.0 here too) the keyframe scores the same
+    assert figures["pseudo_depth_coverage_absrel_05_kf_scale"] == 5 / 7
+    (run / "eval" / "alignment.json").write_text(json.dumps({"scale": 1.0}))  # the run's scale 2x off
+    off = table.pseudo_depth_figures(run, gt)
+    assert off["pseudo_depth_coverage_absrel_05"] == 0.0 and off["pseudo_depth_coverage_absrel_05_kf_scale"] == 5 / 7
     assert table.pseudo_depth_figures(tmp_path / "nothing", gt) == {}
