@@ -47,6 +47,7 @@ def test_the_rule_on_hand_made_depth_maps():
         [0.2, 0.1, 14.0],           # behind the surface in every view: shows nowhere
         [ROD_X, 0.5, ROD_Z],        # on the rod, which only the middle view's pseudo depth has
         [40.0, 0.0, PLANE_Z],       # outside every view
+        [-2.5, 0.5, 11.5],          # a little behind the surface (a second layer): may still show
     ])
     views = []
     for x in CAMERAS:
@@ -59,10 +60,11 @@ def test_the_rule_on_hand_made_depth_maps():
         pseudo = _depth_of_scene(x, rod=x == 0.0)
         views.append(SupportView(_viewmat(x), _K(), rendered, torch.ones(SIZE, SIZE), pseudo, torch.ones(SIZE, SIZE)))
     found = support(means, views)
-    np.testing.assert_array_equal(found.unsupported.numpy(), [False, False, True, True, False, True])
-    np.testing.assert_array_equal(found.through.numpy(), [0, 0, 3, 0, 2, 0])
-    np.testing.assert_array_equal(found.hidden.numpy(), [0, 0, 0, 3, 0, 0])
-    np.testing.assert_array_equal(found.observed.numpy(), [3, 3, 3, 3, 3, 0])
+    np.testing.assert_array_equal(found.unsupported.numpy(), [False, False, True, True, False, True, False])
+    np.testing.assert_array_equal(found.through.numpy(), [0, 0, 3, 0, 2, 0, 0])
+    np.testing.assert_array_equal(found.hidden.numpy(), [0, 0, 0, 3, 0, 0, 0])
+    np.testing.assert_array_equal(found.observed.numpy(), [3, 3, 3, 3, 3, 0, 3])
+    assert bool(support(means[6:], views, hidden_tol=0.1).unsupported[0])  # a tight margin takes the layer too
     # Without the pseudo depth's view of the rod, the rod is indistinguishable from a floater.
     no_rod = [SupportView(v.viewmat, v.K, v.rendered, v.alpha, _depth_of_scene(x, rod=False), v.mask)
               for v, x in zip(views, CAMERAS)]

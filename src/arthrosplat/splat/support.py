@@ -9,9 +9,11 @@ Gaussians, else the expected depth ``ED``: camera z, scene units) and every Gaus
 projected (OpenCV axes, pixel centres at +0.5). Where it falls inside the field of view on a pixel
 the model covers (alpha ≥ ``min_alpha``), the keyframe **observes** it, and **supports** it unless
 
-- it is **hidden** there: behind the model's surface, ``z > (1 + rel_tol) · D`` (a Gaussian in
-  front of or on the surface passes, so a thin structure, whose rendered depth blends with the
-  background behind it, is not hidden by that blend), or
+- it is **hidden** there: well behind the model's surface, ``z > (1 + hidden_tol) · D`` (a
+  Gaussian in front of or on the surface passes, so a thin structure, whose rendered depth blends
+  with the background behind it, is not hidden by that blend; and so does one a little behind it,
+  whose footprint may still show beside the centre pixel: with ``hidden_tol`` = ``rel_tol`` = 0.1
+  the test removed 10 % of a model's Gaussians for −1.2 dB held-out, with 0.3 1 %), or
 - it is **seen through** there: the keyframe's pseudo depth (independent of the model, so a
   floater cannot vouch for itself) is valid and ``z < (1 − rel_tol) · min₃ₓ₃ d`` (the minimum of
   the 3×3 pixels around keeps a thin foreground structure, whose neighbours see the background,
@@ -74,11 +76,17 @@ def _nearest3(depth: torch.Tensor) -> torch.Tensor:
     return -F.max_pool2d(negated[None, None], 3, stride=1, padding=1)[0, 0]
 
 
-def support(means: torch.Tensor, views: list[SupportView], rel_tol: float = 0.1, min_alpha: float = 0.5) -> Support:
+def support(
+    means: torch.Tensor,
+    views: list[SupportView],
+    rel_tol: float = 0.1,
+    min_alpha: float = 0.5,
+    hidden_tol: float = 0.3,
+) -> Support:
     """Which keyframes observe and support each Gaussian centre ``means [N, 3]`` (world, scene units).
 
-    Rule: module docstring. ``rel_tol``: relative depth tolerance of "hidden" and of "seen
-    through"; ``min_alpha``: a pixel the model covers less than this observes nothing.
+    Rule: module docstring. ``rel_tol``: relative depth margin of "seen through"; ``hidden_tol``:
+    of "hidden"; ``min_alpha``: a pixel the model covers less than this observes nothing.
     """
     n = len(means)
     observed = torch.zeros(n, dtype=torch.int32, device=means.device)
@@ -100,7 +108,7 @@ def support(means: torch.Tensor, views: list[SupportView], rel_tol: float = 0.1,
         pseudo = torch.where(view.mask > 0.5, view.pseudo, torch.zeros_like(view.pseudo))
         nearest = _nearest3(pseudo)[v, u]
         seen_through = looks & (pseudo[v, u] > 0) & torch.isfinite(nearest) & (z < (1 - rel_tol) * nearest)
-        behind = looks & (z > (1 + rel_tol) * rendered)
+        behind = looks & (z > (1 + hidden_tol) * rendered)
         observed += looks.int()
         hidden += behind.int()
         through += seen_through.int()
