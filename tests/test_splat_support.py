@@ -61,6 +61,7 @@ def test_the_rule_on_hand_made_depth_maps():
         views.append(SupportView(_viewmat(x), _K(), rendered, torch.ones(SIZE, SIZE), pseudo, torch.ones(SIZE, SIZE)))
     found = support(means, views)
     np.testing.assert_array_equal(found.unsupported.numpy(), [False, False, True, True, False, True, False])
+    np.testing.assert_array_equal(found.prunable.numpy(), [False, False, True, True, False, False, False])
     np.testing.assert_array_equal(found.through.numpy(), [0, 0, 3, 0, 2, 0, 0])
     np.testing.assert_array_equal(found.hidden.numpy(), [0, 0, 0, 3, 0, 0, 0])
     np.testing.assert_array_equal(found.observed.numpy(), [3, 3, 3, 3, 3, 0, 3])

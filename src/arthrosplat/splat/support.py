@@ -19,10 +19,12 @@ the model covers (alpha ≥ ``min_alpha``), the keyframe **observes** it, and **
   the 3×3 pixels around keeps a thin foreground structure, whose neighbours see the background,
   from counting as seen through).
 
-A Gaussian that no keyframe supports is pruned: it is hidden behind the model's surface in every
-view that looks its way (it shows in no training image), or floats in front of it where every
-such view's pseudo depth looks past it (a floater, even one that only one keyframe sees), or lies
-in no keyframe's field of view (unconstrained by the data). Far tissue, whose pseudo depth errs
+A Gaussian that keyframes observe but none supports is pruned: it is hidden well behind the
+model's surface in every view that looks its way (it shows in no training image), or floats in
+front of it where every such view's pseudo depth looks past it (a floater, even one that only one
+keyframe sees). One that no keyframe observes (outside every training view, or on pixels the
+model barely covers) is kept: the held-out frames see such Gaussians (on the far trial's 60-frame
+run, pruning its 93 cost 0.26 dB held-out PSNR, the 158 hidden ones 0.04 dB). Far tissue, whose pseudo depth errs
 too near (``docs/depth.md``), stays: a pseudo depth nearer than the centre never sees through it.
 A thin structure stays as long as one keyframe's pseudo depth has it within a pixel.
 """
@@ -66,8 +68,13 @@ class Support:
 
     @property
     def unsupported(self) -> torch.Tensor:
-        """``[N]`` bool: no keyframe supports the Gaussian (the prune rule)."""
+        """``[N]`` bool: no keyframe supports the Gaussian."""
         return self.supported == 0
+
+    @property
+    def prunable(self) -> torch.Tensor:
+        """``[N]`` bool: keyframes observe the Gaussian and none supports it (the prune rule)."""
+        return (self.supported == 0) & (self.observed > 0)
 
 
 def _nearest3(depth: torch.Tensor) -> torch.Tensor:
@@ -136,13 +143,13 @@ def prune_unsupported(
     """Remove from ``params`` (in place, ``means [N, 3]`` and every other per-Gaussian entry) the
     Gaussians that no view of ``views`` (``splat.train.View``s with pseudo depth) supports.
 
-    Two passes: the first removes the unsupported Gaussians that are not merely hidden (floaters
-    and the unobserved), the second renders the model again and removes every unsupported one, so
+    Two passes: the first removes the prunable Gaussians that are not merely hidden (the
+    floaters), the second renders the model again and removes every prunable one, so
     tissue that only a floater hid is judged without it. ``render_depth`` renders the model as it
-    is. Returns the counts ``before``, ``pruned`` and, of the pruned ones, ``unobserved`` (in no
-    keyframe's field of view on covered pixels), ``seen_through`` (by at least one keyframe's pseudo
-    depth) and ``hidden`` (behind the model's surface in every keyframe that observes them). A
-    test that would remove every Gaussian (no usable data) removes none.
+    is. Returns the counts ``before``, ``pruned`` and, of the pruned ones, ``seen_through`` (by at
+    least one keyframe's pseudo depth) and ``hidden`` (behind the model's surface in every keyframe
+    that observes them); and ``unobserved``, the Gaussians no keyframe observes (kept). A test that
+    would remove every Gaussian (no usable data) removes none.
     """
     report = {"before": len(params["means"]), "pruned": 0, "unobserved": 0, "seen_through": 0, "hidden": 0}
     with torch.no_grad():
@@ -153,11 +160,11 @@ def prune_unsupported(
                 support_views.append(SupportView(view.viewmat, view.K, rendered, alpha, view.depth, view.mask))
             found = support(params["means"].detach(), support_views, rel_tol, min_alpha)
             hidden = (found.observed > 0) & (found.hidden == found.observed)
-            drop = found.unsupported & ~hidden if only_visible else found.unsupported
+            drop = found.prunable & ~hidden if only_visible else found.prunable
+            report["unobserved"] = int((found.observed == 0).sum())
             if not drop.any() or drop.all():
                 continue
             report["pruned"] += int(drop.sum())
-            report["unobserved"] += int((drop & (found.observed == 0)).sum())
             report["seen_through"] += int((drop & (found.through > 0)).sum())
             report["hidden"] += int((drop & hidden).sum())
             _select(params, ~drop)
