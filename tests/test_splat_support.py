@@ -113,3 +113,14 @@ def test_a_planted_floater_is_removed_and_a_thin_structure_kept_by_the_trained_m
     assert report["before"] == len(before) and report["pruned"] == len(before) - len(after) >= 1
     assert report["seen_through"] >= 1
     assert all(len(params[name]) == len(after) for name in params)
+
+
+def test_cli_turns_the_final_prune_off():
+    import argparse
+
+    from arthrosplat.splat.cli import add_train_arguments, train_config_from_args
+
+    parser = argparse.ArgumentParser()
+    add_train_arguments(parser)
+    assert train_config_from_args(parser.parse_args([])).prune_unsupported is True
+    assert train_config_from_args(parser.parse_args(["--no-prune-unsupported"])).prune_unsupported is False
