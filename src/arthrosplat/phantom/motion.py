@@ -317,7 +317,8 @@ def _far_params(rng: np.random.Generator, times: np.ndarray, scale: float, view_
     """``far``: the scope starts on the ACL at the nominal insertion, withdraws to the portal over the
     first 15 % of the pass, sweeps its view over :data:`FAR_TARGETS` (tissue 40-60 mm away: the
     medial gutter and the posterior capsule across the notch) with a slow spin and a small in/out
-    travel, and over the last 15 % advances on the ACL again. About 70 % of the frames look far."""
+    travel, and over the last 15 % advances on the ACL again. About 70 % of the pass is withdrawn;
+    about half the frames have a median viewing distance ≥ 40 mm (51 % at 200 frames, seed 6)."""
     from arthrosplat.phantom.anatomy import ACL
 
     spin_deg, _, wobble_deg, travel_mm = np.array(AMPLITUDES["far"]) * scale
