@@ -10,8 +10,9 @@ spinning the image. Each function is a sum of three sinusoids with seeded freque
 
 A draw is accepted only when, at every frame, the tip keeps ``margin_mm`` from all tissue, the
 shaft from 3 mm inside the portal to the tip keeps 1 mm, and the median viewing distance over
-the field of view lies within 5–40 mm; otherwise the next draw from the same seed sequence is
-tried with amplitudes shrunk by 10 %. The result is therefore deterministic for a seed.
+the field of view lies within 5–40 mm (5–60 mm for ``far``, ``MAX_MEDIAN_VIEW_MM``); otherwise
+the next draw from the same seed sequence is tried with amplitudes shrunk by 10 %. The result is
+therefore deterministic for a seed.
 """
 
 from __future__ import annotations
