@@ -310,16 +310,16 @@ def test_a_focal_length_the_keyframe_blocks_disagree_on_is_refused():
     gave on the phantom) makes ``sigma_f_total`` exceed ``AUTO_MAX_RELATIVE_SIGMA``: refused, with
     ``--auto-k1`` suggested; the same estimate with a small spread is accepted."""
     from arthrosplat.errors import ArthrosplatError
-    from arthrosplat.slam.autocalib import AUTO_MAX_RELATIVE_SIGMA, AutoIntrinsics, _refuse_inconsistent
+    from arthrosplat.slam.autocalib import AUTO_MAX_RELATIVE_SIGMA, AutoIntrinsics, _consistent
 
     camera = Camera(384, 320, 300.0, 300.0, 192.0, 160.0)
 
     def estimate(blocks_px: float) -> AutoIntrinsics:
         return AutoIntrinsics(camera, 0.3, blocks_px, 150.0, None, [], [(300.0, 300.0)])  # type: ignore[arg-type]
 
-    _refuse_inconsistent(estimate(0.5 * AUTO_MAX_RELATIVE_SIGMA * 300.0), refine_k1=False)
+    _consistent(estimate(0.5 * AUTO_MAX_RELATIVE_SIGMA * 300.0), refine_k1=False)
     with pytest.raises(ArthrosplatError, match="disagree on the focal length.*--auto-k1"):
-        _refuse_inconsistent(estimate(15.0), refine_k1=False)
+        _consistent(estimate(15.0), refine_k1=False)
     with pytest.raises(ArthrosplatError, match="disagree") as refused:
-        _refuse_inconsistent(estimate(15.0), refine_k1=True)
+        _consistent(estimate(15.0), refine_k1=True)
     assert "--auto-k1" not in str(refused.value)

@@ -323,14 +323,10 @@ def self_calibrate(
             f_blocks, k1_blocks = jackknife_lens_sigma(
                 result, pinhole, conf, obs_uv=observed, k1=k1, refine_k1=refine_k1
             )
-            if not refine_k1:
-                estimate = AutoIntrinsics(lens, fit.sigma_fx, f_blocks, radius, result, sweep, rounds)
-            else:
-                estimate = AutoIntrinsics(
-                    lens, fit.sigma_fx, f_blocks, radius, result, sweep, rounds, k1, fit.sigma_k1, k1_blocks, k1_rounds
-                )
-            _refuse_inconsistent(estimate, refine_k1)
-            return estimate
+            found = AutoIntrinsics(lens, fit.sigma_fx, f_blocks, radius, result, sweep, rounds)
+            if refine_k1:
+                found = replace(found, k1=k1, sigma_k1=fit.sigma_k1, sigma_k1_blocks=k1_blocks, k1_rounds=k1_rounds)
+            return _consistent(found, refine_k1)
         focal, k1 = fit.fx, fit.k1
     raise ArthrosplatError(
         f"--camera auto: the focal length{' and k1' if refine_k1 else ''} did not settle in {len(rounds)} rounds"
@@ -341,14 +337,14 @@ def self_calibrate(
     )
 
 
-def _refuse_inconsistent(estimate: AutoIntrinsics, refine_k1: bool) -> None:
-    """Raise ``ArthrosplatError`` when the focal length's total σ (``sigma_f_total``: the spread
+def _consistent(estimate: AutoIntrinsics, refine_k1: bool) -> AutoIntrinsics:
+    """``estimate``, or ``ArthrosplatError`` when the focal length's total σ (``sigma_f_total``: the spread
     over the keyframe blocks included) exceeds ``AUTO_MAX_RELATIVE_SIGMA``: the pixel noise alone
     may determine the focal length while the sequence's parts disagree on it, which an unmodelled
     lens distortion gives (a 53-78 % focal error on the phantom seen through k1 = -0.15, docs/slam.md)."""
     total, fx = estimate.sigma_f_total, estimate.camera.fx
     if np.isfinite(total) and total <= AUTO_MAX_RELATIVE_SIGMA * fx:
-        return
+        return estimate
     hint = "" if refine_k1 else "a lens with distortion (try --auto-k1) or "
     raise ArthrosplatError(
         f"--camera auto: the parts of the sequence disagree on the focal length (fx {fx:.1f} px ± {total:.1f} "
