@@ -76,6 +76,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="tissue detail: none (smooth base textures) or fine (high-contrast vessels, "
         "fibrillation, villi, fat lobules at 1-3 px) (default: %(default)s)",
     )
+    parser.add_argument(
+        "--tissue-colours",
+        choices=("distinct", "similar"),
+        default="distinct",
+        help="distinct (each tissue its own colour) or similar: ligaments, synovium and fat pad share one "
+        "texture and tone, a few CIE dE apart (a harder annotation test) (default: %(default)s)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -104,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
         debris=args.debris,
         blurred_frames=args.blurred_frames,
         texture=args.texture,
+        tissue_colours=args.tissue_colours,
     )
     with removed_if_failed(args.out):
         summary = generate(args.out, conf)

@@ -76,6 +76,8 @@ class PhantomConfig:
         blurred_frames: fraction of frames blurred by camera shake (``gt/blurred_frames.json``).
         texture: ``none`` (the base textures) or ``fine``: high-contrast detail at 1–3 px
             (vessels, fibrillation, villi, fat lobules; ``texture.py``), the same for every seed.
+        tissue_colours: ``distinct`` (the default albedos) or ``similar``: ligaments, synovium and
+            fat pad share one texture and tone, a few ΔE apart (``tissue_colours.py``).
         See ``phantom/transient.py`` and ``phantom/texture.py``; all off by default.
     """
 
@@ -97,6 +99,7 @@ class PhantomConfig:
     debris: int = 0
     blurred_frames: float = 0.0
     texture: str = "none"
+    tissue_colours: str = "distinct"
 
     def validate(self) -> None:
         """Raise ``ArthrosplatError`` naming the first unusable setting."""
@@ -108,6 +111,12 @@ class PhantomConfig:
 
         if self.texture not in TEXTURES:
             raise ArthrosplatError(f"unknown texture {self.texture!r}; choose one of {', '.join(TEXTURES)}")
+        from arthrosplat.phantom.tissue_colours import TISSUE_COLOURS
+
+        if self.tissue_colours not in TISSUE_COLOURS:
+            raise ArthrosplatError(
+                f"unknown tissue colours {self.tissue_colours!r}; choose one of {', '.join(TISSUE_COLOURS)}"
+            )
         if self.frames < 2:
             raise ArthrosplatError(f"frames must be at least 2, got {self.frames}")
         for name in ("width", "height"):
@@ -185,7 +194,14 @@ def generate(out: str | Path, conf: PhantomConfig) -> dict[str, Any]:
     from arthrosplat.phantom import noise, render, shading
 
     announce_compilation("the phantom's rendering kernels", (noise, render, shading), seconds=35)
-    renderer = Renderer(knee, camera, conf.optics, SPECULAR_SCALE if conf.speculars else 1.0, texture=conf.texture)
+    renderer = Renderer(
+        knee,
+        camera,
+        conf.optics,
+        SPECULAR_SCALE if conf.speculars else 1.0,
+        texture=conf.texture,
+        tissue_colours=conf.tissue_colours,
+    )
     trajectory = plan_trajectory(
         conf.motion, conf.frames, conf.fps, conf.seed, view_angle_deg=conf.view_angle_deg, margin_mm=conf.margin_mm
     )

@@ -111,10 +111,19 @@ class Renderer:
     """Renders one camera (intrinsics, field stop) against one knee mesh."""
 
     def __init__(
-        self, knee: KneeMesh, camera: Camera, optics: Optics, specular_scale: float = 1.0, *, texture: str = "none"
+        self,
+        knee: KneeMesh,
+        camera: Camera,
+        optics: Optics,
+        specular_scale: float = 1.0,
+        *,
+        texture: str = "none",
+        tissue_colours: str = "distinct",
     ) -> None:
         """``specular_scale`` multiplies every material's specular strength (a wetter film);
-        ``texture`` ``"fine"`` adds the 1–3 px tissue detail of ``phantom/texture.py``."""
+        ``texture`` ``"fine"`` adds the 1–3 px tissue detail of ``phantom/texture.py``;
+        ``tissue_colours`` ``"similar"`` gives ligaments, synovium and fat pad one albedo
+        (``phantom/tissue_colours.py``)."""
         import trimesh
         from trimesh.ray.ray_pyembree import RayMeshIntersector
 
@@ -122,6 +131,7 @@ class Renderer:
         self.camera = camera
         self.optics = optics
         self.texture = texture  # "none" or "fine" (texture.fine_detail on top of the base albedo)
+        self.tissue_colours = tissue_colours  # "distinct" or "similar" (tissue_colours.similar_detail)
         self.mask = field_stop_mask(camera.width, camera.height, optics)
         self.pixel_index = np.flatnonzero(self.mask.ravel())
         self.rays_cam = camera_rays(camera).reshape(-1, 3)[self.pixel_index]  # z = 1
@@ -169,6 +179,10 @@ class Renderer:
             if self.texture == "fine"
             else np.ones((len(hits.parts), 3))
         )
+        if self.tissue_colours == "similar":
+            from arthrosplat.phantom.tissue_colours import similar_detail
+
+            detail = similar_detail(detail, hits.points, hits.parts, hits.depth / self.camera.fx, self.texture)
         values = shade(
             hits.points,
             hits.normals,
