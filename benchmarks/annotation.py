@@ -102,6 +102,7 @@ def score_trial(phantom: Path, run: Path, min_pixels: int) -> dict[str, Any]:
         boundary_f,
         evaluate_masks,
         first_visible,
+        pixel_scores,
         propagate_by_flow,
         summarise,
     )
@@ -120,6 +121,7 @@ def score_trial(phantom: Path, run: Path, min_pixels: int) -> dict[str, Any]:
     def summary(predicted: dict[int, np.ndarray], prefix: str) -> dict[str, Any]:
         iou_scores = evaluate_masks(predicted, scored, min_pixels)
         result = summarise(iou_scores, prefix, evaluate_masks(predicted, scored, min_pixels, boundary_f))
+        result.update(pixel_scores(predicted, scored, prefix, session.fov_mask))
         result[f"{prefix}_per_frame"] = {str(k): round(v, 4) for k, v in iou_scores.items()}
         return result
 
@@ -147,6 +149,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--gaussians", type=int, default=120000, help="Gaussians sampled on the GT mesh")
     parser.add_argument("--min-pixels", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--tissue-colours", choices=("distinct", "similar"), default="distinct",
+                        help="the phantom's tissue colours (similar: ligaments, synovium and fat pad alike)")
+    parser.add_argument("--texture", choices=("none", "fine"), default="none", help="the phantom's tissue texture")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from arthrosplat.phantom import PhantomConfig, generate_or_reuse
@@ -155,7 +160,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for motion in args.motions:
         phantom = args.out / motion / "phantom"
         generate_or_reuse(phantom, PhantomConfig(frames=args.frames, width=args.width, height=args.height,
-                                                 fps=args.frames / args.seconds, motion=motion, seed=args.seed))
+                                                 fps=args.frames / args.seconds, motion=motion, seed=args.seed,
+                                                 tissue_colours=args.tissue_colours, texture=args.texture))
         run = args.out / motion / "run"
         if run.exists():
             shutil.rmtree(run)
@@ -166,7 +172,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                                                        "results": results}, indent=2))
     for motion, r in results.items():
         nan = float("nan")
-        scores = (f"{m}: mIoU {r.get(m + '_miou', nan):.3f} F {r.get(m + '_boundary_f', nan):.3f}"
+        scores = (f"{m}: mIoU {r.get(m + '_miou', nan):.3f} F {r.get(m + '_boundary_f', nan):.3f} "
+                  f"P {r.get(m + '_precision', nan):.3f} R {r.get(m + '_recall', nan):.3f} "
+                  f"out-of-view {100 * r.get(m + '_out_of_view_share_max', nan):.2f} %"
                   for m in ("seed_view", "segment3d_plain", "segment3d", "flow"))
         print(motion, " ".join(scores))
     return 0

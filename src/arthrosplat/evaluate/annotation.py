@@ -301,6 +301,53 @@ def summarise(
     return out
 
 
+def pixel_scores(
+    predicted: dict[int, np.ndarray],
+    gt_masks: dict[int, np.ndarray],
+    prefix: str,
+    fov: np.ndarray | None = None,
+) -> dict[str, float]:
+    """Pixel precision and recall summed over every frame of ``gt_masks`` (frame → ``[H, W]`` bool,
+    the seed left out by the caller), and the labelled area where the structure is out of view.
+
+    ``{prefix}_precision``: Σ|pred ∩ gt| / Σ|pred|; ``{prefix}_recall``: Σ|pred ∩ gt| / Σ|gt| (a frame
+    where the structure is out of view adds its labelled pixels to Σ|pred| only). In the frames whose
+    GT mask is empty: ``{prefix}_out_of_view_frames``, and the labelled share of the field of view
+    (``fov [H, W]`` bool; the whole frame without it), its mean ``{prefix}_out_of_view_share`` and
+    largest ``{prefix}_out_of_view_share_max`` (fractions, the goal is ≤ 0.01). A ratio with nothing
+    to divide is left out.
+
+    >>> gt = {0: np.eye(4, dtype=bool), 1: np.zeros((4, 4), bool)}
+    >>> pred = {0: np.eye(4, dtype=bool) | np.eye(4, k=1, dtype=bool), 1: np.eye(4, dtype=bool)}
+    >>> {k: round(v, 3) for k, v in pixel_scores(pred, gt, "x").items()}
+    {'x_precision': 0.364, 'x_recall': 1.0, 'x_out_of_view_frames': 1, 'x_out_of_view_share': 0.25, \
+'x_out_of_view_share_max': 0.25}
+    """
+    hit = labelled = present = 0
+    shares: list[float] = []
+    for frame, gt in sorted(gt_masks.items()):
+        gt = np.asarray(gt, dtype=bool)
+        pred = prediction_at(predicted, frame, gt.shape)
+        area = gt.size if fov is None or fov.shape != gt.shape else int(np.count_nonzero(fov))
+        if fov is not None and fov.shape == gt.shape:
+            pred = pred & fov
+        hit += int(np.count_nonzero(pred & gt))
+        labelled += int(np.count_nonzero(pred))
+        present += int(np.count_nonzero(gt))
+        if not gt.any():
+            shares.append(np.count_nonzero(pred) / max(area, 1))
+    out: dict[str, float] = {}
+    if labelled:
+        out[f"{prefix}_precision"] = hit / labelled
+    if present:
+        out[f"{prefix}_recall"] = hit / present
+    out[f"{prefix}_out_of_view_frames"] = len(shares)
+    if shares:
+        out[f"{prefix}_out_of_view_share"] = float(np.mean(shares))
+        out[f"{prefix}_out_of_view_share_max"] = float(np.max(shares))
+    return out
+
+
 def plot_iou_histogram(path: str | Path, scores_by_method: dict[str, Iterable[float]]) -> None:
     """Histogram of per-frame IoU for each method, overlaid (the paper's Fig. 4b)."""
     from arthrosplat.evaluate.plots import new_figure, save_figure

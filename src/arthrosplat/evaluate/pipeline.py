@@ -647,6 +647,7 @@ def evaluate_annotation(
         boundary_f,
         evaluate_masks,
         first_visible,
+        pixel_scores,
         plot_iou_histogram,
         propagate_by_flow,
         structure_label,
@@ -669,6 +670,7 @@ def evaluate_annotation(
         scores[key] = evaluate_masks(predicted, scored, conf.min_structure_pixels)
         boundary = evaluate_masks(predicted, scored, conf.min_structure_pixels, boundary_f)
         out.update(summarise(scores[key], prefix, boundary))
+        out.update(pixel_scores(predicted, scored, prefix, gt.fov_mask))  # precision, recall, out of view
 
     if annotate is not None:
         predicted = annotate(seed, gt_masks[seed])
