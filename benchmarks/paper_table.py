@@ -15,6 +15,10 @@ approaches, or is seen from either side, leaves and returns as the scope orbits 
     A  common motion       200 frames     B  pivoting           200 frames
     C  pivoting (2nd draw) 300 frames     D  forward/backward   200 frames
     E  approach (ACL)      200 frames     F  orbit (ACL)        200 frames
+    G  E, similar colours  200 frames     H  F, similar colours 200 frames
+
+G and H render E's and F's motions with ``--tissue-colours similar`` (ligaments, synovium and fat
+pad share one texture and tone, a few ΔE apart: the annotation's harder case, issue 25).
 
 In every trial the annotation is seeded with the GT mask of the first registered frame where the
 ACL covers ``min_structure_pixels`` (small and partly seen in E and F) and scored on all others.
@@ -63,6 +67,7 @@ class Trial:
     frames: int
     seed: int
     description: str
+    tissue_colours: str = "distinct"
 
 
 TRIALS = (
@@ -72,6 +77,8 @@ TRIALS = (
     Trial("D", "inout", 200, 3, "forward/backward"),
     Trial("E", "approach", 200, 4, "approach to the ACL (annotation)"),
     Trial("F", "orbit", 200, 5, "orbit around the ACL, away and back (annotation)"),
+    Trial("G", "approach", 200, 4, "E with similar tissue colours (annotation)", "similar"),
+    Trial("H", "orbit", 200, 5, "F with similar tissue colours (annotation)", "similar"),
 )
 
 #: The paper's own figures (Table 2, Table 4 and Sec. 5), shown beside ours.
@@ -166,19 +173,25 @@ def measurement_table(results: dict[str, dict[str, dict[str, Any]]], method: str
 
 
 def annotation_table(results: dict[str, dict[str, dict[str, Any]]], method: str = "Ours") -> str:
-    """Annotation per trial: mIoU and boundary F (2 px) of ours (AR tool) from the seed alone and after one
-    correction click on its worst wrong frame (``evaluate``'s click simulation), and of the optical-flow baseline."""
+    """Annotation per trial: mIoU, boundary F (2 px), pixel precision and recall (summed over the frames) and the
+    largest labelled share of the FOV in a frame without the structure (%) of ours (AR tool) from the seed alone;
+    mIoU and boundary F after one correction click on its worst wrong frame (``evaluate``'s click simulation),
+    and of the optical-flow baseline."""
     keys = ("annotation_miou", "annotation_boundary_f", "annotation_click_miou", "annotation_click_boundary_f",
-            "baseline_miou", "baseline_boundary_f")
+            "baseline_miou", "baseline_boundary_f", "annotation_precision", "annotation_recall",
+            "annotation_out_of_view_share_max")
     lines = ["| Trial | Frames | Seed frame | Ours mIoU | Ours boundary F | Ours + 1 click mIoU | "
-             "Ours + 1 click boundary F | Optical-flow baseline mIoU | Baseline boundary F |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "Ours + 1 click boundary F | Optical-flow baseline mIoU | Baseline boundary F | Ours precision | "
+             "Ours recall | Ours out of view (% FOV, max) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     rows = [(t, results[t][method]) for t in results if method in results[t]]
     for trial, m in rows + [("Average", {k: _mean([r.get(k) for _, r in rows]) for k in keys})]:
         frames = m.get("annotation_frames", m.get("baseline_frames"))
         seed = m.get("annotation_seed_frame")
+        cells = [_cell(None if m.get(k) is None else 100 * m[k], 2) if k.endswith("share_max") else _cell(m.get(k), 3)
+                 for k in keys]
         lines.append(f"| {trial} | {frames if frames is not None else '-'} | {seed if seed is not None else '-'} | "
-                     + " | ".join(_cell(m.get(k), 3) for k in keys) + " |")
+                     + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -193,7 +206,8 @@ def paper_reference_table() -> str:
 def results_markdown(results: dict[str, dict[str, dict[str, Any]]], machine: dict[str, Any],
                      notes: Sequence[str] = (), texture: str = "none") -> str:
     """The whole ``results.md``: reconstruction, time, measurement and annotation tables, notes, machine."""
-    trials = ", ".join(f"{t.name}: {t.description} ({t.motion}, {t.frames} frames, seed {t.seed})"
+    trials = ", ".join(f"{t.name}: {t.description} ({t.motion}, {t.frames} frames, seed {t.seed}"
+                       + (f", tissue colours {t.tissue_colours})" if t.tissue_colours != "distinct" else ")")
                        for t in TRIALS if t.name in results)
     m, s = PAPER["measurement_mm"]
     parts = [
@@ -297,7 +311,7 @@ def run_trial(trial: Trial, out: Path, *, frames_scale: float, width: int, heigh
     frames = max(10, int(round(trial.frames * frames_scale)))
     # fewer frames over the same motion (same duration), so a scaled-down trial still moves as much
     conf = PhantomConfig(frames=frames, width=width, height=height, fps=25.0 * frames / trial.frames,
-                         motion=trial.motion, seed=trial.seed, texture=texture)
+                         motion=trial.motion, seed=trial.seed, texture=texture, tissue_colours=trial.tissue_colours)
     folder = trial_folder(out, trial.name, texture)
     phantom = folder / "phantom"
     generate_or_reuse(phantom, conf)
@@ -372,7 +386,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, type=Path, help="output folder (phantoms, runs, tables)")
     parser.add_argument("--trials", nargs="+", default=[t.name for t in TRIALS], choices=[t.name for t in TRIALS],
-                        help="which trials (default all six)")
+                        help="which trials (default all eight)")
     parser.add_argument("--frames-scale", type=float, default=1.0,
                         help="multiply every trial's frame count (and the fps: the motion stays the same)")
     parser.add_argument("--width", type=int, default=384, help="phantom width (default 384)")

@@ -62,15 +62,19 @@ def test_time_measurement_and_annotation_tables(table):
     assert measure_rows[1][5:] == ["-", "-", "-"]  # a trial evaluated before the tail was reported
     assert measure_rows[-1] == ["Average", "-", "1.00 ± 0.70", "0.75", "2.50", "12.0", "8.0", "2.0"]
     annotation_rows = rows(table.annotation_table(RESULTS))
-    assert annotation_rows[1] == ["B", "120", "-", "0.900", "-", "-", "-", "0.400", "-"]
-    assert annotation_rows[-1] == ["Average", "-", "-", "0.850", "-", "-", "-", "0.500", "-"]
+    assert annotation_rows[1] == ["B", "120", "-", "0.900", "-", "-", "-", "0.400", "-", "-", "-", "-"]
+    assert annotation_rows[-1] == ["Average", "-", "-", "0.850", "-", "-", "-", "0.500", "-", "-", "-", "-"]
     with_f = {"E": {"Ours": {"annotation_miou": 0.9, "annotation_boundary_f": 0.8, "baseline_miou": 0.5,
                              "baseline_boundary_f": 0.3, "annotation_frames": 50, "annotation_seed_frame": 7,
-                             "annotation_click_miou": 0.95, "annotation_click_boundary_f": 0.9}},
+                             "annotation_click_miou": 0.95, "annotation_click_boundary_f": 0.9,
+                             "annotation_precision": 0.88, "annotation_recall": 0.93,
+                             "annotation_out_of_view_share_max": 0.004}},
               "F": {"Ours": {"annotation_miou": 0.7, "annotation_boundary_f": 0.6, "annotation_frames": 40}}}
     annotation_rows = rows(table.annotation_table(with_f))
-    assert annotation_rows[0] == ["E", "50", "7", "0.900", "0.800", "0.950", "0.900", "0.500", "0.300"]
-    assert annotation_rows[-1] == ["Average", "-", "-", "0.800", "0.700", "0.950", "0.900", "0.500", "0.300"]
+    assert annotation_rows[0] == ["E", "50", "7", "0.900", "0.800", "0.950", "0.900", "0.500", "0.300", "0.880",
+                                  "0.930", "0.40"]  # out of view in % of the FOV
+    assert annotation_rows[-1] == ["Average", "-", "-", "0.800", "0.700", "0.950", "0.900", "0.500", "0.300",
+                                   "0.880", "0.930", "0.40"]
 
 
 def test_results_markdown_has_every_section(table):
