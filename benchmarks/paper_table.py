@@ -15,10 +15,10 @@ approaches, or is seen from either side, leaves and returns as the scope orbits 
     A  common motion       200 frames     B  pivoting           200 frames
     C  pivoting (2nd draw) 300 frames     D  forward/backward   200 frames
     E  approach (ACL)      200 frames     F  orbit (ACL)        200 frames
-    G  E, similar colours  200 frames     H  F, similar colours 200 frames
+    Esim  E, similar colours  200 frames  Fsim  F, similar colours  200 frames
 
-G and H render E's and F's motions with ``--tissue-colours similar`` (ligaments, synovium and fat
-pad share one texture and tone, a few ΔE apart: the annotation's harder case, issue 25).
+Esim and Fsim render E's and F's motions with ``--tissue-colours similar`` (ligaments, synovium
+and fat pad share one texture and tone, a few ΔE apart: the annotation's harder case, issue 25).
 
 In every trial the annotation is seeded with the GT mask of the first registered frame where the
 ACL covers ``min_structure_pixels`` (small and partly seen in E and F) and scored on all others.
@@ -77,8 +77,8 @@ TRIALS = (
     Trial("D", "inout", 200, 3, "forward/backward"),
     Trial("E", "approach", 200, 4, "approach to the ACL (annotation)"),
     Trial("F", "orbit", 200, 5, "orbit around the ACL, away and back (annotation)"),
-    Trial("G", "approach", 200, 4, "E with similar tissue colours (annotation)", "similar"),
-    Trial("H", "orbit", 200, 5, "F with similar tissue colours (annotation)", "similar"),
+    Trial("Esim", "approach", 200, 4, "E with similar tissue colours (annotation)", "similar"),
+    Trial("Fsim", "orbit", 200, 5, "F with similar tissue colours (annotation)", "similar"),
 )
 
 #: The paper's own figures (Table 2, Table 4 and Sec. 5), shown beside ours.
@@ -386,7 +386,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, type=Path, help="output folder (phantoms, runs, tables)")
     parser.add_argument("--trials", nargs="+", default=[t.name for t in TRIALS], choices=[t.name for t in TRIALS],
-                        help="which trials (default all eight)")
+                        help="which trials (default all)")
     parser.add_argument("--frames-scale", type=float, default=1.0,
                         help="multiply every trial's frame count (and the fps: the motion stays the same)")
     parser.add_argument("--width", type=int, default=384, help="phantom width (default 384)")
