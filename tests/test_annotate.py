@@ -183,6 +183,7 @@ def test_occluder_in_front_hides_the_label(tmp_path):
     assert (front & plate_px).sum() == 0, "the label bled onto the occluder"
     rows = json.loads((paths.annotations_dir / "acl" / "visibility.json").read_text())
     assert rows[0]["frame"] == int(indices[0]) and rows[0]["occluded_px"] > 100 and rows[0]["state"] == "visible"
+    assert all(0.0 <= r["confidence"] <= 1.0 for r in rows) and "suggested_click_frame" in summary
     assert summary["frames"] == len(indices)
 
 

@@ -33,6 +33,7 @@ from arthrosplat.ar.model import GaussianModel, render_coverage, render_depth
 from arthrosplat.ar.picking import PickSettings, SurfacePicks, pick_pixels
 from arthrosplat.ar.pixels import InputMapping
 from arthrosplat.ar.records import ar_lock, load_list, update_list, verified_stage
+from arthrosplat.ar.label_check import frame_confidence, suggest_click_frame
 from arthrosplat.ar.segment3d import SegmentSettings
 from arthrosplat.ar.uncertainty import (
     REASONS,
@@ -998,7 +999,8 @@ class ArRun:
 
         ``visibility.json``: per frame the label's visible pixels and the pixels where it lies behind
         something else (its own silhouette minus its mask), and ``state``: ``visible``,
-        ``occluded`` (in view but wholly hidden) or ``out of view``.
+        ``occluded`` (in view but wholly hidden) or ``out of view``; ``confidence``, ``image_agreement``,
+        ``uncertain_px`` (``ar.label_check.frame_confidence``); the summary names ``suggested_click_frame``.
 
         ``record``: a label not saved yet (``segment_label(save=False)``), default the stored one.
         Everything is computed first (the video encoded outside the run folder); then, under the AR
@@ -1014,17 +1016,19 @@ class ArRun:
 
         record = self.label(name) if record is None else record
         ids = self.label_ids(record)
-        indices, masks = self.render_label(ids)
+        indices, coverage = self.label_coverage(ids)
+        masks = self.label_masks(indices, coverage)
         _, poses = self.trajectory
         silhouettes = label_silhouettes(
             self.model, ids, poses, self.camera.K, self.camera.width, self.camera.height, valid=self.fov_mask
         )
         folder = self.paths.inside(self.paths.annotations_dir.relative_to(self.paths.root) / check_name(name))
         rows = []
-        for index, mask, silhouette in zip(indices, masks, silhouettes):
+        for index, mask, silhouette, cov in zip(indices, masks, silhouettes, coverage):
             visible, hidden = int(mask.sum()), int((silhouette & ~mask).sum())
             state = "visible" if visible else ("occluded" if hidden else "out of view")
-            rows.append({"frame": int(index), "visible_px": visible, "occluded_px": hidden, "state": state})
+            row = {"frame": int(index), "visible_px": visible, "occluded_px": hidden, "state": state}
+            rows.append(row | frame_confidence(self.frame_image(int(index)), cov, self.fov_mask))  # ar.label_check
         summary = {
             "name": name,
             "frames": int(len(indices)),
@@ -1032,6 +1036,7 @@ class ArRun:
             "mean_coverage": float(masks.mean()) if len(masks) else 0.0,
             "frames_visible": sum(r["state"] == "visible" for r in rows),
             "frames_occluded": sum(r["state"] == "occluded" for r in rows),
+            "suggested_click_frame": (suggest_click_frame(rows) or {}).get("frame"),
             "lineage": record.get("lineage"),
         }
         with tempfile.TemporaryDirectory(prefix="arthrosplat-overlay-") as scratch:
