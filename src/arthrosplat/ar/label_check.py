@@ -22,6 +22,7 @@ from the ground truth, here from the model and the images alone.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -94,3 +95,15 @@ def suggest_click_frame(rows: Sequence[dict[str, Any]], below: float = SUGGEST_B
         return None
     worst = min(shown, key=lambda r: (float(r["confidence"]), -int(r["visible_px"])))
     return worst if float(worst["confidence"]) < below else None
+
+
+def exported_suggestion(folder: Path) -> dict[str, Any] | None:
+    """:func:`suggest_click_frame` on an exported label's ``folder/visibility.json`` (``None`` without one)."""
+    import json
+
+    path = Path(folder) / "visibility.json"
+    try:
+        rows = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return suggest_click_frame(rows) if isinstance(rows, list) else None

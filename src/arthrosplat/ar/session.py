@@ -28,12 +28,12 @@ from arthrosplat.ar.annotate import (
     refine_edges,
 )
 from arthrosplat.ar.geodesic import surface_geodesic
+from arthrosplat.ar.label_check import frame_confidence, suggest_click_frame
 from arthrosplat.ar.measure import Scale, calibration_path, euclidean_with_sigma, geodesic_sigma, load_scale
 from arthrosplat.ar.model import GaussianModel, render_coverage, render_depth
 from arthrosplat.ar.picking import PickSettings, SurfacePicks, pick_pixels
 from arthrosplat.ar.pixels import InputMapping
 from arthrosplat.ar.records import ar_lock, load_list, update_list, verified_stage
-from arthrosplat.ar.label_check import frame_confidence, suggest_click_frame
 from arthrosplat.ar.segment3d import SegmentSettings
 from arthrosplat.ar.uncertainty import (
     REASONS,

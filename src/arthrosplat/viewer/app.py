@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from arthrosplat.ar.edits import Edit, RecordEditor
+from arthrosplat.ar.label_check import exported_suggestion
 from arthrosplat.ar.picking import pick_rays
 from arthrosplat.ar.session import LIGHTINGS, ArRun
 from arthrosplat.errors import ArthrosplatError
@@ -46,7 +47,7 @@ from arthrosplat.geometry import invert_pose, make_pose, project_points, quat_wx
 from arthrosplat.io import atomic_path, jsonable, write_bytes_atomic, write_image, write_json
 from arthrosplat.run import RunPaths
 from arthrosplat.viewer.access import TOKEN_PARAMETER, AccessGuard, start_guarded_server
-from arthrosplat.viewer.overlay import Label, Letterbox, draw_labels, format_length
+from arthrosplat.viewer.overlay import Label, Letterbox, click_hint, draw_labels, format_length
 
 if TYPE_CHECKING:
     import viser
@@ -656,6 +657,10 @@ class ViewerApp:
             if mask.any():
                 rows, cols = np.nonzero(mask)
                 texts.append(Label(record["name"], at((cols.mean() + 0.5, rows.mean() + 0.5)), tuple(record["color"])))
+            suggestion = exported_suggestion(session.paths.annotations_dir / record["name"])
+            hint = click_hint(record["name"], suggestion, frame)
+            if hint:  # where one click would help most (ar.label_check)
+                texts.append(Label(hint, at((6.0, 12.0 + 14.0 * len(bands))), tuple(record["color"])))
         marks = session.landmarks()
         markers = []
         if marks:

@@ -218,3 +218,21 @@ class Letterbox:
         padded_w, padded_h = self.padded_size
         x0, y0 = self.offset
         return (uv[0] + x0) / padded_w, (uv[1] + y0) / padded_h
+
+
+def click_hint(name: str, suggestion: dict | None, current_frame: int) -> str | None:
+    """The viewer's hint for label ``name`` from its least sure frame (``ar.label_check.suggest_click_frame``
+    on its ``visibility.json`` rows): where one correction click would help most, or ``None``.
+
+    >>> click_hint("acl", {"frame": 42, "confidence": 0.613}, 7)
+    'acl: least sure on frame 42 (confidence 0.61): a click there helps most'
+    >>> click_hint("acl", {"frame": 42, "confidence": 0.613}, 42)
+    'acl: least sure here (confidence 0.61): add or remove a click on this frame'
+    """
+    if suggestion is None:
+        return None
+    confidence = float(suggestion["confidence"])
+    if int(suggestion["frame"]) == int(current_frame):
+        return f"{name}: least sure here (confidence {confidence:.2f}): add or remove a click on this frame"
+    frame = int(suggestion["frame"])
+    return f"{name}: least sure on frame {frame} (confidence {confidence:.2f}): a click there helps most"
