@@ -215,10 +215,11 @@ def test_one_remove_click_takes_out_a_wrongly_included_neighbour(run_folder, tmp
     assert np.array_equal(np.nonzero(resolved)[0], record["gaussians"])
 
 
-def test_one_remove_click_takes_out_a_hidden_neighbour_of_the_same_colour(run_folder, tmp_path):
-    """The knob behind the ligament's end has its colour and no prompt evidence: the 3D label takes
-    it in. One --remove click on it (from behind) takes all of it out, up to the crease where it
-    meets the ligament, which stays whole."""
+def test_a_hidden_neighbour_of_the_same_colour_stays_out_and_a_remove_click_keeps_it_out(run_folder, tmp_path):
+    """The knob behind the ligament's end has its colour and no prompt evidence. Its colour alone
+    used to pull it into the label (issue 25: growth needs evidence); now the surface ties it to the
+    seen background more than to the prompt (``reach_probability``), so it stays out, and the
+    ligament, far side included, is whole. A --remove click on it (from behind) keeps it out."""
     import shutil
 
     from arthrosplat.ar.session import ArRun
@@ -233,12 +234,33 @@ def test_one_remove_click_takes_out_a_hidden_neighbour_of_the_same_colour(run_fo
     view = session.view_constraint(int(indices[0]), session.mask_trimap(seed, int(indices[0])), "seed")
     label = np.zeros(len(model), bool)
     label[session.segment_label("acl", int(indices[0]), view=view)["gaussians"]] = True
-    assert label[part == 4].mean() > 0.5, "the same-coloured knob should have come in"
+    assert label[part == 4].mean() < 0.1, f"{label[part == 4].mean():.2f} of the same-coloured knob came in"
+    assert label[part == 0].mean() > 0.95
     uv, _ = project_points(CAMERA.K, invert_pose(back_pose()), np.array([[-1.55, -0.1, 6.1]]))
     label[:] = False
     label[session.click_edit("acl", int(indices[1]), uv, add=False)["gaussians"]] = True
-    assert label[part == 4].mean() < 0.1, f"{label[part == 4].mean():.2f} of the knob is still labelled"
+    assert label[part == 4].mean() < 0.1, f"{label[part == 4].mean():.2f} of the knob is labelled"
     assert label[part == 0].mean() > 0.95
+
+
+def test_reach_probability_is_low_across_a_weak_link_to_the_seen_background():
+    """A chain of 10 Gaussians (strong edges) with the prompt's evidence at one end; a same-coloured
+    patch of 5 joins its other end by one weak edge and the seen background by strong ones."""
+    from arthrosplat.ar.segment3d import Graph, reach_probability
+
+    i = np.r_[np.arange(9), 9, np.arange(10, 14), np.arange(10, 15)]
+    j = np.r_[np.arange(1, 10), 10, np.arange(11, 15), np.full(5, 15)]
+    w = np.r_[np.full(9, 1.0), 0.05, np.full(4, 1.0), np.full(5, 1.0)]
+    positive = np.zeros(16, bool)
+    positive[0] = True
+    negative = np.zeros(16, bool)
+    negative[15] = True
+    p = reach_probability(Graph(i, j, w, 1.0), positive, negative)
+    assert p[0] == 1.0 and p[15] == 0.0
+    assert p[1:10].min() > 0.6, p[1:10]          # the chain: the background only past the weak link
+    assert p[10:15].max() < 0.1, p[10:15]        # the patch: tied to the background, not the prompt
+    alone = reach_probability(Graph(i[:9], j[:9], w[:9], 1.0), positive, negative)
+    assert alone[10:15].max() == 0.0             # no edge to the prompt at all: no reach
 
 
 def test_a_remove_click_of_the_structures_colour_leaves_a_small_seeds_label_whole(scene):

@@ -58,7 +58,8 @@ class SegmentSettings:
     ``visible_px``: keyframe visibility (pixels' worth) at which its colour is trusted fully;
     ``bins``: chromaticity histogram bins per axis; ``crease_spacings``: how sharply concave
     creases cut the graph (:func:`neighbour_graph`); ``max_gap``: edges longer than this many
-    spacings are dropped.
+    spacings are dropped; ``reach``: the least :func:`reach_probability` at which a Gaussian no
+    prompt sees may be pulled into the label by its colour (0: everywhere, the rule before issue 25).
     """
 
     k: int = 10
@@ -71,6 +72,7 @@ class SegmentSettings:
     visible_px: float = 1.0
     bins: int = 24
     max_gap: float = 3.0
+    reach: float = 0.15
 
 
 @dataclass
@@ -353,6 +355,37 @@ def _cut(graph: Graph, unary: np.ndarray, evidence: Evidence, smoothness: float)
     return ~np.asarray(g.get_grid_segments(nodes), dtype=bool)
 
 
+def reach_probability(graph: Graph, positive: np.ndarray, negative: np.ndarray, tolerance: float = 1e-5) -> np.ndarray:
+    """How much the surface, not colour, ties each Gaussian to the prompt: ``[N]`` in 0..1.
+
+    The random walker's probability (Grady 2006) over the graph's weights (colour contrast,
+    creases, gaps: :func:`neighbour_graph`) that a walk from the Gaussian meets a ``positive``
+    Gaussian (``[N]`` bool: prompt evidence for the structure) before a ``negative`` one (evidence
+    against it); 1 and 0 on those. A part joined to the structure by a few weak edges across a
+    crease or a gap, and to the seen background by many, scores low even when it has the
+    structure's colour; a Gaussian in no component with a positive one scores 0. Solved by
+    conjugate gradients on the graph Laplacian (a 10⁻⁶ leak to 0 keeps unreachable parts defined).
+    """
+    from scipy.sparse import coo_matrix, diags
+    from scipy.sparse.linalg import cg
+
+    n = len(positive)
+    p = np.where(positive, 1.0, 0.0)
+    free = ~(positive | negative)
+    if not positive.any() or not free.any() or not len(graph.i):
+        return p
+    w = graph.w
+    W = coo_matrix((np.r_[w, w], (np.r_[graph.i, graph.j], np.r_[graph.j, graph.i])), shape=(n, n)).tocsr()
+    degree = np.asarray(W.sum(axis=1)).ravel()
+    index = np.nonzero(free)[0]
+    A = (diags(degree[index] + 1e-6) - W[index][:, index]).tocsr()
+    b = np.asarray(W[index][:, np.nonzero(positive)[0]].sum(axis=1)).ravel()
+    jacobi = diags(1.0 / np.maximum(degree[index] + 1e-6, 1e-12))
+    x, _ = cg(A, b, M=jacobi, rtol=tolerance, maxiter=2000)
+    p[index] = np.clip(x, 0.0, 1.0)
+    return p
+
+
 def _connected_to_evidence(graph: Graph, label: np.ndarray, anchors: np.ndarray) -> np.ndarray:
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -407,8 +440,13 @@ def segment(
     bg_w = np.where(negative, np.maximum(evidence.bg, 1.0), 0.0)
     click_fg, click_bg = _click_weights(evidence, fg_w, bg_w, overruled is not None)
     fg_w, bg_w = fg_w + click_fg, bg_w + click_bg
+    # Growth needs evidence: a Gaussian no prompt sees may be pushed out by its colour but pulled in
+    # only where the surface ties it to the prompt (a neighbour of the structure's colour, across a
+    # crease or a gap from it, is not the structure).
+    reach = (seen > 0.05 * settings.evidence_px) | (reach_probability(graph, positive, negative) >= settings.reach)
     for _ in range(2):
-        unary = data + settings.appearance * trust * _appearance(chroma, fg_w, bg_w, settings.bins) - prior
+        colour = _appearance(chroma, fg_w, bg_w, settings.bins)
+        unary = data + settings.appearance * trust * np.where(reach, colour, np.minimum(colour, 0.0)) - prior
         label = _connected_to_evidence(graph, _cut(graph, unary, evidence, settings.smoothness), positive)
         # GrabCut's second round: the colour models from the first labelling (weighted by how
         # much of each Gaussian is seen), the prompts' background kept.
