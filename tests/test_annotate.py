@@ -301,3 +301,36 @@ def test_orbit_phantom_label_from_a_sliver_covers_the_acl_from_every_side(tmp_pa
     assert np.mean(list(scores.values())) > 0.85
     pcl = sum(int((masks[f] & (labels[f] == 8)).sum()) for f in scores)
     assert pcl < 0.02 * sum(int(m.sum()) for m in masks.values()), "the label spilled onto the PCL"
+
+
+@pytest.mark.slow
+def test_similar_colours_orbit_one_sided_seed_keeps_precision_and_empty_frames_stay_empty(tmp_path):
+    """Issue 25: on the orbit with ``--tissue-colours similar`` (ligaments, synovium and fat pad a few
+    ΔE apart) and an ideal model of its GT surface, the label from the first sliver of the ACL (seen
+    from one side) keeps pixel precision ≥ 0.85 and recall ≥ 0.85 summed over the frames, and a frame
+    that does not show the ACL gets an empty mask."""
+    import importlib.util
+
+    from arthrosplat.ar.session import ArRun
+    from arthrosplat.evaluate.annotation import first_visible, pixel_scores
+    from arthrosplat.io import read_image
+    from arthrosplat.phantom import PhantomConfig, generate_or_reuse
+    from arthrosplat.run import RunPaths
+
+    spec = importlib.util.spec_from_file_location("annotation_bench", SCRIPTS / "annotation.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    phantom = tmp_path / "phantom"
+    generate_or_reuse(phantom, PhantomConfig(frames=30, width=160, height=128, fps=30 / 8.0, motion="orbit", seed=0,
+                                             tissue_colours="similar"))
+    bench.ideal_run(phantom, tmp_path / "run", 30000)
+    session = ArRun(RunPaths(tmp_path / "run"))
+    acl = {f: read_image(phantom / "gt" / "labels" / f"{f:06d}.png", grayscale=True) == 7
+           for f in map(int, session.trajectory[0])}
+    seed = first_visible(acl, 50)
+    masks = session.annotate_mask(seed, acl[seed])
+    scores = pixel_scores(masks, {f: m for f, m in acl.items() if f != seed}, "x", session.fov_mask)
+    assert scores["x_precision"] >= 0.85 and scores["x_recall"] >= 0.85, scores
+    empty = [f for f, m in acl.items() if not m.any()]
+    assert empty, "the orbit should look away from the ACL in some frame"
+    assert all(not masks[f].any() for f in empty), {f: int(masks[f].sum()) for f in empty}
