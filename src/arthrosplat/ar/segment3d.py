@@ -443,7 +443,11 @@ def segment(
     # Growth needs evidence: a Gaussian no prompt sees may be pushed out by its colour but pulled in
     # only where the surface ties it to the prompt (a neighbour of the structure's colour, across a
     # crease or a gap from it, is not the structure).
-    reach = (seen > 0.05 * settings.evidence_px) | (reach_probability(graph, positive, negative) >= settings.reach)
+    # The walk starts from the prompts' own evidence: an add click fixes its Gaussians in the label
+    # (and the graph carries it), but does not widen where colour may pull (measured on the orbit F:
+    # with the click's Gaussians as walk sources its one add click let the PCL back in, 0.81 → 0.72).
+    anchors = positive & ~evidence.hard_fg if (positive & ~evidence.hard_fg).any() else positive
+    reach = (seen > 0.05 * settings.evidence_px) | (reach_probability(graph, anchors, negative) >= settings.reach)
     for _ in range(2):
         colour = _appearance(chroma, fg_w, bg_w, settings.bins)
         unary = data + settings.appearance * trust * np.where(reach, colour, np.minimum(colour, 0.0)) - prior
