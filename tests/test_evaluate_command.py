@@ -24,6 +24,7 @@ EVERY_KEY = (
     "psnr_test", "ssim_test", "psnr_test_no_specular", "ssim_test_no_specular", "ate_mm", "rpe_mm",
     "measure_err_mm_mean", "measure_err_mm_std",
     "measure_err_mm_median", "measure_err_mm_p95", "annotation_miou", "baseline_miou", "scale",
+    "annotation_precision", "annotation_recall", "annotation_out_of_view_frames", "baseline_precision",
 )
 
 
