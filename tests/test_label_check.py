@@ -45,3 +45,18 @@ def test_the_suggested_click_is_the_least_sure_frame_that_shows_the_label():
     assert suggest_click_frame(rows)["frame"] == 5
     assert suggest_click_frame(rows[:1]) is None               # every shown frame is sure: no hint
     assert suggest_click_frame([]) is None
+
+
+def test_the_viewer_hint_reads_an_exported_labels_visibility(tmp_path):
+    import json
+
+    from arthrosplat.ar.label_check import exported_suggestion
+    from arthrosplat.viewer.overlay import click_hint
+
+    assert exported_suggestion(tmp_path / "none") is None
+    (tmp_path / "visibility.json").write_text(json.dumps(
+        [{"frame": 2, "visible_px": 50, "confidence": 0.4}, {"frame": 3, "visible_px": 70, "confidence": 0.95}]))
+    suggestion = exported_suggestion(tmp_path)
+    assert suggestion["frame"] == 2
+    assert click_hint("acl", suggestion, 3) == "acl: least sure on frame 2 (confidence 0.40): a click there helps most"
+    assert click_hint("acl", None, 3) is None
