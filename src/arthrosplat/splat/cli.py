@@ -39,6 +39,13 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     D = TrainDefault
     group = parser.add_argument_group("training (splat stage)")
     group.add_argument(
+        "--quality",
+        choices=("fast", "default", "high", "gpu"),
+        default=None,
+        help="preset of steps and Gaussian counts (splat/presets.py; time and PSNR of each in "
+        "docs/training.md); the options below override it; gpu = gsplat on CUDA, 30 000 steps (default: default)",
+    )
+    group.add_argument(
         "--iterations",
         type=int,
         default=D("iterations"),
@@ -47,9 +54,10 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--init",
-        choices=("depth", "sparse"),
+        choices=("depth", "dense", "sparse"),
         default=D("init"),
         help="initial Gaussians: depth = back-projected pseudo-depth maps (converges faster), "
+        "dense = one per 2x2 pixels of surface, deduplicated across keyframes (splat/dense_init.py), "
         "sparse = the SLAM map points (the paper) (default: %(default)s)",
     )
     group.add_argument(
@@ -57,7 +65,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=D("init_points"),
         metavar="N",
-        help="at most this many Gaussians from the depth initialisation (default: %(default)s)",
+        help="at most this many Gaussians from the depth or the dense initialisation (default: %(default)s; "
+        "dense: dense_init.max_points of the preset)",
     )
     group.add_argument(
         "--max-gaussians",
@@ -203,9 +212,9 @@ def train_config_from_args(args: argparse.Namespace) -> Any:
     from dataclasses import replace
 
     from arthrosplat.errors import ArthrosplatError
-    from arthrosplat.splat.train import TrainConfig
+    from arthrosplat.splat.presets import preset_config
 
-    conf = TrainConfig()
+    conf = preset_config(getattr(args, "quality", None) or "default")
     changes: dict[str, Any] = {}
     for option, name in (
         ("iterations", "iterations"),
@@ -236,6 +245,8 @@ def train_config_from_args(args: argparse.Namespace) -> Any:
         changes["losses"] = replace(changes.get("losses", conf.losses), opacity=args.opacity_weight)
     if given(getattr(args, "robust_percentile", None)) is not None:
         changes["losses"] = replace(changes.get("losses", conf.losses), robust_percentile=args.robust_percentile)
+    if given(getattr(args, "init_points", None)) is not None:
+        changes["dense_init"] = replace(conf.dense_init, max_points=args.init_points)
     if given(args.max_gaussians) is not None:
         changes["densify"] = replace(conf.densify, max_gaussians=args.max_gaussians)
     if given(getattr(args, "budget", None)) is not None:

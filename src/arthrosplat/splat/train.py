@@ -32,6 +32,7 @@ from arthrosplat.geometry import invert_pose
 from arthrosplat.io import jsonable, load_npy, read_json, remove_written, write_bytes_atomic, write_image, write_json
 from arthrosplat.run import RunPaths, lineage, run_stage, upstream_of
 from arthrosplat.splat.budget import BudgetStrategy, SceneSchedule, image_detail
+from arthrosplat.splat.dense_init import DenseInit
 from arthrosplat.splat.gaussians import (
     activated,
     estimate_point_normals,
@@ -70,7 +71,9 @@ class TrainConfig:
 
     Attributes:
         iterations: optimisation steps (one keyframe per step).
-        init: ``"depth"`` (back-projected pseudo-depth maps) or ``"sparse"`` (SLAM points, the paper).
+        init: ``"depth"`` (back-projected pseudo-depth maps), ``"dense"`` (pixel-aligned, deduplicated
+            by a ray test, ``dense_init``; ``splat/dense_init.py``) or ``"sparse"`` (SLAM points, the paper).
+        dense_init: the options of ``init == "dense"``.
         init_points: at most this many Gaussians are created by the depth initialisation.
         init_opacity: opacity of every initial Gaussian.
         min_confidence: depth pixels below this confidence are not used for initialisation.
@@ -110,8 +113,9 @@ class TrainConfig:
     """
 
     iterations: int = 1000
-    init: str = "depth"
+    init: str = "dense"
     init_points: int = 20_000
+    dense_init: DenseInit = field(default_factory=DenseInit)
     init_opacity: float = 0.5
     min_confidence: float = 0.3
     sh_degree: int = 1
@@ -155,8 +159,9 @@ class TrainConfig:
         """Raise ``ArthrosplatError`` for values (or a device) that cannot work."""
         if self.iterations < 1:
             raise ArthrosplatError(f"iterations (--iterations) must be ≥ 1, got {self.iterations}")
-        if self.init not in ("depth", "sparse"):
-            raise ArthrosplatError(f"init must be 'depth' or 'sparse', got {self.init!r}")
+        if self.init not in ("depth", "dense", "sparse"):
+            raise ArthrosplatError(f"init must be 'depth', 'dense' or 'sparse', got {self.init!r}")
+        self.dense_init.validate()
         if not 0 <= self.sh_degree <= 3:
             raise ArthrosplatError(f"sh_degree must be 0..3, got {self.sh_degree}")
         if not 0.0 < self.init_opacity < 1.0:
@@ -182,7 +187,7 @@ class TrainConfig:
                 raise ArthrosplatError(f"{name} must be at least 1, got {value}")
         from arthrosplat.resources import check_memory
 
-        most = max(self.init_points, self.densify.max_gaussians, self.budget.budget)
+        most = max(self.init_points, self.dense_init.max_points, self.densify.max_gaussians, self.budget.budget)
         check_memory(
             most * GAUSSIAN_TRAINING_BYTES,
             f"training up to {most:,} Gaussians",
@@ -209,8 +214,10 @@ class TrainConfig:
         budget = BudgetStrategy(**data.pop("budget", {}))
         scene_schedule = SceneSchedule(**data.pop("scene_schedule", {}))
         photometric_config = PhotometricConfig(**data.pop("photometric_config", {}))
+        dense = DenseInit(**data.pop("dense_init", {}))
         return cls(
             **data,
+            dense_init=dense,
             losses=losses,
             densify=densify,
             budget=budget,
@@ -442,6 +449,10 @@ def load_scene(paths: RunPaths, conf: TrainConfig, device: torch.device) -> Scen
 def initial_parameters(scene: Scene, conf: TrainConfig) -> torch.nn.ParameterDict:
     """Initial Gaussians from pseudo depth (``conf.init == "depth"``) or SLAM points (``"sparse"``)."""
     flat_log = flat_log_scale(scene, conf)
+    if conf.init == "dense":
+        from arthrosplat.splat.dense_init import dense_parameters
+
+        return dense_parameters(scene, conf, flat_log)
     if conf.init == "depth":
         K = scene.train[0].K.cpu().numpy().astype(np.float64)
         points, colors, normals = points_from_depth(
