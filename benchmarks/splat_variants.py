@@ -70,7 +70,8 @@ def copy_run(source: Path, target: Path) -> None:
     """The run folder without its splat results (ingest, slam, depth and their records)."""
     if target.exists():
         shutil.rmtree(target)
-    shutil.copytree(source, target, ignore=shutil.ignore_patterns("splat", "splat.ply", "points.ply", "summary.json"))
+    top = {"splat", "splat.ply", "points.ply", "summary.json", "photometric.json"}
+    shutil.copytree(source, target, ignore=lambda folder, names: [n for n in names if Path(folder) == source and n in top])
     record = target / "stages" / "splat.json"
     if record.exists():
         record.unlink()
@@ -85,6 +86,7 @@ def run_variant(args: argparse.Namespace, run: Path, name: str, spec: str) -> di
     child = subprocess.run(command, capture_output=True, text=True, env={**os.environ, "TQDM_DISABLE": "1"})
     lines = [line for line in child.stdout.splitlines() if line.startswith("RESULT ")]
     if child.returncode != 0 or not lines:
+        print(f"{run.name} {name}: failed\n{child.stderr[-2000:]}", file=sys.stderr)
         return {"spec": spec, "error": child.stderr[-2000:]}
     result = json.loads(lines[-1][len("RESULT "):])
     result.update(spec=spec, wall_s=round(time.time() - started, 1), load_average=os.getloadavg()[0])

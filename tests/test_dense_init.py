@@ -172,3 +172,18 @@ def test_reconstruct_takes_the_quality_flag():
     from arthrosplat.splat.cli import train_config_from_args
 
     assert train_config_from_args(args).iterations == parse(["--quality", "fast"]).iterations
+
+
+def test_colours_are_cell_means_averaged_over_the_keyframes_that_see_them():
+    from arthrosplat.splat.dense_init import cell_colours
+
+    checker = np.zeros((H, W, 3), dtype=np.uint8)
+    checker[::2, ::2] = checker[1::2, 1::2] = 255  # 1-px texture: a 2-px cell's mean is mid grey
+    np.testing.assert_allclose(cell_colours(checker, 2)[10:-10, 10:-10], 0.5, atol=1e-9)
+    depth, confidence, normals, _ = plane(2.0)
+    bright, dark = np.full((H, W, 3), 200, np.uint8), np.full((H, W, 3), 100, np.uint8)
+    both = run([depth, depth], [confidence] * 2, [normals] * 2, [bright, dark], [np.eye(4), np.eye(4)])
+    np.testing.assert_allclose(both.colors, 150 / 255.0, atol=1e-9)  # the scope's light differs per frame
+    own = run([depth, depth], [confidence] * 2, [normals] * 2, [bright, dark], [np.eye(4), np.eye(4)],
+              DenseInit(use_sparse=False, average_colours=False))
+    np.testing.assert_allclose(own.colors, 200 / 255.0, atol=1e-9)

@@ -53,13 +53,16 @@ class DenseInit:
             cell (same surface) — the ray test that deduplicates keyframes.
         scale_factor: in-plane standard deviation of a Gaussian in units of its cell's footprint.
         use_sparse: keep the SLAM map points that agree with the pseudo depth first.
+        average_colours: colour each Gaussian with the mean over the keyframes that see it
+            (:func:`seen_colours`) instead of its own keyframe's cell colour.
     """
 
     stride: int = 2
     max_points: int = 60_000
     depth_tolerance: float = 0.05
-    scale_factor: float = 0.7
+    scale_factor: float = 1.0
     use_sparse: bool = True
+    average_colours: bool = True
 
     def validate(self) -> None:
         """Raise ``ArthrosplatError`` for values that cannot work."""
@@ -102,6 +105,46 @@ def _project(points: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray) -> tupl
     u = K[0, 0] * cam[:, 0] / safe + K[0, 2]
     v = K[1, 1] * cam[:, 1] / safe + K[1, 2]
     return np.floor(u).astype(np.int64), np.floor(v).astype(np.int64), z
+
+
+def cell_colours(image: np.ndarray, stride: int) -> np.ndarray:
+    """``[H, W, 3]`` float 0..1: each pixel's colour averaged over the ``stride × stride`` box around it.
+
+    A Gaussian stands for its whole cell, so it takes the cell's mean colour, not one pixel's
+    (sampling one pixel in ``stride`` aliases 1–3 px texture)."""
+    from scipy.ndimage import uniform_filter
+
+    rgb = np.asarray(image, dtype=np.float64) / 255.0
+    return uniform_filter(rgb, size=(stride, stride, 1), mode="nearest") if stride > 1 else rgb
+
+
+def seen_colours(
+    points: np.ndarray,
+    colours: np.ndarray,
+    images: list[np.ndarray],
+    depths: list[np.ndarray],
+    K: np.ndarray,
+    T_world_cam: np.ndarray,
+    stride: int,
+    tolerance: float,
+) -> np.ndarray:
+    """``[N, 3]`` colour of each point averaged over every keyframe that sees it (the ray test), its own included.
+
+    The scope's light moves with the camera, so one keyframe's colour carries that frame's
+    vignetting and fall-off; the mean over the keyframes that see a point is closer to the
+    evenly lit colour the photometric model starts from. ``colours [N, 3]`` are the fallback
+    (a point no keyframe sees at its depth keeps its own)."""
+    total = np.zeros((len(points), 3))
+    count = np.zeros(len(points))
+    for image, depth, T in zip(images, depths, T_world_cam):
+        H, W = depth.shape
+        col, row, z = _project(points, T, K)
+        inside = np.nonzero((z > 0) & (col >= 0) & (col < W) & (row >= 0) & (row < H))[0]
+        surface = depth[row[inside], col[inside]].astype(np.float64)
+        same = inside[(surface > 0) & (np.abs(z[inside] - surface) <= tolerance * surface)]
+        total[same] += cell_colours(image, stride)[row[same], col[same]]
+        count[same] += 1
+    return np.where(count[:, None] > 0, total / np.maximum(count, 1)[:, None], colours)
 
 
 def covered_cells(
@@ -200,7 +243,7 @@ def _dense_pass(
         cam = np.stack([(cols + 0.5 - K[0, 2]) / K[0, 0] * z, (rows + 0.5 - K[1, 2]) / K[1, 1] * z, z], axis=1)
         parts_p.append(cam @ T[:3, :3].T + T[:3, 3])
         parts_n.append(normal_map[rows, cols].astype(np.float64) @ T[:3, :3].T)
-        parts_c.append(image[rows, cols].astype(np.float64) / 255.0)
+        parts_c.append(cell_colours(image, stride)[rows, cols])
         parts_s.append(conf.scale_factor * z * stride / focal)
         parts_src.append(np.full(len(rows), k, dtype=np.int64))
     if not parts_p:
@@ -273,6 +316,10 @@ def dense_points(
                 conf,
             )
         result = _dense_pass(depths, usable, normals_cam, images, K, T_world_cam, stride, conf, sparse)
+        if conf.average_colours:
+            result.colors = seen_colours(
+                result.points, result.colors, images, depths, K, T_world_cam, stride, conf.depth_tolerance
+            )
         if len(result) <= conf.max_points or stride >= limit:
             break
         log.info(
