@@ -71,7 +71,8 @@ def copy_run(source: Path, target: Path) -> None:
     if target.exists():
         shutil.rmtree(target)
     top = {"splat", "splat.ply", "points.ply", "summary.json", "photometric.json"}
-    shutil.copytree(source, target, ignore=lambda folder, names: [n for n in names if Path(folder) == source and n in top])
+    shutil.copytree(source, target,
+                    ignore=lambda folder, names: [n for n in names if Path(folder) == source and n in top])
     record = target / "stages" / "splat.json"
     if record.exists():
         record.unlink()

@@ -110,11 +110,13 @@ def test_sparse_points_that_agree_with_the_depth_are_kept_and_cover_their_cells(
     off_surface = np.array([[0.0, 0.1, 1.0]])  # disagrees with the pseudo depth: dropped
     colours = np.array([[10, 20, 30], [10, 20, 30], [0, 0, 0]], dtype=np.uint8)
     alone = run([depth], [confidence], [normals], [image], [np.eye(4)])
-    result = run([depth], [confidence], [normals], [image], [np.eye(4)], DenseInit(use_sparse=True),
-                 sparse_points=np.concatenate([on_surface, off_surface]), sparse_colors=colours)
+    sparse = {"sparse_points": np.concatenate([on_surface, off_surface]), "sparse_colors": colours}
+    result = run([depth], [confidence], [normals], [image], [np.eye(4)], DenseInit(average_colours=False), **sparse)
     assert int((result.source == -1).sum()) == 2
     assert len(result) == len(alone)  # each kept map point replaces the pixel Gaussian of its cell
     np.testing.assert_allclose(result.colors[result.source == -1], [[10 / 255, 20 / 255, 30 / 255]] * 2)
+    averaged = run([depth], [confidence], [normals], [image], [np.eye(4)], DenseInit(), **sparse)
+    np.testing.assert_allclose(averaged.colors, 200 / 255.0)  # map points, too, take the keyframes' colour
 
 
 def test_no_confident_depth_is_refused():
