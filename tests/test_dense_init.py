@@ -141,10 +141,9 @@ def test_quality_presets_resolve_and_single_options_override_them():
 
     default = parse([])
     assert default == parse(["--quality", "default"]) == TrainConfig()
-    assert default.init == "dense"
     fast, high = parse(["--quality", "fast"]), parse(["--quality", "high"])
     assert fast.iterations < default.iterations < high.iterations
-    assert fast.dense_init.stride > default.dense_init.stride
+    assert (default.init, high.init) == ("depth", "dense")
     assert high.dense_init.max_points > default.dense_init.max_points
     assert high.densify.max_gaussians > default.densify.max_gaussians
     # The individual flags win over the preset.

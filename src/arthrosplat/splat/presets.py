@@ -20,24 +20,27 @@ QUALITY_PRESETS = ("fast", "default", "high", "gpu")
 def preset_changes(name: str) -> dict[str, Any]:
     """The ``TrainConfig`` fields a preset sets (nested dataclasses as field → changes), ``{}`` for ``default``.
 
-    - ``fast``: half the steps, a coarser dense grid (one Gaussian per 3×3 pixels) and a lower cap.
+    - ``fast``: half the steps (the same schedule fractions: coarse-to-fine, densification).
     - ``default``: ``TrainConfig()`` as it is.
-    - ``high``: three times the steps, one Gaussian per 2×2 pixels up to 120 000, growth to 150 000.
-    - ``gpu``: gsplat on CUDA, 30 000 steps (3DGS's schedule), SH degree 3, one Gaussian per pixel
-      up to 500 000, growth to 1 000 000.
+    - ``high``: three times the steps, the dense initialisation (one Gaussian per 2×2 pixels up to
+      120 000, ``splat/dense_init.py``), growth to 150 000.
+    - ``gpu``: gsplat on CUDA, 30 000 steps (3DGS's schedule), SH degree 3, the dense
+      initialisation at one Gaussian per pixel up to 500 000, growth to 1 000 000.
     """
     if name == "default":
         return {}
     if name == "fast":
-        return {"iterations": 500, "dense_init": {"stride": 3, "max_points": 30_000}}
+        return {"iterations": 500}
     if name == "high":
         return {
+            "init": "dense",
             "iterations": 3000,
             "dense_init": {"stride": 2, "max_points": 120_000},
             "densify": {"max_gaussians": 150_000},
         }
     if name == "gpu":
         return {
+            "init": "dense",
             "iterations": 30_000,
             "device": "cuda",
             "backend": "gsplat",

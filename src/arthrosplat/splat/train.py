@@ -113,7 +113,7 @@ class TrainConfig:
     """
 
     iterations: int = 1000
-    init: str = "dense"
+    init: str = "depth"
     init_points: int = 20_000
     dense_init: DenseInit = field(default_factory=DenseInit)
     init_opacity: float = 0.5
