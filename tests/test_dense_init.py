@@ -188,3 +188,22 @@ def test_colours_are_cell_means_averaged_over_the_keyframes_that_see_them():
     own = run([depth, depth], [confidence] * 2, [normals] * 2, [bright, dark], [np.eye(4), np.eye(4)],
               DenseInit(use_sparse=False, average_colours=False))
     np.testing.assert_allclose(own.colors, 200 / 255.0, atol=1e-9)
+
+
+def test_dense_initialisation_trains_on_a_synthetic_scene():
+    import torch
+
+    from arthrosplat.splat.train import evaluate_views, flat_log_scale, initial_parameters, train
+    from test_train import small_config, synthetic_scene
+
+    scene = synthetic_scene()
+    conf = small_config(init="dense", iterations=60, dense_init=DenseInit(stride=2, max_points=1500))
+    start = initial_parameters(scene, conf)
+    assert 0 < len(start["means"]) <= 1500
+    # Scales follow the footprint at depth ≈ 3 (f = 45): stride × z / f, log-normal around it.
+    np.testing.assert_allclose(np.exp(start["scales"][:, 0].detach().numpy()).mean(), 2 * 3.0 / 45.0, rtol=0.15)
+    flat = flat_log_scale(scene, conf)
+    before = evaluate_views(start, scene.held_keyframes, conf, flat)
+    params, _ = train(scene, conf, torch.device("cpu"))
+    after = evaluate_views(params, scene.held_keyframes, conf, flat)
+    assert after["psnr"] > before["psnr"] + 2.0
