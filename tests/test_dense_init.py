@@ -143,7 +143,8 @@ def test_quality_presets_resolve_and_single_options_override_them():
     assert default == parse(["--quality", "default"]) == TrainConfig()
     fast, high = parse(["--quality", "fast"]), parse(["--quality", "high"])
     assert fast.iterations < default.iterations < high.iterations
-    assert (default.init, high.init) == ("depth", "dense")
+    assert (default.init, fast.init, high.init) == ("depth", "dense", "dense")
+    assert fast.dense_init.stride > high.dense_init.stride
     assert high.dense_init.max_points > default.dense_init.max_points
     assert high.densify.max_gaussians > default.densify.max_gaussians
     # The individual flags win over the preset.

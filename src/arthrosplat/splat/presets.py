@@ -20,7 +20,9 @@ QUALITY_PRESETS = ("fast", "default", "high", "gpu")
 def preset_changes(name: str) -> dict[str, Any]:
     """The ``TrainConfig`` fields a preset sets (nested dataclasses as field → changes), ``{}`` for ``default``.
 
-    - ``fast``: half the steps (the same schedule fractions: coarse-to-fine, densification).
+    - ``fast``: half the steps (the same schedule fractions: coarse-to-fine, densification),
+      starting from the dense initialisation at one Gaussian per 3×3 pixels (≤ 30 000): with
+      few steps densification has no time to grow a thin start (measured, ``docs/training.md``).
     - ``default``: ``TrainConfig()`` as it is.
     - ``high``: three times the steps, the dense initialisation (one Gaussian per 2×2 pixels up to
       120 000, ``splat/dense_init.py``), growth to 150 000.
@@ -30,7 +32,7 @@ def preset_changes(name: str) -> dict[str, Any]:
     if name == "default":
         return {}
     if name == "fast":
-        return {"iterations": 500}
+        return {"iterations": 500, "init": "dense", "dense_init": {"stride": 3, "max_points": 30_000}}
     if name == "high":
         return {
             "init": "dense",
