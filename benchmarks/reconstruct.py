@@ -77,15 +77,18 @@ def machine() -> dict:
 def run_one(args: argparse.Namespace) -> None:
     """Child process: one reconstruct of ``--one`` (a video or a frame folder) with ``--camera``;
     prints a JSON line with the summary, the training curve, CPU time and peak RSS."""
+    from dataclasses import replace
+
     from arthrosplat.depth.stage import DepthConfig
     from arthrosplat.errors import ArthrosplatError
     from arthrosplat.ingest.stage import IngestConfig
     from arthrosplat.pipeline import reconstruct
     from arthrosplat.run import RunPaths
     from arthrosplat.slam.config import SlamConfig
-    from arthrosplat.splat.train import TrainConfig
+    from arthrosplat.splat.presets import preset_config
 
-    conf = TrainConfig() if args.iterations is None else TrainConfig(iterations=args.iterations)
+    conf = preset_config(args.quality)
+    conf = conf if args.iterations is None else replace(conf, iterations=args.iterations)
     curve = TrainingCurve(conf.iterations, heldout_scores(conf), args.curve_points)
     cpu_started = time.process_time()
     try:
@@ -113,6 +116,7 @@ def reconstruct_in_child(args: argparse.Namespace, source: Path, camera: Path, r
         command += ["--fps", str(fps)]
     if args.iterations is not None:
         command += ["--iterations", str(args.iterations)]
+    command += ["--quality", args.quality]
     started = time.time()
     child = subprocess.run(command, capture_output=True, text=True, env={**os.environ, "TQDM_DISABLE": "1"})
     wall = time.time() - started
@@ -217,6 +221,8 @@ def main() -> int:
     parser.add_argument("--height", type=int, default=320, help="phantom height (default 320)")
     parser.add_argument("--work", default="bench-out/reconstruct", help="folder for phantoms and runs")
     parser.add_argument("--iterations", type=int, default=None, help="training iterations (default: TrainConfig's)")
+    parser.add_argument("--quality", default="default", choices=("fast", "default", "high", "gpu"),
+                        help="the splat stage's preset (splat/presets.py; --iterations overrides its steps)")
     parser.add_argument("--ablation", action="store_true", help="also run the loss / initialisation ablation")
     parser.add_argument("--curve-points", type=int, default=8, help="points of the PSNR-vs-CPU curve (default 8)")
     parser.add_argument("--real", type=Path, default=None,
@@ -235,7 +241,7 @@ def main() -> int:
         return 0
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
-    results = {"machine": machine(), "frames": args.frames, "resolution": [args.width, args.height],
+    results = {"machine": machine(), "quality": args.quality, "frames": args.frames, "resolution": [args.width, args.height],
                "texture": args.texture, "load_average_start": os.getloadavg(), "motions": {}}
     first_run = first_source = None
     tag = "" if args.texture == "none" else f"-{args.texture}"
