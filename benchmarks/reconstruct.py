@@ -241,8 +241,8 @@ def main() -> int:
         return 0
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
-    results = {"machine": machine(), "quality": args.quality, "frames": args.frames, "resolution": [args.width, args.height],
-               "texture": args.texture, "load_average_start": os.getloadavg(), "motions": {}}
+    results = {"machine": machine(), "frames": args.frames, "resolution": [args.width, args.height],
+               "texture": args.texture, "quality": args.quality, "load_average_start": os.getloadavg(), "motions": {}}
     first_run = first_source = None
     tag = "" if args.texture == "none" else f"-{args.texture}"
     for motion in [m.strip() for m in args.motions.split(",") if m.strip()]:
