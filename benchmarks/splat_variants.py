@@ -4,8 +4,8 @@
         --variant NAME=PRESET[+JSON] [--variant ...] --json OUT.json [--curve-points 8] [--work DIR]
         [--parallel 2]
 
-Each variant is a quality preset (``splat/presets.py``: fast, default, high; ``old`` = the
-defaults before issue 27: ``--init depth``) plus optional ``TrainConfig`` field changes as JSON
+Each variant is a quality preset (``splat/presets.py``: fast, default, high; ``old`` = ``--init depth``,
+the default, whatever the preset's init) plus optional ``TrainConfig`` field changes as JSON
 (nested dataclasses as objects), e.g. ``dense=default+{"iterations": 1500}``. For every run and
 variant the run's ingest, slam and depth results are copied into ``--work`` and the splat stage
 is retrained from scratch in a child process with ``_common.TrainingCurve`` (held-out PSNR/SSIM
@@ -30,11 +30,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from _common import TrainingCurve, heldout_scores, plot_curves  # noqa: E402
 
-OLD = {"init": "depth"}  # the default before issue 27 (everything else equal)
+OLD = {"init": "depth"}  # the default initialisation (the dense one was measured against it)
 
 
 def variant_config(spec: str):
-    """``PRESET[+JSON]`` → a ``TrainConfig`` (``old`` = the pre-issue-27 default)."""
+    """``PRESET[+JSON]`` → a ``TrainConfig`` (``old`` = the default with ``--init depth``)."""
     from dataclasses import replace
 
     from arthrosplat.splat.presets import preset_config

@@ -14,13 +14,16 @@ surface already covered by an earlier keyframe (or by a SLAM map point) is not c
    when one lands in it at the depth the keyframe sees there (within the tolerance, so a
    surface behind or in front does not count). Each confident (``confidence ≥
    min_confidence``), in-FOV, uncovered cell gets one Gaussian at its centre pixel's
-   back-projected depth: colour of the pixel, rotation from the pseudo normal, in-plane scale
+   back-projected depth: colour the cell's mean, averaged over every keyframe that sees the
+   Gaussian at its depth (:func:`seen_colours`), rotation from the pseudo normal, in-plane scale
    ``scale_factor`` × the cell's footprint.
 3. When the result would exceed ``max_points`` the pass is repeated with a stride one pixel
    larger (the cover of a coarser grid), so the count is bounded without holes.
 
-Training then refines these Gaussians instead of growing them from a thin start
-(``docs/training.md``, "Dense initialisation"). Everything is deterministic (no random choice).
+Training then refines these Gaussians instead of growing them from a thin start. Measured
+(``docs/training.md``, "Fidelity (issue 27)"): higher held-out SSIM, lower PSNR than ``depth`` at
+1000 steps, so it is the start of the ``fast``, ``high`` and ``gpu`` presets, not the default.
+Everything is deterministic (no random choice).
 """
 
 from __future__ import annotations
