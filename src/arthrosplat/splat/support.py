@@ -36,7 +36,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-import torch.nn.functional as F
+
+from arthrosplat.splat.visibility import nearest_valid_3x3, project_centres
 
 
 @dataclass(frozen=True)
@@ -77,12 +78,6 @@ class Support:
         return (self.supported == 0) & (self.observed > 0)
 
 
-def _nearest3(depth: torch.Tensor) -> torch.Tensor:
-    """``[H, W]``: the smallest valid (> 0) depth of the 3×3 pixels around each pixel (inf where none)."""
-    negated = torch.where(depth > 0, -depth, torch.full_like(depth, -torch.inf))
-    return -F.max_pool2d(negated[None, None], 3, stride=1, padding=1)[0, 0]
-
-
 def support(
     means: torch.Tensor,
     views: list[SupportView],
@@ -101,19 +96,11 @@ def support(
     hidden = torch.zeros_like(observed)
     through = torch.zeros_like(observed)
     for view in views:
-        cam = means @ view.viewmat[:3, :3].T + view.viewmat[:3, 3]
-        z = cam[:, 2]
-        height, width = view.rendered.shape
-        front = z > 1e-9
-        zs = torch.where(front, z, torch.ones_like(z))
-        u = torch.floor(view.K[0, 0] * cam[:, 0] / zs + view.K[0, 2]).long()
-        v = torch.floor(view.K[1, 1] * cam[:, 1] / zs + view.K[1, 2]).long()
-        inside = front & (u >= 0) & (u < width) & (v >= 0) & (v < height)
-        u, v = u.clamp(0, width - 1), v.clamp(0, height - 1)
+        z, u, v, inside = project_centres(means, view.viewmat, view.K, view.rendered.shape)
         rendered = view.rendered[v, u]
         looks = inside & (view.mask[v, u] > 0.5) & (view.alpha[v, u] >= min_alpha) & (rendered > 0)
         pseudo = torch.where(view.mask > 0.5, view.pseudo, torch.zeros_like(view.pseudo))
-        nearest = _nearest3(pseudo)[v, u]
+        nearest = nearest_valid_3x3(pseudo)[v, u]
         seen_through = looks & (pseudo[v, u] > 0) & torch.isfinite(nearest) & (z < (1 - rel_tol) * nearest)
         behind = looks & (z > (1 + hidden_tol) * rendered)
         observed += looks.int()

@@ -46,21 +46,38 @@ def floaters(means: torch.Tensor, views: list[DepthView], rel_tol: float = 0.1, 
     through = torch.zeros(n, dtype=torch.int32, device=means.device)
     surface = torch.zeros(n, dtype=torch.int32, device=means.device)
     for view in views:
-        cam = means @ view.viewmat[:3, :3].T + view.viewmat[:3, 3]
-        z = cam[:, 2]
-        height, width = view.depth.shape
-        front = z > 1e-9
-        zs = torch.where(front, z, torch.ones_like(z))
-        u = torch.floor(view.K[0, 0] * cam[:, 0] / zs + view.K[0, 2]).long()
-        v = torch.floor(view.K[1, 1] * cam[:, 1] / zs + view.K[1, 2]).long()
-        inside = front & (u >= 0) & (u < width) & (v >= 0) & (v < height)
-        u, v = u.clamp(0, width - 1), v.clamp(0, height - 1)
+        z, u, v, inside = project_centres(means, view.viewmat, view.K, view.depth.shape)
         depth = torch.where(view.mask > 0.5, view.depth, torch.zeros_like(view.depth))
-        nearest = -F.max_pool2d(
-            torch.where(depth > 0, -depth, torch.full_like(depth, -torch.inf))[None, None], 3, stride=1, padding=1
-        )[0, 0]
+        nearest = nearest_valid_3x3(depth)
         d = depth[v, u]
         valid = inside & (d > 0)
         through += (valid & torch.isfinite(nearest[v, u]) & (z < (1 - rel_tol) * nearest[v, u])).int()
         surface += (valid & ((z - d).abs() <= rel_tol * d)).int()
     return (through >= min_views) & (through > surface)
+
+
+def project_centres(
+    means: torch.Tensor, viewmat: torch.Tensor, K: torch.Tensor, shape: tuple[int, ...]
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Project centres ``means [N, 3]`` (world) through ``viewmat [4, 4]`` (world→camera) and
+    ``K [3, 3]`` into an image of ``shape`` ``(H, W)`` (OpenCV axes, pixel centres at +0.5).
+
+    Returns ``z [N]`` (camera depth), the pixel ``u [N]``, ``v [N]`` (int64, clamped into the
+    image) and ``inside [N]`` bool (in front of the camera and on the image before clamping).
+    """
+    cam = means @ viewmat[:3, :3].T + viewmat[:3, 3]
+    z = cam[:, 2]
+    height, width = shape[0], shape[1]
+    front = z > 1e-9
+    zs = torch.where(front, z, torch.ones_like(z))
+    u = torch.floor(K[0, 0] * cam[:, 0] / zs + K[0, 2]).long()
+    v = torch.floor(K[1, 1] * cam[:, 1] / zs + K[1, 2]).long()
+    inside = front & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    return z, u.clamp(0, width - 1), v.clamp(0, height - 1), inside
+
+
+def nearest_valid_3x3(depth: torch.Tensor) -> torch.Tensor:
+    """``[H, W]``: the smallest valid (> 0) depth of the 3×3 pixels around each pixel of
+    ``depth [H, W]`` (inf where none is valid)."""
+    negated = torch.where(depth > 0, -depth, torch.full_like(depth, -torch.inf))
+    return -F.max_pool2d(negated[None, None], 3, stride=1, padding=1)[0, 0]
