@@ -29,8 +29,9 @@ Everything is deterministic (no random choice).
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -38,10 +39,20 @@ import torch
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose
 
-if TYPE_CHECKING:
-    from arthrosplat.splat.train import Scene, TrainConfig
-
 log = logging.getLogger(__name__)
+
+
+class KeyframeView(Protocol):
+    """What the dense initialisation reads of a training keyframe (``splat.train.View``): image
+    ``[H, W, 3]`` float 0..1, mask ``[H, W]`` (1 inside the FOV), ``K [3, 3]``, viewmat ``[4, 4]``
+    world→camera, and its pseudo ``(depth, confidence, normals)``."""
+
+    image: torch.Tensor
+    mask: torch.Tensor
+    K: torch.Tensor
+    viewmat: torch.Tensor
+
+    def pseudo_depth(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]: ...
 
 
 @dataclass(frozen=True)
@@ -348,14 +359,24 @@ def dense_points(
     return result
 
 
-def dense_parameters(scene: Scene, conf: TrainConfig, flat_log_scale: float | None) -> torch.nn.ParameterDict:
-    """The raw Gaussian parameters of ``--init dense`` for the training keyframes of ``scene``.
+def dense_parameters(
+    views: Sequence[KeyframeView],
+    sparse_points: np.ndarray,
+    sparse_colors: np.ndarray,
+    conf: DenseInit,
+    *,
+    min_confidence: float,
+    sh_degree: int,
+    opacity: float,
+    flat_log_scale: float | None,
+) -> torch.nn.ParameterDict:
+    """The raw Gaussian parameters of ``--init dense`` for the training keyframes ``views``
+    (``sparse_points [P, 3]`` world, ``sparse_colors [P, 3]`` uint8: the SLAM map).
 
     Scales: ``DensePoints.scales`` in-plane (x, y); z the same, or the flat constant with surfels.
     """
     from arthrosplat.splat.gaussians import make_parameters, quats_from_normals
 
-    views = scene.train
     depth_maps = [v.pseudo_depth() for v in views]
     result = dense_points(
         [d.cpu().numpy() for d, _, _ in depth_maps],
@@ -365,17 +386,17 @@ def dense_parameters(scene: Scene, conf: TrainConfig, flat_log_scale: float | No
         views[0].mask.cpu().numpy() > 0.5,
         views[0].K.cpu().numpy().astype(np.float64),
         np.stack([invert_pose(v.viewmat.cpu().numpy().astype(np.float64)) for v in views]),
-        conf.dense_init,
-        min_confidence=conf.min_confidence,
-        sparse_points=scene.sparse_points,
-        sparse_colors=scene.sparse_colors,
+        conf,
+        min_confidence=min_confidence,
+        sparse_points=sparse_points,
+        sparse_colors=sparse_colors,
     )
     return make_parameters(
         result.points,
         result.colors,
         result.scales,
         quats_from_normals(result.normals),
-        sh_degree=conf.sh_degree,
-        opacity=conf.init_opacity,
+        sh_degree=sh_degree,
+        opacity=opacity,
         flat_log_scale=flat_log_scale,
     )

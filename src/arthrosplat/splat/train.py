@@ -455,7 +455,16 @@ def initial_parameters(scene: Scene, conf: TrainConfig) -> torch.nn.ParameterDic
     if conf.init == "dense":
         from arthrosplat.splat.dense_init import dense_parameters
 
-        return dense_parameters(scene, conf, flat_log)
+        return dense_parameters(
+            scene.train,
+            scene.sparse_points,
+            scene.sparse_colors,
+            conf.dense_init,
+            min_confidence=conf.min_confidence,
+            sh_degree=conf.sh_degree,
+            opacity=conf.init_opacity,
+            flat_log_scale=flat_log,
+        )
     if conf.init == "depth":
         K = scene.train[0].K.cpu().numpy().astype(np.float64)
         points, colors, normals = points_from_depth(
