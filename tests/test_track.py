@@ -222,8 +222,20 @@ def test_warped_render_matches_a_render_at_the_new_pose(tmp_path):
 
 # --- end to end on a tiny phantom ------------------------------------------------------------------
 
-TINY = ("--long-side", "0", "--estimator", "stereo", "--iterations", "60", "--init-points", "500",
-        "--max-gaussians", "3000", "--checkpoint-every", "30")
+TINY = (
+    "--long-side",
+    "0",
+    "--estimator",
+    "stereo",
+    "--iterations",
+    "60",
+    "--init-points",
+    "500",
+    "--max-gaussians",
+    "3000",
+    "--checkpoint-every",
+    "30",
+)
 ACL = 7
 
 
@@ -246,18 +258,35 @@ def tracked_world(tmp_path_factory):
     root = tmp_path_factory.mktemp("track")
     first, second = root / "first", root / "second"
     generate(first, PhantomConfig(frames=32, width=192, height=160))
-    generate(second, PhantomConfig(frames=24, width=192, height=160, motion="pivot", seed=3, instruments=True,
-                                   speculars=True))
+    generate(
+        second,
+        PhantomConfig(frames=24, width=192, height=160, motion="pivot", seed=3, instruments=True, speculars=True),
+    )
     run = root / "run"
     assert _cli("reconstruct", first / "video.mp4", "--out", run, *TINY) == 0
     shutil.copytree(run, root / "unlabelled", symlinks=True)
     mask = read_image(first / "gt" / "labels" / "000012.png", unchanged=True) == ACL
     write_image(root / "acl.png", mask.astype(np.uint8) * 255)
-    assert _cli("annotate", run, "--frame", 12, "--mask", root / "acl.png", "--name", "acl", "--no-video",
-                "--no-refine-edges") == 0
+    assert (
+        _cli(
+            "annotate",
+            run,
+            "--frame",
+            12,
+            "--mask",
+            root / "acl.png",
+            "--name",
+            "acl",
+            "--no-video",
+            "--no-refine-edges",
+        )
+        == 0
+    )
     rows, cols = np.nonzero(mask)
-    assert _cli("landmark", run, "--frame", 12, "--at", f"{cols.mean() + 0.5},{rows.mean() + 0.5}",
-                "--name", "acl_centre") == 0
+    assert (
+        _cli("landmark", run, "--frame", 12, "--at", f"{cols.mean() + 0.5},{rows.mean() + 0.5}", "--name", "acl_centre")
+        == 0
+    )
     return {"root": root, "run": run, "first": first, "second": second, "unlabelled": root / "unlabelled"}
 
 
@@ -440,3 +469,82 @@ def test_the_render_process_renders_what_the_renderer_does(tmp_path):
     finally:
         worker.close()
     assert worker.process.returncode == 0
+
+
+def _far_or_near_model(depth: float):
+    """A two-keyframe map (keyframes 1 unit apart) of points at ``depth`` units, seen by keyframe 0
+    exactly as the test frame sees them: the same image and pixels whatever ``depth`` is."""
+    from arthrosplat.slam.relocalise import describe, grid_points
+    from arthrosplat.slam.tracking import normalise_illumination, to_gray
+    from arthrosplat.track.model import TrackModel
+
+    w, h = 192, 160
+    cam = Camera(width=w, height=h, fx=150.0, fy=150.0, cx=w / 2, cy=h / 2)
+    rng = np.random.default_rng(7)
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (h, w)).astype(np.float32), (0, 0), 1.5)
+    texture = cv2.normalize(texture, None, 20, 235, cv2.NORM_MINMAX).astype(np.uint8)
+    image = np.repeat(texture[..., None], 3, axis=2)
+    fov = np.ones((h, w), dtype=bool)
+    gray = normalise_illumination(to_gray(image), fov)
+    uv = grid_points(fov, 6)
+    rays = np.column_stack([(uv[:, 0] - cam.cx) / cam.fx, (uv[:, 1] - cam.cy) / cam.fy, np.ones(len(uv))])
+    points = rays * (depth * rng.uniform(0.9, 1.1, len(uv)))[:, None]  # keyframe 0 is the world frame
+    kf_T = np.stack([np.eye(4), np.eye(4)])
+    kf_T[1, 0, 3] = 1.0
+    ids = np.arange(len(uv), dtype=np.int64)
+    model = TrackModel(
+        paths=None,  # type: ignore[arg-type]
+        camera=cam,
+        fov=fov,
+        points=points,
+        kf_indices=np.array([0, 1]),
+        kf_T_world_cam=kf_T,
+        kf_gray=np.stack([gray, gray]),
+        kf_obs=[(ids, uv), (ids[:0], uv[:0])],
+        database=describe(gray, uv, 8.0),
+        database_points=ids,
+        gaussians=None,
+        labels=[],
+        landmarks=[],
+        measurements=[],
+        unit="arbitrary",
+        native=cam,
+        undistorted=False,
+    )
+    return model, image
+
+
+def test_a_pose_the_map_cannot_pin_down_is_lost_not_guessed():
+    """Issue 28: the same frame, the same matches — against a map whose points lie 4 keyframe
+    spacings away the pose is found; against one whose points lie 5000 spacings away (the position
+    is then free along the lateral-shift / rotation ambiguity, although every match fits to a
+    pixel) the frame is ``lost``. The old tracker called both ``relocalised``."""
+    from arthrosplat.track.localise import LOST, RELOCALISED, Localiser
+
+    near, image = _far_or_near_model(4.0)
+    result = Localiser(near).process(image)
+    assert result.status == RELOCALISED
+    assert result.T_world_cam is not None and np.abs(result.T_world_cam[:3, 3]).max() < 1e-2
+    assert result.position_sigma < 0.05
+
+    far, image = _far_or_near_model(5000.0)
+    result = Localiser(far).process(image)
+    assert result.status == LOST and result.T_world_cam is None
+    assert result.position_sigma > 1.0
+
+
+def test_position_sigma_grows_with_depth_and_noise():
+    from arthrosplat.track.confidence import position_sigma
+
+    rng = np.random.default_rng(3)
+    K = np.array([[150.0, 0, 96], [0, 150.0, 80], [0, 0, 1]])
+    rays = np.column_stack([rng.uniform(-0.6, 0.6, (200, 2)), np.ones(200)])
+    sig = []
+    for depth in (2.0, 20.0, 200.0):
+        X = rays * depth * rng.uniform(0.9, 1.1, 200)[:, None]
+        uv = X[:, :2] / X[:, 2:] * 150.0 + [96, 80]
+        sig.append(position_sigma(K, np.eye(4), X, uv))
+        noisy = position_sigma(K, np.eye(4), X, uv + rng.normal(0, 3.0, uv.shape))
+        assert noisy > 3 * sig[-1]  # σ follows the residuals (3 px against the 0.5 px floor)
+    assert sig[0] < sig[1] < sig[2]
+    assert position_sigma(K, np.eye(4), X[:3], uv[:3]) == float("inf")

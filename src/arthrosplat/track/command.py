@@ -46,7 +46,8 @@ class TrackSettings:
 class FrameOutput(NamedTuple):
     """One frame's answer at the input's resolution: ``status``, ``T_world_cam`` (``None`` when
     lost), ``masks [L, H, W]`` bool, landmark pixels ``[M, 2]`` and ``visible [M]``, the number of
-    pose inliers and of render-and-compare matches (0 when not refined)."""
+    pose inliers and of render-and-compare matches (0 when not refined) and the localiser's
+    ``position_sigma`` (1-σ of the camera centre, RUN units; ``nan`` when not computed)."""
 
     status: str
     T_world_cam: np.ndarray | None
@@ -55,6 +56,7 @@ class FrameOutput(NamedTuple):
     landmarks_visible: np.ndarray
     inliers: int
     refined: int
+    position_sigma: float = float("nan")
 
 
 class Tracker:
@@ -119,7 +121,8 @@ class Tracker:
         n_labels, n_marks = len(self.model.labels), len(self.model.landmarks)
         if result.T_world_cam is None:
             masks = np.zeros((n_labels, self.camera.height, self.camera.width), dtype=bool)
-            return FrameOutput(LOST, None, masks, np.full((n_marks, 2), np.nan), np.zeros(n_marks, bool), 0, 0)
+            nothing = np.full((n_marks, 2), np.nan)
+            return FrameOutput(LOST, None, masks, nothing, np.zeros(n_marks, bool), 0, 0, result.position_sigma)
         T = result.T_world_cam
         T_render, rendered = self._render(T)
         refined = 0
@@ -137,7 +140,7 @@ class Tracker:
             uv = self.mapping.to_input(uv) if n_marks else uv
         if not n_labels:
             masks = np.zeros((0, self.camera.height, self.camera.width), dtype=bool)
-        return FrameOutput(result.status, T, masks, uv, visible, result.inliers, refined)
+        return FrameOutput(result.status, T, masks, uv, visible, result.inliers, refined, result.position_sigma)
 
     def overlay(self, image: np.ndarray, out: FrameOutput, fps: float | None = None) -> np.ndarray:
         """``image`` with the labels, landmarks, RUN's measurements and the status drawn (input pixels).
@@ -199,6 +202,11 @@ class Tracker:
                 ((float(uv[0, 0]), float(uv[0, 1])), (float(uv[1, 0]), float(uv[1, 1])), (255, 255, 255), text)
             )
         return lines
+
+
+def _finite_or_none(value: float) -> float | None:
+    """A JSON-safe number: ``None`` for ``nan``/``inf``."""
+    return round(float(value), 6) if np.isfinite(value) else None
 
 
 def resolve_camera(model: TrackModel, camera_path: str | None) -> Camera:
@@ -275,6 +283,7 @@ def track(
                 result.landmarks_visible,
                 picture,
                 inliers=result.inliers,
+                position_sigma=_finite_or_none(result.position_sigma),
                 cpu_ms=round((time.thread_time() - c0) * 1000.0, 3),
             )
     except BaseException:

@@ -18,6 +18,10 @@ Each frame (working size, RUN's camera) goes through:
    good pose (a short interruption), then by SIFT descriptors of a grid of the frame's pixels
    matched to the map points' descriptors and PnP-RANSAC (``slam.relocalise``), as SLAM does.
    A frame that neither localises is ``lost``.
+5. **Confidence.** A pose whose camera centre is not determined by its inliers to within
+   ``max_position_sigma`` × the map's keyframe spacing (1-σ along the worst direction,
+   ``track.confidence.position_sigma``) is ``lost``, not guessed: many inliers do not make a
+   pose when the points are far away relative to the camera's motion or span a narrow cone.
 
 Pixels are RUN's working pixels (centres at +0.5); poses ``T_cam_world`` internally,
 ``T_world_cam`` in :class:`FrameResult`.
@@ -36,6 +40,7 @@ from arthrosplat.geometry import invert_pose, project_points
 from arthrosplat.slam.multiview import estimate_pose
 from arthrosplat.slam.relocalise import grid_points, relocalise_by_descriptors
 from arthrosplat.slam.tracking import LKTracker, inside_mask, normalise_illumination, to_gray
+from arthrosplat.track.confidence import position_sigma
 from arthrosplat.track.model import TrackModel
 
 log = logging.getLogger(__name__)
@@ -58,6 +63,9 @@ class LocaliseSettings:
         reloc_iterations: PnP-RANSAC iterations over descriptor matches.
         confirm_factor: a descriptor relocalisation stands when its pose, topped up from the nearest
             keyframe, has this many times ``min_inliers`` agreeing points.
+        max_position_sigma: a pose whose camera centre is uncertain (1-σ, worst direction) by more
+            than this times the map's median keyframe spacing is refused: where in the map the
+            camera is cannot be told.
         max_step: a pose that moves the camera by more than this times the map's median keyframe
             spacing in one frame is refused (a wrong PnP solution, not motion).
         seed: RANSAC seed.
@@ -74,18 +82,21 @@ class LocaliseSettings:
     descriptor_ratio: float = 0.8
     reloc_iterations: int = 500
     max_step: float = 4.0
+    max_position_sigma: float = 1.0
     confirm_factor: float = 2.0
     seed: int = 0
 
 
 class FrameResult(NamedTuple):
     """One frame's answer: ``status`` (tracked | relocalised | lost), ``T_world_cam [4, 4]`` (``None``
-    when lost), the number of inlier correspondences and the frame's normalised grey image."""
+    when lost), the number of inlier correspondences, the frame's normalised grey image and the
+    pose's ``position_sigma`` (world units; ``nan`` for a dark frame, ``inf`` when undetermined)."""
 
     status: str
     T_world_cam: np.ndarray | None
     inliers: int
     gray: np.ndarray
+    position_sigma: float = float("nan")
 
 
 class Localiser:
@@ -129,12 +140,17 @@ class Localiser:
         if T is None:
             self._lose(gray)
             return FrameResult(LOST, None, 0, gray)
+        sigma = position_sigma(self.K, T, self.model.points[self.track_ids], self.track_uv)
+        if not sigma <= self.settings.max_position_sigma * self.step_scale:
+            log.debug("track: pose refused, centre 1-sigma %.3g > %.3g", sigma, self.step_scale)
+            self._lose(gray)
+            return FrameResult(LOST, None, 0, gray, sigma)
         if self.T_cw is not None and self.last_ok:
             self.velocity = T @ invert_pose(self.T_cw)
         else:
             self.velocity = np.eye(4)
         self.T_cw, self.last_ok, self.prev_gray = T, True, gray
-        return FrameResult(status, invert_pose(T), inliers, gray)
+        return FrameResult(status, invert_pose(T), inliers, gray, sigma)
 
     def _lose(self, gray: np.ndarray) -> None:
         self.last_ok = False
