@@ -222,20 +222,8 @@ def test_warped_render_matches_a_render_at_the_new_pose(tmp_path):
 
 # --- end to end on a tiny phantom ------------------------------------------------------------------
 
-TINY = (
-    "--long-side",
-    "0",
-    "--estimator",
-    "stereo",
-    "--iterations",
-    "60",
-    "--init-points",
-    "500",
-    "--max-gaussians",
-    "3000",
-    "--checkpoint-every",
-    "30",
-)
+TINY = ("--long-side", "0", "--estimator", "stereo", "--iterations", "60", "--init-points", "500",
+        "--max-gaussians", "3000", "--checkpoint-every", "30")
 ACL = 7
 
 
@@ -258,35 +246,18 @@ def tracked_world(tmp_path_factory):
     root = tmp_path_factory.mktemp("track")
     first, second = root / "first", root / "second"
     generate(first, PhantomConfig(frames=32, width=192, height=160))
-    generate(
-        second,
-        PhantomConfig(frames=24, width=192, height=160, motion="pivot", seed=3, instruments=True, speculars=True),
-    )
+    generate(second, PhantomConfig(frames=24, width=192, height=160, motion="pivot", seed=3, instruments=True,
+                                   speculars=True))
     run = root / "run"
     assert _cli("reconstruct", first / "video.mp4", "--out", run, *TINY) == 0
     shutil.copytree(run, root / "unlabelled", symlinks=True)
     mask = read_image(first / "gt" / "labels" / "000012.png", unchanged=True) == ACL
     write_image(root / "acl.png", mask.astype(np.uint8) * 255)
-    assert (
-        _cli(
-            "annotate",
-            run,
-            "--frame",
-            12,
-            "--mask",
-            root / "acl.png",
-            "--name",
-            "acl",
-            "--no-video",
-            "--no-refine-edges",
-        )
-        == 0
-    )
+    assert _cli("annotate", run, "--frame", 12, "--mask", root / "acl.png", "--name", "acl", "--no-video",
+                "--no-refine-edges") == 0
     rows, cols = np.nonzero(mask)
-    assert (
-        _cli("landmark", run, "--frame", 12, "--at", f"{cols.mean() + 0.5},{rows.mean() + 0.5}", "--name", "acl_centre")
-        == 0
-    )
+    assert _cli("landmark", run, "--frame", 12, "--at", f"{cols.mean() + 0.5},{rows.mean() + 0.5}",
+                "--name", "acl_centre") == 0
     return {"root": root, "run": run, "first": first, "second": second, "unlabelled": root / "unlabelled"}
 
 
