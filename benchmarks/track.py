@@ -40,7 +40,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from arthrosplat.io import read_image, write_image  # noqa: E402 - after the sys.path entry
+from arthrosplat.io import read_image, write_image, write_json  # noqa: E402 - after the sys.path entry
 
 ACL_ID = 7  # gt/labels.json
 GOALS = {
@@ -232,8 +232,13 @@ def main() -> None:
         "machine": {"cpus": 2, "shared": True, "python": platform.python_version()},
         "seconds": round(time.time() - t0, 1),
     }
+    if args.out.is_file():
+        # The real clip is measured by hand (its data cannot be committed): a rerun keeps its figures.
+        previous = json.loads(args.out.read_text())
+        if previous.get("real_clip") is not None:
+            result["real_clip"], result["real_clip_note"] = previous["real_clip"], previous.get("real_clip_note")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    write_json(args.out, result)
     print(json.dumps(trials, indent=2))
 
 
