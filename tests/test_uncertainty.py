@@ -9,6 +9,7 @@ import pytest
 from arthrosplat.ar.uncertainty import (
     ReliabilitySettings,
     SigmaModel,
+    alignment_scale_variance,
     coverage,
     fit_variance_coefficients,
     negative_log_likelihood,
@@ -211,3 +212,48 @@ def test_a_floater_of_one_view_gives_way_to_the_surface_the_views_agree_on(tmp_p
         assert picks.relayered[0] and picks.points[0, 2] == pytest.approx(6.0, rel=0.01)
     else:
         assert picks.code[0] == "views"
+
+
+def test_alignment_scale_variance_is_the_squared_log_ratio_of_the_two_scales():
+    record = {"scale": 2.27, "checks": {"scale_expected_depth": 2.96}}
+    assert alignment_scale_variance(record) == pytest.approx(np.log(2.27 / 2.96) ** 2, rel=1e-12)
+    # Symmetric in the two estimates; zero when they agree; None without the depth-implied one.
+    assert alignment_scale_variance({"scale": 2.96, "checks": {"scale_expected_depth": 2.27}}) == pytest.approx(
+        alignment_scale_variance(record), rel=1e-12
+    )
+    assert alignment_scale_variance({"scale": 1.5, "checks": {"scale_expected_depth": 1.5}}) == 0.0
+    assert alignment_scale_variance({"scale": 1.5, "checks": {}}) is None
+    assert alignment_scale_variance({"scale": 1.5, "checks": {"scale_expected_depth": None}}) is None
+    assert alignment_scale_variance({"scale": -1.0, "checks": {"scale_expected_depth": 1.0}}) is None
+
+
+@pytest.mark.parametrize("where", ["alignment.json", "metrics.json"])
+def test_an_evaluation_scale_puts_its_own_uncertainty_into_the_length_sigma(tmp_path, where):
+    """A length measured at the evaluation's scale carries c_scale plus the alignment's own scale
+    variance: two scale estimates 30 % apart widen its σ by exactly that term."""
+    import json
+
+    from arthrosplat.ar.session import ArRun
+
+    model, _ = ligament_scene()
+    paths = make_run(tmp_path / "run", model, scene_poses())
+    a, b = (40.0, 60.0), (150.0, 100.0)
+    before = ArRun(paths).measure(0, [a], [b])[0]
+    paths.eval_dir.mkdir(parents=True, exist_ok=True)
+    alignment = {"scale": 3.0, "rotation": np.eye(3).tolist(), "translation": [0, 0, 0]}
+    if where == "alignment.json":
+        record = {**alignment, "checks": {"scale_expected_depth": 3.9, "flags": []}}
+        (paths.eval_dir / "alignment.json").write_text(json.dumps(record))
+    else:
+        record = {"alignment": alignment, "scale_expected_depth": 3.9}
+        (paths.eval_dir / "metrics.json").write_text(json.dumps(record))
+    session = ArRun(paths)
+    after = session.measure(0, [a], [b])[0]
+    assert after["scale_source"] == "evaluate" and after["unit"] == "mm"
+    length = before["euclidean"]
+    c_scale = session.reliability.sigma_model.scale
+    points_part = before["euclidean_sigma"] ** 2 - c_scale * length**2
+    own = np.log(3.0 / 3.9) ** 2
+    expected = 3.0 * np.sqrt(points_part + (c_scale + own) * length**2)
+    assert after["euclidean_sigma"] == pytest.approx(expected, rel=1e-9)
+    assert after["euclidean_sigma"] > 3.0 * before["euclidean_sigma"] * 1.05

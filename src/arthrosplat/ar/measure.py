@@ -84,6 +84,25 @@ def load_scale(paths: RunPaths) -> Scale:
     return Scale()
 
 
+def evaluation_alignment(paths: RunPaths) -> dict[str, Any]:
+    """The evaluation's alignment record that :func:`load_scale` takes its scale from: ``alignment.json``,
+    else the ``alignment`` entry of ``metrics.json`` (its checks' ``scale_expected_depth`` then from the
+    metrics' top level); ``{}`` when there is none."""
+    alignment = paths.eval_dir / "alignment.json"
+    if alignment.is_file():
+        data = read_json(alignment, "evaluation alignment")
+        if isinstance(data, dict) and "scale" in data:
+            return data
+    metrics_path = paths.eval_dir / "metrics.json"
+    metrics = read_json(metrics_path, "evaluation metrics") if metrics_path.is_file() else None
+    entry = metrics.get("alignment") if isinstance(metrics, dict) else None
+    if not isinstance(entry, dict) or "scale" not in entry:
+        return {}
+    checks = dict(entry.get("checks") or {})
+    checks.setdefault("scale_expected_depth", metrics.get("scale_expected_depth"))  # type: ignore[union-attr]
+    return {**entry, "checks": checks}
+
+
 def _positive(value: Any, source) -> float:
     try:
         number = float(value)

@@ -29,7 +29,14 @@ from arthrosplat.ar.annotate import (
 )
 from arthrosplat.ar.geodesic import surface_geodesic
 from arthrosplat.ar.label_check import frame_confidence, suggest_click_frame
-from arthrosplat.ar.measure import Scale, calibration_path, euclidean_with_sigma, geodesic_sigma, load_scale
+from arthrosplat.ar.measure import (
+    Scale,
+    calibration_path,
+    euclidean_with_sigma,
+    evaluation_alignment,
+    geodesic_sigma,
+    load_scale,
+)
 from arthrosplat.ar.model import GaussianModel, render_coverage, render_depth
 from arthrosplat.ar.picking import PickSettings, SurfacePicks, pick_pixels
 from arthrosplat.ar.pixels import InputMapping
@@ -39,6 +46,7 @@ from arthrosplat.ar.uncertainty import (
     REASONS,
     CheckedPicks,
     ReliabilitySettings,
+    alignment_scale_variance,
     local_reason,
     pick_features,
     reliable_pixels,
@@ -402,8 +410,12 @@ class ArRun:
 
     def scale_variance(self, scale: Scale) -> float | None:
         """Squared relative 1σ of the run's scale: the calibration's own (``relative_sigma`` of
-        ``calibration.json``, its two picks' σ) when the user calibrated, else ``None`` (the σ model's
-        c_scale, fitted against the evaluation's alignment)."""
+        ``calibration.json``, its two picks' σ) when the user calibrated; for the evaluation's scale
+        the σ model's c_scale plus the alignment's own (``alignment_scale_variance``); else ``None``
+        (the σ model's c_scale)."""
+        if scale.source == "evaluate":
+            own = alignment_scale_variance(evaluation_alignment(self.paths))
+            return None if own is None else self.reliability.sigma_model.scale + own
         if scale.source != "calibration":
             return None
         relative = read_json(calibration_path(self.paths), "calibration").get("relative_sigma")

@@ -26,7 +26,10 @@ distance t along the ray, so the calibration does not depend on the run's unit):
 
 and a length L between two picks adds c_scale·L² (the run's scale is itself uncertain: a
 calibration or alignment error stretches every length of the run by the same factor, which no
-per-point feature sees).
+per-point feature sees). The run's own figure replaces or adds to it where the run has one: a
+user calibration's ``relative_sigma`` (its two picks' σ) replaces c_scale, and an evaluation's
+alignment adds :func:`alignment_scale_variance` (the disagreement of its two scale estimates) to
+the fitted c_scale (``ArRun.scale_variance``).
 
 ``spread``: the blending-weighted standard deviation of the centre pixel's Gaussian depths along the
 ray (relative); ``views``: the median relative depth disagreement with the nearby frames;
@@ -119,6 +122,32 @@ class ReliabilitySettings:
     view_offsets: tuple[int, ...] = (-6, -3, 3, 6)
     max_views_px_margin: float = 1.0
     sigma_model: SigmaModel = field(default=DEFAULT_SIGMA_MODEL)
+
+
+def alignment_scale_variance(alignment: dict) -> float | None:
+    """Squared relative 1σ of an evaluation's scale from its own checks (``RUN/eval/alignment.json``).
+
+    The evaluation's scale (run units → mm) comes from the camera trajectories (then ICP); its
+    checks also record the scale the viewing depths alone imply (``checks.scale_expected_depth``,
+    :func:`arthrosplat.evaluate.align.depth_implied_scale`). The two are independent estimates of
+    the same factor, so their disagreement is a sample of the scale's own error:
+    ``ln(scale / scale_expected_depth)²`` (squared relative difference, symmetric in the two).
+    A trajectory that barely moves (a scope held at the portal) conditions its Sim(3) poorly and
+    the two then part by tens of per cent, which no per-point feature and no run-independent
+    c_scale sees.
+
+    Args:
+        alignment: the JSON object of ``alignment.json`` (``scale`` and ``checks``).
+
+    Returns:
+        The variance (dimensionless), or ``None`` when either scale is missing or not positive.
+    """
+    checks = alignment.get("checks") if isinstance(alignment, dict) else None
+    scale = alignment.get("scale") if isinstance(alignment, dict) else None
+    expected = checks.get("scale_expected_depth") if isinstance(checks, dict) else None
+    if not all(isinstance(v, (int, float)) and np.isfinite(v) and v > 0 for v in (scale, expected)):
+        return None
+    return float(np.log(float(scale) / float(expected)) ** 2)  # type: ignore[arg-type]
 
 
 def window_range(crop_depth: np.ndarray, radius: int) -> np.ndarray:
