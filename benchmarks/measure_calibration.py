@@ -46,7 +46,7 @@ def expected_coverage(k: np.ndarray) -> np.ndarray:
 def trial_pairs(folder: Path, pairs: int, seed: int) -> dict[str, Any]:
     """The protocol on one trial: per pair the GT points, raw and judged picks, σ design and codes."""
     from arthrosplat.ar.session import ArRun
-    from arthrosplat.ar.uncertainty import FEATURES, pair_design
+    from arthrosplat.ar.uncertainty import FEATURES, alignment_scale_variance, pair_design
     from arthrosplat.evaluate.align import Similarity
     from arthrosplat.evaluate.measurement import (
         gt_pair_points,
@@ -94,9 +94,12 @@ def trial_pairs(folder: Path, pairs: int, seed: int) -> dict[str, Any]:
     u = chord / np.maximum(np.linalg.norm(chord, axis=1, keepdims=True), 1e-300)
     length = np.linalg.norm(chord, axis=1) * alignment.scale
     design = pair_design(u, u, out["r1"], out["r2"], out["t1"], out["t2"], out["f1"], out["f2"], length)
+    # The run's own scale variance, as `arthrosplat measure` adds it to c_scale for the evaluation's scale.
+    own = alignment_scale_variance(read_json(paths.eval_dir / "alignment.json", "alignment")) or 0.0
     q1, q2 = alignment.apply(out["p1"]), alignment.apply(out["p2"])
     signed = np.linalg.norm(q2 - q1, axis=1) - np.linalg.norm(g2 - g1, axis=1)
     return {"g1": g1, "g2": g2, "alignment": alignment, "design": design, "signed": signed, "codes": codes,
+            "offset": own * np.square(length), "own_scale_variance": own,
             "snapped": snapped, "relayered": relayered, "far_depth": pair_far_depth(gt.poses, sample, g1, g2), **out}
 
 
@@ -158,15 +161,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"--fit must name some, not all, of the trials {names} (unknown: {sorted(unknown)})")
     data = {t.name: trial_pairs(t, args.pairs, args.seed) for t in args.trials}
 
-    def answered_rows(name: str) -> tuple[np.ndarray, np.ndarray]:
+    def answered_rows(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         d = data[name]
         ok = np.isfinite(d["signed"]) & np.isfinite(d["design"]).all(axis=1)
-        return d["design"][ok], d["signed"][ok]
+        return d["design"][ok], d["signed"][ok], d["offset"][ok]
 
     if args.fit is not None:
-        fit_design = np.concatenate([answered_rows(n)[0] for n in args.fit])
-        fit_errors = np.concatenate([answered_rows(n)[1] for n in args.fit])
-        model = fit_sigma_model(fit_design, fit_errors, source=f"fitted on {', '.join(args.fit)}")
+        fit_design, fit_errors, fit_offset = (np.concatenate([answered_rows(n)[i] for n in args.fit]) for i in range(3))
+        model = fit_sigma_model(fit_design, fit_errors, source=f"fitted on {', '.join(args.fit)}", offset=fit_offset)
     else:
         earlier = json.loads(args.model.read_text())["coefficients"]
         model = SigmaModel(tuple(earlier["along"]), earlier["lateral"], earlier["scale"], source=str(args.model))
@@ -183,17 +185,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         members = [n for n in names if (n in fitted) == (group == "fit")]
         if not members:
             continue
-        design = np.concatenate([answered_rows(n)[0] for n in members])
-        errors = np.concatenate([answered_rows(n)[1] for n in members])
-        sigma = np.sqrt(design @ c)
+        design, errors, offset = (np.concatenate([answered_rows(n)[i] for n in members]) for i in range(3))
+        sigma = np.sqrt(design @ c + offset)
         curves[group] = coverage(errors, sigma, MULTIPLES)
         result[f"coverage_{group}"] = curves[group].tolist()
         result[f"sigma_mm_median_{group}"] = float(np.median(sigma))
         result[f"pairs_{group}"] = int(len(errors))
     for name in names:
-        design, errors = answered_rows(name)
-        result["trials"][name] = {**summarise(data[name]),
-                                  "coverage": coverage(errors, np.sqrt(design @ c), MULTIPLES).tolist()}
+        design, errors, offset = answered_rows(name)
+        result["trials"][name] = {**summarise(data[name]), "own_scale_variance": data[name]["own_scale_variance"],
+                                  "coverage": coverage(errors, np.sqrt(design @ c + offset), MULTIPLES).tolist()}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(result, indent=2, default=float))
     plot = args.plot or args.json.with_suffix(".png")

@@ -87,6 +87,20 @@ def test_sigma_fit_recovers_coefficients_and_calibrates():
     assert cover[0] == pytest.approx(0.683, abs=0.01) and cover[1] == pytest.approx(0.954, abs=0.01)
 
 
+def test_sigma_fit_with_a_known_variance_offset_recovers_the_rest():
+    """A known part of each variance (the run's own scale variance times L²) is left out of the
+    fitted coefficients: the fit returns the other part's, and without the offset it would not."""
+    rng = np.random.default_rng(3)
+    n = 20000
+    design = np.stack([np.ones(n), rng.uniform(0, 1, n)], axis=1)
+    truth = np.array([0.05, 0.2])
+    offset = rng.uniform(0.0, 2.0, n)
+    errors = rng.normal(size=n) * np.sqrt(design @ truth + offset)
+    fitted = fit_variance_coefficients(design, errors, offset=offset)
+    assert np.allclose(fitted, truth, rtol=0.15)
+    assert not np.allclose(fit_variance_coefficients(design, errors), truth, rtol=0.5)
+
+
 def test_coverage_against_numpy():
     e = np.array([0.1, -0.5, 1.0, 2.5, -3.0])
     s = np.array([1.0, 1.0, 1.0, 1.0, 1.0])

@@ -329,20 +329,22 @@ def negative_log_likelihood(coefficients: np.ndarray, design: np.ndarray, errors
     return float(0.5 * np.sum(np.log(variance) + errors**2 / variance))
 
 
-def fit_variance_coefficients(design: np.ndarray, errors: np.ndarray) -> np.ndarray:
-    """Maximum-likelihood coefficients ``[K]`` (all ≥ 0) of the variance model ``design [P, K] @ c``
-    for zero-mean Gaussian ``errors [P]``."""
+def fit_variance_coefficients(design: np.ndarray, errors: np.ndarray, offset: np.ndarray | None = None) -> np.ndarray:
+    """Maximum-likelihood coefficients ``[K]`` (all ≥ 0) of the variance model
+    ``design [P, K] @ c + offset [P]`` for zero-mean Gaussian ``errors [P]`` (``offset``: a known part
+    of each variance, e.g. the run's own scale variance times L²; default none)."""
     from scipy.optimize import minimize
 
     design = np.asarray(design, dtype=np.float64)
     errors = np.asarray(errors, dtype=np.float64)
+    known = np.zeros(len(errors)) if offset is None else np.asarray(offset, dtype=np.float64)
     # Start from the constant fit of each column alone, shared out; optimise in log space (c > 0).
     scale = np.mean(errors**2) / np.maximum(np.mean(design, axis=0), 1e-300) / design.shape[1]
     scale = np.maximum(scale, 1e-300)
 
     def objective(z: np.ndarray) -> tuple[float, np.ndarray]:
         c = np.exp(z) * scale
-        variance = np.maximum(design @ c, 1e-300)
+        variance = np.maximum(design @ c + known, 1e-300)
         value = 0.5 * np.sum(np.log(variance) + errors**2 / variance)
         gradient = 0.5 * ((1.0 / variance - errors**2 / variance**2) @ design) * c
         return float(value), gradient
@@ -358,10 +360,12 @@ def fit_variance_coefficients(design: np.ndarray, errors: np.ndarray) -> np.ndar
     return np.exp(best.x) * scale
 
 
-def fit_sigma_model(design: np.ndarray, errors: np.ndarray, source: str = "") -> SigmaModel:
+def fit_sigma_model(
+    design: np.ndarray, errors: np.ndarray, source: str = "", offset: np.ndarray | None = None
+) -> SigmaModel:
     """The ``SigmaModel`` of largest likelihood for length ``errors [P]`` with ``design [P, F + 2]``
-    from :func:`pair_design`."""
-    c = fit_variance_coefficients(design, errors)
+    from :func:`pair_design` and a known variance ``offset [P]`` (:func:`fit_variance_coefficients`)."""
+    c = fit_variance_coefficients(design, errors, offset)
     return SigmaModel(tuple(float(v) for v in c[:-2]), float(c[-2]), float(c[-1]), source)
 
 
