@@ -193,8 +193,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         result[f"pairs_{group}"] = int(len(errors))
     for name in names:
         design, errors, offset = answered_rows(name)
+        # coverage: σ as `measure` gives it (the run's own scale variance added to c_scale);
+        # coverage_without_own_scale: the same coefficients with c_scale alone (the earlier σ).
         result["trials"][name] = {**summarise(data[name]), "own_scale_variance": data[name]["own_scale_variance"],
-                                  "coverage": coverage(errors, np.sqrt(design @ c + offset), MULTIPLES).tolist()}
+                                  "coverage": coverage(errors, np.sqrt(design @ c + offset), MULTIPLES).tolist(),
+                                  "coverage_without_own_scale": coverage(errors, np.sqrt(design @ c),
+                                                                         MULTIPLES).tolist()}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(result, indent=2, default=float))
     plot = args.plot or args.json.with_suffix(".png")
