@@ -26,7 +26,10 @@ distance t along the ray, so the calibration does not depend on the run's unit):
 
 and a length L between two picks adds c_scale·L² (the run's scale is itself uncertain: a
 calibration or alignment error stretches every length of the run by the same factor, which no
-per-point feature sees).
+per-point feature sees). The run's own figure replaces or adds to it where the run has one: a
+user calibration's ``relative_sigma`` (its two picks' σ) replaces c_scale, and an evaluation's
+alignment adds :func:`alignment_scale_variance` (the disagreement of its two scale estimates) to
+the fitted c_scale (``ArRun.scale_variance``).
 
 ``spread``: the blending-weighted standard deviation of the centre pixel's Gaussian depths along the
 ray (relative); ``views``: the median relative depth disagreement with the nearby frames;
@@ -119,6 +122,32 @@ class ReliabilitySettings:
     view_offsets: tuple[int, ...] = (-6, -3, 3, 6)
     max_views_px_margin: float = 1.0
     sigma_model: SigmaModel = field(default=DEFAULT_SIGMA_MODEL)
+
+
+def alignment_scale_variance(alignment: dict) -> float | None:
+    """Squared relative 1σ of an evaluation's scale from its own checks (``RUN/eval/alignment.json``).
+
+    The evaluation's scale (run units → mm) comes from the camera trajectories (then ICP); its
+    checks also record the scale the viewing depths alone imply (``checks.scale_expected_depth``,
+    :func:`arthrosplat.evaluate.align.depth_implied_scale`). The two are independent estimates of
+    the same factor, so their disagreement is a sample of the scale's own error:
+    ``ln(scale / scale_expected_depth)²`` (squared relative difference, symmetric in the two).
+    A trajectory that barely moves (a scope held at the portal) conditions its Sim(3) poorly and
+    the two then part by tens of per cent, which no per-point feature and no run-independent
+    c_scale sees.
+
+    Args:
+        alignment: the JSON object of ``alignment.json`` (``scale`` and ``checks``).
+
+    Returns:
+        The variance (dimensionless), or ``None`` when either scale is missing or not positive.
+    """
+    checks = alignment.get("checks") if isinstance(alignment, dict) else None
+    scale = alignment.get("scale") if isinstance(alignment, dict) else None
+    expected = checks.get("scale_expected_depth") if isinstance(checks, dict) else None
+    if not all(isinstance(v, (int, float)) and np.isfinite(v) and v > 0 for v in (scale, expected)):
+        return None
+    return float(np.log(float(scale) / float(expected)) ** 2)  # type: ignore[arg-type]
 
 
 def window_range(crop_depth: np.ndarray, radius: int) -> np.ndarray:
@@ -300,20 +329,22 @@ def negative_log_likelihood(coefficients: np.ndarray, design: np.ndarray, errors
     return float(0.5 * np.sum(np.log(variance) + errors**2 / variance))
 
 
-def fit_variance_coefficients(design: np.ndarray, errors: np.ndarray) -> np.ndarray:
-    """Maximum-likelihood coefficients ``[K]`` (all ≥ 0) of the variance model ``design [P, K] @ c``
-    for zero-mean Gaussian ``errors [P]``."""
+def fit_variance_coefficients(design: np.ndarray, errors: np.ndarray, offset: np.ndarray | None = None) -> np.ndarray:
+    """Maximum-likelihood coefficients ``[K]`` (all ≥ 0) of the variance model
+    ``design [P, K] @ c + offset [P]`` for zero-mean Gaussian ``errors [P]`` (``offset``: a known part
+    of each variance, e.g. the run's own scale variance times L²; default none)."""
     from scipy.optimize import minimize
 
     design = np.asarray(design, dtype=np.float64)
     errors = np.asarray(errors, dtype=np.float64)
+    known = np.zeros(len(errors)) if offset is None else np.asarray(offset, dtype=np.float64)
     # Start from the constant fit of each column alone, shared out; optimise in log space (c > 0).
     scale = np.mean(errors**2) / np.maximum(np.mean(design, axis=0), 1e-300) / design.shape[1]
     scale = np.maximum(scale, 1e-300)
 
     def objective(z: np.ndarray) -> tuple[float, np.ndarray]:
         c = np.exp(z) * scale
-        variance = np.maximum(design @ c, 1e-300)
+        variance = np.maximum(design @ c + known, 1e-300)
         value = 0.5 * np.sum(np.log(variance) + errors**2 / variance)
         gradient = 0.5 * ((1.0 / variance - errors**2 / variance**2) @ design) * c
         return float(value), gradient
@@ -329,10 +360,12 @@ def fit_variance_coefficients(design: np.ndarray, errors: np.ndarray) -> np.ndar
     return np.exp(best.x) * scale
 
 
-def fit_sigma_model(design: np.ndarray, errors: np.ndarray, source: str = "") -> SigmaModel:
+def fit_sigma_model(
+    design: np.ndarray, errors: np.ndarray, source: str = "", offset: np.ndarray | None = None
+) -> SigmaModel:
     """The ``SigmaModel`` of largest likelihood for length ``errors [P]`` with ``design [P, F + 2]``
-    from :func:`pair_design`."""
-    c = fit_variance_coefficients(design, errors)
+    from :func:`pair_design` and a known variance ``offset [P]`` (:func:`fit_variance_coefficients`)."""
+    c = fit_variance_coefficients(design, errors, offset)
     return SigmaModel(tuple(float(v) for v in c[:-2]), float(c[-2]), float(c[-1]), source)
 
 
