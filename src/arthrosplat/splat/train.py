@@ -41,13 +41,10 @@ from arthrosplat.splat.gaussians import (
     points_from_depth,
     quats_from_normals,
 )
+from arthrosplat.splat.geometry_loss import geometric_terms
 from arthrosplat.splat.losses import (
     LossWeights,
     RobustMask,
-    depth_l1,
-    depth_to_normals,
-    normal_cosine_loss,
-    normal_smoothness,
     normalize_normals,
     opacity_regulariser,
     photometric_loss,
@@ -606,22 +603,19 @@ def training_loss(
     }
     assert view.confidence is not None, f"training view {view.frame} has no depth confidence"
     geometric_weight = view.mask * view.confidence * inlier
-    if weights["consistency"] > 0 or weights["normal"] > 0 or weights["smoothness"] > 0:
-        rendered = normalize_normals(channels[..., 4:7])  # once for every normal term
-    if weights["depth"] > 0 or weights["consistency"] > 0:
-        depth = channels[..., 3]
-        if weights["depth"] > 0:
-            assert view.depth is not None, f"the depth term needs pseudo depth in view {view.frame}"
-            terms["depth"] = depth_l1(depth, view.depth, geometric_weight)
-        if weights["consistency"] > 0:
-            from_depth = depth_to_normals(depth, view.K)
-            terms["consistency"] = normal_cosine_loss(rendered, from_depth, view.mask * alpha.detach())
-    if weights["normal"] > 0 or weights["smoothness"] > 0:
-        if weights["normal"] > 0:
-            assert view.normals is not None, f"the normal term needs pseudo normals in view {view.frame}"
-            terms["normal"] = normal_cosine_loss(rendered, view.normals, geometric_weight)
-        if weights["smoothness"] > 0:
-            terms["smoothness"] = normal_smoothness(rendered, view.mask)
+    if weights["depth"] > 0:
+        assert view.depth is not None, f"the depth term needs pseudo depth in view {view.frame}"
+    if weights["normal"] > 0:
+        assert view.normals is not None, f"the normal term needs pseudo normals in view {view.frame}"
+    # One fused numba pass forward and backward on CPU (splat/geometry_loss.py), losses.py's terms elsewhere.
+    maps = {
+        "target_depth": view.depth,
+        "pseudo_normals": view.normals,
+        "geometric": geometric_weight,
+        "consistency": view.mask * alpha.detach(),
+        "smoothness": view.mask,
+    }
+    terms.update(geometric_terms(channels[..., 3], channels[..., 4:7], view.K, weights, maps))
     if weights["opacity"] > 0:
         visible = (meta["radii"][0] > 0).any(dim=-1) if meta["radii"].dim() == 3 else meta["radii"][0] > 0
         terms["opacity"] = opacity_regulariser(meta["activated_opacities"][visible])
