@@ -79,15 +79,20 @@ def breakdown(stats: pstats.Stats) -> dict[str, float]:
 
 
 def full_resolution_step(width: int, height: int, gaussians: int, repeats: int = 5) -> dict[str, float]:
-    """Median CPU ms (``time.process_time``) of one training step's render → photometric model →
-    L1 + SSIM loss → backward at ``width × height`` with ``gaussians`` random Gaussians 3 units in
-    front of the camera, on the fused numba paths and on the PyTorch ones (``_fusable`` off in
-    ``splat/ssim.py`` and ``splat/photometric.py``), in one process, alternating."""
+    """Median CPU ms (``time.process_time``) of one training step's render (``RGB+ED+N``) →
+    photometric model → L1 + SSIM + the geometric terms (default weights at 30 % progress, the
+    trainer's ``geometric_terms``) → backward at ``width × height`` with ``gaussians`` random
+    Gaussians 3 units in front of the camera, in one process, alternating: ``fused`` (every numba
+    path, the default), ``geometry_torch`` (the geometric terms by PyTorch, the default before
+    issue 27's fused pass) and ``torch`` (``_fusable`` off in ``splat/ssim.py``,
+    ``splat/photometric.py`` and ``splat/geometry_loss.py``)."""
     import torch
 
+    from arthrosplat.splat import geometry_loss as geometry_module
     from arthrosplat.splat import photometric as photometric_module
     from arthrosplat.splat import ssim as ssim_module
-    from arthrosplat.splat.losses import photometric_loss
+    from arthrosplat.splat.geometry_loss import geometric_terms
+    from arthrosplat.splat.losses import LossWeights, photometric_loss
     from arthrosplat.splat.photometric import PhotometricModel
     from arthrosplat.splat.rasterizer import rasterization
 
@@ -108,30 +113,43 @@ def full_resolution_step(width: int, height: int, gaussians: int, repeats: int =
     yy, xx = torch.meshgrid(torch.arange(height) + 0.5, torch.arange(width) + 0.5, indexing="ij")
     mask = (((xx - width / 2) ** 2 + (yy - height / 2) ** 2) < (0.48 * width) ** 2).float()
     model = PhotometricModel([0, 1], 3.0, (width / 2, height / 2, 0.48 * width), (width, height))
+    weights = LossWeights().at(0.3)
+    pseudo_depth = 3.0 + 0.1 * torch.rand(height, width, generator=g)
+    pseudo_normals = torch.nn.functional.normalize(torch.randn(height, width, 3, generator=g) - 3 * torch.eye(3)[2],
+                                                   dim=-1)
+    confidence = torch.rand(height, width, generator=g)
 
     def step() -> float:
         params = {k: v.clone().requires_grad_() for k, v in leaves.items()}
         start = time.process_time()
         colours = model.colors_from_sh(params["means"], params["quats"], params["log_scales"].exp(), params["sh"], 1,
                                        viewmat[None], K[None], width, height, [0])
-        render, _, _ = rasterization(params["means"], params["quats"], params["log_scales"].exp(),
-                                     torch.sigmoid(params["opacity_logits"]), colours, viewmat[None], K[None], width,
-                                     height, backgrounds=torch.zeros(1, 3))
-        photometric_loss(render[0], target, mask).backward()
+        render, alpha, _ = rasterization(params["means"], params["quats"], params["log_scales"].exp(),
+                                         torch.sigmoid(params["opacity_logits"]), colours, viewmat[None], K[None],
+                                         width, height, backgrounds=torch.zeros(1, 3), render_mode="RGB+ED+N")
+        channels = render.squeeze(0)
+        loss = photometric_loss(channels[..., :3], target, mask)
+        maps = {"target_depth": pseudo_depth, "pseudo_normals": pseudo_normals, "geometric": mask * confidence,
+                "consistency": mask * alpha[0, ..., 0].detach(), "smoothness": mask}
+        for name, value in geometric_terms(channels, K, weights, maps).items():
+            loss = loss + weights[name] * value
+        loss.backward()
         return 1000 * (time.process_time() - start)
 
-    times: dict[str, list[float]] = {"fused": [], "torch": []}
-    originals = (ssim_module._fusable, photometric_module._fusable)
+    times: dict[str, list[float]] = {"fused": [], "geometry_torch": [], "torch": []}
+    modules = (ssim_module, photometric_module, geometry_module)
+    originals = tuple(module._fusable for module in modules)
+    off = {"fused": (), "geometry_torch": (geometry_module,), "torch": modules}
     try:
         step()  # compile / load the kernels
         for _ in range(repeats):
-            for name in ("fused", "torch"):
-                fused = name == "fused"
-                ssim_module._fusable = originals[0] if fused else (lambda *_: False)
-                photometric_module._fusable = originals[1] if fused else (lambda *_: False)
+            for name in times:
+                for module, original in zip(modules, originals, strict=True):
+                    module._fusable = (lambda *_: False) if module in off[name] else original
                 times[name].append(step())
     finally:
-        ssim_module._fusable, photometric_module._fusable = originals
+        for module, original in zip(modules, originals, strict=True):
+            module._fusable = original
     return {f"{name}_cpu_ms": round(sorted(values)[len(values) // 2], 1) for name, values in times.items()}
 
 
@@ -150,13 +168,14 @@ def main() -> int:
     parser.add_argument("--full-step", default="384x320",
                         help="also time one synthetic step at this WxH, fused vs PyTorch paths ('' to skip)")
     parser.add_argument("--full-step-gaussians", type=int, default=20000)
+    parser.add_argument("--full-step-repeats", type=int, default=5, help="timed steps per variant (median)")
     parser.add_argument("--full-step-only", action="store_true", help="only the full-resolution step timing")
     args = parser.parse_args()
     full_step = None
     if args.full_step:
         w, h = (int(v) for v in args.full_step.lower().split("x"))
         full_step = {"resolution": [w, h], "gaussians": args.full_step_gaussians,
-                     **full_resolution_step(w, h, args.full_step_gaussians)}
+                     **full_resolution_step(w, h, args.full_step_gaussians, args.full_step_repeats)}
         print(f"one {w}x{h} step, {args.full_step_gaussians} Gaussians: {full_step}", file=sys.stderr)
         if args.full_step_only:
             print(json.dumps(full_step))

@@ -33,13 +33,15 @@ def _inputs(height: int, width: int, dtype: torch.dtype, seed: int = 0):
 
 
 def _run(depth, normals, K, maps, weights, fused):
-    d = depth.clone().requires_grad_()
-    n = normals.clone().requires_grad_()
-    terms = geometric_terms(d, n, K, weights, maps, fused=fused)
+    """Terms and the gradients to the depth and normal channels of a ``RGB+ED+N`` render."""
+    rgb = torch.full((*depth.shape, 3), 0.5, dtype=depth.dtype)
+    channels = torch.cat([rgb, depth[..., None], normals], dim=-1).requires_grad_()
+    terms = geometric_terms(channels, K, weights, maps, fused=fused)
     total = sum(weights[name] * value for name, value in terms.items())
     total.backward()
-    grads = [torch.zeros_like(x) if x.grad is None else x.grad for x in (d, n)]  # None: a term without that input
-    return {name: float(value.detach()) for name, value in terms.items()}, grads[0], grads[1]
+    grad = torch.zeros_like(channels) if channels.grad is None else channels.grad
+    assert (grad[..., :3] == 0).all()  # no term reaches the colours
+    return {name: float(value.detach()) for name, value in terms.items()}, grad[..., 3], grad[..., 4:7]
 
 
 @pytest.mark.parametrize(

@@ -87,14 +87,31 @@ def _sign(x):
 
 
 @njit(parallel=True, cache=True)
-def geometry_forward(d, r, target, normals, w_depth, w_cons, w_normal, w_smooth, xc, yc, scale, flags, sums):  # noqa: PLR0913
-    """Row partial sums ``sums [H, 10]`` (float64) of the four terms; ``flags [4]`` (depth,
+def unit_normals(r, unit, length):
+    """``unit [H, W, 3] = r / max(|r|, 1e-8)`` and ``length [H, W] = max(|r|, 1e-8)`` (as
+    ``losses.normalize_normals``), shared by the forward and the backward pass."""
+    height, width = length.shape
+    for i in prange(height):
+        for j in range(width):
+            x, y, z, n = _unit(r, i, j, 1e-8)
+            unit[i, j, 0] = x
+            unit[i, j, 1] = y
+            unit[i, j, 2] = z
+            length[i, j] = n
+
+
+@njit(parallel=True, cache=True)
+def geometry_forward(d, unit, target, normals, w_depth, w_cons, w_normal, w_smooth, xc, yc, scale, flags, sums):  # noqa: PLR0913
+    """Row partial sums ``sums [H, 10]`` (float64) of the four terms for the rendered depth
+    ``d [H, W]`` and unit normals ``unit [H, W, 3]`` (``unit_normals``); ``flags [4]`` (depth,
     consistency, normal prior, smoothness) switch terms on; ``scale`` the median pseudo depth."""
     height, width = d.shape
     for i in prange(height):
         acc = np.zeros(10)
         for j in range(width):
-            nx, ny, nz, _ = _unit(r, i, j, 1e-8)
+            nx = unit[i, j, 0]
+            ny = unit[i, j, 1]
+            nz = unit[i, j, 2]
             if flags[0]:
                 w = w_depth[i, j]
                 if target[i, j] > 0.0 and w != 0.0:
@@ -112,22 +129,25 @@ def geometry_forward(d, r, target, normals, w_depth, w_cons, w_normal, w_smooth,
             if flags[3]:
                 if j + 1 < width:
                     w = min(w_smooth[i, j], w_smooth[i, j + 1])
-                    ox, oy, oz, _ = _unit(r, i, j + 1, 1e-8)
-                    acc[6] += w * (abs(ox - nx) + abs(oy - ny) + abs(oz - nz))
+                    acc[6] += w * (
+                        abs(unit[i, j + 1, 0] - nx) + abs(unit[i, j + 1, 1] - ny) + abs(unit[i, j + 1, 2] - nz)
+                    )
                     acc[7] += w
                 if i + 1 < height:
                     w = min(w_smooth[i, j], w_smooth[i + 1, j])
-                    ox, oy, oz, _ = _unit(r, i + 1, j, 1e-8)
-                    acc[8] += w * (abs(ox - nx) + abs(oy - ny) + abs(oz - nz))
+                    acc[8] += w * (
+                        abs(unit[i + 1, j, 0] - nx) + abs(unit[i + 1, j, 1] - ny) + abs(unit[i + 1, j, 2] - nz)
+                    )
                     acc[9] += w
         for k in range(10):
             sums[i, k] = acc[k]
 
 
 @njit(parallel=True, cache=True)
-def geometry_backward(
+def geometry_backward(  # noqa: PLR0912, PLR0913, PLR0915
     d,
-    r,
+    unit,
+    length_r,
     target,
     normals,
     w_depth,
@@ -137,33 +157,38 @@ def geometry_backward(
     xc,
     yc,
     scale,
-    coef,  # noqa: PLR0913, PLR0912, PLR0915
+    coef,
     grad_d,
     grad_r,
     g_du,
     g_dv,
 ):
-    """Gradients ``grad_d [H, W]``, ``grad_r [H, W, 3]`` of ``Σ_t coef[t] · numerator_t``.
+    """Gradients ``grad_d [H, W]``, ``grad_r [H, W, 3]`` (written, may be strided views) of
+    ``Σ_t coef[t] · numerator_t`` with respect to the depth and the raw normals.
 
-    ``coef [5]``: depth, consistency, normal prior, smoothness along rows, along columns (0 = off).
-    ``g_du``, ``g_dv [H, W, 3]``: scratch, the gradient to each pixel's central differences.
+    ``unit``, ``length_r``: ``unit_normals`` of the raw normals. ``coef [5]``: depth,
+    consistency, normal prior, smoothness along rows, along columns (0 = off: its maps are not
+    read). ``g_du``, ``g_dv [H, W, 3]``: scratch, the gradient to each pixel's central differences.
     """
     height, width = d.shape
     for i in prange(height):
         for j in range(width):
-            nx, ny, nz, length_r = _unit(r, i, j, 1e-8)
+            nx = unit[i, j, 0]
+            ny = unit[i, j, 1]
+            nz = unit[i, j, 2]
             gx = 0.0
             gy = 0.0
             gz = 0.0
             gd = 0.0
             if coef[0] != 0.0 and target[i, j] > 0.0:
                 gd += coef[0] * w_depth[i, j] * _sign(d[i, j] - target[i, j]) / scale
-            g_du[i, j, 0] = 0.0
-            g_du[i, j, 1] = 0.0
-            g_du[i, j, 2] = 0.0
-            g_dv[i, j, 0] = 0.0
-            g_dv[i, j, 1] = 0.0
-            g_dv[i, j, 2] = 0.0
+            if coef[1] != 0.0:
+                g_du[i, j, 0] = 0.0
+                g_du[i, j, 1] = 0.0
+                g_du[i, j, 2] = 0.0
+                g_dv[i, j, 0] = 0.0
+                g_dv[i, j, 1] = 0.0
+                g_dv[i, j, 2] = 0.0
             if coef[1] != 0.0 and w_cons[i, j] != 0.0:
                 c = coef[1] * w_cons[i, j]
                 ux, uy, uz, vx, vy, vz, cx, cy, cz, length = _depth_normal(d, xc, yc, i, j, height, width)
@@ -190,34 +215,21 @@ def geometry_backward(
                 gx -= c * normals[i, j, 0]
                 gy -= c * normals[i, j, 1]
                 gz -= c * normals[i, j, 2]
-            if coef[3] != 0.0:
-                for dj in (-1, 1):
-                    k = j + dj
-                    if 0 <= k < width:
-                        ox, oy, oz, _ = _unit(r, i, k, 1e-8)
-                        c = coef[3] * min(w_smooth[i, j], w_smooth[i, k])
-                        gx += c * _sign(nx - ox)
-                        gy += c * _sign(ny - oy)
-                        gz += c * _sign(nz - oz)
-            if coef[4] != 0.0:
-                for di in (-1, 1):
-                    k = i + di
-                    if 0 <= k < height:
-                        ox, oy, oz, _ = _unit(r, k, j, 1e-8)
-                        c = coef[4] * min(w_smooth[i, j], w_smooth[k, j])
-                        gx += c * _sign(nx - ox)
-                        gy += c * _sign(ny - oy)
-                        gz += c * _sign(nz - oz)
+            if coef[3] != 0.0 or coef[4] != 0.0:
+                sx, sy, sz = _smoothness_gradient(unit, w_smooth, i, j, coef[3], coef[4])
+                gx += sx
+                gy += sy
+                gz += sz
             # Through n = r / max(|r|, 1e-8).
-            if length_r > 1e-8:
+            inv = 1.0 / length_r[i, j]
+            if length_r[i, j] > 1e-8:
                 dot = nx * gx + ny * gy + nz * gz
-                grad_r[i, j, 0] = (gx - nx * dot) / length_r
-                grad_r[i, j, 1] = (gy - ny * dot) / length_r
-                grad_r[i, j, 2] = (gz - nz * dot) / length_r
-            else:
-                grad_r[i, j, 0] = gx / length_r
-                grad_r[i, j, 1] = gy / length_r
-                grad_r[i, j, 2] = gz / length_r
+                gx -= nx * dot
+                gy -= ny * dot
+                gz -= nz * dot
+            grad_r[i, j, 0] = gx * inv
+            grad_r[i, j, 1] = gy * inv
+            grad_r[i, j, 2] = gz * inv
             grad_d[i, j] = gd
     if coef[1] == 0.0:
         return
@@ -239,6 +251,27 @@ def geometry_backward(
                     py += f * g_dv[k, j, 1]
                     pz += f * g_dv[k, j, 2]
             grad_d[i, j] += px * xc[j] + py * yc[i] + pz
+
+
+@njit(inline="always", cache=True)
+def _smoothness_gradient(unit, w_smooth, i, j, along_row, along_column):
+    """Gradient to unit normal ``(i, j)`` of ``along_row · Σ w·|Δ_u n|₁ + along_column · Σ w·|Δ_v n|₁``."""
+    height, width = w_smooth.shape
+    nx = unit[i, j, 0]
+    ny = unit[i, j, 1]
+    nz = unit[i, j, 2]
+    gx = 0.0
+    gy = 0.0
+    gz = 0.0
+    for di, dj, c in ((0, -1, along_row), (0, 1, along_row), (-1, 0, along_column), (1, 0, along_column)):
+        k = i + di
+        m = j + dj
+        if c != 0.0 and 0 <= k < height and 0 <= m < width:
+            w = c * min(w_smooth[i, j], w_smooth[k, m])
+            gx += w * _sign(nx - unit[k, m, 0])
+            gy += w * _sign(ny - unit[k, m, 1])
+            gz += w * _sign(nz - unit[k, m, 2])
+    return gx, gy, gz
 
 
 @njit(inline="always", cache=True)

@@ -25,45 +25,48 @@ from arthrosplat.splat.losses import (
 TERMS = ("depth", "consistency", "normal", "smoothness")
 
 
-def _fusable(depth: torch.Tensor, normals: torch.Tensor) -> bool:
-    """The numba kernel's domain: CPU float32/float64 maps of one dtype and at least 2×2 pixels."""
+def _fusable(channels: torch.Tensor) -> bool:
+    """The numba kernel's domain: a CPU float32/float64 ``[H, W, ≥ 7]`` render of at least 2×2 pixels."""
     return (
-        depth.device.type == "cpu"
-        and normals.device.type == "cpu"
-        and depth.dtype == normals.dtype
-        and depth.dtype in (torch.float32, torch.float64)
-        and depth.dim() == 2
-        and depth.shape[0] >= 2
-        and depth.shape[1] >= 2
-        and normals.shape == (*depth.shape, 3)
+        channels.device.type == "cpu"
+        and channels.dtype in (torch.float32, torch.float64)
+        and channels.dim() == 3
+        and channels.shape[0] >= 2
+        and channels.shape[1] >= 2
+        and channels.shape[2] >= 7
     )
 
 
 class _FusedGeometry(torch.autograd.Function):
-    """``[4]`` term values (depth, consistency, normal, smoothness; 0 where off) of the rendered
-    ``depth [H, W]`` and raw ``normals [H, W, 3]``; gradients to those two only."""
+    """``[4]`` term values (depth, consistency, normal, smoothness; 0 where off) of the render
+    ``channels [H, W, C]`` (depth at channel 3, raw normal at 4..6: ``RGB+ED+N``); gradient to
+    ``channels`` only (zero in the other channels), so autograd adds no slice buffers."""
 
     @staticmethod
-    def forward(ctx, depth, normals, maps, xc, yc, scale, flags):  # noqa: PLR0913 - autograd's signature
+    def forward(ctx, channels, maps, xc, yc, scale, flags):  # noqa: PLR0913 - autograd's signature
         from arthrosplat.splat import _geometry_kernels as kernels
 
-        d = depth.detach().contiguous().numpy()
-        r = normals.detach().contiguous().numpy()
-        sums = np.zeros((d.shape[0], 10))
-        kernels.geometry_forward(d, r, *maps, xc, yc, scale, flags, sums)
+        ch = channels.detach().numpy()
+        d = ch[..., 3]
+        height, width = d.shape
+        unit = np.empty((height, width, 3), dtype=ch.dtype)
+        length = np.empty((height, width), dtype=ch.dtype)
+        kernels.unit_normals(ch[..., 4:7], unit, length)
+        sums = np.zeros((height, 10))
+        kernels.geometry_forward(d, unit, *maps, xc, yc, scale, flags, sums)
         total = sums.sum(axis=0)
         weights = np.maximum(total[1::2], 1e-12)
         ratio = total[0::2] / weights
         values = np.array([ratio[0], ratio[1], ratio[2], 0.5 * (ratio[3] + ratio[4])]) * flags
-        ctx.state = (d, r, maps, xc, yc, scale, weights, flags)
-        return torch.from_numpy(values).to(depth.dtype)
+        ctx.state = (ch, unit, length, maps, xc, yc, scale, weights, flags)
+        return torch.from_numpy(values).to(channels.dtype)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_output):
         from arthrosplat.splat import _geometry_kernels as kernels
 
-        d, r, maps, xc, yc, scale, weights, flags = ctx.state
+        ch, unit, length, maps, xc, yc, scale, weights, flags = ctx.state
         up = grad_output.detach().double().numpy()
         # A term that is off has coefficient 0: the kernel then never reads its (placeholder) maps.
         on = flags.astype(np.float64)
@@ -76,17 +79,17 @@ class _FusedGeometry(torch.autograd.Function):
                 on[3] * 0.5 * up[3] / weights[4],
             ]
         )
-        grad_d = np.empty_like(d)
-        grad_r = np.empty_like(r)
-        scratch_u = np.empty_like(r)
-        scratch_v = np.empty_like(r)
-        kernels.geometry_backward(d, r, *maps, xc, yc, scale, coef, grad_d, grad_r, scratch_u, scratch_v)
-        return torch.from_numpy(grad_d), torch.from_numpy(grad_r), None, None, None, None, None
+        grad = np.zeros_like(ch)
+        scratch_u = np.empty_like(unit) if flags[1] else unit[:1, :1]
+        scratch_v = np.empty_like(unit) if flags[1] else unit[:1, :1]
+        kernels.geometry_backward(
+            ch[..., 3], unit, length, *maps, xc, yc, scale, coef, grad[..., 3], grad[..., 4:7], scratch_u, scratch_v
+        )
+        return torch.from_numpy(grad), None, None, None, None, None
 
 
 def geometric_terms(
-    depth: torch.Tensor,
-    normals: torch.Tensor,
+    channels: torch.Tensor,
     K: torch.Tensor,
     weights: dict[str, float],
     maps: dict[str, torch.Tensor | None],
@@ -94,8 +97,9 @@ def geometric_terms(
 ) -> dict[str, torch.Tensor]:
     """The active geometric terms of one view (scalar tensors), as ``train.training_loss`` adds them.
 
-    ``depth [H, W]``: rendered z-depth; ``normals [H, W, 3]``: rendered (unnormalised) camera-frame
-    normal; both slices of the render (gradient flows back to it). ``K [3, 3]`` the view's pixel
+    ``channels [H, W, C]``: the render with the rendered z-depth at channel 3 and the rendered
+    (unnormalised) camera-frame normal at channels 4..6 (``RGB+ED+N``; ``C = 4`` when no normal
+    term is on); gradient flows back to it. ``K [3, 3]`` the view's pixel
     intrinsics. ``weights``: the schedule's weights (a term is computed when its weight is > 0).
     ``maps`` (no gradient): ``"target_depth" [H, W]`` (pseudo depth, ≤ 0 invalid),
     ``"pseudo_normals" [H, W, 3]`` (unit), ``"geometric" [H, W]`` (weight of the depth and
@@ -106,10 +110,10 @@ def geometric_terms(
     active = {name: weights.get(name, 0.0) > 0 for name in TERMS}
     if not any(active.values()):
         return {}
-    if not (fused and _fusable(depth, normals)):
-        return _torch_terms(depth, normals, K, active, maps)
-    dtype = depth.dtype
-    height, width = depth.shape
+    if not (fused and _fusable(channels)):
+        return _torch_terms(channels[..., 3], channels[..., 4:7], K, active, maps)
+    dtype = channels.dtype
+    height, width = channels.shape[:2]
     target = maps.get("target_depth")
     scale = 1.0
     if active["depth"]:
@@ -135,7 +139,7 @@ def geometric_terms(
     flags = np.array([active[name] for name in TERMS], dtype=np.bool_)
     from arthrosplat.splat.rasterizer import _torch_single_threaded
 
-    values = _torch_single_threaded(_FusedGeometry.apply)(depth, normals, kernel_maps, xc, yc, scale, flags)
+    values = _torch_single_threaded(_FusedGeometry.apply)(channels.contiguous(), kernel_maps, xc, yc, scale, flags)
     return {name: values[k] for k, name in enumerate(TERMS) if weights.get(name, 0.0) > 0}
 
 

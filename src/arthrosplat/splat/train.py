@@ -575,7 +575,7 @@ def render_view(
         backgrounds=torch.zeros(1, 3, device=means.device, dtype=means.dtype),
     )
     meta["activated_opacities"] = opacities
-    return colors[0], alphas[0, ..., 0], meta
+    return colors.squeeze(0), alphas[0, ..., 0], meta  # squeeze: a view, no zero-filled buffer in backward
 
 
 def training_loss(
@@ -615,7 +615,7 @@ def training_loss(
         "consistency": view.mask * alpha.detach(),
         "smoothness": view.mask,
     }
-    terms.update(geometric_terms(channels[..., 3], channels[..., 4:7], view.K, weights, maps))
+    terms.update(geometric_terms(channels, view.K, weights, maps))
     if weights["opacity"] > 0:
         visible = (meta["radii"][0] > 0).any(dim=-1) if meta["radii"].dim() == 3 else meta["radii"][0] > 0
         terms["opacity"] = opacity_regulariser(meta["activated_opacities"][visible])
