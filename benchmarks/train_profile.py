@@ -153,6 +153,45 @@ def full_resolution_step(width: int, height: int, gaussians: int, repeats: int =
     return {f"{name}_cpu_ms": round(sorted(values)[len(values) // 2], 1) for name, values in times.items()}
 
 
+def geometry_step(width: int, height: int, repeats: int = 41) -> dict[str, float]:
+    """Median CPU ms of the geometric terms alone (forward + backward, default weights at 30 %
+    progress) on a synthetic ``RGB+ED+N`` render at ``width × height``: the fused numba pass and
+    ``losses.py``'s PyTorch compositions (the trainer's path before issue 27), alternating."""
+    import torch
+
+    from arthrosplat.splat.geometry_loss import geometric_terms
+    from arthrosplat.splat.losses import LossWeights
+
+    g = torch.Generator().manual_seed(0)
+    f = 0.8 * width
+    K = torch.tensor([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]])
+    render = torch.rand(height, width, 7, generator=g)
+    render[..., 3] = 3.0 + 0.1 * render[..., 3]
+    render[..., 6] -= 2.0
+    yy, xx = torch.meshgrid(torch.arange(height) + 0.5, torch.arange(width) + 0.5, indexing="ij")
+    mask = (((xx - width / 2) ** 2 + (yy - height / 2) ** 2) < (0.48 * width) ** 2).float()
+    maps = {"target_depth": (3.0 + 0.1 * torch.rand(height, width, generator=g)) * mask,
+            "pseudo_normals": torch.nn.functional.normalize(torch.randn(height, width, 3, generator=g), dim=-1),
+            "geometric": mask * torch.rand(height, width, generator=g),
+            "consistency": mask * torch.rand(height, width, generator=g), "smoothness": mask}
+    weights = LossWeights().at(0.3)
+
+    def step(fused: bool) -> float:
+        channels = render.clone().requires_grad_()
+        start = time.process_time()
+        terms = geometric_terms(channels, K, weights, maps, fused=fused)
+        sum(weights[name] * value for name, value in terms.items()).backward()
+        return 1000 * (time.process_time() - start)
+
+    times: dict[str, list[float]] = {"fused": [], "torch": []}
+    for _ in range(3):
+        step(True), step(False)
+    for _ in range(repeats):
+        for name in times:
+            times[name].append(step(name == "fused"))
+    return {f"geometry_{name}_cpu_ms": round(sorted(values)[len(values) // 2], 1) for name, values in times.items()}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--json", default="-", help="output file ('-': stdout)")
@@ -175,7 +214,8 @@ def main() -> int:
     if args.full_step:
         w, h = (int(v) for v in args.full_step.lower().split("x"))
         full_step = {"resolution": [w, h], "gaussians": args.full_step_gaussians,
-                     **full_resolution_step(w, h, args.full_step_gaussians, args.full_step_repeats)}
+                     **full_resolution_step(w, h, args.full_step_gaussians, args.full_step_repeats),
+                     **geometry_step(w, h)}
         print(f"one {w}x{h} step, {args.full_step_gaussians} Gaussians: {full_step}", file=sys.stderr)
         if args.full_step_only:
             print(json.dumps(full_step))
