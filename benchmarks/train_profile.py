@@ -43,6 +43,8 @@ PARTS: list[tuple[str, list[tuple[str, str]]]] = [
     ("SSIM backward (fused)", [("splat/ssim.py", "backward")]),
     ("photometric backward (fused)", [("splat/photometric.py", "backward")]),
     ("normal maps", [("splat/losses.py", "depth_to_normals"), ("splat/losses.py", "normalize_normals")]),
+    ("geometric terms forward (fused)", [("splat/geometry_loss.py", "forward")]),
+    ("geometric terms backward (fused)", [("splat/geometry_loss.py", "backward")]),
     ("other losses", [("splat/train.py", "training_loss")]),
     ("backward other (autograd of torch ops)", [("_tensor.py", "backward")]),
     ("Adam step", [("torch/optim/adam.py", "step")]),
@@ -66,14 +68,17 @@ def breakdown(stats: pstats.Stats) -> dict[str, float]:
     """Exclusive CPU seconds per part: each part's cumulative time minus the parts nested in it.
 
     Nesting (by construction of the trainer): ``train`` ⊃ everything; ``backward`` (autograd)
-    ⊃ the rasterizer's, SSIM's and the shading's backward; ``training_loss`` ⊃ SSIM and normal maps.
+    ⊃ the rasterizer's, SSIM's, the shading's and the geometric terms' backward; ``training_loss`` ⊃
+    SSIM, normal maps and the fused geometric terms' forward.
     """
     raw = {part: sum(_cumulative(stats, s, n) for s, n in entries) for part, entries in PARTS}
     out = dict(raw)
-    fused_backward = ("rasterizer backward", "SSIM backward (fused)", "photometric backward (fused)")
+    fused_backward = ("rasterizer backward", "SSIM backward (fused)", "photometric backward (fused)",
+                      "geometric terms backward (fused)")
     out["backward other (autograd of torch ops)"] -= sum(raw[part] for part in fused_backward)
-    out["other losses"] -= raw["SSIM forward"] + raw["normal maps"]
-    inner = (*fused_backward, "SSIM forward", "normal maps", "other (loop, Python overhead)")
+    out["other losses"] -= raw["SSIM forward"] + raw["normal maps"] + raw["geometric terms forward (fused)"]
+    inner = (*fused_backward, "SSIM forward", "normal maps", "geometric terms forward (fused)",
+             "other (loop, Python overhead)")
     out["other (loop, Python overhead)"] -= sum(value for part, value in raw.items() if part not in inner)
     return out
 
@@ -189,7 +194,8 @@ def geometry_step(width: int, height: int, repeats: int = 41) -> dict[str, float
     for _ in range(repeats):
         for name in times:
             times[name].append(step(name == "fused"))
-    return {f"geometry_{name}_cpu_ms": round(sorted(values)[len(values) // 2], 1) for name, values in times.items()}
+    return {f"geometric_terms_only_{name}_cpu_ms": round(sorted(values)[len(values) // 2], 1)
+            for name, values in times.items()}
 
 
 def main() -> int:
