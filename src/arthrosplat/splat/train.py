@@ -813,9 +813,9 @@ StepHook = Callable[[int, torch.nn.ParameterDict, Scene, PhotometricModel | None
 def _announce_cpu_kernels() -> None:
     """One line before the CPU rasterizer's kernels compile on a cold cache (``arthrosplat.kernels``)."""
     from arthrosplat.kernels import announce_compilation
-    from arthrosplat.splat import _cpu_kernels, _cpu_projection, _photometric_kernels, _ssim_kernels
+    from arthrosplat.splat import _cpu_kernels, _cpu_projection, _geometry_kernels, _photometric_kernels, _ssim_kernels
 
-    kernels = (_cpu_kernels, _cpu_projection, _photometric_kernels, _ssim_kernels)
+    kernels = (_cpu_kernels, _cpu_projection, _geometry_kernels, _photometric_kernels, _ssim_kernels)
     announce_compilation("the rasterizer's CPU kernels", kernels, seconds=40)
 
 
