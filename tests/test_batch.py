@@ -487,13 +487,17 @@ def test_killed_batch_reruns_to_the_same_artefacts(batch_run, phantom, tmp_path)
     root = tmp_path / "root"
     checkpoint = root / "knee_b" / "splat" / "checkpoints" / "step_000010.pt"
     env = {**os.environ, "PYTHONPATH": str(SRC), "RAY_DEFAULT_OBJECT_STORE_MEMORY_PROPORTION": "0.01"}
-    driver = subprocess.Popen([sys.executable, "-m", "arthrosplat", "-q", "batch", str(inputs), "--out", str(root),
-                               *TINY], env=env, start_new_session=True,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    log = tmp_path / "driver.log"
+    with log.open("wb") as out:
+        driver = subprocess.Popen([sys.executable, "-m", "arthrosplat", "-q", "batch", str(inputs), "--out", str(root),
+                                   *TINY], env=env, start_new_session=True, stdout=out, stderr=subprocess.STDOUT)
     deadline = time.time() + 240
     while not checkpoint.is_file() and driver.poll() is None and time.time() < deadline:
         time.sleep(0.2)
-    assert checkpoint.is_file() and driver.poll() is None, "the batch ended or stalled before its first checkpoint"
+    assert checkpoint.is_file() and driver.poll() is None, (
+        f"the batch ended (status {driver.poll()}) or stalled before its first checkpoint; it said:\n"
+        + log.read_text(errors="replace")[-3000:]
+    )
     # The whole batch dies at once, as in a crash: the driver's group (driver, raylet, GCS) and the
     # worker, which Ray puts in a group of its own (left alone it would follow its raylet in ~3 s).
     worker = json.loads((root / ".batch" / "knee_b.json").read_text())["pid"]
