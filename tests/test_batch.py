@@ -24,7 +24,9 @@ from arthrosplat.run import STAGES
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 #: A small reconstruct that initialises SLAM with margin on the phantom (32 frames, 192x160).
-TINY = ["--estimator", "stereo", "--iterations", "20", "--init-points", "500", "--max-gaussians", "1000",
+# 60 steps with a checkpoint every 10: the kill tests strike between the first checkpoint and the end,
+# a window of 50 steps (with 20 steps, the 10 between the two checkpoints passed quicker than the poll).
+TINY = ["--estimator", "stereo", "--iterations", "60", "--init-points", "500", "--max-gaussians", "1000",
         "--checkpoint-every", "10", "--long-side", "0"]
 CAMERA = {"model": "pinhole", "width": 160, "height": 128, "fx": 120.0, "fy": 120.0, "cx": 80.0, "cy": 64.0}
 
@@ -478,6 +480,11 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def _checkpointed(folder: Path) -> bool:
+    """Whether training has written a checkpoint before its last step (one ``step_*.pt`` short of 60)."""
+    return any(path.name != "step_000060.pt" for path in folder.glob("step_*.pt"))
+
+
 @pytest.mark.slow
 def test_killed_batch_reruns_to_the_same_artefacts(batch_run, phantom, tmp_path):
     """SIGKILL the driver's process group mid-training; the rerun resumes and ends bit-identical."""
@@ -485,16 +492,16 @@ def test_killed_batch_reruns_to_the_same_artefacts(batch_run, phantom, tmp_path)
     inputs = tmp_path / "inputs"
     _sequence_folder(phantom, inputs / "knee_b")
     root = tmp_path / "root"
-    checkpoint = root / "knee_b" / "splat" / "checkpoints" / "step_000010.pt"
+    checkpoints = root / "knee_b" / "splat" / "checkpoints"
     env = {**os.environ, "PYTHONPATH": str(SRC), "RAY_DEFAULT_OBJECT_STORE_MEMORY_PROPORTION": "0.01"}
     log = tmp_path / "driver.log"
     with log.open("wb") as out:
         driver = subprocess.Popen([sys.executable, "-m", "arthrosplat", "-q", "batch", str(inputs), "--out", str(root),
                                    *TINY], env=env, start_new_session=True, stdout=out, stderr=subprocess.STDOUT)
     deadline = time.time() + 240
-    while not checkpoint.is_file() and driver.poll() is None and time.time() < deadline:
-        time.sleep(0.2)
-    assert checkpoint.is_file() and driver.poll() is None, (
+    while not _checkpointed(checkpoints) and driver.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert _checkpointed(checkpoints) and driver.poll() is None, (
         f"the batch ended (status {driver.poll()}) or stalled before its first checkpoint; it said:\n"
         + log.read_text(errors="replace")[-3000:]
     )
@@ -527,14 +534,14 @@ def test_a_dead_worker_is_retried_and_resumes(batch_run, phantom, tmp_path):
     inputs = tmp_path / "inputs"
     _sequence_folder(phantom, inputs / "knee_b")
     root = tmp_path / "root"
-    checkpoint = root / "knee_b" / "splat" / "checkpoints" / "step_000010.pt"
+    checkpoints = root / "knee_b" / "splat" / "checkpoints"
     killed: list[int] = []
 
     def kill_the_worker_once() -> None:
         deadline = time.time() + 240
-        while not checkpoint.is_file() and time.time() < deadline:
-            time.sleep(0.1)
-        if checkpoint.is_file():
+        while not _checkpointed(checkpoints) and time.time() < deadline:
+            time.sleep(0.05)
+        if _checkpointed(checkpoints):
             pid = json.loads((root / ".batch" / "knee_b.json").read_text())["pid"]
             os.kill(pid, signal.SIGKILL)
             killed.append(pid)
