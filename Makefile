@@ -36,13 +36,14 @@ demo: $(STAMP)
 	$(VENV)/bin/arthrosplat demo $(DEMO_DIR)
 
 # Every benchmark that needs only --json. Left out: gsplat_parity (CUDA), and those that take prepared
-# inputs (paper_table, annotation, measure_calibration: trial folders; real_data converts local copies);
+# inputs (paper_table, annotation, measure_calibration: trial folders; real_data converts local copies),
+# and output_identity (a refactor check: digests before and after);
 # their commands are in docs/ and benchmarks/results/.
 bench: $(STAMP)
 	mkdir -p bench-out
 	@for script in benchmarks/*.py; do \
 		name=$$(basename $$script .py); \
-		case $$name in _*|gsplat_parity|paper_table|real_data|annotation|measure_calibration) continue;; esac; \
+		case $$name in _*|gsplat_parity|paper_table|real_data|annotation|measure_calibration|output_identity) continue;; esac; \
 		echo "== $$script"; \
 		$(PY) $$script --json bench-out/$$name.json || exit 1; \
 	done

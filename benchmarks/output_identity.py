@@ -1,0 +1,160 @@
+"""Digest of every artefact the pipeline writes on two small phantoms, to prove a refactor changes no output.
+
+Runs the CLI as a user does (``phantom``, ``reconstruct``, ``measure``, ``calibrate``, ``annotate``,
+``landmark``, ``evaluate``) with fixed seeds and writes one SHA-256 per artefact. Binary artefacts (PLY,
+NPY, PNG, COLMAP, TUM) are hashed as bytes; JSON is hashed after dropping the keys that hold wall-clock
+times or the folder the run was made in, which differ between any two runs. Compare two digests with
+``--compare A.json B.json``: it lists every artefact that differs, is missing or is new, and exits 1 if any.
+
+    python benchmarks/output_identity.py --work /tmp/identity --json before.json
+    # ... change the code ...
+    python benchmarks/output_identity.py --work /tmp/identity --json after.json
+    python benchmarks/output_identity.py --compare before.json after.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+#: Keys whose values are timings, dates, hosts or absolute paths: they differ between two identical runs.
+VOLATILE_KEYS = {
+    "seconds", "elapsed_s", "wall_s", "time_s", "started", "finished", "created", "timestamp", "date",
+    "duration_s", "host", "hostname", "pid", "python", "platform", "versions", "version", "path", "run",
+    "root", "out", "gt_dir", "input", "source", "started_at", "finished_at", "updated", "updated_at",
+}
+
+#: Two phantoms: the demo's motion with plain tissue, and a turning motion with fine texture and
+#: similar tissue colours (so the texture and the colour options' code paths are covered).
+SCENES = {
+    "common": ["--motion", "common", "--frames", "40", "--width", "192", "--height", "160", "--seed", "0"],
+    "pivot-fine": ["--motion", "pivot", "--frames", "40", "--width", "192", "--height", "160", "--seed", "1",
+                   "--texture", "fine", "--tissue-colours", "similar"],
+}
+TRAIN = ["--iterations", "120", "--checkpoint-every", "60", "--train-seed", "0"]
+
+
+def _cli(*args: str, answers: dict[str, str] | None = None) -> str:
+    """Run ``arthrosplat ARGS``; with ``answers``, a refusal is an answer too: the exit status, stdout and
+    stderr are digested under the command's name instead of stopping the run."""
+    result = subprocess.run([sys.executable, "-m", "arthrosplat", "-q", *args], capture_output=True, text=True)
+    if answers is not None:
+        said = f"{result.returncode}\n{result.stdout}\n{result.stderr}"
+        answers[f"cli/{len(answers):02d}-{args[0]}"] = hashlib.sha256(said.encode()).hexdigest()
+    elif result.returncode != 0:
+        raise SystemExit(f"arthrosplat {' '.join(args)} failed ({result.returncode}):\n{result.stderr}")
+    return result.stdout
+
+
+def _scrub(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _scrub(v) for k, v in sorted(value.items()) if not _volatile(k)}
+    if isinstance(value, list):
+        return [_scrub(v) for v in value]
+    return value
+
+
+def _volatile(key: str) -> bool:
+    return key in VOLATILE_KEYS or key.endswith(("_seconds", "_time", "_s_per_step", "_ms", "_fps")) or key == "fps"
+
+
+def digest_file(path: Path) -> str:
+    """SHA-256 of ``path``: its bytes, or for JSON its scrubbed, key-sorted content."""
+    if path.suffix == ".json":
+        try:
+            content = json.loads(path.read_text())
+        except (ValueError, UnicodeDecodeError):
+            return hashlib.sha256(path.read_bytes()).hexdigest()
+        return hashlib.sha256(json.dumps(_scrub(content), sort_keys=True).encode()).hexdigest()
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _skipped(rel: str) -> bool:
+    # Checkpoints are training's scratch (removed at the end); logs and videos carry times or encoder state.
+    return "/checkpoints/" in f"/{rel}" or rel.endswith((".log", ".lock", ".mp4", ".html"))
+
+
+def digest_tree(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): digest_file(p) for p in sorted(root.rglob("*"))
+            if p.is_file() and not _skipped(str(p.relative_to(root)))}
+
+
+def run_scene(work: Path, name: str, phantom_args: list[str]) -> dict[str, str]:
+    phantom = work / f"{name}-phantom"
+    run = work / f"{name}-run"
+    shutil.rmtree(run, ignore_errors=True)
+    if not (phantom / "camera.json").exists():
+        _cli("phantom", *phantom_args, str(phantom))
+    _cli("reconstruct", str(phantom / "frames"), "--camera", str(phantom / "camera.json"), "--out", str(run),
+         *TRAIN)
+    said: dict[str, str] = {}
+    _cli("calibrate", str(run), "--frame", "10", "--from", "60.5,80.5", "--to", "130.5,80.5", "--length-mm", "7",
+         answers=said)
+    _cli("measure", str(run), "--frame", "10", "--from", "60.5,80.5", "--to", "130.5,90.5", answers=said)
+    _cli("measure", str(run), "--frame", "20", "--from", "30.5,40.5", "--to", "160.5,120.5", answers=said)
+    _cli("annotate", str(run), "--frame", "0", "--mask", str(_structure_mask(phantom, "acl", work / f"{name}-acl.png")),
+         "--name", "acl", "--no-video", answers=said)
+    _cli("annotate", str(run), "--frame", "5", "--box", "40,40,120,110", "--name", "box", "--no-video", answers=said)
+    _cli("annotate", str(run), "--frame", "8", "--points", "96,80,100,84", "--name", "pts", "--no-video", answers=said)
+    _cli("landmark", str(run), "--frame", "12", "--at", "96.5,80.5", "--name", "tip", "--json", answers=said)
+    _cli("evaluate", str(run), "--gt", str(phantom / "gt"), "--pairs", "60", "--skip-baseline", answers=said)
+    return {**digest_tree(run), **said}
+
+
+def _structure_mask(phantom: Path, structure: str, out: Path) -> Path:
+    """The ground-truth mask (255 inside) of ``structure`` on the phantom's first frame, as a PNG."""
+    import cv2
+
+    names = json.loads((phantom / "gt" / "labels.json").read_text())
+    ids = [int(k) for k, v in names.items() if v == structure] if isinstance(names, dict) else []
+    labels = cv2.imread(str(phantom / "gt" / "labels" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(out), ((labels == ids[0]) * 255).astype("uint8") if ids else labels * 0)
+    return out
+
+
+def compare(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    lines = []
+    for scene in sorted(set(a["scenes"]) | set(b["scenes"])):
+        da, db = a["scenes"].get(scene, {}), b["scenes"].get(scene, {})
+        for rel in sorted(set(da) | set(db)):
+            if rel not in da:
+                lines.append(f"{scene}: new      {rel}")
+            elif rel not in db:
+                lines.append(f"{scene}: missing  {rel}")
+            elif da[rel] != db[rel]:
+                lines.append(f"{scene}: differs  {rel}")
+    return lines
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--work", type=Path, default=Path("bench-out/identity"))
+    parser.add_argument("--json", type=Path, help="write the digest here")
+    parser.add_argument("--scenes", default=",".join(SCENES), help="comma-separated subset of " + ",".join(SCENES))
+    parser.add_argument("--compare", nargs=2, type=Path, metavar=("A", "B"), help="compare two digests instead")
+    args = parser.parse_args()
+    if args.compare:
+        a, b = (json.loads(p.read_text()) for p in args.compare)
+        lines = compare(a, b)
+        print("\n".join(lines) if lines else f"identical: {sum(len(s) for s in a['scenes'].values())} artefacts")
+        return 1 if lines else 0
+    args.work.mkdir(parents=True, exist_ok=True)
+    scenes = {name: run_scene(args.work, name, SCENES[name]) for name in args.scenes.split(",")}
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    result = {"commit": commit, "scenes": scenes}
+    text = json.dumps(result, indent=1, sort_keys=True)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(text + "\n")
+    print(f"{sum(len(s) for s in scenes.values())} artefacts digested ({commit})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
