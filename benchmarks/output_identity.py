@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -45,7 +46,7 @@ def _cli(*args: str, answers: dict[str, str] | None = None) -> str:
     stderr are digested under the command's name instead of stopping the run."""
     result = subprocess.run([sys.executable, "-m", "arthrosplat", "-q", *args], capture_output=True, text=True)
     if answers is not None:
-        said = f"{result.returncode}\n{result.stdout}\n{result.stderr}"
+        said = f"{result.returncode}\n{_scrub_text(result.stdout)}\n{_scrub_text(result.stderr)}"
         answers[f"cli/{len(answers):02d}-{args[0]}"] = hashlib.sha256(said.encode()).hexdigest()
     elif result.returncode != 0:
         raise SystemExit(f"arthrosplat {' '.join(args)} failed ({result.returncode}):\n{result.stderr}")
@@ -61,11 +62,28 @@ def _scrub(value: Any) -> Any:
 
 
 def _volatile(key: str) -> bool:
-    return key in VOLATILE_KEYS or key.endswith(("_seconds", "_time", "_s_per_step", "_ms", "_fps")) or key == "fps"
+    return (
+        key in VOLATILE_KEYS
+        or key.startswith(("seconds", "timings"))
+        or key.endswith(("_seconds", "_time", "_s_per_step", "_ms", "_fps", "_cpu_s", "per_second", "per_cpu_second"))
+    )
+
+
+def _scrub_text(text: str) -> str:
+    """A command's output without what differs between two identical runs: JSON is scrubbed like a file;
+    log lines lose their clock time; lines that report seconds are dropped."""
+    try:
+        return json.dumps(_scrub(json.loads(text)), sort_keys=True)
+    except ValueError:
+        pass
+    lines = [re.sub(r"^\d\d:\d\d:\d\d ", "", line) for line in text.splitlines()]
+    return "\n".join(line for line in lines if not re.search(r"second|\d s\b", line))
 
 
 def digest_file(path: Path) -> str:
     """SHA-256 of ``path``: its bytes, or for JSON its scrubbed, key-sorted content."""
+    if path.suffix == ".md":
+        return hashlib.sha256(_scrub_text(path.read_text()).encode()).hexdigest()
     if path.suffix == ".json":
         try:
             content = json.loads(path.read_text())
