@@ -53,9 +53,11 @@ def _cli(*args: str, answers: dict[str, str] | None = None) -> str:
     return result.stdout
 
 
-def _scrub(value: Any) -> Any:
+def _scrub(value: Any, key: str = "") -> Any:
     if isinstance(value, dict):
-        return {k: _scrub(v) for k, v in sorted(value.items()) if not _volatile(k)}
+        if key == "outputs":  # a stage record's digests of its files: a JSON output's holds its timings
+            value = {k: v for k, v in value.items() if not k.endswith(".json")}
+        return {k: _scrub(v, k) for k, v in sorted(value.items()) if not _volatile(k)}
     if isinstance(value, list):
         return [_scrub(v) for v in value]
     return value
