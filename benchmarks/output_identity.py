@@ -29,6 +29,8 @@ VOLATILE_KEYS = {
     "seconds", "elapsed_s", "wall_s", "time_s", "started", "finished", "created", "timestamp", "date",
     "duration_s", "host", "hostname", "pid", "python", "platform", "versions", "version", "path", "run",
     "root", "out", "gt_dir", "input", "source", "started_at", "finished_at", "updated", "updated_at",
+    # Stage digests and file times: they follow the input files' paths and mtimes (the configs they hash are compared).
+    "digest", "lineage", "mtime_ns",
 }
 
 #: Two phantoms: the demo's motion with plain tissue, and a turning motion with fine texture and
@@ -41,12 +43,13 @@ SCENES = {
 TRAIN = ["--iterations", "120", "--checkpoint-every", "60", "--train-seed", "0"]
 
 
-def _cli(*args: str, answers: dict[str, str] | None = None) -> str:
+def _cli(*args: str, answers: dict[str, str] | None = None, work: Path | None = None) -> str:
     """Run ``arthrosplat ARGS``; with ``answers``, a refusal is an answer too: the exit status, stdout and
     stderr are digested under the command's name instead of stopping the run."""
     result = subprocess.run([sys.executable, "-m", "arthrosplat", "-q", *args], capture_output=True, text=True)
     if answers is not None:
-        said = f"{result.returncode}\n{_scrub_text(result.stdout)}\n{_scrub_text(result.stderr)}"
+        out, err = (_unrooted(text, work) if work else text for text in (result.stdout, result.stderr))
+        said = f"{result.returncode}\n{_scrub_text(out)}\n{_scrub_text(err)}"
         answers[f"cli/{len(answers):02d}-{args[0]}"] = hashlib.sha256(said.encode()).hexdigest()
     elif result.returncode != 0:
         raise SystemExit(f"arthrosplat {' '.join(args)} failed ({result.returncode}):\n{result.stderr}")
@@ -57,6 +60,8 @@ def _scrub(value: Any, key: str = "") -> Any:
     if isinstance(value, dict):
         if key == "outputs":  # a stage record's digests of its files: a JSON output's holds its timings
             value = {k: v for k, v in value.items() if not k.endswith(".json")}
+        if key == "inputs" and all(isinstance(v, str) for v in value.values()):  # upstream stage digests
+            return {}
         return {k: _scrub(v, k) for k, v in sorted(value.items()) if not _volatile(k)}
     if isinstance(value, list):
         return [_scrub(v) for v in value]
@@ -82,13 +87,14 @@ def _scrub_text(text: str) -> str:
     return "\n".join(line for line in lines if not re.search(r"second|\d s\b", line))
 
 
-def digest_file(path: Path) -> str:
-    """SHA-256 of ``path``: its bytes, or for JSON its scrubbed, key-sorted content."""
+def digest_file(path: Path, work: Path) -> str:
+    """SHA-256 of ``path``: its bytes, or for JSON and Markdown its scrubbed content (key-sorted), with the
+    work folder's path written as ``WORK`` so that two work folders compare equal."""
     if path.suffix == ".md":
-        return hashlib.sha256(_scrub_text(path.read_text()).encode()).hexdigest()
+        return hashlib.sha256(_scrub_text(_unrooted(path.read_text(), work)).encode()).hexdigest()
     if path.suffix == ".json":
         try:
-            content = json.loads(path.read_text())
+            content = json.loads(_unrooted(path.read_text(), work))
         except (ValueError, UnicodeDecodeError):
             return hashlib.sha256(path.read_bytes()).hexdigest()
         return hashlib.sha256(json.dumps(_scrub(content), sort_keys=True).encode()).hexdigest()
@@ -100,8 +106,12 @@ def _skipped(rel: str) -> bool:
     return "/checkpoints/" in f"/{rel}" or rel.endswith((".log", ".lock", ".mp4", ".html"))
 
 
-def digest_tree(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): digest_file(p) for p in sorted(root.rglob("*"))
+def _unrooted(text: str, work: Path) -> str:
+    return text.replace(str(work.resolve()), "WORK").replace(str(work), "WORK")
+
+
+def digest_tree(root: Path, work: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): digest_file(p, work) for p in sorted(root.rglob("*"))
             if p.is_file() and not _skipped(str(p.relative_to(root)))}
 
 
@@ -114,17 +124,20 @@ def run_scene(work: Path, name: str, phantom_args: list[str]) -> dict[str, str]:
     _cli("reconstruct", str(phantom / "frames"), "--camera", str(phantom / "camera.json"), "--out", str(run),
          *TRAIN)
     said: dict[str, str] = {}
-    _cli("calibrate", str(run), "--frame", "10", "--from", "60.5,80.5", "--to", "130.5,80.5", "--length-mm", "7",
-         answers=said)
-    _cli("measure", str(run), "--frame", "10", "--from", "60.5,80.5", "--to", "130.5,90.5", answers=said)
-    _cli("measure", str(run), "--frame", "20", "--from", "30.5,40.5", "--to", "160.5,120.5", answers=said)
-    _cli("annotate", str(run), "--frame", "0", "--mask", str(_structure_mask(phantom, "acl", work / f"{name}-acl.png")),
-         "--name", "acl", "--no-video", answers=said)
-    _cli("annotate", str(run), "--frame", "5", "--box", "40,40,120,110", "--name", "box", "--no-video", answers=said)
-    _cli("annotate", str(run), "--frame", "8", "--points", "96,80,100,84", "--name", "pts", "--no-video", answers=said)
-    _cli("landmark", str(run), "--frame", "12", "--at", "96.5,80.5", "--name", "tip", "--json", answers=said)
-    _cli("evaluate", str(run), "--gt", str(phantom / "gt"), "--pairs", "60", "--skip-baseline", answers=said)
-    return {**digest_tree(run), **said}
+
+    def ask(*args: str) -> None:
+        _cli(*args, answers=said, work=work)
+
+    ask("calibrate", str(run), "--frame", "10", "--from", "60.5,80.5", "--to", "130.5,80.5", "--length-mm", "7")
+    ask("measure", str(run), "--frame", "10", "--from", "60.5,80.5", "--to", "130.5,90.5")
+    ask("measure", str(run), "--frame", "20", "--from", "30.5,40.5", "--to", "160.5,120.5")
+    ask("annotate", str(run), "--frame", "0", "--mask", str(_structure_mask(phantom, "acl", work / f"{name}-acl.png")),
+         "--name", "acl", "--no-video")
+    ask("annotate", str(run), "--frame", "5", "--box", "40,40,120,110", "--name", "box", "--no-video")
+    ask("annotate", str(run), "--frame", "8", "--points", "96,80,100,84", "--name", "pts", "--no-video")
+    ask("landmark", str(run), "--frame", "12", "--at", "96.5,80.5", "--name", "tip", "--json")
+    ask("evaluate", str(run), "--gt", str(phantom / "gt"), "--pairs", "60", "--skip-baseline")
+    return {**digest_tree(run, work), **said}
 
 
 def _structure_mask(phantom: Path, structure: str, out: Path) -> Path:
