@@ -317,7 +317,7 @@ def small_scene_comparison(repeats: int) -> dict:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from arthrosplat.splat import rasterization
 
-    from reference_rasterizer import render_reference
+    from helpers.reference_rasterizer import render_reference
 
     global WIDTH, HEIGHT, FOCAL
     saved = (WIDTH, HEIGHT, FOCAL)

@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers.label_images import disc_image
+
 SCRIPTS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
@@ -85,21 +87,11 @@ def test_the_click_goes_to_the_worst_frame_that_a_click_can_fix():
     assert worst_frame_click(predicted, gt_masks, scores, wrong_below=0.6) is None
 
 
-def _disc_image(shift: float = 0.0):
-    """A bright disc (radius 12 px) on a dark textured background, 64×64, and its true mask."""
-    rng = np.random.default_rng(0)
-    u, v = np.meshgrid(np.arange(64) + 0.5, np.arange(64) + 0.5)
-    inside = (u - 32 - shift) ** 2 + (v - 32) ** 2 <= 12**2
-    image = np.where(inside[..., None], [200, 120, 110], [60, 70, 90]).astype(np.float64)
-    image += rng.normal(0, 6, image.shape)
-    return np.clip(image, 0, 255).astype(np.uint8), inside
-
-
 def test_refine_edges_snaps_a_ragged_projection_to_the_frame():
     from arthrosplat.ar.annotate import refine_edges
     from arthrosplat.evaluate.annotation import boundary_f, iou
 
-    image, truth = _disc_image()
+    image, truth = disc_image()
     rng = np.random.default_rng(1)
     # The projected label: the disc 1.5 px too wide with a ragged rim (straddling Gaussians).
     u, v = np.meshgrid(np.arange(64) + 0.5, np.arange(64) + 0.5)
@@ -157,7 +149,9 @@ def test_occluder_in_front_hides_the_label(tmp_path):
     from arthrosplat.ar.model import GaussianModel
     from arthrosplat.ar.session import ArRun
     from arthrosplat.io import read_image
-    from test_segment3d import CAMERA, ligament_scene, scene_run, surfels
+
+    from helpers.segment_scenes import SEGMENT_CAMERA as CAMERA
+    from helpers.segment_scenes import ligament_scene, scene_run, surfels
 
     model, part = ligament_scene()
     xs, ys = np.meshgrid(np.arange(-1.6, 0.0, 0.05), np.arange(-1.0, 0.6, 0.05))
@@ -191,12 +185,13 @@ def test_occluder_in_front_hides_the_label(tmp_path):
 def test_cli_annotate_add_remove_end_to_end(tmp_path):
     from arthrosplat.geometry import invert_pose, project_points
     from arthrosplat.io import write_image
-    from test_ar import run_cli
-    from test_segment3d import CAMERA, back_pose, ligament_scene, scene_run, truth_masks
+
+    from helpers.ar_runs import run_cli
+    from helpers.segment_scenes import SEGMENT_CAMERA as CAMERA
+    from helpers.segment_scenes import back_pose, front_pose, ligament_scene, scene_run, truth_masks
 
     model, part = ligament_scene()
     paths = scene_run(tmp_path / "run", model)
-    from test_segment3d import front_pose
 
     seed = truth_masks(model, part, [0, 2], front_pose()[None])[0]     # spills onto the block
     write_image(tmp_path / "seed.png", seed.astype(np.uint8) * 255)

@@ -14,8 +14,8 @@ from arthrosplat.geometry import look_at
 from arthrosplat.io import write_image, write_json
 from arthrosplat.run import RunPaths
 
-from conftest import AR_CAMERA as CAMERA
-from conftest import NATIVE, combine, ligament_scene, make_run, plane_gaussians, scene_poses
+from helpers.ar_runs import AR_CAMERA as CAMERA
+from helpers.ar_runs import NATIVE, combine, ligament_scene, make_run, plane_gaussians, run_cli, scene_poses
 
 # ---------------------------------------------------------------------------------------------
 # Analytic scenes
@@ -372,18 +372,6 @@ def test_a_landmark_is_seen_in_the_view_it_was_picked_in_and_its_sigma_widens_th
 
 # ---------------------------------------------------------------------------------------------
 # CLI
-
-
-def run_cli(*argv: str) -> tuple[int, str, str]:
-    import contextlib
-    import io
-
-    from arthrosplat.cli import main
-
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = main(list(argv))
-    return code, out.getvalue(), err.getvalue()
 
 
 def test_cli_measure_calibrate_pairs_json(ligament_run, tmp_path):

@@ -14,7 +14,7 @@ import pytest
 from arthrosplat.cli import main as cli_main
 from arthrosplat.run import RunPaths
 
-from conftest import ligament_scene, make_run, record_stages, scene_poses
+from helpers.ar_runs import ligament_scene, make_run, record_stages, scene_poses
 
 
 @pytest.fixture(scope="module")
@@ -195,7 +195,7 @@ def _annotate(paths: RunPaths, mask_png: Path, *extra: str) -> int:
 
 def _seed_masks(tmp_path: Path) -> tuple[Path, Path]:
     """Two prompts at the input size (192x160): the patch, and a box over part of it."""
-    from conftest import write_image
+    from arthrosplat.io import write_image
 
     whole, part = np.zeros((160, 192), np.uint8), np.zeros((160, 192), np.uint8)
     whole[50:100, 80:140] = 255
@@ -211,7 +211,7 @@ def test_an_interrupted_replace_leaves_the_label_and_its_masks_agreeing(recorded
     import arthrosplat.ar.session as session_module
     from arthrosplat.ar.session import ArRun
 
-    from conftest import labels_agree
+    from helpers.ar_runs import labels_agree
 
     whole, part = _seed_masks(tmp_path)
     reference = _copy(recorded_run, tmp_path / "reference")

@@ -13,7 +13,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from _common import TrainingCurve, heldout_scores, score_saved_renders  # noqa: E402
 from arthrosplat.splat.train import evaluate_views, flat_log_scale, train  # noqa: E402
-from test_train import small_config, synthetic_scene  # noqa: E402
+
+from helpers.train_scenes import small_config, synthetic_scene  # noqa: E402
 
 
 class FakeClock:

@@ -195,7 +195,8 @@ def test_dense_initialisation_trains_on_a_synthetic_scene():
     import torch
 
     from arthrosplat.splat.train import evaluate_views, flat_log_scale, initial_parameters, train
-    from test_train import small_config, synthetic_scene
+
+    from helpers.train_scenes import small_config, synthetic_scene
 
     scene = synthetic_scene()
     conf = small_config(init="dense", iterations=60, dense_init=DenseInit(stride=2, max_points=1500))

@@ -9,7 +9,7 @@ from arthrosplat.camera import Camera
 from arthrosplat.depth.estimator import KeyframeViews
 from arthrosplat.errors import ArthrosplatError
 
-from conftest import save_tiny_depth_anything
+from helpers.depth_anything import save_tiny_depth_anything
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,8 @@ import pytest
 from arthrosplat.io import load_npy, write_image, write_json
 from arthrosplat.run import RunPaths, write_stage_record
 
-from conftest import STEREO_CAMERA as CAMERA
-from conftest import plane_sequence
+from helpers.stereo_scenes import STEREO_CAMERA as CAMERA
+from helpers.stereo_scenes import plane_sequence
 
 SLAM_SCALE = 0.25  # SLAM units per mm: the map is deliberately not in millimetres
 
@@ -96,7 +96,7 @@ def test_stereo_stage_writes_every_artefact_in_slam_units(tmp_path):
 def test_depth_anything_stage_recovers_scale_on_tiny_model(tmp_path):
     from arthrosplat.depth.stage import DepthConfig, main
 
-    from conftest import save_tiny_depth_anything
+    from helpers.depth_anything import save_tiny_depth_anything
 
     paths, frames, _, mask = build_run(tmp_path / "run", count=3)
     save_tiny_depth_anything(tmp_path / "model")

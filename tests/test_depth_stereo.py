@@ -14,8 +14,8 @@ from arthrosplat.depth.stereo import (
 )
 from arthrosplat.geometry import invert_pose, look_at
 
-from conftest import STEREO_CAMERA as CAMERA
-from conftest import plane_sequence
+from helpers.stereo_scenes import STEREO_CAMERA as CAMERA
+from helpers.stereo_scenes import plane_sequence
 
 
 @pytest.mark.parametrize("normal", [(0.0, 0.0, -1.0), (0.45, 0.25, -1.0)], ids=["fronto-parallel", "slanted"])

@@ -63,7 +63,7 @@ def test_whole_numbers_written_as_floats_and_numeric_strings_are_accepted(tmp_pa
 
 
 def test_ingest_refuses_a_boolean_focal_length_in_one_line(tmp_path, capsys):
-    from conftest import scope_frames, write_folder
+    from helpers.scope_frames import scope_frames, write_folder
 
     folder = write_folder(tmp_path / "input", scope_frames(2))
     camera = _write(tmp_path, {**GOOD, "width": 160, "height": 120, "cx": 80, "cy": 60, "fx": True})
@@ -75,7 +75,7 @@ def test_ingest_refuses_a_boolean_focal_length_in_one_line(tmp_path, capsys):
 
 @pytest.mark.parametrize("fps", ["inf", "-inf", "nan", "0", "-25", "fast"])
 def test_fps_must_be_finite_and_positive(tmp_path, capsys, fps):
-    from conftest import scope_frames, write_folder
+    from helpers.scope_frames import scope_frames, write_folder
 
     folder = write_folder(tmp_path / "input", scope_frames(2))
     camera = _write(tmp_path, {**GOOD, "width": 160, "height": 120, "cx": 80, "cy": 60})
@@ -88,7 +88,7 @@ def test_fps_must_be_finite_and_positive(tmp_path, capsys, fps):
 
 
 def test_a_valid_fps_gives_finite_timestamps(tmp_path):
-    from conftest import scope_frames, write_folder
+    from helpers.scope_frames import scope_frames, write_folder
 
     folder = write_folder(tmp_path / "input", scope_frames(3))
     camera = _write(tmp_path, {**GOOD, "width": 160, "height": 120, "cx": 80, "cy": 60})
@@ -277,7 +277,7 @@ def test_ingest_takes_any_format_with_camera(tmp_path):
     """``--camera`` with a COLMAP fisheye camera: ingest undistorts with it and records the native model."""
     import pycolmap
 
-    from conftest import scope_frames, write_folder
+    from helpers.scope_frames import scope_frames, write_folder
 
     folder = write_folder(tmp_path / "input", scope_frames(3, width=160, height=120))
     reconstruction = pycolmap.Reconstruction()

@@ -1,6 +1,6 @@
 """Issue 17 case 7: evaluate refuses a ground truth that is not the run's, and flags a doubtful alignment.
 
-The run is ``conftest.synthetic_run``'s synthetic one (real ingest of a tiny phantom, its GT poses and
+The run is ``helpers.eval_runs.synthetic_run``'s synthetic one (real ingest of a tiny phantom, its GT poses and
 surface seen through a known similarity of scale 2.5). Wrong GTs: another phantom of another size,
 the same anatomy with another seed (another sequence), a trajectory of another length or frame
 rate, a garbage mesh.
@@ -18,7 +18,7 @@ import pytest
 from arthrosplat.cli import main
 from arthrosplat.geometry import read_tum, write_tum
 
-from conftest import TRUTH, make_phantom, synthetic_run
+from helpers.eval_runs import TRUTH, make_phantom, synthetic_run
 
 
 def _other_phantom(out, seed: int, width: int = 96, height: int = 80, frames: int = 16):

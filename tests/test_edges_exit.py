@@ -15,7 +15,7 @@ import pytest
 
 from arthrosplat.cli import main
 
-from conftest import default_camera, scope_frames, write_camera, write_folder
+from helpers.scope_frames import default_camera, scope_frames, write_camera, write_folder
 
 
 @pytest.fixture()

@@ -77,7 +77,7 @@ def test_cli_refuses_without_hanging_in_a_fresh_process(tmp_path):
 def test_port_zero_picks_a_free_port_and_serves_it(tmp_path):
     from arthrosplat.viewer.app import ViewerApp
 
-    from conftest import ligament_scene, make_run, scene_poses
+    from helpers.ar_runs import ligament_scene, make_run, scene_poses
 
     model, _ = ligament_scene()
     app = ViewerApp(make_run(tmp_path / "run", model, scene_poses()), host="127.0.0.1", port=0)
@@ -95,7 +95,7 @@ def test_a_signal_stops_the_viewer_quietly_with_status_0(tmp_path, stop_signal):
     """SIGTERM used to kill `view` with glog's native stack dump (pycolmap's failure handler), Ctrl-C
     with exit 130 and a "rerun to resume" line. Now either stops the server cleanly: exit 0 within
     seconds, nothing on stderr after the signal, at most viser's one "Server stopped" line."""
-    from conftest import ligament_scene, make_run, scene_poses
+    from helpers.ar_runs import ligament_scene, make_run, scene_poses
 
     model, _ = ligament_scene()
     paths = make_run(tmp_path / "run", model, scene_poses())

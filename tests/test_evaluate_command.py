@@ -17,7 +17,7 @@ import pytest
 from arthrosplat.evaluate.align import Similarity
 from arthrosplat.run import RunPaths
 
-from conftest import TRUTH, make_phantom, synthetic_run
+from helpers.eval_runs import TRUTH, make_phantom, synthetic_run
 
 EVERY_KEY = (
     "rmse_mm", "mean_mm", "median_mm", "hausdorff_mm", "hausdorff_sym_mm", "psnr_train", "ssim_train",

@@ -18,7 +18,7 @@ from arthrosplat.ar.session import ArRun
 from arthrosplat.io import is_temp_name, write_image
 from arthrosplat.run import RunPaths
 
-from conftest import labels_agree, ligament_scene, make_run, record_stages, scene_poses
+from helpers.ar_runs import labels_agree, ligament_scene, make_run, record_stages, scene_poses
 
 KILLS = 12
 

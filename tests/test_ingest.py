@@ -29,9 +29,9 @@ from arthrosplat.ingest.source import FrameRange, natural_key
 from arthrosplat.io import read_image, write_image, write_json
 from arthrosplat.run import RunPaths
 
-from conftest import DISC, default_camera, scope_frames, write_camera, write_folder
-from conftest import SCOPE_HEIGHT as H
-from conftest import SCOPE_WIDTH as W
+from helpers.scope_frames import DISC, default_camera, scope_frames, write_camera, write_folder
+from helpers.scope_frames import SCOPE_HEIGHT as H
+from helpers.scope_frames import SCOPE_WIDTH as W
 
 # --------------------------------------------------------------------------- synthetic inputs
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from test_annotate import _disc_image
+from helpers.label_images import disc_image
 
 
 def _disc_coverage(shift: float = 0.0, radius: float = 12.0) -> np.ndarray:
@@ -15,7 +15,7 @@ def _disc_coverage(shift: float = 0.0, radius: float = 12.0) -> np.ndarray:
 def test_the_image_agrees_with_a_label_on_its_edges_and_not_with_a_shifted_one():
     from arthrosplat.ar.label_check import image_agreement
 
-    image, truth = _disc_image()
+    image, truth = disc_image()
     assert image_agreement(image, truth.astype(np.float32)) > 0.95
     # The projection 3 px off: GrabCut moves the edge back onto the disc, the two masks part.
     assert image_agreement(image, _disc_coverage(shift=3.0)) < 0.9
@@ -25,7 +25,7 @@ def test_the_image_agrees_with_a_label_on_its_edges_and_not_with_a_shifted_one()
 def test_frame_confidence_falls_with_the_band_and_with_the_image():
     from arthrosplat.ar.label_check import frame_confidence
 
-    image, truth = _disc_image()
+    image, truth = disc_image()
     sure = frame_confidence(image, truth.astype(np.float32))
     assert sure["confidence"] > 0.95 and sure["uncertain_px"] == 0
     shifted = frame_confidence(image, _disc_coverage(shift=3.0))

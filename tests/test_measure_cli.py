@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from test_ar import ligament_scene, make_run, run_cli, scene_poses
+from helpers.ar_runs import ligament_scene, make_run, run_cli, scene_poses
 
 
 @pytest.fixture(scope="module")

@@ -10,8 +10,8 @@ import torch
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.splat import rasterization
 
-from conftest import HEIGHT, PARAMS, WIDTH, make_scene, rel_err
-from reference_rasterizer import box_margin, render_reference
+from helpers.raster_scenes import HEIGHT, PARAMS, WIDTH, make_scene, rel_err
+from helpers.reference_rasterizer import box_margin, render_reference
 
 
 def run_both(scene, ref_dtype=torch.float64, **kwargs):

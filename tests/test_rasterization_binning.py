@@ -14,7 +14,7 @@ from arthrosplat.splat import _cpu_kernels as kernels
 from arthrosplat.splat import rasterization
 from arthrosplat.splat import rasterizer as rmod
 
-from conftest import HEIGHT, WIDTH, make_scene
+from helpers.raster_scenes import HEIGHT, WIDTH, make_scene
 
 
 def reference_binning(means2d, radii, depths, n_cams, width, height, tile_size):

@@ -11,7 +11,7 @@ if not torch.cuda.is_available():
 
 from arthrosplat.splat import rasterization  # noqa: E402
 
-from conftest import HEIGHT, PARAMS, WIDTH, make_scene, rel_err  # noqa: E402
+from helpers.raster_scenes import HEIGHT, PARAMS, WIDTH, make_scene, rel_err  # noqa: E402
 
 
 @pytest.mark.parametrize("render_mode", ["RGB", "RGB+ED", "RGB+ED+N"])

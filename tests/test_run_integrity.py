@@ -499,7 +499,7 @@ def test_command_line_defaults_are_the_dataclass_defaults():
 # --- issue 24: what a hostile probe still broke ---------------------------------------------------------
 def _scope_input(tmp_path: Path, frames: int = 8) -> tuple[Path, Path]:
     """A small image-folder input (160x120 scope frames) and its camera.json."""
-    from conftest import default_camera, scope_frames, write_camera, write_folder
+    from helpers.scope_frames import default_camera, scope_frames, write_camera, write_folder
 
     folder = write_folder(tmp_path / "images", scope_frames(frames, seed=3))
     return folder, write_camera(tmp_path / "camera.json", default_camera())

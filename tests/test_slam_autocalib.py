@@ -9,43 +9,18 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from arthrosplat.camera import Camera
-from arthrosplat.geometry import invert_pose, look_at, make_pose
-from arthrosplat.slam.bundle import bundle_adjust_intrinsics, project_radial
+from arthrosplat.geometry import invert_pose, make_pose
+from arthrosplat.slam.bundle import bundle_adjust_intrinsics
 
-from conftest import DISC, make_texture, render_plane, scope_frames, write_folder
-
-K_TRUE = np.array([[300.0, 0.0, 192.0], [0.0, 300.0, 160.0], [0.0, 0.0, 1.0]])
-
-
-def _calibration_problem(seed: int, k1: float = 0.0, noise_px: float = 0.3, n_points: int = 400):
-    """Points in a 24 x 24 x 25 mm volume seen by 7 cameras on a ±30° arc (the viewing directions
-    and depths vary, so the focal length is determined), observations with Gaussian pixel noise;
-    returns the truth, the start (poses and points perturbed, focal 20 % too long) and the observations."""
-    rng = np.random.default_rng(seed)
-    points = rng.uniform([-12, -12, 20], [12, 12, 45], size=(n_points, 3))
-    angles = np.radians(np.linspace(-30, 30, 7))
-    eyes = [np.array([30 * np.sin(a), 6 * np.cos(3 * a), 30 - 30 * np.cos(a)]) for a in angles]
-    T = np.stack([invert_pose(look_at(e, np.array([0, 0, 32.0]), np.array([0, -1, 0]))) for e in eyes])
-    obs_kf = np.repeat(np.arange(len(T)), n_points)
-    obs_pt = np.tile(np.arange(n_points), len(T))
-    uv, _ = project_radial(K_TRUE, k1, T, points, obs_kf, obs_pt)
-    obs_uv = uv + rng.normal(scale=noise_px, size=uv.shape)
-    T_start = T.copy()
-    for v in range(1, len(T)):
-        dR = Rotation.from_rotvec(rng.normal(scale=0.01, size=3)).as_matrix()
-        T_start[v] = make_pose(dR @ T[v][:3, :3], T[v][:3, 3] + rng.normal(scale=0.2, size=3))
-    K_start = K_TRUE.copy()
-    K_start[0, 0] = K_start[1, 1] = 1.2 * K_TRUE[0, 0]
-    fixed = np.zeros(len(T), dtype=bool)
-    fixed[0] = True
-    points_start = points + rng.normal(scale=0.5, size=points.shape)
-    return K_start, T_start, points_start, obs_kf, obs_pt, obs_uv, fixed
+from helpers.calibration_problem import K_TRUE, calibration_problem
+from helpers.scope_frames import DISC, scope_frames, write_folder
+from helpers.stereo_scenes import make_texture, render_plane
 
 
 def test_focal_refinement_recovers_the_focal_from_20_percent_off_with_an_honest_sigma():
     errors, sigmas = [], []
     for seed in range(6):
-        K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed = _calibration_problem(seed)
+        K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed = calibration_problem(seed)
         result = bundle_adjust_intrinsics(K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed, huber_px=3.0)
         assert abs(result.fx / K_TRUE[0, 0] - 1) < 0.005
         assert result.fy == pytest.approx(result.fx)  # square pixels stay square
@@ -59,7 +34,7 @@ def test_focal_refinement_recovers_the_focal_from_20_percent_off_with_an_honest_
 
 
 def test_focal_and_k1_refinement_recovers_both():
-    K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed = _calibration_problem(11, k1=-0.1)
+    K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed = calibration_problem(11, k1=-0.1)
     held = bundle_adjust_intrinsics(K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed, huber_px=3.0)
     freed = bundle_adjust_intrinsics(K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed, huber_px=3.0, refine_k1=True)
     assert freed.sigma_k1 is not None and held.sigma_k1 is None
@@ -192,7 +167,7 @@ def test_the_total_sigma_covers_a_focal_error_that_the_keyframes_share():
     camera = Camera(384, 320, K_TRUE[0, 0], K_TRUE[1, 1], K_TRUE[0, 2], K_TRUE[1, 2])
     noise_z, blocks_z = [], []
     for seed in range(4):
-        K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed = _calibration_problem(seed, noise_px=0.1, n_points=200)
+        K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed = calibration_problem(seed, noise_px=0.1, n_points=200)
         magnification = 1.0 + np.random.default_rng(100 + seed).normal(scale=0.01, size=len(T0))
         centre = K_TRUE[:2, 2]
         obs_uv = centre + (obs_uv - centre) * magnification[obs_kf, None]
@@ -272,7 +247,7 @@ def test_focal_refinement_leaves_out_tracks_that_are_no_fixed_point():
     from arthrosplat.slam.config import SlamConfig
     from arthrosplat.slam.sparse_map import SparseMap
 
-    K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed = _calibration_problem(4, noise_px=0.1, n_points=300)
+    K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed = calibration_problem(4, noise_px=0.1, n_points=300)
     sliding = np.isin(obs_pt, np.arange(0, 300, 6))  # one track in six
     obs_uv = obs_uv + sliding[:, None] * np.array([0.8, 0.0]) * obs_kf[:, None]  # 0.8 px to the right each view
     plain = bundle_adjust_intrinsics(K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed, huber_px=3.0)

@@ -10,9 +10,9 @@ import pytest
 
 from arthrosplat.camera import Camera
 from arthrosplat.geometry import invert_pose
-from test_slam_autocalib import K_TRUE, _calibration_problem
 
-from conftest import make_texture
+from helpers.calibration_problem import K_TRUE, calibration_problem
+from helpers.stereo_scenes import make_texture
 
 CAMERA = Camera(384, 320, K_TRUE[0, 0], K_TRUE[1, 1], K_TRUE[0, 2], K_TRUE[1, 2])
 
@@ -44,7 +44,7 @@ def test_a_round_on_frames_undistorted_with_a_wrong_k1_refines_towards_the_true_
     from arthrosplat.slam.lens import distort_pixels, with_k1
 
     truth, candidate = -0.12, -0.04
-    K0, T0, P0, obs_kf, obs_pt, tracks, fixed = _calibration_problem(3, k1=truth, noise_px=0.2)
+    K0, T0, P0, obs_kf, obs_pt, tracks, fixed = calibration_problem(3, k1=truth, noise_px=0.2)
     start = Camera(384, 320, K0[0, 0], K0[1, 1], K0[0, 2], K0[1, 2])
     seen = with_k1(start, candidate).undistort_pixels(tracks, start.K)  # what the round's SLAM tracked
     assert np.abs(seen - tracks).max() > 2.0  # the candidate's undistortion moves the rim by pixels
@@ -103,7 +103,7 @@ def test_k1_whose_sigma_moves_the_rim_by_more_than_half_a_pixel_is_refused():
     _refuse_undetermined(LensFit(300.0, 0.5, -0.1, 0.0133), radius)  # 0.499 px: kept
     with pytest.raises(ArthrosplatError, match=r"does not determine k1 .* moves the field stop's rim by ± 0.51 px"):
         _refuse_undetermined(LensFit(300.0, 0.5, -0.1, 0.0136), radius)
-    K0, T0, P0, obs_kf, obs_pt, tracks, fixed = _calibration_problem(5, k1=-0.1, noise_px=0.3)
+    K0, T0, P0, obs_kf, obs_pt, tracks, fixed = calibration_problem(5, k1=-0.1, noise_px=0.3)
     start = Camera(384, 320, K0[0, 0], K0[1, 1], K0[0, 2], K0[1, 2])
     central = np.hypot(*(tracks - K_TRUE[:2, 2]).T) < radius / 3
     keep_pt = np.flatnonzero(np.bincount(obs_pt[central], minlength=len(P0)) == np.bincount(obs_pt))

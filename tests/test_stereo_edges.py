@@ -14,8 +14,8 @@ import pytest
 from arthrosplat.depth.stereo import plane_sweep, to_gray
 from arthrosplat.geometry import invert_pose, look_at
 
-from conftest import STEREO_CAMERA as CAMERA
-from conftest import make_texture
+from helpers.stereo_scenes import STEREO_CAMERA as CAMERA
+from helpers.stereo_scenes import make_texture
 
 NEAR, FAR = 20.0, 45.0
 

@@ -7,34 +7,9 @@ import math
 import numpy as np
 import torch
 
-from arthrosplat.splat.gaussians import make_parameters
 from arthrosplat.splat.strategy import DensifyStrategy
 
-
-def _model(n: int, small: np.ndarray, opacity: np.ndarray):
-    rng = np.random.default_rng(0)
-    scales = np.where(small, 0.001, 0.05)
-    params = make_parameters(rng.normal(size=(n, 3)), rng.random((n, 3)), scales,
-                             np.tile([1.0, 0, 0, 0], (n, 1)), sh_degree=1, opacity=0.5)
-    with torch.no_grad():
-        params["opacities"].copy_(torch.logit(torch.tensor(opacity, dtype=torch.float32)))
-    optimizers = {name: torch.optim.Adam([p], lr=1e-3) for name, p in params.items()}
-    return params, optimizers
-
-
-def _step(strategy, params, optimizers, state, step, pixel_grad: np.ndarray):
-    """One fake training step whose screen-space gradient is ``pixel_grad [N, 2]``."""
-    means2d = params["means"][:, :2][None] * 1.0
-    info = {"means2d": means2d, "radii": torch.ones(1, len(pixel_grad), 2, dtype=torch.int32),
-            "width": 2, "height": 2, "n_cameras": 1}
-    strategy.step_pre_backward(params, optimizers, state, step, info)
-    loss = (means2d * torch.tensor(pixel_grad, dtype=torch.float32)[None]).sum() + params["sh0"].sum() \
-        + params["quats"].sum() + params["scales"].sum() + params["opacities"].sum() + params["shN"].sum()
-    loss.backward()
-    for optimizer in optimizers.values():
-        optimizer.step()
-        optimizer.zero_grad()
-    return strategy.step_post_backward(params, optimizers, state, step, info)
+from helpers.densify import densify_model, densify_step
 
 
 def test_clone_split_and_prune_as_configured():
@@ -42,15 +17,15 @@ def test_clone_split_and_prune_as_configured():
     small = np.array([1, 1, 1, 0, 0, 0, 1, 0, 1, 0], dtype=bool)
     high = np.array([1, 1, 0, 1, 1, 0, 0, 0, 0, 0], dtype=bool)
     low_opacity = np.array([0, 0, 0, 0, 0, 0, 1, 1, 0, 0], dtype=bool)
-    params, optimizers = _model(n, small, np.where(low_opacity, 0.01, 0.6))
+    params, optimizers = densify_model(n, small, np.where(low_opacity, 0.01, 0.6))
     strategy = DensifyStrategy(grow_grad2d=0.01, grow_scale3d=0.01, prune_opa=0.05, refine_start_iter=0,
                                refine_every=2, reset_every=1000, max_gaussians=1000)
     state = strategy.initialize_state(scene_scale=1.0)
     strategy.check_sanity(params, optimizers)
     grad = np.where(high[:, None], 0.05, 0.001) * np.ones((n, 2))
-    first = _step(strategy, params, optimizers, state, 1, grad)
+    first = densify_step(strategy, params, optimizers, state, 1, grad)
     assert first == {"cloned": 0, "split": 0, "pruned": 0, "reset": 0}
-    report = _step(strategy, params, optimizers, state, 2, grad)
+    report = densify_step(strategy, params, optimizers, state, 2, grad)
     n_clone = int((high & small).sum())
     n_split = int((high & ~small).sum())
     n_prune = int(low_opacity.sum())  # neither pruned Gaussian has a high gradient
@@ -65,16 +40,16 @@ def test_clone_split_and_prune_as_configured():
     scales = torch.exp(params["scales"].detach()).amax(dim=1).numpy()
     assert np.isclose(scales, 0.05 / 1.6, rtol=1e-2).sum() == 2 * n_split  # Adam moved them by ~0.2 %
     assert len(state["grad2d"]) == expected and float(state["grad2d"].sum()) == 0.0
-    _step(strategy, params, optimizers, state, 3, np.zeros((expected, 2)))  # the optimisers still work
+    densify_step(strategy, params, optimizers, state, 3, np.zeros((expected, 2)))  # the optimisers still work
 
 
 def test_growth_is_capped_by_max_gaussians():
     n = 8
-    params, optimizers = _model(n, np.ones(n, dtype=bool), np.full(n, 0.6))
+    params, optimizers = densify_model(n, np.ones(n, dtype=bool), np.full(n, 0.6))
     strategy = DensifyStrategy(grow_grad2d=0.01, refine_start_iter=0, refine_every=1, max_gaussians=11)
     state = strategy.initialize_state(1.0)
     grad = np.linspace(0.02, 0.1, n)[:, None] * np.ones((n, 2))
-    report = _step(strategy, params, optimizers, state, 1, grad)
+    report = densify_step(strategy, params, optimizers, state, 1, grad)
     assert report["cloned"] == 3 and len(params["means"]) == 11
     # The three strongest gradients won: the clones sit on Gaussians 5, 6, 7.
     np.testing.assert_array_equal(params["means"].detach()[8:].numpy(), params["means"].detach()[5:8].numpy())
@@ -83,10 +58,10 @@ def test_growth_is_capped_by_max_gaussians():
 def test_opacity_reset_and_split_noise_are_deterministic():
     def run():
         n = 6
-        params, optimizers = _model(n, np.zeros(n, dtype=bool), np.full(n, 0.9))
+        params, optimizers = densify_model(n, np.zeros(n, dtype=bool), np.full(n, 0.9))
         strategy = DensifyStrategy(grow_grad2d=0.01, refine_start_iter=0, refine_every=4, reset_every=4, seed=3)
         state = strategy.initialize_state(1.0)
-        report = _step(strategy, params, optimizers, state, 4, np.full((n, 2), 0.05))
+        report = densify_step(strategy, params, optimizers, state, 4, np.full((n, 2), 0.05))
         return params, report
 
     a, report = run()
@@ -100,10 +75,10 @@ def test_opacity_reset_and_split_noise_are_deterministic():
 
 def test_nothing_happens_after_refine_stop():
     n = 4
-    params, optimizers = _model(n, np.ones(n, dtype=bool), np.full(n, 0.01))
+    params, optimizers = densify_model(n, np.ones(n, dtype=bool), np.full(n, 0.01))
     strategy = DensifyStrategy(refine_start_iter=0, refine_every=1, refine_stop_iter=5)
     state = strategy.initialize_state(1.0)
-    report = _step(strategy, params, optimizers, state, 6, np.full((n, 2), 1.0))
+    report = densify_step(strategy, params, optimizers, state, 6, np.full((n, 2), 1.0))
     assert report == {"cloned": 0, "split": 0, "pruned": 0, "reset": 0}
     assert len(params["means"]) == n
     assert math.isclose(float(torch.sigmoid(params["opacities"].detach()[0])), 0.01, rel_tol=0.2)

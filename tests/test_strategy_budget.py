@@ -13,19 +13,20 @@ import torch
 from arthrosplat.geometry import invert_pose, look_at
 from arthrosplat.splat.budget import BudgetStrategy, SceneSchedule, image_detail, relocation_opacity_scale
 from arthrosplat.splat.visibility import DepthView, floaters
-from test_strategy import _model, _step
-from test_train import small_config, synthetic_scene
+
+from helpers.densify import densify_model, densify_step
+from helpers.train_scenes import small_config, synthetic_scene
 
 
 def test_growth_follows_the_schedule_to_the_exact_budget():
     n = 10
-    params, optimizers = _model(n, np.array([1, 0] * 5, dtype=bool), np.full(n, 0.6))
+    params, optimizers = densify_model(n, np.array([1, 0] * 5, dtype=bool), np.full(n, 0.6))
     strategy = BudgetStrategy(budget=20, refine_start_iter=0, refine_every=2, refine_stop_iter=7)
     state = strategy.initialize_state(1.0)
     counts = []
     for step in range(1, 9):
         grad = np.linspace(0.01, 0.1, len(params["means"]))[:, None] * np.ones((1, 2))
-        report = _step(strategy, params, optimizers, state, step, grad)
+        report = densify_step(strategy, params, optimizers, state, step, grad)
         if step % 2 == 0 and step < 7:
             assert report["cloned"] + report["split"] == len(params["means"]) - (counts[-1] if counts else n)
             counts.append(len(params["means"]))
@@ -39,10 +40,10 @@ def test_growth_follows_the_schedule_to_the_exact_budget():
 def test_budget_below_the_initial_count_keeps_the_most_opaque():
     n = 8
     opacity = np.linspace(0.1, 0.9, n)
-    params, optimizers = _model(n, np.ones(n, dtype=bool), opacity)
+    params, optimizers = densify_model(n, np.ones(n, dtype=bool), opacity)
     strategy = BudgetStrategy(budget=5, refine_start_iter=0, refine_every=1, refine_stop_iter=2)
     state = strategy.initialize_state(1.0)
-    report = _step(strategy, params, optimizers, state, 1, np.zeros((n, 2)))
+    report = densify_step(strategy, params, optimizers, state, 1, np.zeros((n, 2)))
     assert report["pruned"] == 3 and len(params["means"]) == 5
     kept = torch.sigmoid(params["opacities"].detach()).numpy()
     assert np.all(kept > opacity[2] + 0.01)
@@ -51,16 +52,16 @@ def test_budget_below_the_initial_count_keeps_the_most_opaque():
 def test_dead_gaussians_move_onto_their_source_as_mcmc_describes():
     n = 6
     opacity = np.array([0.8, 0.6, 0.001, 0.7, 0.001, 0.5])
-    params, optimizers = _model(n, np.ones(n, dtype=bool), opacity)
+    params, optimizers = densify_model(n, np.ones(n, dtype=bool), opacity)
     for optimizer in optimizers.values():  # moments accumulate, parameters stay: only the strategy moves them
         optimizer.param_groups[0]["lr"] = 0.0
     strategy = BudgetStrategy(budget=n, dead_opa=0.005, refine_start_iter=0, refine_every=2, seed=1)
     state = strategy.initialize_state(1.0)
-    _step(strategy, params, optimizers, state, 1, np.zeros((n, 2)))
+    densify_step(strategy, params, optimizers, state, 1, np.zeros((n, 2)))
     grad = np.zeros((n, 2))
     grad[3] = 0.05  # the only error: both dead Gaussians must land on Gaussian 3
     before = {name: p.detach().clone() for name, p in params.items()}
-    report = _step(strategy, params, optimizers, state, 2, grad)
+    report = densify_step(strategy, params, optimizers, state, 2, grad)
     assert report["relocated"] == 2 and len(params["means"]) == n
     after = {name: p.detach() for name, p in params.items()}
     o_src = float(torch.sigmoid(before["opacities"][3]))
@@ -87,12 +88,12 @@ def test_dead_gaussians_move_onto_their_source_as_mcmc_describes():
 
 def test_oversized_gaussians_are_relocated_too():
     n = 5
-    params, optimizers = _model(n, np.ones(n, dtype=bool), np.full(n, 0.6))
+    params, optimizers = densify_model(n, np.ones(n, dtype=bool), np.full(n, 0.6))
     with torch.no_grad():
         params["scales"][1] = math.log(0.5)  # > prune_scale3d (0.1) × scene scale 1
     strategy = BudgetStrategy(budget=n, refine_start_iter=0, refine_every=1)
     state = strategy.initialize_state(1.0)
-    report = _step(strategy, params, optimizers, state, 1, np.full((n, 2), 0.01))
+    report = densify_step(strategy, params, optimizers, state, 1, np.full((n, 2), 0.01))
     assert report["relocated"] == 1 and len(params["means"]) == n
     assert float(torch.exp(params["scales"].detach()).max()) < 0.1
 

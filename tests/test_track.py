@@ -186,7 +186,7 @@ def _scene_model(tmp_path):
 
     from arthrosplat.track.model import TrackLabel
 
-    from conftest import AR_CAMERA, ligament_scene, scene_poses
+    from helpers.ar_runs import AR_CAMERA, ligament_scene, scene_poses
 
     model, patch = ligament_scene()
     poses = scene_poses()
@@ -420,7 +420,7 @@ def test_the_render_process_renders_what_the_renderer_does(tmp_path):
     from arthrosplat.track.render import LowResRenderer
     from arthrosplat.track.worker import RenderWorker
 
-    from conftest import save_model_ply
+    from helpers.ar_runs import save_model_ply
 
     model, poses = _scene_model(tmp_path)
     save_model_ply(model.gaussians, tmp_path / "splat.ply")

@@ -68,9 +68,9 @@ def test_fused_adam_is_adam():
 
 
 def test_training_is_deterministic():
-    from tests.test_train import small_config, synthetic_scene
-
     from arthrosplat.splat.train import train
+
+    from helpers.train_scenes import small_config, synthetic_scene
 
     scene = synthetic_scene()
     conf = small_config(iterations=30)

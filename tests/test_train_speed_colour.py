@@ -6,9 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from tests.test_photometric import HEIGHT, WIDTH, synthetic_observations
 
 from arthrosplat.splat.photometric import PhotometricConfig, PhotometricModel
+
+from helpers.photometric_scenes import HEIGHT, WIDTH, synthetic_observations
 
 
 def _with_bias(truth: PhotometricModel, bias: np.ndarray, **config) -> PhotometricModel:
@@ -74,10 +75,10 @@ def test_bias_survives_json_and_state_dict_and_gain_only_models_keep_their_keys(
 def test_training_with_affine_colour_resumes_to_the_identical_model(tmp_path):
     from dataclasses import replace
 
-    from tests.test_train import small_config, synthetic_scene
-
     from arthrosplat.splat.photometric import model_for_scene
     from arthrosplat.splat.train import train
+
+    from helpers.train_scenes import small_config, synthetic_scene
 
     scene = synthetic_scene()
     conf = replace(small_config(iterations=20, checkpoint_every=5, densify_until=1.0), photometric=True,

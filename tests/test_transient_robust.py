@@ -126,7 +126,8 @@ def test_resume_with_the_robust_mask_gives_the_identical_model(tmp_path) -> None
     from dataclasses import replace
 
     from arthrosplat.splat.train import load_checkpoint, train
-    from test_train import small_config, synthetic_scene
+
+    from helpers.train_scenes import small_config, synthetic_scene
 
     scene = synthetic_scene()
     base = small_config(iterations=40, checkpoint_every=5, densify_until=1.0)

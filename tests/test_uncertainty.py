@@ -20,7 +20,9 @@ from arthrosplat.ar.uncertainty import (
     view_disagreement,
     window_range,
 )
-from test_ar import CAMERA, ligament_scene, make_run, scene_poses
+
+from helpers.ar_runs import AR_CAMERA as CAMERA
+from helpers.ar_runs import ligament_scene, make_run, scene_poses
 
 
 def test_window_range_against_hand_computation():
@@ -211,7 +213,8 @@ def test_a_floater_of_one_view_gives_way_to_the_surface_the_views_agree_on(tmp_p
     median; the nearby view renders a blend of sheet and floor there (expected depth ≈ 4.7, the sheet
     at 4), so the pick is not answered on the sheet: moved to a layer the view agrees on, or refused."""
     from arthrosplat.ar.session import ArRun
-    from test_ar import combine, plane_gaussians
+
+    from helpers.ar_runs import combine, plane_gaussians
 
     poses = scene_poses()
     floor = plane_gaussians(6.0, 3.0, 0.1, (0.6, 0.6, 0.6))

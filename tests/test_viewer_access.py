@@ -17,7 +17,7 @@ pytest.importorskip("viser", reason="the viewer needs the optional package viser
 
 from websockets.datastructures import Headers
 
-from conftest import ligament_scene, make_run, scene_poses
+from helpers.ar_runs import ligament_scene, make_run, scene_poses
 
 PORT = 8080
 

@@ -1,5 +1,5 @@
 """The scope's view in a real browser (issue 30): headless Chromium, driven over the DevTools
-protocol like a user (``test_viewer.Browser``): clicks and drags on the frame, the page's buttons,
+protocol like a user (``helpers.browser.Browser``): clicks and drags on the frame, the page's buttons,
 the frame slider's keys; the results are read from the run's record files and from the page.
 
 Skips without viser (the ``viewer`` extra) or Chromium, as ``test_viewer`` does.
@@ -16,10 +16,10 @@ pytest.importorskip("viser", reason="the viewer needs the optional package viser
 
 from arthrosplat.ar.records import load_list
 from arthrosplat.geometry import invert_pose, project_points
-from test_viewer import Browser, find_chromium, free_port
 
-from conftest import AR_CAMERA as CAMERA
-from conftest import ligament_scene, make_run, scene_poses
+from helpers.ar_runs import AR_CAMERA as CAMERA
+from helpers.ar_runs import ligament_scene, make_run, scene_poses
+from helpers.browser import Browser, find_chromium, free_port
 
 
 def wait_for(condition, what: str, timeout_s: float = 30.0, app=None):

@@ -2,7 +2,7 @@
 
     PYTHONPATH=src:tests python docs/img/viewer_screenshots.py   # about two minutes
 
-Uses the tests' phantom run (``conftest.synthetic_run``) and browser driver (``test_viewer.Browser``);
+Uses the tests' phantom run (``helpers.eval_runs.synthetic_run``) and browser driver (``helpers.browser.Browser``);
 writes ``docs/img/viewer_*.png`` at 960 px wide with a 128-colour palette (under 200 KB each).
 """
 
@@ -18,9 +18,10 @@ from PIL import Image
 
 from arthrosplat.ar.annotate import project_landmarks
 from arthrosplat.viewer.app import ViewerApp
-from test_viewer import Browser, free_port
 
-from conftest import make_phantom, record_stages, synthetic_run
+from helpers.ar_runs import record_stages
+from helpers.browser import Browser, free_port
+from helpers.eval_runs import make_phantom, synthetic_run
 
 OUT = Path(__file__).resolve().parent
 
