@@ -51,6 +51,7 @@ def synthetic_scene(n_views: int = 8, seed: int = 0) -> Scene:
 
 
 def small_config(**changes) -> TrainConfig:
+    """A trainer configuration that runs in seconds on :func:`synthetic_scene`, with ``changes`` applied."""
     base = TrainConfig(iterations=100, init_points=500, checkpoint_every=0, eval_frames=0, sh_every=30,
                        densify=DensifyStrategy(refine_start_iter=10, refine_every=10, reset_every=50,
                                                max_gaussians=2000))
