@@ -215,7 +215,7 @@ def slam_views(phantom_dir: Path, run_dir: Path, gt_indices: np.ndarray, T_gt: n
                fps: float) -> tuple[KeyframeViews, float, dict]:
     """Ingest + SLAM the clip; keyframes from the SLAM map; SLAM→mm scale by Umeyama on trajectories."""
     from arthrosplat.evaluate.align import sim3_from_trajectories
-    from arthrosplat.ingest.stage import IngestConfig
+    from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.ingest.stage import main as ingest_main
     from arthrosplat.run import RunPaths
     from arthrosplat.slam import load_trajectory

@@ -45,7 +45,7 @@ def prepare(source: Path, run: Path) -> None:
     """ingest → slam → depth into ``run`` (each stage skips itself when already finished)."""
     from arthrosplat.depth.stage import DepthConfig
     from arthrosplat.depth.stage import main as depth_main
-    from arthrosplat.ingest.stage import IngestConfig
+    from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.ingest.stage import main as ingest_main
     from arthrosplat.run import RunPaths
     from arthrosplat.slam.config import SlamConfig
@@ -85,7 +85,7 @@ def tracking_comparison(source: Path, work: Path) -> dict:
     """SLAM on the phantom's frames with each illumination normalisation before point tracking:
     registered frames, ATE / RPE against the GT trajectory (evo), seconds."""
     from arthrosplat.evaluate.trajectory import evaluate_trajectory_files
-    from arthrosplat.ingest.stage import IngestConfig
+    from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.ingest.stage import main as ingest_main
     from arthrosplat.run import RunPaths
     from arthrosplat.slam.config import SlamConfig

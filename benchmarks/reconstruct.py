@@ -81,7 +81,7 @@ def run_one(args: argparse.Namespace) -> None:
 
     from arthrosplat.depth.stage import DepthConfig
     from arthrosplat.errors import ArthrosplatError
-    from arthrosplat.ingest.stage import IngestConfig
+    from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.pipeline import reconstruct
     from arthrosplat.run import RunPaths
     from arthrosplat.slam.config import SlamConfig

@@ -18,7 +18,7 @@ ITERATIONS = 80
 
 def _configs(phantom_dir):
     from arthrosplat.depth.stage import DepthConfig
-    from arthrosplat.ingest.stage import IngestConfig
+    from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.slam.config import SlamConfig
     from arthrosplat.splat.strategy import DensifyStrategy
     from arthrosplat.splat.train import TrainConfig

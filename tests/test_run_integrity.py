@@ -459,7 +459,7 @@ def test_stage_configs_are_frozen_validate_themselves_and_share_the_seed_check()
     import dataclasses
 
     from arthrosplat.depth.config import DepthConfig
-    from arthrosplat.ingest.stage import IngestConfig
+    from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.run import check_config
     from arthrosplat.splat.train import TrainConfig
 
@@ -479,7 +479,7 @@ def test_command_line_defaults_are_the_dataclass_defaults():
     from arthrosplat.cli import build_parser
     from arthrosplat.depth.config import DepthConfig
     from arthrosplat.ingest.cli import ingest_config_from_args
-    from arthrosplat.ingest.stage import IngestConfig
+    from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.pipeline import _depth_config
     from arthrosplat.slam.cli import slam_config_from_args
     from arthrosplat.slam.config import SlamConfig
@@ -668,7 +668,8 @@ def test_out_inside_an_image_folder_input_is_refused(tmp_path, capsys):
 def test_a_colmap_model_folder_as_camera_is_identified_by_its_cameras_file(tmp_path):
     """24.9: ``--camera MODEL_FOLDER`` ingests; the record identifies the cameras file it read, so an
     edit of that file reruns ingest."""
-    from arthrosplat.ingest.stage import IngestConfig, main
+    from arthrosplat.ingest.config import IngestConfig
+    from arthrosplat.ingest.stage import main
     from arthrosplat.run import input_identity
 
     folder, camera = _scope_input(tmp_path)

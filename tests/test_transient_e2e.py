@@ -14,7 +14,7 @@ from arthrosplat.run import RunPaths
 def test_instrument_leaves_no_gaussians_and_blurred_frames_are_no_keyframes(tmp_path):
     from arthrosplat.depth.stage import DepthConfig
     from arthrosplat.evaluate.transient import instrument_residue
-    from arthrosplat.ingest.stage import IngestConfig
+    from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.phantom import PhantomConfig, generate
     from arthrosplat.pipeline import reconstruct
     from arthrosplat.slam.config import SlamConfig

@@ -206,7 +206,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
     from arthrosplat.depth.stage import DepthConfig
     from arthrosplat.errors import ArthrosplatError
-    from arthrosplat.ingest.stage import IngestConfig
+    from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.outputs import removed_if_failed
     from arthrosplat.phantom import PhantomConfig, generate, generate_or_reuse
     from arthrosplat.run import RunPaths

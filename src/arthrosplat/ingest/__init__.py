@@ -4,7 +4,8 @@ Reads the user's input; writes ``RUN/frames/%06d.png`` (undistorted, resized, na
 frame index), ``RUN/frames.json``, ``RUN/camera.json`` (working intrinsics) and ``RUN/mask.png``
 (the scope's field-of-view disc). See ``docs/architecture.md``.
 
-Modules: ``source`` (video / image folder, ``START:STOP[:STEP]`` selection), ``rectify``
+Modules: ``config`` (:class:`IngestConfig`, each setting with its flag), ``source`` (video / image
+folder, ``START:STOP[:STEP]`` selection), ``rectify``
 (resize + undistortion to the working pinhole camera), ``mask`` (field-stop detection),
 ``stage`` (``main`` and the readers), ``cli`` (the command and the shared input options),
 ``specular`` (highlights), ``quality`` (bad frames), ``user_masks`` (``--masks DIR``).
@@ -24,7 +25,7 @@ from __future__ import annotations
 from arthrosplat._lazy import lazy_exports
 
 _EXPORTS = {
-    "IngestConfig": "stage",
+    "IngestConfig": "config",
     "main": "stage",
     "load_frames": "stage",
     "load_mask": "stage",

@@ -1,8 +1,10 @@
 """``arthrosplat ingest``, and the input options every command that starts from a video shares.
 
 ``slam`` and ``reconstruct`` call :func:`add_ingest_arguments` and :func:`ingest_config_from_args`
-so that all of them take the same ``INPUT --camera --out --frames ...``. Only argparse is
-imported here; the stage loads in :func:`run`.
+so that all of them take the same ``INPUT --camera --out --frames ...``. The options that set the
+configuration are declared once, on :class:`~arthrosplat.ingest.config.IngestConfig`'s fields;
+``--out``, ``--force-out`` and ``--force`` belong to the command. Only argparse is imported here;
+the stage loads in :func:`run`.
 """
 
 from __future__ import annotations
@@ -11,29 +13,20 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from arthrosplat.options import add_config_arguments, config_from_args
+
+
+#: The ingest options after ``--out`` and ``--force-out``, in the order ``--help`` lists them.
+_SELECTION = ("frames", "long_side", "undistort", "mask", "fps", "masks")
+
 
 def add_ingest_arguments(parser: argparse.ArgumentParser) -> None:
     """Add ``INPUT``, ``--camera``, ``--out``, ``--force-out``, ``--frames``, ``--long-side``,
-    ``--no-undistort``, ``--mask``, ``--fps``, ``--masks`` and ``--force`` to ``parser`` (defaults from
-    ``IngestConfig``)."""
-    from arthrosplat.ingest.stage import IngestConfig
+    ``--no-undistort``, ``--mask``, ``--fps``, ``--masks`` and ``--force`` to ``parser`` (the
+    configuration's from ``IngestConfig``'s fields, with their defaults)."""
+    from arthrosplat.ingest.config import IngestConfig
 
-    d = IngestConfig(input="", camera="")
-    parser.add_argument(
-        "input",
-        metavar="INPUT",
-        help="video file (mp4, mov, avi, mkv) or folder of png/jpg images sorted by name",
-    )
-    parser.add_argument(
-        "--camera",
-        metavar="CAMERA_FILE",
-        help="the intrinsics at the input's native resolution: camera.json, an OpenCV calibration "
-        "(.yaml/.yml/.xml: camera_matrix, distortion_coefficients, image_width, image_height) or COLMAP "
-        "cameras.txt/cameras.bin (docs/formats.md); default: camera.json beside the video, or inside or "
-        "beside the image folder; `auto`: no calibration, the slam stage estimates the focal length from the "
-        "video (principal point at the field-stop centre; refused when the motion cannot determine it, "
-        "docs/slam.md)",
-    )
+    add_config_arguments(parser, IngestConfig, names=("input", "camera"))
     parser.add_argument(
         "--out",
         metavar="RUN",
@@ -47,74 +40,16 @@ def add_ingest_arguments(parser: argparse.ArgumentParser) -> None:
         help="write into --out even if it is a non-empty folder of other files or holds the input; "
         "files arthrosplat did not write are never replaced or deleted",
     )
-    parser.add_argument(
-        "--frames",
-        metavar="START:STOP[:STEP]",
-        help="input frames to use, Python slice semantics over input frame indices, STOP exclusive, "
-        "either end may be empty, negatives count from the end (e.g. 100:300, 0:400:2, 50:, "
-        "--frames=-100:); default: all",
-    )
-    parser.add_argument(
-        "--long-side",
-        type=int,
-        default=d.long_side,
-        metavar="PX",
-        help="long side of the working resolution in pixels, intrinsics scaled to match; 0 keeps the "
-        "native size (default: %(default)s)",
-    )
-    parser.add_argument(
-        "--no-undistort",
-        dest="undistort",
-        action="store_false",
-        help="keep the lens distortion of the camera file instead of removing it (for frames that are "
-        "already undistorted)",
-    )
-    parser.add_argument(
-        "--mask",
-        metavar="PNG",
-        help="field-of-view mask at the native resolution (white = inside) instead of detecting the "
-        "arthroscope's field stop",
-    )
-    parser.add_argument(
-        "--fps",
-        type=_fps,
-        metavar="HZ",
-        help="frame rate for timestamps (index / fps); default: the video's own, 25 for an image folder",
-    )
-    parser.add_argument(
-        "--masks",
-        metavar="DIR",
-        help="per-frame masks of what no stage may learn from (instruments, overlays): PNGs at the native "
-        "resolution named like the frames (%%06d.png by input index, or the image's name), black = ignore",
-    )
+    add_config_arguments(parser, IngestConfig, names=_SELECTION)
     parser.add_argument("--force", action="store_true", help="redo ingest even if the run folder has it finished")
 
 
-def _fps(text: str) -> float:
-    """``--fps``: finite and positive, or a one-line usage error."""
-    from arthrosplat.errors import ArthrosplatError
-    from arthrosplat.ingest.source import check_fps
-
-    try:
-        return check_fps(text, what="value")
-    except ArthrosplatError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
 def ingest_config_from_args(args: argparse.Namespace) -> Any:
-    """Build an :class:`arthrosplat.ingest.IngestConfig` from options added by :func:`add_ingest_arguments`."""
-    from arthrosplat.ingest.stage import IngestConfig
+    """Build an :class:`arthrosplat.ingest.config.IngestConfig` from options added by
+    :func:`add_ingest_arguments`; without ``--camera``, the ``camera.json`` :func:`default_camera_path` finds."""
+    from arthrosplat.ingest.config import IngestConfig
 
-    return IngestConfig(
-        input=args.input,
-        camera=args.camera or str(default_camera_path(args.input)),
-        frames=args.frames,
-        long_side=args.long_side,
-        undistort=args.undistort,
-        mask=args.mask,
-        fps=args.fps,
-        masks=args.masks,
-    )
+    return config_from_args(IngestConfig, args, camera=args.camera or str(default_camera_path(args.input)))
 
 
 def default_camera_path(input_path: str) -> Path:

@@ -9,8 +9,8 @@ and swapped in whole, so a rerun never leaves frames of an older selection behin
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
+from collections.abc import Sequence
+from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -18,6 +18,7 @@ import numpy as np
 
 from arthrosplat.camera import AUTO_CAMERA, Camera
 from arthrosplat.errors import ArthrosplatError
+from arthrosplat.ingest.config import IngestConfig
 from arthrosplat.io import atomic_dir, read_image, read_json, remove_written, write_image, write_json
 from arthrosplat.run import RunPaths, input_identity, prepare_out, run_stage
 
@@ -30,71 +31,11 @@ log = logging.getLogger(__name__)
 STAGE = "ingest"
 # Native frames kept for the field-stop detection, spread evenly over the selection.
 MASK_SAMPLE_FRAMES = 48
-# OpenCV's remap takes maps of at most SHRT_MAX pixels a side; no scope comes near half of it.
-MAX_LONG_SIDE = 16384
 # Bytes per working pixel of one frame that the later stages hold at once for every frame: slam
 # and splat load all frames as uint8 RGB (3), training also keeps them as float32 RGB (12).
 PIPELINE_BYTES_PER_PIXEL = 15
 # Bytes per working pixel while one frame is rectified: two float32 maps, the RGB result and its PNG.
 RECTIFY_BYTES_PER_PIXEL = 14
-
-
-@dataclass(frozen=True)
-class IngestConfig:
-    """What ``arthrosplat ingest`` does.
-
-    Attributes:
-        input: video file (mp4/mov/avi/mkv…) or folder of png/jpg images sorted by name.
-        camera: ``camera.json`` with the intrinsics at the input's native resolution, or ``"auto"``:
-            the slam stage self-calibrates the focal length (``slam/autocalib.py``); ingest then
-            writes no ``camera.json``, only the provisional camera in ``frames.json``'s
-            ``intrinsics`` (principal point at the field-stop centre, :func:`provisional_camera`).
-        frames: ``"START:STOP[:STEP]"`` over input frame indices, Python slice semantics
-            (STOP exclusive, either end may be empty, negative counts from the end); ``None``: all.
-        long_side: working resolution's long side in pixels (0 keeps the native size).
-        undistort: remove the lens distortion of ``camera.json`` (same K, no distortion).
-        mask: override field-of-view mask, a PNG at the native resolution (grey > 127 = inside);
-            ``None`` detects the field stop.
-        fps: frame rate for timestamps; ``None`` takes the video's, or 25 for an image folder.
-        masks: folder of per-frame masks (PNGs named like the frames, 0 = ignore), see
-            ``ingest/user_masks.py``; ``None``: none.
-        camera_estimate: with ``camera`` ``"auto"``, the slam stage's self-calibration (its
-            ``intrinsics`` record, ``native_camera`` included: the input's camera, ``k1`` as its
-            distortion) to ingest with: the second pass of ``--auto-k1`` (``slam/autok1.py``).
-            The frames are undistorted with it, ``camera.json`` is written and ``frames.json``'s
-            ``intrinsics`` carries it as ``estimate``. Data, not a path: the estimate lives in the
-            run folder, which an input may not (``run.prepare_out``).
-    """
-
-    input: str
-    camera: str
-    frames: str | None = None
-    long_side: int = 384
-    undistort: bool = True
-    mask: str | None = None
-    fps: float | None = None
-    masks: str | None = None
-    camera_estimate: Mapping[str, Any] | None = None
-
-    def validate(self) -> None:
-        """Raise ``ArthrosplatError`` for options that cannot work (the files are checked on opening)."""
-        from arthrosplat.ingest.source import check_fps
-
-        if self.fps is not None:
-            check_fps(self.fps)
-        if self.camera_estimate is not None and self.camera != AUTO_CAMERA:
-            raise ArthrosplatError("ingest: a camera estimate is only taken with camera auto")
-        if not isinstance(self.long_side, int) or not 0 <= self.long_side <= MAX_LONG_SIDE:
-            raise ArthrosplatError(
-                f"--long-side must be positive (or 0 for the native size) and at most {MAX_LONG_SIDE} pixels, "
-                f"got {self.long_side}"
-            )
-
-    def input_paths(self) -> list[Path]:
-        """The input, camera file and override mask this ingest reads (``camera`` ``auto`` names none):
-        what a run folder's ``--out`` must neither hold nor lie inside (``run.prepare_out``)."""
-        named = (self.input, None if self.camera == AUTO_CAMERA else self.camera, self.mask)
-        return [Path(item) for item in named if item]
 
 
 def main(conf: IngestConfig, paths: RunPaths, *, force: bool = False, force_out: bool = False) -> dict[str, Any]:
