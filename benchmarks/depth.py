@@ -49,7 +49,8 @@ from arthrosplat.depth.normals import (
     smooth_inverse_depth,
 )
 from arthrosplat.depth.scale import apply_scale
-from arthrosplat.depth.stage import DepthConfig, compute_depth, fit_disparity, load_keyframe_views
+from arthrosplat.depth.config import DepthConfig
+from arthrosplat.depth.stage import compute_depth, fit_disparity, load_keyframe_views
 from arthrosplat.depth.stereo import StereoEstimator
 from arthrosplat.geometry import read_tum
 from arthrosplat.io import load_npy, read_image

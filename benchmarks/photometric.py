@@ -43,7 +43,7 @@ from _common import geometry_of, phantom  # noqa: E402
 
 def prepare(source: Path, run: Path) -> None:
     """ingest → slam → depth into ``run`` (each stage skips itself when already finished)."""
-    from arthrosplat.depth.stage import DepthConfig
+    from arthrosplat.depth.config import DepthConfig
     from arthrosplat.depth.stage import main as depth_main
     from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.ingest.stage import main as ingest_main
@@ -114,7 +114,7 @@ def depth_cue(source: Path, run: Path, iterations: int, work: Path) -> dict:
     (plain vs photometric training, same iterations, geometry RMSE of both)."""
     import shutil
 
-    from arthrosplat.depth.stage import DepthConfig
+    from arthrosplat.depth.config import DepthConfig
     from arthrosplat.depth.stage import main as depth_main
     from arthrosplat.io import load_npy
     from arthrosplat.run import RunPaths

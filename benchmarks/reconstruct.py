@@ -79,7 +79,7 @@ def run_one(args: argparse.Namespace) -> None:
     prints a JSON line with the summary, the training curve, CPU time and peak RSS."""
     from dataclasses import replace
 
-    from arthrosplat.depth.stage import DepthConfig
+    from arthrosplat.depth.config import DepthConfig
     from arthrosplat.errors import ArthrosplatError
     from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.pipeline import reconstruct

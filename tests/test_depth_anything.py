@@ -54,7 +54,8 @@ def test_missing_weights_say_how_to_provide_them(tmp_path):
 
 
 def test_auto_falls_back_to_stereo_with_a_note(tmp_path, caplog):
-    from arthrosplat.depth.stage import DepthConfig, make_estimator
+    from arthrosplat.depth.config import DepthConfig
+    from arthrosplat.depth.stage import make_estimator
 
     with caplog.at_level(logging.INFO, logger="arthrosplat.depth.stage"):
         estimator = make_estimator(DepthConfig(estimator="auto", model=str(tmp_path / "missing")))
@@ -65,6 +66,7 @@ def test_auto_falls_back_to_stereo_with_a_note(tmp_path, caplog):
 
 
 def test_auto_uses_depth_anything_when_it_loads(tiny_model):
-    from arthrosplat.depth.stage import DepthConfig, make_estimator
+    from arthrosplat.depth.config import DepthConfig
+    from arthrosplat.depth.stage import make_estimator
 
     assert make_estimator(DepthConfig(estimator="auto", model=str(tiny_model), device="cpu")).name == "depth-anything"

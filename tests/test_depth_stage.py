@@ -57,7 +57,8 @@ def build_run(root, count=6):
 
 
 def test_stereo_stage_writes_every_artefact_in_slam_units(tmp_path):
-    from arthrosplat.depth.stage import DepthConfig, StereoConfig, load_depth, main
+    from arthrosplat.depth.config import DepthConfig, StereoConfig
+    from arthrosplat.depth.stage import load_depth, main
 
     paths, frames, truth, mask = build_run(tmp_path / "run")
     conf = DepthConfig(estimator="stereo", stereo=StereoConfig(planes=48, sources=3))
@@ -94,7 +95,8 @@ def test_stereo_stage_writes_every_artefact_in_slam_units(tmp_path):
 
 
 def test_depth_anything_stage_recovers_scale_on_tiny_model(tmp_path):
-    from arthrosplat.depth.stage import DepthConfig, main
+    from arthrosplat.depth.config import DepthConfig
+    from arthrosplat.depth.stage import main
 
     from conftest import save_tiny_depth_anything
 
@@ -127,7 +129,8 @@ def test_a_users_estimator_replaces_the_configured_one(tmp_path):
     times an unknown scale) goes through the stage's scale recovery into SLAM units, and its
     name is recorded."""
     from arthrosplat.depth.estimator import DepthPrediction
-    from arthrosplat.depth.stage import DepthConfig, main
+    from arthrosplat.depth.config import DepthConfig
+    from arthrosplat.depth.stage import main
 
     paths, frames, truth, mask = build_run(tmp_path / "run", count=3)
 
@@ -152,7 +155,9 @@ def test_a_users_estimator_replaces_the_configured_one(tmp_path):
 def test_stage_fills_holes_and_marks_them_in_the_confidence(tmp_path):
     from dataclasses import replace
 
-    from arthrosplat.depth.stage import DepthConfig, StereoConfig, compute_depth, load_keyframe_views, main
+    from arthrosplat.depth.config import DepthConfig, StereoConfig
+
+    from arthrosplat.depth.stage import compute_depth, load_keyframe_views, main
 
     paths, frames, truth, mask = build_run(tmp_path / "run")
     conf = DepthConfig(estimator="stereo", stereo=StereoConfig(planes=48, sources=3))
@@ -197,7 +202,9 @@ def test_the_fallback_to_stereo_is_one_short_warning_naming_the_commands_flag(tm
     that runs (`depth --model`, `reconstruct --depth-model`) and the hub CLI that huggingface_hub installs."""
     import logging
 
-    from arthrosplat.depth.stage import DepthConfig, make_estimator
+    from arthrosplat.depth.config import DepthConfig
+
+    from arthrosplat.depth.stage import make_estimator
     from arthrosplat.depth.stereo import StereoEstimator
 
     with caplog.at_level(logging.INFO, logger="arthrosplat"):

@@ -27,6 +27,7 @@ from arthrosplat.ingest import (
 from arthrosplat.ingest.mask import brightness_statistic
 from arthrosplat.ingest.source import FrameRange, natural_key
 from arthrosplat.io import read_image, write_image, write_json
+from arthrosplat.options import ConfigError
 from arthrosplat.run import RunPaths
 
 from conftest import DISC, default_camera, scope_frames, write_camera, write_folder
@@ -482,8 +483,10 @@ def test_bad_inputs_name_their_problem(tmp_path: Path, folder_input) -> None:
     fails(IngestConfig(str(folder), str(camera), frames="5:40"), "out of bounds: STOP=40 .* 12 frame")
     fails(IngestConfig(str(folder), str(camera), frames="4:4"), "selects no frames")
     fails(IngestConfig(str(folder), str(camera), frames="1..5"), "malformed")
-    fails(IngestConfig(str(folder), str(camera), long_side=-5), "--long-side must be positive")
-    fails(IngestConfig(str(folder), str(camera), fps=0), "--fps 0 must be a finite, positive frame rate")
+    for bad, message in (({"long_side": -5}, "--long-side must be positive"),
+                         ({"fps": 0}, "--fps 0 must be a finite, positive frame rate")):
+        with pytest.raises(ConfigError, match=message):  # refused when built: a ValueError and a user error
+            IngestConfig(str(folder), str(camera), **bad)
     write_image(tmp_path / "small_mask.png", np.full((10, 10), 255, dtype=np.uint8))
     fails(IngestConfig(str(folder), str(camera), mask=str(tmp_path / "small_mask.png")),
           "mask .*small_mask.png is 10x10 but the input is 160x120")

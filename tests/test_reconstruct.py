@@ -17,7 +17,7 @@ ITERATIONS = 80
 
 
 def _configs(phantom_dir):
-    from arthrosplat.depth.stage import DepthConfig
+    from arthrosplat.depth.config import DepthConfig
     from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.slam.config import SlamConfig
     from arthrosplat.splat.strategy import DensifyStrategy

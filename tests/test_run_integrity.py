@@ -470,8 +470,14 @@ def test_stage_configs_are_frozen_validate_themselves_and_share_the_seed_check()
             conf.device = "x"  # type: ignore[misc]
     with pytest.raises(ArthrosplatError, match="seed must be an integer"):
         check_config(TrainConfig(seed=-1))
-    with pytest.raises(ArthrosplatError, match="scale_loss must be one of"):
-        check_config(DepthConfig(scale_loss="l1"))
+    from arthrosplat.options import ConfigError
+
+    with pytest.raises(ConfigError, match="scale_loss must be one of"):  # refused when built
+        DepthConfig(scale_loss="l1")
+    with pytest.raises(ConfigError, match="planes must be at least 3"):
+        dataclasses.replace(DepthConfig().stereo, planes=2)
+    with pytest.raises(ConfigError, match="a camera estimate is only taken with camera auto"):
+        IngestConfig(input="v.mp4", camera="c.json", camera_estimate={})
     assert TrainConfig(seed=5).densify.seed == 5  # in the library, not only through the CLI
 
 

@@ -161,7 +161,7 @@ def test_a_manifest_auto_k1_key_adds_auto_k1_to_that_sequence_only(tmp_path):
 def auto_k1_run(tmp_path_factory):
     """``reconstruct --camera auto --auto-k1`` on a 40-frame 288x240 phantom seen through a barrel
     lens (``k1`` -0.15: the field stop's rim moves ~13 px), with a short training."""
-    from arthrosplat.depth.stage import DepthConfig
+    from arthrosplat.depth.config import DepthConfig
     from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.phantom import PhantomConfig, generate
     from arthrosplat.pipeline import reconstruct

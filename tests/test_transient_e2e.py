@@ -12,7 +12,7 @@ from arthrosplat.run import RunPaths
 
 @pytest.mark.slow
 def test_instrument_leaves_no_gaussians_and_blurred_frames_are_no_keyframes(tmp_path):
-    from arthrosplat.depth.stage import DepthConfig
+    from arthrosplat.depth.config import DepthConfig
     from arthrosplat.evaluate.transient import instrument_residue
     from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.phantom import PhantomConfig, generate

@@ -14,6 +14,7 @@ from typing import Any
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from arthrosplat.depth.cli import add_depth_arguments
     from arthrosplat.ingest.cli import add_ingest_arguments
     from arthrosplat.slam.cli import add_slam_arguments
     from arthrosplat.splat.cli import add_train_arguments
@@ -58,27 +59,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     demo.add_argument("--force", action="store_true", help="re-render the phantom and recompute every stage")
     demo.set_defaults(func=run_demo)
-
-
-def add_depth_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the depth stage's ``--estimator`` and ``--depth-model``, defaults from ``DepthConfig``."""
-    from arthrosplat.depth.config import ESTIMATORS, DepthConfig
-
-    d = DepthConfig()
-    depth = parser.add_argument_group("depth options")
-    depth.add_argument(
-        "--estimator",
-        choices=ESTIMATORS,
-        default=d.estimator,
-        help="pseudo-depth estimator: auto = Depth Anything when its weights load, else weight-free "
-        "plane-sweep stereo (default: %(default)s)",
-    )
-    depth.add_argument(
-        "--depth-model",
-        default=d.model,
-        metavar="PATH_OR_ID",
-        help="Depth Anything weights: a save_pretrained folder or a cached hub id (default: %(default)s)",
-    )
 
 
 def reconstruct(
@@ -168,13 +148,12 @@ def reconstruct(
 
 
 def _depth_config(args: argparse.Namespace) -> Any:
+    from arthrosplat.depth.cli import depth_config_from_args
     from arthrosplat.depth.config import DepthConfig
     from arthrosplat.splat.cli import given
 
     # the depth network runs where training does
-    return DepthConfig(
-        estimator=args.estimator, model=args.depth_model, device=given(args.train_device) or DepthConfig.device
-    )
+    return depth_config_from_args(args, device=given(args.train_device) or DepthConfig.device)
 
 
 def run_reconstruct(args: argparse.Namespace) -> int:
@@ -204,7 +183,7 @@ def run_demo(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from arthrosplat.depth.stage import DepthConfig
+    from arthrosplat.depth.config import DepthConfig
     from arthrosplat.errors import ArthrosplatError
     from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.outputs import removed_if_failed

@@ -15,8 +15,8 @@ _NOT_FORWARDED = frozenset({"input", "out", "camera", "help", "resume", "force"}
 
 
 def _add_reconstruct_options(parser: argparse.ArgumentParser) -> None:
+    from arthrosplat.depth.cli import add_depth_arguments
     from arthrosplat.ingest.cli import add_ingest_arguments
-    from arthrosplat.pipeline import add_depth_arguments
     from arthrosplat.slam.cli import add_slam_arguments
     from arthrosplat.splat.cli import add_train_arguments
 

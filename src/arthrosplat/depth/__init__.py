@@ -15,7 +15,10 @@ Modules:
   :func:`normalise_disparity`.
 - ``normals`` — :func:`d2nt_normals` (discontinuity-aware D2NT, optional refinement) and the
   finite-difference baseline.
-- ``stage`` — :class:`DepthConfig`, :func:`main` (the stage), :func:`load_depth` (for later stages).
+- ``config`` — :class:`DepthConfig` and ``StereoConfig``: every setting with its command-line flag,
+  validated on construction.
+- ``stage`` — :func:`main` (the stage), :func:`load_depth` (for later stages).
+- ``cli`` — the ``depth`` command and the depth options of ``reconstruct`` and ``batch``.
 
 Public API, imported lazily so that ``arthrosplat --help`` does not load NumPy or OpenCV:
 :class:`DepthConfig`, :func:`main`, :func:`load_depth`, :class:`DepthEstimator`,
@@ -28,7 +31,7 @@ from __future__ import annotations
 from arthrosplat._lazy import lazy_exports
 
 _EXPORTS = {
-    "DepthConfig": "stage",
+    "DepthConfig": "config",
     "main": "stage",
     "load_depth": "stage",
     "DepthEstimator": "estimator",

@@ -1,15 +1,22 @@
-"""The depth stage's settings (light: the command line builds its defaults from them)."""
+"""The depth stage's settings, each with the command-line flag that sets it (torch-free).
+
+:class:`DepthConfig` and :class:`StereoConfig` validate themselves when built
+(:class:`~arthrosplat.options.ConfigError`); ``depth/cli.py`` generates the ``depth`` command's
+options and ``reconstruct``'s depth options (variant :data:`PIPELINE`) from the fields' metadata.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from arthrosplat.errors import ArthrosplatError
+from arthrosplat.options import ConfigError, flag
 
 DEFAULT_MODEL = "depth-anything/Depth-Anything-V2-Small-hf"
 ESTIMATORS = ("auto", "depth-anything", "stereo")
 SCALE_MODELS = ("affine-disparity", "reciprocal")
 SCALE_LOSSES = ("trimmed", "huber", "l2")
+#: The flags' variant of the whole-pipeline commands (``reconstruct``, ``batch``): ``--depth-model``.
+PIPELINE = "reconstruct"
 
 
 @dataclass(frozen=True)
@@ -29,9 +36,11 @@ class StereoConfig:
     whose two sides look different (foreground fattening, see ``docs/depth.md``).
     """
 
-    planes: int = 64
+    planes: int = field(default=64, metadata=flag("--planes", "stereo: depth planes swept (default: %(default)s)"))
     window: int = 5
-    sources: int = 6
+    sources: int = field(
+        default=6, metadata=flag("--sources", "stereo: neighbouring keyframes per keyframe (default: %(default)s)")
+    )
     best_k: int = 2
     guide_radius: int = 4
     guide_eps: float = 1e-3
@@ -41,6 +50,11 @@ class StereoConfig:
     consistency_tolerance: float = 0.05
     min_ncc: float = 0.3
     good_ncc: float = 0.8
+
+    def __post_init__(self) -> None:
+        for name, value, low in (("planes", self.planes, 3), ("sources", self.sources, 1)):
+            if value < low:
+                raise ConfigError(f"{name} must be at least {low}, got {value}")
 
 
 @dataclass(frozen=True)
@@ -74,44 +88,133 @@ class DepthConfig:
         stereo: plane-sweep settings.
     """
 
-    estimator: str = "auto"
-    model: str = DEFAULT_MODEL
-    device: str = "auto"
-    batch_size: int = 4
-    allow_download: bool = False
-    scale_model: str = "affine-disparity"
-    scale_loss: str = "trimmed"
-    normalise_disparity: bool = False
-    min_points: int = 20
-    min_confidence: float = 0.5
-    fill_radius: float = 0.03
-    normals_refine: bool = False
+    estimator: str = field(
+        default="auto",
+        metadata=flag(
+            "--estimator",
+            "auto: Depth Anything when its weights load, else weight-free plane-sweep stereo; "
+            "depth-anything: fail when the weights are missing; stereo: multi-view plane sweep on the SLAM poses "
+            "(default: %(default)s)",
+            choices=ESTIMATORS,
+            variants={
+                PIPELINE: {
+                    "help": "pseudo-depth estimator: auto = Depth Anything when its weights load, else weight-free "
+                    "plane-sweep stereo (default: %(default)s)"
+                }
+            },
+        ),
+    )
+    model: str = field(
+        default=DEFAULT_MODEL,
+        metadata=flag(
+            "--model",
+            "Depth Anything weights: a folder saved with save_pretrained (model + image processor) or a hub id "
+            "already in the Hugging Face cache (default: %(default)s)",
+            metavar="PATH_OR_ID",
+            variants={
+                PIPELINE: {
+                    "name": "--depth-model",
+                    "dest": "depth_model",
+                    "help": "Depth Anything weights: a save_pretrained folder or a cached hub id (default: %(default)s)",
+                }
+            },
+        ),
+    )
+    device: str = field(
+        default="auto",
+        metadata=flag("--device", "torch device for Depth Anything: auto, cpu, cuda, cuda:1 ... (default: %(default)s)"),
+    )
+    batch_size: int = field(
+        default=4, metadata=flag("--batch-size", "images per Depth Anything forward pass (default: %(default)s)")
+    )
+    allow_download: bool = field(
+        default=False,
+        metadata=flag(
+            "--allow-download", "let transformers download --model when it is not in the cache (needs internet)"
+        ),
+    )
+    scale_model: str = field(
+        default="affine-disparity",
+        metadata=flag(
+            "--scale-model",
+            "affine-disparity: 1/D = A*d + B (exact for an affine-invariant disparity "
+            "network); reciprocal: the paper's D = A/d + B (default: %(default)s)",
+            choices=SCALE_MODELS,
+        ),
+    )
+    scale_loss: str = field(
+        default="trimmed",
+        metadata=flag(
+            "--scale-loss",
+            "objective of the per-keyframe fit: trimmed (best 80%% of relative residuals), "
+            "huber on relative residuals, or the paper's plain l2 (default: %(default)s)",
+            choices=SCALE_LOSSES,
+        ),
+    )
+    normalise_disparity: bool = field(
+        default=False,
+        metadata=flag(
+            "--normalise",
+            "normalise disparity to 0..1 before the fit, as the paper does (default off, as the "
+            "authors' fork; measured worse with the reciprocal model)",
+            dest="normalise",
+        ),
+    )
+    min_points: int = field(
+        default=20,
+        metadata=flag("--min-points", "SLAM points a keyframe needs for its own scale fit (default: %(default)s)"),
+    )
+    min_confidence: float = field(
+        default=0.5,
+        metadata=flag(
+            "--min-confidence",
+            "depth below this confidence is not measured: written as 0 = invalid unless filled (default: %(default)s)",
+            unit="share",
+        ),
+    )
+    fill_radius: float = field(
+        default=0.03,
+        metadata=flag(
+            "--fill-radius",
+            "fill holes from measured depth up to this share of the image width away (image-guided "
+            "plane fit; filled pixels get a confidence below --min-confidence); 0: no filling "
+            "(default: %(default)s)",
+            unit="share",
+        ),
+    )
+    normals_refine: bool = field(
+        default=False,
+        metadata=flag("--refine-normals", "apply D2NT's smallest-Laplacian refinement", dest="refine_normals"),
+    )
     normals_sharpness: float = 20.0
     normals_smoothing: float | None = None
     stereo: StereoConfig = field(default_factory=StereoConfig)
 
+    def __post_init__(self) -> None:
+        self._check_values()
+
     def validate(self) -> None:
-        """Raise ``ArthrosplatError`` for options or a device that cannot work (before any file changes)."""
-        choices = {"estimator": ESTIMATORS, "scale_model": SCALE_MODELS, "scale_loss": SCALE_LOSSES}
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise ArthrosplatError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
-        for name, value, low in (
-            ("batch_size", self.batch_size, 1),
-            ("planes", self.stereo.planes, 3),
-            ("sources", self.stereo.sources, 1),
-            ("min_points", self.min_points, 3),
-        ):
-            if value < low:
-                raise ArthrosplatError(f"{name} must be at least {low}, got {value}")
-        if not 0.0 <= self.min_confidence <= 1.0:
-            raise ArthrosplatError(f"min_confidence must be within 0..1, got {self.min_confidence}")
-        if not 0.0 <= self.fill_radius <= 0.5:
-            raise ArthrosplatError(f"fill_radius must be within 0..0.5 of the image width, got {self.fill_radius}")
-        if self.normals_smoothing is not None and not self.normals_smoothing >= 0:
-            raise ArthrosplatError(f"normals_smoothing must be ≥ 0, got {self.normals_smoothing}")
+        """Raise :class:`~arthrosplat.options.ConfigError` for options or a device that cannot work
+        (before any file changes); construction checked the options already (the stereo ones in
+        :class:`StereoConfig`), this adds the device."""
+        self._check_values()
         if self.estimator != "stereo" and self.device.startswith("cuda"):
             import torch
 
             if not torch.cuda.is_available():
-                raise ArthrosplatError(f"device {self.device!r} asked for but torch sees no CUDA device")
+                raise ConfigError(f"device {self.device!r} asked for but torch sees no CUDA device")
+
+    def _check_values(self) -> None:
+        choices = {"estimator": ESTIMATORS, "scale_model": SCALE_MODELS, "scale_loss": SCALE_LOSSES}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        for name, value, low in (("batch_size", self.batch_size, 1), ("min_points", self.min_points, 3)):
+            if value < low:
+                raise ConfigError(f"{name} must be at least {low}, got {value}")
+        if not 0.0 <= self.min_confidence <= 1.0:
+            raise ConfigError(f"min_confidence must be within 0..1, got {self.min_confidence}")
+        if not 0.0 <= self.fill_radius <= 0.5:
+            raise ConfigError(f"fill_radius must be within 0..0.5 of the image width, got {self.fill_radius}")
+        if self.normals_smoothing is not None and not self.normals_smoothing >= 0:
+            raise ConfigError(f"normals_smoothing must be ≥ 0, got {self.normals_smoothing}")

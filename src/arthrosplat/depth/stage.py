@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from arthrosplat.camera import Camera
-from arthrosplat.depth.config import DEFAULT_MODEL, ESTIMATORS, DepthConfig, StereoConfig  # noqa: F401 - DepthConfig, StereoConfig re-exported
+from arthrosplat.depth.config import DEFAULT_MODEL, ESTIMATORS, DepthConfig
 from arthrosplat.depth.estimator import DepthEstimator, DepthPrediction, KeyframeViews, sample_bilinear
 from arthrosplat.depth.fill import fill_depth
 from arthrosplat.depth.normals import d2nt_normals, smooth_inverse_depth
