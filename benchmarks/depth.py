@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from arthrosplat.camera import Camera
+from arthrosplat.depth.config import DepthConfig
 from arthrosplat.depth.estimator import DepthPrediction, KeyframeViews, sample_bilinear
 from arthrosplat.depth.normals import (
     angular_error_degrees,
@@ -49,7 +50,6 @@ from arthrosplat.depth.normals import (
     smooth_inverse_depth,
 )
 from arthrosplat.depth.scale import apply_scale
-from arthrosplat.depth.config import DepthConfig
 from arthrosplat.depth.stage import compute_depth, fit_disparity, load_keyframe_views
 from arthrosplat.depth.stereo import StereoEstimator
 from arthrosplat.geometry import read_tum

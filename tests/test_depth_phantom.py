@@ -7,8 +7,8 @@ pytestmark = pytest.mark.slow
 
 
 def test_stereo_depth_on_a_tiny_phantom_matches_ground_truth(tmp_path):
-    from arthrosplat.depth.estimator import sample_bilinear
     from arthrosplat.depth.config import DepthConfig
+    from arthrosplat.depth.estimator import sample_bilinear
     from arthrosplat.depth.stage import load_depth, load_keyframe_views, main
     from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.ingest.stage import main as ingest

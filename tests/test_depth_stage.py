@@ -128,8 +128,8 @@ def test_a_users_estimator_replaces_the_configured_one(tmp_path):
     """``main(..., estimator=...)``: a disparity estimator of one's own (here GT inverse depth
     times an unknown scale) goes through the stage's scale recovery into SLAM units, and its
     name is recorded."""
-    from arthrosplat.depth.estimator import DepthPrediction
     from arthrosplat.depth.config import DepthConfig
+    from arthrosplat.depth.estimator import DepthPrediction
     from arthrosplat.depth.stage import main
 
     paths, frames, truth, mask = build_run(tmp_path / "run", count=3)
@@ -156,7 +156,6 @@ def test_stage_fills_holes_and_marks_them_in_the_confidence(tmp_path):
     from dataclasses import replace
 
     from arthrosplat.depth.config import DepthConfig, StereoConfig
-
     from arthrosplat.depth.stage import compute_depth, load_keyframe_views, main
 
     paths, frames, truth, mask = build_run(tmp_path / "run")
@@ -203,7 +202,6 @@ def test_the_fallback_to_stereo_is_one_short_warning_naming_the_commands_flag(tm
     import logging
 
     from arthrosplat.depth.config import DepthConfig
-
     from arthrosplat.depth.stage import make_estimator
     from arthrosplat.depth.stereo import StereoEstimator
 

@@ -674,9 +674,9 @@ def test_out_inside_an_image_folder_input_is_refused(tmp_path, capsys):
 def test_a_colmap_model_folder_as_camera_is_identified_by_its_cameras_file(tmp_path):
     """24.9: ``--camera MODEL_FOLDER`` ingests; the record identifies the cameras file it read, so an
     edit of that file reruns ingest."""
+    from arthrosplat.checksums import input_identity
     from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.ingest.stage import main
-    from arthrosplat.run import input_identity
 
     folder, camera = _scope_input(tmp_path)
     model = tmp_path / "sparse"

@@ -66,8 +66,8 @@ def test_bad_mask_folders_are_refused(tmp_path: Path, folder: Path) -> None:
 
 
 def test_depth_stage_gives_ignored_pixels_no_depth() -> None:
-    from arthrosplat.depth.estimator import DepthPrediction, KeyframeViews
     from arthrosplat.depth.config import DepthConfig
+    from arthrosplat.depth.estimator import DepthPrediction, KeyframeViews
     from arthrosplat.depth.stage import compute_depth
 
     h, w = 40, 48

@@ -131,7 +131,9 @@ def flagged_fields(config_class: type, variant: str | None = None) -> list[tuple
     """The fields of ``config_class`` that carry a :class:`Flag` (as it reads in ``variant``), in
     declaration order."""
     return [
-        (f, f.metadata[FLAG_KEY].as_variant(variant)) for f in dataclasses.fields(config_class) if FLAG_KEY in f.metadata
+        (f, f.metadata[FLAG_KEY].as_variant(variant))
+        for f in dataclasses.fields(config_class)
+        if FLAG_KEY in f.metadata
     ]
 
 
@@ -190,7 +192,9 @@ def add_config_arguments(
         field, option = declared[name]
         kind = option.type or _value_type(config_class, field)
         if option.positional:
-            parser.add_argument(option.name, type=kind, metavar=option.metavar, choices=option.choices, help=option.help)
+            parser.add_argument(
+                option.name, type=kind, metavar=option.metavar, choices=option.choices, help=option.help
+            )
             continue
         if _required(field):
             value = None

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+from arthrosplat.checksums import outputs_manifest, outputs_problem
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.io import (
     MANIFEST_NAME,
@@ -233,81 +234,8 @@ class RunPaths:
         return candidate
 
 
-# --- checksums ------------------------------------------------------------------------------------
-# Files up to this size are hashed whole; a larger input (a long video) is identified by its size,
-# mtime and its first and last MiB, which changes with any re-encode or edit in practice.
-FULL_HASH_BYTES = 64 << 20
-_EDGE_BYTES = 1 << 20
-# (path, size, mtime_ns) -> digest, so that one process verifies a file it already hashed for free.
-_digest_cache: dict[tuple[str, int, int], str] = {}
-
-
-def file_digest(path: Path) -> str:
-    """BLAKE2b-128 hex digest of a file's content (cached per process by path, size and mtime)."""
-    stat = path.stat()
-    key = (str(path), stat.st_size, stat.st_mtime_ns)
-    cached = _digest_cache.get(key)
-    if cached is not None:
-        return cached
-    digest = hashlib.blake2b(digest_size=16)
-    with open(path, "rb") as handle:
-        if stat.st_size <= FULL_HASH_BYTES:
-            for chunk in iter(lambda: handle.read(1 << 20), b""):
-                digest.update(chunk)
-        else:
-            digest.update(f"partial:{stat.st_size}:{stat.st_mtime_ns}:".encode())
-            digest.update(handle.read(_EDGE_BYTES))
-            handle.seek(-_EDGE_BYTES, os.SEEK_END)
-            digest.update(handle.read(_EDGE_BYTES))
-    _digest_cache[key] = digest.hexdigest()
-    return _digest_cache[key]
-
-
-def input_identity(files: Sequence[Path]) -> dict[str, Any]:
-    """Identity of input files (a video, the images of a folder, a camera.json): their count, total
-    size, newest mtime and one content digest over all of them (see :func:`file_digest`)."""
-    digest = hashlib.blake2b(digest_size=16)
-    for path in files:
-        digest.update(f"{Path(path).name}\0{file_digest(Path(path))}\0".encode())
-    return {
-        "count": len(files),
-        "bytes": sum(Path(p).stat().st_size for p in files),
-        "mtime_ns": max((Path(p).stat().st_mtime_ns for p in files), default=0),
-        "blake2b": digest.hexdigest(),
-    }
-
-
 def _text_digest(obj: Any) -> str:
     return hashlib.blake2b(json.dumps(obj, sort_keys=True).encode(), digest_size=16).hexdigest()
-
-
-def outputs_manifest(paths: RunPaths, outputs: Sequence[Path]) -> dict[str, dict[str, Any]]:
-    """``{relative path: {"bytes", "blake2b"}}`` of the files ``outputs`` (files or folders, walked)."""
-    manifest: dict[str, dict[str, Any]] = {}
-    for output in outputs:
-        output = Path(output)
-        files = sorted(p for p in output.rglob("*") if p.is_file()) if output.is_dir() else [output]
-        for path in files:
-            if any(is_temp_name(part) for part in path.relative_to(paths.root).parts) or not written_by_project(path):
-                continue
-            manifest[path.relative_to(paths.root).as_posix()] = {
-                "bytes": path.stat().st_size,
-                "blake2b": file_digest(path),
-            }
-    return manifest
-
-
-def _outputs_problem(paths: RunPaths, outputs: dict[str, dict[str, Any]]) -> str | None:
-    """Why the recorded ``outputs`` no longer are on disk as written, or ``None`` when they are."""
-    for relative, expected in outputs.items():
-        path = paths.root / relative
-        if not path.is_file():
-            return f"{relative} is missing"
-        if path.stat().st_size != expected.get("bytes"):
-            return f"{relative} changed size"
-        if file_digest(path) != expected.get("blake2b"):
-            return f"{relative} changed content"
-    return None
 
 
 # --- stage records and lineage --------------------------------------------------------------------
@@ -350,7 +278,7 @@ def stage_problem(paths: RunPaths, stage: str, config: dict[str, Any] | None = N
             return f"the {stage} stage in {paths.root} was made from another {upstream} result"
     if set(record.get("inputs", {})) != set(upstream_of(stage)) and stage in STAGES:
         return f"the {stage} stage record in {paths.root} lacks its lineage"
-    problem = _outputs_problem(paths, record.get("outputs", {}))
+    problem = outputs_problem(paths.root, record.get("outputs", {}))
     if problem is not None:
         return f"the {stage} stage in {paths.root} is damaged: {problem}"
     return None
@@ -430,7 +358,7 @@ def write_stage_record(
             for upstream in upstream_of(stage)
             if _read_record(paths, upstream) is not None
         },
-        "outputs": outputs_manifest(paths, outputs),
+        "outputs": outputs_manifest(paths.root, outputs),
         "timed": sorted(p.relative_to(paths.root).as_posix() for p in paths.timed_outputs(stage)),
     }
     record["digest"] = _record_digest(record)

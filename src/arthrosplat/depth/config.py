@@ -115,14 +115,17 @@ class DepthConfig:
                 PIPELINE: {
                     "name": "--depth-model",
                     "dest": "depth_model",
-                    "help": "Depth Anything weights: a save_pretrained folder or a cached hub id (default: %(default)s)",
+                    "help": "Depth Anything weights: a save_pretrained folder or a cached hub id "
+                    "(default: %(default)s)",
                 }
             },
         ),
     )
     device: str = field(
         default="auto",
-        metadata=flag("--device", "torch device for Depth Anything: auto, cpu, cuda, cuda:1 ... (default: %(default)s)"),
+        metadata=flag(
+            "--device", "torch device for Depth Anything: auto, cpu, cuda, cuda:1 ... (default: %(default)s)"
+        ),
     )
     batch_size: int = field(
         default=4, metadata=flag("--batch-size", "images per Depth Anything forward pass (default: %(default)s)")

@@ -15,7 +15,6 @@ from typing import Any
 
 from arthrosplat.options import add_config_arguments, config_from_args
 
-
 #: The ingest options after ``--out`` and ``--force-out``, in the order ``--help`` lists them.
 _SELECTION = ("frames", "long_side", "undistort", "mask", "fps", "masks")
 

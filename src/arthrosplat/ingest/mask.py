@@ -18,7 +18,7 @@ found on a per-pixel statistic over many frames rather than on one frame:
 5. a circle, when one fits: RANSAC, then a soft-L1 least-squares fit to the component's outline,
    leaving out the stretches where the image border cuts the disc (orientation notches and dark
    tissue touching the rim are outliers), refined to sub-pixel accuracy along rays from the
-   centre (the crossing of the midpoint between the levels just inside, extrapolated to the rim
+   centre (``ingest/rim.py``) (the crossing of the midpoint between the levels just inside, extrapolated to the rim
    for the vignetting, and just outside; for a soft rim those levels are read beyond its tail);
 6. otherwise, on the region re-thresholded at the edge's midpoint: a convex polygon of a few
    sides (rectangular crops, octagonal stops of video processors), else an ellipse (a round stop
@@ -37,6 +37,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from arthrosplat.ingest.rim import rim_crossings, ring_samples
 
 log = logging.getLogger(__name__)
 
@@ -472,7 +474,7 @@ def _fit_ellipse(region: np.ndarray, hull_mask: np.ndarray, smooth: np.ndarray, 
     if on_ellipse.mean() < _MIN_ON_ELLIPSE or _iou(mask, hull_mask) < _MIN_CIRCLE_IOU or mask.all():
         return None
     for _ in range(2):
-        rim = _rim_crossings(smooth, ellipse, sigma=sigma)
+        rim = rim_crossings(smooth, ellipse, sigma=sigma)
         refined = _trimmed_ellipse(rim, sigma) if len(rim) >= 20 else None
         if refined is None:
             break
@@ -535,7 +537,7 @@ def _fit_circle(
     rough_radius = circle.radius
     rim_tail = 0.0
     for _ in range(3):
-        rim = _rim_crossings(smooth, circle, sigma=sigma, spread=rim_tail)
+        rim = rim_crossings(smooth, circle, sigma=sigma, spread=rim_tail)
         if len(rim) < 12:
             break
         refined = _robust_circle(rim, inlier_px=1.0)
@@ -550,29 +552,6 @@ def _fit_circle(
     return circle
 
 
-def _ring_samples(
-    image: np.ndarray, rim: FieldStop | FieldEllipse, offsets: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Bilinear samples of ``image`` on rays from the centre, at ``offsets`` (px) from the rim.
-
-    Returns ray angles ``[K]``, the rim's distance along each ``[K]``, samples ``[K, len(offsets)]``
-    and whether each ray stays in the image ``[K]``.
-    """
-    from scipy import ndimage
-
-    height, width = image.shape
-    count = int(np.clip(2 * math.pi * rim.radius / 1.5, 90, 2880))
-    theta = np.arange(count) * (2 * math.pi / count)
-    base = rim.radius_along(theta)
-    radii = base[:, None] + offsets[None, :]
-    xs = rim.cx + np.cos(theta)[:, None] * radii
-    ys = rim.cy + np.sin(theta)[:, None] * radii
-    inside_image = ((xs >= 0.5) & (xs <= width - 0.5) & (ys >= 0.5) & (ys <= height - 0.5)).all(axis=1)
-    # map_coordinates addresses pixel centres by integer index: undo the +0.5 convention.
-    profiles = ndimage.map_coordinates(image, [ys - 0.5, xs - 0.5], order=1, mode="nearest")
-    return theta, base, profiles, inside_image
-
-
 def _dark_surround_fraction(
     image: np.ndarray,
     circle: FieldStop,
@@ -584,7 +563,7 @@ def _dark_surround_fraction(
     rim's tail, px) darker than ``level``."""
     near = 1.0 + 2.0 * sigma + rim_tail
     band = near + np.array([0.0, 1.0, 2.5])
-    _, _, profiles, inside_image = _ring_samples(image, circle, band)
+    _, _, profiles, inside_image = ring_samples(image, circle, band)
     if inside_image.sum() < 8:
         return 0.0
     return float((profiles[inside_image] < level).mean())
@@ -646,81 +625,6 @@ def _robust_circle(points: np.ndarray, inlier_px: float) -> FieldStop | None:
     if not (np.isfinite([cx, cy, r]).all() and r > 0):
         return None
     return FieldStop(cx, cy, abs(r))
-
-
-def _rim_crossings(
-    image: np.ndarray,
-    circle: FieldStop | FieldEllipse,
-    sigma: float,
-    spread: float = 0.0,
-) -> np.ndarray:
-    """Sub-pixel rim points ``[M, 2]`` (continuous coordinates) along rays from the centre of ``circle``
-    (a circle or an ellipse).
-
-    ``image`` is blurred by ``sigma`` px. Each ray is sampled across the rim, within a few pixels
-    of ``circle`` (the rough fit is that close). The rim is where the profile falls through
-    the midpoint between the level just inside and just outside it; those levels are read next to
-    a first estimate of the crossing, because vignetting makes the inside brighter further in.
-    Rays that leave the image or have low contrast (dark tissue at the rim) give no point.
-    ``spread`` (px) moves those levels' bands further out on both sides, beyond a soft rim.
-    """
-    near = 1.0 + 2.0 * sigma + spread  # beyond the blur of the edge (and the soft rim)
-    far = near + 3.0
-    window = far + 3.0  # room for the levels' bands around a crossing up to 3 px from the rough rim
-    step = 0.25
-    offsets = np.arange(-window, window + step / 2, step)
-    theta, base, profiles, inside_image = _ring_samples(image, circle, offsets)
-    if not inside_image.any():
-        return np.empty((0, 2))
-    inner = np.median(profiles[:, offsets <= -window + 1.5], axis=1)
-    outer = np.median(profiles[:, offsets >= window - 1.5], axis=1)
-    for _ in range(2):
-        crossing = _last_crossing(profiles, offsets, 0.5 * (inner + outer))
-        centred = offsets[None, :] - np.nan_to_num(crossing)[:, None]
-        new_inner = _extrapolate_level(profiles, centred, -far, -near)
-        new_outer = _extrapolate_level(profiles, centred, near, far)
-        inner = np.where(np.isfinite(new_inner), new_inner, inner)
-        outer = np.where(np.isfinite(new_outer), new_outer, outer)
-    contrast = inner - outer
-    usable = inside_image & np.isfinite(crossing)
-    if not usable.any():
-        return np.empty((0, 2))
-    usable &= contrast > 0.5 * np.median(contrast[usable])
-    r = base[usable] + crossing[usable]
-    return np.stack([circle.cx + np.cos(theta[usable]) * r, circle.cy + np.sin(theta[usable]) * r], axis=1)
-
-
-def _last_crossing(profiles: np.ndarray, offsets: np.ndarray, half: np.ndarray) -> np.ndarray:
-    """Per row, the offset where the profile last falls below ``half`` (linear interpolation); nan if none.
-
-    The last one: texture inside the disc cannot fool it, the black outside is flat.
-    """
-    above = profiles >= half[:, None]
-    n = profiles.shape[1]
-    last_above = n - 1 - np.argmax(above[:, ::-1], axis=1)
-    valid = above.any(axis=1) & (last_above < n - 1)
-    j = np.minimum(last_above, n - 2)
-    rows = np.arange(len(profiles))
-    a, b = profiles[rows, j], profiles[rows, j + 1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.clip((a - half) / (a - b), 0.0, 1.0)
-    return np.where(valid, offsets[j] + t * (offsets[1] - offsets[0]), np.nan)
-
-
-def _extrapolate_level(profiles: np.ndarray, centred: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """Per row, the straight line through the samples with ``lo <= centred <= hi``, evaluated at 0.
-
-    Vignetting tilts the level inside the rim; a line read off beside the edge and carried to the
-    crossing removes that bias (a flat band is the degenerate case). Rows without samples: nan.
-    """
-    band = (centred >= lo) & (centred <= hi)
-    n = band.sum(axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        mean_x = (centred * band).sum(axis=1) / n
-        mean_y = (profiles * band).sum(axis=1) / n
-        dx = (centred - mean_x[:, None]) * band
-        slope = (dx * (profiles - mean_y[:, None])).sum(axis=1) / (dx * dx).sum(axis=1)
-    return mean_y - np.nan_to_num(slope) * mean_x
 
 
 def _covers_image(circle: FieldStop, width: int, height: int) -> bool:

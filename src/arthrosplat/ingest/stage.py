@@ -17,10 +17,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from arthrosplat.camera import AUTO_CAMERA, Camera
+from arthrosplat.checksums import input_identity
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.ingest.config import IngestConfig
 from arthrosplat.io import atomic_dir, read_image, read_json, remove_written, write_image, write_json
-from arthrosplat.run import RunPaths, input_identity, prepare_out, run_stage
+from arthrosplat.run import RunPaths, prepare_out, run_stage
 
 if TYPE_CHECKING:
     from arthrosplat.ingest.rectify import Rectifier
