@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from arthrosplat.errors import ArthrosplatError
 from arthrosplat.ingest.specular import (
     CORE_LEVEL,
     HALO_LEVEL,
@@ -103,12 +102,12 @@ def test_valid_region_limits_the_mask() -> None:
     assert not specular_mask(image, tiny_valid).any()
 
 
-def test_bad_input() -> None:
-    with pytest.raises(ArthrosplatError):
+def test_bad_input_is_the_callers_mistake() -> None:
+    with pytest.raises(ValueError, match="needs an"):
         specular_mask(np.zeros((H, W), dtype=np.uint8))
-    with pytest.raises(ArthrosplatError):
+    with pytest.raises(TypeError, match="uint8"):
         specular_mask(np.zeros((H, W, 3), dtype=np.float32))
-    with pytest.raises(ArthrosplatError):
+    with pytest.raises(ValueError, match="valid mask"):
         specular_mask(np.zeros((H, W, 3), dtype=np.uint8), np.ones((H, W + 1), dtype=bool))
 
 

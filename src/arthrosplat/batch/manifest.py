@@ -171,17 +171,20 @@ def _from_rows(rows: list[dict[str, Any]], manifest: Path) -> list[Sequence]:
 
 def _auto_k1_of(value: Any, camera: Any, manifest: Path, number: int) -> bool:
     """A manifest's ``auto_k1`` entry: empty/absent, ``true``/``false`` (JSON booleans, or in a CSV
-    ``true``, ``false``, ``1``, ``0``, ``yes``, ``no``); ``true`` needs camera ``auto``."""
+    ``true``, ``false``, ``1``, ``0``, ``yes``, ``no``); ``true`` needs camera ``auto``.
+
+    Raises :class:`~arthrosplat.options.ConfigError` (a bad option value, as the stages' configs do)."""
     from arthrosplat.camera import AUTO_CAMERA
+    from arthrosplat.options import ConfigError
 
     if value is None or value == "":
         return False
     words = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
     flag = value if isinstance(value, bool) else words.get(str(value).strip().lower())
     if flag is None:
-        raise ArthrosplatError(f"manifest {manifest}: row {number}'s auto_k1 must be true or false, got {value!r}")
+        raise ConfigError(f"manifest {manifest}: row {number}'s auto_k1 must be true or false, got {value!r}")
     if flag and str(camera) != AUTO_CAMERA:
-        raise ArthrosplatError(
+        raise ConfigError(
             f"manifest {manifest}: row {number} has auto_k1 true but camera {camera or '(default)'}; "
             f"auto_k1 needs camera auto"
         )

@@ -19,6 +19,7 @@ from arthrosplat.depth.stereo import StereoEstimator
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose
 from arthrosplat.io import atomic_dir, read_json, save_npy, write_json
+from arthrosplat.options import ConfigError
 from arthrosplat.run import DEPTH_KINDS, RunPaths, require_stage, run_stage
 
 log = logging.getLogger(__name__)
@@ -34,7 +35,7 @@ def make_estimator(conf: DepthConfig, model_flag: str = "--model") -> DepthEstim
     Anything does not load. ``model_flag``: the option of the running command that sets
     ``conf.model`` (``depth --model``, ``reconstruct --depth-model``), named in the messages."""
     if conf.estimator not in ESTIMATORS:
-        raise ArthrosplatError(f"unknown depth estimator {conf.estimator!r}; choose one of {', '.join(ESTIMATORS)}")
+        raise ConfigError(f"unknown depth estimator {conf.estimator!r}; choose one of {', '.join(ESTIMATORS)}")
     if conf.estimator == "stereo":
         return StereoEstimator(conf.stereo)
     from arthrosplat.depth.anything import DepthAnythingEstimator
@@ -141,9 +142,7 @@ def compute_depth(views: KeyframeViews, estimator: DepthEstimator, conf: DepthCo
     """Run ``estimator`` on every keyframe, recover scales, mask, and compute D2NT normals."""
     predictions = estimator.estimate(views)
     if len(predictions) != len(views):
-        raise ArthrosplatError(
-            f"estimator {estimator.name} returned {len(predictions)} maps for {len(views)} keyframes"
-        )
+        raise ValueError(f"estimator {estimator.name} returned {len(predictions)} maps for {len(views)} keyframes")
     prepared = [
         fit_disparity(p, estimator.output, uv, z, views.mask, conf)
         for p, uv, z in zip(predictions, views.sparse_uv, views.sparse_depth)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from arthrosplat.camera import Camera
-from arthrosplat.errors import ArthrosplatError
+from arthrosplat.options import ConfigError
 
 
 def working_size(width: int, height: int, long_side: int) -> tuple[int, int]:
@@ -28,7 +28,7 @@ def working_size(width: int, height: int, long_side: int) -> tuple[int, int]:
     The short side is rounded to the nearest integer, at least 1 pixel.
     """
     if long_side < 0:
-        raise ArthrosplatError(f"--long-side must be positive (or 0 for the native size), got {long_side}")
+        raise ConfigError(f"--long-side must be positive (or 0 for the native size), got {long_side}")
     if long_side == 0:
         return width, height
     scale = long_side / max(width, height)
@@ -91,7 +91,7 @@ class Rectifier:
         import cv2
 
         if image.shape[:2] != (self.native.height, self.native.width):
-            raise ArthrosplatError(
+            raise ValueError(  # the stage checks the input's size against the camera before
                 f"image is {image.shape[1]}x{image.shape[0]} but the camera is {self.native.width}x{self.native.height}"
             )
         size = (self.resized.width, self.resized.height)

@@ -29,8 +29,6 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from arthrosplat.errors import ArthrosplatError
-
 #: Brightest channel (of 255) at which a pixel can seed a highlight.
 CORE_LEVEL = 245
 #: Brightest channel (of 255) to which a seeded highlight grows.
@@ -58,17 +56,16 @@ def specular_mask(image: np.ndarray, valid: np.ndarray | None = None) -> np.ndar
         ``[H, W]`` bool, True on a highlight or within :func:`margin_px` of one (inside ``valid``).
     """
     image = np.asarray(image)
-    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ArthrosplatError(f"specular_mask needs an [H, W, 3] uint8 RGB image, got {image.shape} {image.dtype}")
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:  # the caller's mistake
+        error = TypeError if image.dtype != np.uint8 else ValueError
+        raise error(f"specular_mask needs an [H, W, 3] uint8 RGB image, got {image.shape} {image.dtype}")
     height, width = image.shape[:2]
     if valid is None:
         valid = np.ones((height, width), dtype=bool)
     else:
         valid = np.asarray(valid, dtype=bool)
         if valid.shape != (height, width):
-            raise ArthrosplatError(
-                f"specular_mask: valid mask {valid.shape} does not match the image {(height, width)}"
-            )
+            raise ValueError(f"specular_mask: valid mask {valid.shape} does not match the image {(height, width)}")
     brightest = image.max(axis=2)
     darkest = image.min(axis=2)
     white = (brightest - darkest).astype(np.float32) <= MAX_CHROMA * brightest.astype(np.float32)
