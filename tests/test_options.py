@@ -73,3 +73,37 @@ def test_a_bad_value_is_a_value_error_for_callers_and_a_user_error_for_the_cli()
         Example(steps=-1)
     with pytest.raises(ArthrosplatError):
         config_from_args(Example, parser_for().parse_args(["--steps", "-2"]))
+
+
+@dataclass(frozen=True)
+class WithInput:
+    source: str = field(metadata=flag("source", "what to read", metavar="SRC"))
+    camera: str = field(metadata=flag("--camera", "its camera", metavar="FILE"))
+    rate: float | None = field(default=None, metadata=flag("--rate", "rate", type=lambda text: abs(float(text))))
+    model: str = field(
+        default="m",
+        metadata=flag("--model", "weights", variants={"pipeline": {"name": "--w", "dest": "w", "help": "w"}}),
+    )
+
+
+def test_positional_and_required_fields_a_value_parser_and_no_type_for_strings() -> None:
+    parser = argparse.ArgumentParser()
+    add_config_arguments(parser, WithInput)  # no WithInput() needed for the defaults
+    by_dest = {a.dest: a for a in parser._actions}
+    assert not by_dest["source"].option_strings and by_dest["source"].metavar == "SRC"
+    assert by_dest["camera"].default is None and by_dest["camera"].type is None
+    assert by_dest["model"].default == "m" and by_dest["model"].type is None
+    args = parser.parse_args(["in.mp4", "--rate", "-2"])
+    assert args.rate == 2.0
+    assert config_from_args(WithInput, args, camera="c.json") == WithInput("in.mp4", "c.json", rate=2.0)
+
+
+def test_a_variant_renames_the_option_and_names_limit_what_is_read() -> None:
+    parser = argparse.ArgumentParser()
+    add_config_arguments(parser, WithInput, names=("model",), variant="pipeline")
+    (action,) = [a for a in parser._actions if a.dest != "help"]
+    assert action.option_strings == ["--w"] and action.dest == "w" and action.help == "w"
+    args = parser.parse_args(["--w", "x"])
+    args.rate = 5.0  # another command's option of that name is not read with names=
+    conf = config_from_args(WithInput, args, names=("model",), variant="pipeline", source="s", camera="c")
+    assert conf == WithInput("s", "c", model="x")
