@@ -8,7 +8,8 @@ the one asked for, its upstream records are the ones it was made from and its fi
 the ones it wrote; so an interrupted run resumes from the first unfinished stage, a stage can be
 rerun alone, and a changed or damaged upstream artefact reruns everything after it.
 
-Every stage runs through :func:`run_stage` under the folder's exclusive :func:`run_lock`.
+Every stage runs through :func:`run_stage` under the folder's exclusive :func:`run_lock`. The
+checksums a record holds (its outputs, the inputs' identity) are made by ``arthrosplat.checksums``.
 The layout is documented in ``docs/architecture.md``; paths here are the only place it is spelled.
 """
 
