@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from arthrosplat.camera import Camera
+from arthrosplat.depth.config import DepthConfig
 from arthrosplat.depth.estimator import DepthPrediction, KeyframeViews, sample_bilinear
 from arthrosplat.depth.normals import (
     angular_error_degrees,
@@ -49,7 +50,7 @@ from arthrosplat.depth.normals import (
     smooth_inverse_depth,
 )
 from arthrosplat.depth.scale import apply_scale
-from arthrosplat.depth.stage import DepthConfig, compute_depth, fit_disparity, load_keyframe_views
+from arthrosplat.depth.stage import compute_depth, fit_disparity, load_keyframe_views
 from arthrosplat.depth.stereo import StereoEstimator
 from arthrosplat.geometry import read_tum
 from arthrosplat.io import load_npy, read_image
@@ -215,7 +216,7 @@ def slam_views(phantom_dir: Path, run_dir: Path, gt_indices: np.ndarray, T_gt: n
                fps: float) -> tuple[KeyframeViews, float, dict]:
     """Ingest + SLAM the clip; keyframes from the SLAM map; SLAM→mm scale by Umeyama on trajectories."""
     from arthrosplat.evaluate.align import sim3_from_trajectories
-    from arthrosplat.ingest.stage import IngestConfig
+    from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.ingest.stage import main as ingest_main
     from arthrosplat.run import RunPaths
     from arthrosplat.slam import load_trajectory

@@ -459,7 +459,7 @@ def test_stage_configs_are_frozen_validate_themselves_and_share_the_seed_check()
     import dataclasses
 
     from arthrosplat.depth.config import DepthConfig
-    from arthrosplat.ingest.stage import IngestConfig
+    from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.run import check_config
     from arthrosplat.splat.train import TrainConfig
 
@@ -470,8 +470,14 @@ def test_stage_configs_are_frozen_validate_themselves_and_share_the_seed_check()
             conf.device = "x"  # type: ignore[misc]
     with pytest.raises(ArthrosplatError, match="seed must be an integer"):
         check_config(TrainConfig(seed=-1))
-    with pytest.raises(ArthrosplatError, match="scale_loss must be one of"):
-        check_config(DepthConfig(scale_loss="l1"))
+    from arthrosplat.options import ConfigError
+
+    with pytest.raises(ConfigError, match="scale_loss must be one of"):  # refused when built
+        DepthConfig(scale_loss="l1")
+    with pytest.raises(ConfigError, match="planes must be at least 3"):
+        dataclasses.replace(DepthConfig().stereo, planes=2)
+    with pytest.raises(ConfigError, match="a camera estimate is only taken with camera auto"):
+        IngestConfig(input="v.mp4", camera="c.json", camera_estimate={})
     assert TrainConfig(seed=5).densify.seed == 5  # in the library, not only through the CLI
 
 
@@ -479,7 +485,7 @@ def test_command_line_defaults_are_the_dataclass_defaults():
     from arthrosplat.cli import build_parser
     from arthrosplat.depth.config import DepthConfig
     from arthrosplat.ingest.cli import ingest_config_from_args
-    from arthrosplat.ingest.stage import IngestConfig
+    from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.pipeline import _depth_config
     from arthrosplat.slam.cli import slam_config_from_args
     from arthrosplat.slam.config import SlamConfig
@@ -668,8 +674,9 @@ def test_out_inside_an_image_folder_input_is_refused(tmp_path, capsys):
 def test_a_colmap_model_folder_as_camera_is_identified_by_its_cameras_file(tmp_path):
     """24.9: ``--camera MODEL_FOLDER`` ingests; the record identifies the cameras file it read, so an
     edit of that file reruns ingest."""
-    from arthrosplat.ingest.stage import IngestConfig, main
-    from arthrosplat.run import input_identity
+    from arthrosplat.checksums import input_identity
+    from arthrosplat.ingest.config import IngestConfig
+    from arthrosplat.ingest.stage import main
 
     folder, camera = _scope_input(tmp_path)
     model = tmp_path / "sparse"
