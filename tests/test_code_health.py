@@ -19,8 +19,6 @@ MAX_FILE_LINES = 700
 OVERSIZED_FILES: dict[str, int] = {
     "arthrosplat/ar/session.py": 1227,
     "arthrosplat/evaluate/pipeline.py": 969,
-    "arthrosplat/ingest/mask.py": 728,
-    "arthrosplat/run.py": 734,
     "arthrosplat/slam/bundle.py": 721,
     "arthrosplat/slam/system.py": 1202,
     "arthrosplat/splat/rasterizer.py": 724,
