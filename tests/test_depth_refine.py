@@ -90,6 +90,14 @@ def compress(depth: np.ndarray, rng: np.random.Generator, offset: float) -> np.n
     return 1.0 / (np.exp(log_a)[:, None, None] * inv + b[:, None, None])
 
 
+def world_scale(T: np.ndarray, truth: np.ndarray) -> float:
+    """The refined world's scale against the true one (least squares over the keyframe offsets
+    from the first keyframe), as the evaluation's Sim(3) would find it."""
+    est = np.linalg.norm(T[:, :3, 3] - T[0, :3, 3], axis=1)
+    true = np.linalg.norm(truth[:, :3, 3] - truth[0, :3, 3], axis=1)
+    return float(est @ true / (true @ true))
+
+
 def depth_error(depth: np.ndarray, truth: np.ndarray) -> float:
     ok = (depth > 0) & np.isfinite(truth)
     return float(np.mean(np.abs(depth[ok] / truth[ok] - 1.0)))
@@ -113,11 +121,13 @@ def test_a_compressed_synthetic_relief_is_restored() -> None:
     T0 = perturb(T, rng, rot_deg=0.3, trans_mm=0.15)
     D0 = compress(depth, rng, offset=0.15)
     before_depth, before_far = depth_error(D0, depth), far_band_signed(D0, depth)
+    D0_scaled = D0 / world_scale(T0, T)
+    assert depth_error(D0_scaled, depth) > 0.04
     before_rot, before_pos = pose_error(T0, T)
     assert before_depth > 0.04 and before_far < -0.07 and before_rot > 0.2  # the set-up is compressed
 
     result = refine_keyframes(K_CAM, T0, D0, X, obs_kf, obs_pt, obs_uv)
-    D1 = result.apply(D0)
+    D1 = result.apply(D0) / world_scale(result.T_world_cam, T)
     after_depth, after_far = depth_error(D1, depth), far_band_signed(D1, depth)
     after_rot, after_pos = pose_error(result.T_world_cam, T)
 

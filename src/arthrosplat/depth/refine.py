@@ -18,7 +18,8 @@ so that
    pixels) — the anchor that keeps the poses on the images;
 3. the map points' depth in each keyframe that sees them agrees with that keyframe's corrected
    dense depth (the depth prior of a depth-aware bundle adjustment);
-4. the mean of ``log a`` stays 0 (the world's scale, the seventh gauge freedom, is held).
+4. the distance from the first keyframe to the one farthest from it stays (the world's scale, the
+   seventh gauge freedom, is held in the SLAM unit), and every ``a, b`` is weakly held at the start.
 
 Solved by Gauss–Newton / Levenberg–Marquardt with iteratively reweighted Huber weights, an
 analytic sparse Jacobian and a sparse direct solve (``scipy.sparse.linalg.spsolve``); a step
@@ -42,6 +43,8 @@ from scipy.sparse.linalg import spsolve
 
 #: Parameters per keyframe: rotation increment (3), translation increment (3), log a, b / median(1 / D).
 _PER_KEYFRAME = 8
+#: Weight of the scale gauge (log of one keyframe baseline).
+_GAUGE_WEIGHT = 1e4
 
 
 @dataclass(frozen=True)
@@ -64,6 +67,10 @@ class RefineConfig:
             directions the data leave free from wandering); relative.
         outlier: a dense or depth-prior residual beyond this relative disagreement is another
             surface (occlusion, a depth step) and is left out of the iteration.
+        dense_weight: the dense samples together weigh at most this many times the map's
+            observations (their errors are correlated within a depth map; without it the tens of
+            thousands of samples outvote the reprojection and flatten the relief, where a relative
+            residual is smallest).
         iterations: most Gauss–Newton / Levenberg–Marquardt iterations.
         tolerance: stop when the robust cost falls by less than this share in an iteration.
         refine_depth: fit each keyframe's ``a, b`` (False: poses and points only).
@@ -79,6 +86,7 @@ class RefineConfig:
     huber: float = 2.0
     prior_depth_sigma: float = 0.05
     scale_prior_sigma: float = 0.2
+    dense_weight: float = 1.0
     outlier: float = 0.1
     iterations: int = 20
     tolerance: float = 1e-4
@@ -343,6 +351,17 @@ class _Problem:
         u, v = pix_all[:, 1] + 0.5, pix_all[:, 0] + 0.5
         self.ray = np.stack([(u - K_cam[0, 2]) / K_cam[0, 0], (v - K_cam[1, 2]) / K_cam[1, 1], np.ones(len(u))], axis=1)
         self.obs_kf, self.obs_pt, self.obs_uv = obs_kf, obs_pt, obs_uv
+        self.scale_keyframe, self.log_baseline0 = 0, 0.0
+        # The dense samples are many and their errors correlated (one depth map's bias is shared by
+        # all its samples): together they weigh ``dense_weight`` times the map's observations.
+        n_dense = max(len(self.src), 1)
+        self.dense_sigma = conf.depth_sigma / np.sqrt(min(1.0, conf.dense_weight * max(len(obs_kf), 1) / n_dense))
+
+    def hold_scale(self, s: _State) -> None:
+        """Hold the world's scale at ``s``: the distance from the first keyframe to the farthest."""
+        distance = np.linalg.norm(s.t - s.t[0], axis=1)
+        self.scale_keyframe = int(np.argmax(distance)) if len(distance) > 1 and distance.max() > 0 else 0
+        self.log_baseline0 = float(np.log(max(distance[self.scale_keyframe], 1e-12)))
 
     # ---- projection helpers
     def _project(self, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -368,7 +387,9 @@ class _Problem:
 
     def _dense(self, s: _State, a: np.ndarray, b: np.ndarray, out: _Collector) -> None:
         """Dense consistency: each source sample, moved into its target keyframe, against the
-        target's corrected inverse depth there: ``Y_z · (a_j w_j(π(Y)) + b_j) − 1``."""
+        target's corrected inverse depth there, ``(a_j w_j(π(Y)) + b_j − 1 / Y_z) / w_i`` (relative
+        to the sample's *uncorrected* inverse depth ``w_i``: dividing by the corrected one would
+        let an offset ``b`` shrink every residual, i.e. reward flattening the relief)."""
         conf, med, jacobian = self.conf, self.maps.median, out.jacobian
         i, j = self.src, self.tgt
         rho_i = a[i] * self.w_src + b[i]
@@ -382,12 +403,13 @@ class _Problem:
         wt, grad, ok = self.maps.sample(j, uv)
         ok &= Y[:, 2] > 0
         rho_t = a[j] * wt + b[j]
-        r_dense = np.where(ok, Y[:, 2] * rho_t - 1.0, 0.0) / conf.depth_sigma
+        z = np.where(ok, Y[:, 2], 1.0)
+        scale = 1.0 / (self.w_src * self.dense_sigma)
+        r_dense = np.where(ok, rho_t - 1.0 / z, 0.0) * scale
         if jacobian:
-            g = rho_t[:, None] * np.array([0.0, 0.0, 1.0])[None] + (Y[:, 2] * a[j])[:, None] * np.einsum(
-                "na,nab->nb", grad, Jp
-            )
-            g = np.where(ok[:, None], g, 0.0) / conf.depth_sigma
+            g = a[j][:, None] * np.einsum("na,nab->nb", grad, Jp)
+            g[:, 2] += 1.0 / z**2
+            g = np.where(ok[:, None], g, 0.0) * scale[:, None]
             gR = np.einsum("na,nba->nb", g, s.R[j])  # g R_j^T, as a row
             dX_drho = -np.einsum("nab,nb->na", s.R[i], self.ray) / rho_i[:, None] ** 2
             d_rho = np.einsum("na,na->n", gR, dX_drho)
@@ -406,8 +428,8 @@ class _Problem:
                     (d_rho * med[i])[:, None],
                     np.einsum("na,nab->nb", gR, _skew(d)),
                     -gR,
-                    np.where(ok, Y[:, 2] * a[j] * wt, 0.0)[:, None] / conf.depth_sigma,
-                    np.where(ok, Y[:, 2] * med[j], 0.0)[:, None] / conf.depth_sigma,
+                    np.where(ok, a[j] * wt * scale, 0.0)[:, None],
+                    np.where(ok, med[j] * scale, 0.0)[:, None],
                 ],
                 axis=1,
             )
@@ -447,19 +469,22 @@ class _Problem:
         wt, grad, ok = self.maps.sample(k, self.obs_uv)
         ok &= front
         rho = a[k] * wt + b[k]
-        r_prior = np.where(ok, Y[:, 2] * rho - 1.0, 0.0) / conf.prior_depth_sigma
+        z = np.where(ok, Y[:, 2], 1.0)
+        scale = np.where(ok, 1.0 / (np.where(ok, wt, 1.0) * conf.prior_depth_sigma), 0.0)
+        r_prior = np.where(ok, rho - 1.0 / z, 0.0) * scale
         prior = slice(out.rows, out.rows + len(r_prior))
         if jacobian:
             # the observation's pixel is fixed: the prior moves depth along the observed ray
-            g = np.where(ok[:, None], rho[:, None] * np.array([0.0, 0.0, 1.0])[None], 0.0) / conf.prior_depth_sigma
+            g = np.zeros((len(k), 3))
+            g[:, 2] = scale / z**2
             gR = np.einsum("na,nba->nb", g, s.R[k])
             cols = np.concatenate([kf_cols, _PER_KEYFRAME * k[:, None] + np.array([6, 7])[None], pt_cols], axis=1)
             vals = np.concatenate(
                 [
                     np.einsum("na,nab->nb", gR, _skew(d)),
                     -gR,
-                    np.where(ok, Y[:, 2] * a[k] * wt, 0.0)[:, None] / conf.prior_depth_sigma,
-                    np.where(ok, Y[:, 2] * med[k], 0.0)[:, None] / conf.prior_depth_sigma,
+                    (a[k] * wt * scale)[:, None],
+                    (med[k] * scale)[:, None],
                     gR,
                 ],
                 axis=1,
@@ -473,21 +498,24 @@ class _Problem:
         return reproj, prior
 
     def _priors(self, s: _State, out: _Collector) -> None:
-        """Weak priors of every ``a, b`` towards the start; a stiff one on mean(log a) (the scale gauge)."""
+        """Weak priors of every ``a, b`` towards the start, and the scale gauge: the distance from
+        the first keyframe to the one farthest from it at the start stays (the SLAM unit)."""
         conf, jacobian = self.conf, out.jacobian
         kf = np.arange(self.n_kf)
         r_ab = np.concatenate([s.alpha, s.beta]) / conf.scale_prior_sigma
-        if jacobian:
-            cols = np.concatenate([_PER_KEYFRAME * kf + 6, _PER_KEYFRAME * kf + 7])[:, None]
-            out.add(r_ab, cols, np.full((2 * self.n_kf, 1), 1.0 / conf.scale_prior_sigma))
-            out.add(
-                np.array([s.alpha.mean() * 1e3]),
-                (_PER_KEYFRAME * kf + 6)[None],
-                np.full((1, self.n_kf), 1e3 / self.n_kf),
-            )
-        else:
+        j = self.scale_keyframe
+        baseline = s.t[j] - s.t[0]
+        length = max(float(np.linalg.norm(baseline)), 1e-12)
+        r_scale = np.array([(np.log(length) - self.log_baseline0) * _GAUGE_WEIGHT]) if j else np.zeros(0)
+        if not jacobian:
             out.add(r_ab, None, None)
-            out.add(np.array([s.alpha.mean() * 1e3]), None, None)
+            out.add(r_scale, None, None)
+            return
+        cols = np.concatenate([_PER_KEYFRAME * kf + 6, _PER_KEYFRAME * kf + 7])[:, None]
+        out.add(r_ab, cols, np.full((2 * self.n_kf, 1), 1.0 / conf.scale_prior_sigma))
+        if j:
+            grad = _GAUGE_WEIGHT * baseline / length**2
+            out.add(r_scale, (_PER_KEYFRAME * j + 3 + np.arange(3))[None], grad[None])
 
     def step(self, s: _State, delta: np.ndarray) -> _State:
         """Apply an increment (full parameter vector) to a copy of ``s``."""
@@ -538,11 +566,11 @@ def _masked(res: _Residuals, inliers: np.ndarray) -> np.ndarray:
     return np.where(inliers, res.r, 0.0)
 
 
-def _inliers(res: _Residuals, conf: RefineConfig) -> np.ndarray:
+def _inliers(res: _Residuals, conf: RefineConfig, dense_sigma: float) -> np.ndarray:
     """``[N]`` bool: residuals kept in this iteration. A dense or depth-prior residual beyond
     ``conf.outlier`` (relative) is another surface (occlusion, a depth step) and is dropped."""
     keep = np.ones(len(res.r), bool)
-    keep[res.dense] = np.abs(res.r[res.dense]) * conf.depth_sigma < conf.outlier
+    keep[res.dense] = np.abs(res.r[res.dense]) * dense_sigma < conf.outlier
     keep[res.prior] = np.abs(res.r[res.prior]) * conf.prior_depth_sigma < conf.outlier
     return keep
 
@@ -555,10 +583,10 @@ def _solve(
     remap = -np.ones(problem.n_params, np.int64)
     remap[columns] = np.arange(len(columns))
     res = problem.evaluate(state)
-    history = [_robust_cost(_masked(res, _inliers(res, conf)), conf.huber, res.cauchy)]
+    history = [_robust_cost(_masked(res, _inliers(res, conf, problem.dense_sigma)), conf.huber, res.cauchy)]
     lam, it = 1e-4, 0
     for it in range(1, conf.iterations + 1):  # noqa: B007 - the count is returned
-        inliers = _inliers(res, conf)
+        inliers = _inliers(res, conf, problem.dense_sigma)
         r = _masked(res, inliers)
         cost = _robust_cost(r, conf.huber, res.cauchy)
         weights = _weights(r, conf.huber, res.cauchy) * inliers
@@ -639,6 +667,7 @@ def refine_keyframes(
     state = _State(T[:, :3, :3].copy(), T[:, :3, 3].copy(), points.copy(), np.zeros(n_kf), np.zeros(n_kf))
     pairs = _select_pairs(maps, samples, state.R, state.t, K, conf)
     problem = _Problem(K, maps, samples, pairs, obs_keyframe, obs_point, obs_uv, len(points), conf)
+    problem.hold_scale(state)
 
     free = np.ones(problem.n_params, bool)
     free[:6] = False  # the first keyframe's pose: the world's gauge
@@ -667,7 +696,7 @@ def refine_keyframes(
         b=state.beta * maps.median,
         pairs=pairs,
         cost=history,
-        dense_rms=(rms(start.r[start.dense], conf.depth_sigma), rms(res.r[res.dense], conf.depth_sigma)),
+        dense_rms=(rms(start.r[start.dense], problem.dense_sigma), rms(res.r[res.dense], problem.dense_sigma)),
         reprojection_rms_px=(_rms_px(start.r[start.reproj], conf), _rms_px(res.r[res.reproj], conf)),
         iterations=iterations,
     )
