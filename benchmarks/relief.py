@@ -17,6 +17,8 @@ Scored (``--trial LABEL RUN PHANTOM``, repeatable):
 - the pseudo depth by GT depth band (the bands of ``evaluate``'s measurement tables) at the
   evaluation's scale (that Sim(3)'s) and at each keyframe's own scale (median GT / depth):
   coverage, signed median relative error, signed mean error (mm), AbsRel;
+- ``after_depth_only``: the corrected depth with the SLAM poses unchanged (what the depth stage
+  alone can apply without rewriting SLAM's artefacts);
 - the random-pairs protocol on the pseudo depth (200 pairs per keyframe, both pixels with depth,
   3-D distance against GT's): mean ± std, p95, signed mean, by the far point's depth band.
 
@@ -160,7 +162,9 @@ def run_trial(label: str, run: Path, phantom: Path, conf) -> dict:
                                   smap.obs_uv, confidence=c, conf=conf)
         seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
         after = scores(result.T_world_cam, result.apply(d), frames, gt_indices, T_gt, gt_depth, mask, camera.K)
-        out[name] = {"before": before, "after": after, "refine": result.to_dict(),
+        # what a depth stage can use alone: the corrected depth with the SLAM poses as they were
+        depth_only = scores(smap.T_world_cam, result.apply(d), frames, gt_indices, T_gt, gt_depth, mask, camera.K)
+        out[name] = {"before": before, "after": after, "after_depth_only": depth_only, "refine": result.to_dict(),
                      "seconds": round(seconds, 2), "cpu_seconds": round(cpu, 2)}
         b, a = before, after
         far_b = next((r for r in b["by_depth_band"] if r["band_mm"] == "40-60"), None)

@@ -41,8 +41,9 @@ def render_depth(T: np.ndarray) -> np.ndarray:
     return s_best  # the ray has z = 1 in the camera, so the ray parameter is the z-depth
 
 
-def scene(n_kf: int = 8, seed: int = 0):
-    """True poses ``[K, 4, 4]``, depth ``[K, H, W]``, map points and their observations."""
+def scene(n_kf: int = 8, seed: int = 0, pixel_noise: float = 0.2):
+    """True poses ``[K, 4, 4]``, depth ``[K, H, W]``, map points and their observations (with
+    ``pixel_noise`` px of noise)."""
     rng = np.random.default_rng(seed)
     T = np.zeros((n_kf, 4, 4))
     for k in range(n_kf):
@@ -68,7 +69,7 @@ def scene(n_kf: int = 8, seed: int = 0):
         idx = np.nonzero(seen)[0]
         obs_kf.append(np.full(len(idx), k))
         obs_pt.append(idx)
-        obs_uv.append(uv[idx] + 0.2 * rng.standard_normal((len(idx), 2)))
+        obs_uv.append(uv[idx] + pixel_noise * rng.standard_normal((len(idx), 2)))
     return T, depth, X, np.concatenate(obs_kf), np.concatenate(obs_pt), np.concatenate(obs_uv)
 
 
@@ -141,11 +142,11 @@ def test_a_compressed_synthetic_relief_is_restored() -> None:
 
 
 def test_a_correct_scene_is_left_unchanged() -> None:
-    T, depth, X, obs_kf, obs_pt, obs_uv = scene(seed=2)
+    # exact observations: what moves is the bilinear sampling of curved depth only
+    T, depth, X, obs_kf, obs_pt, obs_uv = scene(seed=2, pixel_noise=0.0)
     result = refine_keyframes(K_CAM, T, depth, X, obs_kf, obs_pt, obs_uv)
     rot, pos = pose_error(result.T_world_cam, T)
-    # what is left is the 0.2 px noise of the observations and the bilinear sampling of curved depth
-    assert rot < 0.05 and pos < 0.05
+    assert rot < 0.01 and pos < 0.01
     np.testing.assert_allclose(result.a, 1.0, atol=3e-3)
     assert np.all(np.abs(result.b) < 3e-3 * np.median(1.0 / depth))
     assert depth_error(result.apply(depth), depth) < 5e-3

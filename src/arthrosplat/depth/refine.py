@@ -387,9 +387,10 @@ class _Problem:
 
     def _dense(self, s: _State, a: np.ndarray, b: np.ndarray, out: _Collector) -> None:
         """Dense consistency: each source sample, moved into its target keyframe, against the
-        target's corrected inverse depth there, ``(a_j w_j(π(Y)) + b_j − 1 / Y_z) / w_i`` (relative
-        to the sample's *uncorrected* inverse depth ``w_i``: dividing by the corrected one would
-        let an offset ``b`` shrink every residual, i.e. reward flattening the relief)."""
+        target's corrected inverse depth there, ``(a_j w_j(π(Y)) + b_j − 1 / Y_z) / (a_i w_i)``:
+        relative to the sample's inverse depth under its correction's scale alone. Dividing by the
+        fully corrected ``a_i w_i + b_i`` would let an offset ``b`` shrink every residual, not
+        dividing by ``a`` would let ``a < 1`` shrink them: both reward flattening the relief."""
         conf, med, jacobian = self.conf, self.maps.median, out.jacobian
         i, j = self.src, self.tgt
         rho_i = a[i] * self.w_src + b[i]
@@ -404,7 +405,7 @@ class _Problem:
         ok &= Y[:, 2] > 0
         rho_t = a[j] * wt + b[j]
         z = np.where(ok, Y[:, 2], 1.0)
-        scale = 1.0 / (self.w_src * self.dense_sigma)
+        scale = 1.0 / (a[i] * self.w_src * self.dense_sigma)
         r_dense = np.where(ok, rho_t - 1.0 / z, 0.0) * scale
         if jacobian:
             g = a[j][:, None] * np.einsum("na,nab->nb", grad, Jp)
@@ -424,7 +425,7 @@ class _Problem:
                 [
                     -np.einsum("na,nab->nb", gR, _skew(RP)),
                     gR,
-                    (d_rho * a[i] * self.w_src)[:, None],
+                    (d_rho * a[i] * self.w_src - r_dense)[:, None],
                     (d_rho * med[i])[:, None],
                     np.einsum("na,nab->nb", gR, _skew(d)),
                     -gR,
@@ -470,7 +471,7 @@ class _Problem:
         ok &= front
         rho = a[k] * wt + b[k]
         z = np.where(ok, Y[:, 2], 1.0)
-        scale = np.where(ok, 1.0 / (np.where(ok, wt, 1.0) * conf.prior_depth_sigma), 0.0)
+        scale = np.where(ok, 1.0 / (a[k] * np.where(ok, wt, 1.0) * conf.prior_depth_sigma), 0.0)
         r_prior = np.where(ok, rho - 1.0 / z, 0.0) * scale
         prior = slice(out.rows, out.rows + len(r_prior))
         if jacobian:
@@ -483,7 +484,7 @@ class _Problem:
                 [
                     np.einsum("na,nab->nb", gR, _skew(d)),
                     -gR,
-                    (a[k] * wt * scale)[:, None],
+                    (a[k] * wt * scale - r_prior)[:, None],
                     (med[k] * scale)[:, None],
                     gR,
                 ],
