@@ -172,3 +172,26 @@ def test_inputs_are_checked() -> None:
         refine_keyframes(K_CAM, T, depth, X[:3], obs_kf, obs_pt, obs_uv)
     with pytest.raises(ValueError):
         RefineConfig(depth_sigma=0)
+
+
+def test_the_depth_stage_applies_the_refinement_only_when_asked(tmp_path) -> None:
+    import json
+
+    from arthrosplat.depth.stage import DepthConfig, StereoConfig, load_depth, main
+    from test_depth_stage import build_run
+
+    conf = DepthConfig(estimator="stereo", stereo=StereoConfig(planes=48, sources=3))
+    plain, _, truth, _ = build_run(tmp_path / "plain")
+    refined, _, _, _ = build_run(tmp_path / "refined")
+    summary_off = main(conf, plain)
+    summary_on = main(DepthConfig(estimator="stereo", stereo=conf.stereo, refine=True), refined)
+    assert "refine" not in summary_off and "refine" not in json.loads(plain.stage_record("depth").read_text())["config"]
+    assert summary_on["refine"]["iterations"] >= 1 and len(summary_on["refine"]["a"]) == len(truth)
+    _, depth_off, _, _ = load_depth(plain)
+    _, depth_on, _, _ = load_depth(refined)
+    valid = (depth_off > 0) & (depth_on > 0)
+    assert valid.sum() > 0.5 * (depth_off > 0).sum()
+    # the plane seen by correct poses: the refinement stays where the stereo already was (within 1 %)
+    err_off = np.mean(np.abs(depth_off[valid] / truth[valid] - 1))
+    err_on = np.mean(np.abs(depth_on[valid] / truth[valid] - 1))
+    assert err_on < err_off + 0.01

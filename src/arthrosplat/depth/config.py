@@ -72,6 +72,12 @@ class DepthConfig:
         normals_smoothing: Gaussian sigma (pixels) on inverse depth before the normals; ``None``: 3 for
             depth estimators (stereo depth is noisy per pixel), 0 for disparity networks (smooth).
         stereo: plane-sweep settings.
+        refine: after the scale recovery, refine the keyframes jointly with their dense depth
+            (``arthrosplat.depth.refine``, issue 26) and write each keyframe's depth through the
+            per-keyframe correction it finds; SLAM's poses and map are not rewritten (they are the
+            slam stage's). Off by default: measured neutral on the stereo depth of well-tracked
+            trials (``docs/depth.md``, *Pose-and-depth refinement*). Recorded in the stage's
+            configuration only when on.
     """
 
     estimator: str = "auto"
@@ -89,6 +95,7 @@ class DepthConfig:
     normals_sharpness: float = 20.0
     normals_smoothing: float | None = None
     stereo: StereoConfig = field(default_factory=StereoConfig)
+    refine: bool = False
 
     def validate(self) -> None:
         """Raise ``ArthrosplatError`` for options or a device that cannot work (before any file changes)."""

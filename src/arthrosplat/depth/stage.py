@@ -210,6 +210,45 @@ def compute_depth(views: KeyframeViews, estimator: DepthEstimator, conf: DepthCo
     return results
 
 
+def refine_results(
+    paths: RunPaths, views: KeyframeViews, results: list[KeyframeDepth], conf: DepthConfig, output: str
+) -> dict:
+    """Refine the keyframes jointly with ``results``' depth (:func:`arthrosplat.depth.refine.refine_keyframes`)
+    and replace each result's depth (and normals) by its corrected depth, in place; returns the
+    refinement's summary. The refined poses and map points are reported, not written."""
+    from arthrosplat.depth.refine import refine_keyframes
+    from arthrosplat.slam import load_sparse_map
+
+    smap = load_sparse_map(paths)
+    depth = np.stack([r.depth for r in results])
+    outcome = refine_keyframes(
+        views.camera.K,
+        smap.T_world_cam,
+        depth,
+        smap.points,
+        smap.obs_keyframe,
+        smap.obs_point,
+        smap.obs_uv,
+        confidence=np.stack([r.confidence for r in results]),
+    )
+    smoothing = conf.normals_smoothing
+    if smoothing is None:
+        smoothing = 3.0 if output == "depth" else 0.0  # as compute_depth
+    for r, corrected in zip(results, outcome.apply(depth)):
+        r.depth = corrected
+        r.normals = d2nt_normals(
+            smooth_inverse_depth(corrected, smoothing),
+            views.camera,
+            sharpness=conf.normals_sharpness,
+            refine=conf.normals_refine,
+        )
+    moved = np.linalg.norm(outcome.T_world_cam[:, :3, 3] - smap.T_world_cam[:, :3, 3], axis=1)
+    log.info(
+        "depth: keyframes refined in %d iterations (dense RMS %.4f -> %.4f)", outcome.iterations, *outcome.dense_rms
+    )
+    return {**outcome.to_dict(), "keyframe_shift_max": float(moved.max()) if len(moved) else 0.0}
+
+
 def main(
     conf: DepthConfig,
     paths: RunPaths,
@@ -227,6 +266,8 @@ def main(
     ``model_flag``: the calling command's option for ``conf.model``, named in the messages.
     """
     config = asdict(conf)
+    if not conf.refine:
+        del config["refine"]  # records of runs without the refinement stay as they were
     if estimator is not None:
         config["estimator"] = estimator.name
     return run_stage(
@@ -245,6 +286,7 @@ def _depth(conf: DepthConfig, paths: RunPaths, estimator: DepthEstimator) -> tup
     views, unit = load_keyframe_views(paths)
     log.info("depth: %d keyframes with the %s estimator", len(views), estimator.name)
     results = compute_depth(views, estimator, conf)
+    refined = refine_results(paths, views, results, conf, estimator.output) if conf.refine else None
     summary: dict[str, Any] = {
         "estimator": estimator.name,
         "estimator_requested": conf.estimator,
@@ -273,6 +315,8 @@ def _depth(conf: DepthConfig, paths: RunPaths, estimator: DepthEstimator) -> tup
         ],
     }
     summary["flagged"] = [entry["frame"] for entry in summary["keyframes"] if entry["flags"]]
+    if refined is not None:
+        summary["refine"] = refined
     with atomic_dir(paths.depth_dir) as tmp:
         for r in results:
             save_npy(paths.depth_array("depth", r.frame, tmp), r.depth)
