@@ -13,7 +13,7 @@ and after, on two pseudo depths:
 Scored (``--trial LABEL RUN PHANTOM``, repeatable):
 
 - ATE RMSE (mm) of the keyframe positions after a Sim(3) (Umeyama) onto GT, and the mean
-  rotation error of the keyframes after it (degrees);
+  relative rotation error between consecutive keyframes (degrees);
 - the pseudo depth by GT depth band (the bands of ``evaluate``'s measurement tables) at the
   evaluation's scale (that Sim(3)'s) and at each keyframe's own scale (median GT / depth):
   coverage, signed median relative error, signed mean error (mm), AbsRel;
@@ -48,16 +48,21 @@ def band_name(low: float, high: float) -> str:
 
 
 def pose_scores(T_kf: np.ndarray, frames: np.ndarray, gt_indices: np.ndarray, T_gt: np.ndarray) -> dict:
-    """ATE RMSE (mm) and mean rotation error (deg) of keyframe poses after Sim(3) onto GT."""
+    """ATE RMSE (mm) of keyframe positions after a Sim(3) onto GT, and the relative rotation error
+    between consecutive keyframes (degrees, mean; independent of the alignment)."""
     from arthrosplat.evaluate.align import sim3_from_trajectories
 
     sim, _ = sim3_from_trajectories(frames, T_kf, gt_indices, T_gt)
     rows = np.searchsorted(gt_indices, frames)
     aligned = sim.apply_poses(T_kf)
     err = np.linalg.norm(aligned[:, :3, 3] - T_gt[rows, :3, 3], axis=1)
-    Rd = np.einsum("kba,kbc->kac", aligned[:, :3, :3], T_gt[rows, :3, :3])
+    R, G = T_kf[:, :3, :3], T_gt[rows, :3, :3]
+    rel_est = np.einsum("kba,kbc->kac", R[:-1], R[1:])  # R_k^T R_k+1
+    rel_gt = np.einsum("kba,kbc->kac", G[:-1], G[1:])
+    Rd = np.einsum("kba,kbc->kac", rel_est, rel_gt)
     angle = np.degrees(np.arccos(np.clip((np.trace(Rd, axis1=1, axis2=2) - 1) / 2, -1, 1)))
-    return {"ate_rmse_mm": float(np.sqrt(np.mean(err**2))), "rotation_err_deg_mean": float(angle.mean()),
+    return {"ate_rmse_mm": float(np.sqrt(np.mean(err**2))),
+            "relative_rotation_err_deg_mean": float(angle.mean()) if angle.size else float("nan"),
             "sim3_scale": float(sim.scale)}
 
 
