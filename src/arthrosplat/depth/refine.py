@@ -192,18 +192,12 @@ class _InverseDepthMaps:
             valid &= np.asarray(confidence) >= conf.min_confidence
         w = np.where(valid, 1.0 / np.where(valid, depth, 1.0), 0.0)
         usable = valid.copy()
-        for axis in (1, 2):
-            a = np.take(w, np.arange(w.shape[axis] - 1), axis=axis)
-            b = np.take(w, np.arange(1, w.shape[axis]), axis=axis)
-            step = np.abs(a - b) > conf.max_step * np.maximum(a, b)
-            bad = np.zeros_like(usable)
-            sl_lo = [slice(None)] * 3
-            sl_hi = [slice(None)] * 3
-            sl_lo[axis] = slice(0, -1)
-            sl_hi[axis] = slice(1, None)
-            bad[tuple(sl_lo)] |= step
-            bad[tuple(sl_hi)] |= step
-            usable &= ~bad
+        rows = np.abs(np.diff(w, axis=1)) > conf.max_step * np.maximum(w[:, 1:], w[:, :-1])  # a step between rows
+        cols = np.abs(np.diff(w, axis=2)) > conf.max_step * np.maximum(w[:, :, 1:], w[:, :, :-1])
+        usable[:, 1:] &= ~rows
+        usable[:, :-1] &= ~rows
+        usable[:, :, 1:] &= ~cols
+        usable[:, :, :-1] &= ~cols
         median = np.array([np.median(x[m]) if m.any() else 1.0 for x, m in zip(w, valid)])
         return cls(w, usable, median)
 
