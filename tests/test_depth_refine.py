@@ -177,8 +177,10 @@ def test_inputs_are_checked() -> None:
 def test_the_depth_stage_applies_the_refinement_only_when_asked(tmp_path) -> None:
     import json
 
-    from arthrosplat.depth.stage import DepthConfig, StereoConfig, load_depth, main
-    from test_depth_stage import build_run
+    from arthrosplat.depth.config import DepthConfig, StereoConfig
+    from arthrosplat.depth.stage import load_depth, main
+
+    from helpers.depth_runs import build_run
 
     conf = DepthConfig(estimator="stereo", stereo=StereoConfig(planes=48, sources=3))
     plain, _, truth, _ = build_run(tmp_path / "plain")

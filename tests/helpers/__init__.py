@@ -8,6 +8,7 @@
 - ``calibration_problem``: a bundle-adjustment problem with a known focal length and k1.
 - ``cli_contract``: every command's flags, defaults and help as data (``tests/data/cli_contract.json``).
 - ``densify``: toy Gaussian models and one fake training step for the densification strategies.
+- ``depth_runs``: a run folder as ingest and slam leave it, from a slanted plane (the depth stage).
 - ``depth_anything``: a tiny random Depth Anything checkpoint.
 - ``eval_runs``: a run with a known answer (the phantom's ground truth through a known similarity).
 - ``label_images``: a frame with one bright disc and its true mask.
