@@ -208,7 +208,7 @@ def _seed_masks(tmp_path: Path) -> tuple[Path, Path]:
 def test_an_interrupted_replace_leaves_the_label_and_its_masks_agreeing(recorded_run, tmp_path, monkeypatch):
     import os
 
-    import arthrosplat.ar.session as session_module
+    import arthrosplat.ar.label_export as label_export
     from arthrosplat.ar.session import ArRun
 
     from conftest import labels_agree
@@ -220,16 +220,16 @@ def test_an_interrupted_replace_leaves_the_label_and_its_masks_agreeing(recorded
     assert _annotate(paths, whole) == 0
     labels_agree(paths)
 
-    # killed while the masks are written (the prompt's trimap is the first image, then two masks)
-    real_write_image, calls = session_module.write_image, []
+    # killed while the masks are written (the prompt's trimap is written before, then one mask)
+    real_write_image, calls = label_export.write_image, []
 
-    def dies_on_the_third(path, image):
+    def dies_on_the_second_mask(path, image):
         calls.append(path)
-        if len(calls) == 3:
+        if len(calls) == 2:
             raise Killed
         real_write_image(path, image)
 
-    monkeypatch.setattr(session_module, "write_image", dies_on_the_third)
+    monkeypatch.setattr(label_export, "write_image", dies_on_the_second_mask)
     with pytest.raises(Killed):
         _annotate(paths, part, "--replace")
     monkeypatch.undo()
@@ -295,7 +295,8 @@ def test_pixels_outside_the_image_or_the_field_of_view_are_named_as_such(recorde
 def test_calibration_with_points_too_close_is_refused_and_a_loose_one_warns(recorded_run, tmp_path, caplog):
     import logging
 
-    from arthrosplat.ar.session import CALIBRATION_MAX_RELATIVE_SIGMA, ArRun
+    from arthrosplat.ar.measurements import CALIBRATION_MAX_RELATIVE_SIGMA
+    from arthrosplat.ar.session import ArRun
     from arthrosplat.errors import ArthrosplatError
 
     paths = _copy(recorded_run, tmp_path)

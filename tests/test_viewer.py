@@ -309,7 +309,7 @@ def test_box_annotation_labels_the_patch(viewer):
 def test_rendered_view_lighting_switch(viewer):
     """The side-by-side render follows the lighting dropdown; a run without a photometric model
     has it disabled and both lightings give its SH colours."""
-    from arthrosplat.ar.session import LIGHTINGS
+    from arthrosplat.ar.context import LIGHTINGS
 
     assert viewer.session.photometric is None and viewer.lighting.disabled
     assert tuple(viewer.lighting.options) == LIGHTINGS

@@ -199,7 +199,9 @@ def _run_annotate(args: argparse.Namespace) -> int:
     import numpy as np
 
     from arthrosplat.ar.annotate import grabcut_mask, sam_mask
-    from arthrosplat.ar.session import EDIT_WEIGHT, ArRun, check_name
+    from arthrosplat.ar.labels import EDIT_WEIGHT
+    from arthrosplat.ar.session import ArRun
+    from arthrosplat.ar.store import check_name
     from arthrosplat.errors import ArthrosplatError
     from arthrosplat.io import read_image
     from arthrosplat.run import RunPaths

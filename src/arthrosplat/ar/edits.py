@@ -115,7 +115,7 @@ class RecordEditor:
 
     def rename(self, kind: str, record: dict[str, Any], name: str) -> Edit:
         """Give ``record`` (as read from list ``kind``) the name ``name``; returns the edit."""
-        from arthrosplat.ar.session import check_name
+        from arthrosplat.ar.store import check_name
 
         renamed = {**record, "name": check_name(name)}
         if kind == "label":
@@ -172,7 +172,7 @@ class RecordEditor:
         return edit
 
     def _mask_folder(self, name: str) -> Path | None:
-        from arthrosplat.ar.session import check_name
+        from arthrosplat.ar.store import check_name
 
         try:
             folder = self.paths.annotations_dir / check_name(name)

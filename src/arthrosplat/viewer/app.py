@@ -41,7 +41,8 @@ import numpy as np
 from arthrosplat.ar.edits import Edit, RecordEditor
 from arthrosplat.ar.label_check import exported_suggestion
 from arthrosplat.ar.picking import pick_rays
-from arthrosplat.ar.session import LIGHTINGS, ArRun
+from arthrosplat.ar.context import LIGHTINGS
+from arthrosplat.ar.session import ArRun
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose, make_pose, project_points, quat_wxyz_to_rotmat, rotmat_to_quat_wxyz
 from arthrosplat.io import atomic_path, jsonable, write_bytes_atomic, write_image, write_json
@@ -939,7 +940,8 @@ class ViewerApp:
             **({"points": np.asarray(points, float).tolist()} if points is not None else {}),
         }
         # The same 3D segmentation as `arthrosplat annotate`: a new label, or one more prompt on it.
-        from arthrosplat.ar.session import EDIT_WEIGHT, check_name
+        from arthrosplat.ar.labels import EDIT_WEIGHT
+        from arthrosplat.ar.store import check_name
 
         before = next((r for r in self.session.labels() if r.get("name") == check_name(name)), None)
         trimap = np.where(mask, 255, np.where(alpha[0].numpy() > 0.5, 0, 128)).astype(np.uint8)
