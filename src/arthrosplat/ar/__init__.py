@@ -20,7 +20,15 @@ Modules:
 - ``annotate``: prompt → mask (GrabCut, SAM via ``transformers`` from local weights), mask →
   Gaussians, label → masks, landmark projection, overlay drawing.
 - ``pixels``: input-pixel ↔ working-pixel mapping (scale and undistortion from ``frames.json``).
-- ``session``: :class:`~arthrosplat.ar.session.ArRun`, the tools on a run folder, with
-  ``measure_points`` / ``annotate_mask`` for ``arthrosplat.evaluate``.
+- ``session``: :class:`~arthrosplat.ar.session.ArRun`, the tools on a run folder (a facade over the
+  modules below), with ``measure_points`` / ``annotate_mask`` for ``arthrosplat.evaluate``.
+- ``context``: :class:`~arthrosplat.ar.context.RunContext`, the run's data loaded (and verified) once.
+- ``pick_check``: checked picking (refusals, snapping, relayering, calibrated σ).
+- ``measurements``: measurements and the scale's calibration on a run.
+- ``labels``: 3D labels from prompts (``segment3d``), their storage and masks; ``label_export``:
+  a label's mask folder committed with its record, overlay videos.
+- ``landmarks``: landmarks and their tracks.
+- ``store``: the one record store (dataclass records, stamped, written atomically under the AR lock);
+  ``records``: the AR lock, recovery of interrupted writes, stage verification.
 - ``cli``: ``arthrosplat measure``, ``calibrate``, ``annotate``, ``landmark``.
 """
