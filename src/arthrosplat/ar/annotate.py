@@ -167,7 +167,7 @@ def gaussians_under_mask(
     """
     mask = np.asarray(mask, dtype=bool)
     if mask.shape != (height, width):
-        raise ArthrosplatError(f"mask is {mask.shape[1]}x{mask.shape[0]}, the view is {width}x{height}")
+        raise ValueError(f"mask is {mask.shape[1]}x{mask.shape[0]}, the view is {width}x{height}")
     maps = np.stack([mask.astype(np.float32), np.ones_like(mask, dtype=np.float32)])[None]
     weights, _, _ = blending_weights(model, T_world_cam, K, width, height, maps)
     inside, total = weights[0, :, 0], weights[0, :, 1]

@@ -24,6 +24,7 @@ from arthrosplat.ar.segment3d import SegmentSettings
 from arthrosplat.ar.uncertainty import ReliabilitySettings
 from arthrosplat.camera import Camera
 from arthrosplat.errors import ArthrosplatError
+from arthrosplat.options import ConfigError
 from arthrosplat.run import RunPaths
 
 VISIBILITY_VIEWS = 24
@@ -150,7 +151,7 @@ class RunContext:
         from arthrosplat.ar.model import render_as_seen
 
         if lighting not in LIGHTINGS:
-            raise ArthrosplatError(f"lighting must be one of {', '.join(map(repr, LIGHTINGS))}, got {lighting!r}")
+            raise ConfigError(f"lighting must be one of {', '.join(map(repr, LIGHTINGS))}, got {lighting!r}")
         photometric = self.photometric if lighting == LIGHTINGS[0] else None
         rgb = render_as_seen(
             self.model, photometric, self.pose(frame), self.camera.K, self.camera.width, self.camera.height, frame

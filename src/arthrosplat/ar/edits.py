@@ -101,7 +101,7 @@ class RecordEditor:
 
     def path(self, kind: str) -> Path:
         if kind not in _FILES:
-            raise ArthrosplatError(f"unknown record kind {kind!r}: one of {', '.join(KINDS)}")
+            raise ValueError(f"unknown record kind {kind!r}: one of {', '.join(KINDS)}")
         return self.paths.ar_dir / _FILES[kind]
 
     def records(self, kind: str) -> list[dict[str, Any]]:

@@ -38,10 +38,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from arthrosplat.ar.context import LIGHTINGS
 from arthrosplat.ar.edits import Edit, RecordEditor
 from arthrosplat.ar.label_check import exported_suggestion
 from arthrosplat.ar.picking import pick_rays
-from arthrosplat.ar.context import LIGHTINGS
 from arthrosplat.ar.session import ArRun
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose, make_pose, project_points, quat_wxyz_to_rotmat, rotmat_to_quat_wxyz
