@@ -46,6 +46,7 @@ class LabelExport:
         goes into ``labels.json``: the swap is the commit, and ``records.recover`` completes a
         commit killed before ``labels.json`` caught up, so the label and its masks always agree.
         """
+        run = self.context
         import shutil
         import tempfile
 
@@ -56,27 +57,23 @@ class LabelExport:
         ids = self.labels.label_ids(record)
         indices, coverage = self.labels.label_coverage(ids)
         masks = self.labels.label_masks(indices, coverage)
-        _, poses = self.context.trajectory
+        _, poses = run.trajectory
         silhouettes = label_silhouettes(
-            self.context.model,
+            run.model,
             ids,
             poses,
-            self.context.camera.K,
-            self.context.camera.width,
-            self.context.camera.height,
-            valid=self.context.fov_mask,
+            run.camera.K,
+            run.camera.width,
+            run.camera.height,
+            valid=run.fov_mask,
         )
-        folder = self.context.paths.inside(
-            self.context.paths.annotations_dir.relative_to(self.context.paths.root) / check_name(name)
-        )
+        folder = run.paths.inside(run.paths.annotations_dir.relative_to(run.paths.root) / check_name(name))
         rows = []
         for index, mask, silhouette, cov in zip(indices, masks, silhouettes, coverage):
             visible, hidden = int(mask.sum()), int((silhouette & ~mask).sum())
             state = "visible" if visible else ("occluded" if hidden else "out of view")
             row = {"frame": int(index), "visible_px": visible, "occluded_px": hidden, "state": state}
-            rows.append(
-                row | frame_confidence(self.context.frame_image(int(index)), cov, self.context.fov_mask)
-            )  # ar.label_check
+            rows.append(row | frame_confidence(run.frame_image(int(index)), cov, run.fov_mask))  # ar.label_check
         summary = {
             "name": name,
             "frames": int(len(indices)),
@@ -93,7 +90,7 @@ class LabelExport:
                 overlay = self.write_overlay_video(
                     Path(scratch) / "overlay.mp4", {name: (indices, masks)}, {name: record["color"]}
                 )
-            with ar_lock(self.context.paths):
+            with ar_lock(run.paths):
                 with atomic_dir(folder) as tmp:
                     for index, mask in progress_bar(
                         zip(indices, masks), total=len(indices), desc=f"masks {name}", unit="frame"

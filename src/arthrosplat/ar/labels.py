@@ -49,27 +49,29 @@ class LabelTools:
 
     def working_mask(self, mask: np.ndarray) -> np.ndarray:
         """A user mask at the input's or the working resolution → working resolution ``[h, w]`` bool."""
+        run = self.context
         mask = np.asarray(mask, dtype=bool)
-        if mask.shape == (self.context.mapping.native.height, self.context.mapping.native.width):
-            return self.context.mapping.mask_to_working(mask)
-        if mask.shape == (self.context.camera.height, self.context.camera.width):
+        if mask.shape == (run.mapping.native.height, run.mapping.native.width):
+            return run.mapping.mask_to_working(mask)
+        if mask.shape == (run.camera.height, run.camera.width):
             return mask
         raise ArthrosplatError(
             f"mask is {mask.shape[1]}x{mask.shape[0]}; expected the input's size "
-            f"{self.context.mapping.native.width}x{self.context.mapping.native.height} or the working size "
-            f"{self.context.camera.width}x{self.context.camera.height}"
+            f"{run.mapping.native.width}x{run.mapping.native.height} or the working size "
+            f"{run.camera.width}x{run.camera.height}"
         )
 
     def gaussians_for_mask(self, frame: int, mask_working: np.ndarray) -> np.ndarray:
         """Ids ``[M]`` of the visible Gaussians under a working-resolution mask of input frame ``frame``
         (the seed view's own selection, without 3D propagation)."""
+        run = self.context
         mask = self._prompt_mask(frame, mask_working)
         ids, _ = gaussians_under_mask(
-            self.context.model,
-            self.context.pose(frame),
-            self.context.camera.K,
-            self.context.camera.width,
-            self.context.camera.height,
+            run.model,
+            run.pose(frame),
+            run.camera.K,
+            run.camera.width,
+            run.camera.height,
             mask,
         )
         if len(ids) == 0:
@@ -120,14 +122,15 @@ class LabelTools:
         hard_bg: np.ndarray | Sequence[int] = (),
     ) -> np.ndarray:
         """The 3D label ``[N]`` bool from view constraints and hard seeds (Gaussian ids)."""
+        run = self.context
         from arthrosplat.ar.segment3d import Evidence, segment, view_evidence
 
-        evidence = Evidence.empty(len(self.context.model))
+        evidence = Evidence.empty(len(run.model))
         for view in views:
             trimap = view["trimap"]
             h, w = trimap.shape
             fg, bg = view_evidence(
-                self.context.model,
+                run.model,
                 view["T_world_cam"][None],
                 view["K"],
                 w,
@@ -142,11 +145,11 @@ class LabelTools:
         evidence.hard_bg[np.asarray(hard_bg, dtype=np.int64)] = True
         evidence.hard_fg &= ~evidence.hard_bg  # the later word (a removal) wins
         return segment(
-            self.context.model,
+            run.model,
             evidence,
-            self.context.gaussian_visibility[0],
-            graph=self.context.gaussian_graph,
-            settings=self.context.segment_settings,
+            run.gaussian_visibility[0],
+            graph=run.gaussian_graph,
+            settings=run.segment_settings,
         )
 
     def label_views(self, record: dict[str, Any]) -> list[dict[str, Any]]:
@@ -187,6 +190,7 @@ class LabelTools:
         the whole label (``replace`` starts afresh). ``save=False`` returns the record without
         writing ``labels.json``: :meth:`export_label` commits it together with its masks.
         """
+        run = self.context
         check_name(name)
         existing = None if replace else next((r for r in self.labels() if r.get("name") == name), None)
         if existing is not None:
@@ -198,14 +202,14 @@ class LabelTools:
         hard_fg = (hard_fg - set(map(int, remove_ids))) | set(map(int, add_ids))
         hard_bg = (hard_bg - set(map(int, add_ids))) | set(map(int, remove_ids))
         if view is not None:
-            folder = self.context.paths.ar_dir / "prompts" / name
+            folder = run.paths.ar_dir / "prompts" / name
             number = len(stored) if existing is not None else 0
             content = hashlib.blake2b(np.ascontiguousarray(view["trimap"]).tobytes(), digest_size=4).hexdigest()
             relative = (folder / f"{number:03d}_{view['kind']}_{int(view['frame']):06d}_{content}.png").relative_to(
-                self.context.paths.root
+                run.paths.root
             )
-            with ar_lock(self.context.paths):
-                write_image(self.context.paths.inside(relative), view["trimap"])
+            with ar_lock(run.paths):
+                write_image(run.paths.inside(relative), view["trimap"])
             views.append(view)
             stored.append({k: v for k, v in view.items() if k != "trimap"} | {"trimap": str(relative)})
         if not views and not hard_fg:
@@ -239,15 +243,16 @@ class LabelTools:
         """``--add`` / ``--remove`` clicks on ``frame``: the visible Gaussians under them become hard
         foreground / background seeds of label ``name``, which is re-solved with all its prompts (the
         cut carries the click over the part it lies on, up to the part's creases)."""
-        uv = self.context.mapping.to_working(np.asarray(uv_input, np.float64).reshape(-1, 2))
+        run = self.context
+        uv = run.mapping.to_working(np.asarray(uv_input, np.float64).reshape(-1, 2))
         prompt = {"add" if add else "remove": np.asarray(uv_input, float).reshape(-1, 2).tolist()}
         return self.click_edit_view(
             name,
             frame,
-            self.context.pose(frame),
-            self.context.camera.K,
-            self.context.camera.width,
-            self.context.camera.height,
+            run.pose(frame),
+            run.camera.K,
+            run.camera.width,
+            run.camera.height,
             uv,
             add=add,
             prompt=prompt,
@@ -324,16 +329,15 @@ class LabelTools:
 
     def label_ids(self, record: dict[str, Any]) -> np.ndarray:
         """The Gaussian ids ``[M]`` of a label, refused when the model was retrained since it was made."""
+        run = self.context
         ids = np.asarray(record.get("gaussians", []), dtype=np.int64)
-        problem = lineage_problem(self.context.paths, record.get("lineage"), f"label {record.get('name')!r}")
+        problem = lineage_problem(run.paths, record.get("lineage"), f"label {record.get('name')!r}")
         if problem is not None:
             raise ArthrosplatError(f"{problem}: its Gaussian ids do not name the same surface; annotate it again")
-        if record.get("n_gaussians_model") not in (None, len(self.context.model)) or (
-            len(ids) and ids.max() >= len(self.context.model)
-        ):
+        if record.get("n_gaussians_model") not in (None, len(run.model)) or (len(ids) and ids.max() >= len(run.model)):
             raise ArthrosplatError(
                 f"label {record.get('name')!r} was made on a model with {record.get('n_gaussians_model')} Gaussians; "
-                f"splat.ply now has {len(self.context.model)}: annotate it again"
+                f"splat.ply now has {len(run.model)}: annotate it again"
             )
         return ids
 
@@ -353,38 +357,37 @@ class LabelTools:
         """The label's share of each pixel's rendered weight: ``(frames [F], coverage [F, h, w] float 0..1)``
         in the registered frames ``frames`` (default all); where it is neither near 0 nor near 1 the
         model is unsure (``annotate.uncertain_band``)."""
-        indices, poses = self.context.trajectory
+        run = self.context
+        indices, poses = run.trajectory
         if frames is not None:
             keep = np.isin(indices, np.asarray(frames, dtype=np.int64))
             indices, poses = indices[keep], poses[keep]
-        member = np.zeros(len(self.context.model), dtype=np.float32)
+        member = np.zeros(len(run.model), dtype=np.float32)
         member[np.asarray(ids, dtype=np.int64)] = 1.0
         coverage = render_coverage(
-            self.context.model,
+            run.model,
             member,
             poses,
-            self.context.camera.K,
-            self.context.camera.width,
-            self.context.camera.height,
+            run.camera.K,
+            run.camera.width,
+            run.camera.height,
         )
         return indices, coverage
 
     def label_masks(self, indices: np.ndarray, coverage: np.ndarray, *, refine: bool | None = None) -> np.ndarray:
         """:meth:`render_label`'s masks ``[F, h, w]`` bool from :meth:`label_coverage`'s ``(indices, coverage)``."""
-        if self.context.refine_edges if refine is None else refine:
+        run = self.context
+        if run.refine_edges if refine is None else refine:
             masks = (
                 np.stack(
-                    [
-                        refine_edges(self.context.frame_image(int(i)), c, valid=self.context.fov_mask)
-                        for i, c in zip(indices, coverage)
-                    ]
+                    [refine_edges(run.frame_image(int(i)), c, valid=run.fov_mask) for i, c in zip(indices, coverage)]
                 )
                 if len(indices)
                 else coverage > 0.5
             )
         else:
             masks = coverage >= 0.5
-        return masks & self.context.fov_mask[None]
+        return masks & run.fov_mask[None]
 
     def annotate_mask(
         self, seed_frame: int, seed_mask: np.ndarray, clicks: Sequence[tuple[int, float, float, bool]] = ()
@@ -395,23 +398,24 @@ class LabelTools:
         ``clicks``: ``(frame, u, v, add)`` in input pixels, applied as ``--add`` / ``--remove``
         would be (hard seeds on the visible Gaussians under them). Nothing is saved.
         """
+        run = self.context
         from arthrosplat.ar.segment3d import click_gaussians
 
         mask = self.working_mask(seed_mask)
         view = self.view_constraint(seed_frame, self.mask_trimap(mask, seed_frame), "seed")
         seeds: dict[bool, list[np.ndarray]] = {True: [np.zeros(0, np.int64)], False: [np.zeros(0, np.int64)]}
         for frame, u, v, add in clicks:
-            uv = self.context.mapping.to_working(np.array([[u, v]], dtype=np.float64))
+            uv = run.mapping.to_working(np.array([[u, v]], dtype=np.float64))
             seeds[bool(add)].append(
                 click_gaussians(
-                    self.context.model,
-                    self.context.pose(frame),
-                    self.context.camera.K,
-                    self.context.camera.width,
-                    self.context.camera.height,
+                    run.model,
+                    run.pose(frame),
+                    run.camera.K,
+                    run.camera.width,
+                    run.camera.height,
                     uv,
                 )
             )
         ids = np.nonzero(self.solve_label([view], np.concatenate(seeds[True]), np.concatenate(seeds[False])))[0]
         indices, masks = self.render_label(ids)
-        return {int(i): self.context.mapping.mask_to_input(m) for i, m in zip(indices, masks)}
+        return {int(i): run.mapping.mask_to_input(m) for i, m in zip(indices, masks)}

@@ -58,15 +58,16 @@ class LandmarkTools:
         """Working-pixel positions ``[F, L, 2]`` and visibility ``[F, L]`` of landmark records ``marks``
         in views ``T_world_cam [F, 4, 4]`` (:func:`arthrosplat.ar.annotate.project_landmarks`, each
         landmark's own σ widening its depth test)."""
+        run = self.context
         points = np.array([m["point"] for m in marks], dtype=np.float64).reshape(-1, 3)
         sigmas = np.array([float(m.get("sigma") or 0.0) for m in marks])
         return project_landmarks(
-            self.context.model,
+            run.model,
             points,
             poses,
-            self.context.camera.K,
-            self.context.camera.width,
-            self.context.camera.height,
+            run.camera.K,
+            run.camera.width,
+            run.camera.height,
             sigmas=sigmas,
         )
 

@@ -56,19 +56,18 @@ class MeasureTools:
     def scale(self) -> Scale:
         """The run's scale (see ``load_scale``), refused when the calibration or alignment it comes
         from was made against another SLAM result than the run's current one."""
-        for path in (calibration_path(self.context.paths), self.context.paths.eval_dir / "alignment.json"):
+        run = self.context
+        for path in (calibration_path(run.paths), run.paths.eval_dir / "alignment.json"):
             if path.is_file():  # the first one present is the one load_scale uses
                 data = read_json(path, "scale source")
-                problem = lineage_problem(
-                    self.context.paths, data.get("lineage") if isinstance(data, dict) else None, str(path)
-                )
+                problem = lineage_problem(run.paths, data.get("lineage") if isinstance(data, dict) else None, str(path))
                 if problem is not None:
                     raise ArthrosplatError(
                         f"{problem}; its scale does not hold for this run: calibrate again "
                         f"(`arthrosplat calibrate`) or rerun `arthrosplat evaluate`"
                     )
                 break
-        return load_scale(self.context.paths)
+        return load_scale(run.paths)
 
     def scale_variance(self, scale: Scale) -> float | None:
         """Squared relative 1σ of the run's scale: the calibration's own (``relative_sigma`` of
@@ -127,6 +126,7 @@ class MeasureTools:
         when a pick was moved to a reliable pixel; ``error`` and ``reason`` (and ``refusal``: the
         codes per end) instead of distances when a pick is refused.
         """
+        run = self.context
         uv1 = np.asarray(uv1, dtype=np.float64).reshape(-1, 2)
         uv2 = np.asarray(uv2, dtype=np.float64).reshape(-1, 2)
         self.picks.check_in_view(np.concatenate([uv1, uv2]))
@@ -138,10 +138,10 @@ class MeasureTools:
         s1, s2 = np.nan_to_num(picks.sigma_along[:P]), np.nan_to_num(picks.sigma_along[P:])
         l1, l2 = np.nan_to_num(picks.sigma_lateral[:P]), np.nan_to_num(picks.sigma_lateral[P:])
         euclid, euclid_sigma = euclidean_with_sigma(p1, p2, r1, r2, s1, s2, l1, l2)
-        model = self.context.reliability.sigma_model
+        model = run.reliability.sigma_model
         scale_variance = self.scale_variance(scale)
         euclid_sigma = model.length_sigma(euclid_sigma, euclid, scale_variance)
-        snapped_input = self.context.mapping.to_input(picks.uv)
+        snapped_input = run.mapping.to_input(picks.uv)
         mm = scale.mm_per_unit
         results = []
         for i in range(P):
@@ -177,9 +177,7 @@ class MeasureTools:
                 sigma_mm=None if mm is None else float(euclid_sigma[i] * mm),
             )
             if geodesic:
-                path = surface_geodesic(
-                    self.context.view_depth(frame), self.context.camera.K, self.context.pose(frame), p1[i], p2[i]
-                )
+                path = surface_geodesic(run.view_depth(frame), run.camera.K, run.pose(frame), p1[i], p2[i])
                 if path is None:
                     record.update(geodesic=None, geodesic_note="the points are not joined by visible surface")
                 else:

@@ -34,36 +34,37 @@ class PickChecker:
     def check_in_view(self, uv_input: np.ndarray) -> None:
         """Refuse input pixels ``uv_input [P, 2]`` outside the image or the scope's field of view,
         saying so (they are what the user gave, not a hole in the model)."""
-        native = self.context.mapping.native
-        uv = self.context.mapping.to_working(uv_input)
+        run = self.context
+        native = run.mapping.native
+        uv = run.mapping.to_working(uv_input)
         for (u, v), (x, y) in zip(np.asarray(uv_input, np.float64).reshape(-1, 2), uv):
             if not (0 <= u < native.width and 0 <= v < native.height):
                 raise ArthrosplatError(f"pixel ({u:g}, {v:g}) is outside the image ({native.width}×{native.height})")
             col, row = int(np.floor(x)), int(np.floor(y))
-            H, W = self.context.fov_mask.shape
-            if not (0 <= col < W and 0 <= row < H and self.context.fov_mask[row, col]):
+            H, W = run.fov_mask.shape
+            if not (0 <= col < W and 0 <= row < H and run.fov_mask[row, col]):
                 raise ArthrosplatError(f"pixel ({u:g}, {v:g}) is outside the field of view (the scope's disc)")
 
     def pick(self, frame: int, uv_input: np.ndarray) -> SurfacePicks:
         """Visible surface points at input pixels ``uv_input [P, 2]`` of input frame ``frame``."""
-        uv = self.context.mapping.to_working(uv_input)
-        return pick_pixels(
-            self.context.model, self.context.pose(frame), self.context.camera.K, uv, self.context.settings
-        )
+        run = self.context
+        uv = run.mapping.to_working(uv_input)
+        return pick_pixels(run.model, run.pose(frame), run.camera.K, uv, run.settings)
 
     def pick_checked(self, frame: int, uv_input: np.ndarray) -> CheckedPicks:
         """Judged picks at input pixels ``uv_input [P, 2]`` of ``frame``: each answered (perhaps snapped
         to a reliable pixel within ``snap_px``) with its calibrated σ, or refused with a reason code."""
-        rel = self.context.reliability
-        uv = self.context.mapping.to_working(np.asarray(uv_input, dtype=np.float64).reshape(-1, 2))
-        pose = self.context.pose(frame)
-        picks = pick_pixels(self.context.model, pose, self.context.camera.K, uv, self.context.settings)
+        run = self.context
+        rel = run.reliability
+        uv = run.mapping.to_working(np.asarray(uv_input, dtype=np.float64).reshape(-1, 2))
+        pose = run.pose(frame)
+        picks = pick_pixels(run.model, pose, run.camera.K, uv, run.settings)
         # What the tool would answer without the checks (the evaluation's "before").
         raw = picks.points.copy()
         outside = self._crop_outside(frame, uv)
-        centre = self.context.settings.context_px
+        centre = run.settings.context_px
         codes = local_reason(
-            picks.crop_depth, picks.crop_alpha, self.context.settings.min_alpha, rel, outside[:, centre, centre]
+            picks.crop_depth, picks.crop_alpha, run.settings.min_alpha, rel, outside[:, centre, centre]
         )
         snapped = np.full((len(uv), 2), np.nan)
         snap_code: list[str | None] = [None] * len(uv)
@@ -75,16 +76,16 @@ class PickChecker:
             if movable:
                 snapped[movable] = offsets[np.isfinite(offsets).all(axis=1)]
                 again = pick_pixels(
-                    self.context.model,
+                    run.model,
                     pose,
-                    self.context.camera.K,
+                    run.camera.K,
                     uv[movable] + snapped[movable],
-                    self.context.settings,
+                    run.settings,
                 )
                 again_codes = local_reason(
                     again.crop_depth,
                     again.crop_alpha,
-                    self.context.settings.min_alpha,
+                    run.settings.min_alpha,
                     rel,
                     self._crop_outside(frame, uv[movable] + snapped[movable])[:, centre, centre],
                 )
@@ -96,14 +97,12 @@ class PickChecker:
                         snapped[p] = np.nan
         views = np.full(len(uv), np.nan)
         free_space = np.full(len(uv), np.nan)
-        others = self.context.nearby_frames(frame)
+        others = run.nearby_frames(frame)
         depths, poses = np.zeros((0, 1, 1)), np.zeros((0, 4, 4))
         if others and picks.valid.any():
-            depths = np.stack([self.context.view_depth(f) for f in others])
-            poses = np.stack([self.context.pose(f) for f in others])
-            views, free_space = view_disagreement(
-                picks.points, poses, self.context.camera.K, depths, rel.max_views_px_margin
-            )
+            depths = np.stack([run.view_depth(f) for f in others])
+            poses = np.stack([run.pose(f) for f in others])
+            views, free_space = view_disagreement(picks.points, poses, run.camera.K, depths, rel.max_views_px_margin)
         relayered = np.zeros(len(uv), dtype=bool)
         for p in range(len(uv)):
             if codes[p] is None and views[p] > rel.max_views:
@@ -121,11 +120,7 @@ class PickChecker:
         points = picks.points.copy()
         span = window_range(picks.crop_depth, rel.edge_px)[:, centre, centre]
         # Depth relative to the frame's typical depth (the expected-depth map's median, along the ray).
-        typical = (
-            float(np.nanmedian(self.context.view_depth(frame)))
-            if np.isfinite(self.context.view_depth(frame)).any()
-            else np.nan
-        )
+        typical = float(np.nanmedian(run.view_depth(frame))) if np.isfinite(run.view_depth(frame)).any() else np.nan
         far = (
             picks.distance
             * (picks.crop_depth[:, centre, centre] / np.maximum(picks.rendered_distance, 1e-12))
