@@ -46,13 +46,13 @@ class LabelExport:
         goes into ``labels.json``: the swap is the commit, and ``records.recover`` completes a
         commit killed before ``labels.json`` caught up, so the label and its masks always agree.
         """
-        run = self.context
         import shutil
         import tempfile
 
         from arthrosplat.io import atomic_dir
         from arthrosplat.progress import progress_bar
 
+        run = self.context
         record = self.labels.label(name) if record is None else record
         ids = self.labels.label_ids(record)
         indices, coverage = self.labels.label_coverage(ids)

@@ -67,12 +67,7 @@ class LabelTools:
         run = self.context
         mask = self._prompt_mask(frame, mask_working)
         ids, _ = gaussians_under_mask(
-            run.model,
-            run.pose(frame),
-            run.camera.K,
-            run.camera.width,
-            run.camera.height,
-            mask,
+            run.model, run.pose(frame), run.camera.K, run.camera.width, run.camera.height, mask
         )
         if len(ids) == 0:
             raise ArthrosplatError(f"no visible Gaussian lies under the mask on frame {frame}")
@@ -122,9 +117,9 @@ class LabelTools:
         hard_bg: np.ndarray | Sequence[int] = (),
     ) -> np.ndarray:
         """The 3D label ``[N]`` bool from view constraints and hard seeds (Gaussian ids)."""
-        run = self.context
         from arthrosplat.ar.segment3d import Evidence, segment, view_evidence
 
+        run = self.context
         evidence = Evidence.empty(len(run.model))
         for view in views:
             trimap = view["trimap"]
@@ -364,14 +359,7 @@ class LabelTools:
             indices, poses = indices[keep], poses[keep]
         member = np.zeros(len(run.model), dtype=np.float32)
         member[np.asarray(ids, dtype=np.int64)] = 1.0
-        coverage = render_coverage(
-            run.model,
-            member,
-            poses,
-            run.camera.K,
-            run.camera.width,
-            run.camera.height,
-        )
+        coverage = render_coverage(run.model, member, poses, run.camera.K, run.camera.width, run.camera.height)
         return indices, coverage
 
     def label_masks(self, indices: np.ndarray, coverage: np.ndarray, *, refine: bool | None = None) -> np.ndarray:
@@ -398,23 +386,16 @@ class LabelTools:
         ``clicks``: ``(frame, u, v, add)`` in input pixels, applied as ``--add`` / ``--remove``
         would be (hard seeds on the visible Gaussians under them). Nothing is saved.
         """
-        run = self.context
         from arthrosplat.ar.segment3d import click_gaussians
 
+        run = self.context
         mask = self.working_mask(seed_mask)
         view = self.view_constraint(seed_frame, self.mask_trimap(mask, seed_frame), "seed")
         seeds: dict[bool, list[np.ndarray]] = {True: [np.zeros(0, np.int64)], False: [np.zeros(0, np.int64)]}
         for frame, u, v, add in clicks:
             uv = run.mapping.to_working(np.array([[u, v]], dtype=np.float64))
             seeds[bool(add)].append(
-                click_gaussians(
-                    run.model,
-                    run.pose(frame),
-                    run.camera.K,
-                    run.camera.width,
-                    run.camera.height,
-                    uv,
-                )
+                click_gaussians(run.model, run.pose(frame), run.camera.K, run.camera.width, run.camera.height, uv)
             )
         ids = np.nonzero(self.solve_label([view], np.concatenate(seeds[True]), np.concatenate(seeds[False])))[0]
         indices, masks = self.render_label(ids)

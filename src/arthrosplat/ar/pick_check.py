@@ -75,13 +75,7 @@ class PickChecker:
             movable = [p for p, o in zip(refused, offsets) if np.isfinite(o).all()]
             if movable:
                 snapped[movable] = offsets[np.isfinite(offsets).all(axis=1)]
-                again = pick_pixels(
-                    run.model,
-                    pose,
-                    run.camera.K,
-                    uv[movable] + snapped[movable],
-                    run.settings,
-                )
+                again = pick_pixels(run.model, pose, run.camera.K, uv[movable] + snapped[movable], run.settings)
                 again_codes = local_reason(
                     again.crop_depth,
                     again.crop_alpha,
