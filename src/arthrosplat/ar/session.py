@@ -3,15 +3,12 @@ measurement, calibration, annotation and landmark requests in the input's pixel 
 persisting what they produce as JSON in ``RUN/ar/`` (``calibration.json``, ``measurements.json``,
 ``landmarks.json``, ``labels.json``) and masks in ``RUN/annotations/NAME/``.
 
-``ArRun`` is a facade: it is the run's :class:`~arthrosplat.ar.context.RunContext` (what is loaded
-once) with the tools on it, each of which lives in its own module and can be used alone:
-
-- ``picks`` (``ar.pick_check.PickChecker``): checked picking (refusals, snapping, calibrated σ);
-- ``measures`` (``ar.measurements.MeasureTools``): measurements, the scale and its calibration;
-- ``label_tools`` (``ar.labels.LabelTools``): labels from prompts (3D segmentation), their masks;
-- ``exports`` (``ar.label_export.LabelExport``): a label's mask folder and overlay videos;
-- ``landmark_tools`` (``ar.landmarks.LandmarkTools``): landmarks and their tracks;
-- ``store`` (``ar.store.RecordStore``): the one writer of the records, stamped.
+``ArRun`` is a facade: the run's :class:`~arthrosplat.ar.context.RunContext` (what is loaded once)
+with the tools on it, each in its own module and usable alone: ``picks`` (``ar.pick_check``: checked
+picking), ``measures`` (``ar.measurements``: measurements, the scale, its calibration),
+``label_tools`` (``ar.labels``: labels from prompts, their masks), ``exports`` (``ar.label_export``:
+a label's mask folder, overlay videos), ``landmark_tools`` (``ar.landmarks``) and ``store``
+(``ar.store.RecordStore``: the one writer of the records, stamped).
 
 The CLI, the viewer and the evaluation (``measure_points``, ``annotate_mask`` have the
 signatures of ``arthrosplat.evaluate``'s ``MeasureFn`` and ``AnnotateFn``) all go through it.
@@ -39,19 +36,13 @@ from arthrosplat.ar.uncertainty import CheckedPicks, ReliabilitySettings
 from arthrosplat.run import RunPaths
 
 Record = dict[str, Any]
+PairRow = tuple[int, float, float, float, float]
 
 
 class ArRun(RunContext):
-    """AR tools bound to a finished run (``splat.ply``, trajectory, ingest artefacts).
-
-    Args:
-        paths: the run folder.
-        device: torch device for rendering (``"cpu"``; a CUDA device uses gsplat when installed).
-        settings: how surface points are picked.
-        reliability: how picks are judged, snapped and given a calibrated σ (``ar.uncertainty``).
-        segment_settings: the 3D segmentation's weights (``ar.segment3d``).
-        refine_edges: snap every label mask to its frame's edges (``annotate.refine_edges``).
-    """
+    """AR tools bound to a finished run (``splat.ply``, trajectory, ingest artefacts); the arguments are
+    :class:`~arthrosplat.ar.context.RunContext`'s (the run folder, the torch device, how picks are made
+    and judged, the 3D segmentation's weights, whether label masks snap to the frames' edges)."""
 
     def __init__(
         self,
@@ -113,7 +104,7 @@ class ArRun(RunContext):
         """Measure pairs of input pixels on one frame, one JSON-ready dict each (``MeasureTools.measure``)."""
         return self.measures.measure(frame, uv1, uv2, geodesic=geodesic)
 
-    def measure_rows(self, rows: Sequence[tuple[int, float, float, float, float]], *, geodesic: bool = True):
+    def measure_rows(self, rows: Sequence[PairRow], *, geodesic: bool = True) -> list[Record]:
         """Measure ``[frame, u1, v1, u2, v2]`` rows, results in row order (``MeasureTools.measure_rows``)."""
         return self.measures.measure_rows(rows, geodesic=geodesic)
 
@@ -203,7 +194,9 @@ class ArRun(RunContext):
         """A label's Gaussian ids, refused for another model (``LabelTools.label_ids``)."""
         return self.label_tools.label_ids(record)
 
-    def render_label(self, ids: np.ndarray, frames: np.ndarray | None = None, *, refine: bool | None = None):
+    def render_label(
+        self, ids: np.ndarray, frames: np.ndarray | None = None, *, refine: bool | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """``(frames [F], masks [F, h, w] bool)`` of a label (``LabelTools.render_label``)."""
         return self.label_tools.render_label(ids, frames, refine=refine)
 
@@ -215,7 +208,9 @@ class ArRun(RunContext):
         """Masks from :meth:`label_coverage` (``LabelTools.label_masks``)."""
         return self.label_tools.label_masks(indices, coverage, refine=refine)
 
-    def annotate_mask(self, seed_frame: int, seed_mask: np.ndarray, clicks: Sequence[Any] = ()) -> dict[int, Any]:
+    def annotate_mask(
+        self, seed_frame: int, seed_mask: np.ndarray, clicks: Sequence[Any] = ()
+    ) -> dict[int, np.ndarray]:
         """``arthrosplat.evaluate``'s ``AnnotateFn`` / ``CorrectFn`` (``LabelTools.annotate_mask``)."""
         return self.label_tools.annotate_mask(seed_frame, seed_mask, clicks)
 
