@@ -183,7 +183,7 @@ class LabelTools:
         Trimaps go to ``RUN/ar/prompts/NAME/``, named by their content (a killed edit leaves the
         stored label's own trimaps untouched); the label keeps every prompt, so each edit re-solves
         the whole label (``replace`` starts afresh). ``save=False`` returns the record without
-        writing ``labels.json``: :meth:`export_label` commits it together with its masks.
+        writing ``labels.json``: ``LabelExport.export_label`` commits it together with its masks.
         """
         run = self.context
         check_name(name)
@@ -291,7 +291,7 @@ class LabelTools:
         **extra: Any,
     ) -> dict[str, Any]:
         """Store (or replace) label ``name`` = Gaussians ``ids`` in ``labels.json`` (``extra``: the
-        3D segmentation's stored prompts); ``save=False`` only makes the record (see :meth:`export_label`).
+        3D segmentation's stored prompts); ``save=False`` only makes the record (see ``LabelExport.export_label``).
 
         Each version of a label has a ``revision`` one above the one it replaces: the newer of the
         label in ``labels.json`` and the one committed with its masks wins (``records.recover``).
