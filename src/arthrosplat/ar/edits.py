@@ -3,7 +3,7 @@
 An edit is one record of one list changing from ``before`` to ``after`` (``None`` for "not
 there": ``before=None`` is an addition, ``after=None`` a deletion); its undo is the same edit
 backwards. Edits are applied to the list as it is on disk at the time, under the AR lock
-(``arthrosplat.ar.records.update_list``), so what other commands appended meanwhile stays; a
+(``arthrosplat.ar.store.RecordStore.update``), so what other commands appended meanwhile stays; a
 record that changed on disk since it was read is refused rather than overwritten.
 
 A label's exported mask folder (``RUN/annotations/NAME``) is derived from its record and would
@@ -20,14 +20,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from arthrosplat.ar.records import ar_lock, load_list, update_list
+from arthrosplat.ar.records import ar_lock, load_list
+from arthrosplat.ar.store import RECORD_LISTS, RecordStore, check_name
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.run import RunPaths
 
 KINDS = ("measurement", "label", "landmark")
 """The record lists the viewer edits, by the name of one record."""
-
-_FILES = {"measurement": "measurements.json", "label": "labels.json", "landmark": "landmarks.json"}
 
 
 @dataclass(frozen=True)
@@ -74,7 +73,7 @@ def apply_edit(records: list[dict[str, Any]], edit: Edit) -> list[dict[str, Any]
         if edit.before not in out:
             raise ArthrosplatError(
                 f"the {edit.kind} {record_title(edit.before)} changed or went since it was read "
-                f"(another command edited RUN/ar/{_FILES[edit.kind]}); nothing was changed"
+                f"(another command edited RUN/ar/{RECORD_LISTS[edit.kind + 's']}); nothing was changed"
             )
         position = out.index(edit.before)
         del out[position]
@@ -97,12 +96,13 @@ class RecordEditor:
 
     def __init__(self, paths: RunPaths) -> None:
         self.paths = paths
+        self.store = RecordStore(paths)
         self.history: list[Edit] = []
 
     def path(self, kind: str) -> Path:
-        if kind not in _FILES:
+        if kind not in KINDS:
             raise ValueError(f"unknown record kind {kind!r}: one of {', '.join(KINDS)}")
-        return self.paths.ar_dir / _FILES[kind]
+        return self.store.path(f"{kind}s")
 
     def records(self, kind: str) -> list[dict[str, Any]]:
         """The list ``kind`` as it is on disk now (read under the AR lock)."""
@@ -115,8 +115,6 @@ class RecordEditor:
 
     def rename(self, kind: str, record: dict[str, Any], name: str) -> Edit:
         """Give ``record`` (as read from list ``kind``) the name ``name``; returns the edit."""
-        from arthrosplat.ar.store import check_name
-
         renamed = {**record, "name": check_name(name)}
         if kind == "label":
             renamed["revision"] = int(record.get("revision", 0)) + 1
@@ -164,7 +162,7 @@ class RecordEditor:
 
     def _write(self, edit: Edit) -> Edit:
         with ar_lock(self.paths):
-            update_list(self.paths, self.path(edit.kind), f"{edit.kind}s", lambda saved: apply_edit(saved, edit))
+            self.store.update(f"{edit.kind}s", lambda saved: apply_edit(saved, edit))
             if edit.kind == "label" and edit.before is not None:
                 before_name = edit.before.get("name")
                 if edit.after is None or edit.after.get("name") != before_name:
@@ -172,8 +170,6 @@ class RecordEditor:
         return edit
 
     def _mask_folder(self, name: str) -> Path | None:
-        from arthrosplat.ar.store import check_name
-
         try:
             folder = self.paths.annotations_dir / check_name(name)
         except ArthrosplatError:

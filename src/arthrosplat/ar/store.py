@@ -170,11 +170,16 @@ class RecordStore:
                 return load_list(self.path(kind), kind)
         return load_list(self.path(kind), kind)
 
+    def update(self, kind: str, change: Callable[[list[dict[str, Any]]], list[dict[str, Any]]]) -> list[dict[str, Any]]:
+        """Read-modify-write list ``kind`` under the AR lock: ``change`` gets the list as it is on disk
+        now and returns the new one, which is written (atomically) and returned."""
+        return update_list(self.paths, self.path(kind), kind, change)
+
     def append(self, kind: str, records: Sequence[MeasurementRecord]) -> list[dict[str, Any]]:
         """Append ``records`` to list ``kind``; returns them as stored (plain JSON values, so they compare
         equal to what is read back)."""
         new = jsonable([record.to_json() for record in records], nonfinite_as_null=True)
-        update_list(self.paths, self.path(kind), kind, lambda saved: saved + new)
+        self.update(kind, lambda saved: saved + new)
         return new
 
     def put(
@@ -199,7 +204,7 @@ class RecordStore:
 
         if not save:
             return change(self.read(kind))[-1]
-        return update_list(self.paths, self.path(kind), kind, change)[-1]
+        return self.update(kind, change)[-1]
 
     def write_calibration(self, record: CalibrationRecord) -> dict[str, Any]:
         """Replace ``RUN/ar/calibration.json`` by ``record``; returns its JSON."""
