@@ -135,3 +135,9 @@ def test_misuse_and_bad_names_are_refused(store):
     for bad in ("", ".hidden", "a/b", "a b"):
         with pytest.raises(ArthrosplatError):
             check_name(bad)
+
+
+def test_update_changes_the_list_as_it_is_on_disk(store):
+    store.append("measurements", [MeasurementRecord({"frame": 1}, STAMP)])
+    changed = store.update("measurements", lambda saved: [{**r, "name": "first"} for r in saved])
+    assert store.read("measurements") == changed and changed[0]["name"] == "first"
