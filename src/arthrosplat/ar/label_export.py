@@ -21,7 +21,8 @@ from arthrosplat.ar.records import ar_lock
 from arthrosplat.ar.store import check_name
 from arthrosplat.io import jsonable, write_image, write_json
 
-log = logging.getLogger(__name__)
+# The messages of the AR tools keep the logger name they have always had (log filters, output identity).
+log = logging.getLogger("arthrosplat.ar.session")
 
 
 class LabelExport:

@@ -32,7 +32,8 @@ from arthrosplat.errors import ArthrosplatError
 from arthrosplat.io import read_json
 from arthrosplat.run import lineage_problem
 
-log = logging.getLogger(__name__)
+# The messages of the AR tools keep the logger name they have always had (log filters, output identity).
+log = logging.getLogger("arthrosplat.ar.session")
 
 CALIBRATION_MAX_RELATIVE_SIGMA = 1.0
 """``calibrate`` refuses a scale whose relative 1σ (from its two picks) is above this: its 1σ interval
