@@ -147,7 +147,8 @@ def heldout_scores(conf) -> Callable[[Any, Any, Any], tuple[float | None, float 
     """Mean held-out PSNR and SSIM (``splat.train.evaluate_views``, as the trainer's summary reports
     them) of the model being trained with ``conf`` (``TrainConfig``), ``None`` for a scene without
     held-out views; for :class:`TrainingCurve`."""
-    from arthrosplat.splat.train import evaluate_views, flat_log_scale
+    from arthrosplat.splat.initialisation import flat_log_scale
+    from arthrosplat.splat.results import evaluate_views
 
     def evaluate(params, scene, photometric) -> tuple[float | None, float | None]:
         frames = evaluate_views(params, scene.held_keyframes + scene.held_frames, conf, flat_log_scale(scene, conf),

@@ -139,8 +139,12 @@ def compare(source: Path, run: Path, iterations: int, work: Path) -> dict:
 
     from arthrosplat.evaluate.pipeline import load_ground_truth
     from arthrosplat.run import RunPaths
+    from arthrosplat.splat.config import TrainConfig
+    from arthrosplat.splat.initialisation import flat_log_scale
     from arthrosplat.splat.photometric import model_for_scene
-    from arthrosplat.splat.train import TrainConfig, evaluate_views, flat_log_scale, load_scene, train
+    from arthrosplat.splat.results import evaluate_views
+    from arthrosplat.splat.scene import load_scene
+    from arthrosplat.splat.train import train
 
     device = torch.device("cpu")
     base = TrainConfig(iterations=iterations, device="cpu", backend="cpu")

@@ -175,8 +175,11 @@ def ablation(run: Path, source: Path, iterations: int | None) -> dict:
 
     from arthrosplat.evaluate.pipeline import load_ground_truth
     from arthrosplat.run import RunPaths
-    from arthrosplat.splat.cli import losses_without
-    from arthrosplat.splat.train import TrainConfig, evaluate_views, flat_log_scale, load_scene, train
+    from arthrosplat.splat.config import TrainConfig, losses_without
+    from arthrosplat.splat.initialisation import flat_log_scale
+    from arthrosplat.splat.results import evaluate_views
+    from arthrosplat.splat.scene import load_scene
+    from arthrosplat.splat.train import train
 
     base = TrainConfig() if iterations is None else TrainConfig(iterations=iterations)
     device = torch.device("cpu")

@@ -52,7 +52,7 @@ def variant_config(spec: str):
 def train_one(args: argparse.Namespace) -> None:
     """Child process: retrain the splat stage of ``--one`` with ``--spec``; prints one RESULT line."""
     from arthrosplat.run import RunPaths
-    from arthrosplat.splat.train import main
+    from arthrosplat.splat.stage import main
 
     conf = variant_config(args.spec)
     curve = TrainingCurve(conf.iterations, heldout_scores(conf), args.curve_points)

@@ -96,8 +96,9 @@ def full_resolution_step(width: int, height: int, gaussians: int, repeats: int =
     from arthrosplat.splat import geometry_loss as geometry_module
     from arthrosplat.splat import photometric as photometric_module
     from arthrosplat.splat import ssim as ssim_module
+    from arthrosplat.splat.config import LossWeights
     from arthrosplat.splat.geometry_loss import geometric_terms
-    from arthrosplat.splat.losses import LossWeights, photometric_loss
+    from arthrosplat.splat.losses import photometric_loss
     from arthrosplat.splat.photometric import PhotometricModel
     from arthrosplat.splat.rasterizer import rasterization
 
@@ -164,8 +165,8 @@ def geometry_step(width: int, height: int, repeats: int = 41) -> dict[str, float
     ``losses.py``'s PyTorch compositions (the trainer's path before issue 27), alternating."""
     import torch
 
+    from arthrosplat.splat.config import LossWeights
     from arthrosplat.splat.geometry_loss import geometric_terms
-    from arthrosplat.splat.losses import LossWeights
 
     g = torch.Generator().manual_seed(0)
     f = 0.8 * width
@@ -231,15 +232,12 @@ def main() -> int:
 
     from arthrosplat.phantom import PhantomConfig, generate_or_reuse
     from arthrosplat.run import RunPaths
+    from arthrosplat.splat.config import TrainConfig, device_for
+    from arthrosplat.splat.initialisation import flat_log_scale
     from arthrosplat.splat.photometric import model_for_scene
-    from arthrosplat.splat.train import (
-        TrainConfig,
-        device_for,
-        evaluate_views,
-        flat_log_scale,
-        load_scene,
-        train,
-    )
+    from arthrosplat.splat.results import evaluate_views
+    from arthrosplat.splat.scene import load_scene
+    from arthrosplat.splat.train import train
 
     # benchmarks/photometric.py's ingest → slam → depth (each stage skips itself when finished).
     from photometric import prepare

@@ -30,8 +30,10 @@ def main() -> int:
     parser.add_argument("--progress", type=float, default=0.3, help="training progress of the loss weights")
     args = parser.parse_args()
 
+    from arthrosplat.splat.config import TrainConfig
     from arthrosplat.splat.photometric import PhotometricModel
-    from arthrosplat.splat.train import TrainConfig, View, render_mode_for, render_view, training_loss
+    from arthrosplat.splat.render import render_mode_for, render_view, training_loss
+    from arthrosplat.splat.scene import View
 
     width, height = (int(v) for v in args.size.lower().split("x"))
     g = torch.Generator().manual_seed(0)

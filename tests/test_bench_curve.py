@@ -12,7 +12,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from _common import TrainingCurve, heldout_scores, score_saved_renders  # noqa: E402
-from arthrosplat.splat.train import evaluate_views, flat_log_scale, train  # noqa: E402
+from arthrosplat.splat.initialisation import flat_log_scale
+from arthrosplat.splat.results import evaluate_views
+from arthrosplat.splat.train import train  # noqa: E402
 
 from helpers.train_scenes import small_config, synthetic_scene  # noqa: E402
 

@@ -9,7 +9,8 @@ import pytest
 
 from arthrosplat.camera import Camera
 from arthrosplat.errors import ArthrosplatError
-from arthrosplat.splat.dense_init import DenseInit, covered_cells, dense_points
+from arthrosplat.splat.config import DenseInit
+from arthrosplat.splat.dense_init import covered_cells, dense_points
 
 W, H, F = 64, 48, 50.0
 CAMERA = Camera(W, H, F, F, 32.0, 24.0)
@@ -137,7 +138,7 @@ def parse(argv: list[str]):
 
 
 def test_quality_presets_resolve_and_single_options_override_them():
-    from arthrosplat.splat.train import TrainConfig
+    from arthrosplat.splat.config import TrainConfig
 
     default = parse([])
     assert default == parse(["--quality", "default"]) == TrainConfig()
@@ -194,7 +195,9 @@ def test_colours_are_cell_means_averaged_over_the_keyframes_that_see_them():
 def test_dense_initialisation_trains_on_a_synthetic_scene():
     import torch
 
-    from arthrosplat.splat.train import evaluate_views, flat_log_scale, initial_parameters, train
+    from arthrosplat.splat.initialisation import flat_log_scale, initial_parameters
+    from arthrosplat.splat.results import evaluate_views
+    from arthrosplat.splat.train import train
 
     from helpers.train_scenes import small_config, synthetic_scene
 

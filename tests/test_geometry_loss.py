@@ -87,6 +87,7 @@ def test_two_pixel_wide_map_and_no_valid_depth():
 
 def test_training_loss_uses_the_fused_pass_on_cpu(monkeypatch):
     """The trainer's default CPU path runs the numba pass and gives losses.py's old composition."""
+    from arthrosplat.splat.config import TrainConfig
     from arthrosplat.splat.losses import (
         depth_l1,
         depth_to_normals,
@@ -94,7 +95,8 @@ def test_training_loss_uses_the_fused_pass_on_cpu(monkeypatch):
         normal_smoothness,
         normalize_normals,
     )
-    from arthrosplat.splat.train import TrainConfig, View, training_loss
+    from arthrosplat.splat.render import training_loss
+    from arthrosplat.splat.scene import View
 
     height, width = 16, 20
     depth, normals, K, maps = _inputs(height, width, torch.float32, seed=3)

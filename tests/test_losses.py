@@ -7,8 +7,8 @@ import pytest
 import torch
 from skimage.metrics import structural_similarity
 
+from arthrosplat.splat.config import LossWeights
 from arthrosplat.splat.losses import (
-    LossWeights,
     depth_l1,
     depth_to_normals,
     normal_cosine_loss,

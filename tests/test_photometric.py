@@ -12,11 +12,8 @@ import torch
 
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose
-from arthrosplat.splat.photometric import (
-    PhotometricConfig,
-    PhotometricModel,
-    field_stop_from_mask,
-)
+from arthrosplat.splat.config import PhotometricConfig
+from arthrosplat.splat.photometric import PhotometricModel, field_stop_from_mask
 
 from helpers.photometric_scenes import (
     FOCAL,
@@ -258,7 +255,7 @@ def trainer_scene():
     from arthrosplat.camera import Camera
     from arthrosplat.splat.gaussians import quats_from_normals
     from arthrosplat.splat.rasterizer import rasterization
-    from arthrosplat.splat.train import Scene, View
+    from arthrosplat.splat.scene import Scene, View
 
     # A wavy sheet seen obliquely: a flat sheet seen head-on cannot tell the exposure from the
     # fall-off (1/d² = cos²θ / h², so gains ∝ h^x and a profile ∝ cos^−x fit it equally well).
@@ -294,8 +291,8 @@ def trainer_scene():
 
 
 def trainer_config(**changes):
+    from arthrosplat.splat.config import TrainConfig
     from arthrosplat.splat.strategy import DensifyStrategy
-    from arthrosplat.splat.train import TrainConfig
 
     base = TrainConfig(iterations=60, init_points=600, checkpoint_every=0, eval_frames=0, sh_degree=0,
                        device="cpu", backend="cpu",
@@ -312,9 +309,12 @@ def lit_scene():
 def test_trainer_without_the_model_is_the_plain_trainer(lit_scene, one_thread):
     """Model off: ``render_view`` renders the SH colours exactly as the rasterizer does, and the
     new configuration fields change nothing — same parameters and losses, bit for bit."""
+    from arthrosplat.splat.config import TrainConfig
     from arthrosplat.splat.gaussians import activated
+    from arthrosplat.splat.initialisation import flat_log_scale, initial_parameters
     from arthrosplat.splat.rasterizer import rasterization
-    from arthrosplat.splat.train import TrainConfig, flat_log_scale, initial_parameters, render_view, train
+    from arthrosplat.splat.render import render_view
+    from arthrosplat.splat.train import train
 
     conf = trainer_config()
     params = initial_parameters(lit_scene, conf)
@@ -336,8 +336,11 @@ def test_trainer_with_the_model_beats_plain_on_a_held_out_exposure(lit_scene, on
     """The held-out frame's exposure differs from the training frames'; the model interpolates it.
     (The gains themselves are not checked here: on a nearly planar sheet the exposure trades
     against the fall-off, see docs/photometric.md; the model-level fit above checks recovery.)"""
+    from arthrosplat.splat.checkpoints import load_checkpoint
+    from arthrosplat.splat.initialisation import flat_log_scale
     from arthrosplat.splat.photometric import model_for_scene
-    from arthrosplat.splat.train import evaluate_views, flat_log_scale, load_checkpoint, train
+    from arthrosplat.splat.results import evaluate_views
+    from arthrosplat.splat.train import train
 
     conf = trainer_config(photometric=True, iterations=150)
     model = model_for_scene(lit_scene, conf.photometric_config)

@@ -10,7 +10,8 @@ import torch
 from torch.func import functional_call
 
 from arthrosplat.splat import photometric as photometric_module
-from arthrosplat.splat.photometric import PhotometricConfig, PhotometricModel
+from arthrosplat.splat.config import PhotometricConfig
+from arthrosplat.splat.photometric import PhotometricModel
 
 
 def _setup(per_channel: bool, colour_bias: bool, n: int = 40, cams: int = 2):

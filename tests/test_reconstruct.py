@@ -20,8 +20,8 @@ def _configs(phantom_dir):
     from arthrosplat.depth.config import DepthConfig
     from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.slam.config import SlamConfig
+    from arthrosplat.splat.config import TrainConfig
     from arthrosplat.splat.strategy import DensifyStrategy
-    from arthrosplat.splat.train import TrainConfig
 
     train = TrainConfig(iterations=ITERATIONS, init_points=2000, eval_frames=6, checkpoint_every=40,
                         densify=DensifyStrategy(refine_start_iter=20, refine_every=20, max_gaussians=4000))
@@ -43,8 +43,10 @@ def finished_run(tmp_path_factory):
 
 @pytest.mark.slow
 def test_reconstruct_writes_every_artefact_and_beats_the_untrained_model(finished_run):
+    from arthrosplat.splat.initialisation import flat_log_scale, initial_parameters
     from arthrosplat.splat.ply import read_gaussian_ply
-    from arthrosplat.splat.train import evaluate_views, flat_log_scale, initial_parameters, load_scene
+    from arthrosplat.splat.results import evaluate_views
+    from arthrosplat.splat.scene import load_scene
 
     root, paths, summary = finished_run
     on_disk = json.loads(paths.summary.read_text())

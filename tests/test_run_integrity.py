@@ -461,7 +461,7 @@ def test_stage_configs_are_frozen_validate_themselves_and_share_the_seed_check()
     from arthrosplat.depth.config import DepthConfig
     from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.run import check_config
-    from arthrosplat.splat.train import TrainConfig
+    from arthrosplat.splat.config import TrainConfig
 
     for conf in (IngestConfig(input="v.mp4", camera="c.json"), DepthConfig(), TrainConfig()):
         assert dataclasses.fields(conf) and type(conf).__dataclass_params__.frozen, type(conf).__name__
@@ -490,7 +490,7 @@ def test_command_line_defaults_are_the_dataclass_defaults():
     from arthrosplat.slam.cli import slam_config_from_args
     from arthrosplat.slam.config import SlamConfig
     from arthrosplat.splat.cli import train_config_from_args
-    from arthrosplat.splat.train import TrainConfig
+    from arthrosplat.splat.config import TrainConfig
 
     args = build_parser().parse_args(["reconstruct", "v.mp4", "--camera", "c.json", "--out", "R"])
     assert ingest_config_from_args(args) == IngestConfig(input="v.mp4", camera="c.json")
@@ -755,8 +755,8 @@ def test_every_size_option_is_bounded_by_the_machine(monkeypatch):
     up front when they cannot fit in memory (the kernel's OOM killer ended them without a word)."""
     import arthrosplat.resources
     from arthrosplat.phantom import PhantomConfig
+    from arthrosplat.splat.config import TrainConfig
     from arthrosplat.splat.strategy import DensifyStrategy
-    from arthrosplat.splat.train import TrainConfig
 
     with pytest.raises(ArthrosplatError, match="width must be an even number of pixels within 32..16384"):
         PhantomConfig(width=100000).validate()

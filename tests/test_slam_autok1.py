@@ -167,8 +167,8 @@ def auto_k1_run(tmp_path_factory):
     from arthrosplat.pipeline import reconstruct
     from arthrosplat.run import RunPaths
     from arthrosplat.slam.config import SlamConfig
+    from arthrosplat.splat.config import TrainConfig
     from arthrosplat.splat.strategy import DensifyStrategy
-    from arthrosplat.splat.train import TrainConfig
 
     root = tmp_path_factory.mktemp("auto-k1")
     generate(root / "phantom", PhantomConfig(frames=40, width=288, height=240, distortion=(-0.15, 0.0, 0.0, 0.0)))

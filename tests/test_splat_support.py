@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from arthrosplat.splat.render import render_view
+from arthrosplat.splat.scene import View
 from arthrosplat.splat.support import SupportView, prune_trained, support
-from arthrosplat.splat.train import View, render_view
 
 SIZE = 48
 FOCAL = 40.0

@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from arthrosplat.geometry import invert_pose, look_at
-from arthrosplat.splat.budget import BudgetStrategy, SceneSchedule, image_detail, relocation_opacity_scale
+from arthrosplat.splat.budget import BudgetStrategy, image_detail, relocation_opacity_scale
+from arthrosplat.splat.config import SceneSchedule
 from arthrosplat.splat.visibility import DepthView, floaters
 
 from helpers.densify import densify_model, densify_step
@@ -190,7 +191,9 @@ def scene():
 
 @pytest.mark.slow
 def test_training_with_the_budget_ends_at_the_budget_and_learns(scene):
-    from arthrosplat.splat.train import evaluate_views, flat_log_scale, initial_parameters, train
+    from arthrosplat.splat.initialisation import flat_log_scale, initial_parameters
+    from arthrosplat.splat.results import evaluate_views
+    from arthrosplat.splat.train import train
 
     conf = replace(small_config(), strategy="budget", prune_floaters=True,
                    budget=BudgetStrategy(budget=900, refine_start_iter=10, refine_every=10))

@@ -11,21 +11,13 @@ import torch
 
 from arthrosplat.camera import Camera
 from arthrosplat.errors import ArthrosplatError
+from arthrosplat.splat.checkpoints import load_checkpoint
+from arthrosplat.splat.config import TrainConfig
 from arthrosplat.splat.gaussians import points_from_depth
-from arthrosplat.splat.train import (
-    Scene,
-    TrainConfig,
-    camera_for_step,
-    evaluate_views,
-    flat_log_scale,
-    initial_parameters,
-    load_checkpoint,
-    means_learning_rate,
-    resize_view,
-    resolution_factor,
-    split_keyframes,
-    train,
-)
+from arthrosplat.splat.initialisation import flat_log_scale, initial_parameters
+from arthrosplat.splat.results import evaluate_views
+from arthrosplat.splat.scene import Scene, resize_view, split_keyframes
+from arthrosplat.splat.train import camera_for_step, means_learning_rate, resolution_factor, train
 
 from helpers.train_scenes import H, W, small_config, synthetic_scene
 
@@ -102,7 +94,7 @@ def test_corrupt_checkpoint_is_a_clear_error(scene, tmp_path):
 def test_plane_depth_training_option(scene):
     """``depth_render="plane"`` renders ``PD`` for the depth losses and trains; it needs surfels."""
     from arthrosplat.errors import ArthrosplatError
-    from arthrosplat.splat.train import render_mode_for
+    from arthrosplat.splat.render import render_mode_for
 
     weights = small_config().losses.at(0.5)
     assert render_mode_for(weights) == "RGB+ED+N"

@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from arthrosplat.splat.config import TrainConfig
+from arthrosplat.splat.initialisation import make_optimizers
 from arthrosplat.splat.ssim import _filter, gaussian_window, ssim_map
-from arthrosplat.splat.train import TrainConfig, make_optimizers
 
 
 def _ssim_map_single_pass(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from arthrosplat.splat.photometric import PhotometricConfig, PhotometricModel
+from arthrosplat.splat.config import PhotometricConfig
+from arthrosplat.splat.photometric import PhotometricModel
 
 from helpers.photometric_scenes import HEIGHT, WIDTH, synthetic_observations
 

@@ -18,8 +18,8 @@ def test_instrument_leaves_no_gaussians_and_blurred_frames_are_no_keyframes(tmp_
     from arthrosplat.phantom import PhantomConfig, generate
     from arthrosplat.pipeline import reconstruct
     from arthrosplat.slam.config import SlamConfig
+    from arthrosplat.splat.config import TrainConfig
     from arthrosplat.splat.strategy import DensifyStrategy
-    from arthrosplat.splat.train import TrainConfig
 
     phantom = tmp_path / "phantom"
     # 80 frames: on 40-frame phantoms with the instrument (160×128, seeds 0–3, 10 and 25 fps) the

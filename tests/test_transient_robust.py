@@ -77,7 +77,9 @@ def test_pixels_outside_the_weight_do_not_set_the_threshold() -> None:
 
 
 def test_training_loss_leaves_the_outliers_and_the_kept_out_pixels_out() -> None:
-    from arthrosplat.splat.train import TrainConfig, View, training_loss
+    from arthrosplat.splat.config import TrainConfig
+    from arthrosplat.splat.render import training_loss
+    from arthrosplat.splat.scene import View
 
     rng = np.random.default_rng(3)
     H, W = 48, 64
@@ -125,7 +127,8 @@ def test_swept_volume_share_counts_opaque_gaussians_inside_the_capsules() -> Non
 def test_resume_with_the_robust_mask_gives_the_identical_model(tmp_path) -> None:
     from dataclasses import replace
 
-    from arthrosplat.splat.train import load_checkpoint, train
+    from arthrosplat.splat.checkpoints import load_checkpoint
+    from arthrosplat.splat.train import train
 
     from helpers.train_scenes import small_config, synthetic_scene
 

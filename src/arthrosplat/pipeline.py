@@ -96,7 +96,7 @@ def reconstruct(
     from arthrosplat.run import STAGES, check_config, lineage, prepare_out, require_stage, run_lock
     from arthrosplat.slam.autok1 import auto_camera_entry
     from arthrosplat.slam.stage import main as slam_main
-    from arthrosplat.splat.train import main as splat_main
+    from arthrosplat.splat.stage import main as splat_main
 
     log = logging.getLogger(__name__)
     for conf in (ingest_conf, slam_conf, depth_conf, train_conf):
@@ -150,7 +150,7 @@ def reconstruct(
 def _depth_config(args: argparse.Namespace) -> Any:
     from arthrosplat.depth.cli import depth_config_from_args
     from arthrosplat.depth.config import DepthConfig
-    from arthrosplat.splat.cli import given
+    from arthrosplat.options import given
 
     # the depth network runs where training does
     return depth_config_from_args(args, device=given(args.train_device) or DepthConfig.device)
@@ -190,7 +190,7 @@ def run_demo(args: argparse.Namespace) -> int:
     from arthrosplat.phantom import PhantomConfig, generate, generate_or_reuse
     from arthrosplat.run import RunPaths
     from arthrosplat.slam.config import SlamConfig
-    from arthrosplat.splat.train import TrainConfig
+    from arthrosplat.splat.config import TrainConfig
 
     if args.frames < 2:
         raise ArthrosplatError(f"--frames must be at least 2, got {args.frames}")

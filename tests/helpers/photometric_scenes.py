@@ -8,7 +8,8 @@ import math
 import numpy as np
 import torch
 
-from arthrosplat.splat.photometric import PhotometricConfig, PhotometricModel
+from arthrosplat.splat.config import PhotometricConfig
+from arthrosplat.splat.photometric import PhotometricModel
 
 WIDTH, HEIGHT, FOCAL = 64, 48, 40.0
 

@@ -11,9 +11,10 @@ import torch
 
 from arthrosplat.camera import Camera
 from arthrosplat.geometry import invert_pose, look_at
+from arthrosplat.splat.config import TrainConfig
 from arthrosplat.splat.rasterizer import rasterization
+from arthrosplat.splat.scene import Scene, View, split_keyframes
 from arthrosplat.splat.strategy import DensifyStrategy
-from arthrosplat.splat.train import Scene, TrainConfig, View, split_keyframes
 
 W, H = 40, 32
 

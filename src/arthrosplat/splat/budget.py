@@ -34,11 +34,11 @@ All random draws come from generators seeded by ``(seed, step)``, so resuming re
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import torch
 
+from arthrosplat.splat.config import BudgetConfig
 from arthrosplat.splat.strategy import (
     GradientStatistics,
     Optimizers,
@@ -53,22 +53,9 @@ from arthrosplat.splat.strategy import (
 MAX_COPIES = 51  # MCMC's cap on the copies of one source (its binomial sum grows with N)
 
 
-@dataclass
-class BudgetStrategy(GradientStatistics):
-    """Configuration of the fixed-budget policy; see the module docstring for the rule.
-
-    ``budget``: the exact Gaussian count reached at the last refinement step (``TrainConfig``
-    resolves 0, "scale with the scene", before training; see :func:`scene_schedule`).
-    """
-
-    budget: int = 40_000
-    dead_opa: float = 0.005
-    grow_scale3d: float = 0.01
-    prune_scale3d: float = 0.1
-    refine_start_iter: int = 200
-    refine_stop_iter: int = 15_000
-    refine_every: int = 100
-    seed: int = 0
+class BudgetStrategy(GradientStatistics, BudgetConfig):
+    """The fixed-budget policy with the options of :class:`~arthrosplat.splat.config.BudgetConfig`
+    (its fields, defaults and constructor); see the module docstring for the rule."""
 
     def step_post_backward(
         self, params: Params, optimizers: Optimizers, state: dict[str, Any], step: int, info: dict[str, Any]
@@ -246,35 +233,3 @@ def image_detail(images: list[torch.Tensor], mask: torch.Tensor) -> float:
         dy = (gray[1:] - gray[:-1])[dy_in]
         energies.append(float(torch.cat([dx, dy]).pow(2).mean()))
     return float(sum(energies) / max(len(energies), 1))
-
-
-@dataclass(frozen=True)
-class SceneSchedule:
-    """A step count and a Gaussian budget scaled to the scene (``TrainConfig.schedule == "scene"``).
-
-    ``steps = steps_per_view × views × detail_factor`` and ``budget = gaussians_per_kpx ×
-    fov kilo-pixels × views^(1/2) × detail_factor``, each clipped to its range, where
-    ``detail_factor = clip(√(detail / reference_detail), 1, max_detail_factor)``. The budget grows
-    with the square root of the views because consecutive keyframes overlap: the surface seen
-    grows slower than their number. Constants measured in ``docs/training.md`` ("Budget").
-    """
-
-    steps_per_view: float = 25.0
-    min_steps: int = 600
-    max_steps: int = 4000
-    gaussians_per_kpx: float = 70.0
-    min_budget: int = 5_000
-    max_budget: int = 100_000
-    reference_detail: float = 1.4e-3
-    max_detail_factor: float = 2.5
-
-    def detail_factor(self, detail: float) -> float:
-        return float(min(max(math.sqrt(max(detail, 0.0) / self.reference_detail), 1.0), self.max_detail_factor))
-
-    def steps(self, views: int, detail: float) -> int:
-        raw = self.steps_per_view * views * self.detail_factor(detail)
-        return int(min(max(round(raw), self.min_steps), self.max_steps))
-
-    def budget(self, views: int, fov_pixels: int, detail: float) -> int:
-        raw = self.gaussians_per_kpx * fov_pixels / 1000.0 * math.sqrt(max(views, 1)) * self.detail_factor(detail)
-        return int(min(max(round(raw), self.min_budget), self.max_budget))

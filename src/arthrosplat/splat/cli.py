@@ -1,42 +1,28 @@
 """``arthrosplat splat RUN``: train the 3D Gaussians of a run alone, and the training options
-that ``reconstruct`` shares (:func:`add_train_arguments`, :func:`train_config_from_args`).
+that ``reconstruct`` and ``batch`` share (:func:`add_train_arguments`, :func:`train_config_from_args`).
 
-Only argparse is imported here; the trainer loads in :func:`run`.
+Every option but ``--quality`` and ``--losses`` is the flag declared on its field in
+``splat/config.py`` (torch-free, so ``arthrosplat --help`` stays instant); the trainer loads in :func:`run`.
 """
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from typing import Any
 
-
-class TrainDefault:
-    """An option left at :class:`~arthrosplat.splat.train.TrainConfig`'s default ``field`` (dotted).
-
-    Shown by ``--help`` as that default, which is looked up only then: ``splat/train.py`` imports
-    torch, which building the parser for ``arthrosplat --help`` must not.
-    """
-
-    def __init__(self, field: str) -> None:
-        self.field = field
-
-    def __str__(self) -> str:
-        from arthrosplat.splat.train import TrainConfig
-
-        value: Any = TrainConfig()
-        for part in self.field.split("."):
-            value = getattr(value, part)
-        return str(value)
-
-
-def given(value: Any) -> Any:
-    """An option's value as the user gave it, or ``None`` when it was left at its default."""
-    return None if isinstance(value, TrainDefault) else value
+from arthrosplat.options import add_config_arguments, config_from_args
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the training options (``--iterations``, ``--init``, ``--flat/--no-flat`` …) to ``parser``."""
-    D = TrainDefault
+    """Add the training options (``--iterations``, ``--init``, ``--flat/--no-flat`` …) to ``parser``.
+
+    Their defaults are lazy (:class:`arthrosplat.options.Default`): ``--help`` shows
+    ``TrainConfig()``'s, and a value left alone keeps the ``--quality`` preset's.
+    """
+    from arthrosplat.splat.config import BudgetConfig, DensifyConfig, LossWeights, TrainConfig
+
+    base = TrainConfig()
     group = parser.add_argument_group("training (splat stage)")
     group.add_argument(
         "--quality",
@@ -45,52 +31,12 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         help="preset of steps and Gaussian counts (splat/presets.py; time and PSNR of each in "
         "docs/training.md); the options below override it; gpu = gsplat on CUDA, 30 000 steps (default: default)",
     )
-    group.add_argument(
-        "--iterations",
-        type=int,
-        default=D("iterations"),
-        metavar="N",
-        help="optimisation steps, one keyframe each (default: %(default)s)",
-    )
-    group.add_argument(
-        "--init",
-        choices=("depth", "dense", "sparse"),
-        default=D("init"),
-        help="initial Gaussians: depth = back-projected pseudo-depth maps (converges faster), "
-        "dense = one per 2x2 pixels of surface, deduplicated across keyframes (splat/dense_init.py), "
-        "sparse = the SLAM map points (the paper) (default: %(default)s)",
-    )
-    group.add_argument(
-        "--init-points",
-        type=int,
-        default=D("init_points"),
-        metavar="N",
-        help="at most this many Gaussians from the depth or the dense initialisation (default: %(default)s; "
-        "dense: dense_init.max_points of the preset)",
-    )
-    group.add_argument(
-        "--max-gaussians",
-        type=int,
-        default=D("densify.max_gaussians"),
-        metavar="N",
-        help="densification stops growing at this many Gaussians (default: %(default)s)",
-    )
-    _add_strategy_arguments(group)
-    group.add_argument(
-        "--sh-degree",
-        type=int,
-        default=D("sh_degree"),
-        choices=(0, 1, 2, 3),
-        help="highest spherical-harmonic degree of the colours (default: %(default)s)",
-    )
-    group.add_argument(
-        "--flat",
-        dest="flat",
-        action="store_true",
-        default=D("flat"),
-        help="flat Gaussians (surfels; normal = rotation z axis) (default: %(default)s)",
-    )
-    group.add_argument("--no-flat", dest="flat", action="store_false", help="full 3D Gaussians instead of surfels")
+    add_config_arguments(group, TrainConfig, names=("iterations", "init", "init_points"), defaults=base, lazy=True)
+    add_config_arguments(group, DensifyConfig, names=("max_gaussians",), defaults=base.densify, lazy=True)
+    add_config_arguments(group, TrainConfig, names=("strategy",), defaults=base, lazy=True)
+    add_config_arguments(group, BudgetConfig, names=("budget",), defaults=base.budget, lazy=True)
+    shape_names = ("schedule", "prune_floaters", "prune_unsupported", "sh_degree", "flat")
+    add_config_arguments(group, TrainConfig, names=shape_names, defaults=base, lazy=True)
     group.add_argument(
         "--losses",
         default=None,
@@ -99,170 +45,49 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         "consistency, normal, smoothness, opacity; 'none' for photometric only "
         "(default: all, weights in docs/training.md; the opacity term's default weight is 0)",
     )
-    group.add_argument(
-        "--opacity-weight",
-        type=float,
-        default=D("losses.opacity"),
-        metavar="W",
-        help="weight of the opacity regulariser exp(-(o-0.5)^2/0.05) (default: %(default)s, measured "
-        "better than the paper's 0.01)",
-    )
-    group.add_argument(
-        "--robust-percentile",
-        type=float,
-        default=D("losses.robust_percentile"),
-        metavar="P",
-        help="robust mask against transient content (instruments, debris): pixels whose residual "
-        "exceeds a running P-th percentile (0..1, e.g. 0.9) get no weight after a warm-up "
-        "(default: %(default)s = off, see docs/training.md for why)",
-    )
-    group.add_argument(
-        "--checkpoint-every",
-        type=int,
-        default=D("checkpoint_every"),
-        metavar="N",
-        help="steps between training checkpoints in RUN/splat/checkpoints (default: %(default)s)",
-    )
-    group.add_argument(
-        "--train-seed", type=int, default=D("seed"), metavar="S", help="training seed (default: %(default)s)"
-    )
-    group.add_argument(
-        "--device",
-        dest="train_device",
-        choices=("auto", "cpu", "cuda"),
-        default=D("device"),
-        help="where to train: auto = CUDA (with gsplat) when present, else CPU (default: %(default)s)",
-    )
-    group.add_argument(
-        "--photometric",
-        dest="photometric",
-        action="store_true",
-        default=D("photometric"),
-        help="model the scope's light (fall-off, cosine, angular profile), vignetting and per-frame "
-        "exposure; splat.ply then holds evenly lit albedo and RUN/photometric.json the camera's "
-        "look (docs/photometric.md) (default: %(default)s)",
-    )
-    group.add_argument(
-        "--no-photometric",
-        dest="photometric",
-        action="store_false",
-        help="plain 3DGS colours: no light, vignetting or exposure model",
-    )
-
-
-def _add_strategy_arguments(group: argparse._ArgumentGroup) -> None:
-    """The options of who changes the set of Gaussians and how many steps and Gaussians there are."""
-    D = TrainDefault
-    group.add_argument(
-        "--strategy",
-        choices=("default", "budget"),
-        default=D("strategy"),
-        help="who changes the set of Gaussians: default = 3DGS clone/split/prune up to --max-gaussians, "
-        "budget = exactly --budget Gaussians, grown where the gradient is, dead ones relocated "
-        "(3DGS-MCMC / Taming 3DGS; docs/training.md, 'Budget') (default: %(default)s)",
-    )
-    group.add_argument(
-        "--budget",
-        type=int,
-        default=D("budget.budget"),
-        metavar="N",
-        help="Gaussian count the budget strategy reaches exactly (default: %(default)s)",
-    )
-    group.add_argument(
-        "--schedule",
-        choices=("fixed", "scene"),
-        default=D("schedule"),
-        help="fixed = --iterations and --max-gaussians/--budget as given; scene = both scaled with the "
-        "training keyframes, FOV pixels and image detail (default: %(default)s)",
-    )
-    group.add_argument(
-        "--prune-floaters",
-        dest="prune_floaters",
-        action="store_true",
-        default=D("prune_floaters"),
-        help="remove (or, with --strategy budget, relocate) Gaussians that other keyframes' pseudo depth "
-        "sees through (default: %(default)s)",
-    )
-    group.add_argument(
-        "--no-prune-floaters", dest="prune_floaters", action="store_false", help="keep floaters (see above)"
-    )
-    group.add_argument(
-        "--no-prune-unsupported",
-        dest="prune_unsupported",
-        action="store_false",
-        default=D("prune_unsupported"),
-        help="keep the Gaussians that no training keyframe's rendered and pseudo depth supports when "
-        "training ends (default: they are removed; docs/training.md)",
-    )
-
-
-LOSS_TERMS = ("depth", "consistency", "normal", "smoothness", "opacity")
-
-
-def losses_without(keep: set[str]) -> dict[str, float]:
-    """The ``LossWeights`` overrides that switch off every term not in ``keep``."""
-    off: dict[str, float] = {}
-    if "depth" not in keep:
-        off.update(depth_start=0.0, depth_end=0.0)
-    if "consistency" not in keep:
-        off.update(consistency_start=0.0, consistency_ramp=0.0)
-    if "normal" not in keep:
-        off.update(normal_start=0.0, normal_end=0.0)
-    if "smoothness" not in keep:
-        off.update(smoothness=0.0)
-    if "opacity" not in keep:
-        off.update(opacity=0.0)
-    return off
+    add_config_arguments(group, LossWeights, names=("opacity", "robust_percentile"), defaults=base.losses, lazy=True)
+    run_names = ("checkpoint_every", "seed", "device", "photometric")
+    add_config_arguments(group, TrainConfig, names=run_names, defaults=base, lazy=True)
 
 
 def train_config_from_args(args: argparse.Namespace) -> Any:
-    """A :class:`arthrosplat.splat.train.TrainConfig` from :func:`add_train_arguments`'s options."""
-    from dataclasses import replace
-
-    from arthrosplat.errors import ArthrosplatError
+    """A :class:`arthrosplat.splat.config.TrainConfig` from :func:`add_train_arguments`'s options:
+    the ``--quality`` preset, with every option the user gave (``--init-points`` bounds the dense
+    initialisation too), validated with the machine's memory and device."""
+    from arthrosplat.options import given
+    from arthrosplat.splat.config import BudgetConfig, DensifyConfig, LossWeights, TrainConfig
     from arthrosplat.splat.presets import preset_config
 
     conf = preset_config(getattr(args, "quality", None) or "default")
-    changes: dict[str, Any] = {}
-    for option, name in (
-        ("iterations", "iterations"),
-        ("init", "init"),
-        ("init_points", "init_points"),
-        ("sh_degree", "sh_degree"),
-        ("flat", "flat"),
-        ("checkpoint_every", "checkpoint_every"),
-        ("train_seed", "seed"),
-        ("train_device", "device"),
-        ("photometric", "photometric"),
-        ("strategy", "strategy"),
-        ("schedule", "schedule"),
-        ("prune_floaters", "prune_floaters"),
-        ("prune_unsupported", "prune_unsupported"),
-    ):
-        value = given(getattr(args, option, None))
-        if value is not None:
-            changes[name] = value
-    if args.losses is not None:
-        keep = set() if args.losses.strip() == "none" else {t.strip() for t in args.losses.split(",") if t.strip()}
-        unknown = keep - set(LOSS_TERMS)
-        if unknown:
-            raise ArthrosplatError(
-                f"--losses: unknown term(s) {', '.join(sorted(unknown))}; choose from {', '.join(LOSS_TERMS)} or 'none'"
-            )
-        changes["losses"] = replace(conf.losses, **losses_without(keep))
-    if given(getattr(args, "opacity_weight", None)) is not None:
-        changes["losses"] = replace(changes.get("losses", conf.losses), opacity=args.opacity_weight)
-    if given(getattr(args, "robust_percentile", None)) is not None:
-        changes["losses"] = replace(changes.get("losses", conf.losses), robust_percentile=args.robust_percentile)
+    losses = conf.losses if args.losses is None else replace(conf.losses, **losses_kept(args.losses))
+    dense_init = conf.dense_init
     if given(getattr(args, "init_points", None)) is not None:
-        changes["dense_init"] = replace(conf.dense_init, max_points=args.init_points)
-    if given(args.max_gaussians) is not None:
-        changes["densify"] = replace(conf.densify, max_gaussians=args.max_gaussians)
-    if given(getattr(args, "budget", None)) is not None:
-        changes["budget"] = replace(conf.budget, budget=args.budget)
-    conf = replace(conf, **changes)  # the strategy's seed follows ``seed`` (TrainConfig.__post_init__)
+        dense_init = replace(conf.dense_init, max_points=args.init_points)
+    conf = config_from_args(
+        TrainConfig,
+        args,
+        base=conf,
+        losses=config_from_args(LossWeights, args, base=losses),
+        densify=config_from_args(DensifyConfig, args, base=conf.densify),
+        budget=config_from_args(BudgetConfig, args, base=conf.budget),
+        dense_init=dense_init,
+    )  # the strategy's seed follows ``seed`` (TrainConfig.__post_init__)
     conf.validate()
     return conf
+
+
+def losses_kept(terms: str) -> dict[str, float]:
+    """The :class:`~arthrosplat.splat.config.LossWeights` overrides of ``--losses TERMS``."""
+    from arthrosplat.errors import ArthrosplatError
+    from arthrosplat.splat.config import LOSS_TERMS, losses_without
+
+    keep = set() if terms.strip() == "none" else {t.strip() for t in terms.split(",") if t.strip()}
+    unknown = keep - set(LOSS_TERMS)
+    if unknown:
+        raise ArthrosplatError(
+            f"--losses: unknown term(s) {', '.join(sorted(unknown))}; choose from {', '.join(LOSS_TERMS)} or 'none'"
+        )
+    return losses_without(keep)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -291,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
 
     from arthrosplat.errors import ArthrosplatError
     from arthrosplat.run import RunPaths
-    from arthrosplat.splat.train import main
+    from arthrosplat.splat.stage import main
 
     root = Path(args.run)
     if not root.is_dir():

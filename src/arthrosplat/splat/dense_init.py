@@ -38,6 +38,7 @@ import torch
 
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose
+from arthrosplat.splat.config import DenseInit
 
 log = logging.getLogger(__name__)
 
@@ -53,41 +54,6 @@ class KeyframeView(Protocol):
     viewmat: torch.Tensor
 
     def pseudo_depth(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]: ...
-
-
-@dataclass(frozen=True)
-class DenseInit:
-    """Options of the dense initialisation.
-
-    Attributes:
-        stride: grid step in pixels of the full-resolution keyframes (one Gaussian per
-            ``stride × stride`` pixels of newly seen surface).
-        max_points: at most this many Gaussians; the stride grows by one pixel until the count fits.
-        depth_tolerance: relative depth difference under which a projected Gaussian covers a
-            cell (same surface) — the ray test that deduplicates keyframes.
-        scale_factor: in-plane standard deviation of a Gaussian in units of its cell's footprint.
-        use_sparse: keep the SLAM map points that agree with the pseudo depth first.
-        average_colours: colour each Gaussian with the mean over the keyframes that see it
-            (:func:`seen_colours`) instead of its own keyframe's cell colour.
-    """
-
-    stride: int = 2
-    max_points: int = 60_000
-    depth_tolerance: float = 0.05
-    scale_factor: float = 1.0
-    use_sparse: bool = True
-    average_colours: bool = True
-
-    def validate(self) -> None:
-        """Raise ``ArthrosplatError`` for values that cannot work."""
-        if self.stride < 1:
-            raise ArthrosplatError(f"dense_init.stride must be ≥ 1, got {self.stride}")
-        if self.max_points < 1:
-            raise ArthrosplatError(f"dense_init.max_points must be ≥ 1, got {self.max_points}")
-        if not self.depth_tolerance > 0:
-            raise ArthrosplatError(f"dense_init.depth_tolerance must be > 0, got {self.depth_tolerance}")
-        if not self.scale_factor > 0:
-            raise ArthrosplatError(f"dense_init.scale_factor must be > 0, got {self.scale_factor}")
 
 
 @dataclass

@@ -28,8 +28,6 @@ ignored pixels have photometric weight 0 from the start (``View.keep`` in ``trai
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-
 import torch
 import torch.nn.functional as F
 
@@ -124,53 +122,6 @@ def opacity_regulariser(opacities: torch.Tensor) -> torch.Tensor:
     if opacities.numel() == 0:
         return opacities.sum()
     return torch.exp(-((opacities - 0.5) ** 2) / 0.05).mean()
-
-
-@dataclass(frozen=True)
-class LossWeights:
-    """Weights of the loss terms and their linear schedules over training progress ``p ∈ [0, 1]``.
-
-    A weight of 0 switches a term off (and skips its computation). Defaults: the authors' code
-    with two measured changes (``docs/training.md``): the depth term is 5× stronger at the start
-    and 10× at the end (0.2 → 0.1 instead of 0.04 → 0.01; measurement error 1.79 → 1.39 mm on
-    the phantom at the same RMSE), and the opacity regulariser is off (0 instead of 0.01; it
-    pushed semi-transparent discs into floaters: without it RMSE 1.34 → 1.13 mm and measurement
-    1.50 → 1.25 mm on the demo, 1.69 → 1.40 and 2.74 → 2.48 mm on ``pivot``).
-
-    ``robust_percentile``: the percentile (0..1) of the per-pixel relative residual above which a
-    pixel is an outlier for :class:`RobustMask`; 0 (the default) switches the robust mask off: at
-    0.9 it helped on the phantom with instruments but collapsed training on the clean 80-frame
-    phantom (held-out PSNR 33.8 → 22.6 dB, cause not found yet; ``docs/training.md``).
-    ``robust_warmup``: the training progress before which every pixel counts.
-    """
-
-    ssim_lambda: float = 0.2
-    depth_start: float = 0.2
-    depth_end: float = 0.1
-    consistency_start: float = 0.01
-    consistency_ramp: float = 0.1
-    normal_start: float = 0.04
-    normal_end: float = 0.01
-    smoothness: float = 0.005
-    opacity: float = 0.0
-    robust_percentile: float = 0.0
-    robust_warmup: float = 0.1
-
-    def at(self, progress: float) -> dict[str, float]:
-        """Weights ``{"depth", "consistency", "normal", "smoothness", "opacity"}`` at ``progress``."""
-        p = min(max(progress, 0.0), 1.0)
-        return {
-            "depth": self.depth_start + (self.depth_end - self.depth_start) * p,
-            "consistency": self.consistency_start + self.consistency_ramp * min(2.0 * p, 1.0)
-            if (self.consistency_start or self.consistency_ramp)
-            else 0.0,
-            "normal": self.normal_start + (self.normal_end - self.normal_start) * p,
-            "smoothness": self.smoothness,
-            "opacity": self.opacity,
-        }
-
-    def to_dict(self) -> dict[str, float]:
-        return asdict(self)
 
 
 class RobustMask:

@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -51,49 +51,9 @@ import numpy as np
 import torch
 
 from arthrosplat.errors import ArthrosplatError
+from arthrosplat.splat.config import PhotometricConfig
 
 FORMAT = "arthrosplat-photometric-1"
-
-
-@dataclass(frozen=True)
-class PhotometricConfig:
-    """Shape and training of the photometric model.
-
-    Attributes:
-        gamma: display gamma of the frames (pixel = linear^(1/gamma)); not learned.
-        per_channel_gain: one exposure gain per colour channel instead of one per frame.
-        profile_order: number of coefficients of the angular light profile polynomial.
-        vignetting_order: number of coefficients of the vignetting polynomial in ρ².
-        ambient: initial ambient floor ``k`` (0 < k < 1).
-        falloff_power: exponent of the distance fall-off (2: inverse square; not learned).
-        lr_gain: Adam learning rate of the log gains. lr_light: of the profile, vignetting and
-            ambient parameters.
-        smoothness: weight of the exposure smoothness regulariser (mean squared change of
-            ``log g`` per frame between consecutive learned frames).
-        colour_bias: learn a per-frame display-space colour offset ``b_f [3]`` (affine colour).
-        bias_weight: weight of its regulariser towards identity, ``mean(b²)``.
-    """
-
-    gamma: float = 2.2
-    per_channel_gain: bool = False
-    profile_order: int = 2
-    vignetting_order: int = 3
-    ambient: float = 0.05
-    falloff_power: float = 2.0
-    lr_gain: float = 0.01
-    lr_light: float = 0.005
-    smoothness: float = 0.01
-    colour_bias: bool = False
-    bias_weight: float = 1.0
-
-    def validate(self) -> None:
-        """Raise ``ArthrosplatError`` for values that cannot work."""
-        if not self.gamma > 0:
-            raise ArthrosplatError(f"photometric gamma must be > 0, got {self.gamma}")
-        if self.profile_order < 0 or self.vignetting_order < 0:
-            raise ArthrosplatError("photometric profile_order and vignetting_order must be ≥ 0")
-        if not 0.0 < self.ambient < 1.0:
-            raise ArthrosplatError(f"photometric ambient must be in (0, 1), got {self.ambient}")
 
 
 class PhotometricModel(torch.nn.Module):
@@ -424,6 +384,8 @@ class PhotometricModel(torch.nn.Module):
             ambient = float(data["ambient"])
             if not 0.0 < ambient < 1.0:
                 raise ArthrosplatError(f"photometric ambient must be in (0, 1), got {ambient}")
+        except ArthrosplatError:
+            raise  # a refusal of ours (a ConfigError is also a ValueError), its own message
         except (KeyError, TypeError, ValueError) as exc:
             raise ArthrosplatError(f"photometric model is malformed ({type(exc).__name__}: {exc})") from None
         with torch.no_grad():

@@ -1,6 +1,6 @@
 """Quality presets of the splat stage: ``--quality fast|default|high|gpu`` (``splat``, ``reconstruct``).
 
-A preset is a :class:`~arthrosplat.splat.train.TrainConfig` built from the defaults with a few
+A preset is a :class:`~arthrosplat.splat.config.TrainConfig` built from the defaults with a few
 fields changed; the individual options (``--iterations``, ``--init``, ``--max-gaussians`` …)
 still override it (``splat/cli.py: train_config_from_args`` starts from the preset). Measured
 time and held-out PSNR of each are in ``docs/training.md`` ("Quality presets"); ``gpu`` needs a
@@ -55,8 +55,9 @@ def preset_changes(name: str) -> dict[str, Any]:
 
 
 def preset_config(name: str) -> Any:
-    """The :class:`~arthrosplat.splat.train.TrainConfig` of quality preset ``name`` (not validated yet)."""
-    from arthrosplat.splat.train import TrainConfig
+    """The :class:`~arthrosplat.splat.config.TrainConfig` of quality preset ``name`` (its values checked,
+    not yet the machine's memory and device: ``TrainConfig.validate``)."""
+    from arthrosplat.splat.config import TrainConfig
 
     conf = TrainConfig()
     changes: dict[str, Any] = {}

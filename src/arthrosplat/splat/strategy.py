@@ -7,8 +7,13 @@ changes the set of Gaussians::
     ... render → info (the rasterizer's meta) ...
     strategy.step_pre_backward(params, optimizers, state, step, info)
     loss.backward()
+    for optimizer in optimizers.values(): optimizer.step(); optimizer.zero_grad(set_to_none=True)
     strategy.step_post_backward(params, optimizers, state, step, info)
-    for optimizer in optimizers.values(): optimizer.step()
+
+The optimisers step before ``step_post_backward`` (``splat/train.py``):
+the screen-space gradient it accumulates is the one ``retain_grad`` kept on ``info["means2d"]``,
+which the optimisers' ``zero_grad`` does not clear; the Gaussians it adds or removes then swap
+their parameters and Adam moments in place (``_replace``), so the next step starts from the new set.
 
 Rule (3DGS): between ``refine_start_iter`` and ``refine_stop_iter`` the norm of each visible
 Gaussian's screen-space position gradient is accumulated (in normalised device units: the
@@ -29,10 +34,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
+
+from arthrosplat.splat.config import DensifyConfig
 
 Params = torch.nn.ParameterDict
 Optimizers = Mapping[str, torch.optim.Optimizer]
@@ -44,9 +50,6 @@ class GradientStatistics:
     stay with each strategy)."""
 
     refine_stop_iter: int
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)  # type: ignore[call-overload]  # (each subclass is a dataclass)
 
     def initialize_state(self, scene_scale: float = 1.0) -> dict[str, Any]:
         """Fresh bookkeeping: per-Gaussian ``grad2d`` (sum of norms), ``count`` (visible steps)."""
@@ -63,24 +66,9 @@ class GradientStatistics:
             info["means2d"].retain_grad()
 
 
-@dataclass
-class DensifyStrategy(GradientStatistics):
-    """Configuration of adaptive density control; see the module docstring for the rule.
-
-    Defaults follow the authors' code where it states them (start 200, prune opacity 0.1,
-    reset every 1000), gsplat's ``DefaultStrategy`` elsewhere.
-    """
-
-    prune_opa: float = 0.1
-    grow_grad2d: float = 0.0002
-    grow_scale3d: float = 0.01
-    prune_scale3d: float = 0.1
-    refine_start_iter: int = 200
-    refine_stop_iter: int = 15_000
-    refine_every: int = 100
-    reset_every: int = 1000
-    max_gaussians: int = 100_000
-    seed: int = 0
+class DensifyStrategy(GradientStatistics, DensifyConfig):
+    """Adaptive density control with the options of :class:`~arthrosplat.splat.config.DensifyConfig`
+    (its fields, defaults and constructor); see the module docstring for the rule."""
 
     def step_post_backward(
         self, params: Params, optimizers: Optimizers, state: dict[str, Any], step: int, info: dict[str, Any]
