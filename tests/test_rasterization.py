@@ -9,6 +9,7 @@ import torch
 
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.splat import rasterization
+from arthrosplat.splat._raster_args import RasterInputs, RasterSettings
 
 from helpers.raster_scenes import HEIGHT, PARAMS, WIDTH, make_scene, rel_err
 from helpers.reference_rasterizer import box_margin, render_reference
@@ -199,13 +200,18 @@ def test_empty_and_offscreen_scenes():
 
 
 def test_bad_input_is_a_clear_error():
+    """Misuse by code is a ValueError/TypeError; a backend the machine lacks is the user's error."""
     scene = make_scene(n=5, n_cams=1)
-    with pytest.raises(ArthrosplatError, match="quats"):
+    with pytest.raises(ValueError, match="quats"):
         rasterization(**dict(scene, quats=scene["quats"][:, :3]), width=WIDTH, height=HEIGHT)
-    with pytest.raises(ArthrosplatError, match="render_mode"):
+    with pytest.raises(TypeError, match="means must be a float tensor"):
+        rasterization(**dict(scene, means=scene["means"].long()), width=WIDTH, height=HEIGHT)
+    with pytest.raises(ValueError, match="render_mode"):
         rasterization(**scene, width=WIDTH, height=HEIGHT, render_mode="RGBD")
-    with pytest.raises(ArthrosplatError, match="SH colors"):
+    with pytest.raises(ValueError, match="SH colors"):
         rasterization(**scene, width=WIDTH, height=HEIGHT, sh_degree=1)
+    with pytest.raises(ValueError, match="backend 'metal' is not one of"):
+        rasterization(**scene, width=WIDTH, height=HEIGHT, backend="metal")
     with pytest.raises(ArthrosplatError, match="gsplat"):
         rasterization(**scene, width=WIDTH, height=HEIGHT, backend="gsplat")
 
@@ -293,9 +299,8 @@ def test_gsplat_glue_calls_gsplats_real_signature(monkeypatch, render_mode):
     monkeypatch.setitem(sys.modules, "gsplat", types.SimpleNamespace(rasterization=recording_rasterization))
     scene = make_scene(seed=3, sh_degree=1)
     has_normals = render_mode.endswith("+N")
-    rasterize_with_gsplat(**scene, width=WIDTH, height=HEIGHT, near_plane=0.01, far_plane=1e10, eps2d=0.3,
-                          sh_degree=1, backgrounds=None, has_rgb=True, depth_kind="ED", has_normals=has_normals,
-                          tile_size=16, render_mode=render_mode)
+    settings = RasterSettings(WIDTH, HEIGHT, sh_degree=1, render_mode=render_mode)
+    rasterize_with_gsplat(RasterInputs(**scene, backgrounds=None), settings, settings.channels())
     assert len(bound) == 1
     args = bound[0].arguments
     assert args["packed"] is False and args["rasterize_mode"] == "classic"
@@ -327,10 +332,8 @@ def test_gsplat_glue_orders_channels_like_the_cpu_backend(monkeypatch):
     bg = torch.tensor([[0.2, 0.4, 0.6], [0.1, 0.1, 0.1]], dtype=torch.float64)
     want, want_alpha, _ = rasterization(**scene, width=WIDTH, height=HEIGHT, sh_degree=2,
                                         backgrounds=bg, render_mode="RGB+ED+N", backend="cpu")
-    got, got_alpha, meta = rasterize_with_gsplat(
-        **scene, width=WIDTH, height=HEIGHT, near_plane=0.01, far_plane=1e10, eps2d=0.3,
-        sh_degree=2, backgrounds=bg, has_rgb=True, depth_kind="ED", has_normals=True,
-        tile_size=16, render_mode="RGB+ED+N")
+    settings = RasterSettings(WIDTH, HEIGHT, sh_degree=2, render_mode="RGB+ED+N")
+    got, got_alpha, meta = rasterize_with_gsplat(RasterInputs(**scene, backgrounds=bg), settings, settings.channels())
     assert calls == [((2, 60, 6), "RGB+ED", False, "classic")]
     assert meta["backend"] == "gsplat" and meta["render_mode"] == "RGB+ED+N"
     assert torch.allclose(got, want, atol=1e-5) and torch.allclose(got_alpha, want_alpha)

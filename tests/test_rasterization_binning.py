@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 
-from arthrosplat.errors import ArthrosplatError
 from arthrosplat.splat import _cpu_kernels as kernels
 from arthrosplat.splat import rasterization
 from arthrosplat.splat import rasterizer as rmod
@@ -118,7 +117,7 @@ def test_tile_schedule_does_not_change_the_result():
 
 def test_tile_size_is_limited_to_what_visit_records_hold():
     scene = make_scene(n=5, n_cams=1)
-    with pytest.raises(ArthrosplatError, match="tile_size"):
+    with pytest.raises(ValueError, match="tile_size"):
         rasterization(**scene, width=WIDTH, height=HEIGHT, tile_size=257, backend="cpu")
 
 

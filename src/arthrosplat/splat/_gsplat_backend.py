@@ -13,38 +13,23 @@ import torch
 
 from arthrosplat.extras import optional_imports
 from arthrosplat.splat import _projection as proj
+from arthrosplat.splat._raster_args import Channels, RasterInputs, RasterSettings
 
 
 def rasterize_with_gsplat(
-    means: torch.Tensor,
-    quats: torch.Tensor,
-    scales: torch.Tensor,
-    opacities: torch.Tensor,
-    colors: torch.Tensor,
-    viewmats: torch.Tensor,
-    Ks: torch.Tensor,
-    width: int,
-    height: int,
-    *,
-    near_plane: float,
-    far_plane: float,
-    eps2d: float,
-    sh_degree: int | None,
-    backgrounds: torch.Tensor | None,
-    has_rgb: bool,
-    depth_kind: str | None,
-    has_normals: bool,
-    tile_size: int,
-    render_mode: str,
+    inputs: RasterInputs, settings: RasterSettings, channels: Channels
 ) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
-    """Same inputs and outputs as ``arthrosplat.splat.rasterization`` (see there)."""
+    """Same inputs and outputs as ``arthrosplat.splat.rasterization`` (see there), packed."""
+    means, quats, scales, opacities, colors, viewmats, Ks, backgrounds = inputs
+    width, height, tile_size, render_mode = settings.width, settings.height, settings.tile_size, settings.render_mode
+    sh_degree, depth_kind, has_normals = settings.sh_degree, channels.depth, channels.normals
     with optional_imports("backend='gsplat'"):
         import gsplat
 
     common = dict(
-        near_plane=near_plane,
-        far_plane=far_plane,
-        eps2d=eps2d,
+        near_plane=settings.near_plane,
+        far_plane=settings.far_plane,
+        eps2d=settings.eps2d,
         packed=False,
         tile_size=tile_size,
         rasterize_mode="classic",

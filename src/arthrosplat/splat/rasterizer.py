@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -23,14 +24,11 @@ import torch
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.splat import _projection as proj
 from arthrosplat.splat._projection import gaussian_colors
+from arthrosplat.splat._raster_args import Channels, RasterInputs, RasterSettings
 
-RENDER_MODES = ("RGB", "D", "ED", "PD", "RGB+D", "RGB+ED", "RGB+PD", "RGB+N", "RGB+D+N", "RGB+ED+N", "RGB+PD+N")
 BACKENDS = ("auto", "cpu", "gsplat")
 
 
-# Laid out by hand: ruff format's one item per line would spread the three backend calls
-# past the 120-line cap on a function.
-# fmt: off
 def rasterization(
     means: torch.Tensor,
     quats: torch.Tensor,
@@ -75,7 +73,7 @@ def rasterization(
       channels), depth (``D``: Σ wᵢ zᵢ, or ``ED``: Σ wᵢ zᵢ / Σ wᵢ, camera z, or ``PD``: plane
       depth, see below), normals (``N``:
       Σ wᵢ nᵢ, each nᵢ the Gaussian's rotation z axis in the camera frame flipped to face the
-      camera; alpha-blended, not renormalised). One of ``RENDER_MODES``.
+      camera; alpha-blended, not renormalised). One of ``_raster_args.RENDER_MODES``.
     - ``near_plane``, ``far_plane``: Gaussians whose centre z lies outside are culled.
     - ``eps2d``: added to the diagonal of every 2D covariance (px², gsplat "classic").
     - ``tile_size``: tile edge in pixels for binning, 1..256 (CPU backend; gsplat uses it too).
@@ -109,33 +107,25 @@ def rasterization(
     edge-on (``Σ wᵢ nᵢ · r > −0.1 α``) fall back to ``ED``. Meaningful for flat Gaussians only,
     whose rotation z axis is their thin axis.
     """
-    has_rgb, depth_kind, has_normals = _parse_render_mode(render_mode)
-    n_cams, n = _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width,
-                              height, sh_degree, backgrounds, tile_size, has_rgb)
-    if depth_kind == "PD":
-        return _rasterize_plane_depth(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
-                                      near_plane=near_plane, far_plane=far_plane, eps2d=eps2d,
-                                      sh_degree=sh_degree, backgrounds=backgrounds, tile_size=tile_size,
-                                      backend=backend, has_rgb=has_rgb, has_normals=has_normals,
-                                      render_mode=render_mode)
-    chosen = _choose_backend(backend, means)
-    viewmats = viewmats.to(means.dtype)
-    Ks = Ks.to(means.dtype)
+    inputs = RasterInputs(means, quats, scales, opacities, colors, viewmats, Ks, backgrounds)
+    settings = RasterSettings(width, height, near_plane, far_plane, eps2d, sh_degree, render_mode, tile_size, backend)
+    return _rasterize(inputs, settings)
 
+
+def _rasterize(inputs: RasterInputs, settings: RasterSettings) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
+    """:func:`rasterization` of packed arguments: checks, then the plane-depth pass or a backend."""
+    channels = settings.channels()
+    _check_inputs(inputs, settings, channels)
+    if channels.depth == "PD":
+        return _rasterize_plane_depth(inputs, settings, channels)
+    chosen = _choose_backend(settings.backend, inputs.means)
+    dtype = inputs.means.dtype
+    inputs = inputs._replace(viewmats=inputs.viewmats.to(dtype), Ks=inputs.Ks.to(dtype))
     if chosen == "gsplat":
         from arthrosplat.splat._gsplat_backend import rasterize_with_gsplat
 
-        return rasterize_with_gsplat(
-            means, quats, scales, opacities, colors, viewmats, Ks, width, height,
-            near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, sh_degree=sh_degree,
-            backgrounds=backgrounds, has_rgb=has_rgb, depth_kind=depth_kind,
-            has_normals=has_normals, tile_size=tile_size, render_mode=render_mode,
-        )
-
-    return _rasterize_cpu(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
-                          near_plane, far_plane, eps2d, sh_degree, backgrounds, render_mode,
-                          tile_size, has_rgb, depth_kind, has_normals)
-# fmt: on
+        return rasterize_with_gsplat(inputs, settings, channels)
+    return _rasterize_cpu(inputs, settings, channels)
 
 
 def _torch_single_threaded(fn):
@@ -160,37 +150,23 @@ def _torch_single_threaded(fn):
 
 @_torch_single_threaded
 def _rasterize_cpu(
-    means,
-    quats,
-    scales,
-    opacities,
-    colors,
-    viewmats,
-    Ks,
-    width,
-    height,
-    near_plane,
-    far_plane,
-    eps2d,
-    sh_degree,
-    backgrounds,
-    render_mode,
-    tile_size,
-    has_rgb,
-    depth_kind,
-    has_normals,
-):
+    inputs: RasterInputs, settings: RasterSettings, channels: Channels
+) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
+    """The CPU backend: projection and colours (fused numba kernels, or PyTorch autograd when the
+    cameras need a gradient), then the numba compositing."""
+    means, quats, scales, opacities, colors, viewmats, Ks, backgrounds = inputs
+    width, height, tile_size, sh_degree = settings.width, settings.height, settings.tile_size, settings.sh_degree
+    cull = (settings.near_plane, settings.far_plane, settings.eps2d)
+    has_rgb, depth_kind, has_normals = channels
     n_cams, n = viewmats.shape[0], means.shape[0]
     # The fused numba projection has no gradient for cameras; PyTorch's autograd one has.
     fused = not (viewmats.requires_grad or Ks.requires_grad)
     if fused:
         means2d, conics, depths, normals, radii = _ProjectCPU.apply(
-            means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, far_plane, eps2d
+            means, quats, scales, opacities, viewmats, Ks, width, height, *cull
         )
     else:
-        projected = proj.project_gaussians(
-            means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, far_plane, eps2d
-        )
+        projected = proj.project_gaussians(means, quats, scales, opacities, viewmats, Ks, width, height, *cull)
         means2d, conics, depths, radii = (projected.means2d, projected.conics, projected.depths, projected.radii)
     features = []
     n_color = 0
@@ -236,7 +212,7 @@ def _rasterize_cpu(
         "height": height,
         "n_cameras": n_cams,
         "tile_size": tile_size,
-        "render_mode": render_mode,
+        "render_mode": settings.render_mode,
         "backend": "cpu",
         "n_intersections": n_isect,
     }
@@ -248,29 +224,13 @@ PLANE_DEPTH_MIN_FACING = 0.1
 
 
 def _rasterize_plane_depth(
-    means,
-    quats,
-    scales,
-    opacities,
-    colors,
-    viewmats,
-    Ks,
-    width,
-    height,
-    *,
-    near_plane,
-    far_plane,
-    eps2d,
-    sh_degree,
-    backgrounds,
-    tile_size,
-    backend,
-    has_rgb,
-    has_normals,
-    render_mode,
-):
+    inputs: RasterInputs, settings: RasterSettings, channels: Channels
+) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
     """The ``PD`` render modes: one ``+ED+N`` pass with each Gaussian's plane offset as an extra
     colour channel, then the ray–plane depth per pixel (both backends share this)."""
+    means, quats, scales, opacities, colors, viewmats, Ks, backgrounds = inputs
+    width, height, sh_degree = settings.width, settings.height, settings.sh_degree
+    has_rgb, has_normals = channels.rgb, channels.normals
     viewmats = viewmats.to(means.dtype)
     Ks = Ks.to(means.dtype)
     means_cam = torch.matmul(means[None], viewmats[:, :3, :3].transpose(1, 2)) + viewmats[:, None, :3, 3]
@@ -281,24 +241,9 @@ def _rasterize_plane_depth(
     n_color = features.shape[-1] - 1
     if backgrounds is not None:
         backgrounds = torch.cat((backgrounds.to(means.dtype), torch.zeros_like(backgrounds[:, :1])), dim=-1)
-    render, alphas, meta = rasterization(
-        means,
-        quats,
-        scales,
-        opacities,
-        features,
-        viewmats,
-        Ks,
-        width,
-        height,
-        near_plane=near_plane,
-        far_plane=far_plane,
-        eps2d=eps2d,
-        sh_degree=None,
-        backgrounds=backgrounds,
-        render_mode="RGB+ED+N",
-        tile_size=tile_size,
-        backend=backend,
+    render, alphas, meta = _rasterize(
+        RasterInputs(means, quats, scales, opacities, features, viewmats, Ks, backgrounds),
+        replace(settings, sh_degree=None, render_mode="RGB+ED+N"),
     )
     offset, centre_depth = render[..., n_color], render[..., n_color + 1]
     blended_normals = render[..., n_color + 2 : n_color + 5]
@@ -315,7 +260,7 @@ def _rasterize_plane_depth(
     parts.append(depth[..., None])
     if has_normals:
         parts.append(blended_normals)
-    meta = dict(meta, render_mode=render_mode)
+    meta = dict(meta, render_mode=settings.render_mode)
     return torch.cat(parts, dim=-1), alphas, meta
 
 
@@ -324,25 +269,21 @@ def _expected_depth(render: torch.Tensor, alphas: torch.Tensor, depth_channel: i
     return torch.cat((render[..., :depth_channel], depth, render[..., depth_channel + 1 :]), dim=-1)
 
 
-def _parse_render_mode(render_mode: str) -> tuple[bool, str | None, bool]:
-    if render_mode not in RENDER_MODES:
-        raise ArthrosplatError(f"render_mode {render_mode!r} is not supported; choose one of {', '.join(RENDER_MODES)}")
-    parts = render_mode.split("+")
-    depth_kind = next((kind for kind in ("ED", "PD", "D") if kind in parts), None)
-    return "RGB" in parts, depth_kind, "N" in parts
+def _check_inputs(inputs: RasterInputs, settings: RasterSettings, channels: Channels) -> tuple[int, int]:
+    """``(C, N)`` of a call whose shapes, dtypes and settings fit; ``ValueError``/``TypeError`` (a
+    programmer's mistake: the project's own callers pass checked data) naming what does not."""
+    means, quats, scales, opacities, colors, viewmats, Ks, backgrounds = inputs
+    width, height, sh_degree, tile_size = settings.width, settings.height, settings.sh_degree, settings.tile_size
+    has_rgb = channels.rgb
 
-
-def _check_inputs(
-    means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, backgrounds, tile_size, has_rgb
-) -> tuple[int, int]:
-    def fail(message: str) -> None:
-        raise ArthrosplatError(f"rasterization: {message}")
+    def fail(message: str, error: type[Exception] = ValueError) -> None:
+        raise error(f"rasterization: {message}")
 
     if means.dim() != 2 or means.shape[-1] != 3:
         fail(f"means must be [N, 3], got {list(means.shape)}")
     n = means.shape[0]
     if not means.dtype.is_floating_point:
-        fail(f"means must be a float tensor, got {means.dtype}")
+        fail(f"means must be a float tensor, got {means.dtype}", TypeError)
     if tuple(quats.shape) != (n, 4):
         fail(f"quats must be [N, 4] = [{n}, 4], got {list(quats.shape)}")
     if tuple(scales.shape) != (n, 3):
@@ -390,7 +331,7 @@ def _check_inputs(
 
 def _choose_backend(backend: str, means: torch.Tensor) -> str:
     if backend not in BACKENDS:
-        raise ArthrosplatError(f"backend {backend!r} is not one of {', '.join(BACKENDS)}")
+        raise ValueError(f"backend {backend!r} is not one of {', '.join(BACKENDS)}")
     if backend == "cpu":
         return "cpu"
     gsplat_ok = means.is_cuda and _gsplat_importable()
