@@ -168,7 +168,7 @@ def _rasterize_cpu(
     else:
         projected = proj.project_gaussians(means, quats, scales, opacities, viewmats, Ks, width, height, *cull)
         means2d, conics, depths, radii = (projected.means2d, projected.conics, projected.depths, projected.radii)
-    features = []
+    channel_parts = []
     n_color = 0
     if has_rgb:
         if fused and sh_degree is not None:
@@ -176,14 +176,14 @@ def _rasterize_cpu(
         else:
             rgb = gaussian_colors(means, colors, viewmats, sh_degree)
         n_color = rgb.shape[-1]
-        features.append(rgb)
+        channel_parts.append(rgb)
     if depth_kind is not None:
-        features.append(depths[..., None])
+        channel_parts.append(depths[..., None])
     if has_normals:
         if not fused:
             normals = proj.camera_normals(projected.rotmats, viewmats, projected.means_cam)
-        features.append(normals)
-    features = torch.cat(features, dim=-1)
+        channel_parts.append(normals)
+    features = torch.cat(channel_parts, dim=-1)
     n_feat = features.shape[-1]
     full_backgrounds = None
     if backgrounds is not None:
@@ -236,8 +236,8 @@ def _rasterize_plane_depth(
     means_cam = torch.matmul(means[None], viewmats[:, :3, :3].transpose(1, 2)) + viewmats[:, None, :3, 3]
     normals = proj.camera_normals(proj.quats_to_rotmats(quats), viewmats, means_cam)
     offsets = (normals * means_cam).sum(-1, keepdim=True)  # [C, N, 1], ≤ 0
-    features = [gaussian_colors(means, colors, viewmats, sh_degree)] if has_rgb else []
-    features = torch.cat(features + [offsets.to(means.dtype)], dim=-1)
+    colour_parts = [gaussian_colors(means, colors, viewmats, sh_degree)] if has_rgb else []
+    features = torch.cat(colour_parts + [offsets.to(means.dtype)], dim=-1)
     n_color = features.shape[-1] - 1
     if backgrounds is not None:
         backgrounds = torch.cat((backgrounds.to(means.dtype), torch.zeros_like(backgrounds[:, :1])), dim=-1)
