@@ -144,7 +144,7 @@ class TrainingCurve:
 
 
 def heldout_scores(conf) -> Callable[[Any, Any, Any], tuple[float | None, float | None]]:
-    """Mean held-out PSNR and SSIM (``splat.train.evaluate_views``, as the trainer's summary reports
+    """Mean held-out PSNR and SSIM (``splat.results.evaluate_views``, as the trainer's summary reports
     them) of the model being trained with ``conf`` (``TrainConfig``), ``None`` for a scene without
     held-out views; for :class:`TrainingCurve`."""
     from arthrosplat.splat.initialisation import flat_log_scale

@@ -45,12 +45,12 @@ PARTS: list[tuple[str, list[tuple[str, str]]]] = [
     ("normal maps", [("splat/losses.py", "depth_to_normals"), ("splat/losses.py", "normalize_normals")]),
     ("geometric terms forward (fused)", [("splat/geometry_loss.py", "forward")]),
     ("geometric terms backward (fused)", [("splat/geometry_loss.py", "backward")]),
-    ("other losses", [("splat/train.py", "training_loss")]),
+    ("other losses", [("splat/render.py", "training_loss"), ("splat/train.py", "training_loss")]),
     ("backward other (autograd of torch ops)", [("_tensor.py", "backward")]),
     ("Adam step", [("torch/optim/adam.py", "step")]),
     ("zero_grad", [("torch/optim/optimizer.py", "zero_grad")]),
     ("densification", [("splat/strategy.py", "step_post_backward"), ("splat/strategy.py", "step_pre_backward")]),
-    ("view resize (once per level)", [("splat/train.py", "resize_view")]),
+    ("view resize (once per level)", [("splat/scene.py", "resize_view"), ("splat/train.py", "resize_view")]),
     ("other (loop, Python overhead)", [("splat/train.py", "train")]),
 ]
 

@@ -3,7 +3,7 @@
 ``render_view`` (photometric model, ``RGB+ED+N``) → ``training_loss`` (the default weights at
 ``--progress``) → backward, on ``--gaussians`` random flat-ish Gaussians 3 units in front of a
 ``--size`` camera with a circular FOV, synthetic pseudo depth / normals / confidence. Only the
-functions every version of ``splat/train.py`` has are used, so the same file times an older tree
+functions every version of the trainer has are used, so the same file times an older tree
 (``PYTHONPATH=<old>/src``): run old and new alternately from outside (the machine is shared) and
 compare the medians. Prints one JSON line: the median and all per-step CPU ms
 (``time.process_time``, all threads) after ``--warmup`` untimed steps.
@@ -30,10 +30,14 @@ def main() -> int:
     parser.add_argument("--progress", type=float, default=0.3, help="training progress of the loss weights")
     args = parser.parse_args()
 
-    from arthrosplat.splat.config import TrainConfig
     from arthrosplat.splat.photometric import PhotometricModel
-    from arthrosplat.splat.render import render_mode_for, render_view, training_loss
-    from arthrosplat.splat.scene import View
+
+    try:
+        from arthrosplat.splat.config import TrainConfig
+        from arthrosplat.splat.render import render_mode_for, render_view, training_loss
+        from arthrosplat.splat.scene import View
+    except ImportError:  # a tree from before issue 31, whose splat/train.py held them all
+        from arthrosplat.splat.train import TrainConfig, View, render_mode_for, render_view, training_loss
 
     width, height = (int(v) for v in args.size.lower().split("x"))
     g = torch.Generator().manual_seed(0)

@@ -44,7 +44,7 @@ log = logging.getLogger(__name__)
 
 
 class KeyframeView(Protocol):
-    """What the dense initialisation reads of a training keyframe (``splat.train.View``): image
+    """What the dense initialisation reads of a training keyframe (``splat.scene.View``): image
     ``[H, W, 3]`` float 0..1, mask ``[H, W]`` (1 inside the FOV), ``K [3, 3]``, viewmat ``[4, 4]``
     world→camera, and its pseudo ``(depth, confidence, normals)``."""
 

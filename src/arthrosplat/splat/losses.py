@@ -23,7 +23,7 @@ a plain L1 (the paper) would change its strength with the scene's scale.
 Pixels the static model cannot explain (instruments, debris, bubbles: transient content) are
 down-weighted by :class:`RobustMask` (RobustNeRF / SpotLessSplats' percentile mask without
 semantic features) in the photometric and the geometric terms; specular highlights and the user's
-ignored pixels have photometric weight 0 from the start (``View.keep`` in ``train.py``).
+ignored pixels have photometric weight 0 from the start (``View.keep`` in ``scene.py``).
 """
 
 from __future__ import annotations
@@ -142,7 +142,7 @@ class RobustMask:
     16×16 patch with ≥ 60 % inliers counts whole) is left out: it gave back an instrument's rim
     rows wherever a patch straddled it.
 
-    ``threshold`` is checkpointed with the training state (``splat/train.py``).
+    ``threshold`` is checkpointed with the training state (``splat/checkpoints.py``).
     """
 
     def __init__(self, percentile: float, warmup: float, rate: float = 0.1, grow: int = 1) -> None:

@@ -128,7 +128,7 @@ def prune_unsupported(
     min_alpha: float = 0.5,
 ) -> dict[str, int]:
     """Remove from ``params`` (in place, ``means [N, 3]`` and every other per-Gaussian entry) the
-    Gaussians that no view of ``views`` (``splat.train.View``s with pseudo depth) supports.
+    Gaussians that no view of ``views`` (``splat.scene.View``s with pseudo depth) supports.
 
     Two passes: the first removes the prunable Gaussians that are not merely hidden (the
     floaters), the second renders the model again and removes every prunable one, so
@@ -165,7 +165,7 @@ def prune_trained(
     flat_log: float | None,
     backend: str,
 ) -> dict[str, int]:
-    """:func:`prune_unsupported` on a trained model, its depth rendered by ``splat.train.render_view``
+    """:func:`prune_unsupported` on a trained model, its depth rendered by ``splat.render.render_view``
     (passed in: this module does not import the trainer): plane depth ``PD`` for flat Gaussians
     (``flat_log`` set), else the expected depth ``ED`` (the channel after the three colours)."""
     mode = "RGB+PD" if flat_log is not None else "RGB+ED"  # the trainer's render gives colours too
