@@ -46,8 +46,8 @@ Optimizers = Mapping[str, torch.optim.Optimizer]
 
 class GradientStatistics:
     """What both strategies share: they accumulate the screen-space position gradient of the
-    visible Gaussians until ``refine_stop_iter`` and refine from it (a dataclass mixin: fields
-    stay with each strategy)."""
+    visible Gaussians until ``refine_stop_iter`` and refine from it (a mixin: the fields come from
+    each strategy's configuration in ``splat/config.py``)."""
 
     refine_stop_iter: int
 
