@@ -20,8 +20,6 @@ OVERSIZED_FILES: dict[str, int] = {
     "arthrosplat/evaluate/pipeline.py": 969,
     "arthrosplat/slam/bundle.py": 721,
     "arthrosplat/slam/system.py": 1202,
-    "arthrosplat/splat/rasterizer.py": 724,
-    "arthrosplat/splat/train.py": 1079,
     "arthrosplat/viewer/app.py": 1153,
 }
 
