@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from arthrosplat.ar.model import GaussianModel, blending_weights
+from arthrosplat.ar.plateaus import plateau_reach
 from arthrosplat.errors import ArthrosplatError
 
 log = logging.getLogger(__name__)
@@ -447,7 +448,11 @@ def segment(
     # (and the graph carries it), but does not widen where colour may pull (measured on the orbit F:
     # with the click's Gaussians as walk sources its one add click let the PCL back in, 0.81 → 0.72).
     anchors = positive & ~evidence.hard_fg if (positive & ~evidence.hard_fg).any() else positive
-    reach = (seen > 0.05 * settings.evidence_px) | (reach_probability(graph, anchors, negative) >= settings.reach)
+    # The walker's probability forms plateaus joined by jumps across weak edges; the unseen Gaussians
+    # on the seed's side of the cheapest normalised cut along it join as a whole (ar.plateaus).
+    probability = reach_probability(graph, anchors, negative)
+    tied = plateau_reach(graph.i, graph.j, graph.w, anchors, negative, probability)
+    reach = (seen > 0.05 * settings.evidence_px) | tied
     for _ in range(2):
         colour = _appearance(chroma, fg_w, bg_w, settings.bins)
         unary = data + settings.appearance * trust * np.where(reach, colour, np.minimum(colour, 0.0)) - prior
