@@ -70,13 +70,17 @@ def test_normalised_cuts_of_a_prefix_match_a_direct_count():
     i, j = np.triu_indices(n, 1)
     w = rng.uniform(0.0, 1.0, len(i))
     order = rng.permutation(n)
-    ncut = normalised_cuts(i, j, w, order)
+    counted = rng.uniform(size=n) < 0.7
+    counted[order[0]] = counted[order[-1]] = True
     degree = np.bincount(i, w, n) + np.bincount(j, w, n)
-    for k in range(n - 1):
-        inside = np.isin(np.arange(n), order[: k + 1])
-        cut = w[inside[i] != inside[j]].sum()
-        expected = cut / degree[inside].sum() + cut / degree[~inside].sum()
-        assert ncut[k] == pytest.approx(expected, rel=1e-9)
+    for volume_of in (None, counted):
+        ncut = normalised_cuts(i, j, w, order, volume_of)
+        held = np.ones(n, bool) if volume_of is None else volume_of
+        for k in range(n - 1):
+            inside = np.isin(np.arange(n), order[: k + 1])
+            cut = w[inside[i] != inside[j]].sum()
+            expected = cut / degree[inside & held].sum() + cut / degree[~inside & held].sum()
+            assert ncut[k] == pytest.approx(expected, rel=1e-9)
 
 
 def test_nothing_reachable_means_nothing_joins():

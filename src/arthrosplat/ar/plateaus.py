@@ -8,14 +8,19 @@ its neighbour (``docs/ar.md``). Its *shape* does not: p is nearly constant over 
 (a plateau) and jumps where the surface meets another one across weak edges (a crease, a gap, a
 colour edge), while along a surface held by strong edges it falls off smoothly.
 
-So the threshold is put where the graph itself is cut most cheaply. The Gaussians are ordered by
-p (the prompt's foreground first, then the unseen ones from high p to low); every prefix of that
-order is a candidate "structure" side, and the prefix with the smallest normalised cut (Shi and
-Malik: cut/vol(S) + cut/vol(rest), over the neighbour graph's weights, every Gaussian counted)
-wins — the spectral sweep cut, with the walker's harmonic potential as the embedding. A smooth
-falloff along strong edges is never a cheap place to cut, so a plateau joins or stays out as a
-whole; the jump across the weak edges between two plateaus is. The unseen Gaussians above the
-cut may then be pulled into the label by their colour (the gate in ``segment3d.segment``).
+So the threshold is put where the graph itself is cut most cheaply: the spectral sweep cut, with
+the walker's harmonic potential as the embedding. The Gaussians are ordered by p (the prompt's
+foreground first, then the unseen ones from high p to low); every prefix of that order is a
+candidate "structure" side, and the prefix with the smallest normalised cut wins (Shi and Malik:
+cut/vol(S) + cut/vol(rest) over the neighbour graph's weights). A smooth falloff along strong
+edges is never a cheap place to cut, so a plateau joins or stays out as a whole; the jump across
+the weak edges between two plateaus is. The unseen Gaussians above the cut may then be pulled
+into the label by their colour (the gate in ``segment3d.segment``).
+
+The cut counts every edge; the volumes leave out the prompt's foreground Gaussians, so that the
+seed's own size does not move the cut (with them, a 1 600-Gaussian seed put it at p 0.46, inside
+the structure's falloff towards the seen background; without them at 0.35, while the 44-Gaussian
+seed of the orbit keeps its cut at 0.24).
 
 Only prefixes down to the reachable unseen Gaussians are tried (p above :data:`REACHABLE`):
 below it p is the Laplacian's 10⁻⁶ leak, not a tie to the prompt.
@@ -30,15 +35,20 @@ REACHABLE = 1e-3
 
 
 def sweep_order(positive: np.ndarray, negative: np.ndarray, probability: np.ndarray) -> np.ndarray:
-    """Gaussian ids ``[N]``: the ``positive`` ones, then the unseen ones by ``probability`` (high first), then the rest."""
+    """Gaussian ids ``[N]``: the ``positive`` ones, the unseen ones by ``probability`` (high first), the rest."""
     free = ~(positive | negative)
     key = np.where(positive, 2.0, np.where(free, probability, -1.0))
     return np.argsort(-key, kind="stable")
 
 
-def normalised_cuts(i: np.ndarray, j: np.ndarray, w: np.ndarray, order: np.ndarray) -> np.ndarray:
+def normalised_cuts(
+    i: np.ndarray, j: np.ndarray, w: np.ndarray, order: np.ndarray, counted: np.ndarray | None = None
+) -> np.ndarray:
     """``[N]``: the normalised cut of every prefix of ``order`` (entry k: the first k + 1 ids) in the
-    undirected graph of edges ``i``, ``j`` with weights ``w``; O(E + N) by a difference array."""
+    undirected graph of edges ``i``, ``j`` with weights ``w``; O(E + N) by a difference array.
+
+    Every edge counts in the cut; the volumes (sums of degrees) count only the ``counted`` ids
+    (``[N]`` bool, default all)."""
     n = len(order)
     rank = np.empty(n, np.int64)
     rank[order] = np.arange(n)
@@ -46,6 +56,8 @@ def normalised_cuts(i: np.ndarray, j: np.ndarray, w: np.ndarray, order: np.ndarr
     # an edge is cut by the prefixes that hold exactly its lower-ranked end
     cut = np.cumsum(np.bincount(lo + 1, w, n + 1) - np.bincount(hi + 1, w, n + 1))[1:]
     degree = np.bincount(i, w, n) + np.bincount(j, w, n)
+    if counted is not None:
+        degree = np.where(counted, degree, 0.0)
     volume = np.cumsum(degree[order])
     rest = volume[-1] - volume
     return cut / np.maximum(volume, 1e-12) + cut / np.maximum(rest, 1e-12)
@@ -74,7 +86,7 @@ def plateau_threshold(
     if first == 0 or reachable == 0 or not len(i):
         return float("inf")
     order = sweep_order(positive, negative, probability)
-    ncut = normalised_cuts(np.asarray(i), np.asarray(j), np.asarray(w, np.float64), order)
+    ncut = normalised_cuts(np.asarray(i), np.asarray(j), np.asarray(w, np.float64), order, ~positive)
     best = first - 1 + int(np.argmin(ncut[first - 1 : first + reachable]))
     return float("inf") if best < first else float(probability[order[best]])
 
