@@ -92,3 +92,38 @@ def test_nothing_reachable_means_nothing_joins():
     assert not plateau_reach(graph.i, graph.j, graph.w, positive, negative, p).any()
     with pytest.raises(ValueError):
         plateau_threshold(graph.i, graph.j, graph.w[:-1], positive, negative, p)
+
+
+def test_segment_uses_the_plateaus_when_asked_and_labels_the_ligament_whole(monkeypatch):
+    """``SegmentSettings(plateaus=True)`` gates the colour pull by the plateau (spied), and on the test
+    ligament an 8-column seed from the front still labels the ligament, not the table, block or cylinder."""
+    import arthrosplat.ar.segment3d as segment3d
+
+    from helpers.segment_scenes import SEGMENT_CAMERA as CAMERA
+    from helpers.segment_scenes import front_pose, ligament_scene, truth_masks, views
+
+    model, part = ligament_scene()
+    seen, eye = segment3d.visibility(model, views(), CAMERA.K, CAMERA.width, CAMERA.height)
+    graph = segment3d.neighbour_graph(model, eye=eye)
+    ligament = truth_masks(model, part, [0], front_pose()[None])[0]
+    seed = ligament.copy()
+    seed[:, np.nonzero(ligament.any(axis=0))[0][0] + 8 :] = False
+    fg, bg = segment3d.view_evidence(
+        model, front_pose()[None], CAMERA.K, CAMERA.width, CAMERA.height, seed[None], ~ligament[None]
+    )
+    evidence = segment3d.Evidence(fg, bg, np.zeros(len(model), bool), np.zeros(len(model), bool))
+    calls: list[int] = []
+
+    def spy(*args):
+        calls.append(1)
+        return plateau_reach(*args)
+
+    from arthrosplat.ar.plateaus import plateau_reach
+
+    monkeypatch.setattr(segment3d, "plateau_reach", spy)
+    segment3d.segment(model, evidence, seen, graph=graph)
+    assert not calls, "the default gate is p >= reach"
+    label = segment3d.segment(model, evidence, seen, graph=graph, settings=segment3d.SegmentSettings(plateaus=True))
+    assert calls
+    assert label[part == 0].mean() > 0.9, f"{label[part == 0].mean():.2f} of the ligament"
+    assert label[part == 1].mean() < 0.01 and label[part == 2].mean() < 0.02 and not label[part == 3].any()

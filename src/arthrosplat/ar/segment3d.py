@@ -60,7 +60,10 @@ class SegmentSettings:
     ``bins``: chromaticity histogram bins per axis; ``crease_spacings``: how sharply concave
     creases cut the graph (:func:`neighbour_graph`); ``max_gap``: edges longer than this many
     spacings are dropped; ``reach``: the least :func:`reach_probability` at which a Gaussian no
-    prompt sees may be pulled into the label by its colour (0: everywhere, the rule before issue 25).
+    prompt sees may be pulled into the label by its colour (0: everywhere, the rule before issue 25);
+    ``plateaus``: instead of ``reach``, the unseen Gaussians on the seed's side of the cheapest
+    normalised cut along that probability may be (:mod:`arthrosplat.ar.plateaus`; tried, not the
+    default: ``docs/ar.md``).
     """
 
     k: int = 10
@@ -74,6 +77,7 @@ class SegmentSettings:
     bins: int = 24
     max_gap: float = 3.0
     reach: float = 0.15
+    plateaus: bool = False
 
 
 @dataclass
@@ -448,10 +452,13 @@ def segment(
     # (and the graph carries it), but does not widen where colour may pull (measured on the orbit F:
     # with the click's Gaussians as walk sources its one add click let the PCL back in, 0.81 → 0.72).
     anchors = positive & ~evidence.hard_fg if (positive & ~evidence.hard_fg).any() else positive
-    # The walker's probability forms plateaus joined by jumps across weak edges; the unseen Gaussians
-    # on the seed's side of the cheapest normalised cut along it join as a whole (ar.plateaus).
     probability = reach_probability(graph, anchors, negative)
-    tied = plateau_reach(graph.i, graph.j, graph.w, anchors, negative, probability)
+    if settings.plateaus:
+        # The walker's probability forms plateaus joined by jumps across weak edges; the unseen
+        # Gaussians on the seed's side of the cheapest normalised cut along it join as a whole.
+        tied = plateau_reach(graph.i, graph.j, graph.w, anchors, negative, probability)
+    else:
+        tied = probability >= settings.reach
     reach = (seen > 0.05 * settings.evidence_px) | tied
     for _ in range(2):
         colour = _appearance(chroma, fg_w, bg_w, settings.bins)
