@@ -160,3 +160,20 @@ def test_slam_config_is_frozen_and_validates_every_threshold():
     for settings, name in cases:
         with pytest.raises(ArthrosplatError, match=name):
             SlamConfig(**settings)
+    with pytest.raises(ValueError, match="max_points"):  # a ConfigError: a ValueError for library callers
+        SlamConfig(max_points=3)
+
+
+def test_slam_options_come_from_the_config_fields():
+    import argparse
+
+    from arthrosplat.options import flagged_fields
+    from arthrosplat.slam.cli import SLAM_OPTIONS, add_slam_arguments, slam_config_from_args
+
+    assert sorted(SLAM_OPTIONS) == sorted(f.name for f, _ in flagged_fields(SlamConfig))
+    parser = argparse.ArgumentParser()
+    add_slam_arguments(parser)
+    assert slam_config_from_args(parser.parse_args([])) == SlamConfig()
+    given = parser.parse_args(["--max-points", "300", "--illumination", "clahe", "--exclude-speculars", "--seed", "4"])
+    expected = SlamConfig(max_points=300, illumination="clahe", exclude_speculars=True, seed=4)
+    assert slam_config_from_args(given) == expected

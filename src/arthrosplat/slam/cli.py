@@ -4,93 +4,37 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
+
+#: The :class:`~arthrosplat.slam.SlamConfig` fields that are options, in the order ``--help`` lists them
+#: (their flags, help and metavars are declared on the fields, ``slam/config.py``).
+SLAM_OPTIONS = (
+    "max_points",
+    "illumination",
+    "exclude_speculars",
+    "keyframe_similarity",
+    "keyframe_motion_px",
+    "ba_window",
+    "pnp_threshold_px",
+    "seed",
+    "auto_k1",
+)
 
 
 def add_slam_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the SLAM settings (defaults from :class:`arthrosplat.slam.SlamConfig`, see ``docs/slam.md``)."""
+    from arthrosplat.options import add_config_arguments
     from arthrosplat.slam.config import SlamConfig
 
-    d = SlamConfig()
-    group = parser.add_argument_group("slam options")
-    group.add_argument(
-        "--max-points",
-        type=int,
-        default=d.max_points,
-        metavar="N",
-        help="points tracked per frame; new ones are sampled at keyframes (default: %(default)s)",
-    )
-    group.add_argument(
-        "--illumination",
-        choices=("local", "scope", "clahe", "none"),
-        default=d.illumination,
-        help="photometric normalisation before tracking: local mean/std, a per-frame model of the "
-        "scope's exposure and radial fall-off, CLAHE or none "
-        "(default: %(default)s)",
-    )
-    group.add_argument(
-        "--exclude-speculars",
-        action="store_true",
-        default=d.exclude_speculars,
-        help="keep tracks off specular highlights (they move with the light, not the tissue); "
-        "off by default, see docs/slam.md",
-    )
-    group.add_argument(
-        "--keyframe-similarity",
-        type=float,
-        default=d.keyframe_similarity,
-        metavar="SHARE",
-        help="new keyframe when less than this share of the last keyframe's points is still "
-        "tracked (default: %(default)s)",
-    )
-    group.add_argument(
-        "--keyframe-motion-px",
-        type=float,
-        default=d.keyframe_motion_px,
-        metavar="PX",
-        help="new keyframe when the shared points moved more than this on average since the "
-        "last keyframe (default: %(default)s)",
-    )
-    group.add_argument(
-        "--ba-window",
-        type=int,
-        default=d.ba_window,
-        metavar="N",
-        help="keyframes optimised by the sliding-window bundle adjustment; older ones are "
-        "held fixed (default: %(default)s)",
-    )
-    group.add_argument(
-        "--pnp-threshold-px",
-        type=float,
-        default=d.pnp_threshold_px,
-        metavar="PX",
-        help="PnP-RANSAC inlier threshold in pixels (default: %(default)s)",
-    )
-    group.add_argument("--seed", type=int, default=d.seed, help="seed of every random choice (default: %(default)s)")
-    group.add_argument(
-        "--auto-k1",
-        action="store_true",
-        default=d.auto_k1,
-        help="with --camera auto: estimate the lens's radial distortion k1 with the focal length, then ingest "
-        "again undistorting with the estimate and redo slam with it held (two passes; refused when the motion "
-        "does not determine k1, docs/slam.md)",
-    )
+    add_config_arguments(parser.add_argument_group("slam options"), SlamConfig, names=SLAM_OPTIONS)
 
 
-def slam_config_from_args(args: argparse.Namespace):
+def slam_config_from_args(args: argparse.Namespace) -> Any:
     """Build an :class:`arthrosplat.slam.SlamConfig` from :func:`add_slam_arguments` options."""
+    from arthrosplat.options import config_from_args
     from arthrosplat.slam.config import SlamConfig
 
-    return SlamConfig(
-        max_points=args.max_points,
-        illumination=args.illumination,
-        exclude_speculars=args.exclude_speculars,
-        keyframe_similarity=args.keyframe_similarity,
-        keyframe_motion_px=args.keyframe_motion_px,
-        ba_window=args.ba_window,
-        pnp_threshold_px=args.pnp_threshold_px,
-        seed=args.seed,
-        auto_k1=args.auto_k1,
-    )
+    return config_from_args(SlamConfig, args)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -1,8 +1,17 @@
-"""Settings of the SLAM stage (kept free of heavy imports: the CLI reads the defaults here)."""
+"""Settings of the SLAM stage, and the flags of those the command line sets (declared once, here).
+
+Kept free of heavy imports: ``arthrosplat slam --help`` builds its options from these fields'
+:func:`~arthrosplat.options.flag` metadata (``slam/cli.py``).
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+from arthrosplat.options import ConfigError, flag
+
+#: The values of ``--illumination`` (``tracking.normalise_illumination``).
+ILLUMINATIONS = ("local", "scope", "clahe", "none")
 
 
 @dataclass(frozen=True)
@@ -10,7 +19,10 @@ class SlamConfig:
     """Every setting of the SLAM stage (recorded in the stage record; a change reruns the stage).
 
     Frozen: derive a variant with ``dataclasses.replace(conf, field=value)``. Construction
-    validates (:meth:`validate`), so an unusable setting fails before any work starts.
+    validates (:meth:`validate`), so an unusable setting fails before any work starts, with a
+    :class:`~arthrosplat.options.ConfigError` (a ``ValueError`` that the CLI prints as one line).
+    The fields with :func:`~arthrosplat.options.flag` metadata are the command-line options
+    (``slam/cli.py``).
 
     Attributes:
         max_points: tracks kept per frame; new corners are sampled at keyframes up to this number.
@@ -86,20 +98,69 @@ class SlamConfig:
             length (``--auto-k1``; ``slam/autocalib.py``, the two passes of ``slam/autok1.py``).
     """
 
-    max_points: int = 800
+    max_points: int = field(
+        default=800,
+        metadata=flag(
+            "--max-points",
+            "points tracked per frame; new ones are sampled at keyframes (default: %(default)s)",
+            metavar="N",
+        ),
+    )
     min_point_distance_px: float = 8.0
     resample_min_missing_share: float = 0.1
-    illumination: str = "local"
-    exclude_speculars: bool = False
+    illumination: str = field(
+        default="local",
+        metadata=flag(
+            "--illumination",
+            "photometric normalisation before tracking: local mean/std, a per-frame model of the "
+            "scope's exposure and radial fall-off, CLAHE or none "
+            "(default: %(default)s)",
+            choices=ILLUMINATIONS,
+        ),
+    )
+    exclude_speculars: bool = field(
+        default=False,
+        metadata=flag(
+            "--exclude-speculars",
+            "keep tracks off specular highlights (they move with the light, not the tissue); "
+            "off by default, see docs/slam.md",
+        ),
+    )
     lk_window: int = 21
     lk_levels: int = 3
     fb_threshold_px: float = 0.5
     border_px: int = 6
     prediction_min_points: int = 8
-    pnp_threshold_px: float = 2.0
+    pnp_threshold_px: float = field(
+        default=2.0,
+        metadata=flag(
+            "--pnp-threshold-px",
+            "PnP-RANSAC inlier threshold in pixels (default: %(default)s)",
+            metavar="PX",
+            unit="px",
+        ),
+    )
     min_pnp_inliers: int = 30
-    keyframe_similarity: float = 0.7
-    keyframe_motion_px: float = 15.0
+    keyframe_similarity: float = field(
+        default=0.7,
+        metadata=flag(
+            "--keyframe-similarity",
+            "new keyframe when less than this share of the last keyframe's points is still "
+            "tracked (default: %(default)s)",
+            metavar="SHARE",
+            unit="share",
+        ),
+    )
+    keyframe_motion_px: float = field(
+        default=15.0,
+        metadata=flag(
+            "--keyframe-motion-px",
+            "new keyframe when the shared points moved more than this on average since the "
+            "last keyframe (default: %(default)s)",
+            metavar="PX",
+            unit="px",
+        ),
+    )
     keyframe_min_map_points: int = 60
     keyframe_min_gap: int = 1
     init_min_tracks: int = 60
@@ -109,7 +170,15 @@ class SlamConfig:
     init_min_points: int = 60
     init_min_median_parallax_deg: float = 2.0
     min_parallax_deg: float = 1.0
-    ba_window: int = 10
+    ba_window: int = field(
+        default=10,
+        metadata=flag(
+            "--ba-window",
+            "keyframes optimised by the sliding-window bundle adjustment; older ones are "
+            "held fixed (default: %(default)s)",
+            metavar="N",
+        ),
+    )
     ba_iterations: int = 15
     global_ba_iterations: int = 50
     global_ba_refine_iterations: int = 25
@@ -133,16 +202,23 @@ class SlamConfig:
     merge_scale_radius_px: float = 6.0
     merge_fuse_px: float = 1.5
     merge_fuse_depth: float = 0.05
-    seed: int = 0
-    auto_k1: bool = False
+    seed: int = field(default=0, metadata=flag("--seed", "seed of every random choice (default: %(default)s)"))
+    auto_k1: bool = field(
+        default=False,
+        metadata=flag(
+            "--auto-k1",
+            "with --camera auto: estimate the lens's radial distortion k1 with the focal length, then ingest "
+            "again undistorting with the estimate and redo slam with it held (two passes; refused when the motion "
+            "does not determine k1, docs/slam.md)",
+        ),
+    )
 
     def __post_init__(self) -> None:
         self.validate()
 
     def validate(self) -> None:
-        """Raise ``ArthrosplatError`` naming the first unusable setting."""
-        from arthrosplat.errors import ArthrosplatError
-
+        """Raise :class:`~arthrosplat.options.ConfigError` naming the first unusable setting
+        (construction calls it; ``run.check_config`` calls it again)."""
         positive = (
             "min_point_distance_px",
             "fb_threshold_px",
@@ -209,7 +285,7 @@ class SlamConfig:
                 f"relocalise_descriptors must be true or false, got {self.relocalise_descriptors!r}",
             ),
             (
-                self.illumination in ("local", "scope", "clahe", "none"),
+                self.illumination in ILLUMINATIONS,
                 f"illumination must be local, scope, clahe or none, got {self.illumination!r}",
             ),
             (
@@ -234,4 +310,4 @@ class SlamConfig:
         ]
         for ok, message in checks:
             if not ok:
-                raise ArthrosplatError(f"slam: {message}")
+                raise ConfigError(f"slam: {message}")
