@@ -220,8 +220,8 @@ def slam_views(phantom_dir: Path, run_dir: Path, gt_indices: np.ndarray, T_gt: n
     from arthrosplat.ingest.stage import main as ingest_main
     from arthrosplat.run import RunPaths
     from arthrosplat.slam import load_trajectory
+    from arthrosplat.slam.config import SlamConfig
     from arthrosplat.slam.stage import main as slam_main
-    from arthrosplat.slam.system import SlamConfig
 
     paths = RunPaths(run_dir)
     # native size: the GT maps are compared pixel for pixel

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from arthrosplat.camera import Camera
 from arthrosplat.geometry import invert_pose, make_pose
-from arthrosplat.slam.bundle import bundle_adjust_intrinsics
+from arthrosplat.slam.bundle_intrinsics import bundle_adjust_intrinsics
 
 from helpers.calibration_problem import K_TRUE, calibration_problem
 from helpers.scope_frames import DISC, scope_frames, write_folder

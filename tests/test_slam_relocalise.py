@@ -146,7 +146,8 @@ def test_merge_recovers_a_known_similarity():
     its keyframe rolled by 120° from the first's: the merge's similarity is the known one."""
     from arthrosplat.camera import Camera
     from arthrosplat.slam.config import SlamConfig
-    from arthrosplat.slam.system import _Segment, _similarity_between
+    from arthrosplat.slam.merge import similarity_between
+    from arthrosplat.slam.segment import Segment
 
     conf = SlamConfig()
     camera = Camera(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
@@ -155,8 +156,8 @@ def test_merge_recovers_a_known_similarity():
     T_a, T_b = np.eye(4), make_pose(R_b, np.array([1.0, -0.6, 0.8]))
     known = Similarity(0.4, Rotation.random(random_state=5).as_matrix(), np.array([3.0, -1.0, 2.0]), np.ones(1, bool))
 
-    def segment(T_world: np.ndarray, view: np.ndarray, to_own_world) -> _Segment:
-        seg = _Segment(conf, camera, {})
+    def segment(T_world: np.ndarray, view: np.ndarray, to_own_world) -> Segment:
+        seg = Segment(conf, camera, {})
         uv = sample_points(view, mask, np.zeros((0, 2)), 400, 6)
         rays = np.column_stack([(uv - K[:2, 2]) / K[0, 0], np.ones(len(uv))])
         # On the plane z = DEPTH of the first map's world, seen from camera T_world.
@@ -175,7 +176,7 @@ def test_merge_recovers_a_known_similarity():
     # x = Rᵀ (y − t) / s: the second map's own world; its camera pose there follows.
     other = segment(T_b, _render(texture, T_b), lambda y: (y - known.t) @ known.R / known.scale)
     other.kf_T.append(make_pose(R_b @ known.R, (R_b @ known.t + T_b[:3, 3]) / known.scale))
-    sim, pairs = _similarity_between(other, best, conf, mask)
+    sim, pairs = similarity_between(other, best, conf, mask)
     assert sim is not None
     assert abs(sim.scale / known.scale - 1) < 0.03
     dR = sim.R @ known.R.T
@@ -193,7 +194,7 @@ def test_merge_recovers_a_known_similarity():
     # Pairs whose depths agree with the scale fuse as well as those nearest in the image.
     import dataclasses
 
-    _, nearest_only = _similarity_between(other, best, dataclasses.replace(conf, merge_fuse_depth=1e-9), mask)
+    _, nearest_only = similarity_between(other, best, dataclasses.replace(conf, merge_fuse_depth=1e-9), mask)
     assert len(pairs) > len(nearest_only)
 
 
@@ -202,8 +203,9 @@ def test_frames_before_the_first_keyframe_are_tracked_backwards():
     frames 0–4 are placed by tracking the first keyframe's points backwards, at their true poses."""
     from arthrosplat.camera import Camera
     from arthrosplat.slam.config import SlamConfig
+    from arthrosplat.slam.finish import track_backwards
     from arthrosplat.slam.sparse_map import SparseMap
-    from arthrosplat.slam.system import _Inputs, _track_backwards
+    from arthrosplat.slam.state import SlamInputs
     from arthrosplat.slam.tracking import LKTracker
 
     texture, mask = _texture(3), _disc()
@@ -226,11 +228,11 @@ def test_frames_before_the_first_keyframe_are_tracked_backwards():
         obs_keyframe=np.zeros(len(points), dtype=np.int64),
         obs_uv=uv,
     )
-    ctx = _Inputs(indices=np.arange(8), images=images, mask=mask, fov_track_mask=mask,
+    ctx = SlamInputs(indices=np.arange(8), images=images, mask=mask, fov_track_mask=mask,
                   camera=Camera(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2]), conf=SlamConfig(), tracker=LKTracker(),
                   bad_frames=frozenset(), ignore=None)
     lost = {f: "initialising" for f in range(first)} | {6: "tracking"}
-    placed = _track_backwards(ctx, smap, lost, {first: poses[first], 7: poses[7]})
+    placed = track_backwards(ctx, smap, lost, {first: poses[first], 7: poses[7]})
     assert sorted(placed) == [0, 1, 2, 3, 4]  # frame 6 is not before the map: not this pass's
     for f, T in placed.items():
         centre_error = np.linalg.norm(-T[:3, :3].T @ T[:3, 3] + poses[f][:3, :3].T @ poses[f][:3, 3])
@@ -239,5 +241,5 @@ def test_frames_before_the_first_keyframe_are_tracked_backwards():
 
     # A frame that cannot be placed ends the pass: nothing earlier than it is placed either.
     images[2] = 0
-    placed = _track_backwards(ctx, smap, lost, {first: poses[first], 7: poses[7]})
+    placed = track_backwards(ctx, smap, lost, {first: poses[first], 7: poses[7]})
     assert sorted(placed) == [3, 4]

@@ -9,7 +9,8 @@ from arthrosplat.camera import Camera
 from arthrosplat.evaluate.trajectory import evaluate_trajectory
 from arthrosplat.geometry import look_at
 from arthrosplat.slam.config import SlamConfig
-from arthrosplat.slam.system import NoMapError, run_slam
+from arthrosplat.slam.state import NoMapError
+from arthrosplat.slam.system import run_slam
 
 
 def _cavity(n_frames: int = 60, width: int = 192, height: int = 160, seed: int = 0):

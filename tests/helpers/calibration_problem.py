@@ -7,7 +7,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from arthrosplat.geometry import invert_pose, look_at, make_pose
-from arthrosplat.slam.bundle import project_radial
+from arthrosplat.slam.bundle_intrinsics import project_radial
 
 K_TRUE = np.array([[300.0, 0.0, 192.0], [0.0, 300.0, 160.0], [0.0, 0.0, 1.0]])
 

@@ -4,11 +4,16 @@ Reads the ingest artefacts; writes ``RUN/sparse/`` (COLMAP model of the keyframe
 ``RUN/trajectory.tum`` (every registered frame, camera→world), ``RUN/keyframes.json``,
 ``RUN/tracks.npz`` and ``RUN/slam.json``. See ``docs/architecture.md``.
 
-Modules: ``tracking`` (illumination normalisation, the ``PointTracker`` interface, pyramidal
-LK), ``multiview`` (two-view initialisation, triangulation, PnP), ``bundle`` (sparse bundle
-adjustment), ``system`` (the SLAM loop, ``SlamConfig``, ``run_slam``), ``sparse_map`` (the
-keyframe map and its COLMAP model), ``stage`` (``main`` writing the run folder), ``cli``.
-See ``docs/slam.md``.
+Modules: ``config`` (``SlamConfig``, the options' flags), ``tracking`` (illumination
+normalisation, the ``PointTracker`` interface, pyramidal LK), ``multiview`` (two-view
+initialisation, triangulation, PnP), ``bundle`` (sparse bundle adjustment), ``bundle_intrinsics``
+(bundle adjustment that refines the focal length and ``k1`` too), ``relocalise`` (descriptors and
+similarities), ``segment`` (one connected map), ``localise`` (a frame's pose against it,
+relocalisation), ``merge`` (the merge of segments), ``state`` (the loop's inputs, state and
+result), ``system`` (the SLAM loop, ``run_slam``), ``finish`` (merge, global BA and final
+localisation at the end), ``sparse_map`` (the keyframe map and its COLMAP model), ``autocalib``
+and ``autok1`` (``--camera auto``, ``--auto-k1``), ``stage`` (``main`` writing the run folder),
+``cli``. See ``docs/slam.md``.
 
 Public API, imported lazily so that ``arthrosplat --help`` does not load NumPy or OpenCV:
 
@@ -29,7 +34,7 @@ _EXPORTS = {
     "load_sparse_map": "sparse_map",
     "load_trajectory": "sparse_map",
     "SlamConfig": "config",
-    "SlamResult": "system",
+    "SlamResult": "state",
     "run_slam": "system",
     "main": "stage",
     "PointTracker": "tracking",

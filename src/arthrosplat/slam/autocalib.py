@@ -6,7 +6,7 @@ principal point at the field-stop centre, 90° across the field stop). :func:`se
 1. *sweeps* candidate focal lengths, log-spaced over 50–150° across the field stop: the SLAM
    runs on the first ``AUTO_SWEEP_FRAMES`` frames with each, then its keyframes, points and the
    focal length go into one bundle adjustment with a shared focal block
-   (:func:`arthrosplat.slam.bundle.bundle_adjust_intrinsics`, as COLMAP's
+   (:func:`arthrosplat.slam.bundle_intrinsics.bundle_adjust_intrinsics`, as COLMAP's
    ``refine_focal_length``). The true focal length is a fixed point of that map; the candidate
    the refinement moves least wins, and its refined value starts
 2. the *rounds*: the whole SLAM with that focal length, refined again (the marginal covariance
@@ -43,11 +43,12 @@ import numpy as np
 from arthrosplat.camera import AUTO_CAMERA, Camera
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose
-from arthrosplat.slam.bundle import bundle_adjust_intrinsics
+from arthrosplat.slam.bundle_intrinsics import bundle_adjust_intrinsics
 from arthrosplat.slam.config import SlamConfig
 from arthrosplat.slam.lens import distort_pixels, rim_displacement_px, undistort_frames, with_k1
 from arthrosplat.slam.remeasure import affine_remeasure
-from arthrosplat.slam.system import NoMapError, SlamResult, run_slam
+from arthrosplat.slam.state import NoMapError, SlamResult
+from arthrosplat.slam.system import run_slam
 from arthrosplat.slam.tracking import normalise_illumination, to_gray
 
 log = logging.getLogger(__name__)

@@ -9,7 +9,7 @@ reproduces the last round. The focal/``k1`` refinement then needs the map's obse
 the distorted image, where ``k1`` acts: :func:`distort_pixels` maps them there in closed form.
 
 Model: OpenCV's radial polynomial cut after ``k1`` on normalised coordinates,
-``u = fx·(1 + k1·r²)·x + cx`` with ``r² = x² + y²`` (``bundle.project_radial``).
+``u = fx·(1 + k1·r²)·x + cx`` with ``r² = x² + y²`` (``bundle_intrinsics.project_radial``).
 """
 
 from __future__ import annotations

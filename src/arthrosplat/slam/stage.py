@@ -17,8 +17,10 @@ from arthrosplat.geometry import write_tum
 from arthrosplat.io import save_npz, write_json
 from arthrosplat.run import RunPaths, run_stage
 from arthrosplat.slam.autocalib import AutoIntrinsics, self_calibrate
+from arthrosplat.slam.config import SlamConfig
 from arthrosplat.slam.sparse_map import save_sparse_map
-from arthrosplat.slam.system import NoMapError, SlamConfig, run_slam
+from arthrosplat.slam.state import NoMapError
+from arthrosplat.slam.system import run_slam
 
 log = logging.getLogger(__name__)
 
