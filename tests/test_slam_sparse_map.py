@@ -57,6 +57,13 @@ def test_round_trip(tmp_path):
     assert back.unit == "arbitrary"
 
 
+def test_a_camera_with_distortion_is_a_callers_mistake(tmp_path):
+    from dataclasses import replace
+
+    with pytest.raises(ValueError, match="still has distortion"):
+        save_sparse_map(RunPaths(tmp_path), _random_map(), replace(CAMERA, distortion=(0.1, 0.0, 0.0, 0.0, 0.0)))
+
+
 def test_classic_binary_layout(tmp_path):
     """Parse cameras.bin / images.bin by hand as nerfstudio's and gsplat's readers do."""
     smap = _random_map(1)

@@ -91,12 +91,16 @@ def save_sparse_map(paths_or_dir: RunPaths | str | os.PathLike[str], smap: Spars
         camera: the working-resolution pinhole camera (distortion must be removed).
 
     ``unit`` is not part of COLMAP's format; it lives in ``slam.json`` and the run's calibration.
+
+    Raises:
+        ValueError: ``smap`` is inconsistent (:meth:`SparseMap.validate`), or ``camera`` still has
+            distortion (a caller's mistake: the stage saves through the undistorted camera).
     """
     import pycolmap
 
     smap.validate()
     if camera.has_distortion:
-        raise ArthrosplatError("save_sparse_map: the camera still has distortion; the model is PINHOLE")
+        raise ValueError("save_sparse_map: the camera still has distortion; the model is PINHOLE")
     recon = pycolmap.Reconstruction()
     recon.add_camera_with_trivial_rig(
         pycolmap.Camera(
