@@ -15,8 +15,8 @@ def test_stereo_depth_on_a_tiny_phantom_matches_ground_truth(tmp_path):
     from arthrosplat.io import load_npy
     from arthrosplat.phantom.generator import PhantomConfig, generate
     from arthrosplat.run import RunPaths
+    from arthrosplat.slam.config import SlamConfig
     from arthrosplat.slam.stage import main as slam
-    from arthrosplat.slam.system import SlamConfig
 
     phantom = tmp_path / "phantom"
     generate(phantom, PhantomConfig(frames=60, width=192, height=160, motion="common", seed=1))
