@@ -115,7 +115,7 @@ def click_ray(T_world_cam: np.ndarray, u: float, v: float) -> tuple[np.ndarray, 
 def test_two_clicks_measure_end_to_end(viewer):
     """Two click rays → picked surface points → distances shown, drawn and saved."""
     from arthrosplat.ar.session import ArRun
-    from arthrosplat.viewer.app import View
+    from arthrosplat.viewer.view import View
 
     viewer.tool.value = "measure"
     T = viewer.poses[0]
@@ -141,7 +141,7 @@ def test_two_clicks_measure_end_to_end(viewer):
 
 
 def test_box_annotation_labels_the_patch(viewer):
-    from arthrosplat.viewer.app import View
+    from arthrosplat.viewer.view import View
 
     model, member = ligament_scene()
     T = viewer.poses[0]
@@ -236,7 +236,7 @@ def test_real_click_in_the_browser_places_a_landmark(viewer):
 
 def test_add_and_remove_clicks_refine_the_label(viewer):
     """The viewer's add / remove click tools put hard seeds on the clicked Gaussians and re-solve the label."""
-    from arthrosplat.viewer.app import View
+    from arthrosplat.viewer.view import View
 
     T = viewer.poses[0]
     view = View(T, CAMERA.K, CAMERA.width, CAMERA.height)
@@ -256,7 +256,7 @@ def test_record_list_exports_csv_json_screenshot_and_video(viewer):
     import csv
 
     from arthrosplat.io import read_image
-    from arthrosplat.viewer.app import measurement_text
+    from arthrosplat.viewer.overlay import measurement_text
 
     viewer.tool.value = "measure"
     viewer.handle_frame_click(np.array([10.5, 70.5]))

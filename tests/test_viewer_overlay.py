@@ -27,7 +27,7 @@ def test_format_length(value, sigma, unit, text):
 
 def test_measurement_text_has_no_scientific_notation():
     """Issue 30: σ was printed as ``± 1e+01 mm``."""
-    from arthrosplat.viewer.app import measurement_text
+    from arthrosplat.viewer.overlay import measurement_text
 
     record = {"euclidean": 35.43, "euclidean_sigma": 12.3, "unit": "mm", "geodesic": 38.06, "geodesic_sigma": 13.0}
     assert measurement_text(record) == "35 ± 12 mm (surface 38 ± 13 mm)"

@@ -75,7 +75,7 @@ def viewer_measurements(app) -> list[dict]:
 
 def test_two_clicks_on_the_frame_measure(scope):
     from arthrosplat.ar.session import ArRun
-    from arthrosplat.viewer.app import measurement_text
+    from arthrosplat.viewer.overlay import measurement_text
 
     app, browser = scope
     app.tool.value = "measure"
@@ -124,7 +124,7 @@ def test_dragging_a_box_labels_the_structure(scope):
 
 
 def test_delete_a_measurement_and_undo(scope):
-    from arthrosplat.viewer.app import measurement_text
+    from arthrosplat.viewer.overlay import measurement_text
 
     app, browser = scope
     app.tool.value = "measure"

@@ -2,7 +2,7 @@
 the mapping between the browser canvas and the frame shown letterboxed on it.
 
 Everything here works on plain numbers and arrays (no viser, no model), so it is unit tested
-on its own; :mod:`arthrosplat.viewer.app` composes it into the frame the browser shows.
+on its own; :mod:`arthrosplat.viewer.compose` composes it into the frame the browser shows.
 """
 
 from __future__ import annotations
@@ -10,12 +10,15 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 LABEL_FONT_SCALE = 0.4
 """``cv2.FONT_HERSHEY_SIMPLEX`` scale of an overlay label at a frame 400 px on its long side
 (scaled with the frame, as ``arthrosplat.ar.annotate.overlay`` scales its lines)."""
+MEASUREMENT_COLOUR = (0, 255, 120)
+"""RGB of a measurement's line and text, on the frame and in the free 3D view."""
 
 
 def format_length(value: float | None, sigma: float | None = None, unit: str = "mm") -> str:
@@ -33,6 +36,22 @@ def format_length(value: float | None, sigma: float | None = None, unit: str = "
         decimals = _decimals_for(sigma, significant=2)
         return f"{value:.{decimals}f} ± {sigma:.{decimals}f} {unit_text}"
     return f"{value:.{_decimals_for(value, significant=3)}f} {unit_text}"
+
+
+def measurement_text(record: dict[str, Any]) -> str:
+    """A measurement for people: ``35.4 ± 2.1 mm (surface 38.1 ± 2.3 mm)``, or why it was refused."""
+    if record.get("euclidean") is None:
+        return f"refused ({record['reason']})" if record.get("reason") else "no surface"
+    unit = str(record.get("unit"))
+    value = float(record["euclidean"])
+    sigma = float(record.get("euclidean_sigma") or 0.0)
+    sigma = sigma if sigma > 1e-6 * abs(value) else 0.0  # round-off, not uncertainty
+    text = format_length(value, sigma, unit)
+    if record.get("geodesic") is not None:
+        surface_sigma = float(record.get("geodesic_sigma") or 0.0)
+        surface_sigma = surface_sigma if surface_sigma > 1e-6 * abs(float(record["geodesic"])) else 0.0
+        text += f" (surface {format_length(float(record['geodesic']), surface_sigma, unit)})"
+    return text
 
 
 def _decimals_for(number: float, significant: int) -> int:
