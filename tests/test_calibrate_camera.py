@@ -205,8 +205,19 @@ def test_squares_flag_is_checked(text, message):
     ],
 )
 def test_board_flags_are_checked(args, message):
-    with pytest.raises(ArthrosplatError, match=message):
+    from arthrosplat.options import ConfigError
+
+    with pytest.raises(ConfigError, match=message):
         Board(*args)
+
+
+def test_misuse_from_code_is_a_value_error_not_a_user_error(tmp_path):
+    """A lens model the command's choices rule out, or the markers of a chessboard, are the caller's bug."""
+    with pytest.raises(ValueError, match="--model 'kannala'") as info:
+        calibrate_camera(tmp_path, CHARUCO, "kannala")
+    assert not isinstance(info.value, ArthrosplatError)
+    with pytest.raises(ValueError, match="no ArUco markers"):
+        _ = Board("chessboard", 8, 6, 2.5).charuco
 
 
 @pytest.mark.slow

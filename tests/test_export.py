@@ -180,3 +180,13 @@ def test_export_force_replaces_a_file(run_folder, tmp_path):
     out.write_bytes(b"old")
     assert main(["export", str(run_folder.root), "--format", "spz", "--out", str(out), "--force"]) == 0
     assert out.read_bytes()[:2] == b"\x1f\x8b"  # gzip
+
+
+def test_a_format_from_code_outside_the_choices_is_a_value_error(tmp_path):
+    """The command's --format choices rule out another format: from code it is the caller's bug."""
+    from arthrosplat.errors import ArthrosplatError
+    from arthrosplat.export.core import ExportRequest, export
+
+    with pytest.raises(ValueError, match="--format 'obj' is not one of ply, spz, colmap") as info:
+        export(ExportRequest(run=tmp_path, fmt="obj", out=tmp_path / "model.obj"))
+    assert not isinstance(info.value, ArthrosplatError)

@@ -12,6 +12,7 @@ import pytest
 
 from arthrosplat.camera import Camera
 from arthrosplat.cli import main as cli_main
+from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import invert_pose, read_tum, transform_points
 from arthrosplat.io import read_image
 from arthrosplat.phantom import PhantomConfig, generate, load_gt_mesh
@@ -364,3 +365,52 @@ def test_generate_or_reuse_renders_once_per_configuration(tmp_path):
     assert reused and (tmp_path / "ph" / "phantom.json").stat().st_mtime_ns == stamp
     _, reused = generate_or_reuse(tmp_path / "ph", PhantomConfig(frames=3, width=64, height=48, seed=2))
     assert not reused
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"frames": 1}, "frames must be at least 2"),
+    ({"width": 95}, "width must be an even number"),
+    ({"motion": "spin"}, "unknown motion 'spin'"),
+    ({"texture": "coarse"}, "unknown texture"),
+    ({"distortion": (0.1, 0.2)}, "distortion takes 4 or 5"),
+    ({"blurred_frames": 0.9}, "blurred_frames is a fraction"),
+])
+def test_a_config_is_checked_when_it_is_built(changes, message):
+    """An unusable setting is refused on construction, as a ``ConfigError`` (a ``ValueError`` for
+    library callers, one line and exit 2 at the command line), not later in ``generate``."""
+    from arthrosplat.options import ConfigError
+
+    with pytest.raises(ConfigError, match=message):
+        PhantomConfig(**changes)
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(PhantomConfig(), **changes)
+
+
+def test_every_flag_sets_its_config_field(tmp_path):
+    """The parser's flags come from PhantomConfig's field metadata: each one reaches its field."""
+    import argparse
+
+    from arthrosplat.options import config_from_args
+    from arthrosplat.phantom import cli
+
+    parser = argparse.ArgumentParser()
+    cli.register(parser.add_subparsers())
+    args = parser.parse_args([
+        "phantom", str(tmp_path), "--motion", "orbit", "--frames", "7", "--seed", "4", "--width", "96",
+        "--height", "80", "--fps", "12.5", "--motion-blur", "--instruments", "--speculars", "--debris", "3",
+        "--blurred-frames", "0.25", "--texture", "fine", "--tissue-colours", "similar",
+    ])
+    conf = config_from_args(PhantomConfig, args)
+    assert conf == PhantomConfig(
+        frames=7, width=96, height=80, fps=12.5, motion="orbit", seed=4, motion_blur=True, instruments=True,
+        speculars=True, debris=3, blurred_frames=0.25, texture="fine", tissue_colours="similar",
+    )
+    assert config_from_args(PhantomConfig, parser.parse_args(["phantom", str(tmp_path)])) == PhantomConfig()
+
+
+def test_an_unknown_motion_from_code_is_a_value_error():
+    from arthrosplat.phantom.motion import plan_trajectory
+
+    with pytest.raises(ValueError, match="unknown motion 'spin'") as info:
+        plan_trajectory("spin", 10, 25.0, 0)
+    assert not isinstance(info.value, ArthrosplatError)

@@ -95,7 +95,8 @@ def test_ncc_matching_along_the_epipolar_line_finds_the_true_match(sequence):
 
 def _renderer():
     from arthrosplat.phantom.anatomy import build_knee_mesh
-    from arthrosplat.phantom.render import Optics, Renderer, scope_camera
+    from arthrosplat.phantom.config import Optics
+    from arthrosplat.phantom.render import Renderer, scope_camera
 
     optics = Optics()
     return Renderer(build_knee_mesh(PAIR.voxel_mm), scope_camera(PAIR.width, PAIR.height, optics), optics)

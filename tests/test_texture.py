@@ -72,8 +72,9 @@ def test_fine_texture_adds_energy_at_the_pixel_scale():
     """Radiance of the same view at 384x320, base vs fine: features of 1–3 px (periods 2–6 px) carry
     about 2.8x the power (measured), while coarse structure (periods > 20 px) stays about the same."""
     from arthrosplat.phantom.anatomy import build_knee_mesh
+    from arthrosplat.phantom.config import Optics
     from arthrosplat.phantom.motion import plan_trajectory
-    from arthrosplat.phantom.render import Optics, Renderer, scope_camera
+    from arthrosplat.phantom.render import Renderer, scope_camera
 
     optics = Optics()
     knee = build_knee_mesh(0.4)

@@ -42,12 +42,16 @@ class ExportRequest:
 
 
 def export(request: ExportRequest) -> dict[str, Any]:
-    """Write the export and return its summary (``format``, ``out``, counts, bytes)."""
+    """Write the export and return its summary (``format``, ``out``, counts, bytes).
+
+    Refusals of the user's run and ``--out`` are ``ArthrosplatError``; a ``fmt`` not in
+    :data:`FORMATS` (the command's choices rule it out) is a ``ValueError``.
+    """
     paths = RunPaths(request.run)
     if not paths.root.is_dir():
         raise ArthrosplatError(f"run folder {paths.root} not found")
     if request.fmt not in FORMATS:
-        raise ArthrosplatError(f"--format {request.fmt!r} is not one of {', '.join(FORMATS)}")
+        raise ValueError(f"--format {request.fmt!r} is not one of {', '.join(FORMATS)}")
     _refuse_inside_run(paths, request.out)
     if request.fmt == "colmap":
         _check_folder_target(request.out)

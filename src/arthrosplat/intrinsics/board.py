@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from arthrosplat.errors import ArthrosplatError
+from arthrosplat.options import ConfigError
 
 BOARD_KINDS = ("charuco", "chessboard")
 #: Fewest squares along a side: a 2-square side has one row of inner corners (a line, no plane).
@@ -41,6 +42,7 @@ class Board:
 
     ``cols`` × ``rows`` squares of ``square_mm``; a ChArUco board carries ArUco markers of
     ``marker_mm`` from ``dictionary`` (an OpenCV name such as ``DICT_4X4_50``) in its white squares.
+    Checked on construction: :class:`~arthrosplat.options.ConfigError` names the flag to fix.
     """
 
     kind: str
@@ -52,11 +54,11 @@ class Board:
 
     def __post_init__(self) -> None:
         if self.kind not in BOARD_KINDS:
-            raise ArthrosplatError(f"--board {self.kind!r}: use one of {', '.join(BOARD_KINDS)}")
+            raise ConfigError(f"--board {self.kind!r}: use one of {', '.join(BOARD_KINDS)}")
         if not self.square_mm > 0:
-            raise ArthrosplatError(f"--square-mm {self.square_mm:g} must be the printed square's side in mm (> 0)")
+            raise ConfigError(f"--square-mm {self.square_mm:g} must be the printed square's side in mm (> 0)")
         if self.kind == "chessboard" and self.marker_mm is not None:
-            raise ArthrosplatError("--marker-mm is for --board charuco only; a chessboard has no markers")
+            raise ConfigError("--marker-mm is for --board charuco only; a chessboard has no markers")
         if self.kind == "charuco":
             self._check_charuco()
 
@@ -64,23 +66,23 @@ class Board:
         import cv2
 
         if self.marker_mm is None:
-            raise ArthrosplatError(
+            raise ConfigError(
                 "--board charuco needs --marker-mm, the printed side of one ArUco marker in mm "
                 "(smaller than --square-mm; measure it on the print)"
             )
         if not 0 < self.marker_mm < self.square_mm:
-            raise ArthrosplatError(
+            raise ConfigError(
                 f"--marker-mm {self.marker_mm:g} must be positive and smaller than --square-mm {self.square_mm:g}"
             )
         if not re.fullmatch(r"DICT_\w+", self.dictionary) or not hasattr(cv2.aruco, self.dictionary):
-            raise ArthrosplatError(
+            raise ConfigError(
                 f"--dictionary {self.dictionary!r} is not an OpenCV ArUco dictionary; use e.g. DICT_4X4_50, "
                 f"DICT_5X5_100 or DICT_6X6_250 (the one the board was generated with)"
             )
         size = int(self.dictionary.rsplit("_", 1)[1]) if self.dictionary.rsplit("_", 1)[1].isdigit() else None
         markers = (self.cols * self.rows) // 2
         if size is not None and markers > size:
-            raise ArthrosplatError(
+            raise ConfigError(
                 f"--squares {self.cols}x{self.rows} holds {markers} markers but {self.dictionary} has only {size}; "
                 f"use the dictionary the board was generated with"
             )
@@ -91,7 +93,7 @@ class Board:
         import cv2
 
         if self.marker_mm is None:
-            raise ArthrosplatError("a chessboard has no ArUco markers")
+            raise ValueError("a chessboard has no ArUco markers")
         dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
         return cv2.aruco.CharucoBoard((self.cols, self.rows), self.square_mm, self.marker_mm, dictionary)
 

@@ -409,9 +409,10 @@ def pose_of(view: View, board: Board, result: Fit) -> np.ndarray:
 
 
 def calibrate_camera(video: str | Path, board: Board, model: str = "pinhole") -> Calibration:
-    """Calibrate from the board video (or image folder) ``video``; refusals are ``ArthrosplatError``."""
+    """Calibrate from the board video (or image folder) ``video``; refusals are ``ArthrosplatError``
+    (a ``model`` not in :data:`MODELS`, which the command's choices rule out, is a ``ValueError``)."""
     if model not in MODELS:
-        raise ArthrosplatError(f"--model {model!r}: use one of {', '.join(MODELS)}")
+        raise ValueError(f"--model {model!r}: use one of {', '.join(MODELS)}")
     detected, fov, frames_read = read_views(video, board)
     if not detected:
         kind = "ChArUco board" if board.kind == "charuco" else "chessboard"

@@ -10,10 +10,12 @@ Public API (imported lazily, so ``arthrosplat --help`` stays instant):
 - :func:`generate` ``(out, conf) -> dict`` — render a sequence and its ground truth into ``out``;
 - :func:`load_gt_mesh` ``(gt_dir) -> (trimesh.Trimesh, face_labels [F], names)``.
 
-Modules: ``anatomy`` (implicit knee, marching cubes, part labels), ``noise`` (seeded gradient
-noise), ``shading`` (procedural tissue textures, scope light), ``motion`` (portal-constrained
-scope trajectories), ``render`` (embree ray casting, image formation), ``landmarks`` (named surface points for
-measurement ground truth), ``transient`` (instrument, debris, shaken frames), ``generator`` (files).
+Modules: ``config`` (``PhantomConfig``, ``Optics``: what to render, each flag on its field),
+``anatomy`` (implicit knee, marching cubes, part labels), ``noise`` (seeded gradient noise),
+``shading`` (procedural tissue textures, scope light), ``motion`` (portal-constrained scope
+trajectories), ``render`` (embree ray casting, image formation), ``landmarks`` (named surface points
+for measurement ground truth), ``transient`` (instrument, debris, shaken frames), ``generator``
+(files).
 Design and measured figures: ``docs/phantom.md``.
 """
 
@@ -22,7 +24,7 @@ from __future__ import annotations
 from arthrosplat._lazy import lazy_exports
 
 _EXPORTS = {
-    "PhantomConfig": "generator",
+    "PhantomConfig": "config",
     "generate": "generator",
     "generate_or_reuse": "generator",
     "load_gt_mesh": "generator",

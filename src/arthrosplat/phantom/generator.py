@@ -14,14 +14,14 @@ import math
 import shutil
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from arthrosplat.errors import ArthrosplatError
-from arthrosplat.phantom.render import Optics
+from arthrosplat.phantom.config import PhantomConfig
 
 if TYPE_CHECKING:
     from arthrosplat.camera import Camera
@@ -38,120 +38,6 @@ SPECULAR_SCALE = 2.5
 #: A ground-truth highlight is a pixel whose specular term alone reaches this linear level after
 #: vignetting and gain (half of full scale, 186 of 255 grey levels after gamma, before the diffuse part).
 SPECULAR_GT_LEVEL = 0.5
-#: Largest image side the phantom renders, pixels.
-MAX_SIDE = 16384
-#: Memory per pixel while one frame renders (rays, hits, motion-blur samples: about 260 bytes measured
-#: at 768x640) and per pixel and frame kept until the sequence is written (about 8 measured), bytes.
-RENDER_BYTES_PER_PIXEL = 300
-KEPT_BYTES_PER_PIXEL = 10
-
-
-@dataclass(frozen=True)
-class PhantomConfig:
-    """What to render.
-
-    Attributes:
-        frames: number of frames (≥ 2).
-        width, height: image size in pixels (even, ≥ 32: H.264 needs even sizes).
-        fps: frame rate; frame ``i`` is taken at ``i / fps`` seconds.
-        motion: scope motion, ``common`` (clinical mix), ``pivot`` (about the portal), ``inout``
-            (along the shaft) or ``roll`` (about the shaft; the 30° oblique sweeps the view).
-        seed: seeds the motion draw and the sensor noise; the anatomy and its textures are the
-            same for every seed (one physical knee).
-        motion_blur: average ``MOTION_BLUR_SAMPLES`` renders over the exposure (``shutter`` of
-            the frame interval, centred on the frame time, which the GT pose describes).
-        shutter: exposure time as a fraction of the frame interval (motion blur only).
-        view_angle_deg: the arthroscope's oblique viewing angle.
-        margin_mm: minimum distance from the scope tip to any tissue.
-        voxel_mm: marching-cubes grid spacing of the knee mesh.
-        distortion: OpenCV lens distortion ``k1 k2 p1 p2 [k3]`` of the rendered frames (empty:
-            ideal pinhole, the default). With it, ``camera.json`` carries the coefficients and
-            every ground-truth map is in the distorted frames' pixel grid.
-        optics: field stop, light, vignetting, exposure and noise parameters.
-        instruments: render a metal instrument entering and leaving the view in front of the
-            tissue (``gt/instrument/``, ``gt/instrument.json``: its per-frame pose).
-        speculars: a wetter film (``SPECULAR_SCALE`` × every material's specular strength) and the
-            ground-truth highlight masks ``gt/specular/``.
-        debris: number of floating debris particles and bubbles (``gt/debris/``, ``gt/debris.json``).
-        blurred_frames: fraction of frames blurred by camera shake (``gt/blurred_frames.json``).
-        texture: ``none`` (the base textures) or ``fine``: high-contrast detail at 1–3 px
-            (vessels, fibrillation, villi, fat lobules; ``texture.py``), the same for every seed.
-        tissue_colours: ``distinct`` (the default albedos) or ``similar``: ligaments, synovium and
-            fat pad share one texture and tone, a few ΔE apart (``tissue_colours.py``).
-        See ``phantom/transient.py`` and ``phantom/texture.py``; all off by default.
-    """
-
-    frames: int = 200
-    width: int = 384
-    height: int = 320
-    fps: float = 25.0
-    motion: str = "common"
-    seed: int = 0
-    motion_blur: bool = False
-    shutter: float = 0.5
-    view_angle_deg: float = 30.0
-    margin_mm: float = 3.0
-    voxel_mm: float = 0.4
-    distortion: tuple[float, ...] = ()
-    optics: Optics = field(default_factory=Optics)
-    instruments: bool = False
-    speculars: bool = False
-    debris: int = 0
-    blurred_frames: float = 0.0
-    texture: str = "none"
-    tissue_colours: str = "distinct"
-
-    def validate(self) -> None:
-        """Raise ``ArthrosplatError`` naming the first unusable setting."""
-        from arthrosplat.phantom.motion import MOTIONS
-
-        if self.motion not in MOTIONS:
-            raise ArthrosplatError(f"unknown motion {self.motion!r}; choose one of {', '.join(MOTIONS)}")
-        from arthrosplat.phantom.texture import TEXTURES
-
-        if self.texture not in TEXTURES:
-            raise ArthrosplatError(f"unknown texture {self.texture!r}; choose one of {', '.join(TEXTURES)}")
-        from arthrosplat.phantom.tissue_colours import TISSUE_COLOURS
-
-        if self.tissue_colours not in TISSUE_COLOURS:
-            raise ArthrosplatError(
-                f"unknown tissue colours {self.tissue_colours!r}; choose one of {', '.join(TISSUE_COLOURS)}"
-            )
-        if self.frames < 2:
-            raise ArthrosplatError(f"frames must be at least 2, got {self.frames}")
-        for name in ("width", "height"):
-            value = getattr(self, name)
-            if value < 32 or value > MAX_SIDE or value % 2:
-                raise ArthrosplatError(f"{name} must be an even number of pixels within 32..{MAX_SIDE}, got {value}")
-        from arthrosplat.resources import check_memory
-
-        pixels = self.width * self.height
-        check_memory(
-            pixels * (RENDER_BYTES_PER_PIXEL + self.frames * KEPT_BYTES_PER_PIXEL),
-            f"a {self.frames}-frame phantom at {self.width}x{self.height}",
-            "lower --width/--height or --frames",
-        )
-        if not (math.isfinite(self.fps) and self.fps > 0):
-            raise ArthrosplatError(f"fps must be positive, got {self.fps}")
-        if not 0.0 < self.shutter <= 1.0:
-            raise ArthrosplatError(f"shutter must be in (0, 1], got {self.shutter}")
-        if not 0.1 <= self.voxel_mm <= 2.0:
-            raise ArthrosplatError(f"voxel_mm must be within 0.1–2 mm, got {self.voxel_mm}")
-        if len(self.distortion) not in (0, 4, 5):
-            raise ArthrosplatError(
-                f"distortion takes 4 or 5 OpenCV coefficients (k1 k2 p1 p2 [k3]), got {len(self.distortion)}"
-            )
-        if not 0 <= self.debris <= 500:
-            raise ArthrosplatError(f"debris takes 0–500 particles, got {self.debris}")
-        if not 0.0 <= self.blurred_frames <= 0.5:
-            raise ArthrosplatError(
-                f"blurred_frames is a fraction of the frames within 0–0.5, got {self.blurred_frames}"
-            )
-        if any(abs(c) > 1.0 for c in self.distortion):
-            raise ArthrosplatError(f"distortion coefficients beyond ±1 are not a mild lens: {self.distortion}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
 
 
 def _prepare_out(out: Path) -> None:

@@ -25,10 +25,9 @@ import numpy as np
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.geometry import make_pose
 from arthrosplat.phantom.anatomy import free_space_distance
+from arthrosplat.phantom.config import MOTIONS
 
 log = logging.getLogger(__name__)
-
-MOTIONS = ("common", "pivot", "inout", "roll", "approach", "orbit", "far")
 
 #: Scripted motions: the scope aims at a structure (the ACL's midpoint) instead of drawing sinusoids.
 SCRIPTED = ("approach", "orbit", "far")
@@ -214,11 +213,11 @@ def plan_trajectory(
     """Draw a safe, smooth scope motion of type ``motion`` for ``frames`` frames at ``fps``.
 
     ``times`` (s) overrides the sample times (motion blur samples the same draw inside each
-    exposure via :func:`sample_params`). Raises ``ArthrosplatError`` for an unknown motion or when
-    no safe draw is found.
+    exposure via :func:`sample_params`). Raises ``ValueError`` for an unknown motion (a caller's
+    mistake: ``PhantomConfig`` refuses one) and ``ArthrosplatError`` when no safe draw is found.
     """
     if motion not in AMPLITUDES:
-        raise ArthrosplatError(f"unknown motion {motion!r}; choose one of {', '.join(MOTIONS)}")
+        raise ValueError(f"unknown motion {motion!r}; choose one of {', '.join(MOTIONS)}")
     if times is None:
         times = np.arange(frames) / fps
     for attempt in range(max_attempts):

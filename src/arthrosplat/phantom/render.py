@@ -17,34 +17,9 @@ from numba import njit, prange
 
 from arthrosplat.camera import Camera
 from arthrosplat.phantom.anatomy import PART_NAMES, KneeMesh
+from arthrosplat.phantom.config import Optics
 from arthrosplat.phantom.shading import SPECULAR, fibre_frames, material_table, shade, specular_radiance
 from arthrosplat.phantom.texture import fine_detail
-
-
-@dataclass(frozen=True)
-class Optics:
-    """The scope's field stop, light and sensor (all recorded in ``gt/exposure.json``).
-
-    Vignetting multiplies the image by ``1 - vignetting_r2·ρ² - vignetting_r4·ρ⁴`` with ``ρ`` the
-    distance from the image centre over the field-stop radius. The light sits ``light_offset_mm``
-    below the lens (camera +y), emits ``∝ cos(angle to the optical axis) ** spot_exponent`` and
-    falls off as 1/r². Noise is Poisson–Gaussian on the linear signal in [0, 1]:
-    ``σ² = shot_noise · x + read_noise²``.
-    """
-
-    fov_deg: float = 80.0
-    field_stop_fraction: float = 0.49  # radius / min(width, height)
-    light_power: float = 120.0
-    light_offset_mm: float = 0.8
-    spot_exponent: float = 2.0
-    ambient: float = 0.04
-    vignetting_r2: float = 0.22
-    vignetting_r4: float = 0.18
-    exposure_target: float = 0.24  # mean linear brightness auto exposure steers towards
-    exposure_rate: float = 0.25  # fraction of the log-gain error corrected per frame
-    shot_noise: float = 4e-4
-    read_noise: float = 2e-3
-    gamma: float = 2.2
 
 
 def field_stop(width: int, height: int, optics: Optics) -> tuple[float, float, float]:

@@ -34,9 +34,6 @@ from arthrosplat.phantom.anatomy import (
 #: Part id of the ACL (its fibres run along the ACL axis; the other ligament is the PCL).
 ACL_PART = next(part for part, name in PART_NAMES.items() if name == "acl")
 
-#: Texture options of ``PhantomConfig.texture``.
-TEXTURES = ("none", "fine")
-
 # The lattice hash of ``noise.py`` in uint32 arithmetic (numpy wraps modulo 2³², like the mask).
 _PRIMES = (np.uint32(0x8DA6B343), np.uint32(0xD8163841), np.uint32(0xCB1AB31F))
 

@@ -26,9 +26,6 @@ from numba import njit, prange
 from arthrosplat.phantom.anatomy import MATERIAL_FAT, MATERIAL_LIGAMENT, MATERIAL_SYNOVIUM, PART_NAMES
 from arthrosplat.phantom.shading import _albedo, _layer, _mix, _vessels, fibre_frames, material_table
 
-#: Options of ``PhantomConfig.tissue_colours``.
-TISSUE_COLOURS = ("distinct", "similar")
-
 #: The shared tone (linear RGB albedo) of ligament, synovium and fat pad under ``similar``: between
 #: the default ligament (0.78, 0.52, 0.42) and the default synovium at half fat (0.71, 0.33, 0.16).
 TONE = (0.74, 0.42, 0.30)

@@ -30,8 +30,7 @@ def compose_frame(
 ) -> np.ndarray:
     """The input frame ``[h·scale, w·scale, 3]`` (or two side by side) with labels, landmarks and
     measurements projected into it, the ``pending`` points (a measurement's first point, working
-    pixels), and the labels'
-    texts placed apart (``overlay.draw_labels``).
+    pixels) marked, and the labels' texts placed apart (``overlay.draw_labels``).
 
     ``blend``: 0..1, how much of the model rendered from the scope's pose (lit as ``lighting``
     says, ``arthrosplat.ar.context.LIGHTINGS``) is mixed into the frame under the overlay;

@@ -19,10 +19,6 @@ from arthrosplat.viewer.overlay import measurement_text
 from arthrosplat.viewer.records import RecordList
 from arthrosplat.viewer.view import View
 
-VIEW_LONG_SIDE = 320
-DISPLAY_LONG_SIDE = 720
-"""The composed frame is sent at least this many pixels on its long side (small working frames
-are scaled up first, so the overlay's lines and text are drawn sharp rather than stretched)."""
 TOOLS = (
     "measure",
     "landmark",
