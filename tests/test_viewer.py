@@ -319,3 +319,18 @@ def test_frame_click_outside_the_frame_says_so(viewer):
     viewer.tool.value = "landmark"
     with pytest.raises(ArthrosplatError, match="outside the image"):
         viewer.handle_frame_click(np.array([-3.0, 10.0]))
+
+
+def test_the_composed_frame_is_a_function_of_the_session(viewer):
+    """``viewer.compose.compose_frame`` needs no viewer: the app's frame is it, with the pending first
+    point of a measurement marked only on the current frame."""
+    from arthrosplat.viewer.compose import compose_frame
+
+    frame = int(viewer.indices[0])
+    viewer.show_frame(frame)
+    viewer.pending_pixels = []
+    plain = compose_frame(viewer.session, frame)
+    np.testing.assert_array_equal(viewer.compose_frame(frame), plain)
+    marked = compose_frame(viewer.session, frame, pending=[np.array([40.5, 30.5])])
+    changed = np.argwhere((marked != plain).any(axis=2))
+    assert len(changed) and np.abs(changed - [30, 40]).max() < 12  # a marker at (u, v) = (40.5, 30.5), nothing else
