@@ -18,7 +18,6 @@ MAX_FILE_LINES = 700
 #: only gets shorter. Empty it as the splits land; add nothing to it.
 OVERSIZED_FILES: dict[str, int] = {
     "arthrosplat/evaluate/pipeline.py": 969,
-    "arthrosplat/viewer/app.py": 1153,
 }
 
 
