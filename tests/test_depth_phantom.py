@@ -13,7 +13,8 @@ def test_stereo_depth_on_a_tiny_phantom_matches_ground_truth(tmp_path):
     from arthrosplat.ingest.config import IngestConfig
     from arthrosplat.ingest.stage import main as ingest
     from arthrosplat.io import load_npy
-    from arthrosplat.phantom.generator import PhantomConfig, generate
+    from arthrosplat.phantom.config import PhantomConfig
+    from arthrosplat.phantom.generator import generate
     from arthrosplat.run import RunPaths
     from arthrosplat.slam.config import SlamConfig
     from arthrosplat.slam.stage import main as slam

@@ -21,10 +21,10 @@ MAX_ATE_PERCENT = 1.0
 
 @pytest.fixture(scope="module")
 def orbit(tmp_path_factory):
-    from arthrosplat.phantom import generator
+    from arthrosplat.phantom import PhantomConfig, generator
 
     out = tmp_path_factory.mktemp("phantom") / "orbit"
-    generator.generate(out, generator.PhantomConfig(frames=FRAMES, width=192, height=160, motion="orbit", seed=0))
+    generator.generate(out, PhantomConfig(frames=FRAMES, width=192, height=160, motion="orbit", seed=0))
     return out
 
 

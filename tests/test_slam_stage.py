@@ -24,10 +24,10 @@ REPROJECTION_BOUND_PX = 0.5
 
 @pytest.fixture(scope="module")
 def phantom(tmp_path_factory):
-    from arthrosplat.phantom import generator
+    from arthrosplat.phantom import PhantomConfig, generator
 
     out = tmp_path_factory.mktemp("phantom") / "pivot"
-    generator.generate(out, generator.PhantomConfig(frames=FRAMES, width=192, height=160, motion="pivot", seed=1))
+    generator.generate(out, PhantomConfig(frames=FRAMES, width=192, height=160, motion="pivot", seed=1))
     return out
 
 
