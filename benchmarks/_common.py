@@ -36,9 +36,10 @@ def phantom(work: Path, motion: str, frames: int, width: int, height: int, textu
 def geometry_of(params, flat_log: float | None, run: Path, gt, work: Path) -> dict:
     """Surface errors (mm) of trained ``params``' opaque centres after ``arthrosplat evaluate``'s alignment.
 
-    ``gt``: ``arthrosplat.evaluate.pipeline.GroundTruth``; ``work``: folder for the evaluation's files.
+    ``gt``: ``arthrosplat.evaluate.ground_truth.GroundTruth``; ``work``: folder for the evaluation's files.
     """
-    from arthrosplat.evaluate.pipeline import EvaluateConfig, evaluate_cloud
+    from arthrosplat.evaluate.config import EvaluateConfig
+    from arthrosplat.evaluate.stage import evaluate_cloud
     from arthrosplat.run import RunPaths
     from arthrosplat.slam import load_trajectory
     from arthrosplat.splat.ply import dense_points

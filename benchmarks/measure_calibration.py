@@ -48,12 +48,12 @@ def trial_pairs(folder: Path, pairs: int, seed: int) -> dict[str, Any]:
     from arthrosplat.ar.session import ArRun
     from arthrosplat.ar.uncertainty import FEATURES, alignment_scale_variance, pair_design
     from arthrosplat.evaluate.align import Similarity
+    from arthrosplat.evaluate.ground_truth import load_ground_truth
     from arthrosplat.evaluate.measurement import (
         gt_pair_points,
         pair_far_depth,
         sample_pixel_pairs,
     )
-    from arthrosplat.evaluate.pipeline import load_ground_truth
     from arthrosplat.io import read_json
     from arthrosplat.run import RunPaths
 

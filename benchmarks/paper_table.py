@@ -402,8 +402,10 @@ def run_trial(trial: Trial, out: Path, *, frames_scale: float, width: int, heigh
               texture: str = "none", evaluate_only: bool = False) -> tuple[dict[str, dict[str, Any]], list[str]]:
     """Phantom → reconstruct → evaluate, and COLMAP → evaluate, for one trial."""
     from arthrosplat.cli import main as cli
-    from arthrosplat.evaluate.pipeline import EvaluateConfig, evaluate_cloud, load_ground_truth
-    from arthrosplat.evaluate.pipeline import main as evaluate
+    from arthrosplat.evaluate.config import EvaluateConfig
+    from arthrosplat.evaluate.ground_truth import load_ground_truth
+    from arthrosplat.evaluate.stage import evaluate_cloud
+    from arthrosplat.evaluate.stage import main as evaluate
     from arthrosplat.io import read_json
     from arthrosplat.phantom import PhantomConfig, generate_or_reuse
     from arthrosplat.run import RunPaths

@@ -137,7 +137,7 @@ def compare(source: Path, run: Path, iterations: int, work: Path) -> dict:
     """Train plain and with the photometric model on one prepared run; metrics of both."""
     import torch
 
-    from arthrosplat.evaluate.pipeline import load_ground_truth
+    from arthrosplat.evaluate.ground_truth import load_ground_truth
     from arthrosplat.run import RunPaths
     from arthrosplat.splat.config import TrainConfig
     from arthrosplat.splat.initialisation import flat_log_scale

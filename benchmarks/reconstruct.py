@@ -173,7 +173,7 @@ def ablation(run: Path, source: Path, iterations: int | None) -> dict:
 
     import torch
 
-    from arthrosplat.evaluate.pipeline import load_ground_truth
+    from arthrosplat.evaluate.ground_truth import load_ground_truth
     from arthrosplat.run import RunPaths
     from arthrosplat.splat.config import TrainConfig, losses_without
     from arthrosplat.splat.initialisation import flat_log_scale

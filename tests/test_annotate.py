@@ -229,7 +229,9 @@ def test_cli_annotate_add_remove_end_to_end(tmp_path):
 def test_evaluation_gives_one_click_on_the_worst_frame_and_scores_again(tmp_path):
     """A tool that spills onto a neighbour in frame 2 gets one remove click there, inside the spill;
     its corrected masks are scored on every frame (the seed frame excepted)."""
-    from arthrosplat.evaluate.pipeline import EvaluateConfig, GroundTruth, evaluate_annotation
+    from arthrosplat.evaluate.annotation import evaluate_annotation
+    from arthrosplat.evaluate.config import EvaluateConfig
+    from arthrosplat.evaluate.ground_truth import GroundTruth
     from arthrosplat.io import write_image
 
     (tmp_path / "labels").mkdir()

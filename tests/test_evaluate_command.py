@@ -68,7 +68,8 @@ def test_evaluate_a_tiny_run_writes_every_key_and_finds_the_known_answer(tiny, c
 def test_missing_parts_are_skipped_with_a_note(tiny, tmp_path):
     import shutil
 
-    from arthrosplat.evaluate.pipeline import EvaluateConfig, main
+    from arthrosplat.evaluate.config import EvaluateConfig
+    from arthrosplat.evaluate.stage import main
 
     phantom, base = tiny
     shutil.copytree(base.root, tmp_path / "run", ignore=shutil.ignore_patterns("eval", "splat.ply", "splat"))

@@ -66,6 +66,8 @@ class Flag:
         variants: ``{variant: {attribute: value}}``: how the option reads in another command
             (its ``name``, ``help``, ``dest``…), chosen by ``variant=`` of :func:`add_config_arguments`
             and :func:`config_from_args`.
+        inverse: for a boolean, the option is the field's negation: it stores ``True`` under ``dest``
+            (default ``False``) and the field becomes ``False`` (``--no-icp`` for ``icp=True``).
     """
 
     name: str
@@ -78,6 +80,7 @@ class Flag:
     unit: str | None = None
     type: Callable[[str], Any] | None = None
     variants: Mapping[str, Mapping[str, Any]] | None = dataclasses.field(default=None, compare=False, hash=False)
+    inverse: bool = False
 
     def as_variant(self, variant: str | None) -> Flag:
         """This flag as it reads in ``variant`` (itself for ``None`` or a variant it does not have)."""
@@ -202,6 +205,10 @@ def add_config_arguments(
             value = _default_of(field) if defaults is None else getattr(defaults, field.name)
         shown = Default(value) if lazy else value
         common: dict[str, Any] = {"dest": _dest(field, option), "default": shown, "help": option.help}
+        if kind is bool and option.inverse:
+            common["default"] = Default(not value) if lazy else not value
+            parser.add_argument(option.name, action="store_true", **common)
+            continue
         if kind is bool:
             parser.add_argument(
                 option.name, action="store_false" if value and not option.negative else "store_true", **common
@@ -238,7 +245,7 @@ def config_from_args(
         if wanted is not None and field.name not in wanted:
             continue
         if hasattr(args, dest) and given(getattr(args, dest)) is not None:
-            changes[field.name] = getattr(args, dest)
+            changes[field.name] = not getattr(args, dest) if option.inverse else getattr(args, dest)
     changes.update(overrides)
     if base is None and any(_required(f) for f in dataclasses.fields(config_class)):
         return config_class(**changes)

@@ -213,7 +213,7 @@ def icp_with_scale(
     tree = target if isinstance(target, cKDTree) else cKDTree(np.asarray(target, np.float64))
     source = np.asarray(source, dtype=np.float64)
     if len(source) < 3:
-        raise ArthrosplatError(f"ICP needs at least 3 reconstructed points, got {len(source)}")
+        raise ValueError(f"ICP needs at least 3 reconstructed points, got {len(source)}")
     current = init or Similarity()
     init_scale = current.scale
     keep = max(3, int(round(trim_fraction * len(source))))

@@ -9,16 +9,25 @@ dense optical flow (OpenCV DIS or Farnebäck), standing in for the paper's Cutie
 IoU and the boundary F-score (2 px, as DAVIS scores contours) are taken on the frames where the
 GT structure covers at least ``min_pixels`` pixels; a frame where a method predicts nothing there
 scores 0.
+
+:func:`evaluate_annotation` is the stage's annotation part: any tool's ``annotate`` (the stage
+passes the AR session's ``annotate_mask``) and the flow baseline, seeded alike, scored alike.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from arthrosplat.errors import ArthrosplatError
+from arthrosplat.io import read_image, write_json
+
+if TYPE_CHECKING:
+    from arthrosplat.evaluate.config import EvaluateConfig
+    from arthrosplat.evaluate.ground_truth import GroundTruth
 
 AnnotateFn = Callable[[int, np.ndarray], dict[int, np.ndarray]]
 """``annotate(seed_frame, seed_mask [H, W] bool) -> {frame: mask [H, W] bool}``: the annotation tool seeded
@@ -124,7 +133,7 @@ def correction_click(
     pred = np.asarray(pred, dtype=bool)
     gt = np.asarray(gt, dtype=bool)
     if pred.shape != gt.shape:
-        raise ArthrosplatError(f"masks differ in size: {pred.shape} and {gt.shape}")
+        raise ValueError(f"masks differ in size: {pred.shape} and {gt.shape}")
     depth = {
         add: distance_transform_edt(np.pad(region, 1))[1:-1, 1:-1]
         for add, region in ((True, gt & ~pred), (False, pred & ~gt))
@@ -363,3 +372,107 @@ def plot_iou_histogram(path: str | Path, scores_by_method: dict[str, Iterable[fl
     ax.set_title("annotation accuracy")
     ax.legend()
     save_figure(fig, path)
+
+
+# --- the stage's annotation part -----------------------------------------------------------------
+
+
+def gt_structure_masks(gt: GroundTruth, frames: list[int], label: int) -> dict[int, np.ndarray]:
+    """GT masks ``[H, W]`` bool of part ``label`` for those ``frames`` that have a GT label image."""
+    masks = {}
+    for frame in frames:
+        labels = gt.labels(frame)
+        if labels is not None:
+            masks[frame] = labels == label
+    return masks
+
+
+def evaluate_annotation(
+    annotate: AnnotateFn | None,
+    gt: GroundTruth,
+    registered: list[int],
+    ingested: list[int],
+    conf: EvaluateConfig,
+    eval_dir: Path,
+    notes: list[str],
+    run_images: Callable[[int], np.ndarray] | None = None,
+    correct: CorrectFn | None = None,
+) -> dict[str, float]:
+    """mIoU and boundary F (2 px) of ``annotate`` (ours) and of the flow baseline on the registered frames
+    showing the structure.
+
+    Both are seeded with the GT mask of the first registered frame where the structure covers
+    ``seed_pixels`` (default: where it is visible);
+    that seed frame itself is not scored. The baseline runs over every ingested frame in order
+    (the video it would see), on the phantom's frames when they are beside ``gt_dir`` (input
+    resolution), else on ``run_images(frame)``. With ``correct``, one correction click
+    (:func:`correction_click`) on the worst frame of ours is
+    given to the tool and the whole sequence scored again (``annotation_click_*``).
+    """
+    label = structure_label(gt.names, conf.structure)
+    gt_masks = gt_structure_masks(gt, registered, label)
+    seed_pixels = conf.min_structure_pixels if conf.seed_pixels is None else conf.seed_pixels
+    seed = first_visible(gt_masks, seed_pixels)
+    if seed is None:
+        notes.append(f"annotation: {conf.structure} covers ≥ {seed_pixels} px in no registered frame")
+        return {}
+    scored = {f: m for f, m in gt_masks.items() if f != seed}
+    out: dict[str, float] = {"annotation_seed_frame": int(seed)}
+    scores: dict[str, dict[int, float]] = {}
+
+    def score(key: str, prefix: str, predicted: dict[int, np.ndarray]) -> None:
+        scores[key] = evaluate_masks(predicted, scored, conf.min_structure_pixels)
+        boundary = evaluate_masks(predicted, scored, conf.min_structure_pixels, boundary_f)
+        out.update(summarise(scores[key], prefix, boundary))
+        out.update(pixel_scores(predicted, scored, prefix, gt.fov_mask))  # precision, recall, out of view
+
+    if annotate is not None:
+        predicted = annotate(seed, gt_masks[seed])
+        score("ours", "annotation", predicted)
+        if correct is not None:
+            click = worst_frame_click(predicted, gt_masks, scores["ours"])
+            if click is None:
+                notes.append(
+                    f"annotation: no frame of ours is wrong (IoU < {WRONG_BELOW}) by an error "
+                    f"{CLICK_MIN_DEPTH_PX:g} px thick; no correction click"
+                )
+            else:
+                score("ours_click", "annotation_click", correct(seed, gt_masks[seed], [click]))
+                out["annotation_click_frame"] = int(click[0])
+                out["annotation_click_add"] = int(click[3])  # 1: an add click, 0: a remove click
+    if "baseline" not in conf.skip:
+        order = sorted(ingested)
+        images = []
+        for frame in order:
+            if gt.frames_dir is not None and (gt.frames_dir / f"{frame:06d}.png").is_file():
+                images.append(read_image(gt.frames_dir / f"{frame:06d}.png"))
+            elif run_images is not None:
+                images.append(run_images(frame))
+            else:
+                notes.append("baseline: no frames to propagate through")
+                images = []
+                break
+        if images and seed in order:
+            shape = gt_masks[seed].shape
+            images = [im if im.shape[:2] == shape else _resize_image(im, shape) for im in images]
+            fov = gt.fov_mask if gt.fov_mask is not None and gt.fov_mask.shape == shape else None
+            masks = propagate_by_flow(images, order.index(seed), gt_masks[seed], fov, method=conf.flow)
+            score("baseline", "baseline", {f: m for f, m in zip(order, masks)})
+        elif images:
+            notes.append(f"baseline: the seed frame {seed} was not ingested")
+    if scores:
+        plot_iou_histogram(
+            eval_dir / "annotation_iou.png",
+            {
+                {"ours": "ours", "ours_click": "ours + 1 click"}.get(k, f"optical flow ({conf.flow})"): v.values()
+                for k, v in scores.items()
+            },
+        )
+        write_json(eval_dir / "annotation_iou.json", {k: {str(f): s for f, s in v.items()} for k, v in scores.items()})
+    return out
+
+
+def _resize_image(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    return cv2.resize(image, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)

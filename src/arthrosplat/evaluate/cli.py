@@ -1,9 +1,17 @@
-"""Evaluation commands. Only argparse is imported at the top."""
+"""``arthrosplat evaluate-trajectory``: ATE / RPE of a run's trajectory against a TUM file.
+
+Only argparse and the light ``evaluate.config`` (the flags of :class:`TrajectoryEvalConfig`) are
+imported at the top.
+"""
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import asdict
 from pathlib import Path
+
+from arthrosplat.evaluate.config import TrajectoryEvalConfig
+from arthrosplat.options import add_config_arguments, config_from_args
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -25,18 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="ground-truth trajectory, TUM format, camera->world (the phantom's gt/trajectory.tum)",
     )
     parser.add_argument("--json", metavar="OUT", help="where to write the result (default: RUN/eval/trajectory.json)")
-    parser.add_argument(
-        "--unit",
-        default="mm",
-        help="length unit of the ground truth, reported with every length (default: %(default)s, the phantom's)",
-    )
-    parser.add_argument(
-        "--max-time-diff",
-        type=float,
-        default=1e-3,
-        metavar="S",
-        help="largest timestamp difference in seconds for two poses to be associated (default: %(default)s)",
-    )
+    add_config_arguments(parser, TrajectoryEvalConfig)
     parser.set_defaults(func=run_trajectory)
 
 
@@ -46,7 +43,8 @@ def run_trajectory(args: argparse.Namespace) -> int:
     from arthrosplat.run import RunPaths
 
     paths = RunPaths(Path(args.run))
-    result = evaluate_trajectory_files(paths.trajectory, args.gt, max_time_diff=args.max_time_diff, unit=args.unit)
+    conf = config_from_args(TrajectoryEvalConfig, args)
+    result = evaluate_trajectory_files(paths.trajectory, args.gt, **asdict(conf))
     out = Path(args.json) if args.json else paths.eval_dir / "trajectory.json"
     write_json(out, result)
     unit = result["unit"]

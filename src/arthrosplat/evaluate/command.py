@@ -3,7 +3,7 @@
 Parts, in order (each skipped with a note when its inputs are missing or ``--skip-PART`` says so):
 alignment (required: the GT mesh and a reconstruction), geometry, rendering, trajectory,
 measurement, annotation (ours and the optical-flow baseline). The functional cores live in
-``align``, ``geometry``, ``images``, ``measurement``, ``annotation``; ``main`` only gathers the
+``align``, ``geometry``, ``images``, ``measurement``, ``annotation``; ``stage.main`` only gathers the
 artefacts, calls them and writes the outputs. Definitions: ``docs/evaluation.md``.
 """
 
@@ -11,7 +11,23 @@ from __future__ import annotations
 
 import argparse
 
-from arthrosplat.evaluate.parts import PARTS
+from arthrosplat.evaluate.config import PARTS, EvaluateConfig
+from arthrosplat.options import add_config_arguments, config_from_args
+
+#: The settings ``arthrosplat evaluate`` offers, in the order ``--help`` lists them (each field's flag,
+#: help and metavar are declared on it in ``evaluate/config.py``). ``--gt`` (the input) and
+#: ``--skip-PART`` (one per :data:`PARTS`) are added beside them.
+FLAGS = (
+    "pairs",
+    "structure",
+    "seed_pixels",
+    "seed",
+    "flow",
+    "trim_fraction",
+    "icp",
+    "icp_scale",
+    "accept_flagged_alignment",
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -32,56 +48,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("run", metavar="RUN", help="run folder of a finished reconstruction")
     parser.add_argument("--gt", required=True, metavar="GT_DIR", help="ground-truth folder (the phantom's OUT/gt)")
-    parser.add_argument(
-        "--pairs",
-        type=int,
-        default=500,
-        metavar="N",
-        help="random pixel pairs for the measurement protocol (default 500, as the paper)",
-    )
-    parser.add_argument(
-        "--structure",
-        default="acl",
-        metavar="NAME",
-        help="structure annotated from one seed mask, a name from GT_DIR/labels.json (default acl)",
-    )
-    parser.add_argument(
-        "--seed-pixels",
-        type=int,
-        default=None,
-        metavar="N",
-        help="seed the annotation on the first registered frame where the structure covers at least N px "
-        "(default: the least a frame must show to be scored, 50)",
-    )
-    parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
-    parser.add_argument(
-        "--flow",
-        choices=("dis", "farneback"),
-        default="dis",
-        help="optical flow of the annotation baseline (default dis)",
-    )
-    parser.add_argument(
-        "--trim",
-        type=float,
-        default=0.9,
-        metavar="F",
-        help="share of closest correspondences ICP keeps each iteration (default 0.9)",
-    )
-    parser.add_argument(
-        "--no-icp", action="store_true", help="align with the trajectories' Sim(3) only (needs a GT trajectory)"
-    )
-    parser.add_argument(
-        "--icp-scale",
-        action="store_true",
-        help="let ICP also change the trajectory's scale (symmetric ICP with the seen GT surface; "
-        "biased for incomplete or noisy clouds, see docs/evaluation.md); default: rigid ICP",
-    )
-    parser.add_argument(
-        "--accept-flagged-alignment",
-        action="store_true",
-        help="let measure report mm from this alignment even when its checks flag it (recorded in "
-        "RUN/eval/alignment.json); default: a flagged alignment gives no scale",
-    )
+    add_config_arguments(parser, EvaluateConfig, names=FLAGS, defaults=EvaluateConfig(gt_dir=""))
     for part in PARTS:
         parser.add_argument(f"--skip-{part}", action="store_true", help=f"do not compute the {part} part")
     parser.set_defaults(func=run)
@@ -90,22 +57,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from arthrosplat.evaluate.pipeline import EvaluateConfig, main
+    from arthrosplat.evaluate.stage import main
     from arthrosplat.run import RunPaths
 
-    conf = EvaluateConfig(
-        gt_dir=args.gt,
-        pairs=args.pairs,
-        structure=args.structure,
-        seed_pixels=args.seed_pixels,
-        seed=args.seed,
-        flow=args.flow,
-        trim_fraction=args.trim,
-        icp=not args.no_icp,
-        icp_scale=args.icp_scale,
-        accept_flagged_alignment=args.accept_flagged_alignment,
-        skip=tuple(part for part in PARTS if getattr(args, f"skip_{part.replace('-', '_')}")),
-    )
+    skip = tuple(part for part in PARTS if getattr(args, f"skip_{part.replace('-', '_')}"))
+    conf = config_from_args(EvaluateConfig, args, base=EvaluateConfig(gt_dir=args.gt), skip=skip)
     metrics = main(conf, RunPaths(args.run))
     print(json.dumps(metrics, indent=2))
     return 0

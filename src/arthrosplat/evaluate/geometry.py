@@ -6,17 +6,25 @@ authors did, so the figure has no sampling floor). Completeness and the symmetri
 distance need the other direction, from the GT surface to the reconstruction; only the GT
 surface the camera saw counts there (samples back-projected from the GT depth of the evaluated
 frames), since nothing can reconstruct what was never in view.
+
+:func:`evaluate_geometry` is the stage's geometry part: those distances for an aligned cloud, with
+the error PLY and histogram it writes into ``RUN/eval/``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from arthrosplat.extras import optional_imports
+
+if TYPE_CHECKING:
+    from arthrosplat.evaluate.config import EvaluateConfig
+    from arthrosplat.evaluate.ground_truth import GroundTruth
 
 
 def sample_surface(mesh, count: int, seed: int = 0) -> np.ndarray:
@@ -192,3 +200,37 @@ def plot_error_histogram(path: str | Path, errors_mm: np.ndarray, title: str = "
     ax.set_title(title)
     ax.legend()
     save_figure(fig, path)
+
+
+# --- the stage's geometry part -------------------------------------------------------------------
+
+
+def seen_gt_samples(gt: GroundTruth, frames: list[int], conf: EvaluateConfig) -> np.ndarray | None:
+    """``[S, 3]`` samples of the GT surface in view of ``frames`` (GT depth + GT poses), or ``None``."""
+    if gt.camera is None or not frames:
+        return None
+    usable = [(f, d) for f in frames if (d := gt.depth(f)) is not None]
+    if not usable:
+        return None
+    return seen_surface_samples(
+        [d for _, d in usable], gt.camera.K, np.stack([gt.poses[f] for f, _ in usable]), conf.seen_samples, conf.seed
+    )
+
+
+def evaluate_geometry(
+    cloud_gt: np.ndarray,
+    gt: GroundTruth,
+    seen: np.ndarray | None,
+    conf: EvaluateConfig,
+    eval_dir: Path,
+    notes: list[str],
+) -> dict[str, float]:
+    """Surface distances of the aligned cloud ``[N, 3]`` (mm); error PLY and histogram into ``eval_dir``."""
+    if seen is None:
+        notes.append("geometry: no GT depth of the registered frames, so no completeness / symmetric Hausdorff")
+    errors = surface_errors(cloud_gt, gt.mesh, seen)
+    stats = errors.summary(conf.completeness_mm)
+    saturate = max(float(np.percentile(errors.to_gt, 95)), 1e-6)
+    write_error_ply(eval_dir / "error_cloud.ply", cloud_gt, errors.to_gt, saturate)
+    plot_error_histogram(eval_dir / "error_histogram.png", errors.to_gt)
+    return stats

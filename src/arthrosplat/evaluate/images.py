@@ -13,14 +13,22 @@ the highlights explain.
 
 LPIPS is not computed: it needs pretrained network weights (AlexNet/VGG), which are not shipped
 and cannot be fetched here.
+
+:func:`evaluate_images` is the stage's rendering part: both metrics of the AR session's renders on
+the training and held-out frames of :func:`training_split`, with side-by-side PNGs.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy import ndimage
+
+if TYPE_CHECKING:
+    from arthrosplat.evaluate.config import EvaluateConfig
+    from arthrosplat.run import RunPaths
 
 
 def _as_float(image: np.ndarray) -> np.ndarray:
@@ -175,3 +183,54 @@ def write_side_by_side(path: str | Path, gt: np.ndarray, pred: np.ndarray, mask:
     from arthrosplat.io import write_image
 
     write_image(path, side_by_side(gt, pred, mask))
+
+
+# --- the stage's rendering part ------------------------------------------------------------------
+
+
+def training_split(paths: RunPaths) -> tuple[list[int], list[int]] | None:
+    """``(train frames, held-out frames)`` from ``RUN/splat/train.json``, or ``None`` without it."""
+    from arthrosplat.io import read_json
+
+    path = paths.splat_dir / "train.json"
+    if not path.is_file():
+        return None
+    metrics = read_json(path, "training summary").get("metrics", {})
+    train = [int(f["frame"]) for f in metrics.get("train", {}).get("frames", [])]
+    test = [
+        int(f["frame"])
+        for key in ("heldout_keyframes", "heldout_frames")
+        for f in metrics.get(key, {}).get("frames", [])
+    ]
+    return train, test
+
+
+def evaluate_images(
+    ar_run: Any, split: tuple[list[int], list[int]], conf: EvaluateConfig, eval_dir: Path
+) -> dict[str, float]:
+    """Masked PSNR / SSIM of renders at the run's poses against the ingested frames, also with the
+    frames' specular highlights left out (``psnr_test_no_specular``, …; :func:`fov_scores`);
+    side-by-side PNGs."""
+    mask = ar_run.fov_mask
+    out: dict[str, float] = {}
+    for name, frames in (("train", split[0]), ("test", split[1])):
+        scores = []
+        for number, frame in enumerate(frames):
+            # A model trained with the scope's light holds albedo: compare what the scope would have seen.
+            pred = ar_run.render_frame(frame, "as seen by the scope")
+            image = ar_run.frame_image(frame)
+            scores.append(fov_scores(pred, image, mask))
+            if name == "test" and number < conf.side_by_side:
+                write_side_by_side(eval_dir / "renders" / f"{frame:06d}.png", image, pred, mask)
+        if frames:
+            keys = {
+                "psnr": f"psnr_{name}",
+                "ssim": f"ssim_{name}",
+                "psnr_no_specular": f"psnr_{name}_no_specular",
+                "ssim_no_specular": f"ssim_{name}_no_specular",
+                "specular_share": f"specular_share_{name}",
+            }
+            for key, flat in keys.items():
+                out[flat] = float(np.nanmean([s[key] for s in scores]))
+            out[f"frames_{name}"] = len(frames)
+    return out

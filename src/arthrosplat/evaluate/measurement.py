@@ -7,6 +7,9 @@ on the reconstruction — whose points are mapped into millimetres with the eval
 
 Pixel coordinates are continuous (a pixel's centre at +0.5, ``docs/conventions.md``) in the
 resolution of the GT images, which is the input's own resolution.
+
+:func:`evaluate_measurement` is the stage's measurement part, with any tool's ``measure`` as our
+side (the stage passes the AR session's ``measure_points``).
 """
 
 from __future__ import annotations
@@ -14,10 +17,17 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from arthrosplat.errors import ArthrosplatError
 from arthrosplat.evaluate.align import Similarity
+from arthrosplat.io import write_json
+
+if TYPE_CHECKING:
+    from arthrosplat.evaluate.config import EvaluateConfig
+    from arthrosplat.evaluate.ground_truth import GroundTruth
 
 MeasureFn = Callable[[int, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 """``measure(frame, uv1 [P, 2], uv2 [P, 2]) -> (p1 [P, 3], p2 [P, 3])``: the 3D points (run world frame,
@@ -248,3 +258,36 @@ def plot_measurements(path: str | Path, results: dict[str, MeasurementResult]) -
         ax.set_ylabel("|measured − GT| (mm)")
         ax.set_title(title)
     save_figure(fig, path)
+
+
+# --- the stage's measurement part ----------------------------------------------------------------
+
+
+def evaluate_measurement(
+    measure: MeasureFn, gt: GroundTruth, frames: np.ndarray, alignment: Similarity, conf: EvaluateConfig, eval_dir: Path
+) -> dict[str, float]:
+    """The pixel-pair protocol with ``measure`` as our side (pixels in GT resolution = input resolution)."""
+    if gt.camera is None:
+        raise ArthrosplatError(f"{gt.root}: no camera.json beside the GT; the pixel pairs cannot be ray cast")
+    fov = gt.fov_mask if gt.fov_mask is not None else np.ones((gt.camera.height, gt.camera.width), bool)
+    pairs = sample_pixel_pairs(frames, fov, conf.pairs, seed=conf.seed)
+    g1, g2 = gt_pair_points(gt.mesh, gt.camera.K, gt.poses, pairs)
+    p1, p2 = measured_pair_points(measure, pairs)
+    result = compare_pairs(g1, g2, p1, p2, alignment, pair_far_depth(gt.poses, pairs, g1, g2))
+    plot_measurements(eval_dir / "measurement.png", {"ours": result})
+
+    def finite_or_none(values: np.ndarray) -> list[float | None]:
+        return [float(v) if np.isfinite(v) else None for v in values]
+
+    write_json(
+        eval_dir / "measurement_pairs.json",
+        {
+            "unit": "mm",
+            "frame": pairs.frame,
+            "uv1": pairs.uv1,
+            "uv2": pairs.uv2,
+            "gt_mm": finite_or_none(np.linalg.norm(g1 - g2, axis=1)),
+            "measured_mm": finite_or_none(alignment.scale * np.linalg.norm(p1 - p2, axis=1)),
+        },
+    )
+    return result.summary()

@@ -123,6 +123,24 @@ def write_metrics(path: str | Path, metrics: dict[str, Any]) -> None:
     write_json(path, flat)
 
 
+def report_figures(eval_dir: Path) -> list[tuple[str, str]]:
+    """``(caption, file name)`` of the figures the parts wrote into ``eval_dir``, in report order."""
+    images = [
+        (caption, name)
+        for caption, name in (
+            ("distance to the GT surface", "error_histogram.png"),
+            ("measurement: distributions, violin and box plot of errors", "measurement.png"),
+            ("annotation IoU per frame", "annotation_iou.png"),
+        )
+        if (eval_dir / name).is_file()
+    ]
+    images += [
+        (f"held-out frame {p.stem}: GT | render | error ×4", f"renders/{p.name}")
+        for p in sorted((eval_dir / "renders").glob("*.png"))
+    ]
+    return images
+
+
 def write_reports(
     eval_dir: str | Path, metrics: dict[str, Any], notes: Sequence[str], images: Sequence[tuple[str, str]], title: str
 ) -> None:

@@ -6,19 +6,26 @@ trajectory error (ATE) is then the RMSE of the camera-centre differences **in gr
 units** (mm for the phantom). The relative pose error (RPE) compares consecutive-frame motions
 of the aligned trajectories (translation in ground-truth units, rotation in degrees).
 Poses are associated by timestamp (input frame index / fps on both sides).
+
+:func:`trajectory_metrics` is the stage's trajectory part; ``arthrosplat evaluate-trajectory``
+(``evaluate/cli.py``) reports the same figures for any pair of TUM files.
 """
 
 from __future__ import annotations
 
 import copy
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from arthrosplat.errors import ArthrosplatError
 from arthrosplat.extras import optional_imports
 from arthrosplat.geometry import read_tum
+
+if TYPE_CHECKING:
+    from arthrosplat.evaluate.ground_truth import GroundTruth
+    from arthrosplat.run import RunPaths
 
 
 def _evo_trajectory(stamps: np.ndarray, T: np.ndarray):
@@ -117,3 +124,15 @@ def evaluate_trajectory_files(est_path: str | Path, gt_path: str | Path, **kwarg
     gt_stamps, gt_T = read_tum(gt_path)
     result = evaluate_trajectory(est_stamps, est_T, gt_stamps, gt_T, **kwargs)
     return {"estimate": str(est_path), "ground_truth": str(gt_path), **result}
+
+
+def trajectory_metrics(paths: RunPaths, gt: GroundTruth) -> dict[str, Any]:
+    """The stage's trajectory part: ATE and RPE of the run's trajectory against the GT's (mm, degrees;
+    evo after Sim(3)), under their ``metrics.json`` names."""
+    result = evaluate_trajectory_files(paths.trajectory, gt.root / "trajectory.tum")
+    return {
+        "ate_mm": result["ate_rmse"],
+        "rpe_mm": result["rpe_trans_rmse"],
+        "rpe_deg": result["rpe_rot_rmse_deg"],
+        "trajectory_frames": result["frames_matched"],
+    }

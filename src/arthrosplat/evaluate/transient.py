@@ -64,7 +64,7 @@ def swept_volume_share(
     means_mm = np.asarray(means_mm, dtype=np.float64).reshape(-1, 3)
     opacities = np.asarray(opacities, dtype=np.float64).reshape(-1)
     if len(means_mm) != len(opacities):
-        raise ArthrosplatError(f"{len(means_mm)} Gaussian centres but {len(opacities)} opacities")
+        raise ValueError(f"{len(means_mm)} Gaussian centres but {len(opacities)} opacities")
     inside = distance_to_segments(means_mm, tips_mm, bases_mm) <= radius_mm
     if mesh is not None and inside.any():
         from arthrosplat.evaluate.geometry import point_to_mesh_distances
