@@ -107,3 +107,20 @@ def test_a_variant_renames_the_option_and_names_limit_what_is_read() -> None:
     args.rate = 5.0  # another command's option of that name is not read with names=
     conf = config_from_args(WithInput, args, names=("model",), variant="pipeline", source="s", camera="c")
     assert conf == WithInput("s", "c", model="x")
+
+
+@dataclass(frozen=True)
+class Inverted:
+    icp: bool = field(default=True, metadata=flag("--no-icp", "no ICP", dest="no_icp", inverse=True))
+
+
+def test_an_inverse_flag_stores_true_under_its_own_dest_and_clears_the_field() -> None:
+    parser = argparse.ArgumentParser()
+    add_config_arguments(parser, Inverted)
+    action = next(a for a in parser._actions if a.option_strings == ["--no-icp"])
+    assert (action.dest, action.default, action.const) == ("no_icp", False, True)
+    assert config_from_args(Inverted, parser.parse_args([])).icp is True
+    assert config_from_args(Inverted, parser.parse_args(["--no-icp"])).icp is False
+    lazy = argparse.ArgumentParser()
+    add_config_arguments(lazy, Inverted, lazy=True)
+    assert config_from_args(Inverted, lazy.parse_args([]), base=Inverted(icp=False)).icp is False
