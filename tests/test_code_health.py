@@ -17,7 +17,6 @@ MAX_FILE_LINES = 700
 #: the test fails once an entry is no longer needed (its file is split or gone), so that the list
 #: only gets shorter. Empty it as the splits land; add nothing to it.
 OVERSIZED_FILES: dict[str, int] = {
-    "arthrosplat/evaluate/pipeline.py": 969,
 }
 
 
