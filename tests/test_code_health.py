@@ -12,13 +12,6 @@ SRC = ROOT / "src"
 MAX_FUNCTION_LINES = 120
 MAX_FILE_LINES = 700
 
-#: The files of ``src/`` still over ``MAX_FILE_LINES`` while issue 31's splits are under way, each
-#: with its line count when the limit came in as its ceiling: an entry may shrink, never grow, and
-#: the test fails once an entry is no longer needed (its file is split or gone), so that the list
-#: only gets shorter. Empty it as the splits land; add nothing to it.
-OVERSIZED_FILES: dict[str, int] = {
-}
-
 
 def long_functions(root: Path, limit: int) -> list[str]:
     """``path:line name (N lines)`` of every function or method under ``root`` longer than ``limit``."""
@@ -54,13 +47,9 @@ def long_files(root: Path, limit: int) -> dict[str, int]:
 
 def test_no_file_in_src_is_longer_than_700_lines() -> None:
     found = long_files(SRC, MAX_FILE_LINES)
-    grown = {path: lines for path, lines in found.items() if lines > OVERSIZED_FILES.get(path, MAX_FILE_LINES)}
-    assert not grown, (
-        f"over {MAX_FILE_LINES} lines (or over their ceiling in OVERSIZED_FILES): {grown}; split the file along "
-        "its seams into modules of one responsibility each"
+    assert not found, (
+        f"over {MAX_FILE_LINES} lines: {found}; split the file along its seams into modules of one responsibility each"
     )
-    done = sorted(path for path in OVERSIZED_FILES if path not in found)
-    assert not done, f"now within {MAX_FILE_LINES} lines or gone: remove {done} from OVERSIZED_FILES"
 
 
 def test_long_files_counts_lines_under_the_root(tmp_path: Path) -> None:

@@ -36,11 +36,9 @@ def test_the_stage_protocol_still_checks_a_config() -> None:
     from arthrosplat.run import check_config
 
     EvaluateConfig(gt_dir="gt", skip=PARTS).validate()
-    # run.check_config reads every field named *seed* as a seed, so seed_pixels must be set here
-    # (its default None is refused there; the evaluate stage does not call check_config).
-    check_config(EvaluateConfig(gt_dir="gt", skip=PARTS, seed_pixels=50))
+    check_config(EvaluateConfig(gt_dir="gt", skip=PARTS))  # seed_pixels=None: a count, not a seed
     with pytest.raises(ArthrosplatError, match="seed"):
-        check_config(EvaluateConfig(gt_dir="gt", seed=-1, seed_pixels=50))
+        check_config(EvaluateConfig(gt_dir="gt", seed=-1))
 
 
 def _parse(argv: list[str], monkeypatch) -> EvaluateConfig:

@@ -608,10 +608,11 @@ class StageConfig(Protocol):
 
 
 def check_config(conf: StageConfig) -> None:
-    """``conf.validate()`` plus the checks every stage shares (seeds in range)."""
+    """``conf.validate()`` plus the checks every stage shares (seeds in range: fields named ``seed`` or
+    ``*_seed``; ``seed_pixels`` is a count, not a seed)."""
     conf.validate()
     for field in dataclasses.fields(conf):  # type: ignore[arg-type]
-        if "seed" in field.name:
+        if field.name == "seed" or field.name.endswith("_seed"):
             value = getattr(conf, field.name)
             if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value < 2**32:
                 raise ArthrosplatError(f"{field.name} must be an integer in 0..2^32-1, got {value!r}")
