@@ -172,3 +172,40 @@ def test_a_remove_click_of_the_structures_colour_leaves_a_small_seeds_label_whol
     after = segment(model, evidence, visible, graph=graph)
     assert after[part == 0].mean() > 0.85, f"{after[part == 0].mean():.2f} of the ligament is left"
     assert after[part == 4].mean() < 0.1
+
+
+@pytest.mark.parametrize("plateaus", [False, True])
+def test_an_add_click_on_a_part_the_prompt_missed_never_shrinks_the_label(scene, plateaus):
+    """A seed that shows 8 px columns of the ligament's end, and an --add click on the cartilage block
+    it touches (another colour): the click adds the block's surface and takes nothing away. It did:
+    the click's Gaussians weighed in the foreground colour model as much as all the evidence, so the
+    structure's own colour turned to background and the label fell to the seed (the full-size F trial:
+    recall 0.96 → 0.02, ``docs/ar.md``, fifth round)."""
+    from arthrosplat.ar.segment3d import (
+        Evidence,
+        SegmentSettings,
+        click_gaussians,
+        neighbour_graph,
+        segment,
+        view_evidence,
+    )
+    from arthrosplat.geometry import invert_pose, project_points
+
+    model, part, visible, eye = scene
+    settings = SegmentSettings(plateaus=plateaus)
+    graph = neighbour_graph(model, settings, eye=eye)
+    ligament = truth_masks(model, part, [0], front_pose()[None])[0]
+    seed = ligament.copy()
+    seed[:, np.nonzero(ligament.any(axis=0))[0][0] + 8:] = False
+    fg, bg = view_evidence(model, front_pose()[None], CAMERA.K, CAMERA.width, CAMERA.height, seed[None],
+                           ~ligament[None])
+    evidence = Evidence(fg, bg, np.zeros(len(model), bool), np.zeros(len(model), bool))
+    before = segment(model, evidence, visible, graph=graph, settings=settings)
+    assert before[part == 0].mean() > 0.85
+    uv, _ = project_points(CAMERA.K, invert_pose(front_pose()), np.array([[1.75, -0.3, 4.7]]))
+    clicked = click_gaussians(model, front_pose(), CAMERA.K, CAMERA.width, CAMERA.height, uv)
+    assert (part[clicked] == 2).all()
+    evidence.hard_fg[clicked] = True
+    after = segment(model, evidence, visible, graph=graph, settings=settings)
+    assert after[clicked].all()
+    assert not (before & ~after).any(), f"the click took out {int((before & ~after).sum())} of {int(before.sum())}"

@@ -302,23 +302,33 @@ def _histogram(chroma: np.ndarray, weights: np.ndarray, bins: int) -> np.ndarray
     return hist / hist.sum()
 
 
-def _appearance(chroma: np.ndarray, fg_w: np.ndarray, bg_w: np.ndarray, bins: int) -> np.ndarray:
-    """Log-likelihood ratio ``[N]`` of foreground over background colour, clipped to ±1 after /3."""
-    if fg_w.sum() <= 0 or bg_w.sum() <= 0:
+def _appearance(
+    chroma: np.ndarray, fg_w: np.ndarray, bg_w: np.ndarray, bins: int, added: np.ndarray | None = None
+) -> np.ndarray:
+    """Log-likelihood ratio ``[N]`` of foreground over background colour, clipped to ±1 after /3.
+
+    ``added`` (``[N]`` bool, the add clicks' Gaussians) is a colour model of its own, joined to the
+    foreground's by the larger likelihood per colour: an add click makes its colour likelier as the
+    structure and no other colour less so (in one normalised histogram its weight would take the
+    share of the structure's own colour away: the full-size F collapse, ``docs/ar.md``).
+    """
+    models = [_histogram(chroma, fg_w, bins)] if fg_w.sum() > 0 else []
+    if added is not None and added.any():
+        models.append(_histogram(chroma, added.astype(np.float64), bins))
+    if not models or bg_w.sum() <= 0:
         return np.zeros(len(chroma))
-    pf, pb = _histogram(chroma, fg_w, bins), _histogram(chroma, bg_w, bins)
+    pf, pb = np.maximum.reduce(models), _histogram(chroma, bg_w, bins)
     idx = np.clip((chroma * bins).astype(int), 0, bins - 1)
     ratio = np.log(pf[idx[:, 0], idx[:, 1]]) - np.log(pb[idx[:, 0], idx[:, 1]])
     return np.clip(ratio / 3.0, -1.0, 1.0)
 
 
-def _click_weights(
+def _removal_weights(
     evidence: Evidence, fg_w: np.ndarray, bg_w: np.ndarray, removal_has_own_colour: bool
-) -> tuple[np.ndarray, np.ndarray]:
+) -> np.ndarray:
+    """``[N]`` background colour weight of the remove clicks' Gaussians: as much as all the evidence."""
     total = float(fg_w.sum() + bg_w.sum())
-    fg = np.where(evidence.hard_fg, total / max(int(evidence.hard_fg.sum()), 1), 0.0)
-    bg = np.where(evidence.hard_bg & removal_has_own_colour, total / max(int(evidence.hard_bg.sum()), 1), 0.0)
-    return fg, bg
+    return np.where(evidence.hard_bg & removal_has_own_colour, total / max(int(evidence.hard_bg.sum()), 1), 0.0)
 
 
 def _removed_colour(evidence: Evidence, chroma: np.ndarray, bins: int) -> np.ndarray | None:
@@ -430,28 +440,32 @@ def segment(
     seen = fg_soft + evidence.bg
     data = np.where(seen > 0, (fg_soft - evidence.bg) / np.maximum(seen, 1e-12), 0.0)
     data *= np.minimum(1.0, seen / settings.evidence_px) * settings.evidence
-    positive = ((fg_soft > evidence.bg) & (fg_soft >= 0.05)) | evidence.hard_fg
+    prompted = (fg_soft > evidence.bg) & (fg_soft >= 0.05)
+    positive = prompted | evidence.hard_fg
     if not positive.any():
         raise ArthrosplatError("the prompts select no visible Gaussian")
-    negative = ((evidence.bg > evidence.fg) & (evidence.bg >= 0.05)) | evidence.hard_bg
+    # An add click's Gaussians are the structure, whatever a mask's edge said about them.
+    negative = (((evidence.bg > evidence.fg) & (evidence.bg >= 0.05)) & ~evidence.hard_fg) | evidence.hard_bg
     trust = np.minimum(1.0, np.asarray(visible, np.float64) / settings.visible_px)
     # Where no prompt saw a Gaussian, a slight lean to "not it": the label reaches into unseen
     # surface only as far as the graph holds it (the far side of a ligament, not a loose tail).
     prior = np.where(seen > 0.05 * settings.evidence_px, 0.0, settings.prior)
-    # A click is the user's word: its Gaussians weigh as much in the colour model as all the
-    # mask evidence together (so a removed neighbour's colour stops pulling its rest in), unless
-    # a removal has the structure's own colour.
-    fg_w = np.where(positive, np.maximum(evidence.fg, 1.0), 0.0)
+    # A remove click is the user's word: its Gaussians weigh as much in the background colour
+    # model as all the mask evidence together (so a removed neighbour's colour stops pulling its
+    # rest in), unless it has the structure's own colour. An add click may only add: its colour is
+    # a foreground model of its own (:func:`_appearance`), it takes no share from the prompt's.
+    added = evidence.hard_fg & ~prompted
+    fg_w = np.where(prompted, np.maximum(evidence.fg, 1.0), 0.0)
     bg_w = np.where(negative, np.maximum(evidence.bg, 1.0), 0.0)
-    click_fg, click_bg = _click_weights(evidence, fg_w, bg_w, overruled is not None)
-    fg_w, bg_w = fg_w + click_fg, bg_w + click_bg
+    bg_w = bg_w + _removal_weights(evidence, fg_w, bg_w, overruled is not None)
     # Growth needs evidence: a Gaussian no prompt sees may be pushed out by its colour but pulled in
     # only where the surface ties it to the prompt (a neighbour of the structure's colour, across a
     # crease or a gap from it, is not the structure).
     # The walk starts from the prompts' own evidence: an add click fixes its Gaussians in the label
     # (and the graph carries it), but does not widen where colour may pull (measured on the orbit F:
-    # with the click's Gaussians as walk sources its one add click let the PCL back in, 0.81 → 0.72).
-    anchors = positive & ~evidence.hard_fg if (positive & ~evidence.hard_fg).any() else positive
+    # with the click's Gaussians as walk sources its one add click let the PCL back in, 0.81 → 0.72);
+    # nor does it narrow it: the prompt's Gaussians it also covers stay sources.
+    anchors = prompted if prompted.any() else positive
     probability = reach_probability(graph, anchors, negative)
     if settings.plateaus:
         # The walker's probability forms plateaus joined by jumps across weak edges; the unseen
@@ -461,15 +475,14 @@ def segment(
         tied = probability >= settings.reach
     reach = (seen > 0.05 * settings.evidence_px) | tied
     for _ in range(2):
-        colour = _appearance(chroma, fg_w, bg_w, settings.bins)
+        colour = _appearance(chroma, fg_w, bg_w, settings.bins, added)
         unary = data + settings.appearance * trust * np.where(reach, colour, np.minimum(colour, 0.0)) - prior
         label = _connected_to_evidence(graph, _cut(graph, unary, evidence, settings.smoothness), positive)
         # GrabCut's second round: the colour models from the first labelling (weighted by how
         # much of each Gaussian is seen), the prompts' background kept.
-        fg_w = np.where(label, trust, 0.0)
+        fg_w = np.where(label & ~added, trust, 0.0)
         bg_w = np.where(~label, trust, 0.0) + np.where(negative, 1.0, 0.0)
-        click_fg, click_bg = _click_weights(evidence, fg_w, bg_w, overruled is not None)
-        fg_w, bg_w = fg_w + click_fg, bg_w + click_bg
+        bg_w = bg_w + _removal_weights(evidence, fg_w, bg_w, overruled is not None)
     log.info(
         "3D label: %d of %d Gaussians (%d with prompt evidence, %d hard seeds)",
         int(label.sum()),
