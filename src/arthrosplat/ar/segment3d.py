@@ -14,9 +14,12 @@ min-cut (PyMaxflow, Boykov–Kolmogorov):
   (``blending_weights``: hidden Gaussians have none). Labelling it foreground costs its background
   weight and vice versa, so a Gaussian hidden in all constraint views is no evidence either way.
 - **Hard seeds**: Gaussians under an ``--add`` / ``--remove`` click are fixed to the label or
-  out of it (infinite terminal capacity). A click also weighs in the colour models, except a
-  removal of the structure's own colour: that says nothing about colour, and with a small seed
-  it would outweigh the seed's colour and take the structure out with the neighbour.
+  out of it (infinite terminal capacity). A remove click also weighs in the background colour
+  model as much as all the evidence, except a removal of the structure's own colour: that says
+  nothing about colour, and with a small seed it would outweigh the seed's colour and take the
+  structure out with the neighbour. An add click may only add: its Gaussians are foreground
+  colour samples like the prompt's and are never the walk's negatives, and the prompt's
+  Gaussians it covers stay the walk's sources.
 - **Appearance** (as GrabCut does, on the Gaussians instead of pixels): colour histograms of the
   evidence's foreground and background Gaussians in chromaticity (brightness falls off with the
   scope's light, hue does not), refitted once from the first cut. Scaled by each Gaussian's
@@ -302,22 +305,11 @@ def _histogram(chroma: np.ndarray, weights: np.ndarray, bins: int) -> np.ndarray
     return hist / hist.sum()
 
 
-def _appearance(
-    chroma: np.ndarray, fg_w: np.ndarray, bg_w: np.ndarray, bins: int, added: np.ndarray | None = None
-) -> np.ndarray:
-    """Log-likelihood ratio ``[N]`` of foreground over background colour, clipped to ±1 after /3.
-
-    ``added`` (``[N]`` bool, the add clicks' Gaussians) is a colour model of its own, joined to the
-    foreground's by the larger likelihood per colour: an add click makes its colour likelier as the
-    structure and no other colour less so (in one normalised histogram its weight would take the
-    share of the structure's own colour away: the full-size F collapse, ``docs/ar.md``).
-    """
-    models = [_histogram(chroma, fg_w, bins)] if fg_w.sum() > 0 else []
-    if added is not None and added.any():
-        models.append(_histogram(chroma, added.astype(np.float64), bins))
-    if not models or bg_w.sum() <= 0:
+def _appearance(chroma: np.ndarray, fg_w: np.ndarray, bg_w: np.ndarray, bins: int) -> np.ndarray:
+    """Log-likelihood ratio ``[N]`` of foreground over background colour, clipped to ±1 after /3."""
+    if fg_w.sum() <= 0 or bg_w.sum() <= 0:
         return np.zeros(len(chroma))
-    pf, pb = np.maximum.reduce(models), _histogram(chroma, bg_w, bins)
+    pf, pb = _histogram(chroma, fg_w, bins), _histogram(chroma, bg_w, bins)
     idx = np.clip((chroma * bins).astype(int), 0, bins - 1)
     ratio = np.log(pf[idx[:, 0], idx[:, 1]]) - np.log(pb[idx[:, 0], idx[:, 1]])
     return np.clip(ratio / 3.0, -1.0, 1.0)
@@ -452,10 +444,11 @@ def segment(
     prior = np.where(seen > 0.05 * settings.evidence_px, 0.0, settings.prior)
     # A remove click is the user's word: its Gaussians weigh as much in the background colour
     # model as all the mask evidence together (so a removed neighbour's colour stops pulling its
-    # rest in), unless it has the structure's own colour. An add click may only add: its colour is
-    # a foreground model of its own (:func:`_appearance`), it takes no share from the prompt's.
-    added = evidence.hard_fg & ~prompted
-    fg_w = np.where(prompted, np.maximum(evidence.fg, 1.0), 0.0)
+    # rest in), unless it has the structure's own colour. An add click may only add: its Gaussians
+    # are foreground samples like the prompt's, one each. Weighed as all the evidence, they took
+    # the share of the structure's own colour in the normalised histogram and turned it to
+    # background (the full-size F trial: one add click, recall 0.96 -> 0.02; docs/ar.md).
+    fg_w = np.where(positive, np.maximum(evidence.fg, 1.0), 0.0)
     bg_w = np.where(negative, np.maximum(evidence.bg, 1.0), 0.0)
     bg_w = bg_w + _removal_weights(evidence, fg_w, bg_w, overruled is not None)
     # Growth needs evidence: a Gaussian no prompt sees may be pushed out by its colour but pulled in
@@ -475,12 +468,12 @@ def segment(
         tied = probability >= settings.reach
     reach = (seen > 0.05 * settings.evidence_px) | tied
     for _ in range(2):
-        colour = _appearance(chroma, fg_w, bg_w, settings.bins, added)
+        colour = _appearance(chroma, fg_w, bg_w, settings.bins)
         unary = data + settings.appearance * trust * np.where(reach, colour, np.minimum(colour, 0.0)) - prior
         label = _connected_to_evidence(graph, _cut(graph, unary, evidence, settings.smoothness), positive)
         # GrabCut's second round: the colour models from the first labelling (weighted by how
         # much of each Gaussian is seen), the prompts' background kept.
-        fg_w = np.where(label & ~added, trust, 0.0)
+        fg_w = np.where(label, trust, 0.0)
         bg_w = np.where(~label, trust, 0.0) + np.where(negative, 1.0, 0.0)
         bg_w = bg_w + _removal_weights(evidence, fg_w, bg_w, overruled is not None)
     log.info(
