@@ -94,9 +94,10 @@ def test_nothing_reachable_means_nothing_joins():
         plateau_threshold(graph.i, graph.j, graph.w[:-1], positive, negative, p)
 
 
-def test_segment_uses_the_plateaus_when_asked_and_labels_the_ligament_whole(monkeypatch):
-    """``SegmentSettings(plateaus=True)`` gates the colour pull by the plateau (spied), and on the test
-    ligament an 8-column seed from the front still labels the ligament, not the table, block or cylinder."""
+def test_segment_uses_the_plateaus_by_default_and_labels_the_ligament_whole(monkeypatch):
+    """``SegmentSettings()`` (``plateaus=True``, the default) gates the colour pull by the plateau (spied),
+    ``plateaus=False`` by the threshold, and on the test ligament an 8-column seed from the front still
+    labels the ligament, not the table, block or cylinder."""
     import arthrosplat.ar.segment3d as segment3d
 
     from helpers.segment_scenes import SEGMENT_CAMERA as CAMERA
@@ -121,9 +122,10 @@ def test_segment_uses_the_plateaus_when_asked_and_labels_the_ligament_whole(monk
     from arthrosplat.ar.plateaus import plateau_reach
 
     monkeypatch.setattr(segment3d, "plateau_reach", spy)
-    segment3d.segment(model, evidence, seen, graph=graph)
-    assert not calls, "the default gate is p >= reach"
-    label = segment3d.segment(model, evidence, seen, graph=graph, settings=segment3d.SegmentSettings(plateaus=True))
+    segment3d.segment(model, evidence, seen, graph=graph, settings=segment3d.SegmentSettings(plateaus=False))
+    assert not calls, "plateaus=False gates by p >= reach"
+    assert segment3d.SegmentSettings().plateaus
+    label = segment3d.segment(model, evidence, seen, graph=graph)
     assert calls
     assert label[part == 0].mean() > 0.9, f"{label[part == 0].mean():.2f} of the ligament"
     assert label[part == 1].mean() < 0.01 and label[part == 2].mean() < 0.02 and not label[part == 3].any()

@@ -65,8 +65,8 @@ class SegmentSettings:
     spacings are dropped; ``reach``: the least :func:`reach_probability` at which a Gaussian no
     prompt sees may be pulled into the label by its colour (0: everywhere, the rule before issue 25);
     ``plateaus``: instead of ``reach``, the unseen Gaussians on the seed's side of the cheapest
-    normalised cut along that probability may be (:mod:`arthrosplat.ar.plateaus`; tried, not the
-    default: ``docs/ar.md``).
+    normalised cut along that probability may be (:mod:`arthrosplat.ar.plateaus`; the default
+    since issue 25's fifth round, ``docs/ar.md``; ``False``: the ``reach`` threshold).
     """
 
     k: int = 10
@@ -80,7 +80,7 @@ class SegmentSettings:
     bins: int = 24
     max_gap: float = 3.0
     reach: float = 0.15
-    plateaus: bool = False
+    plateaus: bool = True
 
 
 @dataclass
