@@ -14,9 +14,12 @@ min-cut (PyMaxflow, Boykov–Kolmogorov):
   (``blending_weights``: hidden Gaussians have none). Labelling it foreground costs its background
   weight and vice versa, so a Gaussian hidden in all constraint views is no evidence either way.
 - **Hard seeds**: Gaussians under an ``--add`` / ``--remove`` click are fixed to the label or
-  out of it (infinite terminal capacity). A click also weighs in the colour models, except a
-  removal of the structure's own colour: that says nothing about colour, and with a small seed
-  it would outweigh the seed's colour and take the structure out with the neighbour.
+  out of it (infinite terminal capacity). A remove click also weighs in the background colour
+  model as much as all the evidence, except a removal of the structure's own colour: that says
+  nothing about colour, and with a small seed it would outweigh the seed's colour and take the
+  structure out with the neighbour. An add click may only add: its Gaussians are foreground
+  colour samples like the prompt's and are never the walk's negatives, and the prompt's
+  Gaussians it covers stay the walk's sources.
 - **Appearance** (as GrabCut does, on the Gaussians instead of pixels): colour histograms of the
   evidence's foreground and background Gaussians in chromaticity (brightness falls off with the
   scope's light, hue does not), refitted once from the first cut. Scaled by each Gaussian's
@@ -62,8 +65,8 @@ class SegmentSettings:
     spacings are dropped; ``reach``: the least :func:`reach_probability` at which a Gaussian no
     prompt sees may be pulled into the label by its colour (0: everywhere, the rule before issue 25);
     ``plateaus``: instead of ``reach``, the unseen Gaussians on the seed's side of the cheapest
-    normalised cut along that probability may be (:mod:`arthrosplat.ar.plateaus`; tried, not the
-    default: ``docs/ar.md``).
+    normalised cut along that probability may be (:mod:`arthrosplat.ar.plateaus`; the default
+    since issue 25's fifth round, ``docs/ar.md``; ``False``: the ``reach`` threshold).
     """
 
     k: int = 10
@@ -77,7 +80,7 @@ class SegmentSettings:
     bins: int = 24
     max_gap: float = 3.0
     reach: float = 0.15
-    plateaus: bool = False
+    plateaus: bool = True
 
 
 @dataclass
@@ -312,13 +315,12 @@ def _appearance(chroma: np.ndarray, fg_w: np.ndarray, bg_w: np.ndarray, bins: in
     return np.clip(ratio / 3.0, -1.0, 1.0)
 
 
-def _click_weights(
+def _removal_weights(
     evidence: Evidence, fg_w: np.ndarray, bg_w: np.ndarray, removal_has_own_colour: bool
-) -> tuple[np.ndarray, np.ndarray]:
+) -> np.ndarray:
+    """``[N]`` background colour weight of the remove clicks' Gaussians: as much as all the evidence."""
     total = float(fg_w.sum() + bg_w.sum())
-    fg = np.where(evidence.hard_fg, total / max(int(evidence.hard_fg.sum()), 1), 0.0)
-    bg = np.where(evidence.hard_bg & removal_has_own_colour, total / max(int(evidence.hard_bg.sum()), 1), 0.0)
-    return fg, bg
+    return np.where(evidence.hard_bg & removal_has_own_colour, total / max(int(evidence.hard_bg.sum()), 1), 0.0)
 
 
 def _removed_colour(evidence: Evidence, chroma: np.ndarray, bins: int) -> np.ndarray | None:
@@ -430,28 +432,33 @@ def segment(
     seen = fg_soft + evidence.bg
     data = np.where(seen > 0, (fg_soft - evidence.bg) / np.maximum(seen, 1e-12), 0.0)
     data *= np.minimum(1.0, seen / settings.evidence_px) * settings.evidence
-    positive = ((fg_soft > evidence.bg) & (fg_soft >= 0.05)) | evidence.hard_fg
+    prompted = (fg_soft > evidence.bg) & (fg_soft >= 0.05)
+    positive = prompted | evidence.hard_fg
     if not positive.any():
         raise ArthrosplatError("the prompts select no visible Gaussian")
-    negative = ((evidence.bg > evidence.fg) & (evidence.bg >= 0.05)) | evidence.hard_bg
+    # An add click's Gaussians are the structure, whatever a mask's edge said about them.
+    negative = (((evidence.bg > evidence.fg) & (evidence.bg >= 0.05)) & ~evidence.hard_fg) | evidence.hard_bg
     trust = np.minimum(1.0, np.asarray(visible, np.float64) / settings.visible_px)
     # Where no prompt saw a Gaussian, a slight lean to "not it": the label reaches into unseen
     # surface only as far as the graph holds it (the far side of a ligament, not a loose tail).
     prior = np.where(seen > 0.05 * settings.evidence_px, 0.0, settings.prior)
-    # A click is the user's word: its Gaussians weigh as much in the colour model as all the
-    # mask evidence together (so a removed neighbour's colour stops pulling its rest in), unless
-    # a removal has the structure's own colour.
+    # A remove click is the user's word: its Gaussians weigh as much in the background colour
+    # model as all the mask evidence together (so a removed neighbour's colour stops pulling its
+    # rest in), unless it has the structure's own colour. An add click may only add: its Gaussians
+    # are foreground samples like the prompt's, one each. Weighed as all the evidence, they took
+    # the share of the structure's own colour in the normalised histogram and turned it to
+    # background (the full-size F trial: one add click, recall 0.96 -> 0.02; docs/ar.md).
     fg_w = np.where(positive, np.maximum(evidence.fg, 1.0), 0.0)
     bg_w = np.where(negative, np.maximum(evidence.bg, 1.0), 0.0)
-    click_fg, click_bg = _click_weights(evidence, fg_w, bg_w, overruled is not None)
-    fg_w, bg_w = fg_w + click_fg, bg_w + click_bg
+    bg_w = bg_w + _removal_weights(evidence, fg_w, bg_w, overruled is not None)
     # Growth needs evidence: a Gaussian no prompt sees may be pushed out by its colour but pulled in
     # only where the surface ties it to the prompt (a neighbour of the structure's colour, across a
     # crease or a gap from it, is not the structure).
     # The walk starts from the prompts' own evidence: an add click fixes its Gaussians in the label
     # (and the graph carries it), but does not widen where colour may pull (measured on the orbit F:
-    # with the click's Gaussians as walk sources its one add click let the PCL back in, 0.81 → 0.72).
-    anchors = positive & ~evidence.hard_fg if (positive & ~evidence.hard_fg).any() else positive
+    # with the click's Gaussians as walk sources its one add click let the PCL back in, 0.81 → 0.72);
+    # nor does it narrow it: the prompt's Gaussians it also covers stay sources.
+    anchors = prompted if prompted.any() else positive
     probability = reach_probability(graph, anchors, negative)
     if settings.plateaus:
         # The walker's probability forms plateaus joined by jumps across weak edges; the unseen
@@ -468,8 +475,7 @@ def segment(
         # much of each Gaussian is seen), the prompts' background kept.
         fg_w = np.where(label, trust, 0.0)
         bg_w = np.where(~label, trust, 0.0) + np.where(negative, 1.0, 0.0)
-        click_fg, click_bg = _click_weights(evidence, fg_w, bg_w, overruled is not None)
-        fg_w, bg_w = fg_w + click_fg, bg_w + click_bg
+        bg_w = bg_w + _removal_weights(evidence, fg_w, bg_w, overruled is not None)
     log.info(
         "3D label: %d of %d Gaussians (%d with prompt evidence, %d hard seeds)",
         int(label.sum()),
