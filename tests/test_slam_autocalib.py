@@ -9,10 +9,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from arthrosplat.camera import Camera
-from arthrosplat.geometry import invert_pose, make_pose
+from arthrosplat.geometry import make_pose
 from arthrosplat.slam.bundle_intrinsics import bundle_adjust_intrinsics
 
-from helpers.calibration_problem import K_TRUE, calibration_problem
+from helpers.calibration_problem import K_TRUE, calibration_problem, slam_result_of
 from helpers.scope_frames import DISC, scope_frames, write_folder
 from helpers.stereo_scenes import make_texture, render_plane
 
@@ -158,11 +158,9 @@ def test_the_total_sigma_covers_a_focal_error_that_the_keyframes_share():
     the focal length far beyond the pixel-noise σ; the jackknife over keyframe blocks sees that
     spread and covers the error (within 2.5σ) where ``sigma_f`` does not; ``sigma_f_total`` adds
     the coherent part common to all views (``AUTO_TRACKING_BIAS_SHARE``) in quadrature."""
-    from types import SimpleNamespace
 
     from arthrosplat.slam.autocalib import AUTO_TRACKING_BIAS_SHARE, AutoIntrinsics, jackknife_focal_sigma
     from arthrosplat.slam.config import SlamConfig
-    from arthrosplat.slam.sparse_map import SparseMap
 
     camera = Camera(384, 320, K_TRUE[0, 0], K_TRUE[1, 1], K_TRUE[0, 2], K_TRUE[1, 2])
     noise_z, blocks_z = [], []
@@ -172,17 +170,9 @@ def test_the_total_sigma_covers_a_focal_error_that_the_keyframes_share():
         centre = K_TRUE[:2, 2]
         obs_uv = centre + (obs_uv - centre) * magnification[obs_kf, None]
         fit = bundle_adjust_intrinsics(K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed, huber_px=3.0)
-        smap = SparseMap(
-            keyframe_indices=np.arange(len(T0)),
-            T_world_cam=invert_pose(fit.bundle.T_cam_world),
-            points=fit.bundle.points,
-            colors=np.zeros((len(P0), 3), np.uint8),
-            obs_point=obs_pt,
-            obs_keyframe=obs_kf,
-            obs_uv=obs_uv,
-        )
+        slam = slam_result_of(fit.bundle.T_cam_world, fit.bundle.points, obs_kf, obs_pt, obs_uv)
         start = Camera(384, 320, fit.fx, fit.fy, camera.cx, camera.cy)
-        blocks = jackknife_focal_sigma(SimpleNamespace(sparse_map=smap), start, SlamConfig(huber_px=3.0))
+        blocks = jackknife_focal_sigma(slam, start, SlamConfig(huber_px=3.0))
         auto = AutoIntrinsics(start, fit.sigma_fx, blocks, 200.0, None, [], [])  # type: ignore[arg-type]
         error = abs(fit.fx - K_TRUE[0, 0])
         noise_z.append(error / fit.sigma_fx)
@@ -241,28 +231,17 @@ def test_focal_refinement_leaves_out_tracks_that_are_no_fixed_point():
     """A few tracks that slide over the views (a texture along an occluding contour) pull the focal
     length by several σ although the Huber loss bounds each; ``refine_focal`` drops the tracks beyond
     3 robust σ and refines again, which returns the true focal length within 3σ."""
-    from types import SimpleNamespace
 
     from arthrosplat.slam.autocalib import refine_focal
     from arthrosplat.slam.config import SlamConfig
-    from arthrosplat.slam.sparse_map import SparseMap
 
     K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed = calibration_problem(4, noise_px=0.1, n_points=300)
     sliding = np.isin(obs_pt, np.arange(0, 300, 6))  # one track in six
     obs_uv = obs_uv + sliding[:, None] * np.array([0.8, 0.0]) * obs_kf[:, None]  # 0.8 px to the right each view
     plain = bundle_adjust_intrinsics(K0, T0, P0, obs_kf, obs_pt, obs_uv, fixed, huber_px=3.0)
     assert abs(plain.fx - K_TRUE[0, 0]) > 4 * plain.sigma_fx
-    smap = SparseMap(
-        keyframe_indices=np.arange(len(T0)),
-        T_world_cam=invert_pose(T0),
-        points=P0,
-        colors=np.zeros((len(P0), 3), np.uint8),
-        obs_point=obs_pt,
-        obs_keyframe=obs_kf,
-        obs_uv=obs_uv,
-    )
     start = Camera(384, 320, K0[0, 0], K0[1, 1], K0[0, 2], K0[1, 2])
-    fx, sigma = refine_focal(SimpleNamespace(sparse_map=smap), start, SlamConfig(huber_px=3.0))
+    fx, sigma = refine_focal(slam_result_of(T0, P0, obs_kf, obs_pt, obs_uv), start, SlamConfig(huber_px=3.0))
     assert abs(fx - K_TRUE[0, 0]) < 3 * sigma
 
 

@@ -3,34 +3,16 @@
 from __future__ import annotations
 
 import json
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from arthrosplat.camera import Camera
-from arthrosplat.geometry import invert_pose
 
-from helpers.calibration_problem import K_TRUE, calibration_problem
+from helpers.calibration_problem import K_TRUE, calibration_problem, slam_result_of
 from helpers.stereo_scenes import make_texture
 
 CAMERA = Camera(384, 320, K_TRUE[0, 0], K_TRUE[1, 1], K_TRUE[0, 2], K_TRUE[1, 2])
-
-
-def _smap(T_cam_world: np.ndarray, points: np.ndarray, obs_kf: np.ndarray, obs_pt: np.ndarray, obs_uv: np.ndarray):
-    from arthrosplat.slam.sparse_map import SparseMap
-
-    return SimpleNamespace(
-        sparse_map=SparseMap(
-            keyframe_indices=np.arange(len(T_cam_world)),
-            T_world_cam=invert_pose(T_cam_world),
-            points=points,
-            colors=np.zeros((len(points), 3), np.uint8),
-            obs_point=obs_pt,
-            obs_keyframe=obs_kf,
-            obs_uv=obs_uv,
-        )
-    )
 
 
 def test_a_round_on_frames_undistorted_with_a_wrong_k1_refines_towards_the_true_one():
@@ -51,11 +33,12 @@ def test_a_round_on_frames_undistorted_with_a_wrong_k1_refines_towards_the_true_
     back = distort_pixels(seen, start, candidate)
     np.testing.assert_allclose(back, tracks, atol=1e-6)
     conf = SlamConfig(huber_px=3.0)
-    fit = refine_lens(_smap(T0, P0, obs_kf, obs_pt, seen), start, conf, obs_uv=back, k1=candidate, refine_k1=True)
+    slam = slam_result_of(T0, P0, obs_kf, obs_pt, seen)
+    fit = refine_lens(slam, start, conf, obs_uv=back, k1=candidate, refine_k1=True)
     assert fit.sigma_k1 is not None and 0 < fit.sigma_k1 < 0.01
     assert abs(fit.k1 - truth) < 3 * fit.sigma_k1
     assert abs(fit.fx - K_TRUE[0, 0]) < 3 * fit.sigma_fx
-    held = refine_lens(_smap(T0, P0, obs_kf, obs_pt, seen), start, conf, obs_uv=back, k1=candidate)
+    held = refine_lens(slam, start, conf, obs_uv=back, k1=candidate)
     assert held.sigma_k1 is None and abs(held.fx - K_TRUE[0, 0]) > 10 * held.sigma_fx
 
 
@@ -110,9 +93,9 @@ def test_k1_whose_sigma_moves_the_rim_by_more_than_half_a_pixel_is_refused():
     rows = np.isin(obs_pt, keep_pt)
     assert rows.sum() > 200
     conf = SlamConfig(huber_px=3.0)
-    fit = refine_lens(_smap(T0, P0, obs_kf[rows], obs_pt[rows], tracks[rows]), start, conf, refine_k1=True)
+    fit = refine_lens(slam_result_of(T0, P0, obs_kf[rows], obs_pt[rows], tracks[rows]), start, conf, refine_k1=True)
     assert abs(rim_displacement_px(fit.sigma_k1, fit.fx, radius)) > AUTO_MAX_SIGMA_K1_RIM_PX
-    whole = refine_lens(_smap(T0, P0, obs_kf, obs_pt, tracks), start, conf, refine_k1=True)
+    whole = refine_lens(slam_result_of(T0, P0, obs_kf, obs_pt, tracks), start, conf, refine_k1=True)
     _refuse_undetermined(whole, radius)  # determined: no refusal
     assert abs(whole.k1 + 0.1) < 3 * whole.sigma_k1
 

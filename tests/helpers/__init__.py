@@ -5,7 +5,7 @@
 - ``ar_runs``: analytic Gaussian scenes (a floor with a red patch), run folders as the pipeline leaves
   them, their stage records, the CLI run in-process, labels agreeing with their masks.
 - ``browser``: headless Chromium over the DevTools protocol (the viewer's browser tests).
-- ``calibration_problem``: a bundle-adjustment problem with a known focal length and k1.
+- ``calibration_problem``: a bundle-adjustment problem with a known focal length and k1, and the SLAM result holding it.
 - ``cli_contract``: every command's flags, defaults and help as data (``tests/data/cli_contract.json``).
 - ``densify``: toy Gaussian models and one fake training step for the densification strategies.
 - ``depth_runs``: a run folder as ingest and slam leave it, from a slanted plane (the depth stage).

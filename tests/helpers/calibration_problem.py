@@ -1,7 +1,9 @@
 """A bundle-adjustment problem with a known focal length and radial k1: points seen by seven cameras on
-an arc, the start perturbed (test_slam_autocalib.py, test_slam_autok1.py)."""
+an arc, the start perturbed, and the SLAM result that holds it (test_slam_autocalib.py, test_slam_autok1.py)."""
 
 from __future__ import annotations
+
+from types import SimpleNamespace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -35,3 +37,23 @@ def calibration_problem(seed: int, k1: float = 0.0, noise_px: float = 0.3, n_poi
     fixed[0] = True
     points_start = points + rng.normal(scale=0.5, size=points.shape)
     return K_start, T_start, points_start, obs_kf, obs_pt, obs_uv, fixed
+
+
+def slam_result_of(
+    T_cam_world: np.ndarray, points: np.ndarray, obs_kf: np.ndarray, obs_pt: np.ndarray, obs_uv: np.ndarray
+) -> SimpleNamespace:
+    """What the self-calibration reads of a SLAM result (its ``sparse_map``), for a problem's poses
+    ``[K, 4, 4]`` (world→camera), points ``[P, 3]`` and observations; keyframe ``k`` is frame ``k``."""
+    from arthrosplat.slam.sparse_map import SparseMap
+
+    return SimpleNamespace(
+        sparse_map=SparseMap(
+            keyframe_indices=np.arange(len(T_cam_world)),
+            T_world_cam=invert_pose(T_cam_world),
+            points=points,
+            colors=np.zeros((len(points), 3), np.uint8),
+            obs_point=obs_pt,
+            obs_keyframe=obs_kf,
+            obs_uv=obs_uv,
+        )
+    )
